@@ -1,0 +1,440 @@
+//! Run configuration: TOML file plus `--set KEY=VALUE` overrides, the paper's values as defaults
+//! (Zheng & Lin, section V: L = 0.5 m, r = 0.02 m, ρ = 2000 kg/m³, E = 0.03 GPa, G = 0.01 GPa,
+//! ds = 0.025 m, dt = 2e-4 s).
+//!
+//! Every key is checked against the default tree before anything runs: an unknown key, a value of
+//! the wrong type or out of range is one [`ConfigError`] that names the key and what is accepted.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::Path;
+
+/// Largest node count a run accepts: blocks on the wire are sized for at most this many nodes.
+pub const MAX_NODES: usize = 161;
+
+/// Largest number of integrator sub-steps per control tick `sim.max_substeps` may ask for.
+pub const SUBSTEP_LIMIT: u32 = 1000;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub rod: RodConfig,
+    pub sim: SimConfig,
+    pub control: ControlConfig,
+    pub estimator: EstimatorConfig,
+    pub output: OutputConfig,
+}
+
+/// The rod: geometry, material, discretization (paper, section II and V).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RodConfig {
+    /// Undeformed length L, m.
+    pub length: f64,
+    /// Radius r of the circular cross-section, m.
+    pub radius: f64,
+    /// Density ρ, kg/m³.
+    pub density: f64,
+    /// Young's modulus E, Pa.
+    pub youngs_modulus: f64,
+    /// Shear modulus G, Pa.
+    pub shear_modulus: f64,
+    /// Number of grid nodes including the clamped base; ds = L/(nodes-1).
+    pub nodes: usize,
+    /// Viscous damping rate, 1/s: force density -damping·ρA·v, moment density -damping·ρJ·ω.
+    pub damping: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// Control tick, s. The simulator sub-steps inside a tick as stability requires.
+    pub dt: f64,
+    /// Simulated duration, s; the run takes round(duration/dt) ticks.
+    pub duration: f64,
+    /// Seed of every noise stream of the run.
+    pub seed: u64,
+    /// Gravitational acceleration in the global frame, m/s² (the rod lies along +z at rest).
+    pub gravity: [f64; 3],
+    /// Most integrator sub-steps per tick the run may use; a dt that needs more is refused.
+    pub max_substeps: u32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    pub enabled: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    pub enabled: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputConfig {
+    /// Write one row of `tip.csv` every this many ticks.
+    pub tip_every: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            rod: RodConfig {
+                length: 0.5,
+                radius: 0.02,
+                density: 2000.0,
+                youngs_modulus: 0.03e9,
+                shear_modulus: 0.01e9,
+                nodes: 21,
+                damping: 0.0,
+            },
+            sim: SimConfig {
+                dt: 2e-4,
+                duration: 10.0,
+                seed: 0,
+                gravity: [0.0, -9.81, 0.0],
+                max_substeps: 16,
+            },
+            control: ControlConfig { enabled: false },
+            estimator: EstimatorConfig { enabled: false },
+            output: OutputConfig { tip_every: 1 },
+        }
+    }
+}
+
+/// What is wrong with a configuration: the key (or file) and what is accepted.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConfigError {
+    pub key: String,
+    pub message: String,
+}
+
+impl ConfigError {
+    pub fn new(key: impl Into<String>, message: impl Into<String>) -> Self {
+        ConfigError { key: key.into(), message: message.into() }
+    }
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "config `{}`: {}", self.key, self.message)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+impl Config {
+    /// Defaults, then the TOML file (if any), then each `KEY=VALUE` in order; validated.
+    pub fn load(file: Option<&Path>, sets: &[String]) -> Result<Config, ConfigError> {
+        let defaults = toml::Value::try_from(Config::default())
+            .map_err(|e| ConfigError::new("defaults", e.to_string()))?;
+        let mut tree = defaults.clone();
+        if let Some(path) = file {
+            let name = path.display().to_string();
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| ConfigError::new(&name, format!("cannot read the file: {e}")))?;
+            let table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+                let line = e
+                    .span()
+                    .map(|s| text[..s.start.min(text.len())].lines().count().max(1))
+                    .unwrap_or(0);
+                ConfigError::new(
+                    &name,
+                    format!("TOML syntax error at line {line}: {}", e.message().trim()),
+                )
+            })?;
+            let mut pairs = Vec::new();
+            flatten("", &toml::Value::Table(table), &mut pairs);
+            for (key, value) in pairs {
+                set_key(&mut tree, &defaults, &key, value)?;
+            }
+        }
+        for item in sets {
+            let (key, raw) = item.split_once('=').ok_or_else(|| {
+                ConfigError::new(item, "a --set takes KEY=VALUE, e.g. --set rod.nodes=41")
+            })?;
+            let key = key.trim();
+            let value = parse_value(raw.trim());
+            set_key(&mut tree, &defaults, key, value)?;
+        }
+        let config: Config = tree
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::new("config", e.message().to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Range checks that do not need the rod model (the stability bound is checked by the plant).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = &self.rod;
+        positive("rod.length", r.length, "m")?;
+        positive("rod.radius", r.radius, "m")?;
+        if r.radius >= r.length {
+            return Err(ConfigError::new(
+                "rod.radius",
+                format!("= {} must be below rod.length = {} (a rod is long and thin)", r.radius, r.length),
+            ));
+        }
+        positive("rod.density", r.density, "kg/m³")?;
+        positive("rod.youngs_modulus", r.youngs_modulus, "Pa")?;
+        positive("rod.shear_modulus", r.shear_modulus, "Pa")?;
+        if r.nodes < 3 || r.nodes > MAX_NODES {
+            return Err(ConfigError::new(
+                "rod.nodes",
+                format!("= {} is out of range; accepted: 3 to {MAX_NODES}", r.nodes),
+            ));
+        }
+        if !(r.damping.is_finite() && r.damping >= 0.0) {
+            return Err(ConfigError::new(
+                "rod.damping",
+                format!("= {} is out of range; accepted: a finite rate >= 0 (1/s)", r.damping),
+            ));
+        }
+        let s = &self.sim;
+        positive("sim.dt", s.dt, "s")?;
+        positive("sim.duration", s.duration, "s")?;
+        let ticks = (s.duration / s.dt).round();
+        if ticks < 1.0 || ticks > 1e10 {
+            return Err(ConfigError::new(
+                "sim.duration",
+                format!(
+                    "= {} gives {ticks} ticks of sim.dt = {}; accepted: 1 to 1e10 ticks",
+                    s.duration, s.dt
+                ),
+            ));
+        }
+        if s.gravity.iter().any(|g| !g.is_finite()) {
+            return Err(ConfigError::new(
+                "sim.gravity",
+                format!("= {:?} must have three finite components (m/s²)", s.gravity),
+            ));
+        }
+        if s.max_substeps < 1 || s.max_substeps > SUBSTEP_LIMIT {
+            return Err(ConfigError::new(
+                "sim.max_substeps",
+                format!("= {} is out of range; accepted: 1 to {SUBSTEP_LIMIT}", s.max_substeps),
+            ));
+        }
+        if self.control.enabled {
+            return Err(ConfigError::new(
+                "control.enabled",
+                "= true is not available yet (the controller is not built); accepted: false",
+            ));
+        }
+        if self.estimator.enabled {
+            return Err(ConfigError::new(
+                "estimator.enabled",
+                "= true is not available yet (the estimator is not built); accepted: false",
+            ));
+        }
+        if self.output.tip_every < 1 {
+            return Err(ConfigError::new("output.tip_every", "= 0; accepted: an integer >= 1"));
+        }
+        Ok(())
+    }
+
+    /// Number of control ticks of the run.
+    pub fn ticks(&self) -> u64 {
+        (self.sim.duration / self.sim.dt).round() as u64
+    }
+
+    /// Every key with its value, `key = value` per line, for `--help`-style listings.
+    pub fn keys() -> Vec<String> {
+        let mut pairs = Vec::new();
+        if let Ok(v) = toml::Value::try_from(Config::default()) {
+            flatten("", &v, &mut pairs);
+        }
+        pairs.into_iter().map(|(k, _)| k).collect()
+    }
+}
+
+fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            key,
+            format!("= {value} is out of range; accepted: a finite number > 0 ({unit})"),
+        ))
+    }
+}
+
+/// A `--set` value is read as a TOML value (`41`, `2e-4`, `true`, `[0,-9.81,0]`, `nan`); anything
+/// that is not one is kept as a string, so the type check names the key.
+fn parse_value(raw: &str) -> toml::Value {
+    match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, toml::Value)>) {
+    match value {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        other => out.push((prefix.to_string(), other.clone())),
+    }
+}
+
+fn kind(v: &toml::Value) -> &'static str {
+    match v {
+        toml::Value::String(_) => "a string",
+        toml::Value::Integer(_) => "an integer",
+        toml::Value::Float(_) => "a number",
+        toml::Value::Boolean(_) => "a boolean",
+        toml::Value::Datetime(_) => "a date",
+        toml::Value::Array(_) => "an array",
+        toml::Value::Table(_) => "a table",
+    }
+}
+
+/// Put `value` at dotted `key` of `tree`, if `defaults` has that key and the value has its type.
+fn set_key(
+    tree: &mut toml::Value,
+    defaults: &toml::Value,
+    key: &str,
+    value: toml::Value,
+) -> Result<(), ConfigError> {
+    let unknown = || {
+        ConfigError::new(key, format!("unknown key; known keys: {}", Config::keys().join(", ")))
+    };
+    let mut expected = defaults;
+    let mut slot = tree;
+    for part in key.split('.') {
+        expected = expected.get(part).ok_or_else(unknown)?;
+        slot = slot.get_mut(part).ok_or_else(unknown)?;
+    }
+    let checked = match (expected, value) {
+        (toml::Value::Table(_), _) => return Err(unknown()),
+        (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+        (toml::Value::Float(_), v @ toml::Value::Float(_)) => v,
+        (toml::Value::Integer(_), toml::Value::Integer(i)) if i < 0 => {
+            return Err(ConfigError::new(key, format!("= {i} is negative; accepted: an integer >= 0")))
+        }
+        (toml::Value::Integer(_), v @ toml::Value::Integer(_)) => v,
+        (toml::Value::Boolean(_), v @ toml::Value::Boolean(_)) => v,
+        (toml::Value::Array(d), toml::Value::Array(a)) => {
+            if a.len() != d.len() {
+                return Err(ConfigError::new(
+                    key,
+                    format!("has {} entries; accepted: an array of {} numbers", a.len(), d.len()),
+                ));
+            }
+            let mut out = Vec::with_capacity(a.len());
+            for x in a {
+                out.push(match x {
+                    toml::Value::Integer(i) => toml::Value::Float(i as f64),
+                    f @ toml::Value::Float(_) => f,
+                    other => {
+                        return Err(ConfigError::new(
+                            key,
+                            format!("has {} entry; accepted: an array of {} numbers", kind(&other), d.len()),
+                        ))
+                    }
+                });
+            }
+            toml::Value::Array(out)
+        }
+        (e, v) => {
+            let shown = match &v {
+                toml::Value::String(s) => format!("`{s}`"),
+                other => other.to_string(),
+            };
+            return Err(ConfigError::new(
+                key,
+                format!("= {shown} is {}; accepted: {}", kind(&v), kind(e)),
+            ));
+        }
+    };
+    *slot = checked;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sets(items: &[&str]) -> Result<Config, ConfigError> {
+        let v: Vec<String> = items.iter().map(|s| s.to_string()).collect();
+        Config::load(None, &v)
+    }
+
+    #[test]
+    fn defaults_are_the_papers_values() {
+        let c = sets(&[]).expect("defaults load");
+        assert_eq!(c, Config::default());
+        let ds = c.rod.length / (c.rod.nodes as f64 - 1.0);
+        assert!((ds - 0.025).abs() < 1e-15);
+        assert_eq!(c.ticks(), 50_000);
+    }
+
+    #[test]
+    fn overrides_of_each_type_apply() {
+        let c = sets(&["rod.nodes=41", "sim.dt=1e-4", "rod.length=1", "sim.gravity=[0,0,-9.81]"])
+            .expect("valid overrides");
+        assert_eq!(c.rod.nodes, 41);
+        assert_eq!(c.sim.dt, 1e-4);
+        assert_eq!(c.rod.length, 1.0);
+        assert_eq!(c.sim.gravity, [0.0, 0.0, -9.81]);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        for (item, key) in [
+            ("rod.lenght=1", "rod.lenght"),
+            ("rod.length=-1", "rod.length"),
+            ("rod.length=0", "rod.length"),
+            ("rod.length=nan", "rod.length"),
+            ("rod.length=abc", "rod.length"),
+            ("rod.density=inf", "rod.density"),
+            ("rod.youngs_modulus=-3e7", "rod.youngs_modulus"),
+            ("rod.shear_modulus=0", "rod.shear_modulus"),
+            ("rod.nodes=2", "rod.nodes"),
+            ("rod.nodes=21.5", "rod.nodes"),
+            ("rod.nodes=-4", "rod.nodes"),
+            ("rod.nodes=100000", "rod.nodes"),
+            ("rod.damping=-1", "rod.damping"),
+            ("sim.dt=0", "sim.dt"),
+            ("sim.duration=nan", "sim.duration"),
+            ("sim.gravity=[0,1]", "sim.gravity"),
+            ("sim.gravity=[0,nan,0]", "sim.gravity"),
+            ("sim.gravity=3", "sim.gravity"),
+            ("sim.seed=-1", "sim.seed"),
+            ("control.enabled=true", "control.enabled"),
+            ("control.enabled=1", "control.enabled"),
+            ("estimator.enabled=true", "estimator.enabled"),
+            ("rod=3", "rod"),
+            ("rod.nodes", "rod.nodes"),
+        ] {
+            let err = sets(&[item]).expect_err(item);
+            assert_eq!(err.key, key, "{item}: {err}");
+            assert!(!err.to_string().contains('\n'), "{item}: one line, got {err}");
+        }
+    }
+
+    #[test]
+    fn a_file_is_checked_like_the_command_line() {
+        let dir = std::env::temp_dir().join(format!("rodloop-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let good = dir.join("good.toml");
+        std::fs::write(&good, "[rod]\nnodes = 41\n[sim]\ngravity = [0, 0, -9.81]\n").expect("write");
+        let c = Config::load(Some(&good), &["rod.nodes=81".into()]).expect("valid file");
+        assert_eq!(c.rod.nodes, 81, "--set overrides the file");
+        assert_eq!(c.sim.gravity, [0.0, 0.0, -9.81]);
+        let bad = dir.join("bad.toml");
+        std::fs::write(&bad, "[rod]\nnodse = 41\n").expect("write");
+        assert_eq!(Config::load(Some(&bad), &[]).expect_err("typo").key, "rod.nodse");
+        let broken = dir.join("broken.toml");
+        std::fs::write(&broken, "[rod\nnodes = 41\n").expect("write");
+        let err = Config::load(Some(&broken), &[]).expect_err("syntax");
+        assert!(err.message.contains("line 1"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

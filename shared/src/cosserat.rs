@@ -1,0 +1,370 @@
+//! The discrete Cosserat rod: grid, cross-section, strains and the internal loads, shared by the
+//! plant (simulation), the controller (feedforward, paper eq. (9)) and the estimator (model).
+//!
+//! ## Discretization
+//! Nodes i = 0..N-1 at s_i = i·ds carry p_i, R_i (and the velocities); node 0 is the clamped base.
+//! Edge j joins nodes j and j+1 and carries the strains:
+//! - linear strain q_j = ½(R_j + R_{j+1})ᵀ (p_{j+1} - p_j)/ds, i.e. q = Rᵀp_s (paper eq. (1))
+//!   read in the mean of the two end frames — second-order accurate, no spurious shear under pure
+//!   bending (a one-sided frame would add a shear energy ≈ ds²/(3r²) ≈ 50 % of the bending energy
+//!   at the paper's ds);
+//! - angular strain κ_j = 2 (Q - Qᵀ)^∨ / ((1 + tr Q) ds) with Q = R_jᵀR_{j+1}: the Cayley
+//!   curvature 2 tan(θ/2)·axis/ds of discrete elastic rods (Bergou et al., SIGGRAPH 2008), equal to
+//!   u = (RᵀR_s)^∨ (paper eq. (2)) up to a relative O(θ²/12), θ = |u| ds; it needs no
+//!   trigonometric function, so neither does its gradient.
+//!
+//! The elastic energy is V = Σ_j ds [½(q_j-q̄)ᵀK_l(q_j-q̄) + ½(κ_j-ū)ᵀK_a(κ_j-ū)] with the linear
+//! constitutive laws of paper eqs. (7)–(8), K_l = diag(G,G,E)A, K_a = diag(E,E,G)J. The nodal loads
+//! are its exact negative gradient — forces in the global frame for δp, body-frame couples for the
+//! right perturbation R exp(δθ^) — derived below and checked against finite differences of V in the
+//! tests (the design notes measured 8 % errors in lever-arm couples written "by hand").
+//! Divided by the node's length weight w_i (ds; ds/2 at the free tip, trapezoidal rule) they are
+//! the discrete n_s (force density) and Rᵀ(m_s + p_s × n) (couple density, body frame) of paper
+//! eqs. (5)–(6). The free end n(L) = m(L) = 0 holds because no edge lies beyond the tip.
+
+use crate::config::RodConfig;
+pub use crate::rod_state::RodState;
+use nalgebra::{Matrix3, Vector3};
+
+pub type V3 = Vector3<f64>;
+pub type M3 = Matrix3<f64>;
+
+/// The grid along the undeformed arc length.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Grid {
+    pub nodes: usize,
+    pub length: f64,
+    pub ds: f64,
+}
+
+impl Grid {
+    pub fn new(length: f64, nodes: usize) -> Grid {
+        Grid { nodes, length, ds: length / (nodes as f64 - 1.0) }
+    }
+
+    /// Arc length of node i.
+    pub fn s(&self, i: usize) -> f64 {
+        i as f64 * self.ds
+    }
+
+    /// Length a node stands for (trapezoidal rule): ds inside, ds/2 at the ends.
+    pub fn weight(&self, i: usize) -> f64 {
+        if i == 0 || i + 1 == self.nodes {
+            0.5 * self.ds
+        } else {
+            self.ds
+        }
+    }
+}
+
+/// Cross-section and material: ρσ, ρJ, K_l, K_a (paper eqs. (5)–(8)) for a solid circular
+/// section, J = diag(I, I, 2I), I = πr⁴/4.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Section {
+    pub area: f64,
+    /// ρσ, mass per length, kg/m.
+    pub rho_area: f64,
+    /// Diagonal of ρJ, rotational inertia per length, kg·m.
+    pub rho_inertia: V3,
+    /// Diagonal of K_l = diag(G, G, E)·A, N.
+    pub k_l: V3,
+    /// Diagonal of K_a = diag(E, E, G)·J, N·m².
+    pub k_a: V3,
+}
+
+/// Everything the discrete rod equations need besides the state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RodModel {
+    pub grid: Grid,
+    pub section: Section,
+    /// Undeformed linear strain q̄ (straight reference: [0, 0, 1]).
+    pub q_bar: V3,
+    /// Undeformed angular strain ū (straight reference: 0).
+    pub u_bar: V3,
+}
+
+impl RodModel {
+    pub fn new(rod: &RodConfig) -> RodModel {
+        let area = std::f64::consts::PI * rod.radius.powi(2);
+        let i = std::f64::consts::PI * rod.radius.powi(4) / 4.0;
+        let j = V3::new(i, i, 2.0 * i);
+        let (e, g) = (rod.youngs_modulus, rod.shear_modulus);
+        RodModel {
+            grid: Grid::new(rod.length, rod.nodes),
+            section: Section {
+                area,
+                rho_area: rod.density * area,
+                rho_inertia: j * rod.density,
+                k_l: V3::new(g, g, e) * area,
+                k_a: V3::new(e * j.x, e * j.y, g * j.z),
+            },
+            q_bar: V3::new(0.0, 0.0, 1.0),
+            u_bar: V3::zeros(),
+        }
+    }
+
+    /// Mass of node i (ρσ·w_i).
+    pub fn mass(&self, i: usize) -> f64 {
+        self.section.rho_area * self.grid.weight(i)
+    }
+
+    /// Diagonal rotational inertia of node i (ρJ·w_i).
+    pub fn inertia(&self, i: usize) -> V3 {
+        self.section.rho_inertia * self.grid.weight(i)
+    }
+}
+
+/// Strains (q_j, κ_j) of the edge from node a to node b.
+#[inline]
+pub fn edge_strains(ds: f64, p_a: &V3, p_b: &V3, r_a: &M3, r_b: &M3) -> (V3, V3) {
+    let e = (p_b - p_a) / ds;
+    let q = (r_a + r_b).tr_mul(&e) * 0.5;
+    let qm = r_a.tr_mul(r_b);
+    let (a, b) = skew_and_trace(&qm);
+    (q, a * (2.0 / (b * ds)))
+}
+
+/// `((Q - Qᵀ)^∨·2, 1 + tr Q)`, the two ingredients of the Cayley curvature.
+#[inline]
+fn skew_and_trace(q: &M3) -> (V3, f64) {
+    (
+        V3::new(q[(2, 1)] - q[(1, 2)], q[(0, 2)] - q[(2, 0)], q[(1, 0)] - q[(0, 1)]),
+        1.0 + q.trace(),
+    )
+}
+
+/// Elastic energy V of the discrete rod (module docs).
+pub fn elastic_energy(model: &RodModel, state: &RodState) -> f64 {
+    let ds = model.grid.ds;
+    let s = &model.section;
+    (0..model.grid.nodes - 1)
+        .map(|j| {
+            let (q, k) = edge_strains(
+                ds,
+                &state.position(j),
+                &state.position(j + 1),
+                &state.rotation(j),
+                &state.rotation(j + 1),
+            );
+            let dq = q - model.q_bar;
+            let dk = k - model.u_bar;
+            0.5 * ds * (dq.dot(&s.k_l.component_mul(&dq)) + dk.dot(&s.k_a.component_mul(&dk)))
+        })
+        .sum()
+}
+
+/// Internal (elastic) nodal loads: `loads.force[i] = -∂V/∂p_i` (global frame) and
+/// `loads.couple[i] = -∂V/∂θ_i` for R_i exp(θ_i^) (body frame), for every node including the base.
+///
+/// Derivation, edge from a to b, e = (p_b - p_a)/ds, S = R_a + R_b, Q = R_aᵀR_b:
+/// - linear part, n = K_l(q - q̄): ∂V/∂p_b = ½S n = -∂V/∂p_a; perturbing R_a changes q by
+///   ½(R_aᵀe)^δθ, so couple_a = ½ ds (R_aᵀe) × n, and likewise couple_b with R_b — the lever arm
+///   p_s × n of paper eq. (6), split between the two ends.
+/// - angular part, m = K_a(κ - ū), κ = 2a/(b ds), a = (Q-Qᵀ)^∨, b = 1 + tr Q: with the identity
+///   x^A + Aᵀx^ = ((tr A·I - A)x)^ (paper, proof of Theorem 1), δa = (tr Q·I - Qᵀ)δθ_b and
+///   δb = -aᵀδθ_b, δa = -(tr Q·I - Q)δθ_a and δb = aᵀδθ_a, so
+///   couple_a =  (2/b)(tr Q·m - Qᵀm + a(a·m)/b),
+///   couple_b = -(2/b)(tr Q·m - Q m  + a(a·m)/b).
+///
+/// Structure-of-arrays, two passes (edges, then nodes) without loop-carried dependencies so that
+/// both vectorize; no allocation.
+pub fn internal_loads(model: &RodModel, state: &RodState, loads: &mut Loads) {
+    let ds = model.grid.ds;
+    let inv_ds = 1.0 / ds;
+    let half_ds = 0.5 * ds;
+    let (kl, ka) = (model.section.k_l, model.section.k_a);
+    let (qb, ub) = (model.q_bar, model.u_bar);
+    let ne = model.grid.nodes - 1;
+    let [px, py, pz] = &state.p;
+    let r = &state.r;
+    let Loads { force, couple, edge_n, edge_ca, edge_cb } = loads;
+    for j in 0..ne {
+        let (a_, b_) = (j, j + 1);
+        let e = [(px[b_] - px[a_]) * inv_ds, (py[b_] - py[a_]) * inv_ds, (pz[b_] - pz[a_]) * inv_ds];
+        let ra = [r[0][a_], r[1][a_], r[2][a_], r[3][a_], r[4][a_], r[5][a_], r[6][a_], r[7][a_], r[8][a_]];
+        let rb = [r[0][b_], r[1][b_], r[2][b_], r[3][b_], r[4][b_], r[5][b_], r[6][b_], r[7][b_], r[8][b_]];
+        // la = R_aᵀe, lb = R_bᵀe; q = ½(la + lb) = ½ Sᵀe.
+        let la = tr_mul(&ra, &e);
+        let lb = tr_mul(&rb, &e);
+        let nl = [
+            kl.x * (0.5 * (la[0] + lb[0]) - qb.x),
+            kl.y * (0.5 * (la[1] + lb[1]) - qb.y),
+            kl.z * (0.5 * (la[2] + lb[2]) - qb.z),
+        ];
+        // Global internal force of the edge: ½ S n.
+        let na = mul(&ra, &nl);
+        let nb = mul(&rb, &nl);
+        for k in 0..3 {
+            edge_n[k][j] = 0.5 * (na[k] + nb[k]);
+        }
+        // Q = R_aᵀ R_b
+        let mut qm = [0.0; 9];
+        for i in 0..3 {
+            for k in 0..3 {
+                qm[3 * i + k] = ra[i] * rb[k] + ra[3 + i] * rb[3 + k] + ra[6 + i] * rb[6 + k];
+            }
+        }
+        let av = [qm[7] - qm[5], qm[2] - qm[6], qm[3] - qm[1]];
+        let tr = qm[0] + qm[4] + qm[8];
+        let inv_b = 1.0 / (1.0 + tr);
+        let kf = 2.0 * inv_b * inv_ds;
+        let m = [ka.x * (av[0] * kf - ub.x), ka.y * (av[1] * kf - ub.y), ka.z * (av[2] * kf - ub.z)];
+        let am = (av[0] * m[0] + av[1] * m[1] + av[2] * m[2]) * inv_b;
+        let common = [m[0] * tr + av[0] * am, m[1] * tr + av[1] * am, m[2] * tr + av[2] * am];
+        let qtm = tr_mul(&qm, &m);
+        let qmm = mul(&qm, &m);
+        let scale = 2.0 * inv_b;
+        let ca = cross(&la, &nl);
+        let cb = cross(&lb, &nl);
+        for k in 0..3 {
+            edge_ca[k][j] = half_ds * ca[k] + scale * (common[k] - qtm[k]);
+            edge_cb[k][j] = half_ds * cb[k] - scale * (common[k] - qmm[k]);
+        }
+    }
+    for k in 0..3 {
+        let (f, c) = (&mut force[k], &mut couple[k]);
+        let (n, ca, cb) = (&edge_n[k], &edge_ca[k], &edge_cb[k]);
+        f[0] = n[0];
+        c[0] = ca[0];
+        for i in 1..ne {
+            f[i] = n[i] - n[i - 1];
+            c[i] = ca[i] + cb[i - 1];
+        }
+        f[ne] = -n[ne - 1];
+        c[ne] = cb[ne - 1];
+    }
+}
+
+/// `Aᵀx` for a row-major 3×3 `A`.
+#[inline(always)]
+fn tr_mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
+    [
+        a[0] * x[0] + a[3] * x[1] + a[6] * x[2],
+        a[1] * x[0] + a[4] * x[1] + a[7] * x[2],
+        a[2] * x[0] + a[5] * x[1] + a[8] * x[2],
+    ]
+}
+
+/// `Ax` for a row-major 3×3 `A`.
+#[inline(always)]
+fn mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
+    [
+        a[0] * x[0] + a[1] * x[1] + a[2] * x[2],
+        a[3] * x[0] + a[4] * x[1] + a[5] * x[2],
+        a[6] * x[0] + a[7] * x[1] + a[8] * x[2],
+    ]
+}
+
+#[inline(always)]
+fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// Nodal loads and the per-edge scratch of [`internal_loads`], preallocated for one grid.
+#[derive(Clone, Debug)]
+pub struct Loads {
+    /// Generalized nodal force, global frame, N (SoA: x, y, z).
+    pub force: [Vec<f64>; 3],
+    /// Generalized nodal couple, body frame, N·m.
+    pub couple: [Vec<f64>; 3],
+    /// Internal force n of each edge, global frame (paper eq. (7), discrete).
+    pub edge_n: [Vec<f64>; 3],
+    edge_ca: [Vec<f64>; 3],
+    edge_cb: [Vec<f64>; 3],
+}
+
+impl Loads {
+    pub fn new(nodes: usize) -> Loads {
+        let v = |len| [vec![0.0; len], vec![0.0; len], vec![0.0; len]];
+        Loads { force: v(nodes), couple: v(nodes), edge_n: v(nodes - 1), edge_ca: v(nodes - 1), edge_cb: v(nodes - 1) }
+    }
+
+    pub fn force(&self, i: usize) -> V3 {
+        V3::new(self.force[0][i], self.force[1][i], self.force[2][i])
+    }
+
+    pub fn couple(&self, i: usize) -> V3 {
+        V3::new(self.couple[0][i], self.couple[1][i], self.couple[2][i])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::so3;
+
+    /// A bent, twisted, stretched and sheared configuration with no symmetry to hide errors.
+    fn messy_state(model: &RodModel) -> RodState {
+        let mut st = RodState::straight(&model.grid, &V3::zeros(), &M3::identity());
+        for i in 0..model.grid.nodes {
+            let s = model.grid.s(i);
+            st.set_position(i, &V3::new(0.03 * (7.0 * s).sin(), 0.05 * s * s, 1.02 * s + 0.01 * (5.0 * s).cos()));
+            st.set_rotation(i, &so3::exp(&V3::new(0.4 * s + 0.1 * (9.0 * s).sin(), -0.3 * s, 0.8 * s * s)));
+        }
+        st
+    }
+
+    #[test]
+    fn loads_are_the_exact_gradient_of_the_energy() {
+        let mut cfg = Config::default();
+        cfg.rod.nodes = 9;
+        let model = RodModel::new(&cfg.rod);
+        let st = messy_state(&model);
+        let n = model.grid.nodes;
+        let mut loads = Loads::new(n);
+        internal_loads(&model, &st, &mut loads);
+        let h = 1e-6;
+        let scale = (0..n).map(|i| loads.force(i).amax().max(loads.couple(i).amax())).fold(0.0, f64::max);
+        for i in 0..n {
+            for k in 0..3 {
+                let mut d = V3::zeros();
+                d[k] = h;
+                let (mut sp, mut sm) = (st.clone(), st.clone());
+                sp.set_position(i, &(st.position(i) + d));
+                sm.set_position(i, &(st.position(i) - d));
+                let g = (elastic_energy(&model, &sp) - elastic_energy(&model, &sm)) / (2.0 * h);
+                assert!((loads.force(i)[k] + g).abs() < 1e-7 * scale, "force node {i} axis {k}");
+                let (mut sp, mut sm) = (st.clone(), st.clone());
+                sp.set_rotation(i, &(st.rotation(i) * so3::exp(&d)));
+                sm.set_rotation(i, &(st.rotation(i) * so3::exp(&(-d))));
+                let g = (elastic_energy(&model, &sp) - elastic_energy(&model, &sm)) / (2.0 * h);
+                let c = loads.couple(i)[k];
+                assert!((c + g).abs() < 1e-7 * scale, "couple node {i} axis {k}: {c} vs {}", -g);
+            }
+        }
+    }
+
+    #[test]
+    fn rigid_motions_cost_no_energy_and_load_nothing() {
+        let model = RodModel::new(&Config::default().rod);
+        let n = model.grid.nodes;
+        let rot = so3::exp(&V3::new(0.7, -0.4, 1.9));
+        let shift = V3::new(0.3, -2.0, 0.5);
+        let st = RodState::straight(&model.grid, &shift, &rot);
+        assert!(elastic_energy(&model, &st).abs() < 1e-18);
+        let mut loads = Loads::new(n);
+        internal_loads(&model, &st, &mut loads);
+        for i in 0..n {
+            assert!(loads.force(i).amax() < 1e-6 && loads.couple(i).amax() < 1e-9, "node {i}");
+        }
+    }
+
+    #[test]
+    fn pure_bending_on_an_arc_has_the_continuum_curvature_and_no_shear() {
+        // An arc of curvature k about x: p(s) = (0, (1-cos ks)/k, sin(ks)/k)... bent toward +y,
+        // R(s) = exp(-k s e_x). Strains must be q = [0,0,1] to O(θ²) and κ = -k e_x to O(θ²/12).
+        let model = RodModel::new(&Config::default().rod);
+        let k = 2.0;
+        let ds = model.grid.ds;
+        let pos = |s: f64| V3::new(0.0, (1.0 - (k * s).cos()) / k, (k * s).sin() / k);
+        let rot = |s: f64| so3::exp(&V3::new(-k * s, 0.0, 0.0));
+        let (q, kappa) = edge_strains(ds, &pos(0.1), &pos(0.1 + ds), &rot(0.1), &rot(0.1 + ds));
+        let theta: f64 = k * ds;
+        // Mean-frame chord: |chord|/ds·cos(θ/2) = (2 sin(θ/2)/θ)·cos(θ/2) = sin θ/θ.
+        assert!((q - V3::new(0.0, 0.0, theta.sin() / theta)).amax() < 1e-14, "{q:?}");
+        let cayley = 2.0 * (theta / 2.0).tan() / ds;
+        assert!((kappa - V3::new(-cayley, 0.0, 0.0)).amax() < 1e-12, "{kappa:?}");
+        assert!((cayley / k - 1.0).abs() < theta * theta / 10.0);
+    }
+}
