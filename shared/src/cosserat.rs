@@ -24,6 +24,7 @@
 
 use crate::config::RodConfig;
 pub use crate::rod_state::RodState;
+use crate::lanes::Lane;
 use nalgebra::{Matrix3, Vector3};
 
 pub type V3 = Vector3<f64>;
@@ -166,78 +167,130 @@ pub fn elastic_energy(model: &RodModel, state: &RodState) -> f64 {
 ///   couple_a =  (2/b)(tr Q·m - Qᵀm + a(a·m)/b),
 ///   couple_b = -(2/b)(tr Q·m - Q m  + a(a·m)/b).
 ///
-/// Structure-of-arrays, two passes (edges, then nodes) without loop-carried dependencies so that
-/// both vectorize; no allocation.
+/// Structure-of-arrays: an edge pass ([`edge_loads`], four edges per SIMD lane group) and a node
+/// pass; no allocation.
 pub fn internal_loads(model: &RodModel, state: &RodState, loads: &mut Loads) {
-    let ds = model.grid.ds;
-    let inv_ds = 1.0 / ds;
-    let half_ds = 0.5 * ds;
-    let (kl, ka) = (model.section.k_l, model.section.k_a);
-    let (qb, ub) = (model.q_bar, model.u_bar);
-    let ne = model.grid.nodes - 1;
-    let [px, py, pz] = &state.p;
-    let r = &state.r;
-    let Loads { force, couple, edge_n, edge_ca, edge_cb } = loads;
-    for j in 0..ne {
-        let (a_, b_) = (j, j + 1);
-        let e = [(px[b_] - px[a_]) * inv_ds, (py[b_] - py[a_]) * inv_ds, (pz[b_] - pz[a_]) * inv_ds];
-        let ra = [r[0][a_], r[1][a_], r[2][a_], r[3][a_], r[4][a_], r[5][a_], r[6][a_], r[7][a_], r[8][a_]];
-        let rb = [r[0][b_], r[1][b_], r[2][b_], r[3][b_], r[4][b_], r[5][b_], r[6][b_], r[7][b_], r[8][b_]];
-        // la = R_aᵀe, lb = R_bᵀe; q = ½(la + lb) = ½ Sᵀe.
-        let la = tr_mul(&ra, &e);
-        let lb = tr_mul(&rb, &e);
-        let nl = [
-            kl.x * (0.5 * (la[0] + lb[0]) - qb.x),
-            kl.y * (0.5 * (la[1] + lb[1]) - qb.y),
-            kl.z * (0.5 * (la[2] + lb[2]) - qb.z),
-        ];
-        // Global internal force of the edge: ½ S n.
-        let na = mul(&ra, &nl);
-        let nb = mul(&rb, &nl);
-        for k in 0..3 {
-            edge_n[k][j] = 0.5 * (na[k] + nb[k]);
-        }
-        // Q = R_aᵀ R_b
-        let mut qm = [0.0; 9];
-        for i in 0..3 {
-            for k in 0..3 {
-                qm[3 * i + k] = ra[i] * rb[k] + ra[3 + i] * rb[3 + k] + ra[6 + i] * rb[6 + k];
-            }
-        }
-        let av = [qm[7] - qm[5], qm[2] - qm[6], qm[3] - qm[1]];
-        let tr = qm[0] + qm[4] + qm[8];
-        let inv_b = 1.0 / (1.0 + tr);
-        let kf = 2.0 * inv_b * inv_ds;
-        let m = [ka.x * (av[0] * kf - ub.x), ka.y * (av[1] * kf - ub.y), ka.z * (av[2] * kf - ub.z)];
-        let am = (av[0] * m[0] + av[1] * m[1] + av[2] * m[2]) * inv_b;
-        let common = [m[0] * tr + av[0] * am, m[1] * tr + av[1] * am, m[2] * tr + av[2] * am];
-        let qtm = tr_mul(&qm, &m);
-        let qmm = mul(&qm, &m);
-        let scale = 2.0 * inv_b;
-        let ca = cross(&la, &nl);
-        let cb = cross(&lb, &nl);
-        for k in 0..3 {
-            edge_ca[k][j] = half_ds * ca[k] + scale * (common[k] - qtm[k]);
-            edge_cb[k][j] = half_ds * cb[k] - scale * (common[k] - qmm[k]);
-        }
-    }
+    let n = model.grid.nodes;
+    edge_loads(model, state, &mut loads.edges);
+    let e = &loads.edges;
     for k in 0..3 {
-        let (f, c) = (&mut force[k], &mut couple[k]);
-        let (n, ca, cb) = (&edge_n[k], &edge_ca[k], &edge_cb[k]);
-        f[0] = n[0];
+        let (f, c) = (&mut loads.force[k][..n], &mut loads.couple[k][..n]);
+        let (en, ca, cb) = (&e.n[k][..n], &e.ca[k][..n], &e.cb[k][..n]);
+        f[0] = en[0];
         c[0] = ca[0];
-        for i in 1..ne {
-            f[i] = n[i] - n[i - 1];
+        for i in 1..n {
+            // Entries at index n-1 are zero: no edge beyond the free tip, n(L) = m(L) = 0.
+            f[i] = en[i] - en[i - 1];
             c[i] = ca[i] + cb[i - 1];
         }
-        f[ne] = -n[ne - 1];
-        c[ne] = cb[ne - 1];
+    }
+}
+
+/// Per-edge internal loads: the edge's internal force n (global) and its couples on the two end
+/// nodes (body frames of those nodes), so that node i receives
+/// `force = n[i] - n[i-1]` and `couple = ca[i] + cb[i-1]`. Arrays have one entry per node; the
+/// last is zero (the free tip).
+#[derive(Clone, Debug)]
+pub struct EdgeLoads {
+    pub n: [Vec<f64>; 3],
+    pub ca: [Vec<f64>; 3],
+    pub cb: [Vec<f64>; 3],
+}
+
+impl EdgeLoads {
+    pub fn new(nodes: usize) -> EdgeLoads {
+        let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
+        EdgeLoads { n: v(), ca: v(), cb: v() }
+    }
+}
+
+/// The edge pass of [`internal_loads`] (its docs give the derivation).
+pub fn edge_loads(model: &RodModel, state: &RodState, out: &mut EdgeLoads) {
+    let n = model.grid.nodes;
+    let ne = n - 1;
+    let c = EdgeConstants {
+        inv_ds: 1.0 / model.grid.ds,
+        half_ds: 0.5 * model.grid.ds,
+        kl: model.section.k_l,
+        ka: model.section.k_a,
+        qb: model.q_bar,
+        ub: model.u_bar,
+    };
+    let inp = EdgeInputs {
+        pa: std::array::from_fn(|k| &state.p[k][..ne]),
+        pb: std::array::from_fn(|k| &state.p[k][1..n]),
+        ra: std::array::from_fn(|k| &state.r[k][..ne]),
+        rb: std::array::from_fn(|k| &state.r[k][1..n]),
+    };
+    crate::over_lanes!(ne, |j, T| edge_kernel::<T>(&c, &inp, out, j));
+    for k in 0..3 {
+        out.n[k][ne] = 0.0;
+        out.ca[k][ne] = 0.0;
+        out.cb[k][ne] = 0.0;
+    }
+}
+
+struct EdgeConstants {
+    inv_ds: f64,
+    half_ds: f64,
+    kl: V3,
+    ka: V3,
+    qb: V3,
+    ub: V3,
+}
+
+struct EdgeInputs<'a> {
+    pa: [&'a [f64]; 3],
+    pb: [&'a [f64]; 3],
+    ra: [&'a [f64]; 9],
+    rb: [&'a [f64]; 9],
+}
+
+#[inline(always)]
+fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads, j: usize) {
+    let s = T::splat;
+    let inv_ds = s(c.inv_ds);
+    let e: [T; 3] = std::array::from_fn(|k| (T::load(inp.pb[k], j) - T::load(inp.pa[k], j)) * inv_ds);
+    let ra: [T; 9] = std::array::from_fn(|k| T::load(inp.ra[k], j));
+    let rb: [T; 9] = std::array::from_fn(|k| T::load(inp.rb[k], j));
+    // la = R_aᵀe, lb = R_bᵀe; q = ½(la + lb) = ½ Sᵀe.
+    let la = tr_mul(&ra, &e);
+    let lb = tr_mul(&rb, &e);
+    let half = s(0.5);
+    let nl: [T; 3] = std::array::from_fn(|k| s(c.kl[k]) * (half * (la[k] + lb[k]) - s(c.qb[k])));
+    // Global internal force of the edge: ½ S n.
+    let na = mul(&ra, &nl);
+    let nb = mul(&rb, &nl);
+    for k in 0..3 {
+        (half * (na[k] + nb[k])).store(&mut out.n[k], j);
+    }
+    // Q = R_aᵀ R_b
+    let qm: [T; 9] = std::array::from_fn(|ik| {
+        let (i, k) = (ik / 3, ik % 3);
+        ra[i] * rb[k] + ra[3 + i] * rb[3 + k] + ra[6 + i] * rb[6 + k]
+    });
+    let av = [qm[7] - qm[5], qm[2] - qm[6], qm[3] - qm[1]];
+    let tr = qm[0] + qm[4] + qm[8];
+    let inv_b = s(1.0) / (s(1.0) + tr);
+    let kf = s(2.0) * inv_b * inv_ds;
+    let m: [T; 3] = std::array::from_fn(|k| s(c.ka[k]) * (av[k] * kf - s(c.ub[k])));
+    let am = (av[0] * m[0] + av[1] * m[1] + av[2] * m[2]) * inv_b;
+    let common: [T; 3] = std::array::from_fn(|k| m[k] * tr + av[k] * am);
+    let qtm = tr_mul(&qm, &m);
+    let qmm = mul(&qm, &m);
+    let scale = s(2.0) * inv_b;
+    let ca = cross(&la, &nl);
+    let cb = cross(&lb, &nl);
+    let half_ds = s(c.half_ds);
+    for k in 0..3 {
+        (half_ds * ca[k] + scale * (common[k] - qtm[k])).store(&mut out.ca[k], j);
+        (half_ds * cb[k] - scale * (common[k] - qmm[k])).store(&mut out.cb[k], j);
     }
 }
 
 /// `Aᵀx` for a row-major 3×3 `A`.
 #[inline(always)]
-fn tr_mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
+fn tr_mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
         a[0] * x[0] + a[3] * x[1] + a[6] * x[2],
         a[1] * x[0] + a[4] * x[1] + a[7] * x[2],
@@ -247,7 +300,7 @@ fn tr_mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
 
 /// `Ax` for a row-major 3×3 `A`.
 #[inline(always)]
-fn mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
+fn mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
         a[0] * x[0] + a[1] * x[1] + a[2] * x[2],
         a[3] * x[0] + a[4] * x[1] + a[5] * x[2],
@@ -256,27 +309,25 @@ fn mul(a: &[f64; 9], x: &[f64; 3]) -> [f64; 3] {
 }
 
 #[inline(always)]
-fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
+fn cross<T: Lane>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
-/// Nodal loads and the per-edge scratch of [`internal_loads`], preallocated for one grid.
+/// Nodal loads of [`internal_loads`] with the edge scratch it fills, preallocated for one grid.
 #[derive(Clone, Debug)]
 pub struct Loads {
     /// Generalized nodal force, global frame, N (SoA: x, y, z).
     pub force: [Vec<f64>; 3],
     /// Generalized nodal couple, body frame, N·m.
     pub couple: [Vec<f64>; 3],
-    /// Internal force n of each edge, global frame (paper eq. (7), discrete).
-    pub edge_n: [Vec<f64>; 3],
-    edge_ca: [Vec<f64>; 3],
-    edge_cb: [Vec<f64>; 3],
+    /// The per-edge loads they were assembled from.
+    pub edges: EdgeLoads,
 }
 
 impl Loads {
     pub fn new(nodes: usize) -> Loads {
-        let v = |len| [vec![0.0; len], vec![0.0; len], vec![0.0; len]];
-        Loads { force: v(nodes), couple: v(nodes), edge_n: v(nodes - 1), edge_ca: v(nodes - 1), edge_cb: v(nodes - 1) }
+        let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
+        Loads { force: v(), couple: v(), edges: EdgeLoads::new(nodes) }
     }
 
     pub fn force(&self, i: usize) -> V3 {
@@ -308,7 +359,7 @@ mod tests {
     #[test]
     fn loads_are_the_exact_gradient_of_the_energy() {
         let mut cfg = Config::default();
-        cfg.rod.nodes = 9;
+        cfg.rod.nodes = 11; // 10 edges: two 4-wide lane groups and two scalar ones
         let model = RodModel::new(&cfg.rod);
         let st = messy_state(&model);
         let n = model.grid.nodes;

@@ -2,5 +2,6 @@
 //! plant, controller and estimator share, and SO(3) math.
 pub mod config;
 pub mod cosserat;
+pub mod lanes;
 pub mod rod_state;
 pub mod so3;

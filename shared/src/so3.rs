@@ -31,20 +31,31 @@ const SERIES_THETA_SQ: f64 = 1e-2;
 #[inline]
 pub fn rodrigues_coefficients(theta_sq: f64) -> (f64, f64) {
     if theta_sq < SERIES_THETA_SQ {
-        let t = theta_sq;
-        // Taylor series of sin θ/θ and (1-cos θ)/θ² in θ², Horner form.
-        let a = 1.0
-            - t / 6.0
-                * (1.0 - t / 20.0 * (1.0 - t / 42.0 * (1.0 - t / 72.0 * (1.0 - t / 110.0))));
-        let b = 0.5
-            * (1.0
-                - t / 12.0
-                    * (1.0 - t / 30.0 * (1.0 - t / 56.0 * (1.0 - t / 90.0 * (1.0 - t / 132.0)))));
-        (a, b)
+        rodrigues_series(theta_sq)
     } else {
         let theta = theta_sq.sqrt();
         (theta.sin() / theta, (1.0 - theta.cos()) / theta_sq)
     }
+}
+
+/// The six-term Taylor series of `(sin θ / θ, (1 - cos θ) / θ²)` in t = θ², valid (exact to
+/// rounding) for t < 1e-2; branch-free and division-free so that loops over nodes vectorize.
+#[inline(always)]
+pub fn rodrigues_series(t: f64) -> (f64, f64) {
+    // sin θ/θ = Σ (-t)^k/(2k+1)!,  (1 - cos θ)/θ² = Σ (-t)^k/(2k+2)!
+    rodrigues_series_lanes(t)
+}
+
+/// [`rodrigues_series`] on one or four values at once (same operations, same rounding).
+#[inline(always)]
+pub fn rodrigues_series_lanes<T: crate::lanes::Lane>(t: T) -> (T, T) {
+    const A: [f64; 6] = [1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0, -1.0 / 39916800.0];
+    const B: [f64; 6] =
+        [0.5, -1.0 / 24.0, 1.0 / 720.0, -1.0 / 40320.0, 1.0 / 3628800.0, -1.0 / 479001600.0];
+    let c = T::splat;
+    let a = c(A[0]) + t * (c(A[1]) + t * (c(A[2]) + t * (c(A[3]) + t * (c(A[4]) + t * c(A[5])))));
+    let b = c(B[0]) + t * (c(B[1]) + t * (c(B[2]) + t * (c(B[3]) + t * (c(B[4]) + t * c(B[5])))));
+    (a, b)
 }
 
 /// `exp(φ^)` by the Rodrigues formula `I + A φ^ + B φ^²`.

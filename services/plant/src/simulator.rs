@@ -30,7 +30,8 @@
 //! before the run.
 
 use rodloop_shared::config::{Config, ConfigError};
-use rodloop_shared::cosserat::{elastic_energy, internal_loads, Loads, RodModel, M3, V3};
+use rodloop_shared::cosserat::{edge_loads, elastic_energy, internal_loads, EdgeLoads, Loads, RodModel, M3, V3};
+use rodloop_shared::lanes::Lane;
 use rodloop_shared::rod_state::RodState;
 use rodloop_shared::so3;
 
@@ -90,8 +91,8 @@ impl AppliedLoads {
 pub struct Simulator {
     model: RodModel,
     state: RodState,
-    /// Loads from the applied densities, gravity and elasticity at the current state.
-    loads: Loads,
+    /// Edge loads of the current state (the nodal loads are assembled from them in the kick).
+    edges: EdgeLoads,
     applied: AppliedLoads,
     gravity: V3,
     inv_mass: Vec<f64>,
@@ -139,7 +140,7 @@ impl Simulator {
         }
         let rj = model.section.rho_inertia;
         let mut sim = Simulator {
-            loads: Loads::new(n),
+            edges: EdgeLoads::new(n),
             applied: AppliedLoads::zeros(n),
             gravity: V3::from(config.sim.gravity),
             inv_mass,
@@ -225,128 +226,229 @@ impl Simulator {
     /// Advance one control tick (dt) in `substeps` kick–drift–kick sub-steps. No allocation.
     pub fn step(&mut self) {
         let h = self.bound.h;
-        for _ in 0..self.bound.substeps {
-            self.kick(0.5 * h);
-            self.precess(0.5 * h);
-            self.drift(h);
-            self.precess(0.5 * h);
-            self.update_loads();
-            self.kick(0.5 * h);
+        // The loads of the current state were left by the previous tick (or by set-up).
+        self.kick(0.5 * h, false);
+        for s in 0..self.bound.substeps {
+            self.free_flight(h);
+            // Closing half kick of this sub-step and opening half kick of the next, in one pass.
+            let last = s + 1 == self.bound.substeps;
+            edge_loads(&self.model, &self.state, &mut self.edges);
+            self.kick(0.5 * h, !last);
         }
         self.tick += 1;
     }
 
-    /// Total nodal loads at the current state: elastic (exact gradient), gravity ρσ w g, applied
-    /// densities times the node's length w (force global, moment turned into the body frame).
+    /// Recompute the edge loads at the current state (after the state or the loads changed).
     fn update_loads(&mut self) {
-        internal_loads(&self.model, &self.state, &mut self.loads);
+        edge_loads(&self.model, &self.state, &mut self.edges);
+    }
+
+    /// Nodal loads — elastic (exact gradient, assembled from the edge pass), gravity ρσ w g and the
+    /// applied densities times the node's length w (moment turned into the body frame) — and the
+    /// kick v += τ F/m, ω += τ J⁻¹C with the exact damping decay; done twice when `twice`.
+    fn kick(&mut self, tau: f64, twice: bool) {
         let n = self.model.grid.nodes;
-        let st = &self.state;
+        let m = n - 1;
         let rho_a = self.model.section.rho_area;
-        let (f, c) = (&mut self.loads.force, &mut self.loads.couple);
-        let (af, am) = (&self.applied.force, &self.applied.moment);
-        let r = &st.r;
-        for i in 1..n {
-            let w = self.node_weight[i];
-            for k in 0..3 {
-                f[k][i] += w * (rho_a * self.gravity[k] + af[k][i]);
-            }
-            let (lx, ly, lz) = (w * am[0][i], w * am[1][i], w * am[2][i]);
-            // τ += Rᵀ l
-            c[0][i] += r[0][i] * lx + r[3][i] * ly + r[6][i] * lz;
-            c[1][i] += r[1][i] * lx + r[4][i] * ly + r[7][i] * lz;
-            c[2][i] += r[2][i] * lx + r[5][i] * ly + r[8][i] * lz;
-        }
+        let e = &self.edges;
+        let c = KickConstants { tau, decay: self.damping_half, twice, g: self.gravity * rho_a };
+        let inp = KickInputs {
+            n_here: std::array::from_fn(|k| &e.n[k][1..n]),
+            n_before: std::array::from_fn(|k| &e.n[k][..m]),
+            ca: std::array::from_fn(|k| &e.ca[k][1..n]),
+            cb: std::array::from_fn(|k| &e.cb[k][..m]),
+            force: std::array::from_fn(|k| &self.applied.force[k][1..n]),
+            moment: std::array::from_fn(|k| &self.applied.moment[k][1..n]),
+            r: std::array::from_fn(|k| &self.state.r[k][1..n]),
+            weight: &self.node_weight[1..n],
+            inv_mass: &self.inv_mass[1..n],
+            inv_inertia: std::array::from_fn(|k| &self.inv_inertia[k][1..n]),
+        };
+        let [v0, v1, v2] = &mut self.state.v;
+        let [w0, w1, w2] = &mut self.state.w;
+        let mut out = KickOutputs {
+            v: [&mut v0[1..n], &mut v1[1..n], &mut v2[1..n]],
+            w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
+        };
+        rodloop_shared::over_lanes!(m, |i, T| kick_kernel::<T>(&c, &inp, &mut out, i));
     }
 
-    fn kick(&mut self, tau: f64) {
-        let d = self.damping_half;
+    /// The force-free part of a sub-step: precess ½h, drift h, precess ½h (module docs).
+    fn free_flight(&mut self, h: f64) {
         let n = self.model.grid.nodes;
-        for k in 0..3 {
-            let (v, f) = (&mut self.state.v[k][1..n], &self.loads.force[k][1..n]);
-            let im = &self.inv_mass[1..n];
-            for ((v, f), im) in v.iter_mut().zip(f).zip(im) {
-                *v = d * *v + tau * im * f;
-            }
-            let (w, c) = (&mut self.state.w[k][1..n], &self.loads.couple[k][1..n]);
-            let ii = &self.inv_inertia[k][1..n];
-            for ((w, c), ii) in w.iter_mut().zip(c).zip(ii) {
-                *w = d * *w + tau * ii * c;
-            }
-        }
-    }
-
-    /// Exact flow of the gyroscopic term of an axisymmetric section over `tau`.
-    fn precess(&mut self, tau: f64) {
-        let n = self.model.grid.nodes;
-        let a = self.alpha * tau;
-        let [w1, w2, w3] = &mut self.state.w;
-        let max_sq = w3[1..n].iter().fold(0.0f64, |m, x| m.max(x * x)) * a * a;
-        let series = max_sq < SERIES_LIMIT;
-        for i in 1..n {
-            let phi = a * w3[i];
-            let (s, c) = if series { sin_cos_series(phi) } else { phi.sin_cos() };
-            let (x, y) = (w1[i], w2[i]);
-            w1[i] = c * x - s * y;
-            w2[i] = s * x + c * y;
-        }
-    }
-
-    /// p += h v; R ← R exp(h ω^) by the Rodrigues formula, series coefficients when h|ω| < 0.1.
-    fn drift(&mut self, h: f64) {
-        let n = self.model.grid.nodes;
+        let m = n - 1;
         let st = &mut self.state;
-        for k in 0..3 {
-            let (p, v) = (&mut st.p[k][1..n], &st.v[k][1..n]);
-            for (p, v) in p.iter_mut().zip(v) {
-                *p += h * v;
-            }
-        }
-        let [wx, wy, wz] = &st.w;
-        let max_sq =
-            (1..n).fold(0.0f64, |m, i| m.max(wx[i] * wx[i] + wy[i] * wy[i] + wz[i] * wz[i])) * h * h;
-        let series = max_sq < SERIES_LIMIT;
-        let r = &mut st.r;
+        // Both the precession and the drift leave |ω| and ω₃ unchanged, so one check decides
+        // whether the series coefficients are exact for every node in this pass.
+        let a = self.alpha * 0.5 * h;
+        let (mut max_w, mut max_w3) = (0.0f64, 0.0f64);
         for i in 1..n {
-            let (x, y, z) = (h * wx[i], h * wy[i], h * wz[i]);
-            let t = x * x + y * y + z * z;
-            let (a, b) = if series { rodrigues_series(t) } else { so3::rodrigues_coefficients(t) };
-            // E = I + a W + b W², W = (x, y, z)^ (Rodrigues).
-            let e = [
-                1.0 - b * (y * y + z * z),
-                -a * z + b * x * y,
-                a * y + b * x * z,
-                a * z + b * x * y,
-                1.0 - b * (x * x + z * z),
-                -a * x + b * y * z,
-                -a * y + b * x * z,
-                a * x + b * y * z,
-                1.0 - b * (x * x + y * y),
-            ];
-            for row in 0..3 {
-                let (r0, r1, r2) = (r[3 * row][i], r[3 * row + 1][i], r[3 * row + 2][i]);
-                r[3 * row][i] = r0 * e[0] + r1 * e[3] + r2 * e[6];
-                r[3 * row + 1][i] = r0 * e[1] + r1 * e[4] + r2 * e[7];
-                r[3 * row + 2][i] = r0 * e[2] + r1 * e[5] + r2 * e[8];
-            }
+            let (x, y, z) = (st.w[0][i], st.w[1][i], st.w[2][i]);
+            max_w = max_w.max(x * x + y * y + z * z);
+            max_w3 = max_w3.max(z * z);
         }
+        if max_w * h * h >= SERIES_LIMIT || max_w3 * a * a >= SERIES_LIMIT {
+            free_flight_large(st, n, h, a);
+            return;
+        }
+        let [p0, p1, p2] = &mut st.p;
+        let [r0, r1, r2, r3, r4, r5, r6, r7, r8] = &mut st.r;
+        let [w0, w1, w2] = &mut st.w;
+        let mut io = FlightState {
+            p: [&mut p0[1..n], &mut p1[1..n], &mut p2[1..n]],
+            r: [
+                &mut r0[1..n], &mut r1[1..n], &mut r2[1..n], &mut r3[1..n], &mut r4[1..n],
+                &mut r5[1..n], &mut r6[1..n], &mut r7[1..n], &mut r8[1..n],
+            ],
+            v: std::array::from_fn(|k| &st.v[k][1..n]),
+            w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
+        };
+        rodloop_shared::over_lanes!(m, |i, T| flight_kernel::<T>(h, a, &mut io, i, series::<T>));
     }
 }
 
-/// Branch-free series of (sin θ/θ, (1-cos θ)/θ²) for θ² < 1e-2 (see `so3::rodrigues_coefficients`).
-#[inline(always)]
-fn rodrigues_series(t: f64) -> (f64, f64) {
-    let a = 1.0 - t / 6.0 * (1.0 - t / 20.0 * (1.0 - t / 42.0 * (1.0 - t / 72.0 * (1.0 - t / 110.0))));
-    let b = 0.5
-        * (1.0 - t / 12.0 * (1.0 - t / 30.0 * (1.0 - t / 56.0 * (1.0 - t / 90.0 * (1.0 - t / 132.0)))));
-    (a, b)
+struct KickConstants {
+    tau: f64,
+    decay: f64,
+    twice: bool,
+    /// ρσ g
+    g: V3,
+}
+
+struct KickInputs<'a> {
+    n_here: [&'a [f64]; 3],
+    n_before: [&'a [f64]; 3],
+    ca: [&'a [f64]; 3],
+    cb: [&'a [f64]; 3],
+    force: [&'a [f64]; 3],
+    moment: [&'a [f64]; 3],
+    r: [&'a [f64]; 9],
+    weight: &'a [f64],
+    inv_mass: &'a [f64],
+    inv_inertia: [&'a [f64]; 3],
+}
+
+struct KickOutputs<'a> {
+    v: [&'a mut [f64]; 3],
+    w: [&'a mut [f64]; 3],
 }
 
 #[inline(always)]
-fn sin_cos_series(phi: f64) -> (f64, f64) {
-    let t = phi * phi;
-    let (a, b) = rodrigues_series(t);
-    (phi * a, 1.0 - t * b)
+fn kick_kernel<T: Lane>(c: &KickConstants, inp: &KickInputs, out: &mut KickOutputs, i: usize) {
+    let s = T::splat;
+    let w = T::load(inp.weight, i);
+    let l: [T; 3] = std::array::from_fn(|k| w * T::load(inp.moment[k], i));
+    let r: [T; 9] = std::array::from_fn(|k| T::load(inp.r[k], i));
+    // Rᵀl: the applied moment in the body frame.
+    let lb = [
+        r[0] * l[0] + r[3] * l[1] + r[6] * l[2],
+        r[1] * l[0] + r[4] * l[1] + r[7] * l[2],
+        r[2] * l[0] + r[5] * l[1] + r[8] * l[2],
+    ];
+    let (tau, decay) = (s(c.tau), s(c.decay));
+    let im = T::load(inp.inv_mass, i);
+    for k in 0..3 {
+        let f = T::load(inp.n_here[k], i) - T::load(inp.n_before[k], i)
+            + w * (s(c.g[k]) + T::load(inp.force[k], i));
+        let a = tau * im * f;
+        let mut v = decay * T::load(out.v[k], i) + a;
+        if c.twice {
+            v = decay * v + a;
+        }
+        v.store(out.v[k], i);
+        let cp = T::load(inp.ca[k], i) + T::load(inp.cb[k], i) + lb[k];
+        let b = tau * T::load(inp.inv_inertia[k], i) * cp;
+        let mut om = decay * T::load(out.w[k], i) + b;
+        if c.twice {
+            om = decay * om + b;
+        }
+        om.store(out.w[k], i);
+    }
+}
+
+struct FlightState<'a> {
+    p: [&'a mut [f64]; 3],
+    r: [&'a mut [f64]; 9],
+    v: [&'a [f64]; 3],
+    w: [&'a mut [f64]; 3],
+}
+
+/// Rodrigues coefficients by series (exact to rounding for t < [`SERIES_LIMIT`]).
+#[inline(always)]
+fn series<T: Lane>(t: T) -> (T, T) {
+    so3::rodrigues_series_lanes(t)
+}
+
+/// precess(a·ω₃) — drift h — precess(a·ω₃) for one lane group of nodes; `coeffs` gives
+/// (sin θ/θ, (1 − cos θ)/θ²) of θ².
+#[inline(always)]
+fn flight_kernel<T: Lane>(h: f64, a: f64, io: &mut FlightState, i: usize, coeffs: impl Fn(T) -> (T, T)) {
+    let s = T::splat;
+    let (h, a) = (s(h), s(a));
+    let mut w: [T; 3] = std::array::from_fn(|k| T::load(io.w[k], i));
+    // Precession: rotate (ω₁, ω₂) by φ = a ω₃, sin φ = φ·(sin φ/φ), cos φ = 1 − φ²(1 − cos φ)/φ².
+    let phi = a * w[2];
+    let (sa, cb) = coeffs(phi * phi);
+    let (sn, cs) = (phi * sa, s(1.0) - phi * phi * cb);
+    let rot = |w: &mut [T; 3]| {
+        let (x, y) = (w[0], w[1]);
+        w[0] = cs * x - sn * y;
+        w[1] = sn * x + cs * y;
+    };
+    rot(&mut w);
+    for k in 0..3 {
+        (T::load(io.p[k], i) + h * T::load(io.v[k], i)).store(io.p[k], i);
+    }
+    // R ← R exp(h ω^) = R (I + A W + B W²), W = (hω)^ (Rodrigues).
+    let (x, y, z) = (h * w[0], h * w[1], h * w[2]);
+    let (ca, cb) = coeffs(x * x + y * y + z * z);
+    let one = s(1.0);
+    let e = [
+        one - cb * (y * y + z * z),
+        -(ca * z) + cb * x * y,
+        ca * y + cb * x * z,
+        ca * z + cb * x * y,
+        one - cb * (x * x + z * z),
+        -(ca * x) + cb * y * z,
+        -(ca * y) + cb * x * z,
+        ca * x + cb * y * z,
+        one - cb * (x * x + y * y),
+    ];
+    for row in 0..3 {
+        let r0 = T::load(io.r[3 * row], i);
+        let r1 = T::load(io.r[3 * row + 1], i);
+        let r2 = T::load(io.r[3 * row + 2], i);
+        (r0 * e[0] + r1 * e[3] + r2 * e[6]).store(io.r[3 * row], i);
+        (r0 * e[1] + r1 * e[4] + r2 * e[7]).store(io.r[3 * row + 1], i);
+        (r0 * e[2] + r1 * e[5] + r2 * e[8]).store(io.r[3 * row + 2], i);
+    }
+    rot(&mut w);
+    for k in 0..3 {
+        w[k].store(io.w[k], i);
+    }
+}
+
+/// [`Simulator::free_flight`] with libm's sin/cos, for rotations beyond the series' range; kept
+/// out of line (LLVM treats sin/cos as speculatable and would otherwise evaluate them on the fast
+/// path too).
+#[cold]
+#[inline(never)]
+fn free_flight_large(st: &mut RodState, n: usize, h: f64, a: f64) {
+    let [p0, p1, p2] = &mut st.p;
+    let [r0, r1, r2, r3, r4, r5, r6, r7, r8] = &mut st.r;
+    let [w0, w1, w2] = &mut st.w;
+    let mut io = FlightState {
+        p: [&mut p0[1..n], &mut p1[1..n], &mut p2[1..n]],
+        r: [
+            &mut r0[1..n], &mut r1[1..n], &mut r2[1..n], &mut r3[1..n], &mut r4[1..n],
+            &mut r5[1..n], &mut r6[1..n], &mut r7[1..n], &mut r8[1..n],
+        ],
+        v: std::array::from_fn(|k| &st.v[k][1..n]),
+        w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
+    };
+    for i in 0..n - 1 {
+        flight_kernel::<f64>(h, a, &mut io, i, so3::rodrigues_coefficients);
+    }
 }
 
 /// The stable sub-step of `model` for the control tick `dt` (module docs), or the error that
@@ -418,4 +520,56 @@ pub fn max_frequency(model: &RodModel) -> f64 {
     let sym = (&k + k.transpose()) * 0.5;
     let lambda = sym.symmetric_eigenvalues().max();
     lambda.max(0.0).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spinning(max_rate: f64) -> Simulator {
+        let mut c = Config::default();
+        c.sim.gravity = [0.0; 3];
+        let mut sim = Simulator::new(&c).expect("valid config");
+        let mut st = sim.state().clone();
+        for i in 1..c.rod.nodes {
+            let x = i as f64 / (c.rod.nodes - 1) as f64;
+            st.set_velocity(i, &V3::new(0.1 * x, -0.2 * x, 0.05));
+            st.set_angular_velocity(i, &(V3::new(0.3 - x, 0.8 * x, x * x) * max_rate));
+        }
+        sim.set_state(st);
+        sim
+    }
+
+    #[test]
+    fn vectorized_series_flight_equals_the_libm_flight() {
+        let mut sim = spinning(400.0); // h|ω| ≤ 0.04: series path
+        let mut reference = sim.state().clone();
+        let (h, n) = (sim.bound.h, sim.model.grid.nodes);
+        let a = sim.alpha * 0.5 * h;
+        sim.free_flight(h);
+        free_flight_large(&mut reference, n, h, a);
+        for i in 0..n {
+            let dr = (sim.state().rotation(i) - reference.rotation(i)).amax();
+            let dw = (sim.state().angular_velocity(i) - reference.angular_velocity(i)).amax();
+            assert!(dr < 1e-15 && dw < 1e-12, "node {i}: {dr:e} {dw:e}");
+            assert_eq!(sim.state().position(i), reference.position(i));
+        }
+    }
+
+    #[test]
+    fn fast_rotations_take_the_exact_path_and_stay_on_so3() {
+        let mut sim = spinning(3000.0); // h|ω| up to 0.3: beyond the series
+        let before = sim.state().clone();
+        let h = sim.bound.h;
+        sim.free_flight(h);
+        for i in 1..sim.model.grid.nodes {
+            let r = sim.state().rotation(i);
+            assert!(so3::orthonormality_error(&r) < 1e-15, "node {i}");
+            // The precession keeps |ω| and ω₃; the drift is a rotation by h|ω|.
+            let (w0, w1) = (before.angular_velocity(i), sim.state().angular_velocity(i));
+            assert!((w0.norm() - w1.norm()).abs() < 1e-12 * w0.norm() && (w0.z - w1.z).abs() < 1e-12);
+            let turned = so3::angle(&(before.rotation(i).transpose() * r));
+            assert!((turned - h * w0.norm()).abs() < 1e-12, "node {i}: {turned} vs {}", h * w0.norm());
+        }
+    }
 }
