@@ -114,7 +114,10 @@ pub struct ConfigError {
 
 impl ConfigError {
     pub fn new(key: impl Into<String>, message: impl Into<String>) -> Self {
-        ConfigError { key: key.into(), message: message.into() }
+        ConfigError {
+            key: key.into(),
+            message: message.into(),
+        }
     }
 }
 
@@ -175,7 +178,10 @@ impl Config {
         if r.radius >= r.length {
             return Err(ConfigError::new(
                 "rod.radius",
-                format!("= {} must be below rod.length = {} (a rod is long and thin)", r.radius, r.length),
+                format!(
+                    "= {} must be below rod.length = {} (a rod is long and thin)",
+                    r.radius, r.length
+                ),
             ));
         }
         positive("rod.density", r.density, "kg/m³")?;
@@ -190,14 +196,17 @@ impl Config {
         if !(r.damping.is_finite() && r.damping >= 0.0) {
             return Err(ConfigError::new(
                 "rod.damping",
-                format!("= {} is out of range; accepted: a finite rate >= 0 (1/s)", r.damping),
+                format!(
+                    "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
+                    r.damping
+                ),
             ));
         }
         let s = &self.sim;
         positive("sim.dt", s.dt, "s")?;
         positive("sim.duration", s.duration, "s")?;
         let ticks = (s.duration / s.dt).round();
-        if ticks < 1.0 || ticks > 1e10 {
+        if !(1.0..=1e10).contains(&ticks) {
             return Err(ConfigError::new(
                 "sim.duration",
                 format!(
@@ -215,7 +224,10 @@ impl Config {
         if s.max_substeps < 1 || s.max_substeps > SUBSTEP_LIMIT {
             return Err(ConfigError::new(
                 "sim.max_substeps",
-                format!("= {} is out of range; accepted: 1 to {SUBSTEP_LIMIT}", s.max_substeps),
+                format!(
+                    "= {} is out of range; accepted: 1 to {SUBSTEP_LIMIT}",
+                    s.max_substeps
+                ),
             ));
         }
         if self.control.enabled {
@@ -231,7 +243,10 @@ impl Config {
             ));
         }
         if self.output.tip_every < 1 {
-            return Err(ConfigError::new("output.tip_every", "= 0; accepted: an integer >= 1"));
+            return Err(ConfigError::new(
+                "output.tip_every",
+                "= 0; accepted: an integer >= 1",
+            ));
         }
         Ok(())
     }
@@ -266,7 +281,9 @@ fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {
 /// that is not one is kept as a string, so the type check names the key.
 fn parse_value(raw: &str) -> toml::Value {
     match format!("v = {raw}").parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_string())),
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or(toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
     }
 }
@@ -275,7 +292,11 @@ fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, toml::Value
     match value {
         toml::Value::Table(t) => {
             for (k, v) in t {
-                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
                 flatten(&key, v, out);
             }
         }
@@ -303,7 +324,10 @@ fn set_key(
     value: toml::Value,
 ) -> Result<(), ConfigError> {
     let unknown = || {
-        ConfigError::new(key, format!("unknown key; known keys: {}", Config::keys().join(", ")))
+        ConfigError::new(
+            key,
+            format!("unknown key; known keys: {}", Config::keys().join(", ")),
+        )
     };
     let mut expected = defaults;
     let mut slot = tree;
@@ -316,7 +340,10 @@ fn set_key(
         (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
         (toml::Value::Float(_), v @ toml::Value::Float(_)) => v,
         (toml::Value::Integer(_), toml::Value::Integer(i)) if i < 0 => {
-            return Err(ConfigError::new(key, format!("= {i} is negative; accepted: an integer >= 0")))
+            return Err(ConfigError::new(
+                key,
+                format!("= {i} is negative; accepted: an integer >= 0"),
+            ))
         }
         (toml::Value::Integer(_), v @ toml::Value::Integer(_)) => v,
         (toml::Value::Boolean(_), v @ toml::Value::Boolean(_)) => v,
@@ -324,7 +351,11 @@ fn set_key(
             if a.len() != d.len() {
                 return Err(ConfigError::new(
                     key,
-                    format!("has {} entries; accepted: an array of {} numbers", a.len(), d.len()),
+                    format!(
+                        "has {} entries; accepted: an array of {} numbers",
+                        a.len(),
+                        d.len()
+                    ),
                 ));
             }
             let mut out = Vec::with_capacity(a.len());
@@ -335,7 +366,11 @@ fn set_key(
                     other => {
                         return Err(ConfigError::new(
                             key,
-                            format!("has {} entry; accepted: an array of {} numbers", kind(&other), d.len()),
+                            format!(
+                                "has {} entry; accepted: an array of {} numbers",
+                                kind(&other),
+                                d.len()
+                            ),
                         ))
                     }
                 });
@@ -377,8 +412,13 @@ mod tests {
 
     #[test]
     fn overrides_of_each_type_apply() {
-        let c = sets(&["rod.nodes=41", "sim.dt=1e-4", "rod.length=1", "sim.gravity=[0,0,-9.81]"])
-            .expect("valid overrides");
+        let c = sets(&[
+            "rod.nodes=41",
+            "sim.dt=1e-4",
+            "rod.length=1",
+            "sim.gravity=[0,0,-9.81]",
+        ])
+        .expect("valid overrides");
         assert_eq!(c.rod.nodes, 41);
         assert_eq!(c.sim.dt, 1e-4);
         assert_eq!(c.rod.length, 1.0);
@@ -415,7 +455,10 @@ mod tests {
         ] {
             let err = sets(&[item]).expect_err(item);
             assert_eq!(err.key, key, "{item}: {err}");
-            assert!(!err.to_string().contains('\n'), "{item}: one line, got {err}");
+            assert!(
+                !err.to_string().contains('\n'),
+                "{item}: one line, got {err}"
+            );
         }
     }
 
@@ -424,13 +467,17 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("rodloop-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
         let good = dir.join("good.toml");
-        std::fs::write(&good, "[rod]\nnodes = 41\n[sim]\ngravity = [0, 0, -9.81]\n").expect("write");
+        std::fs::write(&good, "[rod]\nnodes = 41\n[sim]\ngravity = [0, 0, -9.81]\n")
+            .expect("write");
         let c = Config::load(Some(&good), &["rod.nodes=81".into()]).expect("valid file");
         assert_eq!(c.rod.nodes, 81, "--set overrides the file");
         assert_eq!(c.sim.gravity, [0.0, 0.0, -9.81]);
         let bad = dir.join("bad.toml");
         std::fs::write(&bad, "[rod]\nnodse = 41\n").expect("write");
-        assert_eq!(Config::load(Some(&bad), &[]).expect_err("typo").key, "rod.nodse");
+        assert_eq!(
+            Config::load(Some(&bad), &[]).expect_err("typo").key,
+            "rod.nodse"
+        );
         let broken = dir.join("broken.toml");
         std::fs::write(&broken, "[rod\nnodes = 41\n").expect("write");
         let err = Config::load(Some(&broken), &[]).expect_err("syntax");

@@ -23,8 +23,8 @@
 //! eqs. (5)–(6). The free end n(L) = m(L) = 0 holds because no edge lies beyond the tip.
 
 use crate::config::RodConfig;
+use crate::lanes::{diff_of_products, dot3, Lane};
 pub use crate::rod_state::RodState;
-use crate::lanes::Lane;
 use nalgebra::{Matrix3, Vector3};
 
 pub type V3 = Vector3<f64>;
@@ -40,7 +40,11 @@ pub struct Grid {
 
 impl Grid {
     pub fn new(length: f64, nodes: usize) -> Grid {
-        Grid { nodes, length, ds: length / (nodes as f64 - 1.0) }
+        Grid {
+            nodes,
+            length,
+            ds: length / (nodes as f64 - 1.0),
+        }
     }
 
     /// Arc length of node i.
@@ -129,7 +133,11 @@ pub fn edge_strains(ds: f64, p_a: &V3, p_b: &V3, r_a: &M3, r_b: &M3) -> (V3, V3)
 #[inline]
 fn skew_and_trace(q: &M3) -> (V3, f64) {
     (
-        V3::new(q[(2, 1)] - q[(1, 2)], q[(0, 2)] - q[(2, 0)], q[(1, 0)] - q[(0, 1)]),
+        V3::new(
+            q[(2, 1)] - q[(1, 2)],
+            q[(0, 2)] - q[(2, 0)],
+            q[(1, 0)] - q[(0, 1)],
+        ),
         1.0 + q.trace(),
     )
 }
@@ -200,7 +208,11 @@ pub struct EdgeLoads {
 impl EdgeLoads {
     pub fn new(nodes: usize) -> EdgeLoads {
         let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
-        EdgeLoads { n: v(), ca: v(), cb: v() }
+        EdgeLoads {
+            n: v(),
+            ca: v(),
+            cb: v(),
+        }
     }
 }
 
@@ -250,7 +262,8 @@ struct EdgeInputs<'a> {
 fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads, j: usize) {
     let s = T::splat;
     let inv_ds = s(c.inv_ds);
-    let e: [T; 3] = std::array::from_fn(|k| (T::load(inp.pb[k], j) - T::load(inp.pa[k], j)) * inv_ds);
+    let e: [T; 3] =
+        std::array::from_fn(|k| (T::load(inp.pb[k], j) - T::load(inp.pa[k], j)) * inv_ds);
     let ra: [T; 9] = std::array::from_fn(|k| T::load(inp.ra[k], j));
     let rb: [T; 9] = std::array::from_fn(|k| T::load(inp.rb[k], j));
     // la = R_aᵀe, lb = R_bᵀe; q = ½(la + lb) = ½ Sᵀe.
@@ -259,23 +272,23 @@ fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads
     let half = s(0.5);
     let nl: [T; 3] = std::array::from_fn(|k| s(c.kl[k]) * (half * (la[k] + lb[k]) - s(c.qb[k])));
     // Global internal force of the edge: ½ S n.
-    let na = mul(&ra, &nl);
-    let nb = mul(&rb, &nl);
+    let sum: [T; 9] = std::array::from_fn(|k| ra[k] + rb[k]);
+    let n_edge = mul(&sum, &nl);
     for k in 0..3 {
-        (half * (na[k] + nb[k])).store(&mut out.n[k], j);
+        (half * n_edge[k]).store(&mut out.n[k], j);
     }
     // Q = R_aᵀ R_b
     let qm: [T; 9] = std::array::from_fn(|ik| {
         let (i, k) = (ik / 3, ik % 3);
-        ra[i] * rb[k] + ra[3 + i] * rb[3 + k] + ra[6 + i] * rb[6 + k]
+        dot3(ra[i], rb[k], ra[3 + i], rb[3 + k], ra[6 + i], rb[6 + k])
     });
     let av = [qm[7] - qm[5], qm[2] - qm[6], qm[3] - qm[1]];
     let tr = qm[0] + qm[4] + qm[8];
     let inv_b = s(1.0) / (s(1.0) + tr);
     let kf = s(2.0) * inv_b * inv_ds;
     let m: [T; 3] = std::array::from_fn(|k| s(c.ka[k]) * (av[k] * kf - s(c.ub[k])));
-    let am = (av[0] * m[0] + av[1] * m[1] + av[2] * m[2]) * inv_b;
-    let common: [T; 3] = std::array::from_fn(|k| m[k] * tr + av[k] * am);
+    let am = dot3(av[0], m[0], av[1], m[1], av[2], m[2]) * inv_b;
+    let common: [T; 3] = std::array::from_fn(|k| m[k].mul_add(tr, av[k] * am));
     let qtm = tr_mul(&qm, &m);
     let qmm = mul(&qm, &m);
     let scale = s(2.0) * inv_b;
@@ -283,8 +296,12 @@ fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads
     let cb = cross(&lb, &nl);
     let half_ds = s(c.half_ds);
     for k in 0..3 {
-        (half_ds * ca[k] + scale * (common[k] - qtm[k])).store(&mut out.ca[k], j);
-        (half_ds * cb[k] - scale * (common[k] - qmm[k])).store(&mut out.cb[k], j);
+        half_ds
+            .mul_add(ca[k], scale * (common[k] - qtm[k]))
+            .store(&mut out.ca[k], j);
+        half_ds
+            .mul_add(cb[k], -(scale * (common[k] - qmm[k])))
+            .store(&mut out.cb[k], j);
     }
 }
 
@@ -292,9 +309,9 @@ fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads
 #[inline(always)]
 fn tr_mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
-        a[0] * x[0] + a[3] * x[1] + a[6] * x[2],
-        a[1] * x[0] + a[4] * x[1] + a[7] * x[2],
-        a[2] * x[0] + a[5] * x[1] + a[8] * x[2],
+        dot3(a[0], x[0], a[3], x[1], a[6], x[2]),
+        dot3(a[1], x[0], a[4], x[1], a[7], x[2]),
+        dot3(a[2], x[0], a[5], x[1], a[8], x[2]),
     ]
 }
 
@@ -302,15 +319,19 @@ fn tr_mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
 #[inline(always)]
 fn mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
-        a[0] * x[0] + a[1] * x[1] + a[2] * x[2],
-        a[3] * x[0] + a[4] * x[1] + a[5] * x[2],
-        a[6] * x[0] + a[7] * x[1] + a[8] * x[2],
+        dot3(a[0], x[0], a[1], x[1], a[2], x[2]),
+        dot3(a[3], x[0], a[4], x[1], a[5], x[2]),
+        dot3(a[6], x[0], a[7], x[1], a[8], x[2]),
     ]
 }
 
 #[inline(always)]
 fn cross<T: Lane>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        diff_of_products(a[1], b[2], a[2], b[1]),
+        diff_of_products(a[2], b[0], a[0], b[2]),
+        diff_of_products(a[0], b[1], a[1], b[0]),
+    ]
 }
 
 /// Nodal loads of [`internal_loads`] with the edge scratch it fills, preallocated for one grid.
@@ -327,7 +348,11 @@ pub struct Loads {
 impl Loads {
     pub fn new(nodes: usize) -> Loads {
         let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
-        Loads { force: v(), couple: v(), edges: EdgeLoads::new(nodes) }
+        Loads {
+            force: v(),
+            couple: v(),
+            edges: EdgeLoads::new(nodes),
+        }
     }
 
     pub fn force(&self, i: usize) -> V3 {
@@ -350,8 +375,22 @@ mod tests {
         let mut st = RodState::straight(&model.grid, &V3::zeros(), &M3::identity());
         for i in 0..model.grid.nodes {
             let s = model.grid.s(i);
-            st.set_position(i, &V3::new(0.03 * (7.0 * s).sin(), 0.05 * s * s, 1.02 * s + 0.01 * (5.0 * s).cos()));
-            st.set_rotation(i, &so3::exp(&V3::new(0.4 * s + 0.1 * (9.0 * s).sin(), -0.3 * s, 0.8 * s * s)));
+            st.set_position(
+                i,
+                &V3::new(
+                    0.03 * (7.0 * s).sin(),
+                    0.05 * s * s,
+                    1.02 * s + 0.01 * (5.0 * s).cos(),
+                ),
+            );
+            st.set_rotation(
+                i,
+                &so3::exp(&V3::new(
+                    0.4 * s + 0.1 * (9.0 * s).sin(),
+                    -0.3 * s,
+                    0.8 * s * s,
+                )),
+            );
         }
         st
     }
@@ -366,7 +405,9 @@ mod tests {
         let mut loads = Loads::new(n);
         internal_loads(&model, &st, &mut loads);
         let h = 1e-6;
-        let scale = (0..n).map(|i| loads.force(i).amax().max(loads.couple(i).amax())).fold(0.0, f64::max);
+        let scale = (0..n)
+            .map(|i| loads.force(i).amax().max(loads.couple(i).amax()))
+            .fold(0.0, f64::max);
         for i in 0..n {
             for k in 0..3 {
                 let mut d = V3::zeros();
@@ -375,13 +416,20 @@ mod tests {
                 sp.set_position(i, &(st.position(i) + d));
                 sm.set_position(i, &(st.position(i) - d));
                 let g = (elastic_energy(&model, &sp) - elastic_energy(&model, &sm)) / (2.0 * h);
-                assert!((loads.force(i)[k] + g).abs() < 1e-7 * scale, "force node {i} axis {k}");
+                assert!(
+                    (loads.force(i)[k] + g).abs() < 1e-7 * scale,
+                    "force node {i} axis {k}"
+                );
                 let (mut sp, mut sm) = (st.clone(), st.clone());
                 sp.set_rotation(i, &(st.rotation(i) * so3::exp(&d)));
                 sm.set_rotation(i, &(st.rotation(i) * so3::exp(&(-d))));
                 let g = (elastic_energy(&model, &sp) - elastic_energy(&model, &sm)) / (2.0 * h);
                 let c = loads.couple(i)[k];
-                assert!((c + g).abs() < 1e-7 * scale, "couple node {i} axis {k}: {c} vs {}", -g);
+                assert!(
+                    (c + g).abs() < 1e-7 * scale,
+                    "couple node {i} axis {k}: {c} vs {}",
+                    -g
+                );
             }
         }
     }
@@ -397,7 +445,10 @@ mod tests {
         let mut loads = Loads::new(n);
         internal_loads(&model, &st, &mut loads);
         for i in 0..n {
-            assert!(loads.force(i).amax() < 1e-6 && loads.couple(i).amax() < 1e-9, "node {i}");
+            assert!(
+                loads.force(i).amax() < 1e-6 && loads.couple(i).amax() < 1e-9,
+                "node {i}"
+            );
         }
     }
 
@@ -413,9 +464,15 @@ mod tests {
         let (q, kappa) = edge_strains(ds, &pos(0.1), &pos(0.1 + ds), &rot(0.1), &rot(0.1 + ds));
         let theta: f64 = k * ds;
         // Mean-frame chord: |chord|/ds·cos(θ/2) = (2 sin(θ/2)/θ)·cos(θ/2) = sin θ/θ.
-        assert!((q - V3::new(0.0, 0.0, theta.sin() / theta)).amax() < 1e-14, "{q:?}");
+        assert!(
+            (q - V3::new(0.0, 0.0, theta.sin() / theta)).amax() < 1e-14,
+            "{q:?}"
+        );
         let cayley = 2.0 * (theta / 2.0).tan() / ds;
-        assert!((kappa - V3::new(-cayley, 0.0, 0.0)).amax() < 1e-12, "{kappa:?}");
+        assert!(
+            (kappa - V3::new(-cayley, 0.0, 0.0)).amax() < 1e-12,
+            "{kappa:?}"
+        );
         assert!((cayley / k - 1.0).abs() < theta * theta / 10.0);
     }
 }

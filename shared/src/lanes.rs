@@ -1,7 +1,9 @@
 //! A number type that is either one `f64` or four of them in a SIMD register (`wide::f64x4`), so
 //! that each per-edge and per-node kernel is written once and runs four edges/nodes at a time,
 //! with the scalar form for the remainder. Only +, −, ×, ÷ are used (no fused multiply-add), so
-//! the vector and scalar forms give bit-identical results for the same inputs.
+//! the vector and scalar forms give bit-identical results for the same inputs. Fused multiply-add
+//! ([`Lane::mul_add`]) is one rounding in every form when the target has FMA, and an unfused
+//! multiply and add in every form when it has not.
 
 use std::ops::{Add, Div, Mul, Neg, Sub};
 use wide::{f64x4, f64x8};
@@ -25,6 +27,22 @@ pub trait Lane:
     fn load(s: &[f64], i: usize) -> Self;
     /// Write the `WIDTH` values to `s` from index `i`.
     fn store(self, s: &mut [f64], i: usize);
+    /// The largest of the values (NaN if any is NaN).
+    fn max_element(self) -> f64;
+    /// `self · a + b`.
+    fn mul_add(self, a: Self, b: Self) -> Self;
+}
+
+/// `a₀b₀ + a₁b₁ + a₂b₂` with fused multiply-adds.
+#[inline(always)]
+pub fn dot3<T: Lane>(a0: T, b0: T, a1: T, b1: T, a2: T, b2: T) -> T {
+    a2.mul_add(b2, a1.mul_add(b1, a0 * b0))
+}
+
+/// `ab − cd` with one fused multiply-add.
+#[inline(always)]
+pub fn diff_of_products<T: Lane>(a: T, b: T, c: T, d: T) -> T {
+    a.mul_add(b, -(c * d))
 }
 
 impl Lane for f64 {
@@ -40,6 +58,18 @@ impl Lane for f64 {
     #[inline(always)]
     fn store(self, s: &mut [f64], i: usize) {
         s[i] = self;
+    }
+    #[inline(always)]
+    fn max_element(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn mul_add(self, a: Self, b: Self) -> Self {
+        if cfg!(target_feature = "fma") {
+            f64::mul_add(self, a, b)
+        } else {
+            self * a + b
+        }
     }
 }
 
@@ -59,6 +89,21 @@ impl Lane for f64x4 {
     fn store(self, s: &mut [f64], i: usize) {
         s[i..i + 4].copy_from_slice(&self.to_array());
     }
+    #[inline(always)]
+    fn max_element(self) -> f64 {
+        self.to_array().into_iter().fold(
+            f64::NEG_INFINITY,
+            |m, x| if x > m || x.is_nan() { x } else { m },
+        )
+    }
+    #[inline(always)]
+    fn mul_add(self, a: Self, b: Self) -> Self {
+        if cfg!(target_feature = "fma") {
+            f64x4::mul_add(self, a, b)
+        } else {
+            self * a + b
+        }
+    }
 }
 
 impl Lane for f64x8 {
@@ -76,6 +121,21 @@ impl Lane for f64x8 {
     #[inline(always)]
     fn store(self, s: &mut [f64], i: usize) {
         s[i..i + 8].copy_from_slice(&self.to_array());
+    }
+    #[inline(always)]
+    fn max_element(self) -> f64 {
+        self.to_array().into_iter().fold(
+            f64::NEG_INFINITY,
+            |m, x| if x > m || x.is_nan() { x } else { m },
+        )
+    }
+    #[inline(always)]
+    fn mul_add(self, a: Self, b: Self) -> Self {
+        if cfg!(target_feature = "fma") {
+            f64x8::mul_add(self, a, b)
+        } else {
+            self * a + b
+        }
     }
 }
 

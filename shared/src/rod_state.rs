@@ -92,7 +92,11 @@ impl RodState {
 
     /// True if every entry is finite.
     pub fn is_finite(&self) -> bool {
-        self.p.iter().chain(self.r.iter()).chain(self.v.iter()).chain(self.w.iter())
+        self.p
+            .iter()
+            .chain(self.r.iter())
+            .chain(self.v.iter())
+            .chain(self.w.iter())
             .all(|c| c.iter().all(|x| x.is_finite()))
     }
 }

@@ -49,13 +49,33 @@ pub fn rodrigues_series(t: f64) -> (f64, f64) {
 /// [`rodrigues_series`] on one or four values at once (same operations, same rounding).
 #[inline(always)]
 pub fn rodrigues_series_lanes<T: crate::lanes::Lane>(t: T) -> (T, T) {
-    const A: [f64; 6] = [1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0, -1.0 / 39916800.0];
-    const B: [f64; 6] =
-        [0.5, -1.0 / 24.0, 1.0 / 720.0, -1.0 / 40320.0, 1.0 / 3628800.0, -1.0 / 479001600.0];
+    const A: [f64; 6] = [
+        1.0,
+        -1.0 / 6.0,
+        1.0 / 120.0,
+        -1.0 / 5040.0,
+        1.0 / 362880.0,
+        -1.0 / 39916800.0,
+    ];
+    const B: [f64; 6] = [
+        0.5,
+        -1.0 / 24.0,
+        1.0 / 720.0,
+        -1.0 / 40320.0,
+        1.0 / 3628800.0,
+        -1.0 / 479001600.0,
+    ];
     let c = T::splat;
-    let a = c(A[0]) + t * (c(A[1]) + t * (c(A[2]) + t * (c(A[3]) + t * (c(A[4]) + t * c(A[5])))));
-    let b = c(B[0]) + t * (c(B[1]) + t * (c(B[2]) + t * (c(B[3]) + t * (c(B[4]) + t * c(B[5])))));
-    (a, b)
+    let horner = |k: &[f64; 6]| {
+        t.mul_add(
+            t.mul_add(
+                t.mul_add(t.mul_add(t.mul_add(c(k[5]), c(k[4])), c(k[3])), c(k[2])),
+                c(k[1]),
+            ),
+            c(k[0]),
+        )
+    };
+    (horner(&A), horner(&B))
 }
 
 /// `exp(φ^)` by the Rodrigues formula `I + A φ^ + B φ^²`.

@@ -1,1 +1,58 @@
-fn main(){}
+//! `rodloop`: the launcher. `run` executes the configured scenario; `bench` measures.
+use clap::{Parser, Subcommand};
+use rodloop_bench::alloc_count::CountingAllocator;
+use rodloop_bench::sim::SimBenchArgs;
+use rodloop_plant::cli::{execute, RunArgs};
+
+// Counting allocations costs one relaxed atomic add per allocation; it lets `bench` prove that
+// the hot loop allocates nothing.
+#[global_allocator]
+static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+#[derive(Parser)]
+#[command(
+    name = "rodloop",
+    version,
+    about = "PDE-based control and estimation of a soft robotic arm (Zheng & Lin): plant, estimator and controller"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the configured scenario and write summary.json and tip.csv to the output folder.
+    Run(RunArgs),
+    /// Benchmarks on a pinned core.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// One simulated second of the plant at 21/41/81 nodes against PyElastica 1.0.
+    Sim(SimBenchArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let code = match cli.command {
+        Cmd::Run(args) => execute(&args),
+        Cmd::Bench {
+            which: BenchCmd::Sim(args),
+        } => match rodloop_bench::sim::run(&args) {
+            Ok(report) => {
+                rodloop_bench::sim::print(&report);
+                0
+            }
+            Err(e) => {
+                eprintln!("rodloop: error: {e:#}");
+                2
+            }
+        },
+    };
+    std::process::exit(code);
+}

@@ -1,21 +1,28 @@
+//! Quick timing of the plant step: minimum over chunks of one simulated second, pinned by the
+//! caller (e.g. `taskset -c 1`). The benchmark proper is `rodloop bench sim`.
 use rodloop_plant::simulator::Simulator;
 use rodloop_shared::config::Config;
-use rodloop_shared::cosserat::{internal_loads, Loads};
 fn main() {
     for nodes in [21usize, 41, 81] {
         let mut c = Config::default();
         c.rod.nodes = nodes;
-        let mut sim = Simulator::new(&c).unwrap();
-        for _ in 0..2000 { sim.step(); }
-        let t0 = std::time::Instant::now();
-        for _ in 0..20000 { sim.step(); }
-        let el = t0.elapsed(); dbg(&sim);
-        let mut loads = Loads::new(nodes);
-        let t1 = std::time::Instant::now();
-        for _ in 0..100000 { internal_loads(sim.model(), std::hint::black_box(sim.state()), &mut loads); }
-        let el2 = t1.elapsed();
-        println!("nodes {nodes}: {:.3} us/tick ({} substeps), loads {:.3} us", el.as_secs_f64()*1e6/20000.0, sim.bound().substeps, el2.as_secs_f64()*1e6/100000.0);
+        let Ok(mut sim) = Simulator::new(&c) else {
+            return;
+        };
+        for _ in 0..2000 {
+            sim.step();
+        }
+        let mut best = f64::INFINITY;
+        for _ in 0..20 {
+            let t0 = std::time::Instant::now();
+            for _ in 0..5000 {
+                sim.step();
+            }
+            best = best.min(t0.elapsed().as_secs_f64() * 1e6 / 5000.0);
+        }
+        println!(
+            "nodes {nodes}: best {best:.3} us/tick ({} substeps)",
+            sim.bound().substeps
+        );
     }
 }
-#[allow(dead_code)]
-fn dbg(sim: &Simulator) { let st = sim.state(); let m = (0..st.nodes()).map(|i| st.angular_velocity(i).norm()).fold(0.0, f64::max); println!("max |w| {m}"); }

@@ -1,3 +1,5 @@
 //! The plant role: the discrete Cosserat rod simulator ([`simulator`]) and the standalone
-//! simulation scenario that `rodloop run` executes ([`scenario`]).
+//! simulation run that `rodloop run` executes ([`scenario`], [`cli`]).
+pub mod cli;
+pub mod scenario;
 pub mod simulator;

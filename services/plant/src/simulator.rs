@@ -30,8 +30,10 @@
 //! before the run.
 
 use rodloop_shared::config::{Config, ConfigError};
-use rodloop_shared::cosserat::{edge_loads, elastic_energy, internal_loads, EdgeLoads, Loads, RodModel, M3, V3};
-use rodloop_shared::lanes::Lane;
+use rodloop_shared::cosserat::{
+    edge_loads, elastic_energy, internal_loads, EdgeLoads, Loads, RodModel, M3, V3,
+};
+use rodloop_shared::lanes::{diff_of_products, dot3, Lane};
 use rodloop_shared::rod_state::RodState;
 use rodloop_shared::so3;
 
@@ -84,7 +86,10 @@ pub struct AppliedLoads {
 impl AppliedLoads {
     pub fn zeros(nodes: usize) -> AppliedLoads {
         let z = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
-        AppliedLoads { force: z(), moment: z() }
+        AppliedLoads {
+            force: z(),
+            moment: z(),
+        }
     }
 }
 
@@ -94,6 +99,11 @@ pub struct Simulator {
     /// Edge loads of the current state (the nodal loads are assembled from them in the kick).
     edges: EdgeLoads,
     applied: AppliedLoads,
+    /// Per node, the applied loads integrated over the node's length w: force w(ρσ g + f_c)
+    /// (global, N) and moment w·l (global, N·m); refreshed whenever gravity or `applied` change.
+    external: AppliedLoads,
+    /// Whether any applied moment is non-zero (else the kick skips turning it into the body frame).
+    has_moment: bool,
     gravity: V3,
     inv_mass: Vec<f64>,
     inv_inertia: [Vec<f64>; 3],
@@ -142,6 +152,8 @@ impl Simulator {
         let mut sim = Simulator {
             edges: EdgeLoads::new(n),
             applied: AppliedLoads::zeros(n),
+            external: AppliedLoads::zeros(n),
+            has_moment: false,
             gravity: V3::from(config.sim.gravity),
             inv_mass,
             inv_inertia,
@@ -154,6 +166,7 @@ impl Simulator {
             model,
             state,
         };
+        sim.refresh_external();
         sim.update_loads();
         Ok(sim)
     }
@@ -189,24 +202,39 @@ impl Simulator {
         self.state.position(self.model.grid.nodes - 1)
     }
 
-    /// Applied load densities (control input and environment moments) for the next tick.
-    pub fn applied_mut(&mut self) -> &mut AppliedLoads {
-        &mut self.applied
+    /// The applied load densities in force.
+    pub fn applied(&self) -> &AppliedLoads {
+        &self.applied
     }
 
-    /// Set the applied densities and refresh the loads the next kick uses.
+    /// Set the applied densities (control input f_c, moments l_e + l_c) held over the next ticks.
     pub fn set_applied(&mut self, applied: &AppliedLoads) {
         for k in 0..3 {
             self.applied.force[k].copy_from_slice(&applied.force[k]);
             self.applied.moment[k].copy_from_slice(&applied.moment[k]);
         }
-        self.update_loads();
+        self.refresh_external();
     }
 
-    /// Change gravity (e.g. release a statically loaded rod); loads are recomputed.
+    /// Change gravity (e.g. release a statically loaded rod).
     pub fn set_gravity(&mut self, g: V3) {
         self.gravity = g;
-        self.update_loads();
+        self.refresh_external();
+    }
+
+    fn refresh_external(&mut self) {
+        let rho_a = self.model.section.rho_area;
+        let mut has_moment = false;
+        for i in 0..self.model.grid.nodes {
+            let w = self.node_weight[i];
+            for k in 0..3 {
+                self.external.force[k][i] =
+                    w * (rho_a * self.gravity[k] + self.applied.force[k][i]);
+                self.external.moment[k][i] = w * self.applied.moment[k][i];
+                has_moment |= self.external.moment[k][i] != 0.0;
+            }
+        }
+        self.has_moment = has_moment;
     }
 
     pub fn energy(&self) -> Energy {
@@ -220,21 +248,26 @@ impl Simulator {
             kinetic += 0.5 * m * v.norm_squared() + 0.5 * w.dot(&j.component_mul(&w));
             gravity -= m * self.gravity.dot(&st.position(i));
         }
-        Energy { kinetic, elastic: elastic_energy(&self.model, st), gravity }
+        Energy {
+            kinetic,
+            elastic: elastic_energy(&self.model, st),
+            gravity,
+        }
     }
 
     /// Advance one control tick (dt) in `substeps` kick–drift–kick sub-steps. No allocation.
+    ///
+    /// Each sub-step's closing half kick and the next one's opening half kick share a node pass,
+    /// and the force-free flight runs in the same pass right after the kick:
+    /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration.
     pub fn step(&mut self) {
         let h = self.bound.h;
-        // The loads of the current state were left by the previous tick (or by set-up).
-        self.kick(0.5 * h, false);
+        // The edge loads of the current state were left by the previous tick (or by set-up).
         for s in 0..self.bound.substeps {
-            self.free_flight(h);
-            // Closing half kick of this sub-step and opening half kick of the next, in one pass.
-            let last = s + 1 == self.bound.substeps;
+            self.node_pass(0.5 * h, s > 0, Some(h));
             edge_loads(&self.model, &self.state, &mut self.edges);
-            self.kick(0.5 * h, !last);
         }
+        self.node_pass(0.5 * h, false, None);
         self.tick += 1;
     }
 
@@ -243,76 +276,50 @@ impl Simulator {
         edge_loads(&self.model, &self.state, &mut self.edges);
     }
 
-    /// Nodal loads — elastic (exact gradient, assembled from the edge pass), gravity ρσ w g and the
-    /// applied densities times the node's length w (moment turned into the body frame) — and the
-    /// kick v += τ F/m, ω += τ J⁻¹C with the exact damping decay; done twice when `twice`.
-    fn kick(&mut self, tau: f64, twice: bool) {
+    /// One pass over the free nodes: the kick (twice if `twice`), then, with `flight = Some(h)`,
+    /// the force-free part precess ½h — drift h — precess ½h (module docs).
+    ///
+    /// The kick: nodal loads — elastic (exact gradient, assembled from the edge pass), gravity
+    /// ρσ w g and the applied densities times the node's length w (moment turned into the body
+    /// frame) — give v ← d v + τ F/m, ω ← d ω + τ J⁻¹C, d the exact damping decay over τ.
+    fn node_pass(&mut self, tau: f64, twice: bool, flight: Option<f64>) {
         let n = self.model.grid.nodes;
         let m = n - 1;
-        let rho_a = self.model.section.rho_area;
         let e = &self.edges;
-        let c = KickConstants { tau, decay: self.damping_half, twice, g: self.gravity * rho_a };
+        let h = flight.unwrap_or(0.0);
+        let c = NodeConstants {
+            tau,
+            decay: self.damping_half,
+            twice,
+            has_moment: self.has_moment,
+            flight: flight.is_some(),
+            h,
+            precession: self.alpha * 0.5 * h,
+        };
         let inp = KickInputs {
             n_here: std::array::from_fn(|k| &e.n[k][1..n]),
             n_before: std::array::from_fn(|k| &e.n[k][..m]),
             ca: std::array::from_fn(|k| &e.ca[k][1..n]),
             cb: std::array::from_fn(|k| &e.cb[k][..m]),
-            force: std::array::from_fn(|k| &self.applied.force[k][1..n]),
-            moment: std::array::from_fn(|k| &self.applied.moment[k][1..n]),
-            r: std::array::from_fn(|k| &self.state.r[k][1..n]),
-            weight: &self.node_weight[1..n],
+            force: std::array::from_fn(|k| &self.external.force[k][1..n]),
+            moment: std::array::from_fn(|k| &self.external.moment[k][1..n]),
             inv_mass: &self.inv_mass[1..n],
             inv_inertia: std::array::from_fn(|k| &self.inv_inertia[k][1..n]),
         };
-        let [v0, v1, v2] = &mut self.state.v;
-        let [w0, w1, w2] = &mut self.state.w;
-        let mut out = KickOutputs {
-            v: [&mut v0[1..n], &mut v1[1..n], &mut v2[1..n]],
-            w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
-        };
-        rodloop_shared::over_lanes!(m, |i, T| kick_kernel::<T>(&c, &inp, &mut out, i));
-    }
-
-    /// The force-free part of a sub-step: precess ½h, drift h, precess ½h (module docs).
-    fn free_flight(&mut self, h: f64) {
-        let n = self.model.grid.nodes;
-        let m = n - 1;
-        let st = &mut self.state;
-        // Both the precession and the drift leave |ω| and ω₃ unchanged, so one check decides
-        // whether the series coefficients are exact for every node in this pass.
-        let a = self.alpha * 0.5 * h;
-        let (mut max_w, mut max_w3) = (0.0f64, 0.0f64);
-        for i in 1..n {
-            let (x, y, z) = (st.w[0][i], st.w[1][i], st.w[2][i]);
-            max_w = max_w.max(x * x + y * y + z * z);
-            max_w3 = max_w3.max(z * z);
-        }
-        if max_w * h * h >= SERIES_LIMIT || max_w3 * a * a >= SERIES_LIMIT {
-            free_flight_large(st, n, h, a);
-            return;
-        }
-        let [p0, p1, p2] = &mut st.p;
-        let [r0, r1, r2, r3, r4, r5, r6, r7, r8] = &mut st.r;
-        let [w0, w1, w2] = &mut st.w;
-        let mut io = FlightState {
-            p: [&mut p0[1..n], &mut p1[1..n], &mut p2[1..n]],
-            r: [
-                &mut r0[1..n], &mut r1[1..n], &mut r2[1..n], &mut r3[1..n], &mut r4[1..n],
-                &mut r5[1..n], &mut r6[1..n], &mut r7[1..n], &mut r8[1..n],
-            ],
-            v: std::array::from_fn(|k| &st.v[k][1..n]),
-            w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
-        };
-        rodloop_shared::over_lanes!(m, |i, T| flight_kernel::<T>(h, a, &mut io, i, series::<T>));
+        let mut io = NodeIo::free_nodes(&mut self.state);
+        rodloop_shared::over_lanes!(m, |i, T| node_kernel::<T>(&c, &inp, &mut io, i));
     }
 }
 
-struct KickConstants {
+struct NodeConstants {
     tau: f64,
     decay: f64,
     twice: bool,
-    /// ρσ g
-    g: V3,
+    has_moment: bool,
+    flight: bool,
+    h: f64,
+    /// α·½h: precession angle per unit ω₃.
+    precession: f64,
 }
 
 struct KickInputs<'a> {
@@ -322,82 +329,122 @@ struct KickInputs<'a> {
     cb: [&'a [f64]; 3],
     force: [&'a [f64]; 3],
     moment: [&'a [f64]; 3],
-    r: [&'a [f64]; 9],
-    weight: &'a [f64],
     inv_mass: &'a [f64],
     inv_inertia: [&'a [f64]; 3],
 }
 
-struct KickOutputs<'a> {
+/// The state of the free nodes 1..N, index 0 = node 1.
+struct NodeIo<'a> {
+    p: [&'a mut [f64]; 3],
+    r: [&'a mut [f64]; 9],
     v: [&'a mut [f64]; 3],
     w: [&'a mut [f64]; 3],
 }
 
-#[inline(always)]
-fn kick_kernel<T: Lane>(c: &KickConstants, inp: &KickInputs, out: &mut KickOutputs, i: usize) {
-    let s = T::splat;
-    let w = T::load(inp.weight, i);
-    let l: [T; 3] = std::array::from_fn(|k| w * T::load(inp.moment[k], i));
-    let r: [T; 9] = std::array::from_fn(|k| T::load(inp.r[k], i));
-    // Rᵀl: the applied moment in the body frame.
-    let lb = [
-        r[0] * l[0] + r[3] * l[1] + r[6] * l[2],
-        r[1] * l[0] + r[4] * l[1] + r[7] * l[2],
-        r[2] * l[0] + r[5] * l[1] + r[8] * l[2],
-    ];
-    let (tau, decay) = (s(c.tau), s(c.decay));
-    let im = T::load(inp.inv_mass, i);
-    for k in 0..3 {
-        let f = T::load(inp.n_here[k], i) - T::load(inp.n_before[k], i)
-            + w * (s(c.g[k]) + T::load(inp.force[k], i));
-        let a = tau * im * f;
-        let mut v = decay * T::load(out.v[k], i) + a;
-        if c.twice {
-            v = decay * v + a;
+impl<'a> NodeIo<'a> {
+    fn free_nodes(st: &'a mut RodState) -> NodeIo<'a> {
+        let n = st.nodes();
+        let [p0, p1, p2] = &mut st.p;
+        let [r0, r1, r2, r3, r4, r5, r6, r7, r8] = &mut st.r;
+        let [v0, v1, v2] = &mut st.v;
+        let [w0, w1, w2] = &mut st.w;
+        NodeIo {
+            p: [&mut p0[1..n], &mut p1[1..n], &mut p2[1..n]],
+            r: [
+                &mut r0[1..n],
+                &mut r1[1..n],
+                &mut r2[1..n],
+                &mut r3[1..n],
+                &mut r4[1..n],
+                &mut r5[1..n],
+                &mut r6[1..n],
+                &mut r7[1..n],
+                &mut r8[1..n],
+            ],
+            v: [&mut v0[1..n], &mut v1[1..n], &mut v2[1..n]],
+            w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
         }
-        v.store(out.v[k], i);
-        let cp = T::load(inp.ca[k], i) + T::load(inp.cb[k], i) + lb[k];
-        let b = tau * T::load(inp.inv_inertia[k], i) * cp;
-        let mut om = decay * T::load(out.w[k], i) + b;
-        if c.twice {
-            om = decay * om + b;
-        }
-        om.store(out.w[k], i);
     }
 }
 
-struct FlightState<'a> {
-    p: [&'a mut [f64]; 3],
-    r: [&'a mut [f64]; 9],
-    v: [&'a [f64]; 3],
-    w: [&'a mut [f64]; 3],
-}
-
-/// Rodrigues coefficients by series (exact to rounding for t < [`SERIES_LIMIT`]).
 #[inline(always)]
-fn series<T: Lane>(t: T) -> (T, T) {
-    so3::rodrigues_series_lanes(t)
-}
-
-/// precess(a·ω₃) — drift h — precess(a·ω₃) for one lane group of nodes; `coeffs` gives
-/// (sin θ/θ, (1 − cos θ)/θ²) of θ².
-#[inline(always)]
-fn flight_kernel<T: Lane>(h: f64, a: f64, io: &mut FlightState, i: usize, coeffs: impl Fn(T) -> (T, T)) {
+fn node_kernel<T: Lane>(c: &NodeConstants, inp: &KickInputs, io: &mut NodeIo, i: usize) {
     let s = T::splat;
-    let (h, a) = (s(h), s(a));
-    let mut w: [T; 3] = std::array::from_fn(|k| T::load(io.w[k], i));
+    let r: [T; 9] = std::array::from_fn(|k| T::load(io.r[k], i));
+    // Rᵀl: the applied moment in the body frame.
+    let lb = if c.has_moment {
+        let l: [T; 3] = std::array::from_fn(|k| T::load(inp.moment[k], i));
+        [
+            dot3(r[0], l[0], r[3], l[1], r[6], l[2]),
+            dot3(r[1], l[0], r[4], l[1], r[7], l[2]),
+            dot3(r[2], l[0], r[5], l[1], r[8], l[2]),
+        ]
+    } else {
+        [s(0.0); 3]
+    };
+    let (tau, decay) = (s(c.tau), s(c.decay));
+    let im = T::load(inp.inv_mass, i);
+    let mut w = [s(0.0); 3];
+    let mut v = [s(0.0); 3];
+    for k in 0..3 {
+        let f = T::load(inp.n_here[k], i) - T::load(inp.n_before[k], i) + T::load(inp.force[k], i);
+        let a = tau * im * f;
+        v[k] = decay.mul_add(T::load(io.v[k], i), a);
+        if c.twice {
+            v[k] = decay.mul_add(v[k], a);
+        }
+        v[k].store(io.v[k], i);
+        let cp = T::load(inp.ca[k], i) + T::load(inp.cb[k], i) + lb[k];
+        let b = tau * T::load(inp.inv_inertia[k], i) * cp;
+        w[k] = decay.mul_add(T::load(io.w[k], i), b);
+        if c.twice {
+            w[k] = decay.mul_add(w[k], b);
+        }
+        w[k].store(io.w[k], i);
+    }
+    if !c.flight {
+        return;
+    }
+    // Precession and drift keep |ω| and ω₃, so these two squared angles decide for the whole
+    // flight whether the series coefficients are exact.
+    let (h, a) = (s(c.h), s(c.precession));
+    let phi = a * w[2];
+    let theta_sq = h * h * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    let phi_sq = phi * phi;
+    let big = theta_sq.max_element().max(phi_sq.max_element());
+    if big < SERIES_LIMIT {
+        flight::<T>(c, io, i, w, r, series::<T>);
+    } else {
+        flight_large(c, io, i, T::WIDTH);
+    }
+}
+
+/// precess(½h) — drift h — precess(½h) for one lane group of nodes with kicked `w` and current
+/// `r`; `coeffs` gives (sin θ/θ, (1 − cos θ)/θ²) of θ².
+#[inline(always)]
+fn flight<T: Lane>(
+    c: &NodeConstants,
+    io: &mut NodeIo,
+    i: usize,
+    mut w: [T; 3],
+    r: [T; 9],
+    coeffs: impl Fn(T) -> (T, T),
+) {
+    let s = T::splat;
+    let (h, a) = (s(c.h), s(c.precession));
     // Precession: rotate (ω₁, ω₂) by φ = a ω₃, sin φ = φ·(sin φ/φ), cos φ = 1 − φ²(1 − cos φ)/φ².
     let phi = a * w[2];
     let (sa, cb) = coeffs(phi * phi);
     let (sn, cs) = (phi * sa, s(1.0) - phi * phi * cb);
     let rot = |w: &mut [T; 3]| {
         let (x, y) = (w[0], w[1]);
-        w[0] = cs * x - sn * y;
-        w[1] = sn * x + cs * y;
+        w[0] = diff_of_products(cs, x, sn, y);
+        w[1] = sn.mul_add(x, cs * y);
     };
     rot(&mut w);
     for k in 0..3 {
-        (T::load(io.p[k], i) + h * T::load(io.v[k], i)).store(io.p[k], i);
+        h.mul_add(T::load(io.v[k], i), T::load(io.p[k], i))
+            .store(io.p[k], i);
     }
     // R ← R exp(h ω^) = R (I + A W + B W²), W = (hω)^ (Rodrigues).
     let (x, y, z) = (h * w[0], h * w[1], h * w[2]);
@@ -415,12 +462,10 @@ fn flight_kernel<T: Lane>(h: f64, a: f64, io: &mut FlightState, i: usize, coeffs
         one - cb * (x * x + y * y),
     ];
     for row in 0..3 {
-        let r0 = T::load(io.r[3 * row], i);
-        let r1 = T::load(io.r[3 * row + 1], i);
-        let r2 = T::load(io.r[3 * row + 2], i);
-        (r0 * e[0] + r1 * e[3] + r2 * e[6]).store(io.r[3 * row], i);
-        (r0 * e[1] + r1 * e[4] + r2 * e[7]).store(io.r[3 * row + 1], i);
-        (r0 * e[2] + r1 * e[5] + r2 * e[8]).store(io.r[3 * row + 2], i);
+        let (r0, r1, r2) = (r[3 * row], r[3 * row + 1], r[3 * row + 2]);
+        dot3(r0, e[0], r1, e[3], r2, e[6]).store(io.r[3 * row], i);
+        dot3(r0, e[1], r1, e[4], r2, e[7]).store(io.r[3 * row + 1], i);
+        dot3(r0, e[2], r1, e[5], r2, e[8]).store(io.r[3 * row + 2], i);
     }
     rot(&mut w);
     for k in 0..3 {
@@ -428,27 +473,23 @@ fn flight_kernel<T: Lane>(h: f64, a: f64, io: &mut FlightState, i: usize, coeffs
     }
 }
 
-/// [`Simulator::free_flight`] with libm's sin/cos, for rotations beyond the series' range; kept
-/// out of line (LLVM treats sin/cos as speculatable and would otherwise evaluate them on the fast
-/// path too).
+/// [`flight`] with libm's sin/cos, one node at a time, for rotations beyond the series' range.
+/// Out of line: LLVM treats sin/cos as speculatable and would otherwise evaluate them on the
+/// fast path too.
 #[cold]
 #[inline(never)]
-fn free_flight_large(st: &mut RodState, n: usize, h: f64, a: f64) {
-    let [p0, p1, p2] = &mut st.p;
-    let [r0, r1, r2, r3, r4, r5, r6, r7, r8] = &mut st.r;
-    let [w0, w1, w2] = &mut st.w;
-    let mut io = FlightState {
-        p: [&mut p0[1..n], &mut p1[1..n], &mut p2[1..n]],
-        r: [
-            &mut r0[1..n], &mut r1[1..n], &mut r2[1..n], &mut r3[1..n], &mut r4[1..n],
-            &mut r5[1..n], &mut r6[1..n], &mut r7[1..n], &mut r8[1..n],
-        ],
-        v: std::array::from_fn(|k| &st.v[k][1..n]),
-        w: [&mut w0[1..n], &mut w1[1..n], &mut w2[1..n]],
-    };
-    for i in 0..n - 1 {
-        flight_kernel::<f64>(h, a, &mut io, i, so3::rodrigues_coefficients);
+fn flight_large(c: &NodeConstants, io: &mut NodeIo, first: usize, count: usize) {
+    for i in first..first + count {
+        let w = [io.w[0][i], io.w[1][i], io.w[2][i]];
+        let r: [f64; 9] = std::array::from_fn(|k| io.r[k][i]);
+        flight::<f64>(c, io, i, w, r, so3::rodrigues_coefficients);
     }
+}
+
+/// Rodrigues coefficients by series (exact to rounding for t < [`SERIES_LIMIT`]).
+#[inline(always)]
+fn series<T: Lane>(t: T) -> (T, T) {
+    so3::rodrigues_series_lanes(t)
 }
 
 /// The stable sub-step of `model` for the control tick `dt` (module docs), or the error that
@@ -471,7 +512,12 @@ pub fn step_bound(model: &RodModel, dt: f64, max_substeps: u32) -> Result<StepBo
         ));
     }
     let substeps = needed as u32;
-    Ok(StepBound { omega_max, h_limit, substeps, h: dt / substeps as f64 })
+    Ok(StepBound {
+        omega_max,
+        h_limit,
+        substeps,
+        h: dt / substeps as f64,
+    })
 }
 
 /// Largest natural angular frequency of the discrete rod linearized at the straight, stress-free
@@ -498,14 +544,22 @@ pub fn max_frequency(model: &RodModel) -> f64 {
         (0..dofs)
             .map(|row| {
                 let (rn, rc) = (row / 6 + 1, row % 6);
-                if rc < 3 { loads.force[rc][rn] } else { loads.couple[rc - 3][rn] }
+                if rc < 3 {
+                    loads.force[rc][rn]
+                } else {
+                    loads.couple[rc - 3][rn]
+                }
             })
             .collect::<Vec<f64>>()
     };
     let scale: Vec<f64> = (0..dofs)
         .map(|d| {
             let node = d / 6 + 1;
-            let m = if d % 6 < 3 { model.mass(node) } else { model.inertia(node)[d % 3] };
+            let m = if d % 6 < 3 {
+                model.mass(node)
+            } else {
+                model.inertia(node)[d % 3]
+            };
             1.0 / m.sqrt()
         })
         .collect();
@@ -545,9 +599,17 @@ mod tests {
         let mut sim = spinning(400.0); // h|ω| ≤ 0.04: series path
         let mut reference = sim.state().clone();
         let (h, n) = (sim.bound.h, sim.model.grid.nodes);
-        let a = sim.alpha * 0.5 * h;
-        sim.free_flight(h);
-        free_flight_large(&mut reference, n, h, a);
+        let c = NodeConstants {
+            tau: 0.0,
+            decay: 1.0,
+            twice: false,
+            has_moment: false,
+            flight: true,
+            h,
+            precession: sim.alpha * 0.5 * h,
+        };
+        sim.node_pass(0.0, false, Some(h)); // a zero kick: the flight alone
+        flight_large(&c, &mut NodeIo::free_nodes(&mut reference), 0, n - 1);
         for i in 0..n {
             let dr = (sim.state().rotation(i) - reference.rotation(i)).amax();
             let dw = (sim.state().angular_velocity(i) - reference.angular_velocity(i)).amax();
@@ -561,15 +623,21 @@ mod tests {
         let mut sim = spinning(3000.0); // h|ω| up to 0.3: beyond the series
         let before = sim.state().clone();
         let h = sim.bound.h;
-        sim.free_flight(h);
+        sim.node_pass(0.0, false, Some(h));
         for i in 1..sim.model.grid.nodes {
             let r = sim.state().rotation(i);
             assert!(so3::orthonormality_error(&r) < 1e-15, "node {i}");
             // The precession keeps |ω| and ω₃; the drift is a rotation by h|ω|.
             let (w0, w1) = (before.angular_velocity(i), sim.state().angular_velocity(i));
-            assert!((w0.norm() - w1.norm()).abs() < 1e-12 * w0.norm() && (w0.z - w1.z).abs() < 1e-12);
+            assert!(
+                (w0.norm() - w1.norm()).abs() < 1e-12 * w0.norm() && (w0.z - w1.z).abs() < 1e-12
+            );
             let turned = so3::angle(&(before.rotation(i).transpose() * r));
-            assert!((turned - h * w0.norm()).abs() < 1e-12, "node {i}: {turned} vs {}", h * w0.norm());
+            assert!(
+                (turned - h * w0.norm()).abs() < 1e-12,
+                "node {i}: {turned} vs {}",
+                h * w0.norm()
+            );
         }
     }
 }

@@ -23,7 +23,9 @@ fn static_sag(nodes: usize) -> (f64, f64) {
         sim.step();
     }
     let n = sim.model().grid.nodes;
-    let speed = (0..n).map(|i| sim.state().velocity(i).norm()).fold(0.0, f64::max);
+    let speed = (0..n)
+        .map(|i| sim.state().velocity(i).norm())
+        .fold(0.0, f64::max);
     (sim.tip().y, speed)
 }
 
@@ -34,10 +36,16 @@ fn cantilever_sag_matches_large_deflection_statics() {
     let reference = -0.0509;
     let (sag21, speed21) = static_sag(21);
     assert!(speed21 < 1e-6, "not settled: {speed21} m/s");
-    assert!(((sag21 - reference) / reference).abs() < 0.05, "21 nodes: {sag21}");
+    assert!(
+        ((sag21 - reference) / reference).abs() < 0.05,
+        "21 nodes: {sag21}"
+    );
     let (sag81, _) = static_sag(81);
     eprintln!("sag: 21 nodes {sag21:.6} m, 81 nodes {sag81:.6} m (reference {reference})");
-    assert!(((sag81 - reference) / reference).abs() < 0.015, "81 nodes: {sag81}");
+    assert!(
+        ((sag81 - reference) / reference).abs() < 0.015,
+        "81 nodes: {sag81}"
+    );
     // The linear beam value is an upper bound of the magnitude: shortening of the moment arm.
     let linear = {
         let c = Config::default().rod;
@@ -45,7 +53,10 @@ fn cantilever_sag_matches_large_deflection_statics() {
         let inertia = PI * c.radius.powi(4) / 4.0;
         -c.density * area * 9.81 * c.length.powi(4) / (8.0 * c.youngs_modulus * inertia)
     };
-    assert!((linear + 0.0511).abs() < 1e-4 && sag81 > linear, "{sag81} vs linear {linear}");
+    assert!(
+        (linear + 0.0511).abs() < 1e-4 && sag81 > linear,
+        "{sag81} vs linear {linear}"
+    );
 }
 
 /// Frequency of a sampled signal from its zero crossings (linear interpolation).
@@ -58,7 +69,11 @@ fn frequency(t: &[f64], x: &[f64]) -> f64 {
             crossings.push(t[k - 1] + (t[k] - t[k - 1]) * a / (a - b));
         }
     }
-    assert!(crossings.len() >= 5, "too few crossings: {}", crossings.len());
+    assert!(
+        crossings.len() >= 5,
+        "too few crossings: {}",
+        crossings.len()
+    );
     let span = crossings[crossings.len() - 1] - crossings[0];
     0.5 * (crossings.len() - 1) as f64 / span
 }
@@ -125,7 +140,10 @@ fn axial_and_torsional_frequencies_match_the_wave_equation() {
     );
     let c_axial = (0.03e9f64 / 2000.0).sqrt() / (4.0 * l);
     assert!((c_axial - 61.2).abs() < 0.1);
-    assert!((axial / c_axial - 1.0).abs() < 0.05, "axial {axial} Hz vs {c_axial}");
+    assert!(
+        (axial / c_axial - 1.0).abs() < 0.05,
+        "axial {axial} Hz vs {c_axial}"
+    );
     let torsion = free_vibration(
         21,
         0.3,
@@ -137,8 +155,13 @@ fn axial_and_torsional_frequencies_match_the_wave_equation() {
     );
     let c_torsion = (0.01e9f64 / 2000.0).sqrt() / (4.0 * l);
     assert!((c_torsion - 35.4).abs() < 0.1);
-    eprintln!("axial {axial:.3} Hz (wave {c_axial:.3}), torsion {torsion:.3} Hz (wave {c_torsion:.3})");
-    assert!((torsion / c_torsion - 1.0).abs() < 0.05, "torsion {torsion} Hz vs {c_torsion}");
+    eprintln!(
+        "axial {axial:.3} Hz (wave {c_axial:.3}), torsion {torsion:.3} Hz (wave {c_torsion:.3})"
+    );
+    assert!(
+        (torsion / c_torsion - 1.0).abs() < 0.05,
+        "torsion {torsion} Hz vs {c_torsion}"
+    );
 }
 
 /// A large bent-and-twisted motion: bending in two planes, twist and stretch at once.
@@ -174,11 +197,16 @@ fn undamped_energy_is_conserved_and_rotations_stay_on_so3() {
             max_elastic = max_elastic.max(e.elastic / e0);
         }
     }
-    assert!(max_elastic > 0.3, "energy must slosh between kinetic and elastic: {max_elastic}");
+    assert!(
+        max_elastic > 0.3,
+        "energy must slosh between kinetic and elastic: {max_elastic}"
+    );
     assert!(worst < 1e-3, "energy drift over 10 s: {worst:e}");
     eprintln!("energy: E0 {e0:.4} J, worst relative drift {worst:.3e}, elastic share up to {max_elastic:.2}");
     let n = c.rod.nodes;
-    let ortho = (0..n).map(|i| so3::orthonormality_error(&sim.state().rotation(i))).fold(0.0, f64::max);
+    let ortho = (0..n)
+        .map(|i| so3::orthonormality_error(&sim.state().rotation(i)))
+        .fold(0.0, f64::max);
     eprintln!("orthonormality error after 1e5 ticks {ortho:.3e}");
     assert!(ortho < 1e-12, "R left SO(3) by {ortho:e} after 1e5 ticks");
     assert_eq!(sim.state().position(0), base_p, "the clamped base moved");
@@ -208,7 +236,10 @@ fn damping_dissipates_energy_at_the_configured_rate() {
     let ratio = sim.energy().total() / e0;
     let expected = (-5.0 * ticks as f64 * c.sim.dt).exp();
     eprintln!("damped energy ratio {ratio:.5} vs exp(-ct) {expected:.5}");
-    assert!((ratio / expected - 1.0).abs() < 0.03, "decay {ratio} vs {expected}");
+    assert!(
+        (ratio / expected - 1.0).abs() < 0.03,
+        "decay {ratio} vs {expected}"
+    );
 }
 
 #[test]
@@ -220,9 +251,14 @@ fn the_stable_step_is_the_discrete_axial_wave_limit() {
         let sim = Simulator::new(&c).expect("valid config");
         let m = (nodes - 1) as f64;
         let ds = 0.5 / m;
-        let wave = 2.0 * (0.03e9f64 / 2000.0).sqrt() / ds * ((2.0 * m - 1.0) * PI / (4.0 * m)).sin();
+        let wave =
+            2.0 * (0.03e9f64 / 2000.0).sqrt() / ds * ((2.0 * m - 1.0) * PI / (4.0 * m)).sin();
         let b = sim.bound();
-        assert!((b.omega_max / wave - 1.0).abs() < 5e-3, "{nodes}: {} vs {wave}", b.omega_max);
+        assert!(
+            (b.omega_max / wave - 1.0).abs() < 5e-3,
+            "{nodes}: {} vs {wave}",
+            b.omega_max
+        );
         assert!(b.h <= STABILITY_SAFETY * b.h_limit * (1.0 + 1e-12));
     }
     // The paper's tick at 21 nodes is at 98 % of the limit; the simulator sub-steps it.
@@ -235,9 +271,80 @@ fn the_stable_step_is_the_discrete_axial_wave_limit() {
 fn a_tick_the_integrator_cannot_take_is_refused_naming_the_bound() {
     let mut c = config(21);
     c.sim.dt = 5e-3;
-    let err = Simulator::new(&c).err().expect("dt of 25 limits must be refused");
+    let err = Simulator::new(&c)
+        .err()
+        .expect("dt of 25 limits must be refused");
     assert_eq!(err.key, "sim.dt");
-    assert!(err.message.contains("2.04") && err.message.contains("max_substeps"), "{err}");
+    assert!(
+        err.message.contains("2.04") && err.message.contains("max_substeps"),
+        "{err}"
+    );
     c.sim.max_substeps = 64;
-    assert!(Simulator::new(&c).is_ok(), "more sub-steps make the same dt acceptable");
+    assert!(
+        Simulator::new(&c).is_ok(),
+        "more sub-steps make the same dt acceptable"
+    );
+}
+
+/// Settle the weightless rod with damping under the applied densities set by `apply`.
+fn settle_under(apply: impl Fn(usize, &mut rodloop_plant::simulator::AppliedLoads)) -> Simulator {
+    let mut c = config(21);
+    c.sim.gravity = [0.0; 3];
+    c.rod.damping = 20.0;
+    let mut sim = Simulator::new(&c).expect("valid config");
+    let mut loads = rodloop_plant::simulator::AppliedLoads::zeros(21);
+    for i in 0..21 {
+        apply(i, &mut loads);
+    }
+    sim.set_applied(&loads);
+    for _ in 0..15_000 {
+        sim.step();
+    }
+    sim
+}
+
+#[test]
+fn a_tip_moment_bends_the_rod_into_the_exact_circular_arc() {
+    // A pure end moment M makes every section carry m = M: a circular arc of curvature M/(EI)
+    // is the exact Cosserat solution (no shear force, no axial force).
+    let c = Config::default().rod;
+    let ei = c.youngs_modulus * PI * c.radius.powi(4) / 4.0;
+    let moment = 1.0; // N·m about +x: bends the tip toward −y
+    let tip_weight = 0.5 * c.length / 20.0;
+    let sim = settle_under(|i, l| {
+        if i == 20 {
+            l.moment[0][i] = moment / tip_weight;
+        }
+    });
+    let kappa = moment / ei;
+    let angle = kappa * c.length;
+    let r = sim.state().rotation(20);
+    let measured = r[(2, 1)].atan2(r[(1, 1)]);
+    assert!(
+        (measured / angle - 1.0).abs() < 5e-3,
+        "tip rotation {measured} vs {angle}"
+    );
+    let tip = sim.tip();
+    let (y, z) = (-(1.0 - angle.cos()) / kappa, angle.sin() / kappa);
+    eprintln!(
+        "tip moment: rotation {measured:.6} rad (arc {angle:.6}), tip y {:.6} (arc {y:.6})",
+        tip.y
+    );
+    assert!(
+        (tip.y / y - 1.0).abs() < 1e-2 && (tip.z - z).abs() < 1e-4,
+        "tip {tip:?} vs ({y}, {z})"
+    );
+}
+
+#[test]
+fn an_applied_force_density_acts_like_the_weight_it_equals() {
+    let c = Config::default().rod;
+    let weight_density = c.density * PI * c.radius.powi(2) * 9.81;
+    let sim = settle_under(|i, l| l.force[1][i] = -weight_density);
+    let (sag, _) = static_sag(21);
+    assert!(
+        (sim.tip().y - sag).abs() < 1e-9,
+        "{} vs gravity sag {sag}",
+        sim.tip().y
+    );
 }

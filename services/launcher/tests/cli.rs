@@ -1,0 +1,183 @@
+//! `rodloop run` end to end: the outputs later issues build on, and bad input refused with one
+//! clear line, exit code 2 and nothing written.
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn rodloop(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args(args)
+        .output()
+        .expect("rodloop starts")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rodloop-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("summary exists");
+    serde_json::from_str(&text).expect("summary is JSON")
+}
+
+#[test]
+fn run_writes_the_summary_and_the_tip_trajectory() {
+    let dir = scratch("run");
+    let out = dir.join("out");
+    let o = rodloop(&[
+        "run",
+        "--set",
+        "sim.duration=0.1",
+        "--set",
+        "rod.nodes=41",
+        "--set",
+        "sim.gravity=[0,-9.81,0]",
+        "--out",
+        out.to_str().expect("utf-8 path"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains(out.to_str().expect("utf-8")),
+        "says where the output went: {stdout}"
+    );
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["ticks"], 500);
+    assert_eq!(summary["config"]["rod"]["nodes"], 41);
+    assert_eq!(summary["config"]["sim"]["dt"], 2e-4);
+    assert!(summary["wall_time_s"].as_f64().expect("wall time") > 0.0);
+    let csv = std::fs::read_to_string(out.join("tip.csv")).expect("tip.csv exists");
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t,x,y,z"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|x| x.parse().expect("number")).collect())
+        .collect();
+    assert_eq!(rows.len(), 501, "one row per tick from t = 0");
+    assert_eq!(
+        rows[0],
+        vec![0.0, 0.0, 0.0, 0.5],
+        "starts straight along +z"
+    );
+    let last = &rows[500];
+    assert!((last[0] - 0.1).abs() < 1e-12);
+    let tip = summary["final_tip_position"].as_array().expect("tip");
+    for k in 0..3 {
+        assert_eq!(tip[k].as_f64(), Some(last[k + 1]), "summary and csv agree");
+    }
+    // Released straight under gravity the tip swings about the static sag (−0.0509 m) at the first
+    // bending frequency (2.73 Hz), which carries ≈ 97 % of the static tip deflection:
+    // y(t) ≈ −0.0509 (1 − cos 2π·2.73·t).
+    let first_mode = -0.0509 * (1.0 - (2.0 * std::f64::consts::PI * 2.73 * 0.1f64).cos());
+    assert!(
+        (last[2] / first_mode - 1.0).abs() < 0.1,
+        "tip y {} vs {first_mode}",
+        last[2]
+    );
+    assert!(!out.join("tip.csv.tmp").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_config_file_and_decimation_are_honoured() {
+    let dir = scratch("file");
+    let cfg = dir.join("rod.toml");
+    std::fs::write(&cfg, "[sim]\nduration = 0.02\n[output]\ntip_every = 10\n").expect("write");
+    let out = dir.join("out");
+    let o = rodloop(&[
+        "run",
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["ticks"], 100);
+    assert_eq!(summary["tip_csv"]["every_ticks"], 10);
+    let csv = std::fs::read_to_string(out.join("tip.csv")).expect("tip.csv");
+    assert_eq!(
+        csv.lines().count(),
+        1 + 11,
+        "header + t = 0, 0.002, ..., 0.02"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_input_is_one_line_exit_2_and_nothing_written() {
+    let dir = scratch("bad");
+    let file = dir.join("a-file");
+    std::fs::write(&file, "x").expect("write");
+    let missing = dir.join("missing.toml");
+    let not_a_dir = file.join("out");
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["--set".into(), "rod.lenght=1".into()], "rod.lenght"),
+        (vec!["--set".into(), "rod.length=-0.5".into()], "rod.length"),
+        (vec!["--set".into(), "rod.length=abc".into()], "rod.length"),
+        (
+            vec!["--set".into(), "rod.youngs_modulus=0".into()],
+            "rod.youngs_modulus",
+        ),
+        (
+            vec!["--set".into(), "rod.density=-2000".into()],
+            "rod.density",
+        ),
+        (
+            vec!["--set".into(), "rod.shear_modulus=nan".into()],
+            "rod.shear_modulus",
+        ),
+        (vec!["--set".into(), "rod.nodes=2".into()], "rod.nodes"),
+        (vec!["--set".into(), "rod.nodes=4.5".into()], "rod.nodes"),
+        (vec!["--set".into(), "rod.damping=-1".into()], "rod.damping"),
+        (vec!["--set".into(), "sim.dt=nan".into()], "sim.dt"),
+        (vec!["--set".into(), "sim.dt=0.01".into()], "sim.dt"),
+        (
+            vec!["--set".into(), "sim.gravity=[0,-9.81]".into()],
+            "sim.gravity",
+        ),
+        (
+            vec!["--set".into(), "control.enabled=true".into()],
+            "control.enabled",
+        ),
+        (
+            vec!["--set".into(), "estimator.enabled=yes".into()],
+            "estimator.enabled",
+        ),
+        (vec!["--set".into(), "rod.nodes".into()], "KEY=VALUE"),
+        (
+            vec!["--config".into(), missing.display().to_string()],
+            "missing.toml",
+        ),
+        (
+            vec!["--out".into(), not_a_dir.display().to_string()],
+            "cannot create",
+        ),
+    ];
+    for (args, needle) in cases {
+        let out = dir.join("never");
+        let mut all = vec!["run".to_string()];
+        all.extend(args.iter().cloned());
+        if !args.contains(&"--out".to_string()) {
+            all.push("--out".into());
+            all.push(out.display().to_string());
+        }
+        let refs: Vec<&str> = all.iter().map(String::as_str).collect();
+        let o = rodloop(&refs);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
+        assert_eq!(
+            stderr.trim_end().lines().count(),
+            1,
+            "{args:?}: one line, got {stderr}"
+        );
+        assert!(
+            stderr.contains(needle),
+            "{args:?}: names {needle}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(!out.exists(), "{args:?}: wrote {}", out.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,54 @@
+//! The `run` command line, shared by `rodloop run` and the plant's own binary.
+
+use crate::scenario::{self, RunError};
+use rodloop_shared::config::Config;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RunArgs {
+    /// TOML configuration file; its keys are the ones `--set` takes ([rod], [sim], ...).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one key after the file, e.g. `--set rod.nodes=41` or
+    /// `--set sim.gravity=[0,-9.81,0]`; repeatable. Keys: rod.length, rod.radius, rod.density,
+    /// rod.youngs_modulus, rod.shear_modulus, rod.nodes, rod.damping, sim.dt, sim.duration,
+    /// sim.seed, sim.gravity, sim.max_substeps, control.enabled, estimator.enabled,
+    /// output.tip_every.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Output folder [default: runs/<UTC time>].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+/// Load the configuration, run, and report on the terminal; returns the process exit code
+/// (0 done, 1 the run failed, 2 bad input).
+pub fn execute(args: &RunArgs) -> i32 {
+    match try_execute(args) {
+        Ok(report) => {
+            println!(
+                "rodloop: {} ticks in {:.3} s wall; final tip ({:.6}, {:.6}, {:.6}) m",
+                report.ticks,
+                report.wall_time_s,
+                report.final_tip[0],
+                report.final_tip[1],
+                report.final_tip[2]
+            );
+            println!(
+                "rodloop: output in {} (summary.json, tip.csv)",
+                report.out_dir.display()
+            );
+            0
+        }
+        Err(e) => {
+            eprintln!("rodloop: error: {e}");
+            e.exit_code()
+        }
+    }
+}
+
+fn try_execute(args: &RunArgs) -> Result<scenario::RunReport, RunError> {
+    let config = Config::load(args.config.as_deref(), &args.set)?;
+    let out = args.out.clone().unwrap_or_else(scenario::default_out_dir);
+    scenario::run(&config, &out)
+}
