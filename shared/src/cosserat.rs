@@ -362,6 +362,17 @@ impl Loads {
     pub fn couple(&self, i: usize) -> V3 {
         V3::new(self.couple[0][i], self.couple[1][i], self.couple[2][i])
     }
+
+    /// The discrete divergence n_s at node i (force per unit length, global frame): the nodal
+    /// force over the node's length weight.
+    pub fn force_density(&self, grid: &Grid, i: usize) -> V3 {
+        self.force(i) / grid.weight(i)
+    }
+
+    /// The discrete Rᵀ(m_s + p_s × n) at node i (couple per unit length, body frame).
+    pub fn couple_density(&self, grid: &Grid, i: usize) -> V3 {
+        self.couple(i) / grid.weight(i)
+    }
 }
 
 #[cfg(test)]

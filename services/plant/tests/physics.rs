@@ -215,6 +215,29 @@ fn undamped_energy_is_conserved_and_rotations_stay_on_so3() {
 }
 
 #[test]
+fn finer_grids_stay_stable_from_a_bent_and_twisted_start() {
+    // The same large motion at 41 and 81 nodes (3 and 6 sub-steps per tick): bounded, energy kept.
+    for nodes in [41usize, 81] {
+        let mut c = config(nodes);
+        c.sim.gravity = [0.0; 3];
+        let mut sim = bent_and_twisted(&c);
+        let e0 = sim.energy().total();
+        let mut worst = 0.0f64;
+        for tick in 1..=5_000u32 {
+            sim.step();
+            if tick % 50 == 0 {
+                worst = worst.max((sim.energy().total() - e0).abs() / e0);
+            }
+        }
+        assert!(sim.state().is_finite(), "{nodes} nodes diverged");
+        assert!(
+            worst < 1e-3,
+            "{nodes} nodes: energy drift {worst:e} over 1 s"
+        );
+    }
+}
+
+#[test]
 fn damping_dissipates_energy_at_the_configured_rate() {
     // Force density −c ρA v and moment −c ρJ ω on a free linear vibration: every mode's energy
     // decays as exp(−c t).
@@ -347,4 +370,28 @@ fn an_applied_force_density_acts_like_the_weight_it_equals() {
         "{} vs gravity sag {sag}",
         sim.tip().y
     );
+}
+
+#[test]
+fn at_static_equilibrium_the_internal_force_density_balances_the_weight() {
+    // Paper eqs. (5)–(6) at rest: n_s + f = 0 and m_s + p_s × n + l = 0 at every free node.
+    use rodloop_shared::cosserat::{internal_loads, Loads};
+    let mut c = config(21);
+    c.rod.damping = 20.0;
+    let mut sim = Simulator::new(&c).expect("valid config");
+    for _ in 0..15_000 {
+        sim.step();
+    }
+    let mut loads = Loads::new(21);
+    internal_loads(sim.model(), sim.state(), &mut loads);
+    let weight = sim.model().section.rho_area * 9.81;
+    for i in 1..21 {
+        let n_s = loads.force_density(&sim.model().grid, i);
+        assert!(
+            (n_s - V3::new(0.0, weight, 0.0)).amax() < 1e-6 * weight,
+            "node {i}: {n_s:?}"
+        );
+        let m = loads.couple_density(&sim.model().grid, i);
+        assert!(m.amax() < 1e-6 * weight, "node {i}: couple density {m:?}");
+    }
 }
