@@ -23,7 +23,7 @@
 //! eqs. (5)–(6). The free end n(L) = m(L) = 0 holds because no edge lies beyond the tip.
 
 use crate::config::RodConfig;
-use crate::lanes::{diff_of_products, dot3, Lane};
+use crate::lanes::{diff_of_products, dot3, Lane, Real};
 pub use crate::rod_state::RodState;
 use nalgebra::{Matrix3, Vector3};
 
@@ -260,23 +260,39 @@ struct EdgeInputs<'a> {
 
 #[inline(always)]
 fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads, j: usize) {
-    let s = T::splat;
-    let inv_ds = s(c.inv_ds);
+    let inv_ds = T::splat(c.inv_ds);
     let e: [T; 3] =
         std::array::from_fn(|k| (T::load(inp.pb[k], j) - T::load(inp.pa[k], j)) * inv_ds);
     let ra: [T; 9] = std::array::from_fn(|k| T::load(inp.ra[k], j));
     let rb: [T; 9] = std::array::from_fn(|k| T::load(inp.rb[k], j));
+    let (n, ca, cb) = edge_math(c, &e, &ra, &rb);
+    for k in 0..3 {
+        n[k].store(&mut out.n[k], j);
+        ca[k].store(&mut out.ca[k], j);
+        cb[k].store(&mut out.cb[k], j);
+    }
+}
+
+/// The loads of one edge from its chord e = (p_b − p_a)/ds and end rotations (row-major):
+/// internal force n (global) and the couples on its two end nodes (their body frames).
+#[inline(always)]
+fn edge_math<T: Real>(
+    c: &EdgeConstants,
+    e: &[T; 3],
+    ra: &[T; 9],
+    rb: &[T; 9],
+) -> ([T; 3], [T; 3], [T; 3]) {
+    let s = T::splat;
+    let inv_ds = s(c.inv_ds);
     // la = R_aᵀe, lb = R_bᵀe; q = ½(la + lb) = ½ Sᵀe.
-    let la = tr_mul(&ra, &e);
-    let lb = tr_mul(&rb, &e);
+    let la = tr_mul(ra, e);
+    let lb = tr_mul(rb, e);
     let half = s(0.5);
     let nl: [T; 3] = std::array::from_fn(|k| s(c.kl[k]) * (half * (la[k] + lb[k]) - s(c.qb[k])));
     // Global internal force of the edge: ½ S n.
     let sum: [T; 9] = std::array::from_fn(|k| ra[k] + rb[k]);
-    let n_edge = mul(&sum, &nl);
-    for k in 0..3 {
-        (half * n_edge[k]).store(&mut out.n[k], j);
-    }
+    let n_sum = mul(&sum, &nl);
+    let n_edge: [T; 3] = std::array::from_fn(|k| half * n_sum[k]);
     // Q = R_aᵀ R_b
     let qm: [T; 9] = std::array::from_fn(|ik| {
         let (i, k) = (ik / 3, ik % 3);
@@ -292,22 +308,64 @@ fn edge_kernel<T: Lane>(c: &EdgeConstants, inp: &EdgeInputs, out: &mut EdgeLoads
     let qtm = tr_mul(&qm, &m);
     let qmm = mul(&qm, &m);
     let scale = s(2.0) * inv_b;
-    let ca = cross(&la, &nl);
-    let cb = cross(&lb, &nl);
+    let lca = cross(&la, &nl);
+    let lcb = cross(&lb, &nl);
     let half_ds = s(c.half_ds);
+    let ca: [T; 3] = std::array::from_fn(|k| half_ds.mul_add(lca[k], scale * (common[k] - qtm[k])));
+    let cb: [T; 3] =
+        std::array::from_fn(|k| half_ds.mul_add(lcb[k], -(scale * (common[k] - qmm[k]))));
+    (n_edge, ca, cb)
+}
+
+/// Exact derivatives of one edge's loads (the outputs of [`edge_loads`] for edge j) with respect
+/// to the perturbations of its two end nodes: δp_a, δθ_a, δp_b, δθ_b (columns 0–2, 3–5, 6–8,
+/// 9–11), R ← R exp(δθ^). Rows: n (0–2), couple on a (3–5), couple on b (6–8). Computed by
+/// forward-mode dual numbers through the very kernel the plant integrates, so it is the exact
+/// Jacobian of the discrete operator (to rounding), not a separately derived formula.
+pub fn edge_jacobian(model: &RodModel, state: &RodState, j: usize) -> [[f64; 12]; 9] {
+    use crate::dual::Dual;
+    type D = Dual<12>;
+    let c = EdgeConstants {
+        inv_ds: 1.0 / model.grid.ds,
+        half_ds: 0.5 * model.grid.ds,
+        kl: model.section.k_l,
+        ka: model.section.k_a,
+        qb: model.q_bar,
+        ub: model.u_bar,
+    };
+    let (a, b) = (j, j + 1);
+    let pa: [D; 3] = std::array::from_fn(|k| D::variable(state.p[k][a], k));
+    let pb: [D; 3] = std::array::from_fn(|k| D::variable(state.p[k][b], 6 + k));
+    let e: [D; 3] = std::array::from_fn(|k| (pb[k] - pa[k]) * D::constant(c.inv_ds));
+    // R exp(δθ^) = R + R δθ^ + O(δθ²): d R/dθ_k = R hat(e_k).
+    let seeded = |node: usize, first: usize| -> [D; 9] {
+        let r = state.rotation(node);
+        let mut out: [D; 9] = std::array::from_fn(|k| D::constant(r[(k / 3, k % 3)]));
+        for axis in 0..3 {
+            let mut unit = V3::zeros();
+            unit[axis] = 1.0;
+            let dr = r * crate::so3::hat(&unit);
+            for k in 0..9 {
+                out[k].d[first + axis] = dr[(k / 3, k % 3)];
+            }
+        }
+        out
+    };
+    let ra = seeded(a, 3);
+    let rb = seeded(b, 9);
+    let (n, ca, cb) = edge_math(&c, &e, &ra, &rb);
+    let mut jac = [[0.0; 12]; 9];
     for k in 0..3 {
-        half_ds
-            .mul_add(ca[k], scale * (common[k] - qtm[k]))
-            .store(&mut out.ca[k], j);
-        half_ds
-            .mul_add(cb[k], -(scale * (common[k] - qmm[k])))
-            .store(&mut out.cb[k], j);
+        jac[k] = n[k].d;
+        jac[3 + k] = ca[k].d;
+        jac[6 + k] = cb[k].d;
     }
+    jac
 }
 
 /// `Aᵀx` for a row-major 3×3 `A`.
 #[inline(always)]
-fn tr_mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
+fn tr_mul<T: Real>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
         dot3(a[0], x[0], a[3], x[1], a[6], x[2]),
         dot3(a[1], x[0], a[4], x[1], a[7], x[2]),
@@ -317,7 +375,7 @@ fn tr_mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
 
 /// `Ax` for a row-major 3×3 `A`.
 #[inline(always)]
-fn mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
+fn mul<T: Real>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
     [
         dot3(a[0], x[0], a[1], x[1], a[2], x[2]),
         dot3(a[3], x[0], a[4], x[1], a[5], x[2]),
@@ -326,7 +384,7 @@ fn mul<T: Lane>(a: &[T; 9], x: &[T; 3]) -> [T; 3] {
 }
 
 #[inline(always)]
-fn cross<T: Lane>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
+fn cross<T: Real>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
     [
         diff_of_products(a[1], b[2], a[2], b[1]),
         diff_of_products(a[2], b[0], a[0], b[2]),
@@ -441,6 +499,51 @@ mod tests {
                     "couple node {i} axis {k}: {c} vs {}",
                     -g
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn the_edge_jacobian_matches_finite_differences() {
+        let mut cfg = Config::default();
+        cfg.rod.nodes = 11;
+        let model = RodModel::new(&cfg.rod);
+        let st = messy_state(&model);
+        let h = 1e-6;
+        for j in [0usize, 4, 9] {
+            let jac = edge_jacobian(&model, &st, j);
+            let scale = jac.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+            for col in 0..12 {
+                let node = if col < 6 { j } else { j + 1 };
+                let mut d = V3::zeros();
+                d[col % 3] = h;
+                let perturbed = |sign: f64| {
+                    let mut s2 = st.clone();
+                    if col % 6 < 3 {
+                        s2.set_position(node, &(st.position(node) + d * sign));
+                    } else {
+                        s2.set_rotation(node, &(st.rotation(node) * so3::exp(&(d * sign))));
+                    }
+                    let mut e = EdgeLoads::new(model.grid.nodes);
+                    edge_loads(&model, &s2, &mut e);
+                    let mut out = [0.0; 9];
+                    for k in 0..3 {
+                        out[k] = e.n[k][j];
+                        out[3 + k] = e.ca[k][j];
+                        out[6 + k] = e.cb[k][j];
+                    }
+                    out
+                };
+                let (plus, minus) = (perturbed(1.0), perturbed(-1.0));
+                for row in 0..9 {
+                    let fd = (plus[row] - minus[row]) / (2.0 * h);
+                    let err = (jac[row][col] - fd).abs();
+                    assert!(
+                        err < 1e-6 * scale,
+                        "edge {j} row {row} col {col}: {} vs {fd}",
+                        jac[row][col]
+                    );
+                }
             }
         }
     }

@@ -12,7 +12,9 @@ use wide::{f64x4, f64x8};
 pub type F64x4 = f64x4;
 pub type F64x8 = f64x8;
 
-pub trait Lane:
+/// The arithmetic the rod kernels are written in: `f64`, SIMD lanes of it, or dual numbers
+/// (forward-mode derivatives, `crate::dual`).
+pub trait Real:
     Copy
     + Add<Output = Self>
     + Sub<Output = Self>
@@ -20,37 +22,52 @@ pub trait Lane:
     + Div<Output = Self>
     + Neg<Output = Self>
 {
+    fn splat(x: f64) -> Self;
+    /// `self · a + b`.
+    fn mul_add(self, a: Self, b: Self) -> Self;
+}
+
+/// A [`Real`] that is one or several `f64` loaded from and stored to slices.
+pub trait Lane: Real {
     /// How many values one `Self` holds.
     const WIDTH: usize;
-    fn splat(x: f64) -> Self;
     /// `WIDTH` consecutive values of `s` from index `i`.
     fn load(s: &[f64], i: usize) -> Self;
     /// Write the `WIDTH` values to `s` from index `i`.
     fn store(self, s: &mut [f64], i: usize);
     /// The largest of the values (NaN if any is NaN).
     fn max_element(self) -> f64;
-    /// `self · a + b`.
-    fn mul_add(self, a: Self, b: Self) -> Self;
 }
 
 /// `a₀b₀ + a₁b₁ + a₂b₂` with fused multiply-adds.
 #[inline(always)]
-pub fn dot3<T: Lane>(a0: T, b0: T, a1: T, b1: T, a2: T, b2: T) -> T {
+pub fn dot3<T: Real>(a0: T, b0: T, a1: T, b1: T, a2: T, b2: T) -> T {
     a2.mul_add(b2, a1.mul_add(b1, a0 * b0))
 }
 
 /// `ab − cd` with one fused multiply-add.
 #[inline(always)]
-pub fn diff_of_products<T: Lane>(a: T, b: T, c: T, d: T) -> T {
+pub fn diff_of_products<T: Real>(a: T, b: T, c: T, d: T) -> T {
     a.mul_add(b, -(c * d))
 }
 
-impl Lane for f64 {
-    const WIDTH: usize = 1;
+impl Real for f64 {
     #[inline(always)]
     fn splat(x: f64) -> Self {
         x
     }
+    #[inline(always)]
+    fn mul_add(self, a: Self, b: Self) -> Self {
+        if cfg!(target_feature = "fma") {
+            f64::mul_add(self, a, b)
+        } else {
+            self * a + b
+        }
+    }
+}
+
+impl Lane for f64 {
+    const WIDTH: usize = 1;
     #[inline(always)]
     fn load(s: &[f64], i: usize) -> Self {
         s[i]
@@ -63,10 +80,17 @@ impl Lane for f64 {
     fn max_element(self) -> f64 {
         self
     }
+}
+
+impl Real for f64x4 {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        f64x4::splat(x)
+    }
     #[inline(always)]
     fn mul_add(self, a: Self, b: Self) -> Self {
         if cfg!(target_feature = "fma") {
-            f64::mul_add(self, a, b)
+            f64x4::mul_add(self, a, b)
         } else {
             self * a + b
         }
@@ -75,10 +99,6 @@ impl Lane for f64 {
 
 impl Lane for f64x4 {
     const WIDTH: usize = 4;
-    #[inline(always)]
-    fn splat(x: f64) -> Self {
-        f64x4::splat(x)
-    }
     #[inline(always)]
     fn load(s: &[f64], i: usize) -> Self {
         let mut a = [0.0; 4];
@@ -96,10 +116,17 @@ impl Lane for f64x4 {
             |m, x| if x > m || x.is_nan() { x } else { m },
         )
     }
+}
+
+impl Real for f64x8 {
+    #[inline(always)]
+    fn splat(x: f64) -> Self {
+        f64x8::splat(x)
+    }
     #[inline(always)]
     fn mul_add(self, a: Self, b: Self) -> Self {
         if cfg!(target_feature = "fma") {
-            f64x4::mul_add(self, a, b)
+            f64x8::mul_add(self, a, b)
         } else {
             self * a + b
         }
@@ -108,10 +135,6 @@ impl Lane for f64x4 {
 
 impl Lane for f64x8 {
     const WIDTH: usize = 8;
-    #[inline(always)]
-    fn splat(x: f64) -> Self {
-        f64x8::splat(x)
-    }
     #[inline(always)]
     fn load(s: &[f64], i: usize) -> Self {
         let mut a = [0.0; 8];
@@ -128,14 +151,6 @@ impl Lane for f64x8 {
             f64::NEG_INFINITY,
             |m, x| if x > m || x.is_nan() { x } else { m },
         )
-    }
-    #[inline(always)]
-    fn mul_add(self, a: Self, b: Self) -> Self {
-        if cfg!(target_feature = "fma") {
-            f64x8::mul_add(self, a, b)
-        } else {
-            self * a + b
-        }
     }
 }
 

@@ -2,6 +2,7 @@
 //! plant, controller and estimator share, and SO(3) math.
 pub mod config;
 pub mod cosserat;
+pub mod dual;
 pub mod lanes;
 pub mod rod_state;
 pub mod so3;
