@@ -392,6 +392,42 @@ fn cross<T: Real>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
     ]
 }
 
+/// Distributed loads applied to the rod besides the elastic ones, per node, as densities (per
+/// unit undeformed length, like f and l of paper eqs. (5)–(6)), global frame: what the controller
+/// commands (f_c, l_c) and the environment adds (l_e); held constant over a control tick.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AppliedLoads {
+    /// f_c, N/m.
+    pub force: [Vec<f64>; 3],
+    /// l_e + l_c, N·m/m.
+    pub moment: [Vec<f64>; 3],
+}
+
+impl AppliedLoads {
+    pub fn zeros(nodes: usize) -> AppliedLoads {
+        let z = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
+        AppliedLoads {
+            force: z(),
+            moment: z(),
+        }
+    }
+
+    pub fn force(&self, i: usize) -> V3 {
+        V3::new(self.force[0][i], self.force[1][i], self.force[2][i])
+    }
+
+    pub fn moment(&self, i: usize) -> V3 {
+        V3::new(self.moment[0][i], self.moment[1][i], self.moment[2][i])
+    }
+
+    pub fn set(&mut self, i: usize, force: &V3, moment: &V3) {
+        for k in 0..3 {
+            self.force[k][i] = force[k];
+            self.moment[k][i] = moment[k];
+        }
+    }
+}
+
 /// Nodal loads of [`internal_loads`] with the edge scratch it fills, preallocated for one grid.
 #[derive(Clone, Debug)]
 pub struct Loads {

@@ -36,6 +36,25 @@ impl RodState {
         st
     }
 
+    /// Copy `other` into this state's buffers (same node count; no allocation).
+    pub fn load_from(&mut self, other: &RodState) {
+        let dst = self
+            .p
+            .iter_mut()
+            .chain(self.r.iter_mut())
+            .chain(self.v.iter_mut())
+            .chain(self.w.iter_mut());
+        let src = other
+            .p
+            .iter()
+            .chain(other.r.iter())
+            .chain(other.v.iter())
+            .chain(other.w.iter());
+        for (d, s) in dst.zip(src) {
+            d.copy_from_slice(s);
+        }
+    }
+
     pub fn nodes(&self) -> usize {
         self.p[0].len()
     }

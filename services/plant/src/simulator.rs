@@ -30,6 +30,7 @@
 //! before the run.
 
 use rodloop_shared::config::{Config, ConfigError};
+pub use rodloop_shared::cosserat::AppliedLoads;
 use rodloop_shared::cosserat::{
     edge_loads, elastic_energy, internal_loads, EdgeLoads, Loads, RodModel, M3, V3,
 };
@@ -69,27 +70,6 @@ pub struct Energy {
 impl Energy {
     pub fn total(&self) -> f64 {
         self.kinetic + self.elastic + self.gravity
-    }
-}
-
-/// Distributed loads applied to the rod besides the elastic ones, per node, as densities
-/// (per unit undeformed length, like f and l of paper eqs. (5)–(6)), global frame, held constant
-/// over a control tick.
-#[derive(Clone, Debug, PartialEq)]
-pub struct AppliedLoads {
-    /// f_c, N/m.
-    pub force: [Vec<f64>; 3],
-    /// l_e + l_c, N·m/m.
-    pub moment: [Vec<f64>; 3],
-}
-
-impl AppliedLoads {
-    pub fn zeros(nodes: usize) -> AppliedLoads {
-        let z = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
-        AppliedLoads {
-            force: z(),
-            moment: z(),
-        }
     }
 }
 

@@ -1,0 +1,315 @@
+//! Desired motions of the whole arm: p*(s,t), R*(s,t) with v* = p*_t, R*_t = R*ω*^ (paper eq. (10))
+//! and their time derivatives v*_t, ω*_t, all analytic.
+//!
+//! The family: a planar arc in the yz-plane whose uniform curvature κ(t) swings sinusoidally —
+//! the paper's "swinging motion on the yz-plane" —
+//!
+//! ```text
+//! κ(t) = offset + amplitude · sin(2π t / period)      (swing)
+//! κ(t) = offset                                      (setpoint)
+//! φ(s,t) = κ(t) s,  R*(s,t) = exp(−φ e_x^),  p*(s,t) = p₀ + s (0, h(φ), g(φ)),
+//! g(φ) = sin φ / φ,  h(φ) = (1 − cos φ)/φ,
+//! ```
+//!
+//! i.e. the clamped rod (along +z at rest) bent toward +y for κ > 0, inextensible and unsheared
+//! (q* = [0,0,1], u* = [−κ,0,0]). The body angular velocity is ω* = −φ_t e_x and
+//! v* = s (0, h'(φ), g'(φ)) φ_t. A non-zero `offset` (or a swing that starts away from straight)
+//! is the initial difference from the actual, straight arm.
+
+use nalgebra::{Matrix3, Vector3};
+use rodloop_shared::so3;
+use serde::{Deserialize, Serialize};
+
+/// One node's desired state and its time derivatives at one time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Desired {
+    pub p: Vector3<f64>,
+    pub r: Matrix3<f64>,
+    pub v: Vector3<f64>,
+    /// Body-frame angular velocity ω*.
+    pub w: Vector3<f64>,
+    /// v*_t
+    pub v_t: Vector3<f64>,
+    /// ω*_t
+    pub w_t: Vector3<f64>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Shape {
+    Swing,
+    Setpoint,
+}
+
+/// How the curvature is spread along the arm.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Profile {
+    /// κ(s) = κ: a circular arc. Its bending moment does not vanish at the free tip, so holding it
+    /// needs a concentrated end moment (m(L) = 0 is violated by the target).
+    Uniform,
+    /// κ(s) = κ (1 − s/L)²: bent most at the base, straight at the tip, so the target itself
+    /// satisfies the free-end conditions m(L) = 0 and m_s(L) = 0 and needs no concentrated load.
+    Tapered,
+}
+
+/// The swinging (or constant) planar arc.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArcTrajectory {
+    pub shape: Shape,
+    pub profile: Profile,
+    /// Arm length L, m (for the tapered profile).
+    pub length: f64,
+    /// Curvature swing amplitude, 1/m.
+    pub amplitude: f64,
+    /// Swing period, s.
+    pub period: f64,
+    /// Constant curvature offset, 1/m.
+    pub offset: f64,
+}
+
+impl ArcTrajectory {
+    /// (κ, κ_t, κ_tt) at time t.
+    pub fn curvature(&self, t: f64) -> (f64, f64, f64) {
+        match self.shape {
+            Shape::Setpoint => (self.offset, 0.0, 0.0),
+            Shape::Swing => {
+                let w = 2.0 * std::f64::consts::PI / self.period;
+                let (s, c) = (w * t).sin_cos();
+                (
+                    self.offset + self.amplitude * s,
+                    self.amplitude * w * c,
+                    -self.amplitude * w * w * s,
+                )
+            }
+        }
+    }
+
+    /// The desired state of the section at arc length `s` at time `t`.
+    pub fn at(&self, s: f64, t: f64) -> Desired {
+        match self.profile {
+            Profile::Uniform => self.uniform_at(s, t),
+            Profile::Tapered => self.tapered_at(s, t),
+        }
+    }
+
+    /// Tapered profile: φ(s,t) = κ(t) Φ(s), Φ(s) = ∫₀ˢ(1 − σ/L)²dσ = (L/3)(1 − (1 − s/L)³);
+    /// R* = exp(−φ e_x^), ω* = −φ_t e_x, and p*, v*, v*_t the integrals over [0, s] of the
+    /// tangent (0, sin φ, cos φ) and its time derivatives, by 16-point Gauss–Legendre
+    /// quadrature (the integrands are entire functions of σ; the rule is exact to rounding for
+    /// |φ| of a few radians).
+    fn tapered_at(&self, s: f64, t: f64) -> Desired {
+        let (k, k_t, k_tt) = self.curvature(t);
+        let l = self.length;
+        let big_phi = |s: f64| l / 3.0 * (1.0 - (1.0 - s / l).powi(3));
+        let (mut p, mut v, mut a) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+        for (x, w) in GL16_X.iter().zip(GL16_W.iter()) {
+            let sigma = 0.5 * s * (x + 1.0);
+            let weight = 0.5 * s * w;
+            let f = big_phi(sigma);
+            let (sn, cs) = (k * f).sin_cos();
+            let (phi_t, phi_tt) = (k_t * f, k_tt * f);
+            p += Vector3::new(0.0, sn, cs) * weight;
+            v += Vector3::new(0.0, cs, -sn) * (phi_t * weight);
+            a += (Vector3::new(0.0, -sn, -cs) * (phi_t * phi_t)
+                + Vector3::new(0.0, cs, -sn) * phi_tt)
+                * weight;
+        }
+        let f = big_phi(s);
+        Desired {
+            p,
+            r: so3::exp(&Vector3::new(-k * f, 0.0, 0.0)),
+            v,
+            w: Vector3::new(-k_t * f, 0.0, 0.0),
+            v_t: a,
+            w_t: Vector3::new(-k_tt * f, 0.0, 0.0),
+        }
+    }
+
+    fn uniform_at(&self, s: f64, t: f64) -> Desired {
+        let (k, k_t, k_tt) = self.curvature(t);
+        let phi = k * s;
+        let (phi_t, phi_tt) = (k_t * s, k_tt * s);
+        let [g, g1, g2, h, h1, h2] = arc_functions(phi);
+        let along = |y: f64, z: f64| Vector3::new(0.0, s * y, s * z);
+        Desired {
+            p: along(h, g),
+            r: so3::exp(&Vector3::new(-phi, 0.0, 0.0)),
+            v: along(h1, g1) * phi_t,
+            w: Vector3::new(-phi_t, 0.0, 0.0),
+            v_t: along(h2, g2) * (phi_t * phi_t) + along(h1, g1) * phi_tt,
+            w_t: Vector3::new(-phi_tt, 0.0, 0.0),
+        }
+    }
+}
+
+// Gauss–Legendre nodes and weights on [−1, 1], 16 points.
+const GL16_X: [f64; 16] = [
+    -0.9894009349916499,
+    -0.9445750230732326,
+    -0.8656312023878318,
+    -0.755404408355003,
+    -0.6178762444026438,
+    -0.45801677765722737,
+    -0.2816035507792589,
+    -0.09501250983763744,
+    0.09501250983763744,
+    0.2816035507792589,
+    0.45801677765722737,
+    0.6178762444026438,
+    0.755404408355003,
+    0.8656312023878318,
+    0.9445750230732326,
+    0.9894009349916499,
+];
+const GL16_W: [f64; 16] = [
+    0.027152459411754176,
+    0.062253523938647456,
+    0.0951585116824926,
+    0.12462897125553407,
+    0.1495959888165767,
+    0.16915651939500265,
+    0.18260341504492364,
+    0.18945061045506864,
+    0.18945061045506864,
+    0.18260341504492364,
+    0.16915651939500265,
+    0.1495959888165767,
+    0.12462897125553407,
+    0.0951585116824926,
+    0.062253523938647456,
+    0.027152459411754176,
+];
+
+/// [g, g', g'', h, h', h''] of φ for g = sin φ/φ and h = (1 − cos φ)/φ: closed forms, and Taylor
+/// series below |φ| = 0.1 where the closed forms cancel catastrophically (truncation < 1e-17).
+pub fn arc_functions(phi: f64) -> [f64; 6] {
+    let x = phi;
+    if x.abs() < 0.1 {
+        let x2 = x * x;
+        let g = 1.0 - x2 / 6.0 * (1.0 - x2 / 20.0 * (1.0 - x2 / 42.0 * (1.0 - x2 / 72.0)));
+        let g1 = x * (-1.0 / 3.0 + x2 * (1.0 / 30.0 + x2 * (-1.0 / 840.0 + x2 / 45360.0)));
+        let g2 = -1.0 / 3.0 + x2 * (1.0 / 10.0 + x2 * (-1.0 / 168.0 + x2 / 6480.0));
+        let h = x
+            * (0.5
+                + x2 * (-1.0 / 24.0 + x2 * (1.0 / 720.0 + x2 * (-1.0 / 40320.0 + x2 / 3628800.0))));
+        let h1 =
+            0.5 + x2 * (-1.0 / 8.0 + x2 * (1.0 / 144.0 + x2 * (-1.0 / 5760.0 + x2 / 403200.0)));
+        let h2 = x * (-1.0 / 4.0 + x2 * (1.0 / 36.0 + x2 * (-1.0 / 960.0 + x2 / 50400.0)));
+        [g, g1, g2, h, h1, h2]
+    } else {
+        let (s, c) = x.sin_cos();
+        let (x2, x3) = (x * x, x * x * x);
+        [
+            s / x,
+            (x * c - s) / x2,
+            (-x2 * s - 2.0 * x * c + 2.0 * s) / x3,
+            (1.0 - c) / x,
+            (x * s - 1.0 + c) / x2,
+            (x2 * c - 2.0 * x * s + 2.0 - 2.0 * c) / x3,
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rodloop_shared::so3::vee;
+
+    fn swing(profile: Profile) -> ArcTrajectory {
+        ArcTrajectory {
+            shape: Shape::Swing,
+            profile,
+            length: 0.5,
+            amplitude: 3.0,
+            period: 1.7,
+            offset: 0.8,
+        }
+    }
+
+    #[test]
+    fn series_and_closed_forms_agree_at_the_switch() {
+        let a = arc_functions(0.0999999);
+        let b = arc_functions(0.1000001);
+        for k in 0..6 {
+            assert!((a[k] - b[k]).abs() < 1e-6, "{k}: {} vs {}", a[k], b[k]);
+        }
+        // and each derivative is the finite difference of its function
+        for &x in &[0.03, 0.5, 2.0] {
+            let e = 1e-6;
+            let (p, m) = (arc_functions(x + e), arc_functions(x - e));
+            let f = arc_functions(x);
+            for (val, der) in [(0, 1), (1, 2), (3, 4), (4, 5)] {
+                let fd = (p[val] - m[val]) / (2.0 * e);
+                assert!((f[der] - fd).abs() < 1e-8, "x {x}: d{val}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_arc_is_a_rod_configuration_and_its_rates_are_its_time_derivatives() {
+        for profile in [Profile::Uniform, Profile::Tapered] {
+            check_consistency(&swing(profile));
+        }
+    }
+
+    #[test]
+    fn the_tapered_profile_is_straight_at_the_tip_and_matches_the_arc_near_the_base() {
+        let tr = swing(Profile::Tapered);
+        let e = 1e-5;
+        // curvature (R*ᵀR*_s)^∨ vanishes at s = L
+        let d = tr.at(0.5, 0.4);
+        let rs = (tr.at(0.5, 0.4).r - tr.at(0.5 - e, 0.4).r) / e;
+        assert!(vee(&(d.r.transpose() * rs)).amax() < 1e-4);
+        // near the base it is the uniform arc of the same κ (Φ(s) = s + O(s²))
+        let u = swing(Profile::Uniform).at(1e-3, 0.4);
+        assert!((tr.at(1e-3, 0.4).p - u.p).amax() < 1e-8);
+    }
+
+    fn check_consistency(tr: &ArcTrajectory) {
+        let e = 1e-6;
+        for &(s, t) in &[(0.0, 0.0), (0.1, 0.3), (0.5, 1.1), (0.37, 0.05)] {
+            let d = tr.at(s, t);
+            // p*_s = R* e_z (inextensible, unsheared)
+            let ps = (tr.at(s + e, t).p - tr.at(s - e, t).p) / (2.0 * e);
+            assert!((ps - d.r.column(2)).amax() < 1e-8, "p_s at s {s}");
+            // v* = p*_t, v*_t = v*_t by differences in time
+            let (a, b) = (tr.at(s, t + e), tr.at(s, t - e));
+            assert!(
+                ((a.p - b.p) / (2.0 * e) - d.v).amax() < 1e-7,
+                "v* at {s},{t}"
+            );
+            assert!(
+                ((a.v - b.v) / (2.0 * e) - d.v_t).amax() < 1e-6,
+                "v*_t at {s},{t}"
+            );
+            assert!(
+                ((a.w - b.w) / (2.0 * e) - d.w_t).amax() < 1e-6,
+                "ω*_t at {s},{t}"
+            );
+            // R*_t = R* ω*^
+            let r_t = (a.r - b.r) / (2.0 * e);
+            assert!(
+                (r_t - d.r * so3::hat(&d.w)).amax() < 1e-7,
+                "R*_t at {s},{t}"
+            );
+            assert!(so3::orthonormality_error(&d.r) < 1e-15);
+        }
+    }
+
+    #[test]
+    fn a_setpoint_stands_still() {
+        let tr = ArcTrajectory {
+            shape: Shape::Setpoint,
+            profile: Profile::Tapered,
+            length: 0.5,
+            amplitude: 5.0,
+            period: 1.0,
+            offset: 2.0,
+        };
+        let d = tr.at(0.3, 0.7);
+        assert_eq!(d.v, Vector3::zeros());
+        assert_eq!(d.w_t, Vector3::zeros());
+        assert_eq!(tr.at(0.3, 0.0).p, d.p);
+    }
+}

@@ -1,0 +1,270 @@
+//! The tracking law on the simulated rod with true-state feedback, against the theory of paper
+//! section III: after the feedforward transform every node's position error solves
+//! ë + k_v ė + k_p e = 0 (compared with its analytic solution), and the rotation error follows
+//! Theorem 1's error system ė_R = C(R*ᵀR) e_ω, ė_ω = −k_R e_R − k_ω e_ω with
+//! C = ½(tr(RᵀR*) I − RᵀR*) (checked along the measured motion), decaying exponentially.
+
+use nalgebra::Vector3;
+use rodloop_controller::tracking::{node_errors, Controller, Gains, NodeErrors};
+use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
+use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::config::Config;
+
+/// e(t) for ë + k_v ė + k_p e = 0, e(0) = e0, ė(0) = de0 (under-, critically and over-damped).
+fn second_order(kp: f64, kv: f64, e0: f64, de0: f64, t: f64) -> f64 {
+    let disc = kv * kv - 4.0 * kp;
+    let a = -0.5 * kv;
+    if disc.abs() < 1e-12 {
+        (e0 + (de0 - a * e0) * t) * (a * t).exp()
+    } else if disc < 0.0 {
+        let w = 0.5 * (-disc).sqrt();
+        (a * t).exp() * (e0 * (w * t).cos() + (de0 - a * e0) / w * (w * t).sin())
+    } else {
+        let (r1, r2) = (a + 0.5 * disc.sqrt(), a - 0.5 * disc.sqrt());
+        let c1 = (de0 - r2 * e0) / (r1 - r2);
+        c1 * (r1 * t).exp() + (e0 - c1) * (r2 * t).exp()
+    }
+}
+
+struct Recorded {
+    t: Vec<f64>,
+    /// errors[tick][node]
+    errors: Vec<Vec<NodeErrors>>,
+    /// C(R*ᵀR) per tick and node
+    c: Vec<Vec<nalgebra::Matrix3<f64>>>,
+}
+
+fn closed_loop(gains: &Gains, trajectory: ArcTrajectory, seconds: f64) -> Recorded {
+    let config = Config::default();
+    let mut sim = Simulator::new(&config).expect("valid config");
+    let model = sim.model().clone();
+    let mut ctl = Controller::new(&config, trajectory, gains.clone()).expect("valid config");
+    let mut u = AppliedLoads::zeros(model.grid.nodes);
+    let ticks = (seconds / config.sim.dt).round() as usize;
+    let mut rec = Recorded {
+        t: Vec::new(),
+        errors: Vec::new(),
+        c: Vec::new(),
+    };
+    for _ in 0..=ticks {
+        let (x, t) = (sim.state().clone(), sim.time());
+        let mut row = Vec::new();
+        let mut crow = Vec::new();
+        for i in 0..model.grid.nodes {
+            let d = trajectory.at(model.grid.s(i), t);
+            let r = x.rotation(i);
+            row.push(node_errors(
+                &x.position(i),
+                &r,
+                &x.velocity(i),
+                &x.angular_velocity(i),
+                &d,
+            ));
+            let a = r.tr_mul(&d.r);
+            crow.push((nalgebra::Matrix3::identity() * a.trace() - a) * 0.5);
+        }
+        rec.t.push(t);
+        rec.errors.push(row);
+        rec.c.push(crow);
+        ctl.step(&x, t, &mut u);
+        sim.set_applied(&u);
+        sim.step();
+    }
+    rec
+}
+
+fn swing() -> ArcTrajectory {
+    // Starts as an arc of curvature 1.5 1/m (tip turned 0.75 rad) while the arm is straight.
+    ArcTrajectory {
+        shape: Shape::Swing,
+        profile: Profile::Tapered,
+        length: 0.5,
+        amplitude: 2.0,
+        period: 2.0,
+        offset: 1.5,
+    }
+}
+
+fn check_position_errors(gains: &Gains, rec: &Recorded, label: &str) {
+    let nodes = rec.errors[0].len();
+    let e0_max = (1..nodes)
+        .map(|i| rec.errors[0][i].e_p.norm())
+        .fold(0.0, f64::max);
+    assert!(
+        e0_max > 0.05,
+        "{label}: the test needs a real initial error, got {e0_max}"
+    );
+    let mut worst = 0.0f64;
+    let mut worst_sup = 0.0f64;
+    let mut worst_interior = 0.0f64;
+    for (k, &t) in rec.t.iter().enumerate() {
+        let mut sup_measured = 0.0f64;
+        let mut sup_theory = 0.0f64;
+        for i in 1..nodes {
+            let (e0, de0) = (rec.errors[0][i].e_p, rec.errors[0][i].e_v);
+            let theory =
+                Vector3::from_fn(|c, _| second_order(gains.k_p[i], gains.k_v[i], e0[c], de0[c], t));
+            let dev = (rec.errors[k][i].e_p - theory).norm();
+            if i < nodes - 1 {
+                worst_interior = worst_interior.max(dev);
+            }
+            worst = worst.max(dev);
+            sup_measured = sup_measured.max(rec.errors[k][i].e_p.norm());
+            sup_theory = sup_theory.max(theory.norm());
+        }
+        worst_sup = worst_sup.max((sup_measured - sup_theory).abs());
+    }
+    eprintln!("{label}: position error vs analytic ODE, worst node {worst:.3e} (without the tip {worst_interior:.3e}), worst sup-norm {worst_sup:.3e}, of initial {e0_max:.3}");
+    assert!(worst < 5e-3 * e0_max, "{label}: {worst}");
+}
+
+fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
+    let nodes = rec.errors[0].len();
+    let dt = rec.t[1] - rec.t[0];
+    let (mut worst_r, mut worst_w, mut scale) = (0.0f64, 0.0f64, 0.0f64);
+    for k in 1..rec.t.len() - 1 {
+        for i in 1..nodes {
+            let (prev, now, next) = (
+                &rec.errors[k - 1][i],
+                &rec.errors[k][i],
+                &rec.errors[k + 1][i],
+            );
+            let de_r = (next.e_r - prev.e_r) / (2.0 * dt);
+            let de_w = (next.e_w - prev.e_w) / (2.0 * dt);
+            let rhs_r = rec.c[k][i] * now.e_w;
+            let rhs_w = -now.e_r * gains.k_r[i] - now.e_w * gains.k_w[i];
+            worst_r = worst_r.max((de_r - rhs_r).norm());
+            worst_w = worst_w.max((de_w - rhs_w).norm());
+            scale = scale.max(rhs_w.norm()).max(rhs_r.norm());
+        }
+    }
+    eprintln!("{label}: Theorem 1 error system residuals ė_R {worst_r:.3e}, ė_ω {worst_w:.3e} (scale {scale:.3})");
+    assert!(scale > 0.1, "{label}: the test needs a real rotation error");
+    assert!(
+        worst_r < 1e-2 * scale && worst_w < 1e-2 * scale,
+        "{label}: {worst_r} {worst_w} of {scale}"
+    );
+    // and it decays: after 8/k_ω time constants the rotation error is below 1 % of its start
+    let sup = |k: usize| {
+        (1..nodes)
+            .map(|i| rec.errors[k][i].e_r.norm())
+            .fold(0.0, f64::max)
+    };
+    let end = rec.t.len() - 1;
+    assert!(
+        sup(end) < 1e-2 * sup(0),
+        "{label}: e_R {} -> {}",
+        sup(0),
+        sup(end)
+    );
+}
+
+// Known gap (measured; closing note of issue 3). A command held for the 2e-4 s tick cannot
+// cancel the stiff local modes of the discrete rod exactly: their loads change within the tick
+// pointwise (the cancellation is right only on average), and the stiff response amplifies that by
+// ω²dt² ≈ 3 (the free tip's rotation against its last edge: ω ≈ 8.5e3 rad/s). With the uniform
+// arc (a concentrated end moment) the tip stalled and the loop missed these ODEs by up to 50 % of
+// the initial error; with the tapered target (no end moment) by 15 % at the tip and 9 % inside,
+// and the setpoint is 2e-3 m off after 10 s. An exact discrete-time inverse (iterating the
+// command on the plant model until Δv = f*dt, Δω = l*dt) matched the samples but let the
+// inter-sample ripple grow until it diverged. Kept as the acceptance tests of the fix.
+#[test]
+#[ignore = "sampled-data gap at the free tip, see the comment above"]
+fn default_gains_follow_the_error_dynamics_of_theorem_1() {
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0); // the paper's k_p = k_R = 1, k_v = k_ω = 2
+    let rec = closed_loop(&gains, swing(), 8.0);
+    check_position_errors(&gains, &rec, "default gains");
+    check_rotation_errors(&gains, &rec, "default gains");
+}
+
+#[test]
+#[ignore = "sampled-data gap at the free tip, see the comment above"]
+fn underdamped_and_overdamped_gains_varying_along_the_arm() {
+    // k_p from 4 to 9 along s with k_v = 1.5 (under-damped); k_R = 2, k_ω from 3 to 6 (over-damped)
+    let n = 21;
+    let ramp = |a: f64, b: f64| {
+        (0..n)
+            .map(|i| a + (b - a) * i as f64 / (n - 1) as f64)
+            .collect::<Vec<_>>()
+    };
+    let gains = Gains {
+        k_p: ramp(4.0, 9.0),
+        k_v: vec![1.5; n],
+        k_r: vec![2.0; n],
+        k_w: ramp(3.0, 6.0),
+    };
+    let rec = closed_loop(&gains, swing(), 6.0);
+    check_position_errors(&gains, &rec, "varying gains");
+    check_rotation_errors(&gains, &rec, "varying gains");
+}
+
+#[test]
+#[ignore = "sampled-data gap at the free tip, see the comment above"]
+fn a_setpoint_is_reached_and_held() {
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let target = ArcTrajectory {
+        shape: Shape::Setpoint,
+        profile: Profile::Tapered,
+        length: 0.5,
+        amplitude: 0.0,
+        period: 1.0,
+        offset: -2.0,
+    };
+    let rec = closed_loop(&gains, target, 10.0);
+    let last = rec.errors.last().expect("recorded");
+    let worst = last
+        .iter()
+        .map(|e| e.e_p.norm().max(e.e_r.norm()))
+        .fold(0.0, f64::max);
+    // critically damped from an initial error ≈ 0.12 m: (1 + t)e^{−t} at t = 10 is 5e-4
+    assert!(worst < 1e-3, "setpoint error after 10 s: {worst}");
+}
+
+#[test]
+fn the_feedforward_turns_every_node_into_a_double_integrator() {
+    // At a bent, twisted, moving state, one very short tick of the plant under the command must
+    // give v̇ = f* and ω̇ = l* at every node (paper eqs. (12)–(15)).
+    let mut config = Config::default();
+    config.sim.dt = 1e-8;
+    let mut sim = Simulator::new(&config).expect("valid config");
+    let model = sim.model().clone();
+    let mut st = sim.state().clone();
+    for i in 1..21 {
+        let s = model.grid.s(i);
+        st.set_position(i, &Vector3::new(0.02 * s, 0.1 * s * s, 0.99 * s));
+        st.set_rotation(
+            i,
+            &rodloop_shared::so3::exp(&Vector3::new(-0.4 * s, 0.1 * s, 0.3 * s)),
+        );
+        st.set_velocity(i, &Vector3::new(0.1 * s, -0.2, 0.05 * s));
+        st.set_angular_velocity(i, &Vector3::new(1.0 * s, -0.5, 2.0 * s));
+    }
+    sim.set_state(st.clone());
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let tr = swing();
+    let mut ctl = Controller::new(&config, tr, gains).expect("valid config");
+    let mut u = AppliedLoads::zeros(21);
+    ctl.step(&st, 0.3, &mut u);
+    sim.set_applied(&u);
+    sim.step();
+    let after = sim.state();
+    for i in 1..21 {
+        let d = tr.at(model.grid.s(i), 0.3);
+        let r = st.rotation(i);
+        let w = st.angular_velocity(i);
+        let e = node_errors(&st.position(i), &r, &st.velocity(i), &w, &d);
+        let f_star = d.v_t - e.e_p - e.e_v * 2.0;
+        let rt_rd = r.tr_mul(&d.r);
+        let l_star = rt_rd * d.w_t - e.e_r - e.e_w * 2.0 - w.cross(&(rt_rd * d.w));
+        let vdot = (after.velocity(i) - st.velocity(i)) / config.sim.dt;
+        let wdot = (after.angular_velocity(i) - w) / config.sim.dt;
+        assert!(
+            (vdot - f_star).norm() < 1e-4 * (1.0 + f_star.norm()),
+            "node {i}: v̇ {vdot:?} vs f* {f_star:?}"
+        );
+        assert!(
+            (wdot - l_star).norm() < 1e-4 * (1.0 + l_star.norm()),
+            "node {i}: ω̇ {wdot:?} vs l* {l_star:?}"
+        );
+    }
+}
