@@ -8,8 +8,12 @@ use rodloop_shared::cosserat::V3;
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
 
+/// The counter is process-wide: tests that count take turns.
+static COUNTING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn stepping_allocates_nothing() {
+    let _turn = COUNTING.lock().unwrap_or_else(|e| e.into_inner());
     assert!(
         counting_active(),
         "the counting allocator must be installed"
@@ -38,4 +42,57 @@ fn stepping_allocates_nothing() {
             "{nodes} nodes: allocations in 500 ticks"
         );
     }
+}
+
+#[test]
+fn the_filter_and_the_controller_allocate_nothing_per_tick() {
+    let _turn = COUNTING.lock().unwrap_or_else(|e| e.into_inner());
+    use rodloop_controller::tracking::{Controller, Gains};
+    use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
+    use rodloop_estimator::ekf::{Ekf, FilterSettings};
+    let config = Config::default();
+    let n = config.rod.nodes;
+    let mut plant = Simulator::new(&config).expect("valid config");
+    let settings = FilterSettings {
+        measurement_variance: 0.02,
+        process_noise: (0.0, 0.0),
+        initial_std: [1e-6, 1e-6, 0.1, 0.1],
+    };
+    let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");
+    let tr = ArcTrajectory {
+        shape: Shape::Swing,
+        profile: Profile::Tapered,
+        length: 0.5,
+        amplitude: 2.0,
+        period: 2.0,
+        offset: 1.0,
+    };
+    let mut ctl =
+        Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");
+    let mut u = AppliedLoads::zeros(n);
+    let mut y = vec![V3::zeros(); n];
+    let tick = |plant: &mut Simulator,
+                ekf: &mut Ekf,
+                ctl: &mut Controller,
+                u: &mut AppliedLoads,
+                y: &mut Vec<V3>| {
+        for i in 0..n {
+            y[i] = plant.state().position(i) + V3::new(0.01, -0.02, 0.005);
+        }
+        ekf.update(y).expect("SPD");
+        ctl.step(ekf.estimate(), plant.time(), u);
+        plant.set_applied(u);
+        plant.step();
+        ekf.predict(u);
+    };
+    tick(&mut plant, &mut ekf, &mut ctl, &mut u, &mut y);
+    let before = allocations();
+    for _ in 0..20 {
+        tick(&mut plant, &mut ekf, &mut ctl, &mut u, &mut y);
+    }
+    assert_eq!(
+        allocations() - before,
+        0,
+        "allocations in 20 closed-loop ticks"
+    );
 }

@@ -165,6 +165,17 @@ impl Simulator {
         self.update_loads();
     }
 
+    /// Copy `state` into the simulator's own buffers (no allocation); loads are recomputed.
+    pub fn load_state(&mut self, state: &RodState) {
+        self.state.load_from(state);
+        self.update_loads();
+    }
+
+    /// Set the tick counter (a model run alongside another one keeps its clock).
+    pub fn set_tick(&mut self, tick: u64) {
+        self.tick = tick;
+    }
+
     pub fn bound(&self) -> &StepBound {
         &self.bound
     }

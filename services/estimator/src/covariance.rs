@@ -1,0 +1,471 @@
+//! The exact dense covariance step — the reference every faster form is compared against.
+//!
+//! Error state ordering: first the configuration block (δp_a, δη_a) of every free node a, then
+//! the velocity block (δv_a, δω_a): n = 12(N−1). The prediction applies the linearized tick map
+//! as the plant integrates it — kick ½h, [drift h, kick h]…, drift h, kick ½h with the stiffness
+//! 𝒜_ξ frozen at the posterior — factor by factor, P ← G P Gᵀ, each G the identity plus a
+//! block-sparse part (a kick couples a node's velocities to its neighbours' configuration; a
+//! drift is local to the node). The update uses the structure of the measurement: C only
+//! selects positions, R = σ²I, P symmetric: gather W = P Cᵀ, S = C W + R, Cholesky S = LLᵀ,
+//! W ← W L⁻ᵀ, P ← P − W Wᵀ. Everything is preallocated; a tick allocates nothing.
+
+use crate::linearization::Linearization;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt::factor::{
+    cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
+};
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::reborrow::{Reborrow, ReborrowMut};
+use faer::{Accum, Mat, Par, Spec};
+use rodloop_shared::so3::hat;
+
+/// Why a covariance step could not be taken.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CovarianceError {
+    /// The innovation covariance lost positive definiteness (a diverged filter).
+    NotPositiveDefinite { pivot: usize },
+}
+
+impl std::fmt::Display for CovarianceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CovarianceError::NotPositiveDefinite { pivot } => {
+                write!(f, "innovation covariance not positive definite (pivot {pivot}): the filter diverged")
+            }
+        }
+    }
+}
+
+impl std::error::Error for CovarianceError {}
+
+/// The free nodes a kick of node a reads: (first, count) of a − 1, a, a + 1 within 0..m.
+fn neighbours(a: usize, m: usize) -> (usize, usize) {
+    let lo = a.saturating_sub(1);
+    let hi = (a + 2).min(m);
+    (lo, hi - lo)
+}
+
+/// Index of state k (0..12: δp, δη, δv, δω) of free node a.
+fn state_index(a: usize, k: usize, m: usize) -> usize {
+    if k < 6 {
+        6 * a + k
+    } else {
+        6 * m + 6 * a + k - 6
+    }
+}
+
+/// X ← K X: rows V_a += K_a · X[Q rows of the neighbours].
+fn kick_left(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
+    let n = x.ncols();
+    let (q_rows, mut v_rows) = x.rb_mut().split_at_row_mut(6 * m);
+    for a in 0..m {
+        let (lo, cnt) = neighbours(a, m);
+        let dst = v_rows.rb_mut().submatrix_mut(6 * a, 0, 6, n);
+        let lhs = kick[a].as_ref().submatrix(0, 0, 6, 6 * cnt);
+        let rhs = q_rows.rb().submatrix(6 * lo, 0, 6 * cnt, n);
+        matmul(dst, Accum::Add, lhs, rhs, 1.0, Par::Seq);
+    }
+}
+
+/// X ← X Kᵀ: cols V_a += X[:, Q cols of the neighbours] · K_aᵀ.
+fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
+    let n = x.nrows();
+    let (q_cols, mut v_cols) = x.rb_mut().split_at_col_mut(6 * m);
+    for a in 0..m {
+        let (lo, cnt) = neighbours(a, m);
+        let dst = v_cols.rb_mut().submatrix_mut(0, 6 * a, n, 6);
+        let lhs = q_cols.rb().submatrix(0, 6 * lo, n, 6 * cnt);
+        let rhs = kick[a].as_ref().submatrix(0, 0, 6, 6 * cnt).transpose();
+        matmul(dst, Accum::Add, lhs, rhs, 1.0, Par::Seq);
+    }
+}
+
+/// X ← D X with the per-node 12×12 drift factors.
+fn drift_left(
+    mut x: faer::MatMut<'_, f64>,
+    drift: &[Mat<f64>],
+    m: usize,
+    tmp: &mut Mat<f64>,
+    out: &mut Mat<f64>,
+) {
+    let n = x.ncols();
+    for a in 0..m {
+        for k in 0..12 {
+            let i = state_index(a, k, m);
+            for c in 0..n {
+                tmp[(k, c)] = x[(i, c)];
+            }
+        }
+        matmul(
+            out.as_mut(),
+            Accum::Replace,
+            drift[a].as_ref(),
+            tmp.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        for k in 0..12 {
+            let i = state_index(a, k, m);
+            for c in 0..n {
+                x[(i, c)] = out[(k, c)];
+            }
+        }
+    }
+}
+
+/// X ← X Dᵀ with the per-node 12×12 drift factors.
+fn drift_right(
+    mut x: faer::MatMut<'_, f64>,
+    drift: &[Mat<f64>],
+    m: usize,
+    tmp: &mut Mat<f64>,
+    out: &mut Mat<f64>,
+) {
+    let n = x.nrows();
+    for a in 0..m {
+        for k in 0..12 {
+            let j = state_index(a, k, m);
+            for r in 0..n {
+                tmp[(r, k)] = x[(r, j)];
+            }
+        }
+        matmul(
+            out.as_mut(),
+            Accum::Replace,
+            tmp.as_ref(),
+            drift[a].transpose(),
+            1.0,
+            Par::Seq,
+        );
+        for k in 0..12 {
+            let j = state_index(a, k, m);
+            for r in 0..n {
+                x[(r, j)] = out[(r, k)];
+            }
+        }
+    }
+}
+
+pub struct Covariance {
+    /// Free nodes M; n = 12M.
+    m: usize,
+    pub p: Mat<f64>,
+    /// Per node: the kick block of (δv, δω) rows against the neighbours' (δp, δη), 6 × 18.
+    kick: Vec<Mat<f64>>,
+    /// Per node: the 12×12 drift factor on (δp, δη, δv, δω).
+    drift: Vec<Mat<f64>>,
+    rows12: Mat<f64>,
+    rows12_out: Mat<f64>,
+    cols12: Mat<f64>,
+    cols12_out: Mat<f64>,
+    w: Mat<f64>,
+    s: Mat<f64>,
+    innovation: Mat<f64>,
+    correction: Mat<f64>,
+    scratch: MemBuffer,
+}
+
+impl Covariance {
+    /// P₀ = diag(σ_p², σ_η², σ_v², σ_ω²) per node.
+    pub fn new(free_nodes: usize, std: [f64; 4]) -> Covariance {
+        let m = free_nodes;
+        let n = 12 * m;
+        let p = Mat::from_fn(n, n, |i, j| {
+            if i != j {
+                return 0.0;
+            }
+            let (block, k) = (i / (6 * m), i % 6);
+            let s = std[2 * block + k / 3];
+            s * s
+        });
+        let req =
+            cholesky_in_place_scratch::<f64>(3 * m, Par::Seq, Spec::<LltParams, f64>::default());
+        Covariance {
+            m,
+            p,
+            kick: (0..m).map(|_| Mat::zeros(6, 18)).collect(),
+            drift: (0..m).map(|_| Mat::zeros(12, 12)).collect(),
+            rows12: Mat::zeros(12, n),
+            rows12_out: Mat::zeros(12, n),
+            cols12: Mat::zeros(n, 12),
+            cols12_out: Mat::zeros(n, 12),
+            w: Mat::zeros(n, 3 * m),
+            s: Mat::zeros(3 * m, 3 * m),
+            innovation: Mat::zeros(3 * m, 1),
+            correction: Mat::zeros(n, 1),
+            scratch: MemBuffer::new(StackReq::all_of(&[req])),
+        }
+    }
+
+    pub fn states(&self) -> usize {
+        12 * self.m
+    }
+
+    /// P⁻ = F P Fᵀ + Q·dt for one tick of `substeps` kick–drift–kick steps of length h.
+    /// `q` = (q_v, q_ω): white acceleration noise densities on the velocity states.
+    pub fn predict(&mut self, lin: &Linearization, h: f64, substeps: u32, q: (f64, f64)) {
+        self.set_drift(lin, h);
+        self.apply_kick(lin, 0.5 * h);
+        for s in 0..substeps {
+            self.apply_drift();
+            let tau = if s + 1 == substeps { 0.5 * h } else { h };
+            self.apply_kick(lin, tau);
+        }
+        let dt = h * substeps as f64;
+        let m = self.m;
+        for a in 0..m {
+            for k in 0..3 {
+                let (iv, iw) = (6 * m + 6 * a + k, 6 * m + 6 * a + 3 + k);
+                self.p[(iv, iv)] += q.0 * dt;
+                self.p[(iw, iw)] += q.1 * dt;
+            }
+        }
+        self.symmetrize();
+    }
+
+    /// P ← K P Kᵀ, K = I + τ·(velocity rows ← neighbours' configuration columns).
+    fn apply_kick(&mut self, lin: &Linearization, tau: f64) {
+        self.set_kick(lin, tau);
+        kick_left(self.p.as_mut(), &self.kick, self.m);
+        kick_right(self.p.as_mut(), &self.kick, self.m);
+    }
+
+    fn set_kick(&mut self, lin: &Linearization, tau: f64) {
+        for a in 0..self.m {
+            let (lo, cnt) = neighbours(a, self.m);
+            let k = &mut self.kick[a];
+            for jn in 0..cnt {
+                let jj = lo + jn + 1 - a; // 0, 1, 2
+                let block = &lin.coupling[a][jj];
+                for r in 0..6 {
+                    for c in 0..6 {
+                        k[(r, 6 * jn + c)] = tau * block[(r, c)];
+                    }
+                }
+            }
+        }
+    }
+
+    /// The drift factor of each node over h, on (δp, δη, δv, δω), to first order in h:
+    /// δp += h δv; δη ← (I − h ω^) δη + h δω; δω ← (I + h G) δω (gyroscopic block).
+    fn set_drift(&mut self, lin: &Linearization, h: f64) {
+        for a in 0..self.m {
+            let d = &mut self.drift[a];
+            let wx = hat(&lin.omega[a]);
+            let g = &lin.gyro[a];
+            for r in 0..12 {
+                for c in 0..12 {
+                    d[(r, c)] = if r == c { 1.0 } else { 0.0 };
+                }
+            }
+            for k in 0..3 {
+                d[(k, 6 + k)] = h; // δp ← δp + h δv
+                d[(3 + k, 9 + k)] = h; // δη ← … + h δω
+                for c in 0..3 {
+                    d[(3 + k, 3 + c)] -= h * wx[(k, c)];
+                    d[(9 + k, 9 + c)] += h * g[(k, c)];
+                }
+            }
+        }
+    }
+
+    /// P ← D P Dᵀ with the per-node drift factors (rows, then columns, of each node's 12 states).
+    fn apply_drift(&mut self) {
+        drift_left(
+            self.p.as_mut(),
+            &self.drift,
+            self.m,
+            &mut self.rows12,
+            &mut self.rows12_out,
+        );
+        drift_right(
+            self.p.as_mut(),
+            &self.drift,
+            self.m,
+            &mut self.cols12,
+            &mut self.cols12_out,
+        );
+    }
+
+    /// The tick's transition matrix F itself (F = I, then the factors from the left), for tests
+    /// and for the faster forms that need it explicitly. Allocates `out`'s size once.
+    pub fn transition(&mut self, lin: &Linearization, h: f64, substeps: u32, out: &mut Mat<f64>) {
+        let n = self.states();
+        *out = Mat::identity(n, n);
+        self.set_drift(lin, h);
+        self.set_kick(lin, 0.5 * h);
+        kick_left(out.as_mut(), &self.kick, self.m);
+        for s in 0..substeps {
+            drift_left(
+                out.as_mut(),
+                &self.drift,
+                self.m,
+                &mut self.rows12,
+                &mut self.rows12_out,
+            );
+            let tau = if s + 1 == substeps { 0.5 * h } else { h };
+            self.set_kick(lin, tau);
+            kick_left(out.as_mut(), &self.kick, self.m);
+        }
+    }
+
+    fn symmetrize(&mut self) {
+        let n = self.states();
+        for j in 0..n {
+            for i in j + 1..n {
+                let v = 0.5 * (self.p[(i, j)] + self.p[(j, i)]);
+                self.p[(i, j)] = v;
+                self.p[(j, i)] = v;
+            }
+        }
+    }
+
+    /// Position rows of the error state, per free node a and axis k.
+    fn position_index(a: usize, k: usize) -> usize {
+        6 * a + k
+    }
+
+    /// Kalman update with the position innovations `innovation[3a + k]` = y − p̂ and noise
+    /// variance `r`; returns the error-state correction δx (length n, same ordering).
+    pub fn update(&mut self, innovation: &[f64], r: f64) -> Result<&[f64], CovarianceError> {
+        let m3 = 3 * self.m;
+        let n = self.states();
+        // gather W = P Cᵀ, S = C P Cᵀ + R
+        for j in 0..m3 {
+            let pj = Self::position_index(j / 3, j % 3);
+            for i in 0..n {
+                self.w[(i, j)] = self.p[(i, pj)];
+            }
+        }
+        for j in 0..m3 {
+            for i in 0..m3 {
+                self.s[(i, j)] = self.w[(Self::position_index(i / 3, i % 3), j)];
+            }
+            self.s[(j, j)] += r;
+            self.innovation[(j, 0)] = innovation[j];
+        }
+        let stack = MemStack::new(&mut self.scratch);
+        cholesky_in_place(
+            self.s.as_mut(),
+            LltRegularization::default(),
+            Par::Seq,
+            stack,
+            Default::default(),
+        )
+        .map_err(|e| match e {
+            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+                CovarianceError::NotPositiveDefinite { pivot: index }
+            }
+        })?;
+        // z = S⁻¹ ν: L u = ν, Lᵀ z = u
+        solve_lower_triangular_in_place(self.s.as_ref(), self.innovation.as_mut(), Par::Seq);
+        solve_upper_triangular_in_place(
+            self.s.as_ref().transpose(),
+            self.innovation.as_mut(),
+            Par::Seq,
+        );
+        // δx = W z
+        matmul(
+            self.correction.as_mut(),
+            Accum::Replace,
+            self.w.as_ref(),
+            self.innovation.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        // W ← W L⁻ᵀ (L Wᵀ ← Wᵀ), P ← P − W Wᵀ
+        solve_lower_triangular_in_place(self.s.as_ref(), self.w.as_mut().transpose_mut(), Par::Seq);
+        matmul(
+            self.p.as_mut(),
+            Accum::Add,
+            self.w.as_ref(),
+            self.w.as_ref().transpose(),
+            -1.0,
+            Par::Seq,
+        );
+        self.symmetrize();
+        Ok(self.correction.col_as_slice(0))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::linearization::{linearize, Linearization};
+    use nalgebra::DMatrix;
+    use rodloop_shared::config::Config;
+    use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
+
+    fn to_dense(p: &Mat<f64>) -> DMatrix<f64> {
+        DMatrix::from_fn(p.nrows(), p.ncols(), |i, j| p[(i, j)])
+    }
+
+    fn setup() -> (Covariance, Linearization) {
+        let mut config = Config::default();
+        config.rod.nodes = 5;
+        let model = RodModel::new(&config.rod);
+        let mut x = RodState::straight(&model.grid, &V3::zeros(), &nalgebra::Matrix3::identity());
+        for i in 1..5 {
+            let s = model.grid.s(i);
+            x.set_position(i, &V3::new(0.01 * s, 0.2 * s * s, 1.01 * s));
+            x.set_rotation(
+                i,
+                &rodloop_shared::so3::exp(&V3::new(-0.3 * s, 0.1 * s, 0.2 * s)),
+            );
+            x.set_angular_velocity(i, &V3::new(0.5, -0.2, 1.0 * s));
+        }
+        let mut lin = Linearization::new(5);
+        linearize(&model, &x, &AppliedLoads::zeros(5), &mut lin);
+        let mut cov = Covariance::new(4, [0.01, 0.02, 0.1, 0.3]);
+        // a dense, correlated SPD prior: P = A Aᵀ + 0.01 I
+        let n = cov.states();
+        let a = DMatrix::<f64>::from_fn(n, n, |i, j| (((i * 7 + j * 13) % 11) as f64 - 5.0) * 0.01);
+        let p = &a * a.transpose() + DMatrix::identity(n, n) * 0.01;
+        for i in 0..n {
+            for j in 0..n {
+                cov.p[(i, j)] = p[(i, j)];
+            }
+        }
+        (cov, lin)
+    }
+
+    #[test]
+    fn the_prediction_is_f_p_f_transpose() {
+        let (mut cov, lin) = setup();
+        let p0 = to_dense(&cov.p);
+        let mut f = Mat::zeros(1, 1);
+        cov.transition(&lin, 1e-4, 2, &mut f);
+        let f = to_dense(&f);
+        cov.predict(&lin, 1e-4, 2, (0.0, 0.0));
+        let reference = &f * p0 * f.transpose();
+        let err = (to_dense(&cov.p) - &reference).amax();
+        assert!(err < 1e-10 * reference.amax(), "{err}");
+    }
+
+    #[test]
+    fn the_update_is_the_kalman_update() {
+        let (mut cov, _) = setup();
+        let n = cov.states();
+        let m3 = 3 * 4;
+        let p = to_dense(&cov.p);
+        let c = DMatrix::<f64>::from_fn(
+            m3,
+            n,
+            |i, j| if j == 6 * (i / 3) + i % 3 { 1.0 } else { 0.0 },
+        );
+        let r = 0.02;
+        let nu: Vec<f64> = (0..m3).map(|k| 0.1 * (k as f64 - 5.5)).collect();
+        let s = &c * &p * c.transpose() + DMatrix::identity(m3, m3) * r;
+        let k = &p * c.transpose() * s.try_inverse().expect("S is SPD");
+        let dx_ref = &k * nalgebra::DVector::from_column_slice(&nu);
+        let p_ref = &p - &k * &c * &p;
+        let dx = cov.update(&nu, r).expect("SPD").to_vec();
+        for i in 0..n {
+            assert!((dx[i] - dx_ref[i]).abs() < 1e-12, "δx[{i}]");
+        }
+        assert!((to_dense(&cov.p) - p_ref).amax() < 1e-12);
+    }
+}
