@@ -21,6 +21,7 @@ pub struct Config {
     pub rod: RodConfig,
     pub sim: SimConfig,
     pub control: ControlConfig,
+    pub sensor: SensorConfig,
     pub estimator: EstimatorConfig,
     pub output: OutputConfig,
 }
@@ -64,12 +65,48 @@ pub struct SimConfig {
 #[serde(deny_unknown_fields)]
 pub struct ControlConfig {
     pub enabled: bool,
+    /// Position gain k_p, 1/s² (paper: 1).
+    pub k_p: f64,
+    /// Velocity gain k_v, 1/s (paper: 2).
+    pub k_v: f64,
+    /// Rotation gain k_R, 1/s² (paper: 1).
+    #[serde(rename = "k_R")]
+    pub k_r: f64,
+    /// Angular-velocity gain k_ω, 1/s (paper: 2).
+    pub k_w: f64,
+    /// Desired motion: "swing" (curvature swinging sinusoidally) or "setpoint" (constant).
+    pub trajectory: String,
+    /// Curvature along the arm: "tapered" (straight at the free tip) or "uniform" (an arc).
+    pub profile: String,
+    /// Curvature swing amplitude, 1/m.
+    pub amplitude: f64,
+    /// Swing period, s.
+    pub period: f64,
+    /// Constant curvature added to the swing (the initial difference from the straight arm), 1/m.
+    pub offset: f64,
+}
+
+/// The position sensor (what the simulator adds to the true positions).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Measurement noise covariance per axis, m² (the paper's "N(0, 0.02 I)" read as a
+    /// covariance); also the estimator's R.
+    pub noise_cov: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorConfig {
     pub enabled: bool,
+    /// White acceleration noise density on v, m²/s³ (paper: 0).
+    pub process_noise_v: f64,
+    /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
+    pub process_noise_w: f64,
+    /// Initial standard deviation of the velocity estimate, m/s.
+    pub initial_std_v: f64,
+    /// Initial standard deviation of the angular-velocity estimate, rad/s.
+    pub initial_std_w: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -98,8 +135,29 @@ impl Default for Config {
                 gravity: [0.0, -9.81, 0.0],
                 max_substeps: 16,
             },
-            control: ControlConfig { enabled: false },
-            estimator: EstimatorConfig { enabled: false },
+            control: ControlConfig {
+                enabled: true,
+                k_p: 1.0,
+                k_v: 2.0,
+                k_r: 1.0,
+                k_w: 2.0,
+                trajectory: "swing".into(),
+                profile: "tapered".into(),
+                amplitude: 2.0,
+                period: 2.0,
+                offset: 1.0,
+            },
+            sensor: SensorConfig { noise_cov: 0.02 },
+            // Off by default for now: driven by the estimate, the feedforward turns position
+            // errors of the estimate into stiff axial/shear loads and the loop diverges (issue 3
+            // notes); the estimator itself is verified open-loop.
+            estimator: EstimatorConfig {
+                enabled: false,
+                process_noise_v: 0.0,
+                process_noise_w: 0.0,
+                initial_std_v: 0.3,
+                initial_std_w: 1.0,
+            },
             output: OutputConfig { tip_every: 1 },
         }
     }
@@ -230,18 +288,54 @@ impl Config {
                 ),
             ));
         }
-        if self.control.enabled {
+        let c = &self.control;
+        for (key, v) in [
+            ("control.k_p", c.k_p),
+            ("control.k_v", c.k_v),
+            ("control.k_R", c.k_r),
+            ("control.k_w", c.k_w),
+        ] {
+            positive(key, v, "a gain")?;
+        }
+        positive("control.period", c.period, "s")?;
+        for (key, v) in [
+            ("control.amplitude", c.amplitude),
+            ("control.offset", c.offset),
+        ] {
+            if !v.is_finite() {
+                return Err(ConfigError::new(
+                    key,
+                    format!("= {v}; accepted: a finite curvature (1/m)"),
+                ));
+            }
+        }
+        if !["swing", "setpoint"].contains(&c.trajectory.as_str()) {
             return Err(ConfigError::new(
-                "control.enabled",
-                "= true is not available yet (the controller is not built); accepted: false",
+                "control.trajectory",
+                format!("= `{}`; accepted: \"swing\" or \"setpoint\"", c.trajectory),
             ));
         }
-        if self.estimator.enabled {
+        if !["tapered", "uniform"].contains(&c.profile.as_str()) {
             return Err(ConfigError::new(
-                "estimator.enabled",
-                "= true is not available yet (the estimator is not built); accepted: false",
+                "control.profile",
+                format!("= `{}`; accepted: \"tapered\" or \"uniform\"", c.profile),
             ));
         }
+        positive("sensor.noise_cov", self.sensor.noise_cov, "m²")?;
+        let e = &self.estimator;
+        for (key, v) in [
+            ("estimator.process_noise_v", e.process_noise_v),
+            ("estimator.process_noise_w", e.process_noise_w),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::new(
+                    key,
+                    format!("= {v}; accepted: a finite density >= 0"),
+                ));
+            }
+        }
+        positive("estimator.initial_std_v", e.initial_std_v, "m/s")?;
+        positive("estimator.initial_std_w", e.initial_std_w, "rad/s")?;
         if self.output.tip_every < 1 {
             return Err(ConfigError::new(
                 "output.tip_every",
@@ -447,9 +541,15 @@ mod tests {
             ("sim.gravity=[0,nan,0]", "sim.gravity"),
             ("sim.gravity=3", "sim.gravity"),
             ("sim.seed=-1", "sim.seed"),
-            ("control.enabled=true", "control.enabled"),
             ("control.enabled=1", "control.enabled"),
-            ("estimator.enabled=true", "estimator.enabled"),
+            ("control.k_p=0", "control.k_p"),
+            ("control.k_R=-1", "control.k_R"),
+            ("control.trajectory=circle", "control.trajectory"),
+            ("control.profile=1", "control.profile"),
+            ("control.period=0", "control.period"),
+            ("sensor.noise_cov=0", "sensor.noise_cov"),
+            ("estimator.process_noise_v=-1", "estimator.process_noise_v"),
+            ("estimator.enabled=yes", "estimator.enabled"),
             ("rod=3", "rod"),
             ("rod.nodes", "rod.nodes"),
         ] {

@@ -1,8 +1,11 @@
 //! `rodloop`: the launcher. `run` executes the configured scenario; `bench` measures.
+mod closed_loop;
+mod figures;
+
 use clap::{Parser, Subcommand};
 use rodloop_bench::alloc_count::CountingAllocator;
 use rodloop_bench::sim::SimBenchArgs;
-use rodloop_plant::cli::{execute, RunArgs};
+use rodloop_plant::cli::{execute_with, RunArgs};
 
 // Counting allocations costs one relaxed atomic add per allocation; it lets `bench` prove that
 // the hot loop allocates nothing.
@@ -22,7 +25,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the configured scenario and write summary.json and tip.csv to the output folder.
+    /// Run the configured scenario — by default the paper's: plant, estimator from noisy
+    /// positions, tracking controller — and write summary.json, tip.csv, errors.csv,
+    /// errors.svg and tracking.svg to the output folder.
     Run(RunArgs),
     /// Benchmarks on a pinned core.
     Bench {
@@ -40,7 +45,7 @@ enum BenchCmd {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
-        Cmd::Run(args) => execute(&args),
+        Cmd::Run(args) => execute_with(&args, closed_loop::run),
         Cmd::Bench {
             which: BenchCmd::Sim(args),
         } => match rodloop_bench::sim::run(&args) {

@@ -29,6 +29,10 @@ fn run_writes_the_summary_and_the_tip_trajectory() {
     let o = rodloop(&[
         "run",
         "--set",
+        "control.enabled=false",
+        "--set",
+        "estimator.enabled=false",
+        "--set",
         "sim.duration=0.1",
         "--set",
         "rod.nodes=41",
@@ -83,7 +87,11 @@ fn run_writes_the_summary_and_the_tip_trajectory() {
 fn a_config_file_and_decimation_are_honoured() {
     let dir = scratch("file");
     let cfg = dir.join("rod.toml");
-    std::fs::write(&cfg, "[sim]\nduration = 0.02\n[output]\ntip_every = 10\n").expect("write");
+    std::fs::write(
+        &cfg,
+        "[sim]\nduration = 0.02\n[output]\ntip_every = 10\n[control]\nenabled = false\n",
+    )
+    .expect("write");
     let out = dir.join("out");
     let o = rodloop(&[
         "run",
@@ -137,9 +145,10 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             vec!["--set".into(), "sim.gravity=[0,-9.81]".into()],
             "sim.gravity",
         ),
+        (vec!["--set".into(), "control.k_v=-2".into()], "control.k_v"),
         (
-            vec!["--set".into(), "control.enabled=true".into()],
-            "control.enabled",
+            vec!["--set".into(), "sensor.noise_cov=nan".into()],
+            "sensor.noise_cov",
         ),
         (
             vec!["--set".into(), "estimator.enabled=yes".into()],
@@ -178,6 +187,62 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
         );
         assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
         assert!(!out.exists(), "{args:?}: wrote {}", out.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_closed_loop_writes_errors_and_figures() {
+    let dir = scratch("loop");
+    for (name, roles) in [
+        ("control", ["--set", "estimator.enabled=false"]),
+        ("estimate", ["--set", "control.enabled=false"]),
+    ] {
+        let out = dir.join(name);
+        let mut args = vec![
+            "run",
+            "--set",
+            "sim.duration=0.2",
+            "--set",
+            "estimator.enabled=true",
+        ];
+        args.extend(roles);
+        let out_s = out.to_str().expect("utf-8").to_string();
+        args.extend(["--out", out_s.as_str()]);
+        let o = rodloop(&args);
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let csv = std::fs::read_to_string(out.join("errors.csv")).expect("errors.csv");
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next(),
+            Some("t,e_p,e_R,e_v,e_w,eps_p,eps_R,eps_v,eps_w")
+        );
+        assert_eq!(lines.count(), 1001, "{name}: one row per tick from t = 0");
+        for fig in ["errors.svg", "tracking.svg"] {
+            let svg = std::fs::read_to_string(out.join(fig)).expect("figure");
+            assert!(
+                svg.starts_with("<svg") && svg.contains("</svg>"),
+                "{name}: {fig}"
+            );
+        }
+        let summary = read_json(&out.join("summary.json"));
+        let (e0, e1) = (
+            &summary["initial_tracking_error"],
+            &summary["final_tracking_error"],
+        );
+        if name == "control" {
+            // the swing starts as an arc of curvature 1/m while the arm is straight
+            assert!(e0["p"].as_f64().expect("p") > 0.05 && e0["R"].as_f64().expect("R") > 0.1);
+            assert!(e1["p"].as_f64().expect("p").is_finite() && e1["R"].as_f64().expect("R") < 1.0);
+        } else {
+            assert_eq!(summary["roles"]["controller"], false);
+            let eps = &summary["max_estimation_error"];
+            assert!(eps["p"].as_f64().is_some(), "estimation errors reported");
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

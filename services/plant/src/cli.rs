@@ -21,10 +21,18 @@ pub struct RunArgs {
     pub out: Option<PathBuf>,
 }
 
-/// Load the configuration, run, and report on the terminal; returns the process exit code
-/// (0 done, 1 the run failed, 2 bad input).
+/// A run: the configuration and the output folder in, a report out.
+pub type Runner = fn(&Config, &std::path::Path) -> Result<scenario::RunReport, RunError>;
+
+/// Load the configuration, run the plant alone, and report on the terminal; returns the
+/// process exit code (0 done, 1 the run failed, 2 bad input).
 pub fn execute(args: &RunArgs) -> i32 {
-    match try_execute(args) {
+    execute_with(args, scenario::run)
+}
+
+/// [`execute`] with another runner (the launcher's closed loop).
+pub fn execute_with(args: &RunArgs, runner: Runner) -> i32 {
+    match try_execute(args, runner) {
         Ok(report) => {
             println!(
                 "rodloop: {} ticks in {:.3} s wall; final tip ({:.6}, {:.6}, {:.6}) m",
@@ -35,8 +43,9 @@ pub fn execute(args: &RunArgs) -> i32 {
                 report.final_tip[2]
             );
             println!(
-                "rodloop: output in {} (summary.json, tip.csv)",
-                report.out_dir.display()
+                "rodloop: output in {} ({})",
+                report.out_dir.display(),
+                report.files.join(", ")
             );
             0
         }
@@ -47,8 +56,8 @@ pub fn execute(args: &RunArgs) -> i32 {
     }
 }
 
-fn try_execute(args: &RunArgs) -> Result<scenario::RunReport, RunError> {
+fn try_execute(args: &RunArgs, runner: Runner) -> Result<scenario::RunReport, RunError> {
     let config = Config::load(args.config.as_deref(), &args.set)?;
     let out = args.out.clone().unwrap_or_else(scenario::default_out_dir);
-    scenario::run(&config, &out)
+    runner(&config, &out)
 }

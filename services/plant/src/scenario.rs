@@ -28,6 +28,12 @@ pub enum RunError {
         "the simulation diverged at tick {tick} (t = {time} s): the state is no longer finite"
     )]
     Diverged { tick: u64, time: f64 },
+    #[error("{role} failed at tick {tick}: {reason}")]
+    Role {
+        role: &'static str,
+        tick: u64,
+        reason: String,
+    },
 }
 
 impl RunError {
@@ -35,7 +41,7 @@ impl RunError {
     pub fn exit_code(&self) -> i32 {
         match self {
             RunError::Config(_) | RunError::Output { .. } => 2,
-            RunError::Diverged { .. } => 1,
+            RunError::Diverged { .. } | RunError::Role { .. } => 1,
         }
     }
 }
@@ -44,20 +50,22 @@ impl RunError {
 #[derive(Debug, Clone)]
 pub struct RunReport {
     pub out_dir: PathBuf,
+    /// The files written to `out_dir`.
+    pub files: Vec<&'static str>,
     pub ticks: u64,
     pub wall_time_s: f64,
     pub final_tip: [f64; 3],
 }
 
 /// A file written under a temporary name and renamed into place by [`Staged::commit`].
-struct Staged {
+pub struct Staged {
     tmp: PathBuf,
     path: PathBuf,
-    writer: BufWriter<File>,
+    pub writer: BufWriter<File>,
 }
 
 impl Staged {
-    fn create(dir: &Path, name: &str) -> Result<Staged, RunError> {
+    pub fn create(dir: &Path, name: &str) -> Result<Staged, RunError> {
         let path = dir.join(name);
         let tmp = dir.join(format!("{name}.tmp"));
         let file = File::create(&tmp).map_err(|e| RunError::Output {
@@ -71,30 +79,38 @@ impl Staged {
         })
     }
 
-    fn io_error(&self, e: std::io::Error) -> RunError {
+    pub fn io_error(&self, e: std::io::Error) -> RunError {
         RunError::Output {
             path: self.path.clone(),
             reason: format!("write failed: {e}"),
         }
     }
 
-    fn commit(mut self) -> Result<(), RunError> {
+    pub fn commit(mut self) -> Result<(), RunError> {
         self.writer.flush().map_err(|e| self.io_error(e))?;
         fs::rename(&self.tmp, &self.path).map_err(|e| self.io_error(e))
     }
 
-    fn discard(self) {
+    pub fn discard(self) {
         drop(self.writer);
         let _ = fs::remove_file(&self.tmp);
     }
 }
 
-fn energy_json(e: &Energy) -> serde_json::Value {
+pub fn energy_json(e: &Energy) -> serde_json::Value {
     json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
 }
 
-/// Run the configured simulation and write its outputs to `out`.
+/// Run the configured simulation of the plant alone (no controller, no estimator: the rod
+/// released from rest under gravity) and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+    if config.control.enabled || config.estimator.enabled {
+        return Err(RunError::Config(ConfigError::new(
+            "control.enabled",
+            "the plant alone runs without controller and estimator: set control.enabled=false and \
+             estimator.enabled=false, or use `rodloop run` for the closed loop",
+        )));
+    }
     // Everything that can be refused is refused before anything is written.
     let mut sim = Simulator::new(config)?;
     fs::create_dir_all(out).map_err(|e| RunError::Output {
@@ -137,6 +153,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
             file.commit()?;
             Ok(RunReport {
                 out_dir: out.to_path_buf(),
+                files: vec!["summary.json", "tip.csv"],
                 ticks,
                 wall_time_s: wall,
                 final_tip: [final_tip.x, final_tip.y, final_tip.z],

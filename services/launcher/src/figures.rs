@@ -1,0 +1,205 @@
+//! The paper's two figures, redrawn from a run: `errors.svg` — the sup-norms of the estimation
+//! and tracking errors against time on a log scale (paper Fig. 4) — and `tracking.svg` —
+//! snapshots of the desired (dotted black) and actual (blue) arm in the yz-plane (paper Fig. 3).
+
+use plotters::prelude::*;
+use rodloop_controller::tracking::SupErrors;
+use rodloop_controller::trajectory::ArcTrajectory;
+use rodloop_shared::cosserat::{RodModel, RodState};
+use std::path::Path;
+
+/// Values below this are drawn at it (a log axis has no zero).
+const FLOOR: f64 = 1e-7;
+
+/// Time series of the errors, kept at most [`Series::POINTS`] samples (evenly decimated).
+pub struct Series {
+    t: Vec<f64>,
+    tracking: Vec<[f64; 4]>,
+    estimation: Vec<[f64; 4]>,
+    every: usize,
+    seen: usize,
+}
+
+impl Series {
+    const POINTS: usize = 2_000;
+
+    pub fn with_capacity(samples: usize) -> Series {
+        let every = samples.div_ceil(Self::POINTS).max(1);
+        let keep = samples / every + 2;
+        Series {
+            t: Vec::with_capacity(keep),
+            tracking: Vec::with_capacity(keep),
+            estimation: Vec::with_capacity(keep),
+            every,
+            seen: 0,
+        }
+    }
+
+    pub fn push(&mut self, t: f64, tracking: &SupErrors, estimation: &SupErrors) {
+        if self.seen.is_multiple_of(self.every) {
+            self.t.push(t);
+            self.tracking
+                .push([tracking.p, tracking.r, tracking.v, tracking.w]);
+            self.estimation
+                .push([estimation.p, estimation.r, estimation.v, estimation.w]);
+        }
+        self.seen += 1;
+    }
+}
+
+/// The desired and actual arm at one time, in the yz-plane.
+pub struct Snapshot {
+    t: f64,
+    actual: Vec<(f64, f64)>,
+    desired: Vec<(f64, f64)>,
+}
+
+impl Snapshot {
+    pub fn take(t: f64, x: &RodState, tr: &ArcTrajectory, model: &RodModel) -> Snapshot {
+        let actual = (0..x.nodes())
+            .map(|i| (x.position(i).y, x.position(i).z))
+            .collect();
+        let samples = 60;
+        let desired = (0..=samples)
+            .map(|k| {
+                let p = tr.at(model.grid.length * k as f64 / samples as f64, t).p;
+                (p.y, p.z)
+            })
+            .collect();
+        Snapshot { t, actual, desired }
+    }
+}
+
+fn err<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
+const NAMES: [&str; 4] = ["p", "R", "v", "ω"];
+const COLORS: [RGBColor; 4] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+];
+
+/// errors.svg: estimation errors (top) and tracking errors (bottom), sup-norms over s.
+pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> Result<(), String> {
+    let root = SVGBackend::new(path, (900, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let panels = root.split_evenly((2, 1));
+    let t_end = s.t.last().copied().unwrap_or(1.0).max(1e-9);
+    let parts: [(&str, &Vec<[f64; 4]>, bool, &str); 2] = [
+        (
+            "Estimation errors  sup_s |ε|",
+            &s.estimation,
+            estimation,
+            "ε",
+        ),
+        ("Tracking errors  sup_s |e|", &s.tracking, tracking, "e"),
+    ];
+    for (panel, (title, data, enabled, sym)) in panels.iter().zip(parts) {
+        let top = data
+            .iter()
+            .flat_map(|v| v.iter().copied())
+            .fold(FLOOR * 10.0, f64::max)
+            * 3.0;
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                if enabled {
+                    title.to_string()
+                } else {
+                    format!("{title} (role off)")
+                },
+                ("sans-serif", 20),
+            )
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..t_end, (FLOOR..top).log_scale())
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("t [s]")
+            .y_desc("sup-norm")
+            .y_label_formatter(&|v| format!("{v:.0e}"))
+            .draw()
+            .map_err(err)?;
+        if !enabled {
+            continue;
+        }
+        for k in 0..4 {
+            let color = COLORS[k];
+            chart
+                .draw_series(LineSeries::new(
+                    s.t.iter()
+                        .zip(data.iter())
+                        .map(|(&t, v)| (t, v[k].max(FLOOR))),
+                    color.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label(format!("{sym}_{}", NAMES[k]))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    }
+    root.present().map_err(err)
+}
+
+/// tracking.svg: one panel per snapshot, desired arm dotted black, actual arm blue.
+pub fn tracking_svg(path: &Path, snapshots: &[Snapshot]) -> Result<(), String> {
+    let count = snapshots.len().max(1);
+    let root = SVGBackend::new(path, (230 * count as u32, 320)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    // one common frame for every panel so the motion reads across them
+    let (mut y0, mut y1, mut z0, mut z1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for s in snapshots {
+        for &(y, z) in s.actual.iter().chain(s.desired.iter()) {
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+            z0 = z0.min(z);
+            z1 = z1.max(z);
+        }
+    }
+    let pad = 0.05 * (y1 - y0).max(z1 - z0).max(1e-3);
+    let panels = root.split_evenly((1, count));
+    for (panel, s) in panels.iter().zip(snapshots) {
+        let mut chart = ChartBuilder::on(panel)
+            .caption(format!("t = {:.2} s", s.t), ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d((y0 - pad)..(y1 + pad), (z0 - pad)..(z1 + pad))
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("y [m]")
+            .y_desc("z [m]")
+            .x_labels(4)
+            .y_labels(5)
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(
+                s.desired
+                    .iter()
+                    .step_by(2)
+                    .map(|&(y, z)| Circle::new((y, z), 1, BLACK.filled())),
+            )
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                s.actual.iter().copied(),
+                BLUE.stroke_width(2),
+            ))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)
+}
