@@ -10,10 +10,8 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Override one key after the file, e.g. `--set rod.nodes=41` or
-    /// `--set sim.gravity=[0,-9.81,0]`; repeatable. Keys: rod.length, rod.radius, rod.density,
-    /// rod.youngs_modulus, rod.shear_modulus, rod.nodes, rod.damping, sim.dt, sim.duration,
-    /// sim.seed, sim.gravity, sim.max_substeps, control.enabled, estimator.enabled,
-    /// output.tip_every.
+    /// `--set sim.gravity=[0,-9.81,0]`; repeatable. Keys ([rod], [sim], [control], [sensor],
+    /// [estimator], [output]) are listed in the README; an unknown key lists them all.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Output folder [default: runs/<UTC time>].

@@ -101,16 +101,14 @@ pub fn energy_json(e: &Energy) -> serde_json::Value {
     json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
 }
 
-/// Run the configured simulation of the plant alone (no controller, no estimator: the rod
-/// released from rest under gravity) and write its outputs to `out`.
+/// Run the configured simulation of the plant alone — no controller, no estimator: the rod
+/// released from rest under gravity — and write its outputs to `out`. The summary records the
+/// configuration with both roles off, as run.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
-    if config.control.enabled || config.estimator.enabled {
-        return Err(RunError::Config(ConfigError::new(
-            "control.enabled",
-            "the plant alone runs without controller and estimator: set control.enabled=false and \
-             estimator.enabled=false, or use `rodloop run` for the closed loop",
-        )));
-    }
+    let mut config = config.clone();
+    config.control.enabled = false;
+    config.estimator.enabled = false;
+    let config = &config;
     // Everything that can be refused is refused before anything is written.
     let mut sim = Simulator::new(config)?;
     fs::create_dir_all(out).map_err(|e| RunError::Output {

@@ -1,5 +1,6 @@
-//! The plant as its own process. Until the roles run as separate processes it runs the standalone
-//! simulation exactly as `rodloop run` does (same arguments, same outputs).
+//! The plant as its own process: until the roles run as separate processes it runs the plant
+//! alone — the rod released from rest under gravity, no controller, no estimator — with the
+//! arguments of `rodloop run`, writing summary.json and tip.csv.
 use clap::Parser;
 use rodloop_plant::cli::{execute, RunArgs};
 
