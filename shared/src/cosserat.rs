@@ -24,7 +24,7 @@
 
 use crate::config::RodConfig;
 use crate::lanes::{diff_of_products, dot3, Lane, Real};
-pub use crate::rod_state::RodState;
+pub use crate::rod_state::{zero_columns, RodState};
 use nalgebra::{Matrix3, Vector3};
 
 pub type V3 = Vector3<f64>;
@@ -207,11 +207,10 @@ pub struct EdgeLoads {
 
 impl EdgeLoads {
     pub fn new(nodes: usize) -> EdgeLoads {
-        let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
         EdgeLoads {
-            n: v(),
-            ca: v(),
-            cb: v(),
+            n: zero_columns(nodes),
+            ca: zero_columns(nodes),
+            cb: zero_columns(nodes),
         }
     }
 }
@@ -405,10 +404,9 @@ pub struct AppliedLoads {
 
 impl AppliedLoads {
     pub fn zeros(nodes: usize) -> AppliedLoads {
-        let z = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
         AppliedLoads {
-            force: z(),
-            moment: z(),
+            force: zero_columns(nodes),
+            moment: zero_columns(nodes),
         }
     }
 
@@ -441,7 +439,7 @@ pub struct Loads {
 
 impl Loads {
     pub fn new(nodes: usize) -> Loads {
-        let v = || [vec![0.0; nodes], vec![0.0; nodes], vec![0.0; nodes]];
+        let v = || zero_columns(nodes);
         Loads {
             force: v(),
             couple: v(),

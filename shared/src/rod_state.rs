@@ -5,6 +5,11 @@
 
 use crate::cosserat::{Grid, M3, V3};
 
+/// Three zeroed per-node columns (x, y, z) — the structure-of-arrays layout of a vector field.
+pub fn zero_columns(nodes: usize) -> [Vec<f64>; 3] {
+    std::array::from_fn(|_| vec![0.0; nodes])
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct RodState {
     /// p, SoA x/y/z.
@@ -21,12 +26,11 @@ impl RodState {
     /// Undeformed and at rest along `R0 e_z` from `p0`: p(s) = p0 + s R0 e_z, R(s) = R0.
     pub fn straight(grid: &Grid, p0: &V3, r0: &M3) -> RodState {
         let n = grid.nodes;
-        let zeros = || vec![0.0; n];
         let mut st = RodState {
-            p: [zeros(), zeros(), zeros()],
-            r: std::array::from_fn(|_| zeros()),
-            v: [zeros(), zeros(), zeros()],
-            w: [zeros(), zeros(), zeros()],
+            p: zero_columns(n),
+            r: std::array::from_fn(|_| vec![0.0; n]),
+            v: zero_columns(n),
+            w: zero_columns(n),
         };
         let axis = r0.column(2).into_owned();
         for i in 0..n {

@@ -32,7 +32,7 @@
 use rodloop_shared::config::{Config, ConfigError};
 pub use rodloop_shared::cosserat::AppliedLoads;
 use rodloop_shared::cosserat::{
-    edge_loads, elastic_energy, internal_loads, EdgeLoads, Loads, RodModel, M3, V3,
+    edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, M3, V3,
 };
 use rodloop_shared::lanes::{diff_of_products, dot3, Lane};
 use rodloop_shared::rod_state::RodState;
@@ -118,7 +118,7 @@ impl Simulator {
         }
         let bound = step_bound(&model, config.sim.dt, config.sim.max_substeps)?;
         let mut inv_mass = vec![0.0; n];
-        let mut inv_inertia = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        let mut inv_inertia = zero_columns(n);
         let mut node_weight = vec![0.0; n];
         for i in 1..n {
             inv_mass[i] = 1.0 / model.mass(i);
