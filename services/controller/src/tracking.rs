@@ -9,7 +9,6 @@
 
 use crate::trajectory::ArcTrajectory;
 use nalgebra::{Matrix3, Vector3};
-use rodloop_plant::simulator::Simulator;
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{internal_loads, AppliedLoads, Loads, RodModel, RodState, V3};
 use rodloop_shared::so3::{self, hat, vee};
@@ -93,7 +92,8 @@ impl Controller {
         trajectory: ArcTrajectory,
         gains: Gains,
     ) -> Result<Controller, ConfigError> {
-        let model = Simulator::new(config)?.model().clone();
+        config.validate()?;
+        let model = RodModel::new(&config.rod);
         let n = model.grid.nodes;
         let f_e = V3::from(config.sim.gravity) * model.section.rho_area;
         let straight = RodState::straight(&model.grid, &V3::zeros(), &Matrix3::identity());
@@ -121,15 +121,16 @@ impl Controller {
     /// The control densities (f_c, l_c) for the state (estimate) `x` at time `t`. No allocation.
     ///
     /// Eq. (11) makes v̇ = f*, ω̇ = l* in continuous time by cancelling the internal loads at the
-    /// current state. A command is held over a tick, though, and at the paper's tick the stiff
-    /// shear and axial terms (ω_max·dt ≈ 2) change within it by as much as the control
-    /// acceleration itself, and the concentrated end moment that holds a bent arm at its free
-    /// tip needs the cancellation right to ≈ 1e-8. So eq. (11) is the first guess, and the command
-    /// is then refined on the plant's own discrete model until one held tick gives exactly
-    /// Δv = f*·dt and Δω = l*·dt at every node — the discrete-time form of eqs. (12)–(15).
-    /// Measured on the paper's setpoint: start-of-tick cancellation left a tip rotation error of
-    /// 0.05 rad after 10 s (a stiff mode aliased into the samples); refined, the error decays as
-    /// the theory says (`tests/closed_loop.rs`).
+    /// current state. A command is held over a tick, though, and the loads change within it —
+    /// at the paper's tick the stiff shear and axial terms (ω·dt ≈ 1.5–2) by as much as the
+    /// control acceleration itself. So the loads are cancelled *on average over the tick*, along
+    /// the motion the command is meant to produce, x(τ) = x + vτ + ½f*τ²,
+    /// R(τ) = R exp((ωτ + ½l*τ²)^), by Simpson's rule on τ = 0, ½dt, dt (exact for loads
+    /// quadratic in τ), and the moment is turned into the global frame with the tick's mean
+    /// rotation. Measured: a start-of-tick cancellation left the setpoint's tip rotation 0.15 rad
+    /// off after 10 s, this one 0.05 rad with the uniform arc and 4e-4 rad with the tapered one.
+    /// The pointwise residual within the tick still excites the stiff local modes, so the loop
+    /// does not yet follow eqs. (12)–(15) closely (`tests/closed_loop.rs`, ignored tests).
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
         let grid = &self.model.grid;
         let n = grid.nodes;
