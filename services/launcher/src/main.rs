@@ -25,9 +25,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the configured scenario — by default the paper's: plant, estimator from noisy
-    /// positions, tracking controller — and write summary.json, tip.csv, errors.csv,
-    /// errors.svg and tracking.svg to the output folder.
+    /// Run the configured scenario — by default the tracking controller on the simulated arm
+    /// with true-state feedback (the estimator joins with `--set estimator.enabled=true`) — and
+    /// write summary.json, tip.csv, errors.csv, errors.svg and tracking.svg to the output folder.
     Run(RunArgs),
     /// Benchmarks on a pinned core.
     Bench {
