@@ -396,10 +396,13 @@ fn cross<T: Real>(a: &[T; 3], b: &[T; 3]) -> [T; 3] {
 /// commands (f_c, l_c) and the environment adds (l_e); held constant over a control tick.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AppliedLoads {
-    /// f_c, N/m.
+    /// f_c, N/m, at the start of the tick.
     pub force: [Vec<f64>; 3],
-    /// l_e + l_c, N·m/m.
+    /// l_e + l_c, N·m/m, at the start of the tick.
     pub moment: [Vec<f64>; 3],
+    /// Their rates over the tick (first-order hold: f(τ) = f + ḟτ), N/(m·s) and N·m/(m·s).
+    pub force_rate: [Vec<f64>; 3],
+    pub moment_rate: [Vec<f64>; 3],
 }
 
 impl AppliedLoads {
@@ -407,6 +410,8 @@ impl AppliedLoads {
         AppliedLoads {
             force: zero_columns(nodes),
             moment: zero_columns(nodes),
+            force_rate: zero_columns(nodes),
+            moment_rate: zero_columns(nodes),
         }
     }
 
@@ -423,6 +428,21 @@ impl AppliedLoads {
             self.force[k][i] = force[k];
             self.moment[k][i] = moment[k];
         }
+    }
+
+    pub fn set_rates(&mut self, i: usize, force_rate: &V3, moment_rate: &V3) {
+        for k in 0..3 {
+            self.force_rate[k][i] = force_rate[k];
+            self.moment_rate[k][i] = moment_rate[k];
+        }
+    }
+
+    /// True if any rate is non-zero (the loads change within the tick).
+    pub fn has_rates(&self) -> bool {
+        self.force_rate
+            .iter()
+            .chain(self.moment_rate.iter())
+            .any(|c| c.iter().any(|&x| x != 0.0))
     }
 }
 

@@ -118,19 +118,22 @@ impl Controller {
         &self.model
     }
 
-    /// The control densities (f_c, l_c) for the state (estimate) `x` at time `t`. No allocation.
+    /// The control densities (f_c, l_c) and their rates over the tick for the state (estimate)
+    /// `x` at time `t`. No allocation.
     ///
     /// Eq. (11) makes v̇ = f*, ω̇ = l* in continuous time by cancelling the internal loads at the
-    /// current state. A command is held over a tick, though, and the loads change within it —
-    /// at the paper's tick the stiff shear and axial terms (ω·dt ≈ 1.5–2) by as much as the
-    /// control acceleration itself. So the loads are cancelled *on average over the tick*, along
-    /// the motion the command is meant to produce, x(τ) = x + vτ + ½f*τ²,
-    /// R(τ) = R exp((ωτ + ½l*τ²)^), by Simpson's rule on τ = 0, ½dt, dt (exact for loads
-    /// quadratic in τ), and the moment is turned into the global frame with the tick's mean
-    /// rotation. Measured: a start-of-tick cancellation left the setpoint's tip rotation 0.15 rad
-    /// off after 10 s, this one 0.05 rad with the uniform arc and 4e-4 rad with the tapered one.
-    /// The pointwise residual within the tick still excites the stiff local modes, so the loop
-    /// does not yet follow eqs. (12)–(15) closely (`tests/closed_loop.rs`, ignored tests).
+    /// current state. A command lasts a tick, though, and the loads change within it — at the
+    /// paper's tick the stiff shear and axial terms of the discrete rod (a section against its
+    /// neighbours, ω ≈ 7–9e3 rad/s, ω·dt ≈ 1.5–2) by as much as the control acceleration
+    /// itself. So the loads to cancel are taken along the motion the command is meant to
+    /// produce, x(τ) = x + vτ + ½f*τ², R(τ) = R exp((ωτ + ½l*τ²)^), at τ = 0, ½dt, dt, and the
+    /// command is a first-order hold u(τ) = u + u̇τ whose rate follows them from the start to the
+    /// end of the tick and whose mean is their mean (Simpson's rule, exact for loads quadratic in
+    /// τ); the moment is turned into the global frame with each τ's rotation.
+    /// Measured (`tests/closed_loop.rs`): held constant, even tick-averaged, the pointwise
+    /// residual excited the stiff modes — the tip rotation stalled, errors missed the ODEs of
+    /// eqs. (12)–(15) by up to 50 % of the initial error and the loop diverged at 41 nodes; with
+    /// the first-order hold the position errors follow the ODE to 0.11 % of the initial error.
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
         let grid = &self.model.grid;
         let n = grid.nodes;
@@ -168,35 +171,34 @@ impl Controller {
         internal_loads(&self.model, &self.ahead[0], l1);
         internal_loads(&self.model, &self.ahead[1], l2);
         out.set(0, &V3::zeros(), &V3::zeros()); // the clamped base takes no input
-                                                // Simpson's rule over the tick: exact for loads quadratic in τ.
+                                                // The command is a first-order hold, u(τ) = u + u̇τ: its rate follows the loads it
+                                                // cancels from the start to the end of the tick, and its mean is their mean by
+                                                // Simpson's rule (exact for loads quadratic in τ).
         let simpson = |a: V3, b: V3, c: V3| (a + b * 4.0 + c) / 6.0;
+        let dt = self.dt;
+        let fit = |a: V3, b: V3, c: V3| {
+            let rate = (c - a) / dt;
+            (simpson(a, b, c) - rate * (0.5 * dt), rate)
+        };
+        let states = [x, &self.ahead[0], &self.ahead[1]];
+        let loads = [&*l0, &*l1, &*l2];
         for i in 1..n {
-            let n_s = simpson(
-                l0.force_density(grid, i),
-                l1.force_density(grid, i),
-                l2.force_density(grid, i),
-            );
-            let couple = simpson(
-                l0.couple_density(grid, i),
-                l1.couple_density(grid, i),
-                l2.couple_density(grid, i),
-            );
             // eq. (11): f_c = −n_s + ρσ f* − f_e,
             //           l_c = −R[Rᵀ(m_s + p_s × n) − ω^ρJω − ρJ l*] − l_e   (l_e = 0)
-            let f_c = -n_s + self.f_star[i] * rho_a - self.f_e;
-            let w_mid = x.angular_velocity(i) + self.l_star[i] * (0.5 * self.dt);
-            let body = couple
-                - w_mid.cross(&rho_j.component_mul(&w_mid))
-                - rho_j.component_mul(&self.l_star[i]);
-            // The plant turns the global l_c into the body frame with R(τ)ᵀ; over the tick that is
-            // M = mean R(τ)ᵀ (Simpson again), so l_c solves M l_c = −body.
-            let rt = |m: &Matrix3<f64>| m.transpose();
-            let mean_rt = (rt(&x.rotation(i))
-                + rt(&self.ahead[0].rotation(i)) * 4.0
-                + rt(&self.ahead[1].rotation(i)))
-                / 6.0;
-            let l_c = -(mean_rt.try_inverse().unwrap_or_else(|| mean_rt.transpose()) * body);
+            let f_at =
+                |k: usize| -loads[k].force_density(grid, i) + self.f_star[i] * rho_a - self.f_e;
+            let l_at = |k: usize| {
+                let tau = 0.5 * dt * k as f64;
+                let w = x.angular_velocity(i) + self.l_star[i] * tau;
+                let body = loads[k].couple_density(grid, i)
+                    - w.cross(&rho_j.component_mul(&w))
+                    - rho_j.component_mul(&self.l_star[i]);
+                -(states[k].rotation(i) * body)
+            };
+            let (f_c, f_rate) = fit(f_at(0), f_at(1), f_at(2));
+            let (l_c, l_rate) = fit(l_at(0), l_at(1), l_at(2));
             out.set(i, &f_c, &l_c);
+            out.set_rates(i, &f_rate, &l_rate);
         }
     }
 

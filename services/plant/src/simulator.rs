@@ -84,6 +84,8 @@ pub struct Simulator {
     external: AppliedLoads,
     /// Whether any applied moment is non-zero (else the kick skips turning it into the body frame).
     has_moment: bool,
+    /// Whether the applied loads change within the tick.
+    has_rates: bool,
     gravity: V3,
     inv_mass: Vec<f64>,
     inv_inertia: [Vec<f64>; 3],
@@ -134,6 +136,7 @@ impl Simulator {
             applied: AppliedLoads::zeros(n),
             external: AppliedLoads::zeros(n),
             has_moment: false,
+            has_rates: false,
             gravity: V3::from(config.sim.gravity),
             inv_mass,
             inv_inertia,
@@ -146,7 +149,7 @@ impl Simulator {
             model,
             state,
         };
-        sim.refresh_external();
+        sim.refresh_external(0.0);
         sim.update_loads();
         Ok(sim)
     }
@@ -203,26 +206,31 @@ impl Simulator {
         for k in 0..3 {
             self.applied.force[k].copy_from_slice(&applied.force[k]);
             self.applied.moment[k].copy_from_slice(&applied.moment[k]);
+            self.applied.force_rate[k].copy_from_slice(&applied.force_rate[k]);
+            self.applied.moment_rate[k].copy_from_slice(&applied.moment_rate[k]);
         }
-        self.refresh_external();
+        self.has_rates = applied.has_rates();
+        self.refresh_external(0.0);
     }
 
     /// Change gravity (e.g. release a statically loaded rod).
     pub fn set_gravity(&mut self, g: V3) {
         self.gravity = g;
-        self.refresh_external();
+        self.refresh_external(0.0);
     }
 
-    fn refresh_external(&mut self) {
+    /// The applied loads at time τ into the tick, integrated over each node's length.
+    fn refresh_external(&mut self, tau: f64) {
         let rho_a = self.model.section.rho_area;
         let mut has_moment = false;
+        let a = &self.applied;
         for i in 0..self.model.grid.nodes {
             let w = self.node_weight[i];
             for k in 0..3 {
                 self.external.force[k][i] =
-                    w * (rho_a * self.gravity[k] + self.applied.force[k][i]);
-                self.external.moment[k][i] = w * self.applied.moment[k][i];
-                has_moment |= self.external.moment[k][i] != 0.0;
+                    w * (rho_a * self.gravity[k] + a.force[k][i] + a.force_rate[k][i] * tau);
+                self.external.moment[k][i] = w * (a.moment[k][i] + a.moment_rate[k][i] * tau);
+                has_moment |= self.external.moment[k][i] != 0.0 || a.moment_rate[k][i] != 0.0;
             }
         }
         self.has_moment = has_moment;
@@ -254,11 +262,22 @@ impl Simulator {
     pub fn step(&mut self) {
         let h = self.bound.h;
         // The edge loads of the current state were left by the previous tick (or by set-up).
+        // Kicks happen at τ = s·h; loads that change over the tick (first-order hold) are taken
+        // there.
         for s in 0..self.bound.substeps {
+            if self.has_rates {
+                self.refresh_external(s as f64 * h);
+            }
             self.node_pass(0.5 * h, s > 0, Some(h));
             edge_loads(&self.model, &self.state, &mut self.edges);
         }
+        if self.has_rates {
+            self.refresh_external(self.bound.substeps as f64 * h);
+        }
         self.node_pass(0.5 * h, false, None);
+        if self.has_rates {
+            self.refresh_external(0.0);
+        }
         self.tick += 1;
     }
 

@@ -395,3 +395,24 @@ fn at_static_equilibrium_the_internal_force_density_balances_the_weight() {
         assert!(m.amax() < 1e-6 * weight, "node {i}: couple density {m:?}");
     }
 }
+
+#[test]
+fn a_first_order_hold_applies_the_load_rate_within_the_tick() {
+    // A transverse force density ramping from 0 at rate ḟ over one tick moves the free nodes
+    // away from the base by the same amount (no strain between them), so their velocity change is
+    // that of a free mass: Δv = ḟ dt²/(2ρσ) — half of what the end-of-tick value held would give.
+    let mut c = config(21);
+    c.sim.gravity = [0.0; 3];
+    let mut sim = Simulator::new(&c).expect("valid config");
+    let mut u = rodloop_plant::simulator::AppliedLoads::zeros(21);
+    let rate = 50.0; // N/(m·s)
+    for i in 1..21 {
+        u.set_rates(i, &V3::new(0.0, rate, 0.0), &V3::zeros());
+    }
+    sim.set_applied(&u);
+    sim.step();
+    let rho_a = sim.model().section.rho_area;
+    let expected = rate * c.sim.dt * c.sim.dt / (2.0 * rho_a);
+    let dv = sim.state().velocity(10).y;
+    assert!((dv / expected - 1.0).abs() < 1e-9, "Δv {dv} vs {expected}");
+}
