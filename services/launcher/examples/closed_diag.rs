@@ -1,0 +1,115 @@
+//! Diagnostic for the open problem of issue 3 (not part of the suite): the filter's covariance
+//! in the closed loop, and the spectral radius of its tick map at a controlled state.
+//! `cargo run --release -p rodloop-launcher --example closed_diag` (TRUTH=1: the controller sees
+//! the true state; NOCTL=1: no control; S0=σ: the initial velocity standard deviations).
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rodloop_controller::tracking::{Controller, Gains};
+use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
+use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::V3;
+fn main() {
+    let config = Config::default();
+    let n = config.rod.nodes;
+    let Ok(mut plant) = Simulator::new(&config) else {
+        return;
+    };
+    let tr = ArcTrajectory {
+        shape: Shape::Swing,
+        profile: Profile::Tapered,
+        length: 0.5,
+        amplitude: 2.0,
+        period: 2.0,
+        offset: 1.0,
+    };
+    let Ok(mut ctl) = Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)) else {
+        return;
+    };
+    let s0: f64 = std::env::var("S0")
+        .ok()
+        .and_then(|x| x.parse().ok())
+        .unwrap_or(1e-6);
+    let settings = FilterSettings {
+        measurement_variance: 0.02,
+        process_noise: (0.0, 0.0),
+        initial_std: [1e-6, 1e-6, s0, s0],
+    };
+    let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
+        return;
+    };
+    let mut rng = rand_chacha::ChaCha20Rng::seed_from_u64(0);
+    let Ok(noise) = Normal::new(0.0, 0.02f64.sqrt()) else {
+        return;
+    };
+    let mut u = AppliedLoads::zeros(n);
+    let mut y = vec![V3::zeros(); n];
+    let use_truth = std::env::var("TRUTH").is_ok();
+    for k in 0..3000 {
+        for i in 0..n {
+            y[i] = plant.state().position(i)
+                + V3::new(
+                    noise.sample(&mut rng),
+                    noise.sample(&mut rng),
+                    noise.sample(&mut rng),
+                );
+        }
+        if let Err(e) = ekf.update(&y) {
+            println!("tick {k}: {e}");
+            return;
+        }
+        if k % 100 == 0 {
+            let p = &ekf.covariance().p;
+            let m = n - 1;
+            let blk = |b: usize| {
+                (0..m)
+                    .flat_map(|a| {
+                        (0..3)
+                            .map(move |c| 6 * a + 3 * (b % 2) + c + if b >= 2 { 6 * m } else { 0 })
+                    })
+                    .map(|i| p[(i, i)])
+                    .fold(f64::MIN, f64::max)
+            };
+            let minneg = (0..12 * m).map(|i| p[(i, i)]).fold(f64::MAX, f64::min);
+            let x = ekf.estimate();
+            let ep = (1..n)
+                .map(|i| (x.position(i) - plant.state().position(i)).norm())
+                .fold(0.0, f64::max);
+            let ew = (1..n)
+                .map(|i| (x.angular_velocity(i) - plant.state().angular_velocity(i)).norm())
+                .fold(0.0, f64::max);
+            println!("tick {k}: max var p {:.2e} η {:.2e} v {:.2e} ω {:.2e}, min diag {:.2e}; ε_p {ep:.2e} ε_ω {ew:.2e}", blk(0), blk(1), blk(2), blk(3), minneg);
+        }
+        if k == 300 {
+            use rodloop_estimator::covariance::Covariance;
+            use rodloop_estimator::linearization::{linearize, Linearization};
+            let x = ekf.estimate().clone();
+            for (label, uu) in [("with u", u.clone()), ("u = 0", AppliedLoads::zeros(n))] {
+                let mut lin = Linearization::new(n);
+                linearize(ekf.model(), &x, &uu, &mut lin);
+                let mut cov = Covariance::new(n - 1, [1.0; 4]);
+                let mut f = faer::Mat::zeros(1, 1);
+                cov.transition(&lin, plant.bound().h, plant.bound().substeps, &mut f);
+                let fm = nalgebra::DMatrix::from_fn(f.nrows(), f.ncols(), |i, j| f[(i, j)]);
+                let eig = fm.complex_eigenvalues();
+                let rho = eig.iter().map(|c| c.norm()).fold(0.0, f64::max);
+                println!(
+                    "{label}: spectral radius of F per tick {rho:.6} (growth rate {:.1}/s)",
+                    rho.ln() / config.sim.dt
+                );
+            }
+        }
+        let state = if use_truth {
+            plant.state().clone()
+        } else {
+            ekf.estimate().clone()
+        };
+        if std::env::var("NOCTL").is_err() {
+            ctl.step(&state, plant.time(), &mut u);
+        }
+        plant.set_applied(&u);
+        plant.step();
+        ekf.predict(&u);
+    }
+}
