@@ -148,9 +148,9 @@ impl Default for Config {
                 offset: 1.0,
             },
             sensor: SensorConfig { noise_cov: 0.02 },
-            // Off by default for now: driven by the estimate, the feedforward turns position
-            // errors of the estimate into stiff axial/shear loads and the loop diverges (issue 3
-            // notes); the estimator itself is verified open-loop.
+            // Off by default for now: with the controller running, the filter's covariance grows
+            // until it loses positive definiteness (README, "Known gaps"); the estimator itself
+            // is verified without the controller.
             estimator: EstimatorConfig {
                 enabled: false,
                 process_noise_v: 0.0,
