@@ -190,7 +190,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                 writeln!(tip.writer, "{t},{},{},{}", p.x, p.y, p.z)
                     .map_err(|err| tip.io_error(err))?;
             }
-            if k % snapshot_every == 0 || (k == ticks && ticks % snapshot_every != 0) {
+            if k % snapshot_every == 0 || (k == ticks && !ticks.is_multiple_of(snapshot_every)) {
                 snapshots.push(Snapshot::take(t, truth, &tr, plant.model()));
             }
             if k == ticks {
