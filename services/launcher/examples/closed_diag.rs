@@ -155,6 +155,28 @@ fn main() {
                     .fold(0.0, f64::max);
                 let diff = (&fd - &fm).amax() / fd.amax();
                 println!("{label}: plant tick by differences: spectral radius {rho_fd:.6}; |F - FD|/max {diff:.2e}");
+                if std::env::var("MODE").is_ok() {
+                    // the dominant mode by power iteration on F (real part of the growth)
+                    let mut v = nalgebra::DVector::<f64>::from_fn(12 * m, |i, _| {
+                        ((i * 7919) % 13) as f64 - 6.0
+                    });
+                    for _ in 0..3000 {
+                        v = &fm * &v;
+                        let nv = v.norm();
+                        v /= nv;
+                    }
+                    for a in 0..m {
+                        let g = |o: usize| (0..3).map(|k| v[o + k] * v[o + k]).sum::<f64>().sqrt();
+                        println!(
+                            "  node {:2}: |δp| {:.2e} |δη| {:.2e} |δv| {:.2e} |δω| {:.2e}",
+                            a + 1,
+                            g(6 * a),
+                            g(6 * a + 3),
+                            g(6 * m + 6 * a),
+                            g(6 * m + 6 * a + 3)
+                        );
+                    }
+                }
             }
         }
         let state = if use_truth {
