@@ -156,6 +156,23 @@ fn main() {
                 let diff = (&fd - &fm).amax() / fd.amax();
                 println!("{label}: plant tick by differences: spectral radius {rho_fd:.6}; |F - FD|/max {diff:.2e}");
                 if std::env::var("MODE").is_ok() {
+                    // axial internal force of each edge, n · tangent (negative: compression)
+                    let mut loads = rodloop_shared::cosserat::Loads::new(n);
+                    rodloop_shared::cosserat::internal_loads(ekf.model(), &x, &mut loads);
+                    let axial: Vec<f64> = (0..m)
+                        .map(|j| {
+                            let t = (x.position(j + 1) - x.position(j)).normalize();
+                            let e = &loads.edges;
+                            V3::new(e.n[0][j], e.n[1][j], e.n[2][j]).dot(&t)
+                        })
+                        .collect();
+                    println!(
+                        "  axial force per edge [N]: {:?}",
+                        axial
+                            .iter()
+                            .map(|a| (a * 10.0).round() / 10.0)
+                            .collect::<Vec<_>>()
+                    );
                     // the dominant mode by power iteration on F (real part of the growth)
                     let mut v = nalgebra::DVector::<f64>::from_fn(12 * m, |i, _| {
                         ((i * 7919) % 13) as f64 - 6.0
