@@ -1,7 +1,8 @@
 //! Diagnostic for the open problem of issue 3 (not part of the suite): the filter's covariance
 //! in the closed loop, and the spectral radius of its tick map at a controlled state.
 //! `cargo run --release -p rodloop-launcher --example closed_diag` (TRUTH=1: the controller sees
-//! the true state; NOCTL=1: no control; S0=σ: the initial velocity standard deviations).
+//! the true state; NOCTL=1: no control; S0=σ: the initial velocity standard deviations;
+//! AMP, OFF: the swing; AT=k: the tick analysed; MODE=1: print the growing mode and axial forces).
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rodloop_controller::tracking::{Controller, Gains};
@@ -10,6 +11,13 @@ use rodloop_estimator::ekf::{Ekf, FilterSettings};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+fn env_or(key: &str, default: f64) -> f64 {
+    std::env::var(key)
+        .ok()
+        .and_then(|x| x.parse().ok())
+        .unwrap_or(default)
+}
+
 fn main() {
     let config = Config::default();
     let n = config.rod.nodes;
@@ -81,7 +89,7 @@ fn main() {
                 .fold(0.0, f64::max);
             println!("tick {k}: max var p {:.2e} η {:.2e} v {:.2e} ω {:.2e}, min diag {:.2e}; ε_p {ep:.2e} ε_ω {ew:.2e}", blk(0), blk(1), blk(2), blk(3), minneg);
         }
-        if k == 300 {
+        if k as f64 == env_or("AT", 300.0) {
             use rodloop_estimator::covariance::Covariance;
             use rodloop_estimator::linearization::{linearize, Linearization};
             let x = ekf.estimate().clone();
