@@ -28,9 +28,9 @@ fn main() {
         shape: Shape::Swing,
         profile: Profile::Tapered,
         length: 0.5,
-        amplitude: 2.0,
+        amplitude: env_or("AMP", 2.0),
         period: 2.0,
-        offset: 1.0,
+        offset: env_or("OFF", 1.0),
     };
     let Ok(mut ctl) = Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)) else {
         return;
@@ -68,6 +68,8 @@ fn main() {
             return;
         }
         if k % 100 == 0 {
+            let te = ctl.errors(plant.state(), plant.time());
+            println!("tick {k}: tracking e_p {:.3e} e_R {:.3e}", te.p, te.r);
             let p = &ekf.covariance().p;
             let m = n - 1;
             let blk = |b: usize| {
@@ -181,6 +183,28 @@ fn main() {
                             .map(|a| (a * 10.0).round() / 10.0)
                             .collect::<Vec<_>>()
                     );
+                    for i in 1..n {
+                        let truth = plant.state();
+                        let d = tr.at(ekf.model().grid.s(i), plant.time());
+                        let e = rodloop_controller::tracking::node_errors(
+                            &truth.position(i),
+                            &truth.rotation(i),
+                            &truth.velocity(i),
+                            &truth.angular_velocity(i),
+                            &d,
+                        );
+                        let chord = (truth.position(i) - truth.position(i - 1)).normalize();
+                        let shear = truth
+                            .rotation(i)
+                            .column(2)
+                            .into_owned()
+                            .cross(&chord)
+                            .norm();
+                        let stretch = (truth.position(i) - truth.position(i - 1)).norm()
+                            / ekf.model().grid.ds
+                            - 1.0;
+                        println!("  node {i:2}: |e_p| {:.2e} |e_R| {:.2e} shear {shear:.2e} stretch {stretch:.2e}", e.e_p.norm(), e.e_r.norm());
+                    }
                     // the dominant mode by power iteration on F (real part of the growth)
                     let mut v = nalgebra::DVector::<f64>::from_fn(12 * m, |i, _| {
                         ((i * 7919) % 13) as f64 - 6.0
