@@ -13,7 +13,7 @@ use rand_distr::{Distribution, Normal};
 use rodloop_controller::tracking::{Controller, Gains, SupErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
-use rodloop_plant::scenario::{energy_json, RunError, RunReport, Staged};
+use rodloop_plant::scenario::{energy_json, write_json, RunError, RunReport, Staged};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{RodState, V3};
@@ -287,13 +287,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         "energy_initial": energy_json(&energy0),
         "energy_final": energy_json(&plant.energy()),
     });
-    let mut file = Staged::create(out, "summary.json")?;
-    let text = serde_json::to_string_pretty(&summary).map_err(|err| RunError::Output {
-        path: out.join("summary.json"),
-        reason: err.to_string(),
-    })?;
-    writeln!(file.writer, "{text}").map_err(|err| file.io_error(err))?;
-    file.commit()?;
+    write_json(out, "summary.json", &summary)?;
     Ok(RunReport {
         out_dir: out.to_path_buf(),
         files: vec![

@@ -97,6 +97,17 @@ impl Staged {
     }
 }
 
+/// Write `value` as pretty JSON to `dir/name`, staged and renamed into place.
+pub fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<(), RunError> {
+    let mut file = Staged::create(dir, name)?;
+    let text = serde_json::to_string_pretty(value).map_err(|e| RunError::Output {
+        path: dir.join(name),
+        reason: e.to_string(),
+    })?;
+    writeln!(file.writer, "{text}").map_err(|e| file.io_error(e))?;
+    file.commit()
+}
+
 pub fn energy_json(e: &Energy) -> serde_json::Value {
     json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
 }
@@ -142,13 +153,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                 "energy_initial": energy_json(&energy0),
                 "energy_final": energy_json(&sim.energy()),
             });
-            let mut file = Staged::create(out, "summary.json")?;
-            let text = serde_json::to_string_pretty(&summary).map_err(|e| RunError::Output {
-                path: out.join("summary.json"),
-                reason: e.to_string(),
-            })?;
-            writeln!(file.writer, "{text}").map_err(|e| file.io_error(e))?;
-            file.commit()?;
+            write_json(out, "summary.json", &summary)?;
             Ok(RunReport {
                 out_dir: out.to_path_buf(),
                 files: vec!["summary.json", "tip.csv"],
