@@ -2,9 +2,8 @@
 //! distributed force, with position noise of covariance 0.02 m² per axis (the paper's
 //! "N(0, 0.02 I)"), the estimate's position error is far below the raw measurement's and its
 //! velocity, rotation and angular-velocity errors stay bounded. Fixed seed.
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
@@ -34,8 +33,7 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
     };
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2026);
-    let noise = Normal::new(0.0, 0.02f64.sqrt()).expect("valid σ");
+    let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");
     let mut u = AppliedLoads::zeros(n);
     let mut y = vec![V3::zeros(); n];
     let ticks = 5_000; // 1 s
@@ -47,14 +45,7 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
     for k in 0..ticks {
         let t = k as f64 * config.sim.dt;
         let truth = plant.state().clone();
-        for i in 0..n {
-            let w = V3::new(
-                noise.sample(&mut rng),
-                noise.sample(&mut rng),
-                noise.sample(&mut rng),
-            );
-            y[i] = truth.position(i) + w;
-        }
+        sensor.measure(&truth, &mut y);
         ekf.update(&y).expect("filter stays positive definite");
         let x = ekf.estimate();
         if std::env::var("TRACE").is_ok() && k % 250 == 0 {

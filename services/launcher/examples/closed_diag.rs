@@ -3,11 +3,10 @@
 //! `cargo run --release -p rodloop-launcher --example closed_diag` (TRUTH=1: the controller sees
 //! the true state; NOCTL=1: no control; S0=σ: the initial velocity standard deviations;
 //! AMP, OFF: the swing; AT=k: the tick analysed; MODE=1: print the growing mode and axial forces).
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 use rodloop_controller::tracking::{Controller, Gains};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
@@ -47,22 +46,14 @@ fn main() {
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
         return;
     };
-    let mut rng = rand_chacha::ChaCha20Rng::seed_from_u64(0);
-    let Ok(noise) = Normal::new(0.0, 0.02f64.sqrt()) else {
+    let Ok(mut sensor) = PositionSensor::new(config.sensor.noise_cov, config.sim.seed) else {
         return;
     };
     let mut u = AppliedLoads::zeros(n);
     let mut y = vec![V3::zeros(); n];
     let use_truth = std::env::var("TRUTH").is_ok();
     for k in 0..3000 {
-        for i in 0..n {
-            y[i] = plant.state().position(i)
-                + V3::new(
-                    noise.sample(&mut rng),
-                    noise.sample(&mut rng),
-                    noise.sample(&mut rng),
-                );
-        }
+        sensor.measure(plant.state(), &mut y);
         if let Err(e) = ekf.update(&y) {
             println!("tick {k}: {e}");
             return;

@@ -8,23 +8,19 @@
 //! estimation errors; ε_R is the angle of R̂ᵀR), and the figures `errors.svg` and `tracking.svg`.
 
 use crate::figures::{self, Snapshot};
-use rand::SeedableRng;
-use rand_distr::{Distribution, Normal};
 use rodloop_controller::tracking::{Controller, Gains, SupErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
 use rodloop_plant::scenario::{energy_json, write_json, RunError, RunReport, Staged};
+use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
-use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodState, V3};
 use rodloop_shared::so3;
 use serde_json::json;
 use std::io::{IsTerminal, Write};
 use std::path::Path;
 use std::time::Instant;
-
-/// Seed-stream of the measurement noise (ChaCha streams are independent per id).
-const MEASUREMENT_STREAM: u64 = 1;
 
 /// Estimation errors are summarized from this time on (the filter's transient is excluded).
 const SETTLED_AFTER_S: f64 = 0.5;
@@ -104,10 +100,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     } else {
         None
     };
-    let noise = Normal::new(0.0, config.sensor.noise_cov.sqrt())
-        .map_err(|err| RunError::Config(ConfigError::new("sensor.noise_cov", err.to_string())))?;
-    let mut rng = rand_chacha::ChaCha20Rng::seed_from_u64(config.sim.seed);
-    rng.set_stream(MEASUREMENT_STREAM);
+    let mut sensor = PositionSensor::new(config.sensor.noise_cov, config.sim.seed)?;
 
     std::fs::create_dir_all(out).map_err(|err| RunError::Output {
         path: out.to_path_buf(),
@@ -142,14 +135,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         for k in 0..=ticks {
             let t = plant.time();
             let truth = plant.state();
-            for i in 0..n {
-                let w = V3::new(
-                    noise.sample(&mut rng),
-                    noise.sample(&mut rng),
-                    noise.sample(&mut rng),
-                );
-                y[i] = truth.position(i) + w;
-            }
+            sensor.measure(truth, &mut y);
             if let Some(ekf) = estimator.as_mut() {
                 ekf.update(&y).map_err(|err| RunError::Role {
                     role: "estimator",

@@ -2,4 +2,5 @@
 //! simulation run that `rodloop run` executes ([`scenario`], [`cli`]).
 pub mod cli;
 pub mod scenario;
+pub mod sensor;
 pub mod simulator;
