@@ -11,7 +11,9 @@ use crate::figures::{self, Snapshot};
 use rodloop_controller::tracking::{Controller, Gains, SupErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
-use rodloop_plant::scenario::{energy_json, write_json, RunError, RunReport, Staged};
+use rodloop_plant::scenario::{
+    energy_json, integrator_json, write_json, RunError, RunReport, Staged,
+};
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
@@ -265,11 +267,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         "final_tracking_error": sup_json(&last),
         "max_estimation_error": sup_json(&max_estimation),
         "max_estimation_error_after_s": SETTLED_AFTER_S,
-        "integrator": {
-            "substeps": b.substeps,
-            "substep_s": b.h,
-            "stable_step_limit_s": b.h_limit,
-        },
+        "integrator": integrator_json(b),
         "energy_initial": energy_json(&energy0),
         "energy_final": energy_json(&plant.energy()),
     });

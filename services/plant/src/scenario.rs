@@ -10,7 +10,7 @@
 //! Files are written as `*.tmp` and renamed when complete, so a failed run leaves no half-written
 //! result under the final names.
 
-use crate::simulator::{Energy, Simulator};
+use crate::simulator::{Energy, Simulator, StepBound};
 use rodloop_shared::config::{Config, ConfigError};
 use serde_json::json;
 use std::fs::{self, File};
@@ -108,6 +108,17 @@ pub fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<(
     file.commit()
 }
 
+/// The integrator's step analysis, as the summaries record it.
+pub fn integrator_json(b: &StepBound) -> serde_json::Value {
+    json!({
+        "scheme": "kick-drift-kick, split gyroscopic precession, exponential map",
+        "substeps": b.substeps,
+        "substep_s": b.h,
+        "stable_step_limit_s": b.h_limit,
+        "omega_max_rad_s": b.omega_max,
+    })
+}
+
 pub fn energy_json(e: &Energy) -> serde_json::Value {
     json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
 }
@@ -143,13 +154,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                 "realtime_factor": sim.time() / wall,
                 "final_tip_position": [final_tip.x, final_tip.y, final_tip.z],
                 "tip_csv": { "every_ticks": config.output.tip_every, "rows": rows },
-                "integrator": {
-                    "scheme": "kick-drift-kick, split gyroscopic precession, exponential map",
-                    "substeps": b.substeps,
-                    "substep_s": b.h,
-                    "stable_step_limit_s": b.h_limit,
-                    "omega_max_rad_s": b.omega_max,
-                },
+                "integrator": integrator_json(b),
                 "energy_initial": energy_json(&energy0),
                 "energy_final": energy_json(&sim.energy()),
             });
