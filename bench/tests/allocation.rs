@@ -66,6 +66,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         amplitude: 2.0,
         period: 2.0,
         offset: 1.0,
+        phase: 0.0,
     };
     let mut ctl =
         Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");

@@ -82,8 +82,11 @@ pub struct ControlConfig {
     pub amplitude: f64,
     /// Swing period, s.
     pub period: f64,
-    /// Constant curvature added to the swing (the initial difference from the straight arm), 1/m.
+    /// Constant curvature added to the swing, 1/m.
     pub offset: f64,
+    /// Phase of the swing at t = 0, rad: κ(t) = offset + amplitude·sin(2πt/period + phase).
+    /// π/2 starts the desired arm at rest at the end of its swing.
+    pub phase: f64,
 }
 
 /// The position sensor (what the simulator adds to the true positions).
@@ -103,6 +106,10 @@ pub struct EstimatorConfig {
     pub process_noise_v: f64,
     /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
     pub process_noise_w: f64,
+    /// Initial standard deviation of the position estimate, m.
+    pub initial_std_p: f64,
+    /// Initial standard deviation of the rotation estimate (δη), rad.
+    pub initial_std_eta: f64,
     /// Initial standard deviation of the velocity estimate, m/s.
     pub initial_std_v: f64,
     /// Initial standard deviation of the angular-velocity estimate, rad/s.
@@ -143,20 +150,22 @@ impl Default for Config {
                 k_w: 2.0,
                 trajectory: "swing".into(),
                 profile: "tapered".into(),
-                amplitude: 2.0,
+                amplitude: 0.5,
                 period: 2.0,
-                offset: 1.0,
+                offset: 0.0,
+                phase: std::f64::consts::FRAC_PI_2,
             },
             sensor: SensorConfig { noise_cov: 0.02 },
-            // Off by default for now: with the controller running, the filter's covariance grows
-            // until it loses positive definiteness (README, "Known gaps"); the estimator itself
-            // is verified without the controller.
+            // The paper's setting (section V): the arm starts undeformed and at rest, so the
+            // initial estimate is precise; Q = 0.
             estimator: EstimatorConfig {
-                enabled: false,
+                enabled: true,
                 process_noise_v: 0.0,
                 process_noise_w: 0.0,
-                initial_std_v: 0.3,
-                initial_std_w: 1.0,
+                initial_std_p: 1e-6,
+                initial_std_eta: 1e-6,
+                initial_std_v: 1e-6,
+                initial_std_w: 1e-6,
             },
             output: OutputConfig { tip_every: 1 },
         }
@@ -301,11 +310,12 @@ impl Config {
         for (key, v) in [
             ("control.amplitude", c.amplitude),
             ("control.offset", c.offset),
+            ("control.phase", c.phase),
         ] {
             if !v.is_finite() {
                 return Err(ConfigError::new(
                     key,
-                    format!("= {v}; accepted: a finite curvature (1/m)"),
+                    format!("= {v}; accepted: a finite number (1/m; rad for the phase)"),
                 ));
             }
         }
@@ -334,6 +344,8 @@ impl Config {
                 ));
             }
         }
+        positive("estimator.initial_std_p", e.initial_std_p, "m")?;
+        positive("estimator.initial_std_eta", e.initial_std_eta, "rad")?;
         positive("estimator.initial_std_v", e.initial_std_v, "m/s")?;
         positive("estimator.initial_std_w", e.initial_std_w, "rad/s")?;
         if self.output.tip_every < 1 {

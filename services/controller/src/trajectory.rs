@@ -5,7 +5,7 @@
 //! the paper's "swinging motion on the yz-plane" —
 //!
 //! ```text
-//! κ(t) = offset + amplitude · sin(2π t / period)      (swing)
+//! κ(t) = offset + amplitude · sin(2π t / period + phase)   (swing)
 //! κ(t) = offset                                      (setpoint)
 //! φ(s,t) = κ(t) s,  R*(s,t) = exp(−φ e_x^),  p*(s,t) = p₀ + s (0, h(φ), g(φ)),
 //! g(φ) = sin φ / φ,  h(φ) = (1 − cos φ)/φ,
@@ -13,8 +13,9 @@
 //!
 //! i.e. the clamped rod (along +z at rest) bent toward +y for κ > 0, inextensible and unsheared
 //! (q* = [0,0,1], u* = [−κ,0,0]). The body angular velocity is ω* = −φ_t e_x and
-//! v* = s (0, h'(φ), g'(φ)) φ_t. A non-zero `offset` (or a swing that starts away from straight)
-//! is the initial difference from the actual, straight arm.
+//! v* = s (0, h'(φ), g'(φ)) φ_t. A swing that starts away from straight (κ(0) ≠ 0) is the initial
+//! difference from the actual, straight arm; with phase π/2 the desired arm starts at rest at the
+//! end of its swing, so the initial error is in shape only, not in velocity.
 
 use nalgebra::{Matrix3, Vector3};
 use rodloop_shared::so3;
@@ -66,6 +67,8 @@ pub struct ArcTrajectory {
     pub period: f64,
     /// Constant curvature offset, 1/m.
     pub offset: f64,
+    /// Phase of the swing at t = 0, rad.
+    pub phase: f64,
 }
 
 impl ArcTrajectory {
@@ -75,7 +78,7 @@ impl ArcTrajectory {
             Shape::Setpoint => (self.offset, 0.0, 0.0),
             Shape::Swing => {
                 let w = 2.0 * std::f64::consts::PI / self.period;
-                let (s, c) = (w * t).sin_cos();
+                let (s, c) = (w * t + self.phase).sin_cos();
                 (
                     self.offset + self.amplitude * s,
                     self.amplitude * w * c,
@@ -224,6 +227,7 @@ mod tests {
             amplitude: 3.0,
             period: 1.7,
             offset: 0.8,
+            phase: 0.4,
         }
     }
 
@@ -306,6 +310,7 @@ mod tests {
             amplitude: 5.0,
             period: 1.0,
             offset: 2.0,
+            phase: 0.0,
         };
         let d = tr.at(0.3, 0.7);
         assert_eq!(d.v, Vector3::zeros());

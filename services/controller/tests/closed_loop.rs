@@ -82,6 +82,7 @@ fn swing() -> ArcTrajectory {
         amplitude: 2.0,
         period: 2.0,
         offset: 1.5,
+        phase: 0.0,
     }
 }
 
@@ -223,6 +224,7 @@ fn a_setpoint_is_reached_and_held() {
         amplitude: 0.0,
         period: 1.0,
         offset: -2.0,
+        phase: 0.0,
     };
     let rec = closed_loop(&gains, target, 10.0);
     let last = rec.errors.last().expect("recorded");

@@ -102,6 +102,18 @@ impl Ekf {
     /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics; P⁻_{k+1} = F P Fᵀ + Q dt.
     pub fn predict(&mut self, u: &AppliedLoads) {
         linearize(&self.model, &self.x, u, &mut self.lin);
+        self.propagate(u);
+    }
+
+    /// Diagnostic: as `predict`, but the covariance is propagated along the linearization at
+    /// `about` (e.g. the true state) instead of the estimate.
+    pub fn predict_about(&mut self, u: &AppliedLoads, about: &RodState) {
+        linearize(&self.model, about, u, &mut self.lin);
+        self.propagate(u);
+    }
+
+    /// P along the current linearization, x̂ along the plant's dynamics.
+    fn propagate(&mut self, u: &AppliedLoads) {
         self.cov.predict(
             &self.lin,
             self.h,

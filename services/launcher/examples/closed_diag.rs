@@ -30,6 +30,7 @@ fn main() {
         amplitude: env_or("AMP", 2.0),
         period: 2.0,
         offset: env_or("OFF", 1.0),
+        phase: env_or("PHASE", 0.0),
     };
     let Ok(mut ctl) = Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)) else {
         return;
@@ -40,8 +41,8 @@ fn main() {
         .unwrap_or(1e-6);
     let settings = FilterSettings {
         measurement_variance: 0.02,
-        process_noise: (0.0, 0.0),
-        initial_std: [1e-6, 1e-6, s0, s0],
+        process_noise: (env_or("QV", 0.0), env_or("QW", 0.0)),
+        initial_std: [env_or("P0", 1e-6), env_or("P0", 1e-6), s0, s0],
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
         return;
@@ -52,7 +53,7 @@ fn main() {
     let mut u = AppliedLoads::zeros(n);
     let mut y = vec![V3::zeros(); n];
     let use_truth = std::env::var("TRUTH").is_ok();
-    for k in 0..3000 {
+    for k in 0..(env_or("TICKS", 3000.0) as usize) {
         sensor.measure(plant.state(), &mut y);
         if let Err(e) = ekf.update(&y) {
             println!("tick {k}: {e}");
@@ -227,8 +228,13 @@ fn main() {
         if std::env::var("NOCTL").is_err() {
             ctl.step(&state, plant.time(), &mut u);
         }
+        let before = plant.state().clone();
         plant.set_applied(&u);
         plant.step();
-        ekf.predict(&u);
+        if std::env::var("LINTRUTH").is_ok() {
+            ekf.predict_about(&u, &before);
+        } else {
+            ekf.predict(&u);
+        }
     }
 }

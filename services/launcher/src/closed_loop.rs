@@ -43,6 +43,7 @@ pub fn trajectory(config: &Config) -> ArcTrajectory {
         },
         length: config.rod.length,
         amplitude: c.amplitude,
+        phase: c.phase,
         period: c.period,
         offset: c.offset,
     }
@@ -93,9 +94,14 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let settings = FilterSettings {
         measurement_variance: config.sensor.noise_cov,
         process_noise: (e.process_noise_v, e.process_noise_w),
-        // The estimate starts at the undeformed arm, known exactly (paper, section V): no
-        // configuration uncertainty, velocity uncertainty as configured.
-        initial_std: [1e-6, 1e-6, e.initial_std_v, e.initial_std_w],
+        // The estimate starts at the actual initial arm (undeformed and at rest, known
+        // precisely: paper, section V) with the configured uncertainty.
+        initial_std: [
+            e.initial_std_p,
+            e.initial_std_eta,
+            e.initial_std_v,
+            e.initial_std_w,
+        ],
     };
     let mut estimator = if e.enabled {
         Some(Ekf::new(config, plant.state().clone(), settings)?)
@@ -116,8 +122,10 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
             .map_err(|err| errors.io_error(err))?;
         let ticks = config.ticks();
         let every = config.output.tip_every;
-        // six snapshots a sixth of the run apart (not a multiple of a typical swing period)
-        let snapshot_every = (ticks / 6).max(1);
+        // seven snapshots, the run's start, end and five between (a sixth of the run apart: not
+        // a multiple of a typical swing period)
+        let snapshot_at = |j: u64| (j * ticks) / 6;
+        let mut next_snapshot = 0u64;
         let progress = (std::io::stderr().is_terminal() && config.sim.duration > 1.0).then(|| {
             let bar = indicatif::ProgressBar::new(ticks);
             bar.set_style(
@@ -178,8 +186,12 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                 writeln!(tip.writer, "{t},{},{},{}", p.x, p.y, p.z)
                     .map_err(|err| tip.io_error(err))?;
             }
-            if k % snapshot_every == 0 || (k == ticks && !ticks.is_multiple_of(snapshot_every)) {
+            if k == snapshot_at(next_snapshot) {
                 snapshots.push(Snapshot::take(t, truth, &tr, plant.model()));
+                // a run shorter than six ticks has coinciding snapshot times: take each once
+                while next_snapshot <= 6 && snapshot_at(next_snapshot) <= k {
+                    next_snapshot += 1;
+                }
             }
             if k == ticks {
                 break;

@@ -8,8 +8,8 @@ use rodloop_controller::trajectory::ArcTrajectory;
 use rodloop_shared::cosserat::{RodModel, RodState};
 use std::path::Path;
 
-/// Values below this are drawn at it (a log axis has no zero).
-const FLOOR: f64 = 1e-7;
+/// The lowest a log axis goes (a log axis has no zero; values below its floor are drawn at it).
+const LOWEST: f64 = 1e-15;
 
 /// Time series of the errors, kept at most [`Series::POINTS`] samples (evenly decimated).
 pub struct Series {
@@ -98,11 +98,14 @@ pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> 
         ("Tracking errors  sup_s |e|", &s.tracking, tracking, "e"),
     ];
     for (panel, (title, data, enabled, sym)) in panels.iter().zip(parts) {
-        let top = data
-            .iter()
-            .flat_map(|v| v.iter().copied())
-            .fold(FLOOR * 10.0, f64::max)
-            * 3.0;
+        let values = || data.iter().flat_map(|v| v.iter().copied());
+        let top = values().fold(LOWEST * 10.0, f64::max) * 3.0;
+        // the decade below the smallest positive value, so every curve is seen
+        let smallest = values().filter(|&v| v > 0.0).fold(top / 10.0, f64::min);
+        // (at most nine decades below the top: a velocity error that starts at 1e-17 is zero)
+        let floor = 10f64
+            .powf(smallest.log10().floor())
+            .clamp((top * 1e-9).max(LOWEST), top / 10.0);
         let mut chart = ChartBuilder::on(panel)
             .caption(
                 if enabled {
@@ -115,7 +118,7 @@ pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> 
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(60)
-            .build_cartesian_2d(0.0..t_end, (FLOOR..top).log_scale())
+            .build_cartesian_2d(0.0..t_end, (floor..top).log_scale())
             .map_err(err)?;
         chart
             .configure_mesh()
@@ -133,7 +136,7 @@ pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> 
                 .draw_series(LineSeries::new(
                     s.t.iter()
                         .zip(data.iter())
-                        .map(|(&t, v)| (t, v[k].max(FLOOR))),
+                        .map(|(&t, v)| (t, v[k].max(floor))),
                     color.stroke_width(2),
                 ))
                 .map_err(err)?

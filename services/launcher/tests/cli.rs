@@ -235,8 +235,9 @@ fn the_closed_loop_writes_errors_and_figures() {
             &summary["final_tracking_error"],
         );
         if name == "control" {
-            // the swing starts as an arc of curvature 1/m while the arm is straight
-            assert!(e0["p"].as_f64().expect("p") > 0.05 && e0["R"].as_f64().expect("R") > 0.1);
+            // the swing starts bent, κ(s) = 0.5(1 − s/L)² 1/m, while the arm is straight: the
+            // tip tangent is turned κ₀L/3 ≈ 0.083 rad and the tip is ≈ κ₀L²/4 ≈ 3.1 cm off
+            assert!(e0["p"].as_f64().expect("p") > 0.02 && e0["R"].as_f64().expect("R") > 0.05);
             assert!(e1["p"].as_f64().expect("p").is_finite() && e1["R"].as_f64().expect("R") < 1.0);
         } else {
             assert_eq!(summary["roles"]["controller"], false);

@@ -1,0 +1,61 @@
+//! The paper's scenario (section V), as `rodloop run` runs it by default: 21 nodes, dt 2e-4,
+//! 10 s, noisy positions, the controller driven by the estimate. Checked against the theory, not
+//! against an earlier run: the desired swing starts at rest at the end of its swing (phase π/2),
+//! so every node's initial tracking error is in position only, and the error ODE
+//! ë + k_v ė + k_p e = 0 with k_p = 1, k_v = 2 (paper eq. (17)) gives e(s,t) = (1 + t)e^{−t} e(s,0)
+//! for every node — the sup-norm over s decays by exactly that factor.
+use std::process::Command;
+
+#[test]
+fn the_paper_scenario_converges_with_the_estimator_in_the_loop() {
+    let dir = std::env::temp_dir().join(format!("rodloop-paper-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args(["run", "--out", dir.to_str().expect("utf-8")])
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
+    let summary: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    assert_eq!(
+        summary["roles"]["estimator"], true,
+        "the estimator is on by default"
+    );
+    assert_eq!(summary["roles"]["controller"], true);
+    let get = |obj: &str, key: &str| summary[obj][key].as_f64().expect("number");
+    for key in ["p", "R"] {
+        let ratio = get("final_tracking_error", key) / get("initial_tracking_error", key);
+        eprintln!("final/initial tracking error {key}: {ratio:.3e}");
+        assert!(ratio < 0.01, "{key}: {ratio}");
+    }
+    // the estimate earns its keep: 10x below the raw measurement error, √(3·0.02) m per node
+    let raw = (3.0f64 * 0.02).sqrt();
+    let eps = &summary["max_estimation_error"];
+    eprintln!("max estimation errors after 0.5 s: {eps}");
+    assert!(get("max_estimation_error", "p") < raw / 10.0);
+    for key in ["R", "v", "w"] {
+        assert!(get("max_estimation_error", key) < 0.1, "ε_{key} bounded");
+    }
+
+    // the position error's sup-norm against (1 + t)e^{−t}, each whole second
+    let csv = std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv");
+    let rows: Vec<Vec<f64>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().expect("number")).collect())
+        .collect();
+    assert_eq!(rows.len(), 50_001);
+    let e0 = rows[0][1];
+    let mut worst: f64 = 0.0;
+    for second in 1..=10 {
+        let row = &rows[second * 5000];
+        let t = row[0];
+        assert!((t - second as f64).abs() < 1e-9);
+        let theory = (1.0 + t) * (-t).exp();
+        worst = worst.max((row[1] / e0 - theory).abs());
+    }
+    eprintln!("sup-norm of e_p vs (1 + t)e^(-t) e_p(0): worst deviation {worst:.2e} of e_p(0)");
+    assert!(worst < 0.01, "{worst}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
