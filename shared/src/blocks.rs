@@ -1,0 +1,355 @@
+//! The wire contract: the four fixed-size blocks that plant (or any driver), estimator and
+//! controller exchange each tick (ARCHITECTURE.md, "Blocks"). `#[repr(C)]`, `Copy`, plain arrays
+//! only, so iceoryx2 can hand them across processes without copying; the columns mirror
+//! [`RodState`]'s structure of arrays (R entry k is row k/3, column k%3), sized for the largest
+//! grid the configuration accepts. Each block carries a [`Header`] that names its tick, time,
+//! node count and layout, so a peer built for another grid or another version is refused instead
+//! of misread.
+
+use crate::config::MAX_NODES;
+use crate::cosserat::{AppliedLoads, V3};
+use crate::rod_state::RodState;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Columns are sized for the largest grid; a run uses the first `header.nodes` entries and the
+/// rest stay zero.
+pub const CAPACITY: usize = MAX_NODES;
+
+/// Bumped whenever a block's fields change meaning or order (also part of each type name).
+pub const VERSION: u32 = 1;
+
+pub type Column = [f64; CAPACITY];
+
+/// What every block starts with.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("rodloop::Header::v1")]
+pub struct Header {
+    /// The tick this block belongs to (k; its time is k·dt).
+    pub tick: u64,
+    /// k·dt, s.
+    pub time: f64,
+    /// Grid nodes of the run, base included.
+    pub nodes: u32,
+    /// [`VERSION`].
+    pub version: u32,
+    /// [`layout_hash`] of the run's grid: node count, capacity, version and block sizes.
+    pub layout: u64,
+}
+
+/// Noisy positions of every node (what a camera gives), m.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("rodloop::Measurement::v1")]
+pub struct Measurement {
+    pub header: Header,
+    pub y: [Column; 3],
+}
+
+/// The simulator's true state (for evaluation only; a hardware driver does not publish it).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("rodloop::Truth::v1")]
+pub struct Truth {
+    pub header: Header,
+    pub p: [Column; 3],
+    pub r: [Column; 9],
+    pub v: [Column; 3],
+    pub w: [Column; 3],
+}
+
+/// The estimate x̂_k after the update at tick k, with its edge strains q̂ = R̂ᵀp̂_s and
+/// û = (R̂ᵀR̂_s)^∨ (entry j belongs to the edge from node j to j + 1).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("rodloop::Estimate::v1")]
+pub struct Estimate {
+    pub header: Header,
+    pub p: [Column; 3],
+    pub r: [Column; 9],
+    pub v: [Column; 3],
+    pub w: [Column; 3],
+    pub q: [Column; 3],
+    pub u: [Column; 3],
+}
+
+/// The distributed control force f (N/m) and moment l (N·m/m) per node over tick k, as a first
+/// order hold: f(τ) = f + ḟτ for τ in [0, dt) (README, "Known gaps").
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("rodloop::Command::v1")]
+pub struct Command {
+    pub header: Header,
+    pub f: [Column; 3],
+    pub l: [Column; 3],
+    pub f_rate: [Column; 3],
+    pub l_rate: [Column; 3],
+}
+
+/// The layout a run's blocks have: a hash of the version, node count, capacity and every
+/// block's size. Two peers agree on it exactly when they can read each other's blocks.
+pub fn layout_hash(nodes: usize) -> u64 {
+    let mut h = blake3::Hasher::new();
+    h.update(b"rodloop blocks");
+    for x in [
+        VERSION as u64,
+        nodes as u64,
+        CAPACITY as u64,
+        size_of::<Header>() as u64,
+        size_of::<Measurement>() as u64,
+        size_of::<Truth>() as u64,
+        size_of::<Estimate>() as u64,
+        size_of::<Command>() as u64,
+    ] {
+        h.update(&x.to_le_bytes());
+    }
+    let bytes = h.finalize();
+    let mut first = [0u8; 8];
+    first.copy_from_slice(&bytes.as_bytes()[..8]);
+    u64::from_le_bytes(first)
+}
+
+impl Header {
+    pub fn new(tick: u64, dt: f64, nodes: usize) -> Header {
+        Header {
+            tick,
+            time: tick as f64 * dt,
+            nodes: nodes as u32,
+            version: VERSION,
+            layout: layout_hash(nodes),
+        }
+    }
+
+    /// Whether this block fits a run of `nodes` nodes expecting tick `tick`: `Err` says what
+    /// differs.
+    pub fn check(&self, what: &str, tick: u64, nodes: usize) -> Result<(), String> {
+        if self.version != VERSION {
+            return Err(format!(
+                "{what} block of version {}, this build reads version {VERSION}",
+                self.version
+            ));
+        }
+        if self.nodes as usize != nodes || self.layout != layout_hash(nodes) {
+            return Err(format!(
+                "{what} block for {} nodes (layout {:016x}), this run has {nodes} (layout {:016x})",
+                self.nodes,
+                self.layout,
+                layout_hash(nodes)
+            ));
+        }
+        if self.tick != tick {
+            return Err(format!(
+                "{what} block of tick {} where tick {tick} was due: protocol error",
+                self.tick
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn put(dst: &mut [Column], src: &[Vec<f64>]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        d[..s.len()].copy_from_slice(s);
+        d[s.len()..].fill(0.0);
+    }
+}
+
+fn get(dst: &mut [Vec<f64>], src: &[Column]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        let n = d.len();
+        d.copy_from_slice(&s[..n]);
+    }
+}
+
+/// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0)
+/// and digested: its bytes in a fixed order, little-endian, the used entries only.
+pub trait Block: Copy + ZeroCopySend + 'static {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+    /// The columns in their wire order.
+    fn columns(&self) -> impl Iterator<Item = &Column>;
+    /// The block's column count (for the digest's framing).
+    const COLUMNS: usize;
+
+    /// Feeds the header and the first `nodes` entries of every column to `h`.
+    fn digest_into(&self, h: &mut blake3::Hasher, scratch: &mut Vec<u8>) {
+        let head = self.header();
+        let n = head.nodes as usize;
+        scratch.clear();
+        scratch.extend_from_slice(&head.tick.to_le_bytes());
+        scratch.extend_from_slice(&head.time.to_le_bytes());
+        scratch.extend_from_slice(&head.nodes.to_le_bytes());
+        scratch.extend_from_slice(&head.version.to_le_bytes());
+        scratch.extend_from_slice(&head.layout.to_le_bytes());
+        for c in self.columns() {
+            for x in &c[..n.min(CAPACITY)] {
+                scratch.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        h.update(scratch);
+    }
+}
+
+macro_rules! block {
+    ($t:ty, $count:expr, $($field:ident),+) => {
+        impl Block for $t {
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+            fn columns(&self) -> impl Iterator<Item = &Column> {
+                std::iter::empty()$(.chain(self.$field.iter()))+
+            }
+            const COLUMNS: usize = $count;
+        }
+    };
+}
+block!(Measurement, 3, y);
+block!(Truth, 18, p, r, v, w);
+block!(Estimate, 24, p, r, v, w, q, u);
+block!(Command, 12, f, l, f_rate, l_rate);
+
+/// A zeroed block on the heap (the blocks are tens of kB: not for the stack).
+pub fn boxed<B: Block>() -> Box<B> {
+    let layout = std::alloc::Layout::new::<B>();
+    // SAFETY: every block is #[repr(C)] of u64, u32 and f64 fields only, for which the all-zero
+    // bit pattern is a valid value (0 and 0.0); the layout has non-zero size.
+    unsafe {
+        let ptr = std::alloc::alloc_zeroed(layout) as *mut B;
+        if ptr.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        Box::from_raw(ptr)
+    }
+}
+
+impl Measurement {
+    pub fn fill(&mut self, header: Header, y: &[V3]) {
+        self.header = header;
+        for k in 0..3 {
+            for (i, yi) in y.iter().enumerate() {
+                self.y[k][i] = yi[k];
+            }
+            self.y[k][y.len()..].fill(0.0);
+        }
+    }
+
+    pub fn positions(&self, y: &mut [V3]) {
+        for (i, yi) in y.iter_mut().enumerate() {
+            *yi = V3::new(self.y[0][i], self.y[1][i], self.y[2][i]);
+        }
+    }
+}
+
+impl Truth {
+    pub fn fill(&mut self, header: Header, x: &RodState) {
+        self.header = header;
+        put(&mut self.p, &x.p);
+        put(&mut self.r, &x.r);
+        put(&mut self.v, &x.v);
+        put(&mut self.w, &x.w);
+    }
+
+    pub fn state(&self, x: &mut RodState) {
+        get(&mut x.p, &self.p);
+        get(&mut x.r, &self.r);
+        get(&mut x.v, &self.v);
+        get(&mut x.w, &self.w);
+    }
+}
+
+impl Estimate {
+    /// `q`, `u`: the estimate's edge strains, one per edge.
+    pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3]) {
+        self.header = header;
+        put(&mut self.p, &x.p);
+        put(&mut self.r, &x.r);
+        put(&mut self.v, &x.v);
+        put(&mut self.w, &x.w);
+        for k in 0..3 {
+            for j in 0..CAPACITY {
+                self.q[k][j] = q.get(j).map_or(0.0, |v| v[k]);
+                self.u[k][j] = u.get(j).map_or(0.0, |v| v[k]);
+            }
+        }
+    }
+
+    pub fn state(&self, x: &mut RodState) {
+        get(&mut x.p, &self.p);
+        get(&mut x.r, &self.r);
+        get(&mut x.v, &self.v);
+        get(&mut x.w, &self.w);
+    }
+}
+
+impl Command {
+    pub fn fill(&mut self, header: Header, u: &AppliedLoads) {
+        self.header = header;
+        put(&mut self.f, &u.force);
+        put(&mut self.l, &u.moment);
+        put(&mut self.f_rate, &u.force_rate);
+        put(&mut self.l_rate, &u.moment_rate);
+    }
+
+    pub fn loads(&self, u: &mut AppliedLoads) {
+        get(&mut u.force, &self.f);
+        get(&mut u.moment, &self.l);
+        get(&mut u.force_rate, &self.f_rate);
+        get(&mut u.moment_rate, &self.l_rate);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::cosserat::Grid;
+    use crate::so3;
+
+    #[test]
+    fn a_state_survives_the_round_trip_bit_for_bit() {
+        let config = Config::default();
+        let grid = Grid::new(config.rod.length, config.rod.nodes);
+        let mut x = RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::new(0.1, -0.2, 0.3)));
+        for i in 0..x.nodes() {
+            let s = i as f64 * 0.37;
+            x.set_velocity(i, &V3::new(s.sin(), s.cos(), 1.0 / (1.0 + s)));
+            x.set_angular_velocity(i, &V3::new(-s, s * s, std::f64::consts::PI));
+        }
+        let mut t: Box<Truth> = boxed();
+        t.fill(Header::new(7, 2e-4, x.nodes()), &x);
+        let mut back = RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::zeros()));
+        t.state(&mut back);
+        assert_eq!(back, x);
+        assert!(t.header.check("Truth", 7, x.nodes()).is_ok());
+    }
+
+    #[test]
+    fn a_mismatched_block_is_named() {
+        let h = Header::new(3, 2e-4, 21);
+        let e = h.check("Measurement", 3, 41).expect_err("41 ≠ 21 nodes");
+        assert!(e.contains("21 nodes") && e.contains("this run has 41"), "{e}");
+        let e = h.check("Measurement", 4, 21).expect_err("tick 3 ≠ 4");
+        assert!(e.contains("tick 3") && e.contains("protocol error"), "{e}");
+        assert_ne!(layout_hash(21), layout_hash(41));
+    }
+
+    #[test]
+    fn the_digest_sees_every_used_entry_and_only_those() {
+        let mut c: Box<Command> = boxed();
+        c.header = Header::new(0, 2e-4, 5);
+        let digest = |c: &Command| {
+            let mut h = blake3::Hasher::new();
+            c.digest_into(&mut h, &mut Vec::new());
+            h.finalize()
+        };
+        let d0 = digest(&c);
+        c.l_rate[2][4] = 1e-300;
+        let d1 = digest(&c);
+        assert_ne!(d0, d1, "the last used entry of the last column counts");
+        c.l_rate[2][5] = 1.0;
+        assert_eq!(d1, digest(&c), "entries past the grid do not");
+    }
+}
