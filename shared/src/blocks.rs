@@ -330,7 +330,10 @@ mod tests {
     fn a_mismatched_block_is_named() {
         let h = Header::new(3, 2e-4, 21);
         let e = h.check("Measurement", 3, 41).expect_err("41 ≠ 21 nodes");
-        assert!(e.contains("21 nodes") && e.contains("this run has 41"), "{e}");
+        assert!(
+            e.contains("21 nodes") && e.contains("this run has 41"),
+            "{e}"
+        );
         let e = h.check("Measurement", 4, 21).expect_err("tick 3 ≠ 4");
         assert!(e.contains("tick 3") && e.contains("protocol error"), "{e}");
         assert_ne!(layout_hash(21), layout_hash(41));

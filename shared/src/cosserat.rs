@@ -415,6 +415,19 @@ impl AppliedLoads {
         }
     }
 
+    /// No load, no rate.
+    pub fn clear(&mut self) {
+        for c in self
+            .force
+            .iter_mut()
+            .chain(self.moment.iter_mut())
+            .chain(self.force_rate.iter_mut())
+            .chain(self.moment_rate.iter_mut())
+        {
+            c.fill(0.0);
+        }
+    }
+
     pub fn force(&self, i: usize) -> V3 {
         V3::new(self.force[0][i], self.force[1][i], self.force[2][i])
     }

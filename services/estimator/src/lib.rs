@@ -3,3 +3,4 @@
 pub mod covariance;
 pub mod ekf;
 pub mod linearization;
+pub mod role;

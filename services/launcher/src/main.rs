@@ -1,6 +1,7 @@
 //! `rodloop`: the launcher. `run` executes the configured scenario; `bench` measures.
 mod closed_loop;
 mod figures;
+mod record;
 
 use clap::{Parser, Subcommand};
 use rodloop_bench::alloc_count::CountingAllocator;

@@ -1,0 +1,78 @@
+//! The controller role over blocks: the state it is driven by (Estimate_k, or Truth_k when the
+//! run has no estimator) in, Command_k out. The single-process run and the controller process
+//! both call exactly this.
+
+use crate::tracking::{Controller, Gains};
+use crate::trajectory::{ArcTrajectory, Profile, Shape};
+use rodloop_shared::blocks::{Command, Estimate, Header, Truth};
+use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
+
+/// The trajectory the configuration asks for.
+pub fn trajectory(config: &Config) -> ArcTrajectory {
+    let c = &config.control;
+    ArcTrajectory {
+        shape: if c.trajectory == "setpoint" {
+            Shape::Setpoint
+        } else {
+            Shape::Swing
+        },
+        profile: if c.profile == "uniform" {
+            Profile::Uniform
+        } else {
+            Profile::Tapered
+        },
+        length: config.rod.length,
+        amplitude: c.amplitude,
+        phase: c.phase,
+        period: c.period,
+        offset: c.offset,
+    }
+}
+
+/// The configured tracking controller (uniform gains along s).
+pub fn controller(config: &Config) -> Result<Controller, ConfigError> {
+    let c = &config.control;
+    Controller::new(
+        config,
+        trajectory(config),
+        Gains::uniform(config.rod.nodes, c.k_p, c.k_v, c.k_r, c.k_w),
+    )
+}
+
+pub struct ControllerRole {
+    ctl: Controller,
+    x: RodState,
+    u: AppliedLoads,
+    dt: f64,
+}
+
+impl ControllerRole {
+    pub fn new(config: &Config) -> Result<ControllerRole, ConfigError> {
+        let grid = Grid::new(config.rod.length, config.rod.nodes);
+        Ok(ControllerRole {
+            ctl: controller(config)?,
+            x: RodState::straight(&grid, &V3::zeros(), &nalgebra::Matrix3::identity()),
+            u: AppliedLoads::zeros(config.rod.nodes),
+            dt: config.sim.dt,
+        })
+    }
+
+    /// u_k = law(x̂_k, ref(t_k)), eqs. (11), (16), (17).
+    pub fn command(&mut self, estimate: &Estimate, out: &mut Command) {
+        estimate.state(&mut self.x);
+        self.finish(estimate.header.tick, out);
+    }
+
+    /// u_k = law(x_k, ref(t_k)) on the true state (a run without estimator).
+    pub fn command_from_truth(&mut self, truth: &Truth, out: &mut Command) {
+        truth.state(&mut self.x);
+        self.finish(truth.header.tick, out);
+    }
+
+    fn finish(&mut self, tick: u64, out: &mut Command) {
+        let header = Header::new(tick, self.dt, self.x.nodes());
+        self.ctl.step(&self.x, header.time, &mut self.u);
+        out.fill(header, &self.u);
+    }
+}

@@ -1,0 +1,78 @@
+//! The estimator role over blocks: Measurement_k in, Estimate_k out (the update), then
+//! Command_k in (the prediction to k + 1). The single-process run and the estimator process both
+//! call exactly this.
+
+use crate::covariance::CovarianceError;
+use crate::ekf::{Ekf, FilterSettings};
+use rodloop_plant::simulator::Simulator;
+use rodloop_shared::blocks::{Command, Estimate, Header, Measurement};
+use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::cosserat::{AppliedLoads, V3};
+
+/// The filter settings a configuration asks for.
+pub fn settings(config: &Config) -> FilterSettings {
+    let e = &config.estimator;
+    FilterSettings {
+        measurement_variance: config.sensor.noise_cov,
+        process_noise: (e.process_noise_v, e.process_noise_w),
+        initial_std: [
+            e.initial_std_p,
+            e.initial_std_eta,
+            e.initial_std_v,
+            e.initial_std_w,
+        ],
+    }
+}
+
+pub struct EstimatorRole {
+    ekf: Ekf,
+    y: Vec<V3>,
+    u: AppliedLoads,
+    q: Vec<V3>,
+    curvature: Vec<V3>,
+    dt: f64,
+}
+
+impl EstimatorRole {
+    /// The estimate starts at the configured arm's initial state (undeformed and at rest, known
+    /// precisely: paper, section V) with the configured uncertainty.
+    pub fn new(config: &Config) -> Result<EstimatorRole, ConfigError> {
+        let initial = Simulator::new(config)?.state().clone();
+        let n = config.rod.nodes;
+        Ok(EstimatorRole {
+            ekf: Ekf::new(config, initial, settings(config))?,
+            y: vec![V3::zeros(); n],
+            u: AppliedLoads::zeros(n),
+            q: vec![V3::zeros(); n - 1],
+            curvature: vec![V3::zeros(); n - 1],
+            dt: config.sim.dt,
+        })
+    }
+
+    pub fn ekf(&self) -> &Ekf {
+        &self.ekf
+    }
+
+    /// x̂_k = x̂⁻_k ⊕ K_k(y_k − p̂⁻_k), written to `out` with its strains.
+    pub fn update(
+        &mut self,
+        measurement: &Measurement,
+        out: &mut Estimate,
+    ) -> Result<(), CovarianceError> {
+        measurement.positions(&mut self.y);
+        self.ekf.update(&self.y)?;
+        self.ekf.strains(&mut self.q, &mut self.curvature);
+        let header = Header::new(measurement.header.tick, self.dt, self.y.len());
+        out.fill(header, self.ekf.estimate(), &self.q, &self.curvature);
+        Ok(())
+    }
+
+    /// x̂⁻_{k+1} = step(x̂_k, u_k); `None`: no controller, no loads.
+    pub fn predict(&mut self, command: Option<&Command>) {
+        match command {
+            Some(c) => c.loads(&mut self.u),
+            None => self.u.clear(),
+        }
+        self.ekf.predict(&self.u);
+    }
+}

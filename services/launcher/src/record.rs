@@ -1,0 +1,321 @@
+//! The run record, fed block by block in tick order — by the single-process loop directly and, in
+//! a multi-process run, by the launcher's read-only subscriptions — so both modes produce the same
+//! files from the same blocks: `errors.csv`, `tip.csv`, the figures, and the digest of every
+//! block of every topic that proves two runs identical.
+
+use crate::figures::{self, Snapshot};
+use rodloop_controller::role::{controller, trajectory};
+use rodloop_controller::tracking::{Controller, SupErrors};
+use rodloop_controller::trajectory::ArcTrajectory;
+use rodloop_plant::scenario::{
+    energy_json, integrator_json, write_json, RunError, RunReport, Staged,
+};
+use rodloop_plant::simulator::{Energy, Simulator};
+use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::RodState;
+use rodloop_shared::so3;
+use serde_json::json;
+use std::io::Write;
+use std::path::Path;
+
+/// Estimation errors are summarized from this time on (the filter's transient is excluded).
+pub const SETTLED_AFTER_S: f64 = 0.5;
+
+/// The topics in digest order.
+pub const TOPICS: [&str; 4] = ["measurement", "truth", "estimate", "command"];
+
+fn sup_json(e: &SupErrors) -> serde_json::Value {
+    json!({ "p": e.p, "R": e.r, "v": e.v, "w": e.w })
+}
+
+/// Sup-norms over the nodes of the estimation errors of `x̂` against the truth `x`.
+fn estimation_errors(estimate: &RodState, truth: &RodState) -> SupErrors {
+    let mut e = SupErrors::default();
+    for i in 0..truth.nodes() {
+        e.p = e.p.max((estimate.position(i) - truth.position(i)).norm());
+        e.r = e.r.max(so3::angle(
+            &(estimate.rotation(i).transpose() * truth.rotation(i)),
+        ));
+        e.v = e.v.max((estimate.velocity(i) - truth.velocity(i)).norm());
+        e.w =
+            e.w.max((estimate.angular_velocity(i) - truth.angular_velocity(i)).norm());
+    }
+    e
+}
+
+fn max_errors(a: &mut SupErrors, b: &SupErrors) {
+    a.p = a.p.max(b.p);
+    a.r = a.r.max(b.r);
+    a.v = a.v.max(b.v);
+    a.w = a.w.max(b.w);
+}
+
+/// Per-topic digests of every block in tick order, and one over all of them.
+pub struct Digests {
+    hashers: [blake3::Hasher; 4],
+    blocks: [u64; 4],
+    scratch: Vec<u8>,
+}
+
+impl Default for Digests {
+    fn default() -> Self {
+        Digests {
+            hashers: std::array::from_fn(|_| blake3::Hasher::new()),
+            blocks: [0; 4],
+            scratch: Vec::new(),
+        }
+    }
+}
+
+impl Digests {
+    pub fn absorb<B: Block>(&mut self, topic: usize, block: &B) {
+        block.digest_into(&mut self.hashers[topic], &mut self.scratch);
+        self.blocks[topic] += 1;
+    }
+
+    /// (the digest over all topics, per-topic {digest, blocks}).
+    pub fn json(&self) -> (String, serde_json::Value) {
+        let mut all = blake3::Hasher::new();
+        let mut per = serde_json::Map::new();
+        for (k, name) in TOPICS.iter().enumerate() {
+            let d = self.hashers[k].finalize();
+            all.update(d.as_bytes());
+            per.insert(
+                name.to_string(),
+                json!({ "digest": d.to_hex().to_string(), "blocks": self.blocks[k] }),
+            );
+        }
+        (all.finalize().to_hex().to_string(), per.into())
+    }
+}
+
+pub struct Recorder {
+    config: Config,
+    tr: ArcTrajectory,
+    tracker: Option<Controller>,
+    /// The model for energies and the tip (its state is loaded from the truth blocks).
+    model: Simulator,
+    truth: RodState,
+    estimate: RodState,
+    tip: Staged,
+    errors: Staged,
+    series: figures::Series,
+    snapshots: Vec<Snapshot>,
+    next_snapshot: u64,
+    initial: SupErrors,
+    last: SupErrors,
+    max_estimation: SupErrors,
+    energy0: Option<Energy>,
+    digests: Digests,
+    ticks_seen: u64,
+}
+
+impl Recorder {
+    pub fn create(config: &Config, out: &Path) -> Result<Recorder, RunError> {
+        let model = Simulator::new(config)?;
+        let tracker = if config.control.enabled {
+            Some(controller(config)?)
+        } else {
+            None
+        };
+        std::fs::create_dir_all(out).map_err(|err| RunError::Output {
+            path: out.to_path_buf(),
+            reason: format!("cannot create it: {err}"),
+        })?;
+        let mut tip = Staged::create(out, "tip.csv")?;
+        let mut errors = match Staged::create(out, "errors.csv") {
+            Ok(e) => e,
+            Err(err) => {
+                tip.discard();
+                return Err(err);
+            }
+        };
+        if let Err(err) = writeln!(tip.writer, "t,x,y,z").map_err(|err| tip.io_error(err)) {
+            tip.discard();
+            errors.discard();
+            return Err(err);
+        }
+        if let Err(err) = writeln!(errors.writer, "t,e_p,e_R,e_v,e_w,eps_p,eps_R,eps_v,eps_w")
+            .map_err(|err| errors.io_error(err))
+        {
+            tip.discard();
+            errors.discard();
+            return Err(err);
+        }
+        let state = model.state().clone();
+        Ok(Recorder {
+            config: config.clone(),
+            tr: trajectory(config),
+            tracker,
+            truth: state.clone(),
+            estimate: state,
+            model,
+            tip,
+            errors,
+            series: figures::Series::with_capacity(config.ticks() as usize + 1),
+            snapshots: Vec::new(),
+            next_snapshot: 0,
+            initial: SupErrors::default(),
+            last: SupErrors::default(),
+            max_estimation: SupErrors::default(),
+            energy0: None,
+            digests: Digests::default(),
+            ticks_seen: 0,
+        })
+    }
+
+    /// One tick's blocks: Measurement_k, Truth_k, Estimate_k (if the run has an estimator) and
+    /// Command_k (if it has a controller and k is not the last tick).
+    pub fn record(
+        &mut self,
+        measurement: &Measurement,
+        truth: &Truth,
+        estimate: Option<&Estimate>,
+        command: Option<&Command>,
+    ) -> Result<(), RunError> {
+        self.digests.absorb(0, measurement);
+        self.digests.absorb(1, truth);
+        if let Some(e) = estimate {
+            self.digests.absorb(2, e);
+        }
+        if let Some(c) = command {
+            self.digests.absorb(3, c);
+        }
+        let k = truth.header.tick;
+        let t = truth.header.time;
+        truth.state(&mut self.truth);
+        if self.energy0.is_none() {
+            self.model.load_state(&self.truth);
+            self.energy0 = Some(self.model.energy());
+        }
+        let tracking = self
+            .tracker
+            .as_ref()
+            .map_or(SupErrors::default(), |ctl| ctl.errors(&self.truth, t));
+        let estimation = match estimate {
+            Some(e) => {
+                e.state(&mut self.estimate);
+                estimation_errors(&self.estimate, &self.truth)
+            }
+            None => SupErrors::default(),
+        };
+        if k == 0 {
+            self.initial = tracking;
+        }
+        self.last = tracking;
+        if t >= SETTLED_AFTER_S {
+            max_errors(&mut self.max_estimation, &estimation);
+        }
+        writeln!(
+            self.errors.writer,
+            "{t},{},{},{},{},{},{},{},{}",
+            tracking.p,
+            tracking.r,
+            tracking.v,
+            tracking.w,
+            estimation.p,
+            estimation.r,
+            estimation.v,
+            estimation.w
+        )
+        .map_err(|err| self.errors.io_error(err))?;
+        self.series.push(t, &tracking, &estimation);
+        if k % self.config.output.tip_every == 0 {
+            let p = self.truth.position(self.truth.nodes() - 1);
+            writeln!(self.tip.writer, "{t},{},{},{}", p.x, p.y, p.z)
+                .map_err(|err| self.tip.io_error(err))?;
+        }
+        // seven snapshots, the run's start, end and five between (a sixth of the run apart: not
+        // a multiple of a typical swing period)
+        let ticks = self.config.ticks();
+        let snapshot_at = |j: u64| (j * ticks) / 6;
+        if k == snapshot_at(self.next_snapshot) {
+            self.snapshots
+                .push(Snapshot::take(t, &self.truth, &self.tr, self.model.model()));
+            // a run shorter than six ticks has coinciding snapshot times: take each once
+            while self.next_snapshot <= 6 && snapshot_at(self.next_snapshot) <= k {
+                self.next_snapshot += 1;
+            }
+        }
+        self.ticks_seen = k;
+        Ok(())
+    }
+
+    /// Nothing half-written stays behind.
+    pub fn discard(self) {
+        self.tip.discard();
+        self.errors.discard();
+    }
+
+    /// Commits the files and writes the figures and `summary.json`, with `extra` keys merged in.
+    pub fn finish(
+        mut self,
+        out: &Path,
+        wall: f64,
+        extra: serde_json::Value,
+    ) -> Result<RunReport, RunError> {
+        self.tip.commit()?;
+        self.errors.commit()?;
+        let (controller, estimator) = (self.config.control.enabled, self.config.estimator.enabled);
+        figures::errors_svg(&out.join("errors.svg"), &self.series, controller, estimator).map_err(
+            |reason| RunError::Output {
+                path: out.join("errors.svg"),
+                reason,
+            },
+        )?;
+        figures::tracking_svg(&out.join("tracking.svg"), &self.snapshots).map_err(|reason| {
+            RunError::Output {
+                path: out.join("tracking.svg"),
+                reason,
+            }
+        })?;
+        self.model.load_state(&self.truth);
+        let final_tip = self.model.tip();
+        let final_time = self.ticks_seen as f64 * self.config.sim.dt;
+        let (digest, digests) = self.digests.json();
+        let energy0 = self.energy0.unwrap_or_else(|| self.model.energy());
+        let mut summary = json!({
+            "config": self.config,
+            "ticks": self.ticks_seen,
+            "dt": self.config.sim.dt,
+            "final_time": final_time,
+            "wall_time_s": wall,
+            "realtime_factor": final_time / wall,
+            "final_tip_position": [final_tip.x, final_tip.y, final_tip.z],
+            "tip_csv": { "every_ticks": self.config.output.tip_every },
+            "measurement_noise": {
+                "reading": "the paper's N(0, 0.02 I) read as a covariance: per-axis variance sensor.noise_cov",
+                "variance_m2": self.config.sensor.noise_cov,
+                "std_m": self.config.sensor.noise_cov.sqrt(),
+            },
+            "roles": { "controller": controller, "estimator": estimator },
+            "initial_tracking_error": sup_json(&self.initial),
+            "final_tracking_error": sup_json(&self.last),
+            "max_estimation_error": sup_json(&self.max_estimation),
+            "max_estimation_error_after_s": SETTLED_AFTER_S,
+            "integrator": integrator_json(self.model.bound()),
+            "energy_initial": energy_json(&energy0),
+            "energy_final": energy_json(&self.model.energy()),
+            "digest": digest,
+            "digests": digests,
+        });
+        if let (Some(map), serde_json::Value::Object(more)) = (summary.as_object_mut(), extra) {
+            map.extend(more);
+        }
+        write_json(out, "summary.json", &summary)?;
+        Ok(RunReport {
+            out_dir: out.to_path_buf(),
+            files: vec![
+                "summary.json",
+                "tip.csv",
+                "errors.csv",
+                "errors.svg",
+                "tracking.svg",
+            ],
+            ticks: self.ticks_seen,
+            wall_time_s: wall,
+            final_tip: [final_tip.x, final_tip.y, final_tip.z],
+        })
+    }
+}
