@@ -221,7 +221,7 @@ impl Recorder {
         )
         .map_err(|err| self.errors.io_error(err))?;
         self.series.push(t, &tracking, &estimation);
-        if k % self.config.output.tip_every == 0 {
+        if k.is_multiple_of(self.config.output.tip_every) {
             let p = self.truth.position(self.truth.nodes() - 1);
             writeln!(self.tip.writer, "{t},{},{},{}", p.x, p.y, p.z)
                 .map_err(|err| self.tip.io_error(err))?;
