@@ -453,6 +453,7 @@ fn set_key(
         }
         (toml::Value::Integer(_), v @ toml::Value::Integer(_)) => v,
         (toml::Value::Boolean(_), v @ toml::Value::Boolean(_)) => v,
+        (toml::Value::String(_), v @ toml::Value::String(_)) => v,
         (toml::Value::Array(d), toml::Value::Array(a)) => {
             if a.len() != d.len() {
                 return Err(ConfigError::new(
@@ -514,6 +515,19 @@ mod tests {
         let ds = c.rod.length / (c.rod.nodes as f64 - 1.0);
         assert!((ds - 0.025).abs() < 1e-15);
         assert_eq!(c.ticks(), 50_000);
+    }
+
+    #[test]
+    fn string_keys_are_read_from_sets_and_a_written_config_reads_back_equal() {
+        let c = sets(&["control.profile=uniform", "control.trajectory=setpoint"]).expect("valid");
+        assert_eq!(c.control.profile, "uniform");
+        assert_eq!(c.control.trajectory, "setpoint");
+        // what the launcher hands its role processes: the config written as TOML, read back
+        let path = std::env::temp_dir().join(format!("rodloop-config-{}.toml", std::process::id()));
+        std::fs::write(&path, toml::to_string(&c).expect("serializes")).expect("written");
+        let back = Config::load(Some(&path), &[]).expect("reads back");
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(back, c);
     }
 
     #[test]

@@ -7,3 +7,4 @@ pub mod dual;
 pub mod lanes;
 pub mod rod_state;
 pub mod so3;
+pub mod transport;

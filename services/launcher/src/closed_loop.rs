@@ -49,7 +49,8 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let start = Instant::now();
     let result = (|| {
         for k in 0..=ticks {
-            driver.observe(&mut m, &mut t);
+            driver.measure(&mut m);
+            driver.truth(&mut t);
             if let Some(est) = estimator.as_mut() {
                 est.update(&m, &mut e).map_err(|err| RunError::Role {
                     role: "estimator",

@@ -1,6 +1,7 @@
 //! `rodloop`: the launcher. `run` executes the configured scenario; `bench` measures.
 mod closed_loop;
 mod figures;
+mod multi;
 mod record;
 
 use clap::{Parser, Subcommand};
@@ -26,15 +27,32 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the configured scenario — by default the tracking controller on the simulated arm
-    /// with true-state feedback (the estimator joins with `--set estimator.enabled=true`) — and
-    /// write summary.json, tip.csv, errors.csv, errors.svg and tracking.svg to the output folder.
-    Run(RunArgs),
+    /// Run the configured scenario — by default the paper's: the tracking controller driven by
+    /// the EKF's estimate from noisy positions, plant, estimator and controller as three
+    /// processes over iceoryx2 — and write summary.json, tip.csv, errors.csv, errors.svg and
+    /// tracking.svg to the output folder.
+    Run(LaunchArgs),
     /// Benchmarks on a pinned core.
     Bench {
         #[command(subcommand)]
         which: BenchCmd,
     },
+}
+
+#[derive(clap::Args)]
+struct LaunchArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// multi: plant, estimator and controller as three processes in lockstep; single: the same
+    /// steps in this process. Both give bit-identical blocks (summary.json `digest`).
+    #[arg(long, value_enum, default_value_t = Mode::Multi)]
+    mode: Mode,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Mode {
+    Multi,
+    Single,
 }
 
 #[derive(Subcommand)]
@@ -46,7 +64,13 @@ enum BenchCmd {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
-        Cmd::Run(args) => execute_with(&args, closed_loop::run),
+        Cmd::Run(args) => execute_with(
+            &args.run,
+            match args.mode {
+                Mode::Multi => multi::run,
+                Mode::Single => closed_loop::run,
+            },
+        ),
         Cmd::Bench {
             which: BenchCmd::Sim(args),
         } => match rodloop_bench::sim::run(&args) {

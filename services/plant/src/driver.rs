@@ -42,12 +42,19 @@ impl SimDriver {
         &self.sim
     }
 
-    /// Measurement_k and Truth_k of the current tick k.
-    pub fn observe(&mut self, measurement: &mut Measurement, truth: &mut Truth) {
+    /// Measurement_k of the current tick k (draws the tick's sensor noise: call once per tick).
+    pub fn measure(&mut self, measurement: &mut Measurement) {
         let header = Header::new(self.tick, self.dt, self.y.len());
         self.sensor.measure(self.sim.state(), &mut self.y);
         measurement.fill(header, &self.y);
-        truth.fill(header, self.sim.state());
+    }
+
+    /// Truth_k of the current tick k.
+    pub fn truth(&self, truth: &mut Truth) {
+        truth.fill(
+            Header::new(self.tick, self.dt, self.y.len()),
+            self.sim.state(),
+        );
     }
 
     /// x_{k+1} = step(x_k, u_k); `None` applies no loads (no controller in the run).

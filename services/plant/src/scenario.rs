@@ -34,6 +34,9 @@ pub enum RunError {
         tick: u64,
         reason: String,
     },
+    /// A multi-process run could not start, or a peer process failed or went silent.
+    #[error("{0}")]
+    Process(String),
 }
 
 impl RunError {
@@ -41,7 +44,7 @@ impl RunError {
     pub fn exit_code(&self) -> i32 {
         match self {
             RunError::Config(_) | RunError::Output { .. } => 2,
-            RunError::Diverged { .. } | RunError::Role { .. } => 1,
+            RunError::Diverged { .. } | RunError::Role { .. } | RunError::Process(_) => 1,
         }
     }
 }

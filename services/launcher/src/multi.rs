@@ -1,0 +1,244 @@
+//! `--mode multi`: the run as three processes — driver (the simulator, or the executable
+//! `[services] driver` names), estimator, controller — exchanging blocks over iceoryx2 in
+//! lockstep, started and watched by the launcher, which subscribes to every topic read-only and
+//! records the run from what it receives: the same blocks, the same [`Recorder`], the same files
+//! as `--mode single`.
+
+use crate::closed_loop::progress;
+use crate::record::Recorder;
+use rodloop_launcher::process::PEER_TIMEOUT;
+use rodloop_plant::scenario::{RunError, RunReport};
+use rodloop_shared::config::Config;
+use rodloop_shared::transport::{self, Topics, TransportError};
+use serde_json::json;
+use std::cell::RefCell;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A started role process.
+struct Peer {
+    role: &'static str,
+    child: Child,
+}
+
+/// The role processes of a run; dropping it kills whatever still runs.
+struct Peers(Vec<Peer>);
+
+impl Peers {
+    /// `Some(why)` once a peer has exited with a failure (its one error line, if it left one).
+    fn failed(&mut self) -> Option<String> {
+        for p in &mut self.0 {
+            if let Ok(Some(status)) = p.child.try_wait() {
+                if !status.success() {
+                    let mut err = String::new();
+                    if let Some(mut e) = p.child.stderr.take() {
+                        let _ = e.read_to_string(&mut err);
+                    }
+                    let line = err.lines().last().unwrap_or("").trim().to_string();
+                    return Some(if line.is_empty() {
+                        format!("the {} process ended ({status})", p.role)
+                    } else {
+                        line
+                    });
+                }
+            }
+        }
+        None
+    }
+
+    /// Waits up to `timeout` for every peer to end; all must succeed.
+    fn join(&mut self, timeout: Duration) -> Result<(), String> {
+        let start = Instant::now();
+        for p in &mut self.0 {
+            loop {
+                match p.child.try_wait() {
+                    Ok(Some(s)) if s.success() => break,
+                    Ok(Some(s)) => {
+                        let mut err = String::new();
+                        if let Some(mut e) = p.child.stderr.take() {
+                            let _ = e.read_to_string(&mut err);
+                        }
+                        return Err(err
+                            .lines()
+                            .last()
+                            .map(str::to_string)
+                            .unwrap_or_else(|| format!("the {} process ended ({s})", p.role)));
+                    }
+                    Ok(None) if start.elapsed() < timeout => {
+                        std::thread::sleep(Duration::from_millis(2))
+                    }
+                    Ok(None) => return Err(format!("the {} process did not end", p.role)),
+                    Err(e) => return Err(format!("the {} process: {e}", p.role)),
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Peers {
+    fn drop(&mut self) {
+        for p in &mut self.0 {
+            if let Ok(None) = p.child.try_wait() {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+            }
+        }
+    }
+}
+
+/// A per-run iceoryx2 prefix: short (the event socket path must stay under the Unix limit) and
+/// unique among concurrent runs on this machine.
+fn run_prefix() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos());
+    format!("rl{}_{:x}_", std::process::id(), nanos)
+}
+
+/// The executable of a role: next to this one (cargo puts a workspace's binaries together).
+fn sibling(name: &str) -> Result<PathBuf, RunError> {
+    let exe = std::env::current_exe()
+        .map_err(|e| RunError::Process(format!("cannot find this executable: {e}")))?;
+    let path = exe.with_file_name(name);
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(RunError::Process(format!(
+            "the role executable `{}` is missing (build the workspace: `cargo build --release -p rodloop-launcher`)",
+            path.display()
+        )))
+    }
+}
+
+fn spawn(
+    role: &'static str,
+    exe: &Path,
+    config_file: &Path,
+    prefix: &str,
+    core: usize,
+) -> Result<Peer, RunError> {
+    let child = Command::new(exe)
+        .arg("--config")
+        .arg(config_file)
+        .arg("--prefix")
+        .arg(prefix)
+        .arg("--core")
+        .arg(core.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.display())))?;
+    Ok(Peer { role, child })
+}
+
+fn transport(e: TransportError) -> RunError {
+    RunError::Process(e.to_string())
+}
+
+pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+    let prefix = run_prefix();
+    let result = run_with_prefix(config, out, &prefix);
+    transport::remove_leftovers(&prefix);
+    result
+}
+
+fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunReport, RunError> {
+    let (estimating, controlling) = (config.estimator.enabled, config.control.enabled);
+    let mut rec = Recorder::create(config, out)?;
+    let result = (|| {
+        // the run's configuration, as the roles read it
+        let config_file = out.join("config.toml");
+        let text = toml::to_string(config)
+            .map_err(|e| RunError::Process(format!("cannot write the configuration: {e}")))?;
+        std::fs::write(&config_file, text).map_err(|e| RunError::Output {
+            path: config_file.clone(),
+            reason: e.to_string(),
+        })?;
+        let node = transport::node(prefix, "launcher").map_err(transport)?;
+        let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
+        // subscribe before any role starts, so the startup barriers count the recorder
+        let measurements = topics.measurement.subscriber().map_err(transport)?;
+        let truths = topics.truth.subscriber().map_err(transport)?;
+        let estimates = match estimating {
+            true => Some(topics.estimate.subscriber().map_err(transport)?),
+            false => None,
+        };
+        let commands = match controlling {
+            true => Some(topics.command.subscriber().map_err(transport)?),
+            false => None,
+        };
+        // the critical path on core 0 (driver, estimator's update, controller)
+        let mut peers = vec![spawn(
+            "plant",
+            &sibling("rodloop-plantd")?,
+            &config_file,
+            prefix,
+            0,
+        )?];
+        if estimating {
+            peers.push(spawn(
+                "estimator",
+                &sibling("rodloop-estimatord")?,
+                &config_file,
+                prefix,
+                0,
+            )?);
+        }
+        if controlling {
+            peers.push(spawn(
+                "controller",
+                &sibling("rodloop-controllerd")?,
+                &config_file,
+                prefix,
+                0,
+            )?);
+        }
+        let peers = RefCell::new(Peers(peers));
+        let stop = || peers.borrow_mut().failed();
+        let ticks = config.ticks();
+        let bar = progress(config);
+        let start = Instant::now();
+        let loop_result = (|| {
+            for k in 0..=ticks {
+                let m = measurements
+                    .next(k, PEER_TIMEOUT, &stop)
+                    .map_err(transport)?;
+                let t = truths.next(k, PEER_TIMEOUT, &stop).map_err(transport)?;
+                let e = match &estimates {
+                    Some(r) => Some(r.next(k, PEER_TIMEOUT, &stop).map_err(transport)?),
+                    None => None,
+                };
+                let c = match (&commands, k < ticks) {
+                    (Some(r), true) => Some(r.next(k, PEER_TIMEOUT, &stop).map_err(transport)?),
+                    _ => None,
+                };
+                rec.record(&m, &t, e.as_deref(), c.as_deref())?;
+                if let (Some(bar), true) = (&bar, k % 500 == 0) {
+                    bar.set_position(k);
+                }
+            }
+            Ok::<(), RunError>(())
+        })();
+        if let Some(bar) = bar {
+            bar.finish_and_clear();
+        }
+        loop_result?;
+        let wall = start.elapsed().as_secs_f64();
+        peers
+            .borrow_mut()
+            .join(Duration::from_secs(10))
+            .map_err(RunError::Process)?;
+        Ok(wall)
+    })();
+    match result {
+        Ok(wall) => rec.finish(out, wall, json!({ "mode": "multi", "prefix": prefix })),
+        Err(e) => {
+            rec.discard();
+            Err(e)
+        }
+    }
+}

@@ -1,0 +1,144 @@
+//! Determinism across processes (ARCHITECTURE.md, "Determinism"): the same config and seed give
+//! bit-identical blocks whether plant, estimator and controller run as three processes over
+//! iceoryx2 or in one process, and on every repeat — proved by the digest over every block of
+//! every topic that `summary.json` records. And a role process that fails is reported by the
+//! launcher in one line, with nothing half-written.
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rodloop-modes-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn run(out: &Path, args: &[&str]) -> serde_json::Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .arg("run")
+        .args(args)
+        .args(["--out", out.to_str().expect("utf-8")])
+        .output()
+        .expect("rodloop starts");
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let text = std::fs::read_to_string(out.join("summary.json")).expect("summary");
+    serde_json::from_str(&text).expect("JSON")
+}
+
+#[test]
+fn multi_equals_single_equals_multi_again() {
+    let dir = scratch("det");
+    // 0.2 s of the paper scenario: 1001 ticks, every topic, the estimator in the loop
+    let short = ["--set", "sim.duration=0.2"];
+    let multi = |name: &str| {
+        let mut args = vec!["--mode", "multi"];
+        args.extend(short);
+        run(&dir.join(name), &args)
+    };
+    let a = multi("a");
+    let mut single_args = vec!["--mode", "single"];
+    single_args.extend(short);
+    let s = run(&dir.join("s"), &single_args);
+    let b = multi("b");
+    assert_eq!(a["mode"], "multi");
+    assert_eq!(s["mode"], "single");
+    for topic in ["measurement", "truth", "estimate", "command"] {
+        let blocks = a["digests"][topic]["blocks"].as_u64().expect("count");
+        assert_eq!(
+            blocks,
+            if topic == "command" { 1000 } else { 1001 },
+            "{topic}"
+        );
+        assert_eq!(
+            a["digests"][topic], s["digests"][topic],
+            "{topic}: multi vs single"
+        );
+        assert_eq!(
+            a["digests"][topic], b["digests"][topic],
+            "{topic}: multi vs multi"
+        );
+    }
+    assert_eq!(a["digest"], s["digest"]);
+    assert_eq!(a["digest"], b["digest"]);
+    // the files drawn from the blocks agree too
+    for f in ["errors.csv", "tip.csv"] {
+        let read = |d: &str| std::fs::read(dir.join(d).join(f)).expect("file");
+        assert_eq!(read("a"), read("s"), "{f}");
+    }
+    // a different seed is a different run: the digest can tell
+    let mut other = vec!["--mode", "multi", "--set", "sim.seed=1"];
+    other.extend(short);
+    let c = run(&dir.join("c"), &other);
+    assert_ne!(c["digests"]["measurement"], a["digests"]["measurement"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn roles_switch_off_in_both_modes_alike() {
+    let dir = scratch("roles");
+    for (name, set) in [
+        ("truth-fed", "estimator.enabled=false"),
+        ("no-control", "control.enabled=false"),
+    ] {
+        let args =
+            |mode: &'static str| vec!["--mode", mode, "--set", "sim.duration=0.05", "--set", set];
+        let m = run(&dir.join(format!("{name}-m")), &args("multi"));
+        let s = run(&dir.join(format!("{name}-s")), &args("single"));
+        assert_eq!(m["digest"], s["digest"], "{name}");
+        let expect_blocks = |topic: &str, n: u64| {
+            assert_eq!(
+                m["digests"][topic]["blocks"].as_u64(),
+                Some(n),
+                "{name}: {topic}"
+            );
+        };
+        if name == "truth-fed" {
+            expect_blocks("estimate", 0);
+            expect_blocks("command", 250);
+        } else {
+            expect_blocks("estimate", 251);
+            expect_blocks("command", 0);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_failing_role_is_one_line_and_nothing_is_left() {
+    let dir = scratch("fail");
+    // the filter cannot survive this swing (README, "where the estimator's limits are"): the
+    // estimator process fails mid-run and the launcher reports its line
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args([
+            "run",
+            "--set",
+            "control.amplitude=2",
+            "--set",
+            "control.offset=1",
+            "--set",
+            "control.phase=0",
+            "--set",
+            "sim.duration=0.5",
+            "--out",
+            dir.to_str().expect("utf-8"),
+        ])
+        .output()
+        .expect("rodloop starts");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("estimator: error: tick"), "{err}");
+    for f in [
+        "summary.json",
+        "errors.csv",
+        "tip.csv",
+        "errors.csv.tmp",
+        "tip.csv.tmp",
+    ] {
+        assert!(!dir.join(f).exists(), "{f} left behind");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,413 @@
+//! The transport every peer of a run shares (ARCHITECTURE.md, "The tick"): iceoryx2
+//! publish–subscribe services for the four block topics, each with an event service whose
+//! notifications are only wake-ups (the data travels in the samples), opened with the same
+//! settings by every peer through [`Topic::open`], under a per-run prefix so that runs and
+//! parallel tests never meet.
+//!
+//! Waiting is a short spin on the subscriber, then a blocking wait on the event with a deadline,
+//! then another look — never "wait for the notification" alone, which deadlocks when the sample
+//! came in on the fast path and its notification was already consumed (API-NOTES.md).
+
+use crate::blocks::{layout_hash, Block, Command, Estimate, Measurement, Truth, VERSION};
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use std::time::{Duration, Instant};
+
+pub type Ipc = ipc::Service;
+
+/// Samples a subscriber can hold before its publisher waits (backpressure: nothing is dropped,
+/// so the launcher's recorder may lag the loop without losing a block).
+const BUFFER: usize = 256;
+/// Peers per topic: one publisher; the loop's consumers and the recorder subscribe.
+const MAX_SUBSCRIBERS: usize = 4;
+/// Spins on the subscriber before the blocking wait: the critical path is not slowed by
+/// sleeping when the peer answers within microseconds.
+const SPINS: u32 = 2_000;
+/// How long one blocking wait lasts before the caller's checks run again.
+const WAIT_SLICE: Duration = Duration::from_millis(20);
+
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    #[error("iceoryx2: {what}: {reason}")]
+    Ipc { what: String, reason: String },
+    #[error("service `{service}` is for another run: it carries {theirs}, this peer {ours}")]
+    Mismatch {
+        service: String,
+        theirs: String,
+        ours: String,
+    },
+    #[error("{0}")]
+    Protocol(String),
+    #[error("no {what} for {seconds:.1} s (tick {tick} due): {peer} is gone or stuck")]
+    Silent {
+        what: &'static str,
+        tick: u64,
+        seconds: f64,
+        peer: &'static str,
+    },
+    #[error("{0}")]
+    Stopped(String),
+}
+
+/// Role processes report errors as one line of text.
+impl From<TransportError> for String {
+    fn from(e: TransportError) -> String {
+        e.to_string()
+    }
+}
+
+fn ipc_err(what: impl Into<String>, e: impl std::fmt::Debug) -> TransportError {
+    TransportError::Ipc {
+        what: what.into(),
+        reason: format!("{e:?}"),
+    }
+}
+
+/// The topics of the contract, their service names and the role that publishes each.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TopicName {
+    Measurement,
+    Truth,
+    Estimate,
+    Command,
+}
+
+impl TopicName {
+    pub fn service(self) -> &'static str {
+        match self {
+            TopicName::Measurement => "rodloop/measurement",
+            TopicName::Truth => "rodloop/truth",
+            TopicName::Estimate => "rodloop/estimate",
+            TopicName::Command => "rodloop/command",
+        }
+    }
+
+    pub fn block(self) -> &'static str {
+        match self {
+            TopicName::Measurement => "Measurement",
+            TopicName::Truth => "Truth",
+            TopicName::Estimate => "Estimate",
+            TopicName::Command => "Command",
+        }
+    }
+
+    pub fn publisher(self) -> &'static str {
+        match self {
+            TopicName::Measurement | TopicName::Truth => "the driver",
+            TopicName::Estimate => "the estimator",
+            TopicName::Command => "the controller",
+        }
+    }
+}
+
+/// A node of the run `prefix`: iceoryx2 from its built-in defaults (no config file on this
+/// machine leaks in), the run's prefix, no signal handlers (the launcher owns signals).
+pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|e| ipc_err(format!("prefix `{prefix}`"), e))?;
+    let node_name = NodeName::new(name).map_err(|e| ipc_err(format!("node name `{name}`"), e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| ipc_err("node", e))
+}
+
+/// What a peer of this run expects of a topic: the block version and the grid's layout.
+fn contract(nodes: usize) -> String {
+    format!(
+        "block version {VERSION}, {nodes} nodes, layout {:016x}",
+        layout_hash(nodes)
+    )
+}
+
+fn key() -> Result<AttributeKey, TransportError> {
+    AttributeKey::new(b"rodloop.contract").map_err(|e| ipc_err("attribute key", e))
+}
+
+/// One topic of the contract as one peer sees it: the pub–sub service and its wake-up event.
+pub struct Topic<B: Block + std::fmt::Debug> {
+    name: TopicName,
+    nodes: usize,
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, B, ()>,
+    event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+impl<B: Block + std::fmt::Debug> Topic<B> {
+    /// Opens (or creates) the topic with the settings every peer uses. A service created by a
+    /// peer with another grid, layout or block version is refused here, naming both.
+    pub fn open(
+        node: &Node<Ipc>,
+        name: TopicName,
+        nodes: usize,
+    ) -> Result<Topic<B>, TransportError> {
+        let ours = contract(nodes);
+        let value = AttributeValue::new(ours.as_bytes()).map_err(|e| ipc_err("attribute", e))?;
+        let verifier = AttributeVerifier::new()
+            .require(&key()?, &value)
+            .map_err(|e| ipc_err("attribute", e))?;
+        let service_name: ServiceName = name
+            .service()
+            .try_into()
+            .map_err(|e| ipc_err(name.service(), e))?;
+        let builder = || {
+            node.service_builder(&service_name)
+                .publish_subscribe::<B>()
+                .max_publishers(1)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .history_size(0)
+                .subscriber_max_buffer_size(BUFFER)
+                .enable_safe_overflow(false)
+        };
+        let service = match builder().open_or_create_with_attributes(&verifier) {
+            Ok(s) => s,
+            Err(e) => {
+                // say what differs: read the existing service's contract, if it has one
+                let theirs = builder().open().ok().and_then(|s| {
+                    s.attributes()
+                        .key_value(&key().ok()?, 0)
+                        .map(|v| v.to_string())
+                });
+                return Err(match theirs {
+                    Some(theirs) if theirs != ours => TransportError::Mismatch {
+                        service: name.service().to_string(),
+                        theirs,
+                        ours,
+                    },
+                    _ => ipc_err(
+                        format!(
+                            "service `{}` ({} blocks; another block type or build?)",
+                            name.service(),
+                            name.block()
+                        ),
+                        e,
+                    ),
+                });
+            }
+        };
+        let event_name: ServiceName = format!("{}/ready", name.service())
+            .as_str()
+            .try_into()
+            .map_err(|e| ipc_err(name.service(), e))?;
+        let event = node
+            .service_builder(&event_name)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .open_or_create()
+            .map_err(|e| ipc_err(format!("event of `{}`", name.service()), e))?;
+        Ok(Topic {
+            name,
+            nodes,
+            service,
+            event,
+        })
+    }
+
+    pub fn publisher(&self) -> Result<Sender<'_, B>, TransportError> {
+        let publisher = self
+            .service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| ipc_err(format!("publisher of `{}`", self.name.service()), e))?;
+        let notifier = self
+            .event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_err(format!("notifier of `{}`", self.name.service()), e))?;
+        Ok(Sender {
+            publisher,
+            notifier,
+            service: &self.service,
+            event: &self.event,
+        })
+    }
+
+    pub fn subscriber(&self) -> Result<Receiver<B>, TransportError> {
+        let subscriber = self
+            .service
+            .subscriber_builder()
+            .buffer_size(BUFFER)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber of `{}`", self.name.service()), e))?;
+        let listener = self
+            .event
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err(format!("listener of `{}`", self.name.service()), e))?;
+        Ok(Receiver {
+            name: self.name,
+            nodes: self.nodes,
+            subscriber,
+            listener,
+        })
+    }
+}
+
+pub struct Sender<'a, B: Block + std::fmt::Debug> {
+    publisher: iceoryx2::port::publisher::Publisher<Ipc, B, ()>,
+    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
+    service: &'a iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, B, ()>,
+    event: &'a iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+}
+
+impl<B: Block + std::fmt::Debug> Sender<'_, B> {
+    /// The startup barrier: samples sent before a subscriber exists are lost, so nobody
+    /// publishes tick 0 until all `subscribers` of this topic (and their listeners) are there.
+    pub fn wait_for_subscribers(
+        &self,
+        subscribers: usize,
+        timeout: Duration,
+        stop: &dyn Fn() -> Option<String>,
+    ) -> Result<(), TransportError> {
+        let start = Instant::now();
+        loop {
+            let have = self.service.dynamic_config().number_of_subscribers();
+            let listening = self.event.dynamic_config().number_of_listeners();
+            if have >= subscribers && listening >= subscribers {
+                return Ok(());
+            }
+            if let Some(why) = stop() {
+                return Err(TransportError::Stopped(why));
+            }
+            if start.elapsed() > timeout {
+                return Err(TransportError::Protocol(format!(
+                    "{} of {subscribers} subscribers came within {:.0} s",
+                    have.min(listening),
+                    timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Loans a zeroed sample, lets `fill` write the block, sends it and wakes the subscribers.
+    pub fn send(&self, fill: impl FnOnce(&mut B)) -> Result<(), TransportError> {
+        self.try_send(|b| {
+            fill(b);
+            Ok::<(), TransportError>(())
+        })
+    }
+
+    /// As [`Sender::send`], but a `fill` that fails sends nothing (the loaned sample is returned
+    /// unsent) and its error is passed on.
+    pub fn try_send<E: From<TransportError>>(
+        &self,
+        fill: impl FnOnce(&mut B) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| ipc_err("loan", e))?;
+        // SAFETY: a block is #[repr(C)] of integers and floats only, for which all-zero bits
+        // are a valid value; writing zeros initializes every byte before `assume_init`.
+        let mut sample = unsafe {
+            std::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
+            sample.assume_init()
+        };
+        fill(sample.payload_mut())?;
+        sample.send().map_err(|e| ipc_err("send", e))?;
+        self.notifier.notify().map_err(|e| ipc_err("notify", e))?;
+        Ok(())
+    }
+}
+
+pub struct Receiver<B: Block + std::fmt::Debug> {
+    name: TopicName,
+    nodes: usize,
+    subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
+    listener: iceoryx2::port::listener::Listener<Ipc>,
+}
+
+impl<B: Block + std::fmt::Debug> Receiver<B> {
+    /// The block of tick `tick`: spins briefly, then waits on the event in slices of
+    /// [`WAIT_SLICE`], asking `stop` between slices whether to give up (a peer is gone). A block
+    /// of another tick, grid or version is a protocol error; silence longer than `timeout` is
+    /// reported as such.
+    pub fn next(
+        &self,
+        tick: u64,
+        timeout: Duration,
+        stop: &dyn Fn() -> Option<String>,
+    ) -> Result<Sample<Ipc, B, ()>, TransportError> {
+        let start = Instant::now();
+        let mut spins = 0u32;
+        loop {
+            if let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(|e| ipc_err(format!("receive on `{}`", self.name.service()), e))?
+            {
+                Block::header(sample.payload())
+                    .check(self.name.block(), tick, self.nodes)
+                    .map_err(TransportError::Protocol)?;
+                return Ok(sample);
+            }
+            if spins < SPINS {
+                spins += 1;
+                std::hint::spin_loop();
+                continue;
+            }
+            if let Some(why) = stop() {
+                return Err(TransportError::Stopped(why));
+            }
+            if start.elapsed() > timeout {
+                return Err(TransportError::Silent {
+                    what: self.name.block(),
+                    tick,
+                    seconds: start.elapsed().as_secs_f64(),
+                    peer: self.name.publisher(),
+                });
+            }
+            self.listener
+                .timed_wait(|_| {}, WAIT_SLICE)
+                .map_err(|e| ipc_err(format!("wait on `{}`", self.name.service()), e))?;
+        }
+    }
+}
+
+/// The four topics of a run, opened by one peer.
+pub struct Topics {
+    pub measurement: Topic<Measurement>,
+    pub truth: Topic<Truth>,
+    pub estimate: Topic<Estimate>,
+    pub command: Topic<Command>,
+}
+
+impl Topics {
+    pub fn open(node: &Node<Ipc>, nodes: usize) -> Result<Topics, TransportError> {
+        Ok(Topics {
+            measurement: Topic::open(node, TopicName::Measurement, nodes)?,
+            truth: Topic::open(node, TopicName::Truth, nodes)?,
+            estimate: Topic::open(node, TopicName::Estimate, nodes)?,
+            command: Topic::open(node, TopicName::Command, nodes)?,
+        })
+    }
+}
+
+/// Who subscribes to what in a run with these roles (the launcher's recorder always does): the
+/// count each publisher's startup barrier waits for.
+pub fn subscribers(topic: TopicName, estimator: bool, controller: bool) -> usize {
+    1 + match topic {
+        TopicName::Measurement => usize::from(estimator),
+        TopicName::Truth => usize::from(controller && !estimator),
+        TopicName::Estimate => usize::from(controller),
+        TopicName::Command => 1 + usize::from(estimator),
+    }
+}
+
+/// Removes what iceoryx2 leaves in /dev/shm for a prefix after every node is gone (its global
+/// management segment stays: API-NOTES.md).
+pub fn remove_leftovers(prefix: &str) {
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for entry in dir.flatten() {
+            if entry.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+}
