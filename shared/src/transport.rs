@@ -21,9 +21,10 @@ pub type Ipc = ipc::Service;
 const BUFFER: usize = 256;
 /// Peers per topic: one publisher; the loop's consumers and the recorder subscribe.
 const MAX_SUBSCRIBERS: usize = 4;
-/// Spins on the subscriber before the blocking wait: the critical path is not slowed by
-/// sleeping when the peer answers within microseconds.
-const SPINS: u32 = 2_000;
+/// How long a receiver spins on its subscriber before the blocking wait: the critical path is
+/// not slowed by sleeping when the peer answers within microseconds, and a spinner does not
+/// hold a core that its peer (pinned to the same core) needs for long.
+const SPIN: Duration = Duration::from_micros(5);
 /// How long one blocking wait lasts before the caller's checks run again.
 const WAIT_SLICE: Duration = Duration::from_millis(20);
 
@@ -335,7 +336,6 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
         stop: &dyn Fn() -> Option<String>,
     ) -> Result<Sample<Ipc, B, ()>, TransportError> {
         let start = Instant::now();
-        let mut spins = 0u32;
         loop {
             if let Some(sample) = self
                 .subscriber
@@ -347,8 +347,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     .map_err(TransportError::Protocol)?;
                 return Ok(sample);
             }
-            if spins < SPINS {
-                spins += 1;
+            if start.elapsed() < SPIN {
                 std::hint::spin_loop();
                 continue;
             }
