@@ -47,6 +47,10 @@ struct LaunchArgs {
     /// steps in this process. Both give bit-identical blocks (summary.json `digest`).
     #[arg(long, value_enum, default_value_t = Mode::Multi)]
     mode: Mode,
+    /// The driver ticks on the wall clock at 1/dt; a command that misses its tick is a counted
+    /// deadline miss (summary.json, and latency histograms in DIR). Multi-process mode only.
+    #[arg(long)]
+    realtime: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -64,13 +68,16 @@ enum BenchCmd {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
-        Cmd::Run(args) => execute_with(
-            &args.run,
-            match args.mode {
-                Mode::Multi => multi::run,
-                Mode::Single => closed_loop::run,
-            },
-        ),
+        Cmd::Run(args) => match (args.mode, args.realtime) {
+            (Mode::Multi, realtime) => {
+                execute_with(&args.run, &|config, out| multi::run(config, out, realtime))
+            }
+            (Mode::Single, false) => execute_with(&args.run, &closed_loop::run),
+            (Mode::Single, true) => {
+                eprintln!("rodloop: error: --realtime needs --mode multi (the driver process is the clock)");
+                2
+            }
+        },
         Cmd::Bench {
             which: BenchCmd::Sim(args),
         } => match rodloop_bench::sim::run(&args) {

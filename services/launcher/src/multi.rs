@@ -113,20 +113,29 @@ fn sibling(name: &str) -> Result<PathBuf, RunError> {
     }
 }
 
-fn spawn(
-    role: &'static str,
-    exe: &Path,
-    config_file: &Path,
-    prefix: &str,
-    core: usize,
-) -> Result<Peer, RunError> {
-    let child = Command::new(exe)
+/// What every role process is started with.
+struct Launch<'a> {
+    config_file: &'a Path,
+    prefix: &'a str,
+    out: &'a Path,
+    realtime: bool,
+}
+
+fn spawn(role: &'static str, exe: &Path, launch: &Launch, core: usize) -> Result<Peer, RunError> {
+    let mut command = Command::new(exe);
+    command
         .arg("--config")
-        .arg(config_file)
+        .arg(launch.config_file)
         .arg("--prefix")
-        .arg(prefix)
+        .arg(launch.prefix)
+        .arg("--out")
+        .arg(launch.out)
         .arg("--core")
-        .arg(core.to_string())
+        .arg(core.to_string());
+    if launch.realtime {
+        command.arg("--realtime");
+    }
+    let child = command
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -139,14 +148,19 @@ fn transport(e: TransportError) -> RunError {
     RunError::Process(e.to_string())
 }
 
-pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
     let prefix = run_prefix();
-    let result = run_with_prefix(config, out, &prefix);
+    let result = run_with_prefix(config, out, &prefix, realtime);
     transport::remove_leftovers(&prefix);
     result
 }
 
-fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunReport, RunError> {
+fn run_with_prefix(
+    config: &Config,
+    out: &Path,
+    prefix: &str,
+    realtime: bool,
+) -> Result<RunReport, RunError> {
     let (estimating, controlling) = (config.estimator.enabled, config.control.enabled);
     let mut rec = Recorder::create(config, out)?;
     let result = (|| {
@@ -158,6 +172,14 @@ fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunRepor
             path: config_file.clone(),
             reason: e.to_string(),
         })?;
+        let launch = Launch {
+            config_file: &config_file,
+            prefix,
+            out,
+            realtime,
+        };
+        // the recorder keeps off the critical path's core
+        rodloop_launcher::process::pin(Some(1));
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
         // subscribe before any role starts, so the startup barriers count the recorder
@@ -172,19 +194,12 @@ fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunRepor
             false => None,
         };
         // the critical path on core 0 (driver, estimator's update, controller)
-        let mut peers = vec![spawn(
-            "plant",
-            &sibling("rodloop-plantd")?,
-            &config_file,
-            prefix,
-            0,
-        )?];
+        let mut peers = vec![spawn("plant", &sibling("rodloop-plantd")?, &launch, 0)?];
         if estimating {
             peers.push(spawn(
                 "estimator",
                 &sibling("rodloop-estimatord")?,
-                &config_file,
-                prefix,
+                &launch,
                 0,
             )?);
         }
@@ -192,8 +207,7 @@ fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunRepor
             peers.push(spawn(
                 "controller",
                 &sibling("rodloop-controllerd")?,
-                &config_file,
-                prefix,
+                &launch,
                 0,
             )?);
         }
@@ -235,7 +249,42 @@ fn run_with_prefix(config: &Config, out: &Path, prefix: &str) -> Result<RunRepor
         Ok(wall)
     })();
     match result {
-        Ok(wall) => rec.finish(out, wall, json!({ "mode": "multi", "prefix": prefix })),
+        Ok(wall) => {
+            // what the driver measured: deadline misses and latency percentiles
+            let timing: serde_json::Value = std::fs::read_to_string(out.join("plant_timing.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok())
+                .unwrap_or(serde_json::Value::Null);
+            let _ = std::fs::remove_file(out.join("plant_timing.json"));
+            let riccati: serde_json::Value =
+                std::fs::read_to_string(out.join("estimator_timing.json"))
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or(serde_json::Value::Null);
+            let _ = std::fs::remove_file(out.join("estimator_timing.json"));
+            let mut report = rec.finish(
+                out,
+                wall,
+                json!({
+                    "mode": "multi",
+                    "realtime": realtime,
+                    "deadline_misses": timing["deadline_misses"],
+                    "latency_us": {
+                        "tick_period": timing["tick_period"],
+                        "critical_path": timing["critical_path"],
+                        "riccati": riccati["riccati"],
+                    },
+                    "prefix": prefix,
+                }),
+            )?;
+            report
+                .files
+                .extend(["config.toml", "tick_period.hgrm", "critical_path.hgrm"]);
+            if estimating {
+                report.files.push("riccati.hgrm");
+            }
+            Ok(report)
+        }
         Err(e) => {
             rec.discard();
             Err(e)

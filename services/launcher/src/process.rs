@@ -22,6 +22,12 @@ pub struct ProcessArgs {
     /// Pin this process to this CPU.
     #[arg(long)]
     pub core: Option<usize>,
+    /// The run's output folder (latency histograms go there).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// The driver ticks on the wall clock at 1/dt (late commands are counted deadline misses).
+    #[arg(long)]
+    pub realtime: bool,
 }
 
 impl ProcessArgs {
@@ -42,6 +48,21 @@ pub fn pin(core: Option<usize>) {
 /// never outlives its launcher by more than a wait slice.
 pub fn orphaned(parent: u32) -> Option<String> {
     (std::os::unix::process::parent_id() != parent).then(|| "the launcher is gone".to_string())
+}
+
+/// Writes a latency histogram (nanoseconds) to `DIR/<name>.hgrm` in microseconds.
+pub fn write_histogram(
+    dir: &std::path::Path,
+    name: &str,
+    h: &hdrhistogram::Histogram<u64>,
+) -> Result<(), String> {
+    let path = dir.join(format!("{name}.hgrm"));
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?,
+    );
+    rodloop_bench::hgrm::write_hgrm(h, &mut w)
+        .and_then(|()| std::io::Write::flush(&mut w))
+        .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Runs a role's `main`: an error is one line on stderr (`<role>: error: ...`) and exit code 1.

@@ -20,12 +20,13 @@ pub struct RunArgs {
 }
 
 /// A run: the configuration and the output folder in, a report out.
-pub type Runner = fn(&Config, &std::path::Path) -> Result<scenario::RunReport, RunError>;
+pub type Runner<'a> =
+    &'a dyn Fn(&Config, &std::path::Path) -> Result<scenario::RunReport, RunError>;
 
 /// Load the configuration, run the plant alone, and report on the terminal; returns the
 /// process exit code (0 done, 1 the run failed, 2 bad input).
 pub fn execute(args: &RunArgs) -> i32 {
-    execute_with(args, scenario::run)
+    execute_with(args, &scenario::run)
 }
 
 /// [`execute`] with another runner (the launcher's closed loop).

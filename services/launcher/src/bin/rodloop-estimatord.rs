@@ -1,11 +1,14 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use clap::Parser;
+use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_launcher::process::{
-    exit_with, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+    exit_with, orphaned, pin, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
 };
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
+
+use std::time::{Duration, Instant};
 
 fn main() {
     let args = ProcessArgs::parse();
@@ -35,22 +38,48 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         )
         .map_err(|e| e.to_string())?;
     let ticks = config.ticks();
+    // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
+    // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
+    let mut riccati = latency_histogram()?;
     for k in 0..=ticks {
         let m = measurements
             .next(k, PEER_TIMEOUT, &stop)
             .map_err(|e| e.to_string())?;
-        estimates.try_send(|e| role.update(&m, e).map_err(|err| format!("tick {k}: {err}")))?;
+        let began = Instant::now();
+        let mut worked = Duration::ZERO;
+        estimates.try_send(|e| {
+            let r = role.update(&m, e).map_err(|err| format!("tick {k}: {err}"));
+            worked = began.elapsed();
+            r
+        })?;
         drop(m);
         if k == ticks {
+            riccati.saturating_record(nanos(worked));
             break;
         }
         match &commands {
             Some(r) => {
                 let c = r.next(k, PEER_TIMEOUT, &stop).map_err(|e| e.to_string())?;
+                let began = Instant::now();
                 role.predict(Some(&c));
+                worked += began.elapsed();
             }
-            None => role.predict(None),
+            None => {
+                let began = Instant::now();
+                role.predict(None);
+                worked += began.elapsed();
+            }
         }
+        riccati.saturating_record(nanos(worked));
     }
-    Ok(())
+    write_histogram(&args.out, "riccati", &riccati)?;
+    std::fs::write(
+        args.out.join("estimator_timing.json"),
+        serde_json::json!({ "riccati": percentiles_us(&riccati) }).to_string(),
+    )
+    .map_err(|e| format!("estimator_timing.json: {e}"))
+}
+
+fn nanos(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }
