@@ -79,7 +79,7 @@ mod tests {
         let last = text
             .lines()
             .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-            .last()
+            .next_back()
             .expect("rows");
         let cols: Vec<&str> = last.split_whitespace().collect();
         assert_eq!(cols[2], "10000", "{last}");
