@@ -78,8 +78,7 @@ mod tests {
         let text = String::from_utf8(out).expect("utf-8");
         let last = text
             .lines()
-            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-            .next_back()
+            .rfind(|l| !l.starts_with('#') && !l.trim().is_empty())
             .expect("rows");
         let cols: Vec<&str> = last.split_whitespace().collect();
         assert_eq!(cols[2], "10000", "{last}");
