@@ -161,31 +161,82 @@ fn get(dst: &mut [Vec<f64>], src: &[Column]) {
     }
 }
 
-/// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0)
-/// and digested: its bytes in a fixed order, little-endian, the used entries only.
+/// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0),
+/// encoded — its header and the used entries of every column, in wire order, little-endian: what
+/// the digest hashes and the run record stores — and decoded again.
 pub trait Block: Copy + ZeroCopySend + 'static {
     fn header(&self) -> &Header;
     fn header_mut(&mut self) -> &mut Header;
     /// The columns in their wire order.
     fn columns(&self) -> impl Iterator<Item = &Column>;
-    /// The block's column count (for the digest's framing).
+    fn columns_mut(&mut self) -> impl Iterator<Item = &mut Column>;
+    /// The block's column count.
     const COLUMNS: usize;
 
-    /// Feeds the header and the first `nodes` entries of every column to `h`.
-    fn digest_into(&self, h: &mut blake3::Hasher, scratch: &mut Vec<u8>) {
+    /// Appends the encoding to `out`.
+    fn encode(&self, out: &mut Vec<u8>) {
         let head = self.header();
-        let n = head.nodes as usize;
-        scratch.clear();
-        scratch.extend_from_slice(&head.tick.to_le_bytes());
-        scratch.extend_from_slice(&head.time.to_le_bytes());
-        scratch.extend_from_slice(&head.nodes.to_le_bytes());
-        scratch.extend_from_slice(&head.version.to_le_bytes());
-        scratch.extend_from_slice(&head.layout.to_le_bytes());
+        let n = (head.nodes as usize).min(CAPACITY);
+        out.extend_from_slice(&head.tick.to_le_bytes());
+        out.extend_from_slice(&head.time.to_le_bytes());
+        out.extend_from_slice(&head.nodes.to_le_bytes());
+        out.extend_from_slice(&head.version.to_le_bytes());
+        out.extend_from_slice(&head.layout.to_le_bytes());
         for c in self.columns() {
-            for x in &c[..n.min(CAPACITY)] {
-                scratch.extend_from_slice(&x.to_le_bytes());
+            for x in &c[..n] {
+                out.extend_from_slice(&x.to_le_bytes());
             }
         }
+    }
+
+    /// Reads an encoding back into this block (entries past the grid are zeroed).
+    fn decode(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let word = |at: usize, len: usize| -> Result<&[u8], String> {
+            bytes
+                .get(at..at + len)
+                .ok_or_else(|| format!("a block of {} bytes is cut short", bytes.len()))
+        };
+        let u64_at = |at: usize| -> Result<u64, String> {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(word(at, 8)?);
+            Ok(u64::from_le_bytes(b))
+        };
+        let u32_at = |at: usize| -> Result<u32, String> {
+            let mut b = [0u8; 4];
+            b.copy_from_slice(word(at, 4)?);
+            Ok(u32::from_le_bytes(b))
+        };
+        let header = Header {
+            tick: u64_at(0)?,
+            time: f64::from_bits(u64_at(8)?),
+            nodes: u32_at(16)?,
+            version: u32_at(20)?,
+            layout: u64_at(24)?,
+        };
+        let n = header.nodes as usize;
+        if n > CAPACITY || bytes.len() != 32 + 8 * n * Self::COLUMNS {
+            return Err(format!(
+                "a block of {} bytes does not hold {n} nodes of {} columns",
+                bytes.len(),
+                Self::COLUMNS
+            ));
+        }
+        *self.header_mut() = header;
+        let mut at = 32;
+        for c in self.columns_mut() {
+            for x in c[..n].iter_mut() {
+                *x = f64::from_bits(u64_at(at)?);
+                at += 8;
+            }
+            c[n..].fill(0.0);
+        }
+        Ok(())
+    }
+
+    /// Feeds the encoding to `h` (`scratch` is reused).
+    fn digest_into(&self, h: &mut blake3::Hasher, scratch: &mut Vec<u8>) {
+        scratch.clear();
+        self.encode(scratch);
         h.update(scratch);
     }
 }
@@ -201,6 +252,9 @@ macro_rules! block {
             }
             fn columns(&self) -> impl Iterator<Item = &Column> {
                 std::iter::empty()$(.chain(self.$field.iter()))+
+            }
+            fn columns_mut(&mut self) -> impl Iterator<Item = &mut Column> {
+                std::iter::empty()$(.chain(self.$field.iter_mut()))+
             }
             const COLUMNS: usize = $count;
         }
@@ -337,6 +391,29 @@ mod tests {
         let e = h.check("Measurement", 4, 21).expect_err("tick 3 ≠ 4");
         assert!(e.contains("tick 3") && e.contains("protocol error"), "{e}");
         assert_ne!(layout_hash(21), layout_hash(41));
+    }
+
+    #[test]
+    fn an_encoded_block_decodes_to_itself() {
+        let mut c: Box<Command> = boxed();
+        c.header = Header::new(9, 2e-4, 7);
+        for (k, col) in c.columns_mut().enumerate() {
+            for (i, x) in col[..7].iter_mut().enumerate() {
+                *x = (k as f64 + 0.1) * (i as f64 - 3.3).powi(3);
+            }
+        }
+        let mut bytes = Vec::new();
+        c.encode(&mut bytes);
+        assert_eq!(bytes.len(), 32 + 8 * 7 * 12);
+        let mut back: Box<Command> = boxed();
+        back.f[0][100] = 5.0; // decoding clears what lies past the grid
+        back.decode(&bytes).expect("decodes");
+        let mut again = Vec::new();
+        back.encode(&mut again);
+        assert_eq!(again, bytes);
+        assert_eq!(back.header, c.header);
+        assert_eq!(back.f[0][100], 0.0);
+        assert!(back.decode(&bytes[..bytes.len() - 1]).is_err());
     }
 
     #[test]

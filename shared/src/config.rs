@@ -24,6 +24,7 @@ pub struct Config {
     pub sensor: SensorConfig,
     pub estimator: EstimatorConfig,
     pub output: OutputConfig,
+    pub services: ServicesConfig,
 }
 
 /// The rod: geometry, material, discretization (paper, section II and V).
@@ -116,6 +117,17 @@ pub struct EstimatorConfig {
     pub initial_std_w: f64,
 }
 
+/// Which process holds the driver role (README, "Writing a hardware driver").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServicesConfig {
+    /// "sim" (the simulator), "replay" (plays `services.record` back) or the path of an
+    /// executable that speaks the driver contract.
+    pub driver: String,
+    /// The `run.mcap` the replay driver plays.
+    pub record: String,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OutputConfig {
@@ -168,6 +180,10 @@ impl Default for Config {
                 initial_std_w: 1e-6,
             },
             output: OutputConfig { tip_every: 1 },
+            services: ServicesConfig {
+                driver: "sim".into(),
+                record: String::new(),
+            },
         }
     }
 }
@@ -348,6 +364,29 @@ impl Config {
         positive("estimator.initial_std_eta", e.initial_std_eta, "rad")?;
         positive("estimator.initial_std_v", e.initial_std_v, "m/s")?;
         positive("estimator.initial_std_w", e.initial_std_w, "rad/s")?;
+        let sv = &self.services;
+        match sv.driver.as_str() {
+            "sim" => {}
+            "replay" => {
+                if !std::path::Path::new(&sv.record).is_file() {
+                    return Err(ConfigError::new(
+                        "services.record",
+                        format!(
+                            "= `{}` is not a file; accepted: the run.mcap of a recorded run (services.driver = \"replay\" plays it)",
+                            sv.record
+                        ),
+                    ));
+                }
+            }
+            path => {
+                if !std::path::Path::new(path).is_file() {
+                    return Err(ConfigError::new(
+                        "services.driver",
+                        format!("= `{path}` is not a file; accepted: \"sim\", \"replay\" or the path of a driver executable"),
+                    ));
+                }
+            }
+        }
         if self.output.tip_every < 1 {
             return Err(ConfigError::new(
                 "output.tip_every",

@@ -10,7 +10,7 @@ use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
 use rodloop_plant::scenario::{RunError, RunReport};
 use rodloop_shared::blocks::{boxed, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, ConfigError};
 use serde_json::json;
 use std::io::IsTerminal;
 use std::path::Path;
@@ -30,6 +30,15 @@ pub fn progress(config: &Config) -> Option<indicatif::ProgressBar> {
 
 /// Run the configured closed loop in this process and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+    if config.services.driver != "sim" {
+        return Err(RunError::Config(ConfigError::new(
+            "services.driver",
+            format!(
+                "= `{}` needs --mode multi (a driver is a process); accepted in --mode single: \"sim\"",
+                config.services.driver
+            ),
+        )));
+    }
     let mut driver = SimDriver::new(config)?;
     let mut estimator = if config.estimator.enabled {
         Some(EstimatorRole::new(config)?)

@@ -194,7 +194,12 @@ fn run_with_prefix(
             false => None,
         };
         // the critical path on core 0 (driver, estimator's update, controller)
-        let mut peers = vec![spawn("plant", &sibling("rodloop-plantd")?, &launch, 0)?];
+        let driver = match config.services.driver.as_str() {
+            "sim" => sibling("rodloop-plantd")?,
+            "replay" => sibling("rodloop-replayd")?,
+            path => PathBuf::from(path),
+        };
+        let mut peers = vec![spawn("driver", &driver, &launch, 0)?];
         if estimating {
             peers.push(spawn(
                 "estimator",

@@ -1,9 +1,13 @@
 //! What the three role processes share: their command line, pinning, the "is my launcher still
 //! there" check, and the one-line error and exit code a failing process leaves.
 
+use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
+use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::Config;
+use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
 use std::path::PathBuf;
 use std::time::Duration;
+use std::time::Instant;
 
 /// How long a role waits for the block it needs before it calls its peer gone. Generous: in
 /// lockstep the slowest role (the filter at 81 nodes: ~15 ms a tick) sets the pace.
@@ -74,4 +78,114 @@ pub fn exit_with(role: &str, result: Result<(), String>) -> ! {
             std::process::exit(1)
         }
     }
+}
+
+/// Sleep until this long before a tick is due, then spin.
+const SLEEP_MARGIN: Duration = Duration::from_micros(80);
+
+/// The driver contract (README, "Writing a hardware driver"): each tick k, publish what the
+/// sensors saw (and, if there is one, the true state), then take Command_k.
+pub trait Driver {
+    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String>;
+    fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String>;
+    /// Applies u_k; `None` in a run without controller.
+    fn apply(&mut self, command: Option<&Command>) -> Result<(), String>;
+}
+
+/// The driver process's loop around any [`Driver`]: the startup barrier, the clock (lockstep,
+/// or the wall clock with `--realtime`), publication, the wait for each command, the deadline
+/// misses and the latency histograms.
+pub fn drive(
+    args: &ProcessArgs,
+    config: &Config,
+    name: &str,
+    driver: &mut dyn Driver,
+) -> Result<(), String> {
+    pin(args.core);
+    let parent = std::os::unix::process::parent_id();
+    let stop = || orphaned(parent);
+    let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
+    let node = node(&args.prefix, name).map_err(|e| e.to_string())?;
+    let topics = Topics::open(&node, config.rod.nodes).map_err(|e| e.to_string())?;
+    let measurements = topics.measurement.publisher().map_err(|e| e.to_string())?;
+    let truths = topics.truth.publisher().map_err(|e| e.to_string())?;
+    let commands = match controller {
+        true => Some(topics.command.subscriber().map_err(|e| e.to_string())?),
+        false => None,
+    };
+    measurements
+        .wait_for_subscribers(
+            subscribers(TopicName::Measurement, estimator, controller),
+            STARTUP_TIMEOUT,
+            &stop,
+        )
+        .map_err(|e| e.to_string())?;
+    truths
+        .wait_for_subscribers(
+            subscribers(TopicName::Truth, estimator, controller),
+            STARTUP_TIMEOUT,
+            &stop,
+        )
+        .map_err(|e| e.to_string())?;
+    let ticks = config.ticks();
+    let dt = Duration::from_secs_f64(config.sim.dt);
+    // tick period: between successive Measurement publications; critical path: from this
+    // tick's Measurement to its Command (estimator update + controller + two hops)
+    let (mut period, mut critical) = (latency_histogram()?, latency_histogram()?);
+    let mut misses = 0u64;
+    let start = Instant::now();
+    let mut last_publish: Option<Instant> = None;
+    for k in 0..=ticks {
+        if args.realtime {
+            // tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
+            // overshoots by tens of µs); a late tick starts at once and the clock does not slip
+            let due = start + dt * k as u32;
+            let now = Instant::now();
+            if due > now + SLEEP_MARGIN {
+                std::thread::sleep(due - now - SLEEP_MARGIN);
+            }
+            while Instant::now() < due {
+                std::hint::spin_loop();
+            }
+        }
+        let published = Instant::now();
+        if let Some(last) = last_publish {
+            period.saturating_record(nanos(published - last));
+        }
+        last_publish = Some(published);
+        measurements.try_send(|m| driver.measure(k, m))?;
+        truths.try_send(|t| driver.truth(k, t))?;
+        if k == ticks {
+            break;
+        }
+        match &commands {
+            Some(r) => {
+                let c = r.next(k, PEER_TIMEOUT, &stop)?;
+                let arrived = Instant::now();
+                critical.saturating_record(nanos(arrived - published));
+                // the command for tick k must be in before tick k + 1 is due
+                if args.realtime && arrived > start + dt * (k as u32 + 1) {
+                    misses += 1;
+                }
+                driver.apply(Some(&c))?;
+            }
+            None => driver.apply(None)?,
+        }
+    }
+    write_histogram(&args.out, "tick_period", &period)?;
+    write_histogram(&args.out, "critical_path", &critical)?;
+    let timing = serde_json::json!({
+        "ticks": ticks,
+        "realtime": args.realtime,
+        "deadline_misses": misses,
+        "tick_period": percentiles_us(&period),
+        "critical_path": percentiles_us(&critical),
+    });
+    std::fs::write(args.out.join("plant_timing.json"), timing.to_string())
+        .map_err(|e| format!("plant_timing.json: {e}"))?;
+    Ok(())
+}
+
+fn nanos(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }

@@ -55,7 +55,6 @@ fn max_errors(a: &mut SupErrors, b: &SupErrors) {
 pub struct Digests {
     hashers: [blake3::Hasher; 4],
     blocks: [u64; 4],
-    scratch: Vec<u8>,
 }
 
 impl Default for Digests {
@@ -63,14 +62,14 @@ impl Default for Digests {
         Digests {
             hashers: std::array::from_fn(|_| blake3::Hasher::new()),
             blocks: [0; 4],
-            scratch: Vec::new(),
         }
     }
 }
 
 impl Digests {
-    pub fn absorb<B: Block>(&mut self, topic: usize, block: &B) {
-        block.digest_into(&mut self.hashers[topic], &mut self.scratch);
+    /// Folds one block's encoding into its topic's digest.
+    pub fn absorb(&mut self, topic: usize, encoded: &[u8]) {
+        self.hashers[topic].update(encoded);
         self.blocks[topic] += 1;
     }
 
@@ -87,6 +86,100 @@ impl Digests {
             );
         }
         (all.finalize().to_hex().to_string(), per.into())
+    }
+}
+
+/// `run.mcap`: one channel per topic holding every block (its encoding, see
+/// [`Block::encode`]) stamped with the block's simulated time, the configuration as metadata;
+/// written as the run goes, so a crashed run leaves everything up to its last closed chunk.
+pub struct RunRecord {
+    writer: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    channels: [u16; 4],
+    sequence: [u32; 4],
+}
+
+/// The message encoding of the record's channels.
+pub const BLOCK_ENCODING: &str = "rodloop-block-v1";
+
+impl RunRecord {
+    pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
+        let path = out.join("run.mcap");
+        let fail = |e: &dyn std::fmt::Display| RunError::Output {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(None)
+            .profile("rodloop")
+            .create(std::io::BufWriter::new(file))
+            .map_err(|e| fail(&e))?;
+        let n = config.rod.nodes;
+        let mut channels = [0u16; 4];
+        let names = [
+            "rodloop::Measurement::v1",
+            "rodloop::Truth::v1",
+            "rodloop::Estimate::v1",
+            "rodloop::Command::v1",
+        ];
+        for (k, topic) in TOPICS.iter().enumerate() {
+            let description = format!(
+                "header (tick u64, time f64, nodes u32, version u32, layout u64), then {} columns \
+                 of {n} f64, little-endian, in the field order of {} (shared/src/blocks.rs)",
+                [3, 18, 24, 12][k],
+                names[k]
+            );
+            let schema = writer
+                .add_schema(names[k], BLOCK_ENCODING, description.as_bytes())
+                .map_err(|e| fail(&e))?;
+            let mut meta = std::collections::BTreeMap::new();
+            meta.insert("nodes".to_string(), n.to_string());
+            meta.insert(
+                "layout".to_string(),
+                format!("{:016x}", rodloop_shared::blocks::layout_hash(n)),
+            );
+            channels[k] = writer
+                .add_channel(schema, &format!("/rodloop/{topic}"), BLOCK_ENCODING, &meta)
+                .map_err(|e| fail(&e))?;
+        }
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert(
+            "toml".to_string(),
+            toml::to_string(config).map_err(|e| fail(&e))?,
+        );
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "config".to_string(),
+                metadata: meta,
+            })
+            .map_err(|e| fail(&e))?;
+        Ok(RunRecord {
+            writer,
+            channels,
+            sequence: [0; 4],
+        })
+    }
+
+    fn write(&mut self, topic: usize, time: f64, encoded: &[u8]) -> Result<(), String> {
+        // simulated time in ns: the record of a run is as deterministic as its blocks
+        let t = (time * 1e9).round() as u64;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[topic],
+            sequence: self.sequence[topic],
+            log_time: t,
+            publish_time: t,
+        };
+        self.sequence[topic] = self.sequence[topic].wrapping_add(1);
+        self.writer
+            .write_to_known_channel(&header, encoded)
+            .map_err(|e| format!("run.mcap: {e}"))
+    }
+
+    fn finish(mut self) -> Result<(), String> {
+        self.writer
+            .finish()
+            .map(|_| ())
+            .map_err(|e| format!("run.mcap: {e}"))
     }
 }
 
@@ -108,6 +201,8 @@ pub struct Recorder {
     max_estimation: SupErrors,
     energy0: Option<Energy>,
     digests: Digests,
+    record: RunRecord,
+    scratch: Vec<u8>,
     ticks_seen: u64,
 }
 
@@ -143,6 +238,14 @@ impl Recorder {
             errors.discard();
             return Err(err);
         }
+        let record = match RunRecord::create(out, config) {
+            Ok(r) => r,
+            Err(err) => {
+                tip.discard();
+                errors.discard();
+                return Err(err);
+            }
+        };
         let state = model.state().clone();
         Ok(Recorder {
             config: config.clone(),
@@ -161,6 +264,8 @@ impl Recorder {
             max_estimation: SupErrors::default(),
             energy0: None,
             digests: Digests::default(),
+            record,
+            scratch: Vec::new(),
             ticks_seen: 0,
         })
     }
@@ -174,13 +279,13 @@ impl Recorder {
         estimate: Option<&Estimate>,
         command: Option<&Command>,
     ) -> Result<(), RunError> {
-        self.digests.absorb(0, measurement);
-        self.digests.absorb(1, truth);
+        self.block(0, measurement)?;
+        self.block(1, truth)?;
         if let Some(e) = estimate {
-            self.digests.absorb(2, e);
+            self.block(2, e)?;
         }
         if let Some(c) = command {
-            self.digests.absorb(3, c);
+            self.block(3, c)?;
         }
         let k = truth.header.tick;
         let t = truth.header.time;
@@ -242,10 +347,25 @@ impl Recorder {
         Ok(())
     }
 
-    /// Nothing half-written stays behind.
+    /// Digests and records one block.
+    fn block<B: Block>(&mut self, topic: usize, b: &B) -> Result<(), RunError> {
+        self.scratch.clear();
+        b.encode(&mut self.scratch);
+        self.digests.absorb(topic, &self.scratch);
+        let time = b.header().time;
+        self.record
+            .write(topic, time, &self.scratch)
+            .map_err(|reason| RunError::Output {
+                path: std::path::PathBuf::from("run.mcap"),
+                reason,
+            })
+    }
+
+    /// Nothing half-written stays behind but the run record (what survives a failed run).
     pub fn discard(self) {
         self.tip.discard();
         self.errors.discard();
+        let _ = self.record.finish();
     }
 
     /// Commits the files and writes the figures and `summary.json`, with `extra` keys merged in.
@@ -257,6 +377,10 @@ impl Recorder {
     ) -> Result<RunReport, RunError> {
         self.tip.commit()?;
         self.errors.commit()?;
+        self.record.finish().map_err(|reason| RunError::Output {
+            path: out.join("run.mcap"),
+            reason,
+        })?;
         let (controller, estimator) = (self.config.control.enabled, self.config.estimator.enabled);
         figures::errors_svg(&out.join("errors.svg"), &self.series, controller, estimator).map_err(
             |reason| RunError::Output {
@@ -312,6 +436,7 @@ impl Recorder {
                 "errors.csv",
                 "errors.svg",
                 "tracking.svg",
+                "run.mcap",
             ],
             ticks: self.ticks_seen,
             wall_time_s: wall,

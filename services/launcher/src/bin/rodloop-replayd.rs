@@ -1,0 +1,48 @@
+//! The replay driver process: plays the measurements (and truth) of a recorded run
+//! (`services.record`) back tick by tick and consumes the commands, so an estimator and a
+//! controller run against it exactly as against the simulator.
+use clap::Parser;
+use rodloop_launcher::process::{drive, exit_with, Driver, ProcessArgs};
+use rodloop_replay::Recording;
+use rodloop_shared::blocks::{Command, Measurement, Truth};
+
+struct Replay {
+    recording: Recording,
+    nodes: usize,
+}
+
+impl Driver for Replay {
+    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String> {
+        self.recording.measurement(k, self.nodes, out)
+    }
+    fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String> {
+        self.recording.truth(k, self.nodes, out)
+    }
+    fn apply(&mut self, _command: Option<&Command>) -> Result<(), String> {
+        // a recording cannot be steered: the command is consumed (and recorded by the launcher)
+        Ok(())
+    }
+}
+
+fn main() {
+    let args = ProcessArgs::parse();
+    exit_with(
+        "replay",
+        args.load().and_then(|config| {
+            let recording = Recording::open(std::path::Path::new(&config.services.record))?;
+            if (recording.ticks() as u64) < config.ticks() + 1 {
+                return Err(format!(
+                    "{} holds {} ticks; this run needs {}",
+                    config.services.record,
+                    recording.ticks(),
+                    config.ticks() + 1
+                ));
+            }
+            let mut replay = Replay {
+                recording,
+                nodes: config.rod.nodes,
+            };
+            drive(&args, &config, "replay", &mut replay)
+        }),
+    );
+}

@@ -1,0 +1,80 @@
+//! The replay driver's library: reads a run record (`run.mcap`, see the launcher's `record.rs`)
+//! and yields, tick by tick, the Measurement and Truth blocks the original driver published.
+//! It is the template of a hardware driver: it speaks the driver contract but has no rod of its
+//! own (README, "Writing a hardware driver").
+
+use rodloop_shared::blocks::{Block, Measurement, Truth};
+use std::path::Path;
+
+/// The recorded Measurement and Truth blocks of a run, in tick order.
+pub struct Recording {
+    measurements: Vec<Vec<u8>>,
+    truths: Vec<Vec<u8>>,
+}
+
+impl Recording {
+    /// Reads the `/rodloop/measurement` and `/rodloop/truth` channels of `path`.
+    pub fn open(path: &Path) -> Result<Recording, String> {
+        let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+        let file = std::fs::File::open(path).map_err(|e| fail(&e))?;
+        let (mut measurements, mut truths) = (Vec::new(), Vec::new());
+        for message in mcap::io::MessageReader::new(std::io::BufReader::new(file)) {
+            let message = message.map_err(|e| fail(&e))?;
+            let topic = message.channel.topic.as_str();
+            let list = match topic {
+                "/rodloop/measurement" => &mut measurements,
+                "/rodloop/truth" => &mut truths,
+                _ => continue,
+            };
+            if message.sequence as usize != list.len() {
+                return Err(fail(&format!(
+                    "{topic} message {} where {} was due",
+                    message.sequence,
+                    list.len()
+                )));
+            }
+            list.push(message.data.into_owned());
+        }
+        if measurements.is_empty() || measurements.len() != truths.len() {
+            return Err(fail(&format!(
+                "{} measurements and {} truths: not the record of a simulated run",
+                measurements.len(),
+                truths.len()
+            )));
+        }
+        Ok(Recording {
+            measurements,
+            truths,
+        })
+    }
+
+    /// Recorded ticks.
+    pub fn ticks(&self) -> usize {
+        self.measurements.len()
+    }
+
+    /// Measurement_k, checked against the run's grid and the tick due.
+    pub fn measurement(&self, k: u64, nodes: usize, out: &mut Measurement) -> Result<(), String> {
+        decode(&self.measurements, "Measurement", k, nodes, out)
+    }
+
+    /// Truth_k, checked the same way.
+    pub fn truth(&self, k: u64, nodes: usize, out: &mut Truth) -> Result<(), String> {
+        decode(&self.truths, "Truth", k, nodes, out)
+    }
+}
+
+fn decode<B: Block>(
+    list: &[Vec<u8>],
+    what: &str,
+    k: u64,
+    nodes: usize,
+    out: &mut B,
+) -> Result<(), String> {
+    let bytes = usize::try_from(k)
+        .ok()
+        .and_then(|at| list.get(at))
+        .ok_or_else(|| format!("the record ends before tick {k}"))?;
+    out.decode(bytes)?;
+    out.header().check(&format!("recorded {what}"), k, nodes)
+}
