@@ -142,3 +142,66 @@ fn a_failing_role_is_one_line_and_nothing_is_left() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_every_block() {
+    let dir = scratch("replay");
+    let short = ["--set", "sim.duration=0.1"];
+    let a = run(&dir.join("a"), &short);
+    let record = dir.join("a").join("run.mcap");
+
+    // the record: one channel per topic with every block, the config as metadata
+    let bytes = std::fs::read(&record).expect("run.mcap");
+    let mut counts = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = m.expect("message");
+        *counts.entry(m.channel.topic.clone()).or_insert(0u64) += 1;
+    }
+    for (topic, n) in [
+        ("/rodloop/measurement", 501),
+        ("/rodloop/truth", 501),
+        ("/rodloop/estimate", 501),
+        ("/rodloop/command", 500),
+    ] {
+        assert_eq!(counts.get(topic), Some(&n), "{topic}");
+    }
+    let summary = mcap::read::Summary::read(&bytes)
+        .expect("summary")
+        .expect("present");
+    assert!(!summary.metadata_indexes.is_empty(), "config metadata");
+
+    // the replay driver plays the measurements back; estimator and controller are unchanged
+    let record_s = record.to_str().expect("utf-8").to_string();
+    let replay_set = format!("services.record={record_s}");
+    let mut args = vec![
+        "--set",
+        "services.driver=replay",
+        "--set",
+        replay_set.as_str(),
+    ];
+    args.extend(short);
+    let b = run(&dir.join("b"), &args);
+    for topic in ["measurement", "estimate", "command"] {
+        assert_eq!(a["digests"][topic], b["digests"][topic], "{topic}");
+    }
+    // a record too short for the run is refused in one line
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args([
+            "run",
+            "--set",
+            "services.driver=replay",
+            "--set",
+            replay_set.as_str(),
+        ])
+        .args(["--set", "sim.duration=0.2", "--out"])
+        .arg(dir.join("c"))
+        .output()
+        .expect("rodloop starts");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("holds 501 ticks; this run needs 1001"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,78 @@
+//! The wire contract at connection time and per block, over real iceoryx2 shared memory (one
+//! process, two nodes): a peer built for another grid is refused when it opens a topic, with a
+//! message that names both sides; a block with an unexpected tick is a protocol error; a block
+//! sent after the barrier arrives intact.
+use rodloop_shared::blocks::{Header, Measurement};
+use rodloop_shared::transport::{node, remove_leftovers, Topic, TopicName, TransportError};
+use std::time::Duration;
+
+fn prefix(tag: &str) -> String {
+    format!("rlt{}{tag}_", std::process::id())
+}
+
+#[test]
+fn a_peer_for_another_grid_is_refused_naming_both() {
+    let p = prefix("m");
+    let a = node(&p, "a").expect("node");
+    let _ours = Topic::<Measurement>::open(&a, TopicName::Measurement, 21).expect("created");
+    let b = node(&p, "b").expect("node");
+    let err = Topic::<Measurement>::open(&b, TopicName::Measurement, 41)
+        .err()
+        .expect("41 nodes against 21 is refused");
+    let text = err.to_string();
+    assert!(matches!(err, TransportError::Mismatch { .. }), "{text}");
+    assert!(
+        text.contains("21 nodes") && text.contains("41 nodes"),
+        "{text}"
+    );
+    drop((a, b));
+    remove_leftovers(&p);
+}
+
+#[test]
+fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
+    let p = prefix("t");
+    let a = node(&p, "a").expect("node");
+    let b = node(&p, "b").expect("node");
+    let pub_topic = Topic::<Measurement>::open(&a, TopicName::Measurement, 5).expect("open");
+    let sub_topic = Topic::<Measurement>::open(&b, TopicName::Measurement, 5).expect("open");
+    let receiver = sub_topic.subscriber().expect("subscriber");
+    let sender = pub_topic.publisher().expect("publisher");
+    let never = || None;
+    sender
+        .wait_for_subscribers(1, Duration::from_secs(5), &never)
+        .expect("the subscriber is there");
+    sender
+        .send(|m| {
+            m.header = Header::new(0, 2e-4, 5);
+            m.y[2][4] = 0.125;
+        })
+        .expect("sent");
+    let got = receiver
+        .next(0, Duration::from_secs(5), &never)
+        .expect("tick 0 arrives");
+    assert_eq!(got.y[2][4], 0.125);
+    assert_eq!(got.header.nodes, 5);
+    drop(got);
+    sender
+        .send(|m| m.header = Header::new(7, 2e-4, 5))
+        .expect("sent");
+    let err = receiver
+        .next(1, Duration::from_secs(5), &never)
+        .err()
+        .expect("tick 7 where 1 was due");
+    assert!(
+        err.to_string().contains("tick 7") && err.to_string().contains("protocol error"),
+        "{err}"
+    );
+    // silence is reported as such, naming who is silent
+    let err = receiver
+        .next(2, Duration::from_millis(50), &never)
+        .err()
+        .expect("nothing comes");
+    assert!(err.to_string().contains("the driver"), "{err}");
+    drop(receiver);
+    drop(sender);
+    drop((pub_topic, sub_topic, a, b));
+    remove_leftovers(&p);
+}
