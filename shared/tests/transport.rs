@@ -59,8 +59,7 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
         .expect("sent");
     let err = receiver
         .next(1, Duration::from_secs(5), &never)
-        .err()
-        .expect("tick 7 where 1 was due");
+        .expect_err("tick 7 where 1 was due");
     assert!(
         err.to_string().contains("tick 7") && err.to_string().contains("protocol error"),
         "{err}"
@@ -68,8 +67,7 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
     // silence is reported as such, naming who is silent
     let err = receiver
         .next(2, Duration::from_millis(50), &never)
-        .err()
-        .expect("nothing comes");
+        .expect_err("nothing comes");
     assert!(err.to_string().contains("the driver"), "{err}");
     drop(receiver);
     drop(sender);
