@@ -1,6 +1,6 @@
 //! The plant's step allocates nothing after start-up, at every grid size and on both paths of
 //! the rotation update (series and libm), with gravity, damping and applied loads.
-use rodloop_bench::alloc_count::{allocations, counting_active, CountingAllocator};
+use rodloop_bench::alloc_count::{counting_active, thread_allocations, CountingAllocator};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
@@ -32,12 +32,12 @@ fn stepping_allocates_nothing() {
         st.set_angular_velocity(nodes - 1, &V3::new(0.0, 0.0, 5000.0));
         sim.set_state(st);
         sim.step();
-        let before = allocations();
+        let before = thread_allocations();
         for _ in 0..500 {
             sim.step();
         }
         assert_eq!(
-            allocations() - before,
+            thread_allocations() - before,
             0,
             "{nodes} nodes: allocations in 500 ticks"
         );
@@ -87,13 +87,47 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         ekf.predict(u);
     };
     tick(&mut plant, &mut ekf, &mut ctl, &mut u, &mut y);
-    let before = allocations();
+    let before = thread_allocations();
     for _ in 0..20 {
         tick(&mut plant, &mut ekf, &mut ctl, &mut u, &mut y);
     }
     assert_eq!(
-        allocations() - before,
+        thread_allocations() - before,
         0,
         "allocations in 20 closed-loop ticks"
+    );
+}
+
+#[test]
+fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
+    // what each role process runs per tick (and --mode single): driver, estimator, controller
+    let _turn = COUNTING.lock().unwrap_or_else(|e| e.into_inner());
+    use rodloop_controller::role::ControllerRole;
+    use rodloop_estimator::role::EstimatorRole;
+    use rodloop_plant::driver::SimDriver;
+    use rodloop_shared::blocks::{boxed, Command, Estimate, Measurement, Truth};
+    let config = Config::default();
+    let mut driver = SimDriver::new(&config).expect("valid config");
+    let mut estimator = EstimatorRole::new(&config).expect("valid config");
+    let mut controller = ControllerRole::new(&config).expect("valid config");
+    let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
+    let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
+    let mut tick = || {
+        driver.measure(&mut m);
+        driver.truth(&mut t);
+        estimator.update(&m, &mut e).expect("SPD");
+        controller.command(&e, &mut c);
+        driver.apply(Some(&c)).expect("finite");
+        estimator.predict(Some(&c));
+    };
+    tick();
+    let before = thread_allocations();
+    for _ in 0..20 {
+        tick();
+    }
+    assert_eq!(
+        thread_allocations() - before,
+        0,
+        "allocations in 20 role ticks"
     );
 }
