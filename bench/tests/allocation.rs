@@ -57,6 +57,8 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         measurement_variance: 0.02,
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.1, 0.1],
+        gain_delay: 0,
+        covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");
     let tr = ArcTrajectory {

@@ -115,6 +115,11 @@ pub struct EstimatorConfig {
     pub initial_std_v: f64,
     /// Initial standard deviation of the angular-velocity estimate, rad/s.
     pub initial_std_w: f64,
+    /// 0: the covariance update runs on the critical path before each correction. d ≥ 1: on a
+    /// thread of its own; tick k uses the gain made for tick k − d + 1 (1: the same filter).
+    pub gain_delay: u64,
+    /// The CPU the covariance thread is pinned to.
+    pub covariance_core: u64,
 }
 
 /// Which process holds the driver role (README, "Writing a hardware driver").
@@ -178,6 +183,8 @@ impl Default for Config {
                 initial_std_eta: 1e-6,
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
+                gain_delay: 1,
+                covariance_core: 1,
             },
             output: OutputConfig { tip_every: 1 },
             services: ServicesConfig {
@@ -386,6 +393,15 @@ impl Config {
                     ));
                 }
             }
+        }
+        if self.estimator.gain_delay > 1000 {
+            return Err(ConfigError::new(
+                "estimator.gain_delay",
+                format!(
+                    "= {} is out of range; accepted: 0 (sequential) to 1000 ticks",
+                    self.estimator.gain_delay
+                ),
+            ));
         }
         if self.output.tip_every < 1 {
             return Err(ConfigError::new(

@@ -27,6 +27,8 @@ use rodloop_shared::so3::hat;
 pub enum CovarianceError {
     /// The innovation covariance lost positive definiteness (a diverged filter).
     NotPositiveDefinite { pivot: usize },
+    /// The covariance thread could not be started.
+    Stopped,
 }
 
 impl std::fmt::Display for CovarianceError {
@@ -35,6 +37,7 @@ impl std::fmt::Display for CovarianceError {
             CovarianceError::NotPositiveDefinite { pivot } => {
                 write!(f, "innovation covariance not positive definite (pivot {pivot}): the filter diverged")
             }
+            CovarianceError::Stopped => write!(f, "the covariance thread could not be started"),
         }
     }
 }
@@ -161,11 +164,58 @@ pub struct Covariance {
     rows12_out: Mat<f64>,
     cols12: Mat<f64>,
     cols12_out: Mat<f64>,
-    w: Mat<f64>,
-    s: Mat<f64>,
-    innovation: Mat<f64>,
-    correction: Mat<f64>,
+    gain: Gain,
     scratch: MemBuffer,
+}
+
+/// What a Kalman correction needs of the covariance at one tick: W = P⁻Cᵀ and the Cholesky
+/// factor L of S = C P⁻ Cᵀ + R, so that δx = K ν = W S⁻¹ ν = W L⁻ᵀ L⁻¹ ν. Owned by the
+/// covariance (which factors into it) and, copied, by whoever applies a gain computed elsewhere
+/// (the state thread of a pipelined filter).
+#[derive(Clone)]
+pub struct Gain {
+    pub w: Mat<f64>,
+    pub l: Mat<f64>,
+    z: Mat<f64>,
+    dx: Mat<f64>,
+}
+
+impl Gain {
+    pub fn new(free_nodes: usize) -> Gain {
+        let (n, m3) = (12 * free_nodes, 3 * free_nodes);
+        Gain {
+            w: Mat::zeros(n, m3),
+            l: Mat::zeros(m3, m3),
+            z: Mat::zeros(m3, 1),
+            dx: Mat::zeros(n, 1),
+        }
+    }
+
+    /// Copies `other`'s W and L (no allocation: same sizes).
+    pub fn copy_from(&mut self, other: &Gain) {
+        self.w.copy_from(&other.w);
+        self.l.copy_from(&other.l);
+    }
+
+    /// δx = W L⁻ᵀ L⁻¹ ν for the position innovations `innovation[3a + k]` = y − p̂.
+    pub fn correction(&mut self, innovation: &[f64]) -> &[f64] {
+        for (j, v) in innovation.iter().enumerate() {
+            self.z[(j, 0)] = *v;
+        }
+        // z = S⁻¹ ν: L u = ν, Lᵀ z = u
+        solve_lower_triangular_in_place(self.l.as_ref(), self.z.as_mut(), Par::Seq);
+        solve_upper_triangular_in_place(self.l.as_ref().transpose(), self.z.as_mut(), Par::Seq);
+        // δx = W z
+        matmul(
+            self.dx.as_mut(),
+            Accum::Replace,
+            self.w.as_ref(),
+            self.z.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        self.dx.col_as_slice(0)
+    }
 }
 
 impl Covariance {
@@ -192,10 +242,7 @@ impl Covariance {
             rows12_out: Mat::zeros(12, n),
             cols12: Mat::zeros(n, 12),
             cols12_out: Mat::zeros(n, 12),
-            w: Mat::zeros(n, 3 * m),
-            s: Mat::zeros(3 * m, 3 * m),
-            innovation: Mat::zeros(3 * m, 1),
-            correction: Mat::zeros(n, 1),
+            gain: Gain::new(m),
             scratch: MemBuffer::new(StackReq::all_of(&[req])),
         }
     }
@@ -331,25 +378,33 @@ impl Covariance {
     /// Kalman update with the position innovations `innovation[3a + k]` = y − p̂ and noise
     /// variance `r`; returns the error-state correction δx (length n, same ordering).
     pub fn update(&mut self, innovation: &[f64], r: f64) -> Result<&[f64], CovarianceError> {
+        self.factor(r)?;
+        self.gain.correction(innovation);
+        self.downdate();
+        Ok(self.gain.dx.col_as_slice(0))
+    }
+
+    /// The gain factors of the current P⁻ (see [`Gain`]): W = P⁻Cᵀ, L Lᵀ = C P⁻Cᵀ + rI.
+    pub fn factor(&mut self, r: f64) -> Result<&Gain, CovarianceError> {
         let m3 = 3 * self.m;
         let n = self.states();
-        // gather W = P Cᵀ, S = C P Cᵀ + R
+        let g = &mut self.gain;
+        // gather W = P Cᵀ (C selects the position rows), S = C P Cᵀ + R
         for j in 0..m3 {
             let pj = Self::position_index(j / 3, j % 3);
             for i in 0..n {
-                self.w[(i, j)] = self.p[(i, pj)];
+                g.w[(i, j)] = self.p[(i, pj)];
             }
         }
         for j in 0..m3 {
             for i in 0..m3 {
-                self.s[(i, j)] = self.w[(Self::position_index(i / 3, i % 3), j)];
+                g.l[(i, j)] = g.w[(Self::position_index(i / 3, i % 3), j)];
             }
-            self.s[(j, j)] += r;
-            self.innovation[(j, 0)] = innovation[j];
+            g.l[(j, j)] += r;
         }
         let stack = MemStack::new(&mut self.scratch);
         cholesky_in_place(
-            self.s.as_mut(),
+            g.l.as_mut(),
             LltRegularization::default(),
             Par::Seq,
             stack,
@@ -360,34 +415,23 @@ impl Covariance {
                 CovarianceError::NotPositiveDefinite { pivot: index }
             }
         })?;
-        // z = S⁻¹ ν: L u = ν, Lᵀ z = u
-        solve_lower_triangular_in_place(self.s.as_ref(), self.innovation.as_mut(), Par::Seq);
-        solve_upper_triangular_in_place(
-            self.s.as_ref().transpose(),
-            self.innovation.as_mut(),
-            Par::Seq,
-        );
-        // δx = W z
-        matmul(
-            self.correction.as_mut(),
-            Accum::Replace,
-            self.w.as_ref(),
-            self.innovation.as_ref(),
-            1.0,
-            Par::Seq,
-        );
-        // W ← W L⁻ᵀ (L Wᵀ ← Wᵀ), P ← P − W Wᵀ
-        solve_lower_triangular_in_place(self.s.as_ref(), self.w.as_mut().transpose_mut(), Par::Seq);
+        Ok(&self.gain)
+    }
+
+    /// P ← P − K S Kᵀ = P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ with the factors of [`Covariance::factor`]
+    /// (overwrites W with W L⁻ᵀ).
+    pub fn downdate(&mut self) {
+        let g = &mut self.gain;
+        solve_lower_triangular_in_place(g.l.as_ref(), g.w.as_mut().transpose_mut(), Par::Seq);
         matmul(
             self.p.as_mut(),
             Accum::Add,
-            self.w.as_ref(),
-            self.w.as_ref().transpose(),
+            g.w.as_ref(),
+            g.w.as_ref().transpose(),
             -1.0,
             Par::Seq,
         );
         self.symmetrize();
-        Ok(self.correction.col_as_slice(0))
     }
 }
 

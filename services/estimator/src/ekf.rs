@@ -3,12 +3,28 @@
 //! 𝒜_ξ, and a measurement of every free node's position corrects it multiplicatively,
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
-use crate::covariance::{Covariance, CovarianceError};
+use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::linearization::{linearize, Linearization};
+use crate::riccati::Riccati;
 use rodloop_plant::simulator::Simulator;
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
 use rodloop_shared::so3;
+
+/// x̂ ⊕ δx: positions and velocities add, rotations multiply, R̂ ← R̂ exp(δη^) (paper, appendix).
+pub fn apply_correction(x: &mut RodState, dx: &[f64]) {
+    let m = x.nodes() - 1;
+    for a in 0..m {
+        let i = a + 1;
+        let part = |o: usize| V3::new(dx[o], dx[o + 1], dx[o + 2]);
+        let (dp, deta) = (part(6 * a), part(6 * a + 3));
+        let (dv, dw) = (part(6 * m + 6 * a), part(6 * m + 6 * a + 3));
+        x.set_position(i, &(x.position(i) + dp));
+        x.set_rotation(i, &(x.rotation(i) * so3::exp(&deta)));
+        x.set_velocity(i, &(x.velocity(i) + dv));
+        x.set_angular_velocity(i, &(x.angular_velocity(i) + dw));
+    }
+}
 
 /// Noise and initial-uncertainty settings of the filter.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -19,6 +35,13 @@ pub struct FilterSettings {
     pub process_noise: (f64, f64),
     /// Initial standard deviations of (p, η, v, ω).
     pub initial_std: [f64; 4],
+    /// 0: the covariance is updated on the calling thread, every tick, before the gain is used
+    /// (the sequential exact filter). d ≥ 1: on a covariance thread; tick k's correction uses
+    /// the gain that thread computed for tick k − d + 1 (d = 1: the same filter, off the
+    /// critical path), fixed by configuration, never by timing.
+    pub gain_delay: usize,
+    /// The core the covariance thread is pinned to (d ≥ 1).
+    pub covariance_core: Option<usize>,
 }
 
 pub struct Ekf {
@@ -32,6 +55,11 @@ pub struct Ekf {
     innovation: Vec<f64>,
     h: f64,
     substeps: u32,
+    /// The tick the estimate is at.
+    tick: u64,
+    /// The covariance thread (gain_delay ≥ 1) and the gain in use.
+    riccati: Option<Riccati>,
+    gain: Gain,
 }
 
 impl Ekf {
@@ -45,9 +73,23 @@ impl Ekf {
         let model = rod.model().clone();
         let n = model.grid.nodes;
         let (h, substeps) = (rod.bound().h, rod.bound().substeps);
+        let cov = Covariance::new(n - 1, settings.initial_std);
+        let riccati = match settings.gain_delay {
+            0 => None,
+            d => Some(Riccati::start(
+                Covariance::new(n - 1, settings.initial_std),
+                model.clone(),
+                settings,
+                (h, substeps),
+                d,
+            )),
+        };
         Ok(Ekf {
             lin: Linearization::new(n),
-            cov: Covariance::new(n - 1, settings.initial_std),
+            cov,
+            tick: 0,
+            riccati,
+            gain: Gain::new(n - 1),
             innovation: vec![0.0; 3 * (n - 1)],
             x: initial,
             model,
@@ -73,43 +115,54 @@ impl Ekf {
     /// x̂_k = x̂⁻_k ⊕ K_k (y_k − p̂⁻_k) with `y[i]` the measured position of node i (node 0, the
     /// clamped base, is not used).
     pub fn update(&mut self, y: &[V3]) -> Result<(), CovarianceError> {
-        let n = self.model.grid.nodes;
-        for i in 1..n {
+        self.set_innovation(y);
+        match &self.riccati {
+            None => {
+                let dx = self
+                    .cov
+                    .update(&self.innovation, self.settings.measurement_variance)?;
+                apply_correction(&mut self.x, dx);
+            }
+            Some(pipe) => {
+                pipe.wait_for_gain(self.tick, &mut self.gain)?;
+                let dx = self.gain.correction(&self.innovation);
+                apply_correction(&mut self.x, dx);
+            }
+        }
+        Ok(())
+    }
+
+    fn set_innovation(&mut self, y: &[V3]) {
+        for i in 1..self.model.grid.nodes {
             let r = y[i] - self.x.position(i);
             for k in 0..3 {
                 self.innovation[3 * (i - 1) + k] = r[k];
             }
         }
-        let dx = self
-            .cov
-            .update(&self.innovation, self.settings.measurement_variance)?;
-        let m = n - 1;
-        for a in 0..m {
-            let i = a + 1;
-            let part = |o: usize| V3::new(dx[o], dx[o + 1], dx[o + 2]);
-            let (dp, deta) = (part(6 * a), part(6 * a + 3));
-            let (dv, dw) = (part(6 * m + 6 * a), part(6 * m + 6 * a + 3));
-            self.x.set_position(i, &(self.x.position(i) + dp));
-            self.x
-                .set_rotation(i, &(self.x.rotation(i) * so3::exp(&deta)));
-            self.x.set_velocity(i, &(self.x.velocity(i) + dv));
-            self.x
-                .set_angular_velocity(i, &(self.x.angular_velocity(i) + dw));
-        }
-        Ok(())
     }
 
-    /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics; P⁻_{k+1} = F P Fᵀ + Q dt.
+    /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics; P⁻_{k+1} = F P Fᵀ + Q dt (on this
+    /// thread, or handed with (x̂_k, u_k) to the covariance thread).
     pub fn predict(&mut self, u: &AppliedLoads) {
-        linearize(&self.model, &self.x, u, &mut self.lin);
-        self.propagate(u);
+        match &self.riccati {
+            None => {
+                linearize(&self.model, &self.x, u, &mut self.lin);
+                self.propagate(u);
+            }
+            Some(pipe) => {
+                pipe.hand_over(self.tick, &self.x, u);
+                self.step_state(u);
+            }
+        }
+        self.tick += 1;
     }
 
     /// Diagnostic: as `predict`, but the covariance is propagated along the linearization at
-    /// `about` (e.g. the true state) instead of the estimate.
+    /// `about` (e.g. the true state) instead of the estimate (sequential filters only).
     pub fn predict_about(&mut self, u: &AppliedLoads, about: &RodState) {
         linearize(&self.model, about, u, &mut self.lin);
         self.propagate(u);
+        self.tick += 1;
     }
 
     /// P along the current linearization, x̂ along the plant's dynamics.
@@ -120,6 +173,10 @@ impl Ekf {
             self.substeps,
             self.settings.process_noise,
         );
+        self.step_state(u);
+    }
+
+    fn step_state(&mut self, u: &AppliedLoads) {
         self.rod.load_state(&self.x);
         self.rod.set_applied(u);
         self.rod.step();

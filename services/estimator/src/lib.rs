@@ -3,4 +3,5 @@
 pub mod covariance;
 pub mod ekf;
 pub mod linearization;
+pub mod riccati;
 pub mod role;

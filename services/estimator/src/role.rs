@@ -21,6 +21,8 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_v,
             e.initial_std_w,
         ],
+        gain_delay: e.gain_delay as usize,
+        covariance_core: Some(e.covariance_core as usize),
     }
 }
 

@@ -31,6 +31,8 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
         measurement_variance: 0.02,
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
+        gain_delay: 0,
+        covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
     let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");

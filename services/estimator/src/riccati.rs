@@ -1,0 +1,182 @@
+//! The covariance off the critical path (ARCHITECTURE.md, "The covariance is off the critical
+//! path"): a thread, pinned to its own core, runs the Riccati recursion — linearize at x̂_j,
+//! P⁻_{j+1} = F_j P_j F_jᵀ + Q, factor the gain of P⁻_{j+1}, P_{j+1} = P⁻_{j+1} − K S Kᵀ — while
+//! the state thread corrects x̂_k with a gain computed earlier and steps the rod. Which gain tick
+//! k uses is fixed by the delay d: the one for tick k − d + 1 (the first gain for every tick
+//! before d − 1). With d = 1 that is tick k's own gain, the sequential exact filter's arithmetic
+//! to the bit; with d ≥ 2 the thread has d ticks to deliver, and the gain is d − 1 ticks stale.
+//! The state thread blocks until its gain exists, so timing never changes a result.
+
+use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::ekf::FilterSettings;
+use crate::linearization::{linearize, Linearization};
+use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
+use std::sync::{Arc, Condvar, Mutex};
+
+/// The slots both threads share (under one lock; copies in and out are a few µs).
+struct Slots {
+    /// (x̂_j, u_j) for j = `handed` − capacity … `handed` − 1, at j % capacity.
+    points: Vec<(RodState, AppliedLoads)>,
+    handed: u64,
+    /// The gain factors of tick j for j = `made` − capacity … `made` − 1, at j % capacity.
+    gains: Vec<Gain>,
+    made: u64,
+    /// The tick whose gain could not be made, and why.
+    failed: Option<(u64, CovarianceError)>,
+    stop: bool,
+}
+
+pub struct Riccati {
+    shared: Arc<(Mutex<Slots>, Condvar)>,
+    delay: u64,
+    capacity: usize,
+    worker: Option<std::thread::JoinHandle<()>>,
+}
+
+fn copy_loads(dst: &mut AppliedLoads, src: &AppliedLoads) {
+    for (d, s) in [
+        (&mut dst.force, &src.force),
+        (&mut dst.moment, &src.moment),
+        (&mut dst.force_rate, &src.force_rate),
+        (&mut dst.moment_rate, &src.moment_rate),
+    ] {
+        for k in 0..3 {
+            d[k].copy_from_slice(&s[k]);
+        }
+    }
+}
+
+impl Riccati {
+    /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first.
+    pub fn start(
+        mut cov: Covariance,
+        model: RodModel,
+        settings: FilterSettings,
+        (h, substeps): (f64, u32),
+        delay: usize,
+    ) -> Riccati {
+        let n = model.grid.nodes;
+        let capacity = delay + 1;
+        let straight = RodState::straight(
+            &model.grid,
+            &rodloop_shared::cosserat::V3::zeros(),
+            &nalgebra::Matrix3::identity(),
+        );
+        let mut slots = Slots {
+            points: (0..capacity)
+                .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
+                .collect(),
+            handed: 0,
+            gains: (0..capacity).map(|_| Gain::new(n - 1)).collect(),
+            made: 0,
+            failed: None,
+            stop: false,
+        };
+        let r = settings.measurement_variance;
+        match cov.factor(r) {
+            Ok(g) => {
+                slots.gains[0].copy_from(g);
+                slots.made = 1;
+                cov.downdate();
+            }
+            Err(e) => slots.failed = Some((0, e)),
+        }
+        let shared = Arc::new((Mutex::new(slots), Condvar::new()));
+        let theirs = Arc::clone(&shared);
+        let core = settings.covariance_core;
+        let worker = std::thread::Builder::new()
+            .name("riccati".into())
+            .spawn(move || {
+                if let Some(id) = core {
+                    let _ = core_affinity::set_for_current(core_affinity::CoreId { id });
+                }
+                let mut lin = Linearization::new(n);
+                let mut point = (straight, AppliedLoads::zeros(n));
+                let (lock, ready) = &*theirs;
+                let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
+                for j in 0u64.. {
+                    // wait for (x̂_j, u_j)
+                    {
+                        let mut s = lock_slots();
+                        while s.handed <= j && !s.stop && s.failed.is_none() {
+                            s = ready.wait(s).unwrap_or_else(|e| e.into_inner());
+                        }
+                        if s.stop || s.failed.is_some() {
+                            return;
+                        }
+                        let at = (j % capacity as u64) as usize;
+                        point.0.load_from(&s.points[at].0);
+                        copy_loads(&mut point.1, &s.points[at].1);
+                    }
+                    linearize(&model, &point.0, &point.1, &mut lin);
+                    cov.predict(&lin, h, substeps, settings.process_noise);
+                    let made = cov.factor(r).map(|g| {
+                        let mut s = lock_slots();
+                        let at = ((j + 1) % capacity as u64) as usize;
+                        s.gains[at].copy_from(g);
+                        s.made = j + 2;
+                    });
+                    if let Err(e) = made {
+                        let mut s = lock_slots();
+                        s.failed = Some((j + 1, e));
+                        ready.notify_all();
+                        return;
+                    }
+                    ready.notify_all();
+                    cov.downdate();
+                }
+            })
+            .ok();
+        Riccati {
+            shared,
+            delay: delay as u64,
+            capacity,
+            worker,
+        }
+    }
+
+    /// The gain tick `k` uses (that of tick max(0, k − d + 1)), copied into `out`; blocks until
+    /// the covariance thread has made it.
+    pub fn wait_for_gain(&self, k: u64, out: &mut Gain) -> Result<(), CovarianceError> {
+        let want = (k + 1).saturating_sub(self.delay);
+        let (lock, ready) = &*self.shared;
+        let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if s.made > want {
+                out.copy_from(&s.gains[(want % self.capacity as u64) as usize]);
+                return Ok(());
+            }
+            if let Some((tick, e)) = &s.failed {
+                if *tick <= want {
+                    return Err(e.clone());
+                }
+            }
+            if self.worker.is_none() {
+                return Err(CovarianceError::Stopped);
+            }
+            s = ready.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
+    /// Hands (x̂_k, u_k) to the covariance thread.
+    pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads) {
+        let (lock, ready) = &*self.shared;
+        let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
+        let at = (k % self.capacity as u64) as usize;
+        s.points[at].0.load_from(x);
+        copy_loads(&mut s.points[at].1, u);
+        s.handed = k + 1;
+        ready.notify_all();
+    }
+}
+
+impl Drop for Riccati {
+    fn drop(&mut self) {
+        let (lock, ready) = &*self.shared;
+        lock.lock().unwrap_or_else(|e| e.into_inner()).stop = true;
+        ready.notify_all();
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
+    }
+}

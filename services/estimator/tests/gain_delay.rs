@@ -1,0 +1,91 @@
+//! The covariance off the critical path against the sequential exact filter (the reference every
+//! faster form is compared with): with gain delay d = 1 the covariance thread computes exactly
+//! the gains the sequential filter would, so the estimates agree to the bit; with d = 2 and 5
+//! the gain is d − 1 ticks stale and the estimation error grows by a measured, bounded amount.
+//! Scenario: the open-loop arm of `accuracy.rs`, swung by a distributed force, the filter
+//! started at rest while the arm moves (it has to recover the velocities).
+use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_plant::sensor::PositionSensor;
+use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::{RodState, V3};
+
+const TICKS: usize = 3000; // 0.6 s
+const FROM: usize = 1500; // errors over the last 0.3 s
+
+/// The estimates of every tick after FROM, and the RMS position error over them.
+fn run(delay: usize) -> (Vec<RodState>, f64, f64) {
+    let config = Config::default();
+    let n = config.rod.nodes;
+    let mut plant = Simulator::new(&config).expect("valid config");
+    let at_rest = plant.state().clone();
+    let mut moving = at_rest.clone();
+    for i in 1..n {
+        let x = plant.model().grid.s(i) / config.rod.length;
+        moving.set_velocity(i, &V3::new(0.0, 0.3 * x * x, 0.0));
+        moving.set_angular_velocity(i, &V3::new(-0.6 * x / config.rod.length, 0.0, 0.0));
+    }
+    plant.set_state(moving);
+    let settings = FilterSettings {
+        measurement_variance: 0.02,
+        process_noise: (0.0, 0.0),
+        initial_std: [1e-6, 1e-6, 0.3, 1.0],
+        gain_delay: delay,
+        covariance_core: None,
+    };
+    let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
+    let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");
+    let mut u = AppliedLoads::zeros(n);
+    let mut y = vec![V3::zeros(); n];
+    let (mut sq, mut count, mut worst_v) = (0.0, 0usize, 0.0f64);
+    let mut kept = Vec::new();
+    for k in 0..TICKS {
+        let t = k as f64 * config.sim.dt;
+        sensor.measure(plant.state(), &mut y);
+        ekf.update(&y).expect("filter stays positive definite");
+        if k >= FROM {
+            let (x, truth) = (ekf.estimate(), plant.state());
+            for i in 1..n {
+                sq += (x.position(i) - truth.position(i)).norm_squared();
+                worst_v = worst_v.max((x.velocity(i) - truth.velocity(i)).norm());
+                count += 1;
+            }
+            kept.push(x.clone());
+        }
+        let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
+        for i in 1..n {
+            let s = ekf.model().grid.s(i);
+            u.set(i, &V3::new(0.0, amp * s, 0.0), &V3::zeros());
+        }
+        plant.set_applied(&u);
+        plant.step();
+        ekf.predict(&u);
+    }
+    (kept, (sq / count as f64).sqrt(), worst_v)
+}
+
+#[test]
+fn delayed_gains_against_the_sequential_exact_filter() {
+    let (exact, rms0, v0) = run(0);
+    let (one, rms1, _) = run(1);
+    assert!(
+        exact.iter().zip(&one).all(|(a, b)| a == b),
+        "d = 1 is the sequential filter, bit for bit"
+    );
+    assert_eq!(rms0, rms1);
+    let raw = (3.0f64 * 0.02).sqrt();
+    eprintln!(
+        "d = 0/1: RMS position error {rms0:.4e} m (raw {raw:.3} m), worst |ε_v| {v0:.3e} m/s"
+    );
+    for d in [2usize, 5] {
+        let (_, rms, v) = run(d);
+        eprintln!(
+            "d = {d}: RMS position error {rms:.4e} m ({:+.2} % against exact), worst |ε_v| {v:.3e} m/s",
+            100.0 * (rms / rms0 - 1.0)
+        );
+        // a stale gain costs accuracy, boundedly: still 10x below the raw measurement
+        assert!(rms < 2.0 * rms0, "d = {d}: {rms} vs {rms0}");
+        assert!(rms < raw / 10.0, "d = {d}");
+        assert!(rms != rms0, "d = {d} is a different filter");
+    }
+}
