@@ -100,6 +100,11 @@ impl Ekf {
         })
     }
 
+    /// With a covariance thread: the durations of its Riccati steps so far (ns).
+    pub fn riccati_steps(&self) -> Option<hdrhistogram::Histogram<u64>> {
+        self.riccati.as_ref().and_then(|r| r.steps())
+    }
+
     pub fn estimate(&self) -> &RodState {
         &self.x
     }

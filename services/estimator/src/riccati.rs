@@ -24,6 +24,8 @@ struct Slots {
     /// The tick whose gain could not be made, and why.
     failed: Option<(u64, CovarianceError)>,
     stop: bool,
+    /// Duration of each Riccati step on the thread (linearize, propagate, factor, downdate), ns.
+    steps: Option<hdrhistogram::Histogram<u64>>,
 }
 
 pub struct Riccati {
@@ -71,6 +73,7 @@ impl Riccati {
             made: 0,
             failed: None,
             stop: false,
+            steps: hdrhistogram::Histogram::new_with_bounds(1, 100_000_000_000, 3).ok(),
         };
         let r = settings.measurement_variance;
         match cov.factor(r) {
@@ -108,6 +111,7 @@ impl Riccati {
                         point.0.load_from(&s.points[at].0);
                         copy_loads(&mut point.1, &s.points[at].1);
                     }
+                    let began = std::time::Instant::now();
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, h, substeps, settings.process_noise);
                     let made = cov.factor(r).map(|g| {
@@ -124,6 +128,10 @@ impl Riccati {
                     }
                     ready.notify_all();
                     cov.downdate();
+                    let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
+                    if let Some(h) = lock_slots().steps.as_mut() {
+                        h.saturating_record(took);
+                    }
                 }
             })
             .ok();
@@ -156,6 +164,12 @@ impl Riccati {
             }
             s = ready.wait(s).unwrap_or_else(|e| e.into_inner());
         }
+    }
+
+    /// The durations of the thread's Riccati steps so far (ns).
+    pub fn steps(&self) -> Option<hdrhistogram::Histogram<u64>> {
+        let (lock, _) = &*self.shared;
+        lock.lock().unwrap_or_else(|e| e.into_inner()).steps.clone()
     }
 
     /// Hands (x̂_k, u_k) to the covariance thread.

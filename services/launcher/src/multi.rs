@@ -178,8 +178,12 @@ fn run_with_prefix(
             out,
             realtime,
         };
-        // the recorder keeps off the critical path's core
-        rodloop_launcher::process::pin(Some(1));
+        // the recorder keeps off the critical path's core (0) unless the covariance thread has
+        // the other one: then it shares the roles' core, which mostly waits in lockstep
+        let covariance_core = (estimating && config.estimator.gain_delay >= 1)
+            .then_some(config.estimator.covariance_core as usize);
+        let recorder_core = if covariance_core == Some(1) { 0 } else { 1 };
+        rodloop_launcher::process::pin(Some(recorder_core));
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
         // subscribe before any role starts, so the startup barriers count the recorder

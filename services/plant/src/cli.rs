@@ -33,7 +33,11 @@ pub fn execute(args: &RunArgs) -> i32 {
 pub fn execute_with(args: &RunArgs, runner: Runner) -> i32 {
     match try_execute(args, runner) {
         Ok(report) => {
-            println!(
+            // a closed stdout (`| head`) is not an error of the run
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(
+                out,
                 "rodloop: {} ticks in {:.3} s wall; final tip ({:.6}, {:.6}, {:.6}) m",
                 report.ticks,
                 report.wall_time_s,
@@ -41,7 +45,8 @@ pub fn execute_with(args: &RunArgs, runner: Runner) -> i32 {
                 report.final_tip[1],
                 report.final_tip[2]
             );
-            println!(
+            let _ = writeln!(
+                out,
                 "rodloop: output in {} ({})",
                 report.out_dir.display(),
                 report.files.join(", ")

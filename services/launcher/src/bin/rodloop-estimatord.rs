@@ -72,6 +72,8 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         }
         riccati.saturating_record(nanos(worked));
     }
+    // with a covariance thread the Riccati step is timed there; inline it is the work above
+    let riccati = role.ekf().riccati_steps().unwrap_or(riccati);
     write_histogram(&args.out, "riccati", &riccati)?;
     std::fs::write(
         args.out.join("estimator_timing.json"),
