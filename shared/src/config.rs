@@ -131,6 +131,8 @@ pub struct ServicesConfig {
     pub driver: String,
     /// The `run.mcap` the replay driver plays.
     pub record: String,
+    /// The CPU of the critical path: driver, estimator (its state update) and controller.
+    pub critical_core: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -190,6 +192,7 @@ impl Default for Config {
             services: ServicesConfig {
                 driver: "sim".into(),
                 record: String::new(),
+                critical_core: 0,
             },
         }
     }

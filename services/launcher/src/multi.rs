@@ -178,11 +178,15 @@ fn run_with_prefix(
             out,
             realtime,
         };
-        // the recorder keeps off the critical path's core (0) unless the covariance thread has
-        // the other one: then it shares the roles' core, which mostly waits in lockstep
+        // the recorder keeps off the critical path's core unless the covariance thread has
+        // another one: then it shares the roles' core, which mostly waits in lockstep
+        let critical = config.services.critical_core as usize;
         let covariance_core = (estimating && config.estimator.gain_delay >= 1)
             .then_some(config.estimator.covariance_core as usize);
-        let recorder_core = if covariance_core == Some(1) { 0 } else { 1 };
+        let recorder_core = match covariance_core {
+            Some(c) if c != critical => critical,
+            _ => usize::from(critical == 0),
+        };
         rodloop_launcher::process::pin(Some(recorder_core));
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
@@ -203,13 +207,13 @@ fn run_with_prefix(
             "replay" => sibling("rodloop-replayd")?,
             path => PathBuf::from(path),
         };
-        let mut peers = vec![spawn("driver", &driver, &launch, 0)?];
+        let mut peers = vec![spawn("driver", &driver, &launch, critical)?];
         if estimating {
             peers.push(spawn(
                 "estimator",
                 &sibling("rodloop-estimatord")?,
                 &launch,
-                0,
+                critical,
             )?);
         }
         if controlling {
@@ -217,7 +221,7 @@ fn run_with_prefix(
                 "controller",
                 &sibling("rodloop-controllerd")?,
                 &launch,
-                0,
+                critical,
             )?);
         }
         let peers = RefCell::new(Peers(peers));
