@@ -26,22 +26,27 @@ struct Peer {
 /// The role processes of a run; dropping it kills whatever still runs.
 struct Peers(Vec<Peer>);
 
+impl Peer {
+    /// The last line the process wrote to stderr (its error line), or how it ended.
+    fn last_words(&mut self, status: std::process::ExitStatus) -> String {
+        let mut err = String::new();
+        if let Some(mut e) = self.child.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        match err.lines().last().map(str::trim) {
+            Some(line) if !line.is_empty() => line.to_string(),
+            _ => format!("the {} process ended ({status})", self.role),
+        }
+    }
+}
+
 impl Peers {
     /// `Some(why)` once a peer has exited with a failure (its one error line, if it left one).
     fn failed(&mut self) -> Option<String> {
         for p in &mut self.0 {
             if let Ok(Some(status)) = p.child.try_wait() {
                 if !status.success() {
-                    let mut err = String::new();
-                    if let Some(mut e) = p.child.stderr.take() {
-                        let _ = e.read_to_string(&mut err);
-                    }
-                    let line = err.lines().last().unwrap_or("").trim().to_string();
-                    return Some(if line.is_empty() {
-                        format!("the {} process ended ({status})", p.role)
-                    } else {
-                        line
-                    });
+                    return Some(p.last_words(status));
                 }
             }
         }
@@ -55,17 +60,7 @@ impl Peers {
             loop {
                 match p.child.try_wait() {
                     Ok(Some(s)) if s.success() => break,
-                    Ok(Some(s)) => {
-                        let mut err = String::new();
-                        if let Some(mut e) = p.child.stderr.take() {
-                            let _ = e.read_to_string(&mut err);
-                        }
-                        return Err(err
-                            .lines()
-                            .last()
-                            .map(str::to_string)
-                            .unwrap_or_else(|| format!("the {} process ended ({s})", p.role)));
-                    }
+                    Ok(Some(s)) => return Err(p.last_words(s)),
                     Ok(None) if start.elapsed() < timeout => {
                         std::thread::sleep(Duration::from_millis(2))
                     }

@@ -105,28 +105,24 @@ pub fn drive(
     let parent = std::os::unix::process::parent_id();
     let stop = || orphaned(parent);
     let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
-    let node = node(&args.prefix, name).map_err(|e| e.to_string())?;
-    let topics = Topics::open(&node, config.rod.nodes).map_err(|e| e.to_string())?;
-    let measurements = topics.measurement.publisher().map_err(|e| e.to_string())?;
-    let truths = topics.truth.publisher().map_err(|e| e.to_string())?;
+    let node = node(&args.prefix, name)?;
+    let topics = Topics::open(&node, config.rod.nodes)?;
+    let measurements = topics.measurement.publisher()?;
+    let truths = topics.truth.publisher()?;
     let commands = match controller {
-        true => Some(topics.command.subscriber().map_err(|e| e.to_string())?),
+        true => Some(topics.command.subscriber()?),
         false => None,
     };
-    measurements
-        .wait_for_subscribers(
-            subscribers(TopicName::Measurement, estimator, controller),
-            STARTUP_TIMEOUT,
-            &stop,
-        )
-        .map_err(|e| e.to_string())?;
-    truths
-        .wait_for_subscribers(
-            subscribers(TopicName::Truth, estimator, controller),
-            STARTUP_TIMEOUT,
-            &stop,
-        )
-        .map_err(|e| e.to_string())?;
+    measurements.wait_for_subscribers(
+        subscribers(TopicName::Measurement, estimator, controller),
+        STARTUP_TIMEOUT,
+        &stop,
+    )?;
+    truths.wait_for_subscribers(
+        subscribers(TopicName::Truth, estimator, controller),
+        STARTUP_TIMEOUT,
+        &stop,
+    )?;
     let ticks = config.ticks();
     let dt = Duration::from_secs_f64(config.sim.dt);
     // tick period: between successive Measurement publications; critical path: from this

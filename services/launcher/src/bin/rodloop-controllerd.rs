@@ -19,40 +19,34 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
     let parent = std::os::unix::process::parent_id();
     let stop = || orphaned(parent);
     let estimator = config.estimator.enabled;
-    let node = node(&args.prefix, "controller").map_err(|e| e.to_string())?;
-    let topics = Topics::open(&node, config.rod.nodes).map_err(|e| e.to_string())?;
+    let node = node(&args.prefix, "controller")?;
+    let topics = Topics::open(&node, config.rod.nodes)?;
     // driven by the estimate, or by the true state in a run without estimator
     enum Source {
         Estimate(Receiver<Estimate>),
         Truth(Receiver<Truth>),
     }
     let source = match estimator {
-        true => Source::Estimate(topics.estimate.subscriber().map_err(|e| e.to_string())?),
-        false => Source::Truth(topics.truth.subscriber().map_err(|e| e.to_string())?),
+        true => Source::Estimate(topics.estimate.subscriber()?),
+        false => Source::Truth(topics.truth.subscriber()?),
     };
-    let commands = topics.command.publisher().map_err(|e| e.to_string())?;
+    let commands = topics.command.publisher()?;
     let mut role = ControllerRole::new(&config).map_err(|e| e.to_string())?;
-    commands
-        .wait_for_subscribers(
-            subscribers(TopicName::Command, estimator, true),
-            STARTUP_TIMEOUT,
-            &stop,
-        )
-        .map_err(|e| e.to_string())?;
+    commands.wait_for_subscribers(
+        subscribers(TopicName::Command, estimator, true),
+        STARTUP_TIMEOUT,
+        &stop,
+    )?;
     // the last tick gets no command: the run ends with its measurement
     for k in 0..config.ticks() {
         match &source {
             Source::Estimate(r) => {
-                let e = r.next(k, PEER_TIMEOUT, &stop).map_err(|e| e.to_string())?;
-                commands
-                    .send(|c| role.command(&e, c))
-                    .map_err(|e| e.to_string())?;
+                let e = r.next(k, PEER_TIMEOUT, &stop)?;
+                commands.send(|c| role.command(&e, c))?;
             }
             Source::Truth(r) => {
-                let t = r.next(k, PEER_TIMEOUT, &stop).map_err(|e| e.to_string())?;
-                commands
-                    .send(|c| role.command_from_truth(&t, c))
-                    .map_err(|e| e.to_string())?;
+                let t = r.next(k, PEER_TIMEOUT, &stop)?;
+                commands.send(|c| role.command_from_truth(&t, c))?;
             }
         }
     }

@@ -21,30 +21,26 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
     let parent = std::os::unix::process::parent_id();
     let stop = || orphaned(parent);
     let controller = config.control.enabled;
-    let node = node(&args.prefix, "estimator").map_err(|e| e.to_string())?;
-    let topics = Topics::open(&node, config.rod.nodes).map_err(|e| e.to_string())?;
-    let measurements = topics.measurement.subscriber().map_err(|e| e.to_string())?;
+    let node = node(&args.prefix, "estimator")?;
+    let topics = Topics::open(&node, config.rod.nodes)?;
+    let measurements = topics.measurement.subscriber()?;
     let commands = match controller {
-        true => Some(topics.command.subscriber().map_err(|e| e.to_string())?),
+        true => Some(topics.command.subscriber()?),
         false => None,
     };
-    let estimates = topics.estimate.publisher().map_err(|e| e.to_string())?;
+    let estimates = topics.estimate.publisher()?;
     let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
-    estimates
-        .wait_for_subscribers(
-            subscribers(TopicName::Estimate, true, controller),
-            STARTUP_TIMEOUT,
-            &stop,
-        )
-        .map_err(|e| e.to_string())?;
+    estimates.wait_for_subscribers(
+        subscribers(TopicName::Estimate, true, controller),
+        STARTUP_TIMEOUT,
+        &stop,
+    )?;
     let ticks = config.ticks();
     // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
     // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
     let mut riccati = latency_histogram()?;
     for k in 0..=ticks {
-        let m = measurements
-            .next(k, PEER_TIMEOUT, &stop)
-            .map_err(|e| e.to_string())?;
+        let m = measurements.next(k, PEER_TIMEOUT, &stop)?;
         let began = Instant::now();
         let mut worked = Duration::ZERO;
         estimates.try_send(|e| {
@@ -59,7 +55,7 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         }
         match &commands {
             Some(r) => {
-                let c = r.next(k, PEER_TIMEOUT, &stop).map_err(|e| e.to_string())?;
+                let c = r.next(k, PEER_TIMEOUT, &stop)?;
                 let began = Instant::now();
                 role.predict(Some(&c));
                 worked += began.elapsed();
