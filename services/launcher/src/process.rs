@@ -80,8 +80,10 @@ pub fn exit_with(role: &str, result: Result<(), String>) -> ! {
     }
 }
 
-/// Sleep until this long before a tick is due, then spin.
-const SLEEP_MARGIN: Duration = Duration::from_micros(80);
+/// Sleep until this long before a tick is due, then spin: sleep overshoots by tens of µs (timer
+/// slack). Measured truth-fed at 5 kHz, 2 s: 80 µs gave ≈ 10 % late commands, 150 µs ≈ 4.7 %,
+/// spinning the whole tick ≈ 5–10 %.
+const SLEEP_MARGIN: Duration = Duration::from_micros(150);
 
 /// The driver contract (README, "Writing a hardware driver"): each tick k, publish what the
 /// sensors saw (and, if there is one, the true state), then take Command_k.
