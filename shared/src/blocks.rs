@@ -109,41 +109,71 @@ pub fn layout_hash(nodes: usize) -> u64 {
     u64::from_le_bytes(first)
 }
 
-impl Header {
-    pub fn new(tick: u64, dt: f64, nodes: usize) -> Header {
-        Header {
-            tick,
-            time: tick as f64 * dt,
-            nodes: nodes as u32,
-            version: VERSION,
-            layout: layout_hash(nodes),
+/// A run's grid as the blocks see it: its node count and layout hash, computed once (a peer
+/// holds one and stamps and checks every block with it, with no hashing per tick).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    nodes: usize,
+    hash: u64,
+}
+
+impl Layout {
+    pub fn new(nodes: usize) -> Layout {
+        Layout {
+            nodes,
+            hash: layout_hash(nodes),
         }
     }
 
-    /// Whether this block fits a run of `nodes` nodes expecting tick `tick`: `Err` says what
+    pub fn nodes(&self) -> usize {
+        self.nodes
+    }
+
+    /// The header of tick `tick` (time tick·dt).
+    pub fn header(&self, tick: u64, dt: f64) -> Header {
+        Header {
+            tick,
+            time: tick as f64 * dt,
+            nodes: self.nodes as u32,
+            version: VERSION,
+            layout: self.hash,
+        }
+    }
+
+    /// Whether `header` fits this grid and is the block of tick `tick`: `Err` says what
     /// differs.
-    pub fn check(&self, what: &str, tick: u64, nodes: usize) -> Result<(), String> {
-        if self.version != VERSION {
+    pub fn check(&self, header: &Header, what: &str, tick: u64) -> Result<(), String> {
+        if header.version != VERSION {
             return Err(format!(
                 "{what} block of version {}, this build reads version {VERSION}",
-                self.version
+                header.version
             ));
         }
-        if self.nodes as usize != nodes || self.layout != layout_hash(nodes) {
+        if header.nodes as usize != self.nodes || header.layout != self.hash {
             return Err(format!(
-                "{what} block for {} nodes (layout {:016x}), this run has {nodes} (layout {:016x})",
-                self.nodes,
-                self.layout,
-                layout_hash(nodes)
+                "{what} block for {} nodes (layout {:016x}), this run has {} (layout {:016x})",
+                header.nodes, header.layout, self.nodes, self.hash
             ));
         }
-        if self.tick != tick {
+        if header.tick != tick {
             return Err(format!(
                 "{what} block of tick {} where tick {tick} was due: protocol error",
-                self.tick
+                header.tick
             ));
         }
         Ok(())
+    }
+}
+
+impl Header {
+    /// One header, for one-off uses (tests); peers stamp blocks with their [`Layout`].
+    pub fn new(tick: u64, dt: f64, nodes: usize) -> Header {
+        Layout::new(nodes).header(tick, dt)
+    }
+
+    /// [`Layout::check`] for one-off uses.
+    pub fn check(&self, what: &str, tick: u64, nodes: usize) -> Result<(), String> {
+        Layout::new(nodes).check(self, what, tick)
     }
 }
 

@@ -8,7 +8,7 @@
 //! then another look — never "wait for the notification" alone, which deadlocks when the sample
 //! came in on the fast path and its notification was already consumed (API-NOTES.md).
 
-use crate::blocks::{layout_hash, Block, Command, Estimate, Measurement, Truth, VERSION};
+use crate::blocks::{layout_hash, Block, Command, Estimate, Layout, Measurement, Truth, VERSION};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
@@ -242,7 +242,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .map_err(|e| ipc_err(format!("listener of `{}`", self.name.service()), e))?;
         Ok(Receiver {
             name: self.name,
-            nodes: self.nodes,
+            layout: Layout::new(self.nodes),
             subscriber,
             listener,
         })
@@ -319,7 +319,7 @@ impl<B: Block + std::fmt::Debug> Sender<'_, B> {
 
 pub struct Receiver<B: Block + std::fmt::Debug> {
     name: TopicName,
-    nodes: usize,
+    layout: Layout,
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
     listener: iceoryx2::port::listener::Listener<Ipc>,
 }
@@ -342,8 +342,8 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                 .receive()
                 .map_err(|e| ipc_err(format!("receive on `{}`", self.name.service()), e))?
             {
-                Block::header(sample.payload())
-                    .check(self.name.block(), tick, self.nodes)
+                self.layout
+                    .check(Block::header(sample.payload()), self.name.block(), tick)
                     .map_err(TransportError::Protocol)?;
                 return Ok(sample);
             }

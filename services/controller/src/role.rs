@@ -4,7 +4,7 @@
 
 use crate::tracking::{Controller, Gains};
 use crate::trajectory::{ArcTrajectory, Profile, Shape};
-use rodloop_shared::blocks::{Command, Estimate, Header, Truth};
+use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
 
@@ -45,6 +45,7 @@ pub struct ControllerRole {
     x: RodState,
     u: AppliedLoads,
     dt: f64,
+    layout: Layout,
 }
 
 impl ControllerRole {
@@ -55,6 +56,7 @@ impl ControllerRole {
             x: RodState::straight(&grid, &V3::zeros(), &nalgebra::Matrix3::identity()),
             u: AppliedLoads::zeros(config.rod.nodes),
             dt: config.sim.dt,
+            layout: Layout::new(config.rod.nodes),
         })
     }
 
@@ -71,7 +73,7 @@ impl ControllerRole {
     }
 
     fn finish(&mut self, tick: u64, out: &mut Command) {
-        let header = Header::new(tick, self.dt, self.x.nodes());
+        let header = self.layout.header(tick, self.dt);
         self.ctl.step(&self.x, header.time, &mut self.u);
         out.fill(header, &self.u);
     }

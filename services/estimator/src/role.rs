@@ -5,7 +5,7 @@
 use crate::covariance::CovarianceError;
 use crate::ekf::{Ekf, FilterSettings};
 use rodloop_plant::simulator::Simulator;
-use rodloop_shared::blocks::{Command, Estimate, Header, Measurement};
+use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
 
@@ -33,6 +33,7 @@ pub struct EstimatorRole {
     q: Vec<V3>,
     curvature: Vec<V3>,
     dt: f64,
+    layout: Layout,
 }
 
 impl EstimatorRole {
@@ -48,6 +49,7 @@ impl EstimatorRole {
             q: vec![V3::zeros(); n - 1],
             curvature: vec![V3::zeros(); n - 1],
             dt: config.sim.dt,
+            layout: Layout::new(n),
         })
     }
 
@@ -64,7 +66,7 @@ impl EstimatorRole {
         measurement.positions(&mut self.y);
         self.ekf.update(&self.y)?;
         self.ekf.strains(&mut self.q, &mut self.curvature);
-        let header = Header::new(measurement.header.tick, self.dt, self.y.len());
+        let header = self.layout.header(measurement.header.tick, self.dt);
         out.fill(header, self.ekf.estimate(), &self.q, &self.curvature);
         Ok(())
     }

@@ -6,7 +6,7 @@
 use crate::scenario::RunError;
 use crate::sensor::PositionSensor;
 use crate::simulator::Simulator;
-use rodloop_shared::blocks::{Command, Header, Measurement, Truth};
+use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{AppliedLoads, V3};
 
@@ -17,6 +17,7 @@ pub struct SimDriver {
     u: AppliedLoads,
     tick: u64,
     dt: f64,
+    layout: Layout,
 }
 
 impl SimDriver {
@@ -30,6 +31,7 @@ impl SimDriver {
             u: AppliedLoads::zeros(n),
             tick: 0,
             dt: config.sim.dt,
+            layout: Layout::new(n),
         })
     }
 
@@ -44,17 +46,14 @@ impl SimDriver {
 
     /// Measurement_k of the current tick k (draws the tick's sensor noise: call once per tick).
     pub fn measure(&mut self, measurement: &mut Measurement) {
-        let header = Header::new(self.tick, self.dt, self.y.len());
+        let header = self.layout.header(self.tick, self.dt);
         self.sensor.measure(self.sim.state(), &mut self.y);
         measurement.fill(header, &self.y);
     }
 
     /// Truth_k of the current tick k.
     pub fn truth(&self, truth: &mut Truth) {
-        truth.fill(
-            Header::new(self.tick, self.dt, self.y.len()),
-            self.sim.state(),
-        );
+        truth.fill(self.layout.header(self.tick, self.dt), self.sim.state());
     }
 
     /// x_{k+1} = step(x_k, u_k); `None` applies no loads (no controller in the run).

@@ -3,7 +3,7 @@
 //! It is the template of a hardware driver: it speaks the driver contract but has no rod of its
 //! own (README, "Writing a hardware driver").
 
-use rodloop_shared::blocks::{Block, Measurement, Truth};
+use rodloop_shared::blocks::{Block, Layout, Measurement, Truth};
 use std::path::Path;
 
 /// The recorded Measurement and Truth blocks of a run, in tick order.
@@ -54,13 +54,13 @@ impl Recording {
     }
 
     /// Measurement_k, checked against the run's grid and the tick due.
-    pub fn measurement(&self, k: u64, nodes: usize, out: &mut Measurement) -> Result<(), String> {
-        decode(&self.measurements, "Measurement", k, nodes, out)
+    pub fn measurement(&self, k: u64, grid: &Layout, out: &mut Measurement) -> Result<(), String> {
+        decode(&self.measurements, "recorded Measurement", k, grid, out)
     }
 
     /// Truth_k, checked the same way.
-    pub fn truth(&self, k: u64, nodes: usize, out: &mut Truth) -> Result<(), String> {
-        decode(&self.truths, "Truth", k, nodes, out)
+    pub fn truth(&self, k: u64, grid: &Layout, out: &mut Truth) -> Result<(), String> {
+        decode(&self.truths, "recorded Truth", k, grid, out)
     }
 }
 
@@ -68,7 +68,7 @@ fn decode<B: Block>(
     list: &[Vec<u8>],
     what: &str,
     k: u64,
-    nodes: usize,
+    grid: &Layout,
     out: &mut B,
 ) -> Result<(), String> {
     let bytes = usize::try_from(k)
@@ -76,5 +76,5 @@ fn decode<B: Block>(
         .and_then(|at| list.get(at))
         .ok_or_else(|| format!("the record ends before tick {k}"))?;
     out.decode(bytes)?;
-    out.header().check(&format!("recorded {what}"), k, nodes)
+    grid.check(out.header(), what, k)
 }

@@ -4,19 +4,19 @@
 use clap::Parser;
 use rodloop_launcher::process::{drive, exit_with, Driver, ProcessArgs};
 use rodloop_replay::Recording;
-use rodloop_shared::blocks::{Command, Measurement, Truth};
+use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 
 struct Replay {
     recording: Recording,
-    nodes: usize,
+    grid: Layout,
 }
 
 impl Driver for Replay {
     fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String> {
-        self.recording.measurement(k, self.nodes, out)
+        self.recording.measurement(k, &self.grid, out)
     }
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String> {
-        self.recording.truth(k, self.nodes, out)
+        self.recording.truth(k, &self.grid, out)
     }
     fn apply(&mut self, _command: Option<&Command>) -> Result<(), String> {
         // a recording cannot be steered: the command is consumed (and recorded by the launcher)
@@ -40,7 +40,7 @@ fn main() {
             }
             let mut replay = Replay {
                 recording,
-                nodes: config.rod.nodes,
+                grid: Layout::new(config.rod.nodes),
             };
             drive(&args, &config, "replay", &mut replay)
         }),
