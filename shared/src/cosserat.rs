@@ -415,16 +415,31 @@ impl AppliedLoads {
         }
     }
 
-    /// No load, no rate.
-    pub fn clear(&mut self) {
-        for c in self
-            .force
+    fn columns_mut(&mut self) -> impl Iterator<Item = &mut Vec<f64>> {
+        self.force
             .iter_mut()
             .chain(self.moment.iter_mut())
             .chain(self.force_rate.iter_mut())
             .chain(self.moment_rate.iter_mut())
-        {
+    }
+
+    /// No load, no rate.
+    pub fn clear(&mut self) {
+        for c in self.columns_mut() {
             c.fill(0.0);
+        }
+    }
+
+    /// Takes `other`'s loads and rates (same grid; no allocation, unlike `clone_from`).
+    pub fn copy_from(&mut self, other: &AppliedLoads) {
+        let theirs = other
+            .force
+            .iter()
+            .chain(&other.moment)
+            .chain(&other.force_rate)
+            .chain(&other.moment_rate);
+        for (mine, theirs) in self.columns_mut().zip(theirs) {
+            mine.copy_from_slice(theirs);
         }
     }
 

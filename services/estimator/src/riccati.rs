@@ -35,19 +35,6 @@ pub struct Riccati {
     worker: Option<std::thread::JoinHandle<()>>,
 }
 
-fn copy_loads(dst: &mut AppliedLoads, src: &AppliedLoads) {
-    for (d, s) in [
-        (&mut dst.force, &src.force),
-        (&mut dst.moment, &src.moment),
-        (&mut dst.force_rate, &src.force_rate),
-        (&mut dst.moment_rate, &src.moment_rate),
-    ] {
-        for k in 0..3 {
-            d[k].copy_from_slice(&s[k]);
-        }
-    }
-}
-
 impl Riccati {
     /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first.
     pub fn start(
@@ -109,7 +96,7 @@ impl Riccati {
                         }
                         let at = (j % capacity as u64) as usize;
                         point.0.load_from(&s.points[at].0);
-                        copy_loads(&mut point.1, &s.points[at].1);
+                        point.1.copy_from(&s.points[at].1);
                     }
                     let began = std::time::Instant::now();
                     linearize(&model, &point.0, &point.1, &mut lin);
@@ -178,7 +165,7 @@ impl Riccati {
         let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
         let at = (k % self.capacity as u64) as usize;
         s.points[at].0.load_from(x);
-        copy_loads(&mut s.points[at].1, u);
+        s.points[at].1.copy_from(u);
         s.handed = k + 1;
         ready.notify_all();
     }
