@@ -2,9 +2,11 @@
 //! distributed force, with position noise of covariance 0.02 m² per axis (the paper's
 //! "N(0, 0.02 I)"), the estimate's position error is far below the raw measurement's and its
 //! velocity, rotation and angular-velocity errors stay bounded. Fixed seed.
+mod common;
+
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
 use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_plant::simulator::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 use rodloop_shared::so3;
@@ -13,17 +15,9 @@ use rodloop_shared::so3;
 fn estimation_error_is_ten_times_below_the_measurement_noise() {
     let config = Config::default();
     let n = config.rod.nodes;
-    let mut plant = Simulator::new(&config).expect("valid config");
     // The filter starts from the undeformed arm at rest ("precise initial estimates", paper
     // section V) while the true arm is already moving: a smooth bending velocity it must learn.
-    let at_rest = plant.state().clone();
-    let mut moving = at_rest.clone();
-    for i in 1..n {
-        let x = plant.model().grid.s(i) / config.rod.length;
-        moving.set_velocity(i, &V3::new(0.0, 0.3 * x * x, 0.0));
-        moving.set_angular_velocity(i, &V3::new(-0.6 * x / config.rod.length, 0.0, 0.0));
-    }
-    plant.set_state(moving);
+    let (mut plant, at_rest) = common::moving_arm(&config);
     // The prior covers that: independent velocity uncertainty per node; the configuration is
     // known (an independent per-node position prior would claim the strains are uncertain by
     // σ_p/ds and let the first updates kick the stiff axial and shear modes).
@@ -87,11 +81,7 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
             }
         }
         // a swinging distributed force, known to the filter as the command
-        let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
-        for i in 1..n {
-            let s = ekf.model().grid.s(i);
-            u.set(i, &V3::new(0.0, amp * s, 0.0), &V3::zeros());
-        }
+        common::swing(ekf.model(), t, &mut u);
         plant.set_applied(&u);
         plant.step();
         ekf.predict(&u);

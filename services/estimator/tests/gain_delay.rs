@@ -2,11 +2,12 @@
 //! faster form is compared with): with gain delay d = 1 the covariance thread computes exactly
 //! the gains the sequential filter would, so the estimates agree to the bit; with d = 2 and 5
 //! the gain is d − 1 ticks stale and the estimation error grows by a measured, bounded amount.
-//! Scenario: the open-loop arm of `accuracy.rs`, swung by a distributed force, the filter
-//! started at rest while the arm moves (it has to recover the velocities).
+//! Scenario: `common::moving_arm` and `common::swing`, as in `accuracy.rs`.
+mod common;
+
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
 use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_plant::simulator::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodState, V3};
 
@@ -17,15 +18,7 @@ const FROM: usize = 1500; // errors over the last 0.3 s
 fn run(delay: usize) -> (Vec<RodState>, f64, f64) {
     let config = Config::default();
     let n = config.rod.nodes;
-    let mut plant = Simulator::new(&config).expect("valid config");
-    let at_rest = plant.state().clone();
-    let mut moving = at_rest.clone();
-    for i in 1..n {
-        let x = plant.model().grid.s(i) / config.rod.length;
-        moving.set_velocity(i, &V3::new(0.0, 0.3 * x * x, 0.0));
-        moving.set_angular_velocity(i, &V3::new(-0.6 * x / config.rod.length, 0.0, 0.0));
-    }
-    plant.set_state(moving);
+    let (mut plant, at_rest) = common::moving_arm(&config);
     let settings = FilterSettings {
         measurement_variance: 0.02,
         process_noise: (0.0, 0.0),
@@ -52,11 +45,7 @@ fn run(delay: usize) -> (Vec<RodState>, f64, f64) {
             }
             kept.push(x.clone());
         }
-        let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
-        for i in 1..n {
-            let s = ekf.model().grid.s(i);
-            u.set(i, &V3::new(0.0, amp * s, 0.0), &V3::zeros());
-        }
+        common::swing(ekf.model(), t, &mut u);
         plant.set_applied(&u);
         plant.step();
         ekf.predict(&u);

@@ -1,0 +1,30 @@
+//! The open-loop scenario the estimator tests share: the arm moving (a tip-heavy velocity and a
+//! bending rate), pushed by a distributed force swinging at 1.5 Hz, while the filter starts at
+//! the arm at rest — it has to recover the velocities.
+use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::{RodModel, RodState, V3};
+
+/// The plant, already moving, and the at-rest state the filter starts from.
+pub fn moving_arm(config: &Config) -> (Simulator, RodState) {
+    let n = config.rod.nodes;
+    let mut plant = Simulator::new(config).expect("valid config");
+    let at_rest = plant.state().clone();
+    let mut moving = at_rest.clone();
+    for i in 1..n {
+        let x = plant.model().grid.s(i) / config.rod.length;
+        moving.set_velocity(i, &V3::new(0.0, 0.3 * x * x, 0.0));
+        moving.set_angular_velocity(i, &V3::new(-0.6 * x / config.rod.length, 0.0, 0.0));
+    }
+    plant.set_state(moving);
+    (plant, at_rest)
+}
+
+/// The swinging force density f = 2 sin(2π·1.5 t)·s ŷ at time t.
+pub fn swing(model: &RodModel, t: f64, u: &mut AppliedLoads) {
+    let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
+    for i in 1..model.grid.nodes {
+        let s = model.grid.s(i);
+        u.set(i, &V3::new(0.0, amp * s, 0.0), &V3::zeros());
+    }
+}
