@@ -32,6 +32,12 @@ enum Cmd {
     /// processes over iceoryx2 — and write summary.json, tip.csv, errors.csv, errors.svg and
     /// tracking.svg to the output folder.
     Run(LaunchArgs),
+    /// One role of a multi-process run (started by `rodloop run`, not by hand).
+    #[command(hide = true)]
+    Role {
+        #[command(subcommand)]
+        which: RoleCmd,
+    },
     /// Benchmarks on a pinned core.
     Bench {
         #[command(subcommand)]
@@ -51,6 +57,16 @@ struct LaunchArgs {
     /// deadline miss (summary.json, and latency histograms in DIR). Multi-process mode only.
     #[arg(long)]
     realtime: bool,
+}
+
+#[derive(Subcommand)]
+enum RoleCmd {
+    /// The simulator as the driver.
+    Plant(rodloop_launcher::process::ProcessArgs),
+    /// The recorded run of `services.record` as the driver.
+    Replay(rodloop_launcher::process::ProcessArgs),
+    Estimator(rodloop_launcher::process::ProcessArgs),
+    Controller(rodloop_launcher::process::ProcessArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -78,6 +94,15 @@ fn main() {
                 2
             }
         },
+        Cmd::Role { which } => {
+            use rodloop_launcher::roles;
+            match which {
+                RoleCmd::Plant(a) => roles::plant::main(&a),
+                RoleCmd::Replay(a) => roles::replay::main(&a),
+                RoleCmd::Estimator(a) => roles::estimator::main(&a),
+                RoleCmd::Controller(a) => roles::controller::main(&a),
+            }
+        }
         Cmd::Bench {
             which: BenchCmd::Sim(args),
         } => match rodloop_bench::sim::run(&args) {

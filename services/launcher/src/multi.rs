@@ -93,19 +93,21 @@ fn run_prefix() -> String {
     format!("rl{}_{:x}_", std::process::id(), nanos)
 }
 
-/// The executable of a role: next to this one (cargo puts a workspace's binaries together).
-fn sibling(name: &str) -> Result<PathBuf, RunError> {
-    let exe = std::env::current_exe()
+/// How a role process is started: an executable, and the `rodloop role <name>` words when it
+/// is this one.
+struct Exe {
+    path: PathBuf,
+    role: Option<&'static str>,
+}
+
+/// A built-in role: this executable, `rodloop role <name>`.
+fn builtin(name: &'static str) -> Result<Exe, RunError> {
+    let path = std::env::current_exe()
         .map_err(|e| RunError::Process(format!("cannot find this executable: {e}")))?;
-    let path = exe.with_file_name(name);
-    if path.is_file() {
-        Ok(path)
-    } else {
-        Err(RunError::Process(format!(
-            "the role executable `{}` is missing (build the workspace: `cargo build --release -p rodloop-launcher`)",
-            path.display()
-        )))
-    }
+    Ok(Exe {
+        path,
+        role: Some(name),
+    })
 }
 
 /// What every role process is started with.
@@ -116,8 +118,11 @@ struct Launch<'a> {
     realtime: bool,
 }
 
-fn spawn(role: &'static str, exe: &Path, launch: &Launch, core: usize) -> Result<Peer, RunError> {
-    let mut command = Command::new(exe);
+fn spawn(role: &'static str, exe: &Exe, launch: &Launch, core: usize) -> Result<Peer, RunError> {
+    let mut command = Command::new(&exe.path);
+    if let Some(name) = exe.role {
+        command.arg("role").arg(name);
+    }
     command
         .arg("--config")
         .arg(launch.config_file)
@@ -135,7 +140,7 @@ fn spawn(role: &'static str, exe: &Path, launch: &Launch, core: usize) -> Result
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.display())))?;
+        .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.path.display())))?;
     Ok(Peer { role, child })
 }
 
@@ -198,15 +203,18 @@ fn run_with_prefix(
         };
         // the critical path on core 0 (driver, estimator's update, controller)
         let driver = match config.services.driver.as_str() {
-            "sim" => sibling("rodloop-plantd")?,
-            "replay" => sibling("rodloop-replayd")?,
-            path => PathBuf::from(path),
+            "sim" => builtin("plant")?,
+            "replay" => builtin("replay")?,
+            path => Exe {
+                path: PathBuf::from(path),
+                role: None,
+            },
         };
         let mut peers = vec![spawn("driver", &driver, &launch, critical)?];
         if estimating {
             peers.push(spawn(
                 "estimator",
-                &sibling("rodloop-estimatord")?,
+                &builtin("estimator")?,
                 &launch,
                 critical,
             )?);
@@ -214,7 +222,7 @@ fn run_with_prefix(
         if controlling {
             peers.push(spawn(
                 "controller",
-                &sibling("rodloop-controllerd")?,
+                &builtin("controller")?,
                 &launch,
                 critical,
             )?);

@@ -1,18 +1,17 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
-use clap::Parser;
-use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
-use rodloop_estimator::role::EstimatorRole;
-use rodloop_launcher::process::{
+use crate::process::{
     exit_with, orphaned, pin, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
 };
+use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
+use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
 
 use std::time::{Duration, Instant};
 
-fn main() {
-    let args = ProcessArgs::parse();
-    exit_with("estimator", run(&args));
+/// The process's whole life: its one error line and exit code at the end.
+pub fn main(args: &ProcessArgs) -> ! {
+    exit_with("estimator", run(args));
 }
 
 fn run(args: &ProcessArgs) -> Result<(), String> {

@@ -1,16 +1,13 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
-use clap::Parser;
+use crate::process::{exit_with, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT};
 use rodloop_controller::role::ControllerRole;
-use rodloop_launcher::process::{
-    exit_with, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
-};
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::transport::{node, subscribers, Receiver, TopicName, Topics};
 
-fn main() {
-    let args = ProcessArgs::parse();
-    exit_with("controller", run(&args));
+/// The process's whole life: its one error line and exit code at the end.
+pub fn main(args: &ProcessArgs) -> ! {
+    exit_with("controller", run(args));
 }
 
 fn run(args: &ProcessArgs) -> Result<(), String> {

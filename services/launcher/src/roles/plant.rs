@@ -1,7 +1,6 @@
 //! The plant process: the simulator as the run's driver and clock. Each tick it publishes
 //! Measurement_k and Truth_k, then waits for Command_k (when the run has a controller) and steps.
-use clap::Parser;
-use rodloop_launcher::process::{drive, exit_with, Driver, ProcessArgs};
+use crate::process::{drive, exit_with, Driver, ProcessArgs};
 use rodloop_plant::driver::SimDriver;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 
@@ -21,13 +20,13 @@ impl Driver for Sim {
     }
 }
 
-fn main() {
-    let args = ProcessArgs::parse();
+/// The process's whole life: its one error line and exit code at the end.
+pub fn main(args: &ProcessArgs) -> ! {
     exit_with(
         "plant",
         args.load().and_then(|config| {
             let mut sim = Sim(SimDriver::new(&config).map_err(|e| e.to_string())?);
-            drive(&args, &config, "plant", &mut sim)
+            drive(args, &config, "plant", &mut sim)
         }),
     );
 }

@@ -1,8 +1,7 @@
 //! The replay driver process: plays the measurements (and truth) of a recorded run
 //! (`services.record`) back tick by tick and consumes the commands, so an estimator and a
 //! controller run against it exactly as against the simulator.
-use clap::Parser;
-use rodloop_launcher::process::{drive, exit_with, Driver, ProcessArgs};
+use crate::process::{drive, exit_with, Driver, ProcessArgs};
 use rodloop_replay::Recording;
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 
@@ -24,8 +23,8 @@ impl Driver for Replay {
     }
 }
 
-fn main() {
-    let args = ProcessArgs::parse();
+/// The process's whole life: its one error line and exit code at the end.
+pub fn main(args: &ProcessArgs) -> ! {
     exit_with(
         "replay",
         args.load().and_then(|config| {
@@ -42,7 +41,7 @@ fn main() {
                 recording,
                 grid: Layout::new(config.rod.nodes),
             };
-            drive(&args, &config, "replay", &mut replay)
+            drive(args, &config, "replay", &mut replay)
         }),
     );
 }
