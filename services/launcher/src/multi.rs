@@ -136,7 +136,8 @@ fn spawn(role: &'static str, exe: &Exe, launch: &Launch, core: usize) -> Result<
         command.arg("--realtime");
     }
     let child = command
-        .stdin(Stdio::null())
+        // closed by the launcher once it has recorded every block: the role's cue to end
+        .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -258,6 +259,9 @@ fn run_with_prefix(
         }
         loop_result?;
         let wall = start.elapsed().as_secs_f64();
+        for p in &mut peers.borrow_mut().0 {
+            drop(p.child.stdin.take());
+        }
         peers
             .borrow_mut()
             .join(Duration::from_secs(10))

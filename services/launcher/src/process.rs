@@ -72,7 +72,12 @@ pub fn write_histogram(
 /// Runs a role's `main`: an error is one line on stderr (`<role>: error: ...`) and exit code 1.
 pub fn exit_with(role: &str, result: Result<(), String>) -> ! {
     match result {
-        Ok(()) => std::process::exit(0),
+        Ok(()) => {
+            // keep the publishers (and the samples still queued for the recorder) until the
+            // launcher closes our stdin: it does once it has every block (or it is gone)
+            let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+            std::process::exit(0)
+        }
         Err(e) => {
             eprintln!("{role}: error: {e}");
             std::process::exit(1)
