@@ -208,7 +208,38 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         })
     }
 
-    pub fn publisher(&self) -> Result<Sender<'_, B>, TransportError> {
+    /// The startup barrier and the publisher: waits until `subscribers` subscribers (and their
+    /// listeners) of this topic exist, then creates the publisher. Samples sent before a
+    /// subscriber exists are lost. Creating the publisher last also keeps it out of a race its
+    /// own code shows: in iceoryx2 0.10 a connection that fails while a publisher is created is
+    /// only warned about and not retried until the subscriber list changes again. A publisher
+    /// created after every subscriber has registered makes each connection before it registers.
+    pub fn publisher_for(
+        &self,
+        subscribers: usize,
+        timeout: Duration,
+        stop: &dyn Fn() -> Option<String>,
+    ) -> Result<Sender<B>, TransportError> {
+        let start = Instant::now();
+        loop {
+            let have = self.service.dynamic_config().number_of_subscribers();
+            let listening = self.event.dynamic_config().number_of_listeners();
+            if have >= subscribers && listening >= subscribers {
+                break;
+            }
+            if let Some(why) = stop() {
+                return Err(TransportError::Stopped(why));
+            }
+            if start.elapsed() > timeout {
+                return Err(TransportError::Protocol(format!(
+                    "{} of {subscribers} subscribers of `{}` came within {:.0} s",
+                    have.min(listening),
+                    self.name.service(),
+                    timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let publisher = self
             .service
             .publisher_builder()
@@ -223,8 +254,6 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         Ok(Sender {
             publisher,
             notifier,
-            service: &self.service,
-            event: &self.event,
         })
     }
 
@@ -249,43 +278,12 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     }
 }
 
-pub struct Sender<'a, B: Block + std::fmt::Debug> {
+pub struct Sender<B: Block + std::fmt::Debug> {
     publisher: iceoryx2::port::publisher::Publisher<Ipc, B, ()>,
     notifier: iceoryx2::port::notifier::Notifier<Ipc>,
-    service: &'a iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, B, ()>,
-    event: &'a iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
 
-impl<B: Block + std::fmt::Debug> Sender<'_, B> {
-    /// The startup barrier: samples sent before a subscriber exists are lost, so nobody
-    /// publishes tick 0 until all `subscribers` of this topic (and their listeners) are there.
-    pub fn wait_for_subscribers(
-        &self,
-        subscribers: usize,
-        timeout: Duration,
-        stop: &dyn Fn() -> Option<String>,
-    ) -> Result<(), TransportError> {
-        let start = Instant::now();
-        loop {
-            let have = self.service.dynamic_config().number_of_subscribers();
-            let listening = self.event.dynamic_config().number_of_listeners();
-            if have >= subscribers && listening >= subscribers {
-                return Ok(());
-            }
-            if let Some(why) = stop() {
-                return Err(TransportError::Stopped(why));
-            }
-            if start.elapsed() > timeout {
-                return Err(TransportError::Protocol(format!(
-                    "{} of {subscribers} subscribers came within {:.0} s",
-                    have.min(listening),
-                    timeout.as_secs_f64()
-                )));
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-
+impl<B: Block + std::fmt::Debug> Sender<B> {
     /// Loans a zeroed sample, lets `fill` write the block, sends it and wakes the subscribers.
     pub fn send(&self, fill: impl FnOnce(&mut B)) -> Result<(), TransportError> {
         self.try_send(|b| {

@@ -37,10 +37,9 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
     let pub_topic = Topic::<Measurement>::open(&a, TopicName::Measurement, 5).expect("open");
     let sub_topic = Topic::<Measurement>::open(&b, TopicName::Measurement, 5).expect("open");
     let receiver = sub_topic.subscriber().expect("subscriber");
-    let sender = pub_topic.publisher().expect("publisher");
     let never = || None;
-    sender
-        .wait_for_subscribers(1, Duration::from_secs(5), &never)
+    let sender = pub_topic
+        .publisher_for(1, Duration::from_secs(5), &never)
         .expect("the subscriber is there");
     sender
         .send(|m| {

@@ -69,15 +69,18 @@ pub fn write_histogram(
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
+/// The end of a role's run, called while its publishers are still open: waits until the
+/// launcher closes our stdin, which it does once it has every block (or when it is gone).
+/// Samples a subscriber has not yet taken are lost when their publisher goes (iceoryx2 #337),
+/// and a fast driver without a controller can be done before a peer's first `receive`.
+pub fn linger() {
+    let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+}
+
 /// Runs a role's `main`: an error is one line on stderr (`<role>: error: ...`) and exit code 1.
 pub fn exit_with(role: &str, result: Result<(), String>) -> ! {
     match result {
-        Ok(()) => {
-            // keep the publishers (and the samples still queued for the recorder) until the
-            // launcher closes our stdin: it does once it has every block (or it is gone)
-            let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
-            std::process::exit(0)
-        }
+        Ok(()) => std::process::exit(0),
         Err(e) => {
             eprintln!("{role}: error: {e}");
             std::process::exit(1)
@@ -114,18 +117,17 @@ pub fn drive(
     let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
     let node = node(&args.prefix, name)?;
     let topics = Topics::open(&node, config.rod.nodes)?;
-    let measurements = topics.measurement.publisher()?;
-    let truths = topics.truth.publisher()?;
+    // every peer subscribes first and creates its publishers once their subscribers are there
     let commands = match controller {
         true => Some(topics.command.subscriber()?),
         false => None,
     };
-    measurements.wait_for_subscribers(
+    let measurements = topics.measurement.publisher_for(
         subscribers(TopicName::Measurement, estimator, controller),
         STARTUP_TIMEOUT,
         &stop,
     )?;
-    truths.wait_for_subscribers(
+    let truths = topics.truth.publisher_for(
         subscribers(TopicName::Truth, estimator, controller),
         STARTUP_TIMEOUT,
         &stop,
@@ -186,6 +188,7 @@ pub fn drive(
     });
     std::fs::write(args.out.join("plant_timing.json"), timing.to_string())
         .map_err(|e| format!("plant_timing.json: {e}"))?;
+    linger();
     Ok(())
 }
 

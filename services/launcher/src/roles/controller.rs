@@ -1,6 +1,8 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
-use crate::process::{exit_with, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT};
+use crate::process::{
+    exit_with, linger, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+};
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::transport::{node, subscribers, Receiver, TopicName, Topics};
@@ -27,9 +29,8 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         true => Source::Estimate(topics.estimate.subscriber()?),
         false => Source::Truth(topics.truth.subscriber()?),
     };
-    let commands = topics.command.publisher()?;
     let mut role = ControllerRole::new(&config).map_err(|e| e.to_string())?;
-    commands.wait_for_subscribers(
+    let commands = topics.command.publisher_for(
         subscribers(TopicName::Command, estimator, true),
         STARTUP_TIMEOUT,
         &stop,
@@ -47,5 +48,6 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
             }
         }
     }
+    linger();
     Ok(())
 }

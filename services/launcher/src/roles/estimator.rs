@@ -1,7 +1,7 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    exit_with, orphaned, pin, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+    exit_with, linger, orphaned, pin, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
 };
 use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
@@ -27,9 +27,8 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         true => Some(topics.command.subscriber()?),
         false => None,
     };
-    let estimates = topics.estimate.publisher()?;
     let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
-    estimates.wait_for_subscribers(
+    let estimates = topics.estimate.publisher_for(
         subscribers(TopicName::Estimate, true, controller),
         STARTUP_TIMEOUT,
         &stop,
@@ -74,7 +73,9 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         args.out.join("estimator_timing.json"),
         serde_json::json!({ "riccati": percentiles_us(&riccati) }).to_string(),
     )
-    .map_err(|e| format!("estimator_timing.json: {e}"))
+    .map_err(|e| format!("estimator_timing.json: {e}"))?;
+    linger();
+    Ok(())
 }
 
 fn nanos(d: Duration) -> u64 {
