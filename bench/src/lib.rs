@@ -3,4 +3,5 @@
 pub mod alloc_count;
 pub mod hgrm;
 pub mod pinning;
+pub mod riccati;
 pub mod sim;

@@ -15,11 +15,13 @@ use faer::linalg::cholesky::llt::factor::{
     cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
 };
 use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::triangular_solve::{
     solve_lower_triangular_in_place, solve_upper_triangular_in_place,
 };
 use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, Par, Spec};
+use rodloop_shared::cosserat::M3;
 use rodloop_shared::so3::hat;
 
 /// Why a covariance step could not be taken.
@@ -51,29 +53,8 @@ fn neighbours(a: usize, m: usize) -> (usize, usize) {
     (lo, hi - lo)
 }
 
-/// Index of state k (0..12: δp, δη, δv, δω) of free node a.
-fn state_index(a: usize, k: usize, m: usize) -> usize {
-    if k < 6 {
-        6 * a + k
-    } else {
-        6 * m + 6 * a + k - 6
-    }
-}
-
-/// X ← K X: rows V_a += K_a · X[Q rows of the neighbours].
-fn kick_left(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
-    let n = x.ncols();
-    let (q_rows, mut v_rows) = x.rb_mut().split_at_row_mut(6 * m);
-    for a in 0..m {
-        let (lo, cnt) = neighbours(a, m);
-        let dst = v_rows.rb_mut().submatrix_mut(6 * a, 0, 6, n);
-        let lhs = kick[a].as_ref().submatrix(0, 0, 6, 6 * cnt);
-        let rhs = q_rows.rb().submatrix(6 * lo, 0, 6 * cnt, n);
-        matmul(dst, Accum::Add, lhs, rhs, 1.0, Par::Seq);
-    }
-}
-
-/// X ← X Kᵀ: cols V_a += X[:, Q cols of the neighbours] · K_aᵀ.
+/// X ← X Kᵀ, K = I + (velocity rows ← neighbours' configuration columns): columns V_a of X
+/// += X[:, Q columns of a's neighbours] · K_aᵀ.
 fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
     let n = x.nrows();
     let (q_cols, mut v_cols) = x.rb_mut().split_at_col_mut(6 * m);
@@ -86,69 +67,78 @@ fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
     }
 }
 
-/// X ← D X with the per-node 12×12 drift factors.
-fn drift_left(
-    mut x: faer::MatMut<'_, f64>,
-    drift: &[Mat<f64>],
-    m: usize,
-    tmp: &mut Mat<f64>,
-    out: &mut Mat<f64>,
-) {
-    let n = x.ncols();
+/// X ← X Dᵀ for the drift D of every node over h (see [`Covariance::set_drift`]): column
+/// operations only, each an axpy over a contiguous column. With D's rows
+/// δp' = δp + h δv, δη' = A δη + h δω, δv' = δv, δω' = G δω, column j of X Dᵀ is
+/// Σ_k D[j,k] X[:, k]; the new η and p columns read the old ω and v columns, so ω goes last.
+fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3], m: usize) {
+    let n = x.nrows();
     for a in 0..m {
-        for k in 0..12 {
-            let i = state_index(a, k, m);
-            for c in 0..n {
-                tmp[(k, c)] = x[(i, c)];
+        let (p0, e0, v0, w0) = (6 * a, 6 * a + 3, 6 * m + 6 * a, 6 * m + 6 * a + 3);
+        // p and η columns: X[:, q] ← X[:, q] + h X[:, v] after η ← A η (column mix)
+        mix3(x.rb_mut(), e0, &a_eta[a], n);
+        for k in 0..6 {
+            let (dst, src) = (p0 + k, v0 + k);
+            let (left, right) = x.rb_mut().split_at_col_mut(src);
+            let d = left.col_mut(dst).try_as_col_major_mut();
+            let s = right.col(0).try_as_col_major();
+            if let (Some(d), Some(s)) = (d, s) {
+                for (di, si) in d.as_slice_mut().iter_mut().zip(s.as_slice()) {
+                    *di += h * si;
+                }
             }
         }
-        matmul(
-            out.as_mut(),
-            Accum::Replace,
-            drift[a].as_ref(),
-            tmp.as_ref(),
-            1.0,
-            Par::Seq,
-        );
-        for k in 0..12 {
-            let i = state_index(a, k, m);
-            for c in 0..n {
-                x[(i, c)] = out[(k, c)];
-            }
+        mix3(x.rb_mut(), w0, &g_omega[a], n);
+    }
+}
+
+/// Columns c0..c0+3 of X ← X[:, c0..c0+3] · Bᵀ (each new column j = Σ_k B[j,k] old column k).
+fn mix3(mut x: faer::MatMut<'_, f64>, c0: usize, b: &M3, n: usize) {
+    let mut cols = x.rb_mut().subcols_mut(c0, 3);
+    for i in 0..n {
+        let v = [cols[(i, 0)], cols[(i, 1)], cols[(i, 2)]];
+        for j in 0..3 {
+            cols[(i, j)] = b[(j, 0)] * v[0] + b[(j, 1)] * v[1] + b[(j, 2)] * v[2];
         }
     }
 }
 
-/// X ← X Dᵀ with the per-node 12×12 drift factors.
-fn drift_right(
-    mut x: faer::MatMut<'_, f64>,
-    drift: &[Mat<f64>],
-    m: usize,
-    tmp: &mut Mat<f64>,
-    out: &mut Mat<f64>,
-) {
-    let n = x.nrows();
-    for a in 0..m {
-        for k in 0..12 {
-            let j = state_index(a, k, m);
-            for r in 0..n {
-                tmp[(r, k)] = x[(r, j)];
-            }
+/// Flushes subnormal floats to zero (x86 MXCSR FTZ | DAZ) on this thread while it lives, and
+/// restores the previous mode when dropped. The far off-diagonal correlations of P decay to
+/// the subnormal range inside the products (never in P itself: its smallest entries stay near
+/// 1e-15), and a subnormal operand costs ~100 cycles: measured, one kick's P Kᵀ took 33 µs
+/// with flushing and up to 1.6 ms without at 21 nodes. Values below 2.2e-308 carry nothing
+/// for a covariance; the result is deterministic either way (the same mode on every thread
+/// and in every run mode).
+struct FlushSubnormals {
+    #[cfg(target_arch = "x86_64")]
+    saved: u32,
+}
+
+impl FlushSubnormals {
+    #[allow(deprecated)] // _mm_getcsr/_mm_setcsr: the stable way to reach MXCSR
+    fn new() -> FlushSubnormals {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: reading and writing MXCSR only changes this thread's float modes; FTZ
+            // (bit 15) and DAZ (bit 6) are supported by every x86-64 CPU with SSE2/SSE3.
+            let saved = unsafe { std::arch::x86_64::_mm_getcsr() };
+            unsafe { std::arch::x86_64::_mm_setcsr(saved | 0x8040) };
+            FlushSubnormals { saved }
         }
-        matmul(
-            out.as_mut(),
-            Accum::Replace,
-            tmp.as_ref(),
-            drift[a].transpose(),
-            1.0,
-            Par::Seq,
-        );
-        for k in 0..12 {
-            let j = state_index(a, k, m);
-            for r in 0..n {
-                x[(r, j)] = out[(r, k)];
-            }
-        }
+        #[cfg(not(target_arch = "x86_64"))]
+        FlushSubnormals {}
+    }
+}
+
+impl Drop for FlushSubnormals {
+    #[allow(deprecated)]
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: restores the mode read in `new`.
+        unsafe {
+            std::arch::x86_64::_mm_setcsr(self.saved)
+        };
     }
 }
 
@@ -158,12 +148,11 @@ pub struct Covariance {
     pub p: Mat<f64>,
     /// Per node: the kick block of (δv, δω) rows against the neighbours' (δp, δη), 6 × 18.
     kick: Vec<Mat<f64>>,
-    /// Per node: the 12×12 drift factor on (δp, δη, δv, δω).
-    drift: Vec<Mat<f64>>,
-    rows12: Mat<f64>,
-    rows12_out: Mat<f64>,
-    cols12: Mat<f64>,
-    cols12_out: Mat<f64>,
+    /// Per node: the drift's blocks I − hω^ (on δη) and I + hG (on δω).
+    drift_eta: Vec<M3>,
+    drift_omega: Vec<M3>,
+    /// P Fᵀ, transposed (= F P), during a prediction.
+    other: Mat<f64>,
     gain: Gain,
     scratch: MemBuffer,
 }
@@ -237,11 +226,9 @@ impl Covariance {
             m,
             p,
             kick: (0..m).map(|_| Mat::zeros(6, 18)).collect(),
-            drift: (0..m).map(|_| Mat::zeros(12, 12)).collect(),
-            rows12: Mat::zeros(12, n),
-            rows12_out: Mat::zeros(12, n),
-            cols12: Mat::zeros(n, 12),
-            cols12_out: Mat::zeros(n, 12),
+            drift_eta: vec![M3::identity(); m],
+            drift_omega: vec![M3::identity(); m],
+            other: Mat::zeros(n, n),
             gain: Gain::new(m),
             scratch: MemBuffer::new(StackReq::all_of(&[req])),
         }
@@ -253,14 +240,17 @@ impl Covariance {
 
     /// P⁻ = F P Fᵀ + Q·dt for one tick of `substeps` kick–drift–kick steps of length h.
     /// `q` = (q_v, q_ω): white acceleration noise densities on the velocity states.
+    ///
+    /// F = K_½ D K … D K_½ (the plant's sub-steps, right to left). Only right multiplications
+    /// are used, which in column-major storage are contiguous column operations: X = P Fᵀ
+    /// (the factors' transposes in turn), then P⁻ = F P Fᵀ = (Xᵀ) Fᵀ = F X.
     pub fn predict(&mut self, lin: &Linearization, h: f64, substeps: u32, q: (f64, f64)) {
+        let _ftz = FlushSubnormals::new();
         self.set_drift(lin, h);
-        self.apply_kick(lin, 0.5 * h);
-        for s in 0..substeps {
-            self.apply_drift();
-            let tau = if s + 1 == substeps { 0.5 * h } else { h };
-            self.apply_kick(lin, tau);
-        }
+        self.right_chain(lin, h, substeps, false);
+        self.other.copy_from(self.p.transpose());
+        self.right_chain(lin, h, substeps, true);
+        std::mem::swap(&mut self.p, &mut self.other);
         let dt = h * substeps as f64;
         let m = self.m;
         for a in 0..m {
@@ -273,11 +263,19 @@ impl Covariance {
         self.symmetrize();
     }
 
-    /// P ← K P Kᵀ, K = I + τ·(velocity rows ← neighbours' configuration columns).
-    fn apply_kick(&mut self, lin: &Linearization, tau: f64) {
-        self.set_kick(lin, tau);
-        kick_left(self.p.as_mut(), &self.kick, self.m);
-        kick_right(self.p.as_mut(), &self.kick, self.m);
+    /// X ← X Fᵀ on P (or, `other`, on the transposed buffer), F as in [`Covariance::predict`].
+    fn right_chain(&mut self, lin: &Linearization, h: f64, substeps: u32, other: bool) {
+        self.set_kick(lin, 0.5 * h);
+        let x = if other { &mut self.other } else { &mut self.p };
+        kick_right(x.as_mut(), &self.kick, self.m);
+        for s in 0..substeps {
+            let x = if other { &mut self.other } else { &mut self.p };
+            drift_right(x.as_mut(), h, &self.drift_eta, &self.drift_omega, self.m);
+            let tau = if s + 1 == substeps { 0.5 * h } else { h };
+            self.set_kick(lin, tau);
+            let x = if other { &mut self.other } else { &mut self.p };
+            kick_right(x.as_mut(), &self.kick, self.m);
+        }
     }
 
     fn set_kick(&mut self, lin: &Linearization, tau: f64) {
@@ -296,69 +294,28 @@ impl Covariance {
         }
     }
 
-    /// The drift factor of each node over h, on (δp, δη, δv, δω), to first order in h:
+    /// The drift of each node over h, on (δp, δη, δv, δω), to first order in h:
     /// δp += h δv; δη ← (I − h ω^) δη + h δω; δω ← (I + h G) δω (gyroscopic block).
     fn set_drift(&mut self, lin: &Linearization, h: f64) {
         for a in 0..self.m {
-            let d = &mut self.drift[a];
-            let wx = hat(&lin.omega[a]);
-            let g = &lin.gyro[a];
-            for r in 0..12 {
-                for c in 0..12 {
-                    d[(r, c)] = if r == c { 1.0 } else { 0.0 };
-                }
-            }
-            for k in 0..3 {
-                d[(k, 6 + k)] = h; // δp ← δp + h δv
-                d[(3 + k, 9 + k)] = h; // δη ← … + h δω
-                for c in 0..3 {
-                    d[(3 + k, 3 + c)] -= h * wx[(k, c)];
-                    d[(9 + k, 9 + c)] += h * g[(k, c)];
-                }
-            }
+            self.drift_eta[a] = M3::identity() - hat(&lin.omega[a]) * h;
+            self.drift_omega[a] = M3::identity() + lin.gyro[a] * h;
         }
     }
 
-    /// P ← D P Dᵀ with the per-node drift factors (rows, then columns, of each node's 12 states).
-    fn apply_drift(&mut self) {
-        drift_left(
-            self.p.as_mut(),
-            &self.drift,
-            self.m,
-            &mut self.rows12,
-            &mut self.rows12_out,
-        );
-        drift_right(
-            self.p.as_mut(),
-            &self.drift,
-            self.m,
-            &mut self.cols12,
-            &mut self.cols12_out,
-        );
-    }
-
-    /// The tick's transition matrix F itself (F = I, then the factors from the left), for tests
-    /// and for the faster forms that need it explicitly. Allocates `out`'s size once.
+    /// The tick's transition matrix F itself, for tests and for the forms that need it
+    /// explicitly: Fᵀ = I Fᵀ by the same right multiplications, transposed. Allocates `out`'s
+    /// size once.
     pub fn transition(&mut self, lin: &Linearization, h: f64, substeps: u32, out: &mut Mat<f64>) {
+        let _ftz = FlushSubnormals::new();
         let n = self.states();
-        *out = Mat::identity(n, n);
         self.set_drift(lin, h);
-        self.set_kick(lin, 0.5 * h);
-        kick_left(out.as_mut(), &self.kick, self.m);
-        for s in 0..substeps {
-            drift_left(
-                out.as_mut(),
-                &self.drift,
-                self.m,
-                &mut self.rows12,
-                &mut self.rows12_out,
-            );
-            let tau = if s + 1 == substeps { 0.5 * h } else { h };
-            self.set_kick(lin, tau);
-            kick_left(out.as_mut(), &self.kick, self.m);
-        }
+        self.other = Mat::identity(n, n);
+        self.right_chain(lin, h, substeps, true);
+        *out = self.other.transpose().to_owned();
     }
 
+    /// P ← ½(P + Pᵀ).
     fn symmetrize(&mut self) {
         let n = self.states();
         for j in 0..n {
@@ -366,6 +323,16 @@ impl Covariance {
                 let v = 0.5 * (self.p[(i, j)] + self.p[(j, i)]);
                 self.p[(i, j)] = v;
                 self.p[(j, i)] = v;
+            }
+        }
+    }
+
+    /// The strict upper triangle of P from its lower one.
+    fn mirror_lower(&mut self) {
+        let n = self.states();
+        for j in 0..n {
+            for i in j + 1..n {
+                self.p[(j, i)] = self.p[(i, j)];
             }
         }
     }
@@ -386,6 +353,7 @@ impl Covariance {
 
     /// The gain factors of the current P⁻ (see [`Gain`]): W = P⁻Cᵀ, L Lᵀ = C P⁻Cᵀ + rI.
     pub fn factor(&mut self, r: f64) -> Result<&Gain, CovarianceError> {
+        let _ftz = FlushSubnormals::new();
         let m3 = 3 * self.m;
         let n = self.states();
         let g = &mut self.gain;
@@ -421,17 +389,22 @@ impl Covariance {
     /// P ← P − K S Kᵀ = P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ with the factors of [`Covariance::factor`]
     /// (overwrites W with W L⁻ᵀ).
     pub fn downdate(&mut self) {
+        let _ftz = FlushSubnormals::new();
         let g = &mut self.gain;
         solve_lower_triangular_in_place(g.l.as_ref(), g.w.as_mut().transpose_mut(), Par::Seq);
-        matmul(
+        // the lower triangle only (half the FLOPs of the full product), then mirrored
+        triangular::matmul(
             self.p.as_mut(),
+            BlockStructure::TriangularLower,
             Accum::Add,
             g.w.as_ref(),
+            BlockStructure::Rectangular,
             g.w.as_ref().transpose(),
+            BlockStructure::Rectangular,
             -1.0,
             Par::Seq,
         );
-        self.symmetrize();
+        self.mirror_lower();
     }
 }
 

@@ -6,6 +6,7 @@ mod record;
 
 use clap::{Parser, Subcommand};
 use rodloop_bench::alloc_count::CountingAllocator;
+use rodloop_bench::riccati::RiccatiBenchArgs;
 use rodloop_bench::sim::SimBenchArgs;
 use rodloop_plant::cli::{execute_with, RunArgs};
 
@@ -79,6 +80,9 @@ enum Mode {
 enum BenchCmd {
     /// One simulated second of the plant at 21/41/81 nodes against PyElastica 1.0.
     Sim(SimBenchArgs),
+    /// The covariance (Riccati) step of each estimator variant at 21/41/81 nodes: HDR
+    /// percentiles, FLOPs, and the fraction of this machine's measured matmul peak.
+    Riccati(RiccatiBenchArgs),
 }
 
 fn main() {
@@ -108,6 +112,18 @@ fn main() {
         } => match rodloop_bench::sim::run(&args) {
             Ok(report) => {
                 rodloop_bench::sim::print(&report);
+                0
+            }
+            Err(e) => {
+                eprintln!("rodloop: error: {e:#}");
+                2
+            }
+        },
+        Cmd::Bench {
+            which: BenchCmd::Riccati(args),
+        } => match rodloop_bench::riccati::run_and_write(&args) {
+            Ok(report) => {
+                rodloop_bench::riccati::print(&report);
                 0
             }
             Err(e) => {

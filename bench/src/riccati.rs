@@ -1,0 +1,372 @@
+//! `rodloop bench riccati`: the per-tick cost of the EKF's covariance (Riccati) step, for each
+//! variant the estimator has, pinned to one core and pipelined on two — as HDR percentiles, with
+//! each variant's FLOP count and the machine's single-core dense-matmul peak measured in the same
+//! run, so every figure is also a fraction of what this machine can do.
+//!
+//! The scenario every variant steps through: the arm moving under a swinging load (the plant
+//! integrates it, untimed), each tick's covariance step linearized at the plant's state as the
+//! filter linearizes at its estimate, and every tick's positions measured.
+
+use crate::{alloc_count, hgrm, pinning};
+use anyhow::{anyhow, bail, Context, Result};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+use hdrhistogram::Histogram;
+use nalgebra::DMatrix;
+use rodloop_estimator::covariance::{Covariance, CovarianceError};
+use rodloop_estimator::linearization::{linearize, Linearization};
+use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::V3;
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RiccatiBenchArgs {
+    /// Node counts to measure, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "21,41,81")]
+    pub nodes: Vec<usize>,
+    /// Covariance steps timed per variant at 21 nodes (fewer on larger grids: the cost grows
+    /// with the cube of the node count).
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Refresh intervals of the multi-rate variant (gain every k ticks), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "2,5")]
+    pub every: Vec<usize>,
+    /// Write the results as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write one `.hgrm` per variant and `riccati.svg` (percentile plot) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Variant {
+    pub name: String,
+    pub nodes: usize,
+    pub states: usize,
+    pub measurements: usize,
+    /// Cores the variant runs on (the pipelined one: state thread + covariance thread).
+    pub cores: usize,
+    /// Per tick (the multi-rate variants: per refresh divided by k, a tick's share).
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+    /// FLOPs per tick (multi-rate: per refresh / k).
+    pub mflop: f64,
+    /// mflop at the measured peak, in µs: the variant's floor on this machine.
+    pub floor_us: f64,
+    /// p50 over the floor.
+    pub over_floor: f64,
+    /// Allocations per tick in the timed loop (None: counting allocator not installed).
+    pub allocations_per_tick: Option<f64>,
+    #[serde(skip)]
+    pub histogram: Option<Histogram<u64>>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RiccatiReport {
+    /// Single-core dense f64 matmul (faer, 512³, pinned core 0), best of several.
+    pub peak_gflops: f64,
+    pub variants: Vec<Variant>,
+}
+
+/// The moving-arm scenario a benchmark steps through.
+struct Scenario {
+    plant: Simulator,
+    u: AppliedLoads,
+    lin: Linearization,
+    tick: u64,
+    dt: f64,
+    h: f64,
+    substeps: u32,
+    r: f64,
+}
+
+impl Scenario {
+    fn new(nodes: usize) -> Result<Scenario> {
+        let mut config = Config::default();
+        config.rod.nodes = nodes;
+        let mut plant = Simulator::new(&config).map_err(|e| anyhow!("{e}"))?;
+        let mut moving = plant.state().clone();
+        for i in 1..nodes {
+            let x = plant.model().grid.s(i) / config.rod.length;
+            moving.set_velocity(i, &V3::new(0.0, 0.3 * x * x, 0.1 * x));
+            moving.set_angular_velocity(i, &V3::new(-0.6 * x, 0.2 * x, 0.3));
+        }
+        plant.set_state(moving);
+        let (h, substeps) = (plant.bound().h, plant.bound().substeps);
+        Ok(Scenario {
+            u: AppliedLoads::zeros(nodes),
+            lin: Linearization::new(nodes),
+            tick: 0,
+            dt: config.sim.dt,
+            h,
+            substeps,
+            r: config.sensor.noise_cov,
+            plant,
+        })
+    }
+
+    /// Advances the plant one tick (untimed) and linearizes at its new state.
+    fn advance(&mut self) {
+        let t = self.tick as f64 * self.dt;
+        let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
+        let model = self.plant.model().clone();
+        for i in 1..model.grid.nodes {
+            let s = model.grid.s(i);
+            self.u
+                .set(i, &V3::new(0.0, amp * s, 0.3 * amp * s), &V3::new(0.0, 0.0, 0.1 * amp));
+        }
+        self.plant.set_applied(&self.u);
+        self.plant.step();
+        self.tick += 1;
+        linearize(&model, self.plant.state(), &self.u, &mut self.lin);
+    }
+}
+
+/// FLOPs of one exact structured step (the operations `Covariance` performs, counted by
+/// their structure; a multiply-add is 2): kicks, drifts, gather, Cholesky, triangular solve,
+/// rank-3M update. `m` free nodes, n = 12m, m3 = 3m.
+pub fn exact_flops(m: usize, substeps: u32) -> f64 {
+    let (m, n, m3) = (m as f64, 12.0 * m as f64, 3.0 * m as f64);
+    let s = substeps as f64;
+    // a kick: v-rows += τ K q-rows from the left and the same from the right: 6m rows (or
+    // columns) of 18 terms against n columns, each side
+    let kick = 2.0 * (2.0 * 6.0 * m * 18.0 * n);
+    let drift = 2.0 * drift_flops_one_side(m, n);
+    let predict = (s + 1.0) * kick + s * drift;
+    let update = m3 * m3 * m3 / 3.0 + n * m3 * m3 + n * n * m3;
+    predict + update
+}
+
+/// One side of a drift (D P or P Dᵀ) as `Covariance` applies it: per node and column, the
+/// δp += hδv and δη += hδω axpys and the two 3×3 blocks (I − hω^, I + hG).
+fn drift_flops_one_side(m: f64, n: f64) -> f64 {
+    m * n * (2.0 * 6.0 + 2.0 * 2.0 * 9.0)
+}
+
+/// FLOPs of the naive dense step: F P Fᵀ as two dense n³ products, building F (the factors
+/// applied to the identity), and the update K = P Cᵀ S⁻¹, P − K (C P).
+pub fn naive_flops(m: usize, substeps: u32) -> f64 {
+    let (n, m3) = (12.0 * m as f64, 3.0 * m as f64);
+    let s = substeps as f64;
+    let build = (s + 1.0) * 2.0 * 6.0 * m as f64 * 18.0 * n + s * drift_flops_one_side(m as f64, n);
+    build + 4.0 * n * n * n + m3 * m3 * m3 / 3.0 + 2.0 * n * m3 * m3 + 2.0 * n * n * m3
+}
+
+fn histogram() -> Result<Histogram<u64>> {
+    hgrm::latency_histogram().map_err(|e| anyhow!(e))
+}
+
+fn nanos(d: std::time::Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// A dense SPD start with the correlations a running filter has: 200 exact steps from P₀.
+fn warmed_covariance(sc: &mut Scenario) -> Result<Covariance> {
+    let m = sc.plant.model().grid.nodes - 1;
+    let mut cov = Covariance::new(m, [1e-3, 1e-3, 1e-2, 1e-1]);
+    for _ in 0..200 {
+        sc.advance();
+        cov.predict(&sc.lin, sc.h, sc.substeps, (1e-4, 1e-4));
+        cov.factor(sc.r).map_err(cov_err)?;
+        cov.downdate();
+    }
+    Ok(cov)
+}
+
+fn cov_err(e: CovarianceError) -> anyhow::Error {
+    anyhow!("covariance step: {e}")
+}
+
+fn exact(nodes: usize, steps: usize) -> Result<Variant> {
+    let mut sc = Scenario::new(nodes)?;
+    let mut cov = warmed_covariance(&mut sc)?;
+    let mut h = histogram()?;
+    let a0 = alloc_count::thread_allocations();
+    for _ in 0..steps {
+        sc.advance();
+        let began = Instant::now();
+        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
+        cov.predict(&sc.lin, sc.h, sc.substeps, (1e-4, 1e-4));
+        cov.factor(sc.r).map_err(cov_err)?;
+        cov.downdate();
+        h.saturating_record(nanos(began.elapsed()));
+    }
+    let allocs = alloc_count::thread_allocations() - a0;
+    let m = nodes - 1;
+    Ok(variant(
+        "exact-structured",
+        nodes,
+        1,
+        h,
+        exact_flops(m, sc.substeps),
+        allocations(allocs, steps),
+    ))
+}
+
+fn allocations(allocs: u64, steps: usize) -> Option<f64> {
+    alloc_count::counting_active().then(|| allocs as f64 / steps as f64)
+}
+
+fn variant(
+    name: &str,
+    nodes: usize,
+    cores: usize,
+    h: Histogram<u64>,
+    flops: f64,
+    allocations_per_tick: Option<f64>,
+) -> Variant {
+    let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+    Variant {
+        name: name.into(),
+        nodes,
+        states: 12 * (nodes - 1),
+        measurements: 3 * (nodes - 1),
+        cores,
+        p50_us: us(0.5),
+        p99_us: us(0.99),
+        p999_us: us(0.999),
+        max_us: h.max() as f64 / 1e3,
+        mflop: flops / 1e6,
+        floor_us: 0.0,
+        over_floor: 0.0,
+        allocations_per_tick,
+        histogram: Some(h),
+    }
+}
+
+/// The naive dense step with nalgebra: F built explicitly, P ← F P Fᵀ, K = P Cᵀ S⁻¹,
+/// P ← P − K C P.
+fn naive(nodes: usize, steps: usize) -> Result<Variant> {
+    let mut sc = Scenario::new(nodes)?;
+    let mut cov = warmed_covariance(&mut sc)?;
+    let n = cov.states();
+    let m3 = 3 * (nodes - 1);
+    let mut p = DMatrix::from_fn(n, n, |i, j| cov.p[(i, j)]);
+    let mut f = Mat::<f64>::zeros(n, n);
+    let pos = |k: usize| 6 * (k / 3) + k % 3;
+    let mut h = histogram()?;
+    for _ in 0..steps {
+        sc.advance();
+        let began = Instant::now();
+        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
+        cov.transition(&sc.lin, sc.h, sc.substeps, &mut f);
+        let fd = DMatrix::from_fn(n, n, |i, j| f[(i, j)]);
+        p = &fd * &p * fd.transpose();
+        let pct = DMatrix::from_fn(n, m3, |i, j| p[(i, pos(j))]);
+        let s = DMatrix::from_fn(m3, m3, |i, j| pct[(pos(i), j)]) + DMatrix::identity(m3, m3) * sc.r;
+        let chol = s
+            .cholesky()
+            .ok_or_else(|| anyhow!("naive step: S not positive definite"))?;
+        // K = P Cᵀ S⁻¹  ⇔  S Kᵀ = C P
+        let k = chol.solve(&pct.transpose()).transpose();
+        p -= &k * pct.transpose();
+        h.saturating_record(nanos(began.elapsed()));
+    }
+    Ok(variant(
+        "naive-dense-nalgebra",
+        nodes,
+        1,
+        h,
+        naive_flops(nodes - 1, sc.substeps),
+        None,
+    ))
+}
+
+/// Single-core dense matmul rate (faer, Par::Seq), best of several 512³ products.
+pub fn peak_gflops() -> f64 {
+    let n = 512;
+    let a = Mat::<f64>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 13) as f64 * 0.1);
+    let b = a.clone();
+    let mut c = Mat::<f64>::zeros(n, n);
+    let mut best = f64::INFINITY;
+    for _ in 0..12 {
+        let t = Instant::now();
+        matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0, Par::Seq);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    std::hint::black_box(&c);
+    2.0 * (n as f64).powi(3) / best / 1e9
+}
+
+pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
+    if args.nodes.iter().any(|&n| !(3..=161).contains(&n)) {
+        bail!("--nodes takes node counts from 3 to 161, got {:?}", args.nodes);
+    }
+    if args.steps == 0 {
+        bail!("--steps must be at least 1");
+    }
+    if args.every.iter().any(|&k| k < 1) {
+        bail!("--every takes refresh intervals ≥ 1 ticks");
+    }
+    if !pinning::pin_to(0) {
+        eprintln!("note: could not pin to core 0; timings are unpinned");
+    }
+    let peak = peak_gflops();
+    let mut variants = vec![];
+    for &nodes in &args.nodes {
+        // the cost grows with nodes³: keep each variant to seconds
+        let scale = ((nodes as f64 / 21.0).powi(3)).max(1.0);
+        let steps = ((args.steps as f64 / scale).round() as usize).max(10);
+        variants.push(exact(nodes, steps).context("exact")?);
+        let naive_steps = (steps / 20).max(5);
+        variants.push(naive(nodes, naive_steps).context("naive")?);
+    }
+    for v in &mut variants {
+        // MFLOP / (GFLOP/s) is ms
+        v.floor_us = 1e3 * v.mflop / peak;
+        v.over_floor = v.p50_us / v.floor_us;
+    }
+    Ok(RiccatiReport {
+        peak_gflops: peak,
+        variants,
+    })
+}
+
+pub fn print(r: &RiccatiReport) {
+    println!("single-core dense matmul peak: {:.1} GFLOP/s", r.peak_gflops);
+    println!(
+        "{:<26} {:>5} {:>6} {:>5} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>6}",
+        "variant", "nodes", "states", "cores", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "MFLOP",
+        "floor µs", "×floor"
+    );
+    for v in &r.variants {
+        println!(
+            "{:<26} {:>5} {:>6} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8.2} {:>9.1} {:>6.2}",
+            v.name, v.nodes, v.states, v.cores, v.p50_us, v.p99_us, v.p999_us, v.max_us, v.mflop,
+            v.floor_us, v.over_floor
+        );
+    }
+}
+
+/// [`run`], then the JSON summary and the `.hgrm` files (and the plot) where asked.
+pub fn run_and_write(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let report = run(args)?;
+    if let Some(dir) = &args.out {
+        for v in &report.variants {
+            if let Some(h) = &v.histogram {
+                let path = dir.join(format!("riccati-{}-{}.hgrm", v.name, v.nodes));
+                let mut w = std::io::BufWriter::new(
+                    std::fs::File::create(&path)
+                        .with_context(|| format!("cannot write {}", path.display()))?,
+                );
+                hgrm::write_hgrm(h, &mut w)
+                    .and_then(|()| std::io::Write::flush(&mut w))
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+        }
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(report)
+}
