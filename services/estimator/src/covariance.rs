@@ -93,12 +93,38 @@ fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3
 }
 
 /// Columns c0..c0+3 of X ← X[:, c0..c0+3] · Bᵀ (each new column j = Σ_k B[j,k] old column k).
-fn mix3(mut x: faer::MatMut<'_, f64>, c0: usize, b: &M3, n: usize) {
-    let mut cols = x.rb_mut().subcols_mut(c0, 3);
-    for i in 0..n {
-        let v = [cols[(i, 0)], cols[(i, 1)], cols[(i, 2)]];
-        for j in 0..3 {
-            cols[(i, j)] = b[(j, 0)] * v[0] + b[(j, 1)] * v[1] + b[(j, 2)] * v[2];
+fn mix3(x: faer::MatMut<'_, f64>, c0: usize, b: &M3, _n: usize) {
+    let cols = x.subcols_mut(c0, 3);
+    let (c0m, rest) = cols.split_at_col_mut(1);
+    let (c1m, c2m) = rest.split_at_col_mut(1);
+    let contiguous = "a Mat's columns are contiguous";
+    let x0 = c0m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
+    let x1 = c1m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
+    let x2 = c2m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
+    for ((a0, a1), a2) in x0.iter_mut().zip(x1.iter_mut()).zip(x2.iter_mut()) {
+        let v = [*a0, *a1, *a2];
+        *a0 = b[(0, 0)] * v[0] + b[(0, 1)] * v[1] + b[(0, 2)] * v[2];
+        *a1 = b[(1, 0)] * v[0] + b[(1, 1)] * v[1] + b[(1, 2)] * v[2];
+        *a2 = b[(2, 0)] * v[0] + b[(2, 1)] * v[1] + b[(2, 2)] * v[2];
+    }
+}
+
+/// The strict upper triangle of the square `p` from its strict lower one, in cache blocks.
+fn mirror_lower(p: &mut Mat<f64>) {
+    const B: usize = 16;
+    let n = p.nrows();
+    assert_eq!(n, p.ncols(), "mirror_lower: square matrices only");
+    let cs = usize::try_from(p.col_stride()).expect("a Mat's column stride is positive");
+    let ptr = p.as_ptr_mut();
+    for jb in (0..n).step_by(B) {
+        for ib in (jb..n).step_by(B) {
+            for i in ib..(ib + B).min(n) {
+                for j in jb..(jb + B).min(n).min(i) {
+                    // SAFETY: i, j < n and the storage holds n columns of stride cs ≥ n:
+                    // (j, i) at j + i·cs and (i, j) at i + j·cs are in bounds and distinct.
+                    unsafe { *ptr.add(j + i * cs) = *ptr.add(i + j * cs) };
+                }
+            }
         }
     }
 }
@@ -260,7 +286,8 @@ impl Covariance {
                 self.p[(iw, iw)] += q.1 * dt;
             }
         }
-        self.symmetrize();
+        // (Xᵀ)Fᵀ is symmetric up to rounding: keep its lower triangle, which the update reads
+        mirror_lower(&mut self.p);
     }
 
     /// X ← X Fᵀ on P (or, `other`, on the transposed buffer), F as in [`Covariance::predict`].
@@ -315,28 +342,6 @@ impl Covariance {
         *out = self.other.transpose().to_owned();
     }
 
-    /// P ← ½(P + Pᵀ).
-    fn symmetrize(&mut self) {
-        let n = self.states();
-        for j in 0..n {
-            for i in j + 1..n {
-                let v = 0.5 * (self.p[(i, j)] + self.p[(j, i)]);
-                self.p[(i, j)] = v;
-                self.p[(j, i)] = v;
-            }
-        }
-    }
-
-    /// The strict upper triangle of P from its lower one.
-    fn mirror_lower(&mut self) {
-        let n = self.states();
-        for j in 0..n {
-            for i in j + 1..n {
-                self.p[(j, i)] = self.p[(i, j)];
-            }
-        }
-    }
-
     /// Position rows of the error state, per free node a and axis k.
     fn position_index(a: usize, k: usize) -> usize {
         6 * a + k
@@ -355,14 +360,11 @@ impl Covariance {
     pub fn factor(&mut self, r: f64) -> Result<&Gain, CovarianceError> {
         let _ftz = FlushSubnormals::new();
         let m3 = 3 * self.m;
-        let n = self.states();
         let g = &mut self.gain;
         // gather W = P Cᵀ (C selects the position rows), S = C P Cᵀ + R
         for j in 0..m3 {
             let pj = Self::position_index(j / 3, j % 3);
-            for i in 0..n {
-                g.w[(i, j)] = self.p[(i, pj)];
-            }
+            g.w.as_mut().col_mut(j).copy_from(self.p.as_ref().col(pj));
         }
         for j in 0..m3 {
             for i in 0..m3 {
@@ -404,7 +406,7 @@ impl Covariance {
             -1.0,
             Par::Seq,
         );
-        self.mirror_lower();
+        mirror_lower(&mut self.p);
     }
 }
 
