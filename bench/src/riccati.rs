@@ -129,18 +129,26 @@ impl Scenario {
 }
 
 /// FLOPs of one exact structured step (the operations `Covariance` performs, counted by
-/// their structure; a multiply-add is 2): kicks, drifts, gather, Cholesky, triangular solve,
-/// rank-3M update. `m` free nodes, n = 12m, m3 = 3m.
+/// their structure; a multiply-add is 2): the prediction's kicks and drifts, then gather,
+/// Cholesky, triangular solve and the lower-triangular rank-3M update. `m` free nodes.
 pub fn exact_flops(m: usize, substeps: u32) -> f64 {
-    let (m, n, m3) = (m as f64, 12.0 * m as f64, 3.0 * m as f64);
+    predict_flops(m, substeps) + update_flops(m)
+}
+
+/// The prediction: X = P Fᵀ and F X by right multiplications, 2 × (substeps + 1) kicks (6m
+/// columns of 18 terms against n rows) and 2 × substeps drifts.
+fn predict_flops(m: usize, substeps: u32) -> f64 {
+    let (mf, n) = (m as f64, 12.0 * m as f64);
     let s = substeps as f64;
-    // a kick: v-rows += τ K q-rows from the left and the same from the right: 6m rows (or
-    // columns) of 18 terms against n columns, each side
-    let kick = 2.0 * (2.0 * 6.0 * m * 18.0 * n);
-    let drift = 2.0 * drift_flops_one_side(m, n);
-    let predict = (s + 1.0) * kick + s * drift;
-    let update = m3 * m3 * m3 / 3.0 + n * m3 * m3 + n * n * m3;
-    predict + update
+    let kick = 2.0 * (2.0 * 6.0 * mf * 18.0 * n);
+    let drift = 2.0 * drift_flops_one_side(mf, n);
+    (s + 1.0) * kick + s * drift
+}
+
+/// The update: Cholesky of S (m3³/3), W L⁻ᵀ (n m3²), P − W Wᵀ on the lower triangle (n² m3).
+fn update_flops(m: usize) -> f64 {
+    let (n, m3) = (12.0 * m as f64, 3.0 * m as f64);
+    m3 * m3 * m3 / 3.0 + n * m3 * m3 + n * n * m3
 }
 
 /// One side of a drift (D P or P Dᵀ) as `Covariance` applies it: per node and column, the
@@ -183,30 +191,36 @@ fn cov_err(e: CovarianceError) -> anyhow::Error {
     anyhow!("covariance step: {e}")
 }
 
-fn exact(nodes: usize, steps: usize) -> Result<Variant> {
+/// The structured step as the estimator takes it: every tick a prediction with `substeps`
+/// sub-steps (0: the plant's), every `every` ticks the measurement update. Timed per refresh
+/// cycle (k predictions and one update) and recorded per tick, divided by k.
+fn structured(name: &str, nodes: usize, steps: usize, every: usize, substeps: u32) -> Result<Variant> {
     let mut sc = Scenario::new(nodes)?;
     let mut cov = warmed_covariance(&mut sc)?;
-    let mut h = histogram()?;
+    let substeps = if substeps == 0 { sc.substeps } else { substeps };
+    let h = sc.dt / substeps as f64;
+    let mut hist = histogram()?;
     let a0 = alloc_count::thread_allocations();
-    for _ in 0..steps {
-        sc.advance();
+    let cycles = steps.div_ceil(every);
+    for _ in 0..cycles {
+        let mut took = std::time::Duration::ZERO;
+        for _ in 0..every {
+            sc.advance();
+            let began = Instant::now();
+            linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
+            cov.predict(&sc.lin, h, substeps, (1e-4, 1e-4));
+            took += began.elapsed();
+        }
         let began = Instant::now();
-        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
-        cov.predict(&sc.lin, sc.h, sc.substeps, (1e-4, 1e-4));
         cov.factor(sc.r).map_err(cov_err)?;
         cov.downdate();
-        h.saturating_record(nanos(began.elapsed()));
+        took += began.elapsed();
+        hist.saturating_record(nanos(took) / every as u64);
     }
     let allocs = alloc_count::thread_allocations() - a0;
     let m = nodes - 1;
-    Ok(variant(
-        "exact-structured",
-        nodes,
-        1,
-        h,
-        exact_flops(m, sc.substeps),
-        allocations(allocs, steps),
-    ))
+    let flops = (predict_flops(m, substeps) * every as f64 + update_flops(m)) / every as f64;
+    Ok(variant(name, nodes, 1, hist, flops, allocations(allocs, cycles * every)))
 }
 
 fn allocations(allocs: u64, steps: usize) -> Option<f64> {
@@ -313,7 +327,16 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
         // the cost grows with nodes³: keep each variant to seconds
         let scale = ((nodes as f64 / 21.0).powi(3)).max(1.0);
         let steps = ((args.steps as f64 / scale).round() as usize).max(10);
-        variants.push(exact(nodes, steps).context("exact")?);
+        variants.push(structured("exact-structured", nodes, steps, 1, 0).context("exact")?);
+        variants.push(
+            structured("exact-1substep", nodes, steps, 1, 1).context("exact, one sub-step")?,
+        );
+        for &k in &args.every {
+            let name = format!("multirate-k{k}");
+            variants.push(structured(&name, nodes, steps, k, 0).context("multi-rate")?);
+            let name = format!("multirate-k{k}-1substep");
+            variants.push(structured(&name, nodes, steps, k, 1).context("multi-rate")?);
+        }
         let naive_steps = (steps / 20).max(5);
         variants.push(naive(nodes, naive_steps).context("naive")?);
     }

@@ -118,6 +118,12 @@ pub struct EstimatorConfig {
     /// 0: the covariance update runs on the critical path before each correction. d ≥ 1: on a
     /// thread of its own; tick k uses the gain made for tick k − d + 1 (1: the same filter).
     pub gain_delay: u64,
+    /// k: the covariance takes a measurement update (and makes a new gain) every k ticks; the
+    /// ticks between are corrected with the last gain (1: every tick, the exact filter).
+    pub gain_every: u64,
+    /// Sub-steps per tick of the covariance's transition (the linearized kick–drift–kick);
+    /// 0: as many as the plant takes (the exact Jacobian of the tick).
+    pub covariance_substeps: u64,
     /// The CPU the covariance thread is pinned to.
     pub covariance_core: u64,
 }
@@ -186,6 +192,8 @@ impl Default for Config {
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
                 gain_delay: 1,
+                gain_every: 1,
+                covariance_substeps: 0,
                 covariance_core: 1,
             },
             output: OutputConfig { tip_every: 1 },
@@ -403,6 +411,24 @@ impl Config {
                 format!(
                     "= {} is out of range; accepted: 0 (sequential) to 1000 ticks",
                     self.estimator.gain_delay
+                ),
+            ));
+        }
+        if !(1..=1000).contains(&self.estimator.gain_every) {
+            return Err(ConfigError::new(
+                "estimator.gain_every",
+                format!(
+                    "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
+                    self.estimator.gain_every
+                ),
+            ));
+        }
+        if self.estimator.covariance_substeps > 16 {
+            return Err(ConfigError::new(
+                "estimator.covariance_substeps",
+                format!(
+                    "= {} is out of range; accepted: 0 (as the plant) to 16",
+                    self.estimator.covariance_substeps
                 ),
             ));
         }

@@ -40,6 +40,12 @@ pub struct FilterSettings {
     /// the gain that thread computed for tick k − d + 1 (d = 1: the same filter, off the
     /// critical path), fixed by configuration, never by timing.
     pub gain_delay: usize,
+    /// k ≥ 1: the covariance takes the measurement update (and makes a gain) at ticks that are
+    /// multiples of k only; the ticks between are corrected with that gain (1: the exact
+    /// filter). Fixed by configuration, so a run stays deterministic.
+    pub gain_every: usize,
+    /// Sub-steps per tick of the covariance's transition; 0: the plant's (exact).
+    pub covariance_substeps: u32,
     /// The core the covariance thread is pinned to (d ≥ 1).
     pub covariance_core: Option<usize>,
 }
@@ -53,6 +59,7 @@ pub struct Ekf {
     cov: Covariance,
     settings: FilterSettings,
     innovation: Vec<f64>,
+    /// The covariance's sub-step and sub-steps per tick.
     h: f64,
     substeps: u32,
     /// The tick the estimate is at.
@@ -72,7 +79,11 @@ impl Ekf {
         let rod = Simulator::with_state(config, initial.clone())?;
         let model = rod.model().clone();
         let n = model.grid.nodes;
-        let (h, substeps) = (rod.bound().h, rod.bound().substeps);
+        let substeps = match settings.covariance_substeps {
+            0 => rod.bound().substeps,
+            s => s,
+        };
+        let h = config.sim.dt / substeps as f64;
         let cov = Covariance::new(n - 1, settings.initial_std);
         let riccati = match settings.gain_delay {
             0 => None,
@@ -121,11 +132,22 @@ impl Ekf {
     /// clamped base, is not used).
     pub fn update(&mut self, y: &[V3]) -> Result<(), CovarianceError> {
         self.set_innovation(y);
+        let every = self.settings.gain_every.max(1) as u64;
         match &self.riccati {
-            None => {
+            None if every == 1 => {
                 let dx = self
                     .cov
                     .update(&self.innovation, self.settings.measurement_variance)?;
+                apply_correction(&mut self.x, dx);
+            }
+            None => {
+                // a refresh tick: the gain of P⁻_k, kept for the ticks up to the next refresh
+                if self.tick % every == 0 {
+                    let g = self.cov.factor(self.settings.measurement_variance)?;
+                    self.gain.copy_from(g);
+                    self.cov.downdate();
+                }
+                let dx = self.gain.correction(&self.innovation);
                 apply_correction(&mut self.x, dx);
             }
             Some(pipe) => {

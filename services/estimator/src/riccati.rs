@@ -15,11 +15,14 @@ use std::sync::{Arc, Condvar, Mutex};
 
 /// The slots both threads share (under one lock; copies in and out are a few µs).
 struct Slots {
-    /// (x̂_j, u_j) for j = `handed` − capacity … `handed` − 1, at j % capacity.
+    /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points: the state thread
+    /// runs up to d + k − 1 ticks ahead of the covariance (it waits only at refreshes).
     points: Vec<(RodState, AppliedLoads)>,
     handed: u64,
-    /// The gain factors of tick j for j = `made` − capacity … `made` − 1, at j % capacity.
+    /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
+    /// for the last `capacity` refreshes.
     gains: Vec<Gain>,
+    /// The ticks whose covariance step is done: 0 … made − 1.
     made: u64,
     /// The tick whose gain could not be made, and why.
     failed: Option<(u64, CovarianceError)>,
@@ -31,7 +34,9 @@ struct Slots {
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
     delay: u64,
+    every: u64,
     capacity: usize,
+    points: usize,
     worker: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -44,15 +49,17 @@ impl Riccati {
         (h, substeps): (f64, u32),
         delay: usize,
     ) -> Riccati {
+        let every = settings.gain_every.max(1) as u64;
         let n = model.grid.nodes;
         let capacity = delay + 1;
+        let points = delay + every as usize;
         let straight = RodState::straight(
             &model.grid,
             &rodloop_shared::cosserat::V3::zeros(),
             &nalgebra::Matrix3::identity(),
         );
         let mut slots = Slots {
-            points: (0..capacity)
+            points: (0..points)
                 .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
                 .collect(),
             handed: 0,
@@ -94,19 +101,26 @@ impl Riccati {
                         if s.stop || s.failed.is_some() {
                             return;
                         }
-                        let at = (j % capacity as u64) as usize;
+                        let at = (j % points as u64) as usize;
                         point.0.load_from(&s.points[at].0);
                         point.1.copy_from(&s.points[at].1);
                     }
                     let began = std::time::Instant::now();
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, h, substeps, settings.process_noise);
-                    let made = cov.factor(r).map(|g| {
-                        let mut s = lock_slots();
-                        let at = ((j + 1) % capacity as u64) as usize;
-                        s.gains[at].copy_from(g);
-                        s.made = j + 2;
-                    });
+                    let refresh = (j + 1) % every == 0;
+                    let made = match refresh {
+                        true => cov.factor(r).map(|g| {
+                            let mut s = lock_slots();
+                            let at = (((j + 1) / every) % capacity as u64) as usize;
+                            s.gains[at].copy_from(g);
+                            s.made = j + 2;
+                        }),
+                        false => {
+                            lock_slots().made = j + 2;
+                            Ok(())
+                        }
+                    };
                     if let Err(e) = made {
                         let mut s = lock_slots();
                         s.failed = Some((j + 1, e));
@@ -114,7 +128,9 @@ impl Riccati {
                         return;
                     }
                     ready.notify_all();
-                    cov.downdate();
+                    if refresh {
+                        cov.downdate();
+                    }
                     let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
                     if let Some(h) = lock_slots().steps.as_mut() {
                         h.saturating_record(took);
@@ -125,24 +141,28 @@ impl Riccati {
         Riccati {
             shared,
             delay: delay as u64,
+            every,
             capacity,
+            points,
             worker,
         }
     }
 
-    /// The gain tick `k` uses (that of tick max(0, k − d + 1)), copied into `out`; blocks until
-    /// the covariance thread has made it.
+    /// The gain tick `k` uses — that of the last refresh at or before tick max(0, k − d + 1) —
+    /// copied into `out`; blocks until the covariance thread has made it.
     pub fn wait_for_gain(&self, k: u64, out: &mut Gain) -> Result<(), CovarianceError> {
         let want = (k + 1).saturating_sub(self.delay);
+        let refresh = want - want % self.every;
         let (lock, ready) = &*self.shared;
         let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
         loop {
-            if s.made > want {
-                out.copy_from(&s.gains[(want % self.capacity as u64) as usize]);
+            if s.made > refresh {
+                let at = ((refresh / self.every) % self.capacity as u64) as usize;
+                out.copy_from(&s.gains[at]);
                 return Ok(());
             }
             if let Some((tick, e)) = &s.failed {
-                if *tick <= want {
+                if *tick <= refresh {
                     return Err(e.clone());
                 }
             }
@@ -163,7 +183,7 @@ impl Riccati {
     pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads) {
         let (lock, ready) = &*self.shared;
         let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
-        let at = (k % self.capacity as u64) as usize;
+        let at = (k % self.points as u64) as usize;
         s.points[at].0.load_from(x);
         s.points[at].1.copy_from(u);
         s.handed = k + 1;

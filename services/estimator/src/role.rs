@@ -22,6 +22,8 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_w,
         ],
         gain_delay: e.gain_delay as usize,
+        gain_every: e.gain_every as usize,
+        covariance_substeps: e.covariance_substeps as u32,
         covariance_core: Some(e.covariance_core as usize),
     }
 }

@@ -44,6 +44,8 @@ fn main() {
         process_noise: (env_or("QV", 0.0), env_or("QW", 0.0)),
         initial_std: [env_or("P0", 1e-6), env_or("P0", 1e-6), s0, s0],
         gain_delay: 0,
+        gain_every: 1,
+        covariance_substeps: 0,
         covariance_core: None,
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
