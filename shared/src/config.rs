@@ -192,8 +192,10 @@ impl Default for Config {
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
                 gain_delay: 1,
-                gain_every: 1,
-                covariance_substeps: 0,
+                // the fastest form within 1 % of the exact filter's RMSE (bench riccati, and
+                // tests/gain_delay.rs): a gain every 2 ticks, a one-sub-step covariance
+                gain_every: 2,
+                covariance_substeps: 1,
                 covariance_core: 1,
             },
             output: OutputConfig { tip_every: 1 },

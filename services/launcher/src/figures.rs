@@ -206,3 +206,59 @@ pub fn tracking_svg(path: &Path, snapshots: &[Snapshot]) -> Result<(), String> {
     }
     root.present().map_err(err)
 }
+
+/// A percentile plot of latency distributions (as HdrHistogram's plotter draws them): x the
+/// percentile on a 1/(1 − q) log axis (50 %, 90 %, 99 %, 99.9 %, …), y the latency in µs, log.
+/// Each entry: label, histogram (ns), and a scale on its values (0.5: a round trip's one hop).
+pub fn latency_svg(
+    path: &Path,
+    series: &[(&str, &hdrhistogram::Histogram<u64>, f64)],
+) -> Result<(), String> {
+    let root = SVGBackend::new(path, (900, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let curves: Vec<Vec<(f64, f64)>> = series
+        .iter()
+        .map(|(_, h, scale)| {
+            h.iter_quantiles(2)
+                .map(|v| {
+                    let q = v.quantile_iterated_to().min(1.0 - 1e-6);
+                    (1.0 / (1.0 - q), (v.value_iterated_to() as f64 / 1e3 * scale).max(0.01))
+                })
+                .collect()
+        })
+        .collect();
+    let x_max = curves.iter().flatten().map(|p| p.0).fold(10.0, f64::max);
+    let y_max = curves.iter().flatten().map(|p| p.1).fold(1.0, f64::max) * 2.0;
+    let y_min = curves.iter().flatten().map(|p| p.1).fold(y_max, f64::min) / 2.0;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Latency by percentile", ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d((1.0..x_max).log_scale(), (y_min..y_max).log_scale())
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("percentile")
+        .y_desc("latency [µs]")
+        .x_label_formatter(&|x| format!("{:.4}%", 100.0 * (1.0 - 1.0 / x)))
+        .y_label_formatter(&|v| format!("{v:.3}"))
+        .draw()
+        .map_err(err)?;
+    for (k, ((label, _, _), curve)) in series.iter().zip(&curves).enumerate() {
+        let color = COLORS[k % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(curve.iter().copied(), color.stroke_width(2)))
+            .map_err(err)?
+            .label(label.to_string())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)
+}

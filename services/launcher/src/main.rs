@@ -1,4 +1,5 @@
 //! `rodloop`: the launcher. `run` executes the configured scenario; `bench` measures.
+mod bench_loop;
 mod closed_loop;
 mod figures;
 mod multi;
@@ -83,6 +84,13 @@ enum BenchCmd {
     /// The covariance (Riccati) step of each estimator variant at 21/41/81 nodes: HDR
     /// percentiles, FLOPs, and the fraction of this machine's measured matmul peak.
     Riccati(RiccatiBenchArgs),
+    /// The transport's cost: one hop between cores and the three-process ring over iceoryx2
+    /// and over Unix sockets (the baseline), and the loop itself (tick period, critical path,
+    /// Riccati on the second core).
+    Loop(bench_loop::LoopBenchArgs),
+    /// A peer process of `bench loop` (started by it, not by hand).
+    #[command(hide = true)]
+    Peer(bench_loop::PeerArgs),
 }
 
 fn main() {
@@ -117,6 +125,27 @@ fn main() {
             Err(e) => {
                 eprintln!("rodloop: error: {e:#}");
                 2
+            }
+        },
+        Cmd::Bench {
+            which: BenchCmd::Loop(args),
+        } => match bench_loop::run(&args) {
+            Ok(report) => {
+                println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+                0
+            }
+            Err(e) => {
+                eprintln!("rodloop: error: {e}");
+                2
+            }
+        },
+        Cmd::Bench {
+            which: BenchCmd::Peer(args),
+        } => match bench_loop::peer(&args) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("rodloop bench peer: error: {e}");
+                1
             }
         },
         Cmd::Bench {
