@@ -118,8 +118,11 @@ impl Scenario {
         let model = self.plant.model().clone();
         for i in 1..model.grid.nodes {
             let s = model.grid.s(i);
-            self.u
-                .set(i, &V3::new(0.0, amp * s, 0.3 * amp * s), &V3::new(0.0, 0.0, 0.1 * amp));
+            self.u.set(
+                i,
+                &V3::new(0.0, amp * s, 0.3 * amp * s),
+                &V3::new(0.0, 0.0, 0.1 * amp),
+            );
         }
         self.plant.set_applied(&self.u);
         self.plant.step();
@@ -194,7 +197,13 @@ fn cov_err(e: CovarianceError) -> anyhow::Error {
 /// The structured step as the estimator takes it: every tick a prediction with `substeps`
 /// sub-steps (0: the plant's), every `every` ticks the measurement update. Timed per refresh
 /// cycle (k predictions and one update) and recorded per tick, divided by k.
-fn structured(name: &str, nodes: usize, steps: usize, every: usize, substeps: u32) -> Result<Variant> {
+fn structured(
+    name: &str,
+    nodes: usize,
+    steps: usize,
+    every: usize,
+    substeps: u32,
+) -> Result<Variant> {
     let mut sc = Scenario::new(nodes)?;
     let mut cov = warmed_covariance(&mut sc)?;
     let substeps = if substeps == 0 { sc.substeps } else { substeps };
@@ -220,7 +229,14 @@ fn structured(name: &str, nodes: usize, steps: usize, every: usize, substeps: u3
     let allocs = alloc_count::thread_allocations() - a0;
     let m = nodes - 1;
     let flops = (predict_flops(m, substeps) * every as f64 + update_flops(m)) / every as f64;
-    Ok(variant(name, nodes, 1, hist, flops, allocations(allocs, cycles * every)))
+    Ok(variant(
+        name,
+        nodes,
+        1,
+        hist,
+        flops,
+        allocations(allocs, cycles * every),
+    ))
 }
 
 fn allocations(allocs: u64, steps: usize) -> Option<f64> {
@@ -273,7 +289,8 @@ fn naive(nodes: usize, steps: usize) -> Result<Variant> {
         let fd = DMatrix::from_fn(n, n, |i, j| f[(i, j)]);
         p = &fd * &p * fd.transpose();
         let pct = DMatrix::from_fn(n, m3, |i, j| p[(i, pos(j))]);
-        let s = DMatrix::from_fn(m3, m3, |i, j| pct[(pos(i), j)]) + DMatrix::identity(m3, m3) * sc.r;
+        let s =
+            DMatrix::from_fn(m3, m3, |i, j| pct[(pos(i), j)]) + DMatrix::identity(m3, m3) * sc.r;
         let chol = s
             .cholesky()
             .ok_or_else(|| anyhow!("naive step: S not positive definite"))?;
@@ -301,7 +318,14 @@ pub fn peak_gflops() -> f64 {
     let mut best = f64::INFINITY;
     for _ in 0..12 {
         let t = Instant::now();
-        matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0, Par::Seq);
+        matmul(
+            c.as_mut(),
+            Accum::Replace,
+            a.as_ref(),
+            b.as_ref(),
+            1.0,
+            Par::Seq,
+        );
         best = best.min(t.elapsed().as_secs_f64());
     }
     std::hint::black_box(&c);
@@ -310,7 +334,10 @@ pub fn peak_gflops() -> f64 {
 
 pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
     if args.nodes.iter().any(|&n| !(3..=161).contains(&n)) {
-        bail!("--nodes takes node counts from 3 to 161, got {:?}", args.nodes);
+        bail!(
+            "--nodes takes node counts from 3 to 161, got {:?}",
+            args.nodes
+        );
     }
     if args.steps == 0 {
         bail!("--steps must be at least 1");
@@ -328,9 +355,8 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
         let scale = ((nodes as f64 / 21.0).powi(3)).max(1.0);
         let steps = ((args.steps as f64 / scale).round() as usize).max(10);
         variants.push(structured("exact-structured", nodes, steps, 1, 0).context("exact")?);
-        variants.push(
-            structured("exact-1substep", nodes, steps, 1, 1).context("exact, one sub-step")?,
-        );
+        variants
+            .push(structured("exact-1substep", nodes, steps, 1, 1).context("exact, one sub-step")?);
         for &k in &args.every {
             let name = format!("multirate-k{k}");
             variants.push(structured(&name, nodes, steps, k, 0).context("multi-rate")?);
@@ -352,17 +378,38 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
 }
 
 pub fn print(r: &RiccatiReport) {
-    println!("single-core dense matmul peak: {:.1} GFLOP/s", r.peak_gflops);
+    println!(
+        "single-core dense matmul peak: {:.1} GFLOP/s",
+        r.peak_gflops
+    );
     println!(
         "{:<26} {:>5} {:>6} {:>5} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>6}",
-        "variant", "nodes", "states", "cores", "p50 µs", "p99 µs", "p99.9 µs", "max µs", "MFLOP",
-        "floor µs", "×floor"
+        "variant",
+        "nodes",
+        "states",
+        "cores",
+        "p50 µs",
+        "p99 µs",
+        "p99.9 µs",
+        "max µs",
+        "MFLOP",
+        "floor µs",
+        "×floor"
     );
     for v in &r.variants {
         println!(
             "{:<26} {:>5} {:>6} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8.2} {:>9.1} {:>6.2}",
-            v.name, v.nodes, v.states, v.cores, v.p50_us, v.p99_us, v.p999_us, v.max_us, v.mflop,
-            v.floor_us, v.over_floor
+            v.name,
+            v.nodes,
+            v.states,
+            v.cores,
+            v.p50_us,
+            v.p99_us,
+            v.p999_us,
+            v.max_us,
+            v.mflop,
+            v.floor_us,
+            v.over_floor
         );
     }
 }

@@ -58,6 +58,9 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.1, 0.1],
         gain_delay: 0,
+        // the multi-rate form inline: refresh ticks and the ticks between both allocation-free
+        gain_every: 2,
+        covariance_substeps: 1,
         covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");

@@ -98,9 +98,21 @@ fn mix3(x: faer::MatMut<'_, f64>, c0: usize, b: &M3, _n: usize) {
     let (c0m, rest) = cols.split_at_col_mut(1);
     let (c1m, c2m) = rest.split_at_col_mut(1);
     let contiguous = "a Mat's columns are contiguous";
-    let x0 = c0m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
-    let x1 = c1m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
-    let x2 = c2m.col_mut(0).try_as_col_major_mut().expect(contiguous).as_slice_mut();
+    let x0 = c0m
+        .col_mut(0)
+        .try_as_col_major_mut()
+        .expect(contiguous)
+        .as_slice_mut();
+    let x1 = c1m
+        .col_mut(0)
+        .try_as_col_major_mut()
+        .expect(contiguous)
+        .as_slice_mut();
+    let x2 = c2m
+        .col_mut(0)
+        .try_as_col_major_mut()
+        .expect(contiguous)
+        .as_slice_mut();
     for ((a0, a1), a2) in x0.iter_mut().zip(x1.iter_mut()).zip(x2.iter_mut()) {
         let v = [*a0, *a1, *a2];
         *a0 = b[(0, 0)] * v[0] + b[(0, 1)] * v[1] + b[(0, 2)] * v[2];

@@ -142,7 +142,7 @@ impl Ekf {
             }
             None => {
                 // a refresh tick: the gain of P⁻_k, kept for the ticks up to the next refresh
-                if self.tick % every == 0 {
+                if self.tick.is_multiple_of(every) {
                     let g = self.cov.factor(self.settings.measurement_variance)?;
                     self.gain.copy_from(g);
                     self.cov.downdate();

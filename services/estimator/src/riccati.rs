@@ -108,7 +108,7 @@ impl Riccati {
                     let began = std::time::Instant::now();
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, h, substeps, settings.process_noise);
-                    let refresh = (j + 1) % every == 0;
+                    let refresh = (j + 1).is_multiple_of(every);
                     let made = match refresh {
                         true => cov.factor(r).map(|g| {
                             let mut s = lock_slots();

@@ -91,7 +91,12 @@ fn delayed_gains_against_the_sequential_exact_filter() {
 #[test]
 fn refreshed_gains_against_the_sequential_exact_filter() {
     let (_, rms0, _) = run(0);
-    for (every, substeps, bound) in [(2usize, 0u32, 0.01), (5, 0, 0.10), (1, 1, 0.01), (2, 1, 0.01)] {
+    for (every, substeps, bound) in [
+        (2usize, 0u32, 0.01),
+        (5, 0, 0.10),
+        (1, 1, 0.01),
+        (2, 1, 0.01),
+    ] {
         let (inline, rms, v) = run_with(0, every, substeps);
         let (piped, rms_piped, _) = run_with(1, every, substeps);
         assert!(
@@ -105,6 +110,10 @@ fn refreshed_gains_against_the_sequential_exact_filter() {
              position error {rms:.4e} m ({:+.3} % against exact), worst |ε_v| {v:.3e} m/s",
             100.0 * excess
         );
-        assert!(excess < bound, "k = {every}, {substeps}: {:+.3} %", 100.0 * excess);
+        assert!(
+            excess < bound,
+            "k = {every}, {substeps}: {:+.3} %",
+            100.0 * excess
+        );
     }
 }

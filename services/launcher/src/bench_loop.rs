@@ -180,10 +180,26 @@ impl Drop for Peers {
     }
 }
 
-fn spawn_peer(role: &str, transport: &str, prefix: &str, dir: &Path, count: u64, core: usize) -> Result<Child, String> {
+fn spawn_peer(
+    role: &str,
+    transport: &str,
+    prefix: &str,
+    dir: &Path,
+    count: u64,
+    core: usize,
+) -> Result<Child, String> {
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
     Process::new(exe)
-        .args(["bench", "peer", "--role", role, "--transport", transport, "--prefix", prefix])
+        .args([
+            "bench",
+            "peer",
+            "--role",
+            role,
+            "--transport",
+            transport,
+            "--prefix",
+            prefix,
+        ])
         .arg("--dir")
         .arg(dir)
         .args(["--count", &count.to_string(), "--core", &core.to_string()])
@@ -196,8 +212,19 @@ fn spawn_peer(role: &str, transport: &str, prefix: &str, dir: &Path, count: u64,
 
 /// Round trips from this process (the driver, on `core`): Measurement out, Command back — to the
 /// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers.
-fn round_trips(transport: &str, ring: bool, count: u64, core: usize, peer_core: usize) -> Result<hdrhistogram::Histogram<u64>, String> {
-    let prefix = format!("rlb{}_{}_{}_", std::process::id(), transport, u8::from(ring));
+fn round_trips(
+    transport: &str,
+    ring: bool,
+    count: u64,
+    core: usize,
+    peer_core: usize,
+) -> Result<hdrhistogram::Histogram<u64>, String> {
+    let prefix = format!(
+        "rlb{}_{}_{}_",
+        std::process::id(),
+        transport,
+        u8::from(ring)
+    );
     let dir = std::env::temp_dir().join(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
@@ -206,58 +233,88 @@ fn round_trips(transport: &str, ring: bool, count: u64, core: usize, peer_core: 
     let total = count + warm;
     let mut h = latency_histogram()?;
     let never = || None;
-    let roles: &[&str] = if ring { &["estimator", "controller"] } else { &["echo"] };
-    let result = (|| {
-        match transport {
-            "ipc" => {
-                let node = node(&prefix, "driver")?;
-                let topics = Topics::open(&node, NODES)?;
-                let rx: Receiver<Command> = topics.command.subscriber()?;
-                let _peers = Peers(
-                    roles
-                        .iter()
-                        .map(|r| spawn_peer(r, "ipc", &prefix, &dir, total, if ring { core } else { peer_core }))
-                        .collect::<Result<_, _>>()?,
-                );
-                let tx = topics.measurement.publisher_for(1, WAIT, &never)?;
-                for k in 0..total {
-                    let began = Instant::now();
-                    tx.send(|m| m.header = Header::new(k, DT, NODES))?;
-                    drop(rx.next(k, WAIT, &never)?);
-                    if k >= warm {
-                        h.saturating_record(u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX));
-                    }
+    let roles: &[&str] = if ring {
+        &["estimator", "controller"]
+    } else {
+        &["echo"]
+    };
+    let result = (|| match transport {
+        "ipc" => {
+            let node = node(&prefix, "driver")?;
+            let topics = Topics::open(&node, NODES)?;
+            let rx: Receiver<Command> = topics.command.subscriber()?;
+            let _peers = Peers(
+                roles
+                    .iter()
+                    .map(|r| {
+                        spawn_peer(
+                            r,
+                            "ipc",
+                            &prefix,
+                            &dir,
+                            total,
+                            if ring { core } else { peer_core },
+                        )
+                    })
+                    .collect::<Result<_, _>>()?,
+            );
+            let tx = topics.measurement.publisher_for(1, WAIT, &never)?;
+            for k in 0..total {
+                let began = Instant::now();
+                tx.send(|m| m.header = Header::new(k, DT, NODES))?;
+                drop(rx.next(k, WAIT, &never)?);
+                if k >= warm {
+                    h.saturating_record(
+                        u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX),
+                    );
                 }
-                Ok::<(), String>(())
             }
-            "uds" => {
-                let listener = UnixListener::bind(dir.join("driver.sock")).map_err(|e| format!("bind: {e}"))?;
-                let _peers = Peers(
-                    roles
-                        .iter()
-                        .map(|r| spawn_peer(r, "uds", &prefix, &dir, total, if ring { core } else { peer_core }))
-                        .collect::<Result<_, _>>()?,
-                );
-                let mut out = connect(&dir.join(format!("{}.sock", roles[0])))?;
-                let (mut inp, _) = listener.accept().map_err(|e| format!("accept: {e}"))?;
-                let mut m = boxed::<Measurement>();
-                let mut c = boxed::<Command>();
-                for k in 0..total {
-                    let began = Instant::now();
-                    m.header = Header::new(k, DT, NODES);
-                    out.write_all(bytes_of(&*m)).map_err(|e| format!("write: {e}"))?;
-                    inp.read_exact(bytes_of_mut(&mut *c)).map_err(|e| format!("read: {e}"))?;
-                    if c.header.tick != k {
-                        return Err(format!("uds ring: command of tick {} for tick {k}", c.header.tick));
-                    }
-                    if k >= warm {
-                        h.saturating_record(u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX));
-                    }
-                }
-                Ok(())
-            }
-            other => Err(format!("unknown transport {other}")),
+            Ok::<(), String>(())
         }
+        "uds" => {
+            let listener =
+                UnixListener::bind(dir.join("driver.sock")).map_err(|e| format!("bind: {e}"))?;
+            let _peers = Peers(
+                roles
+                    .iter()
+                    .map(|r| {
+                        spawn_peer(
+                            r,
+                            "uds",
+                            &prefix,
+                            &dir,
+                            total,
+                            if ring { core } else { peer_core },
+                        )
+                    })
+                    .collect::<Result<_, _>>()?,
+            );
+            let mut out = connect(&dir.join(format!("{}.sock", roles[0])))?;
+            let (mut inp, _) = listener.accept().map_err(|e| format!("accept: {e}"))?;
+            let mut m = boxed::<Measurement>();
+            let mut c = boxed::<Command>();
+            for k in 0..total {
+                let began = Instant::now();
+                m.header = Header::new(k, DT, NODES);
+                out.write_all(bytes_of(&*m))
+                    .map_err(|e| format!("write: {e}"))?;
+                inp.read_exact(bytes_of_mut(&mut *c))
+                    .map_err(|e| format!("read: {e}"))?;
+                if c.header.tick != k {
+                    return Err(format!(
+                        "uds ring: command of tick {} for tick {k}",
+                        c.header.tick
+                    ));
+                }
+                if k >= warm {
+                    h.saturating_record(
+                        u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX),
+                    );
+                }
+            }
+            Ok(())
+        }
+        other => Err(format!("unknown transport {other}")),
     })();
     transport::remove_leftovers(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
@@ -291,10 +348,19 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     let hop_uds = round_trips("uds", false, n, 0, 1)?;
     let ring_ipc = round_trips("ipc", true, n, 0, 0)?;
     let ring_uds = round_trips("uds", true, n, 0, 0)?;
-    for (name, h) in [("hop-iceoryx2", &hop_ipc), ("hop-uds", &hop_uds), ("ring-iceoryx2", &ring_ipc), ("ring-uds", &ring_uds)] {
+    for (name, h) in [
+        ("hop-iceoryx2", &hop_ipc),
+        ("hop-uds", &hop_uds),
+        ("ring-iceoryx2", &ring_ipc),
+        ("ring-uds", &ring_uds),
+    ] {
         let path = args.out.join(format!("{name}.hgrm"));
-        let mut w = std::io::BufWriter::new(std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?);
-        write_hgrm(h, &mut w).and_then(|()| w.flush()).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut w = std::io::BufWriter::new(
+            std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?,
+        );
+        write_hgrm(h, &mut w)
+            .and_then(|()| w.flush())
+            .map_err(|e| format!("{}: {e}", path.display()))?;
     }
     // the real loop
     let mut config = Config::default();
@@ -341,8 +407,11 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
         ],
     )?;
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&out).unwrap_or_default() + "\n")
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(&out).unwrap_or_default() + "\n",
+        )
+        .map_err(|e| format!("{}: {e}", path.display()))?;
     }
     Ok(out)
 }

@@ -222,7 +222,10 @@ pub fn latency_svg(
             h.iter_quantiles(2)
                 .map(|v| {
                     let q = v.quantile_iterated_to().min(1.0 - 1e-6);
-                    (1.0 / (1.0 - q), (v.value_iterated_to() as f64 / 1e3 * scale).max(0.01))
+                    (
+                        1.0 / (1.0 - q),
+                        (v.value_iterated_to() as f64 / 1e3 * scale).max(0.01),
+                    )
                 })
                 .collect()
         })
@@ -248,10 +251,15 @@ pub fn latency_svg(
     for (k, ((label, _, _), curve)) in series.iter().zip(&curves).enumerate() {
         let color = COLORS[k % COLORS.len()];
         chart
-            .draw_series(LineSeries::new(curve.iter().copied(), color.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                curve.iter().copied(),
+                color.stroke_width(2),
+            ))
             .map_err(err)?
             .label(label.to_string())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()

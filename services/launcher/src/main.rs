@@ -131,7 +131,10 @@ fn main() {
             which: BenchCmd::Loop(args),
         } => match bench_loop::run(&args) {
             Ok(report) => {
-                println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).unwrap_or_default()
+                );
                 0
             }
             Err(e) => {

@@ -1,0 +1,123 @@
+//! The two latency benchmarks from the command line: they run, write what they say, and refuse
+//! bad input with one line and exit code 2. (Timings are never asserted: shared machines.)
+use std::path::PathBuf;
+use std::process::Command;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rodloop-bench-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+#[test]
+fn bench_riccati_reports_every_variant_against_the_measured_peak() {
+    let dir = scratch("riccati");
+    let json = dir.join("r.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args([
+            "bench", "riccati", "--nodes", "6", "--steps", "40", "--every", "2",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    assert!(r["peak_gflops"].as_f64().expect("peak") > 0.1);
+    let variants = r["variants"].as_array().expect("variants");
+    let named = |part: &str| {
+        variants
+            .iter()
+            .find(|v| v["name"].as_str().is_some_and(|n| n.contains(part)))
+            .unwrap_or_else(|| panic!("a variant named *{part}*"))
+    };
+    let (exact, naive, multi) = (named("exact"), named("naive"), named("multirate-k2"));
+    for v in [exact, naive, multi] {
+        assert_eq!(v["nodes"], 6);
+        assert_eq!(v["states"], 60);
+        assert_eq!(v["measurements"], 15);
+        for key in ["p50_us", "p99_us", "p999_us", "mflop", "floor_us"] {
+            assert!(v[key].as_f64().expect(key) > 0.0, "{key} of {}", v["name"]);
+        }
+        assert!(v["p50_us"].as_f64() <= v["p99_us"].as_f64());
+        let name = v["name"].as_str().expect("name");
+        assert!(
+            dir.join(format!("riccati-{name}-6.hgrm")).exists(),
+            "{name}.hgrm"
+        );
+    }
+    // the structure saves work: FLOPs, not time, are asserted
+    assert!(exact["mflop"].as_f64() < naive["mflop"].as_f64());
+    assert!(multi["mflop"].as_f64() < exact["mflop"].as_f64());
+    // the structured step allocates nothing per tick (the counting allocator is installed)
+    assert_eq!(exact["allocations_per_tick"].as_f64(), Some(0.0));
+    assert_eq!(multi["allocations_per_tick"].as_f64(), Some(0.0));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bench_loop_measures_both_transports_and_the_loop() {
+    let dir = scratch("loop");
+    let json = dir.join("l.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args([
+            "bench",
+            "loop",
+            "--round-trips",
+            "300",
+            "--seconds",
+            "0.02",
+            "--nodes",
+            "11",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    for part in ["hop_between_cores", "ring_three_processes_one_core"] {
+        for t in ["iceoryx2", "uds"] {
+            assert_eq!(r[part][t]["count"], 300, "{part} {t}");
+            assert!(r[part][t]["p50_us"].as_f64().expect("p50") > 0.0);
+        }
+        assert!(r[part]["uds_over_iceoryx2_p50"].as_f64().expect("ratio") > 0.0);
+    }
+    assert_eq!(r["loop"]["ticks"], 100);
+    assert_eq!(r["loop"]["latency_us"]["critical_path"]["count"], 100);
+    for f in [
+        "hop-iceoryx2.hgrm",
+        "hop-uds.hgrm",
+        "ring-iceoryx2.hgrm",
+        "ring-uds.hgrm",
+        "loop.svg",
+    ] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bench_bad_input_is_one_line_and_exit_2() {
+    for args in [
+        vec!["bench", "riccati", "--nodes", "2"],
+        vec!["bench", "riccati", "--every", "0"],
+        vec!["bench", "loop", "--round-trips", "5"],
+        vec!["bench", "loop", "--seconds=-1"],
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+            .args(&args)
+            .output()
+            .expect("rodloop starts");
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+}
