@@ -34,6 +34,9 @@ pub struct RiccatiBenchArgs {
     /// Refresh intervals of the multi-rate variant (gain every k ticks), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "2,5")]
     pub every: Vec<usize>,
+    /// The CPU the variants run on (the estimator's covariance thread runs on core 1).
+    #[arg(long, default_value_t = 0)]
+    pub core: usize,
     /// Write the results as JSON to this file.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -69,7 +72,7 @@ pub struct Variant {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RiccatiReport {
-    /// Single-core dense f64 matmul (faer, 512³, pinned core 0), best of several.
+    /// Single-core dense f64 matmul (faer, 512³, on the pinned core), best of several.
     pub peak_gflops: f64,
     pub variants: Vec<Variant>,
 }
@@ -345,8 +348,12 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
     if args.every.iter().any(|&k| k < 1) {
         bail!("--every takes refresh intervals ≥ 1 ticks");
     }
-    if !pinning::pin_to(0) {
-        eprintln!("note: could not pin to core 0; timings are unpinned");
+    if args.core >= pinning::cpus() || !pinning::pin_to(args.core) {
+        bail!(
+            "--core {} is not a CPU of this machine; accepted: 0 to {}",
+            args.core,
+            pinning::cpus().saturating_sub(1)
+        );
     }
     let peak = peak_gflops();
     let mut variants = vec![];

@@ -67,6 +67,8 @@ pub struct Ekf {
     /// The covariance thread (gain_delay ≥ 1) and the gain in use.
     riccati: Option<Riccati>,
     gain: Gain,
+    /// The refresh tick whose gain `gain` holds (covariance thread).
+    gain_of: Option<u64>,
 }
 
 impl Ekf {
@@ -101,6 +103,7 @@ impl Ekf {
             tick: 0,
             riccati,
             gain: Gain::new(n - 1),
+            gain_of: None,
             innovation: vec![0.0; 3 * (n - 1)],
             x: initial,
             model,
@@ -151,7 +154,7 @@ impl Ekf {
                 apply_correction(&mut self.x, dx);
             }
             Some(pipe) => {
-                pipe.wait_for_gain(self.tick, &mut self.gain)?;
+                self.gain_of = Some(pipe.wait_for_gain(self.tick, self.gain_of, &mut self.gain)?);
                 let dx = self.gain.correction(&self.innovation);
                 apply_correction(&mut self.x, dx);
             }

@@ -31,8 +31,15 @@ struct Slots {
     steps: Option<hdrhistogram::Histogram<u64>>,
 }
 
+/// How long the covariance thread spins for the next point before it sleeps on the condition
+/// variable: its core is its own, and a thread that sleeps between steps came back measurably
+/// slower (a step of the loop ≈ 1.4× the benchmark's back-to-back step).
+const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
+
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
+    /// `handed`, readable without the lock (the thread spins on it).
+    handed: Arc<std::sync::atomic::AtomicU64>,
     delay: u64,
     every: u64,
     capacity: usize,
@@ -80,6 +87,8 @@ impl Riccati {
         }
         let shared = Arc::new((Mutex::new(slots), Condvar::new()));
         let theirs = Arc::clone(&shared);
+        let handed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let handed_theirs = Arc::clone(&handed);
         let core = settings.covariance_core;
         let worker = std::thread::Builder::new()
             .name("riccati".into())
@@ -92,7 +101,13 @@ impl Riccati {
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
                 for j in 0u64.. {
-                    // wait for (x̂_j, u_j)
+                    // wait for (x̂_j, u_j): spin a while, then sleep
+                    let spin_from = std::time::Instant::now();
+                    while handed_theirs.load(std::sync::atomic::Ordering::Acquire) <= j
+                        && spin_from.elapsed() < SPIN_FOR_POINT
+                    {
+                        std::hint::spin_loop();
+                    }
                     {
                         let mut s = lock_slots();
                         while s.handed <= j && !s.stop && s.failed.is_none() {
@@ -140,6 +155,7 @@ impl Riccati {
             .ok();
         Riccati {
             shared,
+            handed,
             delay: delay as u64,
             every,
             capacity,
@@ -149,17 +165,26 @@ impl Riccati {
     }
 
     /// The gain tick `k` uses — that of the last refresh at or before tick max(0, k − d + 1) —
-    /// copied into `out`; blocks until the covariance thread has made it.
-    pub fn wait_for_gain(&self, k: u64, out: &mut Gain) -> Result<(), CovarianceError> {
+    /// copied into `out` unless `out` already holds it (`has`: its refresh tick); blocks until
+    /// the covariance thread has made it. Returns the refresh tick `out` now holds.
+    pub fn wait_for_gain(
+        &self,
+        k: u64,
+        has: Option<u64>,
+        out: &mut Gain,
+    ) -> Result<u64, CovarianceError> {
         let want = (k + 1).saturating_sub(self.delay);
         let refresh = want - want % self.every;
+        if has == Some(refresh) {
+            return Ok(refresh);
+        }
         let (lock, ready) = &*self.shared;
         let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
         loop {
             if s.made > refresh {
                 let at = ((refresh / self.every) % self.capacity as u64) as usize;
                 out.copy_from(&s.gains[at]);
-                return Ok(());
+                return Ok(refresh);
             }
             if let Some((tick, e)) = &s.failed {
                 if *tick <= refresh {
@@ -187,6 +212,8 @@ impl Riccati {
         s.points[at].0.load_from(x);
         s.points[at].1.copy_from(u);
         s.handed = k + 1;
+        self.handed
+            .store(k + 1, std::sync::atomic::Ordering::Release);
         ready.notify_all();
     }
 }

@@ -289,6 +289,7 @@ fn run_with_prefix(
                     "mode": "multi",
                     "realtime": realtime,
                     "deadline_misses": timing["deadline_misses"],
+                    "scheduling": timing["scheduling"],
                     "latency_us": {
                         "tick_period": timing["tick_period"],
                         "critical_path": timing["critical_path"],

@@ -48,6 +48,32 @@ pub fn pin(core: Option<usize>) {
     }
 }
 
+/// The SCHED_FIFO priority of the roles of a `--realtime` run: above every ordinary process
+/// (the recorder among them), below the threaded interrupt handlers of a PREEMPT_RT kernel (50).
+pub const REALTIME_PRIORITY: i32 = 40;
+
+/// Asks the kernel to schedule this process first-in-first-out at [`REALTIME_PRIORITY`] (a
+/// woken role preempts ordinary work on its core at once, as a control loop runs on a robot).
+/// Returns what it got, for the run summary: "SCHED_FIFO 40", or the refusal (without the
+/// privilege, CAP_SYS_NICE, the role stays under the ordinary scheduler and the run goes on).
+/// The kernel's real-time throttling (95 % of each second by default) keeps a spinning role
+/// from locking the core up.
+pub fn realtime_scheduling() -> String {
+    let param = libc::sched_param {
+        sched_priority: REALTIME_PRIORITY,
+    };
+    // SAFETY: sched_setscheduler reads `param` and changes only this process's policy.
+    let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if r == 0 {
+        format!("SCHED_FIFO {REALTIME_PRIORITY}")
+    } else {
+        format!(
+            "SCHED_OTHER (SCHED_FIFO refused: {})",
+            std::io::Error::last_os_error()
+        )
+    }
+}
+
 /// `Some(why)` once the process that started this one is gone (re-parented), so that a role
 /// never outlives its launcher by more than a wait slice.
 pub fn orphaned(parent: u32) -> Option<String> {
@@ -112,6 +138,10 @@ pub fn drive(
     driver: &mut dyn Driver,
 ) -> Result<(), String> {
     pin(args.core);
+    let scheduling = match args.realtime {
+        true => realtime_scheduling(),
+        false => "SCHED_OTHER".to_string(),
+    };
     let parent = std::os::unix::process::parent_id();
     let stop = || orphaned(parent);
     let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
@@ -183,6 +213,7 @@ pub fn drive(
         "ticks": ticks,
         "realtime": args.realtime,
         "deadline_misses": misses,
+        "scheduling": scheduling,
         "tick_period": percentiles_us(&period),
         "critical_path": percentiles_us(&critical),
     });

@@ -205,3 +205,36 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--realtime` ticks on the wall clock but changes no number: the simulator waits for each
+/// command (a late one is counted, not skipped), so the blocks equal the lockstep run's; the
+/// summary says how it was scheduled and what it missed.
+#[test]
+fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
+    let dir = scratch("realtime");
+    let args = ["--set", "sim.duration=0.05"];
+    let lockstep = run(&dir.join("lockstep"), &args);
+    let mut rt_args = args.to_vec();
+    rt_args.push("--realtime");
+    let rt = run(&dir.join("rt"), &rt_args);
+    assert_eq!(rt["digest"], lockstep["digest"]);
+    assert_eq!(rt["realtime"], true);
+    assert_eq!(rt["ticks"], 250);
+    let misses = rt["deadline_misses"]
+        .as_u64()
+        .expect("deadline_misses is a count");
+    assert!(misses <= 250);
+    let scheduling = rt["scheduling"].as_str().expect("scheduling");
+    assert!(scheduling.starts_with("SCHED_"), "{scheduling}");
+    for h in ["tick_period", "critical_path", "riccati"] {
+        assert!(
+            rt["latency_us"][h]["p99_us"].as_f64().expect(h) > 0.0,
+            "{h}"
+        );
+        assert!(
+            dir.join("rt").join(format!("{h}.hgrm")).exists(),
+            "{h}.hgrm"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

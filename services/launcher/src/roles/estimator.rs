@@ -17,6 +17,10 @@ pub fn main(args: &ProcessArgs) -> ! {
 fn run(args: &ProcessArgs) -> Result<(), String> {
     let config = args.load()?;
     pin(args.core);
+    if args.realtime {
+        // what it got is the driver's to report (summary.json); a refusal changes nothing else
+        let _ = crate::process::realtime_scheduling();
+    }
     let parent = std::os::unix::process::parent_id();
     let stop = || orphaned(parent);
     let controller = config.control.enabled;
