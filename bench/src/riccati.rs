@@ -86,6 +86,8 @@ struct Scenario {
     dt: f64,
     h: f64,
     substeps: u32,
+    /// The fewest sub-steps with h < 2/ω_max (the estimator's default covariance transition).
+    fewest: u32,
     r: f64,
 }
 
@@ -109,6 +111,7 @@ impl Scenario {
             dt: config.sim.dt,
             h,
             substeps,
+            fewest: (config.sim.dt / plant.bound().h_limit).floor() as u32 + 1,
             r: config.sensor.noise_cov,
             plant,
         })
@@ -197,19 +200,19 @@ fn cov_err(e: CovarianceError) -> anyhow::Error {
     anyhow!("covariance step: {e}")
 }
 
-/// The structured step as the estimator takes it: every tick a prediction with `substeps`
-/// sub-steps (0: the plant's), every `every` ticks the measurement update. Timed per refresh
+/// The structured step as the estimator takes it: every tick a prediction with the plant's
+/// sub-steps (or, `fewest`, the fewest stable ones), every `every` ticks the measurement update. Timed per refresh
 /// cycle (k predictions and one update) and recorded per tick, divided by k.
 fn structured(
     name: &str,
     nodes: usize,
     steps: usize,
     every: usize,
-    substeps: u32,
+    fewest: bool,
 ) -> Result<Variant> {
     let mut sc = Scenario::new(nodes)?;
     let mut cov = warmed_covariance(&mut sc)?;
-    let substeps = if substeps == 0 { sc.substeps } else { substeps };
+    let substeps = if fewest { sc.fewest } else { sc.substeps };
     let h = sc.dt / substeps as f64;
     let mut hist = histogram()?;
     let a0 = alloc_count::thread_allocations();
@@ -361,14 +364,16 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
         // the cost grows with nodes³: keep each variant to seconds
         let scale = ((nodes as f64 / 21.0).powi(3)).max(1.0);
         let steps = ((args.steps as f64 / scale).round() as usize).max(10);
-        variants.push(structured("exact-structured", nodes, steps, 1, 0).context("exact")?);
-        variants
-            .push(structured("exact-1substep", nodes, steps, 1, 1).context("exact, one sub-step")?);
+        variants.push(structured("exact-structured", nodes, steps, 1, false).context("exact")?);
+        variants.push(
+            structured("structured-fewest-substeps", nodes, steps, 1, true)
+                .context("fewest sub-steps")?,
+        );
         for &k in &args.every {
             let name = format!("multirate-k{k}");
-            variants.push(structured(&name, nodes, steps, k, 0).context("multi-rate")?);
-            let name = format!("multirate-k{k}-1substep");
-            variants.push(structured(&name, nodes, steps, k, 1).context("multi-rate")?);
+            variants.push(structured(&name, nodes, steps, k, false).context("multi-rate")?);
+            let name = format!("multirate-k{k}-fewest-substeps");
+            variants.push(structured(&name, nodes, steps, k, true).context("multi-rate")?);
         }
         let naive_steps = (steps / 20).max(5);
         variants.push(naive(nodes, naive_steps).context("naive")?);

@@ -60,7 +60,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         gain_delay: 0,
         // the multi-rate form inline: refresh ticks and the ticks between both allocation-free
         gain_every: 2,
-        covariance_substeps: 1,
+        covariance_steps: rodloop_estimator::ekf::CovarianceSteps::FewestStable,
         covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");

@@ -122,7 +122,8 @@ pub struct EstimatorConfig {
     /// ticks between are corrected with the last gain (1: every tick, the exact filter).
     pub gain_every: u64,
     /// Sub-steps per tick of the covariance's transition (the linearized kick–drift–kick);
-    /// 0: as many as the plant takes (the exact Jacobian of the tick).
+    /// 0: the fewest whose step is below the stability limit 2/ω_max (1 at 21 nodes, where the
+    /// plant, keeping a safety factor, takes 2).
     pub covariance_substeps: u64,
     /// The CPU the covariance thread is pinned to.
     pub covariance_core: u64,
@@ -195,7 +196,7 @@ impl Default for Config {
                 // the fastest form within 1 % of the exact filter's RMSE (bench riccati, and
                 // tests/gain_delay.rs): a gain every 2 ticks, a one-sub-step covariance
                 gain_every: 2,
-                covariance_substeps: 1,
+                covariance_substeps: 0,
                 covariance_core: 1,
             },
             output: OutputConfig { tip_every: 1 },
@@ -429,7 +430,7 @@ impl Config {
             return Err(ConfigError::new(
                 "estimator.covariance_substeps",
                 format!(
-                    "= {} is out of range; accepted: 0 (as the plant) to 16",
+                    "= {} is out of range; accepted: 0 (the fewest stable) to 16",
                     self.estimator.covariance_substeps
                 ),
             ));

@@ -6,7 +6,7 @@
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::linearization::{linearize, Linearization};
 use crate::riccati::Riccati;
-use rodloop_plant::simulator::Simulator;
+use rodloop_plant::simulator::{Simulator, StepBound};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
 use rodloop_shared::so3;
@@ -24,6 +24,48 @@ pub fn apply_correction(x: &mut RodState, dx: &[f64]) {
         x.set_velocity(i, &(x.velocity(i) + dv));
         x.set_angular_velocity(i, &(x.angular_velocity(i) + dw));
     }
+}
+
+/// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CovarianceSteps {
+    /// The plant's: the exact Jacobian of its tick.
+    Plant,
+    /// The fewest whose linearized step is stable, h < 2/ω_max (the plant keeps a safety
+    /// factor below that): 1 at 21 nodes, where the plant takes 2.
+    FewestStable,
+    /// Exactly this many; refused if dt/N is at or above the stability limit.
+    Exactly(u32),
+}
+
+/// The covariance's sub-steps per tick for the control tick `dt` and the plant's step bound,
+/// or the error that names the stability limit (a linearized kick–drift–kick step is stable
+/// for h < 2/ω_max: the same bound the plant integrates under).
+pub fn covariance_substeps(
+    dt: f64,
+    bound: &StepBound,
+    steps: CovarianceSteps,
+) -> Result<u32, ConfigError> {
+    // the smallest N with dt/N < h_limit
+    let fewest = (dt / bound.h_limit).floor() as u32 + 1;
+    let substeps = match steps {
+        CovarianceSteps::Plant => bound.substeps,
+        CovarianceSteps::FewestStable => fewest,
+        CovarianceSteps::Exactly(s) => s,
+    };
+    if substeps < fewest {
+        return Err(ConfigError::new(
+            "estimator.covariance_substeps",
+            format!(
+                "= {substeps} is too few: a sub-step of dt/{substeps} = {:.4e} s is not below the \
+                 stability limit 2/ω_max = {:.4e} s; accepted: 0 (the fewest stable, {fewest}) \
+                 or at least {fewest}",
+                dt / substeps.max(1) as f64,
+                bound.h_limit
+            ),
+        ));
+    }
+    Ok(substeps)
 }
 
 /// Noise and initial-uncertainty settings of the filter.
@@ -44,8 +86,8 @@ pub struct FilterSettings {
     /// multiples of k only; the ticks between are corrected with that gain (1: the exact
     /// filter). Fixed by configuration, so a run stays deterministic.
     pub gain_every: usize,
-    /// Sub-steps per tick of the covariance's transition; 0: the plant's (exact).
-    pub covariance_substeps: u32,
+    /// Sub-steps per tick of the covariance's transition.
+    pub covariance_steps: CovarianceSteps,
     /// The core the covariance thread is pinned to (d ≥ 1).
     pub covariance_core: Option<usize>,
 }
@@ -81,10 +123,7 @@ impl Ekf {
         let rod = Simulator::with_state(config, initial.clone())?;
         let model = rod.model().clone();
         let n = model.grid.nodes;
-        let substeps = match settings.covariance_substeps {
-            0 => rod.bound().substeps,
-            s => s,
-        };
+        let substeps = covariance_substeps(config.sim.dt, rod.bound(), settings.covariance_steps)?;
         let h = config.sim.dt / substeps as f64;
         let cov = Covariance::new(n - 1, settings.initial_std);
         let riccati = match settings.gain_delay {

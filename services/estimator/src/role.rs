@@ -3,7 +3,7 @@
 //! call exactly this.
 
 use crate::covariance::CovarianceError;
-use crate::ekf::{Ekf, FilterSettings};
+use crate::ekf::{CovarianceSteps, Ekf, FilterSettings};
 use rodloop_plant::simulator::Simulator;
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
@@ -23,9 +23,24 @@ pub fn settings(config: &Config) -> FilterSettings {
         ],
         gain_delay: e.gain_delay as usize,
         gain_every: e.gain_every as usize,
-        covariance_substeps: e.covariance_substeps as u32,
+        covariance_steps: match e.covariance_substeps {
+            0 => CovarianceSteps::FewestStable,
+            s => CovarianceSteps::Exactly(s as u32),
+        },
         covariance_core: Some(e.covariance_core as usize),
     }
+}
+
+/// Checks what the estimator of `config` would refuse, without starting it (the launcher asks
+/// before anything is written or spawned).
+pub fn check(config: &Config) -> Result<(), ConfigError> {
+    let bound = rodloop_plant::simulator::step_bound(
+        &rodloop_shared::cosserat::RodModel::new(&config.rod),
+        config.sim.dt,
+        config.sim.max_substeps,
+    )?;
+    crate::ekf::covariance_substeps(config.sim.dt, &bound, settings(config).covariance_steps)
+        .map(|_| ())
 }
 
 pub struct EstimatorRole {

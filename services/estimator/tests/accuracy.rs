@@ -27,7 +27,7 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
         gain_delay: 0,
         gain_every: 1,
-        covariance_substeps: 0,
+        covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,
         covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");

@@ -5,7 +5,7 @@
 //! Scenario: `common::moving_arm` and `common::swing`, as in `accuracy.rs`.
 mod common;
 
-use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::AppliedLoads;
 use rodloop_shared::config::Config;
@@ -16,10 +16,10 @@ const FROM: usize = 1500; // errors over the last 0.3 s
 
 /// The estimates of every tick after FROM, and the RMS position error over them.
 fn run(delay: usize) -> (Vec<RodState>, f64, f64) {
-    run_with(delay, 1, 0)
+    run_with(delay, 1, CovarianceSteps::Plant)
 }
 
-fn run_with(delay: usize, every: usize, substeps: u32) -> (Vec<RodState>, f64, f64) {
+fn run_with(delay: usize, every: usize, steps: CovarianceSteps) -> (Vec<RodState>, f64, f64) {
     let config = Config::default();
     let n = config.rod.nodes;
     let (mut plant, at_rest) = common::moving_arm(&config);
@@ -29,7 +29,7 @@ fn run_with(delay: usize, every: usize, substeps: u32) -> (Vec<RodState>, f64, f
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
         gain_delay: delay,
         gain_every: every,
-        covariance_substeps: substeps,
+        covariance_steps: steps,
         covariance_core: None,
     };
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
@@ -86,33 +86,34 @@ fn delayed_gains_against_the_sequential_exact_filter() {
 }
 
 /// The multi-rate forms against the exact filter: a gain refreshed every k ticks (the ticks
-/// between corrected with it), and a covariance transition of one sub-step instead of the
-/// plant's two. Off the critical path (d = 1) each is the same filter as inline, bit for bit.
+/// between corrected with it), and a covariance transition of the fewest stable sub-steps (one
+/// at 21 nodes) instead of the plant's two. Off the critical path (d = 1) each is the same
+/// filter as inline, bit for bit.
 #[test]
 fn refreshed_gains_against_the_sequential_exact_filter() {
     let (_, rms0, _) = run(0);
-    for (every, substeps, bound) in [
-        (2usize, 0u32, 0.01),
-        (5, 0, 0.10),
-        (1, 1, 0.01),
-        (2, 1, 0.01),
+    use CovarianceSteps::{FewestStable, Plant};
+    for (every, steps, bound) in [
+        (2usize, Plant, 0.01),
+        (5, Plant, 0.10),
+        (1, FewestStable, 0.01),
+        (2, FewestStable, 0.01),
     ] {
-        let (inline, rms, v) = run_with(0, every, substeps);
-        let (piped, rms_piped, _) = run_with(1, every, substeps);
+        let (inline, rms, v) = run_with(0, every, steps);
+        let (piped, rms_piped, _) = run_with(1, every, steps);
         assert!(
             inline.iter().zip(&piped).all(|(a, b)| a == b),
-            "k = {every}, {substeps} sub-steps: the covariance thread is the inline filter"
+            "k = {every}, {steps:?}: the covariance thread is the inline filter"
         );
         assert_eq!(rms, rms_piped);
         let excess = rms / rms0 - 1.0;
         eprintln!(
-            "gain every {every} tick(s), covariance sub-steps {substeps} (0: the plant's): RMS \
-             position error {rms:.4e} m ({:+.3} % against exact), worst |ε_v| {v:.3e} m/s",
+            "gain every {every} tick(s), covariance sub-steps {steps:?}: RMS position error {rms:.4e} m ({:+.3} % against exact), worst |ε_v| {v:.3e} m/s",
             100.0 * excess
         );
         assert!(
             excess < bound,
-            "k = {every}, {substeps}: {:+.3} %",
+            "k = {every}, {steps:?}: {:+.3} %",
             100.0 * excess
         );
     }

@@ -45,7 +45,7 @@ fn main() {
         initial_std: [env_or("P0", 1e-6), env_or("P0", 1e-6), s0, s0],
         gain_delay: 0,
         gain_every: 1,
-        covariance_substeps: 0,
+        covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,
         covariance_core: None,
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {

@@ -30,6 +30,9 @@ pub fn progress(config: &Config) -> Option<indicatif::ProgressBar> {
 
 /// Run the configured closed loop in this process and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+    if config.estimator.enabled {
+        rodloop_estimator::role::check(config)?;
+    }
     if config.services.driver != "sim" {
         return Err(RunError::Config(ConfigError::new(
             "services.driver",

@@ -163,6 +163,9 @@ fn run_with_prefix(
     realtime: bool,
 ) -> Result<RunReport, RunError> {
     let (estimating, controlling) = (config.estimator.enabled, config.control.enabled);
+    if estimating {
+        rodloop_estimator::role::check(config)?;
+    }
     let mut rec = Recorder::create(config, out)?;
     let result = (|| {
         // the run's configuration, as the roles read it

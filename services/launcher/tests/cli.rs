@@ -137,6 +137,19 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "rod.shear_modulus",
         ),
         (vec!["--set".into(), "rod.nodes=2".into()], "rod.nodes"),
+        (
+            vec![
+                "--set".into(),
+                "rod.nodes=41".into(),
+                "--set".into(),
+                "estimator.covariance_substeps=1".into(),
+            ],
+            "estimator.covariance_substeps",
+        ),
+        (
+            vec!["--set".into(), "estimator.gain_every=0".into()],
+            "estimator.gain_every",
+        ),
         (vec!["--set".into(), "rod.nodes=4.5".into()], "rod.nodes"),
         (vec!["--set".into(), "rod.damping=-1".into()], "rod.damping"),
         (vec!["--set".into(), "sim.dt=nan".into()], "sim.dt"),
