@@ -21,10 +21,13 @@ pub type Ipc = ipc::Service;
 const BUFFER: usize = 256;
 /// Peers per topic: one publisher; the loop's consumers and the recorder subscribe.
 const MAX_SUBSCRIBERS: usize = 4;
-/// How long a receiver spins on its subscriber before the blocking wait: the critical path is
-/// not slowed by sleeping when the peer answers within microseconds, and a spinner does not
-/// hold a core that its peer (pinned to the same core) needs for long.
-const SPIN: Duration = Duration::from_micros(5);
+/// How long a receiver spins on its subscriber before the blocking wait, by default: none. The
+/// loop's roles share the critical core, where a spinner only holds the core its peer needs
+/// (`bench loop`, three processes on one core, round trip p50: 16.7 µs without a spin, 30.8
+/// µs with 5 µs), and the recorder must not burn the covariance thread's core. A consumer on
+/// another core than its publisher spins longer ([`Receiver::with_spin`]: one hop between
+/// cores p50 2.6 µs spinning 50 µs, ≈ 45 µs through the blocking wait).
+const SPIN: Duration = Duration::ZERO;
 /// How long one blocking wait lasts before the caller's checks run again.
 const WAIT_SLICE: Duration = Duration::from_millis(20);
 
@@ -272,6 +275,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         Ok(Receiver {
             name: self.name,
             layout: Layout::new(self.nodes),
+            spin: SPIN,
             subscriber,
             listener,
         })
@@ -318,11 +322,19 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
 pub struct Receiver<B: Block + std::fmt::Debug> {
     name: TopicName,
     layout: Layout,
+    spin: Duration,
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
     listener: iceoryx2::port::listener::Listener<Ipc>,
 }
 
 impl<B: Block + std::fmt::Debug> Receiver<B> {
+    /// This receiver spins `spin` on its subscriber before each blocking wait (for a consumer
+    /// on a core of its own: see [`SPIN`]).
+    pub fn with_spin(mut self, spin: Duration) -> Receiver<B> {
+        self.spin = spin;
+        self
+    }
+
     /// The block of tick `tick`: spins briefly, then waits on the event in slices of
     /// [`WAIT_SLICE`], asking `stop` between slices whether to give up (a peer is gone). A block
     /// of another tick, grid or version is a protocol error; silence longer than `timeout` is
@@ -345,7 +357,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     .map_err(TransportError::Protocol)?;
                 return Ok(sample);
             }
-            if start.elapsed() < SPIN {
+            if start.elapsed() < self.spin {
                 std::hint::spin_loop();
                 continue;
             }

@@ -2,7 +2,7 @@
 //!
 //! 1. **One hop between cores**: a ping–pong of real blocks (Measurement out, Command back)
 //!    between this process on core 0 and a peer process on core 1, over iceoryx2 (rodloop's
-//!    transport: spin, then the event wait) and over a Unix-domain stream socket (blocking
+//!    transport; each end has its core and spins 50 µs before the event wait) and over a Unix-domain stream socket (blocking
 //!    reads), the baseline a user would otherwise write; one hop = round trip / 2.
 //! 2. **The loop's ring**: three processes on the critical core passing the loop's blocks
 //!    around (driver → Measurement → "estimator" → Estimate → "controller" → Command → driver)
@@ -67,6 +67,9 @@ pub struct PeerArgs {
 const NODES: usize = 21;
 const DT: f64 = 2e-4;
 const WAIT: Duration = Duration::from_secs(10);
+/// How long the two ends of a hop between cores spin before the blocking wait (each has its
+/// core; the ring's peers share one and do not spin: `transport::SPIN`).
+const CROSS_CORE_SPIN: Duration = Duration::from_micros(50);
 
 fn bytes_of<T>(b: &T) -> &[u8] {
     // SAFETY: blocks are #[repr(C)] plain integers and floats: every byte is initialized.
@@ -88,7 +91,7 @@ pub fn peer(a: &PeerArgs) -> Result<(), String> {
             let topics = Topics::open(&node, NODES)?;
             match a.role.as_str() {
                 "echo" => {
-                    let rx = topics.measurement.subscriber()?;
+                    let rx = topics.measurement.subscriber()?.with_spin(CROSS_CORE_SPIN);
                     let tx = topics.command.publisher_for(1, WAIT, &never)?;
                     for k in 0..a.count {
                         let m = rx.next(k, WAIT, &never)?;
@@ -242,7 +245,10 @@ fn round_trips(
         "ipc" => {
             let node = node(&prefix, "driver")?;
             let topics = Topics::open(&node, NODES)?;
-            let rx: Receiver<Command> = topics.command.subscriber()?;
+            let rx: Receiver<Command> = match ring {
+                false => topics.command.subscriber()?.with_spin(CROSS_CORE_SPIN),
+                true => topics.command.subscriber()?,
+            };
             let _peers = Peers(
                 roles
                     .iter()
