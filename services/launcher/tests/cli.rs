@@ -151,6 +151,20 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "estimator.gain_every",
         ),
         (vec!["--set".into(), "rod.nodes=4.5".into()], "rod.nodes"),
+        // more nodes than a block holds (blocks::CAPACITY = 161)
+        (vec!["--set".into(), "rod.nodes=162".into()], "rod.nodes"),
+        (
+            vec!["--set".into(), "estimator.gain_delay=-1".into()],
+            "estimator.gain_delay",
+        ),
+        (
+            vec!["--set".into(), "services.critical_core=x".into()],
+            "services.critical_core",
+        ),
+        (
+            vec!["--set".into(), "output.tip_every=0".into()],
+            "output.tip_every",
+        ),
         (vec!["--set".into(), "rod.damping=-1".into()], "rod.damping"),
         (vec!["--set".into(), "sim.dt=nan".into()], "sim.dt"),
         (vec!["--set".into(), "sim.dt=0.01".into()], "sim.dt"),
