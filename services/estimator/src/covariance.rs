@@ -46,6 +46,9 @@ impl std::fmt::Display for CovarianceError {
 
 impl std::error::Error for CovarianceError {}
 
+/// Every column of a `Mat` (and of its column ranges) is one contiguous slice.
+const CONTIGUOUS: &str = "a Mat's columns are contiguous";
+
 /// The free nodes a kick of node a reads: (first, count) of a − 1, a, a + 1 within 0..m.
 fn neighbours(a: usize, m: usize) -> (usize, usize) {
     let lo = a.saturating_sub(1);
@@ -72,53 +75,43 @@ fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
 /// δp' = δp + h δv, δη' = A δη + h δω, δv' = δv, δω' = G δω, column j of X Dᵀ is
 /// Σ_k D[j,k] X[:, k]; the new η and p columns read the old ω and v columns, so ω goes last.
 fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3], m: usize) {
-    let n = x.nrows();
     for a in 0..m {
         let (p0, e0, v0, w0) = (6 * a, 6 * a + 3, 6 * m + 6 * a, 6 * m + 6 * a + 3);
         // p and η columns: X[:, q] ← X[:, q] + h X[:, v] after η ← A η (column mix)
-        mix3(x.rb_mut(), e0, &a_eta[a], n);
+        mix3(x.rb_mut(), e0, &a_eta[a]);
         for k in 0..6 {
             let (dst, src) = (p0 + k, v0 + k);
             let (left, right) = x.rb_mut().split_at_col_mut(src);
-            let d = left.col_mut(dst).try_as_col_major_mut();
-            let s = right.col(0).try_as_col_major();
-            if let (Some(d), Some(s)) = (d, s) {
-                for (di, si) in d.as_slice_mut().iter_mut().zip(s.as_slice()) {
-                    *di += h * si;
-                }
+            let d = left.col_mut(dst).try_as_col_major_mut().expect(CONTIGUOUS);
+            let s = right.col(0).try_as_col_major().expect(CONTIGUOUS);
+            for (di, si) in d.as_slice_mut().iter_mut().zip(s.as_slice()) {
+                *di += h * si;
             }
         }
-        mix3(x.rb_mut(), w0, &g_omega[a], n);
+        mix3(x.rb_mut(), w0, &g_omega[a]);
     }
 }
 
 /// Columns c0..c0+3 of X ← X[:, c0..c0+3] · Bᵀ (each new column j = Σ_k B[j,k] old column k).
-fn mix3(x: faer::MatMut<'_, f64>, c0: usize, b: &M3, _n: usize) {
+fn mix3(x: faer::MatMut<'_, f64>, c0: usize, b: &M3) {
     let cols = x.subcols_mut(c0, 3);
     let (c0m, rest) = cols.split_at_col_mut(1);
     let (c1m, c2m) = rest.split_at_col_mut(1);
-    let contiguous = "a Mat's columns are contiguous";
-    let x0 = c0m
-        .col_mut(0)
-        .try_as_col_major_mut()
-        .expect(contiguous)
-        .as_slice_mut();
-    let x1 = c1m
-        .col_mut(0)
-        .try_as_col_major_mut()
-        .expect(contiguous)
-        .as_slice_mut();
-    let x2 = c2m
-        .col_mut(0)
-        .try_as_col_major_mut()
-        .expect(contiguous)
-        .as_slice_mut();
+    let (x0, x1, x2) = (
+        col_slice(c0m.col_mut(0)),
+        col_slice(c1m.col_mut(0)),
+        col_slice(c2m.col_mut(0)),
+    );
     for ((a0, a1), a2) in x0.iter_mut().zip(x1.iter_mut()).zip(x2.iter_mut()) {
         let v = [*a0, *a1, *a2];
         *a0 = b[(0, 0)] * v[0] + b[(0, 1)] * v[1] + b[(0, 2)] * v[2];
         *a1 = b[(1, 0)] * v[0] + b[(1, 1)] * v[1] + b[(1, 2)] * v[2];
         *a2 = b[(2, 0)] * v[0] + b[(2, 1)] * v[1] + b[(2, 2)] * v[2];
     }
+}
+
+fn col_slice<'a>(c: faer::ColMut<'a, f64>) -> &'a mut [f64] {
+    c.try_as_col_major_mut().expect(CONTIGUOUS).as_slice_mut()
 }
 
 /// The strict upper triangle of the square `p` from its strict lower one, in cache blocks.
@@ -180,17 +173,28 @@ impl Drop for FlushSubnormals {
     }
 }
 
+/// Which of the covariance's two n × n buffers a chain of right multiplications works on.
+#[derive(Clone, Copy)]
+enum Buffer {
+    P,
+    Other,
+}
+
 pub struct Covariance {
     /// Free nodes M; n = 12M.
     m: usize,
     pub p: Mat<f64>,
-    /// Per node: the kick block of (δv, δω) rows against the neighbours' (δp, δη), 6 × 18.
-    kick: Vec<Mat<f64>>,
+    /// Per node: the kick block of (δv, δω) rows against the neighbours' (δp, δη), 6 × 18,
+    /// over h/2 (the tick's first and last kicks) and over h (the ones between).
+    kick_half: Vec<Mat<f64>>,
+    kick_full: Vec<Mat<f64>>,
     /// Per node: the drift's blocks I − hω^ (on δη) and I + hG (on δω).
     drift_eta: Vec<M3>,
     drift_omega: Vec<M3>,
     /// P Fᵀ, transposed (= F P), during a prediction.
     other: Mat<f64>,
+    /// The sub-step the factors were set for.
+    h: f64,
     gain: Gain,
     scratch: MemBuffer,
 }
@@ -263,10 +267,12 @@ impl Covariance {
         Covariance {
             m,
             p,
-            kick: (0..m).map(|_| Mat::zeros(6, 18)).collect(),
+            kick_half: (0..m).map(|_| Mat::zeros(6, 18)).collect(),
+            kick_full: (0..m).map(|_| Mat::zeros(6, 18)).collect(),
             drift_eta: vec![M3::identity(); m],
             drift_omega: vec![M3::identity(); m],
             other: Mat::zeros(n, n),
+            h: 0.0,
             gain: Gain::new(m),
             scratch: MemBuffer::new(StackReq::all_of(&[req])),
         }
@@ -284,10 +290,10 @@ impl Covariance {
     /// (the factors' transposes in turn), then P⁻ = F P Fᵀ = (Xᵀ) Fᵀ = F X.
     pub fn predict(&mut self, lin: &Linearization, h: f64, substeps: u32, q: (f64, f64)) {
         let _ftz = FlushSubnormals::new();
-        self.set_drift(lin, h);
-        self.right_chain(lin, h, substeps, false);
+        self.set_factors(lin, h);
+        self.right_chain(Buffer::P, substeps);
         self.other.copy_from(self.p.transpose());
-        self.right_chain(lin, h, substeps, true);
+        self.right_chain(Buffer::Other, substeps);
         std::mem::swap(&mut self.p, &mut self.other);
         let dt = h * substeps as f64;
         let m = self.m;
@@ -302,35 +308,42 @@ impl Covariance {
         mirror_lower(&mut self.p);
     }
 
-    /// X ← X Fᵀ on P (or, `other`, on the transposed buffer), F as in [`Covariance::predict`].
-    fn right_chain(&mut self, lin: &Linearization, h: f64, substeps: u32, other: bool) {
-        self.set_kick(lin, 0.5 * h);
-        let x = if other { &mut self.other } else { &mut self.p };
-        kick_right(x.as_mut(), &self.kick, self.m);
+    /// X ← X Fᵀ on P or on the transposed buffer, F as in [`Covariance::predict`], with the
+    /// factors of [`Covariance::set_factors`].
+    fn right_chain(&mut self, on: Buffer, substeps: u32) {
+        let x = match on {
+            Buffer::P => &mut self.p,
+            Buffer::Other => &mut self.other,
+        };
+        kick_right(x.as_mut(), &self.kick_half, self.m);
         for s in 0..substeps {
-            let x = if other { &mut self.other } else { &mut self.p };
-            drift_right(x.as_mut(), h, &self.drift_eta, &self.drift_omega, self.m);
-            let tau = if s + 1 == substeps { 0.5 * h } else { h };
-            self.set_kick(lin, tau);
-            let x = if other { &mut self.other } else { &mut self.p };
-            kick_right(x.as_mut(), &self.kick, self.m);
+            drift_right(x.as_mut(), self.h, &self.drift_eta, &self.drift_omega, self.m);
+            let kick = if s + 1 == substeps {
+                &self.kick_half
+            } else {
+                &self.kick_full
+            };
+            kick_right(x.as_mut(), kick, self.m);
         }
     }
 
-    fn set_kick(&mut self, lin: &Linearization, tau: f64) {
+    /// The kicks over h/2 and h and the drifts over h of the linearization `lin`.
+    fn set_factors(&mut self, lin: &Linearization, h: f64) {
+        self.h = h;
         for a in 0..self.m {
             let (lo, cnt) = neighbours(a, self.m);
-            let k = &mut self.kick[a];
             for jn in 0..cnt {
                 let jj = lo + jn + 1 - a; // 0, 1, 2
                 let block = &lin.coupling[a][jj];
                 for r in 0..6 {
                     for c in 0..6 {
-                        k[(r, 6 * jn + c)] = tau * block[(r, c)];
+                        self.kick_half[a][(r, 6 * jn + c)] = 0.5 * h * block[(r, c)];
+                        self.kick_full[a][(r, 6 * jn + c)] = h * block[(r, c)];
                     }
                 }
             }
         }
+        self.set_drift(lin, h);
     }
 
     /// The drift of each node over h, on (δp, δη, δv, δω), to first order in h:
@@ -343,15 +356,21 @@ impl Covariance {
     }
 
     /// The tick's transition matrix F itself, for tests and for the forms that need it
-    /// explicitly: Fᵀ = I Fᵀ by the same right multiplications, transposed. Allocates `out`'s
-    /// size once.
+    /// explicitly: Fᵀ = I Fᵀ by the same right multiplications, transposed. Allocates `out`
+    /// only when it is not n × n already.
     pub fn transition(&mut self, lin: &Linearization, h: f64, substeps: u32, out: &mut Mat<f64>) {
         let _ftz = FlushSubnormals::new();
         let n = self.states();
-        self.set_drift(lin, h);
-        self.other = Mat::identity(n, n);
-        self.right_chain(lin, h, substeps, true);
-        *out = self.other.transpose().to_owned();
+        self.set_factors(lin, h);
+        self.other.fill(0.0);
+        for i in 0..n {
+            self.other[(i, i)] = 1.0;
+        }
+        self.right_chain(Buffer::Other, substeps);
+        if out.nrows() != n || out.ncols() != n {
+            *out = Mat::zeros(n, n);
+        }
+        out.copy_from(self.other.transpose());
     }
 
     /// Position rows of the error state, per free node a and axis k.
