@@ -317,7 +317,13 @@ impl Covariance {
         };
         kick_right(x.as_mut(), &self.kick_half, self.m);
         for s in 0..substeps {
-            drift_right(x.as_mut(), self.h, &self.drift_eta, &self.drift_omega, self.m);
+            drift_right(
+                x.as_mut(),
+                self.h,
+                &self.drift_eta,
+                &self.drift_omega,
+                self.m,
+            );
             let kick = if s + 1 == substeps {
                 &self.kick_half
             } else {

@@ -11,6 +11,7 @@ use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::ekf::FilterSettings;
 use crate::linearization::{linearize, Linearization};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
 /// The slots both threads share (under one lock; copies in and out are a few µs).
@@ -18,7 +19,6 @@ struct Slots {
     /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points: the state thread
     /// runs up to d + k − 1 ticks ahead of the covariance (it waits only at refreshes).
     points: Vec<(RodState, AppliedLoads)>,
-    handed: u64,
     /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
     /// for the last `capacity` refreshes.
     gains: Vec<Gain>,
@@ -32,14 +32,16 @@ struct Slots {
 }
 
 /// How long the covariance thread spins for the next point before it sleeps on the condition
-/// variable: its core is its own, and a thread that sleeps between steps came back measurably
-/// slower (a step of the loop ≈ 1.4× the benchmark's back-to-back step).
+/// variable: its core is its own, and a thread that sleeps between steps comes back slower
+/// (measured in the 21-node loop, gain every tick: step p50 364 µs sleeping, 321 µs spinning;
+/// back to back in `bench riccati` ≈ 260 µs).
 const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
 
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
-    /// `handed`, readable without the lock (the thread spins on it).
-    handed: Arc<std::sync::atomic::AtomicU64>,
+    /// How many points have been handed over (ticks 0 … handed − 1). Stored under the lock,
+    /// so a waiter on the condition variable cannot miss it; read without it while spinning.
+    handed: Arc<AtomicU64>,
     delay: u64,
     every: u64,
     capacity: usize,
@@ -69,7 +71,6 @@ impl Riccati {
             points: (0..points)
                 .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
                 .collect(),
-            handed: 0,
             gains: (0..capacity).map(|_| Gain::new(n - 1)).collect(),
             made: 0,
             failed: None,
@@ -87,7 +88,7 @@ impl Riccati {
         }
         let shared = Arc::new((Mutex::new(slots), Condvar::new()));
         let theirs = Arc::clone(&shared);
-        let handed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let handed = Arc::new(AtomicU64::new(0));
         let handed_theirs = Arc::clone(&handed);
         let core = settings.covariance_core;
         let worker = std::thread::Builder::new()
@@ -103,14 +104,17 @@ impl Riccati {
                 for j in 0u64.. {
                     // wait for (x̂_j, u_j): spin a while, then sleep
                     let spin_from = std::time::Instant::now();
-                    while handed_theirs.load(std::sync::atomic::Ordering::Acquire) <= j
+                    while handed_theirs.load(Ordering::Acquire) <= j
                         && spin_from.elapsed() < SPIN_FOR_POINT
                     {
                         std::hint::spin_loop();
                     }
                     {
                         let mut s = lock_slots();
-                        while s.handed <= j && !s.stop && s.failed.is_none() {
+                        while handed_theirs.load(Ordering::Acquire) <= j
+                            && !s.stop
+                            && s.failed.is_none()
+                        {
                             s = ready.wait(s).unwrap_or_else(|e| e.into_inner());
                         }
                         if s.stop || s.failed.is_some() {
@@ -211,9 +215,7 @@ impl Riccati {
         let at = (k % self.points as u64) as usize;
         s.points[at].0.load_from(x);
         s.points[at].1.copy_from(u);
-        s.handed = k + 1;
-        self.handed
-            .store(k + 1, std::sync::atomic::Ordering::Release);
+        self.handed.store(k + 1, Ordering::Release);
         ready.notify_all();
     }
 }
