@@ -51,6 +51,11 @@ pub fn write_hgrm(h: &Histogram<u64>, w: &mut impl Write) -> std::io::Result<()>
     )
 }
 
+/// A duration as a histogram value: nanoseconds, saturating (a u64 of ns is 584 years).
+pub fn nanos(d: std::time::Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
 /// p50, p99, p99.9 and max in microseconds, for summaries.
 pub fn percentiles_us(h: &Histogram<u64>) -> serde_json::Value {
     let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;

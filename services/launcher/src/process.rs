@@ -1,7 +1,7 @@
 //! What the three role processes share: their command line, pinning, the "is my launcher still
 //! there" check, and the one-line error and exit code a failing process leaves.
 
-use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
+use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
@@ -37,6 +37,16 @@ pub struct ProcessArgs {
 impl ProcessArgs {
     pub fn load(&self) -> Result<Config, String> {
         Config::load(Some(&self.config), &[]).map_err(|e| e.to_string())
+    }
+
+    /// A role's start: pinned to its core and, in a `--realtime` run, first-in-first-out
+    /// scheduled ([`realtime_scheduling`]); returns the policy it runs under.
+    pub fn settle(&self) -> String {
+        pin(self.core);
+        match self.realtime {
+            true => realtime_scheduling(),
+            false => "SCHED_OTHER".to_string(),
+        }
     }
 }
 
@@ -78,6 +88,12 @@ pub fn realtime_scheduling() -> String {
 /// never outlives its launcher by more than a wait slice.
 pub fn orphaned(parent: u32) -> Option<String> {
     (std::os::unix::process::parent_id() != parent).then(|| "the launcher is gone".to_string())
+}
+
+/// The `stop` check a role passes to every wait: [`orphaned`] from the launcher it has now.
+pub fn watch_launcher() -> impl Fn() -> Option<String> {
+    let parent = std::os::unix::process::parent_id();
+    move || orphaned(parent)
 }
 
 /// Writes a latency histogram (nanoseconds) to `DIR/<name>.hgrm` in microseconds.
@@ -137,13 +153,8 @@ pub fn drive(
     name: &str,
     driver: &mut dyn Driver,
 ) -> Result<(), String> {
-    pin(args.core);
-    let scheduling = match args.realtime {
-        true => realtime_scheduling(),
-        false => "SCHED_OTHER".to_string(),
-    };
-    let parent = std::os::unix::process::parent_id();
-    let stop = || orphaned(parent);
+    let scheduling = args.settle();
+    let stop = watch_launcher();
     let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
     let node = node(&args.prefix, name)?;
     let topics = Topics::open(&node, config.rod.nodes)?;
@@ -221,8 +232,4 @@ pub fn drive(
         .map_err(|e| format!("plant_timing.json: {e}"))?;
     linger();
     Ok(())
-}
-
-fn nanos(d: Duration) -> u64 {
-    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }

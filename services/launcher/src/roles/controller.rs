@@ -1,7 +1,7 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
 use crate::process::{
-    exit_with, linger, orphaned, pin, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+    exit_with, linger, watch_launcher, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
 };
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
@@ -14,13 +14,9 @@ pub fn main(args: &ProcessArgs) -> ! {
 
 fn run(args: &ProcessArgs) -> Result<(), String> {
     let config = args.load()?;
-    pin(args.core);
-    if args.realtime {
-        // what it got is the driver's to report (summary.json); a refusal changes nothing else
-        let _ = crate::process::realtime_scheduling();
-    }
-    let parent = std::os::unix::process::parent_id();
-    let stop = || orphaned(parent);
+    // the policy it got is the driver's to report (summary.json); a refusal changes nothing
+    let _ = args.settle();
+    let stop = watch_launcher();
     let estimator = config.estimator.enabled;
     let node = node(&args.prefix, "controller")?;
     let topics = Topics::open(&node, config.rod.nodes)?;

@@ -1,9 +1,9 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    exit_with, linger, orphaned, pin, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+    exit_with, linger, watch_launcher, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
 };
-use rodloop_bench::hgrm::{latency_histogram, percentiles_us};
+use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
 
@@ -16,13 +16,9 @@ pub fn main(args: &ProcessArgs) -> ! {
 
 fn run(args: &ProcessArgs) -> Result<(), String> {
     let config = args.load()?;
-    pin(args.core);
-    if args.realtime {
-        // what it got is the driver's to report (summary.json); a refusal changes nothing else
-        let _ = crate::process::realtime_scheduling();
-    }
-    let parent = std::os::unix::process::parent_id();
-    let stop = || orphaned(parent);
+    // the policy it got is the driver's to report (summary.json); a refusal changes nothing
+    let _ = args.settle();
+    let stop = watch_launcher();
     let controller = config.control.enabled;
     let node = node(&args.prefix, "estimator")?;
     let topics = Topics::open(&node, config.rod.nodes)?;
@@ -80,8 +76,4 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
     .map_err(|e| format!("estimator_timing.json: {e}"))?;
     linger();
     Ok(())
-}
-
-fn nanos(d: Duration) -> u64 {
-    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }
