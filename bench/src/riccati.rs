@@ -7,6 +7,7 @@
 //! integrates it, untimed), each tick's covariance step linearized at the plant's state as the
 //! filter linearizes at its estimate, and every tick's positions measured.
 
+use crate::hgrm::nanos;
 use crate::{alloc_count, hgrm, pinning};
 use anyhow::{anyhow, bail, Context, Result};
 use faer::linalg::matmul::matmul;
@@ -137,12 +138,8 @@ impl Scenario {
     }
 }
 
-/// FLOPs of one exact structured step (the operations `Covariance` performs, counted by
-/// their structure; a multiply-add is 2): the prediction's kicks and drifts, then gather,
-/// Cholesky, triangular solve and the lower-triangular rank-3M update. `m` free nodes.
-pub fn exact_flops(m: usize, substeps: u32) -> f64 {
-    predict_flops(m, substeps) + update_flops(m)
-}
+// FLOP counts of the operations `Covariance` performs, by their structure (a multiply-add
+// is 2), `m` free nodes.
 
 /// The prediction: X = P Fᵀ and F X by right multiplications, 2 × (substeps + 1) kicks (6m
 /// columns of 18 terms against n rows) and 2 × substeps drifts.
@@ -166,21 +163,19 @@ fn drift_flops_one_side(m: f64, n: f64) -> f64 {
     m * n * (2.0 * 6.0 + 2.0 * 2.0 * 9.0)
 }
 
-/// FLOPs of the naive dense step: F P Fᵀ as two dense n³ products, building F (the factors
-/// applied to the identity), and the update K = P Cᵀ S⁻¹, P − K (C P).
+/// FLOPs of the naive dense step: building F (one chain of the structured factors, applied
+/// to the identity), F P Fᵀ as two dense n³ products, and the update K = P Cᵀ S⁻¹, P − K (C P).
 pub fn naive_flops(m: usize, substeps: u32) -> f64 {
     let (n, m3) = (12.0 * m as f64, 3.0 * m as f64);
-    let s = substeps as f64;
-    let build = (s + 1.0) * 2.0 * 6.0 * m as f64 * 18.0 * n + s * drift_flops_one_side(m as f64, n);
-    build + 4.0 * n * n * n + m3 * m3 * m3 / 3.0 + 2.0 * n * m3 * m3 + 2.0 * n * n * m3
+    predict_flops(m, substeps) / 2.0
+        + 4.0 * n * n * n
+        + m3 * m3 * m3 / 3.0
+        + 2.0 * n * m3 * m3
+        + 2.0 * n * n * m3
 }
 
 fn histogram() -> Result<Histogram<u64>> {
     hgrm::latency_histogram().map_err(|e| anyhow!(e))
-}
-
-fn nanos(d: std::time::Duration) -> u64 {
-    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }
 
 /// A dense SPD start with the correlations a running filter has: 200 exact steps from P₀.

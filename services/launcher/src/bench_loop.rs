@@ -12,10 +12,10 @@
 //!    `--realtime`).
 
 use crate::multi;
-use rodloop_bench::hgrm::{latency_histogram, write_hgrm};
-use rodloop_shared::blocks::{boxed, Command, Estimate, Header, Measurement};
+use rodloop_bench::hgrm::{latency_histogram, nanos, write_hgrm};
+use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
-use rodloop_shared::transport::{self, node, Receiver, Topics};
+use rodloop_shared::transport::{self, node, Receiver, Topic, Topics};
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -47,12 +47,10 @@ pub struct LoopBenchArgs {
 /// A hidden peer of the hop and ring measurements (started by `bench loop`).
 #[derive(clap::Args, Debug, Clone)]
 pub struct PeerArgs {
-    /// echo (the hop's far end), estimator or controller (the ring's middle and last).
-    #[arg(long)]
-    pub role: String,
-    /// ipc or uds.
-    #[arg(long)]
-    pub transport: String,
+    #[arg(long, value_enum)]
+    pub role: PeerRole,
+    #[arg(long, value_enum)]
+    pub transport: Transport,
     #[arg(long)]
     pub prefix: String,
     /// Folder of the Unix sockets.
@@ -62,6 +60,52 @@ pub struct PeerArgs {
     pub count: u64,
     #[arg(long)]
     pub core: usize,
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    /// rodloop's transport: iceoryx2 publish–subscribe with its wake-up events.
+    Ipc,
+    /// A Unix-domain stream socket per hop, blocking reads: the baseline.
+    Uds,
+}
+
+/// The peers around the driver (this process).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeerRole {
+    /// The hop's far end: Measurement in, Command back.
+    Echo,
+    /// The ring's middle: Measurement in, Estimate out.
+    Estimator,
+    /// The ring's last: Estimate in, Command out (to the driver).
+    Controller,
+}
+
+impl PeerRole {
+    fn name(self) -> &'static str {
+        match self {
+            PeerRole::Echo => "echo",
+            PeerRole::Estimator => "estimator",
+            PeerRole::Controller => "controller",
+        }
+    }
+
+    /// The Unix socket this peer writes to.
+    fn downstream(self) -> &'static str {
+        match self {
+            PeerRole::Estimator => "controller",
+            PeerRole::Echo | PeerRole::Controller => "driver",
+        }
+    }
+}
+
+impl Transport {
+    fn name(self) -> &'static str {
+        match self {
+            Transport::Ipc => "ipc",
+            Transport::Uds => "uds",
+        }
+    }
 }
 
 const NODES: usize = 21;
@@ -84,78 +128,74 @@ fn bytes_of_mut<T>(b: &mut T) -> &mut [u8] {
 /// The far end of one hop, or a middle peer of the ring: receive block k, send the next one.
 pub fn peer(a: &PeerArgs) -> Result<(), String> {
     rodloop_launcher::process::pin(Some(a.core));
-    let never = || None;
-    match a.transport.as_str() {
-        "ipc" => {
-            let node = node(&a.prefix, &a.role)?;
+    match a.transport {
+        Transport::Ipc => {
+            let node = node(&a.prefix, a.role.name())?;
             let topics = Topics::open(&node, NODES)?;
-            match a.role.as_str() {
-                "echo" => {
-                    let rx = topics.measurement.subscriber()?.with_spin(CROSS_CORE_SPIN);
-                    let tx = topics.command.publisher_for(1, WAIT, &never)?;
-                    for k in 0..a.count {
-                        let m = rx.next(k, WAIT, &never)?;
-                        drop(m);
-                        tx.send(|c| c.header = Header::new(k, DT, NODES))?;
-                    }
+            match a.role {
+                PeerRole::Echo => forward(
+                    topics.measurement.subscriber()?.with_spin(CROSS_CORE_SPIN),
+                    &topics.command,
+                    a.count,
+                )?,
+                PeerRole::Estimator => {
+                    forward(topics.measurement.subscriber()?, &topics.estimate, a.count)?
                 }
-                "estimator" => {
-                    let rx = topics.measurement.subscriber()?;
-                    let tx = topics.estimate.publisher_for(1, WAIT, &never)?;
-                    for k in 0..a.count {
-                        drop(rx.next(k, WAIT, &never)?);
-                        tx.send(|e| e.header = Header::new(k, DT, NODES))?;
-                    }
+                PeerRole::Controller => {
+                    forward(topics.estimate.subscriber()?, &topics.command, a.count)?
                 }
-                "controller" => {
-                    let rx = topics.estimate.subscriber()?;
-                    let tx = topics.command.publisher_for(1, WAIT, &never)?;
-                    for k in 0..a.count {
-                        drop(rx.next(k, WAIT, &never)?);
-                        tx.send(|c| c.header = Header::new(k, DT, NODES))?;
-                    }
-                }
-                other => return Err(format!("unknown peer role `{other}`")),
             }
             rodloop_launcher::process::linger();
             Ok(())
         }
-        "uds" => {
-            let (inbound, downstream) = match a.role.as_str() {
-                "echo" => ("echo", "driver"),
-                "estimator" => ("estimator", "controller"),
-                "controller" => ("controller", "driver"),
-                other => return Err(format!("unknown peer role `{other}`")),
-            };
-            let listener = UnixListener::bind(a.dir.join(format!("{inbound}.sock")))
+        Transport::Uds => {
+            let listener = UnixListener::bind(a.dir.join(format!("{}.sock", a.role.name())))
                 .map_err(|e| format!("bind: {e}"))?;
-            let mut out = connect(&a.dir.join(format!("{downstream}.sock")))?;
+            let mut out = connect(&a.dir.join(format!("{}.sock", a.role.downstream())))?;
             let (mut inp, _) = listener.accept().map_err(|e| format!("accept: {e}"))?;
-            let mut m = boxed::<Measurement>();
-            let mut e = boxed::<Estimate>();
-            let mut c = boxed::<Command>();
-            for k in 0..a.count {
-                match a.role.as_str() {
-                    "controller" => inp.read_exact(bytes_of_mut(&mut *e)),
-                    _ => inp.read_exact(bytes_of_mut(&mut *m)),
+            match a.role {
+                PeerRole::Echo => forward_uds::<Measurement, Command>(&mut inp, &mut out, a.count),
+                PeerRole::Estimator => {
+                    forward_uds::<Measurement, Estimate>(&mut inp, &mut out, a.count)
                 }
-                .map_err(|err| format!("read: {err}"))?;
-                match a.role.as_str() {
-                    "estimator" => {
-                        e.header = Header::new(k, DT, NODES);
-                        out.write_all(bytes_of(&*e))
-                    }
-                    _ => {
-                        c.header = Header::new(k, DT, NODES);
-                        out.write_all(bytes_of(&*c))
-                    }
+                PeerRole::Controller => {
+                    forward_uds::<Estimate, Command>(&mut inp, &mut out, a.count)
                 }
-                .map_err(|err| format!("write: {err}"))?;
             }
-            Ok(())
         }
-        other => Err(format!("unknown transport `{other}`; accepted: ipc, uds")),
     }
+}
+
+/// Over iceoryx2: block k in on `rx`, a block of tick k out on `topic`.
+fn forward<I: Block + std::fmt::Debug, O: Block + std::fmt::Debug>(
+    rx: Receiver<I>,
+    topic: &Topic<O>,
+    count: u64,
+) -> Result<(), String> {
+    let never = || None;
+    let tx = topic.publisher_for(1, WAIT, &never)?;
+    for k in 0..count {
+        drop(rx.next(k, WAIT, &never)?);
+        tx.send(|o| *o.header_mut() = Header::new(k, DT, NODES))?;
+    }
+    Ok(())
+}
+
+/// Over Unix sockets: the same, each block its bytes in full.
+fn forward_uds<I: Block, O: Block>(
+    inp: &mut UnixStream,
+    out: &mut UnixStream,
+    count: u64,
+) -> Result<(), String> {
+    let (mut i, mut o) = (boxed::<I>(), boxed::<O>());
+    for k in 0..count {
+        inp.read_exact(bytes_of_mut(&mut *i))
+            .map_err(|e| format!("read: {e}"))?;
+        *o.header_mut() = Header::new(k, DT, NODES);
+        out.write_all(bytes_of(&*o))
+            .map_err(|e| format!("write: {e}"))?;
+    }
+    Ok(())
 }
 
 fn connect(path: &Path) -> Result<UnixStream, String> {
@@ -184,8 +224,8 @@ impl Drop for Peers {
 }
 
 fn spawn_peer(
-    role: &str,
-    transport: &str,
+    role: PeerRole,
+    transport: Transport,
     prefix: &str,
     dir: &Path,
     count: u64,
@@ -193,16 +233,8 @@ fn spawn_peer(
 ) -> Result<Child, String> {
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
     Process::new(exe)
-        .args([
-            "bench",
-            "peer",
-            "--role",
-            role,
-            "--transport",
-            transport,
-            "--prefix",
-            prefix,
-        ])
+        .args(["bench", "peer", "--role", role.name()])
+        .args(["--transport", transport.name(), "--prefix", prefix])
         .arg("--dir")
         .arg(dir)
         .args(["--count", &count.to_string(), "--core", &core.to_string()])
@@ -214,9 +246,10 @@ fn spawn_peer(
 }
 
 /// Round trips from this process (the driver, on `core`): Measurement out, Command back — to the
-/// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers.
+/// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers, which
+/// share the driver's core as the loop's roles do.
 fn round_trips(
-    transport: &str,
+    transport: Transport,
     ring: bool,
     count: u64,
     core: usize,
@@ -225,7 +258,7 @@ fn round_trips(
     let prefix = format!(
         "rlb{}_{}_{}_",
         std::process::id(),
-        transport,
+        transport.name(),
         u8::from(ring)
     );
     let dir = std::env::temp_dir().join(&prefix);
@@ -236,66 +269,45 @@ fn round_trips(
     let total = count + warm;
     let mut h = latency_histogram()?;
     let never = || None;
-    let roles: &[&str] = if ring {
-        &["estimator", "controller"]
-    } else {
-        &["echo"]
+    let (roles, peer_core) = match ring {
+        true => (&[PeerRole::Estimator, PeerRole::Controller][..], core),
+        false => (&[PeerRole::Echo][..], peer_core),
+    };
+    // the peers start once this end's subscriber (or socket) exists
+    let spawn = || -> Result<Peers, String> {
+        let peers = roles
+            .iter()
+            .map(|&r| spawn_peer(r, transport, &prefix, &dir, total, peer_core));
+        Ok(Peers(peers.collect::<Result<_, _>>()?))
+    };
+    let mut record = |k: u64, began: Instant| {
+        if k >= warm {
+            h.saturating_record(nanos(began.elapsed()));
+        }
     };
     let result = (|| match transport {
-        "ipc" => {
+        Transport::Ipc => {
             let node = node(&prefix, "driver")?;
             let topics = Topics::open(&node, NODES)?;
             let rx: Receiver<Command> = match ring {
                 false => topics.command.subscriber()?.with_spin(CROSS_CORE_SPIN),
                 true => topics.command.subscriber()?,
             };
-            let _peers = Peers(
-                roles
-                    .iter()
-                    .map(|r| {
-                        spawn_peer(
-                            r,
-                            "ipc",
-                            &prefix,
-                            &dir,
-                            total,
-                            if ring { core } else { peer_core },
-                        )
-                    })
-                    .collect::<Result<_, _>>()?,
-            );
+            let _peers = spawn()?;
             let tx = topics.measurement.publisher_for(1, WAIT, &never)?;
             for k in 0..total {
                 let began = Instant::now();
                 tx.send(|m| m.header = Header::new(k, DT, NODES))?;
                 drop(rx.next(k, WAIT, &never)?);
-                if k >= warm {
-                    h.saturating_record(
-                        u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX),
-                    );
-                }
+                record(k, began);
             }
             Ok::<(), String>(())
         }
-        "uds" => {
+        Transport::Uds => {
             let listener =
                 UnixListener::bind(dir.join("driver.sock")).map_err(|e| format!("bind: {e}"))?;
-            let _peers = Peers(
-                roles
-                    .iter()
-                    .map(|r| {
-                        spawn_peer(
-                            r,
-                            "uds",
-                            &prefix,
-                            &dir,
-                            total,
-                            if ring { core } else { peer_core },
-                        )
-                    })
-                    .collect::<Result<_, _>>()?,
-            );
-            let mut out = connect(&dir.join(format!("{}.sock", roles[0])))?;
+            let _peers = spawn()?;
+            let mut out = connect(&dir.join(format!("{}.sock", roles[0].name())))?;
             let (mut inp, _) = listener.accept().map_err(|e| format!("accept: {e}"))?;
             let mut m = boxed::<Measurement>();
             let mut c = boxed::<Command>();
@@ -312,15 +324,10 @@ fn round_trips(
                         c.header.tick
                     ));
                 }
-                if k >= warm {
-                    h.saturating_record(
-                        u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX),
-                    );
-                }
+                record(k, began);
             }
             Ok(())
         }
-        other => Err(format!("unknown transport {other}")),
     })();
     transport::remove_leftovers(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
@@ -350,10 +357,10 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     }
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let n = args.round_trips;
-    let hop_ipc = round_trips("ipc", false, n, 0, 1)?;
-    let hop_uds = round_trips("uds", false, n, 0, 1)?;
-    let ring_ipc = round_trips("ipc", true, n, 0, 0)?;
-    let ring_uds = round_trips("uds", true, n, 0, 0)?;
+    let hop_ipc = round_trips(Transport::Ipc, false, n, 0, 1)?;
+    let hop_uds = round_trips(Transport::Uds, false, n, 0, 1)?;
+    let ring_ipc = round_trips(Transport::Ipc, true, n, 0, 0)?;
+    let ring_uds = round_trips(Transport::Uds, true, n, 0, 0)?;
     for (name, h) in [
         ("hop-iceoryx2", &hop_ipc),
         ("hop-uds", &hop_uds),
@@ -374,8 +381,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     config.sim.duration = args.seconds;
     config.validate().map_err(|e| e.to_string())?;
     let loop_dir = args.out.join("run");
-    let report = multi::run(&config, &loop_dir, args.realtime).map_err(|e| e.to_string())?;
-    let _ = report;
+    multi::run(&config, &loop_dir, args.realtime).map_err(|e| e.to_string())?;
     let s: serde_json::Value = std::fs::read_to_string(loop_dir.join("summary.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())

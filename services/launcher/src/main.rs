@@ -93,6 +93,20 @@ enum BenchCmd {
     Peer(bench_loop::PeerArgs),
 }
 
+/// A benchmark's end: its report printed and exit code 0, or its one error line and 2.
+fn finish<T, E: std::fmt::Display>(result: Result<T, E>, print: impl FnOnce(&T)) -> i32 {
+    match result {
+        Ok(report) => {
+            print(&report);
+            0
+        }
+        Err(e) => {
+            eprintln!("rodloop: error: {e:#}");
+            2
+        }
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
     let code = match cli.command {
@@ -115,53 +129,27 @@ fn main() {
                 RoleCmd::Controller(a) => roles::controller::main(&a),
             }
         }
-        Cmd::Bench {
-            which: BenchCmd::Sim(args),
-        } => match rodloop_bench::sim::run(&args) {
-            Ok(report) => {
-                rodloop_bench::sim::print(&report);
-                0
+        Cmd::Bench { which } => match which {
+            BenchCmd::Sim(args) => {
+                finish(rodloop_bench::sim::run(&args), rodloop_bench::sim::print)
             }
-            Err(e) => {
-                eprintln!("rodloop: error: {e:#}");
-                2
-            }
-        },
-        Cmd::Bench {
-            which: BenchCmd::Loop(args),
-        } => match bench_loop::run(&args) {
-            Ok(report) => {
+            BenchCmd::Riccati(args) => finish(
+                rodloop_bench::riccati::run_and_write(&args),
+                rodloop_bench::riccati::print,
+            ),
+            BenchCmd::Loop(args) => finish(bench_loop::run(&args), |report| {
                 println!(
                     "{}",
-                    serde_json::to_string_pretty(&report).unwrap_or_default()
-                );
-                0
-            }
-            Err(e) => {
-                eprintln!("rodloop: error: {e}");
-                2
-            }
-        },
-        Cmd::Bench {
-            which: BenchCmd::Peer(args),
-        } => match bench_loop::peer(&args) {
-            Ok(()) => 0,
-            Err(e) => {
-                eprintln!("rodloop bench peer: error: {e}");
-                1
-            }
-        },
-        Cmd::Bench {
-            which: BenchCmd::Riccati(args),
-        } => match rodloop_bench::riccati::run_and_write(&args) {
-            Ok(report) => {
-                rodloop_bench::riccati::print(&report);
-                0
-            }
-            Err(e) => {
-                eprintln!("rodloop: error: {e:#}");
-                2
-            }
+                    serde_json::to_string_pretty(report).unwrap_or_default()
+                )
+            }),
+            BenchCmd::Peer(args) => match bench_loop::peer(&args) {
+                Ok(()) => 0,
+                Err(e) => {
+                    eprintln!("rodloop bench peer: error: {e}");
+                    1
+                }
+            },
         },
     };
     std::process::exit(code);
