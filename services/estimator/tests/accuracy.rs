@@ -4,7 +4,7 @@
 //! velocity, rotation and angular-velocity errors stay bounded. Fixed seed.
 mod common;
 
-use rodloop_estimator::ekf::{Ekf, FilterSettings};
+use rodloop_estimator::ekf::{CovarianceSteps, Ekf};
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::AppliedLoads;
 use rodloop_shared::config::Config;
@@ -18,18 +18,8 @@ fn estimation_error_is_ten_times_below_the_measurement_noise() {
     // The filter starts from the undeformed arm at rest ("precise initial estimates", paper
     // section V) while the true arm is already moving: a smooth bending velocity it must learn.
     let (mut plant, at_rest) = common::moving_arm(&config);
-    // The prior covers that: independent velocity uncertainty per node; the configuration is
-    // known (an independent per-node position prior would claim the strains are uncertain by
-    // σ_p/ds and let the first updates kick the stiff axial and shear modes).
-    let settings = FilterSettings {
-        measurement_variance: 0.02,
-        process_noise: (0.0, 0.0),
-        initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        gain_delay: 0,
-        gain_every: 1,
-        covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,
-        covariance_core: None,
-    };
+    // The prior covers that (`common::filter`): the sequential exact filter.
+    let settings = common::filter(0, 1, CovarianceSteps::Plant);
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
     let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");
     let mut u = AppliedLoads::zeros(n);

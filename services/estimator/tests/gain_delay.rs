@@ -5,7 +5,7 @@
 //! Scenario: `common::moving_arm` and `common::swing`, as in `accuracy.rs`.
 mod common;
 
-use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
+use rodloop_estimator::ekf::{CovarianceSteps, Ekf};
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::AppliedLoads;
 use rodloop_shared::config::Config;
@@ -23,15 +23,7 @@ fn run_with(delay: usize, every: usize, steps: CovarianceSteps) -> (Vec<RodState
     let config = Config::default();
     let n = config.rod.nodes;
     let (mut plant, at_rest) = common::moving_arm(&config);
-    let settings = FilterSettings {
-        measurement_variance: 0.02,
-        process_noise: (0.0, 0.0),
-        initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        gain_delay: delay,
-        gain_every: every,
-        covariance_steps: steps,
-        covariance_core: None,
-    };
+    let settings = common::filter(delay, every, steps);
     let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
     let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");
     let mut u = AppliedLoads::zeros(n);

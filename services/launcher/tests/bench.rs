@@ -10,23 +10,29 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-#[test]
-fn bench_riccati_reports_every_variant_against_the_measured_peak() {
-    let dir = scratch("riccati");
-    let json = dir.join("r.json");
+/// Runs `rodloop bench <args> --json DIR/out.json --out DIR` and reads the JSON it wrote.
+fn bench_json(args: &[&str], dir: &std::path::Path) -> serde_json::Value {
+    let json = dir.join("out.json");
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args([
-            "bench", "riccati", "--nodes", "6", "--steps", "40", "--every", "2",
-        ])
+        .arg("bench")
+        .args(args)
         .arg("--json")
         .arg(&json)
         .arg("--out")
-        .arg(&dir)
+        .arg(dir)
         .output()
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json")
+}
+
+#[test]
+fn bench_riccati_reports_every_variant_against_the_measured_peak() {
+    let dir = scratch("riccati");
+    let r = bench_json(
+        &["riccati", "--nodes", "6", "--steps", "40", "--every", "2"],
+        &dir,
+    );
     assert!(r["peak_gflops"].as_f64().expect("peak") > 0.1);
     let variants = r["variants"].as_array().expect("variants");
     let named = |part: &str| {
@@ -62,10 +68,8 @@ fn bench_riccati_reports_every_variant_against_the_measured_peak() {
 #[test]
 fn bench_loop_measures_both_transports_and_the_loop() {
     let dir = scratch("loop");
-    let json = dir.join("l.json");
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args([
-            "bench",
+    let r = bench_json(
+        &[
             "loop",
             "--round-trips",
             "300",
@@ -73,16 +77,9 @@ fn bench_loop_measures_both_transports_and_the_loop() {
             "0.02",
             "--nodes",
             "11",
-        ])
-        .arg("--json")
-        .arg(&json)
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .expect("rodloop starts");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+        ],
+        &dir,
+    );
     for part in ["hop_between_cores", "ring_three_processes_one_core"] {
         for t in ["iceoryx2", "uds"] {
             assert_eq!(r[part][t]["count"], 300, "{part} {t}");
