@@ -121,7 +121,7 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
         driver.measure(&mut m);
         driver.truth(&mut t);
         estimator.update(&m, &mut e).expect("SPD");
-        controller.command(&e, &mut c);
+        controller.command(&e, &mut c).expect("a good estimate");
         driver.apply(Some(&c)).expect("finite");
         estimator.predict(Some(&c));
     };

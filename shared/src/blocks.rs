@@ -202,6 +202,11 @@ pub trait Block: Copy + ZeroCopySend + 'static {
     fn columns_mut(&mut self) -> impl Iterator<Item = &mut Column>;
     /// The block's column count.
     const COLUMNS: usize;
+    /// The node positions the block carries (x, y, z columns), if it carries any.
+    fn positions_columns(&self) -> Option<&[Column; 3]>;
+    /// `Err` names the first entry of the used grid that is not a finite number (the time
+    /// included): "y[1] of node 3 is NaN".
+    fn check_finite(&self) -> Result<(), String>;
 
     /// Appends the encoding to `out`.
     fn encode(&self, out: &mut Vec<u8>) {
@@ -272,7 +277,7 @@ pub trait Block: Copy + ZeroCopySend + 'static {
 }
 
 macro_rules! block {
-    ($t:ty, $count:expr, $($field:ident),+) => {
+    ($t:ty, $count:expr, positions: $pos:expr, $($field:ident),+) => {
         impl Block for $t {
             fn header(&self) -> &Header {
                 &self.header
@@ -287,13 +292,35 @@ macro_rules! block {
                 std::iter::empty()$(.chain(self.$field.iter_mut()))+
             }
             const COLUMNS: usize = $count;
+            fn positions_columns(&self) -> Option<&[Column; 3]> {
+                let f: fn(&$t) -> Option<&[Column; 3]> = $pos;
+                f(self)
+            }
+            fn check_finite(&self) -> Result<(), String> {
+                if !self.header.time.is_finite() {
+                    return Err(format!("the time is {}", self.header.time));
+                }
+                let n = (self.header.nodes as usize).min(CAPACITY);
+                $(
+                    for (j, c) in self.$field.iter().enumerate() {
+                        if let Some(i) = c[..n].iter().position(|x| !x.is_finite()) {
+                            return Err(format!(
+                                "{}[{j}] of node {i} is {}",
+                                stringify!($field),
+                                c[i]
+                            ));
+                        }
+                    }
+                )+
+                Ok(())
+            }
         }
     };
 }
-block!(Measurement, 3, y);
-block!(Truth, 18, p, r, v, w);
-block!(Estimate, 24, p, r, v, w, q, u);
-block!(Command, 12, f, l, f_rate, l_rate);
+block!(Measurement, 3, positions: |b| Some(&b.y), y);
+block!(Truth, 18, positions: |b| Some(&b.p), p, r, v, w);
+block!(Estimate, 24, positions: |b| Some(&b.p), p, r, v, w, q, u);
+block!(Command, 12, positions: |_| None, f, l, f_rate, l_rate);
 
 /// A zeroed block on the heap (the blocks are tens of kB: not for the stack).
 pub fn boxed<B: Block>() -> Box<B> {
@@ -375,6 +402,12 @@ impl Command {
         put(&mut self.l, &u.moment);
         put(&mut self.f_rate, &u.force_rate);
         put(&mut self.l_rate, &u.moment_rate);
+    }
+
+    /// Keeps the loads and drops their rates: the command held as it is, not ramping on.
+    pub fn zero_rates(&mut self) {
+        self.f_rate.iter_mut().for_each(|c| c.fill(0.0));
+        self.l_rate.iter_mut().for_each(|c| c.fill(0.0));
     }
 
     pub fn loads(&self, u: &mut AppliedLoads) {

@@ -25,6 +25,7 @@ pub struct Config {
     pub estimator: EstimatorConfig,
     pub output: OutputConfig,
     pub services: ServicesConfig,
+    pub safety: SafetyConfig,
 }
 
 /// The rod: geometry, material, discretization (paper, section II and V).
@@ -147,6 +148,29 @@ pub struct ServicesConfig {
 pub struct OutputConfig {
     /// Write one row of `tip.csv` every this many ticks.
     pub tip_every: u64,
+    /// The run record (`run.mcap`) is flushed to disk at least this often, in simulated
+    /// milliseconds: a run that is killed leaves a record readable up to that point.
+    pub flush_ms: f64,
+}
+
+/// What the loop does when something fails (README, "What happens when things fail").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// A peer whose block is this late (after tick 0) is treated as gone: hung or stopped, ms.
+    pub peer_deadline_ms: f64,
+    /// What the driver applies once the loop is broken: "zero" (no control input) or "hold"
+    /// (the last good command, kept).
+    pub safe_command: String,
+    /// How long the driver keeps applying the safe command before it ends, in simulated ms
+    /// (a hardware driver keeps it until its own watchdog takes over).
+    pub hold_ms: f64,
+    /// A received block with a value that is not finite, or a position that moved more than
+    /// `max_position_jump` since the last good block, is rejected and counted; this many
+    /// rejections in a row stop the run.
+    pub max_rejections: u64,
+    /// The largest accepted change of a node's position per tick between two good blocks, m.
+    pub max_position_jump: f64,
 }
 
 impl Default for Config {
@@ -199,11 +223,23 @@ impl Default for Config {
                 covariance_substeps: 0,
                 covariance_core: 1,
             },
-            output: OutputConfig { tip_every: 1 },
+            output: OutputConfig {
+                tip_every: 1,
+                flush_ms: 100.0,
+            },
             services: ServicesConfig {
                 driver: "sim".into(),
                 record: String::new(),
                 critical_core: 0,
+            },
+            // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
+            // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that
+            safety: SafetyConfig {
+                peer_deadline_ms: 1000.0,
+                safe_command: "zero".into(),
+                hold_ms: 100.0,
+                max_rejections: 10,
+                max_position_jump: 2.0,
             },
         }
     }
@@ -441,6 +477,55 @@ impl Config {
                 "= 0; accepted: an integer >= 1",
             ));
         }
+        let f = self.output.flush_ms;
+        if !(f.is_finite() && f > 0.0 && f <= 100.0) {
+            return Err(ConfigError::new(
+                "output.flush_ms",
+                format!(
+                    "= {f} is out of range; accepted: more than 0 and at most 100 (simulated ms)"
+                ),
+            ));
+        }
+        let z = &self.safety;
+        let d = z.peer_deadline_ms;
+        if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {
+            return Err(ConfigError::new(
+                "safety.peer_deadline_ms",
+                format!("= {d} is out of range; accepted: 1 to 3600000 ms"),
+            ));
+        }
+        if !["zero", "hold"].contains(&z.safe_command.as_str()) {
+            return Err(ConfigError::new(
+                "safety.safe_command",
+                format!(
+                    "= `{}`; accepted: \"zero\" (no control input) or \"hold\" (the last good command)",
+                    z.safe_command
+                ),
+            ));
+        }
+        if !(z.hold_ms.is_finite() && (0.0..=3.6e6).contains(&z.hold_ms)) {
+            return Err(ConfigError::new(
+                "safety.hold_ms",
+                format!(
+                    "= {} is out of range; accepted: 0 to 3600000 (simulated ms)",
+                    z.hold_ms
+                ),
+            ));
+        }
+        if !(1..=1_000_000).contains(&z.max_rejections) {
+            return Err(ConfigError::new(
+                "safety.max_rejections",
+                format!(
+                    "= {} is out of range; accepted: 1 to 1000000",
+                    z.max_rejections
+                ),
+            ));
+        }
+        positive(
+            "safety.max_position_jump",
+            z.max_position_jump,
+            "m per tick",
+        )?;
         Ok(())
     }
 

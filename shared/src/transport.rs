@@ -28,8 +28,12 @@ const MAX_SUBSCRIBERS: usize = 4;
 /// another core than its publisher spins longer ([`Receiver::with_spin`]: one hop between
 /// cores p50 2.6 µs spinning 50 µs, ≈ 45 µs through the blocking wait).
 const SPIN: Duration = Duration::ZERO;
-/// How long one blocking wait lasts before the caller's checks run again.
-const WAIT_SLICE: Duration = Duration::from_millis(20);
+/// How long one blocking wait lasts before the caller's checks (is a peer gone?) run again:
+/// a dead peer is noticed within about this long (README, "What happens when things fail").
+const WAIT_SLICE: Duration = Duration::from_millis(2);
+/// How long a publisher retries a subscriber whose buffer is full before it gives up on it
+/// (a subscriber that takes nothing for this long is hung or gone).
+const DELIVERY_TIMEOUT: Duration = Duration::from_secs(5);
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -43,9 +47,10 @@ pub enum TransportError {
     },
     #[error("{0}")]
     Protocol(String),
-    #[error("no {what} for {seconds:.1} s (tick {tick} due): {peer} is gone or stuck")]
+    #[error("no {what} for {seconds:.3} s (tick {tick} due): {peer} is hung, stopped or gone")]
     Silent {
         what: &'static str,
+        topic: TopicName,
         tick: u64,
         seconds: f64,
         peer: &'static str,
@@ -247,6 +252,15 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .service
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // a full subscriber is waited for, but not forever: one that takes nothing for
+            // DELIVERY_TIMEOUT is hung or dead, and the send fails instead of blocking the loop
+            .set_backpressure_handler(|info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time > DELIVERY_TIMEOUT {
+                    iceoryx2::port::BackpressureAction::DiscardDataAndFail
+                } else {
+                    iceoryx2::port::BackpressureAction::Retry
+                }
+            })
             .create()
             .map_err(|e| ipc_err(format!("publisher of `{}`", self.name.service()), e))?;
         let notifier = self
@@ -346,6 +360,9 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
         stop: &dyn Fn() -> Option<String>,
     ) -> Result<Sample<Ipc, B, ()>, TransportError> {
         let start = Instant::now();
+        // `stop` is asked only once a whole slice has passed without the block: a look at the
+        // peers costs more than a lockstep tick's wait
+        let mut waited = false;
         loop {
             if let Some(sample) = self
                 .subscriber
@@ -361,12 +378,15 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                 std::hint::spin_loop();
                 continue;
             }
-            if let Some(why) = stop() {
-                return Err(TransportError::Stopped(why));
+            if waited {
+                if let Some(why) = stop() {
+                    return Err(TransportError::Stopped(why));
+                }
             }
             if start.elapsed() > timeout {
                 return Err(TransportError::Silent {
                     what: self.name.block(),
+                    topic: self.name,
                     tick,
                     seconds: start.elapsed().as_secs_f64(),
                     peer: self.name.publisher(),
@@ -375,6 +395,27 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             self.listener
                 .timed_wait(|_| {}, WAIT_SLICE)
                 .map_err(|e| ipc_err(format!("wait on `{}`", self.name.service()), e))?;
+            waited = start.elapsed() >= WAIT_SLICE;
+        }
+    }
+}
+
+impl<B: Block + std::fmt::Debug> Receiver<B> {
+    /// The block of tick `tick` if it has arrived (no wait): for taking what is left after a
+    /// peer is lost.
+    pub fn try_next(&self, tick: u64) -> Result<Option<Sample<Ipc, B, ()>>, TransportError> {
+        match self
+            .subscriber
+            .receive()
+            .map_err(|e| ipc_err(format!("receive on `{}`", self.name.service()), e))?
+        {
+            Some(sample) => {
+                self.layout
+                    .check(Block::header(sample.payload()), self.name.block(), tick)
+                    .map_err(TransportError::Protocol)?;
+                Ok(Some(sample))
+            }
+            None => Ok(None),
         }
     }
 }
@@ -409,6 +450,72 @@ pub fn subscribers(topic: TopicName, estimator: bool, controller: bool) -> usize
     }
 }
 
+/// Where iceoryx2 (with its built-in defaults, as [`node`] configures it) keeps the files of a
+/// run besides /dev/shm: event sockets, service descriptions, node monitors and tags.
+const ICEORYX_DIRS: [&str; 3] = [
+    "/tmp/iceoryx2",
+    "/tmp/iceoryx2/services",
+    "/tmp/iceoryx2/nodes",
+];
+
+/// The process id in a rodloop prefix (`rl<pid>_…`, `rlb<pid>_…`, `rlt<pid>…`), and the
+/// name's part up to it.
+fn prefix_pid(name: &str) -> Option<(&str, u32)> {
+    let rest = name.strip_prefix("rl")?;
+    let digits_at = 2 + rest.find(|c: char| !c.is_ascii_lowercase())?;
+    let digits = &name[digits_at..];
+    let len = digits.find(|c: char| !c.is_ascii_digit())?;
+    let pid = digits[..len].parse().ok()?;
+    Some((&name[..digits_at + len], pid))
+}
+
+/// Removes the iceoryx2 resources of earlier rodloop runs whose launcher is gone (a run that was
+/// killed leaves them: shared memory, sockets, node records). A run is recognized by the process
+/// id in its prefix; while that process lives its files are left alone, so concurrent runs
+/// never touch each other's. Returns the runs cleaned (`rl<pid>` of each).
+pub fn remove_stale_runs() -> Vec<String> {
+    let alive = |pid: u32| std::path::Path::new(&format!("/proc/{pid}")).exists();
+    let mut dirs: Vec<std::path::PathBuf> = std::iter::once("/dev/shm")
+        .chain(ICEORYX_DIRS)
+        .map(std::path::PathBuf::from)
+        .collect();
+    // node records live in one folder per node, named by its id, under nodes/
+    let node_dirs = dirs.len();
+    if let Ok(entries) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
+        dirs.extend(entries.flatten().map(|e| e.path()).filter(|p| p.is_dir()));
+    }
+    let mut stale = std::collections::BTreeSet::new();
+    let mut emptied = Vec::new();
+    for (d, dir) in dirs.iter().enumerate() {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let name = name.to_string_lossy();
+            match prefix_pid(&name) {
+                Some((run, pid))
+                    if !alive(pid)
+                        && !entry.path().is_dir()
+                        && std::fs::remove_file(entry.path()).is_ok() =>
+                {
+                    stale.insert(run.to_string());
+                    if d >= node_dirs {
+                        emptied.push(dir);
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    // node folders this emptied (only those: a folder a starting run has just made is empty
+    // for a moment, and a folder with files of a live run is not empty)
+    for dir in emptied {
+        let _ = std::fs::remove_dir(dir);
+    }
+    stale.into_iter().collect()
+}
+
 /// Removes what iceoryx2 leaves in /dev/shm for a prefix after every node is gone (its global
 /// management segment stays: API-NOTES.md).
 pub fn remove_leftovers(prefix: &str) {
@@ -418,5 +525,24 @@ pub fn remove_leftovers(prefix: &str) {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod prefix_tests {
+    #[test]
+    fn the_pid_of_each_kind_of_prefix() {
+        use super::prefix_pid;
+        assert_eq!(
+            prefix_pid("rl30020_11901f88_0354a2.data"),
+            Some(("rl30020", 30020))
+        );
+        assert_eq!(
+            prefix_pid("rlb5473_ipc_1_1584.node_monitor"),
+            Some(("rlb5473", 5473))
+        );
+        assert_eq!(prefix_pid("rlt77cov_x"), Some(("rlt77", 77)));
+        assert_eq!(prefix_pid("iox2_something"), None);
+        assert_eq!(prefix_pid("rl_x"), None);
     }
 }

@@ -7,6 +7,7 @@ use crate::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
+use rodloop_shared::guard::{Guard, Verdict};
 
 /// The trajectory the configuration asks for.
 pub fn trajectory(config: &Config) -> ArcTrajectory {
@@ -42,6 +43,7 @@ pub fn controller(config: &Config) -> Result<Controller, ConfigError> {
 
 pub struct ControllerRole {
     ctl: Controller,
+    guard: Guard,
     x: RodState,
     u: AppliedLoads,
     dt: f64,
@@ -53,6 +55,14 @@ impl ControllerRole {
         let grid = Grid::new(config.rod.length, config.rod.nodes);
         Ok(ControllerRole {
             ctl: controller(config)?,
+            guard: Guard::new(
+                if config.estimator.enabled {
+                    "Estimate"
+                } else {
+                    "Truth"
+                },
+                config,
+            ),
             x: RodState::straight(&grid, &V3::zeros(), &nalgebra::Matrix3::identity()),
             u: AppliedLoads::zeros(config.rod.nodes),
             dt: config.sim.dt,
@@ -60,16 +70,49 @@ impl ControllerRole {
         })
     }
 
-    /// u_k = law(x̂_k, ref(t_k)), eqs. (11), (16), (17).
-    pub fn command(&mut self, estimate: &Estimate, out: &mut Command) {
-        estimate.state(&mut self.x);
-        self.finish(estimate.header.tick, out);
+    /// Blocks rejected so far ([`Guard`]).
+    pub fn rejected(&self) -> u64 {
+        self.guard.rejected()
     }
 
-    /// u_k = law(x_k, ref(t_k)) on the true state (a run without estimator).
-    pub fn command_from_truth(&mut self, truth: &Truth, out: &mut Command) {
-        truth.state(&mut self.x);
-        self.finish(truth.header.tick, out);
+    /// u_k = law(x̂_k, ref(t_k)), eqs. (11), (16), (17). A rejected estimate ([`Guard`]) is
+    /// not acted on: the last good command is held ([`ControllerRole::hold`]). `Err` once
+    /// `safety.max_rejections` estimates in a row were rejected.
+    pub fn command(&mut self, estimate: &Estimate, out: &mut Command) -> Result<Verdict, String> {
+        let verdict = self.guard.admit(estimate)?;
+        match verdict {
+            Verdict::Good => {
+                estimate.state(&mut self.x);
+                self.finish(estimate.header.tick, out);
+            }
+            Verdict::Rejected(_) => self.hold(estimate.header.tick, out),
+        }
+        Ok(verdict)
+    }
+
+    /// u_k = law(x_k, ref(t_k)) on the true state (a run without estimator), guarded the same.
+    pub fn command_from_truth(
+        &mut self,
+        truth: &Truth,
+        out: &mut Command,
+    ) -> Result<Verdict, String> {
+        let verdict = self.guard.admit(truth)?;
+        match verdict {
+            Verdict::Good => {
+                truth.state(&mut self.x);
+                self.finish(truth.header.tick, out);
+            }
+            Verdict::Rejected(_) => self.hold(truth.header.tick, out),
+        }
+        Ok(verdict)
+    }
+
+    /// Command_k as the last good command held: its loads, without their ramp over the tick
+    /// (zero before there was a good one).
+    pub fn hold(&mut self, tick: u64, out: &mut Command) {
+        let header = self.layout.header(tick, self.dt);
+        out.fill(header, &self.u);
+        out.zero_rates();
     }
 
     fn finish(&mut self, tick: u64, out: &mut Command) {

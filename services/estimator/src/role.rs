@@ -8,6 +8,7 @@ use rodloop_plant::simulator::Simulator;
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
+use rodloop_shared::guard::{Guard, Verdict};
 
 /// The filter settings a configuration asks for.
 pub fn settings(config: &Config) -> FilterSettings {
@@ -45,6 +46,7 @@ pub fn check(config: &Config) -> Result<(), ConfigError> {
 
 pub struct EstimatorRole {
     ekf: Ekf,
+    guard: Guard,
     y: Vec<V3>,
     u: AppliedLoads,
     q: Vec<V3>,
@@ -61,6 +63,7 @@ impl EstimatorRole {
         let n = config.rod.nodes;
         Ok(EstimatorRole {
             ekf: Ekf::new(config, initial, settings(config))?,
+            guard: Guard::new("Measurement", config),
             y: vec![V3::zeros(); n],
             u: AppliedLoads::zeros(n),
             q: vec![V3::zeros(); n - 1],
@@ -74,18 +77,38 @@ impl EstimatorRole {
         &self.ekf
     }
 
-    /// x̂_k = x̂⁻_k ⊕ K_k(y_k − p̂⁻_k), written to `out` with its strains.
+    /// Measurements rejected so far ([`Guard`]).
+    pub fn rejected(&self) -> u64 {
+        self.guard.rejected()
+    }
+
+    /// x̂_k = x̂⁻_k ⊕ K_k(y_k − p̂⁻_k), written to `out` with its strains. A rejected
+    /// measurement ([`Guard`]: not finite, or a jump no arm makes) is not used: the filter
+    /// coasts on its prediction, x̂_k = x̂⁻_k (the update runs with y_k = p̂⁻_k, a zero
+    /// innovation, so the covariance pipeline keeps its pace). `Err` when the covariance fails
+    /// or `safety.max_rejections` measurements in a row were rejected.
     pub fn update(
         &mut self,
         measurement: &Measurement,
         out: &mut Estimate,
-    ) -> Result<(), CovarianceError> {
-        measurement.positions(&mut self.y);
-        self.ekf.update(&self.y)?;
+    ) -> Result<Verdict, String> {
+        let verdict = self.guard.admit(measurement)?;
+        match verdict {
+            Verdict::Good => measurement.positions(&mut self.y),
+            Verdict::Rejected(_) => {
+                let prior = self.ekf.estimate();
+                for (i, y) in self.y.iter_mut().enumerate() {
+                    *y = prior.position(i);
+                }
+            }
+        }
+        self.ekf
+            .update(&self.y)
+            .map_err(|e: CovarianceError| e.to_string())?;
         self.ekf.strains(&mut self.q, &mut self.curvature);
         let header = self.layout.header(measurement.header.tick, self.dt);
         out.fill(header, self.ekf.estimate(), &self.q, &self.curvature);
-        Ok(())
+        Ok(verdict)
     }
 
     /// x̂⁻_{k+1} = step(x̂_k, u_k); `None`: no controller, no loads.

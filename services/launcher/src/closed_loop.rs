@@ -67,7 +67,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                 est.update(&m, &mut e).map_err(|err| RunError::Role {
                     role: "estimator",
                     tick: k,
-                    reason: err.to_string(),
+                    reason: err,
                 })?;
             }
             let commanding = k < ticks && controller.is_some();
@@ -76,6 +76,11 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
                     Some(_) => ctl.command(&e, &mut c),
                     None => ctl.command_from_truth(&t, &mut c),
                 }
+                .map_err(|reason| RunError::Role {
+                    role: "controller",
+                    tick: k,
+                    reason,
+                })?;
             }
             rec.record(
                 &m,
@@ -105,5 +110,5 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         rec.discard();
         return Err(err);
     }
-    rec.finish(out, wall, json!({ "mode": "single" }))
+    rec.finish(out, wall, json!({ "mode": "single" }), None)
 }

@@ -49,7 +49,7 @@ impl Series {
 
 /// The desired and actual arm at one time, in the yz-plane.
 pub struct Snapshot {
-    t: f64,
+    pub t: f64,
     actual: Vec<(f64, f64)>,
     desired: Vec<(f64, f64)>,
 }
@@ -83,9 +83,34 @@ const COLORS: [RGBColor; 4] = [
 ];
 
 /// errors.svg: estimation errors (top) and tracking errors (bottom), sup-norms over s.
-pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> Result<(), String> {
+/// The line a figure of a stopped run carries at its top (long reasons are cut).
+fn stopped_line(note: &str) -> String {
+    let mut line: String = note.chars().take(110).collect();
+    if line.len() < note.len() {
+        line.push('…');
+    }
+    line
+}
+
+/// `stopped`: how a run that did not complete ended, written across the top.
+pub fn errors_svg(
+    path: &Path,
+    s: &Series,
+    tracking: bool,
+    estimation: bool,
+    stopped: Option<&str>,
+) -> Result<(), String> {
     let root = SVGBackend::new(path, (900, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
+    let root = match stopped {
+        Some(note) => root
+            .titled(
+                &stopped_line(note),
+                ("sans-serif", 16).into_font().color(&RED),
+            )
+            .map_err(err)?,
+        None => root,
+    };
     let panels = root.split_evenly((2, 1));
     let t_end = s.t.last().copied().unwrap_or(1.0).max(1e-9);
     let parts: [(&str, &Vec<[f64; 4]>, bool, &str); 2] = [
@@ -157,10 +182,25 @@ pub fn errors_svg(path: &Path, s: &Series, tracking: bool, estimation: bool) -> 
 }
 
 /// tracking.svg: one panel per snapshot, desired arm dotted black, actual arm blue.
-pub fn tracking_svg(path: &Path, snapshots: &[Snapshot]) -> Result<(), String> {
+/// `stopped`: how a run that did not complete ended (its last panel is the arm then).
+pub fn tracking_svg(
+    path: &Path,
+    snapshots: &[Snapshot],
+    stopped: Option<&str>,
+) -> Result<(), String> {
     let count = snapshots.len().max(1);
-    let root = SVGBackend::new(path, (230 * count as u32, 320)).into_drawing_area();
+    let height = if stopped.is_some() { 350 } else { 320 };
+    let root = SVGBackend::new(path, ((230 * count as u32).max(700), height)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
+    let root = match stopped {
+        Some(note) => root
+            .titled(
+                &stopped_line(note),
+                ("sans-serif", 14).into_font().color(&RED),
+            )
+            .map_err(err)?,
+        None => root,
+    };
     // one common frame for every panel so the motion reads across them
     let (mut y0, mut y1, mut z0, mut z1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for s in snapshots {

@@ -6,47 +6,93 @@
 
 use crate::closed_loop::progress;
 use crate::record::Recorder;
-use rodloop_launcher::process::PEER_TIMEOUT;
+use rodloop_launcher::process::{deadline, EXIT_STOPPED};
 use rodloop_plant::scenario::{RunError, RunReport};
+use rodloop_shared::blocks::{Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::transport::{self, Topics, TransportError};
+use rodloop_shared::transport::{Receiver, TopicName};
 use serde_json::json;
 use std::cell::RefCell;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 /// A started role process.
 struct Peer {
     role: &'static str,
     child: Child,
+    /// How it ended, once it has.
+    status: Option<std::process::ExitStatus>,
 }
 
 /// The role processes of a run; dropping it kills whatever still runs.
 struct Peers(Vec<Peer>);
 
+/// The role a run failed by, and why.
+#[derive(Clone, Debug)]
+struct Culprit {
+    role: &'static str,
+    line: String,
+}
+
 impl Peer {
     /// The last line the process wrote to stderr (its error line), or how it ended.
     fn last_words(&mut self, status: std::process::ExitStatus) -> String {
+        use std::os::unix::process::ExitStatusExt;
         let mut err = String::new();
         if let Some(mut e) = self.child.stderr.take() {
             let _ = e.read_to_string(&mut err);
         }
-        match err.lines().last().map(str::trim) {
-            Some(line) if !line.is_empty() => line.to_string(),
+        match (err.lines().last().map(str::trim), status.signal()) {
+            (_, Some(signal)) => format!(
+                "the {} process was killed by signal {signal} ({})",
+                self.role,
+                signal_name(signal)
+            ),
+            (Some(line), None) if !line.is_empty() => line.to_string(),
             _ => format!("the {} process ended ({status})", self.role),
         }
+    }
+
+    /// Polls the process: `Some` once it has ended.
+    fn poll(&mut self) -> Option<std::process::ExitStatus> {
+        if self.status.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.status = Some(s);
+            }
+        }
+        self.status
+    }
+}
+
+fn signal_name(signal: i32) -> &'static str {
+    match signal {
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        _ => "signal",
     }
 }
 
 impl Peers {
-    /// `Some(why)` once a peer has exited with a failure (its one error line, if it left one).
-    fn failed(&mut self) -> Option<String> {
+    /// The first role that failed: ended by a signal, with an error of its own, or at all before
+    /// the run was over. A role that stopped because a peer was lost ([`EXIT_STOPPED`]) is not
+    /// one: the role it lost is.
+    fn culprit(&mut self) -> Option<Culprit> {
         for p in &mut self.0 {
-            if let Ok(Some(status)) = p.child.try_wait() {
-                if !status.success() {
-                    return Some(p.last_words(status));
+            if let Some(status) = p.poll() {
+                if status.code() != Some(EXIT_STOPPED) {
+                    let mut line = p.last_words(status);
+                    if status.success() {
+                        line = format!("the {} process ended before the run did", p.role);
+                    }
+                    return Some(Culprit { role: p.role, line });
                 }
             }
         }
@@ -58,25 +104,45 @@ impl Peers {
         let start = Instant::now();
         for p in &mut self.0 {
             loop {
-                match p.child.try_wait() {
-                    Ok(Some(s)) if s.success() => break,
-                    Ok(Some(s)) => return Err(p.last_words(s)),
-                    Ok(None) if start.elapsed() < timeout => {
+                match p.poll() {
+                    Some(s) if s.success() => break,
+                    Some(s) => return Err(p.last_words(s)),
+                    None if start.elapsed() < timeout => {
                         std::thread::sleep(Duration::from_millis(2))
                     }
-                    Ok(None) => return Err(format!("the {} process did not end", p.role)),
-                    Err(e) => return Err(format!("the {} process: {e}", p.role)),
+                    None => return Err(format!("the {} process did not end", p.role)),
                 }
             }
         }
         Ok(())
+    }
+
+    /// Stops the roles still running: SIGTERM (the driver applies the safe command, the others
+    /// end), up to `grace` for them to end, then SIGKILL.
+    fn stop(&mut self, grace: Duration) {
+        for p in &mut self.0 {
+            if p.poll().is_none() {
+                // SAFETY: kill() sends a signal to a child of ours that has not been reaped.
+                unsafe { libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM) };
+            }
+        }
+        let start = Instant::now();
+        while self.0.iter_mut().any(|p| p.poll().is_none()) && start.elapsed() < grace {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        for p in &mut self.0 {
+            if p.poll().is_none() {
+                let _ = p.child.kill();
+                p.status = p.child.wait().ok();
+            }
+        }
     }
 }
 
 impl Drop for Peers {
     fn drop(&mut self) {
         for p in &mut self.0 {
-            if let Ok(None) = p.child.try_wait() {
+            if p.poll().is_none() {
                 let _ = p.child.kill();
                 let _ = p.child.wait();
             }
@@ -119,7 +185,7 @@ struct Launch<'a> {
 }
 
 fn spawn(role: &'static str, exe: &Exe, launch: &Launch, core: usize) -> Result<Peer, RunError> {
-    let mut command = Command::new(&exe.path);
+    let mut command = std::process::Command::new(&exe.path);
     if let Some(name) = exe.role {
         command.arg("role").arg(name);
     }
@@ -142,7 +208,11 @@ fn spawn(role: &'static str, exe: &Exe, launch: &Launch, core: usize) -> Result<
         .stderr(Stdio::piped())
         .spawn()
         .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.path.display())))?;
-    Ok(Peer { role, child })
+    Ok(Peer {
+        role,
+        child,
+        status: None,
+    })
 }
 
 fn transport(e: TransportError) -> RunError {
@@ -150,10 +220,34 @@ fn transport(e: TransportError) -> RunError {
 }
 
 pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
+    // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
+    rodloop_launcher::process::catch_termination();
+    // what runs killed before their end left in /dev/shm and /tmp/iceoryx2
+    transport::remove_stale_runs();
     let prefix = run_prefix();
     let result = run_with_prefix(config, out, &prefix, realtime);
     transport::remove_leftovers(&prefix);
     result
+}
+
+/// The role that publishes `topic`'s blocks.
+fn publisher_role(topic: TopicName) -> &'static str {
+    match topic {
+        TopicName::Measurement | TopicName::Truth => "driver",
+        TopicName::Estimate => "estimator",
+        TopicName::Command => "controller",
+    }
+}
+
+/// A JSON file a role leaves in DIR (its timing, what it rejected), read and removed.
+fn take_json(out: &Path, name: &str) -> serde_json::Value {
+    let path = out.join(name);
+    let value = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let _ = std::fs::remove_file(path);
+    value
 }
 
 fn run_with_prefix(
@@ -167,7 +261,7 @@ fn run_with_prefix(
         rodloop_estimator::role::check(config)?;
     }
     let mut rec = Recorder::create(config, out)?;
-    let result = (|| {
+    let started = (|| {
         // the run's configuration, as the roles read it
         let config_file = out.join("config.toml");
         let text = toml::to_string(config)
@@ -195,15 +289,17 @@ fn run_with_prefix(
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
         // subscribe before any role starts, so the startup barriers count the recorder
-        let measurements = topics.measurement.subscriber().map_err(transport)?;
-        let truths = topics.truth.subscriber().map_err(transport)?;
-        let estimates = match estimating {
-            true => Some(topics.estimate.subscriber().map_err(transport)?),
-            false => None,
-        };
-        let commands = match controlling {
-            true => Some(topics.command.subscriber().map_err(transport)?),
-            false => None,
+        let ports = Ports {
+            measurements: topics.measurement.subscriber().map_err(transport)?,
+            truths: topics.truth.subscriber().map_err(transport)?,
+            estimates: match estimating {
+                true => Some(topics.estimate.subscriber().map_err(transport)?),
+                false => None,
+            },
+            commands: match controlling {
+                true => Some(topics.command.subscriber().map_err(transport)?),
+                false => None,
+            },
         };
         // the critical path on core 0 (driver, estimator's update, controller)
         let driver = match config.services.driver.as_str() {
@@ -231,87 +327,196 @@ fn run_with_prefix(
                 critical,
             )?);
         }
-        let peers = RefCell::new(Peers(peers));
-        let stop = || peers.borrow_mut().failed();
-        let ticks = config.ticks();
-        let bar = progress(config);
-        let start = Instant::now();
-        let loop_result = (|| {
-            for k in 0..=ticks {
-                let m = measurements
-                    .next(k, PEER_TIMEOUT, &stop)
-                    .map_err(transport)?;
-                let t = truths.next(k, PEER_TIMEOUT, &stop).map_err(transport)?;
-                let e = match &estimates {
-                    Some(r) => Some(r.next(k, PEER_TIMEOUT, &stop).map_err(transport)?),
-                    None => None,
-                };
-                let c = match (&commands, k < ticks) {
-                    (Some(r), true) => Some(r.next(k, PEER_TIMEOUT, &stop).map_err(transport)?),
-                    _ => None,
-                };
-                rec.record(&m, &t, e.as_deref(), c.as_deref())?;
-                if let (Some(bar), true) = (&bar, k % 500 == 0) {
-                    bar.set_position(k);
-                }
-            }
-            Ok::<(), RunError>(())
-        })();
-        if let Some(bar) = bar {
-            bar.finish_and_clear();
-        }
-        loop_result?;
-        let wall = start.elapsed().as_secs_f64();
-        for p in &mut peers.borrow_mut().0 {
-            drop(p.child.stdin.take());
-        }
-        peers
-            .borrow_mut()
-            .join(Duration::from_secs(10))
-            .map_err(RunError::Process)?;
-        Ok(wall)
+        Ok::<_, RunError>((node, topics, ports, Peers(peers)))
     })();
-    match result {
-        Ok(wall) => {
-            // what the driver measured: deadline misses and latency percentiles
-            let timing: serde_json::Value = std::fs::read_to_string(out.join("plant_timing.json"))
-                .ok()
-                .and_then(|t| serde_json::from_str(&t).ok())
-                .unwrap_or(serde_json::Value::Null);
-            let _ = std::fs::remove_file(out.join("plant_timing.json"));
-            let riccati: serde_json::Value =
-                std::fs::read_to_string(out.join("estimator_timing.json"))
-                    .ok()
-                    .and_then(|t| serde_json::from_str(&t).ok())
-                    .unwrap_or(serde_json::Value::Null);
-            let _ = std::fs::remove_file(out.join("estimator_timing.json"));
-            let mut report = rec.finish(
-                out,
-                wall,
-                json!({
-                    "mode": "multi",
-                    "realtime": realtime,
-                    "deadline_misses": timing["deadline_misses"],
-                    "scheduling": timing["scheduling"],
-                    "latency_us": {
-                        "tick_period": timing["tick_period"],
-                        "critical_path": timing["critical_path"],
-                        "riccati": riccati["riccati"],
-                    },
-                    "prefix": prefix,
-                }),
-            )?;
+    let (_node, _topics, ports, peers) = match started {
+        Ok(s) => s,
+        Err(e) => {
+            rec.discard();
+            return Err(e);
+        }
+    };
+    let peers = RefCell::new(peers);
+    let culprit: RefCell<Option<Culprit>> = RefCell::new(None);
+    // a wait gives up once the launcher is interrupted or a role has failed (which one is kept)
+    let stop = || {
+        if rodloop_launcher::process::terminated() {
+            return Some("the run was interrupted (SIGINT or SIGTERM)".to_string());
+        }
+        let c = peers.borrow_mut().culprit()?;
+        let line = c.line.clone();
+        *culprit.borrow_mut() = Some(c);
+        Some(line)
+    };
+    let ticks = config.ticks();
+    let bar = progress(config);
+    let start = Instant::now();
+    let mut last_complete: Option<u64> = None;
+    let mut failure: Option<(u64, TransportError)> = None;
+    for k in 0..=ticks {
+        let wait = deadline(config, k);
+        // a block that does not come ends the loop; what came of the tick is recorded
+        macro_rules! take {
+            ($receiver:expr) => {
+                take!($receiver, {})
+            };
+            ($receiver:expr, $partial:block) => {
+                match $receiver.next(k, wait, &stop) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        $partial
+                        failure = Some((k, e));
+                        break;
+                    }
+                }
+            };
+        }
+        let m = take!(ports.measurements);
+        let t = take!(ports.truths);
+        let e = match &ports.estimates {
+            Some(r) => Some(take!(r, {
+                rec.record(&m, &t, None, None)?;
+            })),
+            None => None,
+        };
+        let c = match (&ports.commands, k < ticks) {
+            (Some(r), true) => Some(take!(r, {
+                rec.record(&m, &t, e.as_deref(), None)?;
+            })),
+            _ => None,
+        };
+        rec.record(&m, &t, e.as_deref(), c.as_deref())?;
+        last_complete = Some(k);
+        if let (Some(bar), true) = (&bar, k % 500 == 0) {
+            bar.set_position(k);
+        }
+    }
+    if let Some(bar) = bar {
+        bar.finish_and_clear();
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let mut peers = peers.into_inner();
+    let broken = match failure {
+        None => {
+            for p in &mut peers.0 {
+                drop(p.child.stdin.take());
+            }
+            peers.join(Duration::from_secs(10)).err()
+        }
+        Some(_) => None,
+    };
+    let timing = take_json(out, "plant_timing.json");
+    let estimator_timing = take_json(out, "estimator_timing.json");
+    let controller_timing = take_json(out, "controller_timing.json");
+    let rejected = json!({
+        "measurement": estimator_timing["rejected"]["measurement"],
+        "estimate_or_truth": controller_timing["rejected"]["source"],
+        "command": timing["rejected"]["command"],
+    });
+    let mut extra = json!({
+        "mode": "multi",
+        "realtime": realtime,
+        "deadline_misses": timing["deadline_misses"],
+        "scheduling": timing["scheduling"],
+        "latency_us": {
+            "tick_period": timing["tick_period"],
+            "critical_path": timing["critical_path"],
+            "riccati": estimator_timing["riccati"],
+        },
+        "rejected": rejected,
+        "prefix": prefix,
+    });
+    let (k, error) = match (failure, broken) {
+        (None, None) => {
+            let mut report = rec.finish(out, wall, extra, None)?;
             report
                 .files
                 .extend(["config.toml", "tick_period.hgrm", "critical_path.hgrm"]);
             if estimating {
                 report.files.push("riccati.hgrm");
             }
-            Ok(report)
+            return Ok(report);
         }
-        Err(e) => {
-            rec.discard();
-            Err(e)
-        }
+        (Some((k, error)), _) => (k, error),
+        (None, Some(line)) => (ticks, TransportError::Protocol(line)),
+    };
+    // the loop broke at tick k: who broke it, then stop the rest (the driver holds the safe
+    // command for safety.hold_ms, in simulated time, or on the wall clock in a real-time run)
+    let noticed = rodloop_launcher::process::monotonic_ns();
+    let culprit = match error {
+        TransportError::Stopped(why) => culprit.into_inner().unwrap_or(Culprit {
+            role: "launcher",
+            line: why,
+        }),
+        TransportError::Silent { topic, .. } => Culprit {
+            role: publisher_role(topic),
+            line: format!(
+                "the {} published no {} of tick {k} within {} ms (safety.peer_deadline_ms): it is hung, stopped or gone",
+                publisher_role(topic),
+                topic.block(),
+                config.safety.peer_deadline_ms
+            ),
+        },
+        other => Culprit {
+            role: "launcher",
+            line: other.to_string(),
+        },
+    };
+    let grace = Duration::from_secs_f64(2.0 + config.safety.hold_ms * 1e-3);
+    peers.stop(grace);
+    // the driver's report of the safe command, now that it has ended
+    let driver_timing = take_json(out, "plant_timing.json");
+    let safe = match driver_timing["safe"].is_object() {
+        true => driver_timing["safe"].clone(),
+        false => timing["safe"].clone(),
+    };
+    let after = match last_complete {
+        Some(k) => format!("after tick {k}"),
+        None => "before tick 0 was complete".to_string(),
+    };
+    let safe_line = match safe["from_tick"].as_u64() {
+        Some(from) => format!(
+            "the driver applied the safe command ({}) from tick {from}",
+            if safe["command"] == "hold" {
+                "the last good command held"
+            } else {
+                "zero input"
+            }
+        ),
+        None if culprit.role == "driver" => "no driver is left to apply the safe command".into(),
+        None => "the driver did not report the safe command".into(),
+    };
+    let ended = json!({
+        "status": "failed",
+        "role": culprit.role,
+        "reason": culprit.line,
+        "last_complete_tick": last_complete,
+        "noticed_monotonic_ns": noticed,
+        "safe_command": safe,
+    });
+    if let Some(map) = extra.as_object_mut() {
+        map.insert("rejected".into(), json!({
+            "measurement": estimator_timing["rejected"]["measurement"],
+            "estimate_or_truth": controller_timing["rejected"]["source"],
+            "command": driver_timing["rejected"]["command"].as_u64().or(timing["rejected"]["command"].as_u64()),
+        }));
     }
+    rec.finish(out, wall, extra, Some(&ended))?;
+    Err(RunError::Process(match last_complete {
+        // it never ran: the failure is all there is to say
+        None => culprit.line,
+        Some(_) => format!(
+            "{} ({after}); {safe_line}; the record in {} ends there",
+            culprit.line,
+            out.display()
+        ),
+    }))
+}
+
+/// The launcher's read-only subscriptions: every block of the run passes through them.
+struct Ports {
+    measurements: Receiver<Measurement>,
+    truths: Receiver<Truth>,
+    estimates: Option<Receiver<Estimate>>,
+    commands: Option<Receiver<Command>>,
 }

@@ -1,19 +1,185 @@
 //! What the three role processes share: their command line, pinning, the "is my launcher still
 //! there" check, and the one-line error and exit code a failing process leaves.
 
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
 use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::Config;
-use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
+use rodloop_shared::guard::{Guard, Verdict};
+use rodloop_shared::transport::{node, subscribers, Ipc, TopicName, Topics, TransportError};
+use std::cell::Cell;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use std::time::Instant;
 
-/// How long a role waits for the block it needs before it calls its peer gone. Generous: in
-/// lockstep the slowest role (the filter at 81 nodes: ~15 ms a tick) sets the pace.
-pub const PEER_TIMEOUT: Duration = Duration::from_secs(30);
-/// How long a publisher waits at start-up for its subscribers.
+/// How long a peer may take for tick 0's block: start-up (a process, its filter, its
+/// subscriptions) included. Every later block is due within `safety.peer_deadline_ms`.
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// How long a wait for tick `k`'s block lasts before its publisher is treated as gone.
+pub fn deadline(config: &Config, k: u64) -> Duration {
+    match k {
+        0 => STARTUP_TIMEOUT,
+        _ => Duration::from_secs_f64(config.safety.peer_deadline_ms * 1e-3),
+    }
+}
+
+/// A role's exit code when it failed itself (its error line says how).
+pub const EXIT_FAILED: i32 = 1;
+/// A role's exit code when it stopped because a peer, or the launcher, was lost: not its fault
+/// (the launcher names the role that was).
+pub const EXIT_STOPPED: i32 = 3;
+
+/// How a role's run ended, if not well.
+#[derive(Debug)]
+pub enum Ended {
+    /// Its own failure.
+    Failed(String),
+    /// A peer or the launcher was lost, or the launcher stopped the run.
+    Stopped(String),
+}
+
+impl From<String> for Ended {
+    fn from(e: String) -> Ended {
+        Ended::Failed(e)
+    }
+}
+
+impl From<TransportError> for Ended {
+    fn from(e: TransportError) -> Ended {
+        match e {
+            TransportError::Stopped(_) | TransportError::Silent { .. } => {
+                Ended::Stopped(e.to_string())
+            }
+            other => Ended::Failed(other.to_string()),
+        }
+    }
+}
+
+/// Set by SIGTERM or SIGINT: the launcher stops the run (a Ctrl-C reaches the whole process
+/// group; the launcher, not each role, decides what happens).
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+/// Set once stdin reaches its end: the launcher has closed it (the run is over) or is gone.
+static STDIN_CLOSED: AtomicBool = AtomicBool::new(false);
+/// Whether [`Lifeline::start`] runs the stdin watcher.
+static WATCHING: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_terminate(_: libc::c_int) {
+    // async-signal-safe: one atomic store
+    TERMINATE.store(true, Ordering::SeqCst);
+}
+
+/// Makes SIGTERM and SIGINT set a flag instead of ending the process.
+pub fn catch_termination() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(
+            libc::SIGTERM,
+            on_terminate as *const () as libc::sighandler_t,
+        );
+        libc::signal(
+            libc::SIGINT,
+            on_terminate as *const () as libc::sighandler_t,
+        );
+    }
+}
+
+/// Whether SIGTERM or SIGINT came.
+pub fn terminated() -> bool {
+    TERMINATE.load(Ordering::SeqCst)
+}
+
+/// How often a waiting role asks iceoryx2 whether a peer's process died (each look lists the
+/// run's nodes: tens of µs).
+const DEAD_NODE_EVERY: Duration = Duration::from_millis(2);
+
+/// What a role watches while it waits: the launcher (stdin closed early, or a SIGTERM from it)
+/// and, through iceoryx2's dead-node detection, every other process of the run.
+pub struct Lifeline {
+    config: iceoryx2::config::Config,
+    looked: Cell<Option<Instant>>,
+}
+
+impl Lifeline {
+    /// Starts watching stdin (a thread that waits for its end) and catches SIGTERM/SIGINT.
+    pub fn start() {
+        catch_termination();
+        if !WATCHING.swap(true, Ordering::SeqCst) {
+            std::thread::spawn(|| {
+                let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+                STDIN_CLOSED.store(true, Ordering::SeqCst);
+            });
+        }
+    }
+
+    /// The watch over the peers of `node`'s run ([`Lifeline::start`] must have run).
+    pub fn new(node: &Node<Ipc>) -> Lifeline {
+        Lifeline {
+            config: node.config().clone(),
+            looked: Cell::new(None),
+        }
+    }
+
+    /// `Some(why)` once the launcher stopped the run or is gone: two atomic loads, for every
+    /// tick.
+    pub fn quick(&self) -> Option<String> {
+        if terminated() {
+            return Some("the launcher stopped the run".to_string());
+        }
+        if STDIN_CLOSED.load(Ordering::SeqCst) {
+            return Some("the launcher is gone".to_string());
+        }
+        None
+    }
+
+    /// `Some(why)` once the role must stop: [`Lifeline::quick`], or a peer process of the run
+    /// died (for a wait that has lasted: the look costs tens of µs to a millisecond).
+    pub fn check(&self) -> Option<String> {
+        if let Some(why) = self.quick() {
+            return Some(why);
+        }
+        let now = Instant::now();
+        if self
+            .looked
+            .get()
+            .is_some_and(|t| now.duration_since(t) < DEAD_NODE_EVERY)
+        {
+            return None;
+        }
+        self.looked.set(Some(now));
+        dead_peer(&self.config)
+    }
+}
+
+/// The name of a node of the run (prefix of `config`) whose process died, if one did.
+pub fn dead_peer(config: &iceoryx2::config::Config) -> Option<String> {
+    let mut dead = None;
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            let name = view.details().as_ref().map_or("a peer".to_string(), |d| {
+                format!("the {}", d.name().as_str())
+            });
+            dead = Some(format!("{name} process died"));
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    dead
+}
+
+/// Monotonic clock, ns (CLOCK_MONOTONIC: the same clock in every process of the machine, so
+/// the moment a fault was noticed can be compared with the moment it was injected).
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
 
 #[derive(clap::Parser, Debug)]
 pub struct ProcessArgs {
@@ -84,18 +250,6 @@ pub fn realtime_scheduling() -> String {
     }
 }
 
-/// `Some(why)` once the process that started this one is gone (re-parented), so that a role
-/// never outlives its launcher by more than a wait slice.
-pub fn orphaned(parent: u32) -> Option<String> {
-    (std::os::unix::process::parent_id() != parent).then(|| "the launcher is gone".to_string())
-}
-
-/// The `stop` check a role passes to every wait: [`orphaned`] from the launcher it has now.
-pub fn watch_launcher() -> impl Fn() -> Option<String> {
-    let parent = std::os::unix::process::parent_id();
-    move || orphaned(parent)
-}
-
 /// Writes a latency histogram (nanoseconds) to `DIR/<name>.hgrm` in microseconds.
 pub fn write_histogram(
     dir: &std::path::Path,
@@ -116,16 +270,27 @@ pub fn write_histogram(
 /// Samples a subscriber has not yet taken are lost when their publisher goes (iceoryx2 #337),
 /// and a fast driver without a controller can be done before a peer's first `receive`.
 pub fn linger() {
-    let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+    if WATCHING.load(Ordering::SeqCst) {
+        while !STDIN_CLOSED.load(Ordering::SeqCst) && !terminated() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    } else {
+        let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+    }
 }
 
-/// Runs a role's `main`: an error is one line on stderr (`<role>: error: ...`) and exit code 1.
-pub fn exit_with(role: &str, result: Result<(), String>) -> ! {
+/// Runs a role's `main`: its end is one line on stderr (`<role>: error: ...` and
+/// [`EXIT_FAILED`], or `<role>: stopped: ...` and [`EXIT_STOPPED`]).
+pub fn exit_with(role: &str, result: Result<(), Ended>) -> ! {
     match result {
         Ok(()) => std::process::exit(0),
-        Err(e) => {
+        Err(Ended::Failed(e)) => {
             eprintln!("{role}: error: {e}");
-            std::process::exit(1)
+            std::process::exit(EXIT_FAILED)
+        }
+        Err(Ended::Stopped(e)) => {
+            eprintln!("{role}: stopped: {e}");
+            std::process::exit(EXIT_STOPPED)
         }
     }
 }
@@ -140,23 +305,51 @@ const SLEEP_MARGIN: Duration = Duration::from_micros(150);
 pub trait Driver {
     fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String>;
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String>;
-    /// Applies u_k; `None` in a run without controller.
+    /// Applies u_k; `None`: no control input (a run without controller, or the safe command).
     fn apply(&mut self, command: Option<&Command>) -> Result<(), String>;
+    /// What the driver can say of its state once it has held the safe command (for the run's
+    /// summary: a simulator gives its tick and tip), if anything.
+    fn state_report(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+}
+
+/// The safe command of the run (`safety.safe_command`): none (zero input), or the last good
+/// command held — its values kept, its rates zeroed, so that it does not ramp on.
+fn safe_command(config: &Config, last_good: Option<&Command>, out: &mut Command) -> bool {
+    match (config.safety.safe_command.as_str(), last_good) {
+        ("hold", Some(c)) => {
+            *out = *c;
+            out.zero_rates();
+            true
+        }
+        _ => false,
+    }
+}
+
+/// How the loop of [`drive`] broke, when it did.
+struct Broken {
+    /// The tick whose command did not come (the safe command is applied from it on).
+    tick: u64,
+    ended: Ended,
 }
 
 /// The driver process's loop around any [`Driver`]: the startup barrier, the clock (lockstep,
 /// or the wall clock with `--realtime`), publication, the wait for each command, the deadline
-/// misses and the latency histograms.
+/// misses and the latency histograms — and, when the loop breaks (a peer lost, a command
+/// rejected too often, the launcher stopping the run), the safe command from that tick on.
 pub fn drive(
     args: &ProcessArgs,
     config: &Config,
     name: &str,
     driver: &mut dyn Driver,
-) -> Result<(), String> {
+) -> Result<(), Ended> {
+    Lifeline::start();
     let scheduling = args.settle();
-    let stop = watch_launcher();
     let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
     let node = node(&args.prefix, name)?;
+    let lifeline = Lifeline::new(&node);
+    let stop = || lifeline.check();
     let topics = Topics::open(&node, config.rod.nodes)?;
     // every peer subscribes first and creates its publishers once their subscribers are there
     let commands = match controller {
@@ -179,20 +372,35 @@ pub fn drive(
     // tick's Measurement to its Command (estimator update + controller + two hops)
     let (mut period, mut critical) = (latency_histogram()?, latency_histogram()?);
     let mut misses = 0u64;
+    let mut guard = Guard::new("Command", config);
+    let mut last_good = rodloop_shared::blocks::boxed::<Command>();
+    let mut has_good = false;
+    let mut safe = rodloop_shared::blocks::boxed::<Command>();
     let start = Instant::now();
     let mut last_publish: Option<Instant> = None;
+    let clock = |k: u64| {
+        // tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
+        // overshoots by tens of µs); a late tick starts at once and the clock does not slip
+        let due = start + dt * k as u32;
+        let now = Instant::now();
+        if due > now + SLEEP_MARGIN {
+            std::thread::sleep(due - now - SLEEP_MARGIN);
+        }
+        while Instant::now() < due {
+            std::hint::spin_loop();
+        }
+    };
+    let mut broken: Option<Broken> = None;
     for k in 0..=ticks {
+        if let Some(why) = lifeline.quick() {
+            broken = Some(Broken {
+                tick: k,
+                ended: Ended::Stopped(why),
+            });
+            break;
+        }
         if args.realtime {
-            // tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
-            // overshoots by tens of µs); a late tick starts at once and the clock does not slip
-            let due = start + dt * k as u32;
-            let now = Instant::now();
-            if due > now + SLEEP_MARGIN {
-                std::thread::sleep(due - now - SLEEP_MARGIN);
-            }
-            while Instant::now() < due {
-                std::hint::spin_loop();
-            }
+            clock(k);
         }
         let published = Instant::now();
         if let Some(last) = last_publish {
@@ -206,30 +414,86 @@ pub fn drive(
         }
         match &commands {
             Some(r) => {
-                let c = r.next(k, PEER_TIMEOUT, &stop)?;
+                let c = match r.next(k, deadline(config, k), &stop) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        broken = Some(Broken {
+                            tick: k,
+                            ended: e.into(),
+                        });
+                        break;
+                    }
+                };
                 let arrived = Instant::now();
                 critical.saturating_record(nanos(arrived - published));
                 // the command for tick k must be in before tick k + 1 is due
                 if args.realtime && arrived > start + dt * (k as u32 + 1) {
                     misses += 1;
                 }
-                driver.apply(Some(&c))?;
+                match guard.admit(&*c) {
+                    Ok(Verdict::Good) => {
+                        driver.apply(Some(&c))?;
+                        *last_good = *c;
+                        has_good = true;
+                    }
+                    // a rejected command is not applied: the safe command is, for this tick
+                    Ok(Verdict::Rejected(_)) => {
+                        let held = safe_command(config, has_good.then_some(&*last_good), &mut safe);
+                        driver.apply(held.then_some(&*safe))?;
+                    }
+                    Err(too_many) => {
+                        broken = Some(Broken {
+                            tick: k,
+                            ended: Ended::Failed(too_many),
+                        });
+                        break;
+                    }
+                }
             }
             None => driver.apply(None)?,
         }
     }
-    write_histogram(&args.out, "tick_period", &period)?;
-    write_histogram(&args.out, "critical_path", &critical)?;
-    let timing = serde_json::json!({
+    let mut timing = serde_json::json!({
         "ticks": ticks,
         "realtime": args.realtime,
         "deadline_misses": misses,
         "scheduling": scheduling,
         "tick_period": percentiles_us(&period),
         "critical_path": percentiles_us(&critical),
+        "rejected": { "command": guard.rejected() },
     });
+    if let Some(b) = &broken {
+        // the loop is broken: the safe command from tick b.tick on, for safety.hold_ms
+        let noticed = monotonic_ns();
+        let held = safe_command(config, has_good.then_some(&*last_good), &mut safe);
+        let hold = ((config.safety.hold_ms * 1e-3 / config.sim.dt).round() as u64).max(1);
+        for j in 0..hold {
+            if args.realtime {
+                clock(b.tick + j);
+            }
+            driver.apply(held.then_some(&*safe))?;
+        }
+        let why = match &b.ended {
+            Ended::Failed(e) | Ended::Stopped(e) => e.clone(),
+        };
+        timing["safe"] = serde_json::json!({
+            "from_tick": b.tick,
+            "ticks": hold,
+            "command": if held { "hold" } else { "zero" },
+            "noticed_monotonic_ns": noticed,
+            "reason": why,
+            "state": driver.state_report(),
+        });
+    }
+    write_histogram(&args.out, "tick_period", &period)?;
+    write_histogram(&args.out, "critical_path", &critical)?;
     std::fs::write(args.out.join("plant_timing.json"), timing.to_string())
         .map_err(|e| format!("plant_timing.json: {e}"))?;
-    linger();
-    Ok(())
+    match broken {
+        Some(b) => Err(b.ended),
+        None => {
+            linger();
+            Ok(())
+        }
+    }
 }

@@ -175,6 +175,12 @@ impl RunRecord {
             .map_err(|e| format!("run.mcap: {e}"))
     }
 
+    /// Closes the chunk and hands it to the kernel: a reader gets every block up to here even
+    /// if this process is killed next.
+    fn flush(&mut self) -> Result<(), String> {
+        self.writer.flush().map_err(|e| format!("run.mcap: {e}"))
+    }
+
     fn finish(mut self) -> Result<(), String> {
         self.writer
             .finish()
@@ -204,6 +210,8 @@ pub struct Recorder {
     record: RunRecord,
     scratch: Vec<u8>,
     ticks_seen: u64,
+    /// The record is flushed every this many ticks (`output.flush_ms` of simulated time).
+    flush_every: u64,
 }
 
 impl Recorder {
@@ -267,6 +275,7 @@ impl Recorder {
             record,
             scratch: Vec::new(),
             ticks_seen: 0,
+            flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
         })
     }
 
@@ -344,6 +353,12 @@ impl Recorder {
             }
         }
         self.ticks_seen = k;
+        if (k + 1).is_multiple_of(self.flush_every) {
+            self.record.flush().map_err(|reason| RunError::Output {
+                path: std::path::PathBuf::from("run.mcap"),
+                reason,
+            })?;
+        }
         Ok(())
     }
 
@@ -369,11 +384,14 @@ impl Recorder {
     }
 
     /// Commits the files and writes the figures and `summary.json`, with `extra` keys merged in.
+    /// `ended`: `None` for a run that completed, else what stopped it (summary.json `ended`
+    /// says either; the figures say when and why a run stopped).
     pub fn finish(
         mut self,
         out: &Path,
         wall: f64,
         extra: serde_json::Value,
+        ended: Option<&serde_json::Value>,
     ) -> Result<RunReport, RunError> {
         self.tip.commit()?;
         self.errors.commit()?;
@@ -382,21 +400,44 @@ impl Recorder {
             reason,
         })?;
         let (controller, estimator) = (self.config.control.enabled, self.config.estimator.enabled);
-        figures::errors_svg(&out.join("errors.svg"), &self.series, controller, estimator).map_err(
-            |reason| RunError::Output {
-                path: out.join("errors.svg"),
-                reason,
-            },
-        )?;
-        figures::tracking_svg(&out.join("tracking.svg"), &self.snapshots).map_err(|reason| {
-            RunError::Output {
-                path: out.join("tracking.svg"),
-                reason,
-            }
+        let final_time = self.ticks_seen as f64 * self.config.sim.dt;
+        if ended.is_some() && self.snapshots.last().is_none_or(|s| s.t < final_time) {
+            // the arm when the run stopped
+            self.snapshots.push(Snapshot::take(
+                final_time,
+                &self.truth,
+                &self.tr,
+                self.model.model(),
+            ));
+        }
+        let stopped = ended.map(|e| {
+            format!(
+                "stopped at t = {final_time:.4} s: {}",
+                e["reason"].as_str().unwrap_or("a failure")
+            )
+        });
+        figures::errors_svg(
+            &out.join("errors.svg"),
+            &self.series,
+            controller,
+            estimator,
+            stopped.as_deref(),
+        )
+        .map_err(|reason| RunError::Output {
+            path: out.join("errors.svg"),
+            reason,
+        })?;
+        figures::tracking_svg(
+            &out.join("tracking.svg"),
+            &self.snapshots,
+            stopped.as_deref(),
+        )
+        .map_err(|reason| RunError::Output {
+            path: out.join("tracking.svg"),
+            reason,
         })?;
         self.model.load_state(&self.truth);
         let final_tip = self.model.tip();
-        let final_time = self.ticks_seen as f64 * self.config.sim.dt;
         let (digest, digests) = self.digests.json();
         let energy0 = self.energy0.unwrap_or_else(|| self.model.energy());
         let mut summary = json!({
@@ -423,6 +464,7 @@ impl Recorder {
             "energy_final": energy_json(&self.model.energy()),
             "digest": digest,
             "digests": digests,
+            "ended": ended.cloned().unwrap_or_else(|| json!({ "status": "completed" })),
         });
         if let (Some(map), serde_json::Value::Object(more)) = (summary.as_object_mut(), extra) {
             map.extend(more);

@@ -107,7 +107,7 @@ fn roles_switch_off_in_both_modes_alike() {
 }
 
 #[test]
-fn a_failing_role_is_one_line_and_nothing_is_left() {
+fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let dir = scratch("fail");
     // the filter cannot survive this swing (README, "where the estimator's limits are"): the
     // estimator process fails mid-run and the launcher reports its line
@@ -131,15 +131,32 @@ fn a_failing_role_is_one_line_and_nothing_is_left() {
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(err.contains("estimator: error: tick"), "{err}");
-    for f in [
-        "summary.json",
-        "errors.csv",
-        "tip.csv",
-        "errors.csv.tmp",
-        "tip.csv.tmp",
-    ] {
+    assert!(
+        err.contains("the driver applied the safe command (zero input)"),
+        "{err}"
+    );
+    // what the run did up to its failure is kept, complete, and says how it ended
+    for f in ["errors.csv.tmp", "tip.csv.tmp"] {
         assert!(!dir.join(f).exists(), "{f} left behind");
     }
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    let ended = &summary["ended"];
+    assert_eq!(ended["status"], "failed", "{ended}");
+    assert_eq!(ended["role"], "estimator", "{ended}");
+    let last = ended["last_complete_tick"].as_u64().expect("a tick");
+    assert_eq!(
+        ended["safe_command"]["from_tick"].as_u64(),
+        Some(last + 1),
+        "{ended}"
+    );
+    let svg = std::fs::read_to_string(dir.join("errors.svg")).expect("errors.svg");
+    assert!(
+        svg.contains("stopped at t ="),
+        "the figure says the run stopped"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -200,7 +217,7 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(
-        err.contains("holds 501 ticks; this run needs 1001"),
+        err.contains("holds ticks 0 to 500; this run needs 1001"),
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&dir);

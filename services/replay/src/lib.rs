@@ -10,16 +10,30 @@ use std::path::Path;
 pub struct Recording {
     measurements: Vec<Vec<u8>>,
     truths: Vec<Vec<u8>>,
+    /// Why the record ends early, when it was cut short (its run was killed before it closed
+    /// the file): it is read up to its last complete tick.
+    cut_short: Option<String>,
 }
 
 impl Recording {
-    /// Reads the `/rodloop/measurement` and `/rodloop/truth` channels of `path`.
+    /// Reads the `/rodloop/measurement` and `/rodloop/truth` channels of `path`. A record cut
+    /// short (a killed run leaves its last chunk unfinished and no summary) is read up to its
+    /// last complete tick: every chunk the run flushed ([`Recording::cut_short`] says so).
     pub fn open(path: &Path) -> Result<Recording, String> {
         let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
         let file = std::fs::File::open(path).map_err(|e| fail(&e))?;
         let (mut measurements, mut truths) = (Vec::new(), Vec::new());
+        let mut cut_short = None;
         for message in mcap::io::MessageReader::new(std::io::BufReader::new(file)) {
-            let message = message.map_err(|e| fail(&e))?;
+            let message = match message {
+                Ok(m) => m,
+                // the end of what a killed run wrote: keep what came before
+                Err(e) if !measurements.is_empty() => {
+                    cut_short = Some(e.to_string());
+                    break;
+                }
+                Err(e) => return Err(fail(&e)),
+            };
             let topic = message.channel.topic.as_str();
             let list = match topic {
                 "/rodloop/measurement" => &mut measurements,
@@ -35,6 +49,12 @@ impl Recording {
             }
             list.push(message.data.into_owned());
         }
+        if cut_short.is_some() {
+            // the last complete tick: both blocks of it were written
+            let complete = measurements.len().min(truths.len());
+            measurements.truncate(complete);
+            truths.truncate(complete);
+        }
         if measurements.is_empty() || measurements.len() != truths.len() {
             return Err(fail(&format!(
                 "{} measurements and {} truths: not the record of a simulated run",
@@ -45,7 +65,13 @@ impl Recording {
         Ok(Recording {
             measurements,
             truths,
+            cut_short,
         })
+    }
+
+    /// Why the record ends before its run did, if it does (see [`Recording::open`]).
+    pub fn cut_short(&self) -> Option<&str> {
+        self.cut_short.as_deref()
     }
 
     /// Recorded ticks.

@@ -1,8 +1,6 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
-use crate::process::{
-    exit_with, linger, watch_launcher, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
-};
+use crate::process::{deadline, exit_with, linger, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT};
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::transport::{node, subscribers, Receiver, TopicName, Topics};
@@ -12,13 +10,15 @@ pub fn main(args: &ProcessArgs) -> ! {
     exit_with("controller", run(args));
 }
 
-fn run(args: &ProcessArgs) -> Result<(), String> {
+fn run(args: &ProcessArgs) -> Result<(), Ended> {
+    Lifeline::start();
     let config = args.load()?;
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
     let _ = args.settle();
-    let stop = watch_launcher();
     let estimator = config.estimator.enabled;
     let node = node(&args.prefix, "controller")?;
+    let lifeline = Lifeline::new(&node);
+    let stop = || lifeline.check();
     let topics = Topics::open(&node, config.rod.nodes)?;
     // driven by the estimate, or by the true state in a run without estimator
     enum Source {
@@ -36,18 +36,36 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
         &stop,
     )?;
     // the last tick gets no command: the run ends with its measurement
-    for k in 0..config.ticks() {
-        match &source {
-            Source::Estimate(r) => {
-                let e = r.next(k, PEER_TIMEOUT, &stop)?;
-                commands.send(|c| role.command(&e, c))?;
+    let result = (|| {
+        for k in 0..config.ticks() {
+            if let Some(why) = lifeline.quick() {
+                return Err(Ended::Stopped(why));
             }
-            Source::Truth(r) => {
-                let t = r.next(k, PEER_TIMEOUT, &stop)?;
-                commands.send(|c| role.command_from_truth(&t, c))?;
+            let wait = deadline(&config, k);
+            match &source {
+                Source::Estimate(r) => {
+                    let e = r.next(k, wait, &stop)?;
+                    commands
+                        .try_send(|c| role.command(&e, c).map(|_| ()).map_err(Ended::Failed))?;
+                }
+                Source::Truth(r) => {
+                    let t = r.next(k, wait, &stop)?;
+                    commands.try_send(|c| {
+                        role.command_from_truth(&t, c)
+                            .map(|_| ())
+                            .map_err(Ended::Failed)
+                    })?;
+                }
             }
         }
-    }
+        Ok::<(), Ended>(())
+    })();
+    // what it rejected, for the run's summary (also when the run broke)
+    let _ = std::fs::write(
+        args.out.join("controller_timing.json"),
+        serde_json::json!({ "rejected": { "source": role.rejected() } }).to_string(),
+    );
+    result?;
     linger();
     Ok(())
 }

@@ -1,7 +1,7 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    exit_with, linger, watch_launcher, write_histogram, ProcessArgs, PEER_TIMEOUT, STARTUP_TIMEOUT,
+    deadline, exit_with, linger, write_histogram, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
@@ -14,13 +14,15 @@ pub fn main(args: &ProcessArgs) -> ! {
     exit_with("estimator", run(args));
 }
 
-fn run(args: &ProcessArgs) -> Result<(), String> {
+fn run(args: &ProcessArgs) -> Result<(), Ended> {
+    Lifeline::start();
     let config = args.load()?;
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
     let _ = args.settle();
-    let stop = watch_launcher();
     let controller = config.control.enabled;
     let node = node(&args.prefix, "estimator")?;
+    let lifeline = Lifeline::new(&node);
+    let stop = || lifeline.check();
     let topics = Topics::open(&node, config.rod.nodes)?;
     let measurements = topics.measurement.subscriber()?;
     let commands = match controller {
@@ -37,41 +39,62 @@ fn run(args: &ProcessArgs) -> Result<(), String> {
     // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
     // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
     let mut riccati = latency_histogram()?;
-    for k in 0..=ticks {
-        let m = measurements.next(k, PEER_TIMEOUT, &stop)?;
-        let began = Instant::now();
-        let mut worked = Duration::ZERO;
-        estimates.try_send(|e| {
-            let r = role.update(&m, e).map_err(|err| format!("tick {k}: {err}"));
-            worked = began.elapsed();
-            r
-        })?;
-        drop(m);
-        if k == ticks {
+    let result = (|| {
+        for k in 0..=ticks {
+            if let Some(why) = lifeline.quick() {
+                return Err(Ended::Stopped(why));
+            }
+            let m = measurements.next(k, deadline(&config, k), &stop)?;
+            let began = Instant::now();
+            let mut worked = Duration::ZERO;
+            estimates.try_send(|e| {
+                let r = role
+                    .update(&m, e)
+                    .map(|_| ())
+                    .map_err(|err| Ended::Failed(format!("tick {k}: {err}")));
+                worked = began.elapsed();
+                r
+            })?;
+            drop(m);
+            if k == ticks {
+                riccati.saturating_record(nanos(worked));
+                break;
+            }
+            match &commands {
+                Some(r) => {
+                    let c = r.next(k, deadline(&config, k), &stop)?;
+                    let began = Instant::now();
+                    role.predict(Some(&c));
+                    worked += began.elapsed();
+                }
+                None => {
+                    let began = Instant::now();
+                    role.predict(None);
+                    worked += began.elapsed();
+                }
+            }
             riccati.saturating_record(nanos(worked));
-            break;
         }
-        match &commands {
-            Some(r) => {
-                let c = r.next(k, PEER_TIMEOUT, &stop)?;
-                let began = Instant::now();
-                role.predict(Some(&c));
-                worked += began.elapsed();
-            }
-            None => {
-                let began = Instant::now();
-                role.predict(None);
-                worked += began.elapsed();
-            }
-        }
-        riccati.saturating_record(nanos(worked));
+        Ok::<(), Ended>(())
+    })();
+    if let Err(e) = result {
+        // what it rejected, for the run's summary
+        let _ = std::fs::write(
+            args.out.join("estimator_timing.json"),
+            serde_json::json!({ "rejected": { "measurement": role.rejected() } }).to_string(),
+        );
+        return Err(e);
     }
     // with a covariance thread the Riccati step is timed there; inline it is the work above
     let riccati = role.ekf().riccati_steps().unwrap_or(riccati);
     write_histogram(&args.out, "riccati", &riccati)?;
     std::fs::write(
         args.out.join("estimator_timing.json"),
-        serde_json::json!({ "riccati": percentiles_us(&riccati) }).to_string(),
+        serde_json::json!({
+            "riccati": percentiles_us(&riccati),
+            "rejected": { "measurement": role.rejected() },
+        })
+        .to_string(),
     )
     .map_err(|e| format!("estimator_timing.json: {e}"))?;
     linger();

@@ -1,7 +1,7 @@
 //! The replay driver process: plays the measurements (and truth) of a recorded run
 //! (`services.record`) back tick by tick and consumes the commands, so an estimator and a
 //! controller run against it exactly as against the simulator.
-use crate::process::{drive, exit_with, Driver, ProcessArgs};
+use crate::process::{drive, exit_with, Driver, Ended, ProcessArgs};
 use rodloop_replay::Recording;
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 
@@ -27,15 +27,20 @@ impl Driver for Replay {
 pub fn main(args: &ProcessArgs) -> ! {
     exit_with(
         "replay",
-        args.load().and_then(|config| {
+        args.load().map_err(Ended::Failed).and_then(|config| {
             let recording = Recording::open(std::path::Path::new(&config.services.record))?;
             if (recording.ticks() as u64) < config.ticks() + 1 {
-                return Err(format!(
-                    "{} holds {} ticks; this run needs {}",
+                let held = recording.ticks() as u64 - 1;
+                return Err(Ended::Failed(format!(
+                    "{} holds ticks 0 to {held}{}; this run needs {} (sim.duration = {} s): set sim.duration at most {} s",
                     config.services.record,
-                    recording.ticks(),
-                    config.ticks() + 1
-                ));
+                    recording
+                        .cut_short()
+                        .map_or(String::new(), |why| format!(" (cut short: {why})")),
+                    config.ticks() + 1,
+                    config.sim.duration,
+                    held as f64 * config.sim.dt
+                )));
             }
             let mut replay = Replay {
                 recording,
