@@ -113,6 +113,9 @@ impl TopicName {
 /// A node of the run `prefix`: iceoryx2 from its built-in defaults (no config file on this
 /// machine leaks in), the run's prefix, no signal handlers (the launcher owns signals).
 pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
+    // iceoryx2 logs its own warnings to stderr (e.g. while it removes a dead peer's ports); a
+    // process of rodloop reports what went wrong in its one error line instead
+    set_log_level(LogLevel::Error);
     let mut config = iceoryx2::config::Config::default();
     config.global.prefix =
         FileName::new(prefix.as_bytes()).map_err(|e| ipc_err(format!("prefix `{prefix}`"), e))?;
@@ -392,10 +395,13 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     peer: self.name.publisher(),
                 });
             }
-            self.listener
-                .timed_wait(|_| {}, WAIT_SLICE)
-                .map_err(|e| ipc_err(format!("wait on `{}`", self.name.service()), e))?;
-            waited = start.elapsed() >= WAIT_SLICE;
+            match self.listener.timed_wait(|_| {}, WAIT_SLICE) {
+                Ok(_) => waited = start.elapsed() >= WAIT_SLICE,
+                // a signal (the launcher's SIGTERM, a debugger attaching) only ends the wait
+                // early: the checks above decide at once what it means
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => waited = true,
+                Err(e) => return Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
+            }
         }
     }
 }

@@ -69,6 +69,9 @@ enum RoleCmd {
     Replay(rodloop_launcher::process::ProcessArgs),
     Estimator(rodloop_launcher::process::ProcessArgs),
     Controller(rodloop_launcher::process::ProcessArgs),
+    /// The simulator as the driver, its measurements poisoned where RODLOOP_POISON says
+    /// (fault injection: tests and drills).
+    Poison(rodloop_launcher::process::ProcessArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -127,6 +130,7 @@ fn main() {
                 RoleCmd::Replay(a) => roles::replay::main(&a),
                 RoleCmd::Estimator(a) => roles::estimator::main(&a),
                 RoleCmd::Controller(a) => roles::controller::main(&a),
+                RoleCmd::Poison(a) => roles::poison::main(&a),
             }
         }
         Cmd::Bench { which } => match which {

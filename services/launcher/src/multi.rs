@@ -339,29 +339,63 @@ fn run_with_prefix(
     let peers = RefCell::new(peers);
     let culprit: RefCell<Option<Culprit>> = RefCell::new(None);
     // a wait gives up once the launcher is interrupted or a role has failed (which one is kept)
+    // the moment the launcher first knew the run was broken
+    let noticed: std::cell::Cell<Option<u64>> = std::cell::Cell::new(None);
+    let note = |c: Culprit| {
+        let line = c.line.clone();
+        noticed.set(
+            noticed
+                .get()
+                .or(Some(rodloop_launcher::process::monotonic_ns())),
+        );
+        *culprit.borrow_mut() = Some(c);
+        line
+    };
+    let interrupted = || {
+        rodloop_launcher::process::terminated()
+            .then(|| "the run was interrupted (SIGINT or SIGTERM)".to_string())
+    };
     let stop = || {
-        if rodloop_launcher::process::terminated() {
-            return Some("the run was interrupted (SIGINT or SIGTERM)".to_string());
+        if let Some(why) = interrupted() {
+            noticed.set(
+                noticed
+                    .get()
+                    .or(Some(rodloop_launcher::process::monotonic_ns())),
+            );
+            return Some(why);
         }
         let c = peers.borrow_mut().culprit()?;
-        let line = c.line.clone();
-        *culprit.borrow_mut() = Some(c);
-        Some(line)
+        Some(note(c))
     };
     let ticks = config.ticks();
     let bar = progress(config);
     let start = Instant::now();
     let mut last_complete: Option<u64> = None;
     let mut failure: Option<(u64, TransportError)> = None;
+    // the recorder may run behind the loop (its subscriptions buffer 256 ticks): it looks at
+    // its peers every millisecond of its own work too, not only when it waits, and once one has
+    // failed it takes only what is already there — the last complete tick is the loop's
+    let mut looked = Instant::now();
+    let mut draining: Option<String> = None;
     for k in 0..=ticks {
         let wait = deadline(config, k);
+        if draining.is_none() && looked.elapsed() >= Duration::from_millis(1) {
+            looked = Instant::now();
+            draining = interrupted().or_else(|| peers.borrow_mut().culprit().map(&note));
+        }
         // a block that does not come ends the loop; what came of the tick is recorded
         macro_rules! take {
             ($receiver:expr) => {
                 take!($receiver, {})
             };
-            ($receiver:expr, $partial:block) => {
-                match $receiver.next(k, wait, &stop) {
+            ($receiver:expr, $partial:block) => {{
+                let got = match &draining {
+                    None => $receiver.next(k, wait, &stop),
+                    Some(why) => $receiver
+                        .try_next(k)
+                        .and_then(|b| b.ok_or_else(|| TransportError::Stopped(why.clone()))),
+                };
+                match got {
                     Ok(b) => b,
                     Err(e) => {
                         $partial
@@ -369,7 +403,7 @@ fn run_with_prefix(
                         break;
                     }
                 }
-            };
+            }};
         }
         let m = take!(ports.measurements);
         let t = take!(ports.truths);
@@ -442,7 +476,9 @@ fn run_with_prefix(
     };
     // the loop broke at tick k: who broke it, then stop the rest (the driver holds the safe
     // command for safety.hold_ms, in simulated time, or on the wall clock in a real-time run)
-    let noticed = rodloop_launcher::process::monotonic_ns();
+    let noticed = noticed
+        .get()
+        .unwrap_or_else(rodloop_launcher::process::monotonic_ns);
     let culprit = match error {
         TransportError::Stopped(why) => culprit.into_inner().unwrap_or(Culprit {
             role: "launcher",

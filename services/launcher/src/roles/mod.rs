@@ -3,4 +3,5 @@
 pub mod controller;
 pub mod estimator;
 pub mod plant;
+pub mod poison;
 pub mod replay;
