@@ -121,3 +121,56 @@ impl ControllerRole {
         out.fill(header, &self.u);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rodloop_shared::blocks::{boxed, Block, Estimate};
+    use rodloop_shared::config::Config;
+
+    /// A rejected estimate is not acted on: the command of that tick is the last good one,
+    /// its loads kept and its ramp dropped; a good estimate after it is acted on again.
+    #[test]
+    fn a_rejected_estimate_holds_the_last_good_command() {
+        let config = Config::default();
+        let mut role = ControllerRole::new(&config).expect("valid");
+        let grid = Grid::new(config.rod.length, config.rod.nodes);
+        // an arm off its trajectory, so that the law commands loads and ramps
+        let x = RodState::straight(
+            &grid,
+            &V3::new(0.0, 0.01, 0.0),
+            &nalgebra::Matrix3::identity(),
+        );
+        let layout = Layout::new(config.rod.nodes);
+        let mut e = boxed::<Estimate>();
+        let q = vec![V3::new(0.0, 0.0, 1.0); config.rod.nodes - 1];
+        let u = vec![V3::zeros(); config.rod.nodes - 1];
+        e.fill(layout.header(7, config.sim.dt), &x, &q, &u);
+        let (mut good, mut held) = (boxed::<Command>(), boxed::<Command>());
+        assert_eq!(role.command(&e, &mut good), Ok(Verdict::Good));
+        assert!(good
+            .f_rate
+            .iter()
+            .chain(good.l_rate.iter())
+            .flatten()
+            .any(|r| *r != 0.0));
+        let mut bad = e.clone();
+        bad.header = layout.header(8, config.sim.dt);
+        bad.v[1][4] = f64::NAN;
+        assert!(matches!(
+            role.command(&bad, &mut held),
+            Ok(Verdict::Rejected(_))
+        ));
+        assert_eq!(held.header.tick, 8);
+        assert_eq!(held.f, good.f);
+        assert_eq!(held.l, good.l);
+        assert!(held
+            .f_rate
+            .iter()
+            .chain(held.l_rate.iter())
+            .flatten()
+            .all(|r| *r == 0.0));
+        assert_eq!(role.rejected(), 1);
+        held.check_finite().expect("the held command is finite");
+    }
+}

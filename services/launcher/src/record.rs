@@ -486,3 +486,44 @@ impl Recorder {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rodloop_plant::driver::SimDriver;
+    use rodloop_shared::blocks::boxed;
+
+    /// The record reaches the disk at least every `output.flush_ms` of simulated time: at any
+    /// tick, a reader of the file as it is (the run could be killed now) gets every tick up to
+    /// the last flush, which is at most 100 ms (500 ticks) old.
+    #[test]
+    fn the_record_on_disk_is_never_more_than_a_flush_behind() {
+        let mut config = Config::default();
+        config.rod.nodes = 5;
+        config.sim.duration = 0.3;
+        config.control.enabled = false;
+        config.estimator.enabled = false;
+        let out = std::env::temp_dir().join(format!("rodloop-flush-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut rec = Recorder::create(&config, &out).expect("recorder");
+        let mut sim = SimDriver::new(&config).expect("valid");
+        let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
+        let every = (config.output.flush_ms * 1e-3 / config.sim.dt) as u64;
+        assert_eq!(every, 500);
+        for k in 0..=config.ticks() {
+            sim.measure(&mut m);
+            sim.truth(&mut t);
+            rec.record(&m, &t, None, None).expect("recorded");
+            if k % 50 == 49 {
+                let on_disk = rodloop_replay::Recording::open(&out.join("run.mcap"))
+                    .map(|r| r.ticks() as u64)
+                    .unwrap_or(0);
+                assert!(on_disk + every > k + 1, "tick {k}: {on_disk} ticks on disk");
+                assert!(on_disk <= k + 1);
+            }
+            sim.apply(None).expect("finite");
+        }
+        rec.discard();
+        let _ = std::fs::remove_dir_all(&out);
+    }
+}

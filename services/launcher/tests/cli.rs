@@ -182,6 +182,44 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "estimator.enabled",
         ),
         (vec!["--set".into(), "rod.nodes".into()], "KEY=VALUE"),
+        // what the loop does when things fail
+        (
+            vec!["--set".into(), "safety.peer_deadline_ms=nan".into()],
+            "safety.peer_deadline_ms",
+        ),
+        (
+            vec!["--set".into(), "safety.peer_deadline_ms=0".into()],
+            "safety.peer_deadline_ms",
+        ),
+        (
+            vec!["--set".into(), "safety.safe_command=brake".into()],
+            "safety.safe_command",
+        ),
+        (
+            vec!["--set".into(), "safety.hold_ms=-1".into()],
+            "safety.hold_ms",
+        ),
+        (
+            vec!["--set".into(), "safety.max_rejections=0".into()],
+            "safety.max_rejections",
+        ),
+        (
+            vec!["--set".into(), "safety.max_position_jump=inf".into()],
+            "safety.max_position_jump",
+        ),
+        (
+            vec!["--set".into(), "safety.max_rejections=\"ten\"".into()],
+            "safety.max_rejections",
+        ),
+        // the record must reach the disk at least every 100 ms of simulated time
+        (
+            vec!["--set".into(), "output.flush_ms=500".into()],
+            "output.flush_ms",
+        ),
+        (
+            vec!["--set".into(), "safety.deadline=5".into()],
+            "safety.deadline",
+        ),
         (
             vec!["--config".into(), missing.display().to_string()],
             "missing.toml",
