@@ -64,6 +64,7 @@ pub fn percentiles_us(h: &Histogram<u64>) -> serde_json::Value {
         "p50_us": us(0.5),
         "p99_us": us(0.99),
         "p999_us": us(0.999),
+        "p9999_us": us(0.9999),
         "max_us": h.max() as f64 / 1e3,
     })
 }

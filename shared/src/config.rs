@@ -151,6 +151,9 @@ pub struct OutputConfig {
     /// The run record (`run.mcap`) is flushed to disk at least this often, in simulated
     /// milliseconds: a run that is killed leaves a record readable up to that point.
     pub flush_ms: f64,
+    /// Whether the run writes `run.mcap` (every block, ~10 kB a tick at 21 nodes: a soak of
+    /// hours turns it off; the digests are computed either way).
+    pub record: bool,
 }
 
 /// What the loop does when something fails (README, "What happens when things fail").
@@ -226,6 +229,7 @@ impl Default for Config {
             output: OutputConfig {
                 tip_every: 1,
                 flush_ms: 100.0,
+                record: true,
             },
             services: ServicesConfig {
                 driver: "sim".into(),

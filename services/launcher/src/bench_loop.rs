@@ -427,3 +427,91 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     }
     Ok(out)
 }
+
+/// `rodloop bench soak`: the real-time loop for a long time, with a CPU hog on the other core.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SoakArgs {
+    /// Wall-clock minutes of the real-time loop.
+    #[arg(long, default_value_t = 10.0)]
+    pub minutes: f64,
+    /// Nodes of the rod.
+    #[arg(long, default_value_t = 21)]
+    pub nodes: usize,
+    /// Without the CPU hog on the other core.
+    #[arg(long)]
+    pub no_hog: bool,
+    /// The controller fed by the true state (no estimator in the loop).
+    #[arg(long)]
+    pub truth_fed: bool,
+    /// Write the results as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Folder of the soak run's own output (summary.json, .hgrm files; no run.mcap).
+    #[arg(long, value_name = "DIR", default_value = "runs/bench-soak")]
+    pub out: PathBuf,
+}
+
+/// Runs the soak: `rodloop run --realtime` of the paper scenario for `--minutes`, the record off
+/// (it would grow ~10 kB a tick) and `tip.csv` decimated, while a thread of this process spins
+/// on the core that is not the critical path's (the covariance thread's core). Reports the
+/// deadline misses, the tail latencies (p99.99 and max) and each process's memory growth after
+/// the warm-up.
+pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
+    if !(args.minutes.is_finite() && args.minutes > 0.0) {
+        return Err(format!("--minutes must be > 0, got {}", args.minutes));
+    }
+    let mut config = Config::default();
+    config.rod.nodes = args.nodes;
+    config.sim.duration = args.minutes * 60.0;
+    config.output.record = false;
+    config.output.tip_every = 5000;
+    config.estimator.enabled = !args.truth_fed;
+    config.validate().map_err(|e| e.to_string())?;
+    let hog_core = usize::from(config.services.critical_core == 0);
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let hog = (!args.no_hog).then(|| {
+        let done = done.clone();
+        std::thread::spawn(move || {
+            rodloop_launcher::process::pin(Some(hog_core));
+            let mut x = 1.0f64;
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                for _ in 0..10_000 {
+                    x = std::hint::black_box(x * 1.000_000_1 + 1e-9);
+                }
+            }
+        })
+    });
+    let result = multi::run(&config, &args.out, true);
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(h) = hog {
+        let _ = h.join();
+    }
+    result.map_err(|e| e.to_string())?;
+    let s: serde_json::Value = std::fs::read_to_string(args.out.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let ticks = s["ticks"].as_u64().unwrap_or(0);
+    let misses = s["deadline_misses"].as_u64().unwrap_or(0);
+    let out = serde_json::json!({
+        "minutes": args.minutes,
+        "nodes": args.nodes,
+        "hog_on_core": (!args.no_hog).then_some(hog_core),
+        "estimator": !args.truth_fed,
+        "scheduling": s["scheduling"],
+        "ticks": ticks,
+        "deadline_misses": misses,
+        "miss_fraction": misses as f64 / ticks.max(1) as f64,
+        "latency_us": s["latency_us"],
+        "memory": s["memory"],
+        "ended": s["ended"],
+    });
+    if let Some(path) = &args.json {
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(&out).unwrap_or_default() + "\n",
+        )
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(out)
+}

@@ -91,6 +91,9 @@ enum BenchCmd {
     /// and over Unix sockets (the baseline), and the loop itself (tick period, critical path,
     /// Riccati on the second core).
     Loop(bench_loop::LoopBenchArgs),
+    /// The real-time loop for `--minutes` (10) with a CPU hog on the other core: deadline
+    /// misses, p99.99 latencies and each process's memory growth after the warm-up.
+    Soak(bench_loop::SoakArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]
     Peer(bench_loop::PeerArgs),
@@ -142,6 +145,12 @@ fn main() {
                 rodloop_bench::riccati::print,
             ),
             BenchCmd::Loop(args) => finish(bench_loop::run(&args), |report| {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(report).unwrap_or_default()
+                )
+            }),
+            BenchCmd::Soak(args) => finish(bench_loop::soak(&args), |report| {
                 println!(
                     "{}",
                     serde_json::to_string_pretty(report).unwrap_or_default()

@@ -377,7 +377,12 @@ fn run_with_prefix(
     // failed it takes only what is already there — the last complete tick is the loop's
     let mut looked = Instant::now();
     let mut draining: Option<String> = None;
+    let second = ((1.0 / config.sim.dt).round() as u64).max(1);
+    let mut memory = Memory::new(&peers.borrow(), ticks, config.sim.dt);
     for k in 0..=ticks {
+        if k % second == 0 {
+            memory.sample(k);
+        }
         let wait = deadline(config, k);
         if draining.is_none() && looked.elapsed() >= Duration::from_millis(1) {
             looked = Instant::now();
@@ -458,6 +463,7 @@ fn run_with_prefix(
             "riccati": estimator_timing["riccati"],
         },
         "rejected": rejected,
+        "memory": memory.json(),
         "prefix": prefix,
     });
     let (k, error) = match (failure, broken) {
@@ -547,6 +553,63 @@ fn run_with_prefix(
             out.display()
         ),
     }))
+}
+
+/// The resident memory of the run's processes (VmRSS), sampled every simulated second: the
+/// first sample after the warm-up (a tenth of the run, at least a second) and the last. A loop
+/// that allocates nothing after start-up does not grow between them.
+struct Memory {
+    pids: Vec<(&'static str, u32)>,
+    warm_from: u64,
+    warm: Vec<Option<u64>>,
+    last: Vec<Option<u64>>,
+}
+
+fn rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+impl Memory {
+    fn new(peers: &Peers, ticks: u64, dt: f64) -> Memory {
+        let mut pids = vec![("launcher", std::process::id())];
+        pids.extend(peers.0.iter().map(|p| (p.role, p.child.id())));
+        let second = (1.0 / dt).round() as u64;
+        Memory {
+            warm: vec![None; pids.len()],
+            last: vec![None; pids.len()],
+            pids,
+            warm_from: (ticks / 10).max(second),
+        }
+    }
+
+    fn sample(&mut self, k: u64) {
+        for (i, (_, pid)) in self.pids.iter().enumerate() {
+            let now = rss_kb(*pid);
+            if k >= self.warm_from && self.warm[i].is_none() {
+                self.warm[i] = now;
+            }
+            if now.is_some() {
+                self.last[i] = now;
+            }
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        for (i, (role, _)) in self.pids.iter().enumerate() {
+            m.insert(
+                role.to_string(),
+                json!({
+                    "after_warmup": self.warm[i],
+                    "end": self.last[i],
+                    "growth": self.warm[i].zip(self.last[i]).map(|(w, l)| l as i64 - w as i64),
+                }),
+            );
+        }
+        json!({ "warmup_ticks": self.warm_from, "kb": m })
+    }
 }
 
 /// The launcher's read-only subscriptions: every block of the run passes through them.

@@ -207,7 +207,8 @@ pub struct Recorder {
     max_estimation: SupErrors,
     energy0: Option<Energy>,
     digests: Digests,
-    record: RunRecord,
+    /// `None` with `output.record = false` (long soaks: the record grows ~10 kB a tick).
+    record: Option<RunRecord>,
     scratch: Vec<u8>,
     ticks_seen: u64,
     /// The record is flushed every this many ticks (`output.flush_ms` of simulated time).
@@ -246,7 +247,12 @@ impl Recorder {
             errors.discard();
             return Err(err);
         }
-        let record = match RunRecord::create(out, config) {
+        let record = match config
+            .output
+            .record
+            .then(|| RunRecord::create(out, config))
+            .transpose()
+        {
             Ok(r) => r,
             Err(err) => {
                 tip.discard();
@@ -353,8 +359,8 @@ impl Recorder {
             }
         }
         self.ticks_seen = k;
-        if (k + 1).is_multiple_of(self.flush_every) {
-            self.record.flush().map_err(|reason| RunError::Output {
+        if let (Some(record), true) = (&mut self.record, (k + 1).is_multiple_of(self.flush_every)) {
+            record.flush().map_err(|reason| RunError::Output {
                 path: std::path::PathBuf::from("run.mcap"),
                 reason,
             })?;
@@ -368,19 +374,26 @@ impl Recorder {
         b.encode(&mut self.scratch);
         self.digests.absorb(topic, &self.scratch);
         let time = b.header().time;
-        self.record
-            .write(topic, time, &self.scratch)
-            .map_err(|reason| RunError::Output {
-                path: std::path::PathBuf::from("run.mcap"),
-                reason,
-            })
+        match &mut self.record {
+            Some(record) => {
+                record
+                    .write(topic, time, &self.scratch)
+                    .map_err(|reason| RunError::Output {
+                        path: std::path::PathBuf::from("run.mcap"),
+                        reason,
+                    })
+            }
+            None => Ok(()),
+        }
     }
 
     /// Nothing half-written stays behind but the run record (what survives a failed run).
     pub fn discard(self) {
         self.tip.discard();
         self.errors.discard();
-        let _ = self.record.finish();
+        if let Some(record) = self.record {
+            let _ = record.finish();
+        }
     }
 
     /// Commits the files and writes the figures and `summary.json`, with `extra` keys merged in.
@@ -395,10 +408,13 @@ impl Recorder {
     ) -> Result<RunReport, RunError> {
         self.tip.commit()?;
         self.errors.commit()?;
-        self.record.finish().map_err(|reason| RunError::Output {
-            path: out.join("run.mcap"),
-            reason,
-        })?;
+        let recorded = self.record.is_some();
+        if let Some(record) = self.record.take() {
+            record.finish().map_err(|reason| RunError::Output {
+                path: out.join("run.mcap"),
+                reason,
+            })?;
+        }
         let (controller, estimator) = (self.config.control.enabled, self.config.estimator.enabled);
         let final_time = self.ticks_seen as f64 * self.config.sim.dt;
         if ended.is_some() && self.snapshots.last().is_none_or(|s| s.t < final_time) {
@@ -470,16 +486,19 @@ impl Recorder {
             map.extend(more);
         }
         write_json(out, "summary.json", &summary)?;
+        let mut files = vec![
+            "summary.json",
+            "tip.csv",
+            "errors.csv",
+            "errors.svg",
+            "tracking.svg",
+        ];
+        if recorded {
+            files.push("run.mcap");
+        }
         Ok(RunReport {
             out_dir: out.to_path_buf(),
-            files: vec![
-                "summary.json",
-                "tip.csv",
-                "errors.csv",
-                "errors.svg",
-                "tracking.svg",
-                "run.mcap",
-            ],
+            files,
             ticks: self.ticks_seen,
             wall_time_s: wall,
             final_tip: [final_tip.x, final_tip.y, final_tip.z],
