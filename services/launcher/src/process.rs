@@ -299,6 +299,12 @@ pub fn exit_with(role: &str, result: Result<(), Ended>) -> ! {
 /// slack). Measured truth-fed at 5 kHz, 2 s: 80 µs gave ≈ 10 % late commands, 150 µs ≈ 4.7 %,
 /// spinning the whole tick ≈ 5–10 %.
 const SLEEP_MARGIN: Duration = Duration::from_micros(150);
+/// The same under SCHED_FIFO, where a sleep has no timer slack — and where spinning 150 µs of
+/// every 200 µs tick, with the roles' own work, keeps the core busy past the kernel's real-time
+/// throttle (95 % of each second), which then freezes the loop for the rest of the second.
+/// Measured truth-fed, 10 s at 5 kHz: 150 µs gave a critical path p99.99 of 43 ms and a max of
+/// 50 ms (throttled); 40 µs, p99.99 1.2 ms and max 5.8 ms (4671 late commands against 3486).
+const SLEEP_MARGIN_FIFO: Duration = Duration::from_micros(40);
 
 /// The driver contract (README, "Writing a hardware driver"): each tick k, publish what the
 /// sensors saw (and, if there is one, the true state), then take Command_k.
@@ -378,13 +384,17 @@ pub fn drive(
     let mut safe = rodloop_shared::blocks::boxed::<Command>();
     let start = Instant::now();
     let mut last_publish: Option<Instant> = None;
+    let margin = match scheduling.starts_with("SCHED_FIFO") {
+        true => SLEEP_MARGIN_FIFO,
+        false => SLEEP_MARGIN,
+    };
     let clock = |k: u64| {
         // tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
         // overshoots by tens of µs); a late tick starts at once and the clock does not slip
         let due = start + dt * k as u32;
         let now = Instant::now();
-        if due > now + SLEEP_MARGIN {
-            std::thread::sleep(due - now - SLEEP_MARGIN);
+        if due > now + margin {
+            std::thread::sleep(due - now - margin);
         }
         while Instant::now() < due {
             std::hint::spin_loop();
