@@ -442,7 +442,13 @@ fn run_with_prefix(
             }
             peers.join(Duration::from_secs(10)).err()
         }
-        Some(_) => None,
+        // the loop broke: stop the rest first (the driver holds the safe command for
+        // safety.hold_ms, in simulated time, or on the wall clock in a real-time run), then
+        // read what each wrote of its end
+        Some(_) => {
+            peers.stop(Duration::from_secs_f64(2.0 + config.safety.hold_ms * 1e-3));
+            None
+        }
     };
     let timing = take_json(out, "plant_timing.json");
     let estimator_timing = take_json(out, "estimator_timing.json");
@@ -452,7 +458,7 @@ fn run_with_prefix(
         "estimate_or_truth": controller_timing["rejected"]["source"],
         "command": timing["rejected"]["command"],
     });
-    let mut extra = json!({
+    let extra = json!({
         "mode": "multi",
         "realtime": realtime,
         "deadline_misses": timing["deadline_misses"],
@@ -480,8 +486,7 @@ fn run_with_prefix(
         (Some((k, error)), _) => (k, error),
         (None, Some(line)) => (ticks, TransportError::Protocol(line)),
     };
-    // the loop broke at tick k: who broke it, then stop the rest (the driver holds the safe
-    // command for safety.hold_ms, in simulated time, or on the wall clock in a real-time run)
+    // the loop broke at tick k: who broke it
     let noticed = noticed
         .get()
         .unwrap_or_else(rodloop_launcher::process::monotonic_ns);
@@ -504,14 +509,7 @@ fn run_with_prefix(
             line: other.to_string(),
         },
     };
-    let grace = Duration::from_secs_f64(2.0 + config.safety.hold_ms * 1e-3);
-    peers.stop(grace);
-    // the driver's report of the safe command, now that it has ended
-    let driver_timing = take_json(out, "plant_timing.json");
-    let safe = match driver_timing["safe"].is_object() {
-        true => driver_timing["safe"].clone(),
-        false => timing["safe"].clone(),
-    };
+    let safe = timing["safe"].clone();
     let after = match last_complete {
         Some(k) => format!("after tick {k}"),
         None => "before tick 0 was complete".to_string(),
@@ -536,13 +534,6 @@ fn run_with_prefix(
         "noticed_monotonic_ns": noticed,
         "safe_command": safe,
     });
-    if let Some(map) = extra.as_object_mut() {
-        map.insert("rejected".into(), json!({
-            "measurement": estimator_timing["rejected"]["measurement"],
-            "estimate_or_truth": controller_timing["rejected"]["source"],
-            "command": driver_timing["rejected"]["command"].as_u64().or(timing["rejected"]["command"].as_u64()),
-        }));
-    }
     rec.finish(out, wall, extra, Some(&ended))?;
     Err(RunError::Process(match last_complete {
         // it never ran: the failure is all there is to say

@@ -250,6 +250,20 @@ pub fn realtime_scheduling() -> String {
     }
 }
 
+/// Writes a role's report `DIR/<name>` whole or not at all (a temporary file renamed): the
+/// launcher may read it the moment the role ends.
+pub fn write_report(
+    dir: &std::path::Path,
+    name: &str,
+    value: &serde_json::Value,
+) -> Result<(), String> {
+    let path = dir.join(name);
+    let staged = dir.join(format!("{name}.tmp"));
+    std::fs::write(&staged, value.to_string())
+        .and_then(|()| std::fs::rename(&staged, &path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
 /// Writes a latency histogram (nanoseconds) to `DIR/<name>.hgrm` in microseconds.
 pub fn write_histogram(
     dir: &std::path::Path,
@@ -417,8 +431,22 @@ pub fn drive(
             period.saturating_record(nanos(published - last));
         }
         last_publish = Some(published);
-        measurements.try_send(|m| driver.measure(k, m))?;
-        truths.try_send(|t| driver.truth(k, t))?;
+        // a failure to publish or to apply breaks the loop like a lost peer (the safe command
+        // follows); it is the driver's own unless a peer or the launcher is gone
+        let failed = |e: String| {
+            let ended = match lifeline.check() {
+                Some(lost) => Ended::Stopped(format!("{lost} ({e})")),
+                None => Ended::Failed(e),
+            };
+            Some(Broken { tick: k, ended })
+        };
+        if let Err(e) = measurements
+            .try_send(|m| driver.measure(k, m))
+            .and_then(|()| truths.try_send(|t| driver.truth(k, t)))
+        {
+            broken = failed(e);
+            break;
+        }
         if k == ticks {
             break;
         }
@@ -440,16 +468,16 @@ pub fn drive(
                 if args.realtime && arrived > start + dt * (k as u32 + 1) {
                     misses += 1;
                 }
-                match guard.admit(&*c) {
+                let applied = match guard.admit(&*c) {
                     Ok(Verdict::Good) => {
-                        driver.apply(Some(&c))?;
                         *last_good = *c;
                         has_good = true;
+                        driver.apply(Some(&c))
                     }
                     // a rejected command is not applied: the safe command is, for this tick
                     Ok(Verdict::Rejected(_)) => {
                         let held = safe_command(config, has_good.then_some(&*last_good), &mut safe);
-                        driver.apply(held.then_some(&*safe))?;
+                        driver.apply(held.then_some(&*safe))
                     }
                     Err(too_many) => {
                         broken = Some(Broken {
@@ -458,9 +486,18 @@ pub fn drive(
                         });
                         break;
                     }
+                };
+                if let Err(e) = applied {
+                    broken = failed(e);
+                    break;
                 }
             }
-            None => driver.apply(None)?,
+            None => {
+                if let Err(e) = driver.apply(None) {
+                    broken = failed(e);
+                    break;
+                }
+            }
         }
     }
     let mut timing = serde_json::json!({
@@ -477,18 +514,26 @@ pub fn drive(
         let noticed = monotonic_ns();
         let held = safe_command(config, has_good.then_some(&*last_good), &mut safe);
         let hold = ((config.safety.hold_ms * 1e-3 / config.sim.dt).round() as u64).max(1);
+        let mut applied = 0;
+        let mut refused = None;
         for j in 0..hold {
             if args.realtime {
                 clock(b.tick + j);
             }
-            driver.apply(held.then_some(&*safe))?;
+            // a driver that cannot apply it (its simulation diverged, its arm is gone) says so
+            if let Err(e) = driver.apply(held.then_some(&*safe)) {
+                refused = Some(e);
+                break;
+            }
+            applied += 1;
         }
         let why = match &b.ended {
             Ended::Failed(e) | Ended::Stopped(e) => e.clone(),
         };
         timing["safe"] = serde_json::json!({
             "from_tick": b.tick,
-            "ticks": hold,
+            "ticks": applied,
+            "refused": refused,
             "command": if held { "hold" } else { "zero" },
             "noticed_monotonic_ns": noticed,
             "reason": why,
@@ -497,8 +542,7 @@ pub fn drive(
     }
     write_histogram(&args.out, "tick_period", &period)?;
     write_histogram(&args.out, "critical_path", &critical)?;
-    std::fs::write(args.out.join("plant_timing.json"), timing.to_string())
-        .map_err(|e| format!("plant_timing.json: {e}"))?;
+    write_report(&args.out, "plant_timing.json", &timing)?;
     match broken {
         Some(b) => Err(b.ended),
         None => {

@@ -204,7 +204,9 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                     "{role} kill {i}: {err}"
                 );
                 // the safe command from the tick after the last complete one
-                let from = safe["from_tick"].as_u64().expect("the safe command");
+                let from = safe["from_tick"]
+                    .as_u64()
+                    .unwrap_or_else(|| panic!("{role} kill {i}: no safe command: {ended} {err}"));
                 assert_eq!(from, last + 1, "{ended}");
                 assert_eq!(safe["command"], "zero", "{ended}");
                 let noticed = safe["noticed_monotonic_ns"].as_u64().expect("a time");

@@ -1,6 +1,8 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
-use crate::process::{deadline, exit_with, linger, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT};
+use crate::process::{
+    deadline, exit_with, linger, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+};
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::transport::{node, subscribers, Receiver, TopicName, Topics};
@@ -61,9 +63,10 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         Ok::<(), Ended>(())
     })();
     // what it rejected, for the run's summary (also when the run broke)
-    let _ = std::fs::write(
-        args.out.join("controller_timing.json"),
-        serde_json::json!({ "rejected": { "source": role.rejected() } }).to_string(),
+    let _ = write_report(
+        &args.out,
+        "controller_timing.json",
+        &serde_json::json!({ "rejected": { "source": role.rejected() } }),
     );
     result?;
     linger();

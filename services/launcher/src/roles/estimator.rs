@@ -1,7 +1,8 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    deadline, exit_with, linger, write_histogram, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+    deadline, exit_with, linger, write_histogram, write_report, Ended, Lifeline, ProcessArgs,
+    STARTUP_TIMEOUT,
 };
 use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
@@ -79,24 +80,24 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     })();
     if let Err(e) = result {
         // what it rejected, for the run's summary
-        let _ = std::fs::write(
-            args.out.join("estimator_timing.json"),
-            serde_json::json!({ "rejected": { "measurement": role.rejected() } }).to_string(),
+        let _ = write_report(
+            &args.out,
+            "estimator_timing.json",
+            &serde_json::json!({ "rejected": { "measurement": role.rejected() } }),
         );
         return Err(e);
     }
     // with a covariance thread the Riccati step is timed there; inline it is the work above
     let riccati = role.ekf().riccati_steps().unwrap_or(riccati);
     write_histogram(&args.out, "riccati", &riccati)?;
-    std::fs::write(
-        args.out.join("estimator_timing.json"),
-        serde_json::json!({
+    write_report(
+        &args.out,
+        "estimator_timing.json",
+        &serde_json::json!({
             "riccati": percentiles_us(&riccati),
             "rejected": { "measurement": role.rejected() },
-        })
-        .to_string(),
-    )
-    .map_err(|e| format!("estimator_timing.json: {e}"))?;
+        }),
+    )?;
     linger();
     Ok(())
 }
