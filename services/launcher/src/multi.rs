@@ -223,9 +223,9 @@ pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, Run
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
     rodloop_launcher::process::catch_termination();
     // what runs killed before their end left in /dev/shm and /tmp/iceoryx2
-    transport::remove_stale_runs();
+    let stale = transport::remove_stale_runs();
     let prefix = run_prefix();
-    let result = run_with_prefix(config, out, &prefix, realtime);
+    let result = run_with_prefix(config, out, &prefix, realtime, &stale);
     transport::remove_leftovers(&prefix);
     result
 }
@@ -255,6 +255,7 @@ fn run_with_prefix(
     out: &Path,
     prefix: &str,
     realtime: bool,
+    stale: &[String],
 ) -> Result<RunReport, RunError> {
     let (estimating, controlling) = (config.estimator.enabled, config.control.enabled);
     if estimating {
@@ -471,6 +472,8 @@ fn run_with_prefix(
         "rejected": rejected,
         "memory": memory.json(),
         "prefix": prefix,
+        // the earlier runs (rl<launcher pid>) whose leftover iceoryx2 files this run removed
+        "stale_runs_removed": stale,
     });
     let (k, error) = match (failure, broken) {
         (None, None) => {
@@ -510,6 +513,14 @@ fn run_with_prefix(
         },
     };
     let safe = timing["safe"].clone();
+    // the last complete tick is the last the loop closed: recorded whole and its command
+    // applied (the driver may have given up on a command its controller was still about to
+    // send, when it saw another peer die: that tick is recorded, but the arm got the safe
+    // command instead)
+    let last_complete = match (last_complete, safe["from_tick"].as_u64()) {
+        (Some(k), Some(from)) => from.checked_sub(1).map(|applied| k.min(applied)),
+        (k, _) => k,
+    };
     let after = match last_complete {
         Some(k) => format!("after tick {k}"),
         None => "before tick 0 was complete".to_string(),

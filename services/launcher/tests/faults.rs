@@ -14,6 +14,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The killed-launcher test checks that *its* stale files are there until a run removes them;
+/// every other test starts runs that remove stale files: it runs alone.
+static SERIAL: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    SERIAL.read().unwrap_or_else(|e| e.into_inner())
+}
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rodloop-faults-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -158,6 +166,7 @@ fn fault_sets(extra: &[&str]) -> Vec<String> {
 
 #[test]
 fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command() {
+    let _serial = shared();
     let kills: usize = std::env::var("RODLOOP_KILLS")
         .ok()
         .and_then(|k| k.parse().ok())
@@ -254,6 +263,7 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
 
 #[test]
 fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
+    let _serial = shared();
     for (role, label, block) in [
         ("estimator", "estimator", "Estimate"),
         ("controller", "controller", "Command"),
@@ -283,13 +293,23 @@ fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
 
 #[test]
 fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
+    let _alone = SERIAL.write().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("launcher");
     let a = dir.join("a");
     let sets = fault_sets(&[]);
     let child = start(&a, &sets);
     let launcher = child.id();
     role_pid(&a, "controller").expect("the roles start");
-    std::thread::sleep(Duration::from_millis(800));
+    // killed once the record has grown past 1000 ticks' worth (about 5.2 kB a tick at 11
+    // nodes): at least one flush (every 500 ticks) is then behind it, however slow the machine
+    let grown = Instant::now();
+    while std::fs::metadata(a.join("run.mcap")).map_or(0, |m| m.len()) < 5_200_000 {
+        assert!(
+            grown.elapsed() < Duration::from_secs(60),
+            "the run does not advance"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
     signal(launcher, libc::SIGKILL);
     let (code, _) = finish(child);
     assert_eq!(code, None, "killed");
@@ -303,7 +323,7 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
         std::thread::sleep(Duration::from_millis(5));
     }
     // the record reads back to its last complete tick; flushed at least every 100 ms of
-    // simulated time (500 ticks), so a run 0.8 s in holds hundreds of ticks
+    // simulated time (500 ticks), so a run 1000 ticks in holds at least 500
     let recording =
         rodloop_replay::Recording::open(&a.join("run.mcap")).expect("a readable record");
     let held = recording.ticks() as u64;
@@ -333,6 +353,13 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
     let (code, err) = finish(start(&b, &replay));
     assert_eq!(code, Some(0), "{err}");
     assert_eq!(leftovers(), 0, "the next run removed the stale files");
+    let removed = summary(&b)["stale_runs_removed"].clone();
+    assert!(
+        removed
+            .as_array()
+            .is_some_and(|r| r.iter().any(|p| p == &format!("rl{launcher}").as_str())),
+        "{removed}"
+    );
     for topic in ["estimate", "command"] {
         let (original, replayed) = (
             recorded(&record, topic),
@@ -390,6 +417,7 @@ fn poisoned_run(out: &Path, driver: &Path, poison: &str, sets: &[&str]) -> (Opti
 
 #[test]
 fn poisoned_measurements_are_rejected_counted_and_a_run_of_them_stops_the_loop() {
+    let _serial = shared();
     let dir = scratch("poison");
     let driver = poison_driver(&dir);
     // three isolated poisons: rejected, counted, the filter coasts and the run completes
@@ -449,6 +477,7 @@ fn poisoned_measurements_are_rejected_counted_and_a_run_of_them_stops_the_loop()
 
 #[test]
 fn a_peer_for_another_grid_is_refused_across_processes() {
+    let _serial = shared();
     let dir = scratch("mismatch");
     std::fs::create_dir_all(&dir).expect("scratch");
     // a driver that reads another configuration than the run's: 11 nodes against 21
@@ -485,6 +514,7 @@ fn a_peer_for_another_grid_is_refused_across_processes() {
 
 #[test]
 fn two_runs_at_once_do_not_see_each_other() {
+    let _serial = shared();
     let dir = scratch("twice");
     let sets = vec!["sim.duration=0.2".to_string()];
     let (a, b) = (start(&dir.join("a"), &sets), start(&dir.join("b"), &sets));
