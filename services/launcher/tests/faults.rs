@@ -357,7 +357,7 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
     assert!(
         removed
             .as_array()
-            .is_some_and(|r| r.iter().any(|p| p == &format!("rl{launcher}").as_str())),
+            .is_some_and(|r| r.iter().any(|p| p == format!("rl{launcher}").as_str())),
         "{removed}"
     );
     for topic in ["estimate", "command"] {
