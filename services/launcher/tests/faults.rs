@@ -180,6 +180,7 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
         ("plant", "driver"),
     ] {
         let (mut launcher_ms, mut driver_ms) = (Vec::new(), Vec::new());
+        let (mut death_ms, mut after_death_ms) = (Vec::new(), Vec::new());
         let mut safe_checked = 0;
         for i in 0..kills {
             let out = scratch(&format!("kill-{role}-{i}"));
@@ -189,7 +190,22 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
             std::thread::sleep(Duration::from_micros(rng.random_range(0..600_000)));
             let killed = monotonic_ns();
             signal(pid, libc::SIGKILL);
+            // when it is dead (a zombie, or reaped): a SIGKILLed process still has to be
+            // scheduled to die, on a core its peers keep busy
+            let died = std::thread::spawn(move || loop {
+                let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+                let state = stat
+                    .rsplit(')')
+                    .next()
+                    .and_then(|r| r.split_whitespace().next());
+                if matches!(state, None | Some("Z") | Some("X")) {
+                    return monotonic_ns();
+                }
+                std::thread::sleep(Duration::from_micros(100));
+            });
             let (code, err) = finish(child);
+            let died = died.join().expect("the watch ends");
+            death_ms.push(died.saturating_sub(killed) as f64 * 1e-6);
             assert_eq!(code, Some(1), "{role} kill {i}: {err}");
             assert_eq!(err.trim().lines().count(), 1, "{role} kill {i}: {err}");
             assert!(
@@ -206,6 +222,7 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
             assert_eq!(ended["role"], label, "{ended}");
             let noticed = ended["noticed_monotonic_ns"].as_u64().expect("a time");
             launcher_ms.push(noticed.saturating_sub(killed) as f64 * 1e-6);
+            after_death_ms.push(noticed.saturating_sub(died) as f64 * 1e-6);
             let safe = &ended["safe_command"];
             if let (Some(last), true) = (ended["last_complete_tick"].as_u64(), label != "driver") {
                 assert!(
@@ -243,7 +260,11 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
         let max = launcher_ms.iter().copied().fold(0.0, f64::max);
         assert!(max < 5000.0, "{role}: noticed after {max} ms");
         eprintln!(
-            "{role}: {kills} SIGKILLs; launcher noticed p50 {:.2} ms, max {max:.2} ms{}",
+            "{role}: {kills} SIGKILLs; dead p50 {:.2} ms, max {:.2} ms after kill(); the launcher noticed p50 {:.2} ms, max {:.2} ms after the death, p50 {:.2} ms, max {max:.2} ms after kill(){}",
+            percentile(&mut death_ms, 0.5),
+            percentile(&mut death_ms, 1.0),
+            percentile(&mut after_death_ms, 0.5),
+            percentile(&mut after_death_ms, 1.0),
             percentile(&mut launcher_ms, 0.5),
             if driver_ms.is_empty() {
                 String::new()
