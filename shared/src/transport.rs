@@ -395,13 +395,27 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     peer: self.name.publisher(),
                 });
             }
-            match self.listener.timed_wait(|_| {}, WAIT_SLICE) {
-                Ok(_) => waited = start.elapsed() >= WAIT_SLICE,
-                // a signal (the launcher's SIGTERM, a debugger attaching) only ends the wait
-                // early: the checks above decide at once what it means
-                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => waited = true,
+            // the blocking wait: poll(2) on the listener's socket, then take its wake-ups. Not
+            // the listener's own timed_wait: that is a socket receive timeout, which the kernel
+            // counts in jiffies — a 2 ms slice lasted 4 to 12 ms, and so did noticing a dead
+            // peer. poll's timeout is a high-resolution timer.
+            // SAFETY: the descriptor belongs to the listener, which outlives this call.
+            let fd = unsafe { self.listener.file_descriptor().native_handle() };
+            let mut ready = libc::pollfd {
+                fd,
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // SAFETY: poll reads and writes the one pollfd it is given.
+            let r = unsafe { libc::poll(&mut ready, 1, WAIT_SLICE.as_millis() as libc::c_int) };
+            match self.listener.try_wait(|_| {}) {
+                Ok(_) => {}
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
                 Err(e) => return Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
             }
+            // a signal (the launcher's SIGTERM, a debugger attaching) only ends the wait
+            // early: the checks above decide at once what it means
+            waited = r < 0 || start.elapsed() >= WAIT_SLICE;
         }
     }
 }
