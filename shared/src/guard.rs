@@ -57,7 +57,11 @@ impl Guard {
                     let (last, at) = self
                         .last
                         .get_or_insert_with(|| (Box::new([[0.0; CAPACITY]; 3]), tick));
-                    last.copy_from_slice(p);
+                    // the grid's entries only: the rest of a column is never read
+                    let n = (block.header().nodes as usize).min(CAPACITY);
+                    for (l, c) in last.iter_mut().zip(p) {
+                        l[..n].copy_from_slice(&c[..n]);
+                    }
                     *at = tick;
                 }
                 return Ok(Verdict::Good);

@@ -4,7 +4,7 @@
 
 use crate::tracking::{Controller, Gains};
 use crate::trajectory::{ArcTrajectory, Profile, Shape};
-use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
+use rodloop_shared::blocks::{Block, Command, Estimate, Layout, Truth};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
 use rodloop_shared::guard::{Guard, Verdict};
@@ -79,15 +79,7 @@ impl ControllerRole {
     /// not acted on: the last good command is held ([`ControllerRole::hold`]). `Err` once
     /// `safety.max_rejections` estimates in a row were rejected.
     pub fn command(&mut self, estimate: &Estimate, out: &mut Command) -> Result<Verdict, String> {
-        let verdict = self.guard.admit(estimate)?;
-        match verdict {
-            Verdict::Good => {
-                estimate.state(&mut self.x);
-                self.finish(estimate.header.tick, out);
-            }
-            Verdict::Rejected(_) => self.hold(estimate.header.tick, out),
-        }
-        Ok(verdict)
+        self.guarded(estimate, Estimate::state, out)
     }
 
     /// u_k = law(x_k, ref(t_k)) on the true state (a run without estimator), guarded the same.
@@ -96,13 +88,25 @@ impl ControllerRole {
         truth: &Truth,
         out: &mut Command,
     ) -> Result<Verdict, String> {
-        let verdict = self.guard.admit(truth)?;
+        self.guarded(truth, Truth::state, out)
+    }
+
+    /// The law on the state `block` carries (read by `state`), or the held command when the
+    /// guard rejects the block.
+    fn guarded<B: Block>(
+        &mut self,
+        block: &B,
+        state: fn(&B, &mut RodState),
+        out: &mut Command,
+    ) -> Result<Verdict, String> {
+        let verdict = self.guard.admit(block)?;
+        let tick = block.header().tick;
         match verdict {
             Verdict::Good => {
-                truth.state(&mut self.x);
-                self.finish(truth.header.tick, out);
+                state(block, &mut self.x);
+                self.finish(tick, out);
             }
-            Verdict::Rejected(_) => self.hold(truth.header.tick, out),
+            Verdict::Rejected(_) => self.hold(tick, out),
         }
         Ok(verdict)
     }
@@ -125,7 +129,7 @@ impl ControllerRole {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rodloop_shared::blocks::{boxed, Block, Estimate};
+    use rodloop_shared::blocks::{boxed, Estimate};
     use rodloop_shared::config::Config;
 
     /// A rejected estimate is not acted on: the command of that tick is the last good one,

@@ -418,13 +418,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
             ("3-process ring, Unix socket", &ring_uds, 1.0),
         ],
     )?;
-    if let Some(path) = &args.json {
-        std::fs::write(
-            path,
-            serde_json::to_string_pretty(&out).unwrap_or_default() + "\n",
-        )
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    }
+    write_json_to(args.json.as_deref(), &out)?;
     Ok(out)
 }
 
@@ -506,12 +500,18 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
         "memory": s["memory"],
         "ended": s["ended"],
     });
-    if let Some(path) = &args.json {
-        std::fs::write(
-            path,
-            serde_json::to_string_pretty(&out).unwrap_or_default() + "\n",
-        )
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    }
+    write_json_to(args.json.as_deref(), &out)?;
     Ok(out)
+}
+
+/// Writes a benchmark's JSON results to `path`, if one was asked for.
+fn write_json_to(path: Option<&std::path::Path>, out: &serde_json::Value) -> Result<(), String> {
+    match path {
+        Some(path) => std::fs::write(
+            path,
+            serde_json::to_string_pretty(out).unwrap_or_default() + "\n",
+        )
+        .map_err(|e| format!("{}: {e}", path.display())),
+        None => Ok(()),
+    }
 }

@@ -82,16 +82,24 @@ const COLORS: [RGBColor; 4] = [
     RGBColor(148, 103, 189),
 ];
 
-/// errors.svg: estimation errors (top) and tracking errors (bottom), sup-norms over s.
-/// The line a figure of a stopped run carries at its top (long reasons are cut).
-fn stopped_line(note: &str) -> String {
+/// A figure of a stopped run carries how it ended across its top, in red (long reasons cut).
+fn stopped_title<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    stopped: Option<&str>,
+    size: u32,
+) -> Result<DrawingArea<DB, plotters::coord::Shift>, String> {
+    let Some(note) = stopped else {
+        return Ok(root);
+    };
     let mut line: String = note.chars().take(110).collect();
     if line.len() < note.len() {
         line.push('…');
     }
-    line
+    root.titled(&line, ("sans-serif", size).into_font().color(&RED))
+        .map_err(err)
 }
 
+/// errors.svg: estimation errors (top) and tracking errors (bottom), sup-norms over s.
 /// `stopped`: how a run that did not complete ended, written across the top.
 pub fn errors_svg(
     path: &Path,
@@ -102,15 +110,7 @@ pub fn errors_svg(
 ) -> Result<(), String> {
     let root = SVGBackend::new(path, (900, 700)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let root = match stopped {
-        Some(note) => root
-            .titled(
-                &stopped_line(note),
-                ("sans-serif", 16).into_font().color(&RED),
-            )
-            .map_err(err)?,
-        None => root,
-    };
+    let root = stopped_title(root, stopped, 16)?;
     let panels = root.split_evenly((2, 1));
     let t_end = s.t.last().copied().unwrap_or(1.0).max(1e-9);
     let parts: [(&str, &Vec<[f64; 4]>, bool, &str); 2] = [
@@ -192,15 +192,7 @@ pub fn tracking_svg(
     let height = if stopped.is_some() { 350 } else { 320 };
     let root = SVGBackend::new(path, ((230 * count as u32).max(700), height)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let root = match stopped {
-        Some(note) => root
-            .titled(
-                &stopped_line(note),
-                ("sans-serif", 14).into_font().color(&RED),
-            )
-            .map_err(err)?,
-        None => root,
-    };
+    let root = stopped_title(root, stopped, 14)?;
     // one common frame for every panel so the motion reads across them
     let (mut y0, mut y1, mut z0, mut z1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for s in snapshots {

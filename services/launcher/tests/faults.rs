@@ -6,6 +6,7 @@
 //! of the recorded state under zero input — the launcher names the role and the last complete
 //! tick in one line, the record says how the run ended, and nothing is left running.
 use rand::{Rng, SeedableRng};
+use rodloop_launcher::process::monotonic_ns;
 use rodloop_plant::simulator::Simulator;
 use rodloop_shared::blocks::{boxed, Block, Truth};
 use rodloop_shared::config::Config;
@@ -74,16 +75,6 @@ fn role_pid(out: &Path, role: &str) -> Option<u32> {
         std::thread::sleep(Duration::from_millis(1));
     }
     None
-}
-
-fn monotonic_ns() -> u64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
-    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
 fn signal(pid: u32, sig: i32) {
