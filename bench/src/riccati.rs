@@ -195,9 +195,10 @@ fn cov_err(e: CovarianceError) -> anyhow::Error {
     anyhow!("covariance step: {e}")
 }
 
-/// The structured step as the estimator takes it: every tick a prediction with the plant's
-/// sub-steps (or, `fewest`, the fewest stable ones), every `every` ticks the measurement update. Timed per refresh
-/// cycle (k predictions and one update) and recorded per tick, divided by k.
+/// The structured step as the estimator takes it, in refresh cycles of `every` = k ticks: one
+/// linearization, the prediction over the k ticks in one chain of the plant's sub-steps (or,
+/// `fewest`, the fewest stable ones) per tick, the measurement update. Timed per cycle and
+/// recorded per tick, divided by k (k = 1: the exact step).
 fn structured(
     name: &str,
     nodes: usize,
@@ -213,23 +214,21 @@ fn structured(
     let a0 = alloc_count::thread_allocations();
     let cycles = steps.div_ceil(every);
     for _ in 0..cycles {
-        let mut took = std::time::Duration::ZERO;
-        for _ in 0..every {
-            sc.advance();
-            let began = Instant::now();
-            linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
-            cov.predict(&sc.lin, h, substeps, (1e-4, 1e-4));
-            took += began.elapsed();
-        }
+        sc.advance();
         let began = Instant::now();
+        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
+        cov.predict(&sc.lin, h, substeps * every as u32, (1e-4, 1e-4));
         cov.factor(sc.r).map_err(cov_err)?;
         cov.downdate();
-        took += began.elapsed();
+        let took = began.elapsed();
+        for _ in 1..every {
+            sc.advance();
+        }
         hist.saturating_record(nanos(took) / every as u64);
     }
     let allocs = alloc_count::thread_allocations() - a0;
     let m = nodes - 1;
-    let flops = (predict_flops(m, substeps) * every as f64 + update_flops(m)) / every as f64;
+    let flops = (predict_flops(m, substeps * every as u32) + update_flops(m)) / every as f64;
     Ok(variant(
         name,
         nodes,

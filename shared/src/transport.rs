@@ -34,6 +34,8 @@ const WAIT_SLICE: Duration = Duration::from_millis(2);
 /// How long a publisher retries a subscriber whose buffer is full before it gives up on it
 /// (a subscriber that takes nothing for this long is hung or gone).
 const DELIVERY_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long a publisher sleeps before it retries a full subscriber.
+const BACKPRESSURE_PAUSE: Duration = Duration::from_micros(50);
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -261,6 +263,13 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
                 if info.elapsed_time > DELIVERY_TIMEOUT {
                     iceoryx2::port::BackpressureAction::DiscardDataAndFail
                 } else {
+                    // Sleep between retries. iceoryx2 itself retries with 10 000 sched_yield
+                    // calls before it sleeps, and a yield gives the core only to threads of
+                    // the same or a higher real-time priority: a SCHED_FIFO role waiting for
+                    // the recorder (an ordinary process on its core) kept the recorder from
+                    // running until the kernel's real-time throttle stopped the role, and the
+                    // loop stood still for 36–55 ms (`--realtime`, 21 nodes).
+                    std::thread::sleep(BACKPRESSURE_PAUSE);
                     iceoryx2::port::BackpressureAction::Retry
                 }
             })

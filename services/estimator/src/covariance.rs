@@ -74,6 +74,7 @@ fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
 /// operations only, each an axpy over a contiguous column. With D's rows
 /// δp' = δp + h δv, δη' = A δη + h δω, δv' = δv, δω' = G δω, column j of X Dᵀ is
 /// Σ_k D[j,k] X[:, k]; the new η and p columns read the old ω and v columns, so ω goes last.
+#[inline(always)]
 fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3], m: usize) {
     for a in 0..m {
         let (p0, e0, v0, w0) = (6 * a, 6 * a + 3, 6 * m + 6 * a, 6 * m + 6 * a + 3);
@@ -93,6 +94,7 @@ fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3
 }
 
 /// Columns c0..c0+3 of X ← X[:, c0..c0+3] · Bᵀ (each new column j = Σ_k B[j,k] old column k).
+#[inline(always)]
 fn mix3(x: faer::MatMut<'_, f64>, c0: usize, b: &M3) {
     let cols = x.subcols_mut(c0, 3);
     let (c0m, rest) = cols.split_at_col_mut(1);
@@ -114,8 +116,62 @@ fn col_slice<'a>(c: faer::ColMut<'a, f64>) -> &'a mut [f64] {
     c.try_as_col_major_mut().expect(CONTIGUOUS).as_slice_mut()
 }
 
+/// Runs `f` compiled for AVX-512 when the CPU has it (the portable build targets SSE2 only;
+/// faer picks its kernels at run time the same way), else as it is. Rust never fuses or
+/// reorders floating-point operations on its own, so both give the same bits; the wider
+/// vectors only make the column loops of the drifts and the mirror 2–3 × faster.
+#[inline(always)]
+fn with_avx512<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        unsafe fn wide<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (checked just above)
+            return unsafe { wide(f) };
+        }
+    }
+    f()
+}
+
+/// The factors of F for [`Covariance::right_chain`].
+struct RightChain<'a> {
+    kick_half: &'a [Mat<f64>],
+    kick_full: &'a [Mat<f64>],
+    drift_eta: &'a [M3],
+    drift_omega: &'a [M3],
+    h: f64,
+    m: usize,
+    substeps: u32,
+}
+
+impl RightChain<'_> {
+    /// X ← X Fᵀ.
+    #[inline(always)]
+    fn apply(&self, mut x: faer::MatMut<'_, f64>) {
+        kick_right(x.rb_mut(), self.kick_half, self.m);
+        for s in 0..self.substeps {
+            drift_right(x.rb_mut(), self.h, self.drift_eta, self.drift_omega, self.m);
+            let kick = if s + 1 == self.substeps {
+                self.kick_half
+            } else {
+                self.kick_full
+            };
+            kick_right(x.rb_mut(), kick, self.m);
+        }
+    }
+}
+
 /// The strict upper triangle of the square `p` from its strict lower one, in cache blocks.
 fn mirror_lower(p: &mut Mat<f64>) {
+    with_avx512(|| mirror_lower_body(p))
+}
+
+#[inline(always)]
+fn mirror_lower_body(p: &mut Mat<f64>) {
     const B: usize = 16;
     let n = p.nrows();
     assert_eq!(n, p.ncols(), "mirror_lower: square matrices only");
@@ -315,22 +371,16 @@ impl Covariance {
             Buffer::P => &mut self.p,
             Buffer::Other => &mut self.other,
         };
-        kick_right(x.as_mut(), &self.kick_half, self.m);
-        for s in 0..substeps {
-            drift_right(
-                x.as_mut(),
-                self.h,
-                &self.drift_eta,
-                &self.drift_omega,
-                self.m,
-            );
-            let kick = if s + 1 == substeps {
-                &self.kick_half
-            } else {
-                &self.kick_full
-            };
-            kick_right(x.as_mut(), kick, self.m);
-        }
+        let chain = RightChain {
+            kick_half: &self.kick_half,
+            kick_full: &self.kick_full,
+            drift_eta: &self.drift_eta,
+            drift_omega: &self.drift_omega,
+            h: self.h,
+            m: self.m,
+            substeps,
+        };
+        with_avx512(|| chain.apply(x.as_mut()));
     }
 
     /// The kicks over h/2 and h and the drifts over h of the linearization `lin`.
@@ -525,3 +575,4 @@ mod tests {
         assert!((to_dense(&cov.p) - p_ref).amax() < 1e-12);
     }
 }
+

@@ -83,8 +83,10 @@ pub struct FilterSettings {
     /// critical path), fixed by configuration, never by timing.
     pub gain_delay: usize,
     /// k ≥ 1: the covariance takes the measurement update (and makes a gain) at ticks that are
-    /// multiples of k only; the ticks between are corrected with that gain (1: the exact
-    /// filter). Fixed by configuration, so a run stays deterministic.
+    /// multiples of k only, and is propagated from one refresh to the next in one chain of the
+    /// k ticks' sub-steps linearized at the refresh tick's estimate; the ticks between are
+    /// corrected with that gain (1: the exact filter). Fixed by configuration, so a run stays
+    /// deterministic.
     pub gain_every: usize,
     /// Sub-steps per tick of the covariance's transition.
     pub covariance_steps: CovarianceSteps,
@@ -210,13 +212,26 @@ impl Ekf {
         }
     }
 
-    /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics; P⁻_{k+1} = F P Fᵀ + Q dt (on this
-    /// thread, or handed with (x̂_k, u_k) to the covariance thread).
+    /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics, and the covariance (on this
+    /// thread, or handed with (x̂_k, u_k) to the covariance thread): with a gain every tick,
+    /// P⁻_{k+1} = F_k P_k F_kᵀ + Q dt; with a gain every k ticks, at each refresh tick r
+    /// P⁻_{r+k} = F P_r Fᵀ + Q k dt in one chain of the k ticks' sub-steps linearized at
+    /// (x̂_r, u_r) — the ticks between change nothing the covariance needs (see
+    /// [`Covariance::predict`]).
     pub fn predict(&mut self, u: &AppliedLoads) {
         match &self.riccati {
             None => {
-                linearize(&self.model, &self.x, u, &mut self.lin);
-                self.propagate(u);
+                let every = self.settings.gain_every.max(1) as u64;
+                if self.tick.is_multiple_of(every) {
+                    linearize(&self.model, &self.x, u, &mut self.lin);
+                    self.cov.predict(
+                        &self.lin,
+                        self.h,
+                        self.substeps * every as u32,
+                        self.settings.process_noise,
+                    );
+                }
+                self.step_state(u);
             }
             Some(pipe) => {
                 pipe.hand_over(self.tick, &self.x, u);
@@ -227,7 +242,8 @@ impl Ekf {
     }
 
     /// Diagnostic: as `predict`, but the covariance is propagated along the linearization at
-    /// `about` (e.g. the true state) instead of the estimate (sequential filters only).
+    /// `about` (e.g. the true state) instead of the estimate (sequential filters with a gain
+    /// every tick only).
     pub fn predict_about(&mut self, u: &AppliedLoads, about: &RodState) {
         linearize(&self.model, about, u, &mut self.lin);
         self.propagate(u);

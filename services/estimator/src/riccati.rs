@@ -5,7 +5,11 @@
 //! k uses is fixed by the delay d: the one for tick k − d + 1 (the first gain for every tick
 //! before d − 1). With d = 1 that is tick k's own gain, the sequential exact filter's arithmetic
 //! to the bit; with d ≥ 2 the thread has d ticks to deliver, and the gain is d − 1 ticks stale.
-//! The state thread blocks until its gain exists, so timing never changes a result.
+//! The state thread blocks until its gain exists, so timing never changes a result. With a gain
+//! every k ticks the thread works in refresh cycles, as the inline filter does: linearize at the
+//! refresh tick's x̂_r, P⁻_{r+k} = F P_r Fᵀ + Q in one chain of the k ticks, its gain, P_{r+k}.
+//! The cycle for refresh r + k can start as soon as x̂_r exists, k ticks before its gain is
+//! used (k + d − 1 with delay d).
 
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::ekf::FilterSettings;
@@ -16,18 +20,20 @@ use std::sync::{Arc, Condvar, Mutex};
 
 /// The slots both threads share (under one lock; copies in and out are a few µs).
 struct Slots {
-    /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points: the state thread
-    /// runs up to d + k − 1 ticks ahead of the covariance (it waits only at refreshes).
+    /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points (the thread reads
+    /// those of refresh ticks only): the state thread runs up to d + k − 1 ticks ahead of the
+    /// covariance (it waits only at refreshes).
     points: Vec<(RodState, AppliedLoads)>,
     /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
     /// for the last `capacity` refreshes.
     gains: Vec<Gain>,
-    /// The ticks whose covariance step is done: 0 … made − 1.
+    /// The gains of the refresh ticks up to made − 1 exist.
     made: u64,
     /// The tick whose gain could not be made, and why.
     failed: Option<(u64, CovarianceError)>,
     stop: bool,
-    /// Duration of each Riccati step on the thread (linearize, propagate, factor, downdate), ns.
+    /// Duration of each refresh cycle on the thread (linearize, propagate over the k ticks,
+    /// factor, downdate), ns.
     steps: Option<hdrhistogram::Histogram<u64>>,
 }
 
@@ -36,6 +42,22 @@ struct Slots {
 /// (measured in the 21-node loop, gain every tick: step p50 364 µs sleeping, 321 µs spinning;
 /// back to back in `bench riccati` ≈ 260 µs).
 const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
+
+/// Puts the calling thread under the ordinary scheduler (SCHED_OTHER), whatever it inherited.
+/// A real-time role's threads inherit its SCHED_FIFO, and a FIFO thread that keeps its core
+/// busy — this one does whenever a refresh cycle takes as long as its ticks — runs into the
+/// kernel's real-time throttle (95 % of each second): measured in a `--realtime` run at 21
+/// nodes, the whole loop then stood still for up to 47 ms once a second. The thread has its
+/// core to itself, so the ordinary scheduler costs it nothing.
+fn ordinary_scheduling() {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: on Linux sched_setscheduler(0, ..) changes only the calling thread's policy
+        // and reads `param`; it cannot fail for SCHED_OTHER with priority 0 on oneself.
+        let _ = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+    }
+}
 
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
@@ -97,11 +119,14 @@ impl Riccati {
                 if let Some(id) = core {
                     let _ = core_affinity::set_for_current(core_affinity::CoreId { id });
                 }
+                ordinary_scheduling();
                 let mut lin = Linearization::new(n);
                 let mut point = (straight, AppliedLoads::zeros(n));
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
-                for j in 0u64.. {
+                // refresh cycles: from P_j (j a refresh tick) to P⁻_{j+k} in one chain of k
+                // ticks linearized at (x̂_j, u_j), its gain, then P_{j+k}
+                for j in (0u64..).step_by(every as usize) {
                     // wait for (x̂_j, u_j): spin a while, then sleep
                     let spin_from = std::time::Instant::now();
                     while handed_theirs.load(Ordering::Acquire) <= j
@@ -125,31 +150,23 @@ impl Riccati {
                         point.1.copy_from(&s.points[at].1);
                     }
                     let began = std::time::Instant::now();
+                    let refresh = j + every;
                     linearize(&model, &point.0, &point.1, &mut lin);
-                    cov.predict(&lin, h, substeps, settings.process_noise);
-                    let refresh = (j + 1).is_multiple_of(every);
-                    let made = match refresh {
-                        true => cov.factor(r).map(|g| {
-                            let mut s = lock_slots();
-                            let at = (((j + 1) / every) % capacity as u64) as usize;
-                            s.gains[at].copy_from(g);
-                            s.made = j + 2;
-                        }),
-                        false => {
-                            lock_slots().made = j + 2;
-                            Ok(())
-                        }
-                    };
+                    cov.predict(&lin, h, substeps * every as u32, settings.process_noise);
+                    let made = cov.factor(r).map(|g| {
+                        let mut s = lock_slots();
+                        let at = ((refresh / every) % capacity as u64) as usize;
+                        s.gains[at].copy_from(g);
+                        s.made = refresh + 1;
+                    });
                     if let Err(e) = made {
                         let mut s = lock_slots();
-                        s.failed = Some((j + 1, e));
+                        s.failed = Some((refresh, e));
                         ready.notify_all();
                         return;
                     }
                     ready.notify_all();
-                    if refresh {
-                        cov.downdate();
-                    }
+                    cov.downdate();
                     let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
                     if let Some(h) = lock_slots().steps.as_mut() {
                         h.saturating_record(took);

@@ -90,6 +90,9 @@ fn refreshed_gains_against_the_sequential_exact_filter() {
         (5, Plant, 0.10),
         (1, FewestStable, 0.01),
         (2, FewestStable, 0.01),
+        (3, FewestStable, 0.5),
+        (4, FewestStable, 0.5),
+        (5, FewestStable, 0.5),
     ] {
         let (inline, rms, v) = run_with(0, every, steps);
         let (piped, rms_piped, _) = run_with(1, every, steps);
