@@ -302,6 +302,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             name: self.name,
             layout: Layout::new(self.nodes),
             spin: SPIN,
+            nap: None,
             subscriber,
             listener,
         })
@@ -349,6 +350,8 @@ pub struct Receiver<B: Block + std::fmt::Debug> {
     name: TopicName,
     layout: Layout,
     spin: Duration,
+    /// Instead of waiting on the event: sleep this long, then look again (see `with_naps`).
+    nap: Option<Duration>,
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
     listener: iceoryx2::port::listener::Listener<Ipc>,
 }
@@ -358,6 +361,16 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
     /// on a core of its own: see [`SPIN`]).
     pub fn with_spin(mut self, spin: Duration) -> Receiver<B> {
         self.spin = spin;
+        self
+    }
+
+    /// This receiver does not wake up for each block: when none is there it sleeps `nap` and
+    /// looks again, taking whatever arrived meanwhile in one go. For a consumer off the
+    /// critical path that may lag behind (the launcher's recorder): woken by every block of
+    /// four topics it switched in 20 000 times a second at 5 kHz and spent ≈ 20 % of its time
+    /// switching, on the core the real-time roles need.
+    pub fn with_naps(mut self, nap: Duration) -> Receiver<B> {
+        self.nap = Some(nap);
         self
     }
 
@@ -403,6 +416,17 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     seconds: start.elapsed().as_secs_f64(),
                     peer: self.name.publisher(),
                 });
+            }
+            if let Some(nap) = self.nap {
+                std::thread::sleep(nap);
+                // the wake-ups that came meanwhile are taken, not waited for
+                match self.listener.try_wait(|_| {}) {
+                    Ok(_) => {}
+                    Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => return Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
+                }
+                waited = start.elapsed() >= WAIT_SLICE;
+                continue;
             }
             // the blocking wait: poll(2) on the listener's socket, then take its wake-ups. Not
             // the listener's own timed_wait: that is a socket receive timeout, which the kernel

@@ -59,38 +59,48 @@ fn neighbours(a: usize, m: usize) -> (usize, usize) {
 /// X ← X Kᵀ, K = I + (velocity rows ← neighbours' configuration columns): columns V_a of X
 /// += X[:, Q columns of a's neighbours] · K_aᵀ.
 fn kick_right(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize) {
-    let n = x.nrows();
-    let (q_cols, mut v_cols) = x.rb_mut().split_at_col_mut(6 * m);
     for a in 0..m {
-        let (lo, cnt) = neighbours(a, m);
-        let dst = v_cols.rb_mut().submatrix_mut(0, 6 * a, n, 6);
-        let lhs = q_cols.rb().submatrix(0, 6 * lo, n, 6 * cnt);
-        let rhs = kick[a].as_ref().submatrix(0, 0, 6, 6 * cnt).transpose();
-        matmul(dst, Accum::Add, lhs, rhs, 1.0, Par::Seq);
+        kick_right_node(x.rb_mut(), kick, m, a);
     }
 }
 
-/// X ← X Dᵀ for the drift D of every node over h (see [`Covariance::set_drift`]): column
-/// operations only, each an axpy over a contiguous column. With D's rows
+/// [`kick_right`] for node a alone: columns V_a of X += X[:, Q columns of a's neighbours] · K_aᵀ.
+#[inline(always)]
+fn kick_right_node(mut x: faer::MatMut<'_, f64>, kick: &[Mat<f64>], m: usize, a: usize) {
+    let n = x.nrows();
+    let (q_cols, v_cols) = x.rb_mut().split_at_col_mut(6 * m);
+    let (lo, cnt) = neighbours(a, m);
+    let dst = v_cols.submatrix_mut(0, 6 * a, n, 6);
+    let lhs = q_cols.rb().submatrix(0, 6 * lo, n, 6 * cnt);
+    let rhs = kick[a].as_ref().submatrix(0, 0, 6, 6 * cnt).transpose();
+    matmul(dst, Accum::Add, lhs, rhs, 1.0, Par::Seq);
+}
+
+/// X ← X Dᵀ for the drift D of node a over h (see [`Covariance::set_drift`]): column
+/// operations on a's own columns only, each an axpy over a contiguous column. With D's rows
 /// δp' = δp + h δv, δη' = A δη + h δω, δv' = δv, δω' = G δω, column j of X Dᵀ is
 /// Σ_k D[j,k] X[:, k]; the new η and p columns read the old ω and v columns, so ω goes last.
 #[inline(always)]
-fn drift_right(mut x: faer::MatMut<'_, f64>, h: f64, a_eta: &[M3], g_omega: &[M3], m: usize) {
-    for a in 0..m {
-        let (p0, e0, v0, w0) = (6 * a, 6 * a + 3, 6 * m + 6 * a, 6 * m + 6 * a + 3);
-        // p and η columns: X[:, q] ← X[:, q] + h X[:, v] after η ← A η (column mix)
-        mix3(x.rb_mut(), e0, &a_eta[a]);
-        for k in 0..6 {
-            let (dst, src) = (p0 + k, v0 + k);
-            let (left, right) = x.rb_mut().split_at_col_mut(src);
-            let d = left.col_mut(dst).try_as_col_major_mut().expect(CONTIGUOUS);
-            let s = right.col(0).try_as_col_major().expect(CONTIGUOUS);
-            for (di, si) in d.as_slice_mut().iter_mut().zip(s.as_slice()) {
-                *di += h * si;
-            }
+fn drift_right_node(
+    mut x: faer::MatMut<'_, f64>,
+    h: f64,
+    (a_eta, g_omega): (&M3, &M3),
+    m: usize,
+    a: usize,
+) {
+    let (p0, e0, v0, w0) = (6 * a, 6 * a + 3, 6 * m + 6 * a, 6 * m + 6 * a + 3);
+    // p and η columns: X[:, q] ← X[:, q] + h X[:, v] after η ← A η (column mix)
+    mix3(x.rb_mut(), e0, a_eta);
+    for k in 0..6 {
+        let (dst, src) = (p0 + k, v0 + k);
+        let (left, right) = x.rb_mut().split_at_col_mut(src);
+        let d = left.col_mut(dst).try_as_col_major_mut().expect(CONTIGUOUS);
+        let s = right.col(0).try_as_col_major().expect(CONTIGUOUS);
+        for (di, si) in d.as_slice_mut().iter_mut().zip(s.as_slice()) {
+            *di += h * si;
         }
-        mix3(x.rb_mut(), w0, &g_omega[a]);
     }
+    mix3(x.rb_mut(), w0, g_omega);
 }
 
 /// Columns c0..c0+3 of X ← X[:, c0..c0+3] · Bᵀ (each new column j = Σ_k B[j,k] old column k).
@@ -149,18 +159,30 @@ struct RightChain<'a> {
 }
 
 impl RightChain<'_> {
-    /// X ← X Fᵀ.
+    /// X ← X Fᵀ. Each drift is fused with the kick after it in one sweep over the nodes:
+    /// X Dᵀ Kᵀ as drift(a), then kick(a − 1), whose columns V_{a−1} read only the configuration
+    /// columns of a − 2 … a, all drifted by then (and V_{a−1} was read by drift(a − 1) before).
+    /// The same operations on every column in the same order as drift-all-then-kick-all, so the
+    /// same bits, but each node's columns are still in L1 when the kick reads them (one pass
+    /// over X instead of two per sub-step).
     #[inline(always)]
     fn apply(&self, mut x: faer::MatMut<'_, f64>) {
-        kick_right(x.rb_mut(), self.kick_half, self.m);
+        let m = self.m;
+        kick_right(x.rb_mut(), self.kick_half, m);
         for s in 0..self.substeps {
-            drift_right(x.rb_mut(), self.h, self.drift_eta, self.drift_omega, self.m);
             let kick = if s + 1 == self.substeps {
                 self.kick_half
             } else {
                 self.kick_full
             };
-            kick_right(x.rb_mut(), kick, self.m);
+            for a in 0..m {
+                let d = (&self.drift_eta[a], &self.drift_omega[a]);
+                drift_right_node(x.rb_mut(), self.h, d, m, a);
+                if a >= 1 {
+                    kick_right_node(x.rb_mut(), kick, m, a - 1);
+                }
+            }
+            kick_right_node(x.rb_mut(), kick, m, m - 1);
         }
     }
 }
@@ -360,8 +382,11 @@ impl Covariance {
                 self.p[(iw, iw)] += q.1 * dt;
             }
         }
-        // (Xᵀ)Fᵀ is symmetric up to rounding: keep its lower triangle, which the update reads
-        mirror_lower(&mut self.p);
+        // (Xᵀ)Fᵀ is symmetric up to rounding, and it is left so: the update that follows every
+        // prediction reads S from the lower triangle and W = P⁻Cᵀ from whole columns (either
+        // triangle's value is F P Fᵀ rounded), and its downdate writes the lower triangle and
+        // mirrors it, so each P after an update is exactly symmetric. Mirroring here as well
+        // cost ≈ 14 µs of a ≈ 340 µs refresh cycle at 21 nodes.
     }
 
     /// X ← X Fᵀ on P or on the transposed buffer, F as in [`Covariance::predict`], with the
@@ -575,4 +600,3 @@ mod tests {
         assert!((to_dense(&cov.p) - p_ref).amax() < 1e-12);
     }
 }
-

@@ -67,6 +67,10 @@ impl Peer {
     }
 }
 
+/// How long the recorder sleeps when it has caught up with the loop before it looks again:
+/// it lags by at most this (its subscriptions hold 256 ticks, 51 ms at 5 kHz).
+const RECORDER_NAP: Duration = Duration::from_millis(1);
+
 fn signal_name(signal: i32) -> &'static str {
     match signal {
         libc::SIGKILL => "SIGKILL",
@@ -289,16 +293,37 @@ fn run_with_prefix(
         rodloop_launcher::process::pin(Some(recorder_core));
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
-        // subscribe before any role starts, so the startup barriers count the recorder
+        // subscribe before any role starts, so the startup barriers count the recorder; it
+        // takes the blocks in batches, a millisecond apart (`Receiver::with_naps`)
         let ports = Ports {
-            measurements: topics.measurement.subscriber().map_err(transport)?,
-            truths: topics.truth.subscriber().map_err(transport)?,
+            measurements: topics
+                .measurement
+                .subscriber()
+                .map_err(transport)?
+                .with_naps(RECORDER_NAP),
+            truths: topics
+                .truth
+                .subscriber()
+                .map_err(transport)?
+                .with_naps(RECORDER_NAP),
             estimates: match estimating {
-                true => Some(topics.estimate.subscriber().map_err(transport)?),
+                true => Some(
+                    topics
+                        .estimate
+                        .subscriber()
+                        .map_err(transport)?
+                        .with_naps(RECORDER_NAP),
+                ),
                 false => None,
             },
             commands: match controlling {
-                true => Some(topics.command.subscriber().map_err(transport)?),
+                true => Some(
+                    topics
+                        .command
+                        .subscriber()
+                        .map_err(transport)?
+                        .with_naps(RECORDER_NAP),
+                ),
                 false => None,
             },
         };
