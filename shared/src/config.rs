@@ -141,6 +141,11 @@ pub struct ServicesConfig {
     pub record: String,
     /// The CPU of the critical path: driver, estimator (its state update) and controller.
     pub critical_core: u64,
+    /// Whether the driver publishes `Truth` (the arm's actual state). The simulator and a
+    /// replay of a simulated run can; a real arm cannot: with `false` the driver publishes
+    /// measurements only, and the recorder measures the tracking against the estimate and
+    /// records no estimation errors (there is nothing to compare the estimate with).
+    pub truth: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -235,6 +240,7 @@ impl Default for Config {
                 driver: "sim".into(),
                 record: String::new(),
                 critical_core: 0,
+                truth: true,
             },
             // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
             // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that
@@ -447,6 +453,12 @@ impl Config {
                     ));
                 }
             }
+        }
+        if !sv.truth && !self.estimator.enabled {
+            return Err(ConfigError::new(
+                "services.truth",
+                "= false needs estimator.enabled = true: without Truth the estimate is the only state the controller and the recorder have; accepted: true, or false with the estimator on",
+            ));
         }
         if self.estimator.gain_delay > 1000 {
             return Err(ConfigError::new(

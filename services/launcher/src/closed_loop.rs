@@ -84,7 +84,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
             }
             rec.record(
                 &m,
-                &t,
+                config.services.truth.then_some(&*t),
                 estimator.is_some().then_some(&*e),
                 commanding.then_some(&*c),
             )?;

@@ -301,11 +301,16 @@ fn run_with_prefix(
                 .subscriber()
                 .map_err(transport)?
                 .with_naps(RECORDER_NAP),
-            truths: topics
-                .truth
-                .subscriber()
-                .map_err(transport)?
-                .with_naps(RECORDER_NAP),
+            truths: match config.services.truth {
+                true => Some(
+                    topics
+                        .truth
+                        .subscriber()
+                        .map_err(transport)?
+                        .with_naps(RECORDER_NAP),
+                ),
+                false => None,
+            },
             estimates: match estimating {
                 true => Some(
                     topics
@@ -437,20 +442,26 @@ fn run_with_prefix(
             }};
         }
         let m = take!(ports.measurements);
-        let t = take!(ports.truths);
+        let t = match &ports.truths {
+            Some(r) => Some(take!(r)),
+            None => None,
+        };
         let e = match &ports.estimates {
             Some(r) => Some(take!(r, {
-                rec.record(&m, &t, None, None)?;
+                // a tick without its estimate is recordable only against the truth
+                if t.is_some() {
+                    rec.record(&m, t.as_deref(), None, None)?;
+                }
             })),
             None => None,
         };
         let c = match (&ports.commands, k < ticks) {
             (Some(r), true) => Some(take!(r, {
-                rec.record(&m, &t, e.as_deref(), None)?;
+                rec.record(&m, t.as_deref(), e.as_deref(), None)?;
             })),
             _ => None,
         };
-        rec.record(&m, &t, e.as_deref(), c.as_deref())?;
+        rec.record(&m, t.as_deref(), e.as_deref(), c.as_deref())?;
         last_complete = Some(k);
         if let (Some(bar), true) = (&bar, k % 500 == 0) {
             bar.set_position(k);
@@ -642,7 +653,7 @@ impl Memory {
 /// The launcher's read-only subscriptions: every block of the run passes through them.
 struct Ports {
     measurements: Receiver<Measurement>,
-    truths: Receiver<Truth>,
+    truths: Option<Receiver<Truth>>,
     estimates: Option<Receiver<Estimate>>,
     commands: Option<Receiver<Command>>,
 }

@@ -324,6 +324,7 @@ const SLEEP_MARGIN_FIFO: Duration = Duration::from_micros(40);
 /// sensors saw (and, if there is one, the true state), then take Command_k.
 pub trait Driver {
     fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String>;
+    /// Tick k's actual state (called only with `services.truth = true`).
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String>;
     /// Applies u_k; `None`: no control input (a run without controller, or the safe command).
     fn apply(&mut self, command: Option<&Command>) -> Result<(), String>;
@@ -381,11 +382,15 @@ pub fn drive(
         STARTUP_TIMEOUT,
         &stop,
     )?;
-    let truths = topics.truth.publisher_for(
-        subscribers(TopicName::Truth, estimator, controller),
-        STARTUP_TIMEOUT,
-        &stop,
-    )?;
+    // Truth only from a driver that has it (`services.truth`)
+    let truths = match config.services.truth {
+        true => Some(topics.truth.publisher_for(
+            subscribers(TopicName::Truth, estimator, controller),
+            STARTUP_TIMEOUT,
+            &stop,
+        )?),
+        false => None,
+    };
     let ticks = config.ticks();
     let dt = Duration::from_secs_f64(config.sim.dt);
     // tick period: between successive Measurement publications; critical path: from this
@@ -442,7 +447,10 @@ pub fn drive(
         };
         if let Err(e) = measurements
             .try_send(|m| driver.measure(k, m))
-            .and_then(|()| truths.try_send(|t| driver.truth(k, t)))
+            .and_then(|()| match &truths {
+                Some(truths) => truths.try_send(|t| driver.truth(k, t)),
+                None => Ok(()),
+            })
         {
             broken = failed(e);
             break;

@@ -193,9 +193,13 @@ pub struct Recorder {
     config: Config,
     tr: ArcTrajectory,
     tracker: Option<Controller>,
-    /// The model for energies and the tip (its state is loaded from the truth blocks).
+    /// The model for energies and the tip (its state is loaded from the reference).
     model: Simulator,
+    /// The state the tracking, the tip, the energies and the figures are taken of: the truth,
+    /// or, from a driver without it (`services.truth = false`), the estimate.
     truth: RodState,
+    /// Whether the run has Truth blocks (`services.truth`).
+    has_truth: bool,
     estimate: RodState,
     tip: Staged,
     errors: Staged,
@@ -266,6 +270,7 @@ impl Recorder {
             tr: trajectory(config),
             tracker,
             truth: state.clone(),
+            has_truth: config.services.truth,
             estimate: state,
             model,
             tip,
@@ -285,26 +290,38 @@ impl Recorder {
         })
     }
 
-    /// One tick's blocks: Measurement_k, Truth_k, Estimate_k (if the run has an estimator) and
-    /// Command_k (if it has a controller and k is not the last tick).
+    /// One tick's blocks: Measurement_k, Truth_k (if the driver has it), Estimate_k (if the run
+    /// has an estimator) and Command_k (if it has a controller and k is not the last tick).
+    /// Without Truth the estimate is the reference (the configuration guarantees one).
     pub fn record(
         &mut self,
         measurement: &Measurement,
-        truth: &Truth,
+        truth: Option<&Truth>,
         estimate: Option<&Estimate>,
         command: Option<&Command>,
     ) -> Result<(), RunError> {
         self.block(0, measurement)?;
-        self.block(1, truth)?;
+        if let Some(t) = truth {
+            self.block(1, t)?;
+        }
         if let Some(e) = estimate {
             self.block(2, e)?;
         }
         if let Some(c) = command {
             self.block(3, c)?;
         }
-        let k = truth.header.tick;
-        let t = truth.header.time;
-        truth.state(&mut self.truth);
+        let k = measurement.header.tick;
+        let t = measurement.header.time;
+        match (truth, estimate) {
+            (Some(truth), _) => truth.state(&mut self.truth),
+            (None, Some(e)) => e.state(&mut self.truth),
+            (None, None) => {
+                return Err(RunError::Output {
+                    path: std::path::PathBuf::from("run.mcap"),
+                    reason: format!("tick {k} has neither Truth nor Estimate to record by"),
+                })
+            }
+        }
         if self.energy0.is_none() {
             self.model.load_state(&self.truth);
             self.energy0 = Some(self.model.energy());
@@ -313,18 +330,25 @@ impl Recorder {
             .tracker
             .as_ref()
             .map_or(SupErrors::default(), |ctl| ctl.errors(&self.truth, t));
-        let estimation = match estimate {
-            Some(e) => {
+        // without Truth there is nothing to measure the estimate against: NaN in errors.csv
+        let estimation = match (estimate, truth) {
+            (Some(e), Some(_)) => {
                 e.state(&mut self.estimate);
                 estimation_errors(&self.estimate, &self.truth)
             }
-            None => SupErrors::default(),
+            (_, None) => SupErrors {
+                p: f64::NAN,
+                r: f64::NAN,
+                v: f64::NAN,
+                w: f64::NAN,
+            },
+            _ => SupErrors::default(),
         };
         if k == 0 {
             self.initial = tracking;
         }
         self.last = tracking;
-        if t >= SETTLED_AFTER_S {
+        if t >= SETTLED_AFTER_S && self.has_truth {
             max_errors(&mut self.max_estimation, &estimation);
         }
         writeln!(
@@ -436,7 +460,7 @@ impl Recorder {
             &out.join("errors.svg"),
             &self.series,
             controller,
-            estimator,
+            estimator && self.has_truth,
             stopped.as_deref(),
         )
         .map_err(|reason| RunError::Output {
@@ -473,7 +497,14 @@ impl Recorder {
             "roles": { "controller": controller, "estimator": estimator },
             "initial_tracking_error": sup_json(&self.initial),
             "final_tracking_error": sup_json(&self.last),
-            "max_estimation_error": sup_json(&self.max_estimation),
+            "max_estimation_error": match self.has_truth {
+                true => sup_json(&self.max_estimation),
+                false => serde_json::Value::Null,
+            },
+            "reference": match self.has_truth {
+                true => "truth",
+                false => "estimate: the driver has no Truth (services.truth = false), so tracking, tip and energies are the estimate's",
+            },
             "max_estimation_error_after_s": SETTLED_AFTER_S,
             "integrator": integrator_json(self.model.bound()),
             "energy_initial": energy_json(&energy0),
@@ -532,7 +563,7 @@ mod tests {
         for k in 0..=config.ticks() {
             sim.measure(&mut m);
             sim.truth(&mut t);
-            rec.record(&m, &t, None, None).expect("recorded");
+            rec.record(&m, Some(&t), None, None).expect("recorded");
             if k % 50 == 49 {
                 let on_disk = rodloop_replay::Recording::open(&out.join("run.mcap"))
                     .map(|r| r.ticks() as u64)

@@ -162,6 +162,19 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "services.critical_core",
         ),
         (
+            vec!["--set".into(), "services.truth=1".into()],
+            "services.truth",
+        ),
+        (
+            vec![
+                "--set".into(),
+                "services.truth=false".into(),
+                "--set".into(),
+                "estimator.enabled=false".into(),
+            ],
+            "services.truth",
+        ),
+        (
             vec!["--set".into(), "output.tip_every=0".into()],
             "output.tip_every",
         ),

@@ -255,3 +255,103 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A driver without ground truth (a real arm: `services.truth = false`) publishes measurements
+/// only. The loop is the same — the estimator and controller never read Truth — so its
+/// measurements, estimates and commands equal the run with Truth bit for bit, in both modes;
+/// the recorder tracks against the estimate (its tracking error is the estimate's, which the
+/// run with Truth also has as e − ε to within the estimation error), records no estimation
+/// error, and the truthless record replays only as such.
+#[test]
+fn a_driver_without_truth_gives_the_same_loop_and_a_record_without_truth() {
+    let dir = scratch("no-truth");
+    let short = ["--set", "sim.duration=0.1"];
+    let with = run(&dir.join("with"), &short);
+    let mut args = vec!["--set", "services.truth=false"];
+    args.extend(short);
+    let multi = run(&dir.join("multi"), &args);
+    let mut single_args = args.clone();
+    single_args.extend(["--mode", "single"]);
+    let single = run(&dir.join("single"), &single_args);
+    assert_eq!(
+        multi["digest"], single["digest"],
+        "multi == single without Truth"
+    );
+    for topic in ["measurement", "estimate", "command"] {
+        assert_eq!(with["digests"][topic], multi["digests"][topic], "{topic}");
+    }
+    assert_eq!(multi["digests"]["truth"]["blocks"], 0);
+    assert!(multi["max_estimation_error"].is_null());
+    assert!(multi["reference"]
+        .as_str()
+        .expect("text")
+        .starts_with("estimate"));
+    assert_eq!(with["reference"], "truth");
+    // the recorder's tracking error is the estimate's: against the truth it differs from the
+    // run with Truth by no more than that run's estimation error (triangle inequality)
+    let (e_truth, e_est) = (
+        with["final_tracking_error"]["p"].as_f64().expect("number"),
+        multi["final_tracking_error"]["p"].as_f64().expect("number"),
+    );
+    let errors = std::fs::read_to_string(dir.join("with").join("errors.csv")).expect("csv");
+    let last = errors.lines().last().expect("rows");
+    let eps_p: f64 = last
+        .split(',')
+        .nth(5)
+        .expect("eps_p")
+        .parse()
+        .expect("number");
+    assert!(
+        (e_truth - e_est).abs() <= eps_p + 1e-12,
+        "{e_truth} {e_est} {eps_p}"
+    );
+    let rows = std::fs::read_to_string(dir.join("multi").join("errors.csv")).expect("csv");
+    assert!(rows
+        .lines()
+        .nth(1)
+        .expect("a row")
+        .ends_with("NaN,NaN,NaN,NaN"));
+    // its record has no truth channel, and replays with services.truth = false only
+    let record = dir.join("multi").join("run.mcap");
+    let bytes = std::fs::read(&record).expect("run.mcap");
+    let truths = mcap::MessageStream::new(&bytes)
+        .expect("an MCAP file")
+        .filter(|m| {
+            m.as_ref()
+                .is_ok_and(|m| m.channel.topic == "/rodloop/truth")
+        })
+        .count();
+    assert_eq!(truths, 0);
+    let replay_set = format!("services.record={}", record.to_str().expect("utf-8"));
+    let mut replay = vec![
+        "--set",
+        "services.driver=replay",
+        "--set",
+        replay_set.as_str(),
+    ];
+    replay.extend(args.iter().copied());
+    let replayed = run(&dir.join("replayed"), &replay);
+    for topic in ["measurement", "estimate", "command"] {
+        assert_eq!(
+            multi["digests"][topic], replayed["digests"][topic],
+            "{topic}"
+        );
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .args([
+            "run",
+            "--set",
+            "services.driver=replay",
+            "--set",
+            replay_set.as_str(),
+        ])
+        .args(short)
+        .arg("--out")
+        .arg(dir.join("refused"))
+        .output()
+        .expect("rodloop starts");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("holds no Truth"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

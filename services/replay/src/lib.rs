@@ -1,5 +1,6 @@
 //! The replay driver's library: reads a run record (`run.mcap`, see the launcher's `record.rs`)
-//! and yields, tick by tick, the Measurement and Truth blocks the original driver published.
+//! and yields, tick by tick, the Measurement and Truth blocks the original driver published
+//! (Measurements only, from a driver without Truth).
 //! It is the template of a hardware driver: it speaks the driver contract but has no rod of its
 //! own (README, "Writing a hardware driver").
 
@@ -49,15 +50,17 @@ impl Recording {
             }
             list.push(message.data.into_owned());
         }
-        if cut_short.is_some() {
+        // a run whose driver had no Truth (services.truth = false) recorded measurements only
+        let with_truth = !truths.is_empty();
+        if cut_short.is_some() && with_truth {
             // the last complete tick: both blocks of it were written
             let complete = measurements.len().min(truths.len());
             measurements.truncate(complete);
             truths.truncate(complete);
         }
-        if measurements.is_empty() || measurements.len() != truths.len() {
+        if measurements.is_empty() || (with_truth && measurements.len() != truths.len()) {
             return Err(fail(&format!(
-                "{} measurements and {} truths: not the record of a simulated run",
+                "{} measurements and {} truths: not the record of a run (one measurement per tick, and a truth for each or none)",
                 measurements.len(),
                 truths.len()
             )));
@@ -72,6 +75,11 @@ impl Recording {
     /// Why the record ends before its run did, if it does (see [`Recording::open`]).
     pub fn cut_short(&self) -> Option<&str> {
         self.cut_short.as_deref()
+    }
+
+    /// Whether the record holds the Truth blocks of its run (its driver had them).
+    pub fn has_truth(&self) -> bool {
+        !self.truths.is_empty()
     }
 
     /// Recorded ticks.

@@ -29,6 +29,12 @@ pub fn main(args: &ProcessArgs) -> ! {
         "replay",
         args.load().map_err(Ended::Failed).and_then(|config| {
             let recording = Recording::open(std::path::Path::new(&config.services.record))?;
+            if config.services.truth && !recording.has_truth() {
+                return Err(Ended::Failed(format!(
+                    "{} holds no Truth (its run's driver had none): replay it with services.truth = false",
+                    config.services.record
+                )));
+            }
             if (recording.ticks() as u64) < config.ticks() + 1 {
                 let held = recording.ticks() as u64 - 1;
                 return Err(Ended::Failed(format!(
