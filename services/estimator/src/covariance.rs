@@ -274,6 +274,11 @@ pub struct Covariance {
     /// The sub-step the factors were set for.
     h: f64,
     gain: Gain,
+    /// The downdate's own copy of the gain factors (W, overwritten by W L⁻ᵀ, and L), made by
+    /// [`Covariance::factor`], so that the gain itself can be handed away at once
+    /// ([`Covariance::swap_gain`]) while the downdate still runs.
+    wt: Mat<f64>,
+    lt: Mat<f64>,
     scratch: MemBuffer,
 }
 
@@ -352,6 +357,8 @@ impl Covariance {
             other: Mat::zeros(n, n),
             h: 0.0,
             gain: Gain::new(m),
+            wt: Mat::zeros(n, 3 * m),
+            lt: Mat::zeros(3 * m, 3 * m),
             scratch: MemBuffer::new(StackReq::all_of(&[req])),
         }
     }
@@ -497,23 +504,33 @@ impl Covariance {
                 CovarianceError::NotPositiveDefinite { pivot: index }
             }
         })?;
+        self.wt.copy_from(&g.w);
+        self.lt.copy_from(&g.l);
         Ok(&self.gain)
     }
 
-    /// P ← P − K S Kᵀ = P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ with the factors of [`Covariance::factor`]
-    /// (overwrites W with W L⁻ᵀ).
+    /// Exchanges the gain factors of the last [`Covariance::factor`] with `other`'s buffers —
+    /// a handover without copying them (the covariance thread gives its gain to the state
+    /// thread this way: a copy of the 144 kB of W and L, written on one core and read on the
+    /// other, cost ≈ 60 µs on each side per refresh). The downdate uses its own copy.
+    pub fn swap_gain(&mut self, other: &mut Gain) {
+        std::mem::swap(&mut self.gain, other);
+    }
+
+    /// P ← P − K S Kᵀ = P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ with the factors of the last
+    /// [`Covariance::factor`] (its own copy of them: the gain may have been handed away).
     pub fn downdate(&mut self) {
         let _ftz = FlushSubnormals::new();
-        let g = &mut self.gain;
-        solve_lower_triangular_in_place(g.l.as_ref(), g.w.as_mut().transpose_mut(), Par::Seq);
+        let wt = &mut self.wt;
+        solve_lower_triangular_in_place(self.lt.as_ref(), wt.as_mut().transpose_mut(), Par::Seq);
         // the lower triangle only (half the FLOPs of the full product), then mirrored
         triangular::matmul(
             self.p.as_mut(),
             BlockStructure::TriangularLower,
             Accum::Add,
-            g.w.as_ref(),
+            wt.as_ref(),
             BlockStructure::Rectangular,
-            g.w.as_ref().transpose(),
+            wt.as_ref().transpose(),
             BlockStructure::Rectangular,
             -1.0,
             Par::Seq,

@@ -18,7 +18,8 @@ use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
-/// The slots both threads share (under one lock; copies in and out are a few µs).
+/// The slots both threads share (under one lock: the points are copied in and out, a few µs;
+/// the gains are handed over by swapping their buffers).
 struct Slots {
     /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points (the thread reads
     /// those of refresh ticks only): the state thread runs up to d + k − 1 ticks ahead of the
@@ -153,12 +154,14 @@ impl Riccati {
                     let refresh = j + every;
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, h, substeps * every as u32, settings.process_noise);
-                    let made = cov.factor(r).map(|g| {
+                    let made = cov.factor(r).map(drop);
+                    if made.is_ok() {
                         let mut s = lock_slots();
                         let at = ((refresh / every) % capacity as u64) as usize;
-                        s.gains[at].copy_from(g);
+                        // hand the gain over without copying it (see Covariance::swap_gain)
+                        cov.swap_gain(&mut s.gains[at]);
                         s.made = refresh + 1;
-                    });
+                    }
                     if let Err(e) = made {
                         let mut s = lock_slots();
                         s.failed = Some((refresh, e));
@@ -186,7 +189,7 @@ impl Riccati {
     }
 
     /// The gain tick `k` uses — that of the last refresh at or before tick max(0, k − d + 1) —
-    /// copied into `out` unless `out` already holds it (`has`: its refresh tick); blocks until
+    /// moved into `out` unless `out` already holds it (`has`: its refresh tick); blocks until
     /// the covariance thread has made it. Returns the refresh tick `out` now holds.
     pub fn wait_for_gain(
         &self,
@@ -204,7 +207,10 @@ impl Riccati {
         loop {
             if s.made > refresh {
                 let at = ((refresh / self.every) % self.capacity as u64) as usize;
-                out.copy_from(&s.gains[at]);
+                // the slot's gain is this tick's to keep (each refresh's gain is taken once:
+                // `has`); the slot gets `out`'s old buffers, which the covariance thread
+                // overwrites with a later refresh's
+                std::mem::swap(out, &mut s.gains[at]);
                 return Ok(refresh);
             }
             if let Some((tick, e)) = &s.failed {
