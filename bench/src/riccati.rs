@@ -309,6 +309,80 @@ fn naive(nodes: usize, steps: usize) -> Result<Variant> {
     ))
 }
 
+/// The multi-rate form as the estimator runs it on two cores: an [`Ekf`] with its covariance
+/// thread (gain delay 1, a gain every `every` ticks, the fewest stable sub-steps) pinned to
+/// `covariance_core`, its state thread on this one, filtering the plant's noisy positions
+/// under the swinging load. Two figures: the covariance thread's refresh cycles (per tick, ÷ k)
+/// and the state thread's whole tick (correction + prediction + waiting for its gain), which is
+/// what bounds the loop's rate. Measured in the same run as the single-core variants, so the
+/// cost of the threads' handover and of the other core is visible against them.
+fn pipelined(
+    nodes: usize,
+    steps: usize,
+    every: usize,
+    covariance_core: usize,
+) -> Result<(Variant, Variant)> {
+    use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
+    let mut sc = Scenario::new(nodes)?;
+    let config = {
+        let mut c = Config::default();
+        c.rod.nodes = nodes;
+        c
+    };
+    let settings = FilterSettings {
+        measurement_variance: sc.r,
+        process_noise: (0.0, 0.0),
+        initial_std: [1e-6, 1e-6, 0.3, 1.0],
+        gain_delay: 1,
+        gain_every: every,
+        covariance_steps: CovarianceSteps::FewestStable,
+        covariance_core: Some(covariance_core),
+    };
+    let mut ekf = Ekf::new(&config, sc.plant.state().clone(), settings)
+        .map_err(|e| anyhow!("pipelined filter: {e}"))?;
+    let mut sensor =
+        rodloop_plant::sensor::PositionSensor::new(sc.r, 7).map_err(|e| anyhow!("sensor: {e}"))?;
+    let mut y = vec![V3::zeros(); nodes];
+    let mut ticks = histogram()?;
+    let warm = 200;
+    for k in 0..steps + warm {
+        sensor.measure(sc.plant.state(), &mut y);
+        let began = Instant::now();
+        ekf.update(&y).map_err(cov_err)?;
+        ekf.predict(&sc.u);
+        if k >= warm {
+            ticks.saturating_record(nanos(began.elapsed()));
+        }
+        sc.advance();
+    }
+    let mut cycles = histogram()?;
+    if let Some(h) = ekf.riccati_steps() {
+        for v in h.iter_recorded() {
+            cycles.saturating_record_n(v.value_iterated_to() / every as u64, v.count_at_value());
+        }
+    }
+    let m = nodes - 1;
+    let flops = (predict_flops(m, sc.fewest * every as u32) + update_flops(m)) / every as f64;
+    Ok((
+        variant(
+            &format!("multirate-k{every}-covariance-thread"),
+            nodes,
+            2,
+            cycles,
+            flops,
+            None,
+        ),
+        variant(
+            &format!("multirate-k{every}-pipelined-tick"),
+            nodes,
+            2,
+            ticks,
+            flops,
+            None,
+        ),
+    ))
+}
+
 /// Single-core dense matmul rate (faer, Par::Seq), best of several 512³ products.
 pub fn peak_gflops() -> f64 {
     let n = 512;
@@ -345,11 +419,13 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
     if args.every.iter().any(|&k| k < 1) {
         bail!("--every takes refresh intervals ≥ 1 ticks");
     }
-    if args.core >= pinning::cpus() || !pinning::pin_to(args.core) {
+    // counted before pinning: a pinned thread sees one CPU
+    let cpus = pinning::cpus();
+    if args.core >= cpus || !pinning::pin_to(args.core) {
         bail!(
             "--core {} is not a CPU of this machine; accepted: 0 to {}",
             args.core,
-            pinning::cpus().saturating_sub(1)
+            cpus.saturating_sub(1)
         );
     }
     let peak = peak_gflops();
@@ -368,6 +444,15 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
             variants.push(structured(&name, nodes, steps, k, false).context("multi-rate")?);
             let name = format!("multirate-k{k}-fewest-substeps");
             variants.push(structured(&name, nodes, steps, k, true).context("multi-rate")?);
+        }
+        if cpus >= 2 {
+            let other = usize::from(args.core == 0);
+            for &k in &args.every {
+                let (thread, tick) =
+                    pipelined(nodes, steps, k, other).context("pipelined multi-rate")?;
+                variants.push(thread);
+                variants.push(tick);
+            }
         }
         let naive_steps = (steps / 20).max(5);
         variants.push(naive(nodes, naive_steps).context("naive")?);

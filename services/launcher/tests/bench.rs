@@ -62,6 +62,18 @@ fn bench_riccati_reports_every_variant_against_the_measured_peak() {
     // the structured step allocates nothing per tick (the counting allocator is installed)
     assert_eq!(exact["allocations_per_tick"].as_f64(), Some(0.0));
     assert_eq!(multi["allocations_per_tick"].as_f64(), Some(0.0));
+    // the same form on two cores, as the estimator runs it: the covariance thread's cycles and
+    // the state thread's ticks, each the work of the one-core multi-rate form per tick
+    let one_core = named("multirate-k2-fewest-substeps");
+    for part in [
+        "multirate-k2-covariance-thread",
+        "multirate-k2-pipelined-tick",
+    ] {
+        let v = named(part);
+        assert_eq!(v["cores"], 2, "{part}");
+        assert!(v["p50_us"].as_f64().expect("p50") > 0.0, "{part}");
+        assert_eq!(v["mflop"], one_core["mflop"], "{part}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
