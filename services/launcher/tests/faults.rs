@@ -288,8 +288,11 @@ fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
         signal(pid, libc::SIGSTOP);
         let (code, err) = finish(child);
         assert_eq!(code, Some(1), "{role}: {err}");
+        // the driver publishes two blocks a tick: a stop can land between its Measurement and
+        // its Truth (seen once in CI), and then the Truth is the block that does not come
+        let missing = |b: &str| err.contains(&format!("the {label} published no {b} of tick"));
         assert!(
-            err.contains(&format!("the {label} published no {block} of tick"))
+            (missing(block) || (label == "driver" && missing("Truth")))
                 && err.contains("within 200 ms"),
             "{role}: {err}"
         );
