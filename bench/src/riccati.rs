@@ -84,15 +84,20 @@ struct Scenario {
     u: AppliedLoads,
     lin: Linearization,
     tick: u64,
-    dt: f64,
+    /// The scenario's configuration (the rod of `nodes` nodes, the paper's dt and sensor).
+    config: Config,
     h: f64,
     substeps: u32,
     /// The fewest sub-steps with h < 2/ω_max (the estimator's default covariance transition).
     fewest: u32,
-    r: f64,
 }
 
 impl Scenario {
+    /// The measurement noise variance (R = rI).
+    fn r(&self) -> f64 {
+        self.config.sensor.noise_cov
+    }
+
     fn new(nodes: usize) -> Result<Scenario> {
         let mut config = Config::default();
         config.rod.nodes = nodes;
@@ -109,18 +114,17 @@ impl Scenario {
             u: AppliedLoads::zeros(nodes),
             lin: Linearization::new(nodes),
             tick: 0,
-            dt: config.sim.dt,
             h,
             substeps,
             fewest: (config.sim.dt / plant.bound().h_limit).floor() as u32 + 1,
-            r: config.sensor.noise_cov,
+            config,
             plant,
         })
     }
 
     /// Advances the plant one tick (untimed) and linearizes at its new state.
     fn advance(&mut self) {
-        let t = self.tick as f64 * self.dt;
+        let t = self.tick as f64 * self.config.sim.dt;
         let amp = 2.0 * (2.0 * std::f64::consts::PI * 1.5 * t).sin();
         let model = self.plant.model().clone();
         for i in 1..model.grid.nodes {
@@ -185,7 +189,7 @@ fn warmed_covariance(sc: &mut Scenario) -> Result<Covariance> {
     for _ in 0..200 {
         sc.advance();
         cov.predict(&sc.lin, sc.h, sc.substeps, (1e-4, 1e-4));
-        cov.factor(sc.r).map_err(cov_err)?;
+        cov.factor(sc.r()).map_err(cov_err)?;
         cov.downdate();
     }
     Ok(cov)
@@ -209,7 +213,7 @@ fn structured(
     let mut sc = Scenario::new(nodes)?;
     let mut cov = warmed_covariance(&mut sc)?;
     let substeps = if fewest { sc.fewest } else { sc.substeps };
-    let h = sc.dt / substeps as f64;
+    let h = sc.config.sim.dt / substeps as f64;
     let mut hist = histogram()?;
     let a0 = alloc_count::thread_allocations();
     let cycles = steps.div_ceil(every);
@@ -218,7 +222,7 @@ fn structured(
         let began = Instant::now();
         linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
         cov.predict(&sc.lin, h, substeps * every as u32, (1e-4, 1e-4));
-        cov.factor(sc.r).map_err(cov_err)?;
+        cov.factor(sc.r()).map_err(cov_err)?;
         cov.downdate();
         let took = began.elapsed();
         for _ in 1..every {
@@ -290,7 +294,7 @@ fn naive(nodes: usize, steps: usize) -> Result<Variant> {
         p = &fd * &p * fd.transpose();
         let pct = DMatrix::from_fn(n, m3, |i, j| p[(i, pos(j))]);
         let s =
-            DMatrix::from_fn(m3, m3, |i, j| pct[(pos(i), j)]) + DMatrix::identity(m3, m3) * sc.r;
+            DMatrix::from_fn(m3, m3, |i, j| pct[(pos(i), j)]) + DMatrix::identity(m3, m3) * sc.r();
         let chol = s
             .cholesky()
             .ok_or_else(|| anyhow!("naive step: S not positive definite"))?;
@@ -324,13 +328,8 @@ fn pipelined(
 ) -> Result<(Variant, Variant)> {
     use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
     let mut sc = Scenario::new(nodes)?;
-    let config = {
-        let mut c = Config::default();
-        c.rod.nodes = nodes;
-        c
-    };
     let settings = FilterSettings {
-        measurement_variance: sc.r,
+        measurement_variance: sc.r(),
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
         gain_delay: 1,
@@ -338,10 +337,10 @@ fn pipelined(
         covariance_steps: CovarianceSteps::FewestStable,
         covariance_core: Some(covariance_core),
     };
-    let mut ekf = Ekf::new(&config, sc.plant.state().clone(), settings)
+    let mut ekf = Ekf::new(&sc.config, sc.plant.state().clone(), settings)
         .map_err(|e| anyhow!("pipelined filter: {e}"))?;
-    let mut sensor =
-        rodloop_plant::sensor::PositionSensor::new(sc.r, 7).map_err(|e| anyhow!("sensor: {e}"))?;
+    let mut sensor = rodloop_plant::sensor::PositionSensor::new(sc.r(), 7)
+        .map_err(|e| anyhow!("sensor: {e}"))?;
     let mut y = vec![V3::zeros(); nodes];
     let mut ticks = histogram()?;
     let warm = 200;

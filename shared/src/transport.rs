@@ -420,11 +420,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             if let Some(nap) = self.nap {
                 std::thread::sleep(nap);
                 // the wake-ups that came meanwhile are taken, not waited for
-                match self.listener.try_wait(|_| {}) {
-                    Ok(_) => {}
-                    Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
-                    Err(e) => return Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
-                }
+                self.take_wakeups()?;
                 waited = start.elapsed() >= WAIT_SLICE;
                 continue;
             }
@@ -441,11 +437,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             };
             // SAFETY: poll reads and writes the one pollfd it is given.
             let r = unsafe { libc::poll(&mut ready, 1, WAIT_SLICE.as_millis() as libc::c_int) };
-            match self.listener.try_wait(|_| {}) {
-                Ok(_) => {}
-                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
-            }
+            self.take_wakeups()?;
             // a signal (the launcher's SIGTERM, a debugger attaching) only ends the wait
             // early: the checks above decide at once what it means
             waited = r < 0 || start.elapsed() >= WAIT_SLICE;
@@ -454,6 +446,15 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
 }
 
 impl<B: Block + std::fmt::Debug> Receiver<B> {
+    /// Takes the event's pending wake-ups without waiting (a signal that interrupts it is not
+    /// an error: the caller's checks decide what it means).
+    fn take_wakeups(&self) -> Result<(), TransportError> {
+        match self.listener.try_wait(|_| {}) {
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
+        }
+    }
+
     /// The block of tick `tick` if it has arrived (no wait): for taking what is left after a
     /// peer is lost.
     pub fn try_next(&self, tick: u64) -> Result<Option<Sample<Ipc, B, ()>>, TransportError> {

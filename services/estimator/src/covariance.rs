@@ -284,8 +284,8 @@ pub struct Covariance {
 
 /// What a Kalman correction needs of the covariance at one tick: W = P⁻Cᵀ and the Cholesky
 /// factor L of S = C P⁻ Cᵀ + R, so that δx = K ν = W S⁻¹ ν = W L⁻ᵀ L⁻¹ ν. Owned by the
-/// covariance (which factors into it) and, copied, by whoever applies a gain computed elsewhere
-/// (the state thread of a pipelined filter).
+/// covariance (which factors into it) and, handed over by [`Covariance::swap_gain`], by
+/// whoever applies a gain computed elsewhere (the state thread of a pipelined filter).
 #[derive(Clone)]
 pub struct Gain {
     pub w: Mat<f64>,
@@ -303,12 +303,6 @@ impl Gain {
             z: Mat::zeros(m3, 1),
             dx: Mat::zeros(n, 1),
         }
-    }
-
-    /// Copies `other`'s W and L (no allocation: same sizes).
-    pub fn copy_from(&mut self, other: &Gain) {
-        self.w.copy_from(&other.w);
-        self.l.copy_from(&other.l);
     }
 
     /// δx = W L⁻ᵀ L⁻¹ ν for the position innovations `innovation[3a + k]` = y − p̂.

@@ -187,8 +187,8 @@ impl Ekf {
             None => {
                 // a refresh tick: the gain of P⁻_k, kept for the ticks up to the next refresh
                 if self.tick.is_multiple_of(every) {
-                    let g = self.cov.factor(self.settings.measurement_variance)?;
-                    self.gain.copy_from(g);
+                    self.cov.factor(self.settings.measurement_variance)?;
+                    self.cov.swap_gain(&mut self.gain);
                     self.cov.downdate();
                 }
                 let dx = self.gain.correction(&self.innovation);

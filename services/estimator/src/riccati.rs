@@ -102,8 +102,8 @@ impl Riccati {
         };
         let r = settings.measurement_variance;
         match cov.factor(r) {
-            Ok(g) => {
-                slots.gains[0].copy_from(g);
+            Ok(_) => {
+                cov.swap_gain(&mut slots.gains[0]);
                 slots.made = 1;
                 cov.downdate();
             }

@@ -223,6 +223,17 @@ fn transport(e: TransportError) -> RunError {
     RunError::Process(e.to_string())
 }
 
+/// The recorder's subscription to `topic`: taken in batches, a nap of [`RECORDER_NAP`] apart
+/// (`Receiver::with_naps`).
+fn recording<B: rodloop_shared::blocks::Block + std::fmt::Debug>(
+    topic: &transport::Topic<B>,
+) -> Result<Receiver<B>, RunError> {
+    Ok(topic
+        .subscriber()
+        .map_err(transport)?
+        .with_naps(RECORDER_NAP))
+}
+
 pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
     rodloop_launcher::process::catch_termination();
@@ -296,41 +307,16 @@ fn run_with_prefix(
         // subscribe before any role starts, so the startup barriers count the recorder; it
         // takes the blocks in batches, a millisecond apart (`Receiver::with_naps`)
         let ports = Ports {
-            measurements: topics
-                .measurement
-                .subscriber()
-                .map_err(transport)?
-                .with_naps(RECORDER_NAP),
-            truths: match config.services.truth {
-                true => Some(
-                    topics
-                        .truth
-                        .subscriber()
-                        .map_err(transport)?
-                        .with_naps(RECORDER_NAP),
-                ),
-                false => None,
-            },
-            estimates: match estimating {
-                true => Some(
-                    topics
-                        .estimate
-                        .subscriber()
-                        .map_err(transport)?
-                        .with_naps(RECORDER_NAP),
-                ),
-                false => None,
-            },
-            commands: match controlling {
-                true => Some(
-                    topics
-                        .command
-                        .subscriber()
-                        .map_err(transport)?
-                        .with_naps(RECORDER_NAP),
-                ),
-                false => None,
-            },
+            measurements: recording(&topics.measurement)?,
+            truths: (config.services.truth)
+                .then(|| recording(&topics.truth))
+                .transpose()?,
+            estimates: estimating
+                .then(|| recording(&topics.estimate))
+                .transpose()?,
+            commands: controlling
+                .then(|| recording(&topics.command))
+                .transpose()?,
         };
         // the critical path on core 0 (driver, estimator's update, controller)
         let driver = match config.services.driver.as_str() {

@@ -198,8 +198,6 @@ pub struct Recorder {
     /// The state the tracking, the tip, the energies and the figures are taken of: the truth,
     /// or, from a driver without it (`services.truth = false`), the estimate.
     truth: RodState,
-    /// Whether the run has Truth blocks (`services.truth`).
-    has_truth: bool,
     estimate: RodState,
     tip: Staged,
     errors: Staged,
@@ -270,7 +268,6 @@ impl Recorder {
             tr: trajectory(config),
             tracker,
             truth: state.clone(),
-            has_truth: config.services.truth,
             estimate: state,
             model,
             tip,
@@ -348,7 +345,7 @@ impl Recorder {
             self.initial = tracking;
         }
         self.last = tracking;
-        if t >= SETTLED_AFTER_S && self.has_truth {
+        if t >= SETTLED_AFTER_S && self.config.services.truth {
             max_errors(&mut self.max_estimation, &estimation);
         }
         writeln!(
@@ -460,7 +457,7 @@ impl Recorder {
             &out.join("errors.svg"),
             &self.series,
             controller,
-            estimator && self.has_truth,
+            estimator && self.config.services.truth,
             stopped.as_deref(),
         )
         .map_err(|reason| RunError::Output {
@@ -497,11 +494,11 @@ impl Recorder {
             "roles": { "controller": controller, "estimator": estimator },
             "initial_tracking_error": sup_json(&self.initial),
             "final_tracking_error": sup_json(&self.last),
-            "max_estimation_error": match self.has_truth {
+            "max_estimation_error": match self.config.services.truth {
                 true => sup_json(&self.max_estimation),
                 false => serde_json::Value::Null,
             },
-            "reference": match self.has_truth {
+            "reference": match self.config.services.truth {
                 true => "truth",
                 false => "estimate: the driver has no Truth (services.truth = false), so tracking, tip and energies are the estimate's",
             },

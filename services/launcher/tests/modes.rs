@@ -28,6 +28,27 @@ fn run(out: &Path, args: &[&str]) -> serde_json::Value {
     serde_json::from_str(&text).expect("JSON")
 }
 
+/// `rodloop run ARGS --out OUT` for a run that is to fail: its exit code and stderr.
+fn run_failing(out: &Path, args: &[&str]) -> (Option<i32>, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .arg("run")
+        .args(args)
+        .args(["--out", out.to_str().expect("utf-8")])
+        .output()
+        .expect("rodloop starts");
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The loop's own blocks (all but Truth) of two runs are the same, bit for bit.
+fn same_loop(a: &serde_json::Value, b: &serde_json::Value) {
+    for topic in ["measurement", "estimate", "command"] {
+        assert_eq!(a["digests"][topic], b["digests"][topic], "{topic}");
+    }
+}
+
 #[test]
 fn multi_equals_single_equals_multi_again() {
     let dir = scratch("det");
@@ -111,9 +132,9 @@ fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let dir = scratch("fail");
     // the filter cannot survive this swing (README, "where the estimator's limits are"): the
     // estimator process fails mid-run and the launcher reports its line
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args([
-            "run",
+    let (code, err) = run_failing(
+        &dir,
+        &[
             "--set",
             "control.amplitude=2",
             "--set",
@@ -122,13 +143,9 @@ fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
             "control.phase=0",
             "--set",
             "sim.duration=0.5",
-            "--out",
-            dir.to_str().expect("utf-8"),
-        ])
-        .output()
-        .expect("rodloop starts");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
+        ],
+    );
+    assert_eq!(code, Some(1), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(err.contains("estimator: error: tick"), "{err}");
     assert!(
@@ -198,24 +215,14 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     ];
     args.extend(short);
     let b = run(&dir.join("b"), &args);
-    for topic in ["measurement", "estimate", "command"] {
-        assert_eq!(a["digests"][topic], b["digests"][topic], "{topic}");
-    }
+    same_loop(&a, &b);
     // a record too short for the run is refused in one line
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args([
-            "run",
-            "--set",
-            "services.driver=replay",
-            "--set",
-            replay_set.as_str(),
-        ])
-        .args(["--set", "sim.duration=0.2", "--out"])
-        .arg(dir.join("c"))
-        .output()
-        .expect("rodloop starts");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
+    let replay_only = &args[..4];
+    let (code, err) = run_failing(
+        &dir.join("c"),
+        &[replay_only, &["--set", "sim.duration=0.2"]].concat(),
+    );
+    assert_eq!(code, Some(1), "{err}");
     assert!(
         err.contains("holds ticks 0 to 500; this run needs 1001"),
         "{err}"
@@ -277,9 +284,7 @@ fn a_driver_without_truth_gives_the_same_loop_and_a_record_without_truth() {
         multi["digest"], single["digest"],
         "multi == single without Truth"
     );
-    for topic in ["measurement", "estimate", "command"] {
-        assert_eq!(with["digests"][topic], multi["digests"][topic], "{topic}");
-    }
+    same_loop(&with, &multi);
     assert_eq!(multi["digests"]["truth"]["blocks"], 0);
     assert!(multi["max_estimation_error"].is_null());
     assert!(multi["reference"]
@@ -331,27 +336,10 @@ fn a_driver_without_truth_gives_the_same_loop_and_a_record_without_truth() {
     ];
     replay.extend(args.iter().copied());
     let replayed = run(&dir.join("replayed"), &replay);
-    for topic in ["measurement", "estimate", "command"] {
-        assert_eq!(
-            multi["digests"][topic], replayed["digests"][topic],
-            "{topic}"
-        );
-    }
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args([
-            "run",
-            "--set",
-            "services.driver=replay",
-            "--set",
-            replay_set.as_str(),
-        ])
-        .args(short)
-        .arg("--out")
-        .arg(dir.join("refused"))
-        .output()
-        .expect("rodloop starts");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
+    same_loop(&multi, &replayed);
+    // the same record with services.truth left true is refused in one line
+    let (code, err) = run_failing(&dir.join("refused"), &[&replay[..4], &short[..]].concat());
+    assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("holds no Truth"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
