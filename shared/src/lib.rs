@@ -4,6 +4,7 @@ pub mod blocks;
 pub mod config;
 pub mod cosserat;
 pub mod dual;
+pub mod dynamics;
 pub mod guard;
 pub mod lanes;
 pub mod rod_state;

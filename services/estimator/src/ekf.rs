@@ -6,9 +6,9 @@
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::linearization::{linearize, Linearization};
 use crate::riccati::Riccati;
-use rodloop_plant::simulator::{Simulator, StepBound};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
+use rodloop_shared::dynamics::{Simulator, StepBound};
 use rodloop_shared::so3;
 
 /// x̂ ⊕ δx: positions and velocities add, rotations multiply, R̂ ← R̂ exp(δη^) (paper, appendix).

@@ -98,7 +98,7 @@ impl Riccati {
             made: 0,
             failed: None,
             stop: false,
-            steps: hdrhistogram::Histogram::new_with_bounds(1, 100_000_000_000, 3).ok(),
+            steps: rodloop_telemetry::hgrm::latency_histogram().ok(),
         };
         let r = settings.measurement_variance;
         match cov.factor(r) {
@@ -118,7 +118,7 @@ impl Riccati {
             .name("riccati".into())
             .spawn(move || {
                 if let Some(id) = core {
-                    let _ = core_affinity::set_for_current(core_affinity::CoreId { id });
+                    let _ = rodloop_telemetry::pinning::pin_to(id);
                 }
                 ordinary_scheduling();
                 let mut lin = Linearization::new(n);

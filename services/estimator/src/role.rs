@@ -4,10 +4,10 @@
 
 use crate::covariance::CovarianceError;
 use crate::ekf::{CovarianceSteps, Ekf, FilterSettings};
-use rodloop_plant::simulator::Simulator;
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
+use rodloop_shared::dynamics::Simulator;
 use rodloop_shared::guard::{Guard, Verdict};
 
 /// The filter settings a configuration asks for.
@@ -35,7 +35,7 @@ pub fn settings(config: &Config) -> FilterSettings {
 /// Checks what the estimator of `config` would refuse, without starting it (the launcher asks
 /// before anything is written or spawned).
 pub fn check(config: &Config) -> Result<(), ConfigError> {
-    let bound = rodloop_plant::simulator::step_bound(
+    let bound = rodloop_shared::dynamics::step_bound(
         &rodloop_shared::cosserat::RodModel::new(&config.rod),
         config.sim.dt,
         config.sim.max_substeps,

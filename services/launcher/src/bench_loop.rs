@@ -12,10 +12,10 @@
 //!    `--realtime`).
 
 use crate::multi;
-use rodloop_bench::hgrm::{latency_histogram, nanos, write_hgrm};
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
 use rodloop_shared::transport::{self, node, Receiver, Topic, Topics};
+use rodloop_telemetry::hgrm::{latency_histogram, nanos, write_hgrm};
 use std::io::{Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -127,7 +127,7 @@ fn bytes_of_mut<T>(b: &mut T) -> &mut [u8] {
 
 /// The far end of one hop, or a middle peer of the ring: receive block k, send the next one.
 pub fn peer(a: &PeerArgs) -> Result<(), String> {
-    rodloop_launcher::process::pin(Some(a.core));
+    crate::process::pin(Some(a.core));
     match a.transport {
         Transport::Ipc => {
             let node = node(&a.prefix, a.role.name())?;
@@ -145,7 +145,7 @@ pub fn peer(a: &PeerArgs) -> Result<(), String> {
                     forward(topics.estimate.subscriber()?, &topics.command, a.count)?
                 }
             }
-            rodloop_launcher::process::linger();
+            crate::process::linger();
             Ok(())
         }
         Transport::Uds => {
@@ -264,7 +264,7 @@ fn round_trips(
     let dir = std::env::temp_dir().join(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    rodloop_launcher::process::pin(Some(core));
+    crate::process::pin(Some(core));
     let warm = count / 10;
     let total = count + warm;
     let mut h = latency_histogram()?;
@@ -466,7 +466,7 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
     let hog = (!args.no_hog).then(|| {
         let done = done.clone();
         std::thread::spawn(move || {
-            rodloop_launcher::process::pin(Some(hog_core));
+            crate::process::pin(Some(hog_core));
             let mut x = 1.0f64;
             while !done.load(std::sync::atomic::Ordering::Relaxed) {
                 for _ in 0..10_000 {

@@ -5,8 +5,8 @@
 //! as `--mode single`.
 
 use crate::closed_loop::progress;
+use crate::process::{deadline, EXIT_STOPPED};
 use crate::record::Recorder;
-use rodloop_launcher::process::{deadline, EXIT_STOPPED};
 use rodloop_plant::scenario::{RunError, RunReport};
 use rodloop_shared::blocks::{Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::Config;
@@ -236,7 +236,7 @@ fn recording<B: rodloop_shared::blocks::Block + std::fmt::Debug>(
 
 pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
-    rodloop_launcher::process::catch_termination();
+    crate::process::catch_termination();
     // what runs killed before their end left in /dev/shm and /tmp/iceoryx2
     let stale = transport::remove_stale_runs();
     let prefix = run_prefix();
@@ -301,7 +301,7 @@ fn run_with_prefix(
             Some(c) if c != critical => critical,
             _ => usize::from(critical == 0),
         };
-        rodloop_launcher::process::pin(Some(recorder_core));
+        crate::process::pin(Some(recorder_core));
         let node = transport::node(prefix, "launcher").map_err(transport)?;
         let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
         // subscribe before any role starts, so the startup barriers count the recorder; it
@@ -360,25 +360,17 @@ fn run_with_prefix(
     let noticed: std::cell::Cell<Option<u64>> = std::cell::Cell::new(None);
     let note = |c: Culprit| {
         let line = c.line.clone();
-        noticed.set(
-            noticed
-                .get()
-                .or(Some(rodloop_launcher::process::monotonic_ns())),
-        );
+        noticed.set(noticed.get().or(Some(crate::process::monotonic_ns())));
         *culprit.borrow_mut() = Some(c);
         line
     };
     let interrupted = || {
-        rodloop_launcher::process::terminated()
+        crate::process::terminated()
             .then(|| "the run was interrupted (SIGINT or SIGTERM)".to_string())
     };
     let stop = || {
         if let Some(why) = interrupted() {
-            noticed.set(
-                noticed
-                    .get()
-                    .or(Some(rodloop_launcher::process::monotonic_ns())),
-            );
+            noticed.set(noticed.get().or(Some(crate::process::monotonic_ns())));
             return Some(why);
         }
         let c = peers.borrow_mut().culprit()?;
@@ -512,9 +504,7 @@ fn run_with_prefix(
         (None, Some(line)) => (ticks, TransportError::Protocol(line)),
     };
     // the loop broke at tick k: who broke it
-    let noticed = noticed
-        .get()
-        .unwrap_or_else(rodloop_launcher::process::monotonic_ns);
+    let noticed = noticed.get().unwrap_or_else(crate::process::monotonic_ns);
     let culprit = match error {
         TransportError::Stopped(why) => culprit.into_inner().unwrap_or(Culprit {
             role: "launcher",

@@ -3,11 +3,11 @@
 
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
-use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::guard::{Guard, Verdict};
 use rodloop_shared::transport::{node, subscribers, Ipc, TopicName, Topics, TransportError};
+use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 use std::cell::Cell;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -220,7 +220,7 @@ impl ProcessArgs {
 /// cores of the current mask, API-NOTES.md).
 pub fn pin(core: Option<usize>) {
     if let Some(id) = core {
-        let _ = core_affinity::set_for_current(core_affinity::CoreId { id });
+        let _ = rodloop_telemetry::pinning::pin_to(id);
     }
 }
 
@@ -274,7 +274,7 @@ pub fn write_histogram(
     let mut w = std::io::BufWriter::new(
         std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?,
     );
-    rodloop_bench::hgrm::write_hgrm(h, &mut w)
+    rodloop_telemetry::hgrm::write_hgrm(h, &mut w)
         .and_then(|()| std::io::Write::flush(&mut w))
         .map_err(|e| format!("{}: {e}", path.display()))
 }

@@ -4,4 +4,8 @@ pub mod cli;
 pub mod driver;
 pub mod scenario;
 pub mod sensor;
-pub mod simulator;
+
+/// The discrete Cosserat dynamics the plant integrates live in the contract
+/// (`rodloop_shared::dynamics`), because the estimator propagates its mean with the same step;
+/// the plant owns the simulator as a driver ([`driver`]) and the sensor ([`sensor`]).
+pub use rodloop_shared::dynamics as simulator;

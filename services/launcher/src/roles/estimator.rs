@@ -4,9 +4,9 @@ use crate::process::{
     deadline, exit_with, linger, write_histogram, write_report, Ended, Lifeline, ProcessArgs,
     STARTUP_TIMEOUT,
 };
-use rodloop_bench::hgrm::{latency_histogram, nanos, percentiles_us};
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
+use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 
 use std::time::{Duration, Instant};
 

@@ -1,5 +1,6 @@
-//! The plant: time integration of the discrete Cosserat rod (paper eq. (9), operators in
-//! `rodloop_shared::cosserat`) with a clamped base p(0) = p₀, R(0) = R₀ and a free tip.
+//! The discrete Cosserat dynamics both the plant and the estimator integrate (the plant its
+//! rod, the estimator its mean): time integration of the discrete rod (paper eq. (9), operators
+//! in `crate::cosserat`) with a clamped base p(0) = p₀, R(0) = R₀ and a free tip.
 //!
 //! ## Integrator
 //! Symplectic kick–drift–kick (Störmer–Verlet) on SE(3)ᴺ, sub-stepped inside the control tick:
@@ -29,14 +30,14 @@
 //! [`STABILITY_SAFETY`]·2/ω_max; a dt that would need more than `sim.max_substeps` is refused
 //! before the run.
 
-use rodloop_shared::config::{Config, ConfigError};
-pub use rodloop_shared::cosserat::AppliedLoads;
-use rodloop_shared::cosserat::{
+use crate::config::{Config, ConfigError};
+pub use crate::cosserat::AppliedLoads;
+use crate::cosserat::{
     edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, M3, V3,
 };
-use rodloop_shared::lanes::{diff_of_products, dot3, Lane};
-use rodloop_shared::rod_state::RodState;
-use rodloop_shared::so3;
+use crate::lanes::{diff_of_products, dot3, Lane};
+use crate::rod_state::RodState;
+use crate::so3;
 
 /// Fraction of the leapfrog limit 2/ω_max a sub-step may use. The design notes found 2, 3 and 6
 /// sub-steps of dt = 2e-4 robust at 21, 41 and 81 nodes (49–65 % of the limit) from a bent and
@@ -317,7 +318,7 @@ impl Simulator {
             inv_inertia: std::array::from_fn(|k| &self.inv_inertia[k][1..n]),
         };
         let mut io = NodeIo::free_nodes(&mut self.state);
-        rodloop_shared::over_lanes!(m, |i, T| node_kernel::<T>(&c, &inp, &mut io, i));
+        crate::over_lanes!(m, |i, T| node_kernel::<T>(&c, &inp, &mut io, i));
     }
 }
 
