@@ -11,7 +11,7 @@
 //!    tick period, critical path and Riccati step on the second core (lockstep unless
 //!    `--realtime`).
 
-use crate::multi;
+use crate::supervisor;
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
 use rodloop_shared::transport::{self, node, Receiver, Topic, Topics};
@@ -381,7 +381,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     config.sim.duration = args.seconds;
     config.validate().map_err(|e| e.to_string())?;
     let loop_dir = args.out.join("run");
-    multi::run(&config, &loop_dir, args.realtime).map_err(|e| e.to_string())?;
+    supervisor::run(&config, &loop_dir, args.realtime).map_err(|e| e.to_string())?;
     let s: serde_json::Value = std::fs::read_to_string(loop_dir.join("summary.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -409,7 +409,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
             "wall_time_s": s["wall_time_s"],
         },
     });
-    crate::figures::latency_svg(
+    crate::record::figures::latency_svg(
         &args.out.join("loop.svg"),
         &[
             ("one hop, iceoryx2", &hop_ipc, 0.5),
@@ -475,7 +475,7 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
             }
         })
     });
-    let result = multi::run(&config, &args.out, true);
+    let result = supervisor::run(&config, &args.out, true);
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(h) = hog {
         let _ = h.join();

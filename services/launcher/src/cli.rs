@@ -1,6 +1,6 @@
 //! `rodloop`'s command line: `run` executes the configured scenario, `role` is one process of a
 //! multi-process run, `bench` measures.
-use crate::{bench_loop, closed_loop, multi};
+use crate::{bench_loop, closed_loop, supervisor};
 use clap::{Parser, Subcommand};
 use rodloop_bench::riccati::RiccatiBenchArgs;
 use rodloop_bench::sim::SimBenchArgs;
@@ -108,9 +108,9 @@ pub fn main() -> i32 {
     let cli = Cli::parse();
     let code = match cli.command {
         Cmd::Run(args) => match (args.mode, args.realtime) {
-            (Mode::Multi, realtime) => {
-                execute_with(&args.run, &|config, out| multi::run(config, out, realtime))
-            }
+            (Mode::Multi, realtime) => execute_with(&args.run, &|config, out| {
+                supervisor::run(config, out, realtime)
+            }),
             (Mode::Single, false) => execute_with(&args.run, &closed_loop::run),
             (Mode::Single, true) => {
                 eprintln!("rodloop: error: --realtime needs --mode multi (the driver process is the clock)");

@@ -4,8 +4,15 @@
 pub mod bench_loop;
 pub mod cli;
 pub mod closed_loop;
-pub mod figures;
-pub mod multi;
+pub mod driving;
 pub mod process;
 pub mod record;
 pub mod roles;
+pub mod supervisor;
+
+// Counting allocations costs one relaxed atomic add per allocation; it lets `bench` prove that
+// the hot loop allocates nothing. It is the allocator of every executable built on this library
+// (`rodloop`, and the end-to-end tests' copy of it in `tests/`).
+#[global_allocator]
+static ALLOCATOR: rodloop_telemetry::alloc_count::CountingAllocator =
+    rodloop_telemetry::alloc_count::CountingAllocator;

@@ -1,6 +1,7 @@
 //! The plant process: the simulator as the run's driver and clock. Each tick it publishes
 //! Measurement_k and Truth_k, then waits for Command_k (when the run has a controller) and steps.
-use crate::process::{drive, exit_with, Driver, Ended, ProcessArgs};
+use crate::driving::{drive, Driver};
+use crate::process::{exit_with, Ended, ProcessArgs};
 use rodloop_plant::driver::SimDriver;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 

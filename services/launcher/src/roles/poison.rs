@@ -4,7 +4,8 @@
 //! not a number, an infinite one, a node 50 m away, and `+`: that tick and every one after it).
 //! The rest of the driver contract is the plant's, so the estimator and controller meet exactly
 //! what a broken sensor would give them.
-use crate::process::{drive, exit_with, Driver, Ended, ProcessArgs};
+use crate::driving::{drive, Driver};
+use crate::process::{exit_with, Ended, ProcessArgs};
 use rodloop_plant::driver::SimDriver;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 

@@ -1,7 +1,8 @@
 //! The replay driver process: plays the measurements (and truth) of a recorded run
 //! (`services.record`) back tick by tick and consumes the commands, so an estimator and a
 //! controller run against it exactly as against the simulator.
-use crate::process::{drive, exit_with, Driver, Ended, ProcessArgs};
+use crate::driving::{drive, Driver};
+use crate::process::{exit_with, Ended, ProcessArgs};
 use rodloop_replay::Recording;
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 

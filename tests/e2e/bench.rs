@@ -13,7 +13,7 @@ fn scratch(name: &str) -> PathBuf {
 /// Runs `rodloop bench <args> --json DIR/out.json --out DIR` and reads the JSON it wrote.
 fn bench_json(args: &[&str], dir: &std::path::Path) -> serde_json::Value {
     let json = dir.join("out.json");
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("bench")
         .args(args)
         .arg("--json")
@@ -121,7 +121,7 @@ fn bench_bad_input_is_one_line_and_exit_2() {
         vec!["bench", "loop", "--round-trips", "5"],
         vec!["bench", "loop", "--seconds=-1"],
     ] {
-        let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
             .args(&args)
             .output()
             .expect("rodloop starts");

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn rodloop(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rodloop"))
+    Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .args(args)
         .output()
         .expect("rodloop starts")

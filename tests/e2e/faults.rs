@@ -30,7 +30,7 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn start(out: &Path, sets: &[String]) -> Child {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_rodloop"));
+    let mut c = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"));
     c.arg("run");
     for s in sets {
         c.args(["--set", s]);
@@ -403,7 +403,7 @@ fn poison_driver(dir: &Path) -> PathBuf {
         &path,
         format!(
             "#!/bin/sh\nexec '{}' role poison \"$@\"\n",
-            env!("CARGO_BIN_EXE_rodloop")
+            env!("CARGO_BIN_EXE_rodloop-e2e")
         ),
     )
     .expect("script");
@@ -413,7 +413,7 @@ fn poison_driver(dir: &Path) -> PathBuf {
 }
 
 fn poisoned_run(out: &Path, driver: &Path, poison: &str, sets: &[&str]) -> (Option<i32>, String) {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_rodloop"));
+    let mut c = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"));
     c.arg("run")
         .env("RODLOOP_POISON", poison)
         .args(["--set", &format!("services.driver={}", driver.display())]);
@@ -503,7 +503,7 @@ fn a_peer_for_another_grid_is_refused_across_processes() {
         &script,
         format!(
             "#!/bin/sh\nshift 2\nexec '{}' role plant --config '{}' \"$@\"\n",
-            env!("CARGO_BIN_EXE_rodloop"),
+            env!("CARGO_BIN_EXE_rodloop-e2e"),
             other.display()
         ),
     )

@@ -13,7 +13,7 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn run(out: &Path, args: &[&str]) -> serde_json::Value {
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("run")
         .args(args)
         .args(["--out", out.to_str().expect("utf-8")])
@@ -30,7 +30,7 @@ fn run(out: &Path, args: &[&str]) -> serde_json::Value {
 
 /// `rodloop run ARGS --out OUT` for a run that is to fail: its exit code and stderr.
 fn run_failing(out: &Path, args: &[&str]) -> (Option<i32>, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("run")
         .args(args)
         .args(["--out", out.to_str().expect("utf-8")])

@@ -10,7 +10,7 @@ use std::process::Command;
 fn the_paper_scenario_converges_with_the_estimator_in_the_loop() {
     let dir = std::env::temp_dir().join(format!("rodloop-paper-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .args(["run", "--out", dir.to_str().expect("utf-8")])
         .output()
         .expect("rodloop starts");

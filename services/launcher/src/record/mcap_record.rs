@@ -1,0 +1,146 @@
+//! `run.mcap` — every block of every topic, as the run goes — and the digests that prove two
+//! runs identical.
+
+use super::TOPICS;
+use rodloop_plant::scenario::RunError;
+use rodloop_shared::config::Config;
+use serde_json::json;
+use std::path::Path;
+
+/// Per-topic digests of every block in tick order, and one over all of them.
+pub struct Digests {
+    hashers: [blake3::Hasher; 4],
+    blocks: [u64; 4],
+}
+
+impl Default for Digests {
+    fn default() -> Self {
+        Digests {
+            hashers: std::array::from_fn(|_| blake3::Hasher::new()),
+            blocks: [0; 4],
+        }
+    }
+}
+
+impl Digests {
+    /// Folds one block's encoding into its topic's digest.
+    pub fn absorb(&mut self, topic: usize, encoded: &[u8]) {
+        self.hashers[topic].update(encoded);
+        self.blocks[topic] += 1;
+    }
+
+    /// (the digest over all topics, per-topic {digest, blocks}).
+    pub fn json(&self) -> (String, serde_json::Value) {
+        let mut all = blake3::Hasher::new();
+        let mut per = serde_json::Map::new();
+        for (k, name) in TOPICS.iter().enumerate() {
+            let d = self.hashers[k].finalize();
+            all.update(d.as_bytes());
+            per.insert(
+                name.to_string(),
+                json!({ "digest": d.to_hex().to_string(), "blocks": self.blocks[k] }),
+            );
+        }
+        (all.finalize().to_hex().to_string(), per.into())
+    }
+}
+
+/// `run.mcap`: one channel per topic holding every block (its encoding, see
+/// [`Block::encode`]) stamped with the block's simulated time, the configuration as metadata;
+/// written as the run goes, so a crashed run leaves everything up to its last closed chunk.
+pub struct RunRecord {
+    writer: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    channels: [u16; 4],
+    sequence: [u32; 4],
+}
+
+/// The message encoding of the record's channels.
+pub const BLOCK_ENCODING: &str = "rodloop-block-v1";
+
+impl RunRecord {
+    pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
+        let path = out.join("run.mcap");
+        let fail = |e: &dyn std::fmt::Display| RunError::Output {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(None)
+            .profile("rodloop")
+            .create(std::io::BufWriter::new(file))
+            .map_err(|e| fail(&e))?;
+        let n = config.rod.nodes;
+        let mut channels = [0u16; 4];
+        let names = [
+            "rodloop::Measurement::v1",
+            "rodloop::Truth::v1",
+            "rodloop::Estimate::v1",
+            "rodloop::Command::v1",
+        ];
+        for (k, topic) in TOPICS.iter().enumerate() {
+            let description = format!(
+                "header (tick u64, time f64, nodes u32, version u32, layout u64), then {} columns \
+                 of {n} f64, little-endian, in the field order of {} (shared/src/blocks.rs)",
+                [3, 18, 24, 12][k],
+                names[k]
+            );
+            let schema = writer
+                .add_schema(names[k], BLOCK_ENCODING, description.as_bytes())
+                .map_err(|e| fail(&e))?;
+            let mut meta = std::collections::BTreeMap::new();
+            meta.insert("nodes".to_string(), n.to_string());
+            meta.insert(
+                "layout".to_string(),
+                format!("{:016x}", rodloop_shared::blocks::layout_hash(n)),
+            );
+            channels[k] = writer
+                .add_channel(schema, &format!("/rodloop/{topic}"), BLOCK_ENCODING, &meta)
+                .map_err(|e| fail(&e))?;
+        }
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert(
+            "toml".to_string(),
+            toml::to_string(config).map_err(|e| fail(&e))?,
+        );
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "config".to_string(),
+                metadata: meta,
+            })
+            .map_err(|e| fail(&e))?;
+        Ok(RunRecord {
+            writer,
+            channels,
+            sequence: [0; 4],
+        })
+    }
+
+    pub(super) fn write(&mut self, topic: usize, time: f64, encoded: &[u8]) -> Result<(), String> {
+        // simulated time in ns: the record of a run is as deterministic as its blocks
+        let t = (time * 1e9).round() as u64;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[topic],
+            sequence: self.sequence[topic],
+            log_time: t,
+            publish_time: t,
+        };
+        self.sequence[topic] = self.sequence[topic].wrapping_add(1);
+        self.writer
+            .write_to_known_channel(&header, encoded)
+            .map_err(|e| format!("run.mcap: {e}"))
+    }
+
+    /// Closes the chunk and hands it to the kernel: a reader gets every block up to here even
+    /// if this process is killed next.
+    pub(super) fn flush(&mut self) -> Result<(), String> {
+        self.writer.flush().map_err(|e| format!("run.mcap: {e}"))
+    }
+
+    pub(super) fn finish(mut self) -> Result<(), String> {
+        self.writer
+            .finish()
+            .map(|_| ())
+            .map_err(|e| format!("run.mcap: {e}"))
+    }
+}
