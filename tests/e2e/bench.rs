@@ -130,3 +130,68 @@ fn bench_bad_input_is_one_line_and_exit_2() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
 }
+
+#[test]
+fn bench_envelope_writes_its_table_json_and_figure_and_refuses_a_row_it_has_not() {
+    let dir = scratch("envelope");
+    // two rows, one seed, a fifth of a second: the outputs, not the envelope (that is
+    // tests/e2e/envelope.rs)
+    let r = bench_json(
+        &[
+            "envelope",
+            "--seeds",
+            "2",
+            "--rows",
+            "1,6",
+            "--duration",
+            "0.2",
+        ],
+        &dir,
+    );
+    let rows = r.as_array().expect("a list of outcomes");
+    assert_eq!(rows.len(), 4, "2 rows × 2 seeds");
+    let key = |o: &serde_json::Value| (o["row"].as_u64(), o["seed"].as_u64());
+    assert_eq!(
+        rows.iter().map(key).collect::<Vec<_>>(),
+        [
+            (Some(1), Some(1)),
+            (Some(1), Some(2)),
+            (Some(6), Some(1)),
+            (Some(6), Some(2))
+        ]
+    );
+    for o in rows {
+        assert!(o["status"].is_string() && o["ratio_p"].is_number(), "{o}");
+        assert!(o["nees"]["lo"].as_f64() < o["nees"]["hi"].as_f64(), "{o}");
+    }
+    // the seeds differ (their sensor noise), the scenario's start does not
+    assert_ne!(rows[0]["final_tracking"], rows[1]["final_tracking"]);
+    assert_eq!(rows[0]["initial_tracking"], rows[1]["initial_tracking"]);
+    let md = std::fs::read_to_string(dir.join("envelope.md")).expect("envelope.md");
+    assert!(
+        md.contains("| 1 | paper |") && md.contains("| 6 | setpoint"),
+        "{md}"
+    );
+    let svg = std::fs::read_to_string(dir.join("envelope.svg")).expect("envelope.svg");
+    assert!(
+        svg.starts_with("<svg") && svg.contains("setpoint"),
+        "{}",
+        &svg[..200]
+    );
+    for (bad, key) in [
+        (&["--rows", "9"][..], "--rows"),
+        (&["--seeds", "0"][..], "--seeds"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+            .args(["bench", "envelope", "--out"])
+            .arg(dir.join("bad"))
+            .args(bad)
+            .output()
+            .expect("rodloop starts");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains(key), "{err}");
+        assert!(!dir.join("bad").exists(), "nothing written for bad input");
+    }
+}

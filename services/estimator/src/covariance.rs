@@ -455,6 +455,18 @@ impl Covariance {
         out.copy_from(self.other.transpose());
     }
 
+    /// The positions' block of P: `out[(3a + k, 3b + l)]` = cov(δp_a,k, δp_b,l) over the free
+    /// nodes a, b (for consistency tests: the normalized estimation error squared).
+    pub fn position_block(&self, out: &mut [f64]) {
+        let m3 = 3 * self.m;
+        for j in 0..m3 {
+            let pj = Self::position_index(j / 3, j % 3);
+            for i in 0..m3 {
+                out[i + m3 * j] = self.p[(Self::position_index(i / 3, i % 3), pj)];
+            }
+        }
+    }
+
     /// Position rows of the error state, per free node a and axis k.
     fn position_index(a: usize, k: usize) -> usize {
         6 * a + k

@@ -84,6 +84,11 @@ enum BenchCmd {
     /// The real-time loop for `--minutes` (10) with a CPU hog on the other core: deadline
     /// misses, p99.99 latencies and each process's memory growth after the warm-up.
     Soak(bench_loop::SoakArgs),
+    /// The robustness envelope: every scenario of the matrix (uncertain and wrong starts,
+    /// harsher swings, a bent setpoint, other sensor noises) for every seed, single-process:
+    /// converged or not, final tracking error, estimation error, filter consistency (NEES);
+    /// envelope.md, envelope.json and envelope.svg in --out.
+    Envelope(crate::envelope::EnvelopeArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]
     Peer(bench_loop::PeerArgs),
@@ -147,6 +152,19 @@ pub fn main() -> i32 {
                     serde_json::to_string_pretty(report).unwrap_or_default()
                 )
             }),
+            BenchCmd::Envelope(args) => finish(
+                crate::envelope::run(&args).and_then(|outcomes| {
+                    crate::envelope::write(&outcomes, &args.out, args.json.as_deref())?;
+                    Ok(outcomes)
+                }),
+                |outcomes| {
+                    print!("{}", crate::envelope::markdown(outcomes));
+                    println!(
+                        "(envelope.md, envelope.json, envelope.svg in {})",
+                        args.out.display()
+                    );
+                },
+            ),
             BenchCmd::Peer(args) => match bench_loop::peer(&args) {
                 Ok(()) => 0,
                 Err(e) => {

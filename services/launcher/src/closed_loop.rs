@@ -28,74 +28,114 @@ pub fn progress(config: &Config) -> Option<indicatif::ProgressBar> {
     })
 }
 
+/// The three roles of a single-process run and the blocks they exchange, stepped in the order
+/// of the design's tick.
+pub struct SingleLoop {
+    pub driver: SimDriver,
+    pub estimator: Option<EstimatorRole>,
+    pub controller: Option<ControllerRole>,
+    pub m: Box<Measurement>,
+    pub t: Box<Truth>,
+    pub e: Box<Estimate>,
+    pub c: Box<Command>,
+    ticks: u64,
+}
+
+impl SingleLoop {
+    pub fn new(config: &Config) -> Result<SingleLoop, RunError> {
+        if config.estimator.enabled {
+            rodloop_estimator::role::check(config)?;
+        }
+        if config.services.driver != "sim" {
+            return Err(RunError::Config(ConfigError::new(
+                "services.driver",
+                format!(
+                    "= `{}` needs --mode multi (a driver is a process); accepted in --mode single: \"sim\"",
+                    config.services.driver
+                ),
+            )));
+        }
+        Ok(SingleLoop {
+            driver: SimDriver::new(config)?,
+            estimator: match config.estimator.enabled {
+                true => Some(EstimatorRole::new(config)?),
+                false => None,
+            },
+            controller: match config.control.enabled {
+                true => Some(ControllerRole::new(config)?),
+                false => None,
+            },
+            m: boxed::<Measurement>(),
+            t: boxed::<Truth>(),
+            e: boxed::<Estimate>(),
+            c: boxed::<Command>(),
+            ticks: config.ticks(),
+        })
+    }
+
+    /// Whether tick `k` has a command (a controller, and not the last tick).
+    pub fn commanding(&self, k: u64) -> bool {
+        k < self.ticks && self.controller.is_some()
+    }
+
+    /// Tick k's blocks: the driver publishes Measurement_k and Truth_k, the estimator's update
+    /// gives Estimate_k, the controller Command_k.
+    pub fn blocks(&mut self, k: u64) -> Result<(), RunError> {
+        self.driver.measure(&mut self.m);
+        self.driver.truth(&mut self.t);
+        if let Some(est) = self.estimator.as_mut() {
+            est.update(&self.m, &mut self.e)
+                .map_err(|reason| RunError::Role {
+                    role: "estimator",
+                    tick: k,
+                    reason,
+                })?;
+        }
+        if let (Some(ctl), true) = (self.controller.as_mut(), k < self.ticks) {
+            match self.estimator {
+                Some(_) => ctl.command(&self.e, &mut self.c),
+                None => ctl.command_from_truth(&self.t, &mut self.c),
+            }
+            .map_err(|reason| RunError::Role {
+                role: "controller",
+                tick: k,
+                reason,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// From tick k to k + 1: the driver applies Command_k and steps, the estimator predicts.
+    pub fn advance(&mut self) -> Result<(), RunError> {
+        let command = self.controller.is_some().then_some(&*self.c);
+        self.driver.apply(command)?;
+        if let Some(est) = self.estimator.as_mut() {
+            est.predict(command);
+        }
+        Ok(())
+    }
+}
+
 /// Run the configured closed loop in this process and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
-    if config.estimator.enabled {
-        rodloop_estimator::role::check(config)?;
-    }
-    if config.services.driver != "sim" {
-        return Err(RunError::Config(ConfigError::new(
-            "services.driver",
-            format!(
-                "= `{}` needs --mode multi (a driver is a process); accepted in --mode single: \"sim\"",
-                config.services.driver
-            ),
-        )));
-    }
-    let mut driver = SimDriver::new(config)?;
-    let mut estimator = if config.estimator.enabled {
-        Some(EstimatorRole::new(config)?)
-    } else {
-        None
-    };
-    let mut controller = if config.control.enabled {
-        Some(ControllerRole::new(config)?)
-    } else {
-        None
-    };
+    let mut l = SingleLoop::new(config)?;
     let mut rec = Recorder::create(config, out)?;
-    let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
-    let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
     let ticks = config.ticks();
     let bar = progress(config);
     let start = Instant::now();
     let result = (|| {
         for k in 0..=ticks {
-            driver.measure(&mut m);
-            driver.truth(&mut t);
-            if let Some(est) = estimator.as_mut() {
-                est.update(&m, &mut e).map_err(|err| RunError::Role {
-                    role: "estimator",
-                    tick: k,
-                    reason: err,
-                })?;
-            }
-            let commanding = k < ticks && controller.is_some();
-            if let (Some(ctl), true) = (controller.as_mut(), commanding) {
-                match estimator {
-                    Some(_) => ctl.command(&e, &mut c),
-                    None => ctl.command_from_truth(&t, &mut c),
-                }
-                .map_err(|reason| RunError::Role {
-                    role: "controller",
-                    tick: k,
-                    reason,
-                })?;
-            }
+            l.blocks(k)?;
             rec.record(
-                &m,
-                config.services.truth.then_some(&*t),
-                estimator.is_some().then_some(&*e),
-                commanding.then_some(&*c),
+                &l.m,
+                config.services.truth.then_some(&*l.t),
+                l.estimator.is_some().then_some(&*l.e),
+                l.commanding(k).then_some(&*l.c),
             )?;
             if k == ticks {
                 break;
             }
-            let command = controller.is_some().then_some(&*c);
-            driver.apply(command)?;
-            if let Some(est) = estimator.as_mut() {
-                est.predict(command);
-            }
+            l.advance()?;
             if let (Some(bar), true) = (&bar, k % 500 == 0) {
                 bar.set_position(k);
             }

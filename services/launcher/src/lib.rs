@@ -5,6 +5,7 @@ pub mod bench_loop;
 pub mod cli;
 pub mod closed_loop;
 pub mod driving;
+pub mod envelope;
 pub mod process;
 pub mod record;
 pub mod roles;

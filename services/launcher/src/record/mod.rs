@@ -34,7 +34,7 @@ fn sup_json(e: &SupErrors) -> serde_json::Value {
 }
 
 /// Sup-norms over the nodes of the estimation errors of `x̂` against the truth `x`.
-fn estimation_errors(estimate: &RodState, truth: &RodState) -> SupErrors {
+pub(crate) fn estimation_errors(estimate: &RodState, truth: &RodState) -> SupErrors {
     let mut e = SupErrors::default();
     for i in 0..truth.nodes() {
         e.p = e.p.max((estimate.position(i) - truth.position(i)).norm());
