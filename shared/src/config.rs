@@ -61,6 +61,15 @@ pub struct SimConfig {
     pub gravity: [f64; 3],
     /// Most integrator sub-steps per tick the run may use; a dt that needs more is refused.
     pub max_substeps: u32,
+    /// Body-frame curvature κ of the arm at t = 0, 1/m: the plant starts as the arc
+    /// R(s) = exp(s κ^) from its clamped base, inextensible and unsheared
+    /// ([`crate::rod_state::RodState::arc`]). The estimator still starts from what it believes
+    /// (straight, at rest; `estimator.initial_std_*`).
+    pub initial_curvature: [f64; 3],
+    /// Angular velocity of the arm at t = 0 in the global frame, rad/s: the plant starts
+    /// rotating rigidly about its base, v = spin × p, body ω = Rᵀ spin (the clamped base node
+    /// itself at rest).
+    pub initial_spin: [f64; 3],
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -199,6 +208,8 @@ impl Default for Config {
                 seed: 0,
                 gravity: [0.0, -9.81, 0.0],
                 max_substeps: 16,
+                initial_curvature: [0.0; 3],
+                initial_spin: [0.0; 3],
             },
             control: ControlConfig {
                 enabled: true,
@@ -370,6 +381,17 @@ impl Config {
                 "sim.gravity",
                 format!("= {:?} must have three finite components (m/s²)", s.gravity),
             ));
+        }
+        for (key, v, unit) in [
+            ("sim.initial_curvature", s.initial_curvature, "1/m"),
+            ("sim.initial_spin", s.initial_spin, "rad/s"),
+        ] {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(ConfigError::new(
+                    key,
+                    format!("= {v:?}; accepted: three finite components ({unit})"),
+                ));
+            }
         }
         if s.max_substeps < 1 || s.max_substeps > SUBSTEP_LIMIT {
             return Err(ConfigError::new(
@@ -719,6 +741,20 @@ mod tests {
     }
 
     #[test]
+    fn the_arm_starts_straight_and_at_rest_unless_told_otherwise() {
+        let c = sets(&[]).expect("defaults load");
+        assert_eq!(c.sim.initial_curvature, [0.0; 3]);
+        assert_eq!(c.sim.initial_spin, [0.0; 3]);
+        let c = sets(&[
+            "sim.initial_curvature=[0.2,0,-1]",
+            "sim.initial_spin=[0.5,0,0]",
+        ])
+        .expect("valid");
+        assert_eq!(c.sim.initial_curvature, [0.2, 0.0, -1.0]);
+        assert_eq!(c.sim.initial_spin, [0.5, 0.0, 0.0]);
+    }
+
+    #[test]
     fn overrides_of_each_type_apply() {
         let c = sets(&[
             "rod.nodes=41",
@@ -759,6 +795,11 @@ mod tests {
             ("control.k_p=0", "control.k_p"),
             ("control.k_R=-1", "control.k_R"),
             ("control.trajectory=circle", "control.trajectory"),
+            ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
+            ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),
+            ("sim.initial_curvature=0.2", "sim.initial_curvature"),
+            ("sim.initial_spin=[inf,0,0]", "sim.initial_spin"),
+            ("sim.initial_spin=[0,0,\"x\"]", "sim.initial_spin"),
             ("control.profile=1", "control.profile"),
             ("control.period=0", "control.period"),
             ("sensor.noise_cov=0", "sensor.noise_cov"),

@@ -234,6 +234,14 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "safety.deadline",
         ),
         (
+            vec!["--set".into(), "sim.initial_curvature=[0.2,nan,0]".into()],
+            "sim.initial_curvature",
+        ),
+        (
+            vec!["--set".into(), "sim.initial_spin=[0,0,inf]".into()],
+            "sim.initial_spin",
+        ),
+        (
             vec!["--config".into(), missing.display().to_string()],
             "missing.toml",
         ),

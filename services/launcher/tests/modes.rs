@@ -128,6 +128,65 @@ fn roles_switch_off_in_both_modes_alike() {
 }
 
 #[test]
+fn the_plant_starts_from_the_configured_arc_and_the_estimator_from_straight_in_both_modes() {
+    // κ = (2, 0, 0) 1/m: over L = 0.5 m the arc turns kL = 1 rad about x, so its tip is at
+    // (0, −(1 − cos 1)/2, sin 1/2) m (the circle of radius 1/k toward −y); the spin (0.5, 0, 0)
+    // rad/s turns it about x. The filter starts straight and at rest, so its first errors are
+    // the distance of the tip from (0, 0, L), the tip's angle 1 rad, |spin| and the largest
+    // |spin × p| = 0.5·(chord 2 sin(½)/2).
+    let dir = scratch("start");
+    let (k, l, w) = (2.0f64, 0.5f64, 0.5f64);
+    let tip = [0.0, -(1.0 - (k * l).cos()) / k, (k * l).sin() / k];
+    let expected_eps = [
+        (tip[1] * tip[1] + (tip[2] - l).powi(2)).sqrt(),
+        k * l,
+        w * 2.0 * (0.5 * k * l).sin() / k,
+        w,
+    ];
+    for mode in ["single", "multi"] {
+        let out = dir.join(mode);
+        let summary = run(
+            &out,
+            &[
+                "--mode",
+                mode,
+                "--set",
+                "sim.duration=0.002",
+                "--set",
+                "control.enabled=false",
+                "--set",
+                "sim.initial_curvature=[2,0,0]",
+                "--set",
+                "sim.initial_spin=[0.5,0,0]",
+            ],
+        );
+        assert_eq!(summary["config"]["sim"]["initial_curvature"][0], 2.0);
+        let first_row = |file: &str| -> Vec<f64> {
+            let csv = std::fs::read_to_string(out.join(file)).expect(file);
+            let row = csv.lines().nth(1).expect("a row at t = 0");
+            row.split(',').map(|x| x.parse().expect("number")).collect()
+        };
+        let t = first_row("tip.csv");
+        for c in 0..3 {
+            assert!(
+                (t[1 + c] - tip[c]).abs() < 1e-12,
+                "{mode}: tip {t:?} vs {tip:?}"
+            );
+        }
+        let e = first_row("errors.csv");
+        for (j, name) in ["ε_p", "ε_R", "ε_v", "ε_w"].iter().enumerate() {
+            let got = e[5 + j];
+            assert!(
+                (got - expected_eps[j]).abs() < 1e-6,
+                "{mode}: {name} {got} vs {}",
+                expected_eps[j]
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let dir = scratch("fail");
     // the filter cannot survive this swing (README, "where the estimator's limits are"): the

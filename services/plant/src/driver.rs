@@ -3,7 +3,7 @@
 //! the tick's [`Command`] and advances the rod by one tick. Pure: blocks in, blocks out, so the
 //! single-process run and the plant process call exactly this.
 
-use crate::scenario::RunError;
+use crate::scenario::{self, RunError};
 use crate::sensor::PositionSensor;
 use crate::simulator::Simulator;
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
@@ -22,7 +22,7 @@ pub struct SimDriver {
 
 impl SimDriver {
     pub fn new(config: &Config) -> Result<SimDriver, RunError> {
-        let sim = Simulator::new(config)?;
+        let sim = scenario::plant(config)?;
         let n = config.rod.nodes;
         Ok(SimDriver {
             sim,

@@ -1,5 +1,7 @@
-//! The standalone simulation run behind `rodloop run`: the configured rod, released straight from
-//! rest along +z under `sim.gravity`, stepped for `sim.duration`, recorded to an output folder.
+//! The standalone simulation run behind `rodloop run`: the configured rod, released along +z
+//! under `sim.gravity` from the start `sim.initial_curvature` and `sim.initial_spin` give
+//! ([`initial_state`]; straight and at rest by default), stepped for `sim.duration`, recorded to
+//! an output folder.
 //!
 //! Output (names later issues and users build on):
 //! - `tip.csv` — header `t,x,y,z`: the true tip position at t = k·dt, one row every
@@ -12,6 +14,7 @@
 
 use crate::simulator::{Energy, Simulator, StepBound};
 use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::cosserat::{Grid, RodState, V3};
 use serde_json::json;
 use std::fs::{self, File};
 use std::io::{BufWriter, Write};
@@ -47,6 +50,26 @@ impl RunError {
             RunError::Diverged { .. } | RunError::Role { .. } | RunError::Process(_) => 1,
         }
     }
+}
+
+/// The arm the plant starts from — the truth, not what the estimator believes (that is the
+/// straight arm at rest, `estimator.initial_std_*` about it): the arc of body curvature
+/// `sim.initial_curvature` turning rigidly about its base at `sim.initial_spin`
+/// ([`RodState::arc`]).
+pub fn initial_state(config: &Config) -> RodState {
+    let grid = Grid::new(config.rod.length, config.rod.nodes);
+    RodState::arc(
+        &grid,
+        &V3::from(config.sim.initial_curvature),
+        &V3::from(config.sim.initial_spin),
+    )
+}
+
+/// The configured plant at its [`initial_state`].
+pub fn plant(config: &Config) -> Result<Simulator, ConfigError> {
+    // validated first: a non-finite start is named by its key, not as a bad state
+    config.validate()?;
+    Simulator::with_state(config, initial_state(config))
 }
 
 /// What a finished run produced.
@@ -127,7 +150,7 @@ pub fn energy_json(e: &Energy) -> serde_json::Value {
 }
 
 /// Run the configured simulation of the plant alone — no controller, no estimator: the rod
-/// released from rest under gravity — and write its outputs to `out`. The summary records the
+/// released from its [`initial_state`] under gravity — and write its outputs to `out`. The summary records the
 /// configuration with both roles off, as run.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let mut config = config.clone();
@@ -135,7 +158,7 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     config.estimator.enabled = false;
     let config = &config;
     // Everything that can be refused is refused before anything is written.
-    let mut sim = Simulator::new(config)?;
+    let mut sim = plant(config)?;
     fs::create_dir_all(out).map_err(|e| RunError::Output {
         path: out.to_path_buf(),
         reason: format!("cannot create it: {e}"),
