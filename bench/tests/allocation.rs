@@ -75,18 +75,25 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
     };
     let mut ctl =
         Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");
+    // the default law (the reference feedforward) drives the plant; the paper's law runs beside it
+    let mut paper = config.clone();
+    paper.control.law = "paper".into();
+    let mut ctl_paper =
+        Controller::new(&paper, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");
+    let mut u_paper = AppliedLoads::zeros(n);
     let mut u = AppliedLoads::zeros(n);
     let mut y = vec![V3::zeros(); n];
-    let tick = |plant: &mut Simulator,
-                ekf: &mut Ekf,
-                ctl: &mut Controller,
-                u: &mut AppliedLoads,
-                y: &mut Vec<V3>| {
+    let mut tick = |plant: &mut Simulator,
+                    ekf: &mut Ekf,
+                    ctl: &mut Controller,
+                    u: &mut AppliedLoads,
+                    y: &mut Vec<V3>| {
         for i in 0..n {
             y[i] = plant.state().position(i) + V3::new(0.01, -0.02, 0.005);
         }
         ekf.update(y).expect("SPD");
         ctl.step(ekf.estimate(), plant.time(), u);
+        ctl_paper.step(ekf.estimate(), plant.time(), &mut u_paper);
         plant.set_applied(u);
         plant.step();
         ekf.predict(u);
@@ -99,7 +106,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
     assert_eq!(
         thread_allocations() - before,
         0,
-        "allocations in 20 closed-loop ticks"
+        "allocations in 20 closed-loop ticks (both laws)"
     );
 }
 

@@ -76,6 +76,10 @@ pub struct SimConfig {
 #[serde(deny_unknown_fields)]
 pub struct ControlConfig {
     pub enabled: bool,
+    /// Where eq. (11)'s internal loads come from: "reference" (the desired trajectory's states)
+    /// or "paper" (the estimate, as the paper writes it). The feedback terms (16)–(17) are on the
+    /// estimate either way.
+    pub law: String,
     /// Position gain k_p, 1/s² (paper: 1).
     pub k_p: f64,
     /// Velocity gain k_v, 1/s (paper: 2).
@@ -213,6 +217,7 @@ impl Default for Config {
             },
             control: ControlConfig {
                 enabled: true,
+                law: "reference".into(),
                 k_p: 1.0,
                 k_v: 2.0,
                 k_r: 1.0,
@@ -423,6 +428,15 @@ impl Config {
                     format!("= {v}; accepted: a finite number (1/m; rad for the phase)"),
                 ));
             }
+        }
+        if !["reference", "paper"].contains(&c.law.as_str()) {
+            return Err(ConfigError::new(
+                "control.law",
+                format!(
+                    "= `{}`; accepted: \"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)",
+                    c.law
+                ),
+            ));
         }
         if !["swing", "setpoint"].contains(&c.trajectory.as_str()) {
             return Err(ConfigError::new(
@@ -755,6 +769,20 @@ mod tests {
     }
 
     #[test]
+    fn the_law_defaults_to_the_reference_feedforward() {
+        assert_eq!(sets(&[]).expect("defaults load").control.law, "reference");
+        assert_eq!(
+            sets(&["control.law=paper"]).expect("valid").control.law,
+            "paper"
+        );
+        let err = sets(&["control.law=pd"]).expect_err("not a law");
+        assert!(
+            err.message.contains("\"reference\"") && err.message.contains("\"paper\""),
+            "names the accepted values: {err}"
+        );
+    }
+
+    #[test]
     fn overrides_of_each_type_apply() {
         let c = sets(&[
             "rod.nodes=41",
@@ -795,6 +823,8 @@ mod tests {
             ("control.k_p=0", "control.k_p"),
             ("control.k_R=-1", "control.k_R"),
             ("control.trajectory=circle", "control.trajectory"),
+            ("control.law=pd", "control.law"),
+            ("control.law=1", "control.law"),
             ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
             ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),
             ("sim.initial_curvature=0.2", "sim.initial_curvature"),

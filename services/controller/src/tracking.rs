@@ -3,9 +3,19 @@
 //! f* = v*_t − k_p e_p − k_v e_v (eq. (16)) and the geometric
 //! l* = RᵀR*ω*_t − k_R e_R − k_ω e_ω − ω^RᵀR*ω* (eq. (17)), gains free to vary along s.
 //!
-//! With the discrete operator, the plant's nodal equations become exactly v̇ = f*, ω̇ = l* for a
-//! control held over the tick (paper eqs. (12)–(15)), so the position error of every node obeys
-//! ë + k_v ė + k_p e = 0 and the rotation error Theorem 1's system (tested in `tests/`).
+//! Two laws (`control.law`), the same feedback (16)–(17) on the state fed back (the estimate):
+//! - "paper": eq. (11)'s internal loads at that state. With the discrete operator the plant's
+//!   nodal equations become exactly v̇ = f*, ω̇ = l* for a control held over the tick (paper
+//!   eqs. (12)–(15)), so the position error of every node obeys ë + k_v ė + k_p e = 0 and the
+//!   rotation error Theorem 1's system (tested in `tests/`). It also turns every error of the
+//!   estimated strains into loads: the stiff axial and shear terms amplify them (issue 13
+//!   measured the loop diverging from an uncertain start and in harsher swings).
+//! - "reference" (the default): the internal loads of the *desired* arm, p*, R* of the
+//!   trajectory. They no longer depend on the estimate's strains; the difference between the
+//!   actual and the desired arm's internal loads, the rod's own elasticity, acts on the error
+//!   beside the PD terms (it is a restoring load about the desired shape), so Theorem 1's
+//!   decoupled per-node ODEs no longer hold: linearized, M(ë + k_v ė + k_p e) + K e = 0 with K
+//!   the stiffness at the desired arm (its consequences are tested in `tests/closed_loop.rs`).
 
 use crate::trajectory::ArcTrajectory;
 use nalgebra::{Matrix3, Vector3};
@@ -70,7 +80,28 @@ pub fn node_errors(
     }
 }
 
+/// Where eq. (11)'s internal loads are taken (`control.law`, module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Law {
+    /// At the desired arm (p*, R*, v*, ω* of the trajectory) at t, t + ½dt, t + dt.
+    Reference,
+    /// At the state fed back and the motion the command is meant to give it, as in the paper.
+    Paper,
+}
+
+impl Law {
+    /// The law a validated `control.law` names.
+    pub fn from_config(config: &Config) -> Law {
+        if config.control.law == "paper" {
+            Law::Paper
+        } else {
+            Law::Reference
+        }
+    }
+}
+
 pub struct Controller {
+    law: Law,
     model: RodModel,
     trajectory: ArcTrajectory,
     gains: Gains,
@@ -80,6 +111,8 @@ pub struct Controller {
     dt: f64,
     /// Scratch: the predicted states at ½dt and dt and the loads at τ = 0, ½dt, dt.
     ahead: [RodState; 2],
+    /// Scratch of the reference law: the desired arm at τ = 0, ½dt, dt.
+    desired: [RodState; 3],
     loads: [Loads; 3],
     f_star: Vec<V3>,
     l_star: Vec<V3>,
@@ -98,6 +131,8 @@ impl Controller {
         let f_e = V3::from(config.sim.gravity) * model.section.rho_area;
         let straight = RodState::straight(&model.grid, &V3::zeros(), &Matrix3::identity());
         Ok(Controller {
+            law: Law::from_config(config),
+            desired: std::array::from_fn(|_| straight.clone()),
             ahead: [straight.clone(), straight],
             loads: [Loads::new(n), Loads::new(n), Loads::new(n)],
             f_star: vec![V3::zeros(); n],
@@ -118,6 +153,10 @@ impl Controller {
         &self.model
     }
 
+    pub fn law(&self) -> Law {
+        self.law
+    }
+
     /// The control densities (f_c, l_c) and their rates over the tick for the state (estimate)
     /// `x` at time `t`. No allocation.
     ///
@@ -134,6 +173,12 @@ impl Controller {
     /// residual excited the stiff modes — the tip rotation stalled, errors missed the ODEs of
     /// eqs. (12)–(15) by up to 50 % of the initial error and the loop diverged at 41 nodes; with
     /// the first-order hold the position errors follow the ODE to 0.11 % of the initial error.
+    ///
+    /// The reference law keeps that structure and takes the internal loads at the desired arm
+    /// at t, t + ½dt, t + dt instead (sampled from the trajectory, no prediction); its couple
+    /// density is in the desired section's frame, so it is turned into the global frame with
+    /// R*(τ), while the inertial terms of eq. (11), ω^ρJω and ρJl*, stay those of the arm fed
+    /// back.
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
         let grid = &self.model.grid;
         let n = grid.nodes;
@@ -149,13 +194,17 @@ impl Controller {
                 self.gains.k_r[i],
                 self.gains.k_w[i],
             );
+            if self.law == Law::Reference {
+                set_desired(&mut self.desired[0], i, &d);
+            }
             // eq. (16)
             self.f_star[i] = d.v_t - e.e_p * kp - e.e_v * kv;
             // eq. (17)
             let rt_rd = r.tr_mul(&d.r);
             self.l_star[i] = rt_rd * d.w_t - e.e_r * kr - e.e_w * kw - hat(&w) * (rt_rd * d.w);
         }
-        // The motion the command is meant to produce over the tick, at τ = ½dt and dt.
+        // The motion the command is meant to produce over the tick, at τ = ½dt and dt (the
+        // reference law uses its rotations only, to turn the inertial terms).
         for (k, tau) in [0.5 * self.dt, self.dt].into_iter().enumerate() {
             let ahead = &mut self.ahead[k];
             ahead.load_from(x);
@@ -166,14 +215,29 @@ impl Controller {
                 ahead.set_rotation(i, &(x.rotation(i) * so3::exp(&dr)));
             }
         }
+        if self.law == Law::Reference {
+            // the base node of the desired arm (the loop above starts at node 1)
+            set_desired(&mut self.desired[0], 0, &self.trajectory.at(0.0, t));
+            for (k, tau) in [0.5 * self.dt, self.dt].into_iter().enumerate() {
+                for i in 0..n {
+                    let d = self.trajectory.at(grid.s(i), t + tau);
+                    set_desired(&mut self.desired[k + 1], i, &d);
+                }
+            }
+        }
+        let loaded: [&RodState; 3] = match self.law {
+            Law::Paper => [x, &self.ahead[0], &self.ahead[1]],
+            Law::Reference => [&self.desired[0], &self.desired[1], &self.desired[2]],
+        };
         let [l0, l1, l2] = &mut self.loads;
-        internal_loads(&self.model, x, l0);
-        internal_loads(&self.model, &self.ahead[0], l1);
-        internal_loads(&self.model, &self.ahead[1], l2);
-        out.set(0, &V3::zeros(), &V3::zeros()); // the clamped base takes no input
-                                                // The command is a first-order hold, u(τ) = u + u̇τ: its rate follows the loads it
-                                                // cancels from the start to the end of the tick, and its mean is their mean by
-                                                // Simpson's rule (exact for loads quadratic in τ).
+        internal_loads(&self.model, loaded[0], l0);
+        internal_loads(&self.model, loaded[1], l1);
+        internal_loads(&self.model, loaded[2], l2);
+        // the clamped base takes no input
+        out.set(0, &V3::zeros(), &V3::zeros());
+        // The command is a first-order hold, u(τ) = u + u̇τ: its rate follows the loads it
+        // cancels from the start to the end of the tick, and its mean is their mean by
+        // Simpson's rule (exact for loads quadratic in τ).
         let simpson = |a: V3, b: V3, c: V3| (a + b * 4.0 + c) / 6.0;
         let dt = self.dt;
         let fit = |a: V3, b: V3, c: V3| {
@@ -190,10 +254,17 @@ impl Controller {
             let l_at = |k: usize| {
                 let tau = 0.5 * dt * k as f64;
                 let w = x.angular_velocity(i) + self.l_star[i] * tau;
-                let body = loads[k].couple_density(grid, i)
-                    - w.cross(&rho_j.component_mul(&w))
-                    - rho_j.component_mul(&self.l_star[i]);
-                -(states[k].rotation(i) * body)
+                let couple = loads[k].couple_density(grid, i);
+                let gyro = w.cross(&rho_j.component_mul(&w));
+                let inertia = rho_j.component_mul(&self.l_star[i]);
+                match self.law {
+                    Law::Paper => -(states[k].rotation(i) * (couple - gyro - inertia)),
+                    // the desired section's couple in the global frame, and the moving arm's
+                    // inertial terms turned with its own rotation
+                    Law::Reference => {
+                        states[k].rotation(i) * (gyro + inertia) - loaded[k].rotation(i) * couple
+                    }
+                }
             };
             let (f_c, f_rate) = fit(f_at(0), f_at(1), f_at(2));
             let (l_c, l_rate) = fit(l_at(0), l_at(1), l_at(2));
@@ -222,4 +293,12 @@ impl Controller {
         }
         sup
     }
+}
+
+/// Node `i` of `state` set to the desired `d` (p*, R*, v*, ω*).
+fn set_desired(state: &mut RodState, i: usize, d: &crate::trajectory::Desired) {
+    state.set_position(i, &d.p);
+    state.set_rotation(i, &d.r);
+    state.set_velocity(i, &d.v);
+    state.set_angular_velocity(i, &d.w);
 }

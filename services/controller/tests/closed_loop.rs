@@ -1,14 +1,30 @@
-//! The tracking law on the simulated rod with true-state feedback, against the theory of paper
-//! section III: after the feedforward transform every node's position error solves
-//! ë + k_v ė + k_p e = 0 (compared with its analytic solution), and the rotation error follows
-//! Theorem 1's error system ė_R = C(R*ᵀR) e_ω, ė_ω = −k_R e_R − k_ω e_ω with
-//! C = ½(tr(RᵀR*) I − RᵀR*) (checked along the measured motion), decaying exponentially.
+//! The tracking laws on the simulated rod with true-state feedback, against theory.
+//!
+//! The paper's law (`control.law = "paper"`, section III): after the feedforward transform every
+//! node's position error solves ë + k_v ė + k_p e = 0 (compared with its analytic solution), and
+//! the rotation error follows Theorem 1's error system ė_R = C(R*ᵀR) e_ω,
+//! ė_ω = −k_R e_R − k_ω e_ω with C = ½(tr(RᵀR*) I − RᵀR*) (checked along the measured motion),
+//! decaying exponentially.
+//!
+//! The reference law (the default; eq. (11)'s internal loads at the desired arm): the error of a
+//! node is no longer decoupled — the difference of the actual and desired internal loads, the
+//! rod's elasticity about the desired shape, joins the PD terms. Linearized about the desired
+//! arm, M(ë + k_v ė + k_p e) + K e = d with M the nodal masses and inertias, K the stiffness
+//! there (≥ 0 near a stress-free shape) and d a disturbance: with d = 0 the energy
+//! ½ėᵀMė + ½eᵀ(k_p M + K)e falls at the rate k_v ėᵀMė, so the error is bounded and decays; with
+//! k_p = k_R and k_v = k_ω (the damping proportional to the mass) every mode of M⁻¹K is
+//! ë + k_v ė + (k_p + λ)e = 0 with λ ≥ 0, so with the paper's gains (k_v² = 4k_p) it decays at
+//! least as fast as the PD alone, (1 + k_v t/2)e^{−k_v t/2} from rest, and — λ ≫ k_p, the rod's
+//! lowest bending mode alone is ≈ 17 rad/s — at the rate k_v/2 (measured 0.98/s at k_v = 2);
+//! and a constant d gives the static error (k_p M + K)⁻¹d, in the mass-weighted norm no larger
+//! than the PD-only offset d/(ρσ k_p) (the tests below).
 
 use nalgebra::Vector3;
 use rodloop_controller::tracking::{node_errors, Controller, Gains, NodeErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::{Grid, RodState};
 
 /// e(t) for ë + k_v ė + k_p e = 0, e(0) = e0, ė(0) = de0 (under-, critically and over-damped).
 fn second_order(kp: f64, kv: f64, e0: f64, de0: f64, t: f64) -> f64 {
@@ -34,10 +50,48 @@ struct Recorded {
     c: Vec<Vec<nalgebra::Matrix3<f64>>>,
 }
 
-fn closed_loop(gains: &Gains, trajectory: ArcTrajectory, seconds: f64) -> Recorded {
-    let config = Config::default();
+/// `law` tracking `trajectory` for `seconds` from the straight arm at rest.
+fn closed_loop(law: &str, gains: &Gains, trajectory: ArcTrajectory, seconds: f64) -> Recorded {
+    run_loop(law, gains, trajectory, seconds, false, &Vector3::zeros())
+}
+
+/// The configuration of these tests with `control.law = law`.
+fn config(law: &str) -> Config {
+    let mut config = Config::default();
+    config.control.law = law.to_string();
+    config
+}
+
+/// The desired arm of `trajectory` at time `t` as a rod state.
+fn desired_state(trajectory: &ArcTrajectory, grid: &Grid, t: f64) -> RodState {
+    let mut st = RodState::straight(grid, &Vector3::zeros(), &nalgebra::Matrix3::identity());
+    for i in 0..grid.nodes {
+        let d = trajectory.at(grid.s(i), t);
+        st.set_position(i, &d.p);
+        st.set_rotation(i, &d.r);
+        st.set_velocity(i, &d.v);
+        st.set_angular_velocity(i, &d.w);
+    }
+    st
+}
+
+/// The closed loop on the true state: from the straight arm at rest, or (`exact`) from the
+/// desired arm at t = 0; `disturbance` a constant force density (N/m, global) on every free node
+/// on top of the command.
+fn run_loop(
+    law: &str,
+    gains: &Gains,
+    trajectory: ArcTrajectory,
+    seconds: f64,
+    exact: bool,
+    disturbance: &Vector3<f64>,
+) -> Recorded {
+    let config = config(law);
     let mut sim = Simulator::new(&config).expect("valid config");
     let model = sim.model().clone();
+    if exact {
+        sim.set_state(desired_state(&trajectory, &model.grid, 0.0));
+    }
     let mut ctl = Controller::new(&config, trajectory, gains.clone()).expect("valid config");
     let mut u = AppliedLoads::zeros(model.grid.nodes);
     let ticks = (seconds / config.sim.dt).round() as usize;
@@ -67,6 +121,9 @@ fn closed_loop(gains: &Gains, trajectory: ArcTrajectory, seconds: f64) -> Record
         rec.errors.push(row);
         rec.c.push(crow);
         ctl.step(&x, t, &mut u);
+        for i in 1..model.grid.nodes {
+            u.set(i, &(u.force(i) + disturbance), &u.moment(i));
+        }
         sim.set_applied(&u);
         sim.step();
     }
@@ -189,7 +246,7 @@ fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
 #[test]
 fn default_gains_follow_the_error_dynamics_of_theorem_1() {
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0); // the paper's k_p = k_R = 1, k_v = k_ω = 2
-    let rec = closed_loop(&gains, swing(), 8.0);
+    let rec = closed_loop("paper", &gains, swing(), 8.0);
     check_position_errors(&gains, &rec, "default gains");
     check_rotation_errors(&gains, &rec, "default gains");
 }
@@ -209,13 +266,13 @@ fn underdamped_and_overdamped_gains_varying_along_the_arm() {
         k_r: vec![2.0; n],
         k_w: ramp(3.0, 6.0),
     };
-    let rec = closed_loop(&gains, swing(), 6.0);
+    let rec = closed_loop("paper", &gains, swing(), 6.0);
     check_position_errors(&gains, &rec, "varying gains");
     check_rotation_errors(&gains, &rec, "varying gains");
 }
 
 #[test]
-fn a_setpoint_is_reached_and_held() {
+fn a_setpoint_is_reached_and_held_by_either_law() {
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
     let target = ArcTrajectory {
         shape: Shape::Setpoint,
@@ -226,21 +283,25 @@ fn a_setpoint_is_reached_and_held() {
         offset: -2.0,
         phase: 0.0,
     };
-    let rec = closed_loop(&gains, target, 10.0);
-    let last = rec.errors.last().expect("recorded");
-    let worst = last
-        .iter()
-        .map(|e| e.e_p.norm().max(e.e_r.norm()))
-        .fold(0.0, f64::max);
-    // critically damped from an initial error ≈ 0.12 m: (1 + t)e^{−t} at t = 10 is 5e-4
-    assert!(worst < 1e-3, "setpoint error after 10 s: {worst}");
+    for law in ["paper", "reference"] {
+        let rec = closed_loop(law, &gains, target, 10.0);
+        let last = rec.errors.last().expect("recorded");
+        let worst = last
+            .iter()
+            .map(|e| e.e_p.norm().max(e.e_r.norm()))
+            .fold(0.0, f64::max);
+        eprintln!("{law}: setpoint error after 10 s {worst:.3e}");
+        // critically damped from an initial error ≈ 0.12 m: (1 + t)e^{−t} at t = 10 is 5e-4
+        // (the reference law: at least as fast, module docs)
+        assert!(worst < 1e-3, "{law}: setpoint error after 10 s: {worst}");
+    }
 }
 
 #[test]
 fn the_feedforward_turns_every_node_into_a_double_integrator() {
     // At a bent, twisted, moving state, one very short tick of the plant under the command must
     // give v̇ = f* and ω̇ = l* at every node (paper eqs. (12)–(15)).
-    let mut config = Config::default();
+    let mut config = config("paper");
     config.sim.dt = 1e-8;
     let mut sim = Simulator::new(&config).expect("valid config");
     let model = sim.model().clone();
@@ -283,4 +344,114 @@ fn the_feedforward_turns_every_node_into_a_double_integrator() {
             "node {i}: ω̇ {wdot:?} vs l* {l_star:?}"
         );
     }
+}
+
+/// Sup-norms over the free nodes of e_p and e_R at tick k.
+fn sup_errors(rec: &Recorded, k: usize) -> (f64, f64) {
+    rec.errors[k][1..]
+        .iter()
+        .fold((0.0f64, 0.0f64), |(p, r), e| {
+            (p.max(e.e_p.norm()), r.max(e.e_r.norm()))
+        })
+}
+
+/// The largest e_p and e_R sup-norms over the ticks with t in [from, to).
+fn envelope(rec: &Recorded, from: f64, to: f64) -> (f64, f64) {
+    (0..rec.t.len())
+        .filter(|&k| rec.t[k] >= from && rec.t[k] < to)
+        .map(|k| sup_errors(rec, k))
+        .fold((0.0f64, 0.0f64), |(p, r), (a, b)| (p.max(a), r.max(b)))
+}
+
+#[test]
+fn the_reference_law_tracks_a_swing_from_the_desired_arm_and_stays_on_it() {
+    // From the desired arm itself (a swing through straight at full speed, phase 0), the
+    // reference feedforward holds the arm on the trajectory: only the in-tick residual of the
+    // first-order hold is left to the feedback.
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let tr = swing();
+    let rec = run_loop("reference", &gains, tr, 6.0, true, &Vector3::zeros());
+    let (p0, r0) = sup_errors(&rec, 0);
+    assert!(p0 < 1e-15 && r0 < 1e-15, "starts exact: {p0} {r0}");
+    let (p, r) = envelope(&rec, 0.0, 6.1);
+    eprintln!("reference law from the desired arm: sup over 6 s e_p {p:.3e} m, e_R {r:.3e} rad");
+    assert!(p < 1e-4 && r < 1e-3, "{p} {r}");
+}
+
+#[test]
+fn the_reference_law_error_is_bounded_and_decays_at_the_damping_rate() {
+    // The swing of the Theorem 1 tests, from the straight arm (0.094 m and e_R 0.25 off).
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let rec = closed_loop("reference", &gains, swing(), 8.0);
+    let (p0, r0) = sup_errors(&rec, 0);
+    assert!(p0 > 0.05 && r0 > 0.2, "a real initial error: {p0} {r0}");
+    // bounded: energy ½ėᵀMė + ½eᵀ(k_p M + K)e does not grow (module docs); the sup-norm is not
+    // that energy, so allow the transient to exceed its start by a margin
+    let (p_max, r_max) = envelope(&rec, 0.0, 8.1);
+    // decays at least as e^{−t}(1 + t) (k_v = 2, module docs), checked on the envelope of each
+    // second against its start
+    let mut worst = 0.0f64;
+    for second in 1..8 {
+        let t = second as f64;
+        let (p, r) = envelope(&rec, t, t + 1.0);
+        let theory = (1.0 + t) * (-t).exp();
+        worst = worst.max((p / p0) / theory).max((r / r0) / theory);
+        eprintln!(
+            "t {t}: e_p {:.3e}, e_R {:.3e} of initial; (1 + t)e^(-t) {theory:.3e}",
+            p / p0,
+            r / r0
+        );
+    }
+    // the rate itself: every mode is under-damped (λ ≫ k_p: the rod's lowest bending mode alone
+    // is ≈ 17 rad/s), so the envelope falls as e^{−k_v t/2}, 1/s, from the first second to the
+    // seventh
+    let ((p1, r1), (p7, r7)) = (envelope(&rec, 1.0, 2.0), envelope(&rec, 7.0, 8.0));
+    let (rate_p, rate_r) = ((p1 / p7).ln() / 6.0, (r1 / r7).ln() / 6.0);
+    eprintln!("reference law: max e_p {p_max:.3e} (initial {p0:.3e}), max e_R {r_max:.3e} (initial {r0:.3e}); envelope over (1 + t)e^(-t) at most {worst:.3}; decay rate e_p {rate_p:.3}/s, e_R {rate_r:.3}/s");
+    assert!(p_max < 1.5 * p0 && r_max < 1.5 * r0, "bounded");
+    assert!(worst < 1.0, "decays at least as the PD alone: {worst}");
+    for rate in [rate_p, rate_r] {
+        assert!(
+            (rate - 0.5 * gains.k_v[1]).abs() < 0.1,
+            "decay rate {rate}/s"
+        );
+    }
+}
+
+#[test]
+fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
+    // A constant force density on every free node, from the desired arm of a setpoint: the
+    // static error (k_p M + K)⁻¹d is at most the PD-only offset |d|/(ρσ k_p) (module docs), and
+    // the PD transient with k_v² = 4k_p does not overshoot it.
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let target = ArcTrajectory {
+        shape: Shape::Setpoint,
+        profile: Profile::Tapered,
+        length: 0.5,
+        amplitude: 0.0,
+        period: 1.0,
+        offset: 1.0,
+        phase: 0.0,
+    };
+    let config = config("reference");
+    let rho_a = rodloop_shared::cosserat::RodModel::new(&config.rod)
+        .section
+        .rho_area;
+    let d = Vector3::new(0.3, -0.5, 0.2) * rho_a; // 0.62 m/s² of acceleration
+    let pd_offset = d.norm() / (rho_a * gains.k_p[1]);
+    let rec = run_loop("reference", &gains, target, 8.0, true, &d);
+    let (p_all, r_all) = envelope(&rec, 0.0, 8.1);
+    let (p_late, r_late) = envelope(&rec, 6.0, 8.1);
+    let (p_mid, r_mid) = envelope(&rec, 3.0, 5.0);
+    eprintln!("disturbance: PD-only offset {pd_offset:.3e} m; e_p max {p_all:.3e}, in [3,5) s {p_mid:.3e}, in [6,8] s {p_late:.3e}; e_R max {r_all:.3e}, late {r_late:.3e}");
+    assert!(
+        p_all < pd_offset,
+        "bounded by the PD offset: {p_all} of {pd_offset}"
+    );
+    assert!(r_all < 0.1, "rotation error bounded: {r_all}");
+    // and settled: the late error no larger than a little above the middle's
+    assert!(
+        p_late < 1.05 * p_mid && r_late < 1.05 * r_mid,
+        "settles: {p_mid} -> {p_late}, {r_mid} -> {r_late}"
+    );
 }

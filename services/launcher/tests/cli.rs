@@ -234,6 +234,10 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "safety.deadline",
         ),
         (
+            vec!["--set".into(), "control.law=pid".into()],
+            "control.law",
+        ),
+        (
             vec!["--set".into(), "sim.initial_curvature=[0.2,nan,0]".into()],
             "sim.initial_curvature",
         ),

@@ -3,21 +3,44 @@
 //! against an earlier run: the desired swing starts at rest at the end of its swing (phase π/2),
 //! so every node's initial tracking error is in position only, and the error ODE
 //! ë + k_v ė + k_p e = 0 with k_p = 1, k_v = 2 (paper eq. (17)) gives e(s,t) = (1 + t)e^{−t} e(s,0)
-//! for every node — the sup-norm over s decays by exactly that factor.
+//! for every node — the sup-norm over s decays by exactly that factor. That is the paper's law
+//! (`control.law = "paper"`); the default reference feedforward adds the rod's elasticity to the
+//! PD terms and is checked for convergence only.
+use std::path::Path;
 use std::process::Command;
+
+/// `rodloop run ARGS --out DIR` (multi-process, the default), its summary.
+fn run(dir: &Path, args: &[&str]) -> serde_json::Value {
+    let _ = std::fs::remove_dir_all(dir);
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
+        .arg("run")
+        .args(args)
+        .args(["--out", dir.to_str().expect("utf-8")])
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
+    serde_json::from_str(&text).expect("JSON")
+}
+
+#[test]
+fn the_default_law_converges_in_the_paper_scenario() {
+    let dir = std::env::temp_dir().join(format!("rodloop-paper-ref-{}", std::process::id()));
+    let summary = run(&dir, &["--mode", "single"]);
+    assert_eq!(summary["config"]["control"]["law"], "reference");
+    let get = |obj: &str, key: &str| summary[obj][key].as_f64().expect("number");
+    for key in ["p", "R"] {
+        let ratio = get("final_tracking_error", key) / get("initial_tracking_error", key);
+        eprintln!("reference law: final/initial tracking error {key}: {ratio:.3e}");
+        assert!(ratio < 0.01, "{key}: {ratio}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
 
 #[test]
 fn the_paper_scenario_converges_with_the_estimator_in_the_loop() {
     let dir = std::env::temp_dir().join(format!("rodloop-paper-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop"))
-        .args(["run", "--out", dir.to_str().expect("utf-8")])
-        .output()
-        .expect("rodloop starts");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-
-    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
-    let summary: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    let summary = run(&dir, &["--set", "control.law=paper"]);
     assert_eq!(
         summary["roles"]["estimator"], true,
         "the estimator is on by default"
