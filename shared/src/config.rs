@@ -61,12 +61,25 @@ pub struct SimConfig {
     pub gravity: [f64; 3],
     /// Most integrator sub-steps per tick the run may use; a dt that needs more is refused.
     pub max_substeps: u32,
+    /// Body-frame curvature κ of the arm at t = 0, 1/m: the plant starts as the arc
+    /// R(s) = exp(s κ^) from its clamped base, inextensible and unsheared
+    /// ([`crate::rod_state::RodState::arc`]). The estimator still starts from what it believes
+    /// (straight, at rest; `estimator.initial_std_*`).
+    pub initial_curvature: [f64; 3],
+    /// Angular velocity of the arm at t = 0 in the global frame, rad/s: the plant starts
+    /// rotating rigidly about its base, v = spin × p, body ω = Rᵀ spin (the clamped base node
+    /// itself at rest).
+    pub initial_spin: [f64; 3],
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlConfig {
     pub enabled: bool,
+    /// Where eq. (11)'s internal loads come from: "reference" (the desired trajectory's states)
+    /// or "paper" (the estimate, as the paper writes it). The feedback terms (16)–(17) are on the
+    /// estimate either way.
+    pub law: String,
     /// Position gain k_p, 1/s² (paper: 1).
     pub k_p: f64,
     /// Velocity gain k_v, 1/s (paper: 2).
@@ -199,9 +212,12 @@ impl Default for Config {
                 seed: 0,
                 gravity: [0.0, -9.81, 0.0],
                 max_substeps: 16,
+                initial_curvature: [0.0; 3],
+                initial_spin: [0.0; 3],
             },
             control: ControlConfig {
                 enabled: true,
+                law: "reference".into(),
                 k_p: 1.0,
                 k_v: 2.0,
                 k_r: 1.0,
@@ -371,6 +387,17 @@ impl Config {
                 format!("= {:?} must have three finite components (m/s²)", s.gravity),
             ));
         }
+        for (key, v, unit) in [
+            ("sim.initial_curvature", s.initial_curvature, "1/m"),
+            ("sim.initial_spin", s.initial_spin, "rad/s"),
+        ] {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(ConfigError::new(
+                    key,
+                    format!("= {v:?}; accepted: three finite components ({unit})"),
+                ));
+            }
+        }
         if s.max_substeps < 1 || s.max_substeps > SUBSTEP_LIMIT {
             return Err(ConfigError::new(
                 "sim.max_substeps",
@@ -401,6 +428,15 @@ impl Config {
                     format!("= {v}; accepted: a finite number (1/m; rad for the phase)"),
                 ));
             }
+        }
+        if !["reference", "paper"].contains(&c.law.as_str()) {
+            return Err(ConfigError::new(
+                "control.law",
+                format!(
+                    "= `{}`; accepted: \"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)",
+                    c.law
+                ),
+            ));
         }
         if !["swing", "setpoint"].contains(&c.trajectory.as_str()) {
             return Err(ConfigError::new(
@@ -719,6 +755,34 @@ mod tests {
     }
 
     #[test]
+    fn the_arm_starts_straight_and_at_rest_unless_told_otherwise() {
+        let c = sets(&[]).expect("defaults load");
+        assert_eq!(c.sim.initial_curvature, [0.0; 3]);
+        assert_eq!(c.sim.initial_spin, [0.0; 3]);
+        let c = sets(&[
+            "sim.initial_curvature=[0.2,0,-1]",
+            "sim.initial_spin=[0.5,0,0]",
+        ])
+        .expect("valid");
+        assert_eq!(c.sim.initial_curvature, [0.2, 0.0, -1.0]);
+        assert_eq!(c.sim.initial_spin, [0.5, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_law_defaults_to_the_reference_feedforward() {
+        assert_eq!(sets(&[]).expect("defaults load").control.law, "reference");
+        assert_eq!(
+            sets(&["control.law=paper"]).expect("valid").control.law,
+            "paper"
+        );
+        let err = sets(&["control.law=pd"]).expect_err("not a law");
+        assert!(
+            err.message.contains("\"reference\"") && err.message.contains("\"paper\""),
+            "names the accepted values: {err}"
+        );
+    }
+
+    #[test]
     fn overrides_of_each_type_apply() {
         let c = sets(&[
             "rod.nodes=41",
@@ -759,6 +823,13 @@ mod tests {
             ("control.k_p=0", "control.k_p"),
             ("control.k_R=-1", "control.k_R"),
             ("control.trajectory=circle", "control.trajectory"),
+            ("control.law=pd", "control.law"),
+            ("control.law=1", "control.law"),
+            ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
+            ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),
+            ("sim.initial_curvature=0.2", "sim.initial_curvature"),
+            ("sim.initial_spin=[inf,0,0]", "sim.initial_spin"),
+            ("sim.initial_spin=[0,0,\"x\"]", "sim.initial_spin"),
             ("control.profile=1", "control.profile"),
             ("control.period=0", "control.period"),
             ("sensor.noise_cov=0", "sensor.noise_cov"),
