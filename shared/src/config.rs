@@ -121,7 +121,13 @@ pub struct EstimatorConfig {
     pub process_noise_v: f64,
     /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
     pub process_noise_w: f64,
-    /// Initial standard deviation of the position estimate, m.
+    /// The initial covariance's form: "shape" (the arm's shape is what is uncertain: node
+    /// rotations a random walk along s reaching `initial_std_eta` at the tip, rates one reaching
+    /// `initial_std_w`, positions and velocities following from them as for an inextensible,
+    /// unsheared rod) or "nodes" (every node's p, η, v, ω independent).
+    pub initial_prior: String,
+    /// Initial standard deviation of the position estimate, m (with the "shape" prior: of its
+    /// stretch and shear part only, at 0.1 % of this).
     pub initial_std_p: f64,
     /// Initial standard deviation of the rotation estimate (δη), rad.
     pub initial_std_eta: f64,
@@ -236,6 +242,7 @@ impl Default for Config {
                 enabled: true,
                 process_noise_v: 0.0,
                 process_noise_w: 0.0,
+                initial_prior: "shape".into(),
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,
                 initial_std_v: 1e-6,
@@ -428,6 +435,15 @@ impl Config {
                     format!("= {v}; accepted: a finite number (1/m; rad for the phase)"),
                 ));
             }
+        }
+        if !["shape", "nodes"].contains(&self.estimator.initial_prior.as_str()) {
+            return Err(ConfigError::new(
+                "estimator.initial_prior",
+                format!(
+                    "= `{}`; accepted: \"shape\" (an uncertain shape of an inextensible arm) or \"nodes\" (independent nodes)",
+                    self.estimator.initial_prior
+                ),
+            ));
         }
         if !["reference", "paper"].contains(&c.law.as_str()) {
             return Err(ConfigError::new(
@@ -824,6 +840,7 @@ mod tests {
             ("control.k_R=-1", "control.k_R"),
             ("control.trajectory=circle", "control.trajectory"),
             ("control.law=pd", "control.law"),
+            ("estimator.initial_prior=diag", "estimator.initial_prior"),
             ("control.law=1", "control.law"),
             ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
             ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),

@@ -357,6 +357,65 @@ impl Covariance {
         }
     }
 
+    /// P₀ of an arm whose *shape* is uncertain (`estimator.initial_prior = "shape"`): per edge e
+    /// of the M free edges an i.i.d. rotation increment κ_e ds ~ N(0, (σ_η²/M) I) and a rate
+    /// increment ~ N(0, (σ_ω²/M) I), so that node a's rotation error δη_a = Σ_{e<a} κ_e ds is a
+    /// random walk along s whose std reaches σ_η at the tip (σ_ω for δω). The positions follow
+    /// from the rotations as for an inextensible, unsheared straight rod along e₃ (the estimate
+    /// starts straight): δp_a = Σ_{f<a} ψ_f × e₃ ds with ψ_f the rotation of edge f (its mid-point:
+    /// half of κ_f ds), and δv from the rates alike. P₀ = J Σ Jᵀ + diag(σ_p′², 0, σ_v′², 0) with
+    /// the stretch-and-shear floor σ′ = 10⁻³σ_p, 10⁻³σ_v per node (an arm barely stretches).
+    ///
+    /// Why: independent node positions of σ_p = 1 cm at ds = 2.5 cm are 40 % stretches; the
+    /// filter's gain then corrects each node on its own, which rings the rod's stiff axial and
+    /// shear modes, and the covariance lost definiteness within 28 ticks (σ_p = 1 cm), 276
+    /// (3 mm), 2162 (1 mm) — with or without a controller. With this prior the same run
+    /// completes (issue 13, `rodloop bench envelope`).
+    pub fn shape_prior(free_nodes: usize, ds: f64, std: [f64; 4]) -> Covariance {
+        let mut cov = Covariance::new(free_nodes, [0.0; 4]);
+        let m = free_nodes;
+        let n = 12 * m;
+        let (s_eta, s_w) = (std[1] / (m as f64).sqrt(), std[3] / (m as f64).sqrt());
+        // J Σ^½: columns 3e + k (rotation increments), 3M + 3e + k (rate increments)
+        let mut j = Mat::<f64>::zeros(n, 6 * m);
+        for e in 0..m {
+            for k in 0..3 {
+                let (rot, rate) = (3 * e + k, 3 * m + 3 * e + k);
+                for a in (e + 1)..=m {
+                    let ia = a - 1;
+                    j[(6 * ia + 3 + k, rot)] = s_eta;
+                    j[(6 * m + 6 * ia + 3 + k, rate)] = s_w;
+                    // the edges e..a − 1 between the increment and node a tilt by it: edge e
+                    // by half (its mid-point), the others fully
+                    let lever = ((a - e) as f64 - 0.5) * ds;
+                    // (δθ e_x) × e₃ = −δθ e_y, (δθ e_y) × e₃ = δθ e_x; twist moves no node
+                    let (row, sign) = match k {
+                        0 => (1, -1.0),
+                        1 => (0, 1.0),
+                        _ => continue,
+                    };
+                    j[(6 * ia + row, rot)] = sign * lever * s_eta;
+                    j[(6 * m + 6 * ia + row, rate)] = sign * lever * s_w;
+                }
+            }
+        }
+        matmul(
+            cov.p.as_mut(),
+            Accum::Replace,
+            j.as_ref(),
+            j.as_ref().transpose(),
+            1.0,
+            Par::Seq,
+        );
+        for a in 0..m {
+            for k in 0..3 {
+                cov.p[(6 * a + k, 6 * a + k)] += (1e-3 * std[0]).powi(2);
+                cov.p[(6 * m + 6 * a + k, 6 * m + 6 * a + k)] += (1e-3 * std[2]).powi(2);
+            }
+        }
+        cov
+    }
+
     pub fn states(&self) -> usize {
         12 * self.m
     }

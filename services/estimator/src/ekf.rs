@@ -77,6 +77,8 @@ pub struct FilterSettings {
     pub process_noise: (f64, f64),
     /// Initial standard deviations of (p, η, v, ω).
     pub initial_std: [f64; 4],
+    /// P₀ of an uncertain shape ([`Covariance::shape_prior`]) instead of independent nodes.
+    pub shape_prior: bool,
     /// 0: the covariance is updated on the calling thread, every tick, before the gain is used
     /// (the sequential exact filter). d ≥ 1: on a covariance thread; tick k's correction uses
     /// the gain that thread computed for tick k − d + 1 (d = 1: the same filter, off the
@@ -127,11 +129,15 @@ impl Ekf {
         let n = model.grid.nodes;
         let substeps = covariance_substeps(config.sim.dt, rod.bound(), settings.covariance_steps)?;
         let h = config.sim.dt / substeps as f64;
-        let cov = Covariance::new(n - 1, settings.initial_std);
+        let prior = || match settings.shape_prior {
+            true => Covariance::shape_prior(n - 1, model.grid.ds, settings.initial_std),
+            false => Covariance::new(n - 1, settings.initial_std),
+        };
+        let cov = prior();
         let riccati = match settings.gain_delay {
             0 => None,
             d => Some(Riccati::start(
-                Covariance::new(n - 1, settings.initial_std),
+                prior(),
                 model.clone(),
                 settings,
                 (h, substeps),

@@ -22,6 +22,7 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_v,
             e.initial_std_w,
         ],
+        shape_prior: e.initial_prior == "shape",
         gain_delay: e.gain_delay as usize,
         gain_every: e.gain_every as usize,
         covariance_steps: match e.covariance_substeps {
