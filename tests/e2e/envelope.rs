@@ -7,7 +7,7 @@
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 fn row(r: usize) -> Outcome {
-    let o = run_one(r, 1, 10.0).expect("the scenario's configuration is valid");
+    let o = run_one(r, 1, 10.0, &[]).expect("the scenario's configuration is valid");
     eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
     o
 }

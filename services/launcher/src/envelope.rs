@@ -93,6 +93,10 @@ pub struct EnvelopeArgs {
     /// The rows to run, numbered as in the table (default: all), e.g. `--rows 1,3`.
     #[arg(long, value_delimiter = ',')]
     pub rows: Vec<usize>,
+    /// Override one key in every scenario after its own, e.g. `--set estimator.process_noise_v=1e-2`;
+    /// repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
     /// Also write the table as JSON to FILE.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -176,8 +180,14 @@ fn max_into(a: &mut SupErrors, b: &SupErrors) {
 /// The configuration of a scenario's run: its overrides, the seed and duration, the filter's
 /// covariance on the calling thread (`gain_delay = 0`: the same filter as the covariance thread
 /// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read).
-pub fn config(scenario: &Scenario, seed: u64, duration: f64) -> Result<Config, String> {
+pub fn config(
+    scenario: &Scenario,
+    seed: u64,
+    duration: f64,
+    extra: &[String],
+) -> Result<Config, String> {
     let mut sets: Vec<String> = scenario.sets.iter().map(|s| s.to_string()).collect();
+    sets.extend(extra.iter().cloned());
     sets.extend([
         format!("sim.seed={seed}"),
         format!("sim.duration={duration}"),
@@ -188,9 +198,10 @@ pub fn config(scenario: &Scenario, seed: u64, duration: f64) -> Result<Config, S
 }
 
 /// Runs one scenario with one seed.
-pub fn run_one(row: usize, seed: u64, duration: f64) -> Result<Outcome, String> {
+/// `extra`: `--set` overrides applied after the scenario's own.
+pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result<Outcome, String> {
     let scenario = &SCENARIOS[row - 1];
-    let config = config(scenario, seed, duration)?;
+    let config = config(scenario, seed, duration, extra)?;
     let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
     let tracker: Controller =
         rodloop_controller::role::controller(&config).map_err(|e| e.to_string())?;
@@ -348,7 +359,8 @@ pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
     }
     // every scenario's configuration is checked before anything runs
     for &r in &rows {
-        config(&SCENARIOS[r - 1], 1, args.duration).map_err(|e| format!("row {r}: {e}"))?;
+        config(&SCENARIOS[r - 1], 1, args.duration, &args.sets)
+            .map_err(|e| format!("row {r}: {e}"))?;
     }
     let jobs: Vec<(usize, u64)> = rows
         .iter()
@@ -370,7 +382,7 @@ pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
                     let Some(&(row, seed)) = jobs.get(i) else {
                         break;
                     };
-                    let outcome = run_one(row, seed, args.duration);
+                    let outcome = run_one(row, seed, args.duration, &args.sets);
                     eprintln!(
                         "rodloop: envelope row {row} seed {seed}: {}",
                         match &outcome {
@@ -475,7 +487,8 @@ const ORANGE: RGBColor = RGBColor(255, 127, 14);
 /// envelope.svg: one line a scenario. Left, the final tracking error over the initial (p a
 /// circle, R a triangle, each seed; a diverged seed a red cross at the right edge) against
 /// the 1 % target; right, the positions' NEES per dimension of each seed against its 95 %
-/// band. Green: met, orange: missed, red: diverged.
+/// band (clamped to 1e-3–1e3). Green: met, orange: missed, red: diverged or overconfident,
+/// blue: conservative.
 pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
     let rows = by_row(outcomes);
     let h = 120 + 44 * rows.len() as u32;
@@ -567,8 +580,15 @@ pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
         .y_label_area_size(10)
         .build_cartesian_2d((lo..hi).log_scale(), y_range)
         .map_err(err)?;
+    nees.draw_series(DashedLineSeries::new(
+        [(1.0, -0.5), (1.0, rows.len() as f64 - 0.5)],
+        6,
+        4,
+        GREEN.stroke_width(1),
+    ))
+    .map_err(err)?;
     nees.configure_mesh()
-        .x_desc("NEES of the positions / d (bar: 95 % band)")
+        .x_desc("positions' NEES / d (1: consistent; blue below, red above the 95 % band)")
         .x_labels(4)
         .x_label_formatter(&|x| format!("{x:.0e}"))
         .y_labels(0)
@@ -587,10 +607,13 @@ pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
                 BLACK.stroke_width(3),
             ))
             .map_err(err)?;
-            let color = match (o.nees.consistent, SCENARIOS[o.row - 1].consistent) {
-                (true, _) => GREEN,
-                (false, false) => ORANGE,
-                (false, true) => RED,
+            // consistent green; below the band (conservative) blue; above it (overconfident)
+            // red, or orange where the row is allowed to be inconsistent
+            let color = match (o.nees.verdict.as_str(), SCENARIOS[o.row - 1].consistent) {
+                ("consistent", _) => GREEN,
+                ("conservative", _) => BLUE,
+                (_, false) => ORANGE,
+                _ => RED,
             };
             nees.draw_series([Circle::new(
                 (o.nees.per_dim.clamp(lo, hi), y),
