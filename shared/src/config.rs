@@ -156,9 +156,17 @@ pub struct OutputConfig {
     /// The run record (`run.mcap`) is flushed to disk at least this often, in simulated
     /// milliseconds: a run that is killed leaves a record readable up to that point.
     pub flush_ms: f64,
-    /// Whether the run writes `run.mcap` (every block, ~10 kB a tick at 21 nodes: a soak of
-    /// hours turns it off; the digests are computed either way).
+    /// Whether the run writes `run.mcap` (a soak of hours turns it off; the digests are
+    /// computed either way).
     pub record: bool,
+    /// `run.mcap` holds every Measurement (what a replay plays) and the Truth, Estimate and
+    /// Command blocks of every this many ticks: 1 records every block (8.5 kB a tick at 21
+    /// nodes, compressed: the 10 s run's record is 425 MB), the default 10 keeps it at 67 MB.
+    /// A replay with Truth needs 1.
+    pub record_every: u64,
+    /// The rate of the record's view channels (`/rodloop/scene`, `/rodloop/errors`,
+    /// `/rodloop/tip`), Hz of simulated time: a frame every round(1/(view_hz·dt)) ticks.
+    pub view_hz: f64,
 }
 
 /// What the loop does when something fails (README, "What happens when things fail").
@@ -235,6 +243,8 @@ impl Default for Config {
                 tip_every: 1,
                 flush_ms: 100.0,
                 record: true,
+                record_every: 10,
+                view_hz: 50.0,
             },
             services: ServicesConfig {
                 driver: "sim".into(),
@@ -502,6 +512,22 @@ impl Config {
                 ),
             ));
         }
+        if self.output.record_every < 1 {
+            return Err(ConfigError::new(
+                "output.record_every",
+                "= 0; accepted: an integer >= 1 (ticks; 1 records every block)",
+            ));
+        }
+        let v = self.output.view_hz;
+        let tick_hz = 1.0 / s.dt;
+        if !(v.is_finite() && v > 0.0 && v <= tick_hz) {
+            return Err(ConfigError::new(
+                "output.view_hz",
+                format!(
+                    "= {v} is out of range; accepted: more than 0 and at most 1/sim.dt = {tick_hz} Hz (a frame a tick)"
+                ),
+            ));
+        }
         let z = &self.safety;
         let d = z.peer_deadline_ms;
         if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {
@@ -548,6 +574,11 @@ impl Config {
     /// Number of control ticks of the run.
     pub fn ticks(&self) -> u64 {
         (self.sim.duration / self.sim.dt).round() as u64
+    }
+
+    /// The ticks between two frames of the record's view channels (`output.view_hz`).
+    pub fn view_every(&self) -> u64 {
+        ((1.0 / (self.output.view_hz * self.sim.dt)).round() as u64).max(1)
     }
 
     /// Every key with its value, `key = value` per line, for `--help`-style listings.
@@ -766,6 +797,12 @@ mod tests {
             ("estimator.enabled=yes", "estimator.enabled"),
             ("rod=3", "rod"),
             ("rod.nodes", "rod.nodes"),
+            ("output.record_every=0", "output.record_every"),
+            ("output.record_every=1.5", "output.record_every"),
+            ("output.view_hz=0", "output.view_hz"),
+            ("output.view_hz=nan", "output.view_hz"),
+            ("output.view_hz=5001", "output.view_hz"),
+            ("output.view_hz=\"fast\"", "output.view_hz"),
         ] {
             let err = sets(&[item]).expect_err(item);
             assert_eq!(err.key, key, "{item}: {err}");

@@ -229,6 +229,15 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             vec!["--set".into(), "output.flush_ms=500".into()],
             "output.flush_ms",
         ),
+        // the view channels at most a frame a tick; the record's blocks at most every tick
+        (
+            vec!["--set".into(), "output.view_hz=-50".into()],
+            "output.view_hz",
+        ),
+        (
+            vec!["--set".into(), "output.record_every=0".into()],
+            "output.record_every",
+        ),
         (
             vec!["--set".into(), "safety.deadline=5".into()],
             "safety.deadline",

@@ -147,6 +147,8 @@ fn fault_sets(extra: &[&str]) -> Vec<String> {
         "rod.nodes=11",
         "sim.duration=20",
         "safety.peer_deadline_ms=60000",
+        // the record of every block: the checks below read the Truth of any tick
+        "output.record_every=1",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -315,15 +317,15 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
     let child = start(&a, &sets);
     let launcher = child.id();
     role_pid(&a, "controller").expect("the roles start");
-    // killed once the record has grown past 1000 ticks' worth (about 5.2 kB a tick at 11
-    // nodes): at least one flush (every 500 ticks) is then behind it, however slow the machine
+    // killed once the record on disk reads back 1000 ticks: at least one flush (every 500
+    // ticks) is then behind it, however slow the machine
     let grown = Instant::now();
-    while std::fs::metadata(a.join("run.mcap")).map_or(0, |m| m.len()) < 5_200_000 {
+    while rodloop_replay::Recording::open(&a.join("run.mcap")).map_or(0, |r| r.ticks()) < 1000 {
         assert!(
             grown.elapsed() < Duration::from_secs(60),
             "the run does not advance"
         );
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_millis(5));
     }
     signal(launcher, libc::SIGKILL);
     let (code, _) = finish(child);
@@ -363,6 +365,7 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
         "services.driver=replay".to_string(),
         format!("services.record={}", record.display()),
         duration,
+        "output.record_every=1".to_string(),
     ];
     let b = dir.join("b");
     let (code, err) = finish(start(&b, &replay));
@@ -441,7 +444,7 @@ fn poisoned_measurements_are_rejected_counted_and_a_run_of_them_stops_the_loop()
         &a,
         &driver,
         "nan@100,inf@101,jump@300",
-        &["sim.duration=0.2"],
+        &["sim.duration=0.2", "output.record_every=1"],
     );
     assert_eq!(code, Some(0), "{err}");
     let s = summary(&a);

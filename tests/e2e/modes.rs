@@ -177,32 +177,47 @@ fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[test]
-fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_every_block() {
-    let dir = scratch("replay");
-    let short = ["--set", "sim.duration=0.1"];
-    let a = run(&dir.join("a"), &short);
-    let record = dir.join("a").join("run.mcap");
-
-    // the record: one channel per topic with every block, the config as metadata
-    let bytes = std::fs::read(&record).expect("run.mcap");
+/// The topics of a record and how many messages each holds.
+fn counts(record: &Path) -> std::collections::BTreeMap<String, u64> {
+    let bytes = std::fs::read(record).expect("run.mcap");
     let mut counts = std::collections::BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
         let m = m.expect("message");
         *counts.entry(m.channel.topic.clone()).or_insert(0u64) += 1;
     }
+    counts
+}
+
+#[test]
+fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_every_block() {
+    let dir = scratch("replay");
+    let short = ["--set", "sim.duration=0.1"];
+    let every_block = ["--set", "output.record_every=1"];
+    let a = run(&dir.join("a"), &[&short[..], &every_block].concat());
+    let record = dir.join("a").join("run.mcap");
+
+    // the record of every block: one channel per topic with every block, the config as metadata
+    let held = counts(&record);
     for (topic, n) in [
         ("/rodloop/measurement", 501),
         ("/rodloop/truth", 501),
         ("/rodloop/estimate", 501),
         ("/rodloop/command", 500),
     ] {
-        assert_eq!(counts.get(topic), Some(&n), "{topic}");
+        assert_eq!(held.get(topic), Some(&n), "{topic}");
     }
+    let bytes = std::fs::read(&record).expect("run.mcap");
     let summary = mcap::read::Summary::read(&bytes)
         .expect("summary")
         .expect("present");
     assert!(!summary.metadata_indexes.is_empty(), "config metadata");
+    assert!(
+        summary
+            .chunk_indexes
+            .iter()
+            .all(|c| c.compression == "zstd"),
+        "compressed chunks"
+    );
 
     // the replay driver plays the measurements back; estimator and controller are unchanged
     let record_s = record.to_str().expect("utf-8").to_string();
@@ -225,6 +240,49 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     assert_eq!(code, Some(1), "{err}");
     assert!(
         err.contains("holds ticks 0 to 500; this run needs 1001"),
+        "{err}"
+    );
+
+    // the default record: every Measurement, the other blocks every 10th tick, the view
+    // channels at 50 Hz (every 100th tick); the same run, so the same digest
+    let d = run(&dir.join("d"), &short);
+    assert_eq!(d["digest"], a["digest"]);
+    let default_record = dir.join("d").join("run.mcap");
+    let held = counts(&default_record);
+    for (topic, n) in [
+        ("/rodloop/measurement", 501),
+        ("/rodloop/truth", 51),
+        ("/rodloop/estimate", 51),
+        ("/rodloop/command", 50),
+        ("/rodloop/scene", 6),
+        ("/rodloop/errors", 6),
+        ("/rodloop/tip", 6),
+    ] {
+        assert_eq!(held.get(topic), Some(&n), "{topic}");
+    }
+    // it replays without Truth, to the same loop; with Truth it is refused, naming the key
+    let default_set = format!(
+        "services.record={}",
+        default_record.to_str().expect("utf-8")
+    );
+    let replay_default = [
+        "--set",
+        "services.driver=replay",
+        "--set",
+        default_set.as_str(),
+        short[0],
+        short[1],
+    ];
+    let e = run(
+        &dir.join("e"),
+        &[&replay_default[..], &["--set", "services.truth=false"]].concat(),
+    );
+    same_loop(&a, &e);
+    let (code, err) = run_failing(&dir.join("f"), &replay_default);
+    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("every 10th tick only") && err.contains("output.record_every = 1"),
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&dir);

@@ -11,6 +11,9 @@ use std::path::Path;
 pub struct Recording {
     measurements: Vec<Vec<u8>>,
     truths: Vec<Vec<u8>>,
+    /// The ticks between two recorded Truth blocks (the channel's `every_ticks`; 1 in a record
+    /// of every block): a replay with Truth needs 1.
+    truth_every: u64,
     /// Why the record ends early, when it was cut short (its run was killed before it closed
     /// the file): it is read up to its last complete tick.
     cut_short: Option<String>,
@@ -25,6 +28,7 @@ impl Recording {
         let file = std::fs::File::open(path).map_err(|e| fail(&e))?;
         let (mut measurements, mut truths) = (Vec::new(), Vec::new());
         let mut cut_short = None;
+        let mut truth_every = 1;
         for message in mcap::io::MessageReader::new(std::io::BufReader::new(file)) {
             let message = match message {
                 Ok(m) => m,
@@ -38,7 +42,14 @@ impl Recording {
             let topic = message.channel.topic.as_str();
             let list = match topic {
                 "/rodloop/measurement" => &mut measurements,
-                "/rodloop/truth" => &mut truths,
+                "/rodloop/truth" => {
+                    if let Some(every) = message.channel.metadata.get("every_ticks") {
+                        truth_every = every.parse().map_err(|_| {
+                            fail(&format!("{topic} every_ticks = `{every}` is not a count"))
+                        })?;
+                    }
+                    &mut truths
+                }
                 _ => continue,
             };
             if message.sequence as usize != list.len() {
@@ -50,7 +61,11 @@ impl Recording {
             }
             list.push(message.data.into_owned());
         }
-        // a run whose driver had no Truth (services.truth = false) recorded measurements only
+        // a run whose driver had no Truth (services.truth = false) recorded measurements only;
+        // one recorded with output.record_every > 1 has the Truth of every so many ticks
+        if truth_every > 1 {
+            truths.clear();
+        }
         let with_truth = !truths.is_empty();
         if cut_short.is_some() && with_truth {
             // the last complete tick: both blocks of it were written
@@ -68,6 +83,7 @@ impl Recording {
         Ok(Recording {
             measurements,
             truths,
+            truth_every,
             cut_short,
         })
     }
@@ -77,9 +93,16 @@ impl Recording {
         self.cut_short.as_deref()
     }
 
-    /// Whether the record holds the Truth blocks of its run (its driver had them).
+    /// Whether the record holds the Truth block of every tick of its run (its driver had them,
+    /// and the run recorded every block).
     pub fn has_truth(&self) -> bool {
         !self.truths.is_empty()
+    }
+
+    /// The ticks between two recorded Truth blocks (`output.record_every` of the recorded run;
+    /// 1 when it has none).
+    pub fn truth_every(&self) -> u64 {
+        self.truth_every
     }
 
     /// Recorded ticks.

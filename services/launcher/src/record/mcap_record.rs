@@ -45,14 +45,24 @@ impl Digests {
     }
 }
 
-/// `run.mcap`: one channel per topic holding every block (its encoding, see
-/// [`Block::encode`]) stamped with the block's simulated time, the configuration as metadata;
-/// written as the run goes, so a crashed run leaves everything up to its last closed chunk.
+/// `run.mcap`: one channel per topic holding its blocks (their encoding, see
+/// [`Block::encode`]) stamped with the block's simulated time — every Measurement, the other
+/// topics every `output.record_every` ticks — the view channels (see [`super::view`]), the
+/// configuration as metadata; chunks zstd-compressed and written as the run goes, so a crashed
+/// run leaves everything up to its last closed chunk.
 pub struct RunRecord {
     writer: mcap::Writer<std::io::BufWriter<std::fs::File>>,
     channels: [u16; 4],
     sequence: [u32; 4],
+    /// The scene, errors and tip channels.
+    views: [u16; 3],
+    view_sequence: u32,
 }
+
+/// The zstd level of the record's chunks. Measured on the 10 s run's blocks: level 1 gives
+/// 1.14×, 3 gives 1.16×, 9 1.16× (noisy doubles barely compress): the fastest level, since in a
+/// single-process run the recorder is on the critical path.
+const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.
 pub const BLOCK_ENCODING: &str = "rodloop-block-v1";
@@ -66,7 +76,10 @@ impl RunRecord {
         };
         let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
         let mut writer = mcap::WriteOptions::new()
-            .compression(None)
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(ZSTD_LEVEL)
+            // compressed on the recorder's thread: no worker threads to compete with the roles
+            .compression_threads(0)
             .profile("rodloop")
             .create(std::io::BufWriter::new(file))
             .map_err(|e| fail(&e))?;
@@ -94,8 +107,26 @@ impl RunRecord {
                 "layout".to_string(),
                 format!("{:016x}", rodloop_shared::blocks::layout_hash(n)),
             );
+            // the ticks between two recorded blocks of this topic
+            let every = if k == 0 {
+                1
+            } else {
+                config.output.record_every
+            };
+            meta.insert("every_ticks".to_string(), every.to_string());
             channels[k] = writer
                 .add_channel(schema, &format!("/rodloop/{topic}"), BLOCK_ENCODING, &meta)
+                .map_err(|e| fail(&e))?;
+        }
+        let mut views = [0u16; 3];
+        for (v, (topic, name, encoding, data, message_encoding)) in
+            super::view::channels().into_iter().enumerate()
+        {
+            let schema = writer
+                .add_schema(&name, &encoding, &data)
+                .map_err(|e| fail(&e))?;
+            views[v] = writer
+                .add_channel(schema, topic, message_encoding, &Default::default())
                 .map_err(|e| fail(&e))?;
         }
         let mut meta = std::collections::BTreeMap::new();
@@ -113,7 +144,27 @@ impl RunRecord {
             writer,
             channels,
             sequence: [0; 4],
+            views,
+            view_sequence: 0,
         })
+    }
+
+    /// One view frame: the scene, errors and tip messages of time `time`.
+    pub(super) fn view(&mut self, time: f64, messages: [&[u8]; 3]) -> Result<(), String> {
+        let t = (time * 1e9).round() as u64;
+        for (channel, data) in self.views.iter().zip(messages) {
+            let header = mcap::records::MessageHeader {
+                channel_id: *channel,
+                sequence: self.view_sequence,
+                log_time: t,
+                publish_time: t,
+            };
+            self.writer
+                .write_to_known_channel(&header, data)
+                .map_err(|e| format!("run.mcap: {e}"))?;
+        }
+        self.view_sequence = self.view_sequence.wrapping_add(1);
+        Ok(())
     }
 
     pub(super) fn write(&mut self, topic: usize, time: f64, encoded: &[u8]) -> Result<(), String> {

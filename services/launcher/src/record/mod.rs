@@ -5,6 +5,7 @@
 
 pub mod figures;
 mod mcap_record;
+pub mod view;
 
 use figures::Snapshot;
 pub use mcap_record::{Digests, RunRecord, BLOCK_ENCODING};
@@ -75,12 +76,19 @@ pub struct Recorder {
     max_estimation: SupErrors,
     energy0: Option<Energy>,
     digests: Digests,
-    /// `None` with `output.record = false` (long soaks: the record grows ~10 kB a tick).
+    /// `None` with `output.record = false` (long soaks).
     record: Option<RunRecord>,
+    /// The view channels of the record (`None` with it).
+    view: Option<view::View>,
     scratch: Vec<u8>,
     ticks_seen: u64,
     /// The record is flushed every this many ticks (`output.flush_ms` of simulated time).
     flush_every: u64,
+    /// Truth, Estimate and Command go to the record every this many ticks
+    /// (`output.record_every`).
+    record_every: u64,
+    /// A view frame every this many ticks (`output.view_hz`).
+    view_every: u64,
 }
 
 impl Recorder {
@@ -129,6 +137,15 @@ impl Recorder {
             }
         };
         let state = model.state().clone();
+        let view = record.as_ref().map(|_| {
+            view::View::new(
+                &state,
+                config.rod.length,
+                trajectory(config),
+                config.services.truth,
+                config.estimator.enabled,
+            )
+        });
         Ok(Recorder {
             config: config.clone(),
             tr: trajectory(config),
@@ -147,9 +164,12 @@ impl Recorder {
             energy0: None,
             digests: Digests::default(),
             record,
+            view,
             scratch: Vec::new(),
             ticks_seen: 0,
             flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
+            record_every: config.output.record_every,
+            view_every: config.view_every(),
         })
     }
 
@@ -163,17 +183,18 @@ impl Recorder {
         estimate: Option<&Estimate>,
         command: Option<&Command>,
     ) -> Result<(), RunError> {
-        self.block(0, measurement)?;
+        let k = measurement.header.tick;
+        let whole = k.is_multiple_of(self.record_every);
+        self.block(0, measurement, true)?;
         if let Some(t) = truth {
-            self.block(1, t)?;
+            self.block(1, t, whole)?;
         }
         if let Some(e) = estimate {
-            self.block(2, e)?;
+            self.block(2, e, whole)?;
         }
         if let Some(c) = command {
-            self.block(3, c)?;
+            self.block(3, c, whole)?;
         }
-        let k = measurement.header.tick;
         let t = measurement.header.time;
         match (truth, estimate) {
             (Some(truth), _) => truth.state(&mut self.truth),
@@ -193,12 +214,12 @@ impl Recorder {
             .tracker
             .as_ref()
             .map_or(SupErrors::default(), |ctl| ctl.errors(&self.truth, t));
+        if let Some(e) = estimate {
+            e.state(&mut self.estimate);
+        }
         // without Truth there is nothing to measure the estimate against: NaN in errors.csv
         let estimation = match (estimate, truth) {
-            (Some(e), Some(_)) => {
-                e.state(&mut self.estimate);
-                estimation_errors(&self.estimate, &self.truth)
-            }
+            (Some(_), Some(_)) => estimation_errors(&self.estimate, &self.truth),
             (_, None) => SupErrors {
                 p: f64::NAN,
                 r: f64::NAN,
@@ -245,6 +266,25 @@ impl Recorder {
                 self.next_snapshot += 1;
             }
         }
+        if let (Some(record), Some(view), true) = (
+            &mut self.record,
+            &mut self.view,
+            k.is_multiple_of(self.view_every),
+        ) {
+            let frame = view::Frame {
+                t,
+                actual: truth.map(|_| &self.truth),
+                estimate: estimate.map(|_| &self.estimate),
+                tracking: &tracking,
+                estimation: &estimation,
+            };
+            record
+                .view(t, view.encode(&frame))
+                .map_err(|reason| RunError::Output {
+                    path: std::path::PathBuf::from("run.mcap"),
+                    reason,
+                })?;
+        }
         self.ticks_seen = k;
         if let (Some(record), true) = (&mut self.record, (k + 1).is_multiple_of(self.flush_every)) {
             record.flush().map_err(|reason| RunError::Output {
@@ -255,14 +295,14 @@ impl Recorder {
         Ok(())
     }
 
-    /// Digests and records one block.
-    fn block<B: Block>(&mut self, topic: usize, b: &B) -> Result<(), RunError> {
+    /// Digests one block, and records it if `recorded`.
+    fn block<B: Block>(&mut self, topic: usize, b: &B, recorded: bool) -> Result<(), RunError> {
         self.scratch.clear();
         b.encode(&mut self.scratch);
         self.digests.absorb(topic, &self.scratch);
         let time = b.header().time;
         match &mut self.record {
-            Some(record) => {
+            Some(record) if recorded => {
                 record
                     .write(topic, time, &self.scratch)
                     .map_err(|reason| RunError::Output {
@@ -270,7 +310,7 @@ impl Recorder {
                         reason,
                     })
             }
-            None => Ok(()),
+            _ => Ok(()),
         }
     }
 

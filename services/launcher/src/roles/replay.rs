@@ -31,10 +31,17 @@ pub fn main(args: &ProcessArgs) -> ! {
         args.load().map_err(Ended::Failed).and_then(|config| {
             let recording = Recording::open(std::path::Path::new(&config.services.record))?;
             if config.services.truth && !recording.has_truth() {
-                return Err(Ended::Failed(format!(
-                    "{} holds no Truth (its run's driver had none): replay it with services.truth = false",
-                    config.services.record
-                )));
+                let every = recording.truth_every();
+                return Err(Ended::Failed(match every {
+                    1 => format!(
+                        "{} holds no Truth (its run's driver had none): replay it with services.truth = false",
+                        config.services.record
+                    ),
+                    _ => format!(
+                        "{} holds the Truth of every {every}th tick only (its run had output.record_every = {every}): replay it with services.truth = false, or record the run with output.record_every = 1",
+                        config.services.record
+                    ),
+                }));
             }
             if (recording.ticks() as u64) < config.ticks() + 1 {
                 let held = recording.ticks() as u64 - 1;

@@ -1,0 +1,311 @@
+//! The record's view channels: what Foxglove (or any MCAP reader) shows of a run without knowing
+//! the blocks — `/rodloop/scene` (a `foxglove.SceneUpdate`: the actual, desired and estimated arm
+//! as line strips in the frame `base`), `/rodloop/errors` (the sup-norms of `errors.csv`) and
+//! `/rodloop/tip` (the true and estimated tip), every `output.view_hz`.
+//!
+//! The scene uses the Foxglove SDK's own protobuf schema (its `FileDescriptorSet`, as Foxglove
+//! publishes it); errors and tip are JSON with a JSON schema, so a Plot panel reads their fields.
+
+use foxglove::schemas::{
+    line_primitive, Color, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate,
+    Vector3,
+};
+use foxglove::Encode;
+use nalgebra::Matrix3;
+use rodloop_controller::tracking::SupErrors;
+use rodloop_controller::trajectory::ArcTrajectory;
+use rodloop_shared::cosserat::{RodState, V3};
+use serde::Serialize;
+
+pub const SCENE_TOPIC: &str = "/rodloop/scene";
+pub const ERRORS_TOPIC: &str = "/rodloop/errors";
+pub const TIP_TOPIC: &str = "/rodloop/tip";
+
+/// The frame every entity of the scene is drawn in: origin at the clamped base (node 0), axes
+/// those of the base's orientation.
+pub const FRAME: &str = "base";
+
+const ERRORS_SCHEMA: &str = r#"{
+  "title": "rodloop.Errors",
+  "description": "Sup-norms over the nodes of the tracking (e_*) and estimation (eps_*) errors at time t, as in errors.csv; an estimation error is null when the run has no Truth to measure it against",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "simulated time, s" },
+    "e_p": { "type": "number", "description": "position tracking error, m" },
+    "e_R": { "type": "number", "description": "rotation tracking error, rad" },
+    "e_v": { "type": "number", "description": "velocity tracking error, m/s" },
+    "e_w": { "type": "number", "description": "angular velocity tracking error, rad/s" },
+    "eps_p": { "type": ["number", "null"], "description": "position estimation error, m" },
+    "eps_R": { "type": ["number", "null"], "description": "rotation estimation error, rad" },
+    "eps_v": { "type": ["number", "null"], "description": "velocity estimation error, m/s" },
+    "eps_w": { "type": ["number", "null"], "description": "angular velocity estimation error, rad/s" }
+  }
+}"#;
+
+const TIP_SCHEMA: &str = r#"{
+  "title": "rodloop.Tip",
+  "description": "The tip (the last node) at time t in the frame base, m: the true one (null without Truth) and the estimate (null without an estimator)",
+  "type": "object",
+  "properties": {
+    "t": { "type": "number", "description": "simulated time, s" },
+    "truth": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } },
+    "estimate": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } }
+  }
+}"#;
+
+#[derive(Serialize)]
+struct Errors {
+    t: f64,
+    e_p: f64,
+    #[serde(rename = "e_R")]
+    e_r: f64,
+    e_v: f64,
+    e_w: f64,
+    eps_p: f64,
+    #[serde(rename = "eps_R")]
+    eps_r: f64,
+    eps_v: f64,
+    eps_w: f64,
+}
+
+#[derive(Serialize)]
+struct Xyz {
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Serialize)]
+struct Tip {
+    t: f64,
+    truth: Option<Xyz>,
+    estimate: Option<Xyz>,
+}
+
+/// One view frame: what the recorder knows of tick k.
+pub struct Frame<'a> {
+    pub t: f64,
+    /// The arm's true state (`None` from a driver without Truth).
+    pub actual: Option<&'a RodState>,
+    /// The estimate (`None` without an estimator).
+    pub estimate: Option<&'a RodState>,
+    pub tracking: &'a SupErrors,
+    pub estimation: &'a SupErrors,
+}
+
+/// The entity ids of the scene.
+pub const ENTITIES: [&str; 3] = ["actual", "desired", "estimate"];
+
+/// The scene kept between frames: its points are refreshed in place, so a frame allocates
+/// nothing once the first has been written.
+pub struct View {
+    base: V3,
+    base_rotation_t: Matrix3<f64>,
+    /// The arc lengths s_i of the nodes, where the desired arm is drawn.
+    arc: Vec<f64>,
+    tr: ArcTrajectory,
+    /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate an estimator).
+    shown: [bool; 3],
+    scene: SceneUpdate,
+    /// The encoded scene, errors and tip of the last frame.
+    bytes: [Vec<u8>; 3],
+}
+
+/// (topic, schema name, schema encoding, schema data, message encoding) of each view channel.
+pub fn channels() -> [(&'static str, String, String, Vec<u8>, &'static str); 3] {
+    let scene = SceneUpdate::get_schema().expect("the SDK's SceneUpdate has a schema");
+    [
+        (
+            SCENE_TOPIC,
+            scene.name,
+            scene.encoding,
+            scene.data.into_owned(),
+            "protobuf",
+        ),
+        (
+            ERRORS_TOPIC,
+            "rodloop.Errors".into(),
+            "jsonschema".into(),
+            ERRORS_SCHEMA.as_bytes().to_vec(),
+            "json",
+        ),
+        (
+            TIP_TOPIC,
+            "rodloop.Tip".into(),
+            "jsonschema".into(),
+            TIP_SCHEMA.as_bytes().to_vec(),
+            "json",
+        ),
+    ]
+}
+
+fn entity(id: &str, color: Color, thickness: f64, points: usize) -> SceneEntity {
+    SceneEntity {
+        frame_id: FRAME.into(),
+        id: id.into(),
+        frame_locked: true,
+        lines: vec![LinePrimitive {
+            r#type: line_primitive::Type::LineStrip as i32,
+            pose: Some(Pose {
+                position: Some(Vector3 {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                }),
+                orientation: Some(Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+            }),
+            thickness,
+            scale_invariant: false,
+            points: vec![Point3::default(); points],
+            color: Some(color),
+            ..Default::default()
+        }],
+        ..Default::default()
+    }
+}
+
+impl View {
+    /// `reference`: the run's state at tick 0, whose node 0 is the clamped base; `length`: the
+    /// rod's length L; `truth`, `estimator`: whether the run has the actual arm and the estimate.
+    pub fn new(
+        reference: &RodState,
+        length: f64,
+        tr: ArcTrajectory,
+        truth: bool,
+        estimator: bool,
+    ) -> View {
+        let n = reference.nodes();
+        // the figures' colours: the actual arm blue, the desired black, the estimate orange
+        let colors = [
+            Color {
+                r: 0.12,
+                g: 0.47,
+                b: 0.71,
+                a: 1.0,
+            },
+            Color {
+                r: 0.0,
+                g: 0.0,
+                b: 0.0,
+                a: 0.8,
+            },
+            Color {
+                r: 1.0,
+                g: 0.5,
+                b: 0.05,
+                a: 1.0,
+            },
+        ];
+        let shown = [truth, true, estimator];
+        let scene = SceneUpdate {
+            deletions: Vec::new(),
+            entities: (0..3)
+                .filter(|&k| shown[k])
+                .map(|k| entity(ENTITIES[k], colors[k], [0.012, 0.006, 0.008][k], n))
+                .collect(),
+        };
+        View {
+            base: reference.position(0),
+            base_rotation_t: reference.rotation(0).transpose(),
+            arc: (0..n).map(|i| length * i as f64 / (n - 1) as f64).collect(),
+            tr,
+            shown,
+            scene,
+            bytes: Default::default(),
+        }
+    }
+
+    /// A global position in the frame [`FRAME`].
+    fn local(&self, p: V3) -> Point3 {
+        let q = self.base_rotation_t * (p - self.base);
+        Point3 {
+            x: q.x,
+            y: q.y,
+            z: q.z,
+        }
+    }
+
+    /// The scene, errors and tip messages of `frame`, encoded.
+    pub fn encode(&mut self, frame: &Frame) -> [&[u8]; 3] {
+        self.scene(frame);
+        self.errors(frame);
+        self.tip(frame);
+        let [scene, errors, tip] = &self.bytes;
+        [scene.as_slice(), errors.as_slice(), tip.as_slice()]
+    }
+
+    /// The scene (protobuf).
+    fn scene(&mut self, frame: &Frame) {
+        let stamp = timestamp(frame.t);
+        let mut at = 0;
+        for k in 0..3 {
+            if !self.shown[k] {
+                continue;
+            }
+            for i in 0..self.arc.len() {
+                let p = match k {
+                    0 => frame.actual.map(|x| x.position(i)),
+                    1 => Some(self.tr.at(self.arc[i], frame.t).p),
+                    _ => frame.estimate.map(|x| x.position(i)),
+                };
+                let q = p.map_or(Point3::default(), |p| self.local(p));
+                self.scene.entities[at].lines[0].points[i] = q;
+            }
+            self.scene.entities[at].timestamp = Some(stamp);
+            at += 1;
+        }
+        self.bytes[0].clear();
+        self.scene
+            .encode(&mut self.bytes[0])
+            .expect("a Vec grows to any message");
+    }
+
+    /// The errors (JSON; NaN — an error there is nothing to measure by — is null).
+    fn errors(&mut self, frame: &Frame) {
+        let (e, eps) = (frame.tracking, frame.estimation);
+        let msg = Errors {
+            t: frame.t,
+            e_p: e.p,
+            e_r: e.r,
+            e_v: e.v,
+            e_w: e.w,
+            eps_p: eps.p,
+            eps_r: eps.r,
+            eps_v: eps.v,
+            eps_w: eps.w,
+        };
+        self.bytes[1].clear();
+        serde_json::to_writer(&mut self.bytes[1], &msg).expect("numbers serialize");
+    }
+
+    /// The tips (JSON).
+    fn tip(&mut self, frame: &Frame) {
+        let tip = |x: Option<&RodState>| {
+            x.map(|x| {
+                let p = self.local(x.position(x.nodes() - 1));
+                Xyz {
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                }
+            })
+        };
+        let msg = Tip {
+            t: frame.t,
+            truth: tip(frame.actual),
+            estimate: tip(frame.estimate),
+        };
+        self.bytes[2].clear();
+        serde_json::to_writer(&mut self.bytes[2], &msg).expect("numbers serialize");
+    }
+}
+
+fn timestamp(t: f64) -> foxglove::schemas::Timestamp {
+    let ns = (t * 1e9).round() as u64;
+    foxglove::schemas::Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
