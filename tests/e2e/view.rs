@@ -1,0 +1,296 @@
+//! The record's view channels read by a reader nobody here wrote: the PyPI `mcap` reader with
+//! `mcap-protobuf-support` (pinned in `tests/python/requirements.txt`, in a virtual environment
+//! this test makes itself, or the one `.ci/run` made and names in `RODLOOP_PYTHON`) decodes every
+//! message of `/rodloop/scene`, `/rodloop/errors` and `/rodloop/tip` of a short run
+//! (`tests/python/read_view.py`); the decoded arm is the true state of the same tick, bit for
+//! bit, as the Truth block, `tip.csv` and `errors.csv` give it.
+use rodloop_shared::blocks::{boxed, Block, Estimate, Truth};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rodloop-view-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn python_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("python")
+}
+
+/// A Python with the pinned readers: `RODLOOP_PYTHON` if set, else a virtual environment under
+/// the target folder, made on first use from PyPI. `None` (the test says it skipped) only where
+/// there is no python3 and this is not CI.
+fn python() -> Option<PathBuf> {
+    if let Ok(p) = std::env::var("RODLOOP_PYTHON") {
+        let p = PathBuf::from(p);
+        assert!(
+            p.is_file(),
+            "RODLOOP_PYTHON = {} is not a file",
+            p.display()
+        );
+        return Some(p);
+    }
+    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pyvenv");
+    let py = venv.join("bin").join("python");
+    let ready = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import mcap, mcap_protobuf"])
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if py.is_file() && ready(&py) {
+        return Some(py);
+    }
+    let made = Command::new("python3")
+        .args(["-m", "venv", "--clear"])
+        .arg(&venv)
+        .status();
+    match made {
+        Ok(s) if s.success() => {}
+        other => {
+            let why = format!("python3 -m venv failed ({other:?})");
+            assert!(std::env::var_os("CI").is_none(), "CI runs this test: {why}");
+            eprintln!("SKIPPED the_view_channels_…: {why}; install python3 (with venv) to run it");
+            return None;
+        }
+    }
+    let pip = Command::new(&py)
+        .args(["-m", "pip", "install", "--quiet", "-r"])
+        .arg(python_dir().join("requirements.txt"))
+        .status()
+        .expect("pip starts");
+    assert!(
+        pip.success(),
+        "pip install -r tests/python/requirements.txt"
+    );
+    assert!(ready(&py), "the readers import after pip install");
+    Some(py)
+}
+
+/// Every block of `topic` in a record, by tick.
+fn recorded(path: &Path, topic: &str) -> BTreeMap<u64, Vec<u8>> {
+    let bytes = std::fs::read(path).expect("run.mcap");
+    let mut blocks = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = m.expect("a message");
+        if m.channel.topic == format!("/rodloop/{topic}") {
+            let tick = u64::from_le_bytes(m.data[..8].try_into().expect("a header"));
+            blocks.insert(tick, m.data.into_owned());
+        }
+    }
+    blocks
+}
+
+/// The rows of a CSV of numbers, by their first column's tick (t / dt).
+fn rows(path: &Path, dt: f64) -> BTreeMap<u64, Vec<f64>> {
+    std::fs::read_to_string(path)
+        .expect("csv")
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().expect("a number")).collect();
+            ((v[0] / dt).round() as u64, v)
+        })
+        .collect()
+}
+
+fn xyz(v: &serde_json::Value) -> [f64; 3] {
+    [v["x"].as_f64(), v["y"].as_f64(), v["z"].as_f64()].map(|c| c.expect("a coordinate"))
+}
+
+fn point(v: &serde_json::Value) -> [f64; 3] {
+    let a = v.as_array().expect("[x, y, z]");
+    [0, 1, 2].map(|k| a[k].as_f64().expect("a coordinate"))
+}
+
+#[test]
+fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_their_tick() {
+    let Some(py) = python() else { return };
+    let dir = scratch("pypi");
+    // 0.2 s, a frame every 5 ticks, and every block in the record to check each frame against
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .args([
+            "run",
+            "--set",
+            "sim.duration=0.2",
+            "--set",
+            "output.view_hz=1000",
+        ])
+        .args(["--set", "output.record_every=1", "--out"])
+        .arg(&dir)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let record = dir.join("run.mcap");
+    let read = Command::new(&py)
+        .arg(python_dir().join("read_view.py"))
+        .arg(&record)
+        .output()
+        .expect("python starts");
+    assert!(
+        read.status.success(),
+        "read_view.py: {}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    let view: serde_json::Value = serde_json::from_slice(&read.stdout).expect("JSON");
+
+    let schemas = &view["schemas"];
+    assert_eq!(
+        schemas["/rodloop/scene"],
+        serde_json::json!(["foxglove.SceneUpdate", "protobuf", "protobuf"])
+    );
+    assert_eq!(
+        schemas["/rodloop/errors"],
+        serde_json::json!(["rodloop.Errors", "jsonschema", "json"])
+    );
+    assert_eq!(
+        schemas["/rodloop/tip"],
+        serde_json::json!(["rodloop.Tip", "jsonschema", "json"])
+    );
+
+    let (dt, n, every) = (2e-4, 21usize, 5u64);
+    let truths = recorded(&record, "truth");
+    let estimates = recorded(&record, "estimate");
+    let tips = rows(&dir.join("tip.csv"), dt);
+    let errors = rows(&dir.join("errors.csv"), dt);
+    let (mut truth, mut estimate) = (boxed::<Truth>(), boxed::<Estimate>());
+    truth.decode(&truths[&0]).expect("Truth 0");
+    // the frame `base`: at the clamped base, with the global axes (the base is not rotated)
+    let base = [0, 1, 2].map(|c| truth.p[c][0]);
+    for (k, expect) in [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        .iter()
+        .enumerate()
+    {
+        assert_eq!(truth.r[k][0], *expect, "R of the base");
+    }
+    let local = |p: [f64; 3]| [p[0] - base[0], p[1] - base[1], p[2] - base[2]];
+    let frames = 0.2 / dt / every as f64 + 1.0;
+    for channel in ["scene", "errors", "tip"] {
+        let got = view[channel].as_array().expect("messages").len();
+        assert_eq!(got as f64, frames, "{channel}: messages");
+    }
+
+    for (j, scene) in view["scene"].as_array().expect("scenes").iter().enumerate() {
+        let tick = j as u64 * every;
+        let ns = (tick as f64 * dt * 1e9).round() as u64;
+        assert_eq!(scene["log_time"].as_u64(), Some(ns), "frame {j}");
+        truth.decode(&truths[&tick]).expect("a Truth");
+        estimate.decode(&estimates[&tick]).expect("an Estimate");
+        let entities = scene["entities"].as_array().expect("entities");
+        let ids: Vec<&str> = entities
+            .iter()
+            .map(|e| e["id"].as_str().expect("id"))
+            .collect();
+        assert_eq!(ids, ["actual", "desired", "estimate"], "tick {tick}");
+        let arm = |e: &serde_json::Value| -> Vec<[f64; 3]> {
+            assert_eq!(e["frame_id"], "base");
+            assert_eq!(e["stamp_ns"].as_u64(), Some(ns));
+            assert_eq!(e["type"], serde_json::json!([0]), "one LINE_STRIP");
+            e["points"][0]
+                .as_array()
+                .expect("points")
+                .iter()
+                .map(point)
+                .collect()
+        };
+        let (actual, desired, estimated) =
+            (arm(&entities[0]), arm(&entities[1]), arm(&entities[2]));
+        assert_eq!(actual.len(), n);
+        assert_eq!(desired.len(), n);
+        for i in 0..n {
+            // the decoded rod is the Truth block of the same tick, to the bit
+            let p = local([0, 1, 2].map(|c| truth.p[c][i]));
+            assert_eq!(actual[i], p, "tick {tick} node {i}: actual");
+            let e = local([0, 1, 2].map(|c| estimate.p[c][i]));
+            assert_eq!(estimated[i], e, "tick {tick} node {i}: estimate");
+        }
+        // the desired arm is the one the tracking error is measured from: its largest distance
+        // to the actual arm is e_p of errors.csv
+        let farthest = (0..n)
+            .map(|i| {
+                (0..3)
+                    .map(|c| (actual[i][c] - desired[i][c]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .fold(0.0, f64::max);
+        let row = &errors[&tick];
+        assert!(
+            (farthest - row[1]).abs() <= 1e-12 * (1.0 + row[1]),
+            "tick {tick}: desired arm {farthest} m from the actual, e_p = {}",
+            row[1]
+        );
+    }
+
+    let names = [
+        "e_p", "e_R", "e_v", "e_w", "eps_p", "eps_R", "eps_v", "eps_w",
+    ];
+    for (j, m) in view["errors"]
+        .as_array()
+        .expect("errors")
+        .iter()
+        .enumerate()
+    {
+        let tick = j as u64 * every;
+        let msg = &m["message"];
+        let row = &errors[&tick];
+        assert_eq!(msg["t"].as_f64(), Some(row[0]), "tick {tick}");
+        for (c, name) in names.iter().enumerate() {
+            assert_eq!(msg[name].as_f64(), Some(row[c + 1]), "tick {tick}: {name}");
+        }
+    }
+    for (j, m) in view["tip"].as_array().expect("tips").iter().enumerate() {
+        let tick = j as u64 * every;
+        let msg = &m["message"];
+        let row = &tips[&tick];
+        assert_eq!(
+            xyz(&msg["truth"]),
+            local([row[1], row[2], row[3]]),
+            "tick {tick}: the true tip against tip.csv"
+        );
+        estimate.decode(&estimates[&tick]).expect("an Estimate");
+        assert_eq!(
+            xyz(&msg["estimate"]),
+            local([0, 1, 2].map(|c| estimate.p[c][n - 1])),
+            "tick {tick}: the estimated tip"
+        );
+    }
+    layout_shows(&view);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `foxglove/layout.json` draws what the record has: its 3D panel the scene in its frame, every
+/// plotted path a field of the decoded messages.
+fn layout_shows(view: &serde_json::Value) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../foxglove/layout.json");
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).expect("the layout")).expect("JSON");
+    let panels = layout["configById"].as_object().expect("panels");
+    let mut plotted = 0;
+    for (id, panel) in panels {
+        if id.starts_with("3D!") {
+            assert_eq!(panel["followTf"], "base", "{id}");
+            let topics = panel["topics"].as_object().expect("topics");
+            assert!(
+                topics.keys().all(|t| view["schemas"].get(t).is_some()),
+                "{id}"
+            );
+            assert!(topics.contains_key("/rodloop/scene"), "{id}");
+        }
+        for p in panel["paths"].as_array().into_iter().flatten() {
+            let value = p["value"].as_str().expect("a message path");
+            let (topic, fields) = value.split_once('.').expect("topic.field");
+            let channel = topic.strip_prefix("/rodloop/").expect("a rodloop topic");
+            let first = &view[channel][0]["message"];
+            let field = fields.split('.').fold(first, |v, f| &v[f]);
+            assert!(
+                field.is_number(),
+                "{id}: {value} is not a number of {first}"
+            );
+            plotted += 1;
+        }
+    }
+    assert!(plotted >= 8, "the errors are plotted");
+}
