@@ -53,7 +53,7 @@ pub struct NodeErrors {
 }
 
 /// Sup-norms over s of the tracking errors.
-#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct SupErrors {
     pub p: f64,
     #[serde(rename = "R")]

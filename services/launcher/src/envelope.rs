@@ -97,6 +97,10 @@ pub struct EnvelopeArgs {
     /// repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// Run nothing: redraw envelope.md and envelope.svg in --out from an envelope.json written
+    /// before.
+    #[arg(long, value_name = "FILE")]
+    pub from: Option<PathBuf>,
     /// Also write the table as JSON to FILE.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -111,7 +115,7 @@ pub struct EnvelopeArgs {
 /// [`NEES_EVERY_S`] after [`SETTLED_S`]; for a consistent filter K·ε̄ ~ χ²(K·d), so ε̄/d lies in
 /// [lo, hi] with 95 % probability (samples treated as independent: they are a filter time
 /// constant or more apart).
-#[derive(Clone, Debug, Default, serde::Serialize)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Nees {
     pub per_dim: f64,
     pub lo: f64,
@@ -125,7 +129,7 @@ pub struct Nees {
 }
 
 /// One run of one scenario.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Outcome {
     pub row: usize,
     pub scenario: String,
@@ -338,6 +342,12 @@ fn nees_of(sum: f64, samples: u64, dim: usize) -> Nees {
 /// Runs the matrix: every selected row with every seed, on two worker threads pinned one to
 /// each core, the outcomes in row and seed order.
 pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
+    if let Some(path) = &args.from {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| format!("--from {}: {e}", path.display()))?;
+        return serde_json::from_str(&text)
+            .map_err(|e| format!("--from {}: not an envelope.json ({e})", path.display()));
+    }
     let rows: Vec<usize> = match args.rows.is_empty() {
         true => (1..=SCENARIOS.len()).collect(),
         false => args.rows.clone(),
