@@ -6,7 +6,7 @@
 //! how well it knows it (its consistency).
 
 use crate::closed_loop::SingleLoop;
-use crate::record::estimation_errors;
+use crate::record::{estimation_errors, max_errors};
 use plotters::prelude::*;
 use rodloop_controller::tracking::{Controller, SupErrors};
 use rodloop_plant::scenario::RunError;
@@ -174,13 +174,6 @@ fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
     Some(e.dot(&chol.solve(&e)))
 }
 
-fn max_into(a: &mut SupErrors, b: &SupErrors) {
-    a.p = a.p.max(b.p);
-    a.r = a.r.max(b.r);
-    a.v = a.v.max(b.v);
-    a.w = a.w.max(b.w);
-}
-
 /// The configuration of a scenario's run: its overrides, the seed and duration, the filter's
 /// covariance on the calling thread (`gain_delay = 0`: the same filter as the covariance thread
 /// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read).
@@ -247,10 +240,10 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
             let x = est.ekf().estimate();
             let e = estimation_errors(x, &truth);
             if k >= settled {
-                max_into(&mut max_est, &e);
+                max_errors(&mut max_est, &e);
             }
             if k >= last_second {
-                max_into(&mut final_est, &e);
+                max_errors(&mut final_est, &e);
             }
             // the posterior covariance is P at a refresh tick, after its update
             if k >= settled && k % nees_every == 0 && k % every == 0 {

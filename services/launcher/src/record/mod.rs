@@ -49,7 +49,7 @@ pub(crate) fn estimation_errors(estimate: &RodState, truth: &RodState) -> SupErr
     e
 }
 
-fn max_errors(a: &mut SupErrors, b: &SupErrors) {
+pub(crate) fn max_errors(a: &mut SupErrors, b: &SupErrors) {
     a.p = a.p.max(b.p);
     a.r = a.r.max(b.r);
     a.v = a.v.max(b.v);
