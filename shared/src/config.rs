@@ -167,6 +167,9 @@ pub struct OutputConfig {
     /// The rate of the record's view channels (`/rodloop/scene`, `/rodloop/errors`,
     /// `/rodloop/tip`), Hz of simulated time: a frame every round(1/(view_hz·dt)) ticks.
     pub view_hz: f64,
+    /// "" (off) or HOST:PORT: the recorder serves the view channels there over the Foxglove
+    /// WebSocket protocol while the run goes (e.g. "127.0.0.1:8765").
+    pub live: String,
 }
 
 /// What the loop does when something fails (README, "What happens when things fail").
@@ -245,6 +248,7 @@ impl Default for Config {
                 record: true,
                 record_every: 10,
                 view_hz: 50.0,
+                live: String::new(),
             },
             services: ServicesConfig {
                 driver: "sim".into(),
@@ -528,6 +532,15 @@ impl Config {
                 ),
             ));
         }
+        let live = &self.output.live;
+        if !live.is_empty() && live.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::new(
+                "output.live",
+                format!(
+                    "= `{live}` is not an address; accepted: \"\" (off) or IP:PORT, e.g. \"127.0.0.1:8765\""
+                ),
+            ));
+        }
         let z = &self.safety;
         let d = z.peer_deadline_ms;
         if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {
@@ -803,6 +816,9 @@ mod tests {
             ("output.view_hz=nan", "output.view_hz"),
             ("output.view_hz=5001", "output.view_hz"),
             ("output.view_hz=\"fast\"", "output.view_hz"),
+            ("output.live=\"localhost\"", "output.live"),
+            ("output.live=\"127.0.0.1:99999\"", "output.live"),
+            ("output.live=8765", "output.live"),
         ] {
             let err = sets(&[item]).expect_err(item);
             assert_eq!(err.key, key, "{item}: {err}");

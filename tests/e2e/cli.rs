@@ -239,6 +239,10 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "output.record_every",
         ),
         (
+            vec!["--set".into(), "output.live=\"localhost\"".into()],
+            "output.live",
+        ),
+        (
             vec!["--set".into(), "safety.deadline=5".into()],
             "safety.deadline",
         ),

@@ -325,7 +325,7 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
             grown.elapsed() < Duration::from_secs(60),
             "the run does not advance"
         );
-        std::thread::sleep(Duration::from_millis(5));
+        std::thread::sleep(Duration::from_millis(20));
     }
     signal(launcher, libc::SIGKILL);
     let (code, _) = finish(child);

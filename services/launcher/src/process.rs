@@ -213,6 +213,19 @@ impl ProcessArgs {
     }
 }
 
+/// The core of the recorder (and of the live view's server): off the critical path's core
+/// unless the covariance thread has the other one; then it shares the roles' core, which mostly
+/// waits in lockstep.
+pub fn recorder_core(config: &Config) -> usize {
+    let critical = config.services.critical_core as usize;
+    let covariance_core = (config.estimator.enabled && config.estimator.gain_delay >= 1)
+        .then_some(config.estimator.covariance_core as usize);
+    match covariance_core {
+        Some(c) if c != critical => critical,
+        _ => usize::from(critical == 0),
+    }
+}
+
 /// Pins the calling thread to CPU `core` (built directly: `get_core_ids()` would only list the
 /// cores of the current mask, API-NOTES.md).
 pub fn pin(core: Option<usize>) {

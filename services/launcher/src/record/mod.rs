@@ -4,6 +4,7 @@
 //! block of every topic that proves two runs identical.
 
 pub mod figures;
+mod live;
 mod mcap_record;
 pub mod view;
 
@@ -78,7 +79,9 @@ pub struct Recorder {
     digests: Digests,
     /// `None` with `output.record = false` (long soaks).
     record: Option<RunRecord>,
-    /// The view channels of the record (`None` with it).
+    /// The live view (`output.live`; `None` when off).
+    live: Option<live::Live>,
+    /// The view channels of the record and the live view (`None` with neither).
     view: Option<view::View>,
     scratch: Vec<u8>,
     ticks_seen: u64,
@@ -136,8 +139,29 @@ impl Recorder {
                 return Err(err);
             }
         };
+        let live = match config.output.live.as_str() {
+            "" => None,
+            address => match live::Live::start(address, crate::process::recorder_core(config)) {
+                Ok(l) => Some(l),
+                Err(err) => {
+                    tip.discard();
+                    errors.discard();
+                    if let Some(r) = record {
+                        let _ = r.finish();
+                    }
+                    return Err(err);
+                }
+            },
+        };
+        if let Some(l) = &live {
+            println!(
+                "rodloop: live view on ws://{} (port {}): Foxglove, Open connection, Foxglove WebSocket",
+                config.output.live,
+                l.port()
+            );
+        }
         let state = model.state().clone();
-        let view = record.as_ref().map(|_| {
+        let view = (record.is_some() || live.is_some()).then(|| {
             view::View::new(
                 &state,
                 config.rod.length,
@@ -164,6 +188,7 @@ impl Recorder {
             energy0: None,
             digests: Digests::default(),
             record,
+            live,
             view,
             scratch: Vec::new(),
             ticks_seen: 0,
@@ -266,11 +291,7 @@ impl Recorder {
                 self.next_snapshot += 1;
             }
         }
-        if let (Some(record), Some(view), true) = (
-            &mut self.record,
-            &mut self.view,
-            k.is_multiple_of(self.view_every),
-        ) {
+        if let (Some(view), true) = (&mut self.view, k.is_multiple_of(self.view_every)) {
             let frame = view::Frame {
                 t,
                 actual: truth.map(|_| &self.truth),
@@ -278,12 +299,18 @@ impl Recorder {
                 tracking: &tracking,
                 estimation: &estimation,
             };
-            record
-                .view(t, view.encode(&frame))
-                .map_err(|reason| RunError::Output {
-                    path: std::path::PathBuf::from("run.mcap"),
-                    reason,
-                })?;
+            let messages = view.encode(&frame);
+            if let Some(live) = &self.live {
+                live.send(t, messages);
+            }
+            if let Some(record) = &mut self.record {
+                record
+                    .view(t, messages)
+                    .map_err(|reason| RunError::Output {
+                        path: std::path::PathBuf::from("run.mcap"),
+                        reason,
+                    })?;
+            }
         }
         self.ticks_seen = k;
         if let (Some(record), true) = (&mut self.record, (k + 1).is_multiple_of(self.flush_every)) {
@@ -316,6 +343,9 @@ impl Recorder {
 
     /// Nothing half-written stays behind but the run record (what survives a failed run).
     pub fn discard(self) {
+        if let Some(live) = self.live {
+            live.stop();
+        }
         self.tip.discard();
         self.errors.discard();
         if let Some(record) = self.record {
@@ -333,6 +363,9 @@ impl Recorder {
         extra: serde_json::Value,
         ended: Option<&serde_json::Value>,
     ) -> Result<RunReport, RunError> {
+        if let Some(live) = self.live.take() {
+            live.stop();
+        }
         self.tip.commit()?;
         self.errors.commit()?;
         let recorded = self.record.is_some();

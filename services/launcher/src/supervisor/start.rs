@@ -68,16 +68,8 @@ pub(super) fn start(
         out,
         realtime,
     };
-    // the recorder keeps off the critical path's core unless the covariance thread has
-    // another one: then it shares the roles' core, which mostly waits in lockstep
     let critical = config.services.critical_core as usize;
-    let covariance_core = (estimating && config.estimator.gain_delay >= 1)
-        .then_some(config.estimator.covariance_core as usize);
-    let recorder_core = match covariance_core {
-        Some(c) if c != critical => critical,
-        _ => usize::from(critical == 0),
-    };
-    crate::process::pin(Some(recorder_core));
+    crate::process::pin(Some(crate::process::recorder_core(config)));
     let node = transport::node(prefix, "launcher").map_err(transport)?;
     let topics = Topics::open(&node, config.rod.nodes).map_err(transport)?;
     let ports = Ports {
