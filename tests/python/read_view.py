@@ -4,7 +4,6 @@ every decoded message as one JSON document on stdout for the Rust test to check
 (tests/e2e/view.rs). Usage: read_view.py RUN.MCAP"""
 
 import json
-import math
 import sys
 
 from mcap.reader import make_reader
@@ -15,13 +14,6 @@ SCENE, ERRORS, TIP = "/rodloop/scene", "/rodloop/errors", "/rodloop/tip"
 
 def points(line):
     return [[p.x, p.y, p.z] for p in line.points]
-
-
-def finite_or_none(value):
-    # JSON has no NaN: keep the document valid
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def main(path):
@@ -52,7 +44,9 @@ def main(path):
             key = "errors" if channel.topic == ERRORS else "tip"
             body = json.loads(message.data)
             out[key].append({"log_time": message.log_time, "message": body})
-    json.dump(out, sys.stdout, default=finite_or_none)
+    # a NaN (none is expected: the errors channel writes a missing error as null) would make the
+    # document invalid JSON and the Rust side's parse fail, which is what it should do
+    json.dump(out, sys.stdout)
 
 
 if __name__ == "__main__":
