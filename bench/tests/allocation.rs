@@ -119,28 +119,49 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
     use rodloop_estimator::role::EstimatorRole;
     use rodloop_plant::driver::SimDriver;
     use rodloop_shared::blocks::{boxed, Command, Estimate, Measurement, Truth};
-    let config = Config::default();
-    let mut driver = SimDriver::new(&config).expect("valid config");
-    let mut estimator = EstimatorRole::new(&config).expect("valid config");
-    let mut controller = ControllerRole::new(&config).expect("valid config");
-    let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
-    let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
-    let mut tick = || {
-        driver.measure(&mut m);
-        driver.truth(&mut t);
-        estimator.update(&m, &mut e).expect("SPD");
-        controller.command(&e, &mut c).expect("a good estimate");
-        driver.apply(Some(&c)).expect("finite");
-        estimator.predict(Some(&c));
-    };
-    tick();
-    let before = thread_allocations();
-    for _ in 0..20 {
-        tick();
+    // the paper's run, and a real arm's: the plant on its own grid (the loads mapped onto it),
+    // a camera's markers at 1 kHz, 2 ms late (the filter steps back and forth)
+    let realistic = Config::load(
+        None,
+        &[
+            "rod.nodes=41".into(),
+            "sensor.markers=5".into(),
+            "sensor.rate_hz=1000".into(),
+            "sensor.latency_ms=2".into(),
+        ],
+    )
+    .expect("valid");
+    for config in [Config::default(), realistic] {
+        let mut driver = SimDriver::new(&config).expect("valid config");
+        let mut estimator = EstimatorRole::new(&config).expect("valid config");
+        let mut controller = ControllerRole::new(&config).expect("valid config");
+        let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
+        let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
+        let mut k = 0;
+        let mut tick = || {
+            let framed = driver.measure(&mut m);
+            driver.truth(&mut t);
+            estimator
+                .update(k, framed.then_some(&*m), &mut e)
+                .expect("SPD");
+            controller.command(&e, &mut c).expect("a good estimate");
+            driver.apply(Some(&c)).expect("finite");
+            estimator.predict(Some(&c));
+            k += 1;
+        };
+        // past the first late frame: every path of a tick has run once
+        for _ in 0..30 {
+            tick();
+        }
+        let before = thread_allocations();
+        for _ in 0..20 {
+            tick();
+        }
+        assert_eq!(
+            thread_allocations() - before,
+            0,
+            "allocations in 20 role ticks (plant {} nodes)",
+            config.rod.nodes
+        );
     }
-    assert_eq!(
-        thread_allocations() - before,
-        0,
-        "allocations in 20 role ticks"
-    );
 }

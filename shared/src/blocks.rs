@@ -6,7 +6,7 @@
 //! node count and layout, so a peer built for another grid or another version is refused instead
 //! of misread.
 
-use crate::config::MAX_NODES;
+use crate::config::{Config, MAX_NODES};
 use crate::cosserat::{AppliedLoads, V3};
 use crate::rod_state::RodState;
 use iceoryx2::prelude::ZeroCopySend;
@@ -16,40 +16,53 @@ use iceoryx2::prelude::ZeroCopySend;
 pub const CAPACITY: usize = MAX_NODES;
 
 /// Bumped whenever a block's fields change meaning or order (also part of each type name).
-pub const VERSION: u32 = 1;
+/// 2: the header names its grid (`ds`) and the tick its content was captured at; Measurement
+/// carries markers (their arclengths) instead of every node.
+pub const VERSION: u32 = 2;
 
 pub type Column = [f64; CAPACITY];
 
 /// What every block starts with.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("rodloop::Header::v1")]
+#[type_name("rodloop::Header::v2")]
 pub struct Header {
-    /// The tick this block belongs to (k; its time is k·dt).
+    /// The tick this block is published in (k; its time is k·dt).
     pub tick: u64,
+    /// The tick its content describes: a sensor frame's capture tick (its tick minus the
+    /// sensor's latency); `tick` for every other block.
+    pub capture: u64,
     /// k·dt, s.
     pub time: f64,
-    /// Grid nodes of the run, base included.
+    /// Entries of the block's grid: its nodes, base included (Truth: the plant's grid;
+    /// Estimate and Command: the estimator's), or its markers (Measurement).
     pub nodes: u32,
     /// [`VERSION`].
     pub version: u32,
-    /// [`layout_hash`] of the run's grid: node count, capacity, version and block sizes.
+    /// [`Layout`]'s hash of the block's grid: node count and spacing (or the markers'
+    /// arclengths), capacity, version and block sizes.
     pub layout: u64,
+    /// Node spacing of the grid, m (0 for Measurement, whose entries are markers).
+    pub ds: f64,
 }
 
-/// Noisy positions of every node (what a camera gives), m.
+/// Noisy positions of the sensor's markers in one frame (what a camera gives), m; `s` holds
+/// each marker's arclength on the arm, m (one column). Published only in the tick a frame
+/// arrives.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Measurement::v1")]
+#[type_name("rodloop::Measurement::v2")]
 pub struct Measurement {
     pub header: Header,
+    pub s: [Column; 1],
     pub y: [Column; 3],
 }
 
-/// The simulator's true state (for evaluation only; a hardware driver does not publish it).
+/// The simulator's true state on the plant's grid (for evaluation only; a hardware driver
+/// does not publish it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Truth::v1")]
+#[type_name("rodloop::Truth::v2")]
 pub struct Truth {
     pub header: Header,
     pub p: [Column; 3],
@@ -58,11 +71,11 @@ pub struct Truth {
     pub w: [Column; 3],
 }
 
-/// The estimate x̂_k after the update at tick k, with its edge strains q̂ = R̂ᵀp̂_s and
-/// û = (R̂ᵀR̂_s)^∨ (entry j belongs to the edge from node j to j + 1).
+/// The estimate x̂_k on the estimator's grid after the update at tick k, with its edge strains
+/// q̂ = R̂ᵀp̂_s and û = (R̂ᵀR̂_s)^∨ (entry j belongs to the edge from node j to j + 1).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Estimate::v1")]
+#[type_name("rodloop::Estimate::v2")]
 pub struct Estimate {
     pub header: Header,
     pub p: [Column; 3],
@@ -73,11 +86,13 @@ pub struct Estimate {
     pub u: [Column; 3],
 }
 
-/// The distributed control force f (N/m) and moment l (N·m/m) per node over tick k, as a first
-/// order hold: f(τ) = f + ḟτ for τ in [0, dt) (README, "Known gaps").
+/// The distributed control force f (N/m) and moment l (N·m/m) at the nodes of the estimator's
+/// grid (header: nodes, ds) over tick k, as a first order hold: f(τ) = f + ḟτ for τ in
+/// [0, dt) (README, "Known gaps"). Densities, piecewise linear in s between the nodes: a
+/// driver on another grid samples them there ([`crate::grids::map_loads`]).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Command::v1")]
+#[type_name("rodloop::Command::v2")]
 pub struct Command {
     pub header: Header,
     pub f: [Column; 3],
@@ -86,9 +101,10 @@ pub struct Command {
     pub l_rate: [Column; 3],
 }
 
-/// The layout a run's blocks have: a hash of the version, node count, capacity and every
-/// block's size. Two peers agree on it exactly when they can read each other's blocks.
-pub fn layout_hash(nodes: usize) -> u64 {
+/// The layout hash of a grid: the version, the entry count, what places the entries (the node
+/// spacing bits, or each marker's arclength bits), the capacity and every block's size. Two
+/// peers agree on it exactly when they can read each other's blocks of that grid.
+fn layout_hash(nodes: usize, places: &[f64]) -> u64 {
     let mut h = blake3::Hasher::new();
     h.update(b"rodloop blocks");
     for x in [
@@ -103,40 +119,102 @@ pub fn layout_hash(nodes: usize) -> u64 {
     ] {
         h.update(&x.to_le_bytes());
     }
+    for x in places {
+        h.update(&x.to_bits().to_le_bytes());
+    }
     let bytes = h.finalize();
     let mut first = [0u8; 8];
     first.copy_from_slice(&bytes.as_bytes()[..8]);
     u64::from_le_bytes(first)
 }
 
-/// A run's grid as the blocks see it: its node count and layout hash, computed once (a peer
-/// holds one and stamps and checks every block with it, with no hashing per tick).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The grid a block is on, as the blocks see it: a node grid (count and spacing) or a set of
+/// markers, and its layout hash, computed once (a peer holds one per topic and stamps and
+/// checks every block with it, with no hashing per tick).
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Layout {
     nodes: usize,
+    ds: f64,
     hash: u64,
 }
 
 impl Layout {
-    pub fn new(nodes: usize) -> Layout {
+    /// The grid of `nodes` nodes spaced `ds` apart.
+    pub fn grid(nodes: usize, ds: f64) -> Layout {
         Layout {
             nodes,
-            hash: layout_hash(nodes),
+            ds,
+            hash: layout_hash(nodes, &[ds]),
         }
+    }
+
+    /// The markers at arclengths `s`.
+    pub fn markers(s: &[f64]) -> Layout {
+        Layout {
+            nodes: s.len(),
+            ds: 0.0,
+            hash: layout_hash(s.len(), s),
+        }
+    }
+
+    /// The plant's grid (`rod.*`): Truth.
+    pub fn plant(config: &Config) -> Layout {
+        let r = &config.rod;
+        Layout::grid(r.nodes, r.length / (r.nodes as f64 - 1.0))
+    }
+
+    /// The estimator's grid (`estimator.*`): Estimate and Command.
+    pub fn model(config: &Config) -> Layout {
+        let n = config.estimator.nodes;
+        Layout::grid(n, config.estimator.rod.length / (n as f64 - 1.0))
+    }
+
+    /// The sensor's markers (`sensor.markers`): Measurement.
+    pub fn sensor(config: &Config) -> Layout {
+        Layout::markers(&config.marker_arclengths())
     }
 
     pub fn nodes(&self) -> usize {
         self.nodes
     }
 
-    /// The header of tick `tick` (time tick·dt).
+    pub fn ds(&self) -> f64 {
+        self.ds
+    }
+
+    pub fn hash(&self) -> u64 {
+        self.hash
+    }
+
+    /// What a peer expects of a topic on this grid (its contract attribute, and messages).
+    pub fn describe(&self) -> String {
+        match self.ds {
+            0.0 => format!(
+                "block version {VERSION}, {} markers, layout {:016x}",
+                self.nodes, self.hash
+            ),
+            ds => format!(
+                "block version {VERSION}, {} nodes {ds} m apart, layout {:016x}",
+                self.nodes, self.hash
+            ),
+        }
+    }
+
+    /// The header of tick `tick` (time tick·dt) whose content is of tick `tick`.
     pub fn header(&self, tick: u64, dt: f64) -> Header {
+        self.header_of(tick, tick, dt)
+    }
+
+    /// The header of tick `tick` whose content was captured at tick `capture`.
+    pub fn header_of(&self, tick: u64, capture: u64, dt: f64) -> Header {
         Header {
             tick,
+            capture,
             time: tick as f64 * dt,
             nodes: self.nodes as u32,
             version: VERSION,
             layout: self.hash,
+            ds: self.ds,
         }
     }
 
@@ -150,9 +228,15 @@ impl Layout {
             ));
         }
         if header.nodes as usize != self.nodes || header.layout != self.hash {
+            let theirs = Layout {
+                nodes: header.nodes as usize,
+                ds: header.ds,
+                hash: header.layout,
+            };
             return Err(format!(
-                "{what} block for {} nodes (layout {:016x}), this run has {} (layout {:016x})",
-                header.nodes, header.layout, self.nodes, self.hash
+                "{what} block of {}; this run's is {}",
+                theirs.describe(),
+                self.describe()
             ));
         }
         if header.tick != tick {
@@ -166,14 +250,19 @@ impl Layout {
 }
 
 impl Header {
-    /// One header, for one-off uses (tests); peers stamp blocks with their [`Layout`].
-    pub fn new(tick: u64, dt: f64, nodes: usize) -> Header {
-        Layout::new(nodes).header(tick, dt)
+    /// The grid this header names (for a node grid: its count and spacing).
+    pub fn layout(&self) -> Layout {
+        Layout {
+            nodes: self.nodes as usize,
+            ds: self.ds,
+            hash: self.layout,
+        }
     }
 
-    /// [`Layout::check`] for one-off uses.
-    pub fn check(&self, what: &str, tick: u64, nodes: usize) -> Result<(), String> {
-        Layout::new(nodes).check(self, what, tick)
+    /// One header on a grid of `nodes` nodes over the default length 0.5 m, for one-off uses
+    /// (tests); peers stamp blocks with their [`Layout`].
+    pub fn new(tick: u64, dt: f64, nodes: usize) -> Header {
+        Layout::grid(nodes, 0.5 / (nodes as f64 - 1.0)).header(tick, dt)
     }
 }
 
@@ -190,6 +279,9 @@ fn get(dst: &mut [Vec<f64>], src: &[Column]) {
         d.copy_from_slice(&s[..n]);
     }
 }
+
+/// The encoded header's length: tick, capture, time, nodes, version, layout, ds.
+pub const HEADER_BYTES: usize = 48;
 
 /// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0),
 /// encoded — its header and the used entries of every column, in wire order, little-endian: what
@@ -213,10 +305,12 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         let head = self.header();
         let n = (head.nodes as usize).min(CAPACITY);
         out.extend_from_slice(&head.tick.to_le_bytes());
+        out.extend_from_slice(&head.capture.to_le_bytes());
         out.extend_from_slice(&head.time.to_le_bytes());
         out.extend_from_slice(&head.nodes.to_le_bytes());
         out.extend_from_slice(&head.version.to_le_bytes());
         out.extend_from_slice(&head.layout.to_le_bytes());
+        out.extend_from_slice(&head.ds.to_le_bytes());
         for c in self.columns() {
             for x in &c[..n] {
                 out.extend_from_slice(&x.to_le_bytes());
@@ -243,13 +337,15 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         };
         let header = Header {
             tick: u64_at(0)?,
-            time: f64::from_bits(u64_at(8)?),
-            nodes: u32_at(16)?,
-            version: u32_at(20)?,
-            layout: u64_at(24)?,
+            capture: u64_at(8)?,
+            time: f64::from_bits(u64_at(16)?),
+            nodes: u32_at(24)?,
+            version: u32_at(28)?,
+            layout: u64_at(32)?,
+            ds: f64::from_bits(u64_at(40)?),
         };
         let n = header.nodes as usize;
-        if n > CAPACITY || bytes.len() != 32 + 8 * n * Self::COLUMNS {
+        if n > CAPACITY || bytes.len() != HEADER_BYTES + 8 * n * Self::COLUMNS {
             return Err(format!(
                 "a block of {} bytes does not hold {n} nodes of {} columns",
                 bytes.len(),
@@ -257,7 +353,7 @@ pub trait Block: Copy + ZeroCopySend + 'static {
             ));
         }
         *self.header_mut() = header;
-        let mut at = 32;
+        let mut at = HEADER_BYTES;
         for c in self.columns_mut() {
             for x in c[..n].iter_mut() {
                 *x = f64::from_bits(u64_at(at)?);
@@ -317,7 +413,7 @@ macro_rules! block {
         }
     };
 }
-block!(Measurement, 3, positions: |b| Some(&b.y), y);
+block!(Measurement, 4, positions: |b| Some(&b.y), s, y);
 block!(Truth, 18, positions: |b| Some(&b.p), p, r, v, w);
 block!(Estimate, 24, positions: |b| Some(&b.p), p, r, v, w, q, u);
 block!(Command, 12, positions: |_| None, f, l, f_rate, l_rate);
@@ -337,8 +433,11 @@ pub fn boxed<B: Block>() -> Box<B> {
 }
 
 impl Measurement {
-    pub fn fill(&mut self, header: Header, y: &[V3]) {
+    /// One frame: the markers at arclengths `s` seen at `y`.
+    pub fn fill(&mut self, header: Header, s: &[f64], y: &[V3]) {
         self.header = header;
+        self.s[0][..s.len()].copy_from_slice(s);
+        self.s[0][s.len()..].fill(0.0);
         for k in 0..3 {
             for (i, yi) in y.iter().enumerate() {
                 self.y[k][i] = yi[k];
@@ -440,20 +539,31 @@ mod tests {
         let mut back = RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::zeros()));
         t.state(&mut back);
         assert_eq!(back, x);
-        assert!(t.header.check("Truth", 7, x.nodes()).is_ok());
+        let grid = Layout::grid(x.nodes(), 0.5 / (x.nodes() as f64 - 1.0));
+        assert!(grid.check(&t.header, "Truth", 7).is_ok());
     }
 
     #[test]
     fn a_mismatched_block_is_named() {
-        let h = Header::new(3, 2e-4, 21);
-        let e = h.check("Measurement", 3, 41).expect_err("41 ≠ 21 nodes");
+        let (a, b) = (Layout::grid(21, 0.025), Layout::grid(41, 0.0125));
+        let h = a.header(3, 2e-4);
+        let e = b.check(&h, "Command", 3).expect_err("41 ≠ 21 nodes");
         assert!(
-            e.contains("21 nodes") && e.contains("this run has 41"),
+            e.contains("21 nodes 0.025 m apart") && e.contains("this run's is block version 2, 41 nodes"),
             "{e}"
         );
-        let e = h.check("Measurement", 4, 21).expect_err("tick 3 ≠ 4");
+        let e = a.check(&h, "Command", 4).expect_err("tick 3 ≠ 4");
         assert!(e.contains("tick 3") && e.contains("protocol error"), "{e}");
-        assert_ne!(layout_hash(21), layout_hash(41));
+        // the same count on another length, or markers elsewhere, is another grid
+        assert_ne!(a.hash(), Layout::grid(21, 0.03).hash());
+        assert_ne!(
+            Layout::markers(&[0.1, 0.5]).hash(),
+            Layout::markers(&[0.1, 0.4]).hash()
+        );
+        let e = Layout::markers(&[0.1, 0.4])
+            .check(&Layout::markers(&[0.1, 0.5]).header(3, 2e-4), "Measurement", 3)
+            .expect_err("other markers");
+        assert!(e.contains("2 markers"), "{e}");
     }
 
     #[test]
@@ -467,7 +577,7 @@ mod tests {
         }
         let mut bytes = Vec::new();
         c.encode(&mut bytes);
-        assert_eq!(bytes.len(), 32 + 8 * 7 * 12);
+        assert_eq!(bytes.len(), HEADER_BYTES + 8 * 7 * 12);
         let mut back: Box<Command> = boxed();
         back.f[0][100] = 5.0; // decoding clears what lies past the grid
         back.decode(&bytes).expect("decodes");

@@ -104,19 +104,77 @@ pub struct ControlConfig {
     pub phase: f64,
 }
 
-/// The position sensor (what the simulator adds to the true positions).
+/// The position sensor: markers on the arm that a camera or tracker sees, with the noise the
+/// simulator adds to their true positions, at its frame rate and latency.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
     /// Measurement noise covariance per axis, m² (the paper's "N(0, 0.02 I)" read as a
     /// covariance); also the estimator's R.
     pub noise_cov: f64,
+    /// Where the markers sit: a count M (evenly spaced, the last at the tip: s = mL/M), a list
+    /// of arclengths in m, or 0 (the default): one at each free node of the estimator's grid.
+    pub markers: Markers,
+    /// Frames per second; 0 (the default): one every tick (1/sim.dt). Otherwise a divisor of
+    /// 1/sim.dt (a camera: 100–500).
+    pub rate_hz: f64,
+    /// A frame taken at tick k arrives at tick k + round(latency_ms/(1000 sim.dt)), ms.
+    pub latency_ms: f64,
+}
+
+/// `sensor.markers`: a count or the arclengths.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Markers {
+    Count(u64),
+    At(Vec<f64>),
+}
+
+/// What the estimator believes the arm is (defaults: the plant's `rod.*`; a key not given
+/// follows the plant's).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelRodConfig {
+    pub length: f64,
+    pub radius: f64,
+    pub density: f64,
+    pub youngs_modulus: f64,
+    pub shear_modulus: f64,
+    pub damping: f64,
+}
+
+impl ModelRodConfig {
+    /// The keys of `rod.*` this mirrors (each `estimator.rod.K` not given takes `rod.K`).
+    const KEYS: [&'static str; 6] = [
+        "length",
+        "radius",
+        "density",
+        "youngs_modulus",
+        "shear_modulus",
+        "damping",
+    ];
+
+    fn of(rod: &RodConfig) -> ModelRodConfig {
+        ModelRodConfig {
+            length: rod.length,
+            radius: rod.radius,
+            density: rod.density,
+            youngs_modulus: rod.youngs_modulus,
+            shear_modulus: rod.shear_modulus,
+            damping: rod.damping,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorConfig {
     pub enabled: bool,
+    /// Nodes of the estimator's own grid, base included (the controller works on it too; the
+    /// plant's `rod.nodes` is the plant's alone).
+    pub nodes: usize,
+    /// The estimator's model of the arm.
+    pub rod: ModelRodConfig,
     /// White acceleration noise density on v, m²/s³ (paper: 0).
     pub process_noise_v: f64,
     /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
@@ -213,16 +271,16 @@ pub struct SafetyConfig {
 
 impl Default for Config {
     fn default() -> Self {
+        let rod = RodConfig {
+            length: 0.5,
+            radius: 0.02,
+            density: 2000.0,
+            youngs_modulus: 0.03e9,
+            shear_modulus: 0.01e9,
+            nodes: 21,
+            damping: 0.0,
+        };
         Config {
-            rod: RodConfig {
-                length: 0.5,
-                radius: 0.02,
-                density: 2000.0,
-                youngs_modulus: 0.03e9,
-                shear_modulus: 0.01e9,
-                nodes: 21,
-                damping: 0.0,
-            },
             sim: SimConfig {
                 dt: 2e-4,
                 duration: 10.0,
@@ -246,11 +304,18 @@ impl Default for Config {
                 offset: 0.0,
                 phase: std::f64::consts::FRAC_PI_2,
             },
-            sensor: SensorConfig { noise_cov: 0.02 },
+            sensor: SensorConfig {
+                noise_cov: 0.02,
+                markers: Markers::Count(0),
+                rate_hz: 0.0,
+                latency_ms: 0.0,
+            },
             // The paper's setting (section V): the arm starts undeformed and at rest, so the
             // initial estimate is precise; Q = 0.
             estimator: EstimatorConfig {
                 enabled: true,
+                nodes: 21,
+                rod: ModelRodConfig::of(&rod),
                 process_noise_v: 0.0,
                 process_noise_w: 0.0,
                 initial_prior: "shape".into(),
@@ -265,6 +330,7 @@ impl Default for Config {
                 covariance_substeps: 0,
                 covariance_core: 1,
             },
+            rod,
             output: OutputConfig {
                 tip_every: 1,
                 flush_ms: 100.0,
@@ -322,6 +388,7 @@ impl Config {
         let defaults = toml::Value::try_from(Config::default())
             .map_err(|e| ConfigError::new("defaults", e.to_string()))?;
         let mut tree = defaults.clone();
+        let mut given = Vec::new();
         if let Some(path) = file {
             let name = path.display().to_string();
             let text = std::fs::read_to_string(path)
@@ -340,6 +407,7 @@ impl Config {
             flatten("", &toml::Value::Table(table), &mut pairs);
             for (key, value) in pairs {
                 set_key(&mut tree, &defaults, &key, value)?;
+                given.push(key);
             }
         }
         for item in sets {
@@ -349,6 +417,20 @@ impl Config {
             let key = key.trim();
             let value = parse_value(raw.trim());
             set_key(&mut tree, &defaults, key, value)?;
+            given.push(key.to_string());
+        }
+        // the estimator's model follows the plant's rod in every key it was not given
+        for k in ModelRodConfig::KEYS {
+            if !given.iter().any(|g| g == &format!("estimator.rod.{k}")) {
+                let plant = tree.get("rod").and_then(|r| r.get(k)).cloned();
+                let slot = tree
+                    .get_mut("estimator")
+                    .and_then(|e| e.get_mut("rod"))
+                    .and_then(|r| r.get_mut(k));
+                if let (Some(v), Some(slot)) = (plant, slot) {
+                    *slot = v;
+                }
+            }
         }
         let config: Config = tree
             .try_into()
@@ -481,7 +563,38 @@ impl Config {
             ));
         }
         positive("sensor.noise_cov", self.sensor.noise_cov, "m²")?;
+        self.validate_sensor()?;
         let e = &self.estimator;
+        if e.nodes < 3 || e.nodes > MAX_NODES {
+            return Err(ConfigError::new(
+                "estimator.nodes",
+                format!("= {} is out of range; accepted: 3 to {MAX_NODES}", e.nodes),
+            ));
+        }
+        let m = &e.rod;
+        positive("estimator.rod.length", m.length, "m")?;
+        positive("estimator.rod.radius", m.radius, "m")?;
+        if m.radius >= m.length {
+            return Err(ConfigError::new(
+                "estimator.rod.radius",
+                format!(
+                    "= {} must be below estimator.rod.length = {} (a rod is long and thin)",
+                    m.radius, m.length
+                ),
+            ));
+        }
+        positive("estimator.rod.density", m.density, "kg/m³")?;
+        positive("estimator.rod.youngs_modulus", m.youngs_modulus, "Pa")?;
+        positive("estimator.rod.shear_modulus", m.shear_modulus, "Pa")?;
+        if !(m.damping.is_finite() && m.damping >= 0.0) {
+            return Err(ConfigError::new(
+                "estimator.rod.damping",
+                format!(
+                    "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
+                    m.damping
+                ),
+            ));
+        }
         for (key, v) in [
             ("estimator.process_noise_v", e.process_noise_v),
             ("estimator.process_noise_w", e.process_noise_w),
@@ -636,6 +749,118 @@ impl Config {
         Ok(())
     }
 
+    /// `sensor.markers`, `sensor.rate_hz` and `sensor.latency_ms` in range.
+    fn validate_sensor(&self) -> Result<(), ConfigError> {
+        let s = &self.sensor;
+        let length = self.rod.length;
+        match &s.markers {
+            Markers::Count(m) if *m as usize > MAX_NODES => {
+                return Err(ConfigError::new(
+                    "sensor.markers",
+                    format!("= {m} is out of range; accepted: 0 (the estimator's free nodes) to {MAX_NODES} markers, or a list of arclengths"),
+                ))
+            }
+            Markers::At(at) => {
+                if at.is_empty() || at.len() > MAX_NODES {
+                    return Err(ConfigError::new(
+                        "sensor.markers",
+                        format!("has {} arclengths; accepted: 1 to {MAX_NODES}", at.len()),
+                    ));
+                }
+                if let Some(bad) = at.iter().find(|x| !(x.is_finite() && **x > 0.0 && **x <= length)) {
+                    return Err(ConfigError::new(
+                        "sensor.markers",
+                        format!("has a marker at s = {bad} m; accepted: arclengths in (0, rod.length = {length}] m"),
+                    ));
+                }
+            }
+            Markers::Count(_) => {}
+        }
+        let tick_hz = 1.0 / self.sim.dt;
+        let r = s.rate_hz;
+        let divides = r > 0.0 && ((tick_hz / r) - (tick_hz / r).round()).abs() < 1e-9 * (tick_hz / r);
+        if !(r.is_finite() && (r == 0.0 || (r <= tick_hz * (1.0 + 1e-12) && divides))) {
+            return Err(ConfigError::new(
+                "sensor.rate_hz",
+                format!("= {r}; accepted: 0 (every tick) or a rate at most 1/sim.dt = {tick_hz} Hz that divides it (a frame every whole number of ticks)"),
+            ));
+        }
+        let l = s.latency_ms;
+        if !(l.is_finite() && (0.0..=1e4).contains(&l)) {
+            return Err(ConfigError::new(
+                "sensor.latency_ms",
+                format!("= {l}; accepted: 0 to 10000 ms"),
+            ));
+        }
+        if self.latency_ticks() > 10_000 {
+            return Err(ConfigError::new(
+                "sensor.latency_ms",
+                format!("= {l} is {} ticks of sim.dt; accepted: at most 10000 ticks", self.latency_ticks()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The estimator's model as a rod: `estimator.rod.*` on `estimator.nodes` nodes.
+    pub fn model_rod(&self) -> RodConfig {
+        let m = &self.estimator.rod;
+        RodConfig {
+            length: m.length,
+            radius: m.radius,
+            density: m.density,
+            youngs_modulus: m.youngs_modulus,
+            shear_modulus: m.shear_modulus,
+            nodes: self.estimator.nodes,
+            damping: m.damping,
+        }
+    }
+
+    /// The estimator's model as a configuration of its own: this one with `rod` the
+    /// estimator's (`estimator.nodes`, `estimator.rod.*`) — what the estimator and the
+    /// controller build their models and grids from.
+    pub fn model_config(&self) -> Config {
+        let mut c = self.clone();
+        c.rod = self.model_rod();
+        c
+    }
+
+    /// The markers' arclengths on the arm, m, in the order the sensor reports them.
+    pub fn marker_arclengths(&self) -> Vec<f64> {
+        match &self.sensor.markers {
+            Markers::At(at) => at.clone(),
+            Markers::Count(0) => {
+                let n = self.estimator.nodes;
+                let ds = self.estimator.rod.length / (n as f64 - 1.0);
+                (1..n).map(|i| i as f64 * ds).collect()
+            }
+            Markers::Count(m) => {
+                let l = self.rod.length;
+                (1..=*m).map(|i| i as f64 * l / *m as f64).collect()
+            }
+        }
+    }
+
+    /// Ticks from one sensor frame to the next (1: every tick).
+    pub fn frame_every(&self) -> u64 {
+        match self.sensor.rate_hz {
+            r if r > 0.0 => ((1.0 / (r * self.sim.dt)).round() as u64).max(1),
+            _ => 1,
+        }
+    }
+
+    /// Ticks from a frame's capture to its arrival.
+    pub fn latency_ticks(&self) -> u64 {
+        (self.sensor.latency_ms * 1e-3 / self.sim.dt).round() as u64
+    }
+
+    /// Whether a frame arrives at tick k, and the tick it was captured at: frames are taken at
+    /// the ticks that are multiples of [`Config::frame_every`] and arrive
+    /// [`Config::latency_ticks`] later.
+    pub fn frame_arriving(&self, k: u64) -> Option<u64> {
+        let capture = k.checked_sub(self.latency_ticks())?;
+        capture.is_multiple_of(self.frame_every()).then_some(capture)
+    }
+
     /// Number of control ticks of the run.
     pub fn ticks(&self) -> u64 {
         (self.sim.duration / self.sim.dt).round() as u64
@@ -706,6 +931,35 @@ fn kind(v: &toml::Value) -> &'static str {
     }
 }
 
+/// `sensor.markers`: an integer count >= 0 or an array of numbers (arclengths, m).
+fn set_markers(tree: &mut toml::Value, value: toml::Value) -> Result<(), ConfigError> {
+    let wrong = |v: &toml::Value| {
+        ConfigError::new(
+            "sensor.markers",
+            format!("= {v} is {}; accepted: a count of markers (an integer >= 0) or a list of arclengths in m, e.g. [0.1, 0.3, 0.5]", kind(v)),
+        )
+    };
+    let checked = match value {
+        toml::Value::Integer(i) if i >= 0 => toml::Value::Integer(i),
+        toml::Value::Array(a) => {
+            let mut out = Vec::with_capacity(a.len());
+            for x in &a {
+                out.push(match x {
+                    toml::Value::Integer(i) => toml::Value::Float(*i as f64),
+                    f @ toml::Value::Float(_) => f.clone(),
+                    _ => return Err(wrong(&toml::Value::Array(a.clone()))),
+                });
+            }
+            toml::Value::Array(out)
+        }
+        other => return Err(wrong(&other)),
+    };
+    if let Some(slot) = tree.get_mut("sensor").and_then(|s| s.get_mut("markers")) {
+        *slot = checked;
+    }
+    Ok(())
+}
+
 /// Put `value` at dotted `key` of `tree`, if `defaults` has that key and the value has its type.
 fn set_key(
     tree: &mut toml::Value,
@@ -719,6 +973,9 @@ fn set_key(
             format!("unknown key; known keys: {}", Config::keys().join(", ")),
         )
     };
+    if key == "sensor.markers" {
+        return set_markers(tree, value);
+    }
     let mut expected = defaults;
     let mut slot = tree;
     for part in key.split('.') {

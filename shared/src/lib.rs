@@ -5,6 +5,7 @@ pub mod config;
 pub mod cosserat;
 pub mod dual;
 pub mod dynamics;
+pub mod grids;
 pub mod guard;
 pub mod lanes;
 pub mod rod_state;

@@ -8,7 +8,7 @@
 //! then another look — never "wait for the notification" alone, which deadlocks when the sample
 //! came in on the fast path and its notification was already consumed (API-NOTES.md).
 
-use crate::blocks::{layout_hash, Block, Command, Estimate, Layout, Measurement, Truth, VERSION};
+use crate::blocks::{Block, Command, Estimate, Layout, Measurement, Truth};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
@@ -130,13 +130,6 @@ pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
         .map_err(|e| ipc_err("node", e))
 }
 
-/// What a peer of this run expects of a topic: the block version and the grid's layout.
-fn contract(nodes: usize) -> String {
-    format!(
-        "block version {VERSION}, {nodes} nodes, layout {:016x}",
-        layout_hash(nodes)
-    )
-}
 
 fn key() -> Result<AttributeKey, TransportError> {
     AttributeKey::new(b"rodloop.contract").map_err(|e| ipc_err("attribute key", e))
@@ -145,7 +138,7 @@ fn key() -> Result<AttributeKey, TransportError> {
 /// One topic of the contract as one peer sees it: the pub–sub service and its wake-up event.
 pub struct Topic<B: Block + std::fmt::Debug> {
     name: TopicName,
-    nodes: usize,
+    layout: Layout,
     service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, B, ()>,
     event: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
 }
@@ -156,9 +149,10 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     pub fn open(
         node: &Node<Ipc>,
         name: TopicName,
-        nodes: usize,
+        layout: Layout,
     ) -> Result<Topic<B>, TransportError> {
-        let ours = contract(nodes);
+        // what a peer of this run expects of the topic: the block version and the grid
+        let ours = layout.describe();
         let value = AttributeValue::new(ours.as_bytes()).map_err(|e| ipc_err("attribute", e))?;
         let verifier = AttributeVerifier::new()
             .require(&key()?, &value)
@@ -215,7 +209,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .map_err(|e| ipc_err(format!("event of `{}`", name.service()), e))?;
         Ok(Topic {
             name,
-            nodes,
+            layout,
             service,
             event,
         })
@@ -300,7 +294,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .map_err(|e| ipc_err(format!("listener of `{}`", self.name.service()), e))?;
         Ok(Receiver {
             name: self.name,
-            layout: Layout::new(self.nodes),
+            layout: self.layout,
             spin: SPIN,
             nap: None,
             subscriber,
@@ -483,12 +477,24 @@ pub struct Topics {
 }
 
 impl Topics {
-    pub fn open(node: &Node<Ipc>, nodes: usize) -> Result<Topics, TransportError> {
+    /// The topics of `config`'s run, each on its grid: Measurement on the sensor's markers,
+    /// Truth on the plant's grid, Estimate and Command on the estimator's.
+    pub fn open(node: &Node<Ipc>, config: &crate::config::Config) -> Result<Topics, TransportError> {
         Ok(Topics {
-            measurement: Topic::open(node, TopicName::Measurement, nodes)?,
-            truth: Topic::open(node, TopicName::Truth, nodes)?,
-            estimate: Topic::open(node, TopicName::Estimate, nodes)?,
-            command: Topic::open(node, TopicName::Command, nodes)?,
+            measurement: Topic::open(node, TopicName::Measurement, Layout::sensor(config))?,
+            truth: Topic::open(node, TopicName::Truth, Layout::plant(config))?,
+            estimate: Topic::open(node, TopicName::Estimate, Layout::model(config))?,
+            command: Topic::open(node, TopicName::Command, Layout::model(config))?,
+        })
+    }
+
+    /// Every topic on one grid (the transport benchmarks, whose blocks carry headers only).
+    pub fn open_all(node: &Node<Ipc>, layout: Layout) -> Result<Topics, TransportError> {
+        Ok(Topics {
+            measurement: Topic::open(node, TopicName::Measurement, layout)?,
+            truth: Topic::open(node, TopicName::Truth, layout)?,
+            estimate: Topic::open(node, TopicName::Estimate, layout)?,
+            command: Topic::open(node, TopicName::Command, layout)?,
         })
     }
 }

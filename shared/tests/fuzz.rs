@@ -91,7 +91,7 @@ fn decode_round_trip<B: Block>(bytes: &[u8]) -> Result<(), TestCaseError> {
         b.encode(&mut again);
         prop_assert_eq!(&again[..], bytes);
         let _ = b.check_finite();
-        let _ = Layout::new(21).check(b.header(), "fuzz", 0);
+        let _ = Layout::grid(21, 0.025).check(b.header(), "fuzz", 0);
     }
     Ok(())
 }
@@ -101,10 +101,12 @@ fn block_bytes(columns: usize) -> impl Strategy<Value = Vec<u8>> {
     (0usize..170, any::<u64>(), any::<u64>()).prop_flat_map(move |(n, tick, layout)| {
         let mut head = Vec::new();
         head.extend_from_slice(&tick.to_le_bytes());
+        head.extend_from_slice(&tick.to_le_bytes());
         head.extend_from_slice(&(tick as f64 * 2e-4).to_le_bytes());
         head.extend_from_slice(&(n as u32).to_le_bytes());
-        head.extend_from_slice(&1u32.to_le_bytes());
+        head.extend_from_slice(&2u32.to_le_bytes());
         head.extend_from_slice(&layout.to_le_bytes());
+        head.extend_from_slice(&0.025f64.to_le_bytes());
         let body = prop::collection::vec(any::<u8>(), 8 * n * columns..=8 * n * columns);
         let edits = prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 0..4);
         (
@@ -144,7 +146,7 @@ proptest! {
 
     #[test]
     fn damaged_blocks_decode_exactly_or_are_refused(
-        m in block_bytes(3),
+        m in block_bytes(4),
         t in block_bytes(18),
         e in block_bytes(24),
         c in block_bytes(12),

@@ -2,7 +2,7 @@
 //! process, two nodes): a peer built for another grid is refused when it opens a topic, with a
 //! message that names both sides; a block with an unexpected tick is a protocol error; a block
 //! sent after the barrier arrives intact.
-use rodloop_shared::blocks::{Header, Measurement};
+use rodloop_shared::blocks::{Header, Layout, Measurement};
 use rodloop_shared::transport::{node, remove_leftovers, Topic, TopicName, TransportError};
 use std::time::Duration;
 
@@ -14,9 +14,10 @@ fn prefix(tag: &str) -> String {
 fn a_peer_for_another_grid_is_refused_naming_both() {
     let p = prefix("m");
     let a = node(&p, "a").expect("node");
-    let _ours = Topic::<Measurement>::open(&a, TopicName::Measurement, 21).expect("created");
+    let grid = |n: usize| Layout::grid(n, 0.5 / (n as f64 - 1.0));
+    let _ours = Topic::<Measurement>::open(&a, TopicName::Measurement, grid(21)).expect("created");
     let b = node(&p, "b").expect("node");
-    let err = Topic::<Measurement>::open(&b, TopicName::Measurement, 41)
+    let err = Topic::<Measurement>::open(&b, TopicName::Measurement, grid(41))
         .err()
         .expect("41 nodes against 21 is refused");
     let text = err.to_string();
@@ -34,8 +35,8 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
     let p = prefix("t");
     let a = node(&p, "a").expect("node");
     let b = node(&p, "b").expect("node");
-    let pub_topic = Topic::<Measurement>::open(&a, TopicName::Measurement, 5).expect("open");
-    let sub_topic = Topic::<Measurement>::open(&b, TopicName::Measurement, 5).expect("open");
+    let pub_topic = Topic::<Measurement>::open(&a, TopicName::Measurement, Header::new(0, 2e-4, 5).layout()).expect("open");
+    let sub_topic = Topic::<Measurement>::open(&b, TopicName::Measurement, Header::new(0, 2e-4, 5).layout()).expect("open");
     let receiver = sub_topic.subscriber().expect("subscriber");
     let never = || None;
     let sender = pub_topic

@@ -4,9 +4,10 @@
 
 use crate::tracking::{Controller, Gains};
 use crate::trajectory::{ArcTrajectory, Profile, Shape};
-use rodloop_shared::blocks::{Block, Command, Estimate, Layout, Truth};
+use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
+use rodloop_shared::grids::Interpolation;
 use rodloop_shared::guard::{Guard, Verdict};
 
 /// The trajectory the configuration asks for.
@@ -31,13 +32,15 @@ pub fn trajectory(config: &Config) -> ArcTrajectory {
     }
 }
 
-/// The configured tracking controller (uniform gains along s).
+/// The configured tracking controller (uniform gains along s) on the estimator's grid and
+/// model of the arm (`config.model_config()`): the plant's grid is the plant's own.
 pub fn controller(config: &Config) -> Result<Controller, ConfigError> {
+    let model = config.model_config();
     let c = &config.control;
     Controller::new(
-        config,
-        trajectory(config),
-        Gains::uniform(config.rod.nodes, c.k_p, c.k_v, c.k_r, c.k_w),
+        &model,
+        trajectory(&model),
+        Gains::uniform(model.rod.nodes, c.k_p, c.k_v, c.k_r, c.k_w),
     )
 }
 
@@ -45,6 +48,10 @@ pub struct ControllerRole {
     ctl: Controller,
     guard: Guard,
     x: RodState,
+    /// Truth (a run without estimator) is on the plant's grid: read there, then taken to the
+    /// controller's nodes.
+    truth: RodState,
+    from_truth: Interpolation,
     u: AppliedLoads,
     dt: f64,
     layout: Layout,
@@ -52,7 +59,10 @@ pub struct ControllerRole {
 
 impl ControllerRole {
     pub fn new(config: &Config) -> Result<ControllerRole, ConfigError> {
-        let grid = Grid::new(config.rod.length, config.rod.nodes);
+        let model = config.model_rod();
+        let grid = Grid::new(model.length, model.nodes);
+        let plant = Grid::new(config.rod.length, config.rod.nodes);
+        let straight = |g: &Grid| RodState::straight(g, &V3::zeros(), &nalgebra::Matrix3::identity());
         Ok(ControllerRole {
             ctl: controller(config)?,
             guard: Guard::new(
@@ -63,10 +73,12 @@ impl ControllerRole {
                 },
                 config,
             ),
-            x: RodState::straight(&grid, &V3::zeros(), &nalgebra::Matrix3::identity()),
-            u: AppliedLoads::zeros(config.rod.nodes),
+            x: straight(&grid),
+            truth: straight(&plant),
+            from_truth: Interpolation::nodes_of(&plant, &grid),
+            u: AppliedLoads::zeros(model.nodes),
             dt: config.sim.dt,
-            layout: Layout::new(config.rod.nodes),
+            layout: Layout::model(config),
         })
     }
 
@@ -79,7 +91,16 @@ impl ControllerRole {
     /// not acted on: the last good command is held ([`ControllerRole::hold`]). `Err` once
     /// `safety.max_rejections` estimates in a row were rejected.
     pub fn command(&mut self, estimate: &Estimate, out: &mut Command) -> Result<Verdict, String> {
-        self.guarded(estimate, Estimate::state, out)
+        let verdict = self.guard.admit(estimate)?;
+        let tick = estimate.header.tick;
+        match verdict {
+            Verdict::Good => {
+                estimate.state(&mut self.x);
+                self.finish(tick, out);
+            }
+            Verdict::Rejected(_) => self.hold(tick, out),
+        }
+        Ok(verdict)
     }
 
     /// u_k = law(x_k, ref(t_k)) on the true state (a run without estimator), guarded the same.
@@ -88,22 +109,12 @@ impl ControllerRole {
         truth: &Truth,
         out: &mut Command,
     ) -> Result<Verdict, String> {
-        self.guarded(truth, Truth::state, out)
-    }
-
-    /// The law on the state `block` carries (read by `state`), or the held command when the
-    /// guard rejects the block.
-    fn guarded<B: Block>(
-        &mut self,
-        block: &B,
-        state: fn(&B, &mut RodState),
-        out: &mut Command,
-    ) -> Result<Verdict, String> {
-        let verdict = self.guard.admit(block)?;
-        let tick = block.header().tick;
+        let verdict = self.guard.admit(truth)?;
+        let tick = truth.header.tick;
         match verdict {
             Verdict::Good => {
-                state(block, &mut self.x);
+                truth.state(&mut self.truth);
+                self.from_truth.state(&self.truth, &mut self.x);
                 self.finish(tick, out);
             }
             Verdict::Rejected(_) => self.hold(tick, out),
@@ -129,7 +140,7 @@ impl ControllerRole {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rodloop_shared::blocks::{boxed, Estimate};
+    use rodloop_shared::blocks::{boxed, Block, Estimate};
     use rodloop_shared::config::Config;
 
     /// A rejected estimate is not acted on: the command of that tick is the last good one,
@@ -145,7 +156,7 @@ mod tests {
             &V3::new(0.0, 0.01, 0.0),
             &nalgebra::Matrix3::identity(),
         );
-        let layout = Layout::new(config.rod.nodes);
+        let layout = Layout::model(&config);
         let mut e = boxed::<Estimate>();
         let q = vec![V3::new(0.0, 0.0, 1.0); config.rod.nodes - 1];
         let u = vec![V3::zeros(); config.rod.nodes - 1];

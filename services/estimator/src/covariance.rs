@@ -10,6 +10,7 @@
 //! W ← W L⁻ᵀ, P ← P − W Wᵀ. Everything is preallocated; a tick allocates nothing.
 
 use crate::linearization::Linearization;
+use crate::observation::Observation;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::{
     cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
@@ -274,6 +275,9 @@ pub struct Covariance {
     /// The sub-step the factors were set for.
     h: f64,
     gain: Gain,
+    /// The sensor's markers (H, [`Covariance::observe`]); `None`: one at every free node, C
+    /// selecting the position rows.
+    obs: Option<Observation>,
     /// The downdate's own copy of the gain factors (W, overwritten by W L⁻ᵀ, and L), made by
     /// [`Covariance::factor`], so that the gain itself can be handed away at once
     /// ([`Covariance::swap_gain`]) while the downdate still runs.
@@ -295,8 +299,14 @@ pub struct Gain {
 }
 
 impl Gain {
+    /// The gain of a sensor at every free node.
     pub fn new(free_nodes: usize) -> Gain {
-        let (n, m3) = (12 * free_nodes, 3 * free_nodes);
+        Gain::with_rows(free_nodes, 3 * free_nodes)
+    }
+
+    /// The gain of a measurement of `rows` entries (3 per marker).
+    pub fn with_rows(free_nodes: usize, rows: usize) -> Gain {
+        let (n, m3) = (12 * free_nodes, rows);
         Gain {
             w: Mat::zeros(n, m3),
             l: Mat::zeros(m3, m3),
@@ -305,7 +315,7 @@ impl Gain {
         }
     }
 
-    /// δx = W L⁻ᵀ L⁻¹ ν for the position innovations `innovation[3a + k]` = y − p̂.
+    /// δx = W L⁻ᵀ L⁻¹ ν for the innovations `innovation[3m + k]` = y_m − h_m(x̂) of marker m.
     pub fn correction(&mut self, innovation: &[f64]) -> &[f64] {
         for (j, v) in innovation.iter().enumerate() {
             self.z[(j, 0)] = *v;
@@ -351,6 +361,7 @@ impl Covariance {
             other: Mat::zeros(n, n),
             h: 0.0,
             gain: Gain::new(m),
+            obs: None,
             wt: Mat::zeros(n, 3 * m),
             lt: Mat::zeros(3 * m, 3 * m),
             scratch: MemBuffer::new(StackReq::all_of(&[req])),
@@ -414,6 +425,24 @@ impl Covariance {
             }
         }
         cov
+    }
+
+    /// Measures the markers of `obs` from now on: H has the two blocks of each marker
+    /// ([`Observation`]). Allocates the gain's factors for its size (at start-up).
+    pub fn observe(&mut self, obs: Observation) {
+        let (n, rows) = (12 * self.m, 3 * obs.markers_count());
+        self.gain = Gain::with_rows(self.m, rows);
+        self.wt = Mat::zeros(n, rows);
+        self.lt = Mat::zeros(rows, rows);
+        let req =
+            cholesky_in_place_scratch::<f64>(rows, Par::Seq, Spec::<LltParams, f64>::default());
+        self.scratch = MemBuffer::new(StackReq::all_of(&[req]));
+        self.obs = Some(obs);
+    }
+
+    /// Entries of a measurement: 3 per marker.
+    pub fn measurement_rows(&self) -> usize {
+        self.gain.l.nrows()
     }
 
     pub fn states(&self) -> usize {
@@ -543,6 +572,36 @@ impl Covariance {
     /// The gain factors of the current P⁻ (see [`Gain`]): W = P⁻Cᵀ, L Lᵀ = C P⁻Cᵀ + rI.
     pub fn factor(&mut self, r: f64) -> Result<&Gain, CovarianceError> {
         let _ftz = FlushSubnormals::new();
+        if let Some(obs) = &self.obs {
+            // W = P Hᵀ: column 3m + k is Σ_e w_e P[:, δp_{a_e},k]; S = H W + R alike
+            let g = &mut self.gain;
+            let rows = 3 * obs.markers_count();
+            for j in 0..rows {
+                let (m, k) = (j / 3, j % 3);
+                let mut col = g.w.as_mut().col_mut(j);
+                col.fill(0.0);
+                for &(a, w) in obs.entries(m) {
+                    if w != 0.0 {
+                        let pc = self.p.as_ref().col(Self::position_index(a, k));
+                        for (x, y) in col.rb_mut().iter_mut().zip(pc.iter()) {
+                            *x += w * y;
+                        }
+                    }
+                }
+            }
+            for j in 0..rows {
+                for i in 0..rows {
+                    let (m, k) = (i / 3, i % 3);
+                    g.l[(i, j)] = obs
+                        .entries(m)
+                        .iter()
+                        .map(|&(a, w)| w * g.w[(Self::position_index(a, k), j)])
+                        .sum::<f64>();
+                }
+                g.l[(j, j)] += r;
+            }
+            return self.cholesky();
+        }
         let m3 = 3 * self.m;
         let g = &mut self.gain;
         // gather W = P Cᵀ (C selects the position rows), S = C P Cᵀ + R
@@ -556,6 +615,12 @@ impl Covariance {
             }
             g.l[(j, j)] += r;
         }
+        self.cholesky()
+    }
+
+    /// L Lᵀ = S in place of the gain's S, and the downdate's copies of W and L.
+    fn cholesky(&mut self) -> Result<&Gain, CovarianceError> {
+        let g = &mut self.gain;
         let stack = MemStack::new(&mut self.scratch);
         cholesky_in_place(
             g.l.as_mut(),

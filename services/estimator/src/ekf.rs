@@ -5,6 +5,7 @@
 
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::linearization::{linearize, Linearization};
+use crate::observation::Observation;
 use crate::riccati::Riccati;
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
@@ -96,6 +97,43 @@ pub struct FilterSettings {
     pub covariance_core: Option<usize>,
 }
 
+/// The sensor the filter reads: its markers and its frames' period and latency.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sensor {
+    /// The markers' arclengths; `None`: one at every free node of the filter's grid.
+    pub markers: Option<Vec<f64>>,
+    /// Ticks from one frame to the next (the capture ticks are its multiples).
+    pub frame_every: u64,
+    /// Ticks from a frame's capture to its arrival.
+    pub latency: u64,
+}
+
+impl Sensor {
+    /// The paper's: every free node, every tick, at once.
+    pub fn every_node() -> Sensor {
+        Sensor {
+            markers: None,
+            frame_every: 1,
+            latency: 0,
+        }
+    }
+}
+
+/// The last `latency` + 1 ticks of a filter whose frames arrive late: the prior x̂⁻_j and the
+/// command u_j of each, so that a frame captured at c is applied at c and the mean propagated
+/// again from there ("re-propagation"; Bar-Shalom et al., *Estimation with Applications to
+/// Tracking and Navigation*, §8.8 on out-of-sequence measurements, the exact form).
+struct History {
+    priors: Vec<RodState>,
+    commands: Vec<AppliedLoads>,
+}
+
+impl History {
+    fn slot(&self, k: u64) -> usize {
+        (k % self.priors.len() as u64) as usize
+    }
+}
+
 pub struct Ekf {
     model: RodModel,
     /// The plant's discrete dynamics, run on the estimate.
@@ -115,6 +153,15 @@ pub struct Ekf {
     gain: Gain,
     /// The refresh tick whose gain `gain` holds (covariance thread).
     gain_of: Option<u64>,
+    /// The markers (`None`: every free node) and their predicted positions.
+    obs: Option<Observation>,
+    predicted: Vec<V3>,
+    /// [`Ekf::update`]'s frame: the free nodes' positions.
+    frame: Vec<V3>,
+    /// Ticks between frames: the covariance's refresh ticks are the capture ticks.
+    every: u64,
+    /// With late frames: the ticks since the oldest frame in flight.
+    history: Option<History>,
 }
 
 impl Ekf {
@@ -124,6 +171,25 @@ impl Ekf {
         initial: RodState,
         settings: FilterSettings,
     ) -> Result<Ekf, ConfigError> {
+        Ekf::with_sensor(config, initial, settings, Sensor::every_node())
+    }
+
+    /// A filter of `config.rod` (its model of the arm) reading `sensor`. Frames less often than
+    /// every tick set the covariance's refresh ticks to their capture ticks (`gain_every` is
+    /// for a sensor of every tick); late frames take the covariance onto the calling thread,
+    /// where it runs at capture time ([`Ekf::update_late`]).
+    pub fn with_sensor(
+        config: &Config,
+        initial: RodState,
+        mut settings: FilterSettings,
+        sensor: Sensor,
+    ) -> Result<Ekf, ConfigError> {
+        if sensor.frame_every > 1 {
+            settings.gain_every = sensor.frame_every as usize;
+        }
+        if sensor.latency > 0 {
+            settings.gain_delay = 0;
+        }
         let rod = Simulator::with_state(config, initial.clone())?;
         let model = rod.model().clone();
         let n = model.grid.nodes;
@@ -132,6 +198,18 @@ impl Ekf {
         let prior = || match settings.shape_prior {
             true => Covariance::shape_prior(n - 1, model.grid.ds, settings.initial_std),
             false => Covariance::new(n - 1, settings.initial_std),
+        };
+        let obs = sensor
+            .markers
+            .as_ref()
+            .map(|s| Observation::markers(&model.grid, s));
+        let rows = obs.as_ref().map_or(3 * (n - 1), |o| 3 * o.markers_count());
+        let prior = || {
+            let mut cov = prior();
+            if let Some(o) = &obs {
+                cov.observe(o.clone());
+            }
+            cov
         };
         let cov = prior();
         let riccati = match settings.gain_delay {
@@ -149,9 +227,20 @@ impl Ekf {
             cov,
             tick: 0,
             riccati,
-            gain: Gain::new(n - 1),
+            gain: Gain::with_rows(n - 1, rows),
             gain_of: None,
-            innovation: vec![0.0; 3 * (n - 1)],
+            innovation: vec![0.0; rows],
+            predicted: vec![V3::zeros(); rows / 3],
+            frame: vec![V3::zeros(); rows / 3],
+            every: settings.gain_every.max(1) as u64,
+            history: (sensor.latency > 0).then(|| {
+                let len = sensor.latency as usize + 1;
+                History {
+                    priors: vec![initial.clone(); len],
+                    commands: vec![AppliedLoads::zeros(n); len],
+                }
+            }),
+            obs,
             x: initial,
             model,
             rod,
@@ -178,11 +267,43 @@ impl Ekf {
         &self.model
     }
 
-    /// x̂_k = x̂⁻_k ⊕ K_k (y_k − p̂⁻_k) with `y[i]` the measured position of node i (node 0, the
-    /// clamped base, is not used).
+    /// The sensor's markers: `Some` unless it sees every free node.
+    pub fn observation(&self) -> Option<&Observation> {
+        self.obs.as_ref()
+    }
+
+    /// Entries of a frame: the markers, or the free nodes.
+    pub fn markers(&self) -> usize {
+        self.predicted.len()
+    }
+
+    /// The every-node sensor's update: x̂_k = x̂⁻_k ⊕ K_k (y_k − p̂⁻_k) with `y[i]` the
+    /// measured position of node i (node 0, the clamped base, is not used).
     pub fn update(&mut self, y: &[V3]) -> Result<(), CovarianceError> {
+        let r = (0..self.predicted.len()).try_for_each(|m| {
+            let p = y.get(m + 1).ok_or(())?;
+            self.frame[m] = *p;
+            Ok::<(), ()>(())
+        });
+        if r.is_err() {
+            return self.update_frame(None);
+        }
+        let frame = std::mem::take(&mut self.frame);
+        let done = self.update_frame(Some(&frame));
+        self.frame = frame;
+        done
+    }
+
+    /// x̂_k = x̂⁻_k ⊕ K_k (y_k − h(x̂⁻_k)) with `y[m]` the measured position of marker m (of
+    /// free node m + 1 for the every-node sensor); `None`: a frame not to be used, whose
+    /// innovation is 0 (the covariance keeps its pace).
+    pub fn update_frame(&mut self, y: Option<&[V3]>) -> Result<(), CovarianceError> {
         self.set_innovation(y);
-        let every = self.settings.gain_every.max(1) as u64;
+        self.correct_with_innovation()
+    }
+
+    fn correct_with_innovation(&mut self) -> Result<(), CovarianceError> {
+        let every = self.every;
         match &self.riccati {
             None if every == 1 => {
                 let dx = self
@@ -209,11 +330,68 @@ impl Ekf {
         Ok(())
     }
 
-    fn set_innovation(&mut self, y: &[V3]) {
-        for i in 1..self.model.grid.nodes {
-            let r = y[i] - self.x.position(i);
+    /// A late frame, captured at tick `capture` (at most the sensor's latency ago): the filter
+    /// goes back to x̂⁻_capture, applies the frame there as [`Ekf::update`] would have then
+    /// (the same gain, the covariance at capture time: propagated from one capture to the next
+    /// along the linearization at the corrected estimate), and steps the mean forward again
+    /// with the commands it had, to the current tick. Once caught up, the estimate is the one
+    /// the same frame would have given undelayed (`tests/late_frames.rs`).
+    pub fn update_late(&mut self, capture: u64, y: Option<&[V3]>) -> Result<(), CovarianceError> {
+        let now = self.tick;
+        let Some(h) = &self.history else {
+            return self.update_frame(y);
+        };
+        if capture > now || now - capture >= h.priors.len() as u64 {
+            // outside the window the history holds: cannot happen with the configured latency
+            return Ok(());
+        }
+        self.x.load_from(&h.priors[h.slot(capture)]);
+        self.tick = capture;
+        self.set_innovation(y);
+        self.correct_with_innovation()?;
+        // the covariance to the next capture, linearized here (as `predict` at a refresh tick)
+        let h = self.history.as_ref().map(|h| h.slot(capture)).unwrap_or(0);
+        if let Some(hist) = &self.history {
+            linearize(&self.model, &self.x, &hist.commands[h], &mut self.lin);
+            self.cov.predict(
+                &self.lin,
+                self.h,
+                self.substeps * self.every as u32,
+                self.settings.process_noise,
+            );
+        }
+        // the mean again, capture → now, with the commands of those ticks
+        for j in capture..now {
+            if let Some(hist) = self.history.as_mut() {
+                let at = (j % hist.priors.len() as u64) as usize;
+                self.rod.load_state(&self.x);
+                self.rod.set_applied(&hist.commands[at]);
+                self.rod.step();
+                self.x.load_from(self.rod.state());
+                let next = ((j + 1) % hist.priors.len() as u64) as usize;
+                hist.priors[next].load_from(&self.x);
+            }
+        }
+        self.tick = now;
+        Ok(())
+    }
+
+    fn set_innovation(&mut self, y: Option<&[V3]>) {
+        match &self.obs {
+            Some(o) => o.predict(&self.x, &mut self.predicted),
+            None => {
+                for (m, p) in self.predicted.iter_mut().enumerate() {
+                    *p = self.x.position(m + 1);
+                }
+            }
+        }
+        for (m, p) in self.predicted.iter().enumerate() {
+            let r = match y {
+                Some(y) => y[m] - p,
+                None => V3::zeros(),
+            };
             for k in 0..3 {
-                self.innovation[3 * (i - 1) + k] = r[k];
+                self.innovation[3 * m + k] = r[k];
             }
         }
     }
@@ -225,9 +403,23 @@ impl Ekf {
     /// (x̂_r, u_r) — the ticks between change nothing the covariance needs (see
     /// [`Covariance::predict`]).
     pub fn predict(&mut self, u: &AppliedLoads) {
+        if let Some(h) = self.history.as_mut() {
+            // late frames: the covariance moves at capture time (`update_late`); here the mean
+            // and what re-propagation needs
+            let at = h.slot(self.tick);
+            h.priors[at].load_from(&self.x);
+            h.commands[at].copy_from(u);
+            self.step_state(u);
+            self.tick += 1;
+            if let Some(h) = self.history.as_mut() {
+                let next = h.slot(self.tick);
+                h.priors[next].load_from(&self.x);
+            }
+            return;
+        }
         match &self.riccati {
             None => {
-                let every = self.settings.gain_every.max(1) as u64;
+                let every = self.every;
                 if self.tick.is_multiple_of(every) {
                     linearize(&self.model, &self.x, u, &mut self.lin);
                     self.cov.predict(

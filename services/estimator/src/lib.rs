@@ -3,5 +3,6 @@
 pub mod covariance;
 pub mod ekf;
 pub mod linearization;
+pub mod observation;
 pub mod riccati;
 pub mod role;

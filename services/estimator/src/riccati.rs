@@ -94,7 +94,9 @@ impl Riccati {
             points: (0..points)
                 .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
                 .collect(),
-            gains: (0..capacity).map(|_| Gain::new(n - 1)).collect(),
+            gains: (0..capacity)
+                .map(|_| Gain::with_rows(n - 1, cov.measurement_rows()))
+                .collect(),
             made: 0,
             failed: None,
             stop: false,

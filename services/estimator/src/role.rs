@@ -3,11 +3,11 @@
 //! call exactly this.
 
 use crate::covariance::CovarianceError;
-use crate::ekf::{CovarianceSteps, Ekf, FilterSettings};
+use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
-use rodloop_shared::dynamics::Simulator;
+use rodloop_shared::so3;
 use rodloop_shared::guard::{Guard, Verdict};
 
 /// The filter settings a configuration asks for.
@@ -37,7 +37,7 @@ pub fn settings(config: &Config) -> FilterSettings {
 /// before anything is written or spawned).
 pub fn check(config: &Config) -> Result<(), ConfigError> {
     let bound = rodloop_shared::dynamics::step_bound(
-        &rodloop_shared::cosserat::RodModel::new(&config.rod),
+        &rodloop_shared::cosserat::RodModel::new(&config.model_rod()),
         config.sim.dt,
         config.sim.max_substeps,
     )?;
@@ -53,24 +53,54 @@ pub struct EstimatorRole {
     q: Vec<V3>,
     curvature: Vec<V3>,
     dt: f64,
+    /// Estimate and Command: the estimator's grid; Measurement: the sensor's markers.
     layout: Layout,
+    sensor: Layout,
+    late: bool,
+}
+
+/// The sensor as the filter reads it: the configured markers (or, when they are the free
+/// nodes of its grid, the every-node sensor and its cheaper update), frame period, latency.
+pub fn sensor(config: &Config) -> Sensor {
+    let rod = config.model_rod();
+    let ds = rod.length / (rod.nodes as f64 - 1.0);
+    let s = config.marker_arclengths();
+    let at_nodes = s.len() + 1 == rod.nodes
+        && s
+            .iter()
+            .enumerate()
+            .all(|(m, x)| (x - (m + 1) as f64 * ds).abs() <= 1e-12 * rod.length);
+    Sensor {
+        markers: (!at_nodes).then_some(s),
+        frame_every: config.frame_every(),
+        latency: config.latency_ticks(),
+    }
 }
 
 impl EstimatorRole {
-    /// The estimate starts at the configured arm's initial state (undeformed and at rest, known
-    /// precisely: paper, section V) with the configured uncertainty.
+    /// The estimate starts at the estimator's model of the arm undeformed and at rest (known
+    /// precisely: paper, section V; a plant that starts bent is the uncertain start of the
+    /// envelope) with the configured uncertainty.
     pub fn new(config: &Config) -> Result<EstimatorRole, ConfigError> {
-        let initial = Simulator::new(config)?.state().clone();
-        let n = config.rod.nodes;
+        let model = config.model_config();
+        let grid = rodloop_shared::cosserat::Grid::new(model.rod.length, model.rod.nodes);
+        let initial =
+            rodloop_shared::cosserat::RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::zeros()));
+        let n = model.rod.nodes;
+        let sensor = sensor(config);
+        let late = sensor.latency > 0;
+        let ekf = Ekf::with_sensor(&model, initial, settings(config), sensor)?;
         Ok(EstimatorRole {
-            ekf: Ekf::new(config, initial, settings(config))?,
+            y: vec![V3::zeros(); ekf.markers()],
+            ekf,
             guard: Guard::new("Measurement", config),
-            y: vec![V3::zeros(); n],
             u: AppliedLoads::zeros(n),
             q: vec![V3::zeros(); n - 1],
             curvature: vec![V3::zeros(); n - 1],
             dt: config.sim.dt,
-            layout: Layout::new(n),
+            layout: Layout::model(config),
+            sensor: Layout::sensor(config),
+            late,
         })
     }
 
@@ -83,31 +113,38 @@ impl EstimatorRole {
         self.guard.rejected()
     }
 
-    /// x̂_k = x̂⁻_k ⊕ K_k(y_k − p̂⁻_k), written to `out` with its strains. A rejected
-    /// measurement ([`Guard`]: not finite, or a jump no arm makes) is not used: the filter
-    /// coasts on its prediction, x̂_k = x̂⁻_k (the update runs with y_k = p̂⁻_k, a zero
-    /// innovation, so the covariance pipeline keeps its pace). `Err` when the covariance fails
-    /// or `safety.max_rejections` measurements in a row were rejected.
+    /// Estimate_k: with a frame arriving at k, x̂_k = x̂⁻_k ⊕ K_k(y − h(x̂⁻_k)) at its capture
+    /// tick (late: applied there, and the mean stepped forward again), written to `out` with
+    /// its strains; without one, the prediction x̂⁻_k. A rejected frame ([`Guard`]: not finite,
+    /// or a jump no arm makes) is not used: the filter coasts on its prediction (the update
+    /// runs with a zero innovation, so the covariance pipeline keeps its pace). `Err` when the
+    /// covariance fails, `safety.max_rejections` frames in a row were rejected, or the frame
+    /// is not of the sensor's markers.
     pub fn update(
         &mut self,
-        measurement: &Measurement,
+        tick: u64,
+        frame: Option<&Measurement>,
         out: &mut Estimate,
     ) -> Result<Verdict, String> {
-        let verdict = self.guard.admit(measurement)?;
-        match verdict {
-            Verdict::Good => measurement.positions(&mut self.y),
-            Verdict::Rejected(_) => {
-                let prior = self.ekf.estimate();
-                for (i, y) in self.y.iter_mut().enumerate() {
-                    *y = prior.position(i);
+        let mut verdict = Verdict::Good;
+        if let Some(m) = frame {
+            self.sensor.check(&m.header, "Measurement", tick)?;
+            verdict = self.guard.admit(m)?;
+            let y = match verdict {
+                Verdict::Good => {
+                    m.positions(&mut self.y);
+                    Some(&self.y[..])
                 }
-            }
+                Verdict::Rejected(_) => None,
+            };
+            let r = match self.late {
+                true => self.ekf.update_late(m.header.capture, y),
+                false => self.ekf.update_frame(y),
+            };
+            r.map_err(|e: CovarianceError| e.to_string())?;
         }
-        self.ekf
-            .update(&self.y)
-            .map_err(|e: CovarianceError| e.to_string())?;
         self.ekf.strains(&mut self.q, &mut self.curvature);
-        let header = self.layout.header(measurement.header.tick, self.dt);
+        let header = self.layout.header(tick, self.dt);
         out.fill(header, self.ekf.estimate(), &self.q, &self.curvature);
         Ok(verdict)
     }

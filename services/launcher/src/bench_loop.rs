@@ -131,7 +131,7 @@ pub fn peer(a: &PeerArgs) -> Result<(), String> {
     match a.transport {
         Transport::Ipc => {
             let node = node(&a.prefix, a.role.name())?;
-            let topics = Topics::open(&node, NODES)?;
+            let topics = Topics::open_all(&node, Header::new(0, DT, NODES).layout())?;
             match a.role {
                 PeerRole::Echo => forward(
                     topics.measurement.subscriber()?.with_spin(CROSS_CORE_SPIN),
@@ -288,7 +288,7 @@ fn round_trips(
     let result = (|| match transport {
         Transport::Ipc => {
             let node = node(&prefix, "driver")?;
-            let topics = Topics::open(&node, NODES)?;
+            let topics = Topics::open_all(&node, Header::new(0, DT, NODES).layout())?;
             let rx: Receiver<Command> = match ring {
                 false => topics.command.subscriber()?.with_spin(CROSS_CORE_SPIN),
                 true => topics.command.subscriber()?,

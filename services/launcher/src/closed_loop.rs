@@ -38,6 +38,8 @@ pub struct SingleLoop {
     pub t: Box<Truth>,
     pub e: Box<Estimate>,
     pub c: Box<Command>,
+    /// Whether `m` is a frame that arrived this tick (the sensor's rate and latency).
+    pub framed: bool,
     ticks: u64,
 }
 
@@ -69,6 +71,7 @@ impl SingleLoop {
             t: boxed::<Truth>(),
             e: boxed::<Estimate>(),
             c: boxed::<Command>(),
+            framed: false,
             ticks: config.ticks(),
         })
     }
@@ -78,13 +81,13 @@ impl SingleLoop {
         k < self.ticks && self.controller.is_some()
     }
 
-    /// Tick k's blocks: the driver publishes Measurement_k and Truth_k, the estimator's update
-    /// gives Estimate_k, the controller Command_k.
+    /// Tick k's blocks: the driver publishes Truth_k and the frame arriving at k (if one
+    /// does), the estimator's update gives Estimate_k, the controller Command_k.
     pub fn blocks(&mut self, k: u64) -> Result<(), RunError> {
-        self.driver.measure(&mut self.m);
+        self.framed = self.driver.measure(&mut self.m);
         self.driver.truth(&mut self.t);
         if let Some(est) = self.estimator.as_mut() {
-            est.update(&self.m, &mut self.e)
+            est.update(k, self.framed.then_some(&*self.m), &mut self.e)
                 .map_err(|reason| RunError::Role {
                     role: "estimator",
                     tick: k,
@@ -127,7 +130,8 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         for k in 0..=ticks {
             l.blocks(k)?;
             rec.record(
-                &l.m,
+                k,
+                l.framed.then_some(&*l.m),
                 config.services.truth.then_some(&*l.t),
                 l.estimator.is_some().then_some(&*l.e),
                 l.commanding(k).then_some(&*l.c),

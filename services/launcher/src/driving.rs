@@ -27,10 +27,13 @@ const SLEEP_MARGIN: Duration = Duration::from_micros(150);
 /// 50 ms (throttled); 40 µs, p99.99 1.2 ms and max 5.8 ms (4671 late commands against 3486).
 const SLEEP_MARGIN_FIFO: Duration = Duration::from_micros(40);
 
-/// The driver contract (README, "Writing a hardware driver"): each tick k, publish what the
-/// sensors saw (and, if there is one, the true state), then take Command_k.
+/// The driver contract (README, "Writing a hardware driver"): each tick k, publish the sensor's
+/// frame if one arrives at k (and, if there is one, the true state), then take Command_k.
 pub trait Driver {
-    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String>;
+    /// Called every tick: writes the frame that arrives at tick k, if one does (`true`). The
+    /// frames must arrive as the configuration says (`sensor.rate_hz`, `sensor.latency_ms`):
+    /// the estimator waits for them in those ticks.
+    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<bool, String>;
     /// Tick k's actual state (called only with `services.truth = true`).
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String>;
     /// Applies u_k; `None`: no control input (a run without controller, or the safe command).
@@ -118,6 +121,8 @@ struct Loop<'a> {
     last_good: Box<Command>,
     has_good: bool,
     safe: Box<Command>,
+    /// What the driver writes in a tick without a frame (nothing, or a protocol error).
+    no_frame: Box<Measurement>,
 }
 
 pub fn drive(
@@ -130,7 +135,7 @@ pub fn drive(
     let scheduling = args.settle();
     let node = node(&args.prefix, name)?;
     let lifeline = Lifeline::new(&node);
-    let topics = Topics::open(&node, config.rod.nodes)?;
+    let topics = Topics::open(&node, &config)?;
     let ports = Ports::open(&topics, config, &lifeline)?;
     let margin = match scheduling.starts_with("SCHED_FIFO") {
         true => SLEEP_MARGIN_FIFO,
@@ -148,6 +153,7 @@ pub fn drive(
         misses: 0,
         guard: Guard::new("Command", config),
         last_good: rodloop_shared::blocks::boxed::<Command>(),
+        no_frame: rodloop_shared::blocks::boxed::<Measurement>(),
         has_good: false,
         safe: rodloop_shared::blocks::boxed::<Command>(),
     };
@@ -225,9 +231,22 @@ impl Loop<'_> {
                 None => Ended::Failed(e),
             })
         };
-        ports
-            .measurements
-            .try_send(|m| driver.measure(k, m))
+        let framed = match self.config.frame_arriving(k) {
+            Some(_) => ports.measurements.try_send(|m| match driver.measure(k, m)? {
+                true => Ok(()),
+                false => Err(format!(
+                    "the driver has no frame at tick {k}, where the sensor's is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+            }),
+            None => match driver.measure(k, &mut self.no_frame) {
+                Ok(false) => Ok(()),
+                Ok(true) => Err(format!(
+                    "the driver has a frame at tick {k}, where none is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+                Err(e) => Err(e),
+            },
+        };
+        framed
             .and_then(|()| match &ports.truths {
                 Some(truths) => truths.try_send(|t| driver.truth(k, t)),
                 None => Ok(()),

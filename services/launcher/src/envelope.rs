@@ -32,7 +32,7 @@ const UNCERTAIN: [&str; 4] = [
 ];
 
 /// The matrix of issue 13, in its order.
-pub const SCENARIOS: [Scenario; 8] = [
+pub const SCENARIOS: [Scenario; 14] = [
     Scenario {
         name: "paper",
         sets: &[],
@@ -80,6 +80,66 @@ pub const SCENARIOS: [Scenario; 8] = [
         sets: &["sensor.noise_cov=0.05"],
         consistent: true,
     },
+    // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
+    Scenario {
+        name: "plant 81 nodes, estimator 21",
+        sets: &PLANT_81,
+        consistent: true,
+    },
+    Scenario {
+        name: "plant 41, estimator E +10 %, ρ −5 %",
+        sets: &MISMODELED,
+        consistent: true,
+    },
+    Scenario {
+        name: "markers at the estimator's nodes, 200 Hz, 10 ms late",
+        sets: &CAMERA_200,
+        consistent: true,
+    },
+    Scenario {
+        name: "markers every 0.1 m (5, the tip included; the base is clamped), 100 Hz",
+        sets: &MARKERS_6,
+        consistent: true,
+    },
+    Scenario {
+        name: "realistic: plant 81, estimator 21 with E +10 % and ρ −5 %, markers every 0.1 m at 100 Hz, 10 ms late",
+        sets: &REALISTIC,
+        consistent: true,
+    },
+    Scenario {
+        name: "realistic, uncertain start",
+        sets: &REALISTIC_UNCERTAIN,
+        consistent: true,
+    },
+];
+
+const PLANT_81: [&str; 1] = ["rod.nodes=81"];
+const MISMODELED: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1900",
+];
+const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
+const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
+const REALISTIC: [&str; 6] = [
+    "rod.nodes=81",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1900",
+    "sensor.markers=5",
+    "sensor.rate_hz=100",
+    "sensor.latency_ms=10",
+];
+const REALISTIC_UNCERTAIN: [&str; 10] = [
+    "rod.nodes=81",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1900",
+    "sensor.markers=5",
+    "sensor.rate_hz=100",
+    "sensor.latency_ms=10",
+    "estimator.initial_std_p=0.01",
+    "estimator.initial_std_eta=0.05",
+    "estimator.initial_std_v=0.3",
+    "estimator.initial_std_w=1",
 ];
 
 #[derive(clap::Args, Clone)]
@@ -202,9 +262,25 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
     let tracker: Controller =
         rodloop_controller::role::controller(&config).map_err(|e| e.to_string())?;
-    let n = config.rod.nodes;
+    // tracking and estimation are measured on the estimator's grid, against the truth
+    // interpolated there
+    let model = config.model_rod();
+    let grid = rodloop_shared::cosserat::Grid::new(model.length, model.nodes);
+    let to_model = rodloop_shared::grids::Interpolation::nodes_of(
+        &l.driver.simulator().model().grid,
+        &grid,
+    );
+    let n = model.nodes;
     let d = 3 * (n - 1);
-    let mut truth = l.driver.simulator().state().clone();
+    let mut plant_truth = l.driver.simulator().state().clone();
+    let mut truth = rodloop_shared::cosserat::RodState::straight(
+        &grid,
+        &rodloop_shared::cosserat::V3::zeros(),
+        &nalgebra::Matrix3::identity(),
+    );
+    // with late frames the covariance is at capture time, not the posterior of the tick: no
+    // NEES then
+    let nees_at = config.latency_ticks() == 0;
     let mut p_block = vec![0.0; d * d];
     let mut err = vec![0.0; d];
     let dt = config.sim.dt;
@@ -213,7 +289,10 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let settled = (SETTLED_S.min(0.5 * duration) / dt).round() as u64;
     let last_second = ticks.saturating_sub((1.0 / dt).round() as u64);
     let nees_every = ((NEES_EVERY_S / dt).round() as u64).max(1);
-    let every = config.estimator.gain_every.max(1);
+    let every = match config.frame_every() {
+        1 => config.estimator.gain_every.max(1),
+        f => f,
+    };
     let (mut initial, mut last) = (SupErrors::default(), SupErrors::default());
     let (mut final_est, mut max_est) = (SupErrors::default(), SupErrors::default());
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
@@ -223,7 +302,8 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
             diverged = Some(divergence(k, e));
             break;
         }
-        l.t.state(&mut truth);
+        l.t.state(&mut plant_truth);
+        to_model.state(&plant_truth, &mut truth);
         let tracking = tracker.errors(&truth, k as f64 * dt);
         if k == 0 {
             initial = tracking;
@@ -246,7 +326,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                 max_errors(&mut final_est, &e);
             }
             // the posterior covariance is P at a refresh tick, after its update
-            if k >= settled && k % nees_every == 0 && k % every == 0 {
+            if nees_at && k >= settled && k % nees_every == 0 && k % every == 0 {
                 est.ekf().covariance().position_block(&mut p_block);
                 for a in 1..n {
                     let r = x.position(a) - truth.position(a);

@@ -8,30 +8,70 @@ use crate::sensor::PositionSensor;
 use crate::simulator::Simulator;
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 use rodloop_shared::config::Config;
-use rodloop_shared::cosserat::{AppliedLoads, V3};
+use rodloop_shared::cosserat::{AppliedLoads, Grid, V3};
+use rodloop_shared::grids::{Interpolation, LoadMap};
+use std::collections::VecDeque;
+
+/// A frame taken and not yet delivered: its capture tick and the markers' noisy positions.
+struct Frame {
+    capture: u64,
+    y: Vec<V3>,
+}
 
 pub struct SimDriver {
     sim: Simulator,
     sensor: PositionSensor,
-    y: Vec<V3>,
+    /// The markers: their arclengths and where they sit on the plant's grid.
+    markers: Vec<f64>,
+    at_markers: Interpolation,
+    /// Frames in flight (`sensor.latency_ms`), oldest first, and spent ones to reuse: no
+    /// allocation once the pipe is full.
+    in_flight: VecDeque<Frame>,
+    spare: Vec<Frame>,
+    frame_every: u64,
+    latency: u64,
+    /// The command's loads on the controller's grid, and mapped onto the plant's.
+    commanded: AppliedLoads,
     u: AppliedLoads,
+    loads: LoadMap,
     tick: u64,
     dt: f64,
     layout: Layout,
+    sensor_layout: Layout,
 }
 
 impl SimDriver {
     pub fn new(config: &Config) -> Result<SimDriver, RunError> {
         let sim = scenario::plant(config)?;
         let n = config.rod.nodes;
+        let grid = Grid::new(config.rod.length, n);
+        let model = config.model_rod();
+        let model_grid = Grid::new(model.length, model.nodes);
+        let markers = config.marker_arclengths();
+        let (frame_every, latency) = (config.frame_every(), config.latency_ticks());
+        // frames in flight at once: one per frame period within the latency, and the new one
+        let pipe = (latency / frame_every + 2) as usize;
         Ok(SimDriver {
             sim,
             sensor: PositionSensor::new(config.sensor.noise_cov, config.sim.seed)?,
-            y: vec![V3::zeros(); n],
+            at_markers: Interpolation::at(&grid, &markers),
+            in_flight: VecDeque::with_capacity(pipe),
+            spare: (0..pipe)
+                .map(|_| Frame {
+                    capture: 0,
+                    y: vec![V3::zeros(); markers.len()],
+                })
+                .collect(),
+            markers,
+            frame_every,
+            latency,
+            commanded: AppliedLoads::zeros(model.nodes),
             u: AppliedLoads::zeros(n),
+            loads: LoadMap::new(&model_grid, &grid),
             tick: 0,
             dt: config.sim.dt,
-            layout: Layout::new(n),
+            layout: Layout::plant(config),
+            sensor_layout: Layout::sensor(config),
         })
     }
 
@@ -44,11 +84,31 @@ impl SimDriver {
         &self.sim
     }
 
-    /// Measurement_k of the current tick k (draws the tick's sensor noise: call once per tick).
-    pub fn measure(&mut self, measurement: &mut Measurement) {
-        let header = self.layout.header(self.tick, self.dt);
-        self.sensor.measure(self.sim.state(), &mut self.y);
-        measurement.fill(header, &self.y);
+    /// The sensor at the current tick k (call once per tick): takes a frame if one is due
+    /// (drawing its noise), and writes the frame that arrives at k, if one does — `false`
+    /// when none arrives (nothing to publish).
+    pub fn measure(&mut self, measurement: &mut Measurement) -> bool {
+        let k = self.tick;
+        if k.is_multiple_of(self.frame_every) {
+            // a spare frame exists: at most `pipe` are in flight (see `new`)
+            if let Some(mut frame) = self.spare.pop() {
+                frame.capture = k;
+                self.at_markers.positions(self.sim.state(), &mut frame.y);
+                self.sensor.perturb(&mut frame.y);
+                self.in_flight.push_back(frame);
+            }
+        }
+        match self.in_flight.front() {
+            Some(f) if f.capture + self.latency == k => {
+                let header = self.sensor_layout.header_of(k, f.capture, self.dt);
+                measurement.fill(header, &self.markers, &f.y);
+                if let Some(f) = self.in_flight.pop_front() {
+                    self.spare.push(f);
+                }
+                true
+            }
+            _ => false,
+        }
     }
 
     /// Truth_k of the current tick k.
@@ -56,10 +116,14 @@ impl SimDriver {
         truth.fill(self.layout.header(self.tick, self.dt), self.sim.state());
     }
 
-    /// x_{k+1} = step(x_k, u_k); `None` applies no loads (no controller in the run).
+    /// x_{k+1} = step(x_k, u_k) with the command's densities mapped onto the plant's grid;
+    /// `None` applies no loads (no controller in the run).
     pub fn apply(&mut self, command: Option<&Command>) -> Result<(), RunError> {
         match command {
-            Some(c) => c.loads(&mut self.u),
+            Some(c) => {
+                c.loads(&mut self.commanded);
+                self.loads.apply(&self.commanded, &mut self.u);
+            }
             None => self.u.clear(),
         }
         self.sim.set_applied(&self.u);

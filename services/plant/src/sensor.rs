@@ -1,4 +1,4 @@
-//! The simulated position sensor: y = p + w at every node, w ~ N(0, σ²I) per node (paper
+//! The simulated position sensor: y = p + w at each marker (or node), w ~ N(0, σ²I) per node (paper
 //! section IV; "N(0, 0.02 I)" read as a covariance). The noise is one seeded, named ChaCha20
 //! stream, so a run's measurements are the same on every repeat.
 
@@ -29,9 +29,17 @@ impl PositionSensor {
     /// Noisy positions of every node of `truth` into `y`. No allocation.
     pub fn measure(&mut self, truth: &RodState, y: &mut [V3]) {
         for (i, yi) in y.iter_mut().enumerate() {
+            *yi = truth.position(i);
+        }
+        self.perturb(y);
+    }
+
+    /// Adds the noise to true positions `y`, x, y, z of each in turn. No allocation.
+    pub fn perturb(&mut self, y: &mut [V3]) {
+        for yi in y.iter_mut() {
             let mut sample = || self.noise.sample(&mut self.rng);
             let w = V3::new(sample(), sample(), sample());
-            *yi = truth.position(i) + w;
+            *yi += w;
         }
     }
 }

@@ -9,7 +9,8 @@ use std::path::Path;
 
 /// The recorded Measurement and Truth blocks of a run, in tick order.
 pub struct Recording {
-    measurements: Vec<Vec<u8>>,
+    /// The frames, with the tick each arrived in (one per tick, or fewer: the sensor's rate).
+    measurements: Vec<(u64, Vec<u8>)>,
     truths: Vec<Vec<u8>>,
     /// The ticks between two recorded Truth blocks (the channel's `every_ticks`; 1 in a record
     /// of every block): a replay with Truth needs 1.
@@ -41,7 +42,23 @@ impl Recording {
             };
             let topic = message.channel.topic.as_str();
             let list = match topic {
-                "/rodloop/measurement" => &mut measurements,
+                "/rodloop/measurement" => {
+                    if message.sequence as usize != measurements.len() {
+                        return Err(fail(&format!(
+                            "{topic} message {} where {} was due",
+                            message.sequence,
+                            measurements.len()
+                        )));
+                    }
+                    let tick = message
+                        .data
+                        .get(..8)
+                        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+                        .map(u64::from_le_bytes)
+                        .ok_or_else(|| fail(&format!("{topic} message {} is cut short", message.sequence)))?;
+                    measurements.push((tick, message.data.into_owned()));
+                    continue;
+                }
                 "/rodloop/truth" => {
                     if let Some(every) = message.channel.metadata.get("every_ticks") {
                         truth_every = every.parse().map_err(|_| {
@@ -67,15 +84,17 @@ impl Recording {
             truths.clear();
         }
         let with_truth = !truths.is_empty();
+        let framed = measurements.last().map_or(0, |(k, _)| k + 1);
         if cut_short.is_some() && with_truth {
-            // the last complete tick: both blocks of it were written
-            let complete = measurements.len().min(truths.len());
-            measurements.truncate(complete);
-            truths.truncate(complete);
+            // the last complete tick: every block of it was written
+            let complete = framed.min(truths.len() as u64);
+            measurements.retain(|(k, _)| *k < complete);
+            truths.truncate(complete as usize);
         }
-        if measurements.is_empty() || (with_truth && measurements.len() != truths.len()) {
+        let framed = measurements.last().map_or(0, |(k, _)| k + 1);
+        if measurements.is_empty() || (with_truth && framed > truths.len() as u64) {
             return Err(fail(&format!(
-                "{} measurements and {} truths: not the record of a run (one measurement per tick, and a truth for each or none)",
+                "{} frames to tick {framed} and {} truths: not the record of a run (the frames of the sensor, and a truth for every tick or none)",
                 measurements.len(),
                 truths.len()
             )));
@@ -105,14 +124,25 @@ impl Recording {
         self.truth_every
     }
 
-    /// Recorded ticks.
+    /// Recorded ticks: those with Truth, or to the last frame.
     pub fn ticks(&self) -> usize {
-        self.measurements.len()
+        match self.truths.len() {
+            0 => self.measurements.last().map_or(0, |(k, _)| *k as usize + 1),
+            n => n,
+        }
     }
 
-    /// Measurement_k, checked against the run's grid and the tick due.
-    pub fn measurement(&self, k: u64, grid: &Layout, out: &mut Measurement) -> Result<(), String> {
-        decode(&self.measurements, "recorded Measurement", k, grid, out)
+    /// The frame that arrived at tick k, checked against the sensor's markers: `false` when
+    /// none did.
+    pub fn measurement(&self, k: u64, grid: &Layout, out: &mut Measurement) -> Result<bool, String> {
+        match self.measurements.binary_search_by_key(&k, |(t, _)| *t) {
+            Ok(at) => {
+                out.decode(&self.measurements[at].1)?;
+                grid.check(out.header(), "recorded Measurement", k)?;
+                Ok(true)
+            }
+            Err(_) => Ok(false),
+        }
     }
 
     /// Truth_k, checked the same way.

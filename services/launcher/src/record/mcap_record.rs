@@ -65,7 +65,7 @@ pub struct RunRecord {
 const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.
-pub const BLOCK_ENCODING: &str = "rodloop-block-v1";
+pub const BLOCK_ENCODING: &str = "rodloop-block-v2";
 
 impl RunRecord {
     pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
@@ -83,19 +83,27 @@ impl RunRecord {
             .profile("rodloop")
             .create(std::io::BufWriter::new(file))
             .map_err(|e| fail(&e))?;
-        let n = config.rod.nodes;
         let mut channels = [0u16; 4];
         let names = [
-            "rodloop::Measurement::v1",
-            "rodloop::Truth::v1",
-            "rodloop::Estimate::v1",
-            "rodloop::Command::v1",
+            "rodloop::Measurement::v2",
+            "rodloop::Truth::v2",
+            "rodloop::Estimate::v2",
+            "rodloop::Command::v2",
+        ];
+        use rodloop_shared::blocks::Layout;
+        let layouts = [
+            Layout::sensor(config),
+            Layout::plant(config),
+            Layout::model(config),
+            Layout::model(config),
         ];
         for (k, topic) in TOPICS.iter().enumerate() {
+            let n = layouts[k].nodes();
             let description = format!(
-                "header (tick u64, time f64, nodes u32, version u32, layout u64), then {} columns \
-                 of {n} f64, little-endian, in the field order of {} (shared/src/blocks.rs)",
-                [3, 18, 24, 12][k],
+                "header (tick u64, capture u64, time f64, nodes u32, version u32, layout u64, \
+                 ds f64), then {} columns of {n} f64, little-endian, in the field order of {} \
+                 (shared/src/blocks.rs)",
+                [4, 18, 24, 12][k],
                 names[k]
             );
             let schema = writer
@@ -103,13 +111,10 @@ impl RunRecord {
                 .map_err(|e| fail(&e))?;
             let mut meta = std::collections::BTreeMap::new();
             meta.insert("nodes".to_string(), n.to_string());
-            meta.insert(
-                "layout".to_string(),
-                format!("{:016x}", rodloop_shared::blocks::layout_hash(n)),
-            );
-            // the ticks between two recorded blocks of this topic
+            meta.insert("layout".to_string(), format!("{:016x}", layouts[k].hash()));
+            // the ticks between two recorded blocks of this topic (Measurement: every frame)
             let every = if k == 0 {
-                1
+                config.frame_every()
             } else {
                 config.output.record_every
             };

@@ -18,6 +18,7 @@ use rodloop_plant::scenario::{
 };
 use rodloop_plant::simulator::{Energy, Simulator};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
+use rodloop_shared::grids::Interpolation;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::so3;
@@ -67,6 +68,10 @@ pub struct Recorder {
     /// or, from a driver without it (`services.truth = false`), the estimate.
     truth: RodState,
     estimate: RodState,
+    /// The reference on the estimator's grid, where tracking and estimation are measured: the
+    /// truth interpolated there (or the estimate itself).
+    reference: RodState,
+    to_model: Interpolation,
     tip: Staged,
     errors: Staged,
     series: figures::Series,
@@ -96,7 +101,20 @@ pub struct Recorder {
 
 impl Recorder {
     pub fn create(config: &Config, out: &Path) -> Result<Recorder, RunError> {
-        let model = Simulator::new(config)?;
+        // the actual arm as the driver has it: the plant's, or without Truth the estimate on
+        // the estimator's model
+        let model_config = config.model_config();
+        let model = match config.services.truth {
+            true => Simulator::new(config)?,
+            false => Simulator::new(&model_config)?,
+        };
+        let est_model = rodloop_shared::cosserat::RodModel::new(&model_config.rod);
+        let to_model = Interpolation::nodes_of(&model.model().grid, &est_model.grid);
+        let on_model = RodState::straight(
+            &est_model.grid,
+            &rodloop_shared::cosserat::V3::zeros(),
+            &nalgebra::Matrix3::identity(),
+        );
         let tracker = if config.control.enabled {
             Some(controller(config)?)
         } else {
@@ -164,7 +182,8 @@ impl Recorder {
         let view = (record.is_some() || live.is_some()).then(|| {
             view::View::new(
                 &state,
-                config.rod.length,
+                model.model().grid.length,
+                (est_model.grid.nodes, est_model.grid.length),
                 trajectory(config),
                 config.services.truth,
                 config.estimator.enabled,
@@ -174,8 +193,10 @@ impl Recorder {
             config: config.clone(),
             tr: trajectory(config),
             tracker,
-            truth: state.clone(),
-            estimate: state,
+            truth: state,
+            estimate: on_model.clone(),
+            reference: on_model,
+            to_model,
             model,
             tip,
             errors,
@@ -198,19 +219,23 @@ impl Recorder {
         })
     }
 
-    /// One tick's blocks: Measurement_k, Truth_k (if the driver has it), Estimate_k (if the run
-    /// has an estimator) and Command_k (if it has a controller and k is not the last tick).
-    /// Without Truth the estimate is the reference (the configuration guarantees one).
+    /// Tick k's blocks: the frame arriving at k (if one does), Truth_k (if the driver has it),
+    /// Estimate_k (if the run has an estimator) and Command_k (if it has a controller and k is
+    /// not the last tick). Without Truth the estimate is the reference (the configuration
+    /// guarantees one). Tracking and estimation are measured on the estimator's grid, against
+    /// the truth interpolated there.
     pub fn record(
         &mut self,
-        measurement: &Measurement,
+        k: u64,
+        measurement: Option<&Measurement>,
         truth: Option<&Truth>,
         estimate: Option<&Estimate>,
         command: Option<&Command>,
     ) -> Result<(), RunError> {
-        let k = measurement.header.tick;
         let whole = k.is_multiple_of(self.record_every);
-        self.block(0, measurement, true)?;
+        if let Some(m) = measurement {
+            self.block(0, m, true)?;
+        }
         if let Some(t) = truth {
             self.block(1, t, whole)?;
         }
@@ -220,10 +245,16 @@ impl Recorder {
         if let Some(c) = command {
             self.block(3, c, whole)?;
         }
-        let t = measurement.header.time;
+        let t = k as f64 * self.config.sim.dt;
         match (truth, estimate) {
-            (Some(truth), _) => truth.state(&mut self.truth),
-            (None, Some(e)) => e.state(&mut self.truth),
+            (Some(truth), _) => {
+                truth.state(&mut self.truth);
+                self.to_model.state(&self.truth, &mut self.reference);
+            }
+            (None, Some(e)) => {
+                e.state(&mut self.truth);
+                e.state(&mut self.reference);
+            }
             (None, None) => {
                 return Err(RunError::Output {
                     path: std::path::PathBuf::from("run.mcap"),
@@ -238,13 +269,13 @@ impl Recorder {
         let tracking = self
             .tracker
             .as_ref()
-            .map_or(SupErrors::default(), |ctl| ctl.errors(&self.truth, t));
+            .map_or(SupErrors::default(), |ctl| ctl.errors(&self.reference, t));
         if let Some(e) = estimate {
             e.state(&mut self.estimate);
         }
         // without Truth there is nothing to measure the estimate against: NaN in errors.csv
         let estimation = match (estimate, truth) {
-            (Some(_), Some(_)) => estimation_errors(&self.estimate, &self.truth),
+            (Some(_), Some(_)) => estimation_errors(&self.estimate, &self.reference),
             (_, None) => SupErrors {
                 p: f64::NAN,
                 r: f64::NAN,
@@ -497,9 +528,10 @@ mod tests {
         let every = (config.output.flush_ms * 1e-3 / config.sim.dt) as u64;
         assert_eq!(every, 500);
         for k in 0..=config.ticks() {
-            sim.measure(&mut m);
+            let framed = sim.measure(&mut m);
             sim.truth(&mut t);
-            rec.record(&m, Some(&t), None, None).expect("recorded");
+            rec.record(k, framed.then_some(&*m), Some(&t), None, None)
+                .expect("recorded");
             if k % 50 == 49 {
                 let on_disk = rodloop_replay::Recording::open(&out.join("run.mcap"))
                     .map(|r| r.ticks() as u64)

@@ -101,8 +101,9 @@ pub const ENTITIES: [&str; 3] = ["actual", "desired", "estimate"];
 pub struct View {
     base: V3,
     base_rotation_t: Matrix3<f64>,
-    /// The arc lengths s_i of the nodes, where the desired arm is drawn.
-    arc: Vec<f64>,
+    /// The arc lengths s_i of each entity's points: the actual and the desired arm at the
+    /// plant's nodes, the estimate at the estimator's.
+    arcs: [Vec<f64>; 3],
     tr: ArcTrajectory,
     /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate an estimator).
     shown: [bool; 3],
@@ -172,14 +173,19 @@ fn entity(id: &str, color: Color, thickness: f64, points: usize) -> SceneEntity 
 impl View {
     /// `reference`: the run's state at tick 0, whose node 0 is the clamped base; `length`: the
     /// rod's length L; `truth`, `estimator`: whether the run has the actual arm and the estimate.
+    /// `reference`: the actual arm's grid and base (length `length`); `model`: the estimate's
+    /// grid (nodes, length).
     pub fn new(
         reference: &RodState,
         length: f64,
+        model: (usize, f64),
         tr: ArcTrajectory,
         truth: bool,
         estimator: bool,
     ) -> View {
         let n = reference.nodes();
+        let grid = |n: usize, l: f64| (0..n).map(|i| l * i as f64 / (n - 1) as f64).collect();
+        let arcs: [Vec<f64>; 3] = [grid(n, length), grid(n, length), grid(model.0, model.1)];
         // the figures' colours: the actual arm blue, the desired black, the estimate orange
         let colors = [
             Color {
@@ -206,13 +212,20 @@ impl View {
             deletions: Vec::new(),
             entities: (0..3)
                 .filter(|&k| shown[k])
-                .map(|k| entity(ENTITIES[k], colors[k], [0.012, 0.006, 0.008][k], n))
+                .map(|k| {
+                    entity(
+                        ENTITIES[k],
+                        colors[k],
+                        [0.012, 0.006, 0.008][k],
+                        arcs[k].len(),
+                    )
+                })
                 .collect(),
         };
         View {
             base: reference.position(0),
             base_rotation_t: reference.rotation(0).transpose(),
-            arc: (0..n).map(|i| length * i as f64 / (n - 1) as f64).collect(),
+            arcs,
             tr,
             shown,
             scene,
@@ -247,10 +260,10 @@ impl View {
             if !self.shown[k] {
                 continue;
             }
-            for i in 0..self.arc.len() {
+            for i in 0..self.arcs[k].len() {
                 let p = match k {
                     0 => frame.actual.map(|x| x.position(i)),
-                    1 => Some(self.tr.at(self.arc[i], frame.t).p),
+                    1 => Some(self.tr.at(self.arcs[k][i], frame.t).p),
                     _ => frame.estimate.map(|x| x.position(i)),
                 };
                 let q = p.map_or(Point3::default(), |p| self.local(p));

@@ -21,7 +21,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let node = node(&args.prefix, "controller")?;
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
-    let topics = Topics::open(&node, config.rod.nodes)?;
+    let topics = Topics::open(&node, &config)?;
     // driven by the estimate, or by the true state in a run without estimator
     enum Source {
         Estimate(Receiver<Estimate>),

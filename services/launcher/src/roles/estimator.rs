@@ -24,7 +24,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let node = node(&args.prefix, "estimator")?;
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
-    let topics = Topics::open(&node, config.rod.nodes)?;
+    let topics = Topics::open(&node, &config)?;
     let measurements = topics.measurement.subscriber()?;
     let commands = match controller {
         true => Some(topics.command.subscriber()?),
@@ -45,12 +45,16 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
             if let Some(why) = lifeline.quick() {
                 return Err(Ended::Stopped(why));
             }
-            let m = measurements.next(k, deadline(&config, k), &stop)?;
+            // a frame only in the ticks one arrives (the sensor's rate and latency)
+            let m = match config.frame_arriving(k) {
+                Some(_) => Some(measurements.next(k, deadline(&config, k), &stop)?),
+                None => None,
+            };
             let began = Instant::now();
             let mut worked = Duration::ZERO;
             estimates.try_send(|e| {
                 let r = role
-                    .update(&m, e)
+                    .update(k, m.as_deref(), e)
                     .map(|_| ())
                     .map_err(|err| Ended::Failed(format!("tick {k}: {err}")));
                 worked = began.elapsed();

@@ -8,9 +8,8 @@ use rodloop_shared::blocks::{Command, Measurement, Truth};
 struct Sim(SimDriver);
 
 impl Driver for Sim {
-    fn measure(&mut self, _k: u64, out: &mut Measurement) -> Result<(), String> {
-        self.0.measure(out);
-        Ok(())
+    fn measure(&mut self, _k: u64, out: &mut Measurement) -> Result<bool, String> {
+        Ok(self.0.measure(out))
     }
     fn truth(&mut self, _k: u64, out: &mut Truth) -> Result<(), String> {
         self.0.truth(out);

@@ -59,8 +59,10 @@ struct Poisoned {
 }
 
 impl Driver for Poisoned {
-    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String> {
-        self.sim.measure(out);
+    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<bool, String> {
+        if !self.sim.measure(out) {
+            return Ok(false);
+        }
         let hit = self
             .rules
             .iter()
@@ -71,7 +73,7 @@ impl Driver for Poisoned {
             Some(Poison::Jump) => out.y[2][3] += 50.0,
             None => {}
         }
-        Ok(())
+        Ok(true)
     }
     fn truth(&mut self, _k: u64, out: &mut Truth) -> Result<(), String> {
         self.sim.truth(out);

@@ -8,12 +8,14 @@ use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 
 struct Replay {
     recording: Recording,
+    /// Truth: the plant's grid; Measurement: the sensor's markers.
     grid: Layout,
+    sensor: Layout,
 }
 
 impl Driver for Replay {
-    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<(), String> {
-        self.recording.measurement(k, &self.grid, out)
+    fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<bool, String> {
+        self.recording.measurement(k, &self.sensor, out)
     }
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String> {
         self.recording.truth(k, &self.grid, out)
@@ -58,7 +60,8 @@ pub fn main(args: &ProcessArgs) -> ! {
             }
             let mut replay = Replay {
                 recording,
-                grid: Layout::new(config.rod.nodes),
+                grid: Layout::plant(&config),
+                sensor: Layout::sensor(&config),
             };
             drive(args, &config, "replay", &mut replay)
         }),

@@ -105,9 +105,14 @@ fn record_tick(
     draining: &Option<String>,
     watch: &Watch,
 ) -> Result<Result<(), TransportError>, RunError> {
-    let m = match take(&ports.measurements, k, wait, draining, watch) {
-        Ok(m) => m,
-        Err(e) => return Ok(Err(e)),
+    // a frame only in the ticks one arrives (the sensor's rate and latency)
+    let m = match config
+        .frame_arriving(k)
+        .map(|_| take(&ports.measurements, k, wait, draining, watch))
+    {
+        None => None,
+        Some(Ok(m)) => Some(m),
+        Some(Err(e)) => return Ok(Err(e)),
     };
     let t = match ports
         .truths
@@ -127,7 +132,7 @@ fn record_tick(
         Some(Ok(e)) => Some(e),
         Some(Err(error)) => {
             if t.is_some() {
-                rec.record(&m, t.as_deref(), None, None)?;
+                rec.record(k, m.as_deref(), t.as_deref(), None, None)?;
             }
             return Ok(Err(error));
         }
@@ -137,10 +142,10 @@ fn record_tick(
         None => None,
         Some(Ok(c)) => Some(c),
         Some(Err(error)) => {
-            rec.record(&m, t.as_deref(), e.as_deref(), None)?;
+            rec.record(k, m.as_deref(), t.as_deref(), e.as_deref(), None)?;
             return Ok(Err(error));
         }
     };
-    rec.record(&m, t.as_deref(), e.as_deref(), c.as_deref())?;
+    rec.record(k, m.as_deref(), t.as_deref(), e.as_deref(), c.as_deref())?;
     Ok(Ok(()))
 }

@@ -1,0 +1,115 @@
+//! A camera's frames: fewer than one a tick, late, of a few markers. The filter applies a late
+//! frame at its capture tick and steps the mean forward again; once caught up its estimate is
+//! the one the same frames give undelayed — to the bit, since both run the same operations.
+//! The marker model's Jacobian is checked against finite differences of h.
+mod common;
+
+use common::{filter, moving_arm, swing};
+use rodloop_estimator::ekf::{CovarianceSteps, Ekf, Sensor};
+use rodloop_estimator::observation::Observation;
+use rodloop_plant::sensor::PositionSensor;
+use rodloop_plant::simulator::AppliedLoads;
+use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::{Grid, RodState, V3};
+
+/// Frames every 25 ticks (200 Hz) of six markers, the last at the tip, taken up to tick 500;
+/// the filter `latency` ticks late. Returns the estimates of every tick.
+fn run(latency: u64, markers: &[f64]) -> (Vec<RodState>, Vec<RodState>) {
+    let config = Config::default();
+    let (mut plant, at_rest) = moving_arm(&config);
+    let grid = plant.model().grid.clone();
+    let sensor = Sensor {
+        markers: Some(markers.to_vec()),
+        frame_every: 25,
+        latency,
+    };
+    let settings = filter(0, 1, CovarianceSteps::FewestStable);
+    let mut ekf = Ekf::with_sensor(&config, at_rest, settings, sensor).expect("valid");
+    let mut camera = PositionSensor::new(0.02, 3).expect("valid");
+    let at = Observation::markers(&grid, markers);
+    let mut u = AppliedLoads::zeros(grid.nodes);
+    let mut frames: Vec<(u64, Vec<V3>)> = Vec::new();
+    let (mut estimates, mut truths) = (Vec::new(), Vec::new());
+    for k in 0..800u64 {
+        if k % 25 == 0 && k <= 500 {
+            let mut y = vec![V3::zeros(); markers.len()];
+            at.predict(plant.state(), &mut y);
+            camera.perturb(&mut y);
+            frames.push((k, y));
+        }
+        if let Some((c, y)) = frames.iter().find(|(c, _)| c + latency == k) {
+            match latency {
+                0 => ekf.update_frame(Some(y)),
+                _ => ekf.update_late(*c, Some(y)),
+            }
+            .expect("positive definite");
+        }
+        estimates.push(ekf.estimate().clone());
+        truths.push(plant.state().clone());
+        swing(plant.model(), k as f64 * config.sim.dt, &mut u);
+        ekf.predict(&u);
+        plant.set_applied(&u);
+        plant.step();
+    }
+    (estimates, truths)
+}
+
+fn velocity_error(x: &RodState, truth: &RodState) -> f64 {
+    (1..x.nodes())
+        .map(|i| (x.velocity(i) - truth.velocity(i)).norm())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let (on_time, truths) = run(0, &markers);
+    let (late, _) = run(50, &markers);
+    // from the last frame's arrival on (captured at 500, in at 550) the two are one estimate
+    for k in 550..800 {
+        assert_eq!(late[k], on_time[k], "tick {k}");
+    }
+    // before it they differ: the late filter has not seen the frames of the last 10 ms
+    assert!(late[540] != on_time[540]);
+    // and the frames did something: the velocities the filter started without are found
+    let first = velocity_error(&on_time[0], &truths[0]);
+    let last = velocity_error(&on_time[549], &truths[549]);
+    assert!(last < 0.5 * first, "velocity error {first} at start, {last} at tick 549");
+}
+
+#[test]
+fn the_marker_model_is_its_own_jacobian() {
+    // h is linear in the node positions: h(x + δ) − h(x) = H δ exactly, H with (1 − t) and t
+    let grid = Grid::new(0.5, 21);
+    let x = RodState::arc(&grid, &V3::new(0.0, 1.5, 0.3), &V3::zeros());
+    let s = [0.01, 0.0125, 0.3, 0.333, 0.5];
+    let obs = Observation::markers(&grid, &s);
+    let (mut h0, mut h1) = (vec![V3::zeros(); s.len()], vec![V3::zeros(); s.len()]);
+    obs.predict(&x, &mut h0);
+    for node in 1..grid.nodes {
+        for k in 0..3 {
+            let eps = 1e-6;
+            let mut y = x.clone();
+            let mut p = y.position(node);
+            p[k] += eps;
+            y.set_position(node, &p);
+            obs.predict(&y, &mut h1);
+            for (m, (a, b)) in h0.iter().zip(&h1).enumerate() {
+                let fd = (b - a) / eps;
+                let weight: f64 = obs
+                    .entries(m)
+                    .iter()
+                    .filter(|(free, w)| *free + 1 == node && *w != 0.0)
+                    .map(|(_, w)| *w)
+                    .sum();
+                let mut want = V3::zeros();
+                want[k] = weight;
+                assert!((fd - want).norm() < 1e-8, "marker {m}, node {node}, axis {k}: {fd} vs {want}");
+            }
+        }
+    }
+    // the marker at 0.01 m is 40 % of the way to node 1 from the clamped base: one entry, 0.4
+    let e = obs.entries(0);
+    assert_eq!(e[0].1, 0.0);
+    assert!((e[1].1 - 0.4).abs() < 1e-12 && e[1].0 == 0);
+}

@@ -1,0 +1,55 @@
+//! Issue 14's rows: the estimator of a real arm — its own grid (21 nodes) and parameters, a
+//! camera's markers at a camera's rate and latency — each a 10 s run of `rodloop bench
+//! envelope`'s matrix (seed 1), measured on the estimator's grid against the truth interpolated
+//! there. Each must keep its estimation error bounded and below the raw sensor's (the RMS error
+//! of one marker, √(3σ²)), and end with a tracking error in p and R below 1 % of the initial
+//! where the model is the arm's (rows 1, 3, 4 of the issue) and below 5 % where it is not
+//! (rows 2, 5). The thresholds are the issue's.
+use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
+
+/// The issue's row r is the envelope's row 8 + r.
+fn row(r: usize) -> Outcome {
+    let o = run_one(8 + r, 1, 10.0, &[]).expect("the scenario's configuration is valid");
+    eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
+    o
+}
+
+fn assert_row(o: &Outcome, within: f64) {
+    let name = SCENARIOS[o.row - 1].name;
+    assert!(o.status != "diverged", "{name}: {o:?}");
+    // the paper's sensor: σ² = 0.02 m² per axis
+    let raw = (3.0f64 * 0.02).sqrt();
+    let est = &o.max_estimation_after_1s;
+    assert!(est.p.is_finite() && est.p < raw, "{name}: ε_p {} against the raw sensor's {raw}", est.p);
+    assert!(
+        o.ratio_p < within && o.ratio_r < within,
+        "{name}: final tracking over initial p {}, R {} (target < {within})",
+        o.ratio_p,
+        o.ratio_r
+    );
+}
+
+#[test]
+fn row_1_plant_81_nodes_estimator_21() {
+    assert_row(&row(1), 0.01);
+}
+
+#[test]
+fn row_2_a_mismodeled_arm() {
+    assert_row(&row(2), 0.05);
+}
+
+#[test]
+fn row_3_a_camera_at_200_hz_10_ms_late() {
+    assert_row(&row(3), 0.01);
+}
+
+#[test]
+fn row_4_five_markers_at_100_hz() {
+    assert_row(&row(4), 0.01);
+}
+
+#[test]
+fn row_5_all_together() {
+    assert_row(&row(5), 0.05);
+}
