@@ -1,0 +1,583 @@
+"""The driver contract in Python (README, "Writing a hardware driver"), written once: the
+command line the launcher starts a driver with, the topics opened with the settings every peer
+uses (``shared/src/transport.rs``), the start-up barrier, the lockstep or real-time loop, the
+checks of every command, the safe command when the loop breaks, and the end.
+
+A driver is a class with ``measure(k, m)`` (fill the zeroed ``Measurement`` view ``m`` of
+tick k; its header with ``Layout.stamp``), ``truth(k, t)`` (the same for ``Truth``; called only
+with ``services.truth = true``) and ``apply(command)`` (a ``Command`` view, valid during the
+call, or ``None``: no input) — the Rust trait ``Driver`` — handed to ``run(name, make_driver)``.
+``replay_driver.py`` is the example.
+"""
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+import tomllib
+
+import iceoryx2 as iox2
+
+import rodloop_blocks as blocks
+
+# transport.rs: the settings every peer opens a topic with (given on open they are minimums:
+# a peer asking for more than the creator gave is refused)
+BUFFER = 256
+MAX_SUBSCRIBERS = 4
+MAX_PUBLISHERS = 1
+SERVICES = {
+    "Measurement": "rodloop/measurement",
+    "Truth": "rodloop/truth",
+    "Estimate": "rodloop/estimate",
+    "Command": "rodloop/command",
+}
+CONTRACT_KEY = "rodloop.contract"
+# process.rs: tick 0's block may take this long (start-up); exit codes
+STARTUP_TIMEOUT_S = 30.0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_STOPPED = 3
+# how long one blocking wait lasts before the peers are looked at again
+WAIT_SLICE = iox2.Duration.from_millis(2)
+# realtime: sleep until this long before a tick is due, then spin (driving.rs SLEEP_MARGIN)
+SLEEP_MARGIN_S = 150e-6
+
+
+class BadInput(Exception):
+    """Input the driver cannot run with: its one line, exit code 2."""
+
+
+class Failed(Exception):
+    """The driver's own failure: ``<role>: error: ...``, exit code 1."""
+
+
+class Stopped(Exception):
+    """A peer or the launcher was lost: ``<role>: stopped: ...``, exit code 3."""
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message):
+        usage = " ".join(self.format_usage().split()[1:])
+        raise BadInput(f"{message} (usage: {usage})")
+
+
+def parse_args(prog, argv):
+    """The arguments the launcher starts every driver with (process.rs ``ProcessArgs``)."""
+    p = _OneLineParser(
+        prog=prog,
+        description="A rodloop driver: started by `rodloop run` with services.driver = this file.",
+    )
+    p.add_argument("--config", required=True, metavar="FILE", help="the run's config.toml")
+    p.add_argument("--prefix", required=True, help="the run's iceoryx2 prefix")
+    p.add_argument("--out", required=True, metavar="DIR", help="the run's output folder")
+    p.add_argument("--core", type=int, metavar="N", help="pin this process to CPU N")
+    p.add_argument("--realtime", action="store_true", help="tick on the wall clock at 1/dt")
+    return p.parse_args(argv)
+
+
+class Config:
+    """The keys of the run's config.toml a driver needs (the launcher writes every key)."""
+
+    def __init__(self, path):
+        try:
+            with open(path, "rb") as f:
+                table = tomllib.load(f)
+        except OSError as e:
+            raise BadInput(f"--config {path}: {e.strerror}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise BadInput(f"--config {path}: not TOML ({e})") from None
+
+        def key(name, kind, check=None, accepted=""):
+            section, field = name.split(".")
+            value = table.get(section, {}).get(field)
+            if value is None:
+                raise BadInput(f"{path}: {name} is missing")
+            if kind is float and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                raise BadInput(f"{path}: {name} = {value!r} is not a {kind.__name__}")
+            if check is not None and not check(value):
+                raise BadInput(f"{path}: {name} = {value!r} is out of range; accepted: {accepted}")
+            return value
+
+        self.nodes = key("rod.nodes", int, lambda n: 3 <= n <= blocks.CAPACITY, "3 to 161")
+        positive = lambda x: math.isfinite(x) and x > 0  # noqa: E731
+        self.dt = key("sim.dt", float, positive, "a positive number")
+        self.duration = key("sim.duration", float, positive, "a positive number")
+        self.estimator = key("estimator.enabled", bool)
+        self.controller = key("control.enabled", bool)
+        self.truth = key("services.truth", bool)
+        self.record = key("services.record", str)
+        self.peer_deadline_s = 1e-3 * key(
+            "safety.peer_deadline_ms", float, positive, "a positive number"
+        )
+        self.safe_command = key(
+            "safety.safe_command", str, lambda s: s in ("zero", "hold"), '"zero" or "hold"'
+        )
+        self.hold_ms = key("safety.hold_ms", float, lambda x: x >= 0, "0 or more")
+        self.max_rejections = key("safety.max_rejections", int, lambda n: n >= 1, "1 or more")
+
+    def ticks(self):
+        """config.rs ``ticks``: round(duration / dt), half away from zero."""
+        return math.floor(self.duration / self.dt + 0.5)
+
+
+def subscribers(topic, estimator, controller):
+    """transport.rs ``subscribers``: how many subscribe to ``topic`` (the recorder always)."""
+    return 1 + {
+        "Measurement": int(estimator),
+        "Truth": int(controller and not estimator),
+        "Estimate": int(controller),
+        "Command": 1 + int(estimator),
+    }[topic]
+
+
+class Lifeline:
+    """What the driver watches (process.rs ``Lifeline``): its stdin (the launcher closes it
+    when the run is over, or is gone), SIGTERM/SIGINT from the launcher, and dead peers."""
+
+    def __init__(self):
+        self.terminated = False
+        self.stdin_closed = threading.Event()
+        self.iox_config = None
+        self._looked = 0.0
+        signal.signal(signal.SIGTERM, self._on_terminate)
+        signal.signal(signal.SIGINT, self._on_terminate)
+        threading.Thread(target=self._watch_stdin, daemon=True).start()
+
+    def _on_terminate(self, *_):
+        self.terminated = True
+
+    def _watch_stdin(self):
+        try:
+            while os.read(0, 4096):
+                pass
+        except OSError:
+            pass
+        self.stdin_closed.set()
+
+    def quick(self):
+        if self.terminated:
+            return "the launcher stopped the run"
+        if self.stdin_closed.is_set():
+            return "the launcher is gone"
+        return None
+
+    def check(self):
+        why = self.quick()
+        if why is not None or self.iox_config is None:
+            return why
+        now = time.monotonic()
+        if now - self._looked < 2e-3:
+            return None
+        self._looked = now
+        for state in iox2.Node.list(iox2.ServiceType.Ipc, self.iox_config):
+            if isinstance(state, iox2.NodeState.Dead):
+                details = state._0.details()
+                name = f"the {details.name.as_str()}" if details is not None else "a peer"
+                return f"{name} process died"
+        return None
+
+
+def _node(prefix, name):
+    iox2.set_log_level(iox2.LogLevel.Error)
+    config = iox2.config.default()
+    config.global_cfg.prefix = iox2.FileName.new(prefix)
+    node = (
+        iox2.NodeBuilder.new()
+        .name(iox2.NodeName.new(name))
+        .config(config)
+        .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+        .create(iox2.ServiceType.Ipc)
+    )
+    return node, config
+
+
+class Topic:
+    """One topic: its publish-subscribe service and its wake-up event (transport.rs ``Topic``)."""
+
+    def __init__(self, node, block, nodes):
+        self.block = block
+        self.what = block.__name__
+        self.service_name = SERVICES[self.what]
+        ours = blocks.contract(nodes)
+        verifier = iox2.AttributeVerifier.new().require(
+            iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours)
+        )
+        name = iox2.ServiceName.new(self.service_name)
+
+        def builder():
+            return (
+                node.service_builder(name)
+                .publish_subscribe(block)
+                .max_publishers(MAX_PUBLISHERS)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .history_size(0)
+                .subscriber_max_buffer_size(BUFFER)
+                .enable_safe_overflow(False)
+            )
+
+        try:
+            self.service = builder().open_or_create_with_attributes(verifier)
+        except Exception as e:  # say what differs: the existing service's contract
+            theirs = None
+            try:
+                for kv in builder().open().attributes.key_values(
+                    iox2.AttributeKey.new(CONTRACT_KEY)
+                ):
+                    theirs = kv.to_string()
+            except Exception:
+                pass
+            if theirs is not None and theirs != ours:
+                raise Failed(
+                    f"service `{self.service_name}` is for another run: it carries {theirs}, "
+                    f"this peer {ours}"
+                ) from None
+            raise Failed(
+                f"iceoryx2: service `{self.service_name}` ({self.what} blocks; another block "
+                f"type or build?): {e!r}"
+            ) from None
+        self.event = (
+            node.service_builder(iox2.ServiceName.new(f"{self.service_name}/ready"))
+            .event()
+            .max_notifiers(1)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .open_or_create()
+        )
+
+    def publisher_for(self, count, lifeline):
+        """The start-up barrier, then the publisher: waits until ``count`` subscribers and
+        their listeners exist (samples sent earlier are lost)."""
+        start = time.monotonic()
+        while True:
+            have = self.service.dynamic_config.number_of_subscribers
+            listening = self.event.dynamic_config.number_of_listeners
+            if have >= count and listening >= count:
+                break
+            why = lifeline.check()
+            if why is not None:
+                raise Stopped(why)
+            if time.monotonic() - start > STARTUP_TIMEOUT_S:
+                raise Failed(
+                    f"{min(have, listening)} of {count} subscribers of `{self.service_name}` "
+                    f"came within {STARTUP_TIMEOUT_S:.0f} s"
+                )
+            time.sleep(1e-3)
+        publisher = (
+            self.service.publisher_builder()
+            .backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
+            .create()
+        )
+        return Sender(publisher, self.event.notifier_builder().create(), self.block)
+
+    def subscriber(self, layout):
+        return Receiver(
+            self.service.subscriber_builder().buffer_size(BUFFER).create(),
+            self.event.listener_builder().create(),
+            self.block,
+            layout,
+        )
+
+
+class Sender:
+    def __init__(self, publisher, notifier, block):
+        self.publisher, self.notifier, self.block = publisher, notifier, block
+
+    def send(self, fill):
+        """Loans a sample, zeroes it, lets ``fill(view)`` write the block, sends, wakes."""
+        sample = self.publisher.loan_uninit()
+        address = sample.payload_ptr
+        ctypes.memset(address, 0, ctypes.sizeof(self.block))
+        fill(self.block.from_address(address))
+        sample.assume_init().send()
+        self.notifier.notify()
+
+    def delete(self):
+        self.notifier.delete()
+        self.publisher.delete()
+
+
+class Receiver:
+    def __init__(self, subscriber, listener, block, layout):
+        self.subscriber, self.listener = subscriber, listener
+        self.block, self.layout = block, layout
+
+    def next(self, tick, timeout_s, lifeline):
+        """The sample of tick ``tick``: look, wait on the event in slices, look again — never
+        the wait alone (API-NOTES.md). The caller deletes the sample when done with it."""
+        start = time.monotonic()
+        waited = False
+        while True:
+            sample = self.subscriber.receive()
+            if sample is not None:
+                view = self.block.from_address(sample.payload_ptr)
+                wrong = self.layout.check(view.header, self.block.__name__, tick)
+                if wrong is not None:
+                    sample.delete()
+                    raise Failed(wrong)
+                return sample, view
+            if waited:
+                why = lifeline.check()
+                if why is not None:
+                    raise Stopped(why)
+            elapsed = time.monotonic() - start
+            if elapsed > timeout_s:
+                raise Stopped(
+                    f"no {self.block.__name__} for {elapsed:.3f} s (tick {tick} due): "
+                    "the controller is hung, stopped or gone"
+                )
+            self.listener.timed_wait(WAIT_SLICE)
+            waited = True
+
+    def delete(self):
+        self.listener.delete()
+        self.subscriber.delete()
+
+
+def _percentiles_us(ns):
+    if not ns:
+        return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "p999_us": 0.0, "p9999_us": 0.0,
+                "max_us": 0.0}
+    s = sorted(ns)
+    at = lambda q: s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))] / 1e3  # noqa: E731
+    return {"count": len(s), "p50_us": at(0.5), "p99_us": at(0.99), "p999_us": at(0.999),
+            "p9999_us": at(0.9999), "max_us": s[-1] / 1e3}
+
+
+def _write_hgrm(out, name, ns):
+    """DIR/<name>.hgrm: the percentile distribution text of telemetry's hgrm.rs (HdrHistogram's
+    `outputPercentileDistribution`, µs), at its quantile steps (5 a half distance), from the
+    exact samples rather than HDR buckets."""
+    s = sorted(ns)
+    lines = [f"{'Value':>12} {'Percentile':>14} {'TotalCount':>10} {'1/(1-Percentile)':>14}", ""]
+    if s:
+        n = len(s)
+        q, level = 0.0, 0
+        while True:
+            rank = min(n, max(1, math.ceil(q * n - 1e-9)))
+            value = s[rank - 1] / 1e3
+            if q >= 1.0 or rank == n:
+                lines.append(f"{s[-1] / 1e3:>12.3f} {1.0:>2.12f} {n:>10}")
+                break
+            lines.append(f"{value:>12.3f} {q:>2.12f} {rank:>10} {1 / (1 - q):>14.2f}")
+            step = 0.5 ** (level + 1) / 5
+            q += step
+            if q >= 1 - 0.5 ** (level + 1) - 1e-12:
+                q, level = 1 - 0.5 ** (level + 1), level + 1
+        mean = sum(s) / n / 1e3
+        sd = math.sqrt(sum((x / 1e3 - mean) ** 2 for x in s) / n)
+        lines.append(f"#[Mean    = {mean:>12.3f}, StdDeviation   = {sd:>12.3f}]")
+        lines.append(f"#[Max     = {s[-1] / 1e3:>12.3f}, Total count    = {n:>12}]")
+    with open(os.path.join(out, f"{name}.hgrm"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def _write_report(out, name, value):
+    """DIR/<name>, whole or not at all (the launcher may read it the moment we end)."""
+    path = os.path.join(out, name)
+    staged = path + ".tmp"
+    with open(staged, "w") as f:
+        json.dump(value, f)
+    os.replace(staged, path)
+
+
+class _Loop:
+    """The loop of driving.rs ``drive``: tick k publishes Measurement_k (and Truth_k), then
+    takes Command_k, checks it and applies it."""
+
+    def __init__(self, args, config, driver, lifeline):
+        self.args, self.config, self.driver, self.lifeline = args, config, driver, lifeline
+        self.layout = blocks.Layout(config.nodes)
+        self.critical_ns, self.period_ns = [], []
+        self.misses = 0
+        self.rejected = 0
+        self.in_a_row = 0
+        self.last_good = None
+        self.start_ns = time.monotonic_ns()
+        self.dt_ns = config.dt * 1e9
+        self.last_publish = None
+
+    def clock(self, k):
+        """Tick k is due at start + k·dt: sleep to just before it, then spin; a late tick
+        starts at once and the clock does not slip."""
+        due = self.start_ns + k * self.dt_ns
+        ahead = (due - time.monotonic_ns()) * 1e-9
+        if ahead > SLEEP_MARGIN_S:
+            time.sleep(ahead - SLEEP_MARGIN_S)
+        while time.monotonic_ns() < due:
+            pass
+
+    def safe(self):
+        """The safe command (``safety.safe_command``): the last good one held without its
+        rates, or ``None`` (zero input)."""
+        if self.config.safe_command == "hold" and self.last_good is not None:
+            held = blocks.Command.from_buffer_copy(self.last_good)
+            for c in (held.f_rate, held.l_rate):
+                ctypes.memset(ctypes.addressof(c), 0, ctypes.sizeof(c))
+            return held
+        return None
+
+    def tick(self, k, measurements, truths, commands):
+        why = self.lifeline.quick()
+        if why is not None:
+            raise Stopped(why)
+        if self.args.realtime:
+            self.clock(k)
+        published = time.monotonic_ns()
+        if self.last_publish is not None:
+            self.period_ns.append(published - self.last_publish)
+        self.last_publish = published
+        measurements.send(lambda m: self.driver.measure(k, m))
+        if truths is not None:
+            truths.send(lambda t: self.driver.truth(k, t))
+        if k == self.config.ticks():
+            return
+        if commands is None:
+            self.driver.apply(None)
+            return
+        timeout = STARTUP_TIMEOUT_S if k == 0 else self.config.peer_deadline_s
+        sample, command = commands.next(k, timeout, self.lifeline)
+        try:
+            arrived = time.monotonic_ns()
+            self.critical_ns.append(arrived - published)
+            # the command for tick k must be in before tick k + 1 is due
+            if self.args.realtime and arrived > self.start_ns + (k + 1) * self.dt_ns:
+                self.misses += 1
+            bad = blocks.first_not_finite(command, self.config.nodes)
+            if bad is None:
+                self.in_a_row = 0
+                if self.config.safe_command == "hold":
+                    self.last_good = blocks.Command.from_buffer_copy(command)
+                self.driver.apply(command)
+            else:
+                # a command that is not finite is not applied: the safe command is, this tick
+                self.rejected += 1
+                self.in_a_row += 1
+                if self.in_a_row >= self.config.max_rejections:
+                    raise Failed(
+                        f"{self.in_a_row} Command blocks in a row rejected "
+                        f"(safety.max_rejections = {self.config.max_rejections}); the last: {bad}"
+                    )
+                self.driver.apply(self.safe())
+        finally:
+            sample.delete()
+
+    def hold_safe(self, from_tick, reason):
+        """The loop is broken: the safe command from ``from_tick`` on, for safety.hold_ms."""
+        held = self.safe()
+        hold = max(1, math.floor(self.config.hold_ms * 1e-3 / self.config.dt + 0.5))
+        applied, refused = 0, None
+        for j in range(hold):
+            if self.args.realtime:
+                self.clock(from_tick + j)
+            try:
+                self.driver.apply(held)
+            except Exception as e:  # a driver that cannot apply it says so
+                refused = str(e)
+                break
+            applied += 1
+        return {"from_tick": from_tick, "ticks": applied, "refused": refused,
+                "command": "hold" if held is not None else "zero", "reason": reason,
+                "state": None}
+
+    def report(self, out, safe):
+        timing = {
+            "ticks": self.config.ticks(),
+            "realtime": self.args.realtime,
+            "deadline_misses": self.misses,
+            "scheduling": "SCHED_OTHER",
+            "tick_period": _percentiles_us(self.period_ns),
+            "critical_path": _percentiles_us(self.critical_ns),
+            "rejected": {"command": self.rejected},
+        }
+        if safe is not None:
+            timing["safe"] = safe
+        _write_hgrm(out, "tick_period", self.period_ns)
+        _write_hgrm(out, "critical_path", self.critical_ns)
+        _write_report(out, "plant_timing.json", timing)
+
+
+def drive(args, config, name, driver):
+    """The driver's whole run over iceoryx2; raises ``Failed`` or ``Stopped`` when it breaks."""
+    lifeline = Lifeline()
+    if args.core is not None:
+        try:
+            os.sched_setaffinity(0, {args.core})
+        except OSError:
+            pass  # as the Rust roles: pinning is best effort
+    node, lifeline.iox_config = _node(args.prefix, name)
+    layout = blocks.Layout(config.nodes)
+    ports = []
+    try:
+        # every peer subscribes first and creates its publishers once their subscribers exist
+        commands = None
+        if config.controller:
+            commands = Topic(node, blocks.Command, config.nodes).subscriber(layout)
+            ports.append(commands)
+        count = lambda t: subscribers(t, config.estimator, config.controller)  # noqa: E731
+        measurements = Topic(node, blocks.Measurement, config.nodes).publisher_for(
+            count("Measurement"), lifeline
+        )
+        ports.append(measurements)
+        truths = None
+        if config.truth:
+            truths = Topic(node, blocks.Truth, config.nodes).publisher_for(
+                count("Truth"), lifeline
+            )
+            ports.append(truths)
+        run = _Loop(args, config, driver, lifeline)
+        broken = None
+        for k in range(config.ticks() + 1):
+            try:
+                run.tick(k, measurements, truths, commands)
+            except Exception as e:  # noqa: BLE001 — every failure breaks the loop alike
+                if not isinstance(e, (Failed, Stopped)):
+                    e = Failed(f"{type(e).__name__}: {e}")
+                # our failure, unless a peer or the launcher is gone
+                why = lifeline.check()
+                if isinstance(e, Failed) and why is not None:
+                    e = Stopped(f"{why} ({e})")
+                broken = (k, e)
+                break
+        safe = run.hold_safe(broken[0], str(broken[1])) if broken else None
+        run.report(args.out, safe)
+        if broken is not None:
+            raise broken[1]
+        # keep the publishers open until the launcher has every block: it closes our stdin
+        while lifeline.quick() is None:
+            time.sleep(1e-3)
+    finally:
+        # the ports before the node (the node is released when the process ends)
+        for p in reversed(ports):
+            p.delete()
+
+
+def run(name, make_driver, argv=None):
+    """A driver process's main: parses the launcher's arguments, reads the config, makes the
+    driver (``make_driver(config)``, which raises ``BadInput`` for what it cannot run with)
+    and drives it; ends with one line on stderr and the contract's exit code."""
+    try:
+        args = parse_args(name, sys.argv[1:] if argv is None else argv)
+        config = Config(args.config)
+        if not os.path.isdir(args.out):
+            raise BadInput(f"--out {args.out}: not a folder")
+        driver = make_driver(config)
+        drive(args, config, name, driver)
+    except BadInput as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+    except Failed as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        sys.exit(EXIT_FAILED)
+    except Stopped as e:
+        print(f"{name}: stopped: {e}", file=sys.stderr)
+        sys.exit(EXIT_STOPPED)
+    except Exception as e:  # noqa: BLE001 — iceoryx2's own errors: one line, not a traceback
+        print(f"{name}: error: {type(e).__name__}: {e}", file=sys.stderr)
+        sys.exit(EXIT_FAILED)
+    sys.exit(0)
