@@ -1,5 +1,6 @@
 //! rodloop's contract crate: configuration, the grid and the discrete Cosserat operators that the
 //! plant, controller and estimator share, and SO(3) math.
+pub mod block_layout;
 pub mod blocks;
 pub mod config;
 pub mod cosserat;

@@ -130,8 +130,9 @@ pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
         .map_err(|e| ipc_err("node", e))
 }
 
-/// What a peer of this run expects of a topic: the block version and the grid's layout.
-fn contract(nodes: usize) -> String {
+/// What a peer of this run expects of a topic: the block version and the grid's layout (the
+/// value of every topic's `rodloop.contract` attribute).
+pub fn contract(nodes: usize) -> String {
     format!(
         "block version {VERSION}, {nodes} nodes, layout {:016x}",
         layout_hash(nodes)

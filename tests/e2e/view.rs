@@ -15,59 +15,9 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-fn python_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("python")
-}
-
-/// A Python with the pinned readers: `RODLOOP_PYTHON` if set, else a virtual environment under
-/// the target folder, made on first use from PyPI. `None` (the test says it skipped) only where
-/// there is no python3 and this is not CI.
-fn python() -> Option<PathBuf> {
-    if let Ok(p) = std::env::var("RODLOOP_PYTHON") {
-        let p = PathBuf::from(p);
-        assert!(
-            p.is_file(),
-            "RODLOOP_PYTHON = {} is not a file",
-            p.display()
-        );
-        return Some(p);
-    }
-    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pyvenv");
-    let py = venv.join("bin").join("python");
-    let ready = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import mcap, mcap_protobuf"])
-            .status()
-            .is_ok_and(|s| s.success())
-    };
-    if py.is_file() && ready(&py) {
-        return Some(py);
-    }
-    let made = Command::new("python3")
-        .args(["-m", "venv", "--clear"])
-        .arg(&venv)
-        .status();
-    match made {
-        Ok(s) if s.success() => {}
-        other => {
-            let why = format!("python3 -m venv failed ({other:?})");
-            assert!(std::env::var_os("CI").is_none(), "CI runs this test: {why}");
-            eprintln!("SKIPPED the_view_channels_…: {why}; install python3 (with venv) to run it");
-            return None;
-        }
-    }
-    let pip = Command::new(&py)
-        .args(["-m", "pip", "install", "--quiet", "-r"])
-        .arg(python_dir().join("requirements.txt"))
-        .status()
-        .expect("pip starts");
-    assert!(
-        pip.success(),
-        "pip install -r tests/python/requirements.txt"
-    );
-    assert!(ready(&py), "the readers import after pip install");
-    Some(py)
-}
+#[path = "support/python.rs"]
+mod python;
+use python::{python, python_dir};
 
 /// Every block of `topic` in a record, by tick.
 fn recorded(path: &Path, topic: &str) -> BTreeMap<u64, Vec<u8>> {

@@ -30,6 +30,10 @@ enum Cmd {
         #[command(subcommand)]
         which: RoleCmd,
     },
+    /// Print the block contract as JSON: each block's iceoryx2 type name, size, alignment and
+    /// field offsets, the layout hash and contract attribute of a grid, the topics' services
+    /// (for drivers written in other languages: README, "Writing a hardware driver").
+    Blocks(crate::block_contract::BlocksArgs),
     /// Benchmarks on a pinned core.
     Bench {
         #[command(subcommand)]
@@ -122,6 +126,14 @@ pub fn main() -> i32 {
                 2
             }
         },
+        Cmd::Blocks(args) => {
+            let contract = crate::block_contract::json(args.nodes as usize);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&contract).unwrap_or_default()
+            );
+            0
+        }
         Cmd::Role { which } => {
             use crate::roles;
             match which {

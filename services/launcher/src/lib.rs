@@ -2,6 +2,7 @@
 //! <name>` — one executable, so that `cargo run -p rodloop-launcher` builds all of them — and
 //! what they share (`process`).
 pub mod bench_loop;
+pub mod block_contract;
 pub mod cli;
 pub mod closed_loop;
 pub mod driving;
