@@ -1,7 +1,8 @@
-"""The driver contract in Python (README, "Writing a hardware driver"), written once: the
-command line the launcher starts a driver with, the topics opened with the settings every peer
-uses (``shared/src/transport.rs``), the start-up barrier, the lockstep or real-time loop, the
-checks of every command, the safe command when the loop breaks, and the end.
+"""The driver contract in Python (README, "Writing a hardware driver"), written once — the loop
+of ``services/launcher/src/driving.rs``: the command line the launcher starts a driver with,
+the run's config, the lifeline (stdin, SIGTERM, dead peers), the topics of
+``rodloop_transport.py`` in start-up order, the lockstep or real-time loop, the checks of every
+command, the safe command when the loop breaks, the timing report, and the end.
 
 A driver is a class with ``measure(k, m)`` (fill the zeroed ``Measurement`` view ``m`` of
 tick k; its header with ``Layout.stamp``), ``truth(k, t)`` (the same for ``Truth``; called only
@@ -24,40 +25,22 @@ import tomllib
 import iceoryx2 as iox2
 
 import rodloop_blocks as blocks
+from rodloop_transport import (  # noqa: F401 — BadInput, Failed, Stopped are the API too
+    BadInput,
+    Failed,
+    STARTUP_TIMEOUT_S,
+    Stopped,
+    Topic,
+    node,
+    subscribers,
+)
 
-# transport.rs: the settings every peer opens a topic with (given on open they are minimums:
-# a peer asking for more than the creator gave is refused)
-BUFFER = 256
-MAX_SUBSCRIBERS = 4
-MAX_PUBLISHERS = 1
-SERVICES = {
-    "Measurement": "rodloop/measurement",
-    "Truth": "rodloop/truth",
-    "Estimate": "rodloop/estimate",
-    "Command": "rodloop/command",
-}
-CONTRACT_KEY = "rodloop.contract"
-# process.rs: tick 0's block may take this long (start-up); exit codes
-STARTUP_TIMEOUT_S = 30.0
+# process.rs: exit codes
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_STOPPED = 3
-# how long one blocking wait lasts before the peers are looked at again
-WAIT_SLICE = iox2.Duration.from_millis(2)
 # realtime: sleep until this long before a tick is due, then spin (driving.rs SLEEP_MARGIN)
 SLEEP_MARGIN_S = 150e-6
-
-
-class BadInput(Exception):
-    """Input the driver cannot run with: its one line, exit code 2."""
-
-
-class Failed(Exception):
-    """The driver's own failure: ``<role>: error: ...``, exit code 1."""
-
-
-class Stopped(Exception):
-    """A peer or the launcher was lost: ``<role>: stopped: ...``, exit code 3."""
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -127,16 +110,6 @@ class Config:
         return math.floor(self.duration / self.dt + 0.5)
 
 
-def subscribers(topic, estimator, controller):
-    """transport.rs ``subscribers``: how many subscribe to ``topic`` (the recorder always)."""
-    return 1 + {
-        "Measurement": int(estimator),
-        "Truth": int(controller and not estimator),
-        "Estimate": int(controller),
-        "Command": 1 + int(estimator),
-    }[topic]
-
-
 class Lifeline:
     """What the driver watches (process.rs ``Lifeline``): its stdin (the launcher closes it
     when the run is over, or is gone), SIGTERM/SIGINT from the launcher, and dead peers."""
@@ -182,161 +155,6 @@ class Lifeline:
                 name = f"the {details.name.as_str()}" if details is not None else "a peer"
                 return f"{name} process died"
         return None
-
-
-def _node(prefix, name):
-    iox2.set_log_level(iox2.LogLevel.Error)
-    config = iox2.config.default()
-    config.global_cfg.prefix = iox2.FileName.new(prefix)
-    node = (
-        iox2.NodeBuilder.new()
-        .name(iox2.NodeName.new(name))
-        .config(config)
-        .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
-        .create(iox2.ServiceType.Ipc)
-    )
-    return node, config
-
-
-class Topic:
-    """One topic: its publish-subscribe service and its wake-up event (transport.rs ``Topic``)."""
-
-    def __init__(self, node, block, nodes):
-        self.block = block
-        self.what = block.__name__
-        self.service_name = SERVICES[self.what]
-        ours = blocks.contract(nodes)
-        verifier = iox2.AttributeVerifier.new().require(
-            iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours)
-        )
-        name = iox2.ServiceName.new(self.service_name)
-
-        def builder():
-            return (
-                node.service_builder(name)
-                .publish_subscribe(block)
-                .max_publishers(MAX_PUBLISHERS)
-                .max_subscribers(MAX_SUBSCRIBERS)
-                .history_size(0)
-                .subscriber_max_buffer_size(BUFFER)
-                .enable_safe_overflow(False)
-            )
-
-        try:
-            self.service = builder().open_or_create_with_attributes(verifier)
-        except Exception as e:  # say what differs: the existing service's contract
-            theirs = None
-            try:
-                for kv in builder().open().attributes.key_values(
-                    iox2.AttributeKey.new(CONTRACT_KEY)
-                ):
-                    theirs = kv.to_string()
-            except Exception:
-                pass
-            if theirs is not None and theirs != ours:
-                raise Failed(
-                    f"service `{self.service_name}` is for another run: it carries {theirs}, "
-                    f"this peer {ours}"
-                ) from None
-            raise Failed(
-                f"iceoryx2: service `{self.service_name}` ({self.what} blocks; another block "
-                f"type or build?): {e!r}"
-            ) from None
-        self.event = (
-            node.service_builder(iox2.ServiceName.new(f"{self.service_name}/ready"))
-            .event()
-            .max_notifiers(1)
-            .max_listeners(MAX_SUBSCRIBERS)
-            .open_or_create()
-        )
-
-    def publisher_for(self, count, lifeline):
-        """The start-up barrier, then the publisher: waits until ``count`` subscribers and
-        their listeners exist (samples sent earlier are lost)."""
-        start = time.monotonic()
-        while True:
-            have = self.service.dynamic_config.number_of_subscribers
-            listening = self.event.dynamic_config.number_of_listeners
-            if have >= count and listening >= count:
-                break
-            why = lifeline.check()
-            if why is not None:
-                raise Stopped(why)
-            if time.monotonic() - start > STARTUP_TIMEOUT_S:
-                raise Failed(
-                    f"{min(have, listening)} of {count} subscribers of `{self.service_name}` "
-                    f"came within {STARTUP_TIMEOUT_S:.0f} s"
-                )
-            time.sleep(1e-3)
-        publisher = (
-            self.service.publisher_builder()
-            .backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
-            .create()
-        )
-        return Sender(publisher, self.event.notifier_builder().create(), self.block)
-
-    def subscriber(self, layout):
-        return Receiver(
-            self.service.subscriber_builder().buffer_size(BUFFER).create(),
-            self.event.listener_builder().create(),
-            self.block,
-            layout,
-        )
-
-
-class Sender:
-    def __init__(self, publisher, notifier, block):
-        self.publisher, self.notifier, self.block = publisher, notifier, block
-
-    def send(self, fill):
-        """Loans a sample, zeroes it, lets ``fill(view)`` write the block, sends, wakes."""
-        sample = self.publisher.loan_uninit()
-        address = sample.payload_ptr
-        ctypes.memset(address, 0, ctypes.sizeof(self.block))
-        fill(self.block.from_address(address))
-        sample.assume_init().send()
-        self.notifier.notify()
-
-    def delete(self):
-        self.notifier.delete()
-        self.publisher.delete()
-
-
-class Receiver:
-    def __init__(self, subscriber, listener, block, layout):
-        self.subscriber, self.listener = subscriber, listener
-        self.block, self.layout = block, layout
-
-    def next(self, tick, timeout_s, lifeline):
-        """The sample of tick ``tick``: look, wait on the event in slices, look again — never
-        the wait alone (API-NOTES.md). The caller deletes the sample when done with it."""
-        start = time.monotonic()
-        waited = False
-        while True:
-            sample = self.subscriber.receive()
-            if sample is not None:
-                view = self.block.from_address(sample.payload_ptr)
-                wrong = self.layout.check(view.header, self.block.__name__, tick)
-                if wrong is not None:
-                    sample.delete()
-                    raise Failed(wrong)
-                return sample, view
-            if waited:
-                why = lifeline.check()
-                if why is not None:
-                    raise Stopped(why)
-            elapsed = time.monotonic() - start
-            if elapsed > timeout_s:
-                raise Stopped(
-                    f"no {self.block.__name__} for {elapsed:.3f} s (tick {tick} due): "
-                    "the controller is hung, stopped or gone"
-                )
-            self.listener.timed_wait(WAIT_SLICE)
-            waited = True
-
-    def delete(self):
-        self.listener.delete()
-        self.subscriber.delete()
 
 
 def _percentiles_us(ns):
@@ -510,23 +328,23 @@ def drive(args, config, name, driver):
             os.sched_setaffinity(0, {args.core})
         except OSError:
             pass  # as the Rust roles: pinning is best effort
-    node, lifeline.iox_config = _node(args.prefix, name)
+    node_, lifeline.iox_config = node(args.prefix, name)
     layout = blocks.Layout(config.nodes)
     ports = []
     try:
         # every peer subscribes first and creates its publishers once their subscribers exist
         commands = None
         if config.controller:
-            commands = Topic(node, blocks.Command, config.nodes).subscriber(layout)
+            commands = Topic(node_, blocks.Command, config.nodes).subscriber(layout)
             ports.append(commands)
         count = lambda t: subscribers(t, config.estimator, config.controller)  # noqa: E731
-        measurements = Topic(node, blocks.Measurement, config.nodes).publisher_for(
+        measurements = Topic(node_, blocks.Measurement, config.nodes).publisher_for(
             count("Measurement"), lifeline
         )
         ports.append(measurements)
         truths = None
         if config.truth:
-            truths = Topic(node, blocks.Truth, config.nodes).publisher_for(
+            truths = Topic(node_, blocks.Truth, config.nodes).publisher_for(
                 count("Truth"), lifeline
             )
             ports.append(truths)

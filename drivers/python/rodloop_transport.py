@@ -1,0 +1,208 @@
+"""The transport every peer of a run shares, in Python (``shared/src/transport.rs``): the four
+block topics as iceoryx2 publish-subscribe services, each with an event service whose
+notifications are only wake-ups, opened with the settings every peer uses under the run's
+prefix; the start-up barrier; the receive that never waits on the event alone.
+"""
+
+import ctypes
+import time
+
+import iceoryx2 as iox2
+
+import rodloop_blocks as blocks
+
+# transport.rs: the settings every peer opens a topic with (given on open they are minimums:
+# a peer asking for more than the creator gave is refused)
+BUFFER = 256
+MAX_SUBSCRIBERS = 4
+MAX_PUBLISHERS = 1
+SERVICES = {
+    "Measurement": "rodloop/measurement",
+    "Truth": "rodloop/truth",
+    "Estimate": "rodloop/estimate",
+    "Command": "rodloop/command",
+}
+CONTRACT_KEY = "rodloop.contract"
+# process.rs: tick 0's block may take this long (start-up)
+STARTUP_TIMEOUT_S = 30.0
+# how long one blocking wait lasts before the peers are looked at again
+WAIT_SLICE = iox2.Duration.from_millis(2)
+
+
+class BadInput(Exception):
+    """Input the driver cannot run with: its one line, exit code 2."""
+
+
+class Failed(Exception):
+    """The driver's own failure: ``<role>: error: ...``, exit code 1."""
+
+
+class Stopped(Exception):
+    """A peer or the launcher was lost: ``<role>: stopped: ...``, exit code 3."""
+
+
+def subscribers(topic, estimator, controller):
+    """transport.rs ``subscribers``: how many subscribe to ``topic`` (the recorder always)."""
+    return 1 + {
+        "Measurement": int(estimator),
+        "Truth": int(controller and not estimator),
+        "Estimate": int(controller),
+        "Command": 1 + int(estimator),
+    }[topic]
+
+
+def node(prefix, name):
+    """A node of the run ``prefix``: iceoryx2 from its built-in defaults (no config file
+    leaks in), the run's prefix, no signal handlers (the driver owns its signals)."""
+    iox2.set_log_level(iox2.LogLevel.Error)
+    config = iox2.config.default()
+    config.global_cfg.prefix = iox2.FileName.new(prefix)
+    node = (
+        iox2.NodeBuilder.new()
+        .name(iox2.NodeName.new(name))
+        .config(config)
+        .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+        .create(iox2.ServiceType.Ipc)
+    )
+    return node, config
+
+
+class Topic:
+    """One topic: its publish-subscribe service and its wake-up event (transport.rs ``Topic``)."""
+
+    def __init__(self, node, block, nodes):
+        self.block = block
+        self.what = block.__name__
+        self.service_name = SERVICES[self.what]
+        ours = blocks.contract(nodes)
+        verifier = iox2.AttributeVerifier.new().require(
+            iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours)
+        )
+        name = iox2.ServiceName.new(self.service_name)
+
+        def builder():
+            return (
+                node.service_builder(name)
+                .publish_subscribe(block)
+                .max_publishers(MAX_PUBLISHERS)
+                .max_subscribers(MAX_SUBSCRIBERS)
+                .history_size(0)
+                .subscriber_max_buffer_size(BUFFER)
+                .enable_safe_overflow(False)
+            )
+
+        try:
+            self.service = builder().open_or_create_with_attributes(verifier)
+        except Exception as e:  # say what differs: the existing service's contract
+            theirs = None
+            try:
+                for kv in builder().open().attributes.key_values(
+                    iox2.AttributeKey.new(CONTRACT_KEY)
+                ):
+                    theirs = kv.to_string()
+            except Exception:
+                pass
+            if theirs is not None and theirs != ours:
+                raise Failed(
+                    f"service `{self.service_name}` is for another run: it carries {theirs}, "
+                    f"this peer {ours}"
+                ) from None
+            raise Failed(
+                f"iceoryx2: service `{self.service_name}` ({self.what} blocks; another block "
+                f"type or build?): {e!r}"
+            ) from None
+        self.event = (
+            node.service_builder(iox2.ServiceName.new(f"{self.service_name}/ready"))
+            .event()
+            .max_notifiers(1)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .open_or_create()
+        )
+
+    def publisher_for(self, count, lifeline):
+        """The start-up barrier, then the publisher: waits until ``count`` subscribers and
+        their listeners exist (samples sent earlier are lost)."""
+        start = time.monotonic()
+        while True:
+            have = self.service.dynamic_config.number_of_subscribers
+            listening = self.event.dynamic_config.number_of_listeners
+            if have >= count and listening >= count:
+                break
+            why = lifeline.check()
+            if why is not None:
+                raise Stopped(why)
+            if time.monotonic() - start > STARTUP_TIMEOUT_S:
+                raise Failed(
+                    f"{min(have, listening)} of {count} subscribers of `{self.service_name}` "
+                    f"came within {STARTUP_TIMEOUT_S:.0f} s"
+                )
+            time.sleep(1e-3)
+        publisher = (
+            self.service.publisher_builder()
+            .backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
+            .create()
+        )
+        return Sender(publisher, self.event.notifier_builder().create(), self.block)
+
+    def subscriber(self, layout):
+        return Receiver(
+            self.service.subscriber_builder().buffer_size(BUFFER).create(),
+            self.event.listener_builder().create(),
+            self.block,
+            layout,
+        )
+
+
+class Sender:
+    def __init__(self, publisher, notifier, block):
+        self.publisher, self.notifier, self.block = publisher, notifier, block
+
+    def send(self, fill):
+        """Loans a sample, zeroes it, lets ``fill(view)`` write the block, sends, wakes."""
+        sample = self.publisher.loan_uninit()
+        address = sample.payload_ptr
+        ctypes.memset(address, 0, ctypes.sizeof(self.block))
+        fill(self.block.from_address(address))
+        sample.assume_init().send()
+        self.notifier.notify()
+
+    def delete(self):
+        self.notifier.delete()
+        self.publisher.delete()
+
+
+class Receiver:
+    def __init__(self, subscriber, listener, block, layout):
+        self.subscriber, self.listener = subscriber, listener
+        self.block, self.layout = block, layout
+
+    def next(self, tick, timeout_s, lifeline):
+        """The sample of tick ``tick``: look, wait on the event in slices, look again — never
+        the wait alone (API-NOTES.md). The caller deletes the sample when done with it."""
+        start = time.monotonic()
+        waited = False
+        while True:
+            sample = self.subscriber.receive()
+            if sample is not None:
+                view = self.block.from_address(sample.payload_ptr)
+                wrong = self.layout.check(view.header, self.block.__name__, tick)
+                if wrong is not None:
+                    sample.delete()
+                    raise Failed(wrong)
+                return sample, view
+            if waited:
+                why = lifeline.check()
+                if why is not None:
+                    raise Stopped(why)
+            elapsed = time.monotonic() - start
+            if elapsed > timeout_s:
+                raise Stopped(
+                    f"no {self.block.__name__} for {elapsed:.3f} s (tick {tick} due): "
+                    "the controller is hung, stopped or gone"
+                )
+            self.listener.timed_wait(WAIT_SLICE)
+            waited = True
+
+    def delete(self):
+        self.listener.delete()
+        self.subscriber.delete()
