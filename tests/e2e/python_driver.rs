@@ -84,35 +84,69 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
         let layout = blocks_json(nodes);
         let (code, text) = check(&py, &layout, &dir, &format!("layout{nodes}.json"));
         assert_eq!(code, 0, "{text}");
-        // 5 + 2 + 5 + 7 + 5 fields, and the hash of this grid (BLAKE3 on both sides)
+        // every field of every block (24 today: 5 + 2 + 5 + 7 + 5), and the hash of this grid
+        // (BLAKE3 on both sides, over what each side computes of its own blocks)
+        let blocks = layout["blocks"].as_array().expect("blocks");
+        let fields: usize = blocks
+            .iter()
+            .map(|b| b["fields"].as_array().expect("fields").len())
+            .sum();
+        let agreed = format!("agreed: {} blocks, {fields} fields", blocks.len());
         assert!(
-            text.contains("agreed: 5 blocks, 24 fields")
-                && text.contains(layout["layout_hash"].as_str().expect("hash")),
-            "{text}"
+            text.contains(&agreed) && text.contains(layout["layout_hash"].as_str().expect("hash")),
+            "`{agreed}` not in {text}"
         );
     }
 
     // the check can fail: a block of another layout, as a changed blocks.rs would print it
     let mut changed = blocks_json("21");
     let blocks = changed["blocks"].as_array_mut().expect("blocks");
-    let measurement = &mut blocks[1];
-    assert_eq!(measurement["name"], "Measurement");
-    measurement["size"] = (measurement["size"].as_u64().expect("size") + 8).into();
-    measurement["fields"][1]["offset"] = 40.into();
-    let command = &mut blocks[4];
-    command["type_name"] = "rodloop::Command::v2".into();
-    command["fields"][2]["type"] = "[[f32; 161]; 3]".into();
+    let number = |v: &serde_json::Value| v.as_u64().expect("a number");
+    let measurement = blocks
+        .iter_mut()
+        .find(|b| b["name"] == "Measurement")
+        .expect("Measurement");
+    let size = number(&measurement["size"]);
+    measurement["size"] = (size + 8).into();
+    let y = measurement["fields"]
+        .as_array_mut()
+        .expect("fields")
+        .iter_mut()
+        .find(|f| f["name"] == "y")
+        .expect("y");
+    let offset = number(&y["offset"]);
+    y["offset"] = (offset + 8).into();
+    let command = blocks
+        .iter_mut()
+        .find(|b| b["name"] == "Command")
+        .expect("Command");
+    let type_name = command["type_name"]
+        .as_str()
+        .expect("type name")
+        .to_string();
+    command["type_name"] = "rodloop::Command::v0".into();
+    let l = command["fields"]
+        .as_array_mut()
+        .expect("fields")
+        .iter_mut()
+        .find(|f| f["name"] == "l")
+        .expect("l");
+    let l_type = l["type"].as_str().expect("type").to_string();
+    l["type"] = l_type.replace("f64", "f32").into();
     changed["layout_hash"] = "0123456789abcdef".into();
     let (code, text) = check(&py, &changed, &dir, "changed.json");
     assert_eq!(code, 1, "{text}");
     for named in [
-        "Measurement size: Rust 3904, Python 3896",
-        "Measurement.y offset: Rust 40, Python 32",
-        "Command type name: Rust rodloop::Command::v2, Python rodloop::Command::v1",
-        "Command.l type: Rust [[f32; 161]; 3], Python [[f64; 161]; 3]",
-        "layout hash of 21 nodes: Rust 0123456789abcdef",
+        format!("Measurement size: Rust {}, Python {size}", size + 8),
+        format!("Measurement.y offset: Rust {}, Python {offset}", offset + 8),
+        format!("Command type name: Rust rodloop::Command::v0, Python {type_name}"),
+        format!(
+            "Command.l type: Rust {}, Python {l_type}",
+            l_type.replace("f64", "f32")
+        ),
+        "layout hash of 21 nodes: Rust 0123456789abcdef".to_string(),
     ] {
-        assert!(text.contains(named), "`{named}` not in:\n{text}");
+        assert!(text.contains(&named), "`{named}` not in:\n{text}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
