@@ -6,13 +6,16 @@ and alignment), the same fields in the same order, and so the same offsets. ``ro
 prints the Rust layout, and ``tests/e2e/python_driver.rs`` fails when this file disagrees with
 it (``tests/python/check_blocks.py``): a change of a block in Rust is fixed here.
 
-Beside the mirrors: the layout hash every block's header carries and every topic's
-``rodloop.contract`` attribute names (``layout_hash``, ``contract``), the header's stamp and check
-(``Layout``), and the record's encoding of a block (``decode_into``; ``run.mcap`` stores each
-block as its header and the used entries of each column, little-endian).
+Beside the mirrors: the grid a block is on (``Layout``: a node grid, count and spacing, or a
+set of markers at arclengths), whose layout hash every block's header carries and whose
+``Layout.describe()`` is every topic's ``rodloop.contract`` attribute; the header's stamp and
+check (``Layout.stamp``, ``Layout.check``); and the record's encoding of a block
+(``decode_into``, ``encode``; ``run.mcap`` stores each block as its header and the used entries
+of each column, little-endian).
 """
 
 import ctypes
+import decimal
 import math
 import struct
 import sys
@@ -21,7 +24,7 @@ import blake3
 
 # blocks.rs: CAPACITY (config::MAX_NODES) and VERSION
 CAPACITY = 161
-VERSION = 1
+VERSION = 2
 
 if sys.byteorder != "little":  # the blocks travel in the host's order, the record is LE
     raise ImportError("rodloop's blocks are little-endian; this host is big-endian")
@@ -34,33 +37,40 @@ def _columns(count):
 
 
 class Header(ctypes.Structure):
-    """What every block starts with: tick k, its time k·dt, the grid's nodes, the layout."""
+    """What every block starts with: the tick k it is published in, the tick its content was
+    captured at (a sensor frame's: k minus the sensor's latency; k for every other block), its
+    time k·dt, the entries of its grid (nodes, or a Measurement's markers), the version, the
+    grid's layout hash and its node spacing ds (0 for a Measurement)."""
 
     _fields_ = [
         ("tick", ctypes.c_uint64),
+        ("capture", ctypes.c_uint64),
         ("time", ctypes.c_double),
         ("nodes", ctypes.c_uint32),
         ("version", ctypes.c_uint32),
         ("layout", ctypes.c_uint64),
+        ("ds", ctypes.c_double),
     ]
 
     @staticmethod
     def type_name():
-        return "rodloop::Header::v1"
+        return "rodloop::Header::v2"
 
 
 class Measurement(ctypes.Structure):
-    """Noisy positions of every node, m: y[axis][node]."""
+    """One sensor frame: the markers' arclengths on the arm, s[0][marker] (m), and their
+    noisy positions, y[axis][marker] (m). Published only in the tick a frame arrives."""
 
-    _fields_ = [("header", Header), ("y", _columns(3))]
+    _fields_ = [("header", Header), ("s", _columns(1)), ("y", _columns(3))]
 
     @staticmethod
     def type_name():
-        return "rodloop::Measurement::v1"
+        return "rodloop::Measurement::v2"
 
 
 class Truth(ctypes.Structure):
-    """The arm's actual state: p, R (entry k is row k//3, column k%3), v (global), ω (body)."""
+    """The arm's actual state on the plant's grid: p, R (entry k is row k//3, column k%3),
+    v (global), ω (body)."""
 
     _fields_ = [
         ("header", Header),
@@ -72,11 +82,12 @@ class Truth(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Truth::v1"
+        return "rodloop::Truth::v2"
 
 
 class Estimate(ctypes.Structure):
-    """The estimate after tick k's update, with its edge strains q̂ and û."""
+    """The estimate after tick k's update on the estimator's grid, with its edge strains q̂
+    and û (entry j belongs to the edge from node j to j + 1)."""
 
     _fields_ = [
         ("header", Header),
@@ -90,12 +101,14 @@ class Estimate(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Estimate::v1"
+        return "rodloop::Estimate::v2"
 
 
 class Command(ctypes.Structure):
-    """Force f (N/m, world frame) and moment l (N·m/m, body frame) per node over tick k, and
-    their rates: f(τ) = f + ḟτ for τ in [0, dt)."""
+    """Force f (N/m, world frame) and moment l (N·m/m, body frame) densities at the nodes of
+    the estimator's grid over tick k, and their rates: f(τ) = f + ḟτ for τ in [0, dt).
+    Piecewise linear in s between the nodes: an arm on another grid maps them onto its own
+    (``shared/src/grids.rs`` ``LoadMap``)."""
 
     _fields_ = [
         ("header", Header),
@@ -107,7 +120,7 @@ class Command(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Command::v1"
+        return "rodloop::Command::v2"
 
 
 BLOCKS = (Header, Measurement, Truth, Estimate, Command)
@@ -125,45 +138,81 @@ def column_count(block):
     return sum(count for _, _, count in column_fields(block))
 
 
-def layout_hash(nodes):
-    """blocks.rs ``layout_hash``: BLAKE3 of b"rodloop blocks" and the version, node count,
-    capacity and every block's size as little-endian u64, its first 8 bytes read as a LE u64."""
+def layout_hash(nodes, places):
+    """blocks.rs ``layout_hash``: BLAKE3 of b"rodloop blocks", the version, entry count,
+    capacity and every block's size as little-endian u64, then the bits of what places the
+    entries (a grid: its node spacing; markers: each arclength) as LE u64; its first 8 bytes
+    read as a LE u64."""
     h = blake3.blake3(b"rodloop blocks")
     for x in (VERSION, nodes, CAPACITY) + tuple(ctypes.sizeof(b) for b in BLOCKS):
         h.update(struct.pack("<Q", x))
+    for x in places:
+        h.update(struct.pack("<d", x))
     return struct.unpack("<Q", h.digest()[:8])[0]
 
 
-def contract(nodes):
-    """The value of every topic's ``rodloop.contract`` attribute (transport.rs ``contract``)."""
-    return f"block version {VERSION}, {nodes} nodes, layout {layout_hash(nodes):016x}"
+def rust_display(x):
+    """An f64 as Rust's ``{}`` prints it: the shortest digits that read back to it, never an
+    exponent, no ``.0`` on a whole number (0.025, 0.00001, 3)."""
+    if math.isnan(x):
+        return "NaN"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    text = format(decimal.Decimal(repr(x)), "f")
+    if "." in text:
+        text = text.rstrip("0").rstrip(".")
+    return text
 
 
 class Layout:
-    """A run's grid as the blocks see it (blocks.rs ``Layout``): stamps and checks headers."""
+    """The grid a block is on, as the blocks see it (blocks.rs ``Layout``): a node grid (count
+    and spacing) or a set of markers, with its layout hash, computed once; stamps and checks
+    headers. ``Layout.grid(nodes, ds)``, ``Layout.markers(s)``."""
 
-    def __init__(self, nodes):
-        self.nodes = nodes
-        self.hash = layout_hash(nodes)
+    def __init__(self, nodes, ds, hash_):
+        self.nodes, self.ds, self.hash = nodes, ds, hash_
 
-    def stamp(self, header, tick, dt):
+    @classmethod
+    def grid(cls, nodes, ds):
+        """The grid of ``nodes`` nodes spaced ``ds`` apart (Truth, Estimate, Command)."""
+        return cls(nodes, float(ds), layout_hash(nodes, [float(ds)]))
+
+    @classmethod
+    def markers(cls, s):
+        """The markers at arclengths ``s`` (Measurement)."""
+        s = [float(x) for x in s]
+        return cls(len(s), 0.0, layout_hash(len(s), s))
+
+    def describe(self):
+        """What a peer expects of a topic on this grid: its ``rodloop.contract`` attribute."""
+        if self.ds == 0.0:
+            return f"block version {VERSION}, {self.nodes} markers, layout {self.hash:016x}"
+        return (
+            f"block version {VERSION}, {self.nodes} nodes {rust_display(self.ds)} m apart, "
+            f"layout {self.hash:016x}"
+        )
+
+    def stamp(self, header, tick, dt, capture=None):
+        """The header of tick ``tick`` (time tick·dt) whose content was captured at tick
+        ``capture`` (``tick`` if not given: every block but a late sensor frame)."""
         header.tick = tick
+        header.capture = tick if capture is None else capture
         header.time = float(tick) * dt
         header.nodes = self.nodes
         header.version = VERSION
         header.layout = self.hash
+        header.ds = self.ds
 
     def check(self, header, what, tick):
-        """``None`` if ``header`` fits this grid and is the block of ``tick``, else what differs."""
+        """``None`` if ``header`` fits this grid and is the block of ``tick``, else what differs
+        (as blocks.rs ``Layout::check`` says it)."""
         if header.version != VERSION:
             return (
                 f"{what} block of version {header.version}, this build reads version {VERSION}"
             )
         if header.nodes != self.nodes or header.layout != self.hash:
-            return (
-                f"{what} block for {header.nodes} nodes (layout {header.layout:016x}), "
-                f"this run has {self.nodes} (layout {self.hash:016x})"
-            )
+            theirs = Layout(header.nodes, header.ds, header.layout)
+            return f"{what} block of {theirs.describe()}; this run's is {self.describe()}"
         if header.tick != tick:
             return f"{what} block of tick {header.tick} where tick {tick} was due: protocol error"
         return None
@@ -185,14 +234,16 @@ def first_not_finite(block_view, nodes):
     return None
 
 
+# blocks.rs HEADER_BYTES: the encoded header is the header's memory (no padding in it)
 HEADER_BYTES = ctypes.sizeof(Header)
+assert HEADER_BYTES == 48
 
 
 def encoded_nodes(block, data):
     """The node count of a recorded block, checked against its length."""
     if len(data) < HEADER_BYTES:
         raise ValueError(f"a block of {len(data)} bytes is cut short")
-    nodes = struct.unpack_from("<I", data, 16)[0]
+    nodes = struct.unpack_from("<I", data, 24)[0]
     expected = HEADER_BYTES + 8 * nodes * column_count(block)
     if nodes > CAPACITY or len(data) != expected:
         raise ValueError(

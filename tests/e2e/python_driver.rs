@@ -84,17 +84,21 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
         let layout = blocks_json(nodes);
         let (code, text) = check(&py, &layout, &dir, &format!("layout{nodes}.json"));
         assert_eq!(code, 0, "{text}");
-        // every field of every block (24 today: 5 + 2 + 5 + 7 + 5), and the hash of this grid
-        // (BLAKE3 on both sides, over what each side computes of its own blocks)
+        // every field of every block (27 today: 7 + 3 + 5 + 7 + 5), and the hashes of this grid
+        // and of the markers at its free nodes (BLAKE3 on both sides, over what each side
+        // computes of its own blocks and grids)
         let blocks = layout["blocks"].as_array().expect("blocks");
         let fields: usize = blocks
             .iter()
             .map(|b| b["fields"].as_array().expect("fields").len())
             .sum();
         let agreed = format!("agreed: {} blocks, {fields} fields", blocks.len());
+        let hash = |key: &str| layout[key].as_str().expect("hash").to_string();
         assert!(
-            text.contains(&agreed) && text.contains(layout["layout_hash"].as_str().expect("hash")),
-            "`{agreed}` not in {text}"
+            text.contains(&agreed)
+                && text.contains(&hash("layout_hash"))
+                && text.contains(&hash("markers_layout_hash")),
+            "`{agreed}` and the hashes not in {text}"
         );
     }
 
@@ -134,6 +138,9 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
     let l_type = l["type"].as_str().expect("type").to_string();
     l["type"] = l_type.replace("f64", "f32").into();
     changed["layout_hash"] = "0123456789abcdef".into();
+    // a grid of another spacing, and markers elsewhere, are other contracts
+    changed["contract"] = "block version 2, 21 nodes 0.03 m apart, layout 0123456789abcdef".into();
+    changed["markers"][0] = 0.03.into();
     let (code, text) = check(&py, &changed, &dir, "changed.json");
     assert_eq!(code, 1, "{text}");
     for named in [
@@ -145,6 +152,8 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
             l_type.replace("f64", "f32")
         ),
         "layout hash of 21 nodes: Rust 0123456789abcdef".to_string(),
+        "contract: Rust `block version 2, 21 nodes 0.03 m apart".to_string(),
+        "markers of 21 nodes: Rust [0.03, 0.05".to_string(),
     ] {
         assert!(text.contains(&named), "`{named}` not in:\n{text}");
     }

@@ -1,7 +1,8 @@
 """Compares the Python mirror of the blocks (drivers/python/rodloop_blocks.py) with the layout
 the Rust build prints (`rodloop blocks --nodes N`, read from the file given): every block's
 iceoryx2 type name, size, alignment, and every field's name, order, offset, size and type; the
-layout hash and the contract attribute of that grid. Prints one line per difference and exits
+node spacing, layout hash and contract attribute of that grid, and the arclengths, layout hash
+and contract attribute of the markers at its free nodes. Prints one line per difference and exits
 1 if there is any; else one line saying what agreed.
 
 usage: check_blocks.py LAYOUT.json
@@ -45,12 +46,28 @@ def compare(layout):
     for key, ours in (("version", blocks.VERSION), ("capacity", blocks.CAPACITY)):
         if layout[key] != ours:
             diffs.append(f"{key}: Rust {layout[key]}, Python {ours}")
+    # the grid `rodloop blocks --nodes N` prints: N nodes on the default 0.5 m arm, and
+    # markers at its free nodes (the default sensor), each computed here as Rust does
     nodes = layout["nodes"]
-    ours = f"{blocks.layout_hash(nodes):016x}"
-    if layout["layout_hash"] != ours:
-        diffs.append(f"layout hash of {nodes} nodes: Rust {layout['layout_hash']}, Python {ours}")
-    if layout["contract"] != blocks.contract(nodes):
-        diffs.append(f"contract: Rust `{layout['contract']}`, Python `{blocks.contract(nodes)}`")
+    ds = 0.5 / (nodes - 1)
+    markers = [i * ds for i in range(1, nodes)]
+    grid, sensor = blocks.Layout.grid(nodes, ds), blocks.Layout.markers(markers)
+    if layout["ds"] != ds:
+        diffs.append(f"ds of {nodes} nodes: Rust {layout['ds']!r}, Python {ds!r}")
+    if layout["markers"] != markers:
+        diffs.append(f"markers of {nodes} nodes: Rust {layout['markers']}, Python {markers}")
+    for what, key, ours in (
+        (f"layout hash of {nodes} nodes", "layout_hash", f"{grid.hash:016x}"),
+        (f"layout hash of {len(markers)} markers", "markers_layout_hash", f"{sensor.hash:016x}"),
+    ):
+        if layout[key] != ours:
+            diffs.append(f"{what}: Rust {layout[key]}, Python {ours}")
+    for what, key, ours in (
+        ("contract", "contract", grid.describe()),
+        ("markers contract", "markers_contract", sensor.describe()),
+    ):
+        if layout[key] != ours:
+            diffs.append(f"{what}: Rust `{layout[key]}`, Python `{ours}`")
     python = {b.__name__: b for b in blocks.BLOCKS}
     rust_names = [b["name"] for b in layout["blocks"]]
     if rust_names != list(python):
@@ -98,7 +115,8 @@ def main():
         sys.exit(1)
     print(
         f"agreed: {len(layout['blocks'])} blocks, {fields} fields, "
-        f"layout hash {layout['layout_hash']} of {layout['nodes']} nodes"
+        f"layout hash {layout['layout_hash']} of {layout['nodes']} nodes, "
+        f"{layout['markers_layout_hash']} of {len(layout['markers'])} markers"
     )
 
 
