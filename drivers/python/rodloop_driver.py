@@ -4,10 +4,14 @@ the run's config, the lifeline (stdin, SIGTERM, dead peers), the topics of
 ``rodloop_transport.py`` in start-up order, the lockstep or real-time loop, the checks of every
 command, the safe command when the loop breaks, the timing report, and the end.
 
-A driver is a class with ``measure(k, m)`` (fill the zeroed ``Measurement`` view ``m`` of
-tick k; its header with ``Layout.stamp``), ``truth(k, t)`` (the same for ``Truth``; called only
-with ``services.truth = true``) and ``apply(command)`` (a ``Command`` view, valid during the
-call, or ``None``: no input) — the Rust trait ``Driver`` — handed to ``run(name, make_driver)``.
+A driver is a class with ``measure(k, m)`` (called every tick: if a sensor frame arrives at
+tick k — ``config.frame_arriving(k)`` gives its capture tick, else ``None`` — fill the zeroed
+``Measurement`` view ``m`` with it, its header stamped with
+``config.sensor.stamp(m.header, k, config.dt, capture)``, and return ``True``; else return
+``False``), ``truth(k, t)`` (fill the ``Truth`` view of tick k on the plant's grid,
+``config.plant``; called only with ``services.truth = true``) and ``apply(command)`` (a
+``Command`` view on the estimator's grid, ``config.model``, valid during the call, or ``None``:
+no input) — the Rust trait ``Driver`` — handed to ``run(name, make_driver)``.
 ``replay_driver.py`` is the example.
 """
 
@@ -64,7 +68,10 @@ def parse_args(prog, argv):
 
 
 class Config:
-    """The keys of the run's config.toml a driver needs (the launcher writes every key)."""
+    """The keys of the run's config.toml a driver needs (the launcher writes every key), and
+    what follows from them as config.rs computes it: the grid of each topic (``plant``: Truth;
+    ``model``, the estimator's: Estimate and Command; ``sensor``, the markers: Measurement) and
+    the ticks a sensor frame arrives in (``frame_arriving``)."""
 
     def __init__(self, path):
         try:
@@ -76,8 +83,9 @@ class Config:
             raise BadInput(f"--config {path}: not TOML ({e})") from None
 
         def key(name, kind, check=None, accepted=""):
-            section, field = name.split(".")
-            value = table.get(section, {}).get(field)
+            value = table
+            for part in name.split("."):
+                value = value.get(part) if isinstance(value, dict) else None
             if value is None:
                 raise BadInput(f"{path}: {name} is missing")
             if kind is float and isinstance(value, int) and not isinstance(value, bool):
@@ -88,10 +96,18 @@ class Config:
                 raise BadInput(f"{path}: {name} = {value!r} is out of range; accepted: {accepted}")
             return value
 
-        self.nodes = key("rod.nodes", int, lambda n: 3 <= n <= blocks.CAPACITY, "3 to 161")
+        grid = lambda n: 3 <= n <= blocks.CAPACITY  # noqa: E731
         positive = lambda x: math.isfinite(x) and x > 0  # noqa: E731
+        at_least_0 = lambda x: math.isfinite(x) and x >= 0  # noqa: E731
+        self.nodes = key("rod.nodes", int, grid, "3 to 161")
+        self.length = key("rod.length", float, positive, "a positive number")
+        self.model_nodes = key("estimator.nodes", int, grid, "3 to 161")
+        self.model_length = key("estimator.rod.length", float, positive, "a positive number")
         self.dt = key("sim.dt", float, positive, "a positive number")
         self.duration = key("sim.duration", float, positive, "a positive number")
+        self.rate_hz = key("sensor.rate_hz", float, at_least_0, "0 (every tick) or a rate")
+        self.latency_ms = key("sensor.latency_ms", float, at_least_0, "0 or more")
+        self.markers = self._markers(path, table.get("sensor", {}).get("markers"))
         self.estimator = key("estimator.enabled", bool)
         self.controller = key("control.enabled", bool)
         self.truth = key("services.truth", bool)
@@ -104,10 +120,64 @@ class Config:
         )
         self.hold_ms = key("safety.hold_ms", float, lambda x: x >= 0, "0 or more")
         self.max_rejections = key("safety.max_rejections", int, lambda n: n >= 1, "1 or more")
+        # blocks.rs Layout::plant, ::model, ::sensor
+        self.plant = blocks.Layout.grid(self.nodes, self.length / (self.nodes - 1.0))
+        self.model = blocks.Layout.grid(
+            self.model_nodes, self.model_length / (self.model_nodes - 1.0)
+        )
+        self.sensor = blocks.Layout.markers(self.markers)
+
+    def _markers(self, path, markers):
+        """config.rs ``marker_arclengths``: a list as it is; a count M, evenly spaced on the
+        plant's arm with the last at the tip (s = mL/M); 0, one at each free node of the
+        estimator's grid."""
+        accepted = "0 (the estimator's free nodes) to 161 markers, or a list of arclengths"
+        if markers is None:
+            raise BadInput(f"{path}: sensor.markers is missing")
+        if isinstance(markers, list):
+            ok = 1 <= len(markers) <= blocks.CAPACITY and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool)
+                and math.isfinite(x) and 0 < x <= self.length
+                for x in markers
+            )
+            if not ok:
+                raise BadInput(
+                    f"{path}: sensor.markers = {markers!r} is out of range; accepted: "
+                    f"1 to 161 arclengths in (0, rod.length = {self.length}] m"
+                )
+            return [float(x) for x in markers]
+        if not isinstance(markers, int) or isinstance(markers, bool):
+            raise BadInput(f"{path}: sensor.markers = {markers!r} is not a count or a list")
+        if not 0 <= markers <= blocks.CAPACITY:
+            raise BadInput(f"{path}: sensor.markers = {markers} is out of range; accepted: {accepted}")
+        if markers == 0:
+            n = self.model_nodes
+            ds = self.model_length / (n - 1.0)
+            return [i * ds for i in range(1, n)]
+        return [i * self.length / markers for i in range(1, markers + 1)]
 
     def ticks(self):
         """config.rs ``ticks``: round(duration / dt), half away from zero."""
         return math.floor(self.duration / self.dt + 0.5)
+
+    def frame_every(self):
+        """config.rs ``frame_every``: ticks from one sensor frame to the next (1: every tick)."""
+        if self.rate_hz > 0:
+            return max(1, math.floor(1.0 / (self.rate_hz * self.dt) + 0.5))
+        return 1
+
+    def latency_ticks(self):
+        """config.rs ``latency_ticks``: ticks from a frame's capture to its arrival."""
+        return math.floor(self.latency_ms * 1e-3 / self.dt + 0.5)
+
+    def frame_arriving(self, k):
+        """config.rs ``frame_arriving``: the capture tick of the frame that arrives at tick k,
+        or ``None`` when none does (frames are taken at the multiples of ``frame_every`` and
+        arrive ``latency_ticks`` later)."""
+        capture = k - self.latency_ticks()
+        if capture < 0 or capture % self.frame_every() != 0:
+            return None
+        return capture
 
 
 class Lifeline:
@@ -205,12 +275,13 @@ def _write_report(out, name, value):
 
 
 class _Loop:
-    """The loop of driving.rs ``drive``: tick k publishes Measurement_k (and Truth_k), then
-    takes Command_k, checks it and applies it."""
+    """The loop of driving.rs ``drive``: tick k publishes the frame that arrives at k, if one
+    does (and Truth_k), then takes Command_k, checks it and applies it."""
 
     def __init__(self, args, config, driver, lifeline):
         self.args, self.config, self.driver, self.lifeline = args, config, driver, lifeline
-        self.layout = blocks.Layout(config.nodes)
+        # what the driver writes in a tick without a frame (nothing, or a protocol error)
+        self.no_frame = blocks.Measurement()
         self.critical_ns, self.period_ns = [], []
         self.misses = 0
         self.rejected = 0
@@ -250,7 +321,23 @@ class _Loop:
         if self.last_publish is not None:
             self.period_ns.append(published - self.last_publish)
         self.last_publish = published
-        measurements.send(lambda m: self.driver.measure(k, m))
+        if self.config.frame_arriving(k) is not None:
+
+            def frame(m):
+                if not self.driver.measure(k, m):
+                    raise Failed(
+                        f"the driver has no frame at tick {k}, where the sensor's is due "
+                        "(sensor.rate_hz, sensor.latency_ms)"
+                    )
+
+            measurements.send(frame)
+        else:
+            ctypes.memset(ctypes.addressof(self.no_frame), 0, ctypes.sizeof(self.no_frame))
+            if self.driver.measure(k, self.no_frame):
+                raise Failed(
+                    f"the driver has a frame at tick {k}, where none is due "
+                    "(sensor.rate_hz, sensor.latency_ms)"
+                )
         if truths is not None:
             truths.send(lambda t: self.driver.truth(k, t))
         if k == self.config.ticks():
@@ -266,7 +353,7 @@ class _Loop:
             # the command for tick k must be in before tick k + 1 is due
             if self.args.realtime and arrived > self.start_ns + (k + 1) * self.dt_ns:
                 self.misses += 1
-            bad = blocks.first_not_finite(command, self.config.nodes)
+            bad = blocks.first_not_finite(command, self.config.model.nodes)
             if bad is None:
                 self.in_a_row = 0
                 if self.config.safe_command == "hold":
@@ -329,22 +416,22 @@ def drive(args, config, name, driver):
         except OSError:
             pass  # as the Rust roles: pinning is best effort
     node_, lifeline.iox_config = node(args.prefix, name)
-    layout = blocks.Layout(config.nodes)
     ports = []
     try:
-        # every peer subscribes first and creates its publishers once their subscribers exist
+        # every peer subscribes first and creates its publishers once their subscribers exist;
+        # each topic on its grid (transport.rs Topics::open)
         commands = None
         if config.controller:
-            commands = Topic(node_, blocks.Command, config.nodes).subscriber(layout)
+            commands = Topic(node_, blocks.Command, config.model).subscriber()
             ports.append(commands)
         count = lambda t: subscribers(t, config.estimator, config.controller)  # noqa: E731
-        measurements = Topic(node_, blocks.Measurement, config.nodes).publisher_for(
+        measurements = Topic(node_, blocks.Measurement, config.sensor).publisher_for(
             count("Measurement"), lifeline
         )
         ports.append(measurements)
         truths = None
         if config.truth:
-            truths = Topic(node_, blocks.Truth, config.nodes).publisher_for(
+            truths = Topic(node_, blocks.Truth, config.plant).publisher_for(
                 count("Truth"), lifeline
             )
             ports.append(truths)

@@ -1,7 +1,10 @@
 """The transport every peer of a run shares, in Python (``shared/src/transport.rs``): the four
 block topics as iceoryx2 publish-subscribe services, each with an event service whose
 notifications are only wake-ups, opened with the settings every peer uses under the run's
-prefix; the start-up barrier; the receive that never waits on the event alone.
+prefix, each on its own grid (``rodloop_blocks.Layout``: Measurement on the sensor's markers,
+Truth on the plant's grid, Estimate and Command on the estimator's), which its
+``rodloop.contract`` attribute names; the start-up barrier; the receive that never waits on the
+event alone.
 """
 
 import ctypes
@@ -68,13 +71,16 @@ def node(prefix, name):
 
 
 class Topic:
-    """One topic: its publish-subscribe service and its wake-up event (transport.rs ``Topic``)."""
+    """One topic: its publish-subscribe service and its wake-up event (transport.rs ``Topic``),
+    on the grid ``layout`` (a ``rodloop_blocks.Layout``): a service created by a peer with
+    another grid, layout or block version is refused, naming both."""
 
-    def __init__(self, node, block, nodes):
+    def __init__(self, node, block, layout):
         self.block = block
+        self.layout = layout
         self.what = block.__name__
         self.service_name = SERVICES[self.what]
-        ours = blocks.contract(nodes)
+        ours = layout.describe()
         verifier = iox2.AttributeVerifier.new().require(
             iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours)
         )
@@ -144,12 +150,13 @@ class Topic:
         )
         return Sender(publisher, self.event.notifier_builder().create(), self.block)
 
-    def subscriber(self, layout):
+    def subscriber(self):
+        """A subscriber whose blocks are checked against the topic's grid."""
         return Receiver(
             self.service.subscriber_builder().buffer_size(BUFFER).create(),
             self.event.listener_builder().create(),
             self.block,
-            layout,
+            self.layout,
         )
 
 
@@ -158,11 +165,16 @@ class Sender:
         self.publisher, self.notifier, self.block = publisher, notifier, block
 
     def send(self, fill):
-        """Loans a sample, zeroes it, lets ``fill(view)`` write the block, sends, wakes."""
+        """Loans a sample, zeroes it, lets ``fill(view)`` write the block, sends, wakes. A
+        ``fill`` that raises sends nothing: the loaned sample is returned unsent."""
         sample = self.publisher.loan_uninit()
         address = sample.payload_ptr
         ctypes.memset(address, 0, ctypes.sizeof(self.block))
-        fill(self.block.from_address(address))
+        try:
+            fill(self.block.from_address(address))
+        except BaseException:
+            sample.delete()
+            raise
         sample.assume_init().send()
         self.notifier.notify()
 

@@ -252,8 +252,10 @@ fn the_python_driver_refuses_bad_input_with_one_line_and_exit_code_2() {
         std::fs::write(
             &config,
             format!(
-                "[rod]\nnodes = 21\n[sim]\ndt = 0.0002\nduration = 0.2\n[estimator]\n\
-                 enabled = true\n[control]\nenabled = true\n[services]\n{services}\n[safety]\n\
+                "[rod]\nnodes = 21\nlength = 0.5\n[sim]\ndt = 0.0002\nduration = 0.2\n\
+                 [sensor]\nmarkers = 0\nrate_hz = 0.0\nlatency_ms = 0.0\n[estimator]\n\
+                 enabled = true\nnodes = 21\n[estimator.rod]\nlength = 0.5\n[control]\n\
+                 enabled = true\n[services]\n{services}\n[safety]\n\
                  peer_deadline_ms = 1000.0\nsafe_command = \"zero\"\nhold_ms = 100.0\n\
                  max_rejections = 10\n"
             ),
