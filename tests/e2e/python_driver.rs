@@ -228,6 +228,87 @@ fn the_python_replay_driver_closes_the_loop_in_lockstep_with_every_block_as_reco
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A camera's frames: 1 kHz (every 5th tick at 5 kHz), each arriving 1 ms (5 ticks) after it
+/// was captured, on an estimator's grid of its own (11 nodes, the plant's 21): the Python replay
+/// publishes a frame only in the ticks one arrived in, with its capture tick, Truth on the
+/// plant's grid, and takes Command on the estimator's — and the run is the recorded one bit for
+/// bit (the simulator stamped the frames: their ticks, capture ticks and markers).
+#[test]
+fn the_python_replay_driver_plays_sparse_late_frames_on_the_estimators_grid_bit_for_bit() {
+    let Some(py) = python() else { return };
+    let dir = scratch("sparse");
+    let sensor = [
+        "--set",
+        "sim.duration=0.2",
+        "--set",
+        "sensor.rate_hz=1000",
+        "--set",
+        "sensor.latency_ms=1",
+        "--set",
+        "estimator.nodes=11",
+    ];
+    let mut args = sensor.to_vec();
+    args.extend(["--set", "output.record_every=1"]);
+    let original = rodloop(&py, &args, &dir.join("sim"));
+    let record = dir.join("sim").join("run.mcap");
+    let driver = format!("services.driver={}", replay_driver().display());
+    let record_key = format!("services.record={}", record.display());
+    let mut args = sensor.to_vec();
+    args.extend(["--set", &driver, "--set", &record_key]);
+    let replayed = rodloop(&py, &args, &dir.join("python"));
+
+    assert_eq!(replayed["ended"]["status"], "completed", "{replayed}");
+    // frames at ticks 5, 10, …, 1000 (captured at 0, 5, …, 995)
+    for (topic, blocks) in [
+        ("measurement", 200),
+        ("truth", 1001),
+        ("estimate", 1001),
+        ("command", 1000),
+    ] {
+        assert_eq!(
+            replayed["digests"][topic]["blocks"], blocks,
+            "{topic}: {replayed}"
+        );
+        assert_eq!(
+            replayed["digests"][topic], original["digests"][topic],
+            "{topic}"
+        );
+    }
+    assert_eq!(replayed["digest"], original["digest"]);
+    assert_eq!(
+        replayed["latency_us"]["critical_path"]["count"], 1000,
+        "{replayed}"
+    );
+
+    // a run whose sensor differs from the recorded one's is refused before it starts
+    // (no latency: a frame due at tick 0, which the record has not)
+    let mut args = sensor.to_vec();
+    args.extend([
+        "--set",
+        "sensor.latency_ms=0",
+        "--set",
+        &driver,
+        "--set",
+        &record_key,
+    ]);
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .env("PATH", path_with(&py))
+        .arg("run")
+        .args(&args)
+        .arg("--out")
+        .arg(dir.join("other-sensor"))
+        .output()
+        .expect("rodloop starts");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("replay: error: ")
+            && err.contains("has no frame at tick 0, where this run's sensor has one"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The driver started by hand: its exit code and stderr.
 fn driver_alone(py: &Path, args: &[&str]) -> (Option<i32>, String) {
     let o = Command::new(replay_driver())
