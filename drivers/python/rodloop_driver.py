@@ -149,7 +149,9 @@ class Config:
         if not isinstance(markers, int) or isinstance(markers, bool):
             raise BadInput(f"{path}: sensor.markers = {markers!r} is not a count or a list")
         if not 0 <= markers <= blocks.CAPACITY:
-            raise BadInput(f"{path}: sensor.markers = {markers} is out of range; accepted: {accepted}")
+            raise BadInput(
+                f"{path}: sensor.markers = {markers} is out of range; accepted: {accepted}"
+            )
         if markers == 0:
             n = self.model_nodes
             ds = self.model_length / (n - 1.0)
