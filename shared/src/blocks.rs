@@ -89,7 +89,7 @@ pub struct Estimate {
 /// The distributed control force f (N/m) and moment l (N·m/m) at the nodes of the estimator's
 /// grid (header: nodes, ds) over tick k, as a first order hold: f(τ) = f + ḟτ for τ in
 /// [0, dt) (README, "Known gaps"). Densities, piecewise linear in s between the nodes: a
-/// driver on another grid samples them there ([`crate::grids::map_loads`]).
+/// driver on another grid maps them onto its nodes ([`crate::grids::LoadMap`]).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
 #[type_name("rodloop::Command::v2")]
@@ -549,7 +549,8 @@ mod tests {
         let h = a.header(3, 2e-4);
         let e = b.check(&h, "Command", 3).expect_err("41 ≠ 21 nodes");
         assert!(
-            e.contains("21 nodes 0.025 m apart") && e.contains("this run's is block version 2, 41 nodes"),
+            e.contains("21 nodes 0.025 m apart")
+                && e.contains("this run's is block version 2, 41 nodes"),
             "{e}"
         );
         let e = a.check(&h, "Command", 4).expect_err("tick 3 ≠ 4");
@@ -561,7 +562,11 @@ mod tests {
             Layout::markers(&[0.1, 0.4]).hash()
         );
         let e = Layout::markers(&[0.1, 0.4])
-            .check(&Layout::markers(&[0.1, 0.5]).header(3, 2e-4), "Measurement", 3)
+            .check(
+                &Layout::markers(&[0.1, 0.5]).header(3, 2e-4),
+                "Measurement",
+                3,
+            )
             .expect_err("other markers");
         assert!(e.contains("2 markers"), "{e}");
     }

@@ -175,9 +175,9 @@ pub struct EstimatorConfig {
     pub nodes: usize,
     /// The estimator's model of the arm.
     pub rod: ModelRodConfig,
-    /// White acceleration noise density on v, m²/s³ (paper: 0).
+    /// White acceleration noise density on v, m²/s³ (paper: 0; default 1e-3, issue 14).
     pub process_noise_v: f64,
-    /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
+    /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0; default 1e-2).
     pub process_noise_w: f64,
     /// The initial covariance's form: "shape" (the arm's shape is what is uncertain: node
     /// rotations a random walk along s reaching `initial_std_eta` at the tip, rates one reaching
@@ -310,14 +310,16 @@ impl Default for Config {
                 rate_hz: 0.0,
                 latency_ms: 0.0,
             },
-            // The paper's setting (section V): the arm starts undeformed and at rest, so the
-            // initial estimate is precise; Q = 0.
+            // The paper's start (section V): the arm starts undeformed and at rest, so the
+            // initial estimate is precise. Its Q = 0 is not the default: a model that is not the
+            // arm (another grid, parameters off by 10 %) needs process noise to follow it
+            // (issue 14's rows: README, "The estimator of a real arm").
             estimator: EstimatorConfig {
                 enabled: true,
                 nodes: 21,
                 rod: ModelRodConfig::of(&rod),
-                process_noise_v: 0.0,
-                process_noise_w: 0.0,
+                process_noise_v: 1e-3,
+                process_noise_w: 1e-2,
                 initial_prior: "shape".into(),
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,
@@ -778,7 +780,8 @@ impl Config {
         }
         let tick_hz = 1.0 / self.sim.dt;
         let r = s.rate_hz;
-        let divides = r > 0.0 && ((tick_hz / r) - (tick_hz / r).round()).abs() < 1e-9 * (tick_hz / r);
+        let divides =
+            r > 0.0 && ((tick_hz / r) - (tick_hz / r).round()).abs() < 1e-9 * (tick_hz / r);
         if !(r.is_finite() && (r == 0.0 || (r <= tick_hz * (1.0 + 1e-12) && divides))) {
             return Err(ConfigError::new(
                 "sensor.rate_hz",
@@ -795,7 +798,10 @@ impl Config {
         if self.latency_ticks() > 10_000 {
             return Err(ConfigError::new(
                 "sensor.latency_ms",
-                format!("= {l} is {} ticks of sim.dt; accepted: at most 10000 ticks", self.latency_ticks()),
+                format!(
+                    "= {l} is {} ticks of sim.dt; accepted: at most 10000 ticks",
+                    self.latency_ticks()
+                ),
             ));
         }
         Ok(())
@@ -858,7 +864,9 @@ impl Config {
     /// [`Config::latency_ticks`] later.
     pub fn frame_arriving(&self, k: u64) -> Option<u64> {
         let capture = k.checked_sub(self.latency_ticks())?;
-        capture.is_multiple_of(self.frame_every()).then_some(capture)
+        capture
+            .is_multiple_of(self.frame_every())
+            .then_some(capture)
     }
 
     /// Number of control ticks of the run.

@@ -149,10 +149,7 @@ impl LoadMap {
                 continue;
             }
             let mid = 0.5 * (lo + hi);
-            let (ti, tj) = (
-                Place::on(to, mid).a,
-                (mid / from.ds).floor() as usize,
-            );
+            let (ti, tj) = (Place::on(to, mid).a, (mid / from.ds).floor() as usize);
             for i in ti..=(ti + 1).min(n - 1) {
                 for j in tj..=(tj + 1).min(from.nodes - 1) {
                     if j >= from.nodes {
@@ -332,7 +329,10 @@ mod tests {
         Interpolation::nodes_of(&coarse, &fine).state(&back, &mut z);
         let exact = RodState::arc(&fine, &kappa, &V3::zeros());
         for i in 0..81 {
-            assert!((z.rotation(i) - exact.rotation(i)).norm() < 1e-12, "node {i}");
+            assert!(
+                (z.rotation(i) - exact.rotation(i)).norm() < 1e-12,
+                "node {i}"
+            );
         }
     }
 

@@ -130,7 +130,6 @@ pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
         .map_err(|e| ipc_err("node", e))
 }
 
-
 fn key() -> Result<AttributeKey, TransportError> {
     AttributeKey::new(b"rodloop.contract").map_err(|e| ipc_err("attribute key", e))
 }
@@ -479,7 +478,10 @@ pub struct Topics {
 impl Topics {
     /// The topics of `config`'s run, each on its grid: Measurement on the sensor's markers,
     /// Truth on the plant's grid, Estimate and Command on the estimator's.
-    pub fn open(node: &Node<Ipc>, config: &crate::config::Config) -> Result<Topics, TransportError> {
+    pub fn open(
+        node: &Node<Ipc>,
+        config: &crate::config::Config,
+    ) -> Result<Topics, TransportError> {
         Ok(Topics {
             measurement: Topic::open(node, TopicName::Measurement, Layout::sensor(config))?,
             truth: Topic::open(node, TopicName::Truth, Layout::plant(config))?,

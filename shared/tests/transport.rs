@@ -35,8 +35,12 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
     let p = prefix("t");
     let a = node(&p, "a").expect("node");
     let b = node(&p, "b").expect("node");
-    let pub_topic = Topic::<Measurement>::open(&a, TopicName::Measurement, Header::new(0, 2e-4, 5).layout()).expect("open");
-    let sub_topic = Topic::<Measurement>::open(&b, TopicName::Measurement, Header::new(0, 2e-4, 5).layout()).expect("open");
+    let pub_topic =
+        Topic::<Measurement>::open(&a, TopicName::Measurement, Header::new(0, 2e-4, 5).layout())
+            .expect("open");
+    let sub_topic =
+        Topic::<Measurement>::open(&b, TopicName::Measurement, Header::new(0, 2e-4, 5).layout())
+            .expect("open");
     let receiver = sub_topic.subscriber().expect("subscriber");
     let never = || None;
     let sender = pub_topic

@@ -40,7 +40,18 @@ fn the_default_law_converges_in_the_paper_scenario() {
 #[test]
 fn the_paper_scenario_converges_with_the_estimator_in_the_loop() {
     let dir = std::env::temp_dir().join(format!("rodloop-paper-{}", std::process::id()));
-    let summary = run(&dir, &["--set", "control.law=paper"]);
+    // the paper's filter: Q = 0
+    let summary = run(
+        &dir,
+        &[
+            "--set",
+            "control.law=paper",
+            "--set",
+            "estimator.process_noise_v=0",
+            "--set",
+            "estimator.process_noise_w=0",
+        ],
+    );
     assert_eq!(
         summary["roles"]["estimator"], true,
         "the estimator is on by default"

@@ -62,7 +62,8 @@ impl ControllerRole {
         let model = config.model_rod();
         let grid = Grid::new(model.length, model.nodes);
         let plant = Grid::new(config.rod.length, config.rod.nodes);
-        let straight = |g: &Grid| RodState::straight(g, &V3::zeros(), &nalgebra::Matrix3::identity());
+        let straight =
+            |g: &Grid| RodState::straight(g, &V3::zeros(), &nalgebra::Matrix3::identity());
         Ok(ControllerRole {
             ctl: controller(config)?,
             guard: Guard::new(

@@ -7,8 +7,8 @@ use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
-use rodloop_shared::so3;
 use rodloop_shared::guard::{Guard, Verdict};
+use rodloop_shared::so3;
 
 /// The filter settings a configuration asks for.
 pub fn settings(config: &Config) -> FilterSettings {
@@ -66,8 +66,7 @@ pub fn sensor(config: &Config) -> Sensor {
     let ds = rod.length / (rod.nodes as f64 - 1.0);
     let s = config.marker_arclengths();
     let at_nodes = s.len() + 1 == rod.nodes
-        && s
-            .iter()
+        && s.iter()
             .enumerate()
             .all(|(m, x)| (x - (m + 1) as f64 * ds).abs() <= 1e-12 * rod.length);
     Sensor {
@@ -84,8 +83,11 @@ impl EstimatorRole {
     pub fn new(config: &Config) -> Result<EstimatorRole, ConfigError> {
         let model = config.model_config();
         let grid = rodloop_shared::cosserat::Grid::new(model.rod.length, model.rod.nodes);
-        let initial =
-            rodloop_shared::cosserat::RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::zeros()));
+        let initial = rodloop_shared::cosserat::RodState::straight(
+            &grid,
+            &V3::zeros(),
+            &so3::exp(&V3::zeros()),
+        );
         let n = model.rod.nodes;
         let sensor = sensor(config);
         let late = sensor.latency > 0;

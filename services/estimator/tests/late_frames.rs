@@ -74,7 +74,10 @@ fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
     // and the frames did something: the velocities the filter started without are found
     let first = velocity_error(&on_time[0], &truths[0]);
     let last = velocity_error(&on_time[549], &truths[549]);
-    assert!(last < 0.5 * first, "velocity error {first} at start, {last} at tick 549");
+    assert!(
+        last < 0.5 * first,
+        "velocity error {first} at start, {last} at tick 549"
+    );
 }
 
 #[test]
@@ -104,7 +107,10 @@ fn the_marker_model_is_its_own_jacobian() {
                     .sum();
                 let mut want = V3::zeros();
                 want[k] = weight;
-                assert!((fd - want).norm() < 1e-8, "marker {m}, node {node}, axis {k}: {fd} vs {want}");
+                assert!(
+                    (fd - want).norm() < 1e-8,
+                    "marker {m}, node {node}, axis {k}: {fd} vs {want}"
+                );
             }
         }
     }

@@ -35,7 +35,7 @@ const UNCERTAIN: [&str; 4] = [
 pub const SCENARIOS: [Scenario; 14] = [
     Scenario {
         name: "paper",
-        sets: &[],
+        sets: &PAPER_Q,
         consistent: true,
     },
     Scenario {
@@ -113,6 +113,9 @@ pub const SCENARIOS: [Scenario; 14] = [
     },
 ];
 
+/// The paper's filter: no process noise (the default has some, for a model that is not the
+/// arm).
+const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
 const PLANT_81: [&str; 1] = ["rod.nodes=81"];
 const MISMODELED: [&str; 3] = [
     "rod.nodes=41",
@@ -266,10 +269,8 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     // interpolated there
     let model = config.model_rod();
     let grid = rodloop_shared::cosserat::Grid::new(model.length, model.nodes);
-    let to_model = rodloop_shared::grids::Interpolation::nodes_of(
-        &l.driver.simulator().model().grid,
-        &grid,
-    );
+    let to_model =
+        rodloop_shared::grids::Interpolation::nodes_of(&l.driver.simulator().model().grid, &grid);
     let n = model.nodes;
     let d = 3 * (n - 1);
     let mut plant_truth = l.driver.simulator().state().clone();

@@ -55,7 +55,12 @@ impl Recording {
                         .get(..8)
                         .and_then(|b| <[u8; 8]>::try_from(b).ok())
                         .map(u64::from_le_bytes)
-                        .ok_or_else(|| fail(&format!("{topic} message {} is cut short", message.sequence)))?;
+                        .ok_or_else(|| {
+                            fail(&format!(
+                                "{topic} message {} is cut short",
+                                message.sequence
+                            ))
+                        })?;
                     measurements.push((tick, message.data.into_owned()));
                     continue;
                 }
@@ -134,7 +139,12 @@ impl Recording {
 
     /// The frame that arrived at tick k, checked against the sensor's markers: `false` when
     /// none did.
-    pub fn measurement(&self, k: u64, grid: &Layout, out: &mut Measurement) -> Result<bool, String> {
+    pub fn measurement(
+        &self,
+        k: u64,
+        grid: &Layout,
+        out: &mut Measurement,
+    ) -> Result<bool, String> {
         match self.measurements.binary_search_by_key(&k, |(t, _)| *t) {
             Ok(at) => {
                 out.decode(&self.measurements[at].1)?;

@@ -18,9 +18,9 @@ use rodloop_plant::scenario::{
 };
 use rodloop_plant::simulator::{Energy, Simulator};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::grids::Interpolation;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
+use rodloop_shared::grids::Interpolation;
 use rodloop_shared::so3;
 use serde_json::json;
 use std::io::Write;
