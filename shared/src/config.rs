@@ -175,9 +175,9 @@ pub struct EstimatorConfig {
     pub nodes: usize,
     /// The estimator's model of the arm.
     pub rod: ModelRodConfig,
-    /// White acceleration noise density on v, m²/s³ (paper: 0; default 1e-3, issue 14).
+    /// White acceleration noise density on v, m²/s³ (paper: 0).
     pub process_noise_v: f64,
-    /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0; default 1e-2).
+    /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
     pub process_noise_w: f64,
     /// The initial covariance's form: "shape" (the arm's shape is what is uncertain: node
     /// rotations a random walk along s reaching `initial_std_eta` at the tip, rates one reaching
@@ -310,16 +310,17 @@ impl Default for Config {
                 rate_hz: 0.0,
                 latency_ms: 0.0,
             },
-            // The paper's start (section V): the arm starts undeformed and at rest, so the
-            // initial estimate is precise. Its Q = 0 is not the default: a model that is not the
-            // arm (another grid, parameters off by 10 %) needs process noise to follow it
-            // (issue 14's rows: README, "The estimator of a real arm").
+            // The paper's setting (section V): the arm starts undeformed and at rest, so the
+            // initial estimate is precise; Q = 0. A model that is not the arm (another grid,
+            // parameters off by 10 %) follows it better with process noise, and the paper's
+            // scenario tracks worse with it (README, "The estimator of a real arm"): measured,
+            // no one Q serves both, and the default stays the paper's.
             estimator: EstimatorConfig {
                 enabled: true,
                 nodes: 21,
                 rod: ModelRodConfig::of(&rod),
-                process_noise_v: 1e-3,
-                process_noise_w: 1e-2,
+                process_noise_v: 0.0,
+                process_noise_w: 0.0,
                 initial_prior: "shape".into(),
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,

@@ -140,7 +140,7 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
         (
             vec![
                 "--set".into(),
-                "rod.nodes=41".into(),
+                "estimator.nodes=41".into(),
                 "--set".into(),
                 "estimator.covariance_substeps=1".into(),
             ],

@@ -4,11 +4,12 @@
 //! there. Each must keep its estimation error bounded and below the raw sensor's (the RMS error
 //! of one marker, √(3σ²)) — the criterion — and end with its tracking error in p and R
 //! a bounded fraction of the initial. The targets for that fraction, 1 % (rows 1, 3, 4)
-//! and 5 % (rows 2, 5), are NOT met by the default filter (Q = 1e-3, 1e-2 with the reference
-//! law): measured final/initial p, R with seed 1 (README, "The estimator of a real arm"):
-//! row 1 0.64 %, 1.6 %; row 2 12 %, 15 %; row 3 1.4 %, 1.4 %; row 4 1.0 %, 0.95 %; row 5
-//! 27 %, 30 %. The bounds below hold those (about 1.5× above them) so that a regression fails;
-//! the targets stay open (integral action, or E and ρ in the filter's state).
+//! and 5 % (rows 2, 5), are met by the default filter (Q = 0, the reference law) in rows 3 and
+//! 4 only: measured final/initial p, R with seed 1 (README, "The estimator of a real arm"):
+//! row 1 0.92 %, 1.18 %; row 2 28 %, 30 %; row 5 26 %, 29 %. The bounds below are the targets
+//! where they hold and about 1.5× the measured numbers where they do not, so that a regression
+//! fails; those targets stay open (process noise trades them against rows 1, 3, 4; integral
+//! action, or E and ρ in the filter's state, are the roads past).
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 /// The row r is the envelope's row 8 + r.
@@ -39,22 +40,22 @@ fn assert_row(o: &Outcome, within: f64) {
 
 #[test]
 fn row_1_plant_81_nodes_estimator_21() {
-    assert_row(&row(1), 0.025);
+    assert_row(&row(1), 0.018);
 }
 
 #[test]
 fn row_2_a_mismodeled_arm() {
-    assert_row(&row(2), 0.25);
+    assert_row(&row(2), 0.45);
 }
 
 #[test]
 fn row_3_a_camera_at_200_hz_10_ms_late() {
-    assert_row(&row(3), 0.025);
+    assert_row(&row(3), 0.01);
 }
 
 #[test]
 fn row_4_five_markers_at_100_hz() {
-    assert_row(&row(4), 0.02);
+    assert_row(&row(4), 0.01);
 }
 
 #[test]

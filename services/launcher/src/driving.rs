@@ -135,7 +135,7 @@ pub fn drive(
     let scheduling = args.settle();
     let node = node(&args.prefix, name)?;
     let lifeline = Lifeline::new(&node);
-    let topics = Topics::open(&node, &config)?;
+    let topics = Topics::open(&node, config)?;
     let ports = Ports::open(&topics, config, &lifeline)?;
     let margin = match scheduling.starts_with("SCHED_FIFO") {
         true => SLEEP_MARGIN_FIFO,

@@ -71,7 +71,7 @@ pub(super) fn start(
     let critical = config.services.critical_core as usize;
     crate::process::pin(Some(crate::process::recorder_core(config)));
     let node = transport::node(prefix, "launcher").map_err(transport)?;
-    let topics = Topics::open(&node, &config).map_err(transport)?;
+    let topics = Topics::open(&node, config).map_err(transport)?;
     let ports = Ports {
         measurements: recording(&topics.measurement)?,
         truths: (config.services.truth)
