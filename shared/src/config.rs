@@ -445,35 +445,7 @@ impl Config {
     /// Range checks that do not need the rod model (the stability bound is checked by the plant).
     pub fn validate(&self) -> Result<(), ConfigError> {
         let r = &self.rod;
-        positive("rod.length", r.length, "m")?;
-        positive("rod.radius", r.radius, "m")?;
-        if r.radius >= r.length {
-            return Err(ConfigError::new(
-                "rod.radius",
-                format!(
-                    "= {} must be below rod.length = {} (a rod is long and thin)",
-                    r.radius, r.length
-                ),
-            ));
-        }
-        positive("rod.density", r.density, "kg/m³")?;
-        positive("rod.youngs_modulus", r.youngs_modulus, "Pa")?;
-        positive("rod.shear_modulus", r.shear_modulus, "Pa")?;
-        if r.nodes < 3 || r.nodes > MAX_NODES {
-            return Err(ConfigError::new(
-                "rod.nodes",
-                format!("= {} is out of range; accepted: 3 to {MAX_NODES}", r.nodes),
-            ));
-        }
-        if !(r.damping.is_finite() && r.damping >= 0.0) {
-            return Err(ConfigError::new(
-                "rod.damping",
-                format!(
-                    "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
-                    r.damping
-                ),
-            ));
-        }
+        validate_rod("rod", "rod.nodes", r)?;
         let s = &self.sim;
         positive("sim.dt", s.dt, "s")?;
         positive("sim.duration", s.duration, "s")?;
@@ -568,36 +540,7 @@ impl Config {
         positive("sensor.noise_cov", self.sensor.noise_cov, "m²")?;
         self.validate_sensor()?;
         let e = &self.estimator;
-        if e.nodes < 3 || e.nodes > MAX_NODES {
-            return Err(ConfigError::new(
-                "estimator.nodes",
-                format!("= {} is out of range; accepted: 3 to {MAX_NODES}", e.nodes),
-            ));
-        }
-        let m = &e.rod;
-        positive("estimator.rod.length", m.length, "m")?;
-        positive("estimator.rod.radius", m.radius, "m")?;
-        if m.radius >= m.length {
-            return Err(ConfigError::new(
-                "estimator.rod.radius",
-                format!(
-                    "= {} must be below estimator.rod.length = {} (a rod is long and thin)",
-                    m.radius, m.length
-                ),
-            ));
-        }
-        positive("estimator.rod.density", m.density, "kg/m³")?;
-        positive("estimator.rod.youngs_modulus", m.youngs_modulus, "Pa")?;
-        positive("estimator.rod.shear_modulus", m.shear_modulus, "Pa")?;
-        if !(m.damping.is_finite() && m.damping >= 0.0) {
-            return Err(ConfigError::new(
-                "estimator.rod.damping",
-                format!(
-                    "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
-                    m.damping
-                ),
-            ));
-        }
+        validate_rod("estimator.rod", "estimator.nodes", &self.model_rod())?;
         for (key, v) in [
             ("estimator.process_noise_v", e.process_noise_v),
             ("estimator.process_noise_w", e.process_noise_w),
@@ -888,6 +831,42 @@ impl Config {
         }
         pairs.into_iter().map(|(k, _)| k).collect()
     }
+}
+
+/// The checks of a rod's keys under `prefix` (`rod`, the plant's; `estimator.rod`, the
+/// estimator's model), its node count under `nodes_key`.
+fn validate_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), ConfigError> {
+    let key = |k: &str| format!("{prefix}.{k}");
+    positive(&key("length"), r.length, "m")?;
+    positive(&key("radius"), r.radius, "m")?;
+    if r.radius >= r.length {
+        return Err(ConfigError::new(
+            key("radius"),
+            format!(
+                "= {} must be below {prefix}.length = {} (a rod is long and thin)",
+                r.radius, r.length
+            ),
+        ));
+    }
+    positive(&key("density"), r.density, "kg/m³")?;
+    positive(&key("youngs_modulus"), r.youngs_modulus, "Pa")?;
+    positive(&key("shear_modulus"), r.shear_modulus, "Pa")?;
+    if r.nodes < 3 || r.nodes > MAX_NODES {
+        return Err(ConfigError::new(
+            nodes_key,
+            format!("= {} is out of range; accepted: 3 to {MAX_NODES}", r.nodes),
+        ));
+    }
+    if !(r.damping.is_finite() && r.damping >= 0.0) {
+        return Err(ConfigError::new(
+            key("damping"),
+            format!(
+                "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
+                r.damping
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {

@@ -31,6 +31,16 @@ const UNCERTAIN: [&str; 4] = [
     "estimator.initial_std_w=1",
 ];
 
+/// The wrong start: uncertain, and the arm bent and turning where the filter believes it
+/// straight and at rest.
+const WRONG_START: [&str; 6] = join(
+    UNCERTAIN,
+    [
+        "sim.initial_curvature=[0.2,0,0]",
+        "sim.initial_spin=[0.5,0,0]",
+    ],
+);
+
 /// The matrix of issue 13, in its order.
 pub const SCENARIOS: [Scenario; 14] = [
     Scenario {
@@ -45,14 +55,7 @@ pub const SCENARIOS: [Scenario; 14] = [
     },
     Scenario {
         name: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
-        sets: &[
-            "estimator.initial_std_p=0.01",
-            "estimator.initial_std_eta=0.05",
-            "estimator.initial_std_v=0.3",
-            "estimator.initial_std_w=1",
-            "sim.initial_curvature=[0.2,0,0]",
-            "sim.initial_spin=[0.5,0,0]",
-        ],
+        sets: &WRONG_START,
         consistent: true,
     },
     Scenario {
@@ -132,18 +135,22 @@ const REALISTIC: [&str; 6] = [
     "sensor.rate_hz=100",
     "sensor.latency_ms=10",
 ];
-const REALISTIC_UNCERTAIN: [&str; 10] = [
-    "rod.nodes=81",
-    "estimator.rod.youngs_modulus=3.3e7",
-    "estimator.rod.density=1900",
-    "sensor.markers=5",
-    "sensor.rate_hz=100",
-    "sensor.latency_ms=10",
-    "estimator.initial_std_p=0.01",
-    "estimator.initial_std_eta=0.05",
-    "estimator.initial_std_v=0.3",
-    "estimator.initial_std_w=1",
-];
+const REALISTIC_UNCERTAIN: [&str; 10] = join(REALISTIC, UNCERTAIN);
+
+/// `a` then `b`, one list of overrides.
+const fn join<const A: usize, const B: usize, const C: usize>(
+    a: [&'static str; A],
+    b: [&'static str; B],
+) -> [&'static str; C] {
+    assert!(A + B == C, "the joined list's length");
+    let mut out = [""; C];
+    let mut i = 0;
+    while i < C {
+        out[i] = if i < A { a[i] } else { b[i - A] };
+        i += 1;
+    }
+    out
+}
 
 #[derive(clap::Args, Clone)]
 pub struct EnvelopeArgs {
