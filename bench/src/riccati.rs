@@ -7,6 +7,7 @@
 //! integrates it, untimed), each tick's covariance step linearized at the plant's state as the
 //! filter linearizes at its estimate, and every tick's positions measured.
 
+use crate::accuracy::{self, Rmse, Span};
 use crate::hgrm::nanos;
 use crate::{alloc_count, hgrm, pinning};
 use anyhow::{anyhow, bail, Context, Result};
@@ -15,7 +16,10 @@ use faer::{Accum, Mat, Par};
 use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use rodloop_estimator::covariance::{Covariance, CovarianceError};
+use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
+use rodloop_estimator::form::{CovarianceForm, CovarianceKind};
 use rodloop_estimator::linearization::{linearize, Linearization};
+use rodloop_estimator::subspace::Subspace;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
@@ -41,6 +45,17 @@ pub struct RiccatiBenchArgs {
     /// Write the results as JSON to this file.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Control node counts of the sparse (reduced subspace) variants, comma-separated (each
+    /// capped at the grid's node count).
+    #[arg(long, value_delimiter = ',', default_value = "11,16")]
+    pub sparse_nodes: Vec<usize>,
+    /// Refresh intervals of the sparse variants (one implicit step over k ticks).
+    #[arg(long, value_delimiter = ',', default_value = "5,10")]
+    pub sparse_every: Vec<usize>,
+    /// Seconds of the accuracy scenario per variant (`rmse_ratio` against the exact filter
+    /// with the same Q > 0, `rodloop_bench::accuracy`); 0 skips it.
+    #[arg(long, default_value_t = 0.5)]
+    pub accuracy_seconds: f64,
     /// Write one `.hgrm` per variant and `riccati.svg` (percentile plot) into this folder.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -67,6 +82,12 @@ pub struct Variant {
     pub over_floor: f64,
     /// Allocations per tick in the timed loop (None: counting allocator not installed).
     pub allocations_per_tick: Option<f64>,
+    /// RMSE of (p, R, v, ω) over the exact every-tick filter's with the same Q > 0, same
+    /// truth and measurements (`--accuracy-seconds`); None where not measured.
+    pub rmse_ratio: Option<Rmse>,
+    /// The filter the variant is (for the accuracy run).
+    #[serde(skip)]
+    pub filter: Option<FilterSettings>,
     #[serde(skip)]
     pub histogram: Option<Histogram<u64>>,
 }
@@ -233,14 +254,64 @@ fn structured(
     let allocs = alloc_count::thread_allocations() - a0;
     let m = nodes - 1;
     let flops = (predict_flops(m, substeps * every as u32) + update_flops(m)) / every as f64;
-    Ok(variant(
+    let mut v = variant(
         name,
         nodes,
         1,
         hist,
         flops,
         allocations(allocs, cycles * every),
-    ))
+    );
+    let mut filter = accuracy::exact_settings(sc.r());
+    filter.gain_every = every;
+    if fewest {
+        filter.covariance_steps = CovarianceSteps::FewestStable;
+    }
+    v.filter = Some(filter);
+    Ok(v)
+}
+
+/// The sparse form (the reduced error subspace of `control_nodes` control nodes, one
+/// Crank–Nicolson step over the `every` ticks between refreshes) on one core, in refresh
+/// cycles as the covariance thread runs it: linearize, predict, factor, downdate; per tick.
+fn sparse(nodes: usize, steps: usize, every: usize, control_nodes: usize) -> Result<Variant> {
+    let mut sc = Scenario::new(nodes)?;
+    let warmed = warmed_covariance(&mut sc)?;
+    let kind = CovarianceKind::Subspace { control_nodes };
+    let mut form = CovarianceForm::new(kind, warmed);
+    let mut hist = histogram()?;
+    let a0 = alloc_count::thread_allocations();
+    let cycles = steps.div_ceil(every);
+    let h = sc.config.sim.dt / sc.fewest as f64;
+    for _ in 0..cycles {
+        sc.advance();
+        let began = Instant::now();
+        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
+        form.predict(&sc.lin, (h, sc.fewest), every as u32, (1e-4, 1e-4));
+        form.factor(sc.r()).map_err(cov_err)?;
+        form.downdate();
+        let took = began.elapsed();
+        for _ in 1..every {
+            sc.advance();
+        }
+        hist.saturating_record(nanos(took) / every as u64);
+    }
+    let allocs = alloc_count::thread_allocations() - a0;
+    let mut v = variant(
+        &format!("sparse-c{control_nodes}-k{every}"),
+        nodes,
+        1,
+        hist,
+        Subspace::refresh_flops(nodes - 1, control_nodes) / every as f64,
+        allocations(allocs, cycles * every),
+    );
+    let mut filter = accuracy::exact_settings(sc.r());
+    filter.gain_delay = 1;
+    filter.gain_every = every;
+    filter.covariance_steps = CovarianceSteps::FewestStable;
+    filter.covariance = kind;
+    v.filter = Some(filter);
+    Ok(v)
 }
 
 fn allocations(allocs: u64, steps: usize) -> Option<f64> {
@@ -270,6 +341,8 @@ fn variant(
         floor_us: 0.0,
         over_floor: 0.0,
         allocations_per_tick,
+        rmse_ratio: None,
+        filter: None,
         histogram: Some(h),
     }
 }
@@ -325,8 +398,9 @@ fn pipelined(
     steps: usize,
     every: usize,
     covariance_core: usize,
+    kind: CovarianceKind,
 ) -> Result<(Variant, Variant)> {
-    use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
+    use rodloop_estimator::ekf::Ekf;
     let mut sc = Scenario::new(nodes)?;
     let settings = FilterSettings {
         measurement_variance: sc.r(),
@@ -337,6 +411,7 @@ fn pipelined(
         gain_every: every,
         covariance_steps: CovarianceSteps::FewestStable,
         covariance_core: Some(covariance_core),
+        covariance: kind,
     };
     let mut ekf = Ekf::new(&sc.config, sc.plant.state().clone(), settings)
         .map_err(|e| anyhow!("pipelined filter: {e}"))?;
@@ -362,18 +437,33 @@ fn pipelined(
         }
     }
     let m = nodes - 1;
-    let flops = (predict_flops(m, sc.fewest * every as u32) + update_flops(m)) / every as f64;
-    Ok((
-        variant(
-            &format!("multirate-k{every}-covariance-thread"),
-            nodes,
-            2,
-            cycles,
-            flops,
-            None,
+    let (flops, name) = match kind {
+        CovarianceKind::Dense => (
+            (predict_flops(m, sc.fewest * every as u32) + update_flops(m)) / every as f64,
+            format!("multirate-k{every}"),
         ),
+        CovarianceKind::Subspace { control_nodes } => (
+            Subspace::refresh_flops(m, control_nodes) / every as f64,
+            format!("sparse-c{control_nodes}-k{every}"),
+        ),
+    };
+    let mut filter = settings;
+    filter.process_noise = accuracy::PROCESS_NOISE;
+    filter.initial_std = accuracy::exact_settings(sc.r()).initial_std;
+    filter.covariance_core = None;
+    let mut thread = variant(
+        &format!("{name}-covariance-thread"),
+        nodes,
+        2,
+        cycles,
+        flops,
+        None,
+    );
+    thread.filter = Some(filter);
+    Ok((
+        thread,
         variant(
-            &format!("multirate-k{every}-pipelined-tick"),
+            &format!("{name}-pipelined-tick"),
             nodes,
             2,
             ticks,
@@ -404,6 +494,36 @@ pub fn peak_gflops() -> f64 {
     }
     std::hint::black_box(&c);
     2.0 * (n as f64).powi(3) / best / 1e9
+}
+
+/// Each variant's `rmse_ratio`: its filter against the exact every-tick filter with the same
+/// Q > 0 on the accuracy scenario, per node count (the same filter measured once).
+fn accuracy_ratios(variants: &mut [Variant], seconds: f64) -> Result<()> {
+    let span = Span::seconds(seconds, Config::default().sim.dt);
+    let seed = 15;
+    let mut done: Vec<(usize, String, Rmse)> = vec![];
+    let mut nodes: Vec<usize> = variants.iter().map(|v| v.nodes).collect();
+    nodes.dedup();
+    for n in nodes {
+        let r = Config::default().sensor.noise_cov;
+        let exact = accuracy::run(n, accuracy::exact_settings(r), span, seed)
+            .with_context(|| format!("accuracy: the exact filter at {n} nodes"))?;
+        for v in variants.iter_mut().filter(|v| v.nodes == n) {
+            let Some(f) = v.filter else { continue };
+            let key = format!("{f:?}");
+            let got = match done.iter().find(|(m, k, _)| *m == n && *k == key) {
+                Some((_, _, e)) => *e,
+                None => {
+                    let e = accuracy::run(n, f, span, seed)
+                        .with_context(|| format!("accuracy: {} at {n} nodes", v.name))?;
+                    done.push((n, key, e));
+                    e
+                }
+            };
+            v.rmse_ratio = Some(got.ratio(&exact));
+        }
+    }
+    Ok(())
 }
 
 pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
@@ -445,17 +565,39 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
             let name = format!("multirate-k{k}-fewest-substeps");
             variants.push(structured(&name, nodes, steps, k, true).context("multi-rate")?);
         }
+        let controls: Vec<usize> = {
+            let mut c: Vec<usize> = args.sparse_nodes.iter().map(|&c| c.min(nodes)).collect();
+            c.dedup();
+            c
+        };
+        for &c in &controls {
+            for &k in &args.sparse_every {
+                variants.push(sparse(nodes, steps, k, c).context("sparse")?);
+            }
+        }
         if cpus >= 2 {
             let other = usize::from(args.core == 0);
             for &k in &args.every {
-                let (thread, tick) =
-                    pipelined(nodes, steps, k, other).context("pipelined multi-rate")?;
+                let (thread, tick) = pipelined(nodes, steps, k, other, CovarianceKind::Dense)
+                    .context("pipelined multi-rate")?;
                 variants.push(thread);
                 variants.push(tick);
+            }
+            for &c in &controls {
+                for &k in &args.sparse_every {
+                    let kind = CovarianceKind::Subspace { control_nodes: c };
+                    let (thread, tick) =
+                        pipelined(nodes, steps, k, other, kind).context("pipelined sparse")?;
+                    variants.push(thread);
+                    variants.push(tick);
+                }
             }
         }
         let naive_steps = (steps / 20).max(5);
         variants.push(naive(nodes, naive_steps).context("naive")?);
+    }
+    if args.accuracy_seconds > 0.0 {
+        accuracy_ratios(&mut variants, args.accuracy_seconds)?;
     }
     for v in &mut variants {
         // MFLOP / (GFLOP/s) is ms
@@ -474,7 +616,7 @@ pub fn print(r: &RiccatiReport) {
         r.peak_gflops
     );
     println!(
-        "{:<26} {:>5} {:>6} {:>5} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>6}",
+        "{:<34} {:>5} {:>6} {:>5} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>6} {:>8}",
         "variant",
         "nodes",
         "states",
@@ -485,11 +627,12 @@ pub fn print(r: &RiccatiReport) {
         "max µs",
         "MFLOP",
         "floor µs",
-        "×floor"
+        "×floor",
+        "p RMSE×"
     );
     for v in &r.variants {
         println!(
-            "{:<26} {:>5} {:>6} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8.2} {:>9.1} {:>6.2}",
+            "{:<34} {:>5} {:>6} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8.2} {:>9.1} {:>6.2} {:>8}",
             v.name,
             v.nodes,
             v.states,
@@ -500,7 +643,9 @@ pub fn print(r: &RiccatiReport) {
             v.max_us,
             v.mflop,
             v.floor_us,
-            v.over_floor
+            v.over_floor,
+            v.rmse_ratio
+                .map_or("-".to_string(), |r| format!("{:.3}", r.p))
         );
     }
 }

@@ -147,6 +147,14 @@ pub struct EstimatorConfig {
     pub covariance_substeps: u64,
     /// The CPU the covariance thread is pinned to.
     pub covariance_core: u64,
+    /// The covariance's form: "dense" (the full covariance; between refreshes a chain of
+    /// explicit sub-steps) or "sparse" (a reduced error subspace of `covariance_nodes` control
+    /// nodes, the gain prolonged to every node, one implicit Crank–Nicolson step between
+    /// refreshes; needs `gain_delay` ≥ 1).
+    pub covariance: String,
+    /// The control nodes of the "sparse" covariance, the base among them (0: every second
+    /// node, at most 11; at most `rod.nodes`).
+    pub covariance_nodes: u64,
 }
 
 /// Which process holds the driver role (README, "Writing a hardware driver").
@@ -264,6 +272,8 @@ impl Default for Config {
                 gain_every: 2,
                 covariance_substeps: 0,
                 covariance_core: 1,
+                covariance: "dense".into(),
+                covariance_nodes: 0,
             },
             output: OutputConfig {
                 tip_every: 1,
@@ -541,6 +551,32 @@ impl Config {
                 format!(
                     "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
                     self.estimator.gain_every
+                ),
+            ));
+        }
+        if !["dense", "sparse"].contains(&self.estimator.covariance.as_str()) {
+            return Err(ConfigError::new(
+                "estimator.covariance",
+                format!(
+                    "= `{}`; accepted: \"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)",
+                    self.estimator.covariance
+                ),
+            ));
+        }
+        if self.estimator.covariance == "sparse" && self.estimator.gain_delay == 0 {
+            return Err(ConfigError::new(
+                "estimator.covariance",
+                "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with estimator.gain_delay >= 1, or \"dense\"",
+            ));
+        }
+        if self.estimator.covariance_nodes == 1
+            || self.estimator.covariance_nodes > self.rod.nodes as u64
+        {
+            return Err(ConfigError::new(
+                "estimator.covariance_nodes",
+                format!(
+                    "= {}; accepted: 0 (automatic) or 2 to rod.nodes = {}",
+                    self.estimator.covariance_nodes, self.rod.nodes
                 ),
             ));
         }
@@ -885,6 +921,13 @@ mod tests {
             ("control.trajectory=circle", "control.trajectory"),
             ("control.law=pd", "control.law"),
             ("estimator.initial_prior=diag", "estimator.initial_prior"),
+            ("estimator.covariance=banded", "estimator.covariance"),
+            ("estimator.covariance=3", "estimator.covariance"),
+            ("estimator.covariance_nodes=1", "estimator.covariance_nodes"),
+            (
+                "estimator.covariance_nodes=22",
+                "estimator.covariance_nodes",
+            ),
             ("control.law=1", "control.law"),
             ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
             ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),

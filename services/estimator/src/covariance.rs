@@ -188,7 +188,7 @@ impl RightChain<'_> {
 }
 
 /// The strict upper triangle of the square `p` from its strict lower one, in cache blocks.
-fn mirror_lower(p: &mut Mat<f64>) {
+pub(crate) fn mirror_lower(p: &mut Mat<f64>) {
     with_avx512(|| mirror_lower_body(p))
 }
 
@@ -219,14 +219,14 @@ fn mirror_lower_body(p: &mut Mat<f64>) {
 /// with flushing and up to 1.6 ms without at 21 nodes. Values below 2.2e-308 carry nothing
 /// for a covariance; the result is deterministic either way (the same mode on every thread
 /// and in every run mode).
-struct FlushSubnormals {
+pub(crate) struct FlushSubnormals {
     #[cfg(target_arch = "x86_64")]
     saved: u32,
 }
 
 impl FlushSubnormals {
     #[allow(deprecated)] // _mm_getcsr/_mm_setcsr: the stable way to reach MXCSR
-    fn new() -> FlushSubnormals {
+    pub(crate) fn new() -> FlushSubnormals {
         #[cfg(target_arch = "x86_64")]
         {
             // SAFETY: reading and writing MXCSR only changes this thread's float modes; FTZ
@@ -290,6 +290,10 @@ pub struct Covariance {
 pub struct Gain {
     pub w: Mat<f64>,
     pub l: Mat<f64>,
+    /// A reduced-subspace gain ([`crate::subspace`]): the innovation is first compressed to
+    /// the least-squares fit of the control positions, ν_z[3b + k] = Σ_a T[b, a] ν[3a + k];
+    /// W then has the fine rows and the compressed columns.
+    restrict: Option<Mat<f64>>,
     z: Mat<f64>,
     dx: Mat<f64>,
 }
@@ -300,6 +304,20 @@ impl Gain {
         Gain {
             w: Mat::zeros(n, m3),
             l: Mat::zeros(m3, m3),
+            restrict: None,
+            z: Mat::zeros(m3, 1),
+            dx: Mat::zeros(n, 1),
+        }
+    }
+
+    /// The gain of a reduced subspace: `restrict` (M_c × M) maps the fine position
+    /// innovations of the M free nodes onto the M_c control nodes.
+    pub fn compressed(free_nodes: usize, restrict: Mat<f64>) -> Gain {
+        let (n, m3) = (12 * free_nodes, 3 * restrict.nrows());
+        Gain {
+            w: Mat::zeros(n, m3),
+            l: Mat::zeros(m3, m3),
+            restrict: Some(restrict),
             z: Mat::zeros(m3, 1),
             dx: Mat::zeros(n, 1),
         }
@@ -307,8 +325,26 @@ impl Gain {
 
     /// δx = W L⁻ᵀ L⁻¹ ν for the position innovations `innovation[3a + k]` = y − p̂.
     pub fn correction(&mut self, innovation: &[f64]) -> &[f64] {
-        for (j, v) in innovation.iter().enumerate() {
-            self.z[(j, 0)] = *v;
+        match &self.restrict {
+            None => {
+                for (j, v) in innovation.iter().enumerate() {
+                    self.z[(j, 0)] = *v;
+                }
+            }
+            Some(t) => {
+                for b in 0..t.nrows() {
+                    let mut acc = [0.0; 3];
+                    for a in 0..t.ncols() {
+                        let w = t[(b, a)];
+                        for (k, s) in acc.iter_mut().enumerate() {
+                            *s += w * innovation[3 * a + k];
+                        }
+                    }
+                    for (k, s) in acc.iter().enumerate() {
+                        self.z[(3 * b + k, 0)] = *s;
+                    }
+                }
+            }
         }
         // z = S⁻¹ ν: L u = ν, Lᵀ z = u
         solve_lower_triangular_in_place(self.l.as_ref(), self.z.as_mut(), Par::Seq);

@@ -4,6 +4,7 @@
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
 use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::form::{CovarianceForm, CovarianceKind};
 use crate::linearization::{linearize, Linearization};
 use crate::riccati::Riccati;
 use rodloop_shared::config::{Config, ConfigError};
@@ -94,6 +95,8 @@ pub struct FilterSettings {
     pub covariance_steps: CovarianceSteps,
     /// The core the covariance thread is pinned to (d ≥ 1).
     pub covariance_core: Option<usize>,
+    /// The covariance's form: dense, or the reduced subspace (on the covariance thread only).
+    pub covariance: CovarianceKind,
 }
 
 pub struct Ekf {
@@ -134,22 +137,33 @@ impl Ekf {
             false => Covariance::new(n - 1, settings.initial_std),
         };
         let cov = prior();
-        let riccati = match settings.gain_delay {
-            0 => None,
-            d => Some(Riccati::start(
-                prior(),
-                model.clone(),
-                settings,
-                (h, substeps),
-                d,
-            )),
-        };
+        let mut gain = Gain::new(n - 1);
+        let riccati =
+            match (settings.gain_delay, settings.covariance) {
+                (0, CovarianceKind::Dense) => None,
+                (0, _) => return Err(ConfigError::new(
+                    "estimator.covariance",
+                    "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with \
+                     estimator.gain_delay ≥ 1, or \"dense\"",
+                )),
+                (d, kind) => {
+                    let form = CovarianceForm::new(kind, prior());
+                    gain = form.new_gain();
+                    Some(Riccati::start(
+                        form,
+                        model.clone(),
+                        settings,
+                        (h, substeps),
+                        d,
+                    ))
+                }
+            };
         Ok(Ekf {
             lin: Linearization::new(n),
             cov,
             tick: 0,
             riccati,
-            gain: Gain::new(n - 1),
+            gain,
             gain_of: None,
             innovation: vec![0.0; 3 * (n - 1)],
             x: initial,

@@ -2,6 +2,8 @@
 //! velocities (and strains) of every node from noisy positions alone (paper section IV).
 pub mod covariance;
 pub mod ekf;
+pub mod form;
 pub mod linearization;
 pub mod riccati;
 pub mod role;
+pub mod subspace;

@@ -11,8 +11,9 @@
 //! The cycle for refresh r + k can start as soon as x̂_r exists, k ticks before its gain is
 //! used (k + d − 1 with delay d).
 
-use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::covariance::{CovarianceError, Gain};
 use crate::ekf::FilterSettings;
+use crate::form::CovarianceForm;
 use crate::linearization::{linearize, Linearization};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -75,7 +76,7 @@ pub struct Riccati {
 impl Riccati {
     /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first.
     pub fn start(
-        mut cov: Covariance,
+        mut cov: CovarianceForm,
         model: RodModel,
         settings: FilterSettings,
         (h, substeps): (f64, u32),
@@ -94,7 +95,7 @@ impl Riccati {
             points: (0..points)
                 .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
                 .collect(),
-            gains: (0..capacity).map(|_| Gain::new(n - 1)).collect(),
+            gains: (0..capacity).map(|_| cov.new_gain()).collect(),
             made: 0,
             failed: None,
             stop: false,
@@ -102,7 +103,7 @@ impl Riccati {
         };
         let r = settings.measurement_variance;
         match cov.factor(r) {
-            Ok(_) => {
+            Ok(()) => {
                 cov.swap_gain(&mut slots.gains[0]);
                 slots.made = 1;
                 cov.downdate();
@@ -153,8 +154,8 @@ impl Riccati {
                     let began = std::time::Instant::now();
                     let refresh = j + every;
                     linearize(&model, &point.0, &point.1, &mut lin);
-                    cov.predict(&lin, h, substeps * every as u32, settings.process_noise);
-                    let made = cov.factor(r).map(drop);
+                    cov.predict(&lin, (h, substeps), every as u32, settings.process_noise);
+                    let made = cov.factor(r);
                     if made.is_ok() {
                         let mut s = lock_slots();
                         let at = ((refresh / every) % capacity as u64) as usize;

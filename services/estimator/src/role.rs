@@ -30,6 +30,11 @@ pub fn settings(config: &Config) -> FilterSettings {
             s => CovarianceSteps::Exactly(s as u32),
         },
         covariance_core: Some(e.covariance_core as usize),
+        covariance: crate::form::CovarianceKind::from_config(
+            &e.covariance,
+            e.covariance_nodes,
+            config.rod.nodes,
+        ),
     }
 }
 

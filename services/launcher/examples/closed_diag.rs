@@ -48,6 +48,7 @@ fn main() {
         gain_every: 1,
         covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,
         covariance_core: None,
+        covariance: rodloop_estimator::form::CovarianceKind::Dense,
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
         return;

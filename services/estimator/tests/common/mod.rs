@@ -45,5 +45,6 @@ pub fn filter(gain_delay: usize, gain_every: usize, steps: CovarianceSteps) -> F
         gain_every,
         covariance_steps: steps,
         covariance_core: None,
+        covariance: rodloop_estimator::form::CovarianceKind::Dense,
     }
 }

@@ -11,13 +11,22 @@ use std::path::Path;
 pub struct Digests {
     hashers: [blake3::Hasher; 4],
     blocks: [u64; 4],
+    /// Encodings not yet fed to their hasher. BLAKE3 hashes a stream the same however it is
+    /// cut, but a block of 0.5–3 kB fed on its own goes through the one-block-at-a-time
+    /// compression (≈ 20 % of a plant-only run's time, measured); fed 64 kB at a time, 16
+    /// chunks are compressed at once (AVX-512). The digest is the same bytes' either way.
+    pending: [Vec<u8>; 4],
 }
+
+/// The bytes a topic's encodings are gathered to before they are hashed.
+const DIGEST_BATCH: usize = 64 * 1024;
 
 impl Default for Digests {
     fn default() -> Self {
         Digests {
             hashers: std::array::from_fn(|_| blake3::Hasher::new()),
             blocks: [0; 4],
+            pending: std::array::from_fn(|_| Vec::with_capacity(DIGEST_BATCH + 16 * 1024)),
         }
     }
 }
@@ -25,7 +34,12 @@ impl Default for Digests {
 impl Digests {
     /// Folds one block's encoding into its topic's digest.
     pub fn absorb(&mut self, topic: usize, encoded: &[u8]) {
-        self.hashers[topic].update(encoded);
+        let pending = &mut self.pending[topic];
+        pending.extend_from_slice(encoded);
+        if pending.len() >= DIGEST_BATCH {
+            self.hashers[topic].update(pending);
+            pending.clear();
+        }
         self.blocks[topic] += 1;
     }
 
@@ -34,7 +48,9 @@ impl Digests {
         let mut all = blake3::Hasher::new();
         let mut per = serde_json::Map::new();
         for (k, name) in TOPICS.iter().enumerate() {
-            let d = self.hashers[k].finalize();
+            let mut h = self.hashers[k].clone();
+            h.update(&self.pending[k]);
+            let d = h.finalize();
             all.update(d.as_bytes());
             per.insert(
                 name.to_string(),

@@ -1,0 +1,102 @@
+//! Which covariance the filter carries (`estimator.covariance`): the dense structured one
+//! ([`Covariance`], exact every tick or refreshed every k ticks by one explicit chain) or the
+//! reduced error subspace with its implicit step ([`Subspace`]). The covariance thread
+//! ([`crate::riccati`]) runs either through this one interface.
+
+use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::linearization::Linearization;
+use crate::subspace::Subspace;
+
+/// The configured form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CovarianceKind {
+    /// The full covariance, the k ticks between refreshes in explicit sub-steps.
+    Dense,
+    /// The reduced error subspace of this many control nodes (the base among them), one
+    /// Crank–Nicolson step over the k ticks between refreshes.
+    Subspace { control_nodes: usize },
+}
+
+impl CovarianceKind {
+    /// `estimator.covariance` and `estimator.covariance_nodes` (0: [`auto_control_nodes`]).
+    pub fn from_config(name: &str, control_nodes: u64, nodes: usize) -> CovarianceKind {
+        match name {
+            "sparse" => CovarianceKind::Subspace {
+                control_nodes: match control_nodes {
+                    0 => auto_control_nodes(nodes),
+                    c => (c as usize).min(nodes),
+                },
+            },
+            _ => CovarianceKind::Dense,
+        }
+    }
+}
+
+/// The control nodes `estimator.covariance_nodes = 0` picks for a rod of `nodes` nodes: every
+/// second node up to 21 control nodes, so the reduced state (12 per free control node) stays
+/// at most the 21-node filter's — its cost per refresh is that of dense n_z³ algebra.
+pub fn auto_control_nodes(nodes: usize) -> usize {
+    (nodes.div_ceil(2)).clamp(2.min(nodes), 11)
+}
+
+pub enum CovarianceForm {
+    Dense(Covariance),
+    Subspace(Subspace),
+}
+
+impl CovarianceForm {
+    /// The form of `kind` starting from the fine P₀ of `prior`.
+    pub fn new(kind: CovarianceKind, prior: Covariance) -> CovarianceForm {
+        match kind {
+            CovarianceKind::Dense => CovarianceForm::Dense(prior),
+            CovarianceKind::Subspace { control_nodes } => {
+                let m = prior.states() / 12;
+                CovarianceForm::Subspace(Subspace::new(m, control_nodes, &prior.p))
+            }
+        }
+    }
+
+    /// A gain buffer of this form's shape.
+    pub fn new_gain(&self) -> Gain {
+        match self {
+            CovarianceForm::Dense(c) => Gain::new(c.states() / 12),
+            CovarianceForm::Subspace(s) => s.new_gain(),
+        }
+    }
+
+    /// P⁻ over `ticks` ticks of `substeps` sub-steps of length h each, from the
+    /// linearization `lin` (frozen over them); `q` the white acceleration noise densities.
+    pub fn predict(
+        &mut self,
+        lin: &Linearization,
+        (h, substeps): (f64, u32),
+        ticks: u32,
+        q: (f64, f64),
+    ) {
+        match self {
+            CovarianceForm::Dense(c) => c.predict(lin, h, substeps * ticks, q),
+            CovarianceForm::Subspace(s) => s.predict(lin, h * (substeps * ticks) as f64, q),
+        }
+    }
+
+    pub fn factor(&mut self, r: f64) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => c.factor(r).map(drop),
+            CovarianceForm::Subspace(s) => s.factor(r),
+        }
+    }
+
+    pub fn swap_gain(&mut self, other: &mut Gain) {
+        match self {
+            CovarianceForm::Dense(c) => c.swap_gain(other),
+            CovarianceForm::Subspace(s) => s.swap_gain(other),
+        }
+    }
+
+    pub fn downdate(&mut self) {
+        match self {
+            CovarianceForm::Dense(c) => c.downdate(),
+            CovarianceForm::Subspace(s) => s.downdate(),
+        }
+    }
+}

@@ -1,0 +1,495 @@
+//! The reduced error subspace (DESIGN.md, "The sparse covariance"): the estimate is propagated
+//! and corrected at the full resolution of the rod, but its *error* is modelled as the linear
+//! (hat) interpolation of the errors at a coarser set of control nodes, δx ≈ Φ δz, and only
+//! the covariance P_z of δz is carried. Between gain refreshes the covariance takes one
+//! Crank–Nicolson step of the frozen linearization over the k ticks instead of a chain of
+//! explicit sub-steps (which the stability limit 2/ω_max keeps short); the gain is prolonged
+//! by the same interpolation, K = Φ K_z.
+//!
+//! - Φ = φ ⊗ I: fine free node a's error (δp, δη, δv, δω) is Σ_b φ_ab δz_b, with φ the hat
+//!   weights of the two control nodes around it (the clamped base has no state, so its weight
+//!   is dropped). With as many control nodes as nodes, φ = I and this is the full covariance
+//!   with the implicit step alone.
+//! - Galerkin projection with the lumped nodal weights W (the plant's mass and inertia are
+//!   ρA·w_a and ρJ·w_a): (φᵀWφ ⊗ I) ż = (φᵀW ⊗ I) A (φ ⊗ I) z, written M_z ż = B_z z. The
+//!   least-squares restriction Φ⁺ = (φᵀWφ)⁻¹φᵀW ⊗ I is the same projection (Φ⁺Φ = I).
+//! - Crank–Nicolson over τ = k·dt (the trapezoidal rule, A-stable; Padé (1,1) of exp(τA)):
+//!   (M_z − τ/2 B_z) z⁺ = (M_z + τ/2 B_z) z, so F_z = (M_z − τ/2 B_z)⁻¹ (M_z + τ/2 B_z) and
+//!   P_z⁻ = F_z P_z F_zᵀ + Q_z τ.
+//! - Q_z: the projected white acceleration noise Φ⁺ Q Φ⁺ᵀ, scaled so that the trace of its
+//!   prolongation Φ Q_z Φᵀ equals the trace of Q (the projection drops the noise orthogonal
+//!   to the subspace, which the fine mean still suffers; the probe of ARCHITECTURE.md found the
+//!   trace-matched noise, ≈ ×2 at ratio 2, the most accurate and the best calibrated).
+//! - The update is exact in the compressed space: with R = σ²I and fine positions
+//!   y = (φ ⊗ I₃) p_z + noise, the likelihood depends on y only through the least-squares fit
+//!   ν_z = (φᵀφ)⁻¹φᵀ ν of the control positions, whose noise is R_z = σ² (φᵀφ)⁻¹ ⊗ I₃
+//!   (expand |ν − Φ_p δp_z|²/σ²): so S = P_z[p, p] + R_z is 3M_c × 3M_c, not 3M × 3M.
+
+use crate::covariance::{CovarianceError, FlushSubnormals, Gain};
+use crate::linearization::Linearization;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt::factor::{
+    cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
+};
+use faer::linalg::lu::partial_pivoting::factor::{
+    lu_in_place, lu_in_place_scratch, PartialPivLuParams,
+};
+use faer::linalg::lu::partial_pivoting::solve::{solve_in_place, solve_in_place_scratch};
+use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
+use faer::linalg::solvers::DenseSolveCore;
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::{Accum, Mat, Par, Spec};
+use rodloop_shared::so3::hat;
+
+/// The hat weights of fine free node a: up to two (control free node b, φ_ab).
+type Weights = [(usize, f64); 2];
+
+/// The control nodes' fine indices: i_c = round(c·M/M_c), c = 0 … M_c (node 0 the base, M_c
+/// the tip), strictly increasing for M_c ≤ M.
+fn control_indices(m: usize, mc: usize) -> Vec<usize> {
+    (0..=mc)
+        .map(|c| ((c * m) as f64 / mc as f64).round() as usize)
+        .collect()
+}
+
+/// φ: for each fine free node a (node a + 1) the linear interpolation between the control
+/// nodes around it; a weight on the base (control node 0) is dropped (its error is zero).
+fn hat_weights(m: usize, mc: usize) -> Vec<Weights> {
+    let at = control_indices(m, mc);
+    (0..m)
+        .map(|a| {
+            let i = a + 1;
+            // the first control node at or beyond i
+            let c = (1..=mc).find(|&c| at[c] >= i).unwrap_or(mc);
+            let (lo, hi) = (at[c - 1], at[c]);
+            let t = (i - lo) as f64 / (hi - lo) as f64;
+            let upper = (c - 1, t);
+            let lower = match c {
+                1 => (0, 0.0), // the base: no state, weight 0
+                _ => (c - 2, 1.0 - t),
+            };
+            [upper, lower]
+        })
+        .collect()
+}
+
+/// Reduced state index of control free node b's configuration entry k (δp 0–2, δη 3–5).
+fn qz(b: usize, k: usize) -> usize {
+    6 * b + k
+}
+
+/// Reduced state index of control free node b's velocity entry k (δv 0–2, δω 3–5).
+fn vz(mc: usize, b: usize, k: usize) -> usize {
+    6 * mc + 6 * b + k
+}
+
+/// The reduced-subspace covariance with its implicit step (module docs).
+pub struct Subspace {
+    /// Fine free nodes M, control free nodes M_c; n_z = 12 M_c.
+    m: usize,
+    mc: usize,
+    phi: Vec<Weights>,
+    /// Lumped nodal weights W_a (1 inside, ½ at the tip: the plant's mass and inertia ratios).
+    weights: Vec<f64>,
+    /// (φᵀWφ), M_c × M_c: the reduced mass (tridiagonal).
+    mass: Mat<f64>,
+    /// σ⁻² R_z = (φᵀφ)⁻¹ (the compressed measurement's noise shape).
+    r_shape: Mat<f64>,
+    /// The trace-matched projected white-noise shape, M_c × M_c.
+    q_shape: Mat<f64>,
+    /// P_z.
+    pub p: Mat<f64>,
+    /// M_z ∓ τ/2 B_z; `rhs` becomes F_z.
+    lhs: Mat<f64>,
+    rhs: Mat<f64>,
+    /// B_z (assembled per refresh).
+    b: Mat<f64>,
+    tmp: Mat<f64>,
+    perm: Vec<usize>,
+    perm_inv: Vec<usize>,
+    gain: Gain,
+    /// The downdate's own copy of W_z = P_z⁻[:, p] and L (see `Covariance::factor`).
+    wt: Mat<f64>,
+    lt: Mat<f64>,
+    scratch: MemBuffer,
+}
+
+impl Subspace {
+    /// A subspace of `control_nodes` nodes (the base among them) for a rod of M = `free_nodes`
+    /// free nodes, its P_z the trace-matched projection of the fine `p0` (n × n).
+    pub fn new(free_nodes: usize, control_nodes: usize, p0: &Mat<f64>) -> Subspace {
+        let m = free_nodes;
+        let mc = control_nodes.saturating_sub(1).clamp(1, m);
+        let nz = 12 * mc;
+        let phi = hat_weights(m, mc);
+        let mut weights = vec![1.0; m];
+        weights[m - 1] = 0.5;
+        // φ as a dense M × M_c matrix for the one-off set-up products
+        let phi_d = Mat::<f64>::from_fn(m, mc, |a, b| {
+            phi[a].iter().filter(|(c, _)| *c == b).map(|(_, w)| w).sum()
+        });
+        let wphi = Mat::<f64>::from_fn(m, mc, |a, b| weights[a] * phi_d[(a, b)]);
+        let mass = phi_d.transpose() * &wphi;
+        let gram = phi_d.transpose() * &phi_d;
+        let inverse = |x: &Mat<f64>| x.partial_piv_lu().inverse();
+        let (mass_inv, r_shape) = (inverse(&mass), inverse(&gram));
+        // the restriction Φ⁺ = (φᵀWφ)⁻¹φᵀW, M_c × M
+        let restrict_w = &mass_inv * wphi.transpose();
+        // projected white noise (φᵀWφ)⁻¹φᵀW²φ(φᵀWφ)⁻¹, scaled so tr(φ Q_z φᵀ) = tr(I_M) = M
+        let q0 = &restrict_w * restrict_w.transpose();
+        let prolonged = &phi_d * &q0 * phi_d.transpose();
+        let trace = (0..m).map(|a| prolonged[(a, a)]).sum::<f64>();
+        let q_shape = q0 * (m as f64 / trace);
+        // P_z = Φ⁺ P₀ Φ⁺ᵀ, each of the four kinds (p, η, v, ω) scaled to its fine trace
+        let (n, nzs) = (12 * m, nz);
+        let big_r = Mat::<f64>::from_fn(nzs, n, |zi, xi| {
+            let (half_z, half_x) = (zi / (6 * mc), xi / (6 * m));
+            let (b, kz) = ((zi % (6 * mc)) / 6, zi % 6);
+            let (a, kx) = ((xi % (6 * m)) / 6, xi % 6);
+            if half_z == half_x && kz == kx {
+                restrict_w[(b, a)]
+            } else {
+                0.0
+            }
+        });
+        let mut p = &big_r * p0 * big_r.transpose();
+        let big_phi = Mat::<f64>::from_fn(n, nzs, |xi, zi| {
+            let (half_z, half_x) = (zi / (6 * mc), xi / (6 * m));
+            let (b, kz) = ((zi % (6 * mc)) / 6, zi % 6);
+            let (a, kx) = ((xi % (6 * m)) / 6, xi % 6);
+            if half_z == half_x && kz == kx {
+                phi_d[(a, b)]
+            } else {
+                0.0
+            }
+        });
+        let back = &big_phi * &p * big_phi.transpose();
+        let kind = |i: usize, blocks: usize| 2 * (i / (6 * blocks)) + (i % 6) / 3;
+        let mut scale = [1.0f64; 4];
+        for (kd, s) in scale.iter_mut().enumerate() {
+            let fine: f64 = (0..n)
+                .filter(|&i| kind(i, m) == kd)
+                .map(|i| p0[(i, i)])
+                .sum();
+            let coarse: f64 = (0..n)
+                .filter(|&i| kind(i, m) == kd)
+                .map(|i| back[(i, i)])
+                .sum();
+            if coarse > 0.0 && fine > 0.0 {
+                *s = (fine / coarse).sqrt();
+            }
+        }
+        for j in 0..nzs {
+            for i in 0..nzs {
+                p[(i, j)] *= scale[kind(i, mc)] * scale[kind(j, mc)];
+            }
+        }
+        let m3 = 3 * mc;
+        let req = StackReq::any_of(&[
+            cholesky_in_place_scratch::<f64>(m3, Par::Seq, Spec::<LltParams, f64>::default()),
+            lu_in_place_scratch::<usize, f64>(
+                nz,
+                nz,
+                Par::Seq,
+                Spec::<PartialPivLuParams, f64>::default(),
+            ),
+            solve_in_place_scratch::<usize, f64>(nz, nz, Par::Seq),
+        ]);
+        // the correction's restriction: ν_z = (φᵀφ)⁻¹φᵀ ν, M_c × M
+        let restrict = &r_shape * phi_d.transpose();
+        Subspace {
+            m,
+            mc,
+            phi,
+            weights,
+            mass,
+            r_shape,
+            q_shape,
+            p,
+            lhs: Mat::zeros(nz, nz),
+            rhs: Mat::zeros(nz, nz),
+            b: Mat::zeros(nz, nz),
+            tmp: Mat::zeros(nz, nz),
+            perm: vec![0; nz],
+            perm_inv: vec![0; nz],
+            gain: Gain::compressed(m, restrict),
+            wt: Mat::zeros(nz, m3),
+            lt: Mat::zeros(m3, m3),
+            scratch: MemBuffer::new(req),
+        }
+    }
+
+    /// A gain buffer of this form's shape (fine W rows, compressed measurements).
+    pub fn new_gain(&self) -> Gain {
+        self.gain.clone()
+    }
+
+    /// Reduced error states n_z = 12 M_c.
+    pub fn states(&self) -> usize {
+        12 * self.mc
+    }
+
+    /// Control free nodes M_c.
+    pub fn control_free_nodes(&self) -> usize {
+        self.mc
+    }
+
+    /// B_z = (φᵀW ⊗ I) A (φ ⊗ I) of the linearization (module docs), A's rows per fine node:
+    /// δṗ = δv, δη̇ = −ω^δη + δω, (δv̇, δω̇) = Σ coupling·(δp, δη)_nbr + (0, G δω).
+    fn assemble(&mut self, lin: &Linearization) {
+        self.b.fill(0.0);
+        let (m, mc) = (self.m, self.mc);
+        for a in 0..m {
+            let wa = self.weights[a];
+            let minus_w_hat = -hat(&lin.omega[a]);
+            let gyro = &lin.gyro[a];
+            for &(bi, fb) in &self.phi[a] {
+                if fb == 0.0 {
+                    continue;
+                }
+                for &(di, fd) in &self.phi[a] {
+                    if fd == 0.0 {
+                        continue;
+                    }
+                    let w = fb * wa * fd;
+                    for r in 0..3 {
+                        let (qr, vr) = (qz(bi, r), vz(mc, bi, r));
+                        self.b[(qr, vz(mc, di, r))] += w;
+                        self.b[(qr + 3, vz(mc, di, r + 3))] += w;
+                        for c in 0..3 {
+                            self.b[(qr + 3, qz(di, 3 + c))] += w * minus_w_hat[(r, c)];
+                            self.b[(vr + 3, vz(mc, di, 3 + c))] += w * gyro[(r, c)];
+                        }
+                    }
+                }
+                for jj in 0..3 {
+                    let Some(j) = (a + jj).checked_sub(1).filter(|&j| j < m) else {
+                        continue;
+                    };
+                    let block = &lin.coupling[a][jj];
+                    for &(di, fd) in &self.phi[j] {
+                        if fd == 0.0 {
+                            continue;
+                        }
+                        let w = fb * wa * fd;
+                        for r in 0..6 {
+                            let row = vz(mc, bi, r);
+                            for c in 0..6 {
+                                self.b[(row, qz(di, c))] += w * block[(r, c)];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// P_z⁻ = F_z P_z F_zᵀ + Q_z τ over τ (the k ticks between refreshes), F_z the
+    /// Crank–Nicolson step of the linearization `lin` (module docs); `q` = (q_v, q_ω).
+    pub fn predict(&mut self, lin: &Linearization, tau: f64, q: (f64, f64)) {
+        let _ftz = FlushSubnormals::new();
+        self.assemble(lin);
+        let (mc, nz) = (self.mc, self.states());
+        let c = 0.5 * tau;
+        // M_z ∓ c B_z, M_z = (φᵀWφ) ⊗ I₁₂
+        for j in 0..nz {
+            for i in 0..nz {
+                let bij = c * self.b[(i, j)];
+                self.lhs[(i, j)] = -bij;
+                self.rhs[(i, j)] = bij;
+            }
+        }
+        for b in 0..mc {
+            for d in 0..mc {
+                let mbd = self.mass[(b, d)];
+                if mbd == 0.0 {
+                    continue;
+                }
+                for k in 0..6 {
+                    for (i, j) in [(qz(b, k), qz(d, k)), (vz(mc, b, k), vz(mc, d, k))] {
+                        self.lhs[(i, j)] += mbd;
+                        self.rhs[(i, j)] += mbd;
+                    }
+                }
+            }
+        }
+        let mut stack = MemStack::new(&mut self.scratch);
+        let (_, perm) = lu_in_place(
+            self.lhs.as_mut(),
+            &mut self.perm,
+            &mut self.perm_inv,
+            Par::Seq,
+            &mut stack,
+            Default::default(),
+        );
+        solve_in_place(
+            self.lhs.as_ref(),
+            self.lhs.as_ref(),
+            perm,
+            self.rhs.as_mut(),
+            Par::Seq,
+            &mut stack,
+        );
+        // rhs = F_z; P_z ← F_z P_z F_zᵀ (the lower triangle, then mirrored)
+        matmul(
+            self.tmp.as_mut(),
+            Accum::Replace,
+            self.rhs.as_ref(),
+            self.p.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        triangular::matmul(
+            self.p.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Replace,
+            self.tmp.as_ref(),
+            BlockStructure::Rectangular,
+            self.rhs.as_ref().transpose(),
+            BlockStructure::Rectangular,
+            1.0,
+            Par::Seq,
+        );
+        for b in 0..mc {
+            for d in 0..=b {
+                let s = self.q_shape[(b, d)] * tau;
+                for k in 0..3 {
+                    let (vb, vd) = (vz(mc, b, k), vz(mc, d, k));
+                    self.p[(vb, vd)] += q.0 * s;
+                    self.p[(vb + 3, vd + 3)] += q.1 * s;
+                }
+            }
+        }
+        crate::covariance::mirror_lower(&mut self.p);
+    }
+
+    /// The gain factors of P_z⁻: W_z = P_z⁻[:, p], L Lᵀ = P_z⁻[p, p] + σ²(φᵀφ)⁻¹ ⊗ I₃, and
+    /// the gain's fine W = Φ W_z.
+    pub fn factor(&mut self, r: f64) -> Result<(), CovarianceError> {
+        let _ftz = FlushSubnormals::new();
+        let (m, mc) = (self.m, self.mc);
+        let m3 = 3 * mc;
+        for j in 0..m3 {
+            let pj = qz(j / 3, j % 3);
+            self.wt
+                .as_mut()
+                .col_mut(j)
+                .copy_from(self.p.as_ref().col(pj));
+        }
+        for j in 0..m3 {
+            for i in 0..m3 {
+                self.lt[(i, j)] = self.wt[(qz(i / 3, i % 3), j)];
+            }
+        }
+        for b in 0..mc {
+            for d in 0..mc {
+                let s = r * self.r_shape[(b, d)];
+                for k in 0..3 {
+                    self.lt[(3 * b + k, 3 * d + k)] += s;
+                }
+            }
+        }
+        let stack = MemStack::new(&mut self.scratch);
+        cholesky_in_place(
+            self.lt.as_mut(),
+            LltRegularization::default(),
+            Par::Seq,
+            stack,
+            Default::default(),
+        )
+        .map_err(|e| match e {
+            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+                CovarianceError::NotPositiveDefinite { pivot: index }
+            }
+        })?;
+        let g = &mut self.gain;
+        g.l.copy_from(&self.lt);
+        // fine W = Φ W_z: row (a, kind k) = Σ_b φ_ab W_z row (b, k)
+        for j in 0..m3 {
+            let src = self.wt.col(j);
+            let mut dst = g.w.as_mut().col_mut(j);
+            for a in 0..m {
+                for k in 0..6 {
+                    let (mut q, mut v) = (0.0, 0.0);
+                    for &(b, f) in &self.phi[a] {
+                        q += f * src[6 * b + k];
+                        v += f * src[6 * mc + 6 * b + k];
+                    }
+                    dst[6 * a + k] = q;
+                    dst[6 * m + 6 * a + k] = v;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// See `Covariance::swap_gain`.
+    pub fn swap_gain(&mut self, other: &mut Gain) {
+        std::mem::swap(&mut self.gain, other);
+    }
+
+    /// P_z ← P_z − (W_z L⁻ᵀ)(W_z L⁻ᵀ)ᵀ with the factors of the last [`Subspace::factor`].
+    pub fn downdate(&mut self) {
+        let _ftz = FlushSubnormals::new();
+        solve_lower_triangular_in_place(
+            self.lt.as_ref(),
+            self.wt.as_mut().transpose_mut(),
+            Par::Seq,
+        );
+        triangular::matmul(
+            self.p.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            self.wt.as_ref(),
+            BlockStructure::Rectangular,
+            self.wt.as_ref().transpose(),
+            BlockStructure::Rectangular,
+            -1.0,
+            Par::Seq,
+        );
+        crate::covariance::mirror_lower(&mut self.p);
+    }
+
+    /// FLOPs of one refresh cycle (by the structure above; a multiply-add is 2): B_z assembly,
+    /// the LU of M_z − τ/2 B_z (⅔n³) and its solve for n right sides (2n³), F_z P_z (2n³), the
+    /// lower triangle of (F_z P_z) F_zᵀ (n³), the Cholesky of S (m³/3), W_z L⁻ᵀ (n m²), the
+    /// downdate's lower triangle (n² m), the prolongation Φ W_z (8 · n_fine · m).
+    pub fn refresh_flops(free_nodes: usize, control_nodes: usize) -> f64 {
+        let mc = control_nodes.saturating_sub(1).clamp(1, free_nodes) as f64;
+        let (n, m3, fine) = (12.0 * mc, 3.0 * mc, 12.0 * free_nodes as f64);
+        let assemble = free_nodes as f64 * 4.0 * (2.0 * 36.0 + 3.0 * 2.0 * 36.0 * 2.0);
+        assemble
+            + (2.0 / 3.0 + 2.0 + 2.0 + 1.0) * n * n * n
+            + m3 * m3 * m3 / 3.0
+            + n * m3 * m3
+            + n * n * m3
+            + 8.0 * fine * m3
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_hat_weights_interpolate_and_keep_the_control_nodes() {
+        for (m, mc) in [(20usize, 10usize), (20, 7), (80, 10), (5, 5)] {
+            let phi = hat_weights(m, mc);
+            let at = control_indices(m, mc);
+            // a linear function of the node index is reproduced exactly (the base at 0)
+            for (a, w) in phi.iter().enumerate() {
+                let value: f64 = w.iter().map(|(b, f)| f * at[b + 1] as f64).sum();
+                assert!(
+                    (value - (a + 1) as f64).abs() < 1e-12,
+                    "m {m} mc {mc} a {a}"
+                );
+            }
+            // a control node's own fine node is that control node alone
+            for c in 1..=mc {
+                let w = &phi[at[c] - 1];
+                assert!(w.contains(&(c - 1, 1.0)), "m {m} mc {mc} c {c}: {w:?}");
+            }
+        }
+    }
+}
