@@ -288,8 +288,8 @@ fn sparse(nodes: usize, steps: usize, every: usize, control_nodes: usize) -> Res
         let began = Instant::now();
         linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
         form.predict(&sc.lin, (h, sc.fewest), every as u32, (1e-4, 1e-4));
-        form.factor(sc.r()).map_err(cov_err)?;
-        form.downdate();
+        form.factor_interval(sc.r(), every).map_err(cov_err)?;
+        form.downdate_interval(sc.r(), every).map_err(cov_err)?;
         let took = began.elapsed();
         for _ in 1..every {
             sc.advance();
@@ -302,7 +302,7 @@ fn sparse(nodes: usize, steps: usize, every: usize, control_nodes: usize) -> Res
         nodes,
         1,
         hist,
-        Subspace::refresh_flops(nodes - 1, control_nodes) / every as f64,
+        Subspace::refresh_flops(nodes - 1, control_nodes, every) / every as f64,
         allocations(allocs, cycles * every),
     );
     let mut filter = accuracy::exact_settings(sc.r());
@@ -443,7 +443,7 @@ fn pipelined(
             format!("multirate-k{every}"),
         ),
         CovarianceKind::Subspace { control_nodes } => (
-            Subspace::refresh_flops(m, control_nodes) / every as f64,
+            Subspace::refresh_flops(m, control_nodes, every) / every as f64,
             format!("sparse-c{control_nodes}-k{every}"),
         ),
     };

@@ -1,12 +1,14 @@
 //! The sparse covariance (the reduced error subspace with its implicit step) against the exact
 //! every-tick filter with the same Q > 0, the same truth and the same measurements
-//! (`rodloop_bench::accuracy`): its position RMSE within 5 % of the exact filter's at 21 nodes
-//! (issue 15's target). Not a timing test: the cost is `bench riccati`'s to measure.
+//! (`rodloop_bench::accuracy`): the default form's position RMSE within 5 % of the exact
+//! filter's at 21 nodes (issue 15's target). Not a timing test: the cost is `bench riccati`'s
+//! to measure. `RODLOOP_SPARSE=C:K,...` adds other control-node counts and intervals to print.
 use rodloop_bench::accuracy::{self, Span};
-use rodloop_estimator::ekf::CovarianceSteps;
-use rodloop_estimator::form::CovarianceKind;
+use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
+use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
+use rodloop_shared::config::Config;
 
-fn sparse(control_nodes: usize, every: usize) -> rodloop_estimator::ekf::FilterSettings {
+fn sparse(control_nodes: usize, every: usize) -> FilterSettings {
     let mut s = accuracy::exact_settings(0.02);
     s.gain_delay = 1;
     s.gain_every = every;
@@ -16,29 +18,42 @@ fn sparse(control_nodes: usize, every: usize) -> rodloop_estimator::ekf::FilterS
 }
 
 #[test]
-fn the_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_21_nodes() {
+fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_21_nodes() {
+    let config = Config::default();
+    assert_eq!(config.estimator.covariance, "sparse", "the default form");
+    let every = config.estimator.gain_every as usize;
+    let nodes = config.rod.nodes;
+    let span = Span::seconds(0.5, config.sim.dt);
+    let exact = accuracy::run(nodes, accuracy::exact_settings(0.02), span, 11).expect("exact");
+    let c = auto_control_nodes(nodes);
+    let got = accuracy::run(nodes, sparse(c, every), span, 11).expect("sparse");
+    let ratio = got.ratio(&exact);
+    eprintln!("exact {exact:?}\nsparse C {c} k {every}: {got:?}\nratio {ratio:?}");
+    assert!(
+        ratio.p <= 1.05,
+        "position RMSE {:.4} × the exact filter's",
+        ratio.p
+    );
+    // and it is a different filter, not the exact one by accident
+    assert!(got != exact);
+    let extra = std::env::var("RODLOOP_SPARSE").unwrap_or_default();
+    for item in extra.split(',').filter(|s| !s.is_empty()) {
+        let Some((c, k)) = item.split_once(':') else {
+            continue;
+        };
+        let (Ok(c), Ok(k)) = (c.parse(), k.parse()) else {
+            continue;
+        };
+        let got = accuracy::run(nodes, sparse(c, k), span, 11).expect("sparse");
+        eprintln!("C {c} k {k}: ratio {:?}", got.ratio(&exact));
+    }
+}
+
+#[test]
+fn every_second_node_is_not_enough_at_21_nodes() {
+    // the yardstick can fail: the subspace of 11 control nodes loses > 5 % (measured ≈ +27 %)
     let span = Span::seconds(0.5, 2e-4);
-    let tq: f64 = std::env::var("RODLOOP_TQ")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1.0);
-    let q = accuracy::PROCESS_NOISE;
-    let tq = (q.0 * tq, q.1 * tq);
-    let exact = accuracy::run_with_truth_noise(21, accuracy::exact_settings(0.02), span, 11, tq)
-        .expect("exact");
-    let env = std::env::var("RODLOOP_SPARSE").unwrap_or_default();
-    let mut cases = vec![(11usize, 5usize)];
-    for item in env.split(',').filter(|s| !s.is_empty()) {
-        let (c, k) = item.split_once(':').expect("C:K");
-        cases.push((c.parse().expect("C"), k.parse().expect("K")));
-    }
-    for (c, k) in cases {
-        let mut st = sparse(c, k);
-        if c == 0 {
-            st.covariance = CovarianceKind::Dense;
-        }
-        let got = accuracy::run_with_truth_noise(21, st, span, 11, tq).expect("sparse");
-        let ratio = got.ratio(&exact);
-        eprintln!("C {c} k {k}: exact {exact:?}\n  sparse {got:?}\n  ratio {ratio:?}");
-    }
+    let exact = accuracy::run(21, accuracy::exact_settings(0.02), span, 11).expect("exact");
+    let got = accuracy::run(21, sparse(11, 10), span, 11).expect("sparse");
+    assert!(got.ratio(&exact).p > 1.05, "{:?}", got.ratio(&exact));
 }

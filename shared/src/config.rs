@@ -152,8 +152,8 @@ pub struct EstimatorConfig {
     /// nodes, the gain prolonged to every node, one implicit Crank–Nicolson step between
     /// refreshes; needs `gain_delay` ≥ 1).
     pub covariance: String,
-    /// The control nodes of the "sparse" covariance, the base among them (0: every second
-    /// node, at most 11; at most `rod.nodes`).
+    /// The control nodes of the "sparse" covariance, the base among them (0: 70 % of the
+    /// nodes, at most 16; at most `rod.nodes`).
     pub covariance_nodes: u64,
 }
 
@@ -267,12 +267,13 @@ impl Default for Config {
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
                 gain_delay: 1,
-                // the fastest form within 1 % of the exact filter's RMSE (bench riccati, and
-                // tests/gain_delay.rs): a gain every 2 ticks, a one-sub-step covariance
-                gain_every: 2,
+                // the fastest form within 5 % of the exact every-tick filter's position RMSE
+                // with the same Q > 0 (bench/tests/sparse_accuracy.rs, bench riccati): the
+                // sparse covariance (15 of 21 nodes), a gain every 10 ticks
+                gain_every: 10,
                 covariance_substeps: 0,
                 covariance_core: 1,
-                covariance: "dense".into(),
+                covariance: "sparse".into(),
                 covariance_nodes: 0,
             },
             output: OutputConfig {

@@ -150,6 +150,23 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             vec!["--set".into(), "estimator.gain_every=0".into()],
             "estimator.gain_every",
         ),
+        (
+            vec!["--set".into(), "estimator.covariance=banded".into()],
+            "estimator.covariance",
+        ),
+        (
+            vec![
+                "--set".into(),
+                "estimator.covariance=sparse".into(),
+                "--set".into(),
+                "estimator.gain_delay=0".into(),
+            ],
+            "estimator.covariance",
+        ),
+        (
+            vec!["--set".into(), "estimator.covariance_nodes=1".into()],
+            "estimator.covariance_nodes",
+        ),
         (vec!["--set".into(), "rod.nodes=4.5".into()], "rod.nodes"),
         // more nodes than a block holds (blocks::CAPACITY = 161)
         (vec!["--set".into(), "rod.nodes=162".into()], "rod.nodes"),

@@ -32,11 +32,15 @@ impl CovarianceKind {
     }
 }
 
-/// The control nodes `estimator.covariance_nodes = 0` picks for a rod of `nodes` nodes: every
-/// second node up to 21 control nodes, so the reduced state (12 per free control node) stays
-/// at most the 21-node filter's — its cost per refresh is that of dense n_z³ algebra.
+/// The control nodes `estimator.covariance_nodes = 0` picks for a rod of `nodes` nodes: 70 % of
+/// the free nodes (the base added), at most 16. Measured (`bench/tests/sparse_accuracy.rs`, 21
+/// nodes, Q > 0, gain every 10 ticks): 15 control nodes are within 2 % of the exact filter's
+/// position RMSE, 13 lose 6 %, 11 (every second node) 27 %. The cap keeps the reduced dense
+/// algebra (≈ 5.7 n_z³ a refresh, n_z = 12(C − 1)) within core 1 at 41 and 81 nodes, where it
+/// costs accuracy (DESIGN.md).
 pub fn auto_control_nodes(nodes: usize) -> usize {
-    (nodes.div_ceil(2)).clamp(2.min(nodes), 11)
+    let free = nodes.saturating_sub(1);
+    ((0.7 * free as f64).round() as usize + 1).clamp(2.min(nodes), 16.min(nodes))
 }
 
 pub enum CovarianceForm {
@@ -83,6 +87,27 @@ impl CovarianceForm {
         match self {
             CovarianceForm::Dense(c) => c.factor(r).map(drop),
             CovarianceForm::Subspace(s) => s.factor(r),
+        }
+    }
+
+    /// The gain of the k = `every` ticks after a refresh (the sparse form accounts for the k
+    /// measurements it is applied to: [`Subspace::factor_interval`]; the dense multi-rate form
+    /// is left as it was, one update per refresh).
+    pub fn factor_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => c.factor(r).map(drop),
+            CovarianceForm::Subspace(s) => s.factor_interval(r, every),
+        }
+    }
+
+    /// The covariance after the interval's measurements ([`Subspace::downdate_interval`]).
+    pub fn downdate_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => {
+                c.downdate();
+                Ok(())
+            }
+            CovarianceForm::Subspace(s) => s.downdate_interval(r, every),
         }
     }
 

@@ -102,11 +102,14 @@ impl Riccati {
             steps: rodloop_telemetry::hgrm::latency_histogram().ok(),
         };
         let r = settings.measurement_variance;
-        match cov.factor(r) {
+        let first = every as usize;
+        match cov.factor_interval(r, first) {
             Ok(()) => {
                 cov.swap_gain(&mut slots.gains[0]);
                 slots.made = 1;
-                cov.downdate();
+                if let Err(e) = cov.downdate_interval(r, first) {
+                    slots.failed = Some((every, e));
+                }
             }
             Err(e) => slots.failed = Some((0, e)),
         }
@@ -155,7 +158,7 @@ impl Riccati {
                     let refresh = j + every;
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, (h, substeps), every as u32, settings.process_noise);
-                    let made = cov.factor(r);
+                    let made = cov.factor_interval(r, every as usize);
                     if made.is_ok() {
                         let mut s = lock_slots();
                         let at = ((refresh / every) % capacity as u64) as usize;
@@ -170,7 +173,12 @@ impl Riccati {
                         return;
                     }
                     ready.notify_all();
-                    cov.downdate();
+                    if let Err(e) = cov.downdate_interval(r, every as usize) {
+                        let mut s = lock_slots();
+                        s.failed = Some((refresh + every, e));
+                        ready.notify_all();
+                        return;
+                    }
                     let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
                     if let Some(h) = lock_slots().steps.as_mut() {
                         h.saturating_record(took);

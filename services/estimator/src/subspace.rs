@@ -106,6 +106,8 @@ pub struct Subspace {
     /// B_z (assembled per refresh).
     b: Mat<f64>,
     tmp: Mat<f64>,
+    /// P_z⁻ kept while the interval's gain is made.
+    saved: Mat<f64>,
     perm: Vec<usize>,
     perm_inv: Vec<usize>,
     gain: Gain,
@@ -211,6 +213,7 @@ impl Subspace {
             rhs: Mat::zeros(nz, nz),
             b: Mat::zeros(nz, nz),
             tmp: Mat::zeros(nz, nz),
+            saved: Mat::zeros(nz, nz),
             perm: vec![0; nz],
             perm_inv: vec![0; nz],
             gain: Gain::compressed(m, restrict),
@@ -424,6 +427,35 @@ impl Subspace {
         Ok(())
     }
 
+    /// The gain for the k ticks between refreshes, from P_z⁻: each of those ticks corrects the
+    /// estimate with it, so the covariance must see k measurements, not one. k updates with the
+    /// same H and R on a frozen P⁻ are one update with R/k (information adds: P⁻¹ + k HᵀR⁻¹H);
+    /// the gain handed over is the one of the interval's middle tick, from P⁻ after ⌊k/2⌋ of
+    /// them: K = P_mid Hᵀ(H P_mid Hᵀ + R)⁻¹. P_z is left at P_z⁻ (see
+    /// [`Subspace::downdate_interval`]).
+    pub fn factor_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        let before = every / 2;
+        if before == 0 {
+            return self.factor(r);
+        }
+        self.saved.copy_from(&self.p);
+        self.factor(r / before as f64)?;
+        self.downdate();
+        let made = self.factor(r);
+        self.p.copy_from(&self.saved);
+        made
+    }
+
+    /// P_z after the k measurements of the interval: one update with R/k (see
+    /// [`Subspace::factor_interval`]; the gain buffers are reused, the gain was handed over).
+    pub fn downdate_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        if every > 1 {
+            self.factor(r / every as f64)?;
+        }
+        self.downdate();
+        Ok(())
+    }
+
     /// See `Covariance::swap_gain`.
     pub fn swap_gain(&mut self, other: &mut Gain) {
         std::mem::swap(&mut self.gain, other);
@@ -455,16 +487,17 @@ impl Subspace {
     /// the LU of M_z − τ/2 B_z (⅔n³) and its solve for n right sides (2n³), F_z P_z (2n³), the
     /// lower triangle of (F_z P_z) F_zᵀ (n³), the Cholesky of S (m³/3), W_z L⁻ᵀ (n m²), the
     /// downdate's lower triangle (n² m), the prolongation Φ W_z (8 · n_fine · m).
-    pub fn refresh_flops(free_nodes: usize, control_nodes: usize) -> f64 {
+    /// With k = `every` > 1 the interval's gain takes three factorizations and two downdates
+    /// ([`Subspace::factor_interval`], [`Subspace::downdate_interval`]).
+    pub fn refresh_flops(free_nodes: usize, control_nodes: usize, every: usize) -> f64 {
         let mc = control_nodes.saturating_sub(1).clamp(1, free_nodes) as f64;
         let (n, m3, fine) = (12.0 * mc, 3.0 * mc, 12.0 * free_nodes as f64);
         let assemble = free_nodes as f64 * 4.0 * (2.0 * 36.0 + 3.0 * 2.0 * 36.0 * 2.0);
+        let (factors, downdates) = if every > 1 { (3.0, 2.0) } else { (1.0, 1.0) };
         assemble
             + (2.0 / 3.0 + 2.0 + 2.0 + 1.0) * n * n * n
-            + m3 * m3 * m3 / 3.0
-            + n * m3 * m3
-            + n * n * m3
-            + 8.0 * fine * m3
+            + factors * (m3 * m3 * m3 / 3.0 + 8.0 * fine * m3)
+            + downdates * (n * m3 * m3 + n * n * m3)
     }
 }
 
