@@ -205,6 +205,14 @@ pub struct EstimatorConfig {
     pub covariance_substeps: u64,
     /// The CPU the covariance thread is pinned to.
     pub covariance_core: u64,
+    /// The covariance's form: "dense" (the full covariance; between refreshes a chain of
+    /// explicit sub-steps) or "sparse" (a reduced error subspace of `covariance_nodes` control
+    /// nodes, the gain prolonged to every node, one implicit Crank–Nicolson step between
+    /// refreshes; needs `gain_delay` ≥ 1).
+    pub covariance: String,
+    /// The control nodes of the "sparse" covariance, the base among them (0: 70 % of the
+    /// nodes, at most 16; at most `rod.nodes`).
+    pub covariance_nodes: u64,
 }
 
 /// Which process holds the driver role (README, "Writing a hardware driver").
@@ -327,11 +335,14 @@ impl Default for Config {
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
                 gain_delay: 1,
-                // the fastest form within 1 % of the exact filter's RMSE (bench riccati, and
-                // tests/gain_delay.rs): a gain every 2 ticks, a one-sub-step covariance
-                gain_every: 2,
+                // the fastest form within 5 % of the exact every-tick filter's position RMSE
+                // with the same Q > 0 (bench/tests/sparse_accuracy.rs, bench riccati): the
+                // sparse covariance (15 of 21 nodes), a gain every 10 ticks
+                gain_every: 10,
                 covariance_substeps: 0,
                 covariance_core: 1,
+                covariance: "sparse".into(),
+                covariance_nodes: 0,
             },
             rod,
             output: OutputConfig {
@@ -600,6 +611,32 @@ impl Config {
                 format!(
                     "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
                     self.estimator.gain_every
+                ),
+            ));
+        }
+        if !["dense", "sparse"].contains(&self.estimator.covariance.as_str()) {
+            return Err(ConfigError::new(
+                "estimator.covariance",
+                format!(
+                    "= `{}`; accepted: \"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)",
+                    self.estimator.covariance
+                ),
+            ));
+        }
+        if self.estimator.covariance == "sparse" && self.estimator.gain_delay == 0 {
+            return Err(ConfigError::new(
+                "estimator.covariance",
+                "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with estimator.gain_delay >= 1, or \"dense\"",
+            ));
+        }
+        if self.estimator.covariance_nodes == 1
+            || self.estimator.covariance_nodes > self.estimator.nodes as u64
+        {
+            return Err(ConfigError::new(
+                "estimator.covariance_nodes",
+                format!(
+                    "= {}; accepted: 0 (automatic) or 2 to estimator.nodes = {}",
+                    self.estimator.covariance_nodes, self.estimator.nodes
                 ),
             ));
         }
@@ -1130,6 +1167,13 @@ mod tests {
             ("control.trajectory=circle", "control.trajectory"),
             ("control.law=pd", "control.law"),
             ("estimator.initial_prior=diag", "estimator.initial_prior"),
+            ("estimator.covariance=banded", "estimator.covariance"),
+            ("estimator.covariance=3", "estimator.covariance"),
+            ("estimator.covariance_nodes=1", "estimator.covariance_nodes"),
+            (
+                "estimator.covariance_nodes=22",
+                "estimator.covariance_nodes",
+            ),
             ("control.law=1", "control.law"),
             ("sim.initial_curvature=[0,nan,0]", "sim.initial_curvature"),
             ("sim.initial_curvature=[0.2,0]", "sim.initial_curvature"),

@@ -4,6 +4,7 @@
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
 use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::form::{CovarianceForm, CovarianceKind};
 use crate::linearization::{linearize, Linearization};
 use crate::observation::Observation;
 use crate::riccati::Riccati;
@@ -95,6 +96,8 @@ pub struct FilterSettings {
     pub covariance_steps: CovarianceSteps,
     /// The core the covariance thread is pinned to (d ≥ 1).
     pub covariance_core: Option<usize>,
+    /// The covariance's form: dense, or the reduced subspace (on the covariance thread only).
+    pub covariance: CovarianceKind,
 }
 
 /// The sensor the filter reads: its markers and its frames' period and latency.
@@ -188,7 +191,10 @@ impl Ekf {
             settings.gain_every = sensor.frame_every as usize;
         }
         if sensor.latency > 0 {
+            // late frames are applied at capture time on this thread, from the dense
+            // covariance (`update_late`); the subspace form runs on the covariance thread only
             settings.gain_delay = 0;
+            settings.covariance = CovarianceKind::Dense;
         }
         let rod = Simulator::with_state(config, initial.clone())?;
         let model = rod.model().clone();
@@ -212,22 +218,35 @@ impl Ekf {
             cov
         };
         let cov = prior();
-        let riccati = match settings.gain_delay {
-            0 => None,
-            d => Some(Riccati::start(
-                prior(),
-                model.clone(),
-                settings,
-                (h, substeps),
-                d,
-            )),
-        };
+        let mut gain = Gain::with_rows(n - 1, rows);
+        // the frames each refresh's gain is applied to: every tick's, or the one capture's
+        let measured = (settings.gain_every.max(1) as u64 / sensor.frame_every.max(1)).max(1);
+        let riccati =
+            match (settings.gain_delay, settings.covariance) {
+                (0, CovarianceKind::Dense) => None,
+                (0, _) => return Err(ConfigError::new(
+                    "estimator.covariance",
+                    "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with \
+                     estimator.gain_delay ≥ 1, or \"dense\"",
+                )),
+                (d, kind) => {
+                    let form = CovarianceForm::new(kind, prior());
+                    gain = form.new_gain();
+                    Some(Riccati::start(
+                        form,
+                        model.clone(),
+                        settings,
+                        (h, substeps),
+                        (d, measured as usize),
+                    ))
+                }
+            };
         Ok(Ekf {
             lin: Linearization::new(n),
             cov,
             tick: 0,
             riccati,
-            gain: Gain::with_rows(n - 1, rows),
+            gain,
             gain_of: None,
             innovation: vec![0.0; rows],
             predicted: vec![V3::zeros(); rows / 3],

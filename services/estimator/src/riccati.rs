@@ -11,8 +11,9 @@
 //! The cycle for refresh r + k can start as soon as x̂_r exists, k ticks before its gain is
 //! used (k + d − 1 with delay d).
 
-use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::covariance::{CovarianceError, Gain};
 use crate::ekf::FilterSettings;
+use crate::form::CovarianceForm;
 use crate::linearization::{linearize, Linearization};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -74,12 +75,14 @@ pub struct Riccati {
 
 impl Riccati {
     /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first.
+    /// `delay`: the gain delay d; `measured`: the frames each refresh's gain is applied to (k
+    /// with a frame every tick, 1 with a frame per refresh interval).
     pub fn start(
-        mut cov: Covariance,
+        mut cov: CovarianceForm,
         model: RodModel,
         settings: FilterSettings,
         (h, substeps): (f64, u32),
-        delay: usize,
+        (delay, measured): (usize, usize),
     ) -> Riccati {
         let every = settings.gain_every.max(1) as u64;
         let n = model.grid.nodes;
@@ -94,20 +97,21 @@ impl Riccati {
             points: (0..points)
                 .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
                 .collect(),
-            gains: (0..capacity)
-                .map(|_| Gain::with_rows(n - 1, cov.measurement_rows()))
-                .collect(),
+            gains: (0..capacity).map(|_| cov.new_gain()).collect(),
             made: 0,
             failed: None,
             stop: false,
             steps: rodloop_telemetry::hgrm::latency_histogram().ok(),
         };
         let r = settings.measurement_variance;
-        match cov.factor(r) {
-            Ok(_) => {
+        let first = measured;
+        match cov.factor_interval(r, first) {
+            Ok(()) => {
                 cov.swap_gain(&mut slots.gains[0]);
                 slots.made = 1;
-                cov.downdate();
+                if let Err(e) = cov.downdate_interval(r, first) {
+                    slots.failed = Some((every, e));
+                }
             }
             Err(e) => slots.failed = Some((0, e)),
         }
@@ -155,8 +159,8 @@ impl Riccati {
                     let began = std::time::Instant::now();
                     let refresh = j + every;
                     linearize(&model, &point.0, &point.1, &mut lin);
-                    cov.predict(&lin, h, substeps * every as u32, settings.process_noise);
-                    let made = cov.factor(r).map(drop);
+                    cov.predict(&lin, (h, substeps), every as u32, settings.process_noise);
+                    let made = cov.factor_interval(r, measured);
                     if made.is_ok() {
                         let mut s = lock_slots();
                         let at = ((refresh / every) % capacity as u64) as usize;
@@ -171,7 +175,12 @@ impl Riccati {
                         return;
                     }
                     ready.notify_all();
-                    cov.downdate();
+                    if let Err(e) = cov.downdate_interval(r, measured) {
+                        let mut s = lock_slots();
+                        s.failed = Some((refresh + every, e));
+                        ready.notify_all();
+                        return;
+                    }
                     let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
                     if let Some(h) = lock_slots().steps.as_mut() {
                         h.saturating_record(took);

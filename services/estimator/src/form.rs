@@ -1,0 +1,132 @@
+//! Which covariance the filter carries (`estimator.covariance`): the dense structured one
+//! ([`Covariance`], exact every tick or refreshed every k ticks by one explicit chain) or the
+//! reduced error subspace with its implicit step ([`Subspace`]). The covariance thread
+//! ([`crate::riccati`]) runs either through this one interface.
+
+use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::linearization::Linearization;
+use crate::subspace::Subspace;
+
+/// The configured form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CovarianceKind {
+    /// The full covariance, the k ticks between refreshes in explicit sub-steps.
+    Dense,
+    /// The reduced error subspace of this many control nodes (the base among them), one
+    /// Crank–Nicolson step over the k ticks between refreshes.
+    Subspace { control_nodes: usize },
+}
+
+impl CovarianceKind {
+    /// `estimator.covariance` and `estimator.covariance_nodes` (0: [`auto_control_nodes`]).
+    pub fn from_config(name: &str, control_nodes: u64, nodes: usize) -> CovarianceKind {
+        match name {
+            "sparse" => CovarianceKind::Subspace {
+                control_nodes: match control_nodes {
+                    0 => auto_control_nodes(nodes),
+                    c => (c as usize).min(nodes),
+                },
+            },
+            _ => CovarianceKind::Dense,
+        }
+    }
+}
+
+/// The control nodes `estimator.covariance_nodes = 0` picks for a rod of `nodes` nodes: 70 % of
+/// the free nodes (the base added), at most 16. Measured (`bench/tests/sparse_accuracy.rs`, 21
+/// nodes, Q > 0, gain every 10 ticks): 15 control nodes are within 2 % of the exact filter's
+/// position RMSE, 13 lose 6 %, 11 (every second node) 27 %. The cap keeps the reduced dense
+/// algebra (≈ 5.7 n_z³ a refresh, n_z = 12(C − 1)) within core 1 at 41 and 81 nodes, where it
+/// costs accuracy (DESIGN.md).
+pub fn auto_control_nodes(nodes: usize) -> usize {
+    let free = nodes.saturating_sub(1);
+    ((0.7 * free as f64).round() as usize + 1).clamp(2.min(nodes), 16.min(nodes))
+}
+
+pub enum CovarianceForm {
+    Dense(Covariance),
+    Subspace(Subspace),
+}
+
+impl CovarianceForm {
+    /// The form of `kind` starting from the fine P₀ of `prior`.
+    pub fn new(kind: CovarianceKind, prior: Covariance) -> CovarianceForm {
+        match kind {
+            CovarianceKind::Dense => CovarianceForm::Dense(prior),
+            CovarianceKind::Subspace { control_nodes } => {
+                let m = prior.states() / 12;
+                CovarianceForm::Subspace(Subspace::new(
+                    m,
+                    control_nodes,
+                    &prior.p,
+                    prior.observation(),
+                ))
+            }
+        }
+    }
+
+    /// A gain buffer of this form's shape.
+    pub fn new_gain(&self) -> Gain {
+        match self {
+            CovarianceForm::Dense(c) => Gain::with_rows(c.states() / 12, c.measurement_rows()),
+            CovarianceForm::Subspace(s) => s.new_gain(),
+        }
+    }
+
+    /// P⁻ over `ticks` ticks of `substeps` sub-steps of length h each, from the
+    /// linearization `lin` (frozen over them); `q` the white acceleration noise densities.
+    pub fn predict(
+        &mut self,
+        lin: &Linearization,
+        (h, substeps): (f64, u32),
+        ticks: u32,
+        q: (f64, f64),
+    ) {
+        match self {
+            CovarianceForm::Dense(c) => c.predict(lin, h, substeps * ticks, q),
+            CovarianceForm::Subspace(s) => s.predict(lin, h * (substeps * ticks) as f64, q),
+        }
+    }
+
+    pub fn factor(&mut self, r: f64) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => c.factor(r).map(drop),
+            CovarianceForm::Subspace(s) => s.factor(r),
+        }
+    }
+
+    /// The gain of the k = `every` ticks after a refresh (the sparse form accounts for the k
+    /// measurements it is applied to: [`Subspace::factor_interval`]; the dense multi-rate form
+    /// is left as it was, one update per refresh).
+    pub fn factor_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => c.factor(r).map(drop),
+            CovarianceForm::Subspace(s) => s.factor_interval(r, every),
+        }
+    }
+
+    /// The covariance after the interval's measurements ([`Subspace::downdate_interval`]).
+    pub fn downdate_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
+        match self {
+            CovarianceForm::Dense(c) => {
+                c.downdate();
+                Ok(())
+            }
+            CovarianceForm::Subspace(s) => s.downdate_interval(r, every),
+        }
+    }
+
+    pub fn swap_gain(&mut self, other: &mut Gain) {
+        match self {
+            CovarianceForm::Dense(c) => c.swap_gain(other),
+            CovarianceForm::Subspace(s) => s.swap_gain(other),
+        }
+    }
+
+    pub fn downdate(&mut self) {
+        match self {
+            CovarianceForm::Dense(c) => c.downdate(),
+            CovarianceForm::Subspace(s) => s.downdate(),
+        }
+    }
+}
