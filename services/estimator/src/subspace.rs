@@ -590,3 +590,70 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod marker_tests {
+    use super::*;
+    use crate::covariance::Covariance;
+    use rodloop_shared::cosserat::Grid;
+
+    /// With a control node at every node (φ = I) the subspace is the full covariance, and its
+    /// update through H_z must be the dense filter's update with the sensor's H: the same
+    /// correction and the same posterior, for the compressed form (as many markers as nodes,
+    /// between them) and the direct one (fewer markers than nodes).
+    #[test]
+    fn with_every_node_a_control_node_the_marker_update_is_the_dense_one() {
+        let (nodes, length) = (11usize, 0.5);
+        let grid = Grid::new(length, nodes);
+        let m = nodes - 1;
+        // markers between the nodes (compressed: 10 markers, H_z 10 × 10 of full rank), and
+        // 4 markers (direct), one at the tip
+        let between: Vec<f64> = (0..m).map(|i| grid.ds * (i as f64 + 0.3)).collect();
+        let few = vec![0.11, 0.23, 0.37, length];
+        for (markers, compressed) in [(between, true), (few, false)] {
+            let obs = Observation::markers(&grid, &markers);
+            let mut dense = Covariance::shape_prior(m, grid.ds, [0.02, 0.05, 0.1, 0.3]);
+            // correlations between all kinds, so that W and S have every entry: P ← F P Fᵀ with
+            // a fixed, well-conditioned mixing F
+            let n = 12 * m;
+            let f = Mat::<f64>::from_fn(n, n, |i, j| match i == j {
+                true => 1.0,
+                false => 0.05 * (((i * 7 + j * 13) % 17) as f64 / 17.0 - 0.5),
+            });
+            dense.p = &f * &dense.p * f.transpose();
+            dense.observe(obs.clone());
+            let mut sub = Subspace::new(m, nodes, &dense.p, dense.observation());
+            assert_eq!(sub.meas.is_none(), compressed, "{} markers", markers.len());
+            let r = 1e-4;
+            let innovation: Vec<f64> = (0..3 * markers.len())
+                .map(|j| 0.01 * ((j * 31 % 11) as f64 - 5.0))
+                .collect();
+            let mut g_dense = dense.factor(r).expect("positive definite").clone();
+            let expect = g_dense.correction(&innovation).to_vec();
+            sub.factor(r).expect("positive definite");
+            let mut g_sub = sub.new_gain();
+            sub.swap_gain(&mut g_sub);
+            let got = g_sub.correction(&innovation);
+            let scale = expect.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+            for (i, (a, b)) in expect.iter().zip(got).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-9 * scale,
+                    "{} markers, state {i}: dense {a}, subspace {b}",
+                    markers.len()
+                );
+            }
+            dense.downdate();
+            sub.downdate();
+            let scale = (0..n).fold(0.0f64, |a, i| a.max(dense.p[(i, i)]));
+            for j in 0..n {
+                for i in 0..n {
+                    assert!(
+                        (dense.p[(i, j)] - sub.p[(i, j)]).abs() <= 1e-9 * scale,
+                        "{} markers, P[{i}, {j}]",
+                        markers.len()
+                    );
+                }
+            }
+        }
+    }
+}
