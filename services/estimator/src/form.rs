@@ -43,24 +43,25 @@ pub fn auto_control_nodes(nodes: usize) -> usize {
     ((0.7 * free as f64).round() as usize + 1).clamp(2.min(nodes), 16.min(nodes))
 }
 
+/// One form or the other (boxed: both are a few hundred bytes of buffer headers, made once).
 pub enum CovarianceForm {
-    Dense(Covariance),
-    Subspace(Subspace),
+    Dense(Box<Covariance>),
+    Subspace(Box<Subspace>),
 }
 
 impl CovarianceForm {
     /// The form of `kind` starting from the fine P₀ of `prior`.
     pub fn new(kind: CovarianceKind, prior: Covariance) -> CovarianceForm {
         match kind {
-            CovarianceKind::Dense => CovarianceForm::Dense(prior),
+            CovarianceKind::Dense => CovarianceForm::Dense(Box::new(prior)),
             CovarianceKind::Subspace { control_nodes } => {
                 let m = prior.states() / 12;
-                CovarianceForm::Subspace(Subspace::new(
+                CovarianceForm::Subspace(Box::new(Subspace::new(
                     m,
                     control_nodes,
                     &prior.p,
                     prior.observation(),
-                ))
+                )))
             }
         }
     }

@@ -43,7 +43,7 @@ use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::solvers::DenseSolveCore;
 use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
-use faer::reborrow::ReborrowMut;
+use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, Par, Spec};
 use rodloop_shared::so3::hat;
 
@@ -79,14 +79,18 @@ fn hat_weights(m: usize, mc: usize) -> Vec<Weights> {
         .collect()
 }
 
+/// States of one control node in the reduced state: (δp, δη, δv, δω), contiguous, so that the
+/// reduced dynamics are block tridiagonal in these blocks.
+const BLOCK: usize = 12;
+
 /// Reduced state index of control free node b's configuration entry k (δp 0–2, δη 3–5).
 fn qz(b: usize, k: usize) -> usize {
-    6 * b + k
+    BLOCK * b + k
 }
 
 /// Reduced state index of control free node b's velocity entry k (δv 0–2, δω 3–5).
-fn vz(mc: usize, b: usize, k: usize) -> usize {
-    6 * mc + 6 * b + k
+fn vz(b: usize, k: usize) -> usize {
+    BLOCK * b + 6 + k
 }
 
 /// The reduced-subspace covariance with its implicit step (module docs).
@@ -110,9 +114,21 @@ pub struct Subspace {
     q_shape: Mat<f64>,
     /// P_z.
     pub p: Mat<f64>,
-    /// M_z ∓ τ/2 B_z; `rhs` becomes F_z.
+    /// M_z ∓ τ/2 B_z of the dense reference step ([`Subspace::predict_dense`]); `rhs` becomes
+    /// F_z there, and is the block step's second n_z × n_z buffer.
     lhs: Mat<f64>,
     rhs: Mat<f64>,
+    /// The block-tridiagonal step: per control node b the blocks (b, b − 1), (b, b), (b, b + 1)
+    /// of A = M_z − τ/2 B_z and of A⁺ = M_z + τ/2 B_z, the block LU's L_b and D_b⁻¹, and
+    /// 12 × 12 and 12 × n_z work space.
+    a: Vec<[Mat<f64>; 3]>,
+    a_plus: Vec<[Mat<f64>; 3]>,
+    l_blocks: Vec<Mat<f64>>,
+    d_inv: Vec<Mat<f64>>,
+    blk: Mat<f64>,
+    strip: Mat<f64>,
+    blk_perm: Vec<usize>,
+    blk_perm_inv: Vec<usize>,
     /// B_z (assembled per refresh).
     b: Mat<f64>,
     tmp: Mat<f64>,
@@ -188,9 +204,10 @@ impl Subspace {
         let q_shape = q0 * (m as f64 / trace);
         // P_z = Φ⁺ P₀ Φ⁺ᵀ, each of the four kinds (p, η, v, ω) scaled to its fine trace
         let (n, nzs) = (12 * m, nz);
+        // fine index xi: (config | velocity) half, node a, entry kx; reduced zi: node b, half, kz
         let big_r = Mat::<f64>::from_fn(nzs, n, |zi, xi| {
-            let (half_z, half_x) = (zi / (6 * mc), xi / (6 * m));
-            let (b, kz) = ((zi % (6 * mc)) / 6, zi % 6);
+            let (half_z, half_x) = ((zi % BLOCK) / 6, xi / (6 * m));
+            let (b, kz) = (zi / BLOCK, zi % 6);
             let (a, kx) = ((xi % (6 * m)) / 6, xi % 6);
             if half_z == half_x && kz == kx {
                 restrict_w[(b, a)]
@@ -200,8 +217,8 @@ impl Subspace {
         });
         let mut p = &big_r * p0 * big_r.transpose();
         let big_phi = Mat::<f64>::from_fn(n, nzs, |xi, zi| {
-            let (half_z, half_x) = (zi / (6 * mc), xi / (6 * m));
-            let (b, kz) = ((zi % (6 * mc)) / 6, zi % 6);
+            let (half_z, half_x) = ((zi % BLOCK) / 6, xi / (6 * m));
+            let (b, kz) = (zi / BLOCK, zi % 6);
             let (a, kx) = ((xi % (6 * m)) / 6, xi % 6);
             if half_z == half_x && kz == kx {
                 phi_d[(a, b)]
@@ -210,15 +227,14 @@ impl Subspace {
             }
         });
         let back = &big_phi * &p * big_phi.transpose();
-        let kind = |i: usize, blocks: usize| 2 * (i / (6 * blocks)) + (i % 6) / 3;
+        // p, η, v, ω: 0–3, of a fine and of a reduced index
+        let kind = |i: usize| 2 * (i / (6 * m)) + (i % 6) / 3;
+        let kind_z = |i: usize| 2 * ((i % BLOCK) / 6) + (i % 6) / 3;
         let mut scale = [1.0f64; 4];
         for (kd, s) in scale.iter_mut().enumerate() {
-            let fine: f64 = (0..n)
-                .filter(|&i| kind(i, m) == kd)
-                .map(|i| p0[(i, i)])
-                .sum();
+            let fine: f64 = (0..n).filter(|&i| kind(i) == kd).map(|i| p0[(i, i)]).sum();
             let coarse: f64 = (0..n)
-                .filter(|&i| kind(i, m) == kd)
+                .filter(|&i| kind(i) == kd)
                 .map(|i| back[(i, i)])
                 .sum();
             if coarse > 0.0 && fine > 0.0 {
@@ -227,7 +243,7 @@ impl Subspace {
         }
         for j in 0..nzs {
             for i in 0..nzs {
-                p[(i, j)] *= scale[kind(i, mc)] * scale[kind(j, mc)];
+                p[(i, j)] *= scale[kind_z(i)] * scale[kind_z(j)];
             }
         }
         let m3 = 3 * rows;
@@ -254,6 +270,18 @@ impl Subspace {
             p,
             lhs: Mat::zeros(nz, nz),
             rhs: Mat::zeros(nz, nz),
+            a: (0..mc)
+                .map(|_| [(); 3].map(|_| Mat::zeros(BLOCK, BLOCK)))
+                .collect(),
+            a_plus: (0..mc)
+                .map(|_| [(); 3].map(|_| Mat::zeros(BLOCK, BLOCK)))
+                .collect(),
+            l_blocks: (0..mc).map(|_| Mat::zeros(BLOCK, BLOCK)).collect(),
+            d_inv: (0..mc).map(|_| Mat::zeros(BLOCK, BLOCK)).collect(),
+            blk: Mat::zeros(BLOCK, BLOCK),
+            strip: Mat::zeros(BLOCK, nz),
+            blk_perm: vec![0; BLOCK],
+            blk_perm_inv: vec![0; BLOCK],
             b: Mat::zeros(nz, nz),
             tmp: Mat::zeros(nz, nz),
             saved: Mat::zeros(nz, nz),
@@ -288,7 +316,7 @@ impl Subspace {
     /// δṗ = δv, δη̇ = −ω^δη + δω, (δv̇, δω̇) = Σ coupling·(δp, δη)_nbr + (0, G δω).
     fn assemble(&mut self, lin: &Linearization) {
         self.b.fill(0.0);
-        let (m, mc) = (self.m, self.mc);
+        let m = self.m;
         for a in 0..m {
             let wa = self.weights[a];
             let minus_w_hat = -hat(&lin.omega[a]);
@@ -303,12 +331,12 @@ impl Subspace {
                     }
                     let w = fb * wa * fd;
                     for r in 0..3 {
-                        let (qr, vr) = (qz(bi, r), vz(mc, bi, r));
-                        self.b[(qr, vz(mc, di, r))] += w;
-                        self.b[(qr + 3, vz(mc, di, r + 3))] += w;
+                        let (qr, vr) = (qz(bi, r), vz(bi, r));
+                        self.b[(qr, vz(di, r))] += w;
+                        self.b[(qr + 3, vz(di, r + 3))] += w;
                         for c in 0..3 {
                             self.b[(qr + 3, qz(di, 3 + c))] += w * minus_w_hat[(r, c)];
-                            self.b[(vr + 3, vz(mc, di, 3 + c))] += w * gyro[(r, c)];
+                            self.b[(vr + 3, vz(di, 3 + c))] += w * gyro[(r, c)];
                         }
                     }
                 }
@@ -323,7 +351,7 @@ impl Subspace {
                         }
                         let w = fb * wa * fd;
                         for r in 0..6 {
-                            let row = vz(mc, bi, r);
+                            let row = vz(bi, r);
                             for c in 0..6 {
                                 self.b[(row, qz(di, c))] += w * block[(r, c)];
                             }
@@ -334,9 +362,212 @@ impl Subspace {
         }
     }
 
-    /// P_z⁻ = F_z P_z F_zᵀ + Q_z τ over τ (the k ticks between refreshes), F_z the
-    /// Crank–Nicolson step of the linearization `lin` (module docs); `q` = (q_v, q_ω).
+    /// P_z⁻ = F_z P_z F_zᵀ + Q_z τ over τ (the k ticks between refreshes), F_z = A⁻¹A⁺ the
+    /// Crank–Nicolson step of the linearization `lin` (module docs), A = M_z − τ/2 B_z,
+    /// A⁺ = M_z + τ/2 B_z; `q` = (q_v, q_ω).
+    ///
+    /// A and A⁺ are block tridiagonal in the control nodes' 12-state blocks (the hat weights of a
+    /// fine node touch two neighbouring control nodes, and the rod couples only neighbouring fine
+    /// nodes, which lie in the same or the neighbouring span), so F_z is never formed:
+    /// P_z⁻ = A⁻¹ (A⁺ P_z A⁺ᵀ) A⁻ᵀ, two block products and two block-tridiagonal solves (block
+    /// LU without pivoting between blocks — Golub & Van Loan, *Matrix Computations*, §4.5.1 —
+    /// with partial pivoting inside each 12 × 12 diagonal block), ≈ 12 · 12² · n_z · 2 · M_c·… ≈
+    /// 40 · 12² · n_z · M_c FLOPs against the dense 5.7 n_z³ (`tests`: the same P_z⁻ as
+    /// [`Subspace::predict_dense`]).
     pub fn predict(&mut self, lin: &Linearization, tau: f64, q: (f64, f64)) {
+        let _ftz = FlushSubnormals::new();
+        self.assemble(lin);
+        let (mc, nz) = (self.mc, self.states());
+        let c = 0.5 * tau;
+        // the blocks of A and A⁺ (slot 0: (b, b − 1), 1: (b, b), 2: (b, b + 1))
+        for b in 0..mc {
+            for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
+                if d >= mc {
+                    self.a[b][slot].fill(0.0);
+                    self.a_plus[b][slot].fill(0.0);
+                    continue;
+                }
+                let mbd = self.mass[(b, d)];
+                for j in 0..BLOCK {
+                    for i in 0..BLOCK {
+                        let cb = c * self.b[(BLOCK * b + i, BLOCK * d + j)];
+                        let m = if i == j { mbd } else { 0.0 };
+                        self.a[b][slot][(i, j)] = m - cb;
+                        self.a_plus[b][slot][(i, j)] = m + cb;
+                    }
+                }
+            }
+        }
+        // tmp = A⁺ P_z (block rows), then p = tmp A⁺ᵀ (block columns)
+        for b in 0..mc {
+            let mut row = self.tmp.as_mut().subrows_mut(BLOCK * b, BLOCK);
+            row.fill(0.0);
+            for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
+                if d < mc {
+                    matmul(
+                        row.rb_mut(),
+                        Accum::Add,
+                        self.a_plus[b][slot].as_ref(),
+                        self.p.as_ref().subrows(BLOCK * d, BLOCK),
+                        1.0,
+                        Par::Seq,
+                    );
+                }
+            }
+        }
+        for b in 0..mc {
+            let mut col = self.p.as_mut().subcols_mut(BLOCK * b, BLOCK);
+            col.fill(0.0);
+            for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
+                if d < mc {
+                    matmul(
+                        col.rb_mut(),
+                        Accum::Add,
+                        self.tmp.as_ref().subcols(BLOCK * d, BLOCK),
+                        self.a_plus[b][slot].as_ref().transpose(),
+                        1.0,
+                        Par::Seq,
+                    );
+                }
+            }
+        }
+        self.factor_blocks();
+        // p ← A⁻¹ p; p ← (A⁻¹ pᵀ)ᵀ
+        Self::solve_blocks(
+            &self.a,
+            &self.l_blocks,
+            &self.d_inv,
+            &mut self.strip,
+            self.p.as_mut(),
+        );
+        self.rhs.as_mut().copy_from(self.p.as_ref().transpose());
+        Self::solve_blocks(
+            &self.a,
+            &self.l_blocks,
+            &self.d_inv,
+            &mut self.strip,
+            self.rhs.as_mut(),
+        );
+        self.p.as_mut().copy_from(self.rhs.as_ref().transpose());
+        debug_assert_eq!(self.p.nrows(), nz);
+        self.add_noise(tau, q);
+    }
+
+    /// The block LU of A: D_0 = A_00, L_b = A_{b,b−1} D_{b−1}⁻¹, D_b = A_bb − L_b A_{b−1,b}; the
+    /// D_b inverted (partial pivoting inside the block).
+    fn factor_blocks(&mut self) {
+        let mc = self.mc;
+        for b in 0..mc {
+            self.blk.as_mut().copy_from(self.a[b][1].as_ref());
+            if b > 0 {
+                matmul(
+                    self.l_blocks[b].as_mut(),
+                    Accum::Replace,
+                    self.a[b][0].as_ref(),
+                    self.d_inv[b - 1].as_ref(),
+                    1.0,
+                    Par::Seq,
+                );
+                matmul(
+                    self.blk.as_mut(),
+                    Accum::Add,
+                    self.l_blocks[b].as_ref(),
+                    self.a[b - 1][2].as_ref(),
+                    -1.0,
+                    Par::Seq,
+                );
+            }
+            let stack = MemStack::new(&mut self.scratch);
+            let (_, perm) = lu_in_place(
+                self.blk.as_mut(),
+                &mut self.blk_perm,
+                &mut self.blk_perm_inv,
+                Par::Seq,
+                stack,
+                Default::default(),
+            );
+            let inv = &mut self.d_inv[b];
+            inv.fill(0.0);
+            for i in 0..BLOCK {
+                inv[(i, i)] = 1.0;
+            }
+            solve_in_place(
+                self.blk.as_ref(),
+                self.blk.as_ref(),
+                perm,
+                inv.as_mut(),
+                Par::Seq,
+                stack,
+            );
+        }
+    }
+
+    /// x ← A⁻¹ x for the block LU of [`Subspace::factor_blocks`]: forward, x_b −= L_b x_{b−1};
+    /// back, x_b = D_b⁻¹ (x_b − A_{b,b+1} x_{b+1}).
+    fn solve_blocks(
+        a: &[[Mat<f64>; 3]],
+        l_blocks: &[Mat<f64>],
+        d_inv: &[Mat<f64>],
+        strip: &mut Mat<f64>,
+        mut x: faer::MatMut<'_, f64>,
+    ) {
+        let mc = a.len();
+        for b in 1..mc {
+            let (top, bottom) = x.rb_mut().split_at_row_mut(BLOCK * b);
+            matmul(
+                bottom.subrows_mut(0, BLOCK),
+                Accum::Add,
+                l_blocks[b].as_ref(),
+                top.rb().subrows(BLOCK * (b - 1), BLOCK),
+                -1.0,
+                Par::Seq,
+            );
+        }
+        for b in (0..mc).rev() {
+            let (top, bottom) = x.rb_mut().split_at_row_mut(BLOCK * (b + 1));
+            let mut xb = top.subrows_mut(BLOCK * b, BLOCK);
+            if b + 1 < mc {
+                matmul(
+                    xb.rb_mut(),
+                    Accum::Add,
+                    a[b][2].as_ref(),
+                    bottom.rb().subrows(0, BLOCK),
+                    -1.0,
+                    Par::Seq,
+                );
+            }
+            strip.as_mut().copy_from(xb.rb());
+            matmul(
+                xb.rb_mut(),
+                Accum::Replace,
+                d_inv[b].as_ref(),
+                strip.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+        }
+    }
+
+    /// P_z += Q_z τ on the velocity blocks (the lower triangle), then mirrored.
+    fn add_noise(&mut self, tau: f64, q: (f64, f64)) {
+        let mc = self.mc;
+        for b in 0..mc {
+            for d in 0..=b {
+                let s = self.q_shape[(b, d)] * tau;
+                for k in 0..3 {
+                    let (vb, vd) = (vz(b, k), vz(d, k));
+                    self.p[(vb, vd)] += q.0 * s;
+                    self.p[(vb + 3, vd + 3)] += q.1 * s;
+                }
+            }
+        }
+        crate::covariance::mirror_lower(&mut self.p);
+    }
+
+    /// [`Subspace::predict`] with dense algebra: the LU of the n_z × n_z A = M_z − τ/2 B_z,
+    /// F_z = A⁻¹A⁺ for n_z right sides, then F_z P_z F_zᵀ (≈ 5.7 n_z³ FLOPs). The reference the
+    /// block-tridiagonal step is tested against.
+    pub fn predict_dense(&mut self, lin: &Linearization, tau: f64, q: (f64, f64)) {
         let _ftz = FlushSubnormals::new();
         self.assemble(lin);
         let (mc, nz) = (self.mc, self.states());
@@ -356,20 +587,20 @@ impl Subspace {
                     continue;
                 }
                 for k in 0..6 {
-                    for (i, j) in [(qz(b, k), qz(d, k)), (vz(mc, b, k), vz(mc, d, k))] {
+                    for (i, j) in [(qz(b, k), qz(d, k)), (vz(b, k), vz(d, k))] {
                         self.lhs[(i, j)] += mbd;
                         self.rhs[(i, j)] += mbd;
                     }
                 }
             }
         }
-        let mut stack = MemStack::new(&mut self.scratch);
+        let stack = MemStack::new(&mut self.scratch);
         let (_, perm) = lu_in_place(
             self.lhs.as_mut(),
             &mut self.perm,
             &mut self.perm_inv,
             Par::Seq,
-            &mut stack,
+            stack,
             Default::default(),
         );
         solve_in_place(
@@ -378,7 +609,7 @@ impl Subspace {
             perm,
             self.rhs.as_mut(),
             Par::Seq,
-            &mut stack,
+            stack,
         );
         // rhs = F_z; P_z ← F_z P_z F_zᵀ (the lower triangle, then mirrored)
         matmul(
@@ -400,17 +631,7 @@ impl Subspace {
             1.0,
             Par::Seq,
         );
-        for b in 0..mc {
-            for d in 0..=b {
-                let s = self.q_shape[(b, d)] * tau;
-                for k in 0..3 {
-                    let (vb, vd) = (vz(mc, b, k), vz(mc, d, k));
-                    self.p[(vb, vd)] += q.0 * s;
-                    self.p[(vb + 3, vd + 3)] += q.1 * s;
-                }
-            }
-        }
-        crate::covariance::mirror_lower(&mut self.p);
+        self.add_noise(tau, q);
     }
 
     /// The gain factors of P_z⁻: W_z = P_z⁻[:, p] Gᵀ, L Lᵀ = G P_z⁻[p, p] Gᵀ + σ² N ⊗ I₃ (G = I,
@@ -480,8 +701,8 @@ impl Subspace {
                 for k in 0..6 {
                     let (mut q, mut v) = (0.0, 0.0);
                     for &(b, f) in &self.phi[a] {
-                        q += f * src[6 * b + k];
-                        v += f * src[6 * mc + 6 * b + k];
+                        q += f * src[qz(b, k)];
+                        v += f * src[vz(b, k)];
                     }
                     dst[6 * a + k] = q;
                     dst[6 * m + 6 * a + k] = v;
@@ -547,19 +768,22 @@ impl Subspace {
         crate::covariance::mirror_lower(&mut self.p);
     }
 
-    /// FLOPs of one refresh cycle (by the structure above; a multiply-add is 2): B_z assembly,
-    /// the LU of M_z − τ/2 B_z (⅔n³) and its solve for n right sides (2n³), F_z P_z (2n³), the
-    /// lower triangle of (F_z P_z) F_zᵀ (n³), the Cholesky of S (m³/3), W_z L⁻ᵀ (n m²), the
-    /// downdate's lower triangle (n² m), the prolongation Φ W_z (8 · n_fine · m).
-    /// With k = `every` > 1 the interval's gain takes three factorizations and two downdates
-    /// ([`Subspace::factor_interval`], [`Subspace::downdate_interval`]).
+    /// FLOPs of one refresh cycle (by the structure above; a multiply-add is 2): B_z assembly;
+    /// the block-tridiagonal step ([`Subspace::predict`]: A⁺P_zA⁺ᵀ and the two solves, each
+    /// ≈ (3M_c − 2) blocks of 2·12²·n_z, and the block LU, ≈ 6.7·12³ per block); the Cholesky of
+    /// S (m³/3, m = 3(M_c)), W_z L⁻ᵀ (n_z m²), the downdate's lower triangle (n_z² m), the
+    /// prolongation Φ W_z (8 · n_fine · m). With k = `every` > 1 the interval's gain takes three
+    /// factorizations and two downdates ([`Subspace::factor_interval`],
+    /// [`Subspace::downdate_interval`]). For the sensor at every free node (compressed, m = 3M_c).
     pub fn refresh_flops(free_nodes: usize, control_nodes: usize, every: usize) -> f64 {
         let mc = control_nodes.saturating_sub(1).clamp(1, free_nodes) as f64;
         let (n, m3, fine) = (12.0 * mc, 3.0 * mc, 12.0 * free_nodes as f64);
         let assemble = free_nodes as f64 * 4.0 * (2.0 * 36.0 + 3.0 * 2.0 * 36.0 * 2.0);
+        let blocks = (3.0 * mc - 2.0).max(1.0);
+        let step = 4.0 * blocks * 2.0 * 144.0 * n + mc * 6.7 * 1728.0;
         let (factors, downdates) = if every > 1 { (3.0, 2.0) } else { (1.0, 1.0) };
         assemble
-            + (2.0 / 3.0 + 2.0 + 2.0 + 1.0) * n * n * n
+            + step
             + factors * (m3 * m3 * m3 / 3.0 + 8.0 * fine * m3)
             + downdates * (n * m3 * m3 + n * n * m3)
     }
@@ -595,7 +819,83 @@ mod tests {
 mod marker_tests {
     use super::*;
     use crate::covariance::Covariance;
-    use rodloop_shared::cosserat::Grid;
+    use crate::linearization::linearize;
+    use rodloop_shared::config::Config;
+    use rodloop_shared::cosserat::{AppliedLoads, Grid, RodModel, RodState, V3};
+
+    /// With φ = I: the dense covariance's index of reduced index `zi` (the dense filter orders
+    /// all configurations before all velocities, the subspace node by node).
+    fn fine(zi: usize, m: usize) -> usize {
+        let (b, half, k) = (zi / BLOCK, (zi % BLOCK) / 6, zi % 6);
+        half * 6 * m + 6 * b + k
+    }
+
+    /// The block-tridiagonal Crank–Nicolson step gives the P_z⁻ of the dense LU of the whole
+    /// n_z × n_z system, on a bent, spinning rod (couplings, gyroscopic and −ω^ terms all
+    /// present), for a subspace of every node and a coarser one, at τ = 1 and 10 ticks.
+    #[test]
+    fn the_block_tridiagonal_step_is_the_dense_one() {
+        let config = Config::default();
+        let mut rod = config.rod.clone();
+        rod.nodes = 21;
+        let model = RodModel::new(&rod);
+        let n = rod.nodes;
+        let mut x = RodState::straight(&model.grid, &V3::zeros(), &nalgebra::Matrix3::identity());
+        for i in 1..n {
+            let s = model.grid.s(i);
+            x.set_position(i, &V3::new(0.01 * s, 0.2 * s * s, 1.01 * s));
+            x.set_rotation(
+                i,
+                &rodloop_shared::so3::exp(&V3::new(-0.3 * s, 0.1 * s, 0.2 * s)),
+            );
+            x.set_angular_velocity(i, &V3::new(0.5, -0.2, 1.0 * s));
+        }
+        let mut lin = Linearization::new(n);
+        linearize(&model, &x, &AppliedLoads::zeros(n), &mut lin);
+        let m = n - 1;
+        let p0 = Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3]).p;
+        for control in [21usize, 15, 8] {
+            for ticks in [1.0, 10.0] {
+                let tau = ticks * config.sim.dt;
+                let mut block = Subspace::new(m, control, &p0, None);
+                // a correlated P_z: mix the projected prior
+                let nz = block.states();
+                let mix = Mat::<f64>::from_fn(nz, nz, |i, j| match i == j {
+                    true => 1.0,
+                    false => 0.05 * (((i * 7 + j * 13) % 17) as f64 / 17.0 - 0.5),
+                });
+                block.p = &mix * &block.p * mix.transpose();
+                let mut dense = Subspace::new(m, control, &p0, None);
+                dense.p = block.p.clone();
+                block.predict(&lin, tau, (1e-3, 1e-2));
+                dense.predict_dense(&lin, tau, (1e-3, 1e-2));
+                let scale = (0..nz).fold(0.0f64, |a, i| a.max(dense.p[(i, i)]));
+                let worst = (0..nz)
+                    .flat_map(|j| (0..nz).map(move |i| (i, j)))
+                    .map(|(i, j)| (block.p[(i, j)] - dense.p[(i, j)]).abs())
+                    .fold(0.0f64, f64::max);
+                assert!(
+                    worst <= 1e-9 * scale,
+                    "{control} control nodes, {ticks} ticks: |block − dense| {worst:e}, scale {scale:e}"
+                );
+                // and the step did something: P_z⁻ is not P_z
+                let moved = (0..nz)
+                    .map(|i| (dense.p[(i, i)] - mix_diag(&mix, &p0, control, m, i)).abs())
+                    .fold(0.0f64, f64::max);
+                assert!(
+                    moved > 1e-6 * scale,
+                    "{control}, {ticks}: the step moved nothing"
+                );
+            }
+        }
+    }
+
+    /// The diagonal of the mixed projected prior (what P_z was before the step).
+    fn mix_diag(mix: &Mat<f64>, p0: &Mat<f64>, control: usize, m: usize, i: usize) -> f64 {
+        let s = Subspace::new(m, control, p0, None);
+        let p = mix * &s.p * mix.transpose();
+        p[(i, i)]
+    }
 
     /// With a control node at every node (φ = I) the subspace is the full covariance, and its
     /// update through H_z must be the dense filter's update with the sensor's H: the same
@@ -647,8 +947,9 @@ mod marker_tests {
             let scale = (0..n).fold(0.0f64, |a, i| a.max(dense.p[(i, i)]));
             for j in 0..n {
                 for i in 0..n {
+                    let (fi, fj) = (fine(i, m), fine(j, m));
                     assert!(
-                        (dense.p[(i, j)] - sub.p[(i, j)]).abs() <= 1e-9 * scale,
+                        (dense.p[(fi, fj)] - sub.p[(i, j)]).abs() <= 1e-9 * scale,
                         "{} markers, P[{i}, {j}]",
                         markers.len()
                     );
