@@ -132,8 +132,6 @@ pub struct Subspace {
     /// B_z (assembled per refresh).
     b: Mat<f64>,
     tmp: Mat<f64>,
-    /// P_z⁻ kept while the interval's gain is made.
-    saved: Mat<f64>,
     perm: Vec<usize>,
     perm_inv: Vec<usize>,
     gain: Gain,
@@ -284,7 +282,6 @@ impl Subspace {
             blk_perm_inv: vec![0; BLOCK],
             b: Mat::zeros(nz, nz),
             tmp: Mat::zeros(nz, nz),
-            saved: Mat::zeros(nz, nz),
             perm: vec![0; nz],
             perm_inv: vec![0; nz],
             gain: match restrict {
@@ -715,20 +712,22 @@ impl Subspace {
     /// The gain for the k ticks between refreshes, from P_z⁻: each of those ticks corrects the
     /// estimate with it, so the covariance must see k measurements, not one. k updates with the
     /// same H and R on a frozen P⁻ are one update with R/k (information adds: P⁻¹ + k HᵀR⁻¹H);
-    /// the gain handed over is the one of the interval's middle tick, from P⁻ after ⌊k/2⌋ of
-    /// them: K = P_mid Hᵀ(H P_mid Hᵀ + R)⁻¹. P_z is left at P_z⁻ (see
+    /// the gain handed over is the one of the interval's middle tick, after j = ⌊k/2⌋ of them:
+    /// K_j = P_{j+1} HᵀR⁻¹ = (P⁻¹ + (j+1) HᵀR⁻¹H)⁻¹ HᵀR⁻¹ = K'/(j + 1), K' the gain of P⁻
+    /// itself with R/(j + 1) — one factorization, no downdate. P_z is left at P_z⁻ (see
     /// [`Subspace::downdate_interval`]).
     pub fn factor_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
-        let before = every / 2;
-        if before == 0 {
-            return self.factor(r);
+        let j = (every / 2) as f64;
+        self.factor(r / (j + 1.0))?;
+        if j > 0.0 {
+            let scale = 1.0 / (j + 1.0);
+            for c in 0..self.gain.w.ncols() {
+                for x in self.gain.w.as_mut().col_mut(c).iter_mut() {
+                    *x *= scale;
+                }
+            }
         }
-        self.saved.copy_from(&self.p);
-        self.factor(r / before as f64)?;
-        self.downdate();
-        let made = self.factor(r);
-        self.p.copy_from(&self.saved);
-        made
+        Ok(())
     }
 
     /// P_z after the k measurements of the interval: one update with R/k (see
@@ -772,8 +771,8 @@ impl Subspace {
     /// the block-tridiagonal step ([`Subspace::predict`]: A⁺P_zA⁺ᵀ and the two solves, each
     /// ≈ (3M_c − 2) blocks of 2·12²·n_z, and the block LU, ≈ 6.7·12³ per block); the Cholesky of
     /// S (m³/3, m = 3(M_c)), W_z L⁻ᵀ (n_z m²), the downdate's lower triangle (n_z² m), the
-    /// prolongation Φ W_z (8 · n_fine · m). With k = `every` > 1 the interval's gain takes three
-    /// factorizations and two downdates ([`Subspace::factor_interval`],
+    /// prolongation Φ W_z (8 · n_fine · m). With k = `every` > 1 the interval takes two
+    /// factorizations and one downdate ([`Subspace::factor_interval`],
     /// [`Subspace::downdate_interval`]). For the sensor at every free node (compressed, m = 3M_c).
     pub fn refresh_flops(free_nodes: usize, control_nodes: usize, every: usize) -> f64 {
         let mc = control_nodes.saturating_sub(1).clamp(1, free_nodes) as f64;
@@ -781,11 +780,11 @@ impl Subspace {
         let assemble = free_nodes as f64 * 4.0 * (2.0 * 36.0 + 3.0 * 2.0 * 36.0 * 2.0);
         let blocks = (3.0 * mc - 2.0).max(1.0);
         let step = 4.0 * blocks * 2.0 * 144.0 * n + mc * 6.7 * 1728.0;
-        let (factors, downdates) = if every > 1 { (3.0, 2.0) } else { (1.0, 1.0) };
+        let factors = if every > 1 { 2.0 } else { 1.0 };
         assemble
             + step
             + factors * (m3 * m3 * m3 / 3.0 + 8.0 * fine * m3)
-            + downdates * (n * m3 * m3 + n * n * m3)
+            + (n * m3 * m3 + n * n * m3)
     }
 }
 
@@ -956,5 +955,52 @@ mod marker_tests {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod timing_probe {
+    use super::*;
+    use crate::covariance::Covariance;
+    use crate::linearization::linearize;
+    use rodloop_shared::config::Config;
+    use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
+
+    #[test]
+    #[ignore]
+    fn probe() {
+        let config = Config::default();
+        let model = RodModel::new(&config.rod);
+        let n = config.rod.nodes;
+        let x = RodState::straight(&model.grid, &V3::zeros(), &nalgebra::Matrix3::identity());
+        let mut lin = Linearization::new(n);
+        let m = n - 1;
+        let p0 = Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3]).p;
+        let mut s = Subspace::new(m, 15, &p0, None);
+        let reps = 200;
+        let t = std::time::Instant::now();
+        for _ in 0..reps { linearize(&model, &x, &AppliedLoads::zeros(n), &mut lin); }
+        eprintln!("linearize {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.assemble(&lin); }
+        eprintln!("assemble {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.predict(&lin, 2e-3, (1e-4, 1e-4)); }
+        eprintln!("predict {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.factor_blocks(); }
+        eprintln!("factor_blocks {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.predict_dense(&lin, 2e-3, (1e-4, 1e-4)); }
+        eprintln!("predict_dense {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.factor_interval(1e-2, 10).unwrap(); s.downdate_interval(1e-2, 10).unwrap(); }
+        eprintln!("factor+downdate interval {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { s.factor(1e-2).unwrap(); }
+        eprintln!("factor {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps { crate::covariance::mirror_lower(&mut s.p); }
+        eprintln!("mirror {:?}", t.elapsed() / reps);
     }
 }
