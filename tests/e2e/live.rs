@@ -105,15 +105,25 @@ fn a_websocket_client_on_localhost_receives_the_scene_while_the_run_goes() {
         assert_eq!(u32::from_le_bytes(data[1..5].try_into().expect("id")), 7);
         let t = u64::from_le_bytes(data[5..13].try_into().expect("time"));
         let update = SceneUpdate::decode(&data[13..]).expect("a SceneUpdate");
-        let arms: Vec<(&str, usize)> = update
+        // the three arms as line strips, and the sensor's 20 markers (at the estimator's free
+        // nodes, a frame every tick) as spheres
+        let shapes: Vec<(&str, usize, usize)> = update
             .entities
             .iter()
-            .map(|e| (e.id.as_str(), e.lines[0].points.len()))
+            .map(|e| {
+                let points = e.lines.first().map_or(0, |l| l.points.len());
+                (e.id.as_str(), points, e.spheres.len())
+            })
             .collect();
         assert_eq!(
-            arms,
-            [("actual", 21), ("desired", 21), ("estimate", 21)],
-            "a scene of three arms"
+            shapes,
+            [
+                ("actual", 21, 0),
+                ("desired", 21, 0),
+                ("estimate", 21, 0),
+                ("markers", 0, 20)
+            ],
+            "a scene of three arms and the markers"
         );
         assert!(
             child.try_wait().expect("a status").is_none(),

@@ -3,8 +3,9 @@
 //! this test makes itself, or the one `.ci/run` made and names in `RODLOOP_PYTHON`) decodes every
 //! message of `/rodloop/scene`, `/rodloop/errors` and `/rodloop/tip` of a short run
 //! (`tests/python/read_view.py`); the decoded arm is the true state of the same tick, bit for
-//! bit, as the Truth block, `tip.csv` and `errors.csv` give it.
-use rodloop_shared::blocks::{boxed, Block, Estimate, Truth};
+//! bit, as the Truth block, `tip.csv` and `errors.csv` give it, and the markers are the last
+//! Measurement that arrived.
+use rodloop_shared::blocks::{boxed, Block, Estimate, Measurement, Truth};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -59,7 +60,9 @@ fn point(v: &serde_json::Value) -> [f64; 3] {
 fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_their_tick() {
     let Some(py) = python() else { return };
     let dir = scratch("pypi");
-    // 0.2 s, a frame every 5 ticks, and every block in the record to check each frame against
+    // 0.2 s, a view frame every 5 ticks, and every block in the record to check each frame
+    // against; a camera at 500 Hz (a frame every 10 ticks), 1 ms (5 ticks) late, so that half
+    // the view frames show a sensor frame taken before the last one and the first shows none
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .args([
             "run",
@@ -67,6 +70,10 @@ fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_t
             "sim.duration=0.2",
             "--set",
             "output.view_hz=1000",
+            "--set",
+            "sensor.rate_hz=500",
+            "--set",
+            "sensor.latency_ms=1",
         ])
         .args(["--set", "output.record_every=1", "--out"])
         .arg(&dir)
@@ -103,6 +110,13 @@ fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_t
     let (dt, n, every) = (2e-4, 21usize, 5u64);
     let truths = recorded(&record, "truth");
     let estimates = recorded(&record, "estimate");
+    let frames_in = recorded(&record, "measurement");
+    assert_eq!(
+        frames_in.len(),
+        100,
+        "1000 ticks, a frame every 10, each 5 ticks late"
+    );
+    let mut frame_in = boxed::<Measurement>();
     let tips = rows(&dir.join("tip.csv"), dt);
     let errors = rows(&dir.join("errors.csv"), dt);
     let (mut truth, mut estimate) = (boxed::<Truth>(), boxed::<Estimate>());
@@ -133,7 +147,25 @@ fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_t
             .iter()
             .map(|e| e["id"].as_str().expect("id"))
             .collect();
-        assert_eq!(ids, ["actual", "desired", "estimate"], "tick {tick}");
+        assert_eq!(
+            ids,
+            ["actual", "desired", "estimate", "markers"],
+            "tick {tick}"
+        );
+        // the markers: the last frame arrived by this tick (none before the first), as spheres
+        let spheres = entities[3]["spheres"].as_array().expect("spheres");
+        match frames_in.range(..=tick).next_back() {
+            None => assert!(spheres.is_empty(), "tick {tick}: no frame has arrived"),
+            Some((_, bytes)) => {
+                frame_in.decode(bytes).expect("a Measurement");
+                assert_eq!(spheres.len(), 20, "tick {tick}: the estimator's free nodes");
+                for (j, sphere) in spheres.iter().enumerate() {
+                    let y = local([0, 1, 2].map(|c| frame_in.y[c][j]));
+                    assert_eq!(point(&sphere["at"]), y, "tick {tick} marker {j}");
+                    assert!(point(&sphere["size"]).iter().all(|&d| d > 0.0));
+                }
+            }
+        }
         let arm = |e: &serde_json::Value| -> Vec<[f64; 3]> {
             assert_eq!(e["frame_id"], "base");
             assert_eq!(e["stamp_ns"].as_u64(), Some(ns));

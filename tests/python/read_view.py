@@ -32,6 +32,13 @@ def main(path):
                             "stamp_ns": e.timestamp.seconds * 1_000_000_000 + e.timestamp.nanos,
                             "type": [line.type for line in e.lines],
                             "points": [points(line) for line in e.lines],
+                            "spheres": [
+                                {
+                                    "at": [s.pose.position.x, s.pose.position.y, s.pose.position.z],
+                                    "size": [s.size.x, s.size.y, s.size.z],
+                                }
+                                for s in e.spheres
+                            ],
                         }
                         for e in decoded.entities
                     ],

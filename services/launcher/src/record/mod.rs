@@ -88,6 +88,9 @@ pub struct Recorder {
     live: Option<live::Live>,
     /// The view channels of the record and the live view (`None` with neither).
     view: Option<view::View>,
+    /// The markers' positions in the last frame that arrived, and whether one has.
+    markers: Vec<rodloop_shared::cosserat::V3>,
+    markers_seen: bool,
     scratch: Vec<u8>,
     ticks_seen: u64,
     /// The record is flushed every this many ticks (`output.flush_ms` of simulated time).
@@ -179,14 +182,15 @@ impl Recorder {
             );
         }
         let state = model.state().clone();
+        let markers = config.marker_arclengths().len();
         let view = (record.is_some() || live.is_some()).then(|| {
             view::View::new(
                 &state,
                 model.model().grid.length,
                 (est_model.grid.nodes, est_model.grid.length),
                 trajectory(config),
-                config.services.truth,
-                config.estimator.enabled,
+                (config.services.truth, config.estimator.enabled),
+                markers,
             )
         });
         Ok(Recorder {
@@ -211,6 +215,8 @@ impl Recorder {
             record,
             live,
             view,
+            markers: vec![rodloop_shared::cosserat::V3::zeros(); markers],
+            markers_seen: false,
             scratch: Vec::new(),
             ticks_seen: 0,
             flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
@@ -235,6 +241,11 @@ impl Recorder {
         let whole = k.is_multiple_of(self.record_every);
         if let Some(m) = measurement {
             self.block(0, m, true)?;
+            let seen = (m.header.nodes as usize).min(self.markers.len());
+            for (j, p) in self.markers[..seen].iter_mut().enumerate() {
+                *p = rodloop_shared::cosserat::V3::new(m.y[0][j], m.y[1][j], m.y[2][j]);
+            }
+            self.markers_seen = true;
         }
         if let Some(t) = truth {
             self.block(1, t, whole)?;
@@ -329,6 +340,7 @@ impl Recorder {
                 estimate: estimate.map(|_| &self.estimate),
                 tracking: &tracking,
                 estimation: &estimation,
+                markers: self.markers_seen.then_some(&self.markers[..]),
             };
             let messages = view.encode(&frame);
             if let Some(live) = &self.live {

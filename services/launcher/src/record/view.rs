@@ -1,6 +1,6 @@
 //! The record's view channels: what Foxglove (or any MCAP reader) shows of a run without knowing
 //! the blocks — `/rodloop/scene` (a `foxglove.SceneUpdate`: the actual, desired and estimated arm
-//! as line strips in the frame `base`), `/rodloop/errors` (the sup-norms of `errors.csv`) and
+//! as line strips and the sensor's last frame as spheres, one per marker, in the frame `base`), `/rodloop/errors` (the sup-norms of `errors.csv`) and
 //! `/rodloop/tip` (the true and estimated tip), every `output.view_hz`.
 //!
 //! The scene uses the Foxglove SDK's own protobuf schema (its `FileDescriptorSet`, as Foxglove
@@ -8,7 +8,7 @@
 
 use foxglove::schemas::{
     line_primitive, Color, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate,
-    Vector3,
+    SpherePrimitive, Vector3,
 };
 use foxglove::Encode;
 use nalgebra::Matrix3;
@@ -91,10 +91,16 @@ pub struct Frame<'a> {
     pub estimate: Option<&'a RodState>,
     pub tracking: &'a SupErrors,
     pub estimation: &'a SupErrors,
+    /// The markers' measured positions in the last frame that arrived (`None` before the
+    /// first; a frame arrives `sensor.latency_ms` after its capture).
+    pub markers: Option<&'a [V3]>,
 }
 
 /// The entity ids of the scene.
-pub const ENTITIES: [&str; 3] = ["actual", "desired", "estimate"];
+pub const ENTITIES: [&str; 4] = ["actual", "desired", "estimate", "markers"];
+
+/// The diameter of a marker's sphere, m (a tracker's marker ball).
+const MARKER_DIAMETER: f64 = 0.015;
 
 /// The scene kept between frames: its points are refreshed in place, so a frame allocates
 /// nothing once the first has been written.
@@ -105,8 +111,12 @@ pub struct View {
     /// plant's nodes, the estimate at the estimator's.
     arcs: [Vec<f64>; 3],
     tr: ArcTrajectory,
-    /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate an estimator).
-    shown: [bool; 3],
+    /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate an estimator,
+    /// the markers a sensor with markers).
+    shown: [bool; 4],
+    /// The markers' count and one marker's sphere (its position set per frame).
+    markers: usize,
+    sphere: SpherePrimitive,
     scene: SceneUpdate,
     /// The encoded scene, errors and tip of the last frame.
     bytes: [Vec<u8>; 3],
@@ -140,6 +150,20 @@ pub fn channels() -> [(&'static str, String, String, Vec<u8>, &'static str); 3] 
     ]
 }
 
+/// The pose at `p` with the frame's axes.
+fn pose(p: Vector3) -> Pose {
+    Pose {
+        position: Some(p),
+        orientation: Some(Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }),
+    }
+}
+
+/// An arm: one line strip of `points` points.
 fn entity(id: &str, color: Color, thickness: f64, points: usize) -> SceneEntity {
     SceneEntity {
         frame_id: FRAME.into(),
@@ -147,19 +171,7 @@ fn entity(id: &str, color: Color, thickness: f64, points: usize) -> SceneEntity 
         frame_locked: true,
         lines: vec![LinePrimitive {
             r#type: line_primitive::Type::LineStrip as i32,
-            pose: Some(Pose {
-                position: Some(Vector3 {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                }),
-                orientation: Some(Quaternion {
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                    w: 1.0,
-                }),
-            }),
+            pose: Some(pose(Vector3::default())),
             thickness,
             scale_invariant: false,
             points: vec![Point3::default(); points],
@@ -171,17 +183,17 @@ fn entity(id: &str, color: Color, thickness: f64, points: usize) -> SceneEntity 
 }
 
 impl View {
-    /// `reference`: the run's state at tick 0, whose node 0 is the clamped base; `length`: the
-    /// rod's length L; `truth`, `estimator`: whether the run has the actual arm and the estimate.
-    /// `reference`: the actual arm's grid and base (length `length`); `model`: the estimate's
-    /// grid (nodes, length).
+    /// `reference`: the run's state at tick 0 on the actual arm's grid (length `length`), whose
+    /// node 0 is the clamped base; `model`: the estimate's grid (nodes, length); `truth`,
+    /// `estimator`: whether the run has the actual arm and the estimate; `markers`: the sensor's
+    /// marker count (0: no markers drawn).
     pub fn new(
         reference: &RodState,
         length: f64,
         model: (usize, f64),
         tr: ArcTrajectory,
-        truth: bool,
-        estimator: bool,
+        (truth, estimator): (bool, bool),
+        markers: usize,
     ) -> View {
         let n = reference.nodes();
         let grid = |n: usize, l: f64| (0..n).map(|i| l * i as f64 / (n - 1) as f64).collect();
@@ -207,28 +219,54 @@ impl View {
                 a: 1.0,
             },
         ];
-        let shown = [truth, true, estimator];
-        let scene = SceneUpdate {
-            deletions: Vec::new(),
-            entities: (0..3)
-                .filter(|&k| shown[k])
-                .map(|k| {
-                    entity(
-                        ENTITIES[k],
-                        colors[k],
-                        [0.012, 0.006, 0.008][k],
-                        arcs[k].len(),
-                    )
-                })
-                .collect(),
+        let shown = [truth, true, estimator, markers > 0];
+        let mut entities: Vec<SceneEntity> = (0..3)
+            .filter(|&k| shown[k])
+            .map(|k| {
+                entity(
+                    ENTITIES[k],
+                    colors[k],
+                    [0.012, 0.006, 0.008][k],
+                    arcs[k].len(),
+                )
+            })
+            .collect();
+        // the markers green, as spheres: no line joins them (they are what the camera saw)
+        let sphere = SpherePrimitive {
+            pose: Some(pose(Vector3::default())),
+            size: Some(Vector3 {
+                x: MARKER_DIAMETER,
+                y: MARKER_DIAMETER,
+                z: MARKER_DIAMETER,
+            }),
+            color: Some(Color {
+                r: 0.17,
+                g: 0.63,
+                b: 0.17,
+                a: 1.0,
+            }),
         };
+        if shown[3] {
+            entities.push(SceneEntity {
+                frame_id: FRAME.into(),
+                id: ENTITIES[3].into(),
+                frame_locked: true,
+                spheres: Vec::with_capacity(markers),
+                ..Default::default()
+            });
+        }
         View {
             base: reference.position(0),
             base_rotation_t: reference.rotation(0).transpose(),
             arcs,
             tr,
             shown,
-            scene,
+            markers,
+            sphere,
+            scene: SceneUpdate {
+                deletions: Vec::new(),
+                entities,
+            },
             bytes: Default::default(),
         }
     }
@@ -271,6 +309,25 @@ impl View {
             }
             self.scene.entities[at].timestamp = Some(stamp);
             at += 1;
+        }
+        if self.shown[3] {
+            // before the first frame has arrived the entity has no spheres; its capacity was
+            // reserved for all, so neither branch allocates
+            let seen = frame
+                .markers
+                .map_or(&[][..], |m| &m[..m.len().min(self.markers)]);
+            let (base, rt) = (self.base, self.base_rotation_t);
+            let spheres = &mut self.scene.entities[at].spheres;
+            spheres.resize(seen.len(), self.sphere.clone());
+            for (sphere, p) in spheres.iter_mut().zip(seen) {
+                let q = rt * (p - base);
+                sphere.pose = Some(pose(Vector3 {
+                    x: q.x,
+                    y: q.y,
+                    z: q.z,
+                }));
+            }
+            self.scene.entities[at].timestamp = Some(stamp);
         }
         self.bytes[0].clear();
         self.scene
