@@ -93,6 +93,48 @@ fn vz(b: usize, k: usize) -> usize {
     BLOCK * b + 6 + k
 }
 
+/// Column j of a column-major matrix as a slice.
+fn column(x: faer::MatRef<'_, f64>, j: usize) -> &[f64] {
+    x.col(j)
+        .try_as_col_major()
+        .expect("a column of a Mat is contiguous")
+        .as_slice()
+}
+
+fn column_mut(x: faer::MatMut<'_, f64>, j: usize) -> &mut [f64] {
+    x.col_mut(j)
+        .try_as_col_major_mut()
+        .expect("a column of a Mat is contiguous")
+        .as_slice_mut()
+}
+
+/// out = (mass ⊗ I₁₂) x for the reduced mass (tridiagonal M_c × M_c, as its three diagonals
+/// per row: (b, b − 1), (b, b), (b, b + 1)), column by column.
+fn mass_times(mass: &[[f64; 3]], x: faer::MatRef<'_, f64>, mut out: faer::MatMut<'_, f64>) {
+    let mc = mass.len();
+    for j in 0..x.ncols() {
+        let (src, dst) = (column(x, j), column_mut(out.rb_mut(), j));
+        for (b, w) in mass.iter().enumerate() {
+            let row = &mut dst[BLOCK * b..BLOCK * (b + 1)];
+            let at = |d: usize| &src[BLOCK * d..BLOCK * (d + 1)];
+            let mid = at(b);
+            for (k, o) in row.iter_mut().enumerate() {
+                *o = w[1] * mid[k];
+            }
+            if b > 0 {
+                for (o, v) in row.iter_mut().zip(at(b - 1)) {
+                    *o += w[0] * v;
+                }
+            }
+            if b + 1 < mc {
+                for (o, v) in row.iter_mut().zip(at(b + 1)) {
+                    *o += w[2] * v;
+                }
+            }
+        }
+    }
+}
+
 /// The reduced-subspace covariance with its implicit step (module docs).
 pub struct Subspace {
     /// Fine free nodes M, control free nodes M_c; n_z = 12 M_c.
@@ -101,8 +143,9 @@ pub struct Subspace {
     phi: Vec<Weights>,
     /// Lumped nodal weights W_a (1 inside, ½ at the tip: the plant's mass and inertia ratios).
     weights: Vec<f64>,
-    /// (φᵀWφ), M_c × M_c: the reduced mass (tridiagonal).
+    /// (φᵀWφ), M_c × M_c: the reduced mass (tridiagonal), and its three diagonals per row.
     mass: Mat<f64>,
+    mass_bands: Vec<[f64; 3]>,
     /// σ⁻² R_z, r × r: (H_zᵀH_z)⁻¹ compressed, I direct (the update's noise shape).
     r_shape: Mat<f64>,
     /// The update's measurement over the control positions, r × M_c: `None` for the identity
@@ -119,12 +162,14 @@ pub struct Subspace {
     lhs: Mat<f64>,
     rhs: Mat<f64>,
     /// The block-tridiagonal step: per control node b the blocks (b, b − 1), (b, b), (b, b + 1)
-    /// of A = M_z − τ/2 B_z and of A⁺ = M_z + τ/2 B_z, the block LU's L_b and D_b⁻¹, and
-    /// 12 × 12 and 12 × n_z work space.
+    /// of A = M_z − τ/2 B_z; the block LU's L_b, D_b⁻¹ and its back-substitution row
+    /// [D_b⁻¹ | −D_b⁻¹A_{b,b+1}] (one product per block of the back substitution, not two:
+    /// faer's small products cost by the call as much as by the FLOP); 12 × 12 and 12 × n_z
+    /// work space.
     a: Vec<[Mat<f64>; 3]>,
-    a_plus: Vec<[Mat<f64>; 3]>,
     l_blocks: Vec<Mat<f64>>,
     d_inv: Vec<Mat<f64>>,
+    back_rows: Vec<Mat<f64>>,
     blk: Mat<f64>,
     strip: Mat<f64>,
     blk_perm: Vec<usize>,
@@ -260,6 +305,12 @@ impl Subspace {
             mc,
             phi,
             weights,
+            mass_bands: (0..mc)
+                .map(|b| {
+                    let at = |d: usize| if d < mc { mass[(b, d)] } else { 0.0 };
+                    [at(b.wrapping_sub(1)), at(b), at(b + 1)]
+                })
+                .collect(),
             mass,
             r_shape,
             meas,
@@ -271,11 +322,11 @@ impl Subspace {
             a: (0..mc)
                 .map(|_| [(); 3].map(|_| Mat::zeros(BLOCK, BLOCK)))
                 .collect(),
-            a_plus: (0..mc)
-                .map(|_| [(); 3].map(|_| Mat::zeros(BLOCK, BLOCK)))
-                .collect(),
             l_blocks: (0..mc).map(|_| Mat::zeros(BLOCK, BLOCK)).collect(),
             d_inv: (0..mc).map(|_| Mat::zeros(BLOCK, BLOCK)).collect(),
+            back_rows: (0..mc)
+                .map(|b| Mat::zeros(BLOCK, if b + 1 < mc { 2 * BLOCK } else { BLOCK }))
+                .collect(),
             blk: Mat::zeros(BLOCK, BLOCK),
             strip: Mat::zeros(BLOCK, nz),
             blk_perm: vec![0; BLOCK],
@@ -363,25 +414,26 @@ impl Subspace {
     /// Crank–Nicolson step of the linearization `lin` (module docs), A = M_z − τ/2 B_z,
     /// A⁺ = M_z + τ/2 B_z; `q` = (q_v, q_ω).
     ///
-    /// A and A⁺ are block tridiagonal in the control nodes' 12-state blocks (the hat weights of a
-    /// fine node touch two neighbouring control nodes, and the rod couples only neighbouring fine
-    /// nodes, which lie in the same or the neighbouring span), so F_z is never formed:
-    /// P_z⁻ = A⁻¹ (A⁺ P_z A⁺ᵀ) A⁻ᵀ, two block products and two block-tridiagonal solves (block
-    /// LU without pivoting between blocks — Golub & Van Loan, *Matrix Computations*, §4.5.1 —
-    /// with partial pivoting inside each 12 × 12 diagonal block), ≈ 12 · 12² · n_z · 2 · M_c·… ≈
-    /// 40 · 12² · n_z · M_c FLOPs against the dense 5.7 n_z³ (`tests`: the same P_z⁻ as
+    /// F_z is never formed. A⁺ = 2M_z − A, so F_z = 2A⁻¹M_z − I and (M_z, P_z symmetric)
+    /// F_z P_z F_zᵀ = 4 A⁻¹M_zP_zM_zA⁻ᵀ − 2A⁻¹M_zP_z − 2P_zM_zA⁻ᵀ + P_z = 4Hᵀ − 2G − 2Gᵀ + P_z
+    /// with G = A⁻¹(M_zP_z) and H = A⁻¹(M_zGᵀ): two solves with A and products with the
+    /// scalar-tridiagonal M_z = (φᵀWφ) ⊗ I₁₂. A is block tridiagonal in the control nodes'
+    /// 12-state blocks (the hat weights of a fine node touch two neighbouring control nodes, and
+    /// the rod couples only neighbouring fine nodes, which lie in the same or the neighbouring
+    /// span); its solves are the block LU without pivoting between blocks (Golub & Van Loan,
+    /// *Matrix Computations*, §4.5.1), with partial pivoting inside each 12 × 12 diagonal block:
+    /// ≈ 2 · 3M_c · 2·12²·n_z FLOPs against the dense 5.7 n_z³ (`tests`: the same P_z⁻ as
     /// [`Subspace::predict_dense`]).
     pub fn predict(&mut self, lin: &Linearization, tau: f64, q: (f64, f64)) {
         let _ftz = FlushSubnormals::new();
         self.assemble(lin);
         let (mc, nz) = (self.mc, self.states());
         let c = 0.5 * tau;
-        // the blocks of A and A⁺ (slot 0: (b, b − 1), 1: (b, b), 2: (b, b + 1))
+        // the blocks of A (slot 0: (b, b − 1), 1: (b, b), 2: (b, b + 1))
         for b in 0..mc {
             for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
                 if d >= mc {
                     self.a[b][slot].fill(0.0);
-                    self.a_plus[b][slot].fill(0.0);
                     continue;
                 }
                 let mbd = self.mass[(b, d)];
@@ -390,63 +442,41 @@ impl Subspace {
                         let cb = c * self.b[(BLOCK * b + i, BLOCK * d + j)];
                         let m = if i == j { mbd } else { 0.0 };
                         self.a[b][slot][(i, j)] = m - cb;
-                        self.a_plus[b][slot][(i, j)] = m + cb;
                     }
                 }
             }
         }
-        // tmp = A⁺ P_z (block rows), then p = tmp A⁺ᵀ (block columns)
-        for b in 0..mc {
-            let mut row = self.tmp.as_mut().subrows_mut(BLOCK * b, BLOCK);
-            row.fill(0.0);
-            for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
-                if d < mc {
-                    matmul(
-                        row.rb_mut(),
-                        Accum::Add,
-                        self.a_plus[b][slot].as_ref(),
-                        self.p.as_ref().subrows(BLOCK * d, BLOCK),
-                        1.0,
-                        Par::Seq,
-                    );
-                }
-            }
-        }
-        for b in 0..mc {
-            let mut col = self.p.as_mut().subcols_mut(BLOCK * b, BLOCK);
-            col.fill(0.0);
-            for (slot, d) in [(0, b.wrapping_sub(1)), (1, b), (2, b + 1)] {
-                if d < mc {
-                    matmul(
-                        col.rb_mut(),
-                        Accum::Add,
-                        self.tmp.as_ref().subcols(BLOCK * d, BLOCK),
-                        self.a_plus[b][slot].as_ref().transpose(),
-                        1.0,
-                        Par::Seq,
-                    );
-                }
-            }
-        }
         self.factor_blocks();
-        // p ← A⁻¹ p; p ← (A⁻¹ pᵀ)ᵀ
+        // tmp = G = A⁻¹ (M P)
+        mass_times(&self.mass_bands, self.p.as_ref(), self.tmp.as_mut());
         Self::solve_blocks(
-            &self.a,
             &self.l_blocks,
-            &self.d_inv,
+            &self.back_rows,
             &mut self.strip,
-            self.p.as_mut(),
+            self.tmp.as_mut(),
         );
-        self.rhs.as_mut().copy_from(self.p.as_ref().transpose());
+        // lhs = Gᵀ, rhs = H = A⁻¹ (M Gᵀ), b = Hᵀ (B_z is in A's blocks now)
+        self.lhs.as_mut().copy_from(self.tmp.as_ref().transpose());
+        mass_times(&self.mass_bands, self.lhs.as_ref(), self.rhs.as_mut());
         Self::solve_blocks(
-            &self.a,
             &self.l_blocks,
-            &self.d_inv,
+            &self.back_rows,
             &mut self.strip,
             self.rhs.as_mut(),
         );
-        self.p.as_mut().copy_from(self.rhs.as_ref().transpose());
-        debug_assert_eq!(self.p.nrows(), nz);
+        self.b.as_mut().copy_from(self.rhs.as_ref().transpose());
+        // P⁻ = 4Hᵀ − 2G − 2Gᵀ + P, column by column
+        for j in 0..nz {
+            let p = column_mut(self.p.as_mut(), j);
+            let (ht, g, gt) = (
+                column(self.b.as_ref(), j),
+                column(self.tmp.as_ref(), j),
+                column(self.lhs.as_ref(), j),
+            );
+            for (((p, ht), g), gt) in p.iter_mut().zip(ht).zip(g).zip(gt) {
+                *p += 4.0 * ht - 2.0 * (g + gt);
+            }
+        }
         self.add_noise(tau, q);
     }
 
@@ -496,19 +526,32 @@ impl Subspace {
                 Par::Seq,
                 stack,
             );
+            // the back-substitution row [D_b⁻¹ | −D_b⁻¹ A_{b,b+1}]
+            let row = &mut self.back_rows[b];
+            row.as_mut().subcols_mut(0, BLOCK).copy_from(inv.as_ref());
+            if b + 1 < mc {
+                matmul(
+                    row.as_mut().subcols_mut(BLOCK, BLOCK),
+                    Accum::Replace,
+                    inv.as_ref(),
+                    self.a[b][2].as_ref(),
+                    -1.0,
+                    Par::Seq,
+                );
+            }
         }
     }
 
     /// x ← A⁻¹ x for the block LU of [`Subspace::factor_blocks`]: forward, x_b −= L_b x_{b−1};
-    /// back, x_b = D_b⁻¹ (x_b − A_{b,b+1} x_{b+1}).
+    /// back, x_b = D_b⁻¹ x_b − D_b⁻¹A_{b,b+1} x_{b+1} (one product of the back row with the
+    /// rows of x_b and x_{b+1}).
     fn solve_blocks(
-        a: &[[Mat<f64>; 3]],
         l_blocks: &[Mat<f64>],
-        d_inv: &[Mat<f64>],
+        back_rows: &[Mat<f64>],
         strip: &mut Mat<f64>,
         mut x: faer::MatMut<'_, f64>,
     ) {
-        let mc = a.len();
+        let mc = l_blocks.len();
         for b in 1..mc {
             let (top, bottom) = x.rb_mut().split_at_row_mut(BLOCK * b);
             matmul(
@@ -521,27 +564,18 @@ impl Subspace {
             );
         }
         for b in (0..mc).rev() {
-            let (top, bottom) = x.rb_mut().split_at_row_mut(BLOCK * (b + 1));
-            let mut xb = top.subrows_mut(BLOCK * b, BLOCK);
-            if b + 1 < mc {
-                matmul(
-                    xb.rb_mut(),
-                    Accum::Add,
-                    a[b][2].as_ref(),
-                    bottom.rb().subrows(0, BLOCK),
-                    -1.0,
-                    Par::Seq,
-                );
-            }
-            strip.as_mut().copy_from(xb.rb());
+            let width = back_rows[b].ncols();
             matmul(
-                xb.rb_mut(),
+                strip.as_mut(),
                 Accum::Replace,
-                d_inv[b].as_ref(),
-                strip.as_ref(),
+                back_rows[b].as_ref(),
+                x.rb().subrows(BLOCK * b, width),
                 1.0,
                 Par::Seq,
             );
+            x.rb_mut()
+                .subrows_mut(BLOCK * b, BLOCK)
+                .copy_from(strip.as_ref());
         }
     }
 
@@ -979,28 +1013,61 @@ mod timing_probe {
         let mut s = Subspace::new(m, 15, &p0, None);
         let reps = 200;
         let t = std::time::Instant::now();
-        for _ in 0..reps { linearize(&model, &x, &AppliedLoads::zeros(n), &mut lin); }
+        for _ in 0..reps {
+            linearize(&model, &x, &AppliedLoads::zeros(n), &mut lin);
+        }
         eprintln!("linearize {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.assemble(&lin); }
+        for _ in 0..reps {
+            s.assemble(&lin);
+        }
         eprintln!("assemble {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.predict(&lin, 2e-3, (1e-4, 1e-4)); }
+        for _ in 0..reps {
+            s.predict(&lin, 2e-3, (1e-4, 1e-4));
+        }
         eprintln!("predict {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.factor_blocks(); }
+        for _ in 0..reps {
+            s.factor_blocks();
+        }
         eprintln!("factor_blocks {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.predict_dense(&lin, 2e-3, (1e-4, 1e-4)); }
+        for _ in 0..reps {
+            mass_times(&s.mass_bands, s.p.as_ref(), s.tmp.as_mut());
+        }
+        eprintln!("mass_times {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            Subspace::solve_blocks(&s.l_blocks, &s.back_rows, &mut s.strip, s.lhs.as_mut());
+        }
+        eprintln!("solve_blocks {:?}", t.elapsed() / reps);
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            s.lhs.as_mut().copy_from(s.tmp.as_ref().transpose());
+        }
+        eprintln!("transpose {:?}", t.elapsed() / reps);
+
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            s.predict_dense(&lin, 2e-3, (1e-4, 1e-4));
+        }
         eprintln!("predict_dense {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.factor_interval(1e-2, 10).unwrap(); s.downdate_interval(1e-2, 10).unwrap(); }
+        for _ in 0..reps {
+            s.factor_interval(1e-2, 10).unwrap();
+            s.downdate_interval(1e-2, 10).unwrap();
+        }
         eprintln!("factor+downdate interval {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { s.factor(1e-2).unwrap(); }
+        for _ in 0..reps {
+            s.factor(1e-2).unwrap();
+        }
         eprintln!("factor {:?}", t.elapsed() / reps);
         let t = std::time::Instant::now();
-        for _ in 0..reps { crate::covariance::mirror_lower(&mut s.p); }
+        for _ in 0..reps {
+            crate::covariance::mirror_lower(&mut s.p);
+        }
         eprintln!("mirror {:?}", t.elapsed() / reps);
     }
 }
