@@ -318,7 +318,7 @@ impl View {
                 .map_or(&[][..], |m| &m[..m.len().min(self.markers)]);
             let (base, rt) = (self.base, self.base_rotation_t);
             let spheres = &mut self.scene.entities[at].spheres;
-            spheres.resize(seen.len(), self.sphere.clone());
+            spheres.resize(seen.len(), self.sphere);
             for (sphere, p) in spheres.iter_mut().zip(seen) {
                 let q = rt * (p - base);
                 sphere.pose = Some(pose(Vector3 {
