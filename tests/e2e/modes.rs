@@ -189,12 +189,16 @@ fn the_plant_starts_from_the_configured_arc_and_the_estimator_from_straight_in_b
 #[test]
 fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let dir = scratch("fail");
-    // under the paper's law the filter cannot survive this swing (README, "where the
+    // under the paper's law the dense filter cannot survive this swing (README, "where the
     // estimator's limits are"): the estimator process fails mid-run and the launcher reports
     // its line
     let (code, err) = run_failing(
         &dir,
         &[
+            "--set",
+            "estimator.covariance=dense",
+            "--set",
+            "estimator.gain_every=2",
             "--set",
             "control.law=paper",
             "--set",

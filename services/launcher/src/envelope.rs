@@ -246,14 +246,21 @@ fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
 
 /// The configuration of a scenario's run: its overrides, the seed and duration, the filter's
 /// covariance on the calling thread (`gain_delay = 0`: the same filter as the covariance thread
-/// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read).
+/// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read). The
+/// envelope's filter is the dense one with a gain every 2 ticks (a scenario or `extra` may set
+/// others): the NEES reads the posterior P of the positions on the calling thread, which the
+/// default "sparse" form keeps only on its covariance thread, in the reduced space.
 pub fn config(
     scenario: &Scenario,
     seed: u64,
     duration: f64,
     extra: &[String],
 ) -> Result<Config, String> {
-    let mut sets: Vec<String> = scenario.sets.iter().map(|s| s.to_string()).collect();
+    let mut sets: Vec<String> = vec![
+        "estimator.covariance=dense".to_string(),
+        "estimator.gain_every=2".to_string(),
+    ];
+    sets.extend(scenario.sets.iter().map(|s| s.to_string()));
     sets.extend(extra.iter().cloned());
     sets.extend([
         format!("sim.seed={seed}"),
