@@ -214,13 +214,16 @@ impl ProcessArgs {
 }
 
 /// The core of the recorder (and of the live view's server): off the critical path's core
-/// unless the covariance thread has the other one; then it shares the roles' core, which mostly
-/// waits in lockstep.
+/// unless the dense covariance thread has the other one (it fills it); then it shares the
+/// roles' core, which mostly waits in lockstep. The "sparse" covariance leaves room on its core,
+/// and the recorder goes there: on the roles' core, under their real-time priority, it fell
+/// 256 blocks behind within 0.1 s of a `--realtime` run.
 pub fn recorder_core(config: &Config) -> usize {
     let critical = config.services.critical_core as usize;
     let covariance_core = (config.estimator.enabled && config.estimator.gain_delay >= 1)
         .then_some(config.estimator.covariance_core as usize);
     match covariance_core {
+        Some(c) if c != critical && config.estimator.covariance == "sparse" => c,
         Some(c) if c != critical => critical,
         _ => usize::from(critical == 0),
     }
