@@ -215,15 +215,18 @@ impl ProcessArgs {
 
 /// The core of the recorder (and of the live view's server): off the critical path's core
 /// unless the dense covariance thread has the other one (it fills it); then it shares the
-/// roles' core, which mostly waits in lockstep. The "sparse" covariance leaves room on its core,
-/// and the recorder goes there: on the roles' core, under their real-time priority, it fell
-/// 256 blocks behind within 0.1 s of a `--realtime` run.
-pub fn recorder_core(config: &Config) -> usize {
+/// roles' core, which mostly waits in lockstep. In a `--realtime` run (`realtime`) the
+/// "sparse" covariance leaves room on its core and the recorder goes there: on the roles' core,
+/// under their real-time priority, it fell 256 blocks behind within 0.1 s and the run stopped.
+/// Not in lockstep: there, behind the roles by the other core's load, it lost the last blocks
+/// of a killed role (a dead publisher's samples are reclaimed) and the record ended a tick
+/// early.
+pub fn recorder_core(config: &Config, realtime: bool) -> usize {
     let critical = config.services.critical_core as usize;
     let covariance_core = (config.estimator.enabled && config.estimator.gain_delay >= 1)
         .then_some(config.estimator.covariance_core as usize);
     match covariance_core {
-        Some(c) if c != critical && config.estimator.covariance == "sparse" => c,
+        Some(c) if c != critical && realtime && config.estimator.covariance == "sparse" => c,
         Some(c) if c != critical => critical,
         _ => usize::from(critical == 0),
     }

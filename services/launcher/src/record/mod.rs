@@ -162,17 +162,21 @@ impl Recorder {
         };
         let live = match config.output.live.as_str() {
             "" => None,
-            address => match live::Live::start(address, crate::process::recorder_core(config)) {
-                Ok(l) => Some(l),
-                Err(err) => {
-                    tip.discard();
-                    errors.discard();
-                    if let Some(r) = record {
-                        let _ = r.finish();
+            // the live server on the recorder's lockstep core (in a `--realtime` run with the
+            // sparse covariance the recorder itself moves to the covariance's core)
+            address => {
+                match live::Live::start(address, crate::process::recorder_core(config, false)) {
+                    Ok(l) => Some(l),
+                    Err(err) => {
+                        tip.discard();
+                        errors.discard();
+                        if let Some(r) = record {
+                            let _ = r.finish();
+                        }
+                        return Err(err);
                     }
-                    return Err(err);
                 }
-            },
+            }
         };
         if let Some(l) = &live {
             println!(

@@ -69,7 +69,7 @@ pub(super) fn start(
         realtime,
     };
     let critical = config.services.critical_core as usize;
-    crate::process::pin(Some(crate::process::recorder_core(config)));
+    crate::process::pin(Some(crate::process::recorder_core(config, realtime)));
     let node = transport::node(prefix, "launcher").map_err(transport)?;
     let topics = Topics::open(&node, config).map_err(transport)?;
     let ports = Ports {
