@@ -992,6 +992,9 @@ mod marker_tests {
     }
 }
 
+/// Not a test: a timing probe of one refresh's parts (DESIGN.md, "Session 2"), run by hand
+/// with `cargo test --release -p rodloop-estimator --lib timing_probe -- --ignored --nocapture`.
+/// It asserts nothing; `rodloop bench riccati` is where the speed is measured.
 #[cfg(test)]
 mod timing_probe {
     use super::*;
