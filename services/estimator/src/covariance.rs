@@ -662,19 +662,7 @@ impl Covariance {
     /// L Lᵀ = S in place of the gain's S, and the downdate's copies of W and L.
     fn cholesky(&mut self) -> Result<&Gain, CovarianceError> {
         let g = &mut self.gain;
-        let stack = MemStack::new(&mut self.scratch);
-        cholesky_in_place(
-            g.l.as_mut(),
-            LltRegularization::default(),
-            Par::Seq,
-            stack,
-            Default::default(),
-        )
-        .map_err(|e| match e {
-            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                CovarianceError::NotPositiveDefinite { pivot: index }
-            }
-        })?;
+        cholesky(&mut g.l, &mut self.scratch)?;
         self.wt.copy_from(&g.w);
         self.lt.copy_from(&g.l);
         Ok(&self.gain)
@@ -691,23 +679,45 @@ impl Covariance {
     /// P ← P − K S Kᵀ = P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ with the factors of the last
     /// [`Covariance::factor`] (its own copy of them: the gain may have been handed away).
     pub fn downdate(&mut self) {
-        let _ftz = FlushSubnormals::new();
-        let wt = &mut self.wt;
-        solve_lower_triangular_in_place(self.lt.as_ref(), wt.as_mut().transpose_mut(), Par::Seq);
-        // the lower triangle only (half the FLOPs of the full product), then mirrored
-        triangular::matmul(
-            self.p.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            wt.as_ref(),
-            BlockStructure::Rectangular,
-            wt.as_ref().transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            Par::Seq,
-        );
-        mirror_lower(&mut self.p);
+        downdate(&mut self.p, &mut self.wt, &self.lt);
     }
+}
+
+/// L Lᵀ = S in place of `s` (a covariance's innovation covariance), `scratch` sized for it.
+pub(crate) fn cholesky(s: &mut Mat<f64>, scratch: &mut MemBuffer) -> Result<(), CovarianceError> {
+    cholesky_in_place(
+        s.as_mut(),
+        LltRegularization::default(),
+        Par::Seq,
+        MemStack::new(scratch),
+        Default::default(),
+    )
+    .map(drop)
+    .map_err(|e| match e {
+        faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+            CovarianceError::NotPositiveDefinite { pivot: index }
+        }
+    })
+}
+
+/// P ← P − (W L⁻ᵀ)(W L⁻ᵀ)ᵀ (the Kalman downdate P − K S Kᵀ with S = L Lᵀ, W = P Hᵀ); `wt` is
+/// overwritten with W L⁻ᵀ. The lower triangle only (half the FLOPs of the full product), then
+/// mirrored.
+pub(crate) fn downdate(p: &mut Mat<f64>, wt: &mut Mat<f64>, lt: &Mat<f64>) {
+    let _ftz = FlushSubnormals::new();
+    solve_lower_triangular_in_place(lt.as_ref(), wt.as_mut().transpose_mut(), Par::Seq);
+    triangular::matmul(
+        p.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Add,
+        wt.as_ref(),
+        BlockStructure::Rectangular,
+        wt.as_ref().transpose(),
+        BlockStructure::Rectangular,
+        -1.0,
+        Par::Seq,
+    );
+    mirror_lower(p);
 }
 
 #[cfg(test)]

@@ -32,9 +32,7 @@ use crate::covariance::{CovarianceError, FlushSubnormals, Gain};
 use crate::linearization::Linearization;
 use crate::observation::Observation;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
-use faer::linalg::cholesky::llt::factor::{
-    cholesky_in_place, cholesky_in_place_scratch, LltParams, LltRegularization,
-};
+use faer::linalg::cholesky::llt::factor::{cholesky_in_place_scratch, LltParams};
 use faer::linalg::lu::partial_pivoting::factor::{
     lu_in_place, lu_in_place_scratch, PartialPivLuParams,
 };
@@ -42,7 +40,6 @@ use faer::linalg::lu::partial_pivoting::solve::{solve_in_place, solve_in_place_s
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::solvers::DenseSolveCore;
-use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
 use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, Par, Spec};
 use rodloop_shared::so3::hat;
@@ -709,19 +706,7 @@ impl Subspace {
                 }
             }
         }
-        let stack = MemStack::new(&mut self.scratch);
-        cholesky_in_place(
-            self.lt.as_mut(),
-            LltRegularization::default(),
-            Par::Seq,
-            stack,
-            Default::default(),
-        )
-        .map_err(|e| match e {
-            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                CovarianceError::NotPositiveDefinite { pivot: index }
-            }
-        })?;
+        crate::covariance::cholesky(&mut self.lt, &mut self.scratch)?;
         let g = &mut self.gain;
         g.l.copy_from(&self.lt);
         // fine W = Φ W_z: row (a, kind k) = Σ_b φ_ab W_z row (b, k)
@@ -781,24 +766,7 @@ impl Subspace {
 
     /// P_z ← P_z − (W_z L⁻ᵀ)(W_z L⁻ᵀ)ᵀ with the factors of the last [`Subspace::factor`].
     pub fn downdate(&mut self) {
-        let _ftz = FlushSubnormals::new();
-        solve_lower_triangular_in_place(
-            self.lt.as_ref(),
-            self.wt.as_mut().transpose_mut(),
-            Par::Seq,
-        );
-        triangular::matmul(
-            self.p.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            self.wt.as_ref(),
-            BlockStructure::Rectangular,
-            self.wt.as_ref().transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            Par::Seq,
-        );
-        crate::covariance::mirror_lower(&mut self.p);
+        crate::covariance::downdate(&mut self.p, &mut self.wt, &self.lt);
     }
 
     /// FLOPs of one refresh cycle (by the structure above; a multiply-add is 2): B_z assembly;
