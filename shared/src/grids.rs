@@ -83,6 +83,15 @@ impl Interpolation {
     /// velocities piecewise linear in s, rotations along the geodesic
     /// R_a exp(t log(R_aᵀ R_{a+1})) (the same interpolation the strains assume between nodes).
     pub fn state(&self, x: &RodState, out: &mut RodState) {
+        // every place a node of its own index (the same grid): the copy the loop below would
+        // make, bit for bit, without its per-node geodesics
+        if out.nodes() == x.nodes()
+            && self.places.len() == x.nodes()
+            && self.places.iter().enumerate().all(|(i, pl)| pl.a == i && pl.t == 0.0)
+        {
+            out.load_from(x);
+            return;
+        }
         for (i, pl) in self.places.iter().enumerate() {
             let (a, b) = (pl.a, pl.a + 1);
             out.set_position(i, &pl.lerp(&x.position(a), || x.position(b)));
@@ -309,6 +318,20 @@ mod tests {
         let mut w = AppliedLoads::zeros(21);
         LoadMap::new(&coarse, &coarse).apply(&u, &mut w);
         assert_eq!(w, u);
+    }
+
+    #[test]
+    fn a_state_resampled_on_its_own_grid_is_itself_bit_for_bit() {
+        let grid = Grid::new(0.5, 21);
+        let mut x = RodState::arc(&grid, &V3::new(0.3, -1.2, 0.4), &V3::new(0.1, 0.2, 0.0));
+        for i in 0..21 {
+            let s = i as f64;
+            x.set_velocity(i, &V3::new(0.1 * s, -0.02 * s, 0.3));
+            x.set_angular_velocity(i, &V3::new(-0.5, 0.01 * s * s, 0.2 * s));
+        }
+        let mut y = RodState::straight(&grid, &V3::zeros(), &so3::exp(&V3::zeros()));
+        Interpolation::nodes_of(&grid, &grid).state(&x, &mut y);
+        assert_eq!(y, x);
     }
 
     #[test]
