@@ -90,7 +90,7 @@ pub const SCENARIOS: [Scenario; 14] = [
         consistent: true,
     },
     Scenario {
-        name: "plant 41, estimator E +10 %, ρ −5 %",
+        name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1",
         sets: &MISMODELED,
         consistent: true,
     },
@@ -120,10 +120,15 @@ pub const SCENARIOS: [Scenario; 14] = [
 /// arm).
 const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
 const PLANT_81: [&str; 1] = ["rod.nodes=81"];
-const MISMODELED: [&str; 3] = [
+/// A model known to be off by ~10 % runs with the process noise that covers it (measured,
+/// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
+/// estimator of a real arm").
+const MISMODELED: [&str; 5] = [
     "rod.nodes=41",
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
+    "estimator.process_noise_v=1e-2",
+    "estimator.process_noise_w=1e-1",
 ];
 const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
 const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
