@@ -87,7 +87,11 @@ impl Interpolation {
         // make, bit for bit, without its per-node geodesics
         if out.nodes() == x.nodes()
             && self.places.len() == x.nodes()
-            && self.places.iter().enumerate().all(|(i, pl)| pl.a == i && pl.t == 0.0)
+            && self
+                .places
+                .iter()
+                .enumerate()
+                .all(|(i, pl)| pl.a == i && pl.t == 0.0)
         {
             out.load_from(x);
             return;
