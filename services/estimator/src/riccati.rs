@@ -22,9 +22,9 @@ use std::sync::{Arc, Condvar, Mutex};
 /// The slots both threads share (under one lock: the points are copied in and out, a few µs;
 /// the gains are handed over by swapping their buffers).
 struct Slots {
-    /// (x̂_j, u_j) for j = `handed` − points … `handed` − 1, at j % points (the thread reads
-    /// those of refresh ticks only): the state thread runs up to d + k − 1 ticks ahead of the
-    /// covariance (it waits only at refreshes).
+    /// (x̂_j, u_j) of the refresh ticks j among `handed` − points … `handed` − 1, at
+    /// j % points: the state thread runs up to d + k − 1 ticks ahead of the covariance (it
+    /// waits only at refreshes).
     points: Vec<(RodState, AppliedLoads)>,
     /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
     /// for the last `capacity` refreshes.
@@ -63,8 +63,9 @@ fn ordinary_scheduling() {
 
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
-    /// How many points have been handed over (ticks 0 … handed − 1). Stored under the lock,
-    /// so a waiter on the condition variable cannot miss it; read without it while spinning.
+    /// The points handed over reach tick handed − 1 (refresh ticks only are handed over).
+    /// Stored under the lock, so a waiter on the condition variable cannot miss it; read
+    /// without it while spinning.
     handed: Arc<AtomicU64>,
     delay: u64,
     every: u64,
@@ -242,8 +243,13 @@ impl Riccati {
         lock.lock().unwrap_or_else(|e| e.into_inner()).steps.clone()
     }
 
-    /// Hands (x̂_k, u_k) to the covariance thread.
+    /// Hands (x̂_k, u_k) to the covariance thread — at refresh ticks only: the thread reads no
+    /// other tick's point and waits on nothing else, so the ticks between take neither the lock
+    /// nor a wake-up (on the roles' core, each is a futex call inside a 200 µs tick).
     pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads) {
+        if !k.is_multiple_of(self.every) {
+            return;
+        }
         let (lock, ready) = &*self.shared;
         let mut s = lock.lock().unwrap_or_else(|e| e.into_inner());
         let at = (k % self.points as u64) as usize;
