@@ -114,6 +114,9 @@ pub struct Controller {
     /// Scratch of the reference law: the desired arm at τ = 0, ½dt, dt.
     desired: [RodState; 3],
     loads: [Loads; 3],
+    /// The nodes' arclengths, and the trajectory there at τ = 0, ½dt, dt.
+    arclengths: Vec<f64>,
+    sampled: [Vec<crate::trajectory::Desired>; 3],
     f_star: Vec<V3>,
     l_star: Vec<V3>,
 }
@@ -130,7 +133,11 @@ impl Controller {
         let n = model.grid.nodes;
         let f_e = V3::from(config.sim.gravity) * model.section.rho_area;
         let straight = RodState::straight(&model.grid, &V3::zeros(), &Matrix3::identity());
+        let arclengths: Vec<f64> = (0..n).map(|i| model.grid.s(i)).collect();
+        let at_rest = trajectory.at(0.0, 0.0);
         Ok(Controller {
+            sampled: std::array::from_fn(|_| vec![at_rest; n]),
+            arclengths,
             law: Law::from_config(config),
             desired: std::array::from_fn(|_| straight.clone()),
             ahead: [straight.clone(), straight],
@@ -184,8 +191,17 @@ impl Controller {
         let n = grid.nodes;
         let rho_a = self.model.section.rho_area;
         let rho_j = self.model.section.rho_inertia;
+        // the desired arm at τ = 0 (both laws) and at ½dt, dt (the reference law)
+        let times = match self.law {
+            Law::Paper => 1,
+            Law::Reference => 3,
+        };
+        for (k, out) in self.sampled.iter_mut().enumerate().take(times) {
+            self.trajectory
+                .at_all(&self.arclengths, t + 0.5 * self.dt * k as f64, out);
+        }
         for i in 1..n {
-            let d = self.trajectory.at(grid.s(i), t);
+            let d = self.sampled[0][i];
             let (r, w) = (x.rotation(i), x.angular_velocity(i));
             let e = node_errors(&x.position(i), &r, &x.velocity(i), &w, &d);
             let (kp, kv, kr, kw) = (
@@ -217,11 +233,10 @@ impl Controller {
         }
         if self.law == Law::Reference {
             // the base node of the desired arm (the loop above starts at node 1)
-            set_desired(&mut self.desired[0], 0, &self.trajectory.at(0.0, t));
-            for (k, tau) in [0.5 * self.dt, self.dt].into_iter().enumerate() {
+            set_desired(&mut self.desired[0], 0, &self.sampled[0][0]);
+            for k in 0..2 {
                 for i in 0..n {
-                    let d = self.trajectory.at(grid.s(i), t + tau);
-                    set_desired(&mut self.desired[k + 1], i, &d);
+                    set_desired(&mut self.desired[k + 1], i, &self.sampled[k + 1][i]);
                 }
             }
         }

@@ -96,6 +96,50 @@ impl ArcTrajectory {
         }
     }
 
+    /// The desired states at the increasing arclengths `s` (from 0), all at time `t`, into
+    /// `out` — [`ArcTrajectory::at`] for each, at a fraction of its cost: the tapered profile's
+    /// integrals over [0, s_i] are accumulated segment by segment, [s_{i−1}, s_i] with 6-point
+    /// Gauss–Legendre (the integrands are entire; on a segment of 2.5 cm the rule's error,
+    /// ∝ h¹³ f⁽¹²⁾/12!, is below 1e-20 for |κ| of a few per m), instead of 16 points over each
+    /// whole [0, s_i]. No allocation.
+    pub fn at_all(&self, s: &[f64], t: f64, out: &mut [Desired]) {
+        if self.profile == Profile::Uniform {
+            for (o, &si) in out.iter_mut().zip(s) {
+                *o = self.uniform_at(si, t);
+            }
+            return;
+        }
+        let (k, k_t, k_tt) = self.curvature(t);
+        let l = self.length;
+        let big_phi = |s: f64| l / 3.0 * (1.0 - (1.0 - s / l).powi(3));
+        let (mut p, mut v, mut a) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+        let mut from = 0.0;
+        for (o, &si) in out.iter_mut().zip(s) {
+            let (half, mid) = (0.5 * (si - from), 0.5 * (si + from));
+            for (x, w) in GL6_X.iter().zip(GL6_W.iter()) {
+                let f = big_phi(mid + half * x);
+                let weight = half * w;
+                let (sn, cs) = (k * f).sin_cos();
+                let (phi_t, phi_tt) = (k_t * f, k_tt * f);
+                p += Vector3::new(0.0, sn, cs) * weight;
+                v += Vector3::new(0.0, cs, -sn) * (phi_t * weight);
+                a += (Vector3::new(0.0, -sn, -cs) * (phi_t * phi_t)
+                    + Vector3::new(0.0, cs, -sn) * phi_tt)
+                    * weight;
+            }
+            from = si;
+            let f = big_phi(si);
+            *o = Desired {
+                p,
+                r: so3::exp(&Vector3::new(-k * f, 0.0, 0.0)),
+                v,
+                w: Vector3::new(-k_t * f, 0.0, 0.0),
+                v_t: a,
+                w_t: Vector3::new(-k_tt * f, 0.0, 0.0),
+            };
+        }
+    }
+
     /// Tapered profile: φ(s,t) = κ(t) Φ(s), Φ(s) = ∫₀ˢ(1 − σ/L)²dσ = (L/3)(1 − (1 − s/L)³);
     /// R* = exp(−φ e_x^), ω* = −φ_t e_x, and p*, v*, v*_t the integrals over [0, s] of the
     /// tangent (0, sin φ, cos φ) and its time derivatives, by 16-point Gauss–Legendre
@@ -145,6 +189,24 @@ impl ArcTrajectory {
         }
     }
 }
+
+// Gauss–Legendre nodes and weights on [−1, 1], 6 points (Abramowitz & Stegun, table 25.4).
+const GL6_X: [f64; 6] = [
+    -0.932_469_514_203_152,
+    -0.661_209_386_466_264_5,
+    -0.238_619_186_083_196_9,
+    0.238_619_186_083_196_9,
+    0.661_209_386_466_264_5,
+    0.932_469_514_203_152,
+];
+const GL6_W: [f64; 6] = [
+    0.171_324_492_379_170_4,
+    0.360_761_573_048_138_6,
+    0.467_913_934_572_691,
+    0.467_913_934_572_691,
+    0.360_761_573_048_138_6,
+    0.171_324_492_379_170_4,
+];
 
 // Gauss–Legendre nodes and weights on [−1, 1], 16 points.
 const GL16_X: [f64; 16] = [
@@ -228,6 +290,47 @@ mod tests {
             period: 1.7,
             offset: 0.8,
             phase: 0.4,
+        }
+    }
+
+    #[test]
+    fn the_whole_arm_at_once_is_each_section_on_its_own() {
+        // the reference: 16-point Gauss–Legendre over each whole [0, s] (`at`); the batch
+        // accumulates 6-point rules over the segments between the sections
+        let tr = swing(Profile::Tapered);
+        for nodes in [21usize, 81] {
+            let s: Vec<f64> = (0..nodes)
+                .map(|i| 0.5 * i as f64 / (nodes - 1) as f64)
+                .collect();
+            let mut all = vec![tr.at(0.0, 0.0); nodes];
+            for t in [0.0, 0.37, 1.1, 2.9] {
+                tr.at_all(&s, t, &mut all);
+                for (i, &si) in s.iter().enumerate() {
+                    let one = tr.at(si, t);
+                    let d = &all[i];
+                    for (x, y, scale) in [
+                        (d.p, one.p, 1.0f64),
+                        (d.v, one.v, 1.0),
+                        (d.v_t, one.v_t, 10.0),
+                        (d.w, one.w, 1.0),
+                        (d.w_t, one.w_t, 10.0),
+                    ] {
+                        assert!(
+                            (x - y).norm() < 1e-14 * scale.max(y.norm()),
+                            "{nodes} nodes, s {si}, t {t}: {x} vs {y}"
+                        );
+                    }
+                    assert!((d.r - one.r).norm() < 1e-15);
+                }
+            }
+        }
+        // a uniform arc is its closed form either way
+        let u = swing(Profile::Uniform);
+        let s = [0.1, 0.25, 0.5];
+        let mut all = vec![u.at(0.0, 0.0); 3];
+        u.at_all(&s, 0.8, &mut all);
+        for (d, &si) in all.iter().zip(&s) {
+            assert_eq!(*d, u.at(si, 0.8));
         }
     }
 
