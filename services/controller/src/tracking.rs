@@ -289,11 +289,13 @@ impl Controller {
     }
 
     /// Sup-norms over the nodes of the tracking errors of state `x` at time `t`.
-    pub fn errors(&self, x: &RodState, t: f64) -> SupErrors {
+    pub fn errors(&mut self, x: &RodState, t: f64) -> SupErrors {
         let grid = &self.model.grid;
         let mut sup = SupErrors::default();
+        self.trajectory
+            .at_all(&self.arclengths, t, &mut self.sampled[0]);
         for i in 0..grid.nodes {
-            let d = self.trajectory.at(grid.s(i), t);
+            let d = self.sampled[0][i];
             let e = node_errors(
                 &x.position(i),
                 &x.rotation(i),

@@ -282,7 +282,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let scenario = &SCENARIOS[row - 1];
     let config = config(scenario, seed, duration, extra)?;
     let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
-    let tracker: Controller =
+    let mut tracker: Controller =
         rodloop_controller::role::controller(&config).map_err(|e| e.to_string())?;
     // tracking and estimation are measured on the estimator's grid, against the truth
     // interpolated there

@@ -283,7 +283,7 @@ impl Recorder {
         }
         let tracking = self
             .tracker
-            .as_ref()
+            .as_mut()
             .map_or(SupErrors::default(), |ctl| ctl.errors(&self.reference, t));
         if let Some(e) = estimate {
             e.state(&mut self.estimate);
