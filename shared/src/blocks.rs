@@ -266,11 +266,21 @@ impl Header {
     }
 }
 
-fn put(dst: &mut [Column], src: &[Vec<f64>]) {
+/// The columns' used entries from `src`, the rest zero. `tails_zero`: the block was last
+/// filled on the same grid (its header says so), by this same code, so its tails are zero
+/// already and are not written again (≈ 20 kB a tick for a Truth block of 21 of 161 nodes).
+fn put(dst: &mut [Column], src: &[Vec<f64>], tails_zero: bool) {
     for (d, s) in dst.iter_mut().zip(src) {
         d[..s.len()].copy_from_slice(s);
-        d[s.len()..].fill(0.0);
+        if !tails_zero {
+            d[s.len()..].fill(0.0);
+        }
     }
+}
+
+/// Whether a block whose header was `old` was filled on the grid of `new` (see [`put`]).
+fn same_grid(old: &Header, new: &Header) -> bool {
+    old.nodes == new.nodes && old.layout == new.layout && old.version == new.version
 }
 
 fn get(dst: &mut [Vec<f64>], src: &[Column]) {
@@ -455,11 +465,12 @@ impl Measurement {
 
 impl Truth {
     pub fn fill(&mut self, header: Header, x: &RodState) {
+        let same = same_grid(&self.header, &header) && header.nodes as usize == x.nodes();
         self.header = header;
-        put(&mut self.p, &x.p);
-        put(&mut self.r, &x.r);
-        put(&mut self.v, &x.v);
-        put(&mut self.w, &x.w);
+        put(&mut self.p, &x.p, same);
+        put(&mut self.r, &x.r, same);
+        put(&mut self.v, &x.v, same);
+        put(&mut self.w, &x.w, same);
     }
 
     pub fn state(&self, x: &mut RodState) {
@@ -473,11 +484,12 @@ impl Truth {
 impl Estimate {
     /// `q`, `u`: the estimate's edge strains, one per edge.
     pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3]) {
+        let same = same_grid(&self.header, &header) && header.nodes as usize == x.nodes();
         self.header = header;
-        put(&mut self.p, &x.p);
-        put(&mut self.r, &x.r);
-        put(&mut self.v, &x.v);
-        put(&mut self.w, &x.w);
+        put(&mut self.p, &x.p, same);
+        put(&mut self.r, &x.r, same);
+        put(&mut self.v, &x.v, same);
+        put(&mut self.w, &x.w, same);
         for k in 0..3 {
             for j in 0..CAPACITY {
                 self.q[k][j] = q.get(j).map_or(0.0, |v| v[k]);
@@ -496,11 +508,12 @@ impl Estimate {
 
 impl Command {
     pub fn fill(&mut self, header: Header, u: &AppliedLoads) {
+        let same = same_grid(&self.header, &header) && header.nodes as usize == u.force[0].len();
         self.header = header;
-        put(&mut self.f, &u.force);
-        put(&mut self.l, &u.moment);
-        put(&mut self.f_rate, &u.force_rate);
-        put(&mut self.l_rate, &u.moment_rate);
+        put(&mut self.f, &u.force, same);
+        put(&mut self.l, &u.moment, same);
+        put(&mut self.f_rate, &u.force_rate, same);
+        put(&mut self.l_rate, &u.moment_rate, same);
     }
 
     /// Keeps the loads and drops their rates: the command held as it is, not ramping on.
@@ -541,6 +554,31 @@ mod tests {
         assert_eq!(back, x);
         let grid = Layout::grid(x.nodes(), 0.5 / (x.nodes() as f64 - 1.0));
         assert!(grid.check(&t.header, "Truth", 7).is_ok());
+    }
+
+    #[test]
+    fn a_block_refilled_on_a_smaller_grid_has_zero_tails() {
+        // fills on 41, then 21 nodes (twice): past the grid every column is 0, as in a fresh
+        // block — the tails are written when the grid changes, and kept when it does not
+        let arc = |n: usize| {
+            RodState::arc(
+                &Grid::new(0.5, n),
+                &V3::new(0.7, 0.0, 0.2),
+                &V3::new(0.3, -0.1, 0.0),
+            )
+        };
+        let mut t: Box<Truth> = boxed();
+        t.fill(Header::new(1, 2e-4, 41), &arc(41));
+        for k in 2..4 {
+            t.fill(Header::new(k, 2e-4, 21), &arc(21));
+            for col in t.columns() {
+                assert!(col[21..].iter().all(|x| *x == 0.0), "tick {k}");
+            }
+        }
+        let mut back =
+            RodState::straight(&Grid::new(0.5, 21), &V3::zeros(), &so3::exp(&V3::zeros()));
+        t.state(&mut back);
+        assert_eq!(back, arc(21));
     }
 
     #[test]
