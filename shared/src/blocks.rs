@@ -278,9 +278,13 @@ fn put(dst: &mut [Column], src: &[Vec<f64>], tails_zero: bool) {
     }
 }
 
-/// Whether a block whose header was `old` was filled on the grid of `new` (see [`put`]).
-fn same_grid(old: &Header, new: &Header) -> bool {
-    old.nodes == new.nodes && old.layout == new.layout && old.version == new.version
+/// Whether a block whose header was `old` was filled on the grid of `new`, whose `nodes`
+/// entries it is filled with now (see [`put`]).
+fn same_grid(old: &Header, new: &Header, nodes: usize) -> bool {
+    old.nodes == new.nodes
+        && old.layout == new.layout
+        && old.version == new.version
+        && new.nodes as usize == nodes
 }
 
 fn get(dst: &mut [Vec<f64>], src: &[Column]) {
@@ -465,7 +469,7 @@ impl Measurement {
 
 impl Truth {
     pub fn fill(&mut self, header: Header, x: &RodState) {
-        let same = same_grid(&self.header, &header) && header.nodes as usize == x.nodes();
+        let same = same_grid(&self.header, &header, x.nodes());
         self.header = header;
         put(&mut self.p, &x.p, same);
         put(&mut self.r, &x.r, same);
@@ -484,7 +488,7 @@ impl Truth {
 impl Estimate {
     /// `q`, `u`: the estimate's edge strains, one per edge.
     pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3]) {
-        let same = same_grid(&self.header, &header) && header.nodes as usize == x.nodes();
+        let same = same_grid(&self.header, &header, x.nodes());
         self.header = header;
         put(&mut self.p, &x.p, same);
         put(&mut self.r, &x.r, same);
@@ -508,7 +512,7 @@ impl Estimate {
 
 impl Command {
     pub fn fill(&mut self, header: Header, u: &AppliedLoads) {
-        let same = same_grid(&self.header, &header) && header.nodes as usize == u.force[0].len();
+        let same = same_grid(&self.header, &header, u.force[0].len());
         self.header = header;
         put(&mut self.f, &u.force, same);
         put(&mut self.l, &u.moment, same);

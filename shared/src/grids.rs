@@ -52,13 +52,21 @@ impl Place {
 #[derive(Clone, Debug)]
 pub struct Interpolation {
     places: Vec<Place>,
+    /// Every place a node of its own index (the same grid): [`Interpolation::state`] copies.
+    nodes_themselves: bool,
 }
 
 impl Interpolation {
     /// At arclengths `s` of `grid`.
     pub fn at(grid: &Grid, s: &[f64]) -> Interpolation {
+        let places: Vec<Place> = s.iter().map(|&s| Place::on(grid, s)).collect();
         Interpolation {
-            places: s.iter().map(|&s| Place::on(grid, s)).collect(),
+            nodes_themselves: places.len() == grid.nodes
+                && places
+                    .iter()
+                    .enumerate()
+                    .all(|(i, pl)| pl.a == i && pl.t == 0.0),
+            places,
         }
     }
 
@@ -85,14 +93,7 @@ impl Interpolation {
     pub fn state(&self, x: &RodState, out: &mut RodState) {
         // every place a node of its own index (the same grid): the copy the loop below would
         // make, bit for bit, without its per-node geodesics
-        if out.nodes() == x.nodes()
-            && self.places.len() == x.nodes()
-            && self
-                .places
-                .iter()
-                .enumerate()
-                .all(|(i, pl)| pl.a == i && pl.t == 0.0)
-        {
+        if self.nodes_themselves && out.nodes() == x.nodes() && self.places.len() == x.nodes() {
             out.load_from(x);
             return;
         }

@@ -109,34 +109,15 @@ impl ArcTrajectory {
             }
             return;
         }
-        let (k, k_t, k_tt) = self.curvature(t);
-        let l = self.length;
-        let big_phi = |s: f64| l / 3.0 * (1.0 - (1.0 - s / l).powi(3));
-        let (mut p, mut v, mut a) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+        let mut arm = TaperedSum::new(self, t);
         let mut from = 0.0;
         for (o, &si) in out.iter_mut().zip(s) {
             let (half, mid) = (0.5 * (si - from), 0.5 * (si + from));
             for (x, w) in GL6_X.iter().zip(GL6_W.iter()) {
-                let f = big_phi(mid + half * x);
-                let weight = half * w;
-                let (sn, cs) = (k * f).sin_cos();
-                let (phi_t, phi_tt) = (k_t * f, k_tt * f);
-                p += Vector3::new(0.0, sn, cs) * weight;
-                v += Vector3::new(0.0, cs, -sn) * (phi_t * weight);
-                a += (Vector3::new(0.0, -sn, -cs) * (phi_t * phi_t)
-                    + Vector3::new(0.0, cs, -sn) * phi_tt)
-                    * weight;
+                arm.add(mid + half * x, half * w);
             }
             from = si;
-            let f = big_phi(si);
-            *o = Desired {
-                p,
-                r: so3::exp(&Vector3::new(-k * f, 0.0, 0.0)),
-                v,
-                w: Vector3::new(-k_t * f, 0.0, 0.0),
-                v_t: a,
-                w_t: Vector3::new(-k_tt * f, 0.0, 0.0),
-            };
+            *o = arm.at(si);
         }
     }
 
@@ -146,31 +127,11 @@ impl ArcTrajectory {
     /// quadrature (the integrands are entire functions of σ; the rule is exact to rounding for
     /// |φ| of a few radians).
     fn tapered_at(&self, s: f64, t: f64) -> Desired {
-        let (k, k_t, k_tt) = self.curvature(t);
-        let l = self.length;
-        let big_phi = |s: f64| l / 3.0 * (1.0 - (1.0 - s / l).powi(3));
-        let (mut p, mut v, mut a) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+        let mut arm = TaperedSum::new(self, t);
         for (x, w) in GL16_X.iter().zip(GL16_W.iter()) {
-            let sigma = 0.5 * s * (x + 1.0);
-            let weight = 0.5 * s * w;
-            let f = big_phi(sigma);
-            let (sn, cs) = (k * f).sin_cos();
-            let (phi_t, phi_tt) = (k_t * f, k_tt * f);
-            p += Vector3::new(0.0, sn, cs) * weight;
-            v += Vector3::new(0.0, cs, -sn) * (phi_t * weight);
-            a += (Vector3::new(0.0, -sn, -cs) * (phi_t * phi_t)
-                + Vector3::new(0.0, cs, -sn) * phi_tt)
-                * weight;
+            arm.add(0.5 * s * (x + 1.0), 0.5 * s * w);
         }
-        let f = big_phi(s);
-        Desired {
-            p,
-            r: so3::exp(&Vector3::new(-k * f, 0.0, 0.0)),
-            v,
-            w: Vector3::new(-k_t * f, 0.0, 0.0),
-            v_t: a,
-            w_t: Vector3::new(-k_tt * f, 0.0, 0.0),
-        }
+        arm.at(s)
     }
 
     fn uniform_at(&self, s: f64, t: f64) -> Desired {
@@ -186,6 +147,64 @@ impl ArcTrajectory {
             w: Vector3::new(-phi_t, 0.0, 0.0),
             v_t: along(h2, g2) * (phi_t * phi_t) + along(h1, g1) * phi_tt,
             w_t: Vector3::new(-phi_tt, 0.0, 0.0),
+        }
+    }
+}
+
+/// The tapered profile's quadrature sums at one time: p*, v*, v*_t as the weighted sums of the
+/// tangent (0, sin φ, cos φ) and its time derivatives at the points added so far
+/// ([`ArcTrajectory::tapered_at`] over [0, s] at once, [`ArcTrajectory::at_all`] segment by
+/// segment).
+struct TaperedSum {
+    /// κ, κ_t, κ_tt.
+    k: (f64, f64, f64),
+    length: f64,
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    a: Vector3<f64>,
+}
+
+impl TaperedSum {
+    fn new(tr: &ArcTrajectory, t: f64) -> TaperedSum {
+        TaperedSum {
+            k: tr.curvature(t),
+            length: tr.length,
+            p: Vector3::zeros(),
+            v: Vector3::zeros(),
+            a: Vector3::zeros(),
+        }
+    }
+
+    /// Φ(σ) = (L/3)(1 − (1 − σ/L)³).
+    fn big_phi(&self, sigma: f64) -> f64 {
+        let l = self.length;
+        l / 3.0 * (1.0 - (1.0 - sigma / l).powi(3))
+    }
+
+    /// The integrands at σ, with quadrature weight `weight`.
+    fn add(&mut self, sigma: f64, weight: f64) {
+        let (k, k_t, k_tt) = self.k;
+        let f = self.big_phi(sigma);
+        let (sn, cs) = (k * f).sin_cos();
+        let (phi_t, phi_tt) = (k_t * f, k_tt * f);
+        self.p += Vector3::new(0.0, sn, cs) * weight;
+        self.v += Vector3::new(0.0, cs, -sn) * (phi_t * weight);
+        self.a += (Vector3::new(0.0, -sn, -cs) * (phi_t * phi_t)
+            + Vector3::new(0.0, cs, -sn) * phi_tt)
+            * weight;
+    }
+
+    /// The section at arclength s, the sums being the integrals over [0, s].
+    fn at(&self, s: f64) -> Desired {
+        let (k, k_t, k_tt) = self.k;
+        let f = self.big_phi(s);
+        Desired {
+            p: self.p,
+            r: so3::exp(&Vector3::new(-k * f, 0.0, 0.0)),
+            v: self.v,
+            w: Vector3::new(-k_t * f, 0.0, 0.0),
+            v_t: self.a,
+            w_t: Vector3::new(-k_tt * f, 0.0, 0.0),
         }
     }
 }
