@@ -226,7 +226,21 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                 let from = safe["from_tick"]
                     .as_u64()
                     .unwrap_or_else(|| panic!("{role} kill {i}: no safe command: {ended} {err}"));
-                assert_eq!(from, last + 1, "{ended}");
+                // a publisher hands a sample to its subscribers one after another: one
+                // SIGKILLed between the driver's (or controller's) delivery and the
+                // recorder's leaves a tick the arm got and the record lacks; then, and only
+                // then, the safe command starts a tick later (seen once in 60 kills in CI)
+                if from == last + 2 {
+                    let topic = if role == "estimator" { "estimate" } else { "command" };
+                    let blocks = recorded(&out.join("run.mcap"), topic);
+                    assert!(
+                        !blocks.contains_key(&(last + 1)),
+                        "{role} kill {i}: tick {} recorded whole, yet not complete: {ended}",
+                        last + 1
+                    );
+                } else {
+                    assert_eq!(from, last + 1, "{ended}");
+                }
                 assert_eq!(safe["command"], "zero", "{ended}");
                 let noticed = safe["noticed_monotonic_ns"].as_u64().expect("a time");
                 driver_ms.push(noticed.saturating_sub(killed) as f64 * 1e-6);

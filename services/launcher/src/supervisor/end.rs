@@ -156,7 +156,9 @@ impl Ending<'_> {
         // the last complete tick is the last the loop closed: recorded whole and its command
         // applied (the driver may have given up on a command its controller was still about
         // to send, when it saw another peer die: that tick is recorded, but the arm got the
-        // safe command instead)
+        // safe command instead; and a publisher killed between its deliveries may have handed
+        // its last block to its peer but not to the recorder: that tick the arm got, and the
+        // record lacks, so it is not complete either)
         let last_complete = match (followed.last_complete, safe["from_tick"].as_u64()) {
             (Some(k), Some(from)) => from.checked_sub(1).map(|applied| k.min(applied)),
             (k, _) => k,
