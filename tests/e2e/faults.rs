@@ -231,7 +231,11 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                 // recorder's leaves a tick the arm got and the record lacks; then, and only
                 // then, the safe command starts a tick later (seen once in 60 kills in CI)
                 if from == last + 2 {
-                    let topic = if role == "estimator" { "estimate" } else { "command" };
+                    let topic = if role == "estimator" {
+                        "estimate"
+                    } else {
+                        "command"
+                    };
                     let blocks = recorded(&out.join("run.mcap"), topic);
                     assert!(
                         !blocks.contains_key(&(last + 1)),

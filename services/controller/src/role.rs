@@ -123,6 +123,13 @@ impl ControllerRole {
         Ok(verdict)
     }
 
+    /// The work of the command of tick `tick` that does not wait for its estimate
+    /// ([`Controller::prepare`]): called once Command_{tick−1} is sent.
+    pub fn prepare(&mut self, tick: u64) {
+        let header = self.layout.header(tick, self.dt);
+        self.ctl.prepare(header.time);
+    }
+
     /// Command_k as the last good command held: its loads, without their ramp over the tick
     /// (zero before there was a good one).
     pub fn hold(&mut self, tick: u64, out: &mut Command) {
@@ -188,5 +195,52 @@ mod tests {
             .all(|r| *r == 0.0));
         assert_eq!(role.rejected(), 1);
         held.check_finite().expect("the held command is finite");
+    }
+
+    /// The command of a tick is the same bit for bit whether its estimate-free part was
+    /// prepared beforehand (as the controller process does once it sent the previous command),
+    /// prepared for another tick, or not prepared: for both laws, on an arm off its trajectory.
+    #[test]
+    fn a_prepared_command_is_the_unprepared_one() {
+        for law in ["reference", "paper"] {
+            let mut config = Config::default();
+            config.control.law = law.into();
+            let grid = Grid::new(config.rod.length, config.rod.nodes);
+            let x = RodState::straight(
+                &grid,
+                &V3::new(0.003, 0.01, 0.0),
+                &nalgebra::Matrix3::identity(),
+            );
+            let layout = Layout::model(&config);
+            let mut e = boxed::<Estimate>();
+            let q = vec![V3::new(0.0, 0.01, 1.0); config.rod.nodes - 1];
+            let u = vec![V3::new(0.2, 0.0, 0.0); config.rod.nodes - 1];
+            let tick = 1234;
+            e.fill(layout.header(tick, config.sim.dt), &x, &q, &u);
+            let command = |prepare: Option<u64>| {
+                let mut role = ControllerRole::new(&config).expect("valid");
+                if let Some(k) = prepare {
+                    role.prepare(k);
+                }
+                let mut c = boxed::<Command>();
+                assert_eq!(role.command(&e, &mut c), Ok(Verdict::Good));
+                c
+            };
+            let unprepared = command(None);
+            assert!(unprepared.f.iter().flatten().any(|f| *f != 0.0), "{law}");
+            for prepared in [tick, tick + 1, tick - 1] {
+                let c = command(Some(prepared));
+                assert_eq!(c.f, unprepared.f, "{law}, prepared for {prepared}");
+                assert_eq!(c.l, unprepared.l, "{law}, prepared for {prepared}");
+                assert_eq!(
+                    c.f_rate, unprepared.f_rate,
+                    "{law}, prepared for {prepared}"
+                );
+                assert_eq!(
+                    c.l_rate, unprepared.l_rate,
+                    "{law}, prepared for {prepared}"
+                );
+            }
+        }
     }
 }

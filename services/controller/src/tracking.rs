@@ -117,6 +117,11 @@ pub struct Controller {
     /// The nodes' arclengths, and the trajectory there at τ = 0, ½dt, dt.
     arclengths: Vec<f64>,
     sampled: [Vec<crate::trajectory::Desired>; 3],
+    /// The time whose x-independent work (`sampled`, and for the reference law `desired` and
+    /// `loads`) is done: [`Controller::prepare`] ran for it and [`Controller::step`] has not.
+    prepared: Option<f64>,
+    /// Scratch of [`Controller::errors`] (it must not overwrite a prepared `sampled`).
+    probe: Vec<crate::trajectory::Desired>,
     f_star: Vec<V3>,
     l_star: Vec<V3>,
 }
@@ -137,6 +142,8 @@ impl Controller {
         let at_rest = trajectory.at(0.0, 0.0);
         Ok(Controller {
             sampled: std::array::from_fn(|_| vec![at_rest; n]),
+            prepared: None,
+            probe: vec![at_rest; n],
             arclengths,
             law: Law::from_config(config),
             desired: std::array::from_fn(|_| straight.clone()),
@@ -164,6 +171,34 @@ impl Controller {
         self.law
     }
 
+    /// The part of [`Controller::step`] at time `t` that does not depend on the arm fed back:
+    /// the desired arm at τ = 0 (both laws) and at ½dt, dt (the reference law), and the
+    /// reference law's internal loads there. A role calls it for the next tick right after it
+    /// sent a command, so that this work is off the loop's critical path; `step` at another
+    /// time (or unprepared) does it itself, with the same result bit for bit.
+    pub fn prepare(&mut self, t: f64) {
+        let times = match self.law {
+            Law::Paper => 1,
+            Law::Reference => 3,
+        };
+        for (k, out) in self.sampled.iter_mut().enumerate().take(times) {
+            self.trajectory
+                .at_all(&self.arclengths, t + 0.5 * self.dt * k as f64, out);
+        }
+        if self.law == Law::Reference {
+            for (k, desired) in self.desired.iter_mut().enumerate() {
+                for (i, d) in self.sampled[k].iter().enumerate() {
+                    set_desired(desired, i, d);
+                }
+            }
+            let [l0, l1, l2] = &mut self.loads;
+            internal_loads(&self.model, &self.desired[0], l0);
+            internal_loads(&self.model, &self.desired[1], l1);
+            internal_loads(&self.model, &self.desired[2], l2);
+        }
+        self.prepared = Some(t);
+    }
+
     /// The control densities (f_c, l_c) and their rates over the tick for the state (estimate)
     /// `x` at time `t`. No allocation.
     ///
@@ -187,19 +222,14 @@ impl Controller {
     /// R*(τ), while the inertial terms of eq. (11), ω^ρJω and ρJl*, stay those of the arm fed
     /// back.
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
+        if self.prepared != Some(t) {
+            self.prepare(t);
+        }
+        self.prepared = None;
         let grid = &self.model.grid;
         let n = grid.nodes;
         let rho_a = self.model.section.rho_area;
         let rho_j = self.model.section.rho_inertia;
-        // the desired arm at τ = 0 (both laws) and at ½dt, dt (the reference law)
-        let times = match self.law {
-            Law::Paper => 1,
-            Law::Reference => 3,
-        };
-        for (k, out) in self.sampled.iter_mut().enumerate().take(times) {
-            self.trajectory
-                .at_all(&self.arclengths, t + 0.5 * self.dt * k as f64, out);
-        }
         for i in 1..n {
             let d = self.sampled[0][i];
             let (r, w) = (x.rotation(i), x.angular_velocity(i));
@@ -210,9 +240,6 @@ impl Controller {
                 self.gains.k_r[i],
                 self.gains.k_w[i],
             );
-            if self.law == Law::Reference {
-                set_desired(&mut self.desired[0], i, &d);
-            }
             // eq. (16)
             self.f_star[i] = d.v_t - e.e_p * kp - e.e_v * kv;
             // eq. (17)
@@ -231,23 +258,17 @@ impl Controller {
                 ahead.set_rotation(i, &(x.rotation(i) * so3::exp(&dr)));
             }
         }
-        if self.law == Law::Reference {
-            // the base node of the desired arm (the loop above starts at node 1)
-            set_desired(&mut self.desired[0], 0, &self.sampled[0][0]);
-            for k in 0..2 {
-                for i in 0..n {
-                    set_desired(&mut self.desired[k + 1], i, &self.sampled[k + 1][i]);
-                }
-            }
-        }
         let loaded: [&RodState; 3] = match self.law {
             Law::Paper => [x, &self.ahead[0], &self.ahead[1]],
             Law::Reference => [&self.desired[0], &self.desired[1], &self.desired[2]],
         };
         let [l0, l1, l2] = &mut self.loads;
-        internal_loads(&self.model, loaded[0], l0);
-        internal_loads(&self.model, loaded[1], l1);
-        internal_loads(&self.model, loaded[2], l2);
+        // the paper's law loads the arm fed back; the reference law's loads were prepared
+        if self.law == Law::Paper {
+            internal_loads(&self.model, loaded[0], l0);
+            internal_loads(&self.model, loaded[1], l1);
+            internal_loads(&self.model, loaded[2], l2);
+        }
         // the clamped base takes no input
         out.set(0, &V3::zeros(), &V3::zeros());
         // The command is a first-order hold, u(τ) = u + u̇τ: its rate follows the loads it
@@ -292,10 +313,9 @@ impl Controller {
     pub fn errors(&mut self, x: &RodState, t: f64) -> SupErrors {
         let grid = &self.model.grid;
         let mut sup = SupErrors::default();
-        self.trajectory
-            .at_all(&self.arclengths, t, &mut self.sampled[0]);
+        self.trajectory.at_all(&self.arclengths, t, &mut self.probe);
         for i in 0..grid.nodes {
-            let d = self.sampled[0][i];
+            let d = self.probe[i];
             let e = node_errors(
                 &x.position(i),
                 &x.rotation(i),

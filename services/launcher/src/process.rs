@@ -240,6 +240,16 @@ pub fn pin(core: Option<usize>) {
     }
 }
 
+/// A role that has published the block the loop waits for, and has work left that the loop
+/// does not wait for, lets the peer it just woke run first. The roles share one core at one
+/// SCHED_FIFO priority, where a woken peer does not preempt the publisher: without this, the
+/// controller's preparation of the next tick and the estimator's prediction ran before the
+/// driver took its command, on the critical path. sched_yield(2) puts the caller behind the
+/// runnable threads of its priority and returns at once when there are none.
+pub fn after_the_critical_path() {
+    std::thread::yield_now();
+}
+
 /// The SCHED_FIFO priority of the roles of a `--realtime` run: above every ordinary process
 /// (the recorder among them), below the threaded interrupt handlers of a PREEMPT_RT kernel (50).
 pub const REALTIME_PRIORITY: i32 = 40;

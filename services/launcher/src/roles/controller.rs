@@ -1,7 +1,8 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
 use crate::process::{
-    deadline, exit_with, linger, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+    after_the_critical_path, deadline, exit_with, linger, write_report, Ended, Lifeline,
+    ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
@@ -59,6 +60,10 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                     })?;
                 }
             }
+            // the next command's work that needs no estimate, while the loop waits for it —
+            // after the driver, which this command just woke, has taken it
+            after_the_critical_path();
+            role.prepare(k + 1);
         }
         Ok::<(), Ended>(())
     })();

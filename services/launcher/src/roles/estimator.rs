@@ -1,8 +1,8 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    deadline, exit_with, linger, write_histogram, write_report, Ended, Lifeline, ProcessArgs,
-    STARTUP_TIMEOUT,
+    after_the_critical_path, deadline, exit_with, linger, write_histogram, write_report, Ended,
+    Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
@@ -68,6 +68,9 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
             match &commands {
                 Some(r) => {
                     let c = r.next(k, deadline(&config, k), &stop)?;
+                    // the driver, woken by the same command, goes first: the prediction is
+                    // off the critical path (`process::after_the_critical_path`)
+                    after_the_critical_path();
                     let began = Instant::now();
                     role.predict(Some(&c));
                     worked += began.elapsed();
