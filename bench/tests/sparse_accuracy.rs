@@ -9,8 +9,12 @@ use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
 use rodloop_shared::config::Config;
 
 fn sparse(control_nodes: usize, every: usize) -> FilterSettings {
+    sparse_delayed(control_nodes, every, 1)
+}
+
+fn sparse_delayed(control_nodes: usize, every: usize, delay: usize) -> FilterSettings {
     let mut s = accuracy::exact_settings(0.02);
-    s.gain_delay = 1;
+    s.gain_delay = delay;
     s.gain_every = every;
     s.covariance_steps = CovarianceSteps::FewestStable;
     s.covariance = CovarianceKind::Subspace { control_nodes };
@@ -36,16 +40,17 @@ fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_2
     );
     // and it is a different filter, not the exact one by accident
     assert!(got != exact);
+    // C:K or C:K:D (D the gain delay, default 1), e.g. RODLOOP_SPARSE=15:10:11,15:20
     let extra = std::env::var("RODLOOP_SPARSE").unwrap_or_default();
     for item in extra.split(',').filter(|s| !s.is_empty()) {
-        let Some((c, k)) = item.split_once(':') else {
-            continue;
+        let parts: Vec<usize> = item.split(':').filter_map(|p| p.parse().ok()).collect();
+        let (c, k, d) = match parts[..] {
+            [c, k] => (c, k, 1),
+            [c, k, d] => (c, k, d),
+            _ => continue,
         };
-        let (Ok(c), Ok(k)) = (c.parse(), k.parse()) else {
-            continue;
-        };
-        let got = accuracy::run(nodes, sparse(c, k), span, 11).expect("sparse");
-        eprintln!("C {c} k {k}: ratio {:?}", got.ratio(&exact));
+        let got = accuracy::run(nodes, sparse_delayed(c, k, d), span, 11).expect("sparse");
+        eprintln!("C {c} k {k} delay {d}: ratio {:?}", got.ratio(&exact));
     }
 }
 

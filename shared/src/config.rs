@@ -318,17 +318,20 @@ impl Default for Config {
                 rate_hz: 0.0,
                 latency_ms: 0.0,
             },
-            // The paper's setting (section V): the arm starts undeformed and at rest, so the
-            // initial estimate is precise; Q = 0. A model that is not the arm (another grid,
-            // parameters off by 10 %) follows it better with process noise, and the paper's
-            // scenario tracks worse with it (README, "The estimator of a real arm"): measured,
-            // no one Q serves both, and the default stays the paper's.
+            // The paper's start (section V): the arm starts undeformed and at rest, so the
+            // initial estimate is precise. Not the paper's Q = 0, under which the covariance
+            // collapses and the filter stops listening (NEES/d 2.8e8 against an 81-node plant):
+            // the default Q is the one that leaves the filter about consistent against the
+            // discretization error of its 21-node grid (an 81-node plant, `bench envelope`
+            // row 9 with the dense filter: NEES/d 1.7 at 3e-6, 0.50 at 1e-5, 0.05 at 1e-4).
+            // Its cost in the paper's scenario: final p 0.23 % of the initial (README, "The
+            // estimator of a real arm"). A model known to be off sets more.
             estimator: EstimatorConfig {
                 enabled: true,
                 nodes: 21,
                 rod: ModelRodConfig::of(&rod),
-                process_noise_v: 0.0,
-                process_noise_w: 0.0,
+                process_noise_v: 1e-5,
+                process_noise_w: 1e-4,
                 initial_prior: "shape".into(),
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,

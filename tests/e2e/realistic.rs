@@ -4,13 +4,14 @@
 //! there. Each must keep its estimation error bounded and below the raw sensor's (the RMS error
 //! of one marker, √(3σ²)) — the criterion — and end with its tracking error in p and R
 //! a bounded fraction of the initial. The targets for that fraction, 1 % (rows 1, 3, 4)
-//! and 5 % (rows 2, 5), are met in rows 2 (with the process noise 1e-2, 1e-1 that its
-//! mismodeled filter sets; 28 % at the paper's Q = 0), 3 and 4. Measured final/initial p, R
-//! with seed 1 (README, "The estimator of a real arm"): row 1 0.92 %, 1.18 %; row 2 2.2 %,
-//! 2.6 %; row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5×
-//! the measured numbers where they do not, so that a regression fails. Those targets stay
-//! open: row 5's five markers at 100 Hz see too little to follow a model 10 % off (with the
-//! same process noise it ends at 32 %; with the truth fed back, at 2.3 %).
+//! and 5 % (rows 2, 5), are met in rows 1 and 2 (with the process noise their filters set for
+//! their model errors, the discretization's and the parameters': 1e-4, 1e-3 and 1e-2, 1e-1;
+//! 0.92 %, 1.2 % and 28 % at the paper's Q = 0), 3 and 4. Measured final/initial p, R with
+//! seed 1 (README, "The estimator of a real arm"): row 1 0.40 %, 0.46 %; row 2 2.2 %, 2.6 %;
+//! row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5× the
+//! measured numbers where they do not, so that a regression fails. Row 5's target stays open:
+//! its five markers at 100 Hz see too little to follow a model 10 % off (with the process noise
+//! of row 2 it ends at 32 %; with the truth fed back, at 2.3 %).
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 /// The row r is the envelope's row 8 + r.
@@ -41,7 +42,8 @@ fn assert_row(o: &Outcome, within: f64) {
 
 #[test]
 fn row_1_plant_81_nodes_estimator_21() {
-    assert_row(&row(1), 0.018);
+    // 0.40 %, 0.46 % measured
+    assert_row(&row(1), 0.01);
 }
 
 #[test]

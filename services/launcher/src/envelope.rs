@@ -85,7 +85,7 @@ pub const SCENARIOS: [Scenario; 14] = [
     },
     // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
     Scenario {
-        name: "plant 81 nodes, estimator 21",
+        name: "plant 81 nodes, estimator 21, process noise 1e-4, 1e-3",
         sets: &PLANT_81,
         consistent: true,
     },
@@ -119,7 +119,14 @@ pub const SCENARIOS: [Scenario; 14] = [
 /// The paper's filter: no process noise (the default has some, for a model that is not the
 /// arm).
 const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
-const PLANT_81: [&str; 1] = ["rod.nodes=81"];
+/// A finer plant is a model error too (the discretization's): with the process noise that
+/// covers it the dense filter follows it (measured, seed 1, 10 s: final p, R / initial 0.40 %,
+/// 0.46 %; 0.73 %, 1.0 % at the default 1e-5, 1e-4; 0.92 %, 1.2 % at the paper's Q = 0).
+const PLANT_81: [&str; 3] = [
+    "rod.nodes=81",
+    "estimator.process_noise_v=1e-4",
+    "estimator.process_noise_w=1e-3",
+];
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
 /// estimator of a real arm").
