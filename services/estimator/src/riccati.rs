@@ -40,10 +40,14 @@ struct Slots {
 }
 
 /// How long the covariance thread spins for the next point before it sleeps on the condition
-/// variable: its core is its own, and a thread that sleeps between steps comes back slower
-/// (measured in the 21-node loop, gain every tick: step p50 364 µs sleeping, 321 µs spinning;
-/// back to back in `bench riccati` ≈ 260 µs).
-const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
+/// variable. Not the whole interval: in a `--realtime` run the recorder shares this core, and a
+/// thread that spun up to 2 ms for its next point (an earlier session measured a thread that
+/// sleeps between steps coming back slower, 364 µs against 321 µs a step) took 81 % of the core
+/// for ≈ 36 % of work and left the recorder the rest. Sleeping, it takes 37 %, and the loop's
+/// deadline misses were no worse (21 nodes, 10 s, alternating: 973 and 1 287 of 50 000 against
+/// 1 192 and 1 483 spinning; 81 nodes: 17 869 and 17 950 against 35 664 and 13 826 — the
+/// machine's noise is larger than either).
+const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_micros(20);
 
 /// Puts the calling thread under the ordinary scheduler (SCHED_OTHER), whatever it inherited.
 /// A real-time role's threads inherit its SCHED_FIFO, and a FIFO thread that keeps its core
