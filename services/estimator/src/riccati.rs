@@ -40,14 +40,16 @@ struct Slots {
 }
 
 /// How long the covariance thread spins for the next point before it sleeps on the condition
-/// variable. Not the whole interval: in a `--realtime` run the recorder shares this core, and a
-/// thread that spun up to 2 ms for its next point (an earlier session measured a thread that
-/// sleeps between steps coming back slower, 364 µs against 321 µs a step) took 81 % of the core
-/// for ≈ 36 % of work and left the recorder the rest. Sleeping, it takes 37 %, and the loop's
-/// deadline misses were no worse (21 nodes, 10 s, alternating: 973 and 1 287 of 50 000 against
-/// 1 192 and 1 483 spinning; 81 nodes: 17 869 and 17 950 against 35 664 and 13 826 — the
-/// machine's noise is larger than either).
-const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_micros(20);
+/// variable, when its core is its own: a thread that sleeps between steps comes back slower
+/// (measured in the 21-node loop, gain every tick: step p50 364 µs sleeping, 321 µs spinning;
+/// the lockstep paper run, alternating: 8.9 s and 7.9 s spinning, 10.3 s and 9.0 s sleeping).
+const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
+/// The same when another process works on its core ([`Riccati::share_core`]: the recorder of a
+/// `--realtime` run). Spinning, the thread took 81 % of that core for ≈ 36 % of work and left
+/// the recorder the rest; sleeping, 37 %, and the loop's deadline misses were no worse (21
+/// nodes, 10 s, alternating: 973 and 1 287 of 50 000 against 1 192 and 1 483 spinning; 81
+/// nodes: 17 869 and 17 950 against 35 664 and 13 826 — the machine's noise is larger).
+const SPIN_FOR_POINT_SHARED: std::time::Duration = std::time::Duration::from_micros(20);
 
 /// Puts the calling thread under the ordinary scheduler (SCHED_OTHER), whatever it inherited.
 /// A real-time role's threads inherit its SCHED_FIFO, and a FIFO thread that keeps its core
@@ -71,6 +73,8 @@ pub struct Riccati {
     /// Stored under the lock, so a waiter on the condition variable cannot miss it; read
     /// without it while spinning.
     handed: Arc<AtomicU64>,
+    /// How long the thread spins for a point, ns (see [`Riccati::share_core`]).
+    spin_ns: Arc<AtomicU64>,
     delay: u64,
     every: u64,
     capacity: usize,
@@ -124,6 +128,8 @@ impl Riccati {
         let theirs = Arc::clone(&shared);
         let handed = Arc::new(AtomicU64::new(0));
         let handed_theirs = Arc::clone(&handed);
+        let spin_ns = Arc::new(AtomicU64::new(SPIN_FOR_POINT.as_nanos() as u64));
+        let spin_theirs = Arc::clone(&spin_ns);
         let core = settings.covariance_core;
         let worker = std::thread::Builder::new()
             .name("riccati".into())
@@ -141,9 +147,8 @@ impl Riccati {
                 for j in (0u64..).step_by(every as usize) {
                     // wait for (x̂_j, u_j): spin a while, then sleep
                     let spin_from = std::time::Instant::now();
-                    while handed_theirs.load(Ordering::Acquire) <= j
-                        && spin_from.elapsed() < SPIN_FOR_POINT
-                    {
+                    let spin = std::time::Duration::from_nanos(spin_theirs.load(Ordering::Relaxed));
+                    while handed_theirs.load(Ordering::Acquire) <= j && spin_from.elapsed() < spin {
                         std::hint::spin_loop();
                     }
                     {
@@ -196,12 +201,20 @@ impl Riccati {
         Riccati {
             shared,
             handed,
+            spin_ns,
             delay: delay as u64,
             every,
             capacity,
             points,
             worker,
         }
+    }
+
+    /// Another process works on the covariance thread's core: the thread sleeps for its next
+    /// point instead of spinning for it ([`SPIN_FOR_POINT_SHARED`]).
+    pub fn share_core(&self) {
+        self.spin_ns
+            .store(SPIN_FOR_POINT_SHARED.as_nanos() as u64, Ordering::Relaxed);
     }
 
     /// The gain tick `k` uses — that of the last refresh at or before tick max(0, k − d + 1) —

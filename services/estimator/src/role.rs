@@ -111,6 +111,11 @@ impl EstimatorRole {
         })
     }
 
+    /// Another process works on the covariance thread's core ([`Ekf::share_covariance_core`]).
+    pub fn share_covariance_core(&self) {
+        self.ekf.share_covariance_core();
+    }
+
     pub fn ekf(&self) -> &Ekf {
         &self.ekf
     }

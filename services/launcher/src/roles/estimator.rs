@@ -31,6 +31,12 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         false => None,
     };
     let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
+    // the recorder of a real-time run works on the covariance thread's core
+    if crate::process::recorder_core(&config, args.realtime)
+        == config.estimator.covariance_core as usize
+    {
+        role.share_covariance_core();
+    }
     let estimates = topics.estimate.publisher_for(
         subscribers(TopicName::Estimate, true, controller),
         STARTUP_TIMEOUT,
