@@ -62,3 +62,35 @@ fn every_second_node_is_not_enough_at_21_nodes() {
     let got = accuracy::run(21, sparse(11, 10), span, 11).expect("sparse");
     assert!(got.ratio(&exact).p > 1.05, "{:?}", got.ratio(&exact));
 }
+
+/// Issue 15's finer grids: the default sparse form (C = 70 % of the nodes, at most 16; a gain
+/// every 10 ticks) against the exact filter with the same Q > 0 (targets: position within 5 % at
+/// 41 nodes and 10 % at 81). Measured: 0.958 at 41 nodes, 0.798 at 81 (R 1.10 and 1.24).
+fn check_finer_grid(nodes: usize, within: f64) {
+    let config = Config::default();
+    let every = config.estimator.gain_every as usize;
+    let span = Span::seconds(0.5, config.sim.dt);
+    let exact = accuracy::run(nodes, accuracy::exact_settings(0.02), span, 11).expect("exact");
+    let c = auto_control_nodes(nodes);
+    let got = accuracy::run(nodes, sparse(c, every), span, 11).expect("sparse");
+    let ratio = got.ratio(&exact);
+    eprintln!("{nodes} nodes, C {c} k {every}: ratio {ratio:?}");
+    assert!(
+        ratio.p <= within,
+        "{nodes} nodes: position RMSE {:.4} × the exact filter's",
+        ratio.p
+    );
+}
+
+#[test]
+fn the_default_sparse_covariance_is_within_five_percent_at_41_nodes() {
+    check_finer_grid(41, 1.05);
+}
+
+/// Ignored in the suite: the exact reference costs ≈ 25 ms a tick at 81 nodes, ≈ 100 s in all
+/// (`cargo test --release -p rodloop-bench --test sparse_accuracy -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn the_default_sparse_covariance_is_within_ten_percent_at_81_nodes() {
+    check_finer_grid(81, 1.10);
+}
