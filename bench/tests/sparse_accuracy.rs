@@ -21,26 +21,36 @@ fn sparse_delayed(control_nodes: usize, every: usize, delay: usize) -> FilterSet
     s
 }
 
-#[test]
-fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_21_nodes() {
+/// The default sparse form (C = 70 % of the nodes, at most 16; the default gain interval)
+/// against the exact filter with the same Q > 0 on `nodes` nodes, 0.5 s, seed 11: both RMSEs,
+/// after asserting the position ratio within `within`.
+fn default_against_exact(nodes: usize, within: f64) -> (accuracy::Rmse, accuracy::Rmse) {
     let config = Config::default();
-    assert_eq!(config.estimator.covariance, "sparse", "the default form");
     let every = config.estimator.gain_every as usize;
-    let nodes = config.rod.nodes;
     let span = Span::seconds(0.5, config.sim.dt);
     let exact = accuracy::run(nodes, accuracy::exact_settings(0.02), span, 11).expect("exact");
     let c = auto_control_nodes(nodes);
     let got = accuracy::run(nodes, sparse(c, every), span, 11).expect("sparse");
     let ratio = got.ratio(&exact);
-    eprintln!("exact {exact:?}\nsparse C {c} k {every}: {got:?}\nratio {ratio:?}");
+    eprintln!("{nodes} nodes: exact {exact:?}\nsparse C {c} k {every}: {got:?}\nratio {ratio:?}");
     assert!(
-        ratio.p <= 1.05,
-        "position RMSE {:.4} × the exact filter's",
+        ratio.p <= within,
+        "{nodes} nodes: position RMSE {:.4} × the exact filter's",
         ratio.p
     );
+    (exact, got)
+}
+
+#[test]
+fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_21_nodes() {
+    let config = Config::default();
+    assert_eq!(config.estimator.covariance, "sparse", "the default form");
+    let nodes = config.rod.nodes;
+    let (exact, got) = default_against_exact(nodes, 1.05);
     // and it is a different filter, not the exact one by accident
     assert!(got != exact);
     // C:K or C:K:D (D the gain delay, default 1), e.g. RODLOOP_SPARSE=15:10:11,15:20
+    let span = Span::seconds(0.5, config.sim.dt);
     let extra = std::env::var("RODLOOP_SPARSE").unwrap_or_default();
     for item in extra.split(',').filter(|s| !s.is_empty()) {
         let parts: Vec<usize> = item.split(':').filter_map(|p| p.parse().ok()).collect();
@@ -63,28 +73,11 @@ fn every_second_node_is_not_enough_at_21_nodes() {
     assert!(got.ratio(&exact).p > 1.05, "{:?}", got.ratio(&exact));
 }
 
-/// Issue 15's finer grids: the default sparse form (C = 70 % of the nodes, at most 16; a gain
-/// every 10 ticks) against the exact filter with the same Q > 0 (targets: position within 5 % at
-/// 41 nodes and 10 % at 81). Measured: 0.958 at 41 nodes, 0.798 at 81 (R 1.10 and 1.24).
-fn check_finer_grid(nodes: usize, within: f64) {
-    let config = Config::default();
-    let every = config.estimator.gain_every as usize;
-    let span = Span::seconds(0.5, config.sim.dt);
-    let exact = accuracy::run(nodes, accuracy::exact_settings(0.02), span, 11).expect("exact");
-    let c = auto_control_nodes(nodes);
-    let got = accuracy::run(nodes, sparse(c, every), span, 11).expect("sparse");
-    let ratio = got.ratio(&exact);
-    eprintln!("{nodes} nodes, C {c} k {every}: ratio {ratio:?}");
-    assert!(
-        ratio.p <= within,
-        "{nodes} nodes: position RMSE {:.4} × the exact filter's",
-        ratio.p
-    );
-}
-
+/// Issue 15's finer grids (targets: position within 5 % at 41 nodes and 10 % at 81).
+/// Measured: 0.958 at 41 nodes, 0.798 at 81 (R 1.10 and 1.24).
 #[test]
 fn the_default_sparse_covariance_is_within_five_percent_at_41_nodes() {
-    check_finer_grid(41, 1.05);
+    default_against_exact(41, 1.05);
 }
 
 /// Ignored in the suite: the exact reference costs ≈ 25 ms a tick at 81 nodes, ≈ 100 s in all
@@ -92,5 +85,5 @@ fn the_default_sparse_covariance_is_within_five_percent_at_41_nodes() {
 #[test]
 #[ignore]
 fn the_default_sparse_covariance_is_within_ten_percent_at_81_nodes() {
-    check_finer_grid(81, 1.10);
+    default_against_exact(81, 1.10);
 }

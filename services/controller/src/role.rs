@@ -151,24 +151,38 @@ mod tests {
     use rodloop_shared::blocks::{boxed, Block, Estimate};
     use rodloop_shared::config::Config;
 
+    /// The estimate of tick `tick`: a straight arm moved by `offset` (off its trajectory, so
+    /// that the law commands loads and ramps), with strains `q` and curvatures `u` everywhere.
+    fn estimate_off_trajectory(
+        config: &Config,
+        tick: u64,
+        offset: V3,
+        q: V3,
+        u: V3,
+    ) -> Box<Estimate> {
+        let grid = Grid::new(config.rod.length, config.rod.nodes);
+        let x = RodState::straight(&grid, &offset, &nalgebra::Matrix3::identity());
+        let layout = Layout::model(config);
+        let mut e = boxed::<Estimate>();
+        let (q, u) = (vec![q; config.rod.nodes - 1], vec![u; config.rod.nodes - 1]);
+        e.fill(layout.header(tick, config.sim.dt), &x, &q, &u);
+        e
+    }
+
     /// A rejected estimate is not acted on: the command of that tick is the last good one,
     /// its loads kept and its ramp dropped; a good estimate after it is acted on again.
     #[test]
     fn a_rejected_estimate_holds_the_last_good_command() {
         let config = Config::default();
         let mut role = ControllerRole::new(&config).expect("valid");
-        let grid = Grid::new(config.rod.length, config.rod.nodes);
-        // an arm off its trajectory, so that the law commands loads and ramps
-        let x = RodState::straight(
-            &grid,
-            &V3::new(0.0, 0.01, 0.0),
-            &nalgebra::Matrix3::identity(),
-        );
         let layout = Layout::model(&config);
-        let mut e = boxed::<Estimate>();
-        let q = vec![V3::new(0.0, 0.0, 1.0); config.rod.nodes - 1];
-        let u = vec![V3::zeros(); config.rod.nodes - 1];
-        e.fill(layout.header(7, config.sim.dt), &x, &q, &u);
+        let e = estimate_off_trajectory(
+            &config,
+            7,
+            V3::new(0.0, 0.01, 0.0),
+            V3::new(0.0, 0.0, 1.0),
+            V3::zeros(),
+        );
         let (mut good, mut held) = (boxed::<Command>(), boxed::<Command>());
         assert_eq!(role.command(&e, &mut good), Ok(Verdict::Good));
         assert!(good
@@ -205,18 +219,14 @@ mod tests {
         for law in ["reference", "paper"] {
             let mut config = Config::default();
             config.control.law = law.into();
-            let grid = Grid::new(config.rod.length, config.rod.nodes);
-            let x = RodState::straight(
-                &grid,
-                &V3::new(0.003, 0.01, 0.0),
-                &nalgebra::Matrix3::identity(),
-            );
-            let layout = Layout::model(&config);
-            let mut e = boxed::<Estimate>();
-            let q = vec![V3::new(0.0, 0.01, 1.0); config.rod.nodes - 1];
-            let u = vec![V3::new(0.2, 0.0, 0.0); config.rod.nodes - 1];
             let tick = 1234;
-            e.fill(layout.header(tick, config.sim.dt), &x, &q, &u);
+            let e = estimate_off_trajectory(
+                &config,
+                tick,
+                V3::new(0.003, 0.01, 0.0),
+                V3::new(0.0, 0.01, 1.0),
+                V3::new(0.2, 0.0, 0.0),
+            );
             let command = |prepare: Option<u64>| {
                 let mut role = ControllerRole::new(&config).expect("valid");
                 if let Some(k) = prepare {

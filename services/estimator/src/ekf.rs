@@ -269,7 +269,6 @@ impl Ekf {
         })
     }
 
-    /// With a covariance thread: the durations of its Riccati steps so far (ns).
     /// Another process works on the covariance thread's core ([`Riccati::share_core`]).
     pub fn share_covariance_core(&self) {
         if let Some(r) = &self.riccati {
@@ -277,6 +276,7 @@ impl Ekf {
         }
     }
 
+    /// With a covariance thread: the durations of its Riccati steps so far (ns).
     pub fn riccati_steps(&self) -> Option<hdrhistogram::Histogram<u64>> {
         self.riccati.as_ref().and_then(|r| r.steps())
     }

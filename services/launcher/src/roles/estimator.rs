@@ -1,8 +1,8 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
 use crate::process::{
-    after_the_critical_path, deadline, exit_with, linger, write_histogram, write_report, Ended,
-    Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+    after_the_critical_path, deadline, exit_with, linger, recorder_core, write_histogram,
+    write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
@@ -32,9 +32,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     };
     let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
     // the recorder of a real-time run works on the covariance thread's core
-    if crate::process::recorder_core(&config, args.realtime)
-        == config.estimator.covariance_core as usize
-    {
+    if recorder_core(&config, args.realtime) == config.estimator.covariance_core as usize {
         role.share_covariance_core();
     }
     let estimates = topics.estimate.publisher_for(
