@@ -325,9 +325,18 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         out.extend_from_slice(&head.version.to_le_bytes());
         out.extend_from_slice(&head.layout.to_le_bytes());
         out.extend_from_slice(&head.ds.to_le_bytes());
+        // A column at a time: on a little-endian machine the used entries' memory is their
+        // encoding. A push per entry re-checks the capacity each time (≈ 60 % of the
+        // recorder's own time in a plant-only run, measured), and zero-filling first to store
+        // into was a memset as costly.
+        out.reserve(8 * n * Self::COLUMNS);
         for c in self.columns() {
-            for x in &c[..n] {
-                out.extend_from_slice(&x.to_le_bytes());
+            if cfg!(target_endian = "little") {
+                out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(&c[..n]));
+            } else {
+                for x in &c[..n] {
+                    out.extend_from_slice(&x.to_le_bytes());
+                }
             }
         }
     }

@@ -157,7 +157,8 @@ impl RodState {
             .chain(self.r.iter())
             .chain(self.v.iter())
             .chain(self.w.iter())
-            .all(|c| c.iter().all(|x| x.is_finite()))
+            // an `or` over each column, not a short-circuiting `all`: it vectorizes
+            .all(|c| !c.iter().fold(false, |bad, x| bad | !x.is_finite()))
     }
 }
 
@@ -185,6 +186,33 @@ mod tests {
     use crate::so3::{hat, vee};
 
     const E_Z: V3 = V3::new(0.0, 0.0, 1.0);
+
+    #[test]
+    fn one_entry_that_is_not_a_finite_number_anywhere_makes_the_state_not_finite() {
+        let grid = Grid::new(0.5, 21);
+        let x = RodState::straight(&grid, &V3::zeros(), &M3::identity());
+        assert!(x.is_finite());
+        let huge = RodState {
+            v: [vec![f64::MAX; 21], vec![-f64::MAX; 21], vec![0.0; 21]],
+            ..x.clone()
+        };
+        assert!(huge.is_finite(), "large finite numbers are finite");
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for column in 0..18 {
+                for node in [0, 7, 20] {
+                    let mut y = x.clone();
+                    let c = match column {
+                        0..3 => &mut y.p[column],
+                        3..12 => &mut y.r[column - 3],
+                        12..15 => &mut y.v[column - 12],
+                        _ => &mut y.w[column - 15],
+                    };
+                    c[node] = bad;
+                    assert!(!y.is_finite(), "{bad} in column {column}, node {node}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn the_series_and_the_closed_forms_of_the_arc_coefficients_agree_at_the_switch() {

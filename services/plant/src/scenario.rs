@@ -105,6 +105,23 @@ impl Staged {
         })
     }
 
+    /// One CSV row of `values`, each the shortest decimal that reads back to the same f64
+    /// (as std's `{}`, but in exponent form for very small and large magnitudes; NaN as
+    /// "NaN"), comma-separated.
+    pub fn row(&mut self, values: &[f64]) -> Result<(), RunError> {
+        let mut digits = zmij::Buffer::new();
+        let written = (|| {
+            for (i, x) in values.iter().enumerate() {
+                if i > 0 {
+                    self.writer.write_all(b",")?;
+                }
+                self.writer.write_all(digits.format(*x).as_bytes())?;
+            }
+            self.writer.write_all(b"\n")
+        })();
+        written.map_err(|e| self.io_error(e))
+    }
+
     pub fn io_error(&self, e: std::io::Error) -> RunError {
         RunError::Output {
             path: self.path.clone(),
@@ -211,7 +228,7 @@ fn simulate(
     let mut rows = 0u64;
     let row = |sim: &Simulator, tip: &mut Staged| -> Result<(), RunError> {
         let p = sim.tip();
-        writeln!(tip.writer, "{},{},{},{}", sim.time(), p.x, p.y, p.z).map_err(|e| tip.io_error(e))
+        tip.row(&[sim.time(), p.x, p.y, p.z])
     };
     writeln!(tip.writer, "t,x,y,z").map_err(|e| tip.io_error(e))?;
     row(sim, tip)?;

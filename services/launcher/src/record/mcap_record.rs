@@ -8,47 +8,131 @@ use serde_json::json;
 use std::path::Path;
 
 /// Per-topic digests of every block in tick order, and one over all of them.
+///
+/// The hashing runs on a thread of its own: in a plant-only single-process run it was ≈ 15 %
+/// of the run's time on the loop's thread (`perf record`), work that need not wait for the
+/// next tick. The loop gathers each topic's encodings into a batch and hands full batches to
+/// the thread, which hashes them in the order they were handed over and returns the emptied
+/// buffer: a fixed set of buffers goes round, so nothing is allocated once the run starts.
+/// BLAKE3 hashes a stream the same however it is cut, so the digest is the same bytes'
+/// digest as hashing each block on the spot.
 pub struct Digests {
-    hashers: [blake3::Hasher; 4],
     blocks: [u64; 4],
-    /// Encodings not yet fed to their hasher. BLAKE3 hashes a stream the same however it is
-    /// cut, but a block of 0.5–3 kB fed on its own goes through the one-block-at-a-time
-    /// compression (≈ 20 % of a plant-only run's time, measured); fed 64 kB at a time, 16
-    /// chunks are compressed at once (AVX-512). The digest is the same bytes' either way.
+    /// Encodings not yet handed to the hashing thread. A block of 0.5–3 kB fed to BLAKE3 on
+    /// its own goes through the one-block-at-a-time compression; fed 64 kB at a time, 16
+    /// chunks are compressed at once.
     pending: [Vec<u8>; 4],
+    full: Option<std::sync::mpsc::SyncSender<(usize, Vec<u8>)>>,
+    empty: std::sync::mpsc::Receiver<Vec<u8>>,
+    hashing: Option<std::thread::JoinHandle<[blake3::Hasher; 4]>>,
+    /// The hashers, when this thread hashes: no thread could be started, or it is done.
+    hashers: Option<[blake3::Hasher; 4]>,
+    /// The thread stopped before it was done: the digests are not the blocks'.
+    lost: bool,
 }
 
 /// The bytes a topic's encodings are gathered to before they are hashed.
 const DIGEST_BATCH: usize = 64 * 1024;
+/// A batch's capacity: the batch and the largest block (161 nodes × 24 columns ≈ 31 kB).
+const BATCH_CAPACITY: usize = DIGEST_BATCH + 32 * 1024;
+/// Buffers in flight besides the four being gathered: how far the hashing may lag.
+const SPARE_BATCHES: usize = 4;
+
+fn hashers() -> [blake3::Hasher; 4] {
+    std::array::from_fn(|_| blake3::Hasher::new())
+}
 
 impl Default for Digests {
     fn default() -> Self {
+        let (full, to_hash) = std::sync::mpsc::sync_channel::<(usize, Vec<u8>)>(SPARE_BATCHES);
+        let (emptied, empty) = std::sync::mpsc::sync_channel::<Vec<u8>>(SPARE_BATCHES + 4);
+        for _ in 0..SPARE_BATCHES {
+            // the channel has room for every spare: this neither blocks nor fails
+            let _ = emptied.send(Vec::with_capacity(BATCH_CAPACITY));
+        }
+        let hashing = std::thread::Builder::new()
+            .name("digests".into())
+            .spawn(move || {
+                let mut h = hashers();
+                for (topic, mut batch) in to_hash {
+                    h[topic].update(&batch);
+                    batch.clear();
+                    // the loop's end may be gone already (it is done): the buffer goes then
+                    let _ = emptied.send(batch);
+                }
+                h
+            })
+            .ok();
         Digests {
-            hashers: std::array::from_fn(|_| blake3::Hasher::new()),
             blocks: [0; 4],
-            pending: std::array::from_fn(|_| Vec::with_capacity(DIGEST_BATCH + 16 * 1024)),
+            pending: std::array::from_fn(|_| Vec::with_capacity(BATCH_CAPACITY)),
+            hashers: hashing.is_none().then(hashers),
+            full: Some(full),
+            empty,
+            hashing,
+            lost: false,
         }
     }
 }
 
 impl Digests {
-    /// Folds one block's encoding into its topic's digest.
-    pub fn absorb(&mut self, topic: usize, encoded: &[u8]) {
-        let pending = &mut self.pending[topic];
-        pending.extend_from_slice(encoded);
-        if pending.len() >= DIGEST_BATCH {
-            self.hashers[topic].update(pending);
-            pending.clear();
-        }
+    /// Appends one block's encoding (`encode` writes it) to its topic's batch, and returns
+    /// those bytes; call [`Digests::hand_over`] once done with them.
+    pub fn gather(&mut self, topic: usize, encode: impl FnOnce(&mut Vec<u8>)) -> &[u8] {
+        let at = self.pending[topic].len();
+        encode(&mut self.pending[topic]);
         self.blocks[topic] += 1;
+        &self.pending[topic][at..]
     }
 
-    /// (the digest over all topics, per-topic {digest, blocks}).
-    pub fn json(&self) -> (String, serde_json::Value) {
+    /// Hands the topic's batch to be hashed once it is full.
+    pub fn hand_over(&mut self, topic: usize) {
+        if self.pending[topic].len() < DIGEST_BATCH {
+            return;
+        }
+        if let Some(h) = self.hashers.as_mut() {
+            h[topic].update(&self.pending[topic]);
+            self.pending[topic].clear();
+            return;
+        }
+        // waits only when the thread is SPARE_BATCHES batches behind
+        let handed = match (&self.full, self.empty.recv()) {
+            (Some(full), Ok(mut spare)) => {
+                std::mem::swap(&mut spare, &mut self.pending[topic]);
+                full.send((topic, spare)).is_ok()
+            }
+            _ => false,
+        };
+        if !handed {
+            self.lost = true;
+            self.pending[topic].clear();
+        }
+    }
+
+    /// Waits for the hashing thread to hash what it was handed.
+    fn settle(&mut self) {
+        self.full = None;
+        if let Some(thread) = self.hashing.take() {
+            match thread.join() {
+                Ok(h) => self.hashers = Some(h),
+                Err(_) => self.lost = true,
+            }
+        }
+    }
+
+    /// (the digest over all topics, per-topic {digest, blocks}); the hashing is done once
+    /// this returns.
+    pub fn json(&mut self) -> (String, serde_json::Value) {
+        self.settle();
+        let lost = "lost: the hashing thread stopped".to_string();
+        let hashers = match (&self.hashers, self.lost) {
+            (Some(h), false) => h,
+            _ => return (lost.clone(), json!({ "error": lost })),
+        };
         let mut all = blake3::Hasher::new();
         let mut per = serde_json::Map::new();
         for (k, name) in TOPICS.iter().enumerate() {
-            let mut h = self.hashers[k].clone();
+            let mut h = hashers[k].clone();
             h.update(&self.pending[k]);
             let d = h.finalize();
             all.update(d.as_bytes());
@@ -214,5 +298,54 @@ impl RunRecord {
             .finish()
             .map(|_| ())
             .map_err(|e| format!("run.mcap: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The threaded, batched digest of a topic is BLAKE3 of all its blocks' bytes laid end to
+    /// end (the crate's one-shot hash), for streams of many batches, through the buffers'
+    /// round trip, with topics interleaved.
+    #[test]
+    fn the_digests_are_blake3_of_each_topics_bytes_end_to_end() {
+        let mut d = Digests::default();
+        let mut whole: [Vec<u8>; 4] = Default::default();
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        for k in 0..3000u64 {
+            for topic in 0..4 {
+                if (k + topic as u64).is_multiple_of(3) {
+                    continue; // topics do not all have a block every tick
+                }
+                let len = 100 + (k as usize * 37 + topic * 911) % 3000;
+                let block: Vec<u8> = (0..len)
+                    .map(|_| {
+                        x ^= x << 13;
+                        x ^= x >> 7;
+                        x ^= x << 17;
+                        x as u8
+                    })
+                    .collect();
+                let got = d
+                    .gather(topic, |out| out.extend_from_slice(&block))
+                    .to_vec();
+                assert_eq!(got, block, "gather returns the block's bytes");
+                d.hand_over(topic);
+                whole[topic].extend_from_slice(&block);
+            }
+        }
+        assert!(
+            whole[0].len() > 20 * DIGEST_BATCH,
+            "many batches went round"
+        );
+        let (all, per) = d.json();
+        let mut over = blake3::Hasher::new();
+        for (topic, name) in TOPICS.iter().enumerate() {
+            let expected = blake3::hash(&whole[topic]);
+            assert_eq!(per[name]["digest"], expected.to_hex().to_string(), "{name}");
+            over.update(expected.as_bytes());
+        }
+        assert_eq!(all, over.finalize().to_hex().to_string());
     }
 }

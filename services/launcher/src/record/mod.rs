@@ -91,7 +91,6 @@ pub struct Recorder {
     /// The markers' positions in the last frame that arrived, and whether one has.
     markers: Vec<rodloop_shared::cosserat::V3>,
     markers_seen: bool,
-    scratch: Vec<u8>,
     ticks_seen: u64,
     /// The record is flushed every this many ticks (`output.flush_ms` of simulated time).
     flush_every: u64,
@@ -221,7 +220,6 @@ impl Recorder {
             view,
             markers: vec![rodloop_shared::cosserat::V3::zeros(); markers],
             markers_seen: false,
-            scratch: Vec::new(),
             ticks_seen: 0,
             flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
             record_every: config.output.record_every,
@@ -306,9 +304,8 @@ impl Recorder {
         if t >= SETTLED_AFTER_S && self.config.services.truth {
             max_errors(&mut self.max_estimation, &estimation);
         }
-        writeln!(
-            self.errors.writer,
-            "{t},{},{},{},{},{},{},{},{}",
+        self.errors.row(&[
+            t,
             tracking.p,
             tracking.r,
             tracking.v,
@@ -316,14 +313,12 @@ impl Recorder {
             estimation.p,
             estimation.r,
             estimation.v,
-            estimation.w
-        )
-        .map_err(|err| self.errors.io_error(err))?;
+            estimation.w,
+        ])?;
         self.series.push(t, &tracking, &estimation);
         if k.is_multiple_of(self.config.output.tip_every) {
             let p = self.truth.position(self.truth.nodes() - 1);
-            writeln!(self.tip.writer, "{t},{},{},{}", p.x, p.y, p.z)
-                .map_err(|err| self.tip.io_error(err))?;
+            self.tip.row(&[t, p.x, p.y, p.z])?;
         }
         // seven snapshots, the run's start, end and five between (a sixth of the run apart: not
         // a multiple of a typical swing period)
@@ -371,21 +366,21 @@ impl Recorder {
 
     /// Digests one block, and records it if `recorded`.
     fn block<B: Block>(&mut self, topic: usize, b: &B, recorded: bool) -> Result<(), RunError> {
-        self.scratch.clear();
-        b.encode(&mut self.scratch);
-        self.digests.absorb(topic, &self.scratch);
         let time = b.header().time;
-        match &mut self.record {
+        let bytes = self.digests.gather(topic, |out| b.encode(out));
+        let written = match &mut self.record {
             Some(record) if recorded => {
                 record
-                    .write(topic, time, &self.scratch)
+                    .write(topic, time, bytes)
                     .map_err(|reason| RunError::Output {
                         path: std::path::PathBuf::from("run.mcap"),
                         reason,
                     })
             }
             _ => Ok(()),
-        }
+        };
+        self.digests.hand_over(topic);
+        written
     }
 
     /// Nothing half-written stays behind but the run record (what survives a failed run).
