@@ -341,7 +341,8 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         }
     }
 
-    /// Reads an encoding back into this block (entries past the grid are zeroed).
+    /// Reads an encoding back into this block (entries past the grid are zeroed, or left as
+    /// they are when the block was last filled or decoded on the same grid: zero).
     fn decode(&mut self, bytes: &[u8]) -> Result<(), String> {
         let word = |at: usize, len: usize| -> Result<&[u8], String> {
             bytes
@@ -375,14 +376,22 @@ pub trait Block: Copy + ZeroCopySend + 'static {
                 Self::COLUMNS
             ));
         }
+        // a block last decoded (or filled) on this grid has zero tails already (see `put`):
+        // clearing 161-entry columns each time was most of a decode
+        let tails_zero = same_grid(self.header(), &header, n);
         *self.header_mut() = header;
         let mut at = HEADER_BYTES;
         for c in self.columns_mut() {
-            for x in c[..n].iter_mut() {
-                *x = f64::from_bits(u64_at(at)?);
-                at += 8;
+            // the length was checked above: every column's bytes are there
+            for (x, b) in c[..n].iter_mut().zip(bytes[at..at + 8 * n].chunks_exact(8)) {
+                let mut word = [0u8; 8];
+                word.copy_from_slice(b);
+                *x = f64::from_le_bytes(word);
             }
-            c[n..].fill(0.0);
+            at += 8 * n;
+            if !tails_zero {
+                c[n..].fill(0.0);
+            }
         }
         Ok(())
     }
@@ -643,6 +652,20 @@ mod tests {
         assert_eq!(back.header, c.header);
         assert_eq!(back.f[0][100], 0.0);
         assert!(back.decode(&bytes[..bytes.len() - 1]).is_err());
+        // a block last on a larger grid: its entries past the smaller one are cleared too
+        let mut wide: Box<Command> = boxed();
+        wide.header = Header::new(0, 2e-4, 12);
+        wide.f[1][..12].fill(3.0);
+        let mut wide_bytes = Vec::new();
+        wide.encode(&mut wide_bytes);
+        let mut reused: Box<Command> = boxed();
+        reused.decode(&wide_bytes).expect("decodes");
+        assert_eq!(reused.f[1][11], 3.0);
+        reused.decode(&bytes).expect("decodes");
+        assert_eq!(reused.f[1][7..12], [0.0; 5]);
+        let mut again = Vec::new();
+        reused.encode(&mut again);
+        assert_eq!(again, bytes);
     }
 
     #[test]

@@ -161,7 +161,10 @@ pub struct RunRecord {
 
 /// The zstd level of the record's chunks. Measured on the 10 s run's blocks: level 1 gives
 /// 1.14×, 3 gives 1.16×, 9 1.16× (noisy doubles barely compress): the fastest level, since in a
-/// single-process run the recorder is on the critical path.
+/// single-process run the recorder is on the critical path. A plant-only 10 s run compresses
+/// 1.68× at level 1 (54 → 32 MB, the constant marker arclengths), for 42–51 ms per simulated
+/// second against 27–33 ms uncompressed; zstd's own worker thread (`compression_threads(1)`)
+/// was slower, 61–64 ms, on two cores (measured alternately, 2026-12-20).
 const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.
