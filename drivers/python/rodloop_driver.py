@@ -36,6 +36,7 @@ from rodloop_transport import (  # noqa: F401 — BadInput, Failed, Stopped are 
     Stopped,
     Topic,
     node,
+    listeners,
     subscribers,
 )
 
@@ -426,15 +427,18 @@ def drive(args, config, name, driver):
         if config.controller:
             commands = Topic(node_, blocks.Command, config.model).subscriber()
             ports.append(commands)
-        count = lambda t: subscribers(t, config.estimator, config.controller)  # noqa: E731
+        def barrier(topic):
+            roles = (config.estimator, config.controller)
+            return subscribers(topic, *roles), listeners(topic, *roles)
+
         measurements = Topic(node_, blocks.Measurement, config.sensor).publisher_for(
-            count("Measurement"), lifeline
+            *barrier("Measurement"), lifeline
         )
         ports.append(measurements)
         truths = None
         if config.truth:
             truths = Topic(node_, blocks.Truth, config.plant).publisher_for(
-                count("Truth"), lifeline
+                *barrier("Truth"), lifeline
             )
             ports.append(truths)
         run = _Loop(args, config, driver, lifeline)

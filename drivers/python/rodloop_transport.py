@@ -54,6 +54,12 @@ def subscribers(topic, estimator, controller):
     }[topic]
 
 
+def listeners(topic, estimator, controller):
+    """transport.rs ``listeners``: the subscribers but the recorder, which naps and is never
+    woken (it has no listener)."""
+    return subscribers(topic, estimator, controller) - 1
+
+
 def node(prefix, name):
     """A node of the run ``prefix``: iceoryx2 from its built-in defaults (no config file
     leaks in), the run's prefix, no signal handlers (the driver owns its signals)."""
@@ -125,21 +131,22 @@ class Topic:
             .open_or_create()
         )
 
-    def publisher_for(self, count, lifeline):
+    def publisher_for(self, count, listening_count, lifeline):
         """The start-up barrier, then the publisher: waits until ``count`` subscribers and
-        their listeners exist (samples sent earlier are lost)."""
+        ``listening_count`` listeners exist (samples sent earlier are lost)."""
         start = time.monotonic()
         while True:
             have = self.service.dynamic_config.number_of_subscribers
             listening = self.event.dynamic_config.number_of_listeners
-            if have >= count and listening >= count:
+            if have >= count and listening >= listening_count:
                 break
             why = lifeline.check()
             if why is not None:
                 raise Stopped(why)
             if time.monotonic() - start > STARTUP_TIMEOUT_S:
                 raise Failed(
-                    f"{min(have, listening)} of {count} subscribers of `{self.service_name}` "
+                    f"{have} of {count} subscribers ({listening} of {listening_count} listening) "
+                    f"of `{self.service_name}` "
                     f"came within {STARTUP_TIMEOUT_S:.0f} s"
                 )
             time.sleep(1e-3)

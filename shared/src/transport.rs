@@ -214,8 +214,9 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         })
     }
 
-    /// The startup barrier and the publisher: waits until `subscribers` subscribers (and their
-    /// listeners) of this topic exist, then creates the publisher. Samples sent before a
+    /// The startup barrier and the publisher: waits until `subscribers` subscribers and
+    /// `listeners` listeners of this topic exist (a subscriber that naps has none: see
+    /// [`Topic::napping_subscriber`]), then creates the publisher. Samples sent before a
     /// subscriber exists are lost. Creating the publisher last also keeps it out of a race its
     /// own code shows: in iceoryx2 0.10 a connection that fails while a publisher is created is
     /// only warned about and not retried until the subscriber list changes again. A publisher
@@ -223,6 +224,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     pub fn publisher_for(
         &self,
         subscribers: usize,
+        listeners: usize,
         timeout: Duration,
         stop: &dyn Fn() -> Option<String>,
     ) -> Result<Sender<B>, TransportError> {
@@ -230,7 +232,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         loop {
             let have = self.service.dynamic_config().number_of_subscribers();
             let listening = self.event.dynamic_config().number_of_listeners();
-            if have >= subscribers && listening >= subscribers {
+            if have >= subscribers && listening >= listeners {
                 break;
             }
             if let Some(why) = stop() {
@@ -238,8 +240,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             }
             if start.elapsed() > timeout {
                 return Err(TransportError::Protocol(format!(
-                    "{} of {subscribers} subscribers of `{}` came within {:.0} s",
-                    have.min(listening),
+                    "{have} of {subscribers} subscribers ({listening} of {listeners} listening) of `{}` came within {:.0} s",
                     self.name.service(),
                     timeout.as_secs_f64()
                 )));
@@ -295,9 +296,30 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             name: self.name,
             layout: self.layout,
             spin: SPIN,
-            nap: None,
             subscriber,
-            listener,
+            wait: Wait::Listener(listener),
+        })
+    }
+
+    /// A subscriber that is not woken for each block: when none is there it sleeps `nap` and
+    /// looks again, taking whatever arrived meanwhile in one go. For a consumer off the
+    /// critical path that may lag behind (the launcher's recorder). It has no listener, so a
+    /// publisher's notification does not reach it: woken by every block of four topics it
+    /// switched in 20 000 times a second at 5 kHz and spent ≈ 20 % of its time switching, and
+    /// each notification was a `sendto` more on the roles' core.
+    pub fn napping_subscriber(&self, nap: Duration) -> Result<Receiver<B>, TransportError> {
+        let subscriber = self
+            .service
+            .subscriber_builder()
+            .buffer_size(BUFFER)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber of `{}`", self.name.service()), e))?;
+        Ok(Receiver {
+            name: self.name,
+            layout: self.layout,
+            spin: SPIN,
+            subscriber,
+            wait: Wait::Nap(nap),
         })
     }
 }
@@ -343,10 +365,16 @@ pub struct Receiver<B: Block + std::fmt::Debug> {
     name: TopicName,
     layout: Layout,
     spin: Duration,
-    /// Instead of waiting on the event: sleep this long, then look again (see `with_naps`).
-    nap: Option<Duration>,
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
-    listener: iceoryx2::port::listener::Listener<Ipc>,
+    wait: Wait,
+}
+
+/// How a receiver waits for a block that is not there yet.
+enum Wait {
+    /// On the topic's event, which the publisher notifies after each block.
+    Listener(iceoryx2::port::listener::Listener<Ipc>),
+    /// Sleeps this long, then looks again ([`Topic::napping_subscriber`]).
+    Nap(Duration),
 }
 
 impl<B: Block + std::fmt::Debug> Receiver<B> {
@@ -354,16 +382,6 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
     /// on a core of its own: see [`SPIN`]).
     pub fn with_spin(mut self, spin: Duration) -> Receiver<B> {
         self.spin = spin;
-        self
-    }
-
-    /// This receiver does not wake up for each block: when none is there it sleeps `nap` and
-    /// looks again, taking whatever arrived meanwhile in one go. For a consumer off the
-    /// critical path that may lag behind (the launcher's recorder): woken by every block of
-    /// four topics it switched in 20 000 times a second at 5 kHz and spent ≈ 20 % of its time
-    /// switching, on the core the real-time roles need.
-    pub fn with_naps(mut self, nap: Duration) -> Receiver<B> {
-        self.nap = Some(nap);
         self
     }
 
@@ -410,19 +428,20 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     peer: self.name.publisher(),
                 });
             }
-            if let Some(nap) = self.nap {
-                std::thread::sleep(nap);
-                // the wake-ups that came meanwhile are taken, not waited for
-                self.take_wakeups()?;
-                waited = start.elapsed() >= WAIT_SLICE;
-                continue;
-            }
+            let listener = match &self.wait {
+                Wait::Listener(listener) => listener,
+                Wait::Nap(nap) => {
+                    std::thread::sleep(*nap);
+                    waited = start.elapsed() >= WAIT_SLICE;
+                    continue;
+                }
+            };
             // the blocking wait: poll(2) on the listener's socket, then take its wake-ups. Not
             // the listener's own timed_wait: that is a socket receive timeout, which the kernel
             // counts in jiffies — a 2 ms slice lasted 4 to 12 ms, and so did noticing a dead
             // peer. poll's timeout is a high-resolution timer.
             // SAFETY: the descriptor belongs to the listener, which outlives this call.
-            let fd = unsafe { self.listener.file_descriptor().native_handle() };
+            let fd = unsafe { listener.file_descriptor().native_handle() };
             let mut ready = libc::pollfd {
                 fd,
                 events: libc::POLLIN,
@@ -442,7 +461,10 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
     /// Takes the event's pending wake-ups without waiting (a signal that interrupts it is not
     /// an error: the caller's checks decide what it means).
     fn take_wakeups(&self) -> Result<(), TransportError> {
-        match self.listener.try_wait(|_| {}) {
+        let Wait::Listener(listener) = &self.wait else {
+            return Ok(());
+        };
+        match listener.try_wait(|_| {}) {
             Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(ipc_err(format!("wait on `{}`", self.name.service()), e)),
         }
@@ -502,7 +524,7 @@ impl Topics {
 }
 
 /// Who subscribes to what in a run with these roles (the launcher's recorder always does): the
-/// count each publisher's startup barrier waits for.
+/// subscriber count each publisher's startup barrier waits for.
 pub fn subscribers(topic: TopicName, estimator: bool, controller: bool) -> usize {
     1 + match topic {
         TopicName::Measurement => usize::from(estimator),
@@ -510,6 +532,12 @@ pub fn subscribers(topic: TopicName, estimator: bool, controller: bool) -> usize
         TopicName::Estimate => usize::from(controller),
         TopicName::Command => 1 + usize::from(estimator),
     }
+}
+
+/// The listeners of `topic` in a run with these roles: its subscribers but the recorder, which
+/// naps ([`Topic::napping_subscriber`]); the listener count each startup barrier waits for.
+pub fn listeners(topic: TopicName, estimator: bool, controller: bool) -> usize {
+    subscribers(topic, estimator, controller) - 1
 }
 
 /// Where iceoryx2 (with its built-in defaults, as [`node`] configures it) keeps the files of a

@@ -44,7 +44,7 @@ fn blocks_arrive_intact_and_an_unexpected_tick_is_a_protocol_error() {
     let receiver = sub_topic.subscriber().expect("subscriber");
     let never = || None;
     let sender = pub_topic
-        .publisher_for(1, Duration::from_secs(5), &never)
+        .publisher_for(1, 1, Duration::from_secs(5), &never)
         .expect("the subscriber is there");
     sender
         .send(|m| {

@@ -173,7 +173,7 @@ fn forward<I: Block + std::fmt::Debug, O: Block + std::fmt::Debug>(
     count: u64,
 ) -> Result<(), String> {
     let never = || None;
-    let tx = topic.publisher_for(1, WAIT, &never)?;
+    let tx = topic.publisher_for(1, 1, WAIT, &never)?;
     for k in 0..count {
         drop(rx.next(k, WAIT, &never)?);
         tx.send(|o| *o.header_mut() = Header::new(k, DT, NODES))?;
@@ -294,7 +294,7 @@ fn round_trips(
                 true => topics.command.subscriber()?,
             };
             let _peers = spawn()?;
-            let tx = topics.measurement.publisher_for(1, WAIT, &never)?;
+            let tx = topics.measurement.publisher_for(1, 1, WAIT, &never)?;
             for k in 0..total {
                 let began = Instant::now();
                 tx.send(|m| m.header = Header::new(k, DT, NODES))?;

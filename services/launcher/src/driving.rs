@@ -12,7 +12,9 @@ use hdrhistogram::Histogram;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::guard::{Guard, Verdict};
-use rodloop_shared::transport::{node, subscribers, Receiver, Sender, TopicName, Topics};
+use rodloop_shared::transport::{
+    listeners, node, subscribers, Receiver, Sender, TopicName, Topics,
+};
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 use std::time::{Duration, Instant};
 
@@ -84,6 +86,7 @@ impl Ports {
         };
         let measurements = topics.measurement.publisher_for(
             subscribers(TopicName::Measurement, estimator, controller),
+            listeners(TopicName::Measurement, estimator, controller),
             STARTUP_TIMEOUT,
             &stop,
         )?;
@@ -91,6 +94,7 @@ impl Ports {
         let truths = match config.services.truth {
             true => Some(topics.truth.publisher_for(
                 subscribers(TopicName::Truth, estimator, controller),
+                listeners(TopicName::Truth, estimator, controller),
                 STARTUP_TIMEOUT,
                 &stop,
             )?),

@@ -6,7 +6,7 @@ use crate::process::{
 };
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
-use rodloop_shared::transport::{node, subscribers, Receiver, TopicName, Topics};
+use rodloop_shared::transport::{listeners, node, subscribers, Receiver, TopicName, Topics};
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
@@ -35,6 +35,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let mut role = ControllerRole::new(&config).map_err(|e| e.to_string())?;
     let commands = topics.command.publisher_for(
         subscribers(TopicName::Command, estimator, true),
+        listeners(TopicName::Command, estimator, true),
         STARTUP_TIMEOUT,
         &stop,
     )?;

@@ -5,7 +5,7 @@ use crate::process::{
     write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
-use rodloop_shared::transport::{node, subscribers, TopicName, Topics};
+use rodloop_shared::transport::{listeners, node, subscribers, TopicName, Topics};
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 
 use std::time::{Duration, Instant};
@@ -37,6 +37,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     }
     let estimates = topics.estimate.publisher_for(
         subscribers(TopicName::Estimate, true, controller),
+        listeners(TopicName::Estimate, true, controller),
         STARTUP_TIMEOUT,
         &stop,
     )?;

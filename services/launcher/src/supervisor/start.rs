@@ -35,15 +35,12 @@ pub(super) fn transport(e: TransportError) -> RunError {
     RunError::Process(e.to_string())
 }
 
-/// The recorder's subscription to `topic`: taken in batches, a nap of [`RECORDER_NAP`] apart
-/// (`Receiver::with_naps`).
+/// The recorder's subscription to `topic`: taken in batches, a nap of [`RECORDER_NAP`] apart,
+/// and never woken ([`transport::Topic::napping_subscriber`]).
 fn recording<B: Block + std::fmt::Debug>(
     topic: &transport::Topic<B>,
 ) -> Result<Receiver<B>, RunError> {
-    Ok(topic
-        .subscriber()
-        .map_err(transport)?
-        .with_naps(RECORDER_NAP))
+    topic.napping_subscriber(RECORDER_NAP).map_err(transport)
 }
 
 /// Writes the run's configuration as the roles read it, pins the recorder, subscribes and
