@@ -297,7 +297,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             layout: self.layout,
             spin: SPIN,
             subscriber,
-            wait: Wait::Listener(listener),
+            wait: Wait::Listener(Box::new(listener)),
         })
     }
 
@@ -372,7 +372,7 @@ pub struct Receiver<B: Block + std::fmt::Debug> {
 /// How a receiver waits for a block that is not there yet.
 enum Wait {
     /// On the topic's event, which the publisher notifies after each block.
-    Listener(iceoryx2::port::listener::Listener<Ipc>),
+    Listener(Box<iceoryx2::port::listener::Listener<Ipc>>),
     /// Sleeps this long, then looks again ([`Topic::napping_subscriber`]).
     Nap(Duration),
 }
