@@ -24,17 +24,23 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let node = node(&args.prefix, "estimator")?;
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
+    // The filter is built before subscribing. A subscriber connects to the publisher only when
+    // it first looks for a block, and without a controller nothing paces the driver: while a
+    // subscribed estimator was still building its filter, a loaded machine let the driver fill
+    // its 256-block buffer, and iceoryx2 drops a block for a receiver not yet connected whose
+    // buffer is full (`NoConnectedReceiverAndBufferIsFull`): "Measurement block of tick 257
+    // where tick 256 was due" (the suite, `cli`, once).
+    let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
+    // the recorder of a real-time run works on the covariance thread's core
+    if recorder_core(&config, args.realtime) == config.estimator.covariance_core as usize {
+        role.share_covariance_core();
+    }
     let topics = Topics::open(&node, &config)?;
     let measurements = topics.measurement.subscriber()?;
     let commands = match controller {
         true => Some(topics.command.subscriber()?),
         false => None,
     };
-    let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
-    // the recorder of a real-time run works on the covariance thread's core
-    if recorder_core(&config, args.realtime) == config.estimator.covariance_core as usize {
-        role.share_covariance_core();
-    }
     let estimates = topics.estimate.publisher_for(
         subscribers(TopicName::Estimate, true, controller),
         listeners(TopicName::Estimate, true, controller),
