@@ -78,7 +78,9 @@ pub struct SimReport {
     pub target_ratio: f64,
 }
 
-fn measure(nodes: usize, seconds: f64, repeats: usize) -> Result<SimResult> {
+/// The simulator alone at `nodes`, `repeats` times `seconds` simulated (the thread as it is:
+/// [`run`] pins it first).
+pub fn measure(nodes: usize, seconds: f64, repeats: usize) -> Result<SimResult> {
     let mut config = Config::default();
     config.rod.nodes = nodes;
     let mut sim = Simulator::new(&config).map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -120,6 +120,9 @@ fn bench_bad_input_is_one_line_and_exit_2() {
         vec!["bench", "riccati", "--every", "0"],
         vec!["bench", "loop", "--round-trips", "5"],
         vec!["bench", "loop", "--seconds=-1"],
+        vec!["bench", "bookkeeping", "--rounds", "0"],
+        vec!["bench", "bookkeeping", "--nodes", "2"],
+        vec!["bench", "bookkeeping", "--seconds", "nan"],
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
             .args(&args)
@@ -194,4 +197,48 @@ fn bench_envelope_writes_its_table_json_and_figure_and_refuses_a_row_it_has_not(
         assert!(err.contains(key), "{err}");
         assert!(!dir.join("bad").exists(), "nothing written for bad input");
     }
+}
+
+/// The bookkeeping benchmark: its rounds and medians, each ratio the median of the rounds' own
+/// ratios, and no scratch folder left behind. (Which is faster is never asserted.)
+#[test]
+fn bench_bookkeeping_reports_rounds_medians_and_their_ratios() {
+    let dir = scratch("bookkeeping");
+    let json = dir.join("out.json");
+    let child = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .args(["bench", "bookkeeping", "--rounds", "3", "--seconds", "0.05"])
+        .arg("--json")
+        .arg(&json)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("rodloop starts");
+    let pid = child.id();
+    let o = child.wait_with_output().expect("rodloop ends");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let rounds = r["rounds"].as_array().expect("rounds");
+    assert_eq!(rounds.len(), 3);
+    let field = |x: &serde_json::Value, k: &str| x[k].as_f64().expect(k);
+    let mut off = Vec::new();
+    for x in rounds {
+        for k in ["simulator_ms", "record_off_ms", "record_on_ms"] {
+            let v = field(x, k);
+            assert!(v.is_finite() && v > 0.0, "{k} {v}");
+        }
+        off.push(field(x, "record_off_ms") / field(x, "simulator_ms"));
+    }
+    off.sort_by(f64::total_cmp);
+    assert_eq!(field(&r, "record_off_ratio"), off[1], "the median of three");
+    assert_eq!(field(&r, "record_off_target"), 2.0);
+    assert_eq!(field(&r, "record_on_target"), 3.0);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("record off") && stdout.contains("(target 2)"),
+        "{stdout}"
+    );
+    let runs = std::env::temp_dir().join(format!("rodloop-bookkeeping-{pid}"));
+    assert!(!runs.exists(), "{} is left behind", runs.display());
+    let _ = std::fs::remove_dir_all(&dir);
 }

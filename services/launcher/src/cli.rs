@@ -93,6 +93,9 @@ enum BenchCmd {
     /// converged or not, final tracking error, estimation error, filter consistency (NEES);
     /// envelope.md, envelope.json and envelope.svg in --out.
     Envelope(crate::envelope::EnvelopeArgs),
+    /// A plant-only single-process run, record off and on, against the simulator alone,
+    /// alternated round by round: what the run's bookkeeping costs (medians and ratios).
+    Bookkeeping(crate::bench_bookkeeping::BookkeepingArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]
     Peer(bench_loop::PeerArgs),
@@ -176,6 +179,10 @@ pub fn main() -> i32 {
                         args.out.display()
                     );
                 },
+            ),
+            BenchCmd::Bookkeeping(args) => finish(
+                crate::bench_bookkeeping::run(&args),
+                crate::bench_bookkeeping::print,
             ),
             BenchCmd::Peer(args) => match bench_loop::peer(&args) {
                 Ok(()) => 0,

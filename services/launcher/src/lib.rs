@@ -1,6 +1,7 @@
 //! The launcher's library side: the role processes' loops (`roles`), run as `rodloop role
 //! <name>` — one executable, so that `cargo run -p rodloop-launcher` builds all of them — and
 //! what they share (`process`).
+pub mod bench_bookkeeping;
 pub mod bench_loop;
 pub mod block_contract;
 pub mod cli;
