@@ -281,24 +281,12 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     }
 
     pub fn subscriber(&self) -> Result<Receiver<B>, TransportError> {
-        let subscriber = self
-            .service
-            .subscriber_builder()
-            .buffer_size(BUFFER)
-            .create()
-            .map_err(|e| ipc_err(format!("subscriber of `{}`", self.name.service()), e))?;
         let listener = self
             .event
             .listener_builder()
             .create()
             .map_err(|e| ipc_err(format!("listener of `{}`", self.name.service()), e))?;
-        Ok(Receiver {
-            name: self.name,
-            layout: self.layout,
-            spin: SPIN,
-            subscriber,
-            wait: Wait::Listener(Box::new(listener)),
-        })
+        self.receiver(Wait::Listener(Box::new(listener)))
     }
 
     /// A subscriber that is not woken for each block: when none is there it sleeps `nap` and
@@ -308,6 +296,11 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     /// switched in 20 000 times a second at 5 kHz and spent ≈ 20 % of its time switching, and
     /// each notification was a `sendto` more on the roles' core.
     pub fn napping_subscriber(&self, nap: Duration) -> Result<Receiver<B>, TransportError> {
+        self.receiver(Wait::Nap(nap))
+    }
+
+    /// The topic's subscriber port, waiting for blocks as `wait` says.
+    fn receiver(&self, wait: Wait) -> Result<Receiver<B>, TransportError> {
         let subscriber = self
             .service
             .subscriber_builder()
@@ -319,7 +312,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             layout: self.layout,
             spin: SPIN,
             subscriber,
-            wait: Wait::Nap(nap),
+            wait,
         })
     }
 }
