@@ -136,7 +136,7 @@ pub fn drive(
     driver: &mut dyn Driver,
 ) -> Result<(), Ended> {
     Lifeline::start();
-    let scheduling = args.settle();
+    let scheduling = args.settle(crate::process::DRIVER_PRIORITY);
     let node = node(&args.prefix, name)?;
     let lifeline = Lifeline::new(&node);
     let topics = Topics::open(&node, config)?;
@@ -250,12 +250,20 @@ impl Loop<'_> {
                 Err(e) => Err(e),
             },
         };
-        framed
-            .and_then(|()| match &ports.truths {
-                Some(truths) => truths.try_send(|t| driver.truth(k, t)),
-                None => Ok(()),
-            })
-            .map_err(failed)?;
+        framed.map_err(failed)?;
+        // Truth is the recorder's alone while the estimator is on (the controller reads the
+        // estimate): it is then sent once the command is in, off the critical path (≈ 10 µs of
+        // the driver's, measured with `perf sched`, that the estimator waited for on their
+        // shared core). The same blocks are sent either way, in every tick, broken or not.
+        let publish_truth = |driver: &mut dyn Driver| match &ports.truths {
+            Some(truths) => truths.try_send(|t| driver.truth(k, t)),
+            None => Ok(()),
+        };
+        let truth_later =
+            self.config.estimator.enabled && ports.commands.is_some() && k != self.config.ticks();
+        if !truth_later {
+            publish_truth(driver).map_err(failed)?;
+        }
         if k == self.config.ticks() {
             return Ok(());
         }
@@ -263,10 +271,20 @@ impl Loop<'_> {
             return driver.apply(None).map_err(failed);
         };
         let stop = || lifeline.check();
-        let c = r
-            .next(k, deadline(self.config, k), &stop)
-            .map_err(|e| broken(e.into()))?;
+        let c = match r.next(k, deadline(self.config, k), &stop) {
+            Ok(c) => c,
+            Err(e) => {
+                if truth_later {
+                    // the tick's truth is the record's even when its command never came
+                    let _ = publish_truth(driver);
+                }
+                return Err(broken(e.into()));
+            }
+        };
         let arrived = Instant::now();
+        if truth_later {
+            publish_truth(driver).map_err(failed)?;
+        }
         self.critical.saturating_record(nanos(arrived - published));
         // the command for tick k must be in before tick k + 1 is due
         if self.args.realtime && arrived > self.start + self.dt * (k as u32 + 1) {

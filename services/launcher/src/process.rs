@@ -204,10 +204,10 @@ impl ProcessArgs {
 
     /// A role's start: pinned to its core and, in a `--realtime` run, first-in-first-out
     /// scheduled ([`realtime_scheduling`]); returns the policy it runs under.
-    pub fn settle(&self) -> String {
+    pub fn settle(&self, priority: i32) -> String {
         pin(self.core);
         match self.realtime {
-            true => realtime_scheduling(),
+            true => realtime_scheduling(priority),
             false => "SCHED_OTHER".to_string(),
         }
     }
@@ -241,33 +241,44 @@ pub fn pin(core: Option<usize>) {
 }
 
 /// A role that has published the block the loop waits for, and has work left that the loop
-/// does not wait for, lets the peer it just woke run first. The roles share one core at one
-/// SCHED_FIFO priority, where a woken peer does not preempt the publisher: without this, the
-/// controller's preparation of the next tick and the estimator's prediction ran before the
-/// driver took its command, on the critical path. sched_yield(2) puts the caller behind the
-/// runnable threads of its priority and returns at once when there are none.
+/// does not wait for, lets the peer it just woke run first. Under the ordinary scheduler
+/// (lockstep) and at one SCHED_FIFO priority a woken peer does not preempt its publisher:
+/// without this, the controller's preparation of the next tick and the estimator's prediction
+/// ran before the driver took its command, on the critical path. In a `--realtime` run the
+/// priorities rise along the loop ([`DRIVER_PRIORITY`]) and the woken peer has preempted the
+/// publisher already; the yield then returns at once. sched_yield(2) puts the caller behind
+/// the runnable threads of its priority and returns at once when there are none.
 pub fn after_the_critical_path() {
     std::thread::yield_now();
 }
 
-/// The SCHED_FIFO priority of the roles of a `--realtime` run: above every ordinary process
-/// (the recorder among them), below the threaded interrupt handlers of a PREEMPT_RT kernel (50).
-pub const REALTIME_PRIORITY: i32 = 40;
+/// The SCHED_FIFO priorities of the roles of a `--realtime` run: above every ordinary process
+/// (the recorder among them), below the threaded interrupt handlers of a PREEMPT_RT kernel (50),
+/// and rising along the loop — estimator, controller, driver — so that the role a block wakes
+/// preempts the role that published it. On their shared core each block is then taken the
+/// moment it is sent, and what a publisher does after sending (the notifications to the other
+/// listeners, its yield, the controller's preparation, the estimator's prediction) waits until
+/// the loop has come round to the driver. Measured with one priority for all three (a woken
+/// peer then waits for its publisher to block or yield): the command woke the estimator before
+/// the driver, and the estimator's 8 µs slot ran before the driver took its command.
+pub const ESTIMATOR_PRIORITY: i32 = 40;
+pub const CONTROLLER_PRIORITY: i32 = 41;
+pub const DRIVER_PRIORITY: i32 = 42;
 
-/// Asks the kernel to schedule this process first-in-first-out at [`REALTIME_PRIORITY`] (a
-/// woken role preempts ordinary work on its core at once, as a control loop runs on a robot).
-/// Returns what it got, for the run summary: "SCHED_FIFO 40", or the refusal (without the
-/// privilege, CAP_SYS_NICE, the role stays under the ordinary scheduler and the run goes on).
-/// The kernel's real-time throttling (95 % of each second by default) keeps a spinning role
-/// from locking the core up.
-pub fn realtime_scheduling() -> String {
+/// Asks the kernel to schedule this process first-in-first-out at `priority` (a woken role
+/// preempts ordinary work on its core at once, as a control loop runs on a robot). Returns what
+/// it got, for the run summary: "SCHED_FIFO 42", or the refusal (without the privilege,
+/// CAP_SYS_NICE, the role stays under the ordinary scheduler and the run goes on). The
+/// kernel's real-time throttling (95 % of each second by default) keeps a spinning role from
+/// locking the core up.
+pub fn realtime_scheduling(priority: i32) -> String {
     let param = libc::sched_param {
-        sched_priority: REALTIME_PRIORITY,
+        sched_priority: priority,
     };
     // SAFETY: sched_setscheduler reads `param` and changes only this process's policy.
     let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
     if r == 0 {
-        format!("SCHED_FIFO {REALTIME_PRIORITY}")
+        format!("SCHED_FIFO {priority}")
     } else {
         format!(
             "SCHED_OTHER (SCHED_FIFO refused: {})",

@@ -17,7 +17,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     Lifeline::start();
     let config = args.load()?;
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
-    let _ = args.settle();
+    let _ = args.settle(crate::process::CONTROLLER_PRIORITY);
     let estimator = config.estimator.enabled;
     let node = node(&args.prefix, "controller")?;
     let lifeline = Lifeline::new(&node);

@@ -19,7 +19,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     Lifeline::start();
     let config = args.load()?;
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
-    let _ = args.settle();
+    let _ = args.settle(crate::process::ESTIMATOR_PRIORITY);
     let controller = config.control.enabled;
     let node = node(&args.prefix, "estimator")?;
     let lifeline = Lifeline::new(&node);

@@ -114,14 +114,23 @@ fn record_tick(
         Some(Ok(m)) => Some(m),
         Some(Err(e)) => return Ok(Err(e)),
     };
-    let t = match ports
-        .truths
-        .as_ref()
-        .map(|r| take(r, k, wait, draining, watch))
-    {
+    // with the estimator on, the driver sends a tick's Truth once its command is in
+    // (`driving::Loop::tick`): then it is taken last, so that a block that does not come names
+    // the role that did not send it, and a tick cut short keeps the truth that came anyway
+    let commanded = ports.commands.as_ref().filter(|_| k < config.ticks());
+    let truth_last = config.estimator.enabled && commanded.is_some();
+    let truth_now = || {
+        ports
+            .truths
+            .as_ref()
+            .and_then(|r| r.try_next(k).ok().flatten())
+    };
+    let t = match ports.truths.as_ref().filter(|_| !truth_last) {
         None => None,
-        Some(Ok(t)) => Some(t),
-        Some(Err(e)) => return Ok(Err(e)),
+        Some(r) => match take(r, k, wait, draining, watch) {
+            Ok(t) => Some(t),
+            Err(e) => return Ok(Err(e)),
+        },
     };
     let e = match ports
         .estimates
@@ -131,20 +140,29 @@ fn record_tick(
         None => None,
         Some(Ok(e)) => Some(e),
         Some(Err(error)) => {
+            let t = t.or_else(|| truth_last.then(truth_now).flatten());
             if t.is_some() {
                 rec.record(k, m.as_deref(), t.as_deref(), None, None)?;
             }
             return Ok(Err(error));
         }
     };
-    let commanded = ports.commands.as_ref().filter(|_| k < config.ticks());
     let c = match commanded.map(|r| take(r, k, wait, draining, watch)) {
         None => None,
         Some(Ok(c)) => Some(c),
         Some(Err(error)) => {
+            let t = t.or_else(|| truth_last.then(truth_now).flatten());
             rec.record(k, m.as_deref(), t.as_deref(), e.as_deref(), None)?;
             return Ok(Err(error));
         }
+    };
+    let t = match ports.truths.as_ref().filter(|_| truth_last) {
+        None => t,
+        Some(r) => match take(r, k, wait, draining, watch) {
+            Ok(t) => Some(t),
+            // as when it came second: a tick without its truth is not recorded
+            Err(error) => return Ok(Err(error)),
+        },
     };
     rec.record(k, m.as_deref(), t.as_deref(), e.as_deref(), c.as_deref())?;
     Ok(Ok(()))
