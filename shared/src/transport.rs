@@ -275,6 +275,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .create()
             .map_err(|e| ipc_err(format!("notifier of `{}`", self.name.service()), e))?;
         Ok(Sender {
+            spare: std::cell::RefCell::new(None),
             publisher,
             notifier,
         })
@@ -318,6 +319,9 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
 }
 
 pub struct Sender<B: Block + std::fmt::Debug> {
+    /// The next block's sample, loaned and zeroed once the last was sent ([`Sender::try_send`]).
+    /// Declared first: it is dropped before the ports.
+    spare: std::cell::RefCell<Option<iceoryx2::sample_mut::SampleMut<Ipc, B, ()>>>,
     publisher: iceoryx2::port::publisher::Publisher<Ipc, B, ()>,
     notifier: iceoryx2::port::notifier::Notifier<Ipc>,
 }
@@ -333,24 +337,41 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
 
     /// As [`Sender::send`], but a `fill` that fails sends nothing (the loaned sample is returned
     /// unsent) and its error is passed on.
+    ///
+    /// The sample of the next block is loaned and zeroed right after this one is sent and its
+    /// subscribers woken: a block is 5–31 kB (sized for 161 nodes), and zeroing it was the
+    /// largest part of a send. A subscriber of a higher priority on the same core (the loop's
+    /// next role, `--realtime`) preempts the publisher at the wake-up, so this happens after it
+    /// has taken the block, off the critical path.
     pub fn try_send<E: From<TransportError>>(
         &self,
         fill: impl FnOnce(&mut B) -> Result<(), E>,
     ) -> Result<(), E> {
+        let spare = self.spare.borrow_mut().take();
+        let mut sample = match spare {
+            Some(sample) => sample,
+            None => self.zeroed()?,
+        };
+        fill(sample.payload_mut())?;
+        sample.send().map_err(|e| ipc_err("send", e))?;
+        self.notifier.notify().map_err(|e| ipc_err("notify", e))?;
+        // no spare (the publisher's samples all loaned or in flight): the next send loans its own
+        *self.spare.borrow_mut() = self.zeroed().ok();
+        Ok(())
+    }
+
+    /// A loaned sample, every byte zero.
+    fn zeroed(&self) -> Result<iceoryx2::sample_mut::SampleMut<Ipc, B, ()>, TransportError> {
         let mut sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| ipc_err("loan", e))?;
         // SAFETY: a block is #[repr(C)] of integers and floats only, for which all-zero bits
         // are a valid value; writing zeros initializes every byte before `assume_init`.
-        let mut sample = unsafe {
+        Ok(unsafe {
             std::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
             sample.assume_init()
-        };
-        fill(sample.payload_mut())?;
-        sample.send().map_err(|e| ipc_err("send", e))?;
-        self.notifier.notify().map_err(|e| ipc_err("notify", e))?;
-        Ok(())
+        })
     }
 }
 
