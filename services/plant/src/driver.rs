@@ -53,7 +53,7 @@ impl SimDriver {
         let pipe = (latency / frame_every + 2) as usize;
         Ok(SimDriver {
             sim,
-            sensor: PositionSensor::new(config.sensor.noise_cov, config.sim.seed)?,
+            sensor: PositionSensor::new(config.sensor.noise_cov, config.sim.seed)?.ahead(),
             at_markers: Interpolation::at(&grid, &markers),
             in_flight: VecDeque::with_capacity(pipe),
             spare: (0..pipe)
