@@ -853,6 +853,14 @@ impl Config {
             .then_some(capture)
     }
 
+    /// Whether tick k's Truth follows its Command: with the estimator on, only the recorder
+    /// reads Truth, and the simulator sends it once its command is in, off the loop's critical
+    /// path; the recorder then takes it last (a block that does not come names the role that
+    /// did not send it). The last tick has no command.
+    pub fn truth_after_command(&self, k: u64) -> bool {
+        self.estimator.enabled && self.control.enabled && k < self.ticks()
+    }
+
     /// Number of control ticks of the run.
     pub fn ticks(&self) -> u64 {
         (self.sim.duration / self.sim.dt).round() as u64

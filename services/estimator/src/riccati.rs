@@ -51,37 +51,17 @@ const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
 /// nodes: 17 869 and 17 950 against 35 664 and 13 826 — the machine's noise is larger).
 const SPIN_FOR_POINT_SHARED: std::time::Duration = std::time::Duration::from_micros(20);
 
-/// Puts the calling thread under the ordinary scheduler (SCHED_OTHER), whatever it inherited.
-/// A real-time role's threads inherit its SCHED_FIFO, and a FIFO thread that keeps its core
-/// busy — this one does whenever a refresh cycle takes as long as its ticks — runs into the
-/// kernel's real-time throttle (95 % of each second): measured in a `--realtime` run at 21
-/// nodes, the whole loop then stood still for up to 47 ms once a second. The thread has its
-/// core to itself, so the ordinary scheduler costs it nothing — except in a `--realtime` run,
-/// where the recorder shares that core: so the thread asks for nice −10 (CFS weight ≈ 9.3×
-/// the recorder's at nice 0), so that a refresh is not held up behind the recorder's work;
-/// the loop waits for a gain that is late (the gain a tick uses is fixed by configuration).
-/// Without the privilege the request is refused and nothing else changes.
-fn ordinary_scheduling() {
-    #[cfg(target_os = "linux")]
-    {
-        let param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: on Linux sched_setscheduler(0, ..) changes only the calling thread's policy
-        // and reads `param`; it cannot fail for SCHED_OTHER with priority 0 on oneself.
-        let _ = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
-    }
-}
-
-/// Nice −10 for the calling thread (see [`ordinary_scheduling`]); a refusal is ignored.
-fn ahead_of_the_recorder() {
-    #[cfg(target_os = "linux")]
-    {
-        // SAFETY: gettid has no preconditions; setpriority(PRIO_PROCESS, tid, ..) changes only
-        // that thread's nice value on Linux and fails harmlessly without CAP_SYS_NICE.
-        unsafe {
-            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            let _ = libc::setpriority(libc::PRIO_PROCESS, tid, -10);
-        }
-    }
+/// The covariance thread's scheduling. A real-time role's threads inherit its SCHED_FIFO, and
+/// a FIFO thread that keeps its core busy — this one does whenever a refresh cycle takes as
+/// long as its ticks — runs into the kernel's real-time throttle (95 % of each second):
+/// measured in a `--realtime` run at 21 nodes, the whole loop then stood still for up to 47 ms
+/// once a second. So it runs under the ordinary scheduler, at nice −10: in a `--realtime` run
+/// the recorder shares its core, and a refresh held up behind the recorder's work made the
+/// loop wait for its gain (the gain a tick uses is fixed by configuration); at −10 its CFS
+/// weight is ≈ 9.3× the recorder's at nice 0. Without the privilege the nice value stays.
+fn covariance_scheduling() {
+    rodloop_telemetry::pinning::ordinary_scheduling();
+    rodloop_telemetry::pinning::nice(-10);
 }
 
 pub struct Riccati {
@@ -154,8 +134,7 @@ impl Riccati {
                 if let Some(id) = core {
                     let _ = rodloop_telemetry::pinning::pin_to(id);
                 }
-                ordinary_scheduling();
-                ahead_of_the_recorder();
+                covariance_scheduling();
                 let mut lin = Linearization::new(n);
                 let mut point = (straight, AppliedLoads::zeros(n));
                 let (lock, ready) = &*theirs;

@@ -251,16 +251,15 @@ impl Loop<'_> {
             },
         };
         framed.map_err(failed)?;
-        // Truth is the recorder's alone while the estimator is on (the controller reads the
-        // estimate): it is then sent once the command is in, off the critical path (≈ 10 µs of
-        // the driver's, measured with `perf sched`, that the estimator waited for on their
-        // shared core). The same blocks are sent either way, in every tick, broken or not.
+        // Truth once the command is in, when only the recorder reads it
+        // (`Config::truth_after_command`): ≈ 10 µs of the driver's, measured with `perf sched`,
+        // that the estimator waited for on their shared core. The same blocks are sent either
+        // way, in every tick, broken or not.
         let publish_truth = |driver: &mut dyn Driver| match &ports.truths {
             Some(truths) => truths.try_send(|t| driver.truth(k, t)),
             None => Ok(()),
         };
-        let truth_later =
-            self.config.estimator.enabled && ports.commands.is_some() && k != self.config.ticks();
+        let truth_later = self.config.truth_after_command(k);
         if !truth_later {
             publish_truth(driver).map_err(failed)?;
         }

@@ -77,7 +77,10 @@ impl PositionSensor {
             .name("sensor-noise".into())
             .spawn(move || {
                 let mut rng = *rng_t;
-                anywhere_ordinary();
+                // not a real-time driver's SCHED_FIFO priority and pinned core, which a thread
+                // inherits
+                rodloop_telemetry::pinning::ordinary_scheduling();
+                rodloop_telemetry::pinning::any_core();
                 for mut batch in to_fill {
                     for x in batch.iter_mut() {
                         *x = noise_t.sample(&mut rng);
@@ -138,25 +141,6 @@ impl PositionSensor {
                 a.at += 1;
                 x
             }
-        }
-    }
-}
-
-/// Puts the calling thread under the ordinary scheduler on every core, whatever it inherited
-/// (a real-time driver's thread would inherit its SCHED_FIFO priority and its pinned core).
-fn anywhere_ordinary() {
-    #[cfg(target_os = "linux")]
-    {
-        let param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: with pid 0 these change only the calling thread's policy and affinity; they
-        // read `param` and `set`, which live for the calls.
-        unsafe {
-            let _ = libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            for cpu in 0..(libc::CPU_SETSIZE as usize) {
-                libc::CPU_SET(cpu, &mut set);
-            }
-            let _ = libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
         }
     }
 }

@@ -114,11 +114,10 @@ fn record_tick(
         Some(Ok(m)) => Some(m),
         Some(Err(e)) => return Ok(Err(e)),
     };
-    // with the estimator on, the driver sends a tick's Truth once its command is in
-    // (`driving::Loop::tick`): then it is taken last, so that a block that does not come names
-    // the role that did not send it, and a tick cut short keeps the truth that came anyway
+    // Truth taken last when the driver sends it after the command
+    // (`Config::truth_after_command`); a tick cut short keeps the truth that came anyway
     let commanded = ports.commands.as_ref().filter(|_| k < config.ticks());
-    let truth_last = config.estimator.enabled && commanded.is_some();
+    let truth_last = config.truth_after_command(k);
     let truth_now = || {
         ports
             .truths
