@@ -81,6 +81,7 @@ pub fn exact_settings(r: f64) -> FilterSettings {
         covariance_steps: CovarianceSteps::Plant,
         covariance_core: None,
         covariance: CovarianceKind::Dense,
+        estimate_material: false,
     }
 }
 

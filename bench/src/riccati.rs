@@ -412,6 +412,7 @@ fn pipelined(
         covariance_steps: CovarianceSteps::FewestStable,
         covariance_core: Some(covariance_core),
         covariance: kind,
+        estimate_material: false,
     };
     let mut ekf = Ekf::new(&sc.config, sc.plant.state().clone(), settings)
         .map_err(|e| anyhow!("pipelined filter: {e}"))?;

@@ -64,6 +64,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         covariance_steps: rodloop_estimator::ekf::CovarianceSteps::FewestStable,
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
+        estimate_material: false,
     };
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");
     let tr = ArcTrajectory {

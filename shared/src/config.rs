@@ -213,6 +213,10 @@ pub struct EstimatorConfig {
     /// The control nodes of the "sparse" covariance, the base among them (0: 70 % of the
     /// nodes, at most 16; at most `rod.nodes`).
     pub covariance_nodes: u64,
+    /// "fixed": the model's bending stiffness and density are `estimator.rod`'s; "estimated":
+    /// the filter estimates both, as scales of `estimator.rod`'s, from the innovations
+    /// (a recursive prediction-error method; `rodloop-estimator`'s `material`).
+    pub material: String,
 }
 
 /// Which process holds the driver role (README, "Writing a hardware driver").
@@ -346,6 +350,7 @@ impl Default for Config {
                 covariance_core: 1,
                 covariance: "sparse".into(),
                 covariance_nodes: 0,
+                material: "fixed".into(),
             },
             rod,
             output: OutputConfig {
@@ -623,6 +628,15 @@ impl Config {
                 format!(
                     "= `{}`; accepted: \"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)",
                     self.estimator.covariance
+                ),
+            ));
+        }
+        if !["fixed", "estimated"].contains(&self.estimator.material.as_str()) {
+            return Err(ConfigError::new(
+                "estimator.material",
+                format!(
+                    "= `{}`; accepted: \"fixed\" (estimator.rod's) or \"estimated\" (the filter estimates the bending stiffness and the density)",
+                    self.estimator.material
                 ),
             ));
         }
@@ -1180,6 +1194,7 @@ mod tests {
             ("estimator.initial_prior=diag", "estimator.initial_prior"),
             ("estimator.covariance=banded", "estimator.covariance"),
             ("estimator.covariance=3", "estimator.covariance"),
+            ("estimator.material=learned", "estimator.material"),
             ("estimator.covariance_nodes=1", "estimator.covariance_nodes"),
             (
                 "estimator.covariance_nodes=22",

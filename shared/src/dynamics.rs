@@ -33,7 +33,8 @@
 use crate::config::{Config, ConfigError};
 pub use crate::cosserat::AppliedLoads;
 use crate::cosserat::{
-    edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, M3, V3,
+    edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, Section,
+    M3, V3,
 };
 use crate::lanes::{diff_of_products, dot3, Lane};
 use crate::rod_state::RodState;
@@ -98,6 +99,8 @@ pub struct Simulator {
     alpha: f64,
     dt: f64,
     tick: u64,
+    /// The section the simulator was made with ([`Simulator::scale_material`] scales from it).
+    nominal: Section,
 }
 
 impl Simulator {
@@ -147,6 +150,7 @@ impl Simulator {
             dt: config.sim.dt,
             tick: 0,
             bound,
+            nominal: model.section.clone(),
             model,
             state,
         };
@@ -172,6 +176,29 @@ impl Simulator {
     /// Copy `state` into the simulator's own buffers (no allocation); loads are recomputed.
     pub fn load_state(&mut self, state: &RodState) {
         self.state.load_from(state);
+        self.update_loads();
+    }
+
+    /// The model with its bending stiffness E·J₁, E·J₂ and its density ρ (mass and rotational
+    /// inertia per length, and so its weight) `bending` and `density` times those it was made
+    /// with: a filter that estimates the arm's material (`rodloop-estimator`'s `material`).
+    /// Axial, shear and torsional stiffness stay: they set the stiff modes, whose frequencies
+    /// bound the step (density scales them by 1/√density, so `density` ≥ 0.8 keeps the step's
+    /// safety factor). No allocation.
+    pub fn scale_material(&mut self, bending: f64, density: f64) {
+        let (nominal, section) = (&self.nominal, &mut self.model.section);
+        section.k_a.x = nominal.k_a.x * bending;
+        section.k_a.y = nominal.k_a.y * bending;
+        section.rho_area = nominal.rho_area * density;
+        section.rho_inertia = nominal.rho_inertia * density;
+        for i in 1..self.model.grid.nodes {
+            self.inv_mass[i] = 1.0 / self.model.mass(i);
+            let j = self.model.inertia(i);
+            for k in 0..3 {
+                self.inv_inertia[k][i] = 1.0 / j[k];
+            }
+        }
+        self.refresh_external(0.0);
         self.update_loads();
     }
 
@@ -603,6 +630,49 @@ mod tests {
         }
         sim.set_state(st);
         sim
+    }
+
+    /// A scaled material is the rod of that material: density d (mass, inertia, weight) as a
+    /// rod configured with ρ·d; bending b as a rod with E·b whose axial stiffness is put back
+    /// (E·A the configured one's), under gravity from a bent start, 200 ticks.
+    #[test]
+    fn a_scaled_material_is_the_rod_of_that_material() {
+        let (b, d) = (0.9, 1.05);
+        let mut c = Config::default();
+        c.rod.nodes = 11;
+        let start = RodState::arc(
+            &crate::cosserat::Grid::new(c.rod.length, c.rod.nodes),
+            &V3::new(1.0, 0.5, 0.0),
+            &V3::zeros(),
+        );
+        let mut scaled = Simulator::with_state(&c, start.clone()).expect("valid");
+        scaled.scale_material(b, d);
+        let mut other = c.clone();
+        other.rod.density *= d;
+        other.rod.youngs_modulus *= b;
+        let mut reference = Simulator::with_state(&other, start).expect("valid");
+        reference.model.section.k_l.z = scaled.model.section.k_l.z;
+        reference.update_loads();
+        assert_eq!(scaled.bound().substeps, reference.bound().substeps);
+        for _ in 0..200 {
+            scaled.step();
+            reference.step();
+        }
+        let mut largest = 0.0f64;
+        for i in 1..c.rod.nodes {
+            largest =
+                largest.max((scaled.state().position(i) - reference.state().position(i)).norm());
+        }
+        assert!(largest < 1e-12, "positions differ by {largest:.3e} m");
+        // and the scale does something: the unscaled rod is elsewhere
+        let mut plain = Simulator::with_state(&c, scaled.state().clone()).expect("valid");
+        plain.step();
+        reference.step();
+        let moved = (plain.tip() - reference.tip()).norm();
+        assert!(
+            moved > 1e-9,
+            "the scaled and the unscaled rod step alike ({moved:.3e} m)"
+        );
     }
 
     #[test]

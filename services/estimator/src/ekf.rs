@@ -6,6 +6,7 @@
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::form::{CovarianceForm, CovarianceKind};
 use crate::linearization::{linearize, Linearization};
+use crate::material::{Material, Tuning, PARAMETERS};
 use crate::observation::Observation;
 use crate::riccati::Riccati;
 use rodloop_shared::config::{Config, ConfigError};
@@ -98,6 +99,8 @@ pub struct FilterSettings {
     pub covariance_core: Option<usize>,
     /// The covariance's form: dense, or the reduced subspace (on the covariance thread only).
     pub covariance: CovarianceKind,
+    /// Estimate the bending stiffness and the density ([`Material`]).
+    pub estimate_material: bool,
 }
 
 /// The sensor the filter reads: its markers and its frames' period and latency.
@@ -129,6 +132,8 @@ impl Sensor {
 struct History {
     priors: Vec<RodState>,
     commands: Vec<AppliedLoads>,
+    /// With the material estimated: each prior's sensitivities.
+    sensitivities: Vec<[Vec<f64>; PARAMETERS]>,
 }
 
 impl History {
@@ -165,6 +170,10 @@ pub struct Ekf {
     every: u64,
     /// With late frames: the ticks since the oldest frame in flight.
     history: Option<History>,
+    /// The material estimated ([`Material`]), or `None`: `estimator.rod`'s.
+    material: Option<Material>,
+    /// Whether the innovation in hand is a frame's (not a rejected one's zero).
+    framed: bool,
 }
 
 impl Ekf {
@@ -219,6 +228,24 @@ impl Ekf {
         };
         let cov = prior();
         let mut gain = Gain::with_rows(n - 1, rows);
+        let material = match settings.estimate_material {
+            false => None,
+            true if settings.gain_delay == 0 && settings.gain_every <= 1 => {
+                return Err(ConfigError::new(
+                    "estimator.material",
+                    "= \"estimated\" needs the filter's gain (the sequential exact filter never \
+                     forms it); accepted: \"estimated\" with estimator.gain_delay >= 1 or \
+                     estimator.gain_every >= 2, or \"fixed\"",
+                ))
+            }
+            true => Some(Material::new(
+                config,
+                &initial,
+                rows,
+                settings.measurement_variance,
+                sensor.frame_every.max(1) as f64 * config.sim.dt,
+            )?),
+        };
         // the frames each refresh's gain is applied to: every tick's, or the one capture's
         let measured = (settings.gain_every.max(1) as u64 / sensor.frame_every.max(1)).max(1);
         let riccati =
@@ -257,8 +284,14 @@ impl Ekf {
                 History {
                     priors: vec![initial.clone(); len],
                     commands: vec![AppliedLoads::zeros(n); len],
+                    sensitivities: match &material {
+                        Some(m) => vec![m.blank(); len],
+                        None => Vec::new(),
+                    },
                 }
             }),
+            material,
+            framed: false,
             obs,
             x: initial,
             model,
@@ -330,6 +363,10 @@ impl Ekf {
 
     fn correct_with_innovation(&mut self) -> Result<(), CovarianceError> {
         let every = self.every;
+        let material = match (self.framed, self.material.as_mut()) {
+            (true, Some(m)) => Some(m.observe(self.obs.as_ref(), &self.innovation)),
+            _ => None,
+        };
         match &self.riccati {
             None if every == 1 => {
                 let dx = self
@@ -353,7 +390,33 @@ impl Ekf {
                 apply_correction(&mut self.x, dx);
             }
         }
+        if let (Some(scales), Some(m)) = (material, self.material.as_mut()) {
+            // a gain in hand: every branch but the sequential exact filter's (refused)
+            m.correct(&mut self.gain);
+            self.rod.scale_material(scales[0], scales[1]);
+            self.model.section = self.rod.model().section.clone();
+        }
         Ok(())
+    }
+
+    /// The material's estimator, when estimated.
+    pub fn material_estimator(&self) -> Option<&Material> {
+        self.material.as_ref()
+    }
+
+    /// Set the material's scales and the method's constants (a test's frozen θ: `max_rate` 0).
+    pub fn set_material(&mut self, scales: [f64; PARAMETERS], tuning: Tuning) {
+        if let Some(m) = self.material.as_mut() {
+            m.set_scales(scales);
+            m.set_tuning(tuning);
+            self.rod.scale_material(scales[0], scales[1]);
+            self.model.section = self.rod.model().section.clone();
+        }
+    }
+
+    /// The material's scales (bending stiffness, density) of `estimator.rod`'s, when estimated.
+    pub fn material(&self) -> Option<[f64; PARAMETERS]> {
+        self.material.as_ref().map(Material::scales)
     }
 
     /// A late frame, captured at tick `capture` (at most the sensor's latency ago): the filter
@@ -372,6 +435,9 @@ impl Ekf {
             return Ok(());
         }
         self.x.load_from(&h.priors[h.slot(capture)]);
+        if let Some(m) = self.material.as_mut() {
+            m.restore(&h.sensitivities[h.slot(capture)]);
+        }
         self.tick = capture;
         self.set_innovation(y);
         self.correct_with_innovation()?;
@@ -387,22 +453,24 @@ impl Ekf {
             );
         }
         // the mean again, capture → now, with the commands of those ticks
-        for j in capture..now {
-            if let Some(hist) = self.history.as_mut() {
-                let at = (j % hist.priors.len() as u64) as usize;
-                self.rod.load_state(&self.x);
-                self.rod.set_applied(&hist.commands[at]);
-                self.rod.step();
-                self.x.load_from(self.rod.state());
-                let next = ((j + 1) % hist.priors.len() as u64) as usize;
+        if let Some(mut hist) = self.history.take() {
+            for j in capture..now {
+                let at = hist.slot(j);
+                self.step_state(&hist.commands[at]);
+                let next = hist.slot(j + 1);
                 hist.priors[next].load_from(&self.x);
+                if let Some(m) = &self.material {
+                    m.save(&mut hist.sensitivities[next]);
+                }
             }
+            self.history = Some(hist);
         }
         self.tick = now;
         Ok(())
     }
 
     fn set_innovation(&mut self, y: Option<&[V3]>) {
+        self.framed = y.is_some();
         match &self.obs {
             Some(o) => o.predict(&self.x, &mut self.predicted),
             None => {
@@ -435,11 +503,17 @@ impl Ekf {
             let at = h.slot(self.tick);
             h.priors[at].load_from(&self.x);
             h.commands[at].copy_from(u);
+            if let Some(m) = &self.material {
+                m.save(&mut h.sensitivities[at]);
+            }
             self.step_state(u);
             self.tick += 1;
             if let Some(h) = self.history.as_mut() {
                 let next = h.slot(self.tick);
                 h.priors[next].load_from(&self.x);
+                if let Some(m) = &self.material {
+                    m.save(&mut h.sensitivities[next]);
+                }
             }
             return;
         }
@@ -485,10 +559,14 @@ impl Ekf {
         self.step_state(u);
     }
 
+    /// x̂ ← f(x̂, u), and with the material estimated its sensitivities with it.
     fn step_state(&mut self, u: &AppliedLoads) {
         self.rod.load_state(&self.x);
         self.rod.set_applied(u);
         self.rod.step();
+        if let Some(m) = self.material.as_mut() {
+            m.step(&self.x, self.rod.state(), u);
+        }
         self.x.load_from(self.rod.state());
     }
 

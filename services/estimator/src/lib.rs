@@ -4,6 +4,7 @@ pub mod covariance;
 pub mod ekf;
 pub mod form;
 pub mod linearization;
+pub mod material;
 pub mod observation;
 pub mod riccati;
 pub mod role;

@@ -35,6 +35,7 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.covariance_nodes,
             e.nodes,
         ),
+        estimate_material: e.material == "estimated",
     }
 }
 

@@ -49,6 +49,7 @@ fn main() {
         covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
+        estimate_material: false,
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
         return;

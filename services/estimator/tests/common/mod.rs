@@ -46,5 +46,6 @@ pub fn filter(gain_delay: usize, gain_every: usize, steps: CovarianceSteps) -> F
         covariance_steps: steps,
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
+        estimate_material: false,
     }
 }
