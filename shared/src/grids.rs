@@ -137,9 +137,14 @@ pub struct LoadMap {
     upper: Vec<f64>,
     pivot: Vec<f64>,
     diag_off: f64,
-    /// Scratch: the right-hand side of one column.
-    rhs: Vec<f64>,
+    /// Scratch, node by node: the 12 columns' sources (f, l, ḟ, l̇ per axis), then their
+    /// right-hand sides and solutions.
+    sources: Vec<[f64; COLUMNS]>,
+    work: Vec<[f64; COLUMNS]>,
 }
+
+/// The columns of a command's loads: force, moment and their rates, three axes each.
+const COLUMNS: usize = 12;
 
 impl LoadMap {
     pub fn new(from: &Grid, to: &Grid) -> LoadMap {
@@ -207,37 +212,68 @@ impl LoadMap {
             upper,
             pivot,
             diag_off: off,
-            rhs: vec![0.0; n],
+            sources: vec![[0.0; COLUMNS]; from.nodes],
+            work: vec![[0.0; COLUMNS]; n],
         }
     }
 
-    /// g = M⁻¹ B f for one column.
-    fn column(&mut self, f: &[f64], g: &mut [f64]) {
-        let n = g.len();
-        for ((first, row), r) in self.rows.iter().zip(self.rhs.iter_mut()) {
-            *r = row.iter().zip(&f[*first..]).map(|(b, x)| b * x).sum();
-        }
-        // Thomas: forward substitution, then back
-        g[0] = self.rhs[0] / self.pivot[0];
-        for i in 1..n {
-            g[i] = (self.rhs[i] - self.diag_off * g[i - 1]) / self.pivot[i];
-        }
-        for i in (0..n - 1).rev() {
-            g[i] -= self.upper[i] * g[i + 1];
-        }
-    }
-
-    /// The loads of `from` (on the source grid) as densities on the target grid.
+    /// The loads of `from` (on the source grid) as densities on the target grid: per column,
+    /// g = M⁻¹ B f. The twelve columns go together, node by node: each Thomas sweep is a
+    /// chain of divisions, and twelve side by side overlap (and vectorize) where one alone
+    /// waits on each — 9 % of the roles' core at 81 plant nodes (`perf`), one column at a
+    /// time. Each column's operations are those of one column alone, in the same order
+    /// (the same bits: `tests::columns_together_are_the_columns_alone`).
     pub fn apply(&mut self, from: &AppliedLoads, to: &mut AppliedLoads) {
         if self.same {
             to.copy_from(from);
             return;
         }
-        for k in 0..3 {
-            self.column(&from.force[k], &mut to.force[k]);
-            self.column(&from.moment[k], &mut to.moment[k]);
-            self.column(&from.force_rate[k], &mut to.force_rate[k]);
-            self.column(&from.moment_rate[k], &mut to.moment_rate[k]);
+        for (j, src) in self.sources.iter_mut().enumerate() {
+            for k in 0..3 {
+                src[4 * k] = from.force[k][j];
+                src[4 * k + 1] = from.moment[k][j];
+                src[4 * k + 2] = from.force_rate[k][j];
+                src[4 * k + 3] = from.moment_rate[k][j];
+            }
+        }
+        // the right-hand sides B f: a sum over the row's band in order, from −0.0 as
+        // `Iterator::sum` starts
+        for ((first, row), r) in self.rows.iter().zip(self.work.iter_mut()) {
+            let mut acc = [-0.0; COLUMNS];
+            for (b, src) in row.iter().zip(&self.sources[*first..]) {
+                for c in 0..COLUMNS {
+                    acc[c] += b * src[c];
+                }
+            }
+            *r = acc;
+        }
+        // Thomas: forward substitution, then back
+        let n = self.work.len();
+        let (off, pivot, upper) = (self.diag_off, &self.pivot, &self.upper);
+        for c in 0..COLUMNS {
+            self.work[0][c] /= pivot[0];
+        }
+        for i in 1..n {
+            let before = self.work[i - 1];
+            let g = &mut self.work[i];
+            for c in 0..COLUMNS {
+                g[c] = (g[c] - off * before[c]) / pivot[i];
+            }
+        }
+        for i in (0..n - 1).rev() {
+            let after = self.work[i + 1];
+            let g = &mut self.work[i];
+            for c in 0..COLUMNS {
+                g[c] -= upper[i] * after[c];
+            }
+        }
+        for (i, g) in self.work.iter().enumerate() {
+            for k in 0..3 {
+                to.force[k][i] = g[4 * k];
+                to.moment[k][i] = g[4 * k + 1];
+                to.force_rate[k][i] = g[4 * k + 2];
+                to.moment_rate[k][i] = g[4 * k + 3];
+            }
         }
     }
 }
@@ -245,6 +281,59 @@ impl LoadMap {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// g = M⁻¹ B f for one column alone: what [`LoadMap::apply`] did column by column before
+    /// it took the twelve together.
+    fn column_alone(map: &LoadMap, f: &[f64], g: &mut [f64]) {
+        let n = g.len();
+        let rhs: Vec<f64> = map
+            .rows
+            .iter()
+            .map(|(first, row)| row.iter().zip(&f[*first..]).map(|(b, x)| b * x).sum())
+            .collect();
+        g[0] = rhs[0] / map.pivot[0];
+        for i in 1..n {
+            g[i] = (rhs[i] - map.diag_off * g[i - 1]) / map.pivot[i];
+        }
+        for i in (0..n - 1).rev() {
+            g[i] -= map.upper[i] * g[i + 1];
+        }
+    }
+
+    #[test]
+    fn columns_together_are_the_columns_alone() {
+        for (a, b) in [(21, 81), (81, 21), (21, 41), (41, 21)] {
+            let (from, to) = (Grid::new(0.5, a), Grid::new(0.5, b));
+            let mut u = AppliedLoads::zeros(a);
+            for j in 0..a {
+                let s = from.s(j);
+                for k in 0..3 {
+                    let x = (k + 1) as f64;
+                    u.force[k][j] = (7.0 * s * x).sin() - 0.3;
+                    u.moment[k][j] = (3.0 * s + x).cos() * 1e-2;
+                    u.force_rate[k][j] = s * s * x - 0.1;
+                    u.moment_rate[k][j] = if j % 3 == 0 { -0.0 } else { 0.0 };
+                }
+            }
+            let mut map = LoadMap::new(&from, &to);
+            let mut v = AppliedLoads::zeros(b);
+            map.apply(&u, &mut v);
+            let mut g = vec![0.0; b];
+            for k in 0..3 {
+                for (f, got) in [
+                    (&u.force[k], &v.force[k]),
+                    (&u.moment[k], &v.moment[k]),
+                    (&u.force_rate[k], &v.force_rate[k]),
+                    (&u.moment_rate[k], &v.moment_rate[k]),
+                ] {
+                    column_alone(&map, f, &mut g);
+                    for (x, y) in g.iter().zip(got.iter()) {
+                        assert_eq!(x.to_bits(), y.to_bits(), "{a} → {b}: {x} against {y}");
+                    }
+                }
+            }
+        }
+    }
 
     /// ∫ f ds and ∫ s f ds of a density piecewise linear on `grid` (exact: Simpson on each
     /// piece), per axis.
