@@ -263,18 +263,19 @@ impl<'a> Entries<'a> {
         Ok(w)
     }
 
-    /// The next block into `b`, if `present`.
+    /// The next block into `b`, if `present`, and its encoding.
     fn block<'b, B: Block>(
         &mut self,
         present: bool,
         b: &'b mut B,
-    ) -> Result<Option<&'b B>, RunError> {
+    ) -> Result<(Option<&'b B>, Option<&'a [u8]>), RunError> {
         if !present {
-            return Ok(None);
+            return Ok((None, None));
         }
         let len = u32::from_le_bytes(self.word()?) as usize;
-        b.decode(self.take(len)?).map_err(broken)?;
-        Ok(Some(b))
+        let bytes = self.take(len)?;
+        b.decode(bytes).map_err(broken)?;
+        Ok((Some(b), Some(bytes)))
     }
 }
 
@@ -298,11 +299,13 @@ fn replay(
     while entries.at < batch.len() {
         let k = u64::from_le_bytes(entries.word()?);
         let [has] = entries.word()?;
-        let m = entries.block(has & HAS[0] != 0, &mut *m)?;
-        let t = entries.block(has & HAS[1] != 0, &mut *t)?;
-        let e = entries.block(has & HAS[2] != 0, &mut *e)?;
-        let c = entries.block(has & HAS[3] != 0, &mut *c)?;
-        rec.record(k, m, t, e, c)?;
+        let (m, m_bytes) = entries.block(has & HAS[0] != 0, &mut *m)?;
+        let (t, t_bytes) = entries.block(has & HAS[1] != 0, &mut *t)?;
+        let (e, e_bytes) = entries.block(has & HAS[2] != 0, &mut *e)?;
+        let (c, c_bytes) = entries.block(has & HAS[3] != 0, &mut *c)?;
+        // the loop's encodings go to the digests and the record as they are (what `encode`
+        // of the decoded blocks would give again)
+        rec.record_encoded(k, (m, t, e, c), [m_bytes, t_bytes, e_bytes, c_bytes])?;
     }
     Ok(())
 }

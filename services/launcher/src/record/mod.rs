@@ -240,9 +240,26 @@ impl Recorder {
         estimate: Option<&Estimate>,
         command: Option<&Command>,
     ) -> Result<(), RunError> {
+        self.record_encoded(k, (measurement, truth, estimate, command), [None; 4])
+    }
+
+    /// [`Recorder::record`], with the blocks' encodings ([`Block::encode`]) where the caller
+    /// has them already (the single-process run's loop made them): they are digested and
+    /// recorded as they are.
+    pub fn record_encoded(
+        &mut self,
+        k: u64,
+        (measurement, truth, estimate, command): (
+            Option<&Measurement>,
+            Option<&Truth>,
+            Option<&Estimate>,
+            Option<&Command>,
+        ),
+        encoded: [Option<&[u8]>; 4],
+    ) -> Result<(), RunError> {
         let whole = k.is_multiple_of(self.record_every);
         if let Some(m) = measurement {
-            self.block(0, m, true)?;
+            self.block(0, m, encoded[0], true)?;
             let seen = (m.header.nodes as usize).min(self.markers.len());
             for (j, p) in self.markers[..seen].iter_mut().enumerate() {
                 *p = rodloop_shared::cosserat::V3::new(m.y[0][j], m.y[1][j], m.y[2][j]);
@@ -250,13 +267,13 @@ impl Recorder {
             self.markers_seen = true;
         }
         if let Some(t) = truth {
-            self.block(1, t, whole)?;
+            self.block(1, t, encoded[1], whole)?;
         }
         if let Some(e) = estimate {
-            self.block(2, e, whole)?;
+            self.block(2, e, encoded[2], whole)?;
         }
         if let Some(c) = command {
-            self.block(3, c, whole)?;
+            self.block(3, c, encoded[3], whole)?;
         }
         let t = k as f64 * self.config.sim.dt;
         match (truth, estimate) {
@@ -364,10 +381,19 @@ impl Recorder {
         Ok(())
     }
 
-    /// Digests one block, and records it if `recorded`.
-    fn block<B: Block>(&mut self, topic: usize, b: &B, recorded: bool) -> Result<(), RunError> {
+    /// Digests one block (its encoding `encoded`, or encodes it), and records it if `recorded`.
+    fn block<B: Block>(
+        &mut self,
+        topic: usize,
+        b: &B,
+        encoded: Option<&[u8]>,
+        recorded: bool,
+    ) -> Result<(), RunError> {
         let time = b.header().time;
-        let bytes = self.digests.gather(topic, |out| b.encode(out));
+        let bytes = match encoded {
+            Some(e) => self.digests.gather(topic, |out| out.extend_from_slice(e)),
+            None => self.digests.gather(topic, |out| b.encode(out)),
+        };
         let written = match &mut self.record {
             Some(record) if recorded => {
                 record
