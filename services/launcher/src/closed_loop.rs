@@ -135,8 +135,12 @@ struct Behind {
     thread: JoinHandle<Result<Recorder, RunError>>,
 }
 
-/// The bytes of ticks gathered before they are handed to the recorder.
-const BATCH: usize = 64 * 1024;
+/// The bytes of ticks gathered before they are handed to the recorder: ≈ 145 ticks of a
+/// plant-only run at 21 nodes. A hand-over wakes the recorder (a futex wake on the loop's
+/// thread); 64 kB with the sensor's 4096-draw batches made the wakes 13 % of a plant-only run's
+/// samples. `bench bookkeeping`, 3 alternating pairs: record off 44.8–54.3 ms per simulated
+/// second against 67.1–72.9 ms, record on 80.3–87.9 against 106.7–110.5 ms.
+const BATCH: usize = 512 * 1024;
 /// Batches in flight besides the one being gathered: how far the recorder may lag.
 const SPARE_BATCHES: usize = 4;
 /// A tick's entry: its number, which blocks follow, and each block as its length (u32) and

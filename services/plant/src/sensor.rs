@@ -36,8 +36,10 @@ struct Ahead {
     read: SyncSender<Vec<f64>>,
 }
 
-/// Draws a batch: at 21 nodes (60 a tick) ≈ 68 ticks.
-const AHEAD_BATCH: usize = 4096;
+/// Draws a batch: at 21 nodes (60 a tick) ≈ 550 ticks. Each batch handed back wakes the
+/// drawing thread (a futex wake on the loop's thread); with 4096 and the recorder's 64 kB
+/// batches the wakes were 13 % of a plant-only run's samples (`bench bookkeeping`, session 7).
+const AHEAD_BATCH: usize = 32768;
 /// Batches in flight besides the one being read: how far ahead the thread may draw.
 const AHEAD_BATCHES: usize = 4;
 

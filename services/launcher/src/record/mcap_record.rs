@@ -31,8 +31,9 @@ pub struct Digests {
     lost: bool,
 }
 
-/// The bytes a topic's encodings are gathered to before they are hashed.
-const DIGEST_BATCH: usize = 64 * 1024;
+/// The bytes a topic's encodings are gathered to before they are hashed (each hand-over wakes
+/// the hashing thread: as few as the memory allows, see `closed_loop::BATCH`).
+const DIGEST_BATCH: usize = 512 * 1024;
 /// A batch's capacity: the batch and the largest block (161 nodes × 24 columns ≈ 31 kB).
 const BATCH_CAPACITY: usize = DIGEST_BATCH + 32 * 1024;
 /// Buffers in flight besides the four being gathered: how far the hashing may lag.
