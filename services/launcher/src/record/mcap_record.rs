@@ -317,7 +317,9 @@ mod tests {
         let mut d = Digests::default();
         let mut whole: [Vec<u8>; 4] = Default::default();
         let mut x = 0x9e37_79b9_7f4a_7c15u64;
-        for k in 0..3000u64 {
+        // ≈ 1 070 bytes a tick per topic: more batches than go round (SPARE_BATCHES in flight)
+        let ticks = (8 * DIGEST_BATCH / 1000) as u64;
+        for k in 0..ticks {
             for topic in 0..4 {
                 if (k + topic as u64).is_multiple_of(3) {
                     continue; // topics do not all have a block every tick
@@ -340,7 +342,7 @@ mod tests {
             }
         }
         assert!(
-            whole[0].len() > 20 * DIGEST_BATCH,
+            whole[0].len() > (SPARE_BATCHES + 2) * DIGEST_BATCH,
             "many batches went round"
         );
         let (all, per) = d.json();
