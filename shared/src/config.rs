@@ -526,36 +526,25 @@ impl Config {
                 ));
             }
         }
-        if !["shape", "nodes"].contains(&self.estimator.initial_prior.as_str()) {
-            return Err(ConfigError::new(
-                "estimator.initial_prior",
-                format!(
-                    "= `{}`; accepted: \"shape\" (an uncertain shape of an inextensible arm) or \"nodes\" (independent nodes)",
-                    self.estimator.initial_prior
-                ),
-            ));
-        }
-        if !["reference", "paper"].contains(&c.law.as_str()) {
-            return Err(ConfigError::new(
-                "control.law",
-                format!(
-                    "= `{}`; accepted: \"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)",
-                    c.law
-                ),
-            ));
-        }
-        if !["swing", "setpoint"].contains(&c.trajectory.as_str()) {
-            return Err(ConfigError::new(
-                "control.trajectory",
-                format!("= `{}`; accepted: \"swing\" or \"setpoint\"", c.trajectory),
-            ));
-        }
-        if !["tapered", "uniform"].contains(&c.profile.as_str()) {
-            return Err(ConfigError::new(
-                "control.profile",
-                format!("= `{}`; accepted: \"tapered\" or \"uniform\"", c.profile),
-            ));
-        }
+        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["shape", "nodes"], "\"shape\" (an uncertain shape of an inextensible arm) or \"nodes\" (independent nodes)")?;
+        one_of(
+            "control.law",
+            &c.law,
+            &["reference", "paper"],
+            "\"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)",
+        )?;
+        one_of(
+            "control.trajectory",
+            &c.trajectory,
+            &["swing", "setpoint"],
+            "\"swing\" or \"setpoint\"",
+        )?;
+        one_of(
+            "control.profile",
+            &c.profile,
+            &["tapered", "uniform"],
+            "\"tapered\" or \"uniform\"",
+        )?;
         positive("sensor.noise_cov", self.sensor.noise_cov, "m²")?;
         self.validate_sensor()?;
         let e = &self.estimator;
@@ -622,24 +611,8 @@ impl Config {
                 ),
             ));
         }
-        if !["dense", "sparse"].contains(&self.estimator.covariance.as_str()) {
-            return Err(ConfigError::new(
-                "estimator.covariance",
-                format!(
-                    "= `{}`; accepted: \"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)",
-                    self.estimator.covariance
-                ),
-            ));
-        }
-        if !["fixed", "estimated"].contains(&self.estimator.material.as_str()) {
-            return Err(ConfigError::new(
-                "estimator.material",
-                format!(
-                    "= `{}`; accepted: \"fixed\" (estimator.rod's) or \"estimated\" (the filter estimates the bending stiffness and the density)",
-                    self.estimator.material
-                ),
-            ));
-        }
+        one_of("estimator.covariance", &self.estimator.covariance, &["dense", "sparse"], "\"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)")?;
+        one_of("estimator.material", &self.estimator.material, &["fixed", "estimated"], "\"fixed\" (estimator.rod's) or \"estimated\" (the filter estimates the bending stiffness and the density)")?;
         if self.estimator.covariance == "sparse" && self.estimator.gain_delay == 0 {
             return Err(ConfigError::new(
                 "estimator.covariance",
@@ -714,15 +687,12 @@ impl Config {
                 format!("= {d} is out of range; accepted: 1 to 3600000 ms"),
             ));
         }
-        if !["zero", "hold"].contains(&z.safe_command.as_str()) {
-            return Err(ConfigError::new(
-                "safety.safe_command",
-                format!(
-                    "= `{}`; accepted: \"zero\" (no control input) or \"hold\" (the last good command)",
-                    z.safe_command
-                ),
-            ));
-        }
+        one_of(
+            "safety.safe_command",
+            &z.safe_command,
+            &["zero", "hold"],
+            "\"zero\" (no control input) or \"hold\" (the last good command)",
+        )?;
         if !(z.hold_ms.is_finite() && (0.0..=3.6e6).contains(&z.hold_ms)) {
             return Err(ConfigError::new(
                 "safety.hold_ms",
@@ -929,6 +899,17 @@ fn validate_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), Conf
         ));
     }
     Ok(())
+}
+
+/// `value` must be one of `options`; the error names `key` and what is `accepted`.
+fn one_of(key: &str, value: &str, options: &[&str], accepted: &str) -> Result<(), ConfigError> {
+    match options.contains(&value) {
+        true => Ok(()),
+        false => Err(ConfigError::new(
+            key,
+            format!("= `{value}`; accepted: {accepted}"),
+        )),
+    }
 }
 
 fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {

@@ -123,16 +123,9 @@ impl Simulator {
             ));
         }
         let bound = step_bound(&model, config.sim.dt, config.sim.max_substeps)?;
-        let mut inv_mass = vec![0.0; n];
-        let mut inv_inertia = zero_columns(n);
         let mut node_weight = vec![0.0; n];
-        for i in 1..n {
-            inv_mass[i] = 1.0 / model.mass(i);
-            let j = model.inertia(i);
-            for k in 0..3 {
-                inv_inertia[k][i] = 1.0 / j[k];
-            }
-            node_weight[i] = model.grid.weight(i);
+        for (i, w) in node_weight.iter_mut().enumerate().skip(1) {
+            *w = model.grid.weight(i);
         }
         let rj = model.section.rho_inertia;
         let mut sim = Simulator {
@@ -142,8 +135,8 @@ impl Simulator {
             has_moment: false,
             has_rates: false,
             gravity: V3::from(config.sim.gravity),
-            inv_mass,
-            inv_inertia,
+            inv_mass: vec![0.0; n],
+            inv_inertia: zero_columns(n),
             node_weight,
             damping_half: (-config.rod.damping * 0.5 * bound.h).exp(),
             alpha: (rj.z - rj.x) / rj.x,
@@ -154,6 +147,7 @@ impl Simulator {
             model,
             state,
         };
+        sim.invert_masses();
         sim.refresh_external(0.0);
         sim.update_loads();
         Ok(sim)
@@ -186,11 +180,39 @@ impl Simulator {
     /// bound the step (density scales them by 1/√density, so `density` ≥ 0.8 keeps the step's
     /// safety factor). No allocation.
     pub fn scale_material(&mut self, bending: f64, density: f64) {
+        self.rescale(bending, density);
+        self.refresh_external(0.0);
+        self.update_loads();
+    }
+
+    /// [`Simulator::scale_material`], [`Simulator::load_state`] and
+    /// [`Simulator::set_applied`] at once, each load computed once (a model stepped from many
+    /// states and materials, as the material's sensitivities are).
+    pub fn load_scaled(
+        &mut self,
+        state: &RodState,
+        applied: &AppliedLoads,
+        bending: f64,
+        density: f64,
+    ) {
+        self.rescale(bending, density);
+        self.state.load_from(state);
+        self.set_applied(applied);
+        self.update_loads();
+    }
+
+    /// The section at these scales of the nominal one, and the nodes' inverse masses with it.
+    fn rescale(&mut self, bending: f64, density: f64) {
         let (nominal, section) = (&self.nominal, &mut self.model.section);
         section.k_a.x = nominal.k_a.x * bending;
         section.k_a.y = nominal.k_a.y * bending;
         section.rho_area = nominal.rho_area * density;
         section.rho_inertia = nominal.rho_inertia * density;
+        self.invert_masses();
+    }
+
+    /// 1/m and J⁻¹ of every free node from the model's section.
+    fn invert_masses(&mut self) {
         for i in 1..self.model.grid.nodes {
             self.inv_mass[i] = 1.0 / self.model.mass(i);
             let j = self.model.inertia(i);
@@ -198,8 +220,6 @@ impl Simulator {
                 self.inv_inertia[k][i] = 1.0 / j[k];
             }
         }
-        self.refresh_external(0.0);
-        self.update_loads();
     }
 
     /// Set the tick counter (a model run alongside another one keeps its clock).

@@ -29,6 +29,30 @@ pub fn apply_correction(x: &mut RodState, dx: &[f64]) {
     }
 }
 
+/// a ⊖ b in the error-state coordinates of [`apply_correction`]: δp = p_a − p_b,
+/// δη = log(R_bᵀR_a), δv, δω differences, per free node.
+pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
+    let m = a.nodes() - 1;
+    for k in 0..m {
+        let i = k + 1;
+        let put = |out: &mut [f64], o: usize, v: V3| {
+            out[o..o + 3].copy_from_slice(v.as_slice());
+        };
+        put(out, 6 * k, a.position(i) - b.position(i));
+        put(
+            out,
+            6 * k + 3,
+            so3::log(&b.rotation(i).tr_mul(&a.rotation(i))),
+        );
+        put(out, 6 * m + 6 * k, a.velocity(i) - b.velocity(i));
+        put(
+            out,
+            6 * m + 6 * k + 3,
+            a.angular_velocity(i) - b.angular_velocity(i),
+        );
+    }
+}
+
 /// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CovarianceSteps {
@@ -139,6 +163,15 @@ struct History {
 impl History {
     fn slot(&self, k: u64) -> usize {
         (k % self.priors.len() as u64) as usize
+    }
+
+    /// Keeps `x` (and the material's sensitivities) as tick k's.
+    fn keep(&mut self, k: u64, x: &RodState, material: Option<&Material>) {
+        let at = self.slot(k);
+        self.priors[at].load_from(x);
+        if let Some(m) = material {
+            m.save(&mut self.sensitivities[at]);
+        }
     }
 }
 
@@ -393,10 +426,15 @@ impl Ekf {
         if let (Some(scales), Some(m)) = (material, self.material.as_mut()) {
             // a gain in hand: every branch but the sequential exact filter's (refused)
             m.correct(&mut self.gain);
-            self.rod.scale_material(scales[0], scales[1]);
-            self.model.section = self.rod.model().section.clone();
+            self.use_material(scales);
         }
         Ok(())
+    }
+
+    /// The model (the mean's, and the linearization's) at the material's scales.
+    fn use_material(&mut self, scales: [f64; PARAMETERS]) {
+        self.rod.scale_material(scales[0], scales[1]);
+        self.model.section = self.rod.model().section.clone();
     }
 
     /// The material's estimator, when estimated.
@@ -409,8 +447,7 @@ impl Ekf {
         if let Some(m) = self.material.as_mut() {
             m.set_scales(scales);
             m.set_tuning(tuning);
-            self.rod.scale_material(scales[0], scales[1]);
-            self.model.section = self.rod.model().section.clone();
+            self.use_material(scales);
         }
     }
 
@@ -455,13 +492,8 @@ impl Ekf {
         // the mean again, capture → now, with the commands of those ticks
         if let Some(mut hist) = self.history.take() {
             for j in capture..now {
-                let at = hist.slot(j);
-                self.step_state(&hist.commands[at]);
-                let next = hist.slot(j + 1);
-                hist.priors[next].load_from(&self.x);
-                if let Some(m) = &self.material {
-                    m.save(&mut hist.sensitivities[next]);
-                }
+                self.step_state(&hist.commands[hist.slot(j)]);
+                hist.keep(j + 1, &self.x, self.material.as_ref());
             }
             self.history = Some(hist);
         }
@@ -501,19 +533,12 @@ impl Ekf {
             // late frames: the covariance moves at capture time (`update_late`); here the mean
             // and what re-propagation needs
             let at = h.slot(self.tick);
-            h.priors[at].load_from(&self.x);
             h.commands[at].copy_from(u);
-            if let Some(m) = &self.material {
-                m.save(&mut h.sensitivities[at]);
-            }
+            h.keep(self.tick, &self.x, self.material.as_ref());
             self.step_state(u);
             self.tick += 1;
             if let Some(h) = self.history.as_mut() {
-                let next = h.slot(self.tick);
-                h.priors[next].load_from(&self.x);
-                if let Some(m) = &self.material {
-                    m.save(&mut h.sensitivities[next]);
-                }
+                h.keep(self.tick, &self.x, self.material.as_ref());
             }
             return;
         }

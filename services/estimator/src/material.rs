@@ -23,12 +23,11 @@
 //! takes it to the new model. No allocation per tick.
 
 use crate::covariance::Gain;
-use crate::ekf::apply_correction;
+use crate::ekf::{apply_correction, difference};
 use crate::observation::Observation;
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodState};
 use rodloop_shared::dynamics::Simulator;
-use rodloop_shared::so3;
 
 /// The parameters: ln of the bending stiffness's scale and of the density's.
 pub const PARAMETERS: usize = 2;
@@ -148,9 +147,7 @@ impl Material {
             apply_correction(&mut self.probe, w);
             let mut s = scales;
             s[j] *= eps.exp();
-            self.shadow.scale_material(s[0], s[1]);
-            self.shadow.load_state(&self.probe);
-            self.shadow.set_applied(u);
+            self.shadow.load_scaled(&self.probe, u, s[0], s[1]);
             self.shadow.step();
             difference(self.shadow.state(), to, w);
             for v in w.iter_mut() {
@@ -223,30 +220,6 @@ impl Material {
             v.fill(0.0);
             v
         })
-    }
-}
-
-/// a ⊖ b in the error-state coordinates of [`apply_correction`]: δp = p_a − p_b,
-/// δη = log(R_bᵀR_a), δv, δω differences, per free node.
-pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
-    let m = a.nodes() - 1;
-    for k in 0..m {
-        let i = k + 1;
-        let put = |out: &mut [f64], o: usize, v: rodloop_shared::cosserat::V3| {
-            out[o..o + 3].copy_from_slice(v.as_slice());
-        };
-        put(out, 6 * k, a.position(i) - b.position(i));
-        put(
-            out,
-            6 * k + 3,
-            so3::log(&b.rotation(i).tr_mul(&a.rotation(i))),
-        );
-        put(out, 6 * m + 6 * k, a.velocity(i) - b.velocity(i));
-        put(
-            out,
-            6 * m + 6 * k + 3,
-            a.angular_velocity(i) - b.angular_velocity(i),
-        );
     }
 }
 

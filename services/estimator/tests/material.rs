@@ -9,8 +9,8 @@
 mod common;
 
 use common::{filter, moving_arm, swing};
-use rodloop_estimator::ekf::{CovarianceSteps, Ekf, Sensor};
-use rodloop_estimator::material::{difference, Tuning, PARAMETERS};
+use rodloop_estimator::ekf::{difference, CovarianceSteps, Ekf, Sensor};
+use rodloop_estimator::material::{Tuning, PARAMETERS};
 use rodloop_estimator::observation::Observation;
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::AppliedLoads;

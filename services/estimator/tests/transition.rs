@@ -21,21 +21,10 @@ fn perturb(x: &RodState, col: usize, eps: f64, m: usize) -> RodState {
     y
 }
 
+/// x_a ⊖ x_b in the error-state coordinates.
 fn difference(a: &RodState, b: &RodState, m: usize) -> Vec<f64> {
     let mut out = vec![0.0; 12 * m];
-    for ai in 0..m {
-        let i = ai + 1;
-        let dp = a.position(i) - b.position(i);
-        let de = so3::log(&(b.rotation(i).transpose() * a.rotation(i)));
-        let dv = a.velocity(i) - b.velocity(i);
-        let dw = a.angular_velocity(i) - b.angular_velocity(i);
-        for k in 0..3 {
-            out[6 * ai + k] = dp[k];
-            out[6 * ai + 3 + k] = de[k];
-            out[6 * m + 6 * ai + k] = dv[k];
-            out[6 * m + 6 * ai + 3 + k] = dw[k];
-        }
-    }
+    rodloop_estimator::ekf::difference(a, b, &mut out);
     out
 }
 
