@@ -4,4 +4,5 @@
 //! run time; the benchmarks (`rodloop-bench`) use it too.
 pub mod alloc_count;
 pub mod hgrm;
+pub mod host;
 pub mod pinning;

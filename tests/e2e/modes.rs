@@ -372,6 +372,23 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
         .as_u64()
         .expect("deadline_misses is a count");
     assert!(misses <= 250);
+    // every miss has one of the two causes, and the host's cores were read
+    let causes = &rt["deadline_miss_causes"];
+    let count = |k: &str| causes[k].as_u64().unwrap_or(u64::MAX);
+    assert_eq!(count("overrun") + count("behind"), misses, "{causes}");
+    assert!(
+        count("longest_run") <= misses && count("runs") <= misses,
+        "{causes}"
+    );
+    let cpus = rt["host_cpus"].as_array().expect("host_cpus per core");
+    assert!(!cpus.is_empty());
+    for c in cpus {
+        let idle = c["idle"].as_f64().expect("idle");
+        assert!(
+            (0.0..=1.0).contains(&idle) && c["steal_s"].as_f64() >= Some(0.0),
+            "{c}"
+        );
+    }
     let scheduling = rt["scheduling"].as_str().expect("scheduling");
     assert!(scheduling.starts_with("SCHED_"), "{scheduling}");
     for h in ["tick_period", "critical_path", "riccati"] {

@@ -121,6 +121,8 @@ struct Loop<'a> {
     /// From a tick's Measurement to its Command (estimator update + controller + two hops).
     critical: Histogram<u64>,
     misses: u64,
+    /// What the misses were: see [`Misses`].
+    causes: Misses,
     guard: Guard,
     last_good: Box<Command>,
     has_good: bool,
@@ -155,17 +157,22 @@ pub fn drive(
         period: latency_histogram()?,
         critical: latency_histogram()?,
         misses: 0,
+        causes: Misses::default(),
         guard: Guard::new("Command", config),
         last_good: rodloop_shared::blocks::boxed::<Command>(),
         no_frame: rodloop_shared::blocks::boxed::<Measurement>(),
         has_good: false,
         safe: rodloop_shared::blocks::boxed::<Command>(),
     };
+    let host_before = rodloop_telemetry::host::now();
     let broken = (0..=config.ticks()).find_map(|k| run.tick(k, &ports, &lifeline, driver).err());
+    let host = rodloop_telemetry::host::between(&host_before, &rodloop_telemetry::host::now());
     let mut timing = serde_json::json!({
         "ticks": config.ticks(),
         "realtime": args.realtime,
         "deadline_misses": run.misses,
+        "deadline_miss_causes": run.causes.json(),
+        "host_cpus": host,
         "scheduling": scheduling,
         "tick_period": percentiles_us(&run.period),
         "critical_path": percentiles_us(&run.critical),
@@ -183,6 +190,55 @@ pub fn drive(
             linger();
             Ok(())
         }
+    }
+}
+
+/// Why the `--realtime` loop's commands were late. Command_k is late when it arrives after
+/// tick k + 1 is due, i.e. (start delay of tick k) + (its critical path) > dt, so every miss
+/// is one of two: an *overrun*, whose own critical path (Measurement_k published → Command_k
+/// in) took longer than dt, or a tick that started *behind* the clock — the loop still
+/// catching up on a stall before it (the host's steal, a late gain) — with a critical path
+/// that fit. A stall of S makes ≈ S/dt misses in a row however fast the loop is; runs of
+/// misses and the largest start delay say how the misses came.
+#[derive(Default)]
+struct Misses {
+    overrun: u64,
+    behind: u64,
+    /// The current and the longest run of consecutive late commands, ticks.
+    run: u64,
+    longest_run: u64,
+    /// Runs of consecutive late commands.
+    runs: u64,
+    /// The largest start delay of a tick (published − due).
+    max_behind: Duration,
+}
+
+impl Misses {
+    fn tick(&mut self, late: bool, behind: Duration, critical: Duration, dt: Duration) {
+        self.max_behind = self.max_behind.max(behind);
+        if !late {
+            self.run = 0;
+            return;
+        }
+        match critical > dt {
+            true => self.overrun += 1,
+            false => self.behind += 1,
+        }
+        if self.run == 0 {
+            self.runs += 1;
+        }
+        self.run += 1;
+        self.longest_run = self.longest_run.max(self.run);
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "overrun": self.overrun,
+            "behind": self.behind,
+            "runs": self.runs,
+            "longest_run": self.longest_run,
+            "max_start_delay_us": self.max_behind.as_secs_f64() * 1e6,
+        })
     }
 }
 
@@ -286,8 +342,18 @@ impl Loop<'_> {
         }
         self.critical.saturating_record(nanos(arrived - published));
         // the command for tick k must be in before tick k + 1 is due
-        if self.args.realtime && arrived > self.start + self.dt * (k as u32 + 1) {
-            self.misses += 1;
+        if self.args.realtime {
+            let due = self.start + self.dt * k as u32;
+            let late = arrived > due + self.dt;
+            if late {
+                self.misses += 1;
+            }
+            self.causes.tick(
+                late,
+                published.saturating_duration_since(due),
+                arrived - published,
+                self.dt,
+            );
         }
         let applied = match self.guard.admit(&*c) {
             Ok(Verdict::Good) => {
@@ -336,5 +402,48 @@ impl Loop<'_> {
             "reason": why,
             "state": driver.state_report(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 200 µs tick: on time, then a 1 ms stall that makes the next ticks start behind while
+    /// their critical paths (80 µs) fit, then one tick whose own path took 250 µs.
+    #[test]
+    fn misses_are_told_apart_by_their_cause() {
+        let dt = Duration::from_micros(200);
+        let us = Duration::from_micros;
+        let mut m = Misses::default();
+        // (start delay, critical path) per tick; late = delay + path > dt
+        let ticks = [
+            (0, 80),
+            (1000, 80), // the stall: 1 ms behind
+            (880, 80),  // catching up, 120 µs a tick
+            (760, 80),
+            (640, 80),
+            (520, 80),
+            (400, 80),
+            (280, 80),
+            (160, 80), // 240 > 200: still late
+            (40, 80),  // caught up
+            (0, 250),  // an overrun of its own
+            (50, 80),
+        ];
+        let mut late_count = 0;
+        for (delay, path) in ticks {
+            let late = us(delay) + us(path) > dt;
+            late_count += late as u64;
+            m.tick(late, us(delay), us(path), dt);
+        }
+        assert_eq!(late_count, 9);
+        assert_eq!((m.behind, m.overrun), (8, 1));
+        assert_eq!((m.runs, m.longest_run), (2, 8));
+        assert_eq!(m.max_behind, us(1000));
+        let j = m.json();
+        assert_eq!(j["overrun"], 1);
+        assert_eq!(j["behind"], 8);
+        assert!((j["max_start_delay_us"].as_f64().unwrap_or(0.0) - 1000.0).abs() < 1e-9);
     }
 }

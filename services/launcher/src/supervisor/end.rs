@@ -104,6 +104,8 @@ impl Ending<'_> {
             "mode": "multi",
             "realtime": self.realtime,
             "deadline_misses": timing["deadline_misses"],
+            "deadline_miss_causes": timing["deadline_miss_causes"],
+            "host_cpus": timing["host_cpus"],
             "scheduling": timing["scheduling"],
             "latency_us": {
                 "tick_period": timing["tick_period"],
