@@ -465,16 +465,23 @@ pub fn boxed<B: Block>() -> Box<B> {
 }
 
 impl Measurement {
-    /// One frame: the markers at arclengths `s` seen at `y`.
+    /// One frame: the markers at arclengths `s` seen at `y`. A block last filled with the
+    /// same markers has zero tails already (see [`put`]): clearing them each frame was 4.5 kB
+    /// of memset a tick at 20 markers (1.5 % of a plant-only run's samples).
     pub fn fill(&mut self, header: Header, s: &[f64], y: &[V3]) {
+        let tails_zero = y.len() == s.len() && same_grid(&self.header, &header, s.len());
         self.header = header;
         self.s[0][..s.len()].copy_from_slice(s);
-        self.s[0][s.len()..].fill(0.0);
+        if !tails_zero {
+            self.s[0][s.len()..].fill(0.0);
+        }
         for k in 0..3 {
             for (i, yi) in y.iter().enumerate() {
                 self.y[k][i] = yi[k];
             }
-            self.y[k][y.len()..].fill(0.0);
+            if !tails_zero {
+                self.y[k][y.len()..].fill(0.0);
+            }
         }
     }
 
@@ -601,6 +608,18 @@ mod tests {
             RodState::straight(&Grid::new(0.5, 21), &V3::zeros(), &so3::exp(&V3::zeros()));
         t.state(&mut back);
         assert_eq!(back, arc(21));
+        // a frame of fewer markers, then the same markers again
+        let s: Vec<f64> = (1..=8).map(|j| 0.05 * j as f64).collect();
+        let y: Vec<V3> = s.iter().map(|&x| V3::new(x, -x, 2.0 * x)).collect();
+        let mut m: Box<Measurement> = boxed();
+        m.fill(Layout::markers(&s).header(1, 2e-4), &s, &y);
+        for k in 2..4 {
+            m.fill(Layout::markers(&s[..5]).header(k, 2e-4), &s[..5], &y[..5]);
+            for col in m.columns() {
+                assert!(col[5..].iter().all(|x| *x == 0.0), "frame {k}");
+            }
+            assert_eq!(m.y[2][4], 2.0 * s[4]);
+        }
     }
 
     #[test]

@@ -117,6 +117,17 @@ impl PositionSensor {
 
     /// Adds the noise to true positions `y`, x, y, z of each in turn. No allocation.
     pub fn perturb(&mut self, y: &mut [V3]) {
+        // the frame's draws at once when the batch being read holds them all (the same values
+        // in the same order as one `draw` each: that was 3 % of a plant-only run's samples)
+        if let Draws::Ahead(a) = &mut self.draws {
+            if let Some(w) = a.current.get(a.at..a.at + 3 * y.len()) {
+                for (yi, w) in y.iter_mut().zip(w.chunks_exact(3)) {
+                    *yi += V3::new(w[0], w[1], w[2]);
+                }
+                a.at += 3 * y.len();
+                return;
+            }
+        }
         for yi in y.iter_mut() {
             let w = V3::new(self.draw(), self.draw(), self.draw());
             *yi += w;

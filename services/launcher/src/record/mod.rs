@@ -279,7 +279,11 @@ impl Recorder {
         match (truth, estimate) {
             (Some(truth), _) => {
                 truth.state(&mut self.truth);
-                self.to_model.state(&self.truth, &mut self.reference);
+                // the reference is only measured against (tracking, estimation): a plant-only
+                // run has neither
+                if self.tracker.is_some() || estimate.is_some() {
+                    self.to_model.state(&self.truth, &mut self.reference);
+                }
             }
             (None, Some(e)) => {
                 e.state(&mut self.truth);
