@@ -4,7 +4,7 @@
 //! steps to k + 1 and the estimator predicts. Either role can be switched off: without the
 //! estimator the controller sees the true state; without the controller the arm gets no input.
 
-use crate::record::Recorder;
+use crate::record::{hashers, Digests, Recorder};
 use rodloop_controller::role::ControllerRole;
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
@@ -123,16 +123,27 @@ impl SingleLoop {
 
 /// The recorder of a single-process run, on a thread of its own: the loop's thread only
 /// encodes each tick's blocks into a batch (what the multi-process run's recorder receives
-/// over shared memory, here 64 kB of ticks at a time), and the recorder — tracking and
-/// estimation errors, the CSVs, the figures' series, `run.mcap` and the digests — works
-/// through the batches in tick order on the other core, calling the same
-/// [`Recorder::record`]. A plant-only run's recorder was over half its time (`perf record`).
-/// A fixed set of buffers goes round: nothing is allocated once the run starts.
+/// over shared memory, here 512 kB of ticks at a time), and the recorder — tracking and
+/// estimation errors, the CSVs, the figures' series, `run.mcap` — works through the batches
+/// in tick order on the other core, calling the same [`Recorder::record_encoded`]; then a
+/// third thread hashes the batch's streams for the digests and hands the batch back to the
+/// loop. A plant-only run's recorder was over half its time (`perf record`). A fixed set of
+/// buffers goes round: nothing is allocated once the run starts.
 struct Behind {
-    pending: Vec<u8>,
-    full: Option<SyncSender<Vec<u8>>>,
-    empty: Receiver<Vec<u8>>,
+    pending: Batch,
+    full: Option<SyncSender<Batch>>,
+    empty: Receiver<Batch>,
     thread: JoinHandle<Result<Recorder, RunError>>,
+    hashing: JoinHandle<[blake3::Hasher; 4]>,
+}
+
+/// Ticks as the loop encoded them: each topic's encodings end to end in tick order — the
+/// stream its digest hashes, hashed where it lies (each block copied into a batch of the
+/// digests' own was a memmove more a block, on the recorder's thread) — and an index: per tick its number, which blocks it has ([`HAS`]) and each one's
+/// length (u32).
+struct Batch {
+    ticks: Vec<u8>,
+    topics: [Vec<u8>; 4],
 }
 
 /// The bytes of ticks gathered before they are handed to the recorder: ≈ 145 ticks of a
@@ -141,48 +152,96 @@ struct Behind {
 /// samples. `bench bookkeeping`, 3 alternating pairs: record off 44.8–54.3 ms per simulated
 /// second against 67.1–72.9 ms, record on 80.3–87.9 against 106.7–110.5 ms.
 const BATCH: usize = 512 * 1024;
+/// A batch's index is handed over at this length at the latest (a tick's entry is at most 25
+/// bytes; at least 480 bytes of blocks come with it, so BATCH fills first).
+const INDEX: usize = 64 * 1024;
 /// Batches in flight besides the one being gathered: how far the recorder may lag.
 const SPARE_BATCHES: usize = 4;
-/// A tick's entry: its number, which blocks follow, and each block as its length (u32) and
-/// encoding ([`Block::encode`]).
+/// Which of Measurement, Truth, Estimate and Command a tick has: the bits of its index entry.
 const HAS: [u8; 4] = [1, 2, 4, 8];
+
+impl Batch {
+    fn new() -> Batch {
+        // the largest tick: a block of 161 nodes in each topic
+        let topic = BATCH + size_of::<Estimate>();
+        Batch {
+            ticks: Vec::with_capacity(INDEX + 32),
+            topics: std::array::from_fn(|_| Vec::with_capacity(topic)),
+        }
+    }
+
+    fn is_full(&self) -> bool {
+        self.ticks.len() >= INDEX || self.topics.iter().map(Vec::len).sum::<usize>() >= BATCH
+    }
+
+    fn is_empty(&self) -> bool {
+        self.ticks.is_empty()
+    }
+
+    fn clear(&mut self) {
+        self.ticks.clear();
+        self.topics.iter_mut().for_each(Vec::clear);
+    }
+}
 
 impl Behind {
     fn start(mut rec: Recorder) -> Result<Behind, RunError> {
-        let (full, batches) = sync_channel::<Vec<u8>>(SPARE_BATCHES);
-        let (emptied, empty) = sync_channel::<Vec<u8>>(SPARE_BATCHES + 1);
-        // the largest tick: four blocks of 161 nodes
-        let capacity = BATCH + 4 * (4 + size_of::<Estimate>());
+        // the loop → the recorder → the hashing → the loop: every batch is in one channel's
+        // room at most, so no send waits on a thread further along
+        let (full, batches) = sync_channel::<Batch>(SPARE_BATCHES);
+        let (recorded, to_hash) = sync_channel::<Batch>(SPARE_BATCHES);
+        let (emptied, empty) = sync_channel::<Batch>(SPARE_BATCHES + 1);
         for _ in 0..SPARE_BATCHES {
             // the channel has room for every spare: this neither blocks nor fails
-            let _ = emptied.send(Vec::with_capacity(capacity));
+            let _ = emptied.send(Batch::new());
         }
-        let thread = std::thread::Builder::new()
-            .name("recorder".into())
+        let cannot = |what: &str, err: std::io::Error| RunError::Output {
+            path: std::path::PathBuf::from("run.mcap"),
+            reason: format!("cannot start the {what}'s thread: {err}"),
+        };
+        let hashing = std::thread::Builder::new()
+            .name("digests".into())
             .spawn(move || {
-                let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
-                let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
-                for mut batch in batches {
-                    let replayed = replay(&batch, &mut rec, &mut m, &mut t, &mut e, &mut c);
-                    if let Err(err) = replayed {
-                        rec.discard();
-                        return Err(err);
+                let mut h = hashers();
+                for mut batch in to_hash {
+                    for (h, stream) in h.iter_mut().zip(&batch.topics) {
+                        h.update(stream);
                     }
                     batch.clear();
                     // the loop's end is gone once it has handed its last batch: no matter
                     let _ = emptied.send(batch);
                 }
+                h
+            })
+            .map_err(|err| cannot("digests", err))?;
+        let thread = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || {
+                let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
+                let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
+                for batch in batches {
+                    let replayed = replay(&batch, &mut rec, &mut m, &mut t, &mut e, &mut c);
+                    if let Err(err) = replayed {
+                        rec.discard();
+                        return Err(err);
+                    }
+                    if recorded.send(batch).is_err() {
+                        rec.discard();
+                        return Err(RunError::Output {
+                            path: std::path::PathBuf::from("run.mcap"),
+                            reason: "the digests' thread stopped".to_string(),
+                        });
+                    }
+                }
                 Ok(rec)
             })
-            .map_err(|err| RunError::Output {
-                path: std::path::PathBuf::from("run.mcap"),
-                reason: format!("cannot start the recorder's thread: {err}"),
-            })?;
+            .map_err(|err| cannot("recorder", err))?;
         Ok(Behind {
-            pending: Vec::with_capacity(capacity),
+            pending: Batch::new(),
             full: Some(full),
             empty,
             thread,
+            hashing,
         })
     }
 
@@ -196,24 +255,23 @@ impl Behind {
         e: Option<&Estimate>,
         c: Option<&Command>,
     ) -> bool {
-        let p = &mut self.pending;
-        p.extend_from_slice(&k.to_le_bytes());
+        let Batch { ticks, topics } = &mut self.pending;
+        ticks.extend_from_slice(&k.to_le_bytes());
         let present = [m.is_some(), t.is_some(), e.is_some(), c.is_some()];
-        p.push((0..4).filter(|&i| present[i]).map(|i| HAS[i]).sum());
-        fn put<B: Block>(p: &mut Vec<u8>, b: Option<&B>) {
+        ticks.push((0..4).filter(|&i| present[i]).map(|i| HAS[i]).sum());
+        fn put<B: Block>(ticks: &mut Vec<u8>, out: &mut Vec<u8>, b: Option<&B>) {
             if let Some(b) = b {
-                let at = p.len();
-                p.extend_from_slice(&[0; 4]);
-                b.encode(p);
-                let len = (p.len() - at - 4) as u32;
-                p[at..at + 4].copy_from_slice(&len.to_le_bytes());
+                let at = out.len();
+                b.encode(out);
+                ticks.extend_from_slice(&((out.len() - at) as u32).to_le_bytes());
             }
         }
-        put(p, m);
-        put(p, t);
-        put(p, e);
-        put(p, c);
-        self.pending.len() < BATCH || self.hand_over()
+        let [tm, tt, te, tc] = topics;
+        put(ticks, tm, m);
+        put(ticks, tt, t);
+        put(ticks, te, e);
+        put(ticks, tc, c);
+        !self.pending.is_full() || self.hand_over()
     }
 
     fn hand_over(&mut self) -> bool {
@@ -233,43 +291,53 @@ impl Behind {
             self.hand_over();
         }
         self.full = None;
-        self.thread.join().unwrap_or_else(|_| {
-            Err(RunError::Output {
-                path: std::path::PathBuf::from("run.mcap"),
-                reason: "the recorder's thread stopped".to_string(),
-            })
-        })
+        let stopped = |what: &str| RunError::Output {
+            path: std::path::PathBuf::from("run.mcap"),
+            reason: format!("the {what}'s thread stopped"),
+        };
+        // the recorder's end of the hashing's channel goes with it: the hashing ends next
+        let mut rec = self
+            .thread
+            .join()
+            .unwrap_or_else(|_| Err(stopped("recorder")))?;
+        match self.hashing.join() {
+            Ok(h) => rec.digested(h),
+            Err(_) => {
+                rec.discard();
+                return Err(stopped("digests"));
+            }
+        }
+        Ok(rec)
     }
 }
 
-/// A batch read from its start (see [`HAS`] for an entry's layout).
+/// A batch read from its start (see [`Batch`] for its layout).
 struct Entries<'a> {
-    batch: &'a [u8],
+    batch: &'a Batch,
+    /// Where the index, and each topic's stream, is read next.
     at: usize,
+    topic_at: [usize; 4],
 }
 
 impl<'a> Entries<'a> {
-    fn take(&mut self, len: usize) -> Result<&'a [u8], RunError> {
-        let bytes = self.batch.get(self.at..self.at + len).ok_or_else(|| {
-            broken(format!(
-                "is cut short at byte {} of {}",
-                self.at,
-                self.batch.len()
-            ))
-        })?;
-        self.at += len;
-        Ok(bytes)
+    fn take(bytes: &'a [u8], at: &mut usize, len: usize) -> Result<&'a [u8], RunError> {
+        let got = bytes
+            .get(*at..*at + len)
+            .ok_or_else(|| broken(format!("is cut short at byte {at} of {}", bytes.len())))?;
+        *at += len;
+        Ok(got)
     }
 
     fn word<const N: usize>(&mut self) -> Result<[u8; N], RunError> {
         let mut w = [0u8; N];
-        w.copy_from_slice(self.take(N)?);
+        w.copy_from_slice(Entries::take(&self.batch.ticks, &mut self.at, N)?);
         Ok(w)
     }
 
-    /// The next block into `b`, if `present`, and its encoding.
+    /// Topic `topic`'s next block into `b`, if `present`, and its encoding.
     fn block<'b, B: Block>(
         &mut self,
+        topic: usize,
         present: bool,
         b: &'b mut B,
     ) -> Result<(Option<&'b B>, Option<&'a [u8]>), RunError> {
@@ -277,7 +345,7 @@ impl<'a> Entries<'a> {
             return Ok((None, None));
         }
         let len = u32::from_le_bytes(self.word()?) as usize;
-        let bytes = self.take(len)?;
+        let bytes = Entries::take(&self.batch.topics[topic], &mut self.topic_at[topic], len)?;
         b.decode(bytes).map_err(broken)?;
         Ok((Some(b), Some(bytes)))
     }
@@ -292,24 +360,31 @@ fn broken(what: String) -> RunError {
 
 /// Records a batch of ticks.
 fn replay(
-    batch: &[u8],
+    batch: &Batch,
     rec: &mut Recorder,
     m: &mut Measurement,
     t: &mut Truth,
     e: &mut Estimate,
     c: &mut Command,
 ) -> Result<(), RunError> {
-    let mut entries = Entries { batch, at: 0 };
-    while entries.at < batch.len() {
+    let mut entries = Entries {
+        batch,
+        at: 0,
+        topic_at: [0; 4],
+    };
+    while entries.at < batch.ticks.len() {
         let k = u64::from_le_bytes(entries.word()?);
         let [has] = entries.word()?;
-        let (m, m_bytes) = entries.block(has & HAS[0] != 0, &mut *m)?;
-        let (t, t_bytes) = entries.block(has & HAS[1] != 0, &mut *t)?;
-        let (e, e_bytes) = entries.block(has & HAS[2] != 0, &mut *e)?;
-        let (c, c_bytes) = entries.block(has & HAS[3] != 0, &mut *c)?;
-        // the loop's encodings go to the digests and the record as they are (what `encode`
-        // of the decoded blocks would give again)
+        let (m, m_bytes) = entries.block(0, has & HAS[0] != 0, &mut *m)?;
+        let (t, t_bytes) = entries.block(1, has & HAS[1] != 0, &mut *t)?;
+        let (e, e_bytes) = entries.block(2, has & HAS[2] != 0, &mut *e)?;
+        let (c, c_bytes) = entries.block(3, has & HAS[3] != 0, &mut *c)?;
+        // the loop's encodings go to the record as they are (what `encode` of the decoded
+        // blocks would give again); their streams are hashed next, whole
         rec.record_encoded(k, (m, t, e, c), [m_bytes, t_bytes, e_bytes, c_bytes])?;
+    }
+    if entries.topic_at != batch.topics.each_ref().map(Vec::len) {
+        return Err(broken("has blocks its index does not name".to_string()));
     }
     Ok(())
 }
@@ -317,7 +392,7 @@ fn replay(
 /// Run the configured closed loop in this process and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let mut l = SingleLoop::new(config)?;
-    let mut rec = Behind::start(Recorder::create(config, out)?)?;
+    let mut rec = Behind::start(Recorder::with_digests(config, out, Digests::elsewhere())?)?;
     let ticks = config.ticks();
     let bar = progress(config);
     let start = Instant::now();

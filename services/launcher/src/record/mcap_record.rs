@@ -39,7 +39,7 @@ const BATCH_CAPACITY: usize = DIGEST_BATCH + 32 * 1024;
 /// Buffers in flight besides the four being gathered: how far the hashing may lag.
 const SPARE_BATCHES: usize = 4;
 
-fn hashers() -> [blake3::Hasher; 4] {
+pub fn hashers() -> [blake3::Hasher; 4] {
     std::array::from_fn(|_| blake3::Hasher::new())
 }
 
@@ -77,6 +77,34 @@ impl Default for Digests {
 }
 
 impl Digests {
+    /// Digests whose blocks are hashed elsewhere: the single-process run's loop lays each
+    /// topic's encodings end to end and a thread of its own hashes them where they lie
+    /// (`closed_loop::Behind`: no copy into a batch of the topic's own), then hands the
+    /// hashers over ([`Digests::hashed`]). Until then these count the blocks
+    /// ([`Digests::count`]); digests never handed over are reported lost.
+    pub fn elsewhere() -> Digests {
+        let (_, empty) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
+        Digests {
+            blocks: [0; 4],
+            pending: Default::default(),
+            full: None,
+            empty,
+            hashing: None,
+            hashers: None,
+            lost: false,
+        }
+    }
+
+    /// One more block of `topic`, hashed elsewhere.
+    pub fn count(&mut self, topic: usize) {
+        self.blocks[topic] += 1;
+    }
+
+    /// The hashers of [`Digests::elsewhere`], each fed its topic's counted blocks.
+    pub fn hashed(&mut self, h: [blake3::Hasher; 4]) {
+        self.hashers = Some(h);
+    }
+
     /// Appends one block's encoding (`encode` writes it) to its topic's batch, and returns
     /// those bytes; call [`Digests::hand_over`] once done with them.
     pub fn gather(&mut self, topic: usize, encode: impl FnOnce(&mut Vec<u8>)) -> &[u8] {

@@ -9,7 +9,7 @@ mod mcap_record;
 pub mod view;
 
 use figures::Snapshot;
-pub use mcap_record::{Digests, RunRecord, BLOCK_ENCODING};
+pub use mcap_record::{hashers, Digests, RunRecord, BLOCK_ENCODING};
 use rodloop_controller::role::{controller, trajectory};
 use rodloop_controller::tracking::{Controller, SupErrors};
 use rodloop_controller::trajectory::ArcTrajectory;
@@ -103,6 +103,16 @@ pub struct Recorder {
 
 impl Recorder {
     pub fn create(config: &Config, out: &Path) -> Result<Recorder, RunError> {
+        Recorder::with_digests(config, out, Digests::default())
+    }
+
+    /// [`Recorder::create`] with the given digests (the single-process run's are hashed
+    /// elsewhere: [`Digests::elsewhere`]).
+    pub fn with_digests(
+        config: &Config,
+        out: &Path,
+        digests: Digests,
+    ) -> Result<Recorder, RunError> {
         // the actual arm as the driver has it: the plant's, or without Truth the estimate on
         // the estimator's model
         let model_config = config.model_config();
@@ -214,7 +224,7 @@ impl Recorder {
             last: SupErrors::default(),
             max_estimation: SupErrors::default(),
             energy0: None,
-            digests: Digests::default(),
+            digests,
             record,
             live,
             view,
@@ -244,8 +254,10 @@ impl Recorder {
     }
 
     /// [`Recorder::record`], with the blocks' encodings ([`Block::encode`]) where the caller
-    /// has them already (the single-process run's loop made them): they are digested and
-    /// recorded as they are.
+    /// has them already (the single-process run's loop made them): they are recorded as they
+    /// are, and counted but not hashed — the caller hashes each topic's encodings end to end and
+    /// hands the hashers over ([`Recorder::digested`]; for a whole run, every block of a topic
+    /// with its encoding or every one without).
     pub fn record_encoded(
         &mut self,
         k: u64,
@@ -385,7 +397,14 @@ impl Recorder {
         Ok(())
     }
 
-    /// Digests one block (its encoding `encoded`, or encodes it), and records it if `recorded`.
+    /// The hashers of [`Digests::elsewhere`], each fed the encodings end to end of its topic's
+    /// blocks given to [`Recorder::record_encoded`].
+    pub fn digested(&mut self, h: [blake3::Hasher; 4]) {
+        self.digests.hashed(h);
+    }
+
+    /// Digests one block (encodes it, or counts it when the caller digests its encoding
+    /// `encoded`), and records it if `recorded`.
     fn block<B: Block>(
         &mut self,
         topic: usize,
@@ -395,7 +414,10 @@ impl Recorder {
     ) -> Result<(), RunError> {
         let time = b.header().time;
         let bytes = match encoded {
-            Some(e) => self.digests.gather(topic, |out| out.extend_from_slice(e)),
+            Some(e) => {
+                self.digests.count(topic);
+                e
+            }
             None => self.digests.gather(topic, |out| b.encode(out)),
         };
         let written = match &mut self.record {
