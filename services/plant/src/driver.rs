@@ -34,6 +34,9 @@ pub struct SimDriver {
     commanded: AppliedLoads,
     u: AppliedLoads,
     loads: LoadMap,
+    /// The simulator holds the zero loads a tick without a command set (and nothing else has
+    /// set loads since).
+    unloaded: bool,
     tick: u64,
     dt: f64,
     layout: Layout,
@@ -68,6 +71,7 @@ impl SimDriver {
             commanded: AppliedLoads::zeros(model.nodes),
             u: AppliedLoads::zeros(n),
             loads: LoadMap::new(&model_grid, &grid),
+            unloaded: false,
             tick: 0,
             dt: config.sim.dt,
             layout: Layout::plant(config),
@@ -123,10 +127,19 @@ impl SimDriver {
             Some(c) => {
                 c.loads(&mut self.commanded);
                 self.loads.apply(&self.commanded, &mut self.u);
+                self.sim.set_applied(&self.u);
+                self.unloaded = false;
             }
-            None => self.u.clear(),
+            // the zero loads again would give the simulator the same loads, bit for bit: in a
+            // run without a controller, clearing, copying and integrating them over the nodes
+            // each tick was ≈ 17 % of the loop's thread (`perf record`, plant-only, 21 nodes)
+            None if self.unloaded => {}
+            None => {
+                self.u.clear();
+                self.sim.set_applied(&self.u);
+                self.unloaded = true;
+            }
         }
-        self.sim.set_applied(&self.u);
         self.sim.step();
         self.tick += 1;
         if !self.sim.state().is_finite() {
