@@ -297,6 +297,32 @@ fn get(dst: &mut [Vec<f64>], src: &[Column]) {
 /// The encoded header's length: tick, capture, time, nodes, version, layout, ds.
 pub const HEADER_BYTES: usize = 48;
 
+/// Appends the header's encoding ([`Block::encode`]); the used entries per column.
+fn encode_header(head: &Header, out: &mut Vec<u8>) -> usize {
+    out.extend_from_slice(&head.tick.to_le_bytes());
+    out.extend_from_slice(&head.capture.to_le_bytes());
+    out.extend_from_slice(&head.time.to_le_bytes());
+    out.extend_from_slice(&head.nodes.to_le_bytes());
+    out.extend_from_slice(&head.version.to_le_bytes());
+    out.extend_from_slice(&head.layout.to_le_bytes());
+    out.extend_from_slice(&head.ds.to_le_bytes());
+    (head.nodes as usize).min(CAPACITY)
+}
+
+/// Appends a column's used entries. A column at a time: on a little-endian machine the used
+/// entries' memory is their encoding. A push per entry re-checks the capacity each time (≈ 60 %
+/// of the recorder's own time in a plant-only run, measured), and zero-filling first to store
+/// into was a memset as costly.
+fn encode_entries(c: &[f64], out: &mut Vec<u8>) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(c));
+    } else {
+        for x in c {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+}
+
 /// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0),
 /// encoded — its header and the used entries of every column, in wire order, little-endian: what
 /// the digest hashes and the run record stores — and decoded again.
@@ -316,28 +342,10 @@ pub trait Block: Copy + ZeroCopySend + 'static {
 
     /// Appends the encoding to `out`.
     fn encode(&self, out: &mut Vec<u8>) {
-        let head = self.header();
-        let n = (head.nodes as usize).min(CAPACITY);
-        out.extend_from_slice(&head.tick.to_le_bytes());
-        out.extend_from_slice(&head.capture.to_le_bytes());
-        out.extend_from_slice(&head.time.to_le_bytes());
-        out.extend_from_slice(&head.nodes.to_le_bytes());
-        out.extend_from_slice(&head.version.to_le_bytes());
-        out.extend_from_slice(&head.layout.to_le_bytes());
-        out.extend_from_slice(&head.ds.to_le_bytes());
-        // A column at a time: on a little-endian machine the used entries' memory is their
-        // encoding. A push per entry re-checks the capacity each time (≈ 60 % of the
-        // recorder's own time in a plant-only run, measured), and zero-filling first to store
-        // into was a memset as costly.
+        let n = encode_header(self.header(), out);
         out.reserve(8 * n * Self::COLUMNS);
         for c in self.columns() {
-            if cfg!(target_endian = "little") {
-                out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(&c[..n]));
-            } else {
-                for x in &c[..n] {
-                    out.extend_from_slice(&x.to_le_bytes());
-                }
-            }
+            encode_entries(&c[..n], out);
         }
     }
 
@@ -508,6 +516,20 @@ impl Truth {
         get(&mut x.v, &self.v);
         get(&mut x.w, &self.w);
     }
+
+    /// Appends the encoding of the block `fill(header, x)` makes, without the block: the
+    /// single-process run's loop, which encodes Truth for its recorder only, copied each column
+    /// into the block and out again.
+    pub fn encode_state(header: &Header, x: &RodState, out: &mut Vec<u8>) {
+        let n = encode_header(header, out);
+        out.reserve(8 * n * Truth::COLUMNS);
+        for c in x.p.iter().chain(&x.r).chain(&x.v).chain(&x.w) {
+            // a state on another grid than the header's: its entries up to n, zeros past them
+            let used = c.len().min(n);
+            encode_entries(&c[..used], out);
+            out.resize(out.len() + 8 * (n - used), 0);
+        }
+    }
 }
 
 impl Estimate {
@@ -619,6 +641,24 @@ mod tests {
                 assert!(col[5..].iter().all(|x| *x == 0.0), "frame {k}");
             }
             assert_eq!(m.y[2][4], 2.0 * s[4]);
+        }
+    }
+
+    #[test]
+    fn a_state_encodes_as_its_filled_block_does() {
+        let x = RodState::arc(
+            &Grid::new(0.5, 21),
+            &V3::new(0.7, 0.0, 0.2),
+            &V3::new(0.3, -0.1, 0.0),
+        );
+        for nodes in [21, 17, 25] {
+            let header = Header::new(4, 2e-4, nodes);
+            let mut t: Box<Truth> = boxed();
+            t.fill(header, &x);
+            let (mut filled, mut direct) = (vec![1u8], vec![1u8]);
+            t.encode(&mut filled);
+            Truth::encode_state(&header, &x, &mut direct);
+            assert_eq!(direct, filled, "{nodes} nodes in the header");
         }
     }
 

@@ -9,8 +9,9 @@ use rodloop_controller::role::ControllerRole;
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
 use rodloop_plant::scenario::{RunError, RunReport};
-use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Measurement, Truth};
+use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
 use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::cosserat::RodState;
 use serde_json::json;
 use std::io::IsTerminal;
 use std::path::Path;
@@ -42,6 +43,9 @@ pub struct SingleLoop {
     pub c: Box<Command>,
     /// Whether `m` is a frame that arrived this tick (the sensor's rate and latency).
     pub framed: bool,
+    /// Whether [`SingleLoop::blocks`] fills `t` (true unless its caller says it reads the
+    /// driver's state instead).
+    pub fill_truth: bool,
     ticks: u64,
 }
 
@@ -74,6 +78,7 @@ impl SingleLoop {
             e: boxed::<Estimate>(),
             c: boxed::<Command>(),
             framed: false,
+            fill_truth: true,
             ticks: config.ticks(),
         })
     }
@@ -87,7 +92,10 @@ impl SingleLoop {
     /// does), the estimator's update gives Estimate_k, the controller Command_k.
     pub fn blocks(&mut self, k: u64) -> Result<(), RunError> {
         self.framed = self.driver.measure(&mut self.m);
-        self.driver.truth(&mut self.t);
+        // the controller fed the truth reads the block (and `fill_truth`'s callers)
+        if self.fill_truth || (self.controller.is_some() && self.estimator.is_none()) {
+            self.driver.truth(&mut self.t);
+        }
         if let Some(est) = self.estimator.as_mut() {
             est.update(k, self.framed.then_some(&*self.m), &mut self.e)
                 .map_err(|reason| RunError::Role {
@@ -251,7 +259,7 @@ impl Behind {
         &mut self,
         k: u64,
         m: Option<&Measurement>,
-        t: Option<&Truth>,
+        t: Option<(&Header, &RodState)>,
         e: Option<&Estimate>,
         c: Option<&Command>,
     ) -> bool {
@@ -268,7 +276,12 @@ impl Behind {
         }
         let [tm, tt, te, tc] = topics;
         put(ticks, tm, m);
-        put(ticks, tt, t);
+        // Truth encoded from the driver's state: the bytes of the block it would fill
+        if let Some((header, x)) = t {
+            let at = tt.len();
+            Truth::encode_state(header, x, tt);
+            ticks.extend_from_slice(&((tt.len() - at) as u32).to_le_bytes());
+        }
         put(ticks, te, e);
         put(ticks, tc, c);
         !self.pending.is_full() || self.hand_over()
@@ -392,6 +405,8 @@ fn replay(
 /// Run the configured closed loop in this process and write its outputs to `out`.
 pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let mut l = SingleLoop::new(config)?;
+    // the recorder's Truth is encoded from the driver's state (`Behind::tick`)
+    l.fill_truth = false;
     let mut rec = Behind::start(Recorder::with_digests(config, out, Digests::elsewhere())?)?;
     let ticks = config.ticks();
     let bar = progress(config);
@@ -400,10 +415,14 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let result = (|| {
         for k in 0..=ticks {
             l.blocks(k)?;
+            let header = l.driver.truth_header();
             recording = rec.tick(
                 k,
                 l.framed.then_some(&*l.m),
-                config.services.truth.then_some(&*l.t),
+                config
+                    .services
+                    .truth
+                    .then(|| (&header, l.driver.simulator().state())),
                 l.estimator.is_some().then_some(&*l.e),
                 l.commanding(k).then_some(&*l.c),
             );

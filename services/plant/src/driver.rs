@@ -6,7 +6,7 @@
 use crate::scenario::{self, RunError};
 use crate::sensor::PositionSensor;
 use crate::simulator::Simulator;
-use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
+use rodloop_shared::blocks::{Command, Header, Layout, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{AppliedLoads, Grid, V3};
 use rodloop_shared::grids::{Interpolation, LoadMap};
@@ -117,7 +117,12 @@ impl SimDriver {
 
     /// Truth_k of the current tick k.
     pub fn truth(&self, truth: &mut Truth) {
-        truth.fill(self.layout.header(self.tick, self.dt), self.sim.state());
+        truth.fill(self.truth_header(), self.sim.state());
+    }
+
+    /// The header of Truth_k (its content: the simulator's state).
+    pub fn truth_header(&self) -> Header {
+        self.layout.header(self.tick, self.dt)
     }
 
     /// x_{k+1} = step(x_k, u_k) with the command's densities mapped onto the plant's grid;
