@@ -299,13 +299,16 @@ pub const HEADER_BYTES: usize = 48;
 
 /// Appends the header's encoding ([`Block::encode`]); the used entries per column.
 fn encode_header(head: &Header, out: &mut Vec<u8>) -> usize {
-    out.extend_from_slice(&head.tick.to_le_bytes());
-    out.extend_from_slice(&head.capture.to_le_bytes());
-    out.extend_from_slice(&head.time.to_le_bytes());
-    out.extend_from_slice(&head.nodes.to_le_bytes());
-    out.extend_from_slice(&head.version.to_le_bytes());
-    out.extend_from_slice(&head.layout.to_le_bytes());
-    out.extend_from_slice(&head.ds.to_le_bytes());
+    // laid out first and appended at once (an append a field re-checked the capacity each)
+    let mut b = [0u8; HEADER_BYTES];
+    b[0..8].copy_from_slice(&head.tick.to_le_bytes());
+    b[8..16].copy_from_slice(&head.capture.to_le_bytes());
+    b[16..24].copy_from_slice(&head.time.to_le_bytes());
+    b[24..28].copy_from_slice(&head.nodes.to_le_bytes());
+    b[28..32].copy_from_slice(&head.version.to_le_bytes());
+    b[32..40].copy_from_slice(&head.layout.to_le_bytes());
+    b[40..48].copy_from_slice(&head.ds.to_le_bytes());
+    out.extend_from_slice(&b);
     (head.nodes as usize).min(CAPACITY)
 }
 

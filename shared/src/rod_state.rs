@@ -152,13 +152,25 @@ impl RodState {
 
     /// True if every entry is finite.
     pub fn is_finite(&self) -> bool {
-        self.p
-            .iter()
-            .chain(self.r.iter())
-            .chain(self.v.iter())
-            .chain(self.w.iter())
-            // an `or` over each column, not a short-circuiting `all`: it vectorizes
-            .all(|c| !c.iter().fold(false, |bad, x| bad | !x.is_finite()))
+        // x − x is +0 for every finite x (exactly, however large) and NaN for ±∞ and NaN, so
+        // a sum of them stays +0 unless one is NaN. Four sums side by side, a column's
+        // entries four at a time: one vector add each, where an `or` of each entry's test per
+        // column left most of a 21-entry column to its scalar tail (3.5 % of a plant-only
+        // run's samples after each step).
+        let mut sum = [0.0f64; 4];
+        let columns: [&[Vec<f64>]; 4] = [&self.p, &self.r, &self.v, &self.w];
+        for c in columns.into_iter().flatten() {
+            let (quads, tail) = c.as_chunks::<4>();
+            for q in quads {
+                for l in 0..4 {
+                    sum[l] += q[l] - q[l];
+                }
+            }
+            for (l, x) in tail.iter().enumerate() {
+                sum[l] += x - x;
+            }
+        }
+        sum == [0.0; 4]
     }
 }
 
