@@ -147,8 +147,8 @@ struct Behind {
 
 /// Ticks as the loop encoded them: each topic's encodings end to end in tick order — the
 /// stream its digest hashes, hashed where it lies (each block copied into a batch of the
-/// digests' own was a memmove more a block, on the recorder's thread) — and an index: per tick its number, which blocks it has ([`HAS`]) and each one's
-/// length (u32).
+/// digests' own was a memmove more a block, on the recorder's thread) — and an index: per
+/// tick its number, which blocks it has ([`HAS`]) and each one's length (u32).
 struct Batch {
     ticks: Vec<u8>,
     topics: [Vec<u8>; 4],
