@@ -151,6 +151,10 @@ impl RodState {
     }
 
     /// True if every entry is finite.
+    #[expect(
+        clippy::eq_op,
+        reason = "x − x is the test: +0 exactly when x is finite"
+    )]
     pub fn is_finite(&self) -> bool {
         // x − x is +0 for every finite x (exactly, however large) and NaN for ±∞ and NaN, so
         // a sum of them stays +0 unless one is NaN. Four sums side by side, a column's
