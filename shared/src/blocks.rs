@@ -297,6 +297,35 @@ fn get(dst: &mut [Vec<f64>], src: &[Column]) {
 /// The encoded header's length: tick, capture, time, nodes, version, layout, ds.
 pub const HEADER_BYTES: usize = 48;
 
+/// Appends the header's encoding ([`Block::encode`]); the used entries per column.
+fn encode_header(head: &Header, out: &mut Vec<u8>) -> usize {
+    // laid out first and appended at once (an append a field re-checked the capacity each)
+    let mut b = [0u8; HEADER_BYTES];
+    b[0..8].copy_from_slice(&head.tick.to_le_bytes());
+    b[8..16].copy_from_slice(&head.capture.to_le_bytes());
+    b[16..24].copy_from_slice(&head.time.to_le_bytes());
+    b[24..28].copy_from_slice(&head.nodes.to_le_bytes());
+    b[28..32].copy_from_slice(&head.version.to_le_bytes());
+    b[32..40].copy_from_slice(&head.layout.to_le_bytes());
+    b[40..48].copy_from_slice(&head.ds.to_le_bytes());
+    out.extend_from_slice(&b);
+    (head.nodes as usize).min(CAPACITY)
+}
+
+/// Appends a column's used entries. A column at a time: on a little-endian machine the used
+/// entries' memory is their encoding. A push per entry re-checks the capacity each time (≈ 60 %
+/// of the recorder's own time in a plant-only run, measured), and zero-filling first to store
+/// into was a memset as costly.
+fn encode_entries(c: &[f64], out: &mut Vec<u8>) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(c));
+    } else {
+        for x in c {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+}
+
 /// Every block can be zeroed in place (its fields are all numbers, for which zero bits are 0),
 /// encoded — its header and the used entries of every column, in wire order, little-endian: what
 /// the digest hashes and the run record stores — and decoded again.
@@ -316,28 +345,10 @@ pub trait Block: Copy + ZeroCopySend + 'static {
 
     /// Appends the encoding to `out`.
     fn encode(&self, out: &mut Vec<u8>) {
-        let head = self.header();
-        let n = (head.nodes as usize).min(CAPACITY);
-        out.extend_from_slice(&head.tick.to_le_bytes());
-        out.extend_from_slice(&head.capture.to_le_bytes());
-        out.extend_from_slice(&head.time.to_le_bytes());
-        out.extend_from_slice(&head.nodes.to_le_bytes());
-        out.extend_from_slice(&head.version.to_le_bytes());
-        out.extend_from_slice(&head.layout.to_le_bytes());
-        out.extend_from_slice(&head.ds.to_le_bytes());
-        // A column at a time: on a little-endian machine the used entries' memory is their
-        // encoding. A push per entry re-checks the capacity each time (≈ 60 % of the
-        // recorder's own time in a plant-only run, measured), and zero-filling first to store
-        // into was a memset as costly.
+        let n = encode_header(self.header(), out);
         out.reserve(8 * n * Self::COLUMNS);
         for c in self.columns() {
-            if cfg!(target_endian = "little") {
-                out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(&c[..n]));
-            } else {
-                for x in &c[..n] {
-                    out.extend_from_slice(&x.to_le_bytes());
-                }
-            }
+            encode_entries(&c[..n], out);
         }
     }
 
@@ -465,16 +476,23 @@ pub fn boxed<B: Block>() -> Box<B> {
 }
 
 impl Measurement {
-    /// One frame: the markers at arclengths `s` seen at `y`.
+    /// One frame: the markers at arclengths `s` seen at `y`. A block last filled with the
+    /// same markers has zero tails already (see [`put`]): clearing them each frame was 4.5 kB
+    /// of memset a tick at 20 markers (1.5 % of a plant-only run's samples).
     pub fn fill(&mut self, header: Header, s: &[f64], y: &[V3]) {
+        let tails_zero = y.len() == s.len() && same_grid(&self.header, &header, s.len());
         self.header = header;
         self.s[0][..s.len()].copy_from_slice(s);
-        self.s[0][s.len()..].fill(0.0);
+        if !tails_zero {
+            self.s[0][s.len()..].fill(0.0);
+        }
         for k in 0..3 {
             for (i, yi) in y.iter().enumerate() {
                 self.y[k][i] = yi[k];
             }
-            self.y[k][y.len()..].fill(0.0);
+            if !tails_zero {
+                self.y[k][y.len()..].fill(0.0);
+            }
         }
     }
 
@@ -500,6 +518,20 @@ impl Truth {
         get(&mut x.r, &self.r);
         get(&mut x.v, &self.v);
         get(&mut x.w, &self.w);
+    }
+
+    /// Appends the encoding of the block `fill(header, x)` makes, without the block: the
+    /// single-process run's loop, which encodes Truth for its recorder only, copied each column
+    /// into the block and out again.
+    pub fn encode_state(header: &Header, x: &RodState, out: &mut Vec<u8>) {
+        let n = encode_header(header, out);
+        out.reserve(8 * n * Truth::COLUMNS);
+        for c in x.p.iter().chain(&x.r).chain(&x.v).chain(&x.w) {
+            // a state on another grid than the header's: its entries up to n, zeros past them
+            let used = c.len().min(n);
+            encode_entries(&c[..used], out);
+            out.resize(out.len() + 8 * (n - used), 0);
+        }
     }
 }
 
@@ -601,6 +633,36 @@ mod tests {
             RodState::straight(&Grid::new(0.5, 21), &V3::zeros(), &so3::exp(&V3::zeros()));
         t.state(&mut back);
         assert_eq!(back, arc(21));
+        // a frame of fewer markers, then the same markers again
+        let s: Vec<f64> = (1..=8).map(|j| 0.05 * j as f64).collect();
+        let y: Vec<V3> = s.iter().map(|&x| V3::new(x, -x, 2.0 * x)).collect();
+        let mut m: Box<Measurement> = boxed();
+        m.fill(Layout::markers(&s).header(1, 2e-4), &s, &y);
+        for k in 2..4 {
+            m.fill(Layout::markers(&s[..5]).header(k, 2e-4), &s[..5], &y[..5]);
+            for col in m.columns() {
+                assert!(col[5..].iter().all(|x| *x == 0.0), "frame {k}");
+            }
+            assert_eq!(m.y[2][4], 2.0 * s[4]);
+        }
+    }
+
+    #[test]
+    fn a_state_encodes_as_its_filled_block_does() {
+        let x = RodState::arc(
+            &Grid::new(0.5, 21),
+            &V3::new(0.7, 0.0, 0.2),
+            &V3::new(0.3, -0.1, 0.0),
+        );
+        for nodes in [21, 17, 25] {
+            let header = Header::new(4, 2e-4, nodes);
+            let mut t: Box<Truth> = boxed();
+            t.fill(header, &x);
+            let (mut filled, mut direct) = (vec![1u8], vec![1u8]);
+            t.encode(&mut filled);
+            Truth::encode_state(&header, &x, &mut direct);
+            assert_eq!(direct, filled, "{nodes} nodes in the header");
+        }
     }
 
     #[test]

@@ -6,7 +6,7 @@
 use crate::scenario::{self, RunError};
 use crate::sensor::PositionSensor;
 use crate::simulator::Simulator;
-use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
+use rodloop_shared::blocks::{Command, Header, Layout, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{AppliedLoads, Grid, V3};
 use rodloop_shared::grids::{Interpolation, LoadMap};
@@ -34,6 +34,9 @@ pub struct SimDriver {
     commanded: AppliedLoads,
     u: AppliedLoads,
     loads: LoadMap,
+    /// The simulator holds the zero loads a tick without a command set (and nothing else has
+    /// set loads since).
+    unloaded: bool,
     tick: u64,
     dt: f64,
     layout: Layout,
@@ -68,6 +71,7 @@ impl SimDriver {
             commanded: AppliedLoads::zeros(model.nodes),
             u: AppliedLoads::zeros(n),
             loads: LoadMap::new(&model_grid, &grid),
+            unloaded: false,
             tick: 0,
             dt: config.sim.dt,
             layout: Layout::plant(config),
@@ -113,7 +117,12 @@ impl SimDriver {
 
     /// Truth_k of the current tick k.
     pub fn truth(&self, truth: &mut Truth) {
-        truth.fill(self.layout.header(self.tick, self.dt), self.sim.state());
+        truth.fill(self.truth_header(), self.sim.state());
+    }
+
+    /// The header of Truth_k (its content: the simulator's state).
+    pub fn truth_header(&self) -> Header {
+        self.layout.header(self.tick, self.dt)
     }
 
     /// x_{k+1} = step(x_k, u_k) with the command's densities mapped onto the plant's grid;
@@ -123,10 +132,19 @@ impl SimDriver {
             Some(c) => {
                 c.loads(&mut self.commanded);
                 self.loads.apply(&self.commanded, &mut self.u);
+                self.sim.set_applied(&self.u);
+                self.unloaded = false;
             }
-            None => self.u.clear(),
+            // the zero loads again would give the simulator the same loads, bit for bit: in a
+            // run without a controller, clearing, copying and integrating them over the nodes
+            // each tick was ≈ 17 % of the loop's thread (`perf record`, plant-only, 21 nodes)
+            None if self.unloaded => {}
+            None => {
+                self.u.clear();
+                self.sim.set_applied(&self.u);
+                self.unloaded = true;
+            }
         }
-        self.sim.set_applied(&self.u);
         self.sim.step();
         self.tick += 1;
         if !self.sim.state().is_finite() {
