@@ -42,6 +42,24 @@ pub fn now() -> Vec<CpuTimes> {
         .unwrap_or_default()
 }
 
+/// The kernel's real-time throttle (sched(7), "Real-time throttling"): SCHED_FIFO and
+/// SCHED_RR threads may run `sched_rt_runtime_us` of every `sched_rt_period_us` (−1: no
+/// limit); past it they are held until the period ends, up to 50 ms in the default
+/// 950 000 of 1 000 000, which a real-time loop sees as a stall. `null` where unreadable.
+pub fn rt_throttle() -> Value {
+    let read = |name: &str| {
+        std::fs::read_to_string(format!("/proc/sys/kernel/{name}"))
+            .ok()
+            .and_then(|s| s.trim().parse::<i64>().ok())
+    };
+    match (read("sched_rt_runtime_us"), read("sched_rt_period_us")) {
+        (Some(runtime), Some(period)) => {
+            json!({ "sched_rt_runtime_us": runtime, "sched_rt_period_us": period })
+        }
+        _ => Value::Null,
+    }
+}
+
 /// Clock ticks per second of `/proc/stat` (USER_HZ).
 fn ticks_per_second() -> f64 {
     // SAFETY: sysconf has no preconditions; it returns −1 for an unknown name
@@ -117,6 +135,15 @@ mod tests {
         assert_eq!(v[1]["steal_s"].as_f64(), Some(0.0));
         assert!((v[1]["idle"].as_f64().unwrap_or(-1.0) - 50.0 / 150.0).abs() < 1e-12);
         assert_eq!(between_at(&[], &parse(AFTER), 100.0), Value::Null);
+    }
+
+    #[test]
+    fn the_throttle_is_read_where_linux_has_it() {
+        if std::path::Path::new("/proc/sys/kernel/sched_rt_period_us").exists() {
+            let t = rt_throttle();
+            assert!(t["sched_rt_period_us"].as_i64() > Some(0), "{t}");
+            assert!(t["sched_rt_runtime_us"].as_i64() >= Some(-1), "{t}");
+        }
     }
 
     #[test]

@@ -389,6 +389,10 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
             "{c}"
         );
     }
+    if std::path::Path::new("/proc/sys/kernel/sched_rt_period_us").exists() {
+        let t = &rt["rt_throttle"];
+        assert!(t["sched_rt_period_us"].as_i64() > Some(0), "{t}");
+    }
     let scheduling = rt["scheduling"].as_str().expect("scheduling");
     assert!(scheduling.starts_with("SCHED_"), "{scheduling}");
     for h in ["tick_period", "critical_path", "riccati"] {

@@ -173,6 +173,7 @@ pub fn drive(
         "deadline_misses": run.misses,
         "deadline_miss_causes": run.causes.json(),
         "host_cpus": host,
+        "rt_throttle": rodloop_telemetry::host::rt_throttle(),
         "scheduling": scheduling,
         "tick_period": percentiles_us(&run.period),
         "critical_path": percentiles_us(&run.critical),

@@ -106,6 +106,7 @@ impl Ending<'_> {
             "deadline_misses": timing["deadline_misses"],
             "deadline_miss_causes": timing["deadline_miss_causes"],
             "host_cpus": timing["host_cpus"],
+            "rt_throttle": timing["rt_throttle"],
             "scheduling": timing["scheduling"],
             "latency_us": {
                 "tick_period": timing["tick_period"],
