@@ -253,6 +253,9 @@ pub struct OutputConfig {
     /// nodes, compressed: the 10 s run's record is 425 MB), the default 10 keeps it at 67 MB.
     /// A replay with Truth needs 1.
     pub record_every: u64,
+    /// How `run.mcap`'s chunks are compressed: "zstd" (level 1) or "none" (see the
+    /// README's `output.compression` for what each costs).
+    pub compression: String,
     /// The rate of the record's view channels (`/rodloop/scene`, `/rodloop/errors`,
     /// `/rodloop/tip`), Hz of simulated time: a frame every round(1/(view_hz·dt)) ticks.
     pub view_hz: f64,
@@ -358,6 +361,7 @@ impl Default for Config {
                 flush_ms: 100.0,
                 record: true,
                 record_every: 10,
+                compression: "none".into(),
                 view_hz: 50.0,
                 live: String::new(),
             },
@@ -526,6 +530,12 @@ impl Config {
                 ));
             }
         }
+        one_of(
+            "output.compression",
+            &self.output.compression,
+            &["zstd", "none"],
+            "\"zstd\" or \"none\"",
+        )?;
         one_of("estimator.initial_prior", &self.estimator.initial_prior, &["shape", "nodes"], "\"shape\" (an uncertain shape of an inextensible arm) or \"nodes\" (independent nodes)")?;
         one_of(
             "control.law",
@@ -1195,6 +1205,7 @@ mod tests {
             ("rod=3", "rod"),
             ("rod.nodes", "rod.nodes"),
             ("output.record_every=0", "output.record_every"),
+            ("output.compression=\"lz4\"", "output.compression"),
             ("output.record_every=1.5", "output.record_every"),
             ("output.view_hz=0", "output.view_hz"),
             ("output.view_hz=nan", "output.view_hz"),

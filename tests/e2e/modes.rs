@@ -277,13 +277,22 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
         .expect("summary")
         .expect("present");
     assert!(!summary.metadata_indexes.is_empty(), "config metadata");
-    assert!(
-        summary
+    // chunks as `output.compression` says: "none" (the default) writes them uncompressed,
+    // "zstd" (the replay below) compressed
+    let compressions = |path: &Path| {
+        let bytes = std::fs::read(path).expect("run.mcap");
+        let summary = mcap::read::Summary::read(&bytes)
+            .expect("summary")
+            .expect("present");
+        let mut c: Vec<String> = summary
             .chunk_indexes
             .iter()
-            .all(|c| c.compression == "zstd"),
-        "compressed chunks"
-    );
+            .map(|c| c.compression.clone())
+            .collect();
+        c.dedup();
+        c
+    };
+    assert_eq!(compressions(&record), [""], "uncompressed chunks");
 
     // the replay driver plays the measurements back; estimator and controller are unchanged
     let record_s = record.to_str().expect("utf-8").to_string();
@@ -293,10 +302,19 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
         "services.driver=replay",
         "--set",
         replay_set.as_str(),
+        "--set",
+        "output.compression=\"zstd\"",
     ];
     args.extend(short);
     let b = run(&dir.join("b"), &args);
     same_loop(&a, &b);
+    let replayed = dir.join("b").join("run.mcap");
+    assert_eq!(compressions(&replayed), ["zstd"], "zstd chunks");
+    assert_eq!(
+        counts(&replayed).get("/rodloop/measurement"),
+        Some(&501),
+        "the compressed record reads back"
+    );
     // a record too short for the run is refused in one line
     let replay_only = &args[..4];
     let (code, err) = run_failing(

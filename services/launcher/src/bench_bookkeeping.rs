@@ -23,6 +23,10 @@ pub struct BookkeepingArgs {
     /// Write the report as JSON to this file.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Override one key of the plant-only runs after the bench's own, e.g.
+    /// `--set output.compression="none"`; repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
 }
 
 /// One round, in ms of wall time per simulated second.
@@ -67,7 +71,9 @@ fn plant_only(args: &BookkeepingArgs, record: bool, dir: &std::path::Path) -> Re
         "control.enabled=false".into(),
         format!("output.record={record}"),
     ]
-    .into();
+    .into_iter()
+    .chain(args.sets.iter().cloned())
+    .collect();
     let config = Config::load(None, &sets).map_err(|e| e.to_string())?;
     let out = dir.join(if record { "on" } else { "off" });
     let report = closed_loop::run(&config, &out).map_err(|e| e.to_string())?;

@@ -188,7 +188,10 @@ pub struct RunRecord {
     view_sequence: u32,
 }
 
-/// The zstd level of the record's chunks. Measured on the 10 s run's blocks: level 1 gives
+/// The zstd level of the record's chunks (`output.compression = "zstd"`; the default is "none":
+/// `bench bookkeeping --rounds 2 --seconds 10`, 21 nodes, 2 alternating pairs, the record's own
+/// cost — record on less record off — 7.6 and 7.6 ms per simulated second uncompressed against
+/// 14.8 and 16.6 with zstd, where the closed loop's blocks compress only 1.14×). Measured on the 10 s run's blocks: level 1 gives
 /// 1.14×, 3 gives 1.16×, 9 1.16× (noisy doubles barely compress): the fastest level, since in a
 /// single-process run the recorder is on the critical path. A plant-only 10 s run compresses
 /// 1.68× at level 1 (54 → 32 MB, the constant marker arclengths), for 42–51 ms per simulated
@@ -207,8 +210,12 @@ impl RunRecord {
             reason: e.to_string(),
         };
         let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
+        let compression = match config.output.compression.as_str() {
+            "none" => None,
+            _ => Some(mcap::Compression::Zstd),
+        };
         let mut writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(compression)
             .compression_level(ZSTD_LEVEL)
             // compressed on the recorder's thread: no worker threads to compete with the roles
             .compression_threads(0)
