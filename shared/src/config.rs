@@ -250,7 +250,8 @@ pub struct OutputConfig {
     pub record: bool,
     /// `run.mcap` holds every Measurement (what a replay plays) and the Truth, Estimate and
     /// Command blocks of every this many ticks: 1 records every block (8.5 kB a tick at 21
-    /// nodes, compressed: the 10 s run's record is 425 MB), the default 10 keeps it at 67 MB.
+    /// nodes, zstd-compressed: the 10 s run's record is 425 MB), the default 10 keeps it at 86 MB
+    /// (67 MB with zstd).
     /// A replay with Truth needs 1.
     pub record_every: u64,
     /// How `run.mcap`'s chunks are compressed: "zstd" (level 1) or "none" (see the
