@@ -188,15 +188,13 @@ pub struct RunRecord {
     view_sequence: u32,
 }
 
-/// The zstd level of the record's chunks (`output.compression = "zstd"`; the default is "none":
-/// `bench bookkeeping --rounds 2 --seconds 10`, 21 nodes, 2 alternating pairs, the record's own
-/// cost — record on less record off — 7.6 and 7.6 ms per simulated second uncompressed against
-/// 14.8 and 16.6 with zstd, where the closed loop's blocks compress only 1.14×). Measured on the 10 s run's blocks: level 1 gives
-/// 1.14×, 3 gives 1.16×, 9 1.16× (noisy doubles barely compress): the fastest level, since in a
-/// single-process run the recorder is on the critical path. A plant-only 10 s run compresses
-/// 1.68× at level 1 (54 → 32 MB, the constant marker arclengths), for 42–51 ms per simulated
-/// second against 27–33 ms uncompressed; zstd's own worker thread (`compression_threads(1)`)
-/// was slower, 61–64 ms, on two cores (measured alternately, 2026-12-20).
+/// The zstd level of the record's chunks with `output.compression = "zstd"`. Measured on the
+/// 10 s run's blocks: level 1 compresses 1.14×, 3 and 9 1.16× (noisy doubles barely compress),
+/// so the fastest level; zstd's own worker thread (`compression_threads(1)`) was slower on two
+/// cores (a plant-only run, 61–64 against 42–51 ms per simulated second, 2026-12-20). The
+/// default is "none": the record's own cost (`bench bookkeeping --rounds 2 --seconds 10`, 21
+/// nodes, record on less record off, 2 alternating pairs) was 7.6 and 7.6 ms per simulated
+/// second uncompressed against 14.8 and 16.6 with zstd, for a record of 86 MB against 67 MB.
 const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.
