@@ -244,10 +244,15 @@ impl Misses {
 }
 
 impl Loop<'_> {
+    /// When tick k is due on the wall clock: start + k·dt.
+    fn due(&self, k: u64) -> Instant {
+        self.start + self.dt * k as u32
+    }
+
     /// Tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
     /// overshoots by tens of µs); a late tick starts at once and the clock does not slip.
     fn clock(&self, k: u64) {
-        let due = self.start + self.dt * k as u32;
+        let due = self.due(k);
         let now = Instant::now();
         if due > now + self.margin {
             std::thread::sleep(due - now - self.margin);
@@ -344,7 +349,7 @@ impl Loop<'_> {
         self.critical.saturating_record(nanos(arrived - published));
         // the command for tick k must be in before tick k + 1 is due
         if self.args.realtime {
-            let due = self.start + self.dt * k as u32;
+            let due = self.due(k);
             let late = arrived > due + self.dt;
             if late {
                 self.misses += 1;
