@@ -230,6 +230,13 @@ pub struct ServicesConfig {
     pub record: String,
     /// The CPU of the critical path: driver, estimator (its state update) and controller.
     pub critical_core: u64,
+    /// With `--realtime`, what the driver's clock does after a command came after its tick
+    /// (an overrun, or a stall of the host): "skip" — the periods it ran into are missed and
+    /// counted, and the next tick starts in the first period still ahead (a real-time loop's
+    /// overrun handling: the arm's time goes on, the missed periods are not made up), or
+    /// "catch_up" — the clock stays, and the ticks behind it start at once until the loop is
+    /// back on it (every one of them late).
+    pub overrun: String,
     /// Whether the driver publishes `Truth` (the arm's actual state). The simulator and a
     /// replay of a simulated run can; a real arm cannot: with `false` the driver publishes
     /// measurements only, and the recorder measures the tracking against the estimate and
@@ -370,6 +377,7 @@ impl Default for Config {
                 driver: "sim".into(),
                 record: String::new(),
                 critical_core: 0,
+                overrun: "skip".into(),
                 truth: true,
             },
             // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
@@ -690,6 +698,12 @@ impl Config {
                 ),
             ));
         }
+        one_of(
+            "services.overrun",
+            &self.services.overrun,
+            &["skip", "catch_up"],
+            "\"skip\" (the missed periods are skipped) or \"catch_up\" (the ticks behind start at once)",
+        )?;
         let z = &self.safety;
         let d = z.peer_deadline_ms;
         if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {

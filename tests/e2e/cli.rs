@@ -183,6 +183,10 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "services.truth",
         ),
         (
+            vec!["--set".into(), "services.overrun=drop".into()],
+            "services.overrun",
+        ),
+        (
             vec![
                 "--set".into(),
                 "services.truth=false".into(),

@@ -373,8 +373,9 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
 }
 
 /// `--realtime` ticks on the wall clock but changes no number: the simulator waits for each
-/// command (a late one is counted, not skipped), so the blocks equal the lockstep run's; the
-/// summary says how it was scheduled and what it missed.
+/// command (a late one is counted; the clock then skips the periods it ran into, or with
+/// `services.overrun = "catch_up"` starts the ticks behind at once), so the blocks equal the
+/// lockstep run's; the summary says how it was scheduled and what it missed.
 #[test]
 fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
     let dir = scratch("realtime");
@@ -383,21 +384,32 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
     let mut rt_args = args.to_vec();
     rt_args.push("--realtime");
     let rt = run(&dir.join("rt"), &rt_args);
-    assert_eq!(rt["digest"], lockstep["digest"]);
-    assert_eq!(rt["realtime"], true);
-    assert_eq!(rt["ticks"], 250);
-    let misses = rt["deadline_misses"]
-        .as_u64()
-        .expect("deadline_misses is a count");
-    assert!(misses <= 250);
-    // every miss has one of the two causes, and the host's cores were read
-    let causes = &rt["deadline_miss_causes"];
-    let count = |k: &str| causes[k].as_u64().unwrap_or(u64::MAX);
-    assert_eq!(count("overrun") + count("behind"), misses, "{causes}");
-    assert!(
-        count("longest_run") <= misses && count("runs") <= misses,
-        "{causes}"
+    let catching_up = run(
+        &dir.join("catch_up"),
+        &[&rt_args[..], &["--set", "services.overrun=catch_up"]].concat(),
     );
+    for (r, overrun) in [(&rt, "skip"), (&catching_up, "catch_up")] {
+        assert_eq!(r["digest"], lockstep["digest"]);
+        assert_eq!(r["realtime"], true);
+        assert_eq!(r["ticks"], 250);
+        assert_eq!(r["overrun"], overrun);
+        let misses = r["deadline_misses"].as_u64().expect("deadline_misses");
+        let late = r["late_commands"].as_u64().expect("late_commands");
+        assert!(late <= 250);
+        // every late command misses one period or more ("skip": all it ran into)
+        match overrun {
+            "skip" => assert!(misses >= late, "{misses} {late}"),
+            _ => assert_eq!(misses, late),
+        }
+        // every late command has one of the two causes
+        let causes = &r["deadline_miss_causes"];
+        let count = |k: &str| causes[k].as_u64().unwrap_or(u64::MAX);
+        assert_eq!(count("overrun") + count("behind"), late, "{causes}");
+        assert!(
+            count("longest_run") <= late && count("runs") <= late,
+            "{causes}"
+        );
+    }
     let cpus = rt["host_cpus"].as_array().expect("host_cpus per core");
     assert!(!cpus.is_empty());
     for c in cpus {

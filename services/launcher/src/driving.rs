@@ -22,12 +22,17 @@ use std::time::{Duration, Instant};
 /// slack). Measured truth-fed at 5 kHz, 2 s: 80 µs gave ≈ 10 % late commands, 150 µs ≈ 4.7 %,
 /// spinning the whole tick ≈ 5–10 %.
 const SLEEP_MARGIN: Duration = Duration::from_micros(150);
-/// The same under SCHED_FIFO, where a sleep has no timer slack — and where spinning 150 µs of
-/// every 200 µs tick, with the roles' own work, keeps the core busy past the kernel's real-time
-/// throttle (95 % of each second), which then freezes the loop for the rest of the second.
-/// Measured truth-fed, 10 s at 5 kHz: 150 µs gave a critical path p99.99 of 43 ms and a max of
-/// 50 ms (throttled); 40 µs, p99.99 1.2 ms and max 5.8 ms (4671 late commands against 3486).
-const SLEEP_MARGIN_FIFO: Duration = Duration::from_micros(40);
+/// The same under SCHED_FIFO, where a sleep has no timer slack: none, the driver sleeps until
+/// the tick is due. A spin is the role's own real-time time, and the kernel throttles the
+/// roles' core once real-time work fills 95 % of a second (`rt_throttle`): the loop then stands
+/// still until the second is out, while the core idles. Measured at 21 nodes with the
+/// estimator: spinning the last 40 µs of each tick, the core's real-time time reached 870–913
+/// ms of each second (`rt_time`, /sys/kernel/debug/sched/debug) and `perf sched` showed the
+/// driver runnable for 28.7 ms, twice, while the core idled at the second's end; without the
+/// spin, 0.59–0.75 of each second. `--realtime`, 60 s, alternating: 865 and 821 late commands
+/// of 300 000 (critical path p99 100 and 106 µs) against 2 005 and 1 218 (125 and 115 µs)
+/// spinning 40 µs. Earlier, 150 µs of spin: throttled (critical path max 50 ms).
+const SLEEP_MARGIN_FIFO: Duration = Duration::ZERO;
 
 /// The driver contract (README, "Writing a hardware driver"): each tick k, publish the sensor's
 /// frame if one arrives at k (and, if there is one, the true state), then take Command_k.
@@ -114,13 +119,16 @@ struct Loop<'a> {
     config: &'a Config,
     dt: Duration,
     margin: Duration,
-    start: Instant,
+    clock: Schedule,
     last_publish: Option<Instant>,
     /// Between successive Measurement publications.
     period: Histogram<u64>,
     /// From a tick's Measurement to its Command (estimator update + controller + two hops).
     critical: Histogram<u64>,
+    /// The periods that went without their command on time (`services.overrun`).
     misses: u64,
+    /// The commands that came after their tick (with "catch_up", every miss is one).
+    late_commands: u64,
     /// What the misses were: see [`Misses`].
     causes: Misses,
     guard: Guard,
@@ -152,11 +160,17 @@ pub fn drive(
         config,
         dt: Duration::from_secs_f64(config.sim.dt),
         margin,
-        start: Instant::now(),
+        clock: Schedule {
+            start: Instant::now(),
+            dt: Duration::from_secs_f64(config.sim.dt),
+            skipped: 0,
+            skip: config.services.overrun == "skip",
+        },
         last_publish: None,
         period: latency_histogram()?,
         critical: latency_histogram()?,
         misses: 0,
+        late_commands: 0,
         causes: Misses::default(),
         guard: Guard::new("Command", config),
         last_good: rodloop_shared::blocks::boxed::<Command>(),
@@ -171,6 +185,8 @@ pub fn drive(
         "ticks": config.ticks(),
         "realtime": args.realtime,
         "deadline_misses": run.misses,
+        "late_commands": run.late_commands,
+        "overrun": config.services.overrun,
         "deadline_miss_causes": run.causes.json(),
         "host_cpus": host,
         "rt_throttle": rodloop_telemetry::host::rt_throttle(),
@@ -195,12 +211,13 @@ pub fn drive(
 }
 
 /// Why the `--realtime` loop's commands were late. Command_k is late when it arrives after
-/// tick k + 1 is due, i.e. (start delay of tick k) + (its critical path) > dt, so every miss
-/// is one of two: an *overrun*, whose own critical path (Measurement_k published → Command_k
-/// in) took longer than dt, or a tick that started *behind* the clock — the loop still
-/// catching up on a stall before it (the host's steal, a late gain) — with a critical path
-/// that fit. A stall of S makes ≈ S/dt misses in a row however fast the loop is; runs of
-/// misses and the largest start delay say how the misses came.
+/// tick k + 1 is due, i.e. (start delay of tick k) + (its critical path) > dt, so every late
+/// command is one of two: an *overrun*, whose own critical path (Measurement_k published →
+/// Command_k in) took longer than dt, or a tick that started *behind* the clock — after a
+/// stall before it (the host's steal, a late gain), or with "catch_up" the loop still catching
+/// up on one — with a critical path that fit. Catching up, a stall of S makes ≈ S/dt late
+/// commands in a row however fast the loop is; runs of them and the largest start delay say
+/// how they came.
 #[derive(Default)]
 struct Misses {
     overrun: u64,
@@ -243,14 +260,50 @@ impl Misses {
     }
 }
 
-impl Loop<'_> {
-    /// When tick k is due on the wall clock: start + k·dt.
+/// The `--realtime` clock: tick k is due in period k + `skipped` of the wall clock. "skip"
+/// counts a stall of S as the ≈ S/dt periods it took; "catch_up" also counts every tick
+/// that starts behind while the loop catches up at the core's spare rate. Measured, 60 s at 21
+/// nodes with the estimator, alternating, on a host that stole 0.4–0.6 s of each core: 4 593
+/// and 3 207 periods missed against 7 758 and 3 027 late commands catching up (steal 0.1–0.5
+/// s) — ≈ 1.6 against 3.6–5.8 missed periods per period stolen.
+struct Schedule {
+    start: Instant,
+    dt: Duration,
+    /// The periods skipped so far ("skip", `services.overrun`).
+    skipped: u64,
+    skip: bool,
+}
+
+impl Schedule {
+    /// When tick k is due: start + (k + skipped)·dt.
     fn due(&self, k: u64) -> Instant {
-        self.start + self.dt * k as u32
+        self.start + self.dt * (k + self.skipped) as u32
     }
 
-    /// Tick k is due at start + k·dt: sleep to just before it, then spin (sleep alone
-    /// overshoots by tens of µs); a late tick starts at once and the clock does not slip.
+    /// Command_k came at `arrived`, after tick k + 1 was due: the periods missed. With "skip",
+    /// every period that began before it came, ⌈(arrived − due(k + 1))/dt⌉ ≥ 1, is skipped and
+    /// tick k + 1 is due in the first period still ahead; with "catch_up", one, and tick k + 1
+    /// starts at once.
+    fn missed(&mut self, k: u64, arrived: Instant) -> u64 {
+        if !self.skip {
+            return 1;
+        }
+        let over = arrived
+            .saturating_duration_since(self.due(k + 1))
+            .as_nanos();
+        let periods = over.div_ceil(self.dt.as_nanos().max(1)).max(1) as u64;
+        self.skipped += periods;
+        periods
+    }
+}
+
+impl Loop<'_> {
+    fn due(&self, k: u64) -> Instant {
+        self.clock.due(k)
+    }
+
+    /// Tick k is due at start + (k + skipped)·dt: sleep to just before it, then spin (sleep
+    /// alone overshoots by tens of µs); a late tick starts at once.
     fn clock(&self, k: u64) {
         let due = self.due(k);
         let now = Instant::now();
@@ -352,7 +405,8 @@ impl Loop<'_> {
             let due = self.due(k);
             let late = arrived > due + self.dt;
             if late {
-                self.misses += 1;
+                self.late_commands += 1;
+                self.misses += self.clock.missed(k, arrived);
             }
             self.causes.tick(
                 late,
@@ -451,5 +505,39 @@ mod tests {
         assert_eq!(j["overrun"], 1);
         assert_eq!(j["behind"], 8);
         assert!((j["max_start_delay_us"].as_f64().unwrap_or(0.0) - 1000.0).abs() < 1e-9);
+    }
+
+    /// "skip" moves the next tick into the first period after the late command and counts the
+    /// periods it passed over; "catch_up" counts one and keeps the clock.
+    #[test]
+    fn a_late_command_skips_the_periods_it_ran_into() {
+        let us = Duration::from_micros;
+        let start = Instant::now();
+        let mut s = Schedule {
+            start,
+            dt: us(200),
+            skipped: 0,
+            skip: true,
+        };
+        // Command_0 1 µs after tick 1 was due: one period, tick 1 at 400 µs
+        assert_eq!(s.missed(0, start + us(201)), 1);
+        assert_eq!(s.due(1), start + us(400));
+        // a 1 ms stall: Command_5 at due(6) + 1000 µs passes over 5 periods, and tick 6 is due
+        // the moment it came; 1 µs more is a sixth
+        let arrived = s.due(6) + us(1000);
+        assert_eq!(s.missed(5, arrived), 5);
+        assert_eq!(s.due(6), arrived);
+        let arrived = s.due(9) + us(1001);
+        assert_eq!(s.missed(8, arrived), 6);
+        assert!(s.due(9) >= arrived && s.due(9) < arrived + us(200));
+        assert_eq!(s.skipped, 12);
+        let mut c = Schedule {
+            start,
+            dt: us(200),
+            skipped: 0,
+            skip: false,
+        };
+        assert_eq!(c.missed(5, c.due(6) + us(1000)), 1);
+        assert_eq!(c.due(6), start + us(1200));
     }
 }

@@ -104,6 +104,8 @@ impl Ending<'_> {
             "mode": "multi",
             "realtime": self.realtime,
             "deadline_misses": timing["deadline_misses"],
+            "late_commands": timing["late_commands"],
+            "overrun": timing["overrun"],
             "deadline_miss_causes": timing["deadline_miss_causes"],
             "host_cpus": timing["host_cpus"],
             "rt_throttle": timing["rt_throttle"],
