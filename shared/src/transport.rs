@@ -276,6 +276,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             .map_err(|e| ipc_err(format!("notifier of `{}`", self.name.service()), e))?;
         Ok(Sender {
             spare: std::cell::RefCell::new(None),
+            filled: std::cell::RefCell::new(None),
             publisher,
             notifier,
         })
@@ -322,6 +323,8 @@ pub struct Sender<B: Block + std::fmt::Debug> {
     /// The next block's sample, loaned and zeroed once the last was sent ([`Sender::try_send`]).
     /// Declared first: it is dropped before the ports.
     spare: std::cell::RefCell<Option<iceoryx2::sample_mut::SampleMut<Ipc, B, ()>>>,
+    /// The next block, written ahead of its send ([`Sender::fill_next`]).
+    filled: std::cell::RefCell<Option<iceoryx2::sample_mut::SampleMut<Ipc, B, ()>>>,
     publisher: iceoryx2::port::publisher::Publisher<Ipc, B, ()>,
     notifier: iceoryx2::port::notifier::Notifier<Ipc>,
 }
@@ -347,12 +350,36 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
         &self,
         fill: impl FnOnce(&mut B) -> Result<(), E>,
     ) -> Result<(), E> {
+        self.fill_next(fill)?;
+        Ok(self.send_filled()?)
+    }
+
+    /// The first half of [`Sender::try_send`]: `fill` writes the next block now, into its
+    /// loaned sample, and [`Sender::send_filled`] sends it later (a driver that knows its next
+    /// frame before the tick is due writes it while it waits). A `fill` that fails leaves
+    /// nothing to send; a block filled again replaces the one before.
+    pub fn fill_next<E: From<TransportError>>(
+        &self,
+        fill: impl FnOnce(&mut B) -> Result<(), E>,
+    ) -> Result<(), E> {
         let spare = self.spare.borrow_mut().take();
         let mut sample = match spare {
             Some(sample) => sample,
             None => self.zeroed()?,
         };
         fill(sample.payload_mut())?;
+        *self.filled.borrow_mut() = Some(sample);
+        Ok(())
+    }
+
+    /// Sends the block [`Sender::fill_next`] wrote and wakes the subscribers, then loans and
+    /// zeroes the sample of the next one.
+    pub fn send_filled(&self) -> Result<(), TransportError> {
+        let Some(sample) = self.filled.borrow_mut().take() else {
+            return Err(TransportError::Protocol(
+                "no block was filled to send".to_string(),
+            ));
+        };
         sample.send().map_err(|e| ipc_err("send", e))?;
         self.notifier.notify().map_err(|e| ipc_err("notify", e))?;
         // no spare (the publisher's samples all loaned or in flight): the next send loans its own

@@ -45,6 +45,13 @@ pub trait Driver {
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String>;
     /// Applies u_k; `None`: no control input (a run without controller, or the safe command).
     fn apply(&mut self, command: Option<&Command>) -> Result<(), String>;
+    /// Whether tick k's frame is known once u_{k−1} is applied (a simulator, a replay): the
+    /// loop then calls `measure(k)` right after `apply`, before tick k is due, and publishes
+    /// the frame the moment it is — the calls in the same order, the sensor's work off the
+    /// critical path. A driver that reads a sensor at tick k says `false` (the default).
+    fn measures_ahead(&self) -> bool {
+        false
+    }
     /// What the driver can say of its state once it has held the safe command (for the run's
     /// summary: a simulator gives its tick and tip), if anything.
     fn state_report(&self) -> serde_json::Value {
@@ -137,6 +144,8 @@ struct Loop<'a> {
     safe: Box<Command>,
     /// What the driver writes in a tick without a frame (nothing, or a protocol error).
     no_frame: Box<Measurement>,
+    /// The tick whose frame the driver has measured ahead ([`Driver::measures_ahead`]) and how.
+    measured: Option<(u64, Result<(), String>)>,
 }
 
 pub fn drive(
@@ -177,9 +186,16 @@ pub fn drive(
         no_frame: rodloop_shared::blocks::boxed::<Measurement>(),
         has_good: false,
         safe: rodloop_shared::blocks::boxed::<Command>(),
+        measured: None,
     };
     let host_before = rodloop_telemetry::host::now();
-    let broken = (0..=config.ticks()).find_map(|k| run.tick(k, &ports, &lifeline, driver).err());
+    let broken = (0..=config.ticks()).find_map(|k| {
+        let ticked = run.tick(k, &ports, &lifeline, driver);
+        if ticked.is_ok() && k < config.ticks() && driver.measures_ahead() {
+            run.measured = Some((k + 1, run.measure(k + 1, &ports, driver)));
+        }
+        ticked.err()
+    });
     let host = rodloop_telemetry::host::between(&host_before, &rodloop_telemetry::host::now());
     let mut timing = serde_json::json!({
         "ticks": config.ticks(),
@@ -315,6 +331,26 @@ impl Loop<'_> {
         }
     }
 
+    /// Tick k's frame from the driver: written into the next Measurement when one arrives at k
+    /// (sent by the tick), checked to be absent otherwise.
+    fn measure(&mut self, k: u64, ports: &Ports, driver: &mut dyn Driver) -> Result<(), String> {
+        match self.config.frame_arriving(k) {
+            Some(_) => ports.measurements.fill_next(|m| match driver.measure(k, m)? {
+                true => Ok(()),
+                false => Err(format!(
+                    "the driver has no frame at tick {k}, where the sensor's is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+            }),
+            None => match driver.measure(k, &mut self.no_frame) {
+                Ok(false) => Ok(()),
+                Ok(true) => Err(format!(
+                    "the driver has a frame at tick {k}, where none is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+                Err(e) => Err(e),
+            },
+        }
+    }
+
     /// The safe command of the run, in `self.safe`: whether there is one to apply.
     fn safe(&mut self) -> bool {
         let last_good = self.has_good.then_some(&*self.last_good);
@@ -334,6 +370,12 @@ impl Loop<'_> {
         if let Some(why) = lifeline.quick() {
             return Err(broken(Ended::Stopped(why)));
         }
+        let measured = match self.measured.take() {
+            Some((j, framed)) if j == k => Some(framed),
+            _ => driver
+                .measures_ahead()
+                .then(|| self.measure(k, ports, driver)),
+        };
         if self.args.realtime {
             self.clock(k);
         }
@@ -350,21 +392,11 @@ impl Loop<'_> {
                 None => Ended::Failed(e),
             })
         };
-        let framed = match self.config.frame_arriving(k) {
-            Some(_) => ports.measurements.try_send(|m| match driver.measure(k, m)? {
-                true => Ok(()),
-                false => Err(format!(
-                    "the driver has no frame at tick {k}, where the sensor's is due (sensor.rate_hz, sensor.latency_ms)"
-                )),
-            }),
-            None => match driver.measure(k, &mut self.no_frame) {
-                Ok(false) => Ok(()),
-                Ok(true) => Err(format!(
-                    "the driver has a frame at tick {k}, where none is due (sensor.rate_hz, sensor.latency_ms)"
-                )),
-                Err(e) => Err(e),
-            },
-        };
+        let framed = measured.unwrap_or_else(|| self.measure(k, ports, driver));
+        let framed = framed.and_then(|()| match self.config.frame_arriving(k) {
+            Some(_) => ports.measurements.send_filled().map_err(|e| e.to_string()),
+            None => Ok(()),
+        });
         framed.map_err(failed)?;
         // Truth once the command is in, when only the recorder reads it
         // (`Config::truth_after_command`): ≈ 10 µs of the driver's, measured with `perf sched`,

@@ -15,6 +15,10 @@ impl Driver for Sim {
         self.0.truth(out);
         Ok(())
     }
+    /// Tick k's frame is of the state that applying u_{k−1} made.
+    fn measures_ahead(&self) -> bool {
+        true
+    }
     fn apply(&mut self, command: Option<&Command>) -> Result<(), String> {
         self.0.apply(command).map_err(|e| e.to_string())
     }

@@ -20,6 +20,10 @@ impl Driver for Replay {
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), String> {
         self.recording.truth(k, &self.grid, out)
     }
+    /// Tick k's frame is the record's, there before the tick.
+    fn measures_ahead(&self) -> bool {
+        true
+    }
     fn apply(&mut self, _command: Option<&Command>) -> Result<(), String> {
         // a recording cannot be steered: the command is consumed (and recorded by the launcher)
         Ok(())
