@@ -17,9 +17,7 @@ use faer::linalg::cholesky::llt::factor::{
 };
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
-use faer::linalg::triangular_solve::{
-    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
-};
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
 use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, Par, Spec};
 use rodloop_shared::cosserat::M3;
@@ -356,9 +354,29 @@ impl Gain {
                 }
             }
         }
-        // z = S⁻¹ ν: L u = ν, Lᵀ z = u
-        solve_lower_triangular_in_place(self.l.as_ref(), self.z.as_mut(), Par::Seq);
-        solve_upper_triangular_in_place(self.l.as_ref().transpose(), self.z.as_mut(), Par::Seq);
+        // z = S⁻¹ ν: L u = ν by forward, Lᵀ z = u by back substitution, down L's columns
+        // (Golub & Van Loan, Matrix Computations, 3.1.1–3.1.2). For one right-hand side of
+        // 45–60 rows faer's blocked solves took 3.5 µs a tick of the estimator's update, on the
+        // critical path (`perf`, the 21-node paper run); these loops take a fraction of it.
+        let m = self.l.nrows();
+        let z = self.z.col_as_slice_mut(0);
+        for j in 0..m {
+            let col = self.l.col_as_slice(j);
+            let zj = z[j] / col[j];
+            z[j] = zj;
+            for (zi, lij) in z[j + 1..].iter_mut().zip(&col[j + 1..]) {
+                *zi -= lij * zj;
+            }
+        }
+        for j in (0..m).rev() {
+            let col = self.l.col_as_slice(j);
+            let dot: f64 = z[j + 1..]
+                .iter()
+                .zip(&col[j + 1..])
+                .map(|(zi, lij)| lij * zi)
+                .sum();
+            z[j] = (z[j] - dot) / col[j];
+        }
         // δx = W z
         matmul(
             self.dx.as_mut(),
@@ -730,6 +748,40 @@ mod tests {
 
     fn to_dense(p: &Mat<f64>) -> DMatrix<f64> {
         DMatrix::from_fn(p.nrows(), p.ncols(), |i, j| p[(i, j)])
+    }
+
+    /// The gain's correction δx = W S⁻¹ ν with S = L Lᵀ, against nalgebra's own solve of the
+    /// same system (an implementation we did not write), for a sensor at every free node.
+    #[test]
+    fn the_correction_is_w_times_s_inverse_times_the_innovation() {
+        let free = 20;
+        let mut g = Gain::new(free);
+        let (n, m) = (g.w.nrows(), g.l.nrows());
+        // a fixed pseudo-random fill (no seed dependence): W dense, S well conditioned
+        let f = |i: usize, j: usize| ((i * 7919 + j * 104_729) % 1000) as f64 / 1000.0 - 0.5;
+        for j in 0..m {
+            for i in 0..n {
+                g.w[(i, j)] = f(i, j);
+            }
+        }
+        let a = DMatrix::from_fn(m, m, |i, j| f(i + 3, j + 11));
+        let s_dense = &a * a.transpose() + DMatrix::identity(m, m) * (m as f64);
+        let chol = s_dense.clone().cholesky().expect("S is positive definite");
+        let l = chol.l();
+        for j in 0..m {
+            for i in 0..m {
+                // the upper triangle is not read: garbage there must not matter
+                g.l[(i, j)] = if i >= j { l[(i, j)] } else { 1e300 };
+            }
+        }
+        let nu: Vec<f64> = (0..m).map(|i| f(i, 5) * 0.3).collect();
+        let dx = g.correction(&nu).to_vec();
+        let w = to_dense(&g.w);
+        let reference = &w * s_dense.lu().solve(&nalgebra::DVector::from_vec(nu)).expect("solve");
+        let scale = reference.amax();
+        for (a, b) in dx.iter().zip(reference.iter()) {
+            assert!((a - b).abs() <= 1e-12 * scale, "{a} against {b}");
+        }
     }
 
     fn setup() -> (Covariance, Linearization) {
