@@ -777,7 +777,11 @@ mod tests {
         let nu: Vec<f64> = (0..m).map(|i| f(i, 5) * 0.3).collect();
         let dx = g.correction(&nu).to_vec();
         let w = to_dense(&g.w);
-        let reference = &w * s_dense.lu().solve(&nalgebra::DVector::from_vec(nu)).expect("solve");
+        let reference = &w
+            * s_dense
+                .lu()
+                .solve(&nalgebra::DVector::from_vec(nu))
+                .expect("solve");
         let scale = reference.amax();
         for (a, b) in dx.iter().zip(reference.iter()) {
             assert!((a - b).abs() <= 1e-12 * scale, "{a} against {b}");
