@@ -226,19 +226,23 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                 let from = safe["from_tick"]
                     .as_u64()
                     .unwrap_or_else(|| panic!("{role} kill {i}: no safe command: {ended} {err}"));
-                // a publisher hands a sample to its subscribers one after another: one
-                // SIGKILLed between the driver's (or controller's) delivery and the
-                // recorder's leaves a tick the arm got and the record lacks; then, and only
-                // then, the safe command starts a tick later (seen once in 60 kills in CI)
+                // the safe command starts a tick later only for a tick the arm got and the
+                // record lacks a block of: a publisher hands a sample to its subscribers one
+                // after another, and one SIGKILLed between the driver's (or controller's)
+                // delivery and the recorder's never gives the recorder its block (seen once in
+                // 60 kills in CI); or the recorder, draining once it saw the death, looked for
+                // the tick's command or truth before the live peers had sent it (seen once)
                 if from == last + 2 {
-                    let topic = if role == "estimator" {
-                        "estimate"
+                    let topics: &[&str] = if role == "estimator" {
+                        &["estimate", "command", "truth"]
                     } else {
-                        "command"
+                        &["command", "truth"]
                     };
-                    let blocks = recorded(&out.join("run.mcap"), topic);
+                    let lacking = topics.iter().find(|topic| {
+                        !recorded(&out.join("run.mcap"), topic).contains_key(&(last + 1))
+                    });
                     assert!(
-                        !blocks.contains_key(&(last + 1)),
+                        lacking.is_some(),
                         "{role} kill {i}: tick {} recorded whole, yet not complete: {ended}",
                         last + 1
                     );
