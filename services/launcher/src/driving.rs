@@ -124,7 +124,6 @@ impl Ports {
 struct Loop<'a> {
     args: &'a ProcessArgs,
     config: &'a Config,
-    dt: Duration,
     margin: Duration,
     clock: Schedule,
     last_publish: Option<Instant>,
@@ -167,7 +166,6 @@ pub fn drive(
     let mut run = Loop {
         args,
         config,
-        dt: Duration::from_secs_f64(config.sim.dt),
         margin,
         clock: Schedule {
             start: Instant::now(),
@@ -314,14 +312,10 @@ impl Schedule {
 }
 
 impl Loop<'_> {
-    fn due(&self, k: u64) -> Instant {
-        self.clock.due(k)
-    }
-
     /// Tick k is due at start + (k + skipped)·dt: sleep to just before it, then spin (sleep
     /// alone overshoots by tens of µs); a late tick starts at once.
     fn clock(&self, k: u64) {
-        let due = self.due(k);
+        let due = self.clock.due(k);
         let now = Instant::now();
         if due > now + self.margin {
             std::thread::sleep(due - now - self.margin);
@@ -434,8 +428,8 @@ impl Loop<'_> {
         self.critical.saturating_record(nanos(arrived - published));
         // the command for tick k must be in before tick k + 1 is due
         if self.args.realtime {
-            let due = self.due(k);
-            let late = arrived > due + self.dt;
+            let due = self.clock.due(k);
+            let late = arrived > due + self.clock.dt;
             if late {
                 self.late_commands += 1;
                 self.misses += self.clock.missed(k, arrived);
@@ -444,7 +438,7 @@ impl Loop<'_> {
                 late,
                 published.saturating_duration_since(due),
                 arrived - published,
-                self.dt,
+                self.clock.dt,
             );
         }
         let applied = match self.guard.admit(&*c) {
