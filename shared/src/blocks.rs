@@ -406,13 +406,6 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         }
         Ok(())
     }
-
-    /// Feeds the encoding to `h` (`scratch` is reused).
-    fn digest_into(&self, h: &mut blake3::Hasher, scratch: &mut Vec<u8>) {
-        scratch.clear();
-        self.encode(scratch);
-        h.update(scratch);
-    }
 }
 
 macro_rules! block {
@@ -730,14 +723,15 @@ mod tests {
         assert_eq!(again, bytes);
     }
 
+    /// The digests hash each block's encoding: it holds every used entry and only those.
     #[test]
     fn the_digest_sees_every_used_entry_and_only_those() {
         let mut c: Box<Command> = boxed();
         c.header = Header::new(0, 2e-4, 5);
         let digest = |c: &Command| {
-            let mut h = blake3::Hasher::new();
-            c.digest_into(&mut h, &mut Vec::new());
-            h.finalize()
+            let mut bytes = Vec::new();
+            c.encode(&mut bytes);
+            bytes
         };
         let d0 = digest(&c);
         c.l_rate[2][4] = 1e-300;

@@ -4,7 +4,8 @@
 //! message of `/rodloop/scene`, `/rodloop/errors` and `/rodloop/tip` of a short run
 //! (`tests/python/read_view.py`); the decoded arm is the true state of the same tick, bit for
 //! bit, as the Truth block, `tip.csv` and `errors.csv` give it, and the markers are the last
-//! Measurement that arrived.
+//! Measurement that arrived. The same readers, with the PyPI `xxhash`, recompute a run's
+//! digests from its record (`tests/python/check_digests.py`).
 use rodloop_shared::blocks::{boxed, Block, Estimate, Measurement, Truth};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -275,4 +276,61 @@ fn layout_shows(view: &serde_json::Value) {
         }
     }
     assert!(plotted >= 8, "the errors are plotted");
+}
+
+/// A run's digests recomputed by readers nobody here wrote: the PyPI mcap reader and the PyPI
+/// `xxhash` take XXH3-128 of each topic's recorded blocks end to end, and of the four digests
+/// (`tests/python/check_digests.py`), for a single-process run (whose digests are hashed on
+/// the loop's side thread) and a three-process one (on the recorder's). With
+/// `output.record_every = 1` the record holds every block the digests saw.
+#[test]
+fn the_digests_are_xxh3_of_the_recorded_blocks_as_pythons_xxhash_computes_them() {
+    let Some(py) = python() else { return };
+    let mut run_digests = Vec::new();
+    for mode in ["single", "multi"] {
+        let dir = scratch(&format!("digests-{mode}"));
+        let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+            .args(["run", "--mode", mode, "--set", "sim.duration=0.1"])
+            // a camera, so that Measurement has fewer blocks than the other topics
+            .args([
+                "--set",
+                "sensor.rate_hz=500",
+                "--set",
+                "sensor.latency_ms=1",
+            ])
+            .args(["--set", "output.record_every=1", "--out"])
+            .arg(&dir)
+            .output()
+            .expect("rodloop starts");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json"),
+        )
+        .expect("JSON");
+        let read = Command::new(&py)
+            .arg(python_dir().join("check_digests.py"))
+            .arg(dir.join("run.mcap"))
+            .output()
+            .expect("python starts");
+        assert!(
+            read.status.success(),
+            "check_digests.py: {}",
+            String::from_utf8_lossy(&read.stderr)
+        );
+        let python: serde_json::Value = serde_json::from_slice(&read.stdout).expect("JSON");
+        let blocks = |v: &serde_json::Value, t: &str| v["digests"][t]["blocks"].as_u64();
+        assert_eq!(
+            blocks(&python, "measurement"),
+            Some(50),
+            "{mode}: 500 ticks, a frame every 10"
+        );
+        for t in ["truth", "estimate", "command"] {
+            assert!(blocks(&python, t) >= Some(500), "{mode}: {t} every tick");
+        }
+        assert_eq!(summary["digests"], python["digests"], "{mode}");
+        assert_eq!(summary["digest"], python["digest"], "{mode}");
+        run_digests.push(summary["digest"].clone());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    assert_eq!(run_digests[0], run_digests[1], "single = multi");
 }

@@ -4,7 +4,7 @@
 //! steps to k + 1 and the estimator predicts. Either role can be switched off: without the
 //! estimator the controller sees the true state; without the controller the arm gets no input.
 
-use crate::record::{hashers, Digests, Recorder};
+use crate::record::{hashers, Digests, Hasher, Recorder};
 use rodloop_controller::role::ControllerRole;
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
@@ -142,7 +142,7 @@ struct Behind {
     full: Option<SyncSender<Batch>>,
     empty: Receiver<Batch>,
     thread: JoinHandle<Result<Recorder, RunError>>,
-    hashing: JoinHandle<[blake3::Hasher; 4]>,
+    hashing: JoinHandle<[Hasher; 4]>,
 }
 
 /// Ticks as the loop encoded them: each topic's encodings end to end in tick order — the

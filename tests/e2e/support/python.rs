@@ -24,7 +24,7 @@ pub fn python() -> Option<PathBuf> {
     let py = venv.join("bin").join("python");
     let ready = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import mcap, mcap_protobuf, iceoryx2, blake3"])
+            .args(["-c", "import mcap, mcap_protobuf, iceoryx2, blake3, xxhash"])
             .status()
             .is_ok_and(|s| s.success())
     };

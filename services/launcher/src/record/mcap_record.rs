@@ -14,19 +14,23 @@ use std::path::Path;
 /// next tick. The loop gathers each topic's encodings into a batch and hands full batches to
 /// the thread, which hashes them in the order they were handed over and returns the emptied
 /// buffer: a fixed set of buffers goes round, so nothing is allocated once the run starts.
-/// BLAKE3 hashes a stream the same however it is cut, so the digest is the same bytes'
+/// XXH3 hashes a stream the same however it is cut, so the digest is the same bytes'
 /// digest as hashing each block on the spot.
+///
+/// The hash is XXH3-128 (Collet, xxHash; `xxhash-rust`'s streaming form), not a cryptographic
+/// one: a digest answers "are these two runs' blocks the same bits?", for runs nobody forges.
+/// BLAKE3 at ≈ 3 GB/s on this machine was 0.6–0.75× the simulator's own step in a plant-only
+/// run (19 MB of encodings a simulated second at 21 nodes), on the core the loop shares with the
+/// recorder; XXH3-128 hashes 14–21 GB/s here (2026-12-21, 512 kB batches, both in one run).
 pub struct Digests {
     blocks: [u64; 4],
-    /// Encodings not yet handed to the hashing thread. A block of 0.5–3 kB fed to BLAKE3 on
-    /// its own goes through the one-block-at-a-time compression; fed 64 kB at a time, 16
-    /// chunks are compressed at once.
+    /// Encodings not yet handed to the hashing thread (each hand-over wakes it).
     pending: [Vec<u8>; 4],
     full: Option<std::sync::mpsc::SyncSender<(usize, Vec<u8>)>>,
     empty: std::sync::mpsc::Receiver<Vec<u8>>,
-    hashing: Option<std::thread::JoinHandle<[blake3::Hasher; 4]>>,
+    hashing: Option<std::thread::JoinHandle<[Hasher; 4]>>,
     /// The hashers, when this thread hashes: no thread could be started, or it is done.
-    hashers: Option<[blake3::Hasher; 4]>,
+    hashers: Option<[Hasher; 4]>,
     /// The thread stopped before it was done: the digests are not the blocks'.
     lost: bool,
 }
@@ -39,8 +43,17 @@ const BATCH_CAPACITY: usize = DIGEST_BATCH + 32 * 1024;
 /// Buffers in flight besides the four being gathered: how far the hashing may lag.
 const SPARE_BATCHES: usize = 4;
 
-pub fn hashers() -> [blake3::Hasher; 4] {
-    std::array::from_fn(|_| blake3::Hasher::new())
+/// A topic's digest being taken.
+pub type Hasher = xxhash_rust::xxh3::Xxh3;
+
+pub fn hashers() -> [Hasher; 4] {
+    std::array::from_fn(|_| Hasher::new())
+}
+
+/// A digest as `summary.json` writes it: the 128-bit XXH3 value in hex, most significant
+/// digit first (the canonical form, as `xxhsum -H2` and Python's `xxhash` print it).
+fn hex(d: u128) -> String {
+    format!("{d:032x}")
 }
 
 impl Default for Digests {
@@ -101,7 +114,7 @@ impl Digests {
     }
 
     /// The hashers of [`Digests::elsewhere`], each fed its topic's counted blocks.
-    pub fn hashed(&mut self, h: [blake3::Hasher; 4]) {
+    pub fn hashed(&mut self, h: [Hasher; 4]) {
         self.hashers = Some(h);
     }
 
@@ -158,19 +171,21 @@ impl Digests {
             (Some(h), false) => h,
             _ => return (lost.clone(), json!({ "error": lost })),
         };
-        let mut all = blake3::Hasher::new();
+        // the run's digest: XXH3-128 of the topics' digests in topic order, each as its 16
+        // canonical (big-endian) bytes
+        let mut all = Hasher::new();
         let mut per = serde_json::Map::new();
         for (k, name) in TOPICS.iter().enumerate() {
             let mut h = hashers[k].clone();
             h.update(&self.pending[k]);
-            let d = h.finalize();
-            all.update(d.as_bytes());
+            let d = h.digest128();
+            all.update(&d.to_be_bytes());
             per.insert(
                 name.to_string(),
-                json!({ "digest": d.to_hex().to_string(), "blocks": self.blocks[k] }),
+                json!({ "digest": hex(d), "blocks": self.blocks[k] }),
             );
         }
-        (all.finalize().to_hex().to_string(), per.into())
+        (hex(all.digest128()), per.into())
     }
 }
 
@@ -342,11 +357,12 @@ impl RunRecord {
 mod tests {
     use super::*;
 
-    /// The threaded, batched digest of a topic is BLAKE3 of all its blocks' bytes laid end to
+    /// The threaded, batched digest of a topic is XXH3-128 of all its blocks' bytes laid end to
     /// end (the crate's one-shot hash), for streams of many batches, through the buffers'
-    /// round trip, with topics interleaved.
+    /// round trip, with topics interleaved. (`tests/e2e/view.rs` holds a whole run's digests
+    /// to Python's `xxhash` over the record.)
     #[test]
-    fn the_digests_are_blake3_of_each_topics_bytes_end_to_end() {
+    fn the_digests_are_xxh3_of_each_topics_bytes_end_to_end() {
         let mut d = Digests::default();
         let mut whole: [Vec<u8>; 4] = Default::default();
         let mut x = 0x9e37_79b9_7f4a_7c15u64;
@@ -379,12 +395,13 @@ mod tests {
             "many batches went round"
         );
         let (all, per) = d.json();
-        let mut over = blake3::Hasher::new();
+        let mut over = Vec::new();
         for (topic, name) in TOPICS.iter().enumerate() {
-            let expected = blake3::hash(&whole[topic]);
-            assert_eq!(per[name]["digest"], expected.to_hex().to_string(), "{name}");
-            over.update(expected.as_bytes());
+            let expected = xxhash_rust::xxh3::xxh3_128(&whole[topic]);
+            assert_eq!(per[name]["digest"], format!("{expected:032x}"), "{name}");
+            over.extend_from_slice(&expected.to_be_bytes());
         }
-        assert_eq!(all, over.finalize().to_hex().to_string());
+        let over = xxhash_rust::xxh3::xxh3_128(&over);
+        assert_eq!(all, format!("{over:032x}"));
     }
 }

@@ -9,7 +9,7 @@ mod mcap_record;
 pub mod view;
 
 use figures::Snapshot;
-pub use mcap_record::{hashers, Digests, RunRecord, BLOCK_ENCODING};
+pub use mcap_record::{hashers, Digests, Hasher, RunRecord, BLOCK_ENCODING};
 use rodloop_controller::role::{controller, trajectory};
 use rodloop_controller::tracking::{Controller, SupErrors};
 use rodloop_controller::trajectory::ArcTrajectory;
@@ -399,7 +399,7 @@ impl Recorder {
 
     /// The hashers of [`Digests::elsewhere`], each fed the encodings end to end of its topic's
     /// blocks given to [`Recorder::record_encoded`].
-    pub fn digested(&mut self, h: [blake3::Hasher; 4]) {
+    pub fn digested(&mut self, h: [Hasher; 4]) {
         self.digests.hashed(h);
     }
 
