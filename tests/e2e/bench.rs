@@ -113,6 +113,43 @@ fn bench_loop_measures_both_transports_and_the_loop() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// With `--realtime` the ring is also measured as a `--realtime` run passes its blocks: under
+/// SCHED_FIFO (or, refused, the ordinary scheduler, said so), one round trip per period.
+#[test]
+fn bench_loop_realtime_paces_the_ring_at_the_period() {
+    let dir = scratch("loop-rt");
+    let r = bench_json(
+        &[
+            "loop",
+            "--realtime",
+            "--round-trips",
+            "300",
+            "--seconds",
+            "0.02",
+        ],
+        &dir,
+    );
+    let rt = &r["ring_three_processes_one_core"]["iceoryx2_realtime"];
+    assert_eq!(rt["latency"]["count"], 300, "{rt}");
+    assert_eq!(rt["round_trips"], 330, "{rt}");
+    let scheduling = rt["driver_scheduling"].as_str().expect("a string");
+    assert!(
+        scheduling == "SCHED_FIFO 42" || scheduling.starts_with("SCHED_OTHER (SCHED_FIFO refused"),
+        "{scheduling}"
+    );
+    // round trip k starts at k·dt: 330 of them span at least 329 periods of 200 µs
+    let wall = rt["wall_s"].as_f64().expect("wall_s");
+    assert!(wall >= 329.0 * 200e-6, "{wall} s: not paced");
+    assert!(rt["latency"]["p50_us"].as_f64() <= rt["latency"]["p99_us"].as_f64());
+    assert!(dir.join("ring-iceoryx2-realtime.hgrm").exists());
+    let svg = std::fs::read_to_string(dir.join("loop.svg")).expect("loop.svg");
+    assert!(
+        svg.contains("SCHED_FIFO at 1/dt"),
+        "the figure shows the paced ring"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn bench_bad_input_is_one_line_and_exit_2() {
     for args in [

@@ -7,6 +7,9 @@
 //! 2. **The loop's ring**: three processes on the critical core passing the loop's blocks
 //!    around (driver → Measurement → "estimator" → Estimate → "controller" → Command → driver)
 //!    with no work between, over both transports: the transport's share of the critical path.
+//!    With `--realtime` also over iceoryx2 as a `--realtime` run's roles pass them: each under
+//!    SCHED_FIFO at its role's priority, the driver sleeping to each tick at 1/dt — the floor
+//!    of that run's critical path, its roles' work taken out.
 //! 3. **The loop itself**: `rodloop run` (three processes, the real roles) for `--seconds`, its
 //!    tick period, critical path and Riccati step on the second core (lockstep unless
 //!    `--realtime`).
@@ -60,6 +63,9 @@ pub struct PeerArgs {
     pub count: u64,
     #[arg(long)]
     pub core: usize,
+    /// SCHED_FIFO priority (0: the ordinary scheduler).
+    #[arg(long, default_value_t = 0)]
+    pub priority: i32,
 }
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -128,6 +134,10 @@ fn bytes_of_mut<T>(b: &mut T) -> &mut [u8] {
 /// The far end of one hop, or a middle peer of the ring: receive block k, send the next one.
 pub fn peer(a: &PeerArgs) -> Result<(), String> {
     crate::process::pin(Some(a.core));
+    if a.priority > 0 {
+        // a refusal leaves the ordinary scheduler: the driver's end reports its own
+        let _ = crate::process::realtime_scheduling(a.priority);
+    }
     match a.transport {
         Transport::Ipc => {
             let node = node(&a.prefix, a.role.name())?;
@@ -230,6 +240,7 @@ fn spawn_peer(
     dir: &Path,
     count: u64,
     core: usize,
+    priority: i32,
 ) -> Result<Child, String> {
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
     Process::new(exe)
@@ -238,6 +249,7 @@ fn spawn_peer(
         .arg("--dir")
         .arg(dir)
         .args(["--count", &count.to_string(), "--core", &core.to_string()])
+        .args(["--priority", &priority.to_string()])
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
@@ -245,16 +257,29 @@ fn spawn_peer(
         .map_err(|e| format!("cannot start a benchmark peer: {e}"))
 }
 
+/// How the ring's three processes are scheduled.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Pace {
+    /// The ordinary scheduler, each round trip at once after the last.
+    BackToBack,
+    /// As a `--realtime` run: SCHED_FIFO at the roles' priorities (rising along the loop,
+    /// `process::DRIVER_PRIORITY`), the driver sleeping to tick k at k·dt.
+    Realtime,
+}
+
 /// Round trips from this process (the driver, on `core`): Measurement out, Command back — to the
 /// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers, which
-/// share the driver's core as the loop's roles do.
+/// share the driver's core as the loop's roles do. With [`Pace::Realtime`], also the
+/// scheduling this process got ("SCHED_FIFO 42" or the refusal); it returns to the ordinary
+/// scheduler afterwards.
 fn round_trips(
     transport: Transport,
     ring: bool,
     count: u64,
     core: usize,
     peer_core: usize,
-) -> Result<hdrhistogram::Histogram<u64>, String> {
+    pace: Pace,
+) -> Result<(hdrhistogram::Histogram<u64>, String, f64), String> {
     let prefix = format!(
         "rlb{}_{}_{}_",
         std::process::id(),
@@ -273,12 +298,33 @@ fn round_trips(
         true => (&[PeerRole::Estimator, PeerRole::Controller][..], core),
         false => (&[PeerRole::Echo][..], peer_core),
     };
+    let priority = |r: PeerRole| match (pace, r) {
+        (Pace::BackToBack, _) => 0,
+        (Pace::Realtime, PeerRole::Controller) => crate::process::CONTROLLER_PRIORITY,
+        (Pace::Realtime, _) => crate::process::ESTIMATOR_PRIORITY,
+    };
+    let scheduling = match pace {
+        Pace::BackToBack => "SCHED_OTHER".to_string(),
+        Pace::Realtime => crate::process::realtime_scheduling(crate::process::DRIVER_PRIORITY),
+    };
     // the peers start once this end's subscriber (or socket) exists
     let spawn = || -> Result<Peers, String> {
         let peers = roles
             .iter()
-            .map(|&r| spawn_peer(r, transport, &prefix, &dir, total, peer_core));
+            .map(|&r| spawn_peer(r, transport, &prefix, &dir, total, peer_core, priority(r)));
         Ok(Peers(peers.collect::<Result<_, _>>()?))
+    };
+    // tick k is due at k·dt from the first (a FIFO thread's sleep has no timer slack)
+    let start = Instant::now();
+    let dt = Duration::from_secs_f64(DT);
+    let due = |k: u64| {
+        if pace == Pace::Realtime {
+            let at = start + dt * u32::try_from(k).unwrap_or(u32::MAX);
+            let now = Instant::now();
+            if at > now {
+                std::thread::sleep(at - now);
+            }
+        }
     };
     let mut record = |k: u64, began: Instant| {
         if k >= warm {
@@ -296,6 +342,7 @@ fn round_trips(
             let _peers = spawn()?;
             let tx = topics.measurement.publisher_for(1, 1, WAIT, &never)?;
             for k in 0..total {
+                due(k);
                 let began = Instant::now();
                 tx.send(|m| m.header = Header::new(k, DT, NODES))?;
                 drop(rx.next(k, WAIT, &never)?);
@@ -329,9 +376,12 @@ fn round_trips(
             Ok(())
         }
     })();
+    if pace == Pace::Realtime {
+        rodloop_telemetry::pinning::ordinary_scheduling();
+    }
     transport::remove_leftovers(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
-    result.map(|()| h)
+    result.map(|()| (h, scheduling, start.elapsed().as_secs_f64()))
 }
 
 fn us(h: &hdrhistogram::Histogram<u64>, q: f64, scale: f64) -> f64 {
@@ -357,16 +407,27 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     }
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let n = args.round_trips;
-    let hop_ipc = round_trips(Transport::Ipc, false, n, 0, 1)?;
-    let hop_uds = round_trips(Transport::Uds, false, n, 0, 1)?;
-    let ring_ipc = round_trips(Transport::Ipc, true, n, 0, 0)?;
-    let ring_uds = round_trips(Transport::Uds, true, n, 0, 0)?;
-    for (name, h) in [
+    let back_to_back = |transport, ring, peer_core| {
+        round_trips(transport, ring, n, 0, peer_core, Pace::BackToBack).map(|(h, _, _)| h)
+    };
+    let hop_ipc = back_to_back(Transport::Ipc, false, 1)?;
+    let hop_uds = back_to_back(Transport::Uds, false, 1)?;
+    let ring_ipc = back_to_back(Transport::Ipc, true, 0)?;
+    let ring_uds = back_to_back(Transport::Uds, true, 0)?;
+    let ring_rt = match args.realtime {
+        true => Some(round_trips(Transport::Ipc, true, n, 0, 0, Pace::Realtime)?),
+        false => None,
+    };
+    let mut histograms = vec![
         ("hop-iceoryx2", &hop_ipc),
         ("hop-uds", &hop_uds),
         ("ring-iceoryx2", &ring_ipc),
         ("ring-uds", &ring_uds),
-    ] {
+    ];
+    if let Some((h, _, _)) = &ring_rt {
+        histograms.push(("ring-iceoryx2-realtime", h));
+    }
+    for (name, h) in histograms {
         let path = args.out.join(format!("{name}.hgrm"));
         let mut w = std::io::BufWriter::new(
             std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?,
@@ -387,7 +448,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(serde_json::Value::Null);
     let hop_ratio = us(&hop_uds, 0.5, 1.0) / us(&hop_ipc, 0.5, 1.0);
-    let out = serde_json::json!({
+    let mut out = serde_json::json!({
         "payload_bytes": { "measurement": size_of::<Measurement>(), "estimate": size_of::<Estimate>(), "command": size_of::<Command>() },
         "hop_between_cores": {
             "iceoryx2": summary(&hop_ipc, 0.5),
@@ -409,15 +470,25 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
             "wall_time_s": s["wall_time_s"],
         },
     });
-    crate::record::figures::latency_svg(
-        &args.out.join("loop.svg"),
-        &[
-            ("one hop, iceoryx2", &hop_ipc, 0.5),
-            ("one hop, Unix socket", &hop_uds, 0.5),
-            ("3-process ring, iceoryx2", &ring_ipc, 1.0),
-            ("3-process ring, Unix socket", &ring_uds, 1.0),
-        ],
-    )?;
+    let mut curves = vec![
+        ("one hop, iceoryx2", &hop_ipc, 0.5),
+        ("one hop, Unix socket", &hop_uds, 0.5),
+        ("3-process ring, iceoryx2", &ring_ipc, 1.0),
+        ("3-process ring, Unix socket", &ring_uds, 1.0),
+    ];
+    if let Some((h, scheduling, wall)) = &ring_rt {
+        out["ring_three_processes_one_core"]["iceoryx2_realtime"] = serde_json::json!({
+            "latency": summary(h, 1.0),
+            "driver_scheduling": scheduling,
+            "period_us": DT * 1e6,
+            // the warm-up's round trips included
+            "round_trips": n + n / 10,
+            "wall_s": wall,
+            "over_back_to_back_p99": us(h, 0.99, 1.0) / us(&ring_ipc, 0.99, 1.0),
+        });
+        curves.push(("3-process ring, iceoryx2, SCHED_FIFO at 1/dt", h, 1.0));
+    }
+    crate::record::figures::latency_svg(&args.out.join("loop.svg"), &curves)?;
     write_json_to(args.json.as_deref(), &out)?;
     Ok(out)
 }
