@@ -120,6 +120,12 @@ pub struct Controller {
     /// The time whose x-independent work (`sampled`, and for the reference law `desired` and
     /// `loads`) is done: [`Controller::prepare`] ran for it and [`Controller::step`] has not.
     prepared: Option<f64>,
+    /// The time at which the last preparation of the reference law sampled its third point
+    /// (t + dt): a preparation for exactly that time takes the point, its desired arm and its
+    /// loads as its first instead of computing them again.
+    third_at: Option<f64>,
+    /// Preparations that took their first point from the one before.
+    reused: u64,
     /// Scratch of [`Controller::errors`] (it must not overwrite a prepared `sampled`).
     probe: Vec<crate::trajectory::Desired>,
     f_star: Vec<V3>,
@@ -143,6 +149,8 @@ impl Controller {
         Ok(Controller {
             sampled: std::array::from_fn(|_| vec![at_rest; n]),
             prepared: None,
+            third_at: None,
+            reused: 0,
             probe: vec![at_rest; n],
             arclengths,
             law: Law::from_config(config),
@@ -176,27 +184,45 @@ impl Controller {
     /// reference law's internal loads there. A role calls it for the next tick right after it
     /// sent a command, so that this work is off the loop's critical path; `step` at another
     /// time (or unprepared) does it itself, with the same result bit for bit.
+    ///
+    /// The reference law's point at t + dt is the next tick's first when that tick's time is
+    /// t + dt to the bit (71 % of the ticks at dt = 2e-4, where (k + 1)·dt and k·dt + dt
+    /// differ in the last bit otherwise): then it is taken over, not sampled again, and the
+    /// command is the same bit for bit.
     pub fn prepare(&mut self, t: f64) {
         let times = match self.law {
             Law::Paper => 1,
             Law::Reference => 3,
         };
-        for (k, out) in self.sampled.iter_mut().enumerate().take(times) {
+        let first = match self.third_at == Some(t) {
+            true => {
+                self.sampled.swap(0, 2);
+                self.desired.swap(0, 2);
+                self.loads.swap(0, 2);
+                self.reused += 1;
+                1
+            }
+            false => 0,
+        };
+        for (k, out) in self.sampled.iter_mut().enumerate().take(times).skip(first) {
             self.trajectory
                 .at_all(&self.arclengths, t + 0.5 * self.dt * k as f64, out);
         }
         if self.law == Law::Reference {
-            for (k, desired) in self.desired.iter_mut().enumerate() {
+            for (k, desired) in self.desired.iter_mut().enumerate().skip(first) {
                 for (i, d) in self.sampled[k].iter().enumerate() {
                     set_desired(desired, i, d);
                 }
+                internal_loads(&self.model, desired, &mut self.loads[k]);
             }
-            let [l0, l1, l2] = &mut self.loads;
-            internal_loads(&self.model, &self.desired[0], l0);
-            internal_loads(&self.model, &self.desired[1], l1);
-            internal_loads(&self.model, &self.desired[2], l2);
+            self.third_at = Some(t + 0.5 * self.dt * 2.0);
         }
         self.prepared = Some(t);
+    }
+
+    /// Preparations that took their first point from the one before ([`Controller::prepare`]).
+    pub fn reused_points(&self) -> u64 {
+        self.reused
     }
 
     /// The control densities (f_c, l_c) and their rates over the tick for the state (estimate)

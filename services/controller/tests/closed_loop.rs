@@ -455,3 +455,51 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
         "settles: {p_mid} -> {p_late}, {r_mid} -> {r_late}"
     );
 }
+
+/// The reference law's preparation takes the point t + dt it sampled for the tick before as its
+/// first when the tick's time is t + dt to the bit: the commands are then those of a
+/// controller that samples every point afresh, bit for bit, over ticks where the times meet
+/// and ticks where they do not.
+#[test]
+fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_for_bit() {
+    let config = config("reference");
+    let model = Simulator::new(&config)
+        .expect("valid config")
+        .model()
+        .clone();
+    let gains = Gains::uniform(model.grid.nodes, 1.0, 2.0, 1.0, 2.0);
+    let mut reusing = Controller::new(&config, swing(), gains.clone()).expect("valid config");
+    let mut fresh = Controller::new(&config, swing(), gains).expect("valid config");
+    let n = model.grid.nodes;
+    let (mut a, mut b) = (AppliedLoads::zeros(n), AppliedLoads::zeros(n));
+    let bits = |u: &AppliedLoads| -> Vec<u64> {
+        [&u.force, &u.moment, &u.force_rate, &u.moment_rate]
+            .iter()
+            .flat_map(|c| c.iter().flatten().map(|x| x.to_bits()))
+            .collect()
+    };
+    let dt = config.sim.dt;
+    for k in 0..400u32 {
+        let t = f64::from(k) * dt;
+        // an arm off the desired one, moving
+        let mut x = desired_state(&swing(), &model.grid, t + 0.01);
+        for i in 0..n {
+            x.set_position(
+                i,
+                &(x.position(i) + Vector3::new(1e-3, -2e-3, 0.0) * (i as f64)),
+            );
+        }
+        reusing.prepare(t);
+        reusing.step(&x, t, &mut a);
+        // a preparation for another time first: nothing of the tick before can be taken over
+        fresh.prepare(-1.0);
+        fresh.step(&x, t, &mut b);
+        assert_eq!(bits(&a), bits(&b), "tick {k}");
+    }
+    let reused = reusing.reused_points();
+    assert!(
+        (200..400).contains(&reused),
+        "{reused} of 400 preparations took a point over"
+    );
+    assert_eq!(fresh.reused_points(), 0);
+}
