@@ -242,6 +242,12 @@ pub struct ServicesConfig {
     /// measurements only, and the recorder measures the tracking against the estimate and
     /// records no estimation errors (there is nothing to compare the estimate with).
     pub truth: bool,
+    /// With `--realtime`, whether the launcher keeps every core from halting between ticks: a
+    /// thread per core spins under SCHED_IDLE (preempted at once by any other thread), so that
+    /// on a virtual machine the loop's wake-ups do not wait for the hypervisor to run a halted
+    /// vCPU again (the kernel's `idle=poll`, done from user space). Costs power, not the run's
+    /// time; `false` lets idle cores halt.
+    pub idle_poll: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -379,6 +385,7 @@ impl Default for Config {
                 critical_core: 0,
                 overrun: "skip".into(),
                 truth: true,
+                idle_poll: true,
             },
             // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
             // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that

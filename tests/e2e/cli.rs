@@ -187,6 +187,10 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             "services.overrun",
         ),
         (
+            vec!["--set".into(), "services.idle_poll=yes".into()],
+            "services.idle_poll",
+        ),
+        (
             vec![
                 "--set".into(),
                 "services.truth=false".into(),

@@ -23,6 +23,8 @@ pub(super) struct Ending<'a> {
     pub(super) culprit: Option<Culprit>,
     /// When the launcher first knew the run was broken (monotonic ns).
     pub(super) noticed: Option<u64>,
+    /// `services.idle_poll`'s report (null when the run did not poll).
+    pub(super) idle_poll: serde_json::Value,
 }
 
 /// The role that publishes `topic`'s blocks.
@@ -110,6 +112,7 @@ impl Ending<'_> {
             "host_cpus": timing["host_cpus"],
             "rt_throttle": timing["rt_throttle"],
             "scheduling": timing["scheduling"],
+            "idle_poll": self.idle_poll,
             "latency_us": {
                 "tick_period": timing["tick_period"],
                 "critical_path": timing["critical_path"],

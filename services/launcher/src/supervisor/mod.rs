@@ -12,6 +12,7 @@
 
 mod end;
 mod follow;
+mod idle;
 mod memory;
 mod peers;
 mod start;
@@ -55,16 +56,25 @@ fn supervise(
         rodloop_estimator::role::check(config)?;
     }
     let mut rec = Recorder::create(config, out)?;
+    let polling = (realtime && config.services.idle_poll)
+        .then(|| idle::IdlePoll::start(rodloop_telemetry::pinning::cpus()));
+    let stop_polling = |polling: Option<idle::IdlePoll>| match polling {
+        Some(p) => p.stop(),
+        None => serde_json::Value::Null,
+    };
     // nothing is recorded of a run that did not start: its files are removed
     let started = match start::start(config, out, prefix, realtime) {
         Ok(s) => s,
         Err(e) => {
+            stop_polling(polling);
             rec.discard();
             return Err(e);
         }
     };
     let watch = watch::Watch::new(started.peers);
-    let followed = follow::follow(config, &started.ports, &watch, &mut rec)?;
+    let followed = follow::follow(config, &started.ports, &watch, &mut rec);
+    let idle_poll = stop_polling(polling);
+    let followed = followed?;
     let (peers, culprit, noticed) = watch.into_parts();
     let ending = end::Ending {
         config,
@@ -74,6 +84,7 @@ fn supervise(
         stale,
         culprit,
         noticed,
+        idle_poll,
     };
     ending.finish(peers, followed, rec)
 }

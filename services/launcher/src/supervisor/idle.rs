@@ -1,0 +1,74 @@
+//! `services.idle_poll`: while a `--realtime` run goes, one thread per core spins under
+//! SCHED_IDLE, so that no core of the machine halts between the loop's ticks.
+//!
+//! On a virtual machine a halted vCPU is given back to the hypervisor, and every wake-up — the
+//! driver's timer each period, a role woken by its peer, the covariance thread woken for a
+//! refresh — must wait until the host runs it again; the guest counts that wait as stolen time.
+//! Measured here (a Firecracker guest, 2026-12-21, `rodloop run --realtime`, 21 nodes,
+//! alternating): six 10 s rounds in rotating order, 154–252 periods missed with both cores
+//! polled (steal 0.01–0.02 s a core) against 76–4 405 without (0.00–0.57 s); 60 s, 670 and 5 443
+//! against 11 341 and 10 195 (steal 0.07–0.63 against 1.04–1.66 s). It is the guest-side form
+//! of the kernel's `idle=poll` and of cpuidle-haltpoll, which this machine's kernel cannot
+//! load. A SCHED_IDLE thread runs only when nothing else on its core can, so every other
+//! thread preempts it at once and the run's work is not slowed; the price is power — the
+//! machine's cores read as busy for the run's length.
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+pub(super) struct IdlePoll {
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<bool>>,
+}
+
+/// Puts the calling thread under SCHED_IDLE; false if refused.
+fn sched_idle() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: on Linux sched_setscheduler(0, ..) changes only the calling thread's policy
+        // and reads `param`, which lives for the call.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
+    }
+    #[cfg(not(target_os = "linux"))]
+    false
+}
+
+impl IdlePoll {
+    /// A spinning thread on each of `cores` cores. A thread that cannot be pinned or put under
+    /// SCHED_IDLE ends at once: spinning at the ordinary priority would take time from the
+    /// covariance thread and the recorder.
+    pub(super) fn start(cores: usize) -> IdlePoll {
+        let stop = Arc::new(AtomicBool::new(false));
+        let threads = (0..cores)
+            .filter_map(|core| {
+                let stop = Arc::clone(&stop);
+                std::thread::Builder::new()
+                    .name(format!("idle-poll-{core}"))
+                    .spawn(move || {
+                        if !(rodloop_telemetry::pinning::pin_to(core) && sched_idle()) {
+                            return false;
+                        }
+                        while !stop.load(Ordering::Relaxed) {
+                            std::hint::spin_loop();
+                        }
+                        true
+                    })
+                    .ok()
+            })
+            .collect();
+        IdlePoll { stop, threads }
+    }
+
+    /// Stops the threads; the summary's `idle_poll`: the cores that were polled.
+    pub(super) fn stop(self) -> serde_json::Value {
+        self.stop.store(true, Ordering::Relaxed);
+        let polled = self
+            .threads
+            .into_iter()
+            .filter_map(|t| t.join().ok())
+            .filter(|&ok| ok)
+            .count();
+        serde_json::json!({ "cores_polled": polled })
+    }
+}
