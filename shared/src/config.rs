@@ -246,7 +246,8 @@ pub struct ServicesConfig {
     /// thread per core spins under SCHED_IDLE (preempted at once by any other thread), so that
     /// on a virtual machine the loop's wake-ups do not wait for the hypervisor to run a halted
     /// vCPU again (the kernel's `idle=poll`, done from user space). Costs power, not the run's
-    /// time; `false` lets idle cores halt.
+    /// time. Off by default: on this machine it cut the missed periods 4–50× while the host was
+    /// busy and raised them 1.5–3× while it was quiet (README).
     pub idle_poll: bool,
 }
 
@@ -385,7 +386,7 @@ impl Default for Config {
                 critical_core: 0,
                 overrun: "skip".into(),
                 truth: true,
-                idle_poll: true,
+                idle_poll: false,
             },
             // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
             // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that

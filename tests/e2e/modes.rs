@@ -384,7 +384,7 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
     let mut rt_args = args.to_vec();
     rt_args.push("--realtime");
     let rt = run(&dir.join("rt"), &rt_args);
-    // and with the idle cores left to halt
+    // and with no core left to halt
     let catching_up = run(
         &dir.join("catch_up"),
         &[
@@ -393,19 +393,16 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
                 "--set",
                 "services.overrun=catch_up",
                 "--set",
-                "services.idle_poll=false",
+                "services.idle_poll=true",
             ],
         ]
         .concat(),
     );
     // every core was kept from halting by a SCHED_IDLE spinner, and the blocks are the same
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    assert_eq!(
-        rt["idle_poll"]["cores_polled"], cores,
-        "{}",
-        rt["idle_poll"]
-    );
-    assert!(catching_up["idle_poll"].is_null() && lockstep["idle_poll"].is_null());
+    let polled = &catching_up["idle_poll"];
+    assert_eq!(polled["cores_polled"], cores, "{polled}");
+    assert!(rt["idle_poll"].is_null() && lockstep["idle_poll"].is_null());
     for (r, overrun) in [(&rt, "skip"), (&catching_up, "catch_up")] {
         assert_eq!(r["digest"], lockstep["digest"]);
         assert_eq!(r["realtime"], true);
