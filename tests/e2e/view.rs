@@ -21,6 +21,44 @@ fn scratch(name: &str) -> PathBuf {
 mod python;
 use python::{python, python_dir};
 
+/// A camera at 500 Hz (a frame every 10 ticks), 1 ms (5 ticks) late, and every block in the
+/// record.
+const CAMERA_EVERY_BLOCK: &[&str] = &[
+    "--set",
+    "sensor.rate_hz=500",
+    "--set",
+    "sensor.latency_ms=1",
+    "--set",
+    "output.record_every=1",
+];
+
+/// `rodloop run ARGS --out DIR`, which must succeed.
+fn run_into(dir: &Path, args: &[&str]) {
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .arg("run")
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// What `tests/python/SCRIPT RECORD` prints, as JSON.
+fn python_json(py: &Path, script: &str, record: &Path) -> serde_json::Value {
+    let read = Command::new(py)
+        .arg(python_dir().join(script))
+        .arg(record)
+        .output()
+        .expect("python starts");
+    assert!(
+        read.status.success(),
+        "{script}: {}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    serde_json::from_slice(&read.stdout).expect("JSON")
+}
+
 /// Every block of `topic` in a record, by tick.
 fn recorded(path: &Path, topic: &str) -> BTreeMap<u64, Vec<u8>> {
     let bytes = std::fs::read(path).expect("run.mcap");
@@ -64,35 +102,16 @@ fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_t
     // 0.2 s, a view frame every 5 ticks, and every block in the record to check each frame
     // against; a camera at 500 Hz (a frame every 10 ticks), 1 ms (5 ticks) late, so that half
     // the view frames show a sensor frame taken before the last one and the first shows none
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
-        .args([
-            "run",
-            "--set",
-            "sim.duration=0.2",
-            "--set",
-            "output.view_hz=1000",
-            "--set",
-            "sensor.rate_hz=500",
-            "--set",
-            "sensor.latency_ms=1",
-        ])
-        .args(["--set", "output.record_every=1", "--out"])
-        .arg(&dir)
-        .output()
-        .expect("rodloop starts");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let record = dir.join("run.mcap");
-    let read = Command::new(&py)
-        .arg(python_dir().join("read_view.py"))
-        .arg(&record)
-        .output()
-        .expect("python starts");
-    assert!(
-        read.status.success(),
-        "read_view.py: {}",
-        String::from_utf8_lossy(&read.stderr)
+    run_into(
+        &dir,
+        &[
+            &["--set", "sim.duration=0.2", "--set", "output.view_hz=1000"][..],
+            CAMERA_EVERY_BLOCK,
+        ]
+        .concat(),
     );
-    let view: serde_json::Value = serde_json::from_slice(&read.stdout).expect("JSON");
+    let record = dir.join("run.mcap");
+    let view = python_json(&py, "read_view.py", &record);
 
     let schemas = &view["schemas"];
     assert_eq!(
@@ -289,35 +308,20 @@ fn the_digests_are_xxh3_of_the_recorded_blocks_as_pythons_xxhash_computes_them()
     let mut run_digests = Vec::new();
     for mode in ["single", "multi"] {
         let dir = scratch(&format!("digests-{mode}"));
-        let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
-            .args(["run", "--mode", mode, "--set", "sim.duration=0.1"])
-            // a camera, so that Measurement has fewer blocks than the other topics
-            .args([
-                "--set",
-                "sensor.rate_hz=500",
-                "--set",
-                "sensor.latency_ms=1",
-            ])
-            .args(["--set", "output.record_every=1", "--out"])
-            .arg(&dir)
-            .output()
-            .expect("rodloop starts");
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        // a camera, so that Measurement has fewer blocks than the other topics
+        run_into(
+            &dir,
+            &[
+                &["--mode", mode, "--set", "sim.duration=0.1"][..],
+                CAMERA_EVERY_BLOCK,
+            ]
+            .concat(),
+        );
         let summary: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json"),
         )
         .expect("JSON");
-        let read = Command::new(&py)
-            .arg(python_dir().join("check_digests.py"))
-            .arg(dir.join("run.mcap"))
-            .output()
-            .expect("python starts");
-        assert!(
-            read.status.success(),
-            "check_digests.py: {}",
-            String::from_utf8_lossy(&read.stderr)
-        );
-        let python: serde_json::Value = serde_json::from_slice(&read.stdout).expect("JSON");
+        let python = python_json(&py, "check_digests.py", &dir.join("run.mcap"));
         let blocks = |v: &serde_json::Value, t: &str| v["digests"][t]["blocks"].as_u64();
         assert_eq!(
             blocks(&python, "measurement"),
