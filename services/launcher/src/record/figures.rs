@@ -75,11 +75,13 @@ fn err<E: std::fmt::Display>(e: E) -> String {
 }
 
 const NAMES: [&str; 4] = ["p", "R", "v", "ω"];
-const COLORS: [RGBColor; 4] = [
+const COLORS: [RGBColor; 5] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
     RGBColor(148, 103, 189),
+    // `bench loop --realtime`'s fifth curve (it had the first's blue)
+    RGBColor(255, 127, 14),
 ];
 
 /// A figure of a stopped run carries how it ended across its top, in red (long reasons cut).
