@@ -11,9 +11,9 @@
 //! against 1.04–1.66 s). While it was quiet: 60 s, 1 374 and 1 682 against 921; 81 plant nodes,
 //! 10 s, 159 and 177 against 50 — a busy vCPU, preempted less often, seems to be preempted for
 //! longer. Hence off by default. It is the guest-side form of the kernel's `idle=poll` and of
-//! cpuidle-haltpoll, which this machine's kernel cannot load. A SCHED_IDLE thread runs only when nothing else on its core can, so every other
-//! thread preempts it at once and the run's work is not slowed; the price is power — the
-//! machine's cores read as busy for the run's length.
+//! cpuidle-haltpoll, which this machine's kernel cannot load. A SCHED_IDLE thread runs only
+//! when nothing else on its core can, so every other thread preempts it at once; the price is
+//! power — the machine's cores read as busy for the run's length.
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
