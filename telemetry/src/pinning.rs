@@ -25,6 +25,20 @@ pub fn ordinary_scheduling() {
     }
 }
 
+/// Puts the calling thread under SCHED_IDLE (it runs only when nothing else on its core can);
+/// false if refused.
+pub fn idle_scheduling() -> bool {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: on Linux sched_setscheduler(0, ..) changes only the calling thread's policy
+        // and reads `param`, which lives for the call.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
+    }
+    #[cfg(not(target_os = "linux"))]
+    false
+}
+
 /// Lets the calling thread run on every core, whatever pinning it inherited. A refusal is
 /// ignored.
 pub fn any_core() {

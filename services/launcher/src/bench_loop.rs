@@ -267,11 +267,22 @@ enum Pace {
     Realtime,
 }
 
+/// What [`round_trips`] measured.
+struct RoundTrips {
+    /// The round trips after the warm-up.
+    latency: hdrhistogram::Histogram<u64>,
+    /// The scheduling this process got: "SCHED_OTHER", or with [`Pace::Realtime`] "SCHED_FIFO
+    /// 42" or the refusal.
+    scheduling: String,
+    /// All of them, the warm-up's included, and the seconds they took.
+    count: u64,
+    wall_s: f64,
+}
+
 /// Round trips from this process (the driver, on `core`): Measurement out, Command back — to the
 /// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers, which
-/// share the driver's core as the loop's roles do. With [`Pace::Realtime`], also the
-/// scheduling this process got ("SCHED_FIFO 42" or the refusal); it returns to the ordinary
-/// scheduler afterwards.
+/// share the driver's core as the loop's roles do. With [`Pace::Realtime`] this process returns
+/// to the ordinary scheduler afterwards.
 fn round_trips(
     transport: Transport,
     ring: bool,
@@ -279,7 +290,7 @@ fn round_trips(
     core: usize,
     peer_core: usize,
     pace: Pace,
-) -> Result<(hdrhistogram::Histogram<u64>, String, f64), String> {
+) -> Result<RoundTrips, String> {
     let prefix = format!(
         "rlb{}_{}_{}_",
         std::process::id(),
@@ -381,7 +392,12 @@ fn round_trips(
     }
     transport::remove_leftovers(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
-    result.map(|()| (h, scheduling, start.elapsed().as_secs_f64()))
+    result.map(|()| RoundTrips {
+        latency: h,
+        scheduling,
+        count: total,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
 }
 
 fn us(h: &hdrhistogram::Histogram<u64>, q: f64, scale: f64) -> f64 {
@@ -408,7 +424,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let n = args.round_trips;
     let back_to_back = |transport, ring, peer_core| {
-        round_trips(transport, ring, n, 0, peer_core, Pace::BackToBack).map(|(h, _, _)| h)
+        round_trips(transport, ring, n, 0, peer_core, Pace::BackToBack).map(|r| r.latency)
     };
     let hop_ipc = back_to_back(Transport::Ipc, false, 1)?;
     let hop_uds = back_to_back(Transport::Uds, false, 1)?;
@@ -424,8 +440,8 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
         ("ring-iceoryx2", &ring_ipc),
         ("ring-uds", &ring_uds),
     ];
-    if let Some((h, _, _)) = &ring_rt {
-        histograms.push(("ring-iceoryx2-realtime", h));
+    if let Some(r) = &ring_rt {
+        histograms.push(("ring-iceoryx2-realtime", &r.latency));
     }
     for (name, h) in histograms {
         let path = args.out.join(format!("{name}.hgrm"));
@@ -476,17 +492,21 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
         ("3-process ring, iceoryx2", &ring_ipc, 1.0),
         ("3-process ring, Unix socket", &ring_uds, 1.0),
     ];
-    if let Some((h, scheduling, wall)) = &ring_rt {
+    if let Some(r) = &ring_rt {
         out["ring_three_processes_one_core"]["iceoryx2_realtime"] = serde_json::json!({
-            "latency": summary(h, 1.0),
-            "driver_scheduling": scheduling,
+            "latency": summary(&r.latency, 1.0),
+            "driver_scheduling": r.scheduling,
             "period_us": DT * 1e6,
             // the warm-up's round trips included
-            "round_trips": n + n / 10,
-            "wall_s": wall,
-            "over_back_to_back_p99": us(h, 0.99, 1.0) / us(&ring_ipc, 0.99, 1.0),
+            "round_trips": r.count,
+            "wall_s": r.wall_s,
+            "over_back_to_back_p99": us(&r.latency, 0.99, 1.0) / us(&ring_ipc, 0.99, 1.0),
         });
-        curves.push(("3-process ring, iceoryx2, SCHED_FIFO at 1/dt", h, 1.0));
+        curves.push((
+            "3-process ring, iceoryx2, SCHED_FIFO at 1/dt",
+            &r.latency,
+            1.0,
+        ));
     }
     crate::record::figures::latency_svg(&args.out.join("loop.svg"), &curves)?;
     write_json_to(args.json.as_deref(), &out)?;

@@ -14,6 +14,7 @@
 //! cpuidle-haltpoll, which this machine's kernel cannot load. A SCHED_IDLE thread runs only
 //! when nothing else on its core can, so every other thread preempts it at once; the price is
 //! power — the machine's cores read as busy for the run's length.
+use rodloop_telemetry::pinning;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -21,19 +22,6 @@ use std::thread::JoinHandle;
 pub(super) struct IdlePoll {
     stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<bool>>,
-}
-
-/// Puts the calling thread under SCHED_IDLE; false if refused.
-fn sched_idle() -> bool {
-    #[cfg(target_os = "linux")]
-    {
-        let param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: on Linux sched_setscheduler(0, ..) changes only the calling thread's policy
-        // and reads `param`, which lives for the call.
-        unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) == 0 }
-    }
-    #[cfg(not(target_os = "linux"))]
-    false
 }
 
 impl IdlePoll {
@@ -48,7 +36,7 @@ impl IdlePoll {
                 std::thread::Builder::new()
                     .name(format!("idle-poll-{core}"))
                     .spawn(move || {
-                        if !(rodloop_telemetry::pinning::pin_to(core) && sched_idle()) {
+                        if !(pinning::pin_to(core) && pinning::idle_scheduling()) {
                             return false;
                         }
                         while !stop.load(Ordering::Relaxed) {
