@@ -67,3 +67,42 @@ fn row_4_five_markers_at_100_hz() {
 fn row_5_all_together() {
     assert_row(&row(5), 0.45);
 }
+
+/// Row 5's target against what its sensor can tell at all: the Cramér–Rao bound of its run on
+/// the arm's E and ρ (known to ±10 % beforehand), carried to the final position at the worst
+/// node (`rodloop bench identifiability`, `services/launcher/src/identifiability.rs`). Row 2,
+/// whose sensor sees every node every tick, is bounded far below its target (measured 0.25×)
+/// and meets it; row 5's five markers at 100 Hz leave even an estimator given everything but the
+/// material 4.9× its target — which is why no filter here has met it. The bounds are computed
+/// twice, the central differences' step 2× apart: the Fisher information must not depend on it
+/// (their error is O(δ²): 2.5 % at 4× the step, measured; the differences must also stand above
+/// the integrator's round-off).
+#[test]
+fn row_5s_sensor_cannot_know_the_material_to_what_its_target_needs_row_2s_can() {
+    use rodloop_launcher::identifiability::{bound, STEP};
+    let b = |row: usize, step: f64| {
+        let b = bound(8 + row, 1, 10.0, 0.05, &[], step).expect("the scenario runs");
+        eprintln!("{}", serde_json::to_string(&b).unwrap_or_default());
+        b
+    };
+    let (b5, b5_wide) = (b(5, STEP), b(5, 2.0 * STEP));
+    let b2 = b(2, STEP);
+    for i in 0..2 {
+        for j in 0..2 {
+            let (f, g) = (b5.fisher[i][j], b5_wide.fisher[i][j]);
+            assert!(
+                (f - g).abs() < 0.01 * f.abs(),
+                "𝓘[{i}][{j}] {f} with step {STEP}, {g} with 2× that"
+            );
+        }
+    }
+    // the frames are those the row's sensor delivers within the run: 10 s at 100 Hz, the last
+    // 10 ms late frame captured by 9.99 s; five markers (every node, every tick, in row 2)
+    assert_eq!((b5.frames, b5.coordinates), (1000, 15_000));
+    assert_eq!((b2.frames, b2.coordinates), (50_001, 50_001 * 60));
+    assert!(b2.bound_over_target < 0.5, "row 2: {b2:?}");
+    assert!(b5.bound_over_target > 2.0, "row 5: {b5:?}");
+    // a bound: the run's own filter, which does not estimate the material, ends above it
+    assert!(b5.final_estimation_p_m > b5.final_position_std_m, "{b5:?}");
+    assert!(b2.final_estimation_p_m > b2.final_position_std_m, "{b2:?}");
+}

@@ -93,6 +93,10 @@ enum BenchCmd {
     /// converged or not, final tracking error, estimation error, filter consistency (NEES);
     /// envelope.md, envelope.json and envelope.svg in --out.
     Envelope(crate::envelope::EnvelopeArgs),
+    /// How well a row's sensor could know the arm's material, whatever the estimator: the
+    /// Cramér–Rao bound of its run on E and ρ, carried to the final position, against the
+    /// tracking target.
+    Identifiability(crate::identifiability::IdentifiabilityArgs),
     /// A plant-only single-process run, record off and on, against the simulator alone,
     /// alternated round by round: what the run's bookkeeping costs (medians and ratios).
     Bookkeeping(crate::bench_bookkeeping::BookkeepingArgs),
@@ -180,6 +184,11 @@ pub fn main() -> i32 {
                     );
                 },
             ),
+            BenchCmd::Identifiability(args) => {
+                finish(crate::identifiability::run(&args), |bounds| {
+                    print!("{}", crate::identifiability::markdown(bounds))
+                })
+            }
             BenchCmd::Bookkeeping(args) => finish(
                 crate::bench_bookkeeping::run(&args),
                 crate::bench_bookkeeping::print,

@@ -8,6 +8,7 @@ pub mod cli;
 pub mod closed_loop;
 pub mod driving;
 pub mod envelope;
+pub mod identifiability;
 pub mod process;
 pub mod record;
 pub mod roles;
