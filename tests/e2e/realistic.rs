@@ -12,7 +12,9 @@
 //! measured numbers where they do not, so that a regression fails. Row 5's target stays open:
 //! its five markers at 100 Hz see too little to follow a model 10 % off (with the process noise
 //! of row 2 it ends at 32 %; with the truth fed back, at 2.3 %; 5 % would need the model's E to
-//! ±0.8 % and ρ to ±0.6 %, `services/estimator/DESIGN.md`, session 8).
+//! ±0.8 % and ρ to ±0.6 %, `services/estimator/DESIGN.md`, session 8) — and no estimator can
+//! get them that well from those frames: the Cramér–Rao bound of its run leaves the final
+//! position 4.9× the target (the last test).
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 /// The row r is the envelope's row 8 + r.
