@@ -219,7 +219,7 @@ fn bench_envelope_writes_its_table_json_and_figure_and_refuses_a_row_it_has_not(
         &svg[..200]
     );
     for (bad, key) in [
-        (&["--rows", "15"][..], "--rows"),
+        (&["--rows", "16"][..], "--rows"),
         (&["--seeds", "0"][..], "--seeds"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))

@@ -14,7 +14,9 @@
 //! of row 2 it ends at 32 %; with the truth fed back, at 2.3 %; 5 % would need the model's E to
 //! ±0.8 % and ρ to ±0.6 %, `services/estimator/DESIGN.md`, session 8) — and no estimator can
 //! get them that well from those frames: the Cramér–Rao bound of its run leaves the final
-//! position 4.9× the target (the last test).
+//! position 4.9× the target (`row_5s_sensor_cannot_know_…`). With a tracker's σ = 1 mm instead
+//! and the material estimated, the same row meets both criteria (the envelope's row 15, the last
+//! test).
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 /// The row r is the envelope's row 8 + r.
@@ -107,4 +109,30 @@ fn row_5s_sensor_cannot_know_the_material_to_what_its_target_needs_row_2s_can() 
     // a bound: the run's own filter, which does not estimate the material, ends above it
     assert!(b5.final_estimation_p_m > b5.final_position_std_m, "{b5:?}");
     assert!(b2.final_estimation_p_m > b2.final_position_std_m, "{b2:?}");
+}
+
+/// Row 5 with a motion-capture tracker's noise (σ = 1 mm) instead of the paper's 0.14 m — the
+/// envelope's row 15, which also estimates the material (`estimator.material = "estimated"`) with
+/// row 2's process noise. There the frames carry enough (the bound above: 0.04 mm), and the
+/// filter finds the arm's bending stiffness and density to 0.3 % (seeds 1–4: 0.908–0.911 and
+/// 1.050–1.053 of the estimator's, the truth 0.909 and 1.053), keeps its estimate below that
+/// sensor's raw error (1.33–1.50 mm against 1.73 mm) and ends at 1.9–2.3 % (p), 2.5–3.9 % (R).
+#[test]
+fn row_5_with_a_tracker_learns_the_material_and_meets_the_target() {
+    let o = run_one(15, 1, 10.0, &[]).expect("the scenario's configuration is valid");
+    eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
+    assert!(o.status != "diverged", "{o:?}");
+    let raw = (3.0f64 * 1e-6).sqrt();
+    let est = &o.max_estimation_after_1s;
+    assert!(est.p < raw, "ε_p {} against the raw sensor's {raw}", est.p);
+    assert!(o.ratio_p < 0.05 && o.ratio_r < 0.05, "{o:?}");
+    // the truth: E 3.0e7 and ρ 2000 against the estimator's 3.3e7 and 1900
+    let truth = [3.0 / 3.3, 2000.0 / 1900.0];
+    let found = o.material.expect("the material is estimated");
+    for (f, t) in found.iter().zip(truth) {
+        assert!(
+            (f / t - 1.0).abs() < 0.01,
+            "found {found:?}, the truth {truth:?}"
+        );
+    }
 }

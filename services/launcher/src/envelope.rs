@@ -42,7 +42,7 @@ const WRONG_START: [&str; 6] = join(
 );
 
 /// The matrix of issue 13, in its order.
-pub const SCENARIOS: [Scenario; 14] = [
+pub const SCENARIOS: [Scenario; 15] = [
     Scenario {
         name: "paper",
         sets: &PAPER_Q,
@@ -114,6 +114,11 @@ pub const SCENARIOS: [Scenario; 14] = [
         sets: &REALISTIC_UNCERTAIN,
         consistent: true,
     },
+    Scenario {
+        name: "realistic with a tracker (σ = 1 mm), the material estimated, process noise 1e-2, 1e-1",
+        sets: &REALISTIC_TRACKER,
+        consistent: true,
+    },
 ];
 
 /// The paper's filter: no process noise (the default has some, for a model that is not the
@@ -148,6 +153,20 @@ const REALISTIC: [&str; 6] = [
     "sensor.latency_ms=10",
 ];
 const REALISTIC_UNCERTAIN: [&str; 10] = join(REALISTIC, UNCERTAIN);
+/// The realistic row with a motion-capture tracker's noise instead of the paper's 0.14 m: the
+/// frames then carry enough to learn the material (`rodloop bench identifiability`: its
+/// Cramér–Rao bound leaves the final position 0.04 mm, against 7.7 mm with σ = 0.14 m), so the
+/// filter estimates it (`estimator.material`), with row 2's process noise for the model's
+/// error while it is unknown.
+const REALISTIC_TRACKER: [&str; 10] = join(
+    REALISTIC,
+    [
+        "sensor.noise_cov=1e-6",
+        "estimator.material=estimated",
+        "estimator.process_noise_v=1e-2",
+        "estimator.process_noise_w=1e-1",
+    ],
+);
 
 /// `a` then `b`, one list of overrides.
 const fn join<const A: usize, const B: usize, const C: usize>(
@@ -232,6 +251,10 @@ pub struct Outcome {
     /// The estimation error's sup after [`SETTLED_S`].
     pub max_estimation_after_1s: SupErrors,
     pub nees: Nees,
+    /// With `estimator.material = "estimated"`: the scales of `estimator.rod`'s bending
+    /// stiffness and density the filter ends with.
+    #[serde(default)]
+    pub material: Option<[f64; 2]>,
 }
 
 /// The estimate is judged from this time on (the filter's transient is excluded).
@@ -400,6 +423,11 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
         final_estimation: final_est,
         max_estimation_after_1s: max_est,
         nees,
+        material: l
+            .estimator
+            .as_ref()
+            .and_then(|e| e.ekf().material_estimator())
+            .map(|m| m.scales()),
     })
 }
 
