@@ -279,3 +279,61 @@ fn bench_bookkeeping_reports_rounds_medians_and_their_ratios() {
     assert!(!runs.exists(), "{} is left behind", runs.display());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `bench identifiability` from the command line: a short run of a row writes its JSON (the
+/// bound itself is tests/e2e/realistic.rs), and bad input is one line, exit code 2.
+#[test]
+fn bench_identifiability_writes_its_bounds_and_refuses_bad_input() {
+    let dir = scratch("identifiability");
+    let json = dir.join("out.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .args([
+            "bench",
+            "identifiability",
+            "--rows",
+            "12",
+            "--duration",
+            "0.2",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("| 12 | markers every 0.1 m"), "{out}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let b = &r[0];
+    // 0.2 s at 100 Hz: the frames captured at ticks 0, 50, …, 1000, five markers each
+    assert_eq!(
+        (b["frames"].as_u64(), b["coordinates"].as_u64()),
+        (Some(21), Some(315))
+    );
+    assert!(b["final_position_std_m"].as_f64() > Some(0.0), "{b}");
+    assert!(
+        b["std_ln_e"].as_f64() < Some(0.1),
+        "the frames add to the prior: {b}"
+    );
+    for (bad, key) in [
+        (&["--rows", "16"][..], "--rows"),
+        (&["--target", "0"][..], "--target"),
+        (&["--duration=-1"][..], "--duration"),
+        (&["--set", "sensor.rate_hz=7"][..], "sensor.rate_hz"),
+    ] {
+        let bad_json = dir.join("bad.json");
+        let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+            .args(["bench", "identifiability"])
+            .args(bad)
+            .arg("--json")
+            .arg(&bad_json)
+            .output()
+            .expect("rodloop starts");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{bad:?}: {err}");
+        assert!(err.contains(key), "{bad:?}: {err}");
+        assert!(!bad_json.exists(), "nothing written for bad input");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
