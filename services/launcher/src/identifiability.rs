@@ -278,30 +278,26 @@ pub fn run(args: &IdentifiabilityArgs) -> Result<Vec<Bound>, String> {
         config(&SCENARIOS[r - 1], args.seed, args.duration, &args.sets)
             .map_err(|e| format!("row {r}: {e}"))?;
     }
-    let results: Vec<Result<Bound, String>> = std::thread::scope(|s| {
-        let handles: Vec<_> = args
-            .rows
-            .chunks(2)
-            .map(|pair| {
-                pair.iter()
-                    .map(|&r| {
-                        s.spawn(move || {
-                            bound(r, args.seed, args.duration, args.target, &args.sets, STEP)
-                        })
+    let mut bounds = Vec::with_capacity(args.rows.len());
+    for pair in args.rows.chunks(2) {
+        let results: Vec<Result<Bound, String>> = std::thread::scope(|s| {
+            let handles: Vec<_> = pair
+                .iter()
+                .map(|&r| {
+                    s.spawn(move || {
+                        bound(r, args.seed, args.duration, args.target, &args.sets, STEP)
                     })
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|pair| {
-                pair.into_iter()
-                    .map(|h| h.join().unwrap_or_else(|_| Err("a run panicked".into())))
-                    .collect::<Vec<_>>()
-            })
-            .collect()
-    });
-    let bounds = results.into_iter().collect::<Result<Vec<_>, _>>()?;
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err("a run panicked".into())))
+                .collect()
+        });
+        for r in results {
+            bounds.push(r?);
+        }
+    }
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&bounds).map_err(|e| e.to_string())?;
         std::fs::write(path, text).map_err(|e| format!("--json {}: {e}", path.display()))?;
