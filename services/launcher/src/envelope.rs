@@ -17,6 +17,8 @@ use std::sync::Mutex;
 /// One row of the matrix: `--set` overrides of the default configuration.
 pub struct Scenario {
     pub name: &'static str,
+    /// The name short enough for the figure's margin.
+    pub label: &'static str,
     pub sets: &'static [&'static str],
     /// Whether the filter is expected to be consistent (all rows but the harsh swing, where
     /// linearization error is large by design).
@@ -45,77 +47,92 @@ const WRONG_START: [&str; 6] = join(
 pub const SCENARIOS: [Scenario; 15] = [
     Scenario {
         name: "paper",
+        label: "paper",
         sets: &PAPER_Q,
         consistent: true,
     },
     Scenario {
         name: "uncertain start",
+        label: "uncertain start",
         sets: &UNCERTAIN,
         consistent: true,
     },
     Scenario {
         name: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
+        label: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
         sets: &WRONG_START,
         consistent: true,
     },
     Scenario {
         name: "swing amplitude 1",
+        label: "swing amplitude 1",
         sets: &["control.amplitude=1"],
         consistent: true,
     },
     Scenario {
         name: "harsh swing (amplitude 2, offset 1, phase 0)",
+        label: "harsh swing (amplitude 2, offset 1, phase 0)",
         sets: &["control.amplitude=2", "control.offset=1", "control.phase=0"],
         consistent: false,
     },
     Scenario {
         name: "setpoint to a bent arc (offset 1)",
+        label: "setpoint to a bent arc (offset 1)",
         sets: &["control.trajectory=\"setpoint\"", "control.offset=1"],
         consistent: true,
     },
     Scenario {
         name: "sensor noise 1e-4 m²",
+        label: "sensor noise 1e-4 m²",
         sets: &["sensor.noise_cov=1e-4"],
         consistent: true,
     },
     Scenario {
         name: "sensor noise 0.05 m²",
+        label: "sensor noise 0.05 m²",
         sets: &["sensor.noise_cov=0.05"],
         consistent: true,
     },
     // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
     Scenario {
         name: "plant 81 nodes, estimator 21, process noise 1e-4, 1e-3",
+        label: "plant 81 nodes, estimator 21",
         sets: &PLANT_81,
         consistent: true,
     },
     Scenario {
         name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1",
+        label: "plant 41, estimator E +10 %, ρ −5 %",
         sets: &MISMODELED,
         consistent: true,
     },
     Scenario {
         name: "markers at the estimator's nodes, 200 Hz, 10 ms late",
+        label: "markers at the nodes, 200 Hz, 10 ms late",
         sets: &CAMERA_200,
         consistent: true,
     },
     Scenario {
         name: "markers every 0.1 m (5, the tip included; the base is clamped), 100 Hz",
+        label: "5 markers every 0.1 m, 100 Hz",
         sets: &MARKERS_6,
         consistent: true,
     },
     Scenario {
         name: "realistic: plant 81, estimator 21 with E +10 % and ρ −5 %, markers every 0.1 m at 100 Hz, 10 ms late",
+        label: "realistic: rows 9, 10, 12, 10 ms late",
         sets: &REALISTIC,
         consistent: true,
     },
     Scenario {
         name: "realistic, uncertain start",
+        label: "realistic, uncertain start",
         sets: &REALISTIC_UNCERTAIN,
         consistent: true,
     },
     Scenario {
         name: "realistic with a tracker (σ = 1 mm), the material estimated, process noise 1e-2, 1e-1",
+        label: "realistic, a tracker, the material estimated",
         sets: &REALISTIC_TRACKER,
         consistent: true,
     },
@@ -641,7 +658,10 @@ pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
     let (left, right) = root.split_horizontally(700);
     let names: Vec<String> = rows
         .iter()
-        .map(|(r, g)| format!("{r}. {}", g[0].scenario))
+        .map(|(r, g)| match SCENARIOS.get(r.wrapping_sub(1)) {
+            Some(sc) if sc.name == g[0].scenario => format!("{r}. {}", sc.label),
+            _ => format!("{r}. {}", g[0].scenario),
+        })
         .collect();
     let y_range = -0.5..(rows.len() as f64 - 0.5);
     let label = |y: &f64| {
