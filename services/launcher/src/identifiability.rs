@@ -10,7 +10,8 @@
 //! 𝓘 = Σ_k J_kᵀ J_k / σ² (Kay, *Fundamentals of Statistical Signal Processing: Estimation
 //! Theory*, §3.9, the Gaussian case with the parameters in the mean). The issue's "known to
 //! ±10 %" adds a prior of that standard deviation on each ln θ, 𝓘₀ = I / 0.1², and the Bayesian
-//! bound (van Trees, §2.4 of Van Trees & Bell, *Bayesian Bounds*) is C = (𝓘 + 𝓘₀)⁻¹.
+//! bound for random parameters (Van Trees, *Detection, Estimation, and Modulation Theory*,
+//! part I), with the data's information taken at the truth, is C = (𝓘 + 𝓘₀)⁻¹.
 //!
 //! What that means for the arm: the state at the run's end moves with θ by G_i = ∂p_i(T)/∂θ at
 //! each node i of the estimator's grid, so an estimate of it built from these frames is off by
@@ -36,8 +37,8 @@ use std::path::PathBuf;
 
 /// The issue's "parameters known to ±10 %": the prior's standard deviation of each ln θ.
 pub const PRIOR_STD: f64 = 0.1;
-/// The central differences' step in ln θ (0.1 %): the run's markers are linear in θ to a
-/// part in 10³ there (`tests/e2e/identifiability.rs` halves it).
+/// The central differences' step in ln θ (0.1 %). Their error is O(δ²): row 5's 𝓘 moves by
+/// 2.5 % at 4× this step, so by ≈ 0.2 % at it (`tests/e2e/realistic.rs` doubles it).
 pub const STEP: f64 = 1e-3;
 
 #[derive(clap::Args, Clone)]
