@@ -323,6 +323,26 @@ pub fn config(
     Config::load(None, &sets).map_err(|e| e.to_string())
 }
 
+/// The rows asked for, the duration and every row's configuration, checked before anything
+/// runs (`bench envelope`'s and `bench identifiability`'s).
+pub fn check(rows: &[usize], seed: u64, duration: f64, extra: &[String]) -> Result<(), String> {
+    if let Some(bad) = rows.iter().find(|r| **r == 0 || **r > SCENARIOS.len()) {
+        return Err(format!(
+            "--rows: no row {bad}; accepted: 1 to {} (the envelope's rows)",
+            SCENARIOS.len()
+        ));
+    }
+    if !(duration.is_finite() && duration > 0.0) {
+        return Err(format!(
+            "--duration {duration}: accepted: a positive number of seconds"
+        ));
+    }
+    for &r in rows {
+        config(&SCENARIOS[r - 1], seed, duration, extra).map_err(|e| format!("row {r}: {e}"))?;
+    }
+    Ok(())
+}
+
 /// Runs one scenario with one seed.
 /// `extra`: `--set` overrides applied after the scenario's own.
 pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result<Outcome, String> {
@@ -497,26 +517,10 @@ pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
         true => (1..=SCENARIOS.len()).collect(),
         false => args.rows.clone(),
     };
-    if let Some(bad) = rows.iter().find(|r| **r == 0 || **r > SCENARIOS.len()) {
-        return Err(format!(
-            "--rows: no row {bad}; accepted: 1 to {} (the table's rows)",
-            SCENARIOS.len()
-        ));
-    }
     if args.seeds == 0 {
         return Err("--seeds: 0 runs nothing; accepted: 1 or more".into());
     }
-    if !(args.duration.is_finite() && args.duration > 0.0) {
-        return Err(format!(
-            "--duration {}: accepted: a positive number of seconds",
-            args.duration
-        ));
-    }
-    // every scenario's configuration is checked before anything runs
-    for &r in &rows {
-        config(&SCENARIOS[r - 1], 1, args.duration, &args.sets)
-            .map_err(|e| format!("row {r}: {e}"))?;
-    }
+    check(&rows, 1, args.duration, &args.sets)?;
     let jobs: Vec<(usize, u64)> = rows
         .iter()
         .flat_map(|&r| (1..=args.seeds).map(move |s| (r, s)))

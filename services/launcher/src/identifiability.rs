@@ -26,7 +26,8 @@
 //! estimate, whose gain is what is being bounded).
 
 use crate::closed_loop::SingleLoop;
-use crate::envelope::{config, SCENARIOS};
+use crate::envelope::{check, config, SCENARIOS};
+use crate::record::estimation_errors;
 use nalgebra::{Matrix2, Matrix3x2};
 use rodloop_controller::tracking::Controller;
 use rodloop_plant::driver::SimDriver;
@@ -156,12 +157,15 @@ pub fn bound(
     );
     for k in 0..=ticks {
         l.blocks(k).map_err(|e| e.to_string())?;
-        at_nodes.state(l.driver.simulator().state(), &mut truth);
-        let tracking = tracker.errors(&truth, k as f64 * dt);
-        if k == 0 {
-            initial_p = tracking.p;
+        // the tracking error is read at the run's two ends only
+        if k == 0 || k == ticks {
+            at_nodes.state(l.driver.simulator().state(), &mut truth);
+            let p = tracker.errors(&truth, k as f64 * dt).p;
+            match k {
+                0 => initial_p = p,
+                _ => final_p = p,
+            }
         }
-        final_p = tracking.p;
         // a frame captured at k that arrives within the run
         if k % every == 0 && k + latency <= ticks {
             for (p, yp) in plants.iter().zip(y.iter_mut()) {
@@ -212,12 +216,7 @@ pub fn bound(
         }
     }
     let final_estimation = match &l.estimator {
-        Some(est) => {
-            let x = est.ekf().estimate();
-            (1..model.nodes)
-                .map(|i| (x.position(i) - truth.position(i)).norm())
-                .fold(0.0, f64::max)
-        }
+        Some(est) => estimation_errors(est.ekf().estimate(), &truth).p,
         None => 0.0,
     };
     let eig = c.symmetric_eigen();
@@ -257,28 +256,13 @@ pub fn bound(
 
 /// Every row asked for, checked before any runs; two at a time, one on each core.
 pub fn run(args: &IdentifiabilityArgs) -> Result<Vec<Bound>, String> {
-    if let Some(bad) = args.rows.iter().find(|r| **r == 0 || **r > SCENARIOS.len()) {
-        return Err(format!(
-            "--rows: no row {bad}; accepted: 1 to {} (the envelope's rows)",
-            SCENARIOS.len()
-        ));
-    }
-    if !(args.duration.is_finite() && args.duration > 0.0) {
-        return Err(format!(
-            "--duration {}: accepted: a positive number of seconds",
-            args.duration
-        ));
-    }
     if !(args.target.is_finite() && args.target > 0.0) {
         return Err(format!(
             "--target {}: accepted: a positive fraction of the initial tracking error",
             args.target
         ));
     }
-    for &r in &args.rows {
-        config(&SCENARIOS[r - 1], args.seed, args.duration, &args.sets)
-            .map_err(|e| format!("row {r}: {e}"))?;
-    }
+    check(&args.rows, args.seed, args.duration, &args.sets)?;
     let mut bounds = Vec::with_capacity(args.rows.len());
     for pair in args.rows.chunks(2) {
         let results: Vec<Result<Bound, String>> = std::thread::scope(|s| {
