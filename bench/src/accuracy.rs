@@ -75,7 +75,7 @@ pub fn exact_settings(r: f64) -> FilterSettings {
         measurement_variance: r,
         process_noise: PROCESS_NOISE,
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        shape_prior: false,
+        shape_prior: None,
         gain_delay: 0,
         gain_every: 1,
         covariance_steps: CovarianceSteps::Plant,

@@ -406,7 +406,7 @@ fn pipelined(
         measurement_variance: sc.r(),
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        shape_prior: false,
+        shape_prior: None,
         gain_delay: 1,
         gain_every: every,
         covariance_steps: CovarianceSteps::FewestStable,

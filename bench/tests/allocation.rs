@@ -57,7 +57,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         measurement_variance: 0.02,
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.1, 0.1],
-        shape_prior: false,
+        shape_prior: None,
         gain_delay: 0,
         // the multi-rate form inline: refresh ticks and the ticks between both allocation-free
         gain_every: 2,

@@ -179,12 +179,14 @@ pub struct EstimatorConfig {
     pub process_noise_v: f64,
     /// White angular-acceleration noise density on ω, rad²/s³ (paper: 0).
     pub process_noise_w: f64,
-    /// The initial covariance's form: "shape" (the arm's shape is what is uncertain: node
-    /// rotations a random walk along s reaching `initial_std_eta` at the tip, rates one reaching
-    /// `initial_std_w`, positions and velocities following from them as for an inextensible,
-    /// unsheared rod) or "nodes" (every node's p, η, v, ω independent).
+    /// The initial covariance's form: "smooth" (the arm's shape is what is uncertain, as an
+    /// arc's is: edge curvatures a random walk along s, the node rotations their sums reaching
+    /// `initial_std_eta` at the tip, the rates alike reaching `initial_std_w`, positions and
+    /// velocities following from them as for an inextensible, unsheared rod), "shape" (the same
+    /// with the node rotations and rates the random walk) or "nodes" (every node's p, η, v, ω
+    /// independent).
     pub initial_prior: String,
-    /// Initial standard deviation of the position estimate, m (with the "shape" prior: of its
+    /// Initial standard deviation of the position estimate, m (with the shape priors: of its
     /// stretch and shear part only, at 0.1 % of this).
     pub initial_std_p: f64,
     /// Initial standard deviation of the rotation estimate (δη), rad.
@@ -354,7 +356,7 @@ impl Default for Config {
                 rod: ModelRodConfig::of(&rod),
                 process_noise_v: 1e-5,
                 process_noise_w: 1e-4,
-                initial_prior: "shape".into(),
+                initial_prior: "smooth".into(),
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,
                 initial_std_v: 1e-6,
@@ -553,7 +555,7 @@ impl Config {
             &["zstd", "none"],
             "\"zstd\" or \"none\"",
         )?;
-        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["shape", "nodes"], "\"shape\" (an uncertain shape of an inextensible arm) or \"nodes\" (independent nodes)")?;
+        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["smooth", "shape", "nodes"], "\"smooth\" (an uncertain arc of an inextensible arm), \"shape\" (an uncertain chain of one) or \"nodes\" (independent nodes)")?;
         one_of(
             "control.law",
             &c.law,

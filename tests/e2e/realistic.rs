@@ -72,6 +72,20 @@ fn row_5_all_together() {
     assert_row(&row(5), 0.45);
 }
 
+/// Row 5 from an uncertain start (the envelope's row 14, which the issue asks for): the filter
+/// starts at the truth, unsure of it by the envelope's std (p 1 cm, η 0.05 rad, v 0.3 m/s, ω
+/// 1 rad/s). Under the former prior ("shape": the node rotations and rates a random walk) seeds 1
+/// and 2 diverged (2.1 s, 2.7 s) whatever the process noise: the rates' node-to-node modes, which
+/// five markers at 100 Hz cannot see, kept their 1 rad/s and the estimate's ω went 15–30 rad/s
+/// off. Under the default smooth prior (the curvatures the walk) all five seeds complete: seed 1
+/// at 21.6 %, 24.7 % with ε_p 25 mm (seeds 1–5: 21.6–59 % in p; README, the five seeds' table).
+#[test]
+fn row_5_from_an_uncertain_start_completes() {
+    let o = run_one(14, 1, 10.0, &[]).expect("the scenario's configuration is valid");
+    eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
+    assert_row(&o, 0.35);
+}
+
 /// Row 5's target against what its sensor can tell at all: the Cramér–Rao bound of its run on
 /// the arm's E and ρ (known to ±10 % beforehand), carried to the final position at the worst
 /// node (`rodloop bench identifiability`, `services/launcher/src/identifiability.rs`). Row 2,

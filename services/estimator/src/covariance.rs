@@ -390,6 +390,15 @@ impl Gain {
     }
 }
 
+/// What the shape prior's random walk along s is in ([`Covariance::shape_prior`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Walk {
+    /// The node rotations (and rates): i.i.d. increments per edge, `"shape"`.
+    Rotations,
+    /// The edge curvatures (and curvature rates), the rotations their sums: `"smooth"`.
+    Curvatures,
+}
+
 impl Covariance {
     /// P₀ = diag(σ_p², σ_η², σ_v², σ_ω²) per node.
     pub fn new(free_nodes: usize, std: [f64; 4]) -> Covariance {
@@ -422,10 +431,16 @@ impl Covariance {
         }
     }
 
-    /// P₀ of an arm whose *shape* is uncertain (`estimator.initial_prior = "shape"`): per edge e
-    /// of the M free edges an i.i.d. rotation increment κ_e ds ~ N(0, (σ_η²/M) I) and a rate
-    /// increment ~ N(0, (σ_ω²/M) I), so that node a's rotation error δη_a = Σ_{e<a} κ_e ds is a
-    /// random walk along s whose std reaches σ_η at the tip (σ_ω for δω). The positions follow
+    /// P₀ of an arm whose *shape* is uncertain. With [`Walk::Rotations`]
+    /// (`estimator.initial_prior = "shape"`): per edge e of the M free edges an i.i.d. rotation
+    /// increment κ_e ds ~ N(0, (σ_η²/M) I) and a rate increment ~ N(0, (σ_ω²/M) I), so that node
+    /// a's rotation error δη_a = Σ_{e<a} κ_e ds is a random walk along s whose std reaches σ_η at
+    /// the tip (σ_ω for δω). With [`Walk::Curvatures`] (`"smooth"`, the default) the increments
+    /// are themselves the random walk: κ_e ds = Σ_{f≤e} w_f with w_f i.i.d., so δη_a =
+    /// Σ_{f<a} (a − f) w_f, and Var w_f = σ_η² / Σ_{f<M} (M − f)² = 6σ_η² / (M(M + 1)(2M + 1))
+    /// keeps σ_η at the tip (the same for the rates). Its draws are curved arcs, not kinked
+    /// chains: the variance of the k-th spatial harmonic falls as k⁻⁴ instead of k⁻², so the
+    /// node-to-node modes the markers cannot see get little of it. The positions follow
     /// from the rotations as for an inextensible, unsheared straight rod along e₃ (the estimate
     /// starts straight): δp_a = Σ_{f<a} ψ_f × e₃ ds with ψ_f the rotation of edge f (its mid-point:
     /// half of κ_f ds), and δv from the rates alike. P₀ = J Σ Jᵀ + diag(σ_p′², 0, σ_v′², 0) with
@@ -434,9 +449,14 @@ impl Covariance {
     /// Why: independent node positions of σ_p = 1 cm at ds = 2.5 cm are 40 % stretches; the
     /// filter's gain then corrects each node on its own, which rings the rod's stiff axial and
     /// shear modes, and the covariance lost definiteness within 28 ticks (σ_p = 1 cm), 276
-    /// (3 mm), 2162 (1 mm) — with or without a controller. With this prior the same run
-    /// completes (issue 13, `rodloop bench envelope`).
-    pub fn shape_prior(free_nodes: usize, ds: f64, std: [f64; 4]) -> Covariance {
+    /// (3 mm), 2162 (1 mm) — with or without a controller. With the rotations' walk the same run
+    /// completes (issue 13, `rodloop bench envelope`). Why the curvatures' walk: with five
+    /// markers at 100 Hz (the envelope's row 14) the rotations' walk gave the rates' node-to-node
+    /// modes 1 rad/s that the frames cannot correct, the estimate's ω went 15–30 rad/s off, and
+    /// two seeds of five diverged; with the curvatures' walk all five complete, and the paper's
+    /// uncertain and wrong starts (rows 2, 3) end closer (`services/estimator/DESIGN.md`,
+    /// session 12).
+    pub fn shape_prior(free_nodes: usize, ds: f64, std: [f64; 4], walk: Walk) -> Covariance {
         let mut cov = Covariance::new(free_nodes, [0.0; 4]);
         let m = free_nodes;
         let n = 12 * m;
@@ -461,6 +481,26 @@ impl Covariance {
                     };
                     j[(6 * ia + row, rot)] = sign * lever * s_eta;
                     j[(6 * m + 6 * ia + row, rate)] = sign * lever * s_w;
+                }
+            }
+        }
+        if walk == Walk::Curvatures {
+            // column f ← Σ_{e≥f} column e: w_f enters every increment from edge f on
+            let norm = ((m + 1) as f64 * (2 * m + 1) as f64 / 6.0).sqrt();
+            for off in [0, 3 * m] {
+                for f in (0..m - 1).rev() {
+                    for k in 0..3 {
+                        for r in 0..n {
+                            let later = j[(r, off + 3 * (f + 1) + k)];
+                            j[(r, off + 3 * f + k)] += later;
+                        }
+                    }
+                }
+                // the columns carried σ/√M; Σ_f (M − f)² / M = (M + 1)(2M + 1)/6
+                for c in off..off + 3 * m {
+                    for r in 0..n {
+                        j[(r, c)] /= norm;
+                    }
                 }
             }
         }

@@ -3,7 +3,7 @@
 //! 𝒜_ξ, and a measurement of every free node's position corrects it multiplicatively,
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
-use crate::covariance::{Covariance, CovarianceError, Gain};
+use crate::covariance::{Covariance, CovarianceError, Gain, Walk};
 use crate::form::{CovarianceForm, CovarianceKind};
 use crate::linearization::{linearize, Linearization};
 use crate::material::{Material, Tuning, PARAMETERS};
@@ -104,8 +104,9 @@ pub struct FilterSettings {
     pub process_noise: (f64, f64),
     /// Initial standard deviations of (p, η, v, ω).
     pub initial_std: [f64; 4],
-    /// P₀ of an uncertain shape ([`Covariance::shape_prior`]) instead of independent nodes.
-    pub shape_prior: bool,
+    /// P₀ of an uncertain shape ([`Covariance::shape_prior`], its random walk in this), or
+    /// `None`: independent nodes.
+    pub shape_prior: Option<Walk>,
     /// 0: the covariance is updated on the calling thread, every tick, before the gain is used
     /// (the sequential exact filter). d ≥ 1: on a covariance thread; tick k's correction uses
     /// the gain that thread computed for tick k − d + 1 (d = 1: the same filter, off the
@@ -244,8 +245,8 @@ impl Ekf {
         let substeps = covariance_substeps(config.sim.dt, rod.bound(), settings.covariance_steps)?;
         let h = config.sim.dt / substeps as f64;
         let prior = || match settings.shape_prior {
-            true => Covariance::shape_prior(n - 1, model.grid.ds, settings.initial_std),
-            false => Covariance::new(n - 1, settings.initial_std),
+            Some(walk) => Covariance::shape_prior(n - 1, model.grid.ds, settings.initial_std, walk),
+            None => Covariance::new(n - 1, settings.initial_std),
         };
         let obs = sensor
             .markers

@@ -2,7 +2,7 @@
 //! Command_k in (the prediction to k + 1). The single-process run and the estimator process both
 //! call exactly this.
 
-use crate::covariance::CovarianceError;
+use crate::covariance::{CovarianceError, Walk};
 use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
 use rodloop_shared::config::{Config, ConfigError};
@@ -22,7 +22,11 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_v,
             e.initial_std_w,
         ],
-        shape_prior: e.initial_prior == "shape",
+        shape_prior: match e.initial_prior.as_str() {
+            "nodes" => None,
+            "shape" => Some(Walk::Rotations),
+            _ => Some(Walk::Curvatures),
+        },
         gain_delay: e.gain_delay as usize,
         gain_every: e.gain_every as usize,
         covariance_steps: match e.covariance_substeps {

@@ -819,7 +819,7 @@ mod tests {
 #[cfg(test)]
 mod marker_tests {
     use super::*;
-    use crate::covariance::Covariance;
+    use crate::covariance::{Covariance, Walk};
     use crate::linearization::linearize;
     use rodloop_shared::config::Config;
     use rodloop_shared::cosserat::{AppliedLoads, Grid, RodModel, RodState, V3};
@@ -854,7 +854,8 @@ mod marker_tests {
         let mut lin = Linearization::new(n);
         linearize(&model, &x, &AppliedLoads::zeros(n), &mut lin);
         let m = n - 1;
-        let p0 = Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3]).p;
+        let p0 =
+            Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3], Walk::Rotations).p;
         for control in [21usize, 15, 8] {
             for ticks in [1.0, 10.0] {
                 let tau = ticks * config.sim.dt;
@@ -913,7 +914,8 @@ mod marker_tests {
         let few = vec![0.11, 0.23, 0.37, length];
         for (markers, compressed) in [(between, true), (few, false)] {
             let obs = Observation::markers(&grid, &markers);
-            let mut dense = Covariance::shape_prior(m, grid.ds, [0.02, 0.05, 0.1, 0.3]);
+            let mut dense =
+                Covariance::shape_prior(m, grid.ds, [0.02, 0.05, 0.1, 0.3], Walk::Rotations);
             // correlations between all kinds, so that W and S have every entry: P ← F P Fᵀ with
             // a fixed, well-conditioned mixing F
             let n = 12 * m;
@@ -966,7 +968,7 @@ mod marker_tests {
 #[cfg(test)]
 mod timing_probe {
     use super::*;
-    use crate::covariance::Covariance;
+    use crate::covariance::{Covariance, Walk};
     use crate::linearization::linearize;
     use rodloop_shared::config::Config;
     use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
@@ -980,7 +982,8 @@ mod timing_probe {
         let x = RodState::straight(&model.grid, &V3::zeros(), &nalgebra::Matrix3::identity());
         let mut lin = Linearization::new(n);
         let m = n - 1;
-        let p0 = Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3]).p;
+        let p0 =
+            Covariance::shape_prior(m, model.grid.ds, [0.02, 0.05, 0.1, 0.3], Walk::Rotations).p;
         let mut s = Subspace::new(m, 15, &p0, None);
         let reps = 200;
         let t = std::time::Instant::now();

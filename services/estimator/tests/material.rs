@@ -9,6 +9,7 @@
 mod common;
 
 use common::{filter, moving_arm, swing};
+use rodloop_estimator::covariance::Walk;
 use rodloop_estimator::ekf::{difference, CovarianceSteps, Ekf, Sensor};
 use rodloop_estimator::material::{Tuning, PARAMETERS};
 use rodloop_estimator::observation::Observation;
@@ -37,7 +38,7 @@ fn filters(config: &Config, scales: &[[f64; 2]], frame_every: u64) -> Vec<Ekf> {
             // sensor, so that the gain corrects (without frames it never acts)
             let mut settings = filter(0, 1000, CovarianceSteps::FewestStable);
             settings.estimate_material = true;
-            settings.shape_prior = true;
+            settings.shape_prior = Some(Walk::Curvatures);
             settings.initial_std = [1e-5, 0.002, 0.002, 0.02];
             settings.measurement_variance = VARIANCE;
             let mut ekf =

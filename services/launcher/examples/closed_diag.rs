@@ -43,7 +43,7 @@ fn main() {
         measurement_variance: 0.02,
         process_noise: (env_or("QV", 0.0), env_or("QW", 0.0)),
         initial_std: [env_or("P0", 1e-6), env_or("P0", 1e-6), s0, s0],
-        shape_prior: false,
+        shape_prior: None,
         gain_delay: 0,
         gain_every: 1,
         covariance_steps: rodloop_estimator::ekf::CovarianceSteps::Plant,

@@ -40,7 +40,7 @@ pub fn filter(gain_delay: usize, gain_every: usize, steps: CovarianceSteps) -> F
         measurement_variance: 0.02,
         process_noise: (0.0, 0.0),
         initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        shape_prior: false,
+        shape_prior: None,
         gain_delay,
         gain_every,
         covariance_steps: steps,
