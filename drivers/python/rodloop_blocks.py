@@ -24,7 +24,7 @@ import blake3
 
 # blocks.rs: CAPACITY (config::MAX_NODES) and VERSION
 CAPACITY = 161
-VERSION = 2
+VERSION = 3
 
 if sys.byteorder != "little":  # the blocks travel in the host's order, the record is LE
     raise ImportError("rodloop's blocks are little-endian; this host is big-endian")
@@ -54,7 +54,7 @@ class Header(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Header::v2"
+        return "rodloop::Header::v3"
 
 
 class Measurement(ctypes.Structure):
@@ -65,7 +65,7 @@ class Measurement(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Measurement::v2"
+        return "rodloop::Measurement::v3"
 
 
 class Truth(ctypes.Structure):
@@ -82,12 +82,14 @@ class Truth(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Truth::v2"
+        return "rodloop::Truth::v3"
 
 
 class Estimate(ctypes.Structure):
     """The estimate after tick k's update on the estimator's grid, with its edge strains q̂
-    and û (entry j belongs to the edge from node j to j + 1)."""
+    and û (entry j belongs to the edge from node j to j + 1) and the material of the model
+    behind it at each node: factors of ``estimator.rod``'s bending stiffness and density (1
+    where the filter does not estimate them)."""
 
     _fields_ = [
         ("header", Header),
@@ -97,11 +99,12 @@ class Estimate(ctypes.Structure):
         ("w", _columns(3)),
         ("q", _columns(3)),
         ("u", _columns(3)),
+        ("material", _columns(2)),
     ]
 
     @staticmethod
     def type_name():
-        return "rodloop::Estimate::v2"
+        return "rodloop::Estimate::v3"
 
 
 class Command(ctypes.Structure):
@@ -120,7 +123,7 @@ class Command(ctypes.Structure):
 
     @staticmethod
     def type_name():
-        return "rodloop::Command::v2"
+        return "rodloop::Command::v3"
 
 
 BLOCKS = (Header, Measurement, Truth, Estimate, Command)

@@ -87,7 +87,8 @@ pub fn layouts() -> Vec<BlockLayout> {
             v,
             w,
             q,
-            u
+            u,
+            material
         }),
         layout!(Command {
             header,

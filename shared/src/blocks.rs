@@ -17,15 +17,16 @@ pub const CAPACITY: usize = MAX_NODES;
 
 /// Bumped whenever a block's fields change meaning or order (also part of each type name).
 /// 2: the header names its grid (`ds`) and the tick its content was captured at; Measurement
-/// carries markers (their arclengths) instead of every node.
-pub const VERSION: u32 = 2;
+/// carries markers (their arclengths) instead of every node. 3: Estimate carries the material
+/// of the model it was made with (`material`), so that the controller's feedforward uses it.
+pub const VERSION: u32 = 3;
 
 pub type Column = [f64; CAPACITY];
 
 /// What every block starts with.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("rodloop::Header::v2")]
+#[type_name("rodloop::Header::v3")]
 pub struct Header {
     /// The tick this block is published in (k; its time is k·dt).
     pub tick: u64,
@@ -51,7 +52,7 @@ pub struct Header {
 /// arrives.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Measurement::v2")]
+#[type_name("rodloop::Measurement::v3")]
 pub struct Measurement {
     pub header: Header,
     pub s: [Column; 1],
@@ -62,7 +63,7 @@ pub struct Measurement {
 /// does not publish it).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Truth::v2")]
+#[type_name("rodloop::Truth::v3")]
 pub struct Truth {
     pub header: Header,
     pub p: [Column; 3],
@@ -75,7 +76,7 @@ pub struct Truth {
 /// q̂ = R̂ᵀp̂_s and û = (R̂ᵀR̂_s)^∨ (entry j belongs to the edge from node j to j + 1).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Estimate::v2")]
+#[type_name("rodloop::Estimate::v3")]
 pub struct Estimate {
     pub header: Header,
     pub p: [Column; 3],
@@ -84,6 +85,11 @@ pub struct Estimate {
     pub w: [Column; 3],
     pub q: [Column; 3],
     pub u: [Column; 3],
+    /// The material of the model behind the estimate at each node, as factors of
+    /// `estimator.rod`'s: its bending stiffness (E·J about the two bending axes) and its
+    /// density. 1 where the filter does not estimate them (`estimator.material = "known"`); the
+    /// filter's factors are uniform along the arm today.
+    pub material: [Column; 2],
 }
 
 /// The distributed control force f (N/m) and moment l (N·m/m) at the nodes of the estimator's
@@ -92,7 +98,7 @@ pub struct Estimate {
 /// driver on another grid maps them onto its nodes ([`crate::grids::LoadMap`]).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]
-#[type_name("rodloop::Command::v2")]
+#[type_name("rodloop::Command::v3")]
 pub struct Command {
     pub header: Header,
     pub f: [Column; 3],
@@ -451,7 +457,7 @@ macro_rules! block {
 }
 block!(Measurement, 4, positions: |b| Some(&b.y), s, y);
 block!(Truth, 18, positions: |b| Some(&b.p), p, r, v, w);
-block!(Estimate, 24, positions: |b| Some(&b.p), p, r, v, w, q, u);
+block!(Estimate, 26, positions: |b| Some(&b.p), p, r, v, w, q, u, material);
 block!(Command, 12, positions: |_| None, f, l, f_rate, l_rate);
 
 /// A zeroed block on the heap (the blocks are tens of kB: not for the stack).
@@ -529,8 +535,9 @@ impl Truth {
 }
 
 impl Estimate {
-    /// `q`, `u`: the estimate's edge strains, one per edge.
-    pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3]) {
+    /// `q`, `u`: the estimate's edge strains, one per edge; `material`: the model's bending
+    /// stiffness and density factors ([`Estimate::material`]), the same at every node.
+    pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3], material: [f64; 2]) {
         let same = same_grid(&self.header, &header, x.nodes());
         self.header = header;
         put(&mut self.p, &x.p, same);
@@ -543,6 +550,19 @@ impl Estimate {
                 self.u[k][j] = u.get(j).map_or(0.0, |v| v[k]);
             }
         }
+        let n = x.nodes();
+        for (column, factor) in self.material.iter_mut().zip(material) {
+            column[..n].fill(factor);
+            if !same {
+                column[n..].fill(0.0);
+            }
+        }
+    }
+
+    /// The bending stiffness and density factors of the model behind the estimate (at the
+    /// base node; the filter's are uniform).
+    pub fn material(&self) -> [f64; 2] {
+        [self.material[0][0], self.material[1][0]]
     }
 
     pub fn state(&self, x: &mut RodState) {
@@ -665,7 +685,7 @@ mod tests {
         let e = b.check(&h, "Command", 3).expect_err("41 ≠ 21 nodes");
         assert!(
             e.contains("21 nodes 0.025 m apart")
-                && e.contains("this run's is block version 2, 41 nodes"),
+                && e.contains("this run's is block version 3, 41 nodes"),
             "{e}"
         );
         let e = a.check(&h, "Command", 4).expect_err("tick 3 ≠ 4");

@@ -77,6 +77,21 @@ pub struct Section {
     pub k_a: V3,
 }
 
+impl Section {
+    /// This section with its bending stiffness (the E·J of K_a's first two entries) and its
+    /// density (ρσ and ρJ) multiplied by `bending` and `density`: the two factors of the
+    /// material an estimator can learn from the slow shape (`estimator.material`); axial,
+    /// shear and torsional stiffness stay.
+    pub fn scaled(&self, bending: f64, density: f64) -> Section {
+        Section {
+            k_a: V3::new(self.k_a.x * bending, self.k_a.y * bending, self.k_a.z),
+            rho_area: self.rho_area * density,
+            rho_inertia: self.rho_inertia * density,
+            ..self.clone()
+        }
+    }
+}
+
 /// Everything the discrete rod equations need besides the state.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RodModel {

@@ -203,11 +203,7 @@ impl Simulator {
 
     /// The section at these scales of the nominal one, and the nodes' inverse masses with it.
     fn rescale(&mut self, bending: f64, density: f64) {
-        let (nominal, section) = (&self.nominal, &mut self.model.section);
-        section.k_a.x = nominal.k_a.x * bending;
-        section.k_a.y = nominal.k_a.y * bending;
-        section.rho_area = nominal.rho_area * density;
-        section.rho_inertia = nominal.rho_inertia * density;
+        self.model.section = self.nominal.scaled(bending, density);
         self.invert_masses();
     }
 

@@ -49,6 +49,45 @@ fn same_loop(a: &serde_json::Value, b: &serde_json::Value) {
     }
 }
 
+/// The material the filter learns (`estimator.material = "estimated"`, its model's E +10 % and
+/// ρ −5 % off the arm's, a tracker's σ = 1 mm) travels in the Estimate block to the controller,
+/// whose feedforward takes it: in three processes as in one, to the bit. Within 0.2 s it has
+/// moved from the configured 1, 1 towards the arm's 0.909, 1.053 (measured 0.970, 1.028).
+#[test]
+fn the_material_the_filter_learns_reaches_the_controller_alike_in_both_modes() {
+    let dir = scratch("material");
+    let sets = [
+        "sim.duration=0.2",
+        "estimator.rod.youngs_modulus=3.3e7",
+        "estimator.rod.density=1900",
+        "sensor.noise_cov=1e-6",
+        "estimator.material=estimated",
+        "estimator.process_noise_v=1e-2",
+        "estimator.process_noise_w=1e-1",
+    ];
+    let go = |mode: &str| {
+        let mut args = vec!["--mode", mode];
+        for s in &sets {
+            args.extend(["--set", s]);
+        }
+        run(&dir.join(mode), &args)
+    };
+    let (m, s) = (go("multi"), go("single"));
+    for topic in ["estimate", "command"] {
+        assert_eq!(m["digests"][topic], s["digests"][topic], "{topic}");
+    }
+    assert_eq!(m["final_estimate_material"], s["final_estimate_material"]);
+    let found = &m["final_estimate_material"];
+    let (bending, density) = (
+        found["bending_stiffness"].as_f64().expect("bending"),
+        found["density"].as_f64().expect("density"),
+    );
+    // on its way from 1 to the truth, not yet there, and not past it
+    assert!(bending < 0.99 && bending > 0.909, "{found}");
+    assert!(density > 1.01 && density < 1.053, "{found}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn multi_equals_single_equals_multi_again() {
     let dir = scratch("det");

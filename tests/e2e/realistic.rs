@@ -128,9 +128,13 @@ fn row_5s_sensor_cannot_know_the_material_to_what_its_target_needs_row_2s_can() 
 /// Row 5 with a motion-capture tracker's noise (σ = 1 mm) instead of the paper's 0.14 m — the
 /// envelope's row 15, which also estimates the material (`estimator.material = "estimated"`) with
 /// row 2's process noise. There the frames carry enough (the bound above: 0.04 mm), and the
-/// filter finds the arm's bending stiffness and density to 0.3 % (seeds 1–4: 0.908–0.911 and
-/// 1.050–1.053 of the estimator's, the truth 0.909 and 1.053), keeps its estimate below that
-/// sensor's raw error (1.33–1.50 mm against 1.73 mm) and ends at 1.9–2.3 % (p), 2.5–3.9 % (R).
+/// filter finds the arm's bending stiffness and density to 0.6 % (seeds 1–5: 0.909–0.914 and
+/// 1.051–1.053 of the estimator's, the truth 0.909 and 1.053) and keeps its estimate below that
+/// sensor's raw error (1.30–1.55 mm against 1.73 mm). The Estimate block carries the material to
+/// the controller, whose feedforward then cancels the arm's loads, not the configured model's:
+/// the arm ends at 0.24–0.68 % (p) and 1.1–4.3 % (R), where it ended at 1.9–2.3 % and
+/// 2.5–5.25 % while the controller kept the configured material (before session 12). So the final p is
+/// held below 1 %, which that controller missed on every seed.
 #[test]
 fn row_5_with_a_tracker_learns_the_material_and_meets_the_target() {
     let o = run_one(15, 1, 10.0, &[]).expect("the scenario's configuration is valid");
@@ -140,6 +144,10 @@ fn row_5_with_a_tracker_learns_the_material_and_meets_the_target() {
     let est = &o.max_estimation_after_1s;
     assert!(est.p < raw, "ε_p {} against the raw sensor's {raw}", est.p);
     assert!(o.ratio_p < 0.05 && o.ratio_r < 0.05, "{o:?}");
+    assert!(
+        o.ratio_p < 0.01,
+        "the controller's feedforward uses the material found: {o:?}"
+    );
     // the truth: E 3.0e7 and ρ 2000 against the estimator's 3.3e7 and 1900
     let truth = [3.0 / 3.3, 2000.0 / 1900.0];
     let found = o.material.expect("the material is estimated");

@@ -97,6 +97,7 @@ impl ControllerRole {
         match verdict {
             Verdict::Good => {
                 estimate.state(&mut self.x);
+                self.ctl.set_material(estimate.material());
                 self.finish(tick, out);
             }
             Verdict::Rejected(_) => self.hold(tick, out),
@@ -165,7 +166,7 @@ mod tests {
         let layout = Layout::model(config);
         let mut e = boxed::<Estimate>();
         let (q, u) = (vec![q; config.rod.nodes - 1], vec![u; config.rod.nodes - 1]);
-        e.fill(layout.header(tick, config.sim.dt), &x, &q, &u);
+        e.fill(layout.header(tick, config.sim.dt), &x, &q, &u, [1.0, 1.0]);
         e
     }
 

@@ -20,7 +20,9 @@
 use crate::trajectory::ArcTrajectory;
 use nalgebra::{Matrix3, Vector3};
 use rodloop_shared::config::{Config, ConfigError};
-use rodloop_shared::cosserat::{internal_loads, AppliedLoads, Loads, RodModel, RodState, V3};
+use rodloop_shared::cosserat::{
+    internal_loads, AppliedLoads, Loads, RodModel, RodState, Section, V3,
+};
 use rodloop_shared::so3::{self, hat, vee};
 
 /// Feedback gains per node (index = node), paper's k_p, k_v, k_R, k_ω.
@@ -103,6 +105,12 @@ impl Law {
 pub struct Controller {
     law: Law,
     model: RodModel,
+    /// The configured section, and the factors of its bending stiffness and density that
+    /// `model` has now ([`Controller::set_material`]).
+    nominal: Section,
+    material: [f64; 2],
+    /// g, m/s².
+    gravity: V3,
     trajectory: ArcTrajectory,
     gains: Gains,
     /// ρσ g, the gravity force density f_e.
@@ -142,7 +150,8 @@ impl Controller {
         config.validate()?;
         let model = RodModel::new(&config.rod);
         let n = model.grid.nodes;
-        let f_e = V3::from(config.sim.gravity) * model.section.rho_area;
+        let gravity = V3::from(config.sim.gravity);
+        let f_e = gravity * model.section.rho_area;
         let straight = RodState::straight(&model.grid, &V3::zeros(), &Matrix3::identity());
         let arclengths: Vec<f64> = (0..n).map(|i| model.grid.s(i)).collect();
         let at_rest = trajectory.at(0.0, 0.0);
@@ -160,11 +169,38 @@ impl Controller {
             f_star: vec![V3::zeros(); n],
             l_star: vec![V3::zeros(); n],
             dt: config.sim.dt,
+            nominal: model.section.clone(),
+            material: [1.0, 1.0],
+            gravity,
             model,
             trajectory,
             gains,
             f_e,
         })
+    }
+
+    /// Takes the material of the model behind the estimate: factors of the configured rod's
+    /// bending stiffness and density (the Estimate block's `material`; 1, 1 at start). The
+    /// feedforward of eq. (11) — the internal loads it cancels, ρσ f*, f_e = ρσ g and the
+    /// inertial terms ρJ — is then that model's: an estimator that learns the arm's material
+    /// (`estimator.material = "estimated"`) has the controller cancel the arm's loads, not the
+    /// configured model's. A change drops the prepared work, so that the next step makes it
+    /// again with the new material (the same bits as an unprepared step); factors that are not
+    /// finite and positive are not taken (the last good material stays).
+    pub fn set_material(&mut self, factors: [f64; 2]) {
+        if factors == self.material || !factors.iter().all(|f| f.is_finite() && *f > 0.0) {
+            return;
+        }
+        self.material = factors;
+        self.model.section = self.nominal.scaled(factors[0], factors[1]);
+        self.f_e = self.gravity * self.model.section.rho_area;
+        self.prepared = None;
+        self.third_at = None;
+    }
+
+    /// The factors of the configured bending stiffness and density the feedforward uses.
+    pub fn material(&self) -> [f64; 2] {
+        self.material
     }
 
     pub fn trajectory(&self) -> &ArcTrajectory {

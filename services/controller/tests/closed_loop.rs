@@ -346,6 +346,80 @@ fn the_feedforward_turns_every_node_into_a_double_integrator() {
     }
 }
 
+/// The same tick on an arm whose material is not the configured one: bending stiffness × 0.9
+/// and density × 1.05 (`Simulator::scale_material`, the plant's own, as a filter that learned the
+/// arm would report it). Told the material (`Controller::set_material`, what the Estimate block
+/// carries), the feedforward cancels that arm's loads and every node is again a double
+/// integrator, v̇ = f*, ω̇ = l*, to the same 1e-4; not told, it cancels the configured arm's and
+/// misses by far more (the residual is the loads' difference over ρσ, ρJ).
+#[test]
+fn told_the_arm_s_material_the_feedforward_cancels_that_arm_s_loads() {
+    let mut config = config("paper");
+    config.sim.dt = 1e-8;
+    let (bending, density) = (0.9, 1.05);
+    let mut st = Simulator::new(&config)
+        .expect("valid config")
+        .state()
+        .clone();
+    let grid = Grid::new(config.rod.length, config.rod.nodes);
+    for i in 1..21 {
+        let s = grid.s(i);
+        st.set_position(i, &Vector3::new(0.02 * s, 0.1 * s * s, 0.99 * s));
+        st.set_rotation(
+            i,
+            &rodloop_shared::so3::exp(&Vector3::new(-0.4 * s, 0.1 * s, 0.3 * s)),
+        );
+        st.set_velocity(i, &Vector3::new(0.1 * s, -0.2, 0.05 * s));
+        st.set_angular_velocity(i, &Vector3::new(1.0 * s, -0.5, 2.0 * s));
+    }
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let tr = swing();
+    // the largest miss of v̇ against f* and of ω̇ against l* over the free nodes, relative
+    let miss = |told: bool| {
+        let mut sim = Simulator::new(&config).expect("valid config");
+        sim.scale_material(bending, density);
+        sim.set_state(st.clone());
+        let mut ctl = Controller::new(&config, tr, gains.clone()).expect("valid config");
+        if told {
+            ctl.set_material([bending, density]);
+            assert_eq!(ctl.material(), [bending, density]);
+        }
+        let mut u = AppliedLoads::zeros(21);
+        ctl.step(&st, 0.3, &mut u);
+        sim.set_applied(&u);
+        sim.step();
+        let after = sim.state();
+        let (mut worst_v, mut worst_w) = (0.0f64, 0.0f64);
+        for i in 1..21 {
+            let d = tr.at(grid.s(i), 0.3);
+            let r = st.rotation(i);
+            let w = st.angular_velocity(i);
+            let e = node_errors(&st.position(i), &r, &st.velocity(i), &w, &d);
+            let f_star = d.v_t - e.e_p - e.e_v * 2.0;
+            let rt_rd = r.tr_mul(&d.r);
+            let l_star = rt_rd * d.w_t - e.e_r - e.e_w * 2.0 - w.cross(&(rt_rd * d.w));
+            let vdot = (after.velocity(i) - st.velocity(i)) / config.sim.dt;
+            let wdot = (after.angular_velocity(i) - w) / config.sim.dt;
+            worst_v = worst_v.max((vdot - f_star).norm() / (1.0 + f_star.norm()));
+            worst_w = worst_w.max((wdot - l_star).norm() / (1.0 + l_star.norm()));
+        }
+        (worst_v, worst_w)
+    };
+    let (told_v, told_w) = miss(true);
+    assert!(told_v < 1e-4 && told_w < 1e-4, "told: {told_v} {told_w}");
+    let (not_v, not_w) = miss(false);
+    eprintln!(
+        "v̇, ω̇ against f*, l*: told {told_v:.2e}, {told_w:.2e}; not told {not_v:.2e}, {not_w:.2e}"
+    );
+    assert!(not_v.max(not_w) > 1e-2, "not told: {not_v} {not_w}");
+    // factors no arm has are not taken
+    let mut ctl = Controller::new(&config, tr, gains).expect("valid config");
+    ctl.set_material([bending, density]);
+    ctl.set_material([f64::NAN, 1.0]);
+    ctl.set_material([0.0, 1.0]);
+    assert_eq!(ctl.material(), [bending, density]);
+}
+
 /// Sup-norms over the free nodes of e_p and e_R at tick k.
 fn sup_errors(rec: &Recorded, k: usize) -> (f64, f64) {
     rec.errors[k][1..]

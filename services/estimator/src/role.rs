@@ -162,7 +162,15 @@ impl EstimatorRole {
         }
         self.ekf.strains(&mut self.q, &mut self.curvature);
         let header = self.layout.header(tick, self.dt);
-        out.fill(header, self.ekf.estimate(), &self.q, &self.curvature);
+        // the material the model ran with this tick: the controller's feedforward takes it
+        let material = self.ekf.material().unwrap_or([1.0, 1.0]);
+        out.fill(
+            header,
+            self.ekf.estimate(),
+            &self.q,
+            &self.curvature,
+            material,
+        );
         Ok(verdict)
     }
 

@@ -38,8 +38,8 @@ pub struct Digests {
 /// The bytes a topic's encodings are gathered to before they are hashed (each hand-over wakes
 /// the hashing thread: as few as the memory allows, see `closed_loop::BATCH`).
 const DIGEST_BATCH: usize = 512 * 1024;
-/// A batch's capacity: the batch and the largest block (161 nodes × 24 columns ≈ 31 kB).
-const BATCH_CAPACITY: usize = DIGEST_BATCH + 32 * 1024;
+/// A batch's capacity: the batch and the largest block (161 nodes × 26 columns ≈ 33 kB).
+const BATCH_CAPACITY: usize = DIGEST_BATCH + 40 * 1024;
 /// Buffers in flight besides the four being gathered: how far the hashing may lag.
 const SPARE_BATCHES: usize = 4;
 
@@ -213,7 +213,7 @@ pub struct RunRecord {
 const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.
-pub const BLOCK_ENCODING: &str = "rodloop-block-v2";
+pub const BLOCK_ENCODING: &str = "rodloop-block-v3";
 
 impl RunRecord {
     pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
@@ -237,10 +237,10 @@ impl RunRecord {
             .map_err(|e| fail(&e))?;
         let mut channels = [0u16; 4];
         let names = [
-            "rodloop::Measurement::v2",
-            "rodloop::Truth::v2",
-            "rodloop::Estimate::v2",
-            "rodloop::Command::v2",
+            "rodloop::Measurement::v3",
+            "rodloop::Truth::v3",
+            "rodloop::Estimate::v3",
+            "rodloop::Command::v3",
         ];
         use rodloop_shared::blocks::Layout;
         let layouts = [
@@ -255,7 +255,7 @@ impl RunRecord {
                 "header (tick u64, capture u64, time f64, nodes u32, version u32, layout u64, \
                  ds f64), then {} columns of {n} f64, little-endian, in the field order of {} \
                  (shared/src/blocks.rs)",
-                [4, 18, 24, 12][k],
+                [4, 18, 26, 12][k],
                 names[k]
             );
             let schema = writer

@@ -68,6 +68,8 @@ pub struct Recorder {
     /// or, from a driver without it (`services.truth = false`), the estimate.
     truth: RodState,
     estimate: RodState,
+    /// The last estimate's material factors ([`Estimate::material`]), if the run has one.
+    material: Option<[f64; 2]>,
     /// The reference on the estimator's grid, where tracking and estimation are measured: the
     /// truth interpolated there (or the estimate itself).
     reference: RodState,
@@ -212,6 +214,7 @@ impl Recorder {
             tracker,
             truth: state,
             estimate: on_model.clone(),
+            material: None,
             reference: on_model,
             to_model,
             model,
@@ -318,6 +321,7 @@ impl Recorder {
             .map_or(SupErrors::default(), |ctl| ctl.errors(&self.reference, t));
         if let Some(e) = estimate {
             e.state(&mut self.estimate);
+            self.material = Some(e.material());
         }
         // without Truth there is nothing to measure the estimate against: NaN in errors.csv
         let estimation = match (estimate, truth) {
@@ -536,6 +540,16 @@ impl Recorder {
                 false => "estimate: the driver has no Truth (services.truth = false), so tracking, tip and energies are the estimate's",
             },
             "max_estimation_error_after_s": SETTLED_AFTER_S,
+            // the material of the filter's model at the end: what it learned with
+            // estimator.material = "estimated", [1, 1] otherwise
+            "final_estimate_material": match self.material {
+                Some([bending, density]) => json!({
+                    "bending_stiffness": bending,
+                    "density": density,
+                    "of": "estimator.rod's: factors of its bending stiffness E·J and its density",
+                }),
+                None => serde_json::Value::Null,
+            },
             "integrator": integrator_json(self.model.bound()),
             "energy_initial": energy_json(&energy0),
             "energy_final": energy_json(&self.model.energy()),
