@@ -297,17 +297,19 @@ fn a_setpoint_is_reached_and_held_by_either_law() {
     }
 }
 
-#[test]
-fn the_feedforward_turns_every_node_into_a_double_integrator() {
-    // At a bent, twisted, moving state, one very short tick of the plant under the command must
-    // give v̇ = f* and ω̇ = l* at every node (paper eqs. (12)–(15)).
+/// One 1e-8 s tick of the paper's law at a bent, twisted, moving state, on a plant whose bending
+/// stiffness and density are `arm` times the configured ones, the controller told `told` (None:
+/// nothing): the largest miss over the free nodes of v̇ against f* and of ω̇ against l*, each
+/// relative to 1 + |f*|, 1 + |l*|.
+fn double_integrator_miss(arm: [f64; 2], told: Option<[f64; 2]>) -> (f64, f64) {
     let mut config = config("paper");
     config.sim.dt = 1e-8;
     let mut sim = Simulator::new(&config).expect("valid config");
-    let model = sim.model().clone();
+    sim.scale_material(arm[0], arm[1]);
+    let grid = sim.model().grid.clone();
     let mut st = sim.state().clone();
     for i in 1..21 {
-        let s = model.grid.s(i);
+        let s = grid.s(i);
         st.set_position(i, &Vector3::new(0.02 * s, 0.1 * s * s, 0.99 * s));
         st.set_rotation(
             i,
@@ -320,13 +322,18 @@ fn the_feedforward_turns_every_node_into_a_double_integrator() {
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
     let tr = swing();
     let mut ctl = Controller::new(&config, tr, gains).expect("valid config");
+    if let Some(m) = told {
+        ctl.set_material(m);
+        assert_eq!(ctl.material(), m);
+    }
     let mut u = AppliedLoads::zeros(21);
     ctl.step(&st, 0.3, &mut u);
     sim.set_applied(&u);
     sim.step();
     let after = sim.state();
+    let (mut worst_v, mut worst_w) = (0.0f64, 0.0f64);
     for i in 1..21 {
-        let d = tr.at(model.grid.s(i), 0.3);
+        let d = tr.at(grid.s(i), 0.3);
         let r = st.rotation(i);
         let w = st.angular_velocity(i);
         let e = node_errors(&st.position(i), &r, &st.velocity(i), &w, &d);
@@ -335,15 +342,18 @@ fn the_feedforward_turns_every_node_into_a_double_integrator() {
         let l_star = rt_rd * d.w_t - e.e_r - e.e_w * 2.0 - w.cross(&(rt_rd * d.w));
         let vdot = (after.velocity(i) - st.velocity(i)) / config.sim.dt;
         let wdot = (after.angular_velocity(i) - w) / config.sim.dt;
-        assert!(
-            (vdot - f_star).norm() < 1e-4 * (1.0 + f_star.norm()),
-            "node {i}: v̇ {vdot:?} vs f* {f_star:?}"
-        );
-        assert!(
-            (wdot - l_star).norm() < 1e-4 * (1.0 + l_star.norm()),
-            "node {i}: ω̇ {wdot:?} vs l* {l_star:?}"
-        );
+        worst_v = worst_v.max((vdot - f_star).norm() / (1.0 + f_star.norm()));
+        worst_w = worst_w.max((wdot - l_star).norm() / (1.0 + l_star.norm()));
     }
+    (worst_v, worst_w)
+}
+
+#[test]
+fn the_feedforward_turns_every_node_into_a_double_integrator() {
+    // At a bent, twisted, moving state, one very short tick of the plant under the command must
+    // give v̇ = f* and ω̇ = l* at every node (paper eqs. (12)–(15)).
+    let (v, w) = double_integrator_miss([1.0, 1.0], None);
+    assert!(v < 1e-4 && w < 1e-4, "v̇ against f* {v}, ω̇ against l* {w}");
 }
 
 /// The same tick on an arm whose material is not the configured one: bending stiffness × 0.9
@@ -354,70 +364,22 @@ fn the_feedforward_turns_every_node_into_a_double_integrator() {
 /// misses by far more (the residual is the loads' difference over ρσ, ρJ).
 #[test]
 fn told_the_arm_s_material_the_feedforward_cancels_that_arm_s_loads() {
-    let mut config = config("paper");
-    config.sim.dt = 1e-8;
-    let (bending, density) = (0.9, 1.05);
-    let mut st = Simulator::new(&config)
-        .expect("valid config")
-        .state()
-        .clone();
-    let grid = Grid::new(config.rod.length, config.rod.nodes);
-    for i in 1..21 {
-        let s = grid.s(i);
-        st.set_position(i, &Vector3::new(0.02 * s, 0.1 * s * s, 0.99 * s));
-        st.set_rotation(
-            i,
-            &rodloop_shared::so3::exp(&Vector3::new(-0.4 * s, 0.1 * s, 0.3 * s)),
-        );
-        st.set_velocity(i, &Vector3::new(0.1 * s, -0.2, 0.05 * s));
-        st.set_angular_velocity(i, &Vector3::new(1.0 * s, -0.5, 2.0 * s));
-    }
-    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
-    let tr = swing();
-    // the largest miss of v̇ against f* and of ω̇ against l* over the free nodes, relative
-    let miss = |told: bool| {
-        let mut sim = Simulator::new(&config).expect("valid config");
-        sim.scale_material(bending, density);
-        sim.set_state(st.clone());
-        let mut ctl = Controller::new(&config, tr, gains.clone()).expect("valid config");
-        if told {
-            ctl.set_material([bending, density]);
-            assert_eq!(ctl.material(), [bending, density]);
-        }
-        let mut u = AppliedLoads::zeros(21);
-        ctl.step(&st, 0.3, &mut u);
-        sim.set_applied(&u);
-        sim.step();
-        let after = sim.state();
-        let (mut worst_v, mut worst_w) = (0.0f64, 0.0f64);
-        for i in 1..21 {
-            let d = tr.at(grid.s(i), 0.3);
-            let r = st.rotation(i);
-            let w = st.angular_velocity(i);
-            let e = node_errors(&st.position(i), &r, &st.velocity(i), &w, &d);
-            let f_star = d.v_t - e.e_p - e.e_v * 2.0;
-            let rt_rd = r.tr_mul(&d.r);
-            let l_star = rt_rd * d.w_t - e.e_r - e.e_w * 2.0 - w.cross(&(rt_rd * d.w));
-            let vdot = (after.velocity(i) - st.velocity(i)) / config.sim.dt;
-            let wdot = (after.angular_velocity(i) - w) / config.sim.dt;
-            worst_v = worst_v.max((vdot - f_star).norm() / (1.0 + f_star.norm()));
-            worst_w = worst_w.max((wdot - l_star).norm() / (1.0 + l_star.norm()));
-        }
-        (worst_v, worst_w)
-    };
-    let (told_v, told_w) = miss(true);
-    assert!(told_v < 1e-4 && told_w < 1e-4, "told: {told_v} {told_w}");
-    let (not_v, not_w) = miss(false);
+    let arm = [0.9, 1.05];
+    let (told_v, told_w) = double_integrator_miss(arm, Some(arm));
+    let (not_v, not_w) = double_integrator_miss(arm, None);
     eprintln!(
         "v̇, ω̇ against f*, l*: told {told_v:.2e}, {told_w:.2e}; not told {not_v:.2e}, {not_w:.2e}"
     );
+    assert!(told_v < 1e-4 && told_w < 1e-4, "told: {told_v} {told_w}");
     assert!(not_v.max(not_w) > 1e-2, "not told: {not_v} {not_w}");
     // factors no arm has are not taken
-    let mut ctl = Controller::new(&config, tr, gains).expect("valid config");
-    ctl.set_material([bending, density]);
+    let config = config("paper");
+    let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
+    let mut ctl = Controller::new(&config, swing(), gains).expect("valid config");
+    ctl.set_material(arm);
     ctl.set_material([f64::NAN, 1.0]);
     ctl.set_material([0.0, 1.0]);
-    assert_eq!(ctl.material(), [bending, density]);
+    assert_eq!(ctl.material(), arm);
 }
 
 /// Sup-norms over the free nodes of e_p and e_R at tick k.
