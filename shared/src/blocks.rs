@@ -87,7 +87,7 @@ pub struct Estimate {
     pub u: [Column; 3],
     /// The material of the model behind the estimate at each node, as factors of
     /// `estimator.rod`'s: its bending stiffness (E·J about the two bending axes) and its
-    /// density. 1 where the filter does not estimate them (`estimator.material = "known"`); the
+    /// density. 1 where the filter does not estimate them (`estimator.material = "fixed"`); the
     /// filter's factors are uniform along the arm today.
     pub material: [Column; 2],
 }

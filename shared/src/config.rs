@@ -555,7 +555,7 @@ impl Config {
             &["zstd", "none"],
             "\"zstd\" or \"none\"",
         )?;
-        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["smooth", "shape", "nodes"], "\"smooth\" (an uncertain arc of an inextensible arm), \"shape\" (an uncertain chain of one) or \"nodes\" (independent nodes)")?;
+        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["smooth", "shape", "nodes"], "\"smooth\" (an uncertain arc of an inextensible arm), \"shape\" (an uncertain chain of kinks: the node rotations a random walk) or \"nodes\" (independent nodes)")?;
         one_of(
             "control.law",
             &c.law,

@@ -342,7 +342,7 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
     /// unsent) and its error is passed on.
     ///
     /// The sample of the next block is loaned and zeroed right after this one is sent and its
-    /// subscribers woken: a block is 5–31 kB (sized for 161 nodes), and zeroing it was the
+    /// subscribers woken: a block is 5–33 kB (sized for 161 nodes), and zeroing it was the
     /// largest part of a send. A subscriber of a higher priority on the same core (the loop's
     /// next role, `--realtime`) preempts the publisher at the wake-up, so this happens after it
     /// has taken the block, off the critical path.

@@ -4,7 +4,9 @@
 //! an accepted configuration writes out and reads back equal, and a decoded block encodes back
 //! to exactly the bytes it came from. The cases are drawn from a fixed seed: a failure repeats.
 use proptest::prelude::*;
-use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Layout, Measurement, Truth};
+use rodloop_shared::blocks::{
+    boxed, Block, Command, Estimate, Layout, Measurement, Truth, VERSION,
+};
 use rodloop_shared::config::Config;
 
 /// A value as `--set` would get it: numbers of every kind (NaN, infinities, huge, negative),
@@ -104,7 +106,7 @@ fn block_bytes(columns: usize) -> impl Strategy<Value = Vec<u8>> {
         head.extend_from_slice(&tick.to_le_bytes());
         head.extend_from_slice(&(tick as f64 * 2e-4).to_le_bytes());
         head.extend_from_slice(&(n as u32).to_le_bytes());
-        head.extend_from_slice(&2u32.to_le_bytes());
+        head.extend_from_slice(&VERSION.to_le_bytes());
         head.extend_from_slice(&layout.to_le_bytes());
         head.extend_from_slice(&0.025f64.to_le_bytes());
         let body = prop::collection::vec(any::<u8>(), 8 * n * columns..=8 * n * columns);
@@ -146,10 +148,10 @@ proptest! {
 
     #[test]
     fn damaged_blocks_decode_exactly_or_are_refused(
-        m in block_bytes(4),
-        t in block_bytes(18),
-        e in block_bytes(24),
-        c in block_bytes(12),
+        m in block_bytes(Measurement::COLUMNS),
+        t in block_bytes(Truth::COLUMNS),
+        e in block_bytes(Estimate::COLUMNS),
+        c in block_bytes(Command::COLUMNS),
     ) {
         decode_round_trip::<Measurement>(&m)?;
         decode_round_trip::<Truth>(&t)?;

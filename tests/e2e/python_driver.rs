@@ -139,7 +139,7 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
     l["type"] = l_type.replace("f64", "f32").into();
     changed["layout_hash"] = "0123456789abcdef".into();
     // a grid of another spacing, and markers elsewhere, are other contracts
-    changed["contract"] = "block version 2, 21 nodes 0.03 m apart, layout 0123456789abcdef".into();
+    changed["contract"] = "block version 3, 21 nodes 0.03 m apart, layout 0123456789abcdef".into();
     changed["markers"][0] = 0.03.into();
     let (code, text) = check(&py, &changed, &dir, "changed.json");
     assert_eq!(code, 1, "{text}");
@@ -152,7 +152,7 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
             l_type.replace("f64", "f32")
         ),
         "layout hash of 21 nodes: Rust 0123456789abcdef".to_string(),
-        "contract: Rust `block version 2, 21 nodes 0.03 m apart".to_string(),
+        "contract: Rust `block version 3, 21 nodes 0.03 m apart".to_string(),
         "markers of 21 nodes: Rust [0.03, 0.05".to_string(),
     ] {
         assert!(text.contains(&named), "`{named}` not in:\n{text}");

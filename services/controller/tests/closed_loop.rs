@@ -495,7 +495,8 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
 /// The reference law's preparation takes the point t + dt it sampled for the tick before as its
 /// first when the tick's time is t + dt to the bit: the commands are then those of a
 /// controller that samples every point afresh, bit for bit, over ticks where the times meet
-/// and ticks where they do not.
+/// and ticks where they do not — and over ticks where a new material (`set_material`) arrives
+/// between the preparation and the step.
 #[test]
 fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_for_bit() {
     let config = config("reference");
@@ -526,6 +527,16 @@ fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_f
             );
         }
         reusing.prepare(t);
+        // every 50 ticks a new material comes with the estimate, after the preparation (as a
+        // frame's does in the role): what was prepared with the old one must not be used
+        if k % 50 == 25 {
+            let m = [
+                1.0 - 0.01 * f64::from(k / 50 + 1),
+                1.0 + 0.005 * f64::from(k / 50 + 1),
+            ];
+            reusing.set_material(m);
+            fresh.set_material(m);
+        }
         reusing.step(&x, t, &mut a);
         // a preparation for another time first: nothing of the tick before can be taken over
         fresh.prepare(-1.0);

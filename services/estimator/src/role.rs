@@ -22,10 +22,11 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_v,
             e.initial_std_w,
         ],
+        // `Config::validate` accepts these three only
         shape_prior: match e.initial_prior.as_str() {
             "nodes" => None,
             "shape" => Some(Walk::Rotations),
-            _ => Some(Walk::Curvatures),
+            _ /* "smooth" */ => Some(Walk::Curvatures),
         },
         gain_delay: e.gain_delay as usize,
         gain_every: e.gain_every as usize,

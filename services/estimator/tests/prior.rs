@@ -173,7 +173,7 @@ fn draws_of_the_smooth_prior_are_arcs_whose_curvature_is_the_random_walk() {
         "curvature variance / walk {ratio}"
     );
     // inextensible and unsheared as the rotations' walk, and smooth: from edge to edge the
-    // curvature changes by √Var w per axis, √(3/(M + 1)(2M + 1)) ≈ 0.08 of the rotations'
+    // curvature changes by √Var w per axis, √(3/((M + 1)(2M + 1))) ≈ 0.06 of the rotations'
     // walk's change at the same σ_η at the tip (√2 σ_η/√M, its increments independent)
     let (_, stretch_shear, change) = strains(&arms);
     let (_, _, rough_change) = strains(&draws(Walk::Rotations).1);
