@@ -3,6 +3,7 @@
 
 use super::TOPICS;
 use rodloop_plant::scenario::RunError;
+use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
 use rodloop_shared::config::Config;
 use serde_json::json;
 use std::path::Path;
@@ -38,8 +39,9 @@ pub struct Digests {
 /// The bytes a topic's encodings are gathered to before they are hashed (each hand-over wakes
 /// the hashing thread: as few as the memory allows, see `closed_loop::BATCH`).
 const DIGEST_BATCH: usize = 512 * 1024;
-/// A batch's capacity: the batch and the largest block (161 nodes × 26 columns ≈ 33 kB).
-const BATCH_CAPACITY: usize = DIGEST_BATCH + 40 * 1024;
+/// A batch's capacity: the batch and the largest block (Estimate, whose encoding at 161 nodes
+/// is no larger than the block itself).
+const BATCH_CAPACITY: usize = DIGEST_BATCH + size_of::<Estimate>();
 /// Buffers in flight besides the four being gathered: how far the hashing may lag.
 const SPARE_BATCHES: usize = 4;
 
@@ -236,11 +238,14 @@ impl RunRecord {
             .create(std::io::BufWriter::new(file))
             .map_err(|e| fail(&e))?;
         let mut channels = [0u16; 4];
-        let names = [
-            "rodloop::Measurement::v3",
-            "rodloop::Truth::v3",
-            "rodloop::Estimate::v3",
-            "rodloop::Command::v3",
+        // the blocks' iceoryx2 type names (`block_layout` tests them against the same form)
+        let names = ["Measurement", "Truth", "Estimate", "Command"]
+            .map(|b| format!("rodloop::{b}::v{VERSION}"));
+        let columns = [
+            Measurement::COLUMNS,
+            Truth::COLUMNS,
+            Estimate::COLUMNS,
+            Command::COLUMNS,
         ];
         use rodloop_shared::blocks::Layout;
         let layouts = [
@@ -255,11 +260,10 @@ impl RunRecord {
                 "header (tick u64, capture u64, time f64, nodes u32, version u32, layout u64, \
                  ds f64), then {} columns of {n} f64, little-endian, in the field order of {} \
                  (shared/src/blocks.rs)",
-                [4, 18, 26, 12][k],
-                names[k]
+                columns[k], names[k]
             );
             let schema = writer
-                .add_schema(names[k], BLOCK_ENCODING, description.as_bytes())
+                .add_schema(&names[k], BLOCK_ENCODING, description.as_bytes())
                 .map_err(|e| fail(&e))?;
             let mut meta = std::collections::BTreeMap::new();
             meta.insert("nodes".to_string(), n.to_string());
