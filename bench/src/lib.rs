@@ -1,6 +1,7 @@
 //! rodloop's benchmarks: each measures on a pinned core, reports percentiles from HDR histograms
 //! and compares against a baseline measured in the same run.
 pub mod accuracy;
+pub mod controller;
 pub mod riccati;
 pub mod sim;
 

@@ -160,6 +160,9 @@ fn bench_bad_input_is_one_line_and_exit_2() {
         vec!["bench", "bookkeeping", "--rounds", "0"],
         vec!["bench", "bookkeeping", "--nodes", "2"],
         vec!["bench", "bookkeeping", "--seconds", "nan"],
+        vec!["bench", "controller", "--nodes", "2"],
+        vec!["bench", "controller", "--rounds", "0"],
+        vec!["bench", "controller", "--law", "pid"],
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
             .args(&args)
@@ -169,6 +172,32 @@ fn bench_bad_input_is_one_line_and_exit_2() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
+}
+
+/// The controller's step in its four variants: every one timed `rounds × steps` times, none
+/// allocating (the loop's hot path), and the JSON it says it wrote.
+#[test]
+fn bench_controller_times_every_variant_without_allocating() {
+    let dir = scratch("controller");
+    let json = dir.join("controller.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .args(["bench", "controller", "--steps", "300", "--rounds", "2"])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let variants = r["variants"].as_array().expect("variants");
+    assert_eq!(variants.len(), 4, "{r}");
+    for v in variants {
+        assert_eq!(v["steps"].as_u64(), Some(600), "{v}");
+        assert!(v["us_p50"].as_f64().is_some_and(|t| t > 0.0), "{v}");
+        // the test binary counts allocations (as the launcher does)
+        assert_eq!(v["allocations_per_step"].as_f64(), Some(0.0), "{v}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

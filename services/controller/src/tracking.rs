@@ -134,6 +134,10 @@ pub struct Controller {
     third_at: Option<f64>,
     /// Preparations that took their first point from the one before.
     reused: u64,
+    /// The prepared internal loads were made with a bending stiffness the model no longer has
+    /// ([`Controller::set_material`]): the next preparation or step makes them again from the
+    /// prepared desired arm, which does not depend on the material.
+    loads_stale: bool,
     /// Scratch of [`Controller::errors`] (it must not overwrite a prepared `sampled`).
     probe: Vec<crate::trajectory::Desired>,
     f_star: Vec<V3>,
@@ -160,6 +164,7 @@ impl Controller {
             prepared: None,
             third_at: None,
             reused: 0,
+            loads_stale: false,
             probe: vec![at_rest; n],
             arclengths,
             law: Law::from_config(config),
@@ -184,18 +189,25 @@ impl Controller {
     /// feedforward of eq. (11) — the internal loads it cancels, ρσ f*, f_e = ρσ g and the
     /// inertial terms ρJ — is then that model's: an estimator that learns the arm's material
     /// (`estimator.material = "estimated"`) has the controller cancel the arm's loads, not the
-    /// configured model's. A change drops the prepared work, so that the next step makes it
-    /// again with the new material (the same bits as an unprepared step); factors that are not
-    /// finite and positive are not taken (the last good material stays).
+    /// configured model's. The prepared work stays: the desired arm does not depend on the
+    /// material, nor do the internal loads on the density (they are the section's elastic
+    /// response, [`internal_loads`]; ρσ and ρJ are read by the step itself), so a change of the
+    /// bending factor remakes only the prepared loads, and one of the density nothing. The
+    /// command is the same bits as an unprepared step's either way. Factors that are not finite
+    /// and positive are not taken (the last good material stays).
+    ///
+    /// Measured (`rodloop bench controller`, the reference law, 21 nodes, three runs, p50 over
+    /// the prepared step's in the same rounds): a new bending factor 1.19–1.20×, a new density
+    /// factor 0.75–1.01×, against 3.0–3.8× for the unprepared step (3.4–5.5 µs against
+    /// 12.9–19.8 µs), which is what every change cost while a change dropped the prepared work.
     pub fn set_material(&mut self, factors: [f64; 2]) {
         if factors == self.material || !factors.iter().all(|f| f.is_finite() && *f > 0.0) {
             return;
         }
+        self.loads_stale |= self.law == Law::Reference && factors[0] != self.material[0];
         self.material = factors;
         self.model.section = self.nominal.scaled(factors[0], factors[1]);
         self.f_e = self.gravity * self.model.section.rho_area;
-        self.prepared = None;
-        self.third_at = None;
     }
 
     /// The factors of the configured bending stiffness and density the feedforward uses.
@@ -249,11 +261,22 @@ impl Controller {
                 for (i, d) in self.sampled[k].iter().enumerate() {
                     set_desired(desired, i, d);
                 }
-                internal_loads(&self.model, desired, &mut self.loads[k]);
             }
+            // a point taken over keeps its loads unless the bending stiffness changed since
+            let from = if self.loads_stale { 0 } else { first };
+            self.remake_loads(from);
             self.third_at = Some(t + 0.5 * self.dt * 2.0);
         }
         self.prepared = Some(t);
+    }
+
+    /// The reference law's internal loads at the prepared desired arm from point `from` on, with
+    /// the model's section now.
+    fn remake_loads(&mut self, from: usize) {
+        for (desired, loads) in self.desired.iter().zip(&mut self.loads).skip(from) {
+            internal_loads(&self.model, desired, loads);
+        }
+        self.loads_stale = false;
     }
 
     /// Preparations that took their first point from the one before ([`Controller::prepare`]).
@@ -286,6 +309,8 @@ impl Controller {
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
         if self.prepared != Some(t) {
             self.prepare(t);
+        } else if self.loads_stale && self.law == Law::Reference {
+            self.remake_loads(0);
         }
         self.prepared = None;
         let grid = &self.model.grid;

@@ -496,7 +496,9 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
 /// first when the tick's time is t + dt to the bit: the commands are then those of a
 /// controller that samples every point afresh, bit for bit, over ticks where the times meet
 /// and ticks where they do not — and over ticks where a new material (`set_material`) arrives
-/// between the preparation and the step.
+/// between the preparation and the step (both factors, the bending stiffness alone, the density
+/// alone: only the first two remake the prepared loads) or between a step and the next
+/// preparation (the point taken over then carries loads of the former stiffness).
 #[test]
 fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_for_bit() {
     let config = config("reference");
@@ -527,13 +529,17 @@ fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_f
             );
         }
         reusing.prepare(t);
-        // every 50 ticks a new material comes with the estimate, after the preparation (as a
-        // frame's does in the role): what was prepared with the old one must not be used
-        if k % 50 == 25 {
-            let m = [
-                1.0 - 0.01 * f64::from(k / 50 + 1),
-                1.0 + 0.005 * f64::from(k / 50 + 1),
-            ];
+        // a new material comes with the estimate, after the preparation (as a frame's does in
+        // the role): what was prepared with the former stiffness must not be used
+        let step = 0.01 * f64::from(k / 50 + 1);
+        let before = reusing.material();
+        let material = match k % 50 {
+            25 => Some([1.0 - step, 1.0 + 0.5 * step]),
+            10 => Some([before[0], before[1] + 0.3 * step]),
+            40 => Some([before[0] - 0.2 * step, before[1]]),
+            _ => None,
+        };
+        if let Some(m) = material {
             reusing.set_material(m);
             fresh.set_material(m);
         }
@@ -542,6 +548,12 @@ fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_f
         fresh.prepare(-1.0);
         fresh.step(&x, t, &mut b);
         assert_eq!(bits(&a), bits(&b), "tick {k}");
+        if k % 50 == 45 {
+            // after the step: the next preparation takes over a point made with this stiffness
+            let m = reusing.material();
+            reusing.set_material([m[0] * 1.02, m[1]]);
+            fresh.set_material([m[0] * 1.02, m[1]]);
+        }
     }
     let reused = reusing.reused_points();
     assert!(

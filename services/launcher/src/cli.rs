@@ -81,6 +81,9 @@ enum BenchCmd {
     /// The covariance (Riccati) step of each estimator variant at 21/41/81 nodes: HDR
     /// percentiles, FLOPs, and the fraction of this machine's measured matmul peak.
     Riccati(RiccatiBenchArgs),
+    /// The controller's step on the critical path: prepared, with a new material arriving
+    /// with the estimate (bending, density), and unprepared, alternated round by round.
+    Controller(rodloop_bench::controller::ControllerBenchArgs),
     /// The transport's cost: one hop between cores and the three-process ring over iceoryx2
     /// and over Unix sockets (the baseline), and the loop itself (tick period, critical path,
     /// Riccati on the second core).
@@ -158,6 +161,10 @@ pub fn main() -> i32 {
             BenchCmd::Riccati(args) => finish(
                 rodloop_bench::riccati::run_and_write(&args),
                 rodloop_bench::riccati::print,
+            ),
+            BenchCmd::Controller(args) => finish(
+                rodloop_bench::controller::run(&args),
+                rodloop_bench::controller::print,
             ),
             BenchCmd::Loop(args) => finish(bench_loop::run(&args), |report| {
                 println!(
