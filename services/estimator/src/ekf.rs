@@ -204,6 +204,9 @@ pub struct Ekf {
     every: u64,
     /// With late frames: the ticks since the oldest frame in flight.
     history: Option<History>,
+    /// With late frames and the covariance thread: the last capture tick whose corrected
+    /// estimate the thread was handed.
+    handed: Option<u64>,
     /// The material estimated ([`Material`]), or `None`: `estimator.rod`'s.
     material: Option<Material>,
     /// Whether the innovation in hand is a frame's (not a rejected one's zero).
@@ -222,8 +225,10 @@ impl Ekf {
 
     /// A filter of `config.rod` (its model of the arm) reading `sensor`. Frames less often than
     /// every tick set the covariance's refresh ticks to their capture ticks (`gain_every` is
-    /// for a sensor of every tick); late frames take the covariance onto the calling thread,
-    /// where it runs at capture time ([`Ekf::update_late`]).
+    /// for a sensor of every tick). Late frames use the dense covariance at capture time
+    /// ([`Ekf::update_late`]): on the covariance thread with `gain_delay` ≥ 1 (d = 1: the
+    /// capture's own gain; the thread is handed the corrected capture when its frame arrives),
+    /// else on the calling thread.
     pub fn with_sensor(
         config: &Config,
         initial: RodState,
@@ -234,10 +239,13 @@ impl Ekf {
             settings.gain_every = sensor.frame_every as usize;
         }
         if sensor.latency > 0 {
-            // late frames are applied at capture time on this thread, from the dense
-            // covariance (`update_late`); the subspace form runs on the covariance thread only
-            settings.gain_delay = 0;
-            settings.covariance = CovarianceKind::Dense;
+            // late frames are applied at capture time (`update_late`) from the covariance of
+            // the capture: on the covariance thread (d = 1), in either form, or inline (d = 0)
+            // from the dense one
+            settings.gain_delay = settings.gain_delay.min(1);
+            if settings.gain_delay == 0 {
+                settings.covariance = CovarianceKind::Dense;
+            }
         }
         let rod = Simulator::with_state(config, initial.clone())?;
         let model = rod.model().clone();
@@ -324,6 +332,7 @@ impl Ekf {
                     },
                 }
             }),
+            handed: None,
             material,
             framed: false,
             obs,
@@ -472,23 +481,50 @@ impl Ekf {
             // outside the window the history holds: cannot happen with the configured latency
             return Ok(());
         }
-        self.x.load_from(&h.priors[h.slot(capture)]);
+        let at = h.slot(capture);
+        if let Some(pipe) = &self.riccati {
+            if !capture.is_multiple_of(self.every) || self.handed.is_some_and(|c| capture <= c) {
+                // not a capture tick, or one applied already: nothing the covariance can take
+                return Ok(());
+            }
+            // captures whose frames never came: the thread is handed their cycles from the
+            // nearest point it can have, this capture's prior (the covariance is downdated as
+            // for a frame: the sequence of gains must go on, or the next wait would never end),
+            // each cycle waited for before the next point is handed (the points' slots are
+            // reused), so that what it reads never depends on timing
+            let first = self.handed.map_or(0, |c| c + self.every);
+            for j in (first..capture).step_by(self.every as usize) {
+                pipe.hand_over(j, &h.priors[at], &h.commands[at]);
+                let next = j + self.every;
+                self.gain_of = Some(pipe.wait_for_gain(next, self.gain_of, &mut self.gain)?);
+            }
+        }
+        self.x.load_from(&h.priors[at]);
         if let Some(m) = self.material.as_mut() {
-            m.restore(&h.sensitivities[h.slot(capture)]);
+            m.restore(&h.sensitivities[at]);
         }
         self.tick = capture;
         self.set_innovation(y);
         self.correct_with_innovation()?;
-        // the covariance to the next capture, linearized here (as `predict` at a refresh tick)
-        let h = self.history.as_ref().map(|h| h.slot(capture)).unwrap_or(0);
+        // the covariance to the next capture, linearized here (as `predict` at a refresh tick):
+        // on the covariance thread, which has the frames' interval to make that capture's gain,
+        // or on this one
         if let Some(hist) = &self.history {
-            linearize(&self.model, &self.x, &hist.commands[h], &mut self.lin);
-            self.cov.predict(
-                &self.lin,
-                self.h,
-                self.substeps * self.every as u32,
-                self.settings.process_noise,
-            );
+            match &self.riccati {
+                Some(pipe) => {
+                    pipe.hand_over(capture, &self.x, &hist.commands[at]);
+                    self.handed = Some(capture);
+                }
+                None => {
+                    linearize(&self.model, &self.x, &hist.commands[at], &mut self.lin);
+                    self.cov.predict(
+                        &self.lin,
+                        self.h,
+                        self.substeps * self.every as u32,
+                        self.settings.process_noise,
+                    );
+                }
+            }
         }
         // the mean again, capture → now, with the commands of those ticks
         if let Some(mut hist) = self.history.take() {

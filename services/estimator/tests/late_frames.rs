@@ -5,7 +5,8 @@
 mod common;
 
 use common::{filter, moving_arm, swing};
-use rodloop_estimator::ekf::{CovarianceSteps, Ekf, Sensor};
+use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
+use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
 use rodloop_estimator::observation::Observation;
 use rodloop_plant::sensor::PositionSensor;
 use rodloop_plant::simulator::AppliedLoads;
@@ -13,8 +14,39 @@ use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, RodState, V3};
 
 /// Frames every 25 ticks (200 Hz) of six markers, the last at the tip, taken up to tick 500;
-/// the filter `latency` ticks late. Returns the estimates of every tick.
+/// the filter `latency` ticks late, its covariance inline. Returns the estimates of every tick.
 fn run(latency: u64, markers: &[f64]) -> (Vec<RodState>, Vec<RodState>) {
+    run_with(latency, markers, 0, &[])
+}
+
+/// [`run_with`] on the covariance thread in the sparse form (the default's: the reduced
+/// subspace of 15 control nodes).
+fn run_sparse(latency: u64, markers: &[f64]) -> Vec<RodState> {
+    let mut settings = filter(1, 1, CovarianceSteps::FewestStable);
+    settings.covariance = CovarianceKind::Subspace {
+        control_nodes: auto_control_nodes(21),
+    };
+    run_settings(latency, markers, settings, &[]).0
+}
+
+/// [`run`] with the covariance on its thread (`gain_delay` 1) or inline (0), and the frames
+/// captured at the ticks of `dropped` never arriving.
+fn run_with(
+    latency: u64,
+    markers: &[f64],
+    gain_delay: usize,
+    dropped: &[u64],
+) -> (Vec<RodState>, Vec<RodState>) {
+    let settings = filter(gain_delay, 1, CovarianceSteps::FewestStable);
+    run_settings(latency, markers, settings, dropped)
+}
+
+fn run_settings(
+    latency: u64,
+    markers: &[f64],
+    settings: FilterSettings,
+    dropped: &[u64],
+) -> (Vec<RodState>, Vec<RodState>) {
     let config = Config::default();
     let (mut plant, at_rest) = moving_arm(&config);
     let grid = plant.model().grid.clone();
@@ -23,7 +55,6 @@ fn run(latency: u64, markers: &[f64]) -> (Vec<RodState>, Vec<RodState>) {
         frame_every: 25,
         latency,
     };
-    let settings = filter(0, 1, CovarianceSteps::FewestStable);
     let mut ekf = Ekf::with_sensor(&config, at_rest, settings, sensor).expect("valid");
     let mut camera = PositionSensor::new(0.02, 3).expect("valid");
     let at = Observation::markers(&grid, markers);
@@ -31,7 +62,7 @@ fn run(latency: u64, markers: &[f64]) -> (Vec<RodState>, Vec<RodState>) {
     let mut frames: Vec<(u64, Vec<V3>)> = Vec::new();
     let (mut estimates, mut truths) = (Vec::new(), Vec::new());
     for k in 0..800u64 {
-        if k % 25 == 0 && k <= 500 {
+        if k % 25 == 0 && k <= 500 && !dropped.contains(&k) {
             let mut y = vec![V3::zeros(); markers.len()];
             at.predict(plant.state(), &mut y);
             camera.perturb(&mut y);
@@ -74,6 +105,55 @@ fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
     // and the frames did something: the velocities the filter started without are found
     let first = velocity_error(&on_time[0], &truths[0]);
     let last = velocity_error(&on_time[549], &truths[549]);
+    assert!(
+        last < 0.5 * first,
+        "velocity error {first} at start, {last} at tick 549"
+    );
+}
+
+/// On the covariance thread (the default `gain_delay` 1) a late frame's covariance work is
+/// done off the critical path: the thread is handed the corrected capture when its frame
+/// arrives and has the frames' interval to make the next capture's gain. It is the same filter
+/// as the inline one, to the bit, at every tick — and, once caught up, the same as the thread's
+/// undelayed filter.
+#[test]
+fn on_the_covariance_thread_a_late_frame_gives_the_inline_filter_s_estimate_to_the_bit() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let (inline, _) = run_with(50, &markers, 0, &[]);
+    let (threaded, _) = run_with(50, &markers, 1, &[]);
+    for k in 0..800 {
+        assert_eq!(threaded[k], inline[k], "tick {k}");
+    }
+    let (on_time, _) = run_with(0, &markers, 1, &[]);
+    for k in 550..800 {
+        assert_eq!(threaded[k], on_time[k], "tick {k}");
+    }
+    assert!(threaded[540] != on_time[540]);
+    // the sparse form (the default's) alike: late on the thread, caught up, is on time
+    let (late, on_time) = (run_sparse(50, &markers), run_sparse(0, &markers));
+    for k in 550..800 {
+        assert_eq!(late[k], on_time[k], "sparse, tick {k}");
+    }
+    assert!(late[540] != on_time[540] && late[600] != threaded[600]);
+}
+
+/// Frames that never arrive (captures 200, 225 and 250): the thread is handed their cycles from
+/// the next capture's prior, so the next frame's gain exists (no wait without end), the run
+/// goes on deterministically (twice the same bits), and the frames after the gap still find
+/// the velocities the filter started without.
+#[test]
+fn frames_that_never_arrive_do_not_stall_the_covariance_thread() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let dropped = [200, 225, 250];
+    let (a, truths) = run_with(50, &markers, 1, &dropped);
+    let (b, _) = run_with(50, &markers, 1, &dropped);
+    assert_eq!(a, b);
+    let (full, _) = run_with(50, &markers, 1, &[]);
+    // the gap changed the estimate from the first missing frame's arrival on (tick 250)
+    assert_eq!(a[249], full[249]);
+    assert!(a[300] != full[300]);
+    let first = velocity_error(&a[0], &truths[0]);
+    let last = velocity_error(&a[549], &truths[549]);
     assert!(
         last < 0.5 * first,
         "velocity error {first} at start, {last} at tick 549"
