@@ -82,6 +82,7 @@ pub fn exact_settings(r: f64) -> FilterSettings {
         covariance_core: None,
         covariance: CovarianceKind::Dense,
         estimate_material: false,
+        catch_up_ticks: 0,
     }
 }
 

@@ -413,6 +413,7 @@ fn pipelined(
         covariance_core: Some(covariance_core),
         covariance: kind,
         estimate_material: false,
+        catch_up_ticks: 0,
     };
     let mut ekf = Ekf::new(&sc.config, sc.plant.state().clone(), settings)
         .map_err(|e| anyhow!("pipelined filter: {e}"))?;

@@ -65,6 +65,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
         estimate_material: false,
+        catch_up_ticks: 0,
     };
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).expect("valid config");
     let tr = ArcTrajectory {

@@ -195,6 +195,11 @@ pub struct EstimatorConfig {
     pub initial_std_v: f64,
     /// Initial standard deviation of the angular-velocity estimate, rad/s.
     pub initial_std_w: f64,
+    /// Late frames (`sensor.latency_ms` > 0): the ticks over which a frame's stepping forward
+    /// from its capture to its arrival is spread, off the loop's critical path; the corrected
+    /// estimate replaces the live one this many ticks after the frame arrives (at most the
+    /// frames' interval). 0: all of it on the critical path at the frame's arrival.
+    pub catch_up_ticks: u64,
     /// 0: the covariance update runs on the critical path before each correction. d ≥ 1: on a
     /// thread of its own; tick k uses the gain made for tick k − d + 1 (1: the same filter).
     pub gain_delay: u64,
@@ -362,6 +367,7 @@ impl Default for Config {
                 initial_std_v: 1e-6,
                 initial_std_w: 1e-6,
                 gain_delay: 1,
+                catch_up_ticks: 10,
                 // the fastest form within 5 % of the exact every-tick filter's position RMSE
                 // with the same Q > 0 (bench/tests/sparse_accuracy.rs, bench riccati): the
                 // sparse covariance (15 of 21 nodes), a gain every 10 ticks

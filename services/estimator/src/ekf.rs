@@ -126,6 +126,9 @@ pub struct FilterSettings {
     pub covariance: CovarianceKind,
     /// Estimate the bending stiffness and the density ([`Material`]).
     pub estimate_material: bool,
+    /// Late frames: the ticks over which a frame's re-propagation (capture → now) is spread
+    /// ([`Ekf::update_late`]); 0: all of it at the frame's arrival.
+    pub catch_up_ticks: usize,
 }
 
 /// The sensor the filter reads: its markers and its frames' period and latency.
@@ -176,6 +179,24 @@ impl History {
     }
 }
 
+/// A late frame's corrected estimate on its way from the capture to the current tick
+/// ([`Ekf::update_late`] with `catch_up_ticks` D ≥ 1): `per_tick` steps at each prediction,
+/// beside the live estimate, which it replaces once it has reached it — D ticks after the
+/// frame's arrival — with the estimate the same frame gives undelayed.
+struct CatchUp {
+    active: bool,
+    /// The tick `x` is at.
+    at: u64,
+    x: RodState,
+    /// With the material estimated: the branch's sensitivities, and the live ones' while the
+    /// branch steps.
+    sensitivities: [Vec<f64>; PARAMETERS],
+    live: [Vec<f64>; PARAMETERS],
+    /// D, and the steps each prediction takes, ⌈(L + D)/D⌉ for a frame L ticks late.
+    ticks: u64,
+    per_tick: u64,
+}
+
 pub struct Ekf {
     model: RodModel,
     /// The plant's discrete dynamics, run on the estimate.
@@ -207,6 +228,8 @@ pub struct Ekf {
     /// With late frames and the covariance thread: the last capture tick whose corrected
     /// estimate the thread was handed.
     handed: Option<u64>,
+    /// With late frames and `catch_up_ticks` ≥ 1: the corrected estimate catching up.
+    catch_up: Option<CatchUp>,
     /// The material estimated ([`Material`]), or `None`: `estimator.rod`'s.
     material: Option<Material>,
     /// Whether the innovation in hand is a frame's (not a rejected one's zero).
@@ -333,6 +356,23 @@ impl Ekf {
                 }
             }),
             handed: None,
+            catch_up: (sensor.latency > 0 && settings.catch_up_ticks > 0).then(|| {
+                // done before the next frame arrives: within the frames' interval
+                let ticks = (settings.catch_up_ticks as u64).min(sensor.frame_every.max(1));
+                let blank = || match &material {
+                    Some(m) => m.blank(),
+                    None => [Vec::new(), Vec::new()],
+                };
+                CatchUp {
+                    active: false,
+                    at: 0,
+                    x: initial.clone(),
+                    sensitivities: blank(),
+                    live: blank(),
+                    ticks,
+                    per_tick: (sensor.latency + ticks).div_ceil(ticks),
+                }
+            }),
             material,
             framed: false,
             obs,
@@ -472,7 +512,15 @@ impl Ekf {
     /// along the linearization at the corrected estimate), and steps the mean forward again
     /// with the commands it had, to the current tick. Once caught up, the estimate is the one
     /// the same frame would have given undelayed (`tests/late_frames.rs`).
+    ///
+    /// With `catch_up_ticks` D ≥ 1 the stepping forward is spread over the next D predictions
+    /// (off the loop's critical path, which then carries only the correction at capture): the
+    /// estimate stays the live one until the corrected one has caught up with it, D ticks after
+    /// the frame's arrival, and is from then on the one the same frame gives undelayed.
     pub fn update_late(&mut self, capture: u64, y: Option<&[V3]>) -> Result<(), CovarianceError> {
+        // a frame still catching up is finished first (it cannot: D is within the frames'
+        // interval; a driver's frames may come closer)
+        self.advance_catch_up(true);
         let now = self.tick;
         let Some(h) = &self.history else {
             return self.update_frame(y);
@@ -497,6 +545,13 @@ impl Ekf {
                 pipe.hand_over(j, &h.priors[at], &h.commands[at]);
                 let next = j + self.every;
                 self.gain_of = Some(pipe.wait_for_gain(next, self.gain_of, &mut self.gain)?);
+            }
+        }
+        if let Some(cu) = self.catch_up.as_mut() {
+            // the live estimate (and its sensitivities) goes on until the branch is back
+            cu.x.load_from(&self.x);
+            if let Some(m) = self.material.as_ref() {
+                m.save(&mut cu.live);
             }
         }
         self.x.load_from(&h.priors[at]);
@@ -526,6 +581,18 @@ impl Ekf {
                 }
             }
         }
+        if let Some(cu) = self.catch_up.as_mut() {
+            // the corrected capture becomes the branch; the live estimate comes back
+            std::mem::swap(&mut self.x, &mut cu.x);
+            if let Some(m) = self.material.as_mut() {
+                m.save(&mut cu.sensitivities);
+                m.restore(&cu.live);
+            }
+            cu.at = capture;
+            cu.active = true;
+            self.tick = now;
+            return Ok(());
+        }
         // the mean again, capture → now, with the commands of those ticks
         if let Some(mut hist) = self.history.take() {
             for j in capture..now {
@@ -536,6 +603,50 @@ impl Ekf {
         }
         self.tick = now;
         Ok(())
+    }
+
+    /// A late frame's corrected estimate ([`CatchUp`]) steps towards the current tick, its
+    /// `per_tick` steps (`all`: every step left), keeping each tick's prior as the history's;
+    /// once there it is the estimate.
+    fn advance_catch_up(&mut self, all: bool) {
+        let Some(mut cu) = self.catch_up.take() else {
+            return;
+        };
+        if cu.active {
+            let target = self.tick;
+            std::mem::swap(&mut self.x, &mut cu.x);
+            if let Some(m) = self.material.as_mut() {
+                m.save(&mut cu.live);
+                m.restore(&cu.sensitivities);
+            }
+            if let Some(mut hist) = self.history.take() {
+                let mut steps = 0;
+                while cu.at < target && (all || steps < cu.per_tick) {
+                    self.step_state(&hist.commands[hist.slot(cu.at)]);
+                    cu.at += 1;
+                    hist.keep(cu.at, &self.x, self.material.as_ref());
+                    steps += 1;
+                }
+                self.history = Some(hist);
+            }
+            if cu.at >= target {
+                // caught up: the branch (and its sensitivities) is the estimate from here on
+                cu.active = false;
+            } else {
+                if let Some(m) = self.material.as_mut() {
+                    m.save(&mut cu.sensitivities);
+                    m.restore(&cu.live);
+                }
+                std::mem::swap(&mut self.x, &mut cu.x);
+            }
+        }
+        self.catch_up = Some(cu);
+    }
+
+    /// The ticks a late frame's corrected estimate takes to reach the live one (0: it is
+    /// stepped forward at the frame's arrival).
+    pub fn catch_up_ticks(&self) -> u64 {
+        self.catch_up.as_ref().map_or(0, |c| c.ticks)
     }
 
     fn set_innovation(&mut self, y: Option<&[V3]>) {
@@ -577,6 +688,7 @@ impl Ekf {
             if let Some(h) = self.history.as_mut() {
                 h.keep(self.tick, &self.x, self.material.as_ref());
             }
+            self.advance_catch_up(false);
             return;
         }
         match &self.riccati {

@@ -41,6 +41,7 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.nodes,
         ),
         estimate_material: e.material == "estimated",
+        catch_up_ticks: e.catch_up_ticks as usize,
     }
 }
 

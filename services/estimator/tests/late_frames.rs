@@ -137,6 +137,56 @@ fn on_the_covariance_thread_a_late_frame_gives_the_inline_filter_s_estimate_to_t
     assert!(late[540] != on_time[540] && late[600] != threaded[600]);
 }
 
+/// With the stepping forward spread over D = 10 predictions (`catch_up_ticks`, off the critical
+/// path) the estimate is the live one until the corrected one has caught up, and from then on
+/// the one the same frames give undelayed — to the bit. 200 Hz frames 50 ticks late: each frame's
+/// branch takes 6 steps a prediction.
+#[test]
+fn a_late_frame_caught_up_over_ten_ticks_gives_the_undelayed_estimate_from_then_on() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let (on_time, truths) = run_with(0, &markers, 1, &[]);
+    let mut settings = filter(1, 1, CovarianceSteps::FewestStable);
+    settings.catch_up_ticks = 10;
+    let (spread, _) = run_settings(50, &markers, settings, &[]);
+    let (at_once, _) = run_with(50, &markers, 1, &[]);
+    // the last frame arrives at 550; its branch reaches the live estimate at 560
+    for k in 560..800 {
+        assert_eq!(spread[k], on_time[k], "tick {k}");
+    }
+    // until then the live estimate, without the frame (the frames before it are in)
+    assert!(spread[555] != at_once[555]);
+    let (first, last) = (
+        velocity_error(&spread[0], &truths[0]),
+        velocity_error(&spread[559], &truths[559]),
+    );
+    assert!(
+        last < 0.5 * first,
+        "velocity error {first} at start, {last} at 559"
+    );
+    // between arrivals, once each branch is back, it is the filter that stepped at once
+    for k in (0..800).filter(|k| (k % 25) >= 10) {
+        assert_eq!(spread[k], at_once[k], "tick {k}");
+    }
+}
+
+/// The same with the material estimated: the branch carries the material's sensitivities
+/// (restored at the capture, corrected there, stepped with it), the live estimate its own, and
+/// once back the branch's are the filter's — the estimates and the material found are those of
+/// the filter that stepped forward at once.
+#[test]
+fn with_the_material_estimated_the_spread_catch_up_is_the_one_at_once() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let mut settings = filter(1, 1, CovarianceSteps::FewestStable);
+    settings.estimate_material = true;
+    let (at_once, _) = run_settings(50, &markers, settings, &[]);
+    settings.catch_up_ticks = 10;
+    let (spread, _) = run_settings(50, &markers, settings, &[]);
+    for k in (0..800).filter(|k| (k % 25) >= 10) {
+        assert_eq!(spread[k], at_once[k], "tick {k}");
+    }
+    assert!(spread[555] != at_once[555]);
+}
+
 /// Frames that never arrive (captures 200, 225 and 250): the thread is handed their cycles from
 /// the next capture's prior, so the next frame's gain exists (no wait without end), the run
 /// goes on deterministically (twice the same bits), and the frames after the gap still find

@@ -50,6 +50,7 @@ fn main() {
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
         estimate_material: false,
+        catch_up_ticks: 0,
     };
     let Ok(mut ekf) = Ekf::new(&config, plant.state().clone(), settings) else {
         return;

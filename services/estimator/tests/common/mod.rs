@@ -47,5 +47,6 @@ pub fn filter(gain_delay: usize, gain_every: usize, steps: CovarianceSteps) -> F
         covariance_core: None,
         covariance: rodloop_estimator::form::CovarianceKind::Dense,
         estimate_material: false,
+        catch_up_ticks: 0,
     }
 }
