@@ -88,6 +88,39 @@ fn the_material_the_filter_learns_reaches_the_controller_alike_in_both_modes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A camera's frames, late (row 5's: five markers at 100 Hz, 10 ms late, the material
+/// estimated from a tracker's σ): the covariance on its thread, handed each capture at its
+/// frame's arrival, and the stepping forward spread over the next 10 ticks — in three processes
+/// as in one, to the bit. Stepped forward at once instead, the loop is another run (its
+/// estimates take each frame 10 ticks sooner, and the arm follows them).
+#[test]
+fn late_frames_caught_up_over_ticks_are_the_same_bits_in_both_modes() {
+    let dir = scratch("late");
+    let sets = [
+        "sim.duration=0.3",
+        "sensor.markers=5",
+        "sensor.rate_hz=100",
+        "sensor.latency_ms=10",
+        "sensor.noise_cov=1e-6",
+        "estimator.material=estimated",
+        "estimator.process_noise_v=1e-2",
+        "estimator.process_noise_w=1e-1",
+    ];
+    let go = |name: &str, mode: &str, extra: &[&str]| {
+        let mut args = vec!["--mode", mode];
+        for s in sets.iter().chain(extra) {
+            args.extend(["--set", s]);
+        }
+        run(&dir.join(name), &args)
+    };
+    let (m, s) = (go("m", "multi", &[]), go("s", "single", &[]));
+    same_loop(&m, &s);
+    assert_eq!(m["final_estimate_material"], s["final_estimate_material"]);
+    let at_once = go("once", "single", &["estimator.catch_up_ticks=0"]);
+    assert_ne!(m["digests"]["estimate"], at_once["digests"]["estimate"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn multi_equals_single_equals_multi_again() {
     let dir = scratch("det");

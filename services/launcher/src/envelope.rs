@@ -301,7 +301,10 @@ fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
 /// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read). The
 /// envelope's filter is the dense one with a gain every 2 ticks (a scenario or `extra` may set
 /// others): the NEES reads the posterior P of the positions on the calling thread, which the
-/// default "sparse" form keeps only on its covariance thread, in the reduced space.
+/// default "sparse" form keeps only on its covariance thread, in the reduced space. A late
+/// frame is stepped forward at its arrival (`estimator.catch_up_ticks = 0`): the default spreads
+/// that over 10 ticks for the real-time loop's sake, the same filter 10 ticks later
+/// (`services/estimator/tests/late_frames.rs`); a scenario or `extra` may set it.
 pub fn config(
     scenario: &Scenario,
     seed: u64,
@@ -311,6 +314,7 @@ pub fn config(
     let mut sets: Vec<String> = vec![
         "estimator.covariance=dense".to_string(),
         "estimator.gain_every=2".to_string(),
+        "estimator.catch_up_ticks=0".to_string(),
     ];
     sets.extend(scenario.sets.iter().map(|s| s.to_string()));
     sets.extend(extra.iter().cloned());
