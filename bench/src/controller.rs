@@ -12,7 +12,7 @@
 //! The estimate is the configured arm at rest, the times tick × dt, so that the reference law's
 //! preparation takes its first point over from the tick before as in the loop.
 
-use crate::{alloc_count, pinning};
+use crate::alloc_count;
 use anyhow::{bail, Result};
 use hdrhistogram::Histogram;
 use rodloop_controller::tracking::Controller;
@@ -100,14 +100,7 @@ pub fn run(args: &ControllerBenchArgs) -> Result<ControllerReport> {
     config.estimator.nodes = args.nodes;
     config.control.law = args.law.clone();
     config.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let cpus = pinning::cpus();
-    if args.core >= cpus || !pinning::pin_to(args.core) {
-        bail!(
-            "--core {} is not a CPU of this machine; accepted: 0 to {}",
-            args.core,
-            cpus.saturating_sub(1)
-        );
-    }
+    crate::pin_to_core(args.core)?;
     let model = config.model_config();
     let mut ctl =
         rodloop_controller::role::controller(&config).map_err(|e| anyhow::anyhow!("{e}"))?;

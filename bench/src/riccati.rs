@@ -543,13 +543,7 @@ pub fn run(args: &RiccatiBenchArgs) -> Result<RiccatiReport> {
     }
     // counted before pinning: a pinned thread sees one CPU
     let cpus = pinning::cpus();
-    if args.core >= cpus || !pinning::pin_to(args.core) {
-        bail!(
-            "--core {} is not a CPU of this machine; accepted: 0 to {}",
-            args.core,
-            cpus.saturating_sub(1)
-        );
-    }
+    crate::pin_to_core(args.core)?;
     let peak = peak_gflops();
     let mut variants = vec![];
     for &nodes in &args.nodes {
