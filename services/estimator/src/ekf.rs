@@ -541,8 +541,9 @@ impl Ekf {
             // each cycle waited for before the next point is handed (the points' slots are
             // reused), so that what it reads never depends on timing
             let first = self.handed.map_or(0, |c| c + self.every);
+            let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
             for j in (first..capture).step_by(self.every as usize) {
-                pipe.hand_over(j, &h.priors[at], &h.commands[at]);
+                pipe.hand_over(j, &h.priors[at], &h.commands[at], scales);
                 let next = j + self.every;
                 self.gain_of = Some(pipe.wait_for_gain(next, self.gain_of, &mut self.gain)?);
             }
@@ -567,7 +568,8 @@ impl Ekf {
         if let Some(hist) = &self.history {
             match &self.riccati {
                 Some(pipe) => {
-                    pipe.hand_over(capture, &self.x, &hist.commands[at]);
+                    let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
+                    pipe.hand_over(capture, &self.x, &hist.commands[at], scales);
                     self.handed = Some(capture);
                 }
                 None => {
@@ -706,7 +708,8 @@ impl Ekf {
                 self.step_state(u);
             }
             Some(pipe) => {
-                pipe.hand_over(self.tick, &self.x, u);
+                let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
+                pipe.hand_over(self.tick, &self.x, u, scales);
                 self.step_state(u);
             }
         }

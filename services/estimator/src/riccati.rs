@@ -23,9 +23,10 @@ use std::sync::{Arc, Condvar, Mutex};
 /// the gains are handed over by swapping their buffers).
 struct Slots {
     /// (x̂_j, u_j) of the refresh ticks j among `handed` − points … `handed` − 1, at
-    /// j % points: the state thread runs up to d + k − 1 ticks ahead of the covariance (it
+    /// j % points, and the material's scales the model had there (bending, density; 1, 1 when
+    /// not estimated): the state thread runs up to d + k − 1 ticks ahead of the covariance (it
     /// waits only at refreshes).
-    points: Vec<(RodState, AppliedLoads)>,
+    points: Vec<Point>,
     /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
     /// for the last `capacity` refreshes.
     gains: Vec<Gain>,
@@ -64,6 +65,9 @@ fn covariance_scheduling() {
     rodloop_telemetry::pinning::nice(-10);
 }
 
+/// A refresh tick's estimate, command and material scales.
+type Point = (RodState, AppliedLoads, [f64; 2]);
+
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
     /// The points handed over reach tick handed − 1 (refresh ticks only are handed over).
@@ -101,7 +105,7 @@ impl Riccati {
         );
         let mut slots = Slots {
             points: (0..points)
-                .map(|_| (straight.clone(), AppliedLoads::zeros(n)))
+                .map(|_| (straight.clone(), AppliedLoads::zeros(n), [1.0, 1.0]))
                 .collect(),
             gains: (0..capacity).map(|_| cov.new_gain()).collect(),
             made: 0,
@@ -127,6 +131,7 @@ impl Riccati {
         let handed_theirs = Arc::clone(&handed);
         let spin_ns = Arc::new(AtomicU64::new(SPIN_FOR_POINT.as_nanos() as u64));
         let spin_theirs = Arc::clone(&spin_ns);
+        let model_nominal = model.section.clone();
         let core = settings.covariance_core;
         let worker = std::thread::Builder::new()
             .name("riccati".into())
@@ -136,7 +141,9 @@ impl Riccati {
                 }
                 covariance_scheduling();
                 let mut lin = Linearization::new(n);
-                let mut point = (straight, AppliedLoads::zeros(n));
+                let mut point: Point = (straight, AppliedLoads::zeros(n), [1.0, 1.0]);
+                // the model the thread linearizes: the configured one at the point's material
+                let (mut model, nominal, mut scales) = (model, model_nominal.clone(), [1.0, 1.0]);
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
                 // refresh cycles: from P_j (j a refresh tick) to P⁻_{j+k} in one chain of k
@@ -162,6 +169,12 @@ impl Riccati {
                         let at = (j % points as u64) as usize;
                         point.0.load_from(&s.points[at].0);
                         point.1.copy_from(&s.points[at].1);
+                        point.2 = s.points[at].2;
+                    }
+                    if point.2 != scales {
+                        // as the state thread's model takes it (`Simulator::scale_material`)
+                        scales = point.2;
+                        model.section = nominal.scaled(scales[0], scales[1]);
                     }
                     let began = std::time::Instant::now();
                     let refresh = j + every;
@@ -260,7 +273,7 @@ impl Riccati {
     /// Hands (x̂_k, u_k) to the covariance thread — at refresh ticks only: the thread reads no
     /// other tick's point and waits on nothing else, so the ticks between take neither the lock
     /// nor a wake-up (on the roles' core, each is a futex call inside a 200 µs tick).
-    pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads) {
+    pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads, material: [f64; 2]) {
         if !k.is_multiple_of(self.every) {
             return;
         }
@@ -269,6 +282,7 @@ impl Riccati {
         let at = (k % self.points as u64) as usize;
         s.points[at].0.load_from(x);
         s.points[at].1.copy_from(u);
+        s.points[at].2 = material;
         self.handed.store(k + 1, Ordering::Release);
         ready.notify_all();
     }

@@ -114,8 +114,9 @@ fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
 /// On the covariance thread (the default `gain_delay` 1) a late frame's covariance work is
 /// done off the critical path: the thread is handed the corrected capture when its frame
 /// arrives and has the frames' interval to make the next capture's gain. It is the same filter
-/// as the inline one, to the bit, at every tick — and, once caught up, the same as the thread's
-/// undelayed filter.
+/// as the inline one, to the bit, at every tick (with the material estimated too: the thread
+/// linearizes at the material the capture's model had) — and, once caught up, the same as the
+/// thread's undelayed filter.
 #[test]
 fn on_the_covariance_thread_a_late_frame_gives_the_inline_filter_s_estimate_to_the_bit() {
     let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
@@ -129,6 +130,17 @@ fn on_the_covariance_thread_a_late_frame_gives_the_inline_filter_s_estimate_to_t
         assert_eq!(threaded[k], on_time[k], "tick {k}");
     }
     assert!(threaded[540] != on_time[540]);
+    // with the material estimated too: the thread linearizes at the material the state
+    // thread's model had at the capture, handed over with it
+    let material = |gain_delay| {
+        let mut settings = filter(gain_delay, 1, CovarianceSteps::FewestStable);
+        settings.estimate_material = true;
+        run_settings(50, &markers, settings, &[]).0
+    };
+    let (inline, threaded) = (material(0), material(1));
+    for k in 0..800 {
+        assert_eq!(threaded[k], inline[k], "the material estimated, tick {k}");
+    }
     // the sparse form (the default's) alike: late on the thread, caught up, is on time
     let (late, on_time) = (run_sparse(50, &markers), run_sparse(0, &markers));
     for k in 550..800 {
