@@ -192,8 +192,7 @@ struct CatchUp {
     /// branch steps.
     sensitivities: [Vec<f64>; PARAMETERS],
     live: [Vec<f64>; PARAMETERS],
-    /// D, and the steps each prediction takes, ⌈(L + D)/D⌉ for a frame L ticks late.
-    ticks: u64,
+    /// The steps each prediction takes, ⌈(L + D)/D⌉ for a frame L ticks late.
     per_tick: u64,
 }
 
@@ -248,10 +247,10 @@ impl Ekf {
 
     /// A filter of `config.rod` (its model of the arm) reading `sensor`. Frames less often than
     /// every tick set the covariance's refresh ticks to their capture ticks (`gain_every` is
-    /// for a sensor of every tick). Late frames use the dense covariance at capture time
-    /// ([`Ekf::update_late`]): on the covariance thread with `gain_delay` ≥ 1 (d = 1: the
-    /// capture's own gain; the thread is handed the corrected capture when its frame arrives),
-    /// else on the calling thread.
+    /// for a sensor of every tick). Late frames use the capture's covariance
+    /// ([`Ekf::update_late`]): on the covariance thread, in the configured form, with
+    /// `gain_delay` ≥ 1 (d = 1: the capture's own gain; the thread is handed the corrected
+    /// capture when its frame arrives), else the dense one on the calling thread.
     pub fn with_sensor(
         config: &Config,
         initial: RodState,
@@ -369,7 +368,6 @@ impl Ekf {
                     x: initial.clone(),
                     sensitivities: blank(),
                     live: blank(),
-                    ticks,
                     per_tick: (sensor.latency + ticks).div_ceil(ticks),
                 }
             }),
@@ -643,12 +641,6 @@ impl Ekf {
             }
         }
         self.catch_up = Some(cu);
-    }
-
-    /// The ticks a late frame's corrected estimate takes to reach the live one (0: it is
-    /// stepped forward at the frame's arrival).
-    pub fn catch_up_ticks(&self) -> u64 {
-        self.catch_up.as_ref().map_or(0, |c| c.ticks)
     }
 
     fn set_innovation(&mut self, y: Option<&[V3]>) {
