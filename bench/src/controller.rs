@@ -110,11 +110,10 @@ pub fn run(args: &ControllerBenchArgs) -> Result<ControllerReport> {
         .clone();
     let mut out = AppliedLoads::zeros(args.nodes);
     let dt = config.sim.dt;
-    let new_histogram = || Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3);
     let mut hist = KINDS
         .iter()
-        .map(|_| new_histogram())
-        .collect::<Result<Vec<_>, _>>()?;
+        .map(|_| crate::hgrm::latency_histogram().map_err(anyhow::Error::msg))
+        .collect::<Result<Vec<_>>>()?;
     let mut allocs = [0u64; 4];
     let mut tick = 0u64;
     // warm-up: every variant once, untimed
@@ -198,7 +197,7 @@ fn round(
         ctl.step(x, t, out);
         let ns = crate::hgrm::nanos(start.elapsed()).max(1);
         if let Some(h) = hist.as_deref_mut() {
-            // within the bounds by construction; a step above 10 s is clamped
+            // a step beyond the histogram's 100 s is clamped
             h.saturating_record(ns);
         }
         *tick += 1;

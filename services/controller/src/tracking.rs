@@ -309,7 +309,7 @@ impl Controller {
     pub fn step(&mut self, x: &RodState, t: f64, out: &mut AppliedLoads) {
         if self.prepared != Some(t) {
             self.prepare(t);
-        } else if self.loads_stale && self.law == Law::Reference {
+        } else if self.loads_stale {
             self.remake_loads(0);
         }
         self.prepared = None;

@@ -504,6 +504,12 @@ impl Ekf {
         self.material.as_ref().map(Material::scales)
     }
 
+    /// The scales the model runs with: the material's when estimated, else 1, 1 (the
+    /// configured `estimator.rod`).
+    pub fn material_scales(&self) -> [f64; PARAMETERS] {
+        self.material().unwrap_or([1.0; PARAMETERS])
+    }
+
     /// A late frame, captured at tick `capture` (at most the sensor's latency ago): the filter
     /// goes back to x̂⁻_capture, applies the frame there as [`Ekf::update`] would have then
     /// (the same gain, the covariance at capture time: propagated from one capture to the next
@@ -539,7 +545,7 @@ impl Ekf {
             // each cycle waited for before the next point is handed (the points' slots are
             // reused), so that what it reads never depends on timing
             let first = self.handed.map_or(0, |c| c + self.every);
-            let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
+            let scales = self.material_scales();
             for j in (first..capture).step_by(self.every as usize) {
                 pipe.hand_over(j, &h.priors[at], &h.commands[at], scales);
                 let next = j + self.every;
@@ -566,8 +572,7 @@ impl Ekf {
         if let Some(hist) = &self.history {
             match &self.riccati {
                 Some(pipe) => {
-                    let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
-                    pipe.hand_over(capture, &self.x, &hist.commands[at], scales);
+                    pipe.hand_over(capture, &self.x, &hist.commands[at], self.material_scales());
                     self.handed = Some(capture);
                 }
                 None => {
@@ -700,8 +705,7 @@ impl Ekf {
                 self.step_state(u);
             }
             Some(pipe) => {
-                let scales = self.material.as_ref().map_or([1.0, 1.0], Material::scales);
-                pipe.hand_over(self.tick, &self.x, u, scales);
+                pipe.hand_over(self.tick, &self.x, u, self.material_scales());
                 self.step_state(u);
             }
         }

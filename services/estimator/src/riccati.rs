@@ -143,7 +143,7 @@ impl Riccati {
                 let mut lin = Linearization::new(n);
                 let mut point: Point = (straight, AppliedLoads::zeros(n), [1.0, 1.0]);
                 // the model the thread linearizes: the configured one at the point's material
-                let (mut model, nominal, mut scales) = (model, model_nominal.clone(), [1.0, 1.0]);
+                let (mut model, mut scales) = (model, [1.0, 1.0]);
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
                 // refresh cycles: from P_j (j a refresh tick) to P⁻_{j+k} in one chain of k
@@ -174,7 +174,7 @@ impl Riccati {
                     if point.2 != scales {
                         // as the state thread's model takes it (`Simulator::scale_material`)
                         scales = point.2;
-                        model.section = nominal.scaled(scales[0], scales[1]);
+                        model.section = model_nominal.scaled(scales[0], scales[1]);
                     }
                     let began = std::time::Instant::now();
                     let refresh = j + every;

@@ -165,7 +165,7 @@ impl EstimatorRole {
         self.ekf.strains(&mut self.q, &mut self.curvature);
         let header = self.layout.header(tick, self.dt);
         // the material the model ran with this tick: the controller's feedforward takes it
-        let material = self.ekf.material().unwrap_or([1.0, 1.0]);
+        let material = self.ekf.material_scales();
         out.fill(
             header,
             self.ekf.estimate(),
