@@ -42,6 +42,15 @@ fn run_failing(out: &Path, args: &[&str]) -> (Option<i32>, String) {
     )
 }
 
+/// `rodloop run --mode MODE --set S...` for the keys `sets` into DIR/NAME.
+fn run_mode(dir: &Path, name: &str, mode: &str, sets: &[&str]) -> serde_json::Value {
+    let mut args = vec!["--mode", mode];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    run(&dir.join(name), &args)
+}
+
 /// The loop's own blocks (all but Truth) of two runs are the same, bit for bit.
 fn same_loop(a: &serde_json::Value, b: &serde_json::Value) {
     for topic in ["measurement", "estimate", "command"] {
@@ -65,13 +74,7 @@ fn the_material_the_filter_learns_reaches_the_controller_alike_in_both_modes() {
         "estimator.process_noise_v=1e-2",
         "estimator.process_noise_w=1e-1",
     ];
-    let go = |mode: &str| {
-        let mut args = vec!["--mode", mode];
-        for s in &sets {
-            args.extend(["--set", s]);
-        }
-        run(&dir.join(mode), &args)
-    };
+    let go = |mode: &str| run_mode(&dir, mode, mode, &sets);
     let (m, s) = (go("multi"), go("single"));
     for topic in ["estimate", "command"] {
         assert_eq!(m["digests"][topic], s["digests"][topic], "{topic}");
@@ -106,17 +109,14 @@ fn late_frames_caught_up_over_ticks_are_the_same_bits_in_both_modes() {
         "estimator.process_noise_v=1e-2",
         "estimator.process_noise_w=1e-1",
     ];
-    let go = |name: &str, mode: &str, extra: &[&str]| {
-        let mut args = vec!["--mode", mode];
-        for s in sets.iter().chain(extra) {
-            args.extend(["--set", s]);
-        }
-        run(&dir.join(name), &args)
-    };
-    let (m, s) = (go("m", "multi", &[]), go("s", "single", &[]));
+    let (m, s) = (
+        run_mode(&dir, "m", "multi", &sets),
+        run_mode(&dir, "s", "single", &sets),
+    );
     same_loop(&m, &s);
     assert_eq!(m["final_estimate_material"], s["final_estimate_material"]);
-    let at_once = go("once", "single", &["estimator.catch_up_ticks=0"]);
+    let at_once = [&sets[..], &["estimator.catch_up_ticks=0"]].concat();
+    let at_once = run_mode(&dir, "once", "single", &at_once);
     assert_ne!(m["digests"]["estimate"], at_once["digests"]["estimate"]);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -91,6 +91,17 @@ fn velocity_error(x: &RodState, truth: &RodState) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// The frames did something: by tick `at` the velocities the filter started without are found
+/// (their largest error below half the start's).
+fn assert_velocities_found(estimates: &[RodState], truths: &[RodState], at: usize) {
+    let first = velocity_error(&estimates[0], &truths[0]);
+    let last = velocity_error(&estimates[at], &truths[at]);
+    assert!(
+        last < 0.5 * first,
+        "velocity error {first} at start, {last} at tick {at}"
+    );
+}
+
 #[test]
 fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
     let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
@@ -102,13 +113,7 @@ fn a_late_frame_gives_the_undelayed_estimate_once_caught_up() {
     }
     // before it they differ: the late filter has not seen the frames of the last 10 ms
     assert!(late[540] != on_time[540]);
-    // and the frames did something: the velocities the filter started without are found
-    let first = velocity_error(&on_time[0], &truths[0]);
-    let last = velocity_error(&on_time[549], &truths[549]);
-    assert!(
-        last < 0.5 * first,
-        "velocity error {first} at start, {last} at tick 549"
-    );
+    assert_velocities_found(&on_time, &truths, 549);
 }
 
 /// On the covariance thread (the default `gain_delay` 1) a late frame's covariance work is
@@ -167,14 +172,7 @@ fn a_late_frame_caught_up_over_ten_ticks_gives_the_undelayed_estimate_from_then_
     }
     // until then the live estimate, without the frame (the frames before it are in)
     assert!(spread[555] != at_once[555]);
-    let (first, last) = (
-        velocity_error(&spread[0], &truths[0]),
-        velocity_error(&spread[559], &truths[559]),
-    );
-    assert!(
-        last < 0.5 * first,
-        "velocity error {first} at start, {last} at 559"
-    );
+    assert_velocities_found(&spread, &truths, 559);
     // between arrivals, once each branch is back, it is the filter that stepped at once
     for k in (0..800).filter(|k| (k % 25) >= 10) {
         assert_eq!(spread[k], at_once[k], "tick {k}");
@@ -214,12 +212,7 @@ fn frames_that_never_arrive_do_not_stall_the_covariance_thread() {
     // the gap changed the estimate from the first missing frame's arrival on (tick 250)
     assert_eq!(a[249], full[249]);
     assert!(a[300] != full[300]);
-    let first = velocity_error(&a[0], &truths[0]);
-    let last = velocity_error(&a[549], &truths[549]);
-    assert!(
-        last < 0.5 * first,
-        "velocity error {first} at start, {last} at tick 549"
-    );
+    assert_velocities_found(&a, &truths, 549);
 }
 
 #[test]
