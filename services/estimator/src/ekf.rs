@@ -224,9 +224,11 @@ pub struct Ekf {
     every: u64,
     /// With late frames: the ticks since the oldest frame in flight.
     history: Option<History>,
-    /// With late frames and the covariance thread: the last capture tick whose corrected
-    /// estimate the thread was handed.
+    /// With late frames: the last capture tick whose covariance cycle is made or handed to the
+    /// covariance thread (its frame applied, or known never to come).
     handed: Option<u64>,
+    /// The tick of the last frame applied (not a rejected one's zero innovation).
+    used: Option<u64>,
     /// With late frames and `catch_up_ticks` ≥ 1: the corrected estimate catching up.
     catch_up: Option<CatchUp>,
     /// The material estimated ([`Material`]), or `None`: `estimator.rod`'s.
@@ -355,6 +357,7 @@ impl Ekf {
                 }
             }),
             handed: None,
+            used: None,
             catch_up: (sensor.latency > 0 && settings.catch_up_ticks > 0).then(|| {
                 // done before the next frame arrives: within the frames' interval
                 let ticks = (settings.catch_up_ticks as u64).min(sensor.frame_every.max(1));
@@ -436,7 +439,8 @@ impl Ekf {
 
     /// x̂_k = x̂⁻_k ⊕ K_k (y_k − h(x̂⁻_k)) with `y[m]` the measured position of marker m (of
     /// free node m + 1 for the every-node sensor); `None`: a frame not to be used, whose
-    /// innovation is 0 (the covariance keeps its pace).
+    /// innovation is 0: the gain sequence keeps its pace, and the covariance is not downdated
+    /// (P_k = P⁻_k, the exact filter without that measurement).
     pub fn update_frame(&mut self, y: Option<&[V3]>) -> Result<(), CovarianceError> {
         self.set_innovation(y);
         self.correct_with_innovation()
@@ -448,19 +452,28 @@ impl Ekf {
             (true, Some(m)) => Some(m.observe(self.obs.as_ref(), &self.innovation)),
             _ => None,
         };
+        if self.framed {
+            self.used = Some(self.tick);
+        }
+        // a rejected frame (no innovation) leaves the covariance at P⁻_k: the exact filter
+        // without that measurement (Kalman: no update, P_k = P⁻_k)
         match &self.riccati {
             None if every == 1 => {
-                let dx = self
-                    .cov
-                    .update(&self.innovation, self.settings.measurement_variance)?;
-                apply_correction(&mut self.x, dx);
+                if self.framed {
+                    let dx = self
+                        .cov
+                        .update(&self.innovation, self.settings.measurement_variance)?;
+                    apply_correction(&mut self.x, dx);
+                }
             }
             None => {
                 // a refresh tick: the gain of P⁻_k, kept for the ticks up to the next refresh
                 if self.tick.is_multiple_of(every) {
                     self.cov.factor(self.settings.measurement_variance)?;
                     self.cov.swap_gain(&mut self.gain);
-                    self.cov.downdate();
+                    if self.framed {
+                        self.cov.downdate();
+                    }
                 }
                 let dx = self.gain.correction(&self.innovation);
                 apply_correction(&mut self.x, dx);
@@ -534,24 +547,22 @@ impl Ekf {
             return Ok(());
         }
         let at = h.slot(capture);
-        if let Some(pipe) = &self.riccati {
-            if !capture.is_multiple_of(self.every) || self.handed.is_some_and(|c| capture <= c) {
-                // not a capture tick, or one applied already: nothing the covariance can take
-                return Ok(());
-            }
-            // captures whose frames never came: the thread is handed their cycles from the
-            // nearest point it can have, this capture's prior (the covariance is downdated as
-            // for a frame: the sequence of gains must go on, or the next wait would never end),
-            // each cycle waited for before the next point is handed (the points' slots are
-            // reused), so that what it reads never depends on timing
-            let first = self.handed.map_or(0, |c| c + self.every);
-            let scales = self.material_scales();
-            for j in (first..capture).step_by(self.every as usize) {
-                pipe.hand_over(j, &h.priors[at], &h.commands[at], scales);
-                let next = j + self.every;
-                self.gain_of = Some(pipe.wait_for_gain(next, self.gain_of, &mut self.gain)?);
-            }
+        if !capture.is_multiple_of(self.every) || self.handed.is_some_and(|c| capture <= c) {
+            // not a capture tick, or one applied already (or given up): nothing the
+            // covariance can take
+            return Ok(());
         }
+        // captures before this one whose frames have not come (frames out of order: the ones
+        // that do not come at all are covered when their latency is up, `predict`): covered
+        // now from the nearest prior the history has
+        let first = self.handed.map_or(0, |c| c + self.every);
+        let oldest = (now + 1).saturating_sub(h.priors.len() as u64);
+        for j in (first..capture).step_by(self.every as usize) {
+            self.cover_missing(j, j.max(oldest))?;
+        }
+        let Some(h) = &self.history else {
+            return Ok(());
+        };
         if let Some(cu) = self.catch_up.as_mut() {
             // the live estimate (and its sensitivities) goes on until the branch is back
             cu.x.load_from(&self.x);
@@ -572,8 +583,8 @@ impl Ekf {
         if let Some(hist) = &self.history {
             match &self.riccati {
                 Some(pipe) => {
-                    pipe.hand_over(capture, &self.x, &hist.commands[at], self.material_scales());
-                    self.handed = Some(capture);
+                    let framed = (&self.x, &hist.commands[at]);
+                    pipe.hand_over(capture, framed, self.material_scales(), y.is_some());
                 }
                 None => {
                     linearize(&self.model, &self.x, &hist.commands[at], &mut self.lin);
@@ -585,6 +596,7 @@ impl Ekf {
                     );
                 }
             }
+            self.handed = Some(capture);
         }
         if let Some(cu) = self.catch_up.as_mut() {
             // the corrected capture becomes the branch; the live estimate comes back
@@ -607,6 +619,38 @@ impl Ekf {
             self.history = Some(hist);
         }
         self.tick = now;
+        Ok(())
+    }
+
+    /// A capture whose frame never came (or has not come in order): its covariance cycle
+    /// without a measurement — P_j = P⁻_j, propagated to the next capture along the
+    /// linearization at the history's prior of tick `about` (j's own while the history has it:
+    /// then this is the exact filter that skips the update) — on the covariance thread, or
+    /// here. On the thread the cycle before it is waited for first: the points' slots are
+    /// reused, so what the thread reads never depends on timing, and the thread is at most one
+    /// cycle behind (its next wait, at the next frame, never ends without it).
+    fn cover_missing(&mut self, capture: u64, about: u64) -> Result<(), CovarianceError> {
+        let Some(h) = &self.history else {
+            return Ok(());
+        };
+        let at = h.slot(about);
+        match &self.riccati {
+            Some(pipe) => {
+                self.gain_of = Some(pipe.wait_for_gain(capture, self.gain_of, &mut self.gain)?);
+                let point = (&h.priors[at], &h.commands[at]);
+                pipe.hand_over(capture, point, self.material_scales(), false);
+            }
+            None => {
+                linearize(&self.model, &h.priors[at], &h.commands[at], &mut self.lin);
+                self.cov.predict(
+                    &self.lin,
+                    self.h,
+                    self.substeps * self.every as u32,
+                    self.settings.process_noise,
+                );
+            }
+        }
+        self.handed = Some(capture);
         Ok(())
     }
 
@@ -676,6 +720,20 @@ impl Ekf {
     /// (x̂_r, u_r) — the ticks between change nothing the covariance needs (see
     /// [`Covariance::predict`]).
     pub fn predict(&mut self, u: &AppliedLoads) {
+        if let Some(h) = &self.history {
+            // the frame captured L ticks ago (L the latency) had its one chance this tick
+            // (`update_late` takes none older): if it did not come, it never will, and its
+            // covariance cycle goes on without it, from its own prior (still in the history,
+            // and final: a branch catching up is back within the frames' interval)
+            let latency = h.priors.len() as u64 - 1;
+            if let Some(c) = self.tick.checked_sub(latency) {
+                if c.is_multiple_of(self.every) && !self.handed.is_some_and(|h| c <= h) {
+                    // an error is the covariance thread's own, kept there: the next frame's
+                    // wait for its gain returns it
+                    let _ = self.cover_missing(c, c);
+                }
+            }
+        }
         if let Some(h) = self.history.as_mut() {
             // late frames: the covariance moves at capture time (`update_late`); here the mean
             // and what re-propagation needs
@@ -705,7 +763,15 @@ impl Ekf {
                 self.step_state(u);
             }
             Some(pipe) => {
-                pipe.hand_over(self.tick, &self.x, u, self.material_scales());
+                // a tick without a frame used has not waited for its gain: waited for here,
+                // before its point takes a slot (the points' slots are reused, so the thread
+                // reads what a frame's tick would have let it; with a frame, a no-op). An error
+                // is the thread's own, kept there: the next frame's wait returns it.
+                if let Ok(of) = pipe.wait_for_gain(self.tick, self.gain_of, &mut self.gain) {
+                    self.gain_of = Some(of);
+                }
+                let framed = self.used == Some(self.tick);
+                pipe.hand_over(self.tick, (&self.x, u), self.material_scales(), framed);
                 self.step_state(u);
             }
         }

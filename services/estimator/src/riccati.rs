@@ -10,6 +10,13 @@
 //! refresh tick's x̂_r, P⁻_{r+k} = F P_r Fᵀ + Q in one chain of the k ticks, its gain, P_{r+k}.
 //! The cycle for refresh r + k can start as soon as x̂_r exists, k ticks before its gain is
 //! used (k + d − 1 with delay d).
+//!
+//! The downdate P_j = P⁻_j − K S Kᵀ of refresh j is made at the start of cycle j, when the point
+//! x̂_j is handed over and with it whether tick j's frame was used: a frame that never came, or
+//! was rejected, leaves P_j = P⁻_j, as the exact filter that skips the update (the gain of j
+//! was made a cycle earlier, before that was known; the downdate keeps its own copy of the
+//! factors, and nothing touches the covariance between, so a used frame gives the same bits as
+//! downdating at once).
 
 use crate::covariance::{CovarianceError, Gain};
 use crate::ekf::FilterSettings;
@@ -23,9 +30,9 @@ use std::sync::{Arc, Condvar, Mutex};
 /// the gains are handed over by swapping their buffers).
 struct Slots {
     /// (x̂_j, u_j) of the refresh ticks j among `handed` − points … `handed` − 1, at
-    /// j % points, and the material's scales the model had there (bending, density; 1, 1 when
-    /// not estimated): the state thread runs up to d + k − 1 ticks ahead of the covariance (it
-    /// waits only at refreshes).
+    /// j % points, the material's scales the model had there (bending, density; 1, 1 when
+    /// not estimated) and whether tick j's frame was used: the state thread runs up to
+    /// d + k − 1 ticks ahead of the covariance (it waits only at refreshes).
     points: Vec<Point>,
     /// The gain factors of the refresh tick r (a multiple of `every`) at (r / every) % capacity,
     /// for the last `capacity` refreshes.
@@ -35,8 +42,8 @@ struct Slots {
     /// The tick whose gain could not be made, and why.
     failed: Option<(u64, CovarianceError)>,
     stop: bool,
-    /// Duration of each refresh cycle on the thread (linearize, propagate over the k ticks,
-    /// factor, downdate), ns.
+    /// Duration of each refresh cycle on the thread (downdate, linearize, propagate over the k
+    /// ticks, factor), ns.
     steps: Option<hdrhistogram::Histogram<u64>>,
 }
 
@@ -65,8 +72,8 @@ fn covariance_scheduling() {
     rodloop_telemetry::pinning::nice(-10);
 }
 
-/// A refresh tick's estimate, command and material scales.
-type Point = (RodState, AppliedLoads, [f64; 2]);
+/// A refresh tick's estimate, command, material scales, and whether its frame was used.
+type Point = (RodState, AppliedLoads, [f64; 2], bool);
 
 pub struct Riccati {
     shared: Arc<(Mutex<Slots>, Condvar)>,
@@ -84,7 +91,8 @@ pub struct Riccati {
 }
 
 impl Riccati {
-    /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first.
+    /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first (its
+    /// downdate waits for x̂_0: whether frame 0 was used).
     /// `delay`: the gain delay d; `measured`: the frames each refresh's gain is applied to (k
     /// with a frame every tick, 1 with a frame per refresh interval).
     pub fn start(
@@ -105,7 +113,7 @@ impl Riccati {
         );
         let mut slots = Slots {
             points: (0..points)
-                .map(|_| (straight.clone(), AppliedLoads::zeros(n), [1.0, 1.0]))
+                .map(|_| (straight.clone(), AppliedLoads::zeros(n), [1.0, 1.0], false))
                 .collect(),
             gains: (0..capacity).map(|_| cov.new_gain()).collect(),
             made: 0,
@@ -119,9 +127,6 @@ impl Riccati {
             Ok(()) => {
                 cov.swap_gain(&mut slots.gains[0]);
                 slots.made = 1;
-                if let Err(e) = cov.downdate_interval(r, first) {
-                    slots.failed = Some((every, e));
-                }
             }
             Err(e) => slots.failed = Some((0, e)),
         }
@@ -141,13 +146,13 @@ impl Riccati {
                 }
                 covariance_scheduling();
                 let mut lin = Linearization::new(n);
-                let mut point: Point = (straight, AppliedLoads::zeros(n), [1.0, 1.0]);
+                let mut point: Point = (straight, AppliedLoads::zeros(n), [1.0, 1.0], false);
                 // the model the thread linearizes: the configured one at the point's material
                 let (mut model, mut scales) = (model, [1.0, 1.0]);
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
-                // refresh cycles: from P_j (j a refresh tick) to P⁻_{j+k} in one chain of k
-                // ticks linearized at (x̂_j, u_j), its gain, then P_{j+k}
+                // refresh cycles: P_j from P⁻_j (downdated if frame j was used), to P⁻_{j+k}
+                // in one chain of k ticks linearized at (x̂_j, u_j), then its gain
                 for j in (0u64..).step_by(every as usize) {
                     // wait for (x̂_j, u_j): spin a while, then sleep
                     let spin_from = std::time::Instant::now();
@@ -170,6 +175,7 @@ impl Riccati {
                         point.0.load_from(&s.points[at].0);
                         point.1.copy_from(&s.points[at].1);
                         point.2 = s.points[at].2;
+                        point.3 = s.points[at].3;
                     }
                     if point.2 != scales {
                         // as the state thread's model takes it (`Simulator::scale_material`)
@@ -178,6 +184,14 @@ impl Riccati {
                     }
                     let began = std::time::Instant::now();
                     let refresh = j + every;
+                    if point.3 {
+                        if let Err(e) = cov.downdate_interval(r, measured) {
+                            let mut s = lock_slots();
+                            s.failed = Some((refresh, e));
+                            ready.notify_all();
+                            return;
+                        }
+                    }
                     linearize(&model, &point.0, &point.1, &mut lin);
                     cov.predict(&lin, (h, substeps), every as u32, settings.process_noise);
                     let made = cov.factor_interval(r, measured);
@@ -195,12 +209,6 @@ impl Riccati {
                         return;
                     }
                     ready.notify_all();
-                    if let Err(e) = cov.downdate_interval(r, measured) {
-                        let mut s = lock_slots();
-                        s.failed = Some((refresh + every, e));
-                        ready.notify_all();
-                        return;
-                    }
                     let took = u64::try_from(began.elapsed().as_nanos()).unwrap_or(u64::MAX);
                     if let Some(h) = lock_slots().steps.as_mut() {
                         h.saturating_record(took);
@@ -272,8 +280,15 @@ impl Riccati {
 
     /// Hands (x̂_k, u_k) to the covariance thread — at refresh ticks only: the thread reads no
     /// other tick's point and waits on nothing else, so the ticks between take neither the lock
-    /// nor a wake-up (on the roles' core, each is a futex call inside a 200 µs tick).
-    pub fn hand_over(&self, k: u64, x: &RodState, u: &AppliedLoads, material: [f64; 2]) {
+    /// nor a wake-up (on the roles' core, each is a futex call inside a 200 µs tick). `framed`:
+    /// whether tick k's frame was used (its covariance is downdated only then).
+    pub fn hand_over(
+        &self,
+        k: u64,
+        (x, u): (&RodState, &AppliedLoads),
+        material: [f64; 2],
+        framed: bool,
+    ) {
         if !k.is_multiple_of(self.every) {
             return;
         }
@@ -283,6 +298,7 @@ impl Riccati {
         s.points[at].0.load_from(x);
         s.points[at].1.copy_from(u);
         s.points[at].2 = material;
+        s.points[at].3 = framed;
         self.handed.store(k + 1, Ordering::Release);
         ready.notify_all();
     }

@@ -135,8 +135,9 @@ impl EstimatorRole {
     /// Estimate_k: with a frame arriving at k, x̂_k = x̂⁻_k ⊕ K_k(y − h(x̂⁻_k)) at its capture
     /// tick (late: applied there, and the mean stepped forward again), written to `out` with
     /// its strains; without one, the prediction x̂⁻_k. A rejected frame ([`Guard`]: not finite,
-    /// or a jump no arm makes) is not used: the filter coasts on its prediction (the update
-    /// runs with a zero innovation, so the covariance pipeline keeps its pace). `Err` when the
+    /// or a jump no arm makes) is not used: the filter coasts on its prediction, and its
+    /// covariance stays the prediction's, as for a frame that never came (the update runs
+    /// with a zero innovation, so the covariance pipeline keeps its pace). `Err` when the
     /// covariance fails, `safety.max_rejections` frames in a row were rejected, or the frame
     /// is not of the sensor's markers.
     pub fn update(

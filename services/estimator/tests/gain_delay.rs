@@ -113,3 +113,59 @@ fn refreshed_gains_against_the_sequential_exact_filter() {
         );
     }
 }
+
+/// Every tick's frame of every node, those of ticks 200–209 rejected (`update_frame(None)`, as
+/// the role's guard refuses one) or lost (no update at all); the estimates of every tick and
+/// the final covariance.
+fn run_gaps(delay: usize, rejected: bool) -> (Vec<RodState>, Vec<f64>) {
+    let config = Config::default();
+    let n = config.rod.nodes;
+    let (mut plant, at_rest) = common::moving_arm(&config);
+    let settings = common::filter(delay, 1, CovarianceSteps::Plant);
+    let mut ekf = Ekf::new(&config, at_rest, settings).expect("valid config");
+    let mut sensor = PositionSensor::new(0.02, 2026).expect("valid variance");
+    let mut u = AppliedLoads::zeros(n);
+    let mut y = vec![V3::zeros(); n];
+    let mut kept = Vec::new();
+    for k in 0..400 {
+        sensor.measure(plant.state(), &mut y);
+        match (200..210).contains(&k) {
+            false => ekf.update(&y).expect("positive definite"),
+            true if rejected => ekf.update_frame(None).expect("positive definite"),
+            true => {}
+        }
+        kept.push(ekf.estimate().clone());
+        common::swing(ekf.model(), k as f64 * config.sim.dt, &mut u);
+        plant.set_applied(&u);
+        plant.step();
+        ekf.predict(&u);
+    }
+    let p = ekf
+        .covariance()
+        .p
+        .col_iter()
+        .flat_map(|c| c.iter().copied().collect::<Vec<_>>());
+    (kept, p.collect())
+}
+
+/// A frame not used is a measurement the filter does not have: the exact filter skips its
+/// update, P_k = P⁻_k (no frame at all is that filter by construction). A rejected frame gives
+/// those bits — estimates and covariance — inline; on the covariance thread (d = 1), which is
+/// told at the hand-over that the tick's frame was not used, the estimates are those bits too.
+/// Before, both downdated the covariance as for a frame.
+#[test]
+fn a_frame_not_used_leaves_the_covariance_at_its_prediction() {
+    let (exact, p_exact) = run_gaps(0, false);
+    let (rejected, p_rejected) = run_gaps(0, true);
+    assert_eq!(rejected, exact);
+    assert_eq!(p_rejected, p_exact);
+    for rejected in [false, true] {
+        let (threaded, _) = run_gaps(1, rejected);
+        for k in 0..400 {
+            assert_eq!(
+                threaded[k], exact[k],
+                "on the thread, rejected {rejected}, tick {k}"
+            );
+        }
+    }
+}

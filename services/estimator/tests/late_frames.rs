@@ -47,6 +47,18 @@ fn run_settings(
     settings: FilterSettings,
     dropped: &[u64],
 ) -> (Vec<RodState>, Vec<RodState>) {
+    run_frames(latency, markers, settings, dropped, &[])
+}
+
+/// [`run_settings`] with the frames captured at the ticks of `rejected` arriving but not used
+/// (as the role's guard refuses a frame: `None`).
+fn run_frames(
+    latency: u64,
+    markers: &[f64],
+    settings: FilterSettings,
+    dropped: &[u64],
+    rejected: &[u64],
+) -> (Vec<RodState>, Vec<RodState>) {
     let config = Config::default();
     let (mut plant, at_rest) = moving_arm(&config);
     let grid = plant.model().grid.clone();
@@ -62,16 +74,20 @@ fn run_settings(
     let mut frames: Vec<(u64, Vec<V3>)> = Vec::new();
     let (mut estimates, mut truths) = (Vec::new(), Vec::new());
     for k in 0..800u64 {
-        if k % 25 == 0 && k <= 500 && !dropped.contains(&k) {
+        if k % 25 == 0 && k <= 500 {
+            // taken (its noise drawn), and lost on the way when dropped
             let mut y = vec![V3::zeros(); markers.len()];
             at.predict(plant.state(), &mut y);
             camera.perturb(&mut y);
-            frames.push((k, y));
+            if !dropped.contains(&k) {
+                frames.push((k, y));
+            }
         }
         if let Some((c, y)) = frames.iter().find(|(c, _)| c + latency == k) {
+            let y = (!rejected.contains(c)).then_some(&y[..]);
             match latency {
-                0 => ekf.update_frame(Some(y)),
-                _ => ekf.update_late(*c, Some(y)),
+                0 => ekf.update_frame(y),
+                _ => ekf.update_late(*c, y),
             }
             .expect("positive definite");
         }
@@ -197,22 +213,56 @@ fn with_the_material_estimated_the_spread_catch_up_is_the_one_at_once() {
     assert!(spread[555] != at_once[555]);
 }
 
-/// Frames that never arrive (captures 200, 225 and 250): the thread is handed their cycles from
-/// the next capture's prior, so the next frame's gain exists (no wait without end), the run
-/// goes on deterministically (twice the same bits), and the frames after the gap still find
-/// the velocities the filter started without.
+/// Frames that never arrive (captures 200, 225 and 250) are measurements the filter does not
+/// have: the exact filter skips their updates (P_j = P⁻_j), and the undelayed inline filter
+/// with those frames missing is that filter. On the covariance thread the same filter is the
+/// same bits at every tick; late (inline, and on the thread, which is handed a missing frame's
+/// cycle when its latency is up) it is those bits once caught up. Before, the thread downdated
+/// the covariance as for a frame and the late inline filter fell a frame's interval behind:
+/// both gave other bits from the gap on. Twice the same run is the same bits (no wait without
+/// end, nothing read depends on timing), and the frames after the gap still find the
+/// velocities the filter started without.
 #[test]
-fn frames_that_never_arrive_do_not_stall_the_covariance_thread() {
+fn frames_that_never_arrive_are_skipped_as_the_exact_filter_skips_them() {
     let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
     let dropped = [200, 225, 250];
-    let (a, truths) = run_with(50, &markers, 1, &dropped);
-    let (b, _) = run_with(50, &markers, 1, &dropped);
-    assert_eq!(a, b);
-    let (full, _) = run_with(50, &markers, 1, &[]);
-    // the gap changed the estimate from the first missing frame's arrival on (tick 250)
-    assert_eq!(a[249], full[249]);
-    assert!(a[300] != full[300]);
-    assert_velocities_found(&a, &truths, 549);
+    let (exact, truths) = run_with(0, &markers, 0, &dropped);
+    let (threaded, _) = run_with(0, &markers, 1, &dropped);
+    for k in 0..800 {
+        assert_eq!(threaded[k], exact[k], "on the thread, tick {k}");
+    }
+    let (late_inline, _) = run_with(50, &markers, 0, &dropped);
+    let (late, _) = run_with(50, &markers, 1, &dropped);
+    let (again, _) = run_with(50, &markers, 1, &dropped);
+    assert_eq!(late, again);
+    for k in 0..800 {
+        assert_eq!(late[k], late_inline[k], "late, tick {k}");
+    }
+    for k in 550..800 {
+        assert_eq!(late[k], exact[k], "late, caught up, tick {k}");
+    }
+    // the gap changed the estimate from the first missing frame on (tick 200)
+    let (full, _) = run_with(0, &markers, 0, &[]);
+    assert_eq!(exact[199], full[199]);
+    assert!(exact[300] != full[300]);
+    assert_velocities_found(&late, &truths, 549);
+}
+
+/// A frame that arrives and is not used (the role's guard rejected it) is a frame the filter
+/// does not have: the same bits as the frame never arriving — the covariance is not downdated
+/// for it — late on the thread and undelayed inline.
+#[test]
+fn a_rejected_frame_is_a_frame_that_never_came() {
+    let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];
+    let gaps = [200, 225, 250];
+    for (latency, gain_delay) in [(50, 1), (0, 0)] {
+        let settings = filter(gain_delay, 1, CovarianceSteps::FewestStable);
+        let (rejected, _) = run_frames(latency, &markers, settings, &[], &gaps);
+        let (dropped, _) = run_frames(latency, &markers, settings, &gaps, &[]);
+        for k in 0..800 {
+            assert_eq!(rejected[k], dropped[k], "latency {latency}, tick {k}");
+        }
+    }
 }
 
 #[test]
