@@ -46,6 +46,12 @@ pub struct RodConfig {
     pub nodes: usize,
     /// Viscous damping rate, 1/s: force density -damping·ρA·v, moment density -damping·ρJ·ω.
     pub damping: f64,
+    /// The grid's lumped inertia corrected to the continuum's: mass and rotational inertia per
+    /// length (not the weight) times the factor that gives this grid the continuous rod's
+    /// lowest bending frequency ([`crate::dynamics::continuum_inertia_factor`]: 0.9987 at 21
+    /// nodes, whose lumped masses make the first mode that much heavier; its statics are the
+    /// continuum's already). Off (the default): the paper's discretization.
+    pub continuum_inertia: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -141,17 +147,21 @@ pub struct ModelRodConfig {
     pub youngs_modulus: f64,
     pub shear_modulus: f64,
     pub damping: f64,
+    /// See [`RodConfig::continuum_inertia`]: a model on a grid coarser than the arm's
+    /// resolution (a real arm's is the continuum's) is that much too slow without it.
+    pub continuum_inertia: bool,
 }
 
 impl ModelRodConfig {
     /// The keys of `rod.*` this mirrors (each `estimator.rod.K` not given takes `rod.K`).
-    const KEYS: [&'static str; 6] = [
+    const KEYS: [&'static str; 7] = [
         "length",
         "radius",
         "density",
         "youngs_modulus",
         "shear_modulus",
         "damping",
+        "continuum_inertia",
     ];
 
     fn of(rod: &RodConfig) -> ModelRodConfig {
@@ -162,6 +172,7 @@ impl ModelRodConfig {
             youngs_modulus: rod.youngs_modulus,
             shear_modulus: rod.shear_modulus,
             damping: rod.damping,
+            continuum_inertia: rod.continuum_inertia,
         }
     }
 }
@@ -316,6 +327,7 @@ impl Default for Config {
             shear_modulus: 0.01e9,
             nodes: 21,
             damping: 0.0,
+            continuum_inertia: false,
         };
         Config {
             sim: SimConfig {
@@ -827,6 +839,7 @@ impl Config {
             shear_modulus: m.shear_modulus,
             nodes: self.estimator.nodes,
             damping: m.damping,
+            continuum_inertia: m.continuum_inertia,
         }
     }
 

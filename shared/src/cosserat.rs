@@ -67,8 +67,11 @@ impl Grid {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Section {
     pub area: f64,
-    /// ρσ, mass per length, kg/m.
+    /// ρσ, mass per length, kg/m (the inertia's: see `weight_area`).
     pub rho_area: f64,
+    /// ρσ of the weight, kg/m: the mass per length gravity pulls on — `rho_area` unless the
+    /// grid's lumped inertia is corrected (`rod.continuum_inertia`), which leaves the weight.
+    pub weight_area: f64,
     /// Diagonal of ρJ, rotational inertia per length, kg·m.
     pub rho_inertia: V3,
     /// Diagonal of K_l = diag(G, G, E)·A, N.
@@ -86,6 +89,7 @@ impl Section {
         Section {
             k_a: V3::new(self.k_a.x * bending, self.k_a.y * bending, self.k_a.z),
             rho_area: self.rho_area * density,
+            weight_area: self.weight_area * density,
             rho_inertia: self.rho_inertia * density,
             ..self.clone()
         }
@@ -109,18 +113,25 @@ impl RodModel {
         let i = std::f64::consts::PI * rod.radius.powi(4) / 4.0;
         let j = V3::new(i, i, 2.0 * i);
         let (e, g) = (rod.youngs_modulus, rod.shear_modulus);
-        RodModel {
+        let mut model = RodModel {
             grid: Grid::new(rod.length, rod.nodes),
             section: Section {
                 area,
                 rho_area: rod.density * area,
+                weight_area: rod.density * area,
                 rho_inertia: j * rod.density,
                 k_l: V3::new(g, g, e) * area,
                 k_a: V3::new(e * j.x, e * j.y, g * j.z),
             },
             q_bar: V3::new(0.0, 0.0, 1.0),
             u_bar: V3::zeros(),
+        };
+        if rod.continuum_inertia {
+            let f = crate::dynamics::continuum_inertia_factor(rod);
+            model.section.rho_area *= f;
+            model.section.rho_inertia *= f;
         }
+        model
     }
 
     /// Mass of node i (ρσ·w_i).

@@ -30,7 +30,7 @@
 //! [`STABILITY_SAFETY`]·2/ω_max; a dt that would need more than `sim.max_substeps` is refused
 //! before the run.
 
-use crate::config::{Config, ConfigError};
+use crate::config::{Config, ConfigError, RodConfig};
 pub use crate::cosserat::AppliedLoads;
 use crate::cosserat::{
     edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, Section,
@@ -265,7 +265,7 @@ impl Simulator {
 
     /// The applied loads at time τ into the tick, integrated over each node's length.
     fn refresh_external(&mut self, tau: f64) {
-        let rho_a = self.model.section.rho_area;
+        let rho_a = self.model.section.weight_area;
         let mut has_moment = false;
         let a = &self.applied;
         for i in 0..self.model.grid.nodes {
@@ -289,7 +289,8 @@ impl Simulator {
             let j = self.model.inertia(i);
             let (v, w) = (st.velocity(i), st.angular_velocity(i));
             kinetic += 0.5 * m * v.norm_squared() + 0.5 * w.dot(&j.component_mul(&w));
-            gravity -= m * self.gravity.dot(&st.position(i));
+            let weight = self.model.section.weight_area * self.model.grid.weight(i);
+            gravity -= weight * self.gravity.dot(&st.position(i));
         }
         Energy {
             kinetic,
@@ -578,6 +579,61 @@ pub fn step_bound(model: &RodModel, dt: f64, max_substeps: u32) -> Result<StepBo
 /// configuration: √λ_max of M^{-½} K M^{-½}, K the Hessian of the elastic energy by central
 /// differences of its exact gradient (6 DOF per free node: δp, and δθ of R exp(δθ^)).
 pub fn max_frequency(model: &RodModel) -> f64 {
+    squared_frequencies(model).max().max(0.0).sqrt()
+}
+
+/// Lowest natural angular frequency of the same linearization: the first bending mode of the
+/// rod clamped at its base (√λ_min of M^{-½} K M^{-½}).
+pub fn min_frequency(model: &RodModel) -> f64 {
+    squared_frequencies(model).min().max(0.0).sqrt()
+}
+
+/// Every natural angular frequency of the same linearization, ascending (an axisymmetric
+/// section's bending modes come in equal pairs).
+pub fn natural_frequencies(model: &RodModel) -> Vec<f64> {
+    let mut w: Vec<f64> = squared_frequencies(model)
+        .iter()
+        .map(|l| l.max(0.0).sqrt())
+        .collect();
+    w.sort_by(f64::total_cmp);
+    w
+}
+
+/// The factor on a rod's lumped mass and rotational inertia per length (not its weight) that
+/// gives its grid the continuous rod's lowest bending frequency: (ω_n/ω₀)², with ω_n the
+/// grid's ([`min_frequency`], as configured) and ω₀ the continuum's by Richardson's
+/// extrapolation of the grids of 21 and 41 nodes. The discrete rod's lowest frequency converges
+/// as ds² (the paper's rod, measured: ω₁ = 17.149956, 17.158438, 17.160558, 17.161088 rad/s at
+/// 21, 41, 81, 161 nodes, the differences shrinking 4.00× each halving), so
+/// ω₀ = ω₄₁ + (ω₄₁ − ω₂₁)/3 (Richardson; Dahlquist & Björck, Numerical Methods, §7.2), within
+/// 2e-7 of the same from 81 and 161 nodes. The error is the lumped inertia's, not the
+/// stiffness's: the grid of 21 nodes sags under gravity within 3e-5 of the continuum
+/// (`services/plant/tests/physics.rs`) while its first frequency is 6.6e-4 low, so its first
+/// mode's modal mass is (ω₀/ω_n)² too large; a frequency scales as 1/√(mass), and the factor
+/// (0.9987 at 21 nodes) corrects it with the weight (so the statics) unchanged. A model of an
+/// arm on a coarse grid (the estimator's, the controller's) is off by that much without it.
+pub fn continuum_inertia_factor(rod: &RodConfig) -> f64 {
+    let on = |nodes: usize| {
+        let grid = RodConfig {
+            nodes,
+            continuum_inertia: false,
+            ..rod.clone()
+        };
+        min_frequency(&RodModel::new(&grid))
+    };
+    let (coarse, fine) = (on(21), on(41));
+    let continuum = fine + (fine - coarse) / 3.0;
+    let own = match rod.nodes {
+        21 => coarse,
+        41 => fine,
+        n => on(n),
+    };
+    (own / continuum).powi(2)
+}
+
+/// The eigenvalues λ = ω² of M^{-½} K M^{-½} at the straight, stress-free configuration (see
+/// [`max_frequency`]).
+fn squared_frequencies(model: &RodModel) -> nalgebra::DVector<f64> {
     let n = model.grid.nodes;
     let dofs = 6 * (n - 1);
     let base = RodState::straight(&model.grid, &V3::zeros(), &M3::identity());
@@ -626,8 +682,7 @@ pub fn max_frequency(model: &RodModel) -> f64 {
         }
     }
     let sym = (&k + k.transpose()) * 0.5;
-    let lambda = sym.symmetric_eigenvalues().max();
-    lambda.max(0.0).sqrt()
+    sym.symmetric_eigenvalues()
 }
 
 #[cfg(test)]

@@ -4,11 +4,12 @@
 //! there. Each must keep its estimation error bounded and below the raw sensor's (the RMS error
 //! of one marker, √(3σ²)) — the criterion — and end with its tracking error in p and R
 //! a bounded fraction of the initial. The targets for that fraction, 1 % (rows 1, 3, 4)
-//! and 5 % (rows 2, 5), are met in rows 1 and 2 (with the process noise their filters set for
-//! their model errors, the discretization's and the parameters': 1e-4, 1e-3 and 1e-2, 1e-1;
-//! 0.92 %, 1.2 % and 28 % at the paper's Q = 0), 3 and 4. Measured final/initial p, R with
-//! seed 1 (README, "The estimator of a real arm"): row 1 0.40 %, 0.46 %; row 2 2.2 %, 2.6 %;
-//! row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5× the
+//! and 5 % (rows 2, 5), are met in rows 1 and 2, 3 and 4 — row 1 with its model's lumped
+//! inertia the continuum's (`estimator.rod.continuum_inertia`: the 21-node grid's error is its
+//! lumped masses'; without it 0.73 %, 1.0 %), row 2 with the process noise its filter sets for
+//! the parameters' error (1e-2, 1e-1; 28 % at the paper's Q = 0). Measured final/initial p, R
+//! with seed 1 (README, "The estimator of a real arm"): row 1 0.22 %, 0.38 % (seeds 1–5:
+//! 0.14–0.23 %, 0.30–0.45 %); row 2 2.2 %, 2.6 %; row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5× the
 //! measured numbers where they do not, so that a regression fails. Row 5's target stays open:
 //! its five markers at 100 Hz see too little to follow a model 10 % off (with the process noise
 //! of row 2 it ends at 32 %; with the truth fed back, at 2.3 %; 5 % would need the model's E to
@@ -47,7 +48,7 @@ fn assert_row(o: &Outcome, within: f64) {
 
 #[test]
 fn row_1_plant_81_nodes_estimator_21() {
-    // 0.40 %, 0.46 % measured
+    // 0.22 %, 0.38 % measured
     assert_row(&row(1), 0.01);
 }
 

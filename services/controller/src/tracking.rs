@@ -155,7 +155,7 @@ impl Controller {
         let model = RodModel::new(&config.rod);
         let n = model.grid.nodes;
         let gravity = V3::from(config.sim.gravity);
-        let f_e = gravity * model.section.rho_area;
+        let f_e = gravity * model.section.weight_area;
         let straight = RodState::straight(&model.grid, &V3::zeros(), &Matrix3::identity());
         let arclengths: Vec<f64> = (0..n).map(|i| model.grid.s(i)).collect();
         let at_rest = trajectory.at(0.0, 0.0);
@@ -207,7 +207,7 @@ impl Controller {
         self.loads_stale |= self.law == Law::Reference && factors[0] != self.material[0];
         self.material = factors;
         self.model.section = self.nominal.scaled(factors[0], factors[1]);
-        self.f_e = self.gravity * self.model.section.rho_area;
+        self.f_e = self.gravity * self.model.section.weight_area;
     }
 
     /// The factors of the configured bending stiffness and density the feedforward uses.

@@ -727,7 +727,7 @@ impl Ekf {
             // and final: a branch catching up is back within the frames' interval)
             let latency = h.priors.len() as u64 - 1;
             if let Some(c) = self.tick.checked_sub(latency) {
-                if c.is_multiple_of(self.every) && !self.handed.is_some_and(|h| c <= h) {
+                if c.is_multiple_of(self.every) && self.handed.is_none_or(|h| c > h) {
                     // an error is the covariance thread's own, kept there: the next frame's
                     // wait for its gain returns it
                     let _ = self.cover_missing(c, c);

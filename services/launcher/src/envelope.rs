@@ -95,7 +95,7 @@ pub const SCENARIOS: [Scenario; 15] = [
     },
     // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
     Scenario {
-        name: "plant 81 nodes, estimator 21, process noise 1e-4, 1e-3",
+        name: "plant 81 nodes, estimator 21 (its lumped inertia the continuum's)",
         label: "plant 81 nodes, estimator 21",
         sets: &PLANT_81,
         consistent: true,
@@ -141,19 +141,22 @@ pub const SCENARIOS: [Scenario; 15] = [
 /// The paper's filter: no process noise (the default has some, for a model that is not the
 /// arm).
 const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
-/// A finer plant is a model error too (the discretization's): with the process noise that
-/// covers it the dense filter follows it (measured, seed 1, 10 s: final p, R / initial 0.40 %,
-/// 0.46 %; 0.73 %, 1.0 % at the default 1e-5, 1e-4; 0.92 %, 1.2 % at the paper's Q = 0).
-const PLANT_81: [&str; 3] = [
-    "rod.nodes=81",
-    "estimator.process_noise_v=1e-4",
-    "estimator.process_noise_w=1e-3",
-];
+/// A finer plant is a model error too (the discretization's): the coarse grid's lumped masses
+/// make its first mode 0.13 % too heavy, and its estimator, run as a model of a finer arm, takes
+/// the continuum's inertia (`estimator.rod.continuum_inertia`). Measured, seeds 1–5, 10 s, final
+/// p, R / initial, default process noise 1e-5, 1e-4: 0.14–0.23 %, 0.30–0.45 % with it; without
+/// it 0.72–0.97 %, 1.00–1.23 %, and at best (1e-4, 1e-3, the row's Q before) 0.40–1.42 %,
+/// 0.46–1.64 %, seeds 2 and 3 above 1 % — the process noise that lets the filter follow the
+/// grid's error also lets the sensor's noise push the estimate about.
+const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
+/// The estimator's model of an arm finer than its grid: the continuum's inertia on it.
+const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
 /// estimator of a real arm").
-const MISMODELED: [&str; 5] = [
+const MISMODELED: [&str; 6] = [
     "rod.nodes=41",
+    CONTINUUM,
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
     "estimator.process_noise_v=1e-2",
@@ -161,21 +164,22 @@ const MISMODELED: [&str; 5] = [
 ];
 const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
 const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
-const REALISTIC: [&str; 6] = [
+const REALISTIC: [&str; 7] = [
     "rod.nodes=81",
+    CONTINUUM,
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
     "sensor.markers=5",
     "sensor.rate_hz=100",
     "sensor.latency_ms=10",
 ];
-const REALISTIC_UNCERTAIN: [&str; 10] = join(REALISTIC, UNCERTAIN);
+const REALISTIC_UNCERTAIN: [&str; 11] = join(REALISTIC, UNCERTAIN);
 /// The realistic row with a motion-capture tracker's noise instead of the paper's 0.14 m: the
 /// frames then carry enough to learn the material (`rodloop bench identifiability`: its
 /// Cramér–Rao bound leaves the final position 0.04 mm, against 7.7 mm with σ = 0.14 m), so the
 /// filter estimates it (`estimator.material`), with row 2's process noise for the model's
 /// error while it is unknown.
-const REALISTIC_TRACKER: [&str; 10] = join(
+const REALISTIC_TRACKER: [&str; 11] = join(
     REALISTIC,
     [
         "sensor.noise_cov=1e-6",

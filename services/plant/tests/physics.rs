@@ -4,7 +4,8 @@
 
 use rodloop_plant::simulator::{Simulator, STABILITY_SAFETY};
 use rodloop_shared::config::Config;
-use rodloop_shared::cosserat::V3;
+use rodloop_shared::cosserat::{RodModel, V3};
+use rodloop_shared::dynamics::natural_frequencies;
 use rodloop_shared::so3;
 use std::f64::consts::PI;
 
@@ -16,7 +17,10 @@ fn config(nodes: usize) -> Config {
 
 /// Tip sag of the clamped rod under transverse gravity, settled with viscous damping.
 fn static_sag(nodes: usize) -> (f64, f64) {
-    let mut c = config(nodes);
+    sag_of(config(nodes))
+}
+
+fn sag_of(mut c: Config) -> (f64, f64) {
     c.rod.damping = 20.0; // ζ ≈ 0.6 on the first bending mode (ω₁ ≈ 17 rad/s)
     let mut sim = Simulator::new(&c).expect("valid config");
     for _ in 0..15_000 {
@@ -415,4 +419,49 @@ fn a_first_order_hold_applies_the_load_rate_within_the_tick() {
     let expected = rate * c.sim.dt * c.sim.dt / (2.0 * rho_a);
     let dv = sim.state().velocity(10).y;
     assert!((dv / expected - 1.0).abs() < 1e-9, "Δv {dv} vs {expected}");
+}
+
+/// `rod.continuum_inertia` gives a coarse grid the continuous rod's lumped inertia: its first
+/// frequency is the continuum's — extrapolated here from grids of 81 and 161 nodes, not from the
+/// 21 and 41 the factor uses — its second bending frequency, which it was not fitted to, moves
+/// towards the continuum's, and its static sag under gravity (the continuum's already) stays.
+#[test]
+fn continuum_inertia_gives_a_coarse_grid_the_continuum_s_frequencies_and_keeps_its_sag() {
+    let modes = |nodes: usize, continuum: bool| {
+        let mut c = config(nodes);
+        c.rod.continuum_inertia = continuum;
+        let w = natural_frequencies(&RodModel::new(&c.rod));
+        // the bending pairs: the first two, then the next two
+        assert!((w[1] / w[0] - 1.0).abs() < 1e-6 && (w[3] / w[2] - 1.0).abs() < 1e-6);
+        (w[0], w[2])
+    };
+    let ((a81, b81), (a161, b161)) = (modes(81, false), modes(161, false));
+    let (first, second) = (a161 + (a161 - a81) / 3.0, b161 + (b161 - b81) / 3.0);
+    for nodes in [11, 21, 31] {
+        let ((a, b), (ac, bc)) = (modes(nodes, false), modes(nodes, true));
+        eprintln!(
+            "{nodes} nodes: ω₁ {a:.7} → {ac:.7} (continuum {first:.7}), ω₂ {b:.6} → {bc:.6} \
+             (continuum {second:.6}) rad/s"
+        );
+        assert!(
+            (ac - first).abs() < 0.05 * (a - first).abs(),
+            "{nodes} nodes: ω₁ {ac} against {first} (uncorrected {a})"
+        );
+        assert!(
+            (bc - second).abs() < 0.1 * (b - second).abs(),
+            "{nodes} nodes: ω₂ {bc} against {second} (uncorrected {b})"
+        );
+    }
+    let sag = |continuum: bool| {
+        let mut c = config(21);
+        c.rod.continuum_inertia = continuum;
+        sag_of(c)
+    };
+    let ((plain, _), (corrected, speed)) = (sag(false), sag(true));
+    eprintln!("sag at 21 nodes {plain:.9} → {corrected:.9} m");
+    assert!(speed < 1e-6, "not settled: {speed} m/s");
+    assert!(
+        ((corrected - plain) / plain).abs() < 1e-6,
+        "sag {corrected} against {plain}"
+    );
 }
