@@ -149,14 +149,17 @@ const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_no
 /// 0.46–1.64 %, seeds 2 and 3 above 1 % — the process noise that lets the filter follow the
 /// grid's error also lets the sensor's noise push the estimate about.
 const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
-/// The estimator's model of an arm finer than its grid: the continuum's inertia on it.
+/// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
+/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it (with it
+/// row 10 diverged for every seed at 2.5–4.1 s, as it does without it with ρ 0.13 % lower —
+/// that row's filter is on an edge — and row 14's seed 1 at 5.5 s; row 13 ended at 26.1 %
+/// against 26.4 %; services/estimator/DESIGN.md, session 14).
 const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
 /// estimator of a real arm").
-const MISMODELED: [&str; 6] = [
+const MISMODELED: [&str; 5] = [
     "rod.nodes=41",
-    CONTINUUM,
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
     "estimator.process_noise_v=1e-2",
@@ -164,22 +167,21 @@ const MISMODELED: [&str; 6] = [
 ];
 const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
 const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
-const REALISTIC: [&str; 7] = [
+const REALISTIC: [&str; 6] = [
     "rod.nodes=81",
-    CONTINUUM,
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
     "sensor.markers=5",
     "sensor.rate_hz=100",
     "sensor.latency_ms=10",
 ];
-const REALISTIC_UNCERTAIN: [&str; 11] = join(REALISTIC, UNCERTAIN);
+const REALISTIC_UNCERTAIN: [&str; 10] = join(REALISTIC, UNCERTAIN);
 /// The realistic row with a motion-capture tracker's noise instead of the paper's 0.14 m: the
 /// frames then carry enough to learn the material (`rodloop bench identifiability`: its
 /// Cramér–Rao bound leaves the final position 0.04 mm, against 7.7 mm with σ = 0.14 m), so the
 /// filter estimates it (`estimator.material`), with row 2's process noise for the model's
 /// error while it is unknown.
-const REALISTIC_TRACKER: [&str; 11] = join(
+const REALISTIC_TRACKER: [&str; 10] = join(
     REALISTIC,
     [
         "sensor.noise_cov=1e-6",
