@@ -53,6 +53,19 @@ pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
     }
 }
 
+/// P⁻ of the next refresh on the calling thread: the refresh interval's sub-steps (`steps` of
+/// length h) in one chain linearized at (x̂, u) of the refresh tick ([`Covariance::predict`]).
+fn chain_inline(
+    (model, x, u): (&RodModel, &RodState, &AppliedLoads),
+    lin: &mut Linearization,
+    cov: &mut Covariance,
+    (h, steps): (f64, u32),
+    q: (f64, f64),
+) {
+    linearize(model, x, u, lin);
+    cov.predict(lin, h, steps, q);
+}
+
 /// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CovarianceSteps {
@@ -586,15 +599,13 @@ impl Ekf {
                     let framed = (&self.x, &hist.commands[at]);
                     pipe.hand_over(capture, framed, self.material_scales(), y.is_some());
                 }
-                None => {
-                    linearize(&self.model, &self.x, &hist.commands[at], &mut self.lin);
-                    self.cov.predict(
-                        &self.lin,
-                        self.h,
-                        self.substeps * self.every as u32,
-                        self.settings.process_noise,
-                    );
-                }
+                None => chain_inline(
+                    (&self.model, &self.x, &hist.commands[at]),
+                    &mut self.lin,
+                    &mut self.cov,
+                    (self.h, self.substeps * self.every as u32),
+                    self.settings.process_noise,
+                ),
             }
             self.handed = Some(capture);
         }
@@ -640,15 +651,13 @@ impl Ekf {
                 let point = (&h.priors[at], &h.commands[at]);
                 pipe.hand_over(capture, point, self.material_scales(), false);
             }
-            None => {
-                linearize(&self.model, &h.priors[at], &h.commands[at], &mut self.lin);
-                self.cov.predict(
-                    &self.lin,
-                    self.h,
-                    self.substeps * self.every as u32,
-                    self.settings.process_noise,
-                );
-            }
+            None => chain_inline(
+                (&self.model, &h.priors[at], &h.commands[at]),
+                &mut self.lin,
+                &mut self.cov,
+                (self.h, self.substeps * self.every as u32),
+                self.settings.process_noise,
+            ),
         }
         self.handed = Some(capture);
         Ok(())
@@ -752,11 +761,11 @@ impl Ekf {
             None => {
                 let every = self.every;
                 if self.tick.is_multiple_of(every) {
-                    linearize(&self.model, &self.x, u, &mut self.lin);
-                    self.cov.predict(
-                        &self.lin,
-                        self.h,
-                        self.substeps * every as u32,
+                    chain_inline(
+                        (&self.model, &self.x, u),
+                        &mut self.lin,
+                        &mut self.cov,
+                        (self.h, self.substeps * every as u32),
                         self.settings.process_noise,
                     );
                 }
