@@ -106,8 +106,10 @@ pub struct Simulator {
 impl Simulator {
     /// A simulator of the configured rod, undeformed and at rest along +z from the origin.
     pub fn new(config: &Config) -> Result<Simulator, ConfigError> {
-        let model = RodModel::new(&config.rod);
-        let state = RodState::straight(&model.grid, &V3::zeros(), &M3::identity());
+        // the grid alone: `with_state` makes the model (with `continuum_inertia`, two
+        // eigenvalue problems)
+        let grid = crate::cosserat::Grid::new(config.rod.length, config.rod.nodes);
+        let state = RodState::straight(&grid, &V3::zeros(), &M3::identity());
         Simulator::with_state(config, state)
     }
 
@@ -582,14 +584,9 @@ pub fn max_frequency(model: &RodModel) -> f64 {
     squared_frequencies(model).max().max(0.0).sqrt()
 }
 
-/// Lowest natural angular frequency of the same linearization: the first bending mode of the
-/// rod clamped at its base (√λ_min of M^{-½} K M^{-½}).
-pub fn min_frequency(model: &RodModel) -> f64 {
-    squared_frequencies(model).min().max(0.0).sqrt()
-}
-
 /// Every natural angular frequency of the same linearization, ascending (an axisymmetric
-/// section's bending modes come in equal pairs).
+/// section's bending modes come in equal pairs; the first is the first bending mode of the rod
+/// clamped at its base).
 pub fn natural_frequencies(model: &RodModel) -> Vec<f64> {
     let mut w: Vec<f64> = squared_frequencies(model)
         .iter()
@@ -601,7 +598,7 @@ pub fn natural_frequencies(model: &RodModel) -> Vec<f64> {
 
 /// The factor on a rod's lumped mass and rotational inertia per length (not its weight) that
 /// gives its grid the continuous rod's lowest bending frequency: (ω_n/ω₀)², with ω_n the
-/// grid's ([`min_frequency`], as configured) and ω₀ the continuum's by Richardson's
+/// grid's (the first of [`natural_frequencies`], as configured) and ω₀ the continuum's by Richardson's
 /// extrapolation of the grids of 21 and 41 nodes. The discrete rod's lowest frequency converges
 /// as ds² (the paper's rod, measured: ω₁ = 17.149956, 17.158438, 17.160558, 17.161088 rad/s at
 /// 21, 41, 81, 161 nodes, the differences shrinking 4.00× each halving), so
@@ -619,7 +616,7 @@ pub fn continuum_inertia_factor(rod: &RodConfig) -> f64 {
             continuum_inertia: false,
             ..rod.clone()
         };
-        min_frequency(&RodModel::new(&grid))
+        natural_frequencies(&RodModel::new(&grid))[0]
     };
     let (coarse, fine) = (on(21), on(41));
     let continuum = fine + (fine - coarse) / 3.0;
