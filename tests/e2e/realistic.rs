@@ -7,9 +7,9 @@
 //! and 5 % (rows 2, 5), are met in rows 1 and 2, 3 and 4 — row 1 with its model's lumped
 //! inertia the continuum's (`estimator.rod.continuum_inertia`: the 21-node grid's error is its
 //! lumped masses'; without it 0.73 %, 1.0 %), row 2 with the process noise its filter sets for
-//! the parameters' error (1e-2, 1e-1; 28 % at the paper's Q = 0). Measured final/initial p, R
-//! with seed 1 (README, "The estimator of a real arm"): row 1 0.22 %, 0.38 % (seeds 1–5:
-//! 0.14–0.23 %, 0.30–0.45 %); row 2 2.2 %, 2.6 %; row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5× the
+//! the parameters' error (1e-2, 1e-1; 28 % at the paper's Q = 0) and a gain every tick.
+//! Measured final/initial p, R with seed 1 (README, "The estimator of a real arm"): row 1
+//! 0.22 %, 0.38 % (seeds 1–5: 0.14–0.23 %, 0.30–0.45 %); row 2 1.9 %, 2.5 %; row 5 26 %, 29 %. The bounds below are the targets where they hold and about 1.5× the
 //! measured numbers where they do not, so that a regression fails. Row 5's target stays open:
 //! its five markers at 100 Hz see too little to follow a model 10 % off (with the process noise
 //! of row 2 it ends at 32 %; with the truth fed back, at 2.3 %; 5 % would need the model's E to
@@ -54,8 +54,26 @@ fn row_1_plant_81_nodes_estimator_21() {
 
 #[test]
 fn row_2_a_mismodeled_arm() {
-    // with the process noise the row sets for its model (1e-2, 1e-1): 2.2 %, 2.6 % measured
+    // with the process noise the row sets for its model (1e-2, 1e-1) and a gain every tick:
+    // 1.9 %, 2.5 % measured
     assert_row(&row(2), 0.05);
+}
+
+/// Row 2 is not an edge: its filter holds beside its configured numbers too. The model's
+/// density 0.13 % lower (1897.5 kg/m³) diverged at tick 20 474 while the row's filter held its
+/// gain over every second tick: the row's q_ω weighs the stiff node-to-node modes, which turn
+/// about 2 rad a tick, and a gain a tick old corrects them out of phase (the estimate's ω
+/// error grew from 3 to hundreds of rad/s before the innovation covariance failed). With a gain
+/// every tick it ends at 1.7 %, 2.4 % (seed 1; at 1890: 1.1 %, 2.0 %).
+#[test]
+fn row_2_holds_beside_its_configured_numbers() {
+    let o = run_one(10, 1, 10.0, &["estimator.rod.density=1897.5".to_string()])
+        .expect("the scenario's configuration is valid");
+    eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
+    assert_row(&o, 0.05);
+    // the stiff modes stay where the every-tick filter keeps them (5.5 rad/s at most over
+    // seeds 1–5 at the row's numbers; 30–57 under the held gain, on their way to diverging)
+    assert!(o.max_estimation_after_1s.w < 15.0, "{o:?}");
 }
 
 #[test]

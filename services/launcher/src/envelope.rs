@@ -101,7 +101,7 @@ pub const SCENARIOS: [Scenario; 15] = [
         consistent: true,
     },
     Scenario {
-        name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1",
+        name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1, a gain every tick",
         label: "plant 41, estimator E +10 %, ρ −5 %",
         sets: &MISMODELED,
         consistent: true,
@@ -150,20 +150,28 @@ const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_no
 /// grid's error also lets the sensor's noise push the estimate about.
 const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
 /// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
-/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it (with it
-/// row 10 diverged for every seed at 2.5–4.1 s, as it does without it with ρ 0.13 % lower —
-/// that row's filter is on an edge — and row 14's seed 1 at 5.5 s; row 13 ended at 26.1 %
-/// against 26.4 %; services/estimator/DESIGN.md, session 14).
+/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it. In row 10
+/// it changes nothing that shows (seeds 1–5, a gain every tick: final p within 0.01 % of the
+/// row's; under the former gain every 2 ticks it diverged for every seed, as that filter did
+/// without it 0.13 % beside the row); with it row 14's seed 1 diverged at 5.5 s and row 13
+/// ended at 26.1 % against 26.4 % (services/estimator/DESIGN.md, sessions 14 and 15).
 const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
-/// estimator of a real arm").
-const MISMODELED: [&str; 5] = [
+/// estimator of a real arm"), and with a gain every tick: that q_ω (1e-1) puts weight on the
+/// stiff node-to-node modes (about 2 rad a tick), which a gain held over the next tick (the
+/// envelope's every-2) corrects out of phase. Under it the estimate's ω error
+/// grew from 3 rad/s to hundreds in a period-3 pattern along the arm, and the filter diverged
+/// 0.13 % beside the row (ρ 1897.5: tick 20 474) and for every seed with the continuum's
+/// inertia; every 4, likewise. A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910,
+/// max ε_ω 5.5 rad/s against 30–57 under every-2 (services/estimator/DESIGN.md, session 15).
+const MISMODELED: [&str; 6] = [
     "rod.nodes=41",
     "estimator.rod.youngs_modulus=3.3e7",
     "estimator.rod.density=1900",
     "estimator.process_noise_v=1e-2",
     "estimator.process_noise_w=1e-1",
+    "estimator.gain_every=1",
 ];
 const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
 const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
