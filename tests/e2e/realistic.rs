@@ -61,9 +61,10 @@ fn row_2_a_mismodeled_arm() {
 
 /// Row 2 is not an edge: its filter holds beside its configured numbers too. The model's
 /// density 0.13 % lower (1897.5 kg/m³) diverged at tick 20 474 while the row's filter held its
-/// gain over every second tick: the row's q_ω weighs the stiff node-to-node modes, which turn
-/// about 2 rad a tick, and a gain a tick old corrects them out of phase (the estimate's ω
-/// error grew from 3 to hundreds of rad/s before the innovation covariance failed). With a gain
+/// gain over every second tick: with the row's q_ω that filter's covariance grew in the stiff
+/// node-to-node modes' angular velocities (the gain's ω rows 4e-4 → 3.9 by 2.6 s), the
+/// sensor's noise went into them, and the estimate's ω error grew from 3 to hundreds of rad/s
+/// before the innovation covariance failed (services/estimator/DESIGN.md, session 15). With a gain
 /// every tick it ends at 1.7 %, 2.4 % (seed 1; at 1890: 1.1 %, 2.0 %).
 #[test]
 fn row_2_holds_beside_its_configured_numbers() {

@@ -158,10 +158,10 @@ const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
 const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
-/// estimator of a real arm"), and with a gain every tick: that q_ω (1e-1) puts weight on the
-/// stiff node-to-node modes (about 2 rad a tick), which a gain held over the next tick (the
-/// envelope's every-2) corrects out of phase. Under it the estimate's ω error
-/// grew from 3 rad/s to hundreds in a period-3 pattern along the arm, and the filter diverged
+/// estimator of a real arm"), and with a gain every tick. Under the envelope's every-2 with
+/// that q_ω (1e-1), the covariance's ω block grew (the gain's ω rows 4e-4 → 3.9 by 2.6 s,
+/// e-folding ≈ 0.2 s; every tick: ≤ 7e-4), the sensor's noise went into the stiff
+/// node-to-node modes, the estimate's ω error grew from 3 rad/s to hundreds, and the filter diverged
 /// 0.13 % beside the row (ρ 1897.5: tick 20 474) and for every seed with the continuum's
 /// inertia; every 4, likewise. A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910,
 /// max ε_ω 5.5 rad/s against 30–57 under every-2 (services/estimator/DESIGN.md, session 15).
