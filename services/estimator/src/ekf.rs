@@ -29,6 +29,34 @@ pub fn apply_correction(x: &mut RodState, dx: &[f64]) {
     }
 }
 
+/// The tick map of `step` at `x` in the error-state coordinates, by central differences:
+/// column c is (step(x ⊕ ε e_c) ⊖ step(x ⊕ −ε e_c)) / 2ε with ⊕ [`apply_correction`] and ⊖
+/// [`difference`] (the differences of step(x ⊕ ±ε e_c) ⊖ step(x) give the same to O(ε²)).
+/// What a linearization's F must match; for tests and diagnostics (it allocates).
+pub fn jacobian_by_differences(
+    x: &RodState,
+    eps: f64,
+    mut step: impl FnMut(&RodState) -> RodState,
+) -> nalgebra::DMatrix<f64> {
+    let dim = 12 * (x.nodes() - 1);
+    let base = step(x);
+    let mut out = nalgebra::DMatrix::zeros(dim, dim);
+    let (mut dx, mut plus, mut minus) = (vec![0.0; dim], vec![0.0; dim], vec![0.0; dim]);
+    for col in 0..dim {
+        for (sign, d) in [(1.0, &mut plus), (-1.0, &mut minus)] {
+            dx.fill(0.0);
+            dx[col] = sign * eps;
+            let mut y = x.clone();
+            apply_correction(&mut y, &dx);
+            difference(&step(&y), &base, d);
+        }
+        for row in 0..dim {
+            out[(row, col)] = (plus[row] - minus[row]) / (2.0 * eps);
+        }
+    }
+    out
+}
+
 /// a ⊖ b in the error-state coordinates of [`apply_correction`]: δp = p_a − p_b,
 /// δη = log(R_bᵀR_a), δv, δω differences, per free node.
 pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {

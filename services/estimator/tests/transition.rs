@@ -1,32 +1,10 @@
 //! The covariance's tick map F against central finite differences of the plant's own tick.
 use rodloop_estimator::covariance::Covariance;
+use rodloop_estimator::ekf::jacobian_by_differences;
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
-use rodloop_shared::cosserat::{RodState, V3};
-use rodloop_shared::so3;
-
-fn perturb(x: &RodState, col: usize, eps: f64, m: usize) -> RodState {
-    let mut y = x.clone();
-    let (block, a, k) = (col / (6 * m), (col % (6 * m)) / 6, col % 6);
-    let i = a + 1;
-    let mut d = V3::zeros();
-    d[k % 3] = eps;
-    match (block, k / 3) {
-        (0, 0) => y.set_position(i, &(x.position(i) + d)),
-        (0, _) => y.set_rotation(i, &(x.rotation(i) * so3::exp(&d))),
-        (_, 0) => y.set_velocity(i, &(x.velocity(i) + d)),
-        _ => y.set_angular_velocity(i, &(x.angular_velocity(i) + d)),
-    }
-    y
-}
-
-/// x_a ⊖ x_b in the error-state coordinates.
-fn difference(a: &RodState, b: &RodState, m: usize) -> Vec<f64> {
-    let mut out = vec![0.0; 12 * m];
-    rodloop_estimator::ekf::difference(a, b, &mut out);
-    out
-}
+use rodloop_shared::cosserat::RodState;
 
 #[test]
 fn the_tick_map_matches_finite_differences_of_the_plant() {
@@ -50,14 +28,11 @@ fn the_tick_map_matches_finite_differences_of_the_plant() {
         sim.step();
         sim.state().clone()
     };
-    let base = step(&x);
-    let eps = 1e-7;
+    let fd = jacobian_by_differences(&x, 1e-7, &mut step);
     let (mut worst, mut scale) = (vec![0.0f64; 4], vec![0.0f64; 4]);
     for col in 0..12 * m {
-        let plus = difference(&step(&perturb(&x, col, eps, m)), &base, m);
-        let minus = difference(&step(&perturb(&x, col, -eps, m)), &base, m);
         for row in 0..12 * m {
-            let fd = (plus[row] - minus[row]) / (2.0 * eps);
+            let fd = fd[(row, col)];
             let kind = 2 * (row / (6 * m)) + (row % 6) / 3; // p, η, v, ω rows
             worst[kind] = worst[kind].max((f[(row, col)] - fd).abs());
             scale[kind] = scale[kind].max(fd.abs());

@@ -118,45 +118,7 @@ fn main() {
                     model_sim.step();
                     model_sim.state().clone()
                 };
-                let base = tick_of(&x);
-                let eps = 1e-7;
-                let mut fd = nalgebra::DMatrix::<f64>::zeros(12 * m, 12 * m);
-                for col in 0..12 * m {
-                    let pert = |sign: f64| {
-                        let mut y = x.clone();
-                        let (block, a, kk) = (col / (6 * m), (col % (6 * m)) / 6, col % 6);
-                        let i = a + 1;
-                        let mut d = V3::zeros();
-                        d[kk % 3] = sign * eps;
-                        match (block, kk / 3) {
-                            (0, 0) => y.set_position(i, &(x.position(i) + d)),
-                            (0, _) => {
-                                y.set_rotation(i, &(x.rotation(i) * rodloop_shared::so3::exp(&d)))
-                            }
-                            (_, 0) => y.set_velocity(i, &(x.velocity(i) + d)),
-                            _ => y.set_angular_velocity(i, &(x.angular_velocity(i) + d)),
-                        }
-                        y
-                    };
-                    let (yp, ym) = (tick_of(&pert(1.0)), tick_of(&pert(-1.0)));
-                    for a in 0..m {
-                        let i = a + 1;
-                        let dp = (yp.position(i) - ym.position(i)) / (2.0 * eps);
-                        let de = (rodloop_shared::so3::log(
-                            &(base.rotation(i).transpose() * yp.rotation(i)),
-                        ) - rodloop_shared::so3::log(
-                            &(base.rotation(i).transpose() * ym.rotation(i)),
-                        )) / (2.0 * eps);
-                        let dv = (yp.velocity(i) - ym.velocity(i)) / (2.0 * eps);
-                        let dw = (yp.angular_velocity(i) - ym.angular_velocity(i)) / (2.0 * eps);
-                        for k3 in 0..3 {
-                            fd[(6 * a + k3, col)] = dp[k3];
-                            fd[(6 * a + 3 + k3, col)] = de[k3];
-                            fd[(6 * m + 6 * a + k3, col)] = dv[k3];
-                            fd[(6 * m + 6 * a + 3 + k3, col)] = dw[k3];
-                        }
-                    }
-                }
+                let fd = rodloop_estimator::ekf::jacobian_by_differences(&x, 1e-7, &mut tick_of);
                 let rho_fd = fd
                     .clone()
                     .complex_eigenvalues()

@@ -8,12 +8,12 @@
 //! dynamics, e⁺ = (I − KH)F e⁺ (Anderson & Moore, Optimal Filtering, §4.4).
 use nalgebra::DMatrix;
 use rodloop_estimator::covariance::Covariance;
+use rodloop_estimator::ekf::jacobian_by_differences;
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_launcher::closed_loop::SingleLoop;
 use rodloop_launcher::envelope::{config, SCENARIOS};
-use rodloop_shared::cosserat::{AppliedLoads, RodState, V3};
+use rodloop_shared::cosserat::{AppliedLoads, RodState};
 use rodloop_shared::dynamics::Simulator;
-use rodloop_shared::so3;
 
 fn env_or(key: &str, default: f64) -> f64 {
     std::env::var(key)
@@ -103,42 +103,7 @@ fn main() {
                         sim.step();
                         sim.state().clone()
                     };
-                    let base = tick_of(&x);
-                    let eps = 1e-7;
-                    let mut fd = DMatrix::<f64>::zeros(dim, dim);
-                    for col in 0..dim {
-                        let pert = |sign: f64| {
-                            let mut y = x.clone();
-                            let (block, a, kk) = (col / (6 * m), (col % (6 * m)) / 6, col % 6);
-                            let i = a + 1;
-                            let mut d = V3::zeros();
-                            d[kk % 3] = sign * eps;
-                            match (block, kk / 3) {
-                                (0, 0) => y.set_position(i, &(x.position(i) + d)),
-                                (0, _) => y.set_rotation(i, &(x.rotation(i) * so3::exp(&d))),
-                                (_, 0) => y.set_velocity(i, &(x.velocity(i) + d)),
-                                _ => y.set_angular_velocity(i, &(x.angular_velocity(i) + d)),
-                            }
-                            y
-                        };
-                        let (yp, ym) = (tick_of(&pert(1.0)), tick_of(&pert(-1.0)));
-                        for a in 0..m {
-                            let i = a + 1;
-                            let dp = (yp.position(i) - ym.position(i)) / (2.0 * eps);
-                            let de = (so3::log(&(base.rotation(i).transpose() * yp.rotation(i)))
-                                - so3::log(&(base.rotation(i).transpose() * ym.rotation(i))))
-                                / (2.0 * eps);
-                            let dv = (yp.velocity(i) - ym.velocity(i)) / (2.0 * eps);
-                            let dw =
-                                (yp.angular_velocity(i) - ym.angular_velocity(i)) / (2.0 * eps);
-                            for c in 0..3 {
-                                fd[(6 * a + c, col)] = dp[c];
-                                fd[(6 * a + 3 + c, col)] = de[c];
-                                fd[(6 * m + 6 * a + c, col)] = dv[c];
-                                fd[(6 * m + 6 * a + 3 + c, col)] = dw[c];
-                            }
-                        }
-                    }
+                    let fd = jacobian_by_differences(&x, 1e-7, &mut tick_of);
                     println!(
                         "  |F_cov − F_fd| / max|F_fd| = {:.2e}; radius F_cov {:.6}, F_fd {:.6}",
                         (&fcov - &fd).amax() / fd.amax(),
