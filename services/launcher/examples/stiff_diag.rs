@@ -1,7 +1,7 @@
 //! Diagnostic (not part of the suite): where the estimate's angular-velocity error lives along
 //! the arm in a run. `cargo run --release -p rodloop-launcher --example stiff_diag -- KEY=VALUE…`
 //! (EVERY=ticks between prints). Prints per estimator node |ω̂ − ω| (body frame: bending x, y,
-//! twist z), with the truth read at the same arclength on a plant grid 2^j finer.
+//! twist z), with the truth read at the same arclength (the plant's edges must divide the estimator's).
 use rodloop_launcher::closed_loop::SingleLoop;
 use rodloop_shared::config::Config;
 
@@ -19,6 +19,16 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(500);
     let n = config.estimator.nodes;
+    if (config.rod.nodes - 1) % (n - 1) != 0 {
+        eprintln!(
+            "rod.nodes = {}: this diagnostic reads the truth at the estimator's nodes, so the \
+             plant's edges must divide the estimator's ({} nodes); accepted: 1 + j·{}",
+            config.rod.nodes,
+            n,
+            n - 1
+        );
+        std::process::exit(2);
+    }
     let stride = (config.rod.nodes - 1) / (n - 1);
     let mut l = match SingleLoop::new(&config) {
         Ok(l) => l,
