@@ -10,6 +10,7 @@ use nalgebra::DMatrix;
 use rodloop_estimator::covariance::Covariance;
 use rodloop_estimator::ekf::jacobian_by_differences;
 use rodloop_estimator::linearization::{linearize, Linearization};
+use rodloop_estimator::role;
 use rodloop_launcher::closed_loop::SingleLoop;
 use rodloop_launcher::envelope::{config, SCENARIOS};
 use rodloop_shared::cosserat::{AppliedLoads, RodState};
@@ -45,6 +46,14 @@ fn main() {
             std::process::exit(2);
         }
     };
+    if cfg.frame_every() > 1 || cfg.latency_ticks() > 0 || role::sensor(&cfg).markers.is_some() {
+        eprintln!(
+            "row {row}: this diagnostic's H is every free node's position every tick; accepted: \
+             a row whose sensor is the default (sensor.markers, sensor.rate_hz and \
+             sensor.latency_ms unset)"
+        );
+        std::process::exit(2);
+    }
     let Ok(mut l) = SingleLoop::new(&cfg) else {
         eprintln!("the loop could not start");
         std::process::exit(2);
@@ -59,7 +68,10 @@ fn main() {
     let dt = cfg.sim.dt;
     for k in 0..=*ats.iter().max().unwrap_or(&0) {
         // P⁻_k before the tick's update; the tick's command (the loads over k → k + 1) after
-        let prior = l.estimator.as_ref().map(|e| e.ekf().covariance().p.clone());
+        let prior = ats
+            .contains(&k)
+            .then(|| l.estimator.as_ref().map(|e| e.ekf().covariance().p.clone()))
+            .flatten();
         if l.blocks(k).is_err() {
             println!("tick {k}: the run ended");
             return;
