@@ -17,7 +17,9 @@ use hdrhistogram::Histogram;
 use nalgebra::DMatrix;
 use rodloop_estimator::covariance::{Covariance, CovarianceError};
 use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
-use rodloop_estimator::form::{CovarianceForm, CovarianceKind};
+use rodloop_estimator::form::{
+    predict_dense_interval, CovarianceForm, CovarianceKind, IntervalScratch,
+};
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_estimator::subspace::Subspace;
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
@@ -220,10 +222,11 @@ fn cov_err(e: CovarianceError) -> anyhow::Error {
     anyhow!("covariance step: {e}")
 }
 
-/// The structured step as the estimator takes it, in refresh cycles of `every` = k ticks: one
-/// linearization, the prediction over the k ticks in one chain of the plant's sub-steps (or,
-/// `fewest`, the fewest stable ones) per tick, the measurement update. Timed per cycle and
-/// recorded per tick, divided by k (k = 1: the exact step).
+/// The structured step as the estimator takes it, in refresh cycles of `every` = k ticks: the
+/// prediction over the k ticks, each tick's sub-steps (the plant's, or, `fewest`, the fewest
+/// stable ones) linearized at the mean predicted from the refresh tick
+/// ([`predict_dense_interval`]), the measurement update. Timed per cycle and recorded per
+/// tick, divided by k (k = 1: the exact step).
 fn structured(
     name: &str,
     nodes: usize,
@@ -235,14 +238,22 @@ fn structured(
     let mut cov = warmed_covariance(&mut sc)?;
     let substeps = if fewest { sc.fewest } else { sc.substeps };
     let h = sc.config.sim.dt / substeps as f64;
+    let mut scratch = IntervalScratch::new(Simulator::new(&sc.config)?);
     let mut hist = histogram()?;
     let a0 = alloc_count::thread_allocations();
     let cycles = steps.div_ceil(every);
     for _ in 0..cycles {
         sc.advance();
         let began = Instant::now();
-        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
-        cov.predict(&sc.lin, h, substeps * every as u32, (1e-4, 1e-4));
+        let point = (sc.plant.model(), sc.plant.state(), &sc.u, [1.0, 1.0]);
+        predict_dense_interval(
+            &mut cov,
+            point,
+            &mut scratch,
+            (h, substeps),
+            every as u32,
+            (1e-4, 1e-4),
+        );
         cov.factor(sc.r()).map_err(cov_err)?;
         cov.downdate();
         let took = began.elapsed();
@@ -279,6 +290,7 @@ fn sparse(nodes: usize, steps: usize, every: usize, control_nodes: usize) -> Res
     let warmed = warmed_covariance(&mut sc)?;
     let kind = CovarianceKind::Subspace { control_nodes };
     let mut form = CovarianceForm::new(kind, warmed);
+    let mut scratch = IntervalScratch::new(Simulator::new(&sc.config)?);
     let mut hist = histogram()?;
     let a0 = alloc_count::thread_allocations();
     let cycles = steps.div_ceil(every);
@@ -286,8 +298,14 @@ fn sparse(nodes: usize, steps: usize, every: usize, control_nodes: usize) -> Res
     for _ in 0..cycles {
         sc.advance();
         let began = Instant::now();
-        linearize(sc.plant.model(), sc.plant.state(), &sc.u, &mut sc.lin);
-        form.predict(&sc.lin, (h, sc.fewest), every as u32, (1e-4, 1e-4));
+        let point = (sc.plant.model(), sc.plant.state(), &sc.u, [1.0, 1.0]);
+        form.predict_interval(
+            point,
+            &mut scratch,
+            (h, sc.fewest),
+            every as u32,
+            (1e-4, 1e-4),
+        );
         form.factor_interval(sc.r(), every).map_err(cov_err)?;
         form.downdate_interval(sc.r(), every).map_err(cov_err)?;
         let took = began.elapsed();

@@ -174,31 +174,30 @@ fn the_sparse_covariance_allocates_nothing_per_refresh() {
     // what the covariance thread runs per refresh with estimator.covariance = "sparse"
     let _turn = COUNTING.lock().unwrap_or_else(|e| e.into_inner());
     use rodloop_estimator::covariance::{Covariance, Gain};
-    use rodloop_estimator::form::{CovarianceForm, CovarianceKind};
-    use rodloop_estimator::linearization::{linearize, Linearization};
+    use rodloop_estimator::form::{CovarianceForm, CovarianceKind, IntervalScratch};
     for nodes in [21usize, 41] {
         let mut c = Config::default();
         c.rod.nodes = nodes;
         let sim = Simulator::new(&c).expect("valid config");
-        let mut lin = Linearization::new(nodes);
+        let mut scratch = IntervalScratch::new(Simulator::new(&c).expect("valid config"));
         let u = AppliedLoads::zeros(nodes);
         let kind = CovarianceKind::Subspace { control_nodes: 15 };
         let prior = Covariance::new(nodes - 1, [1e-3, 1e-3, 0.3, 1.0]);
         let mut form = CovarianceForm::new(kind, prior);
         let mut theirs: Gain = form.new_gain();
         let innovation = vec![0.01; 3 * (nodes - 1)];
-        let mut cycle = |form: &mut CovarianceForm, lin: &mut Linearization| {
-            linearize(sim.model(), sim.state(), &u, lin);
-            form.predict(lin, (2e-4, 1), 10, (1e-3, 1e-1));
+        let mut cycle = |form: &mut CovarianceForm, scratch: &mut IntervalScratch| {
+            let point = (sim.model(), sim.state(), &u, [1.0, 1.0]);
+            form.predict_interval(point, scratch, (2e-4, 1), 10, (1e-3, 1e-1));
             form.factor_interval(0.02, 10).expect("SPD");
             form.swap_gain(&mut theirs);
             form.downdate_interval(0.02, 10).expect("SPD");
             std::hint::black_box(theirs.correction(&innovation));
         };
-        cycle(&mut form, &mut lin);
+        cycle(&mut form, &mut scratch);
         let before = thread_allocations();
         for _ in 0..5 {
-            cycle(&mut form, &mut lin);
+            cycle(&mut form, &mut scratch);
         }
         assert_eq!(
             thread_allocations() - before,

@@ -4,7 +4,9 @@
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
 use crate::covariance::{Covariance, CovarianceError, Gain, Walk};
-use crate::form::{CovarianceForm, CovarianceKind};
+use crate::form::{
+    predict_dense_interval, CovarianceForm, CovarianceKind, IntervalScratch, RefreshPoint,
+};
 use crate::linearization::{linearize, Linearization};
 use crate::material::{Material, Tuning, PARAMETERS};
 use crate::observation::Observation;
@@ -81,17 +83,17 @@ pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
     }
 }
 
-/// P⁻ of the next refresh on the calling thread: the refresh interval's sub-steps (`steps` of
-/// length h) in one chain linearized at (x̂, u) of the refresh tick ([`Covariance::predict`]).
+/// P⁻ of the next refresh on the calling thread: the refresh interval's `ticks` ticks of
+/// `substeps` sub-steps of length h, linearized tick by tick along the mean predicted from the
+/// refresh tick's point ([`predict_dense_interval`], as the covariance thread does).
 fn chain_inline(
-    (model, x, u): (&RodModel, &RodState, &AppliedLoads),
-    lin: &mut Linearization,
+    point: RefreshPoint,
+    scratch: &mut IntervalScratch,
     cov: &mut Covariance,
-    (h, steps): (f64, u32),
+    (h, substeps, ticks): (f64, u32, u32),
     q: (f64, f64),
 ) {
-    linearize(model, x, u, lin);
-    cov.predict(lin, h, steps, q);
+    predict_dense_interval(cov, point, scratch, (h, substeps), ticks, q);
 }
 
 /// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
@@ -154,8 +156,9 @@ pub struct FilterSettings {
     /// critical path), fixed by configuration, never by timing.
     pub gain_delay: usize,
     /// k ≥ 1: the covariance takes the measurement update (and makes a gain) at ticks that are
-    /// multiples of k only, and is propagated from one refresh to the next in one chain of the
-    /// k ticks' sub-steps linearized at the refresh tick's estimate; the ticks between are
+    /// multiples of k only, and is propagated from one refresh to the next over the k ticks,
+    /// the dense form linearizing each at the mean predicted from the refresh tick's estimate
+    /// ([`predict_dense_interval`]), the sparse one at that estimate; the ticks between are
     /// corrected with that gain (1: the exact filter). Fixed by configuration, so a run stays
     /// deterministic.
     pub gain_every: usize,
@@ -243,6 +246,8 @@ pub struct Ekf {
     rod: Simulator,
     x: RodState,
     lin: Linearization,
+    /// The scratch of the inline refresh's prediction along the predicted mean.
+    chain: IntervalScratch,
     cov: Covariance,
     settings: FilterSettings,
     innovation: Vec<f64>,
@@ -368,7 +373,10 @@ impl Ekf {
                     gain = form.new_gain();
                     Some(Riccati::start(
                         form,
-                        model.clone(),
+                        (
+                            model.clone(),
+                            Simulator::with_state(config, initial.clone())?,
+                        ),
                         settings,
                         (h, substeps),
                         (d, measured as usize),
@@ -377,6 +385,7 @@ impl Ekf {
             };
         Ok(Ekf {
             lin: Linearization::new(n),
+            chain: IntervalScratch::new(Simulator::with_state(config, initial.clone())?),
             cov,
             tick: 0,
             riccati,
@@ -621,6 +630,7 @@ impl Ekf {
         // the covariance to the next capture, linearized here (as `predict` at a refresh tick):
         // on the covariance thread, which has the frames' interval to make that capture's gain,
         // or on this one
+        let scales = self.material_scales();
         if let Some(hist) = &self.history {
             match &self.riccati {
                 Some(pipe) => {
@@ -628,10 +638,10 @@ impl Ekf {
                     pipe.hand_over(capture, framed, self.material_scales(), y.is_some());
                 }
                 None => chain_inline(
-                    (&self.model, &self.x, &hist.commands[at]),
-                    &mut self.lin,
+                    (&self.model, &self.x, &hist.commands[at], scales),
+                    &mut self.chain,
                     &mut self.cov,
-                    (self.h, self.substeps * self.every as u32),
+                    (self.h, self.substeps, self.every as u32),
                     self.settings.process_noise,
                 ),
             }
@@ -669,6 +679,7 @@ impl Ekf {
     /// reused, so what the thread reads never depends on timing, and the thread is at most one
     /// cycle behind (its next wait, at the next frame, never ends without it).
     fn cover_missing(&mut self, capture: u64, about: u64) -> Result<(), CovarianceError> {
+        let scales = self.material_scales();
         let Some(h) = &self.history else {
             return Ok(());
         };
@@ -680,10 +691,10 @@ impl Ekf {
                 pipe.hand_over(capture, point, self.material_scales(), false);
             }
             None => chain_inline(
-                (&self.model, &h.priors[at], &h.commands[at]),
-                &mut self.lin,
+                (&self.model, &h.priors[at], &h.commands[at], scales),
+                &mut self.chain,
                 &mut self.cov,
-                (self.h, self.substeps * self.every as u32),
+                (self.h, self.substeps, self.every as u32),
                 self.settings.process_noise,
             ),
         }
@@ -753,9 +764,9 @@ impl Ekf {
     /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics, and the covariance (on this
     /// thread, or handed with (x̂_k, u_k) to the covariance thread): with a gain every tick,
     /// P⁻_{k+1} = F_k P_k F_kᵀ + Q dt; with a gain every k ticks, at each refresh tick r
-    /// P⁻_{r+k} = F P_r Fᵀ + Q k dt in one chain of the k ticks' sub-steps linearized at
-    /// (x̂_r, u_r) — the ticks between change nothing the covariance needs (see
-    /// [`Covariance::predict`]).
+    /// P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ F_{r+k−1}ᵀ + Q k dt, each F_t linearized at the mean
+    /// predicted from (x̂_r, u_r) ([`predict_dense_interval`]) — the ticks between change
+    /// nothing the covariance needs.
     pub fn predict(&mut self, u: &AppliedLoads) {
         if let Some(h) = &self.history {
             // the frame captured L ticks ago (L the latency) had its one chance this tick
@@ -790,10 +801,10 @@ impl Ekf {
                 let every = self.every;
                 if self.tick.is_multiple_of(every) {
                     chain_inline(
-                        (&self.model, &self.x, u),
-                        &mut self.lin,
+                        (&self.model, &self.x, u, self.material_scales()),
+                        &mut self.chain,
                         &mut self.cov,
-                        (self.h, self.substeps * every as u32),
+                        (self.h, self.substeps, every as u32),
                         self.settings.process_noise,
                     );
                 }

@@ -4,8 +4,61 @@
 //! ([`crate::riccati`]) runs either through this one interface.
 
 use crate::covariance::{Covariance, CovarianceError, Gain};
-use crate::linearization::Linearization;
+use crate::linearization::{linearize, Linearization};
 use crate::subspace::Subspace;
+use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
+use rodloop_shared::dynamics::Simulator;
+
+/// A refresh tick's point: the estimate x̂_r, the command u_r, and the material scales of the
+/// model there (bending, density; 1, 1 when the filter does not estimate them).
+pub type RefreshPoint<'a> = (&'a RodModel, &'a RodState, &'a AppliedLoads, [f64; 2]);
+
+/// The scratch of a refresh interval's prediction: the linearization, and a stepper of the
+/// estimator's model that carries the mean predicted from the refresh tick across the interval
+/// (made once, before the loop: nothing here allocates).
+pub struct IntervalScratch {
+    pub lin: Linearization,
+    rod: Simulator,
+}
+
+impl IntervalScratch {
+    /// `rod`: a stepper of the estimator's model (its state is overwritten at each use).
+    pub fn new(rod: Simulator) -> IntervalScratch {
+        IntervalScratch {
+            lin: Linearization::new(rod.model().grid.nodes),
+            rod,
+        }
+    }
+}
+
+/// The dense P⁻ of the next refresh over `ticks` ticks of `substeps` sub-steps of length h:
+/// P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ F_{r+k−1}ᵀ + Σ Q dt, each tick's F linearized at the
+/// mean predicted from the refresh tick, x̂_{r+t+1|r} = f(x̂_{r+t|r}, u_r) with the command held
+/// (the EKF's prediction between measurements, e.g. Simon, *Optimal State Estimation*, §13.2,
+/// applied tick by tick). Session 15 measured the one chain linearized at x̂_r alone, which
+/// this replaces, growing in the stiff modes under a large q_ω (DESIGN.md). Everything it
+/// needs is in the refresh tick's point, so the covariance thread's cycle still starts at x̂_r.
+/// With one tick it is the exact filter's prediction, to the bit.
+pub fn predict_dense_interval(
+    cov: &mut Covariance,
+    (model, x, u, scales): RefreshPoint,
+    scratch: &mut IntervalScratch,
+    (h, substeps): (f64, u32),
+    ticks: u32,
+    q: (f64, f64),
+) {
+    linearize(model, x, u, &mut scratch.lin);
+    cov.predict(&scratch.lin, h, substeps, q);
+    if ticks <= 1 {
+        return;
+    }
+    scratch.rod.load_scaled(x, u, scales[0], scales[1]);
+    for _ in 1..ticks {
+        scratch.rod.step();
+        linearize(model, scratch.rod.state(), u, &mut scratch.lin);
+        cov.predict(&scratch.lin, h, substeps, q);
+    }
+}
 
 /// The configured form.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -74,18 +127,27 @@ impl CovarianceForm {
         }
     }
 
-    /// P⁻ over `ticks` ticks of `substeps` sub-steps of length h each, from the
-    /// linearization `lin` (frozen over them); `q` the white acceleration noise densities.
-    pub fn predict(
+    /// P⁻ of the next refresh, `ticks` ticks of `substeps` sub-steps of length h each from the
+    /// refresh tick's point; `q` the white acceleration noise densities. Dense: linearized tick
+    /// by tick along the predicted mean ([`predict_dense_interval`]); the subspace: one
+    /// Crank–Nicolson step over the interval, linearized at x̂_r.
+    pub fn predict_interval(
         &mut self,
-        lin: &Linearization,
+        point: RefreshPoint,
+        scratch: &mut IntervalScratch,
         (h, substeps): (f64, u32),
         ticks: u32,
         q: (f64, f64),
     ) {
         match self {
-            CovarianceForm::Dense(c) => c.predict(lin, h, substeps * ticks, q),
-            CovarianceForm::Subspace(s) => s.predict(lin, h * (substeps * ticks) as f64, q),
+            CovarianceForm::Dense(c) => {
+                predict_dense_interval(c, point, scratch, (h, substeps), ticks, q)
+            }
+            CovarianceForm::Subspace(s) => {
+                let (model, x, u, _) = point;
+                linearize(model, x, u, &mut scratch.lin);
+                s.predict(&scratch.lin, h * (substeps * ticks) as f64, q);
+            }
         }
     }
 

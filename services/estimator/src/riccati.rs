@@ -7,9 +7,10 @@
 //! to the bit; with d ≥ 2 the thread has d ticks to deliver, and the gain is d − 1 ticks stale.
 //! The state thread blocks until its gain exists, so timing never changes a result. With a gain
 //! every k ticks the thread works in refresh cycles, as the inline filter does: linearize at the
-//! refresh tick's x̂_r, P⁻_{r+k} = F P_r Fᵀ + Q in one chain of the k ticks, its gain, P_{r+k}.
-//! The cycle for refresh r + k can start as soon as x̂_r exists, k ticks before its gain is
-//! used (k + d − 1 with delay d).
+//! refresh tick's x̂_r, P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ + Q over the k ticks (the dense
+//! form: each tick's F at the mean predicted from x̂_r, [`crate::form::predict_dense_interval`];
+//! the subspace: one step over the k), its gain, P_{r+k}. The cycle for refresh r + k can start
+//! as soon as x̂_r exists, k ticks before its gain is used (k + d − 1 with delay d).
 //!
 //! The downdate P_j = P⁻_j − K S Kᵀ of refresh j is made at the start of cycle j, when the point
 //! x̂_j is handed over and with it whether tick j's frame was used: a frame that never came, or
@@ -20,9 +21,9 @@
 
 use crate::covariance::{CovarianceError, Gain};
 use crate::ekf::FilterSettings;
-use crate::form::CovarianceForm;
-use crate::linearization::{linearize, Linearization};
+use crate::form::{CovarianceForm, IntervalScratch};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
+use rodloop_shared::dynamics::Simulator;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
@@ -94,10 +95,11 @@ impl Riccati {
     /// Starts the covariance thread from P⁻_0 of `cov`; the gain of tick 0 is made first (its
     /// downdate waits for x̂_0: whether frame 0 was used).
     /// `delay`: the gain delay d; `measured`: the frames each refresh's gain is applied to (k
-    /// with a frame every tick, 1 with a frame per refresh interval).
+    /// with a frame every tick, 1 with a frame per refresh interval); `rod`: a stepper of the
+    /// model, which carries the predicted mean across each refresh interval (the thread's own).
     pub fn start(
         mut cov: CovarianceForm,
-        model: RodModel,
+        (model, rod): (RodModel, Simulator),
         settings: FilterSettings,
         (h, substeps): (f64, u32),
         (delay, measured): (usize, usize),
@@ -145,14 +147,14 @@ impl Riccati {
                     let _ = rodloop_telemetry::pinning::pin_to(id);
                 }
                 covariance_scheduling();
-                let mut lin = Linearization::new(n);
+                let mut scratch = IntervalScratch::new(rod);
                 let mut point: Point = (straight, AppliedLoads::zeros(n), [1.0, 1.0], false);
                 // the model the thread linearizes: the configured one at the point's material
                 let (mut model, mut scales) = (model, [1.0, 1.0]);
                 let (lock, ready) = &*theirs;
                 let lock_slots = || lock.lock().unwrap_or_else(|e| e.into_inner());
                 // refresh cycles: P_j from P⁻_j (downdated if frame j was used), to P⁻_{j+k}
-                // in one chain of k ticks linearized at (x̂_j, u_j), then its gain
+                // over k ticks from (x̂_j, u_j) (`CovarianceForm::predict_interval`), its gain
                 for j in (0u64..).step_by(every as usize) {
                     // wait for (x̂_j, u_j): spin a while, then sleep
                     let spin_from = std::time::Instant::now();
@@ -192,8 +194,13 @@ impl Riccati {
                             return;
                         }
                     }
-                    linearize(&model, &point.0, &point.1, &mut lin);
-                    cov.predict(&lin, (h, substeps), every as u32, settings.process_noise);
+                    cov.predict_interval(
+                        (&model, &point.0, &point.1, scales),
+                        &mut scratch,
+                        (h, substeps),
+                        every as u32,
+                        settings.process_noise,
+                    );
                     let made = cov.factor_interval(r, measured);
                     if made.is_ok() {
                         let mut s = lock_slots();

@@ -55,3 +55,83 @@ fn the_tick_map_matches_finite_differences_of_the_plant() {
         );
     }
 }
+
+/// The largest |entry| of a − b over the largest |entry| of b.
+fn relative_max(a: &faer::Mat<f64>, b: &nalgebra::DMatrix<f64>) -> f64 {
+    let (mut worst, mut scale) = (0.0f64, 0.0f64);
+    for c in 0..b.ncols() {
+        for r in 0..b.nrows() {
+            worst = worst.max((a[(r, c)] - b[(r, c)]).abs());
+            scale = scale.max(b[(r, c)].abs());
+        }
+    }
+    worst / scale
+}
+
+/// A refresh interval of the dense every-k form: P⁻ = F P Fᵀ from P = I (Q = 0) is J Jᵀ, J the
+/// k-tick map of the estimator's own tick with the command held, by central differences. The
+/// form linearizes each tick at the mean predicted from the refresh tick; one linearization
+/// at the refresh tick alone (the form before session 16, still `Covariance::predict` with k
+/// ticks of sub-steps) misses J over an interval in which the arm turns.
+#[test]
+fn a_refresh_interval_matches_finite_differences_of_its_k_ticks() {
+    use rodloop_estimator::form::{predict_dense_interval, IntervalScratch};
+    let mut config = Config::default();
+    // the arm turning about its base at 3 rad/s, under a load: its linearization moves
+    config.sim.initial_spin = [0.0, 3.0, 0.0];
+    let n = config.rod.nodes;
+    let m = n - 1;
+    let mut plant = Simulator::new(&config).expect("valid config");
+    let mut u = AppliedLoads::zeros(n);
+    for i in 1..n {
+        let s = plant.model().grid.s(i);
+        u.set(
+            i,
+            &rodloop_shared::cosserat::V3::new(0.0, 2.0 * s, 0.5 * s),
+            &rodloop_shared::cosserat::V3::new(0.0, 0.0, 0.2),
+        );
+    }
+    plant.set_applied(&u);
+    for _ in 0..500 {
+        plant.step();
+    }
+    let x = plant.state().clone();
+    let (h, substeps) = (plant.bound().h, plant.bound().substeps);
+    for ticks in [10u32, 50] {
+        let mut sim = Simulator::new(&config).expect("valid config");
+        let mut k_ticks = |s: &RodState| {
+            sim.load_state(s);
+            sim.set_applied(&u);
+            for _ in 0..ticks {
+                sim.step();
+            }
+            sim.state().clone()
+        };
+        let j = jacobian_by_differences(&x, 1e-7, &mut k_ticks);
+        let jjt = &j * j.transpose();
+        let mut chain = Covariance::new(m, [1.0; 4]);
+        let mut scratch = IntervalScratch::new(Simulator::new(&config).expect("valid config"));
+        let point = (plant.model(), &x, &u, [1.0, 1.0]);
+        predict_dense_interval(
+            &mut chain,
+            point,
+            &mut scratch,
+            (h, substeps),
+            ticks,
+            (0.0, 0.0),
+        );
+        let mut once = Covariance::new(m, [1.0; 4]);
+        let mut lin = Linearization::new(n);
+        linearize(plant.model(), &x, &u, &mut lin);
+        once.predict(&lin, h, substeps * ticks, (0.0, 0.0));
+        let (along, held) = (relative_max(&chain.p, &jjt), relative_max(&once.p, &jjt));
+        eprintln!(
+            "{ticks} ticks: |P⁻ − J Jᵀ| / |J Jᵀ|: along the predicted mean {along:.3e}, \
+             linearized once {held:.3e}"
+        );
+        // measured: 10 ticks 1.7e-4 against 9.4e-4; 50 ticks 6.1e-4 against 3.5e-2 (each tick's
+        // 𝒜 is still frozen over the tick, ≈ 1e-4 relative, above)
+        assert!(along < 1e-3, "{ticks} ticks: {along}");
+        assert!(along < 0.3 * held, "{ticks} ticks: {along} against {held}");
+    }
+}
