@@ -576,7 +576,7 @@ impl Ekf {
     /// A late frame, captured at tick `capture` (at most the sensor's latency ago): the filter
     /// goes back to x̂⁻_capture, applies the frame there as [`Ekf::update`] would have then
     /// (the same gain, the covariance at capture time: propagated from one capture to the next
-    /// along the linearization at the corrected estimate), and steps the mean forward again
+    /// along the mean predicted from the corrected estimate, [`predict_dense_interval`]), and steps the mean forward again
     /// with the commands it had, to the current tick. Once caught up, the estimate is the one
     /// the same frame would have given undelayed (`tests/late_frames.rs`).
     ///
@@ -672,8 +672,8 @@ impl Ekf {
     }
 
     /// A capture whose frame never came (or has not come in order): its covariance cycle
-    /// without a measurement — P_j = P⁻_j, propagated to the next capture along the
-    /// linearization at the history's prior of tick `about` (j's own while the history has it:
+    /// without a measurement — P_j = P⁻_j, propagated to the next capture along the mean
+    /// predicted from the history's prior of tick `about` (j's own while the history has it:
     /// then this is the exact filter that skips the update) — on the covariance thread, or
     /// here. On the thread the cycle before it is waited for first: the points' slots are
     /// reused, so what the thread reads never depends on timing, and the thread is at most one
@@ -764,8 +764,8 @@ impl Ekf {
     /// x̂⁻_{k+1} = step(x̂_k, u_k) with the plant's dynamics, and the covariance (on this
     /// thread, or handed with (x̂_k, u_k) to the covariance thread): with a gain every tick,
     /// P⁻_{k+1} = F_k P_k F_kᵀ + Q dt; with a gain every k ticks, at each refresh tick r
-    /// P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ F_{r+k−1}ᵀ + Q k dt, each F_t linearized at the mean
-    /// predicted from (x̂_r, u_r) ([`predict_dense_interval`]) — the ticks between change
+    /// P⁻_{t+1} = F_t P⁻_t F_tᵀ + Q dt for t = r … r + k − 1 (from P_r), each F_t linearized at
+    /// the mean predicted from (x̂_r, u_r) ([`predict_dense_interval`]) — the ticks between change
     /// nothing the covariance needs.
     pub fn predict(&mut self, u: &AppliedLoads) {
         if let Some(h) = &self.history {

@@ -1,5 +1,6 @@
 //! Which covariance the filter carries (`estimator.covariance`): the dense structured one
-//! ([`Covariance`], exact every tick or refreshed every k ticks by one explicit chain) or the
+//! ([`Covariance`], exact every tick or refreshed every k ticks, each tick linearized along the
+//! predicted mean: [`predict_dense_interval`]) or the
 //! reduced error subspace with its implicit step ([`Subspace`]). The covariance thread
 //! ([`crate::riccati`]) runs either through this one interface.
 
@@ -9,8 +10,10 @@ use crate::subspace::Subspace;
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
 use rodloop_shared::dynamics::Simulator;
 
-/// A refresh tick's point: the estimate x̂_r, the command u_r, and the material scales of the
-/// model there (bending, density; 1, 1 when the filter does not estimate them).
+/// A refresh tick's point: the model, the estimate x̂_r, the command u_r, and the material
+/// scales the model is at (bending, density; 1, 1 when the filter does not estimate them): the
+/// model linearizes, and the stepper rescales its own nominal section to the scales, so the two
+/// must agree (the estimator's `use_material` and the thread's rescaling keep them so).
 pub type RefreshPoint<'a> = (&'a RodModel, &'a RodState, &'a AppliedLoads, [f64; 2]);
 
 /// The scratch of a refresh interval's prediction: the linearization, and a stepper of the
@@ -32,7 +35,7 @@ impl IntervalScratch {
 }
 
 /// The dense P⁻ of the next refresh over `ticks` ticks of `substeps` sub-steps of length h:
-/// P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ F_{r+k−1}ᵀ + Σ Q dt, each tick's F linearized at the
+/// P⁻_{t+1} = F_t P⁻_t F_tᵀ + Q dt for t = r … r + k − 1 (from P_r), each tick's F linearized at the
 /// mean predicted from the refresh tick, x̂_{r+t+1|r} = f(x̂_{r+t|r}, u_r) with the command held
 /// (the EKF's prediction between measurements, e.g. Simon, *Optimal State Estimation*, §13.2,
 /// applied tick by tick). Session 15 measured the one chain linearized at x̂_r alone, which

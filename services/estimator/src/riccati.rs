@@ -6,10 +6,10 @@
 //! before d − 1). With d = 1 that is tick k's own gain, the sequential exact filter's arithmetic
 //! to the bit; with d ≥ 2 the thread has d ticks to deliver, and the gain is d − 1 ticks stale.
 //! The state thread blocks until its gain exists, so timing never changes a result. With a gain
-//! every k ticks the thread works in refresh cycles, as the inline filter does: linearize at the
-//! refresh tick's x̂_r, P⁻_{r+k} = F_{r+k−1} ⋯ F_r P_r F_rᵀ ⋯ + Q over the k ticks (the dense
-//! form: each tick's F at the mean predicted from x̂_r, [`crate::form::predict_dense_interval`];
-//! the subspace: one step over the k), its gain, P_{r+k}. The cycle for refresh r + k can start
+//! every k ticks the thread works in refresh cycles, as the inline filter does: from the refresh
+//! tick's x̂_r, P⁻_{r+k} over the k ticks (the dense form: P⁻_{t+1} = F_t P⁻_t F_tᵀ + Q dt, each
+//! F_t at the mean predicted from x̂_r, [`crate::form::predict_dense_interval`]; the subspace:
+//! one step over the k, linearized at x̂_r), its gain, P_{r+k}. The cycle for refresh r + k can start
 //! as soon as x̂_r exists, k ticks before its gain is used (k + d − 1 with delay d).
 //!
 //! The downdate P_j = P⁻_j − K S Kᵀ of refresh j is made at the start of cycle j, when the point
