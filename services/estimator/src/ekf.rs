@@ -4,9 +4,7 @@
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
 use crate::covariance::{Covariance, CovarianceError, Gain, Walk};
-use crate::form::{
-    predict_dense_interval, CovarianceForm, CovarianceKind, IntervalScratch, RefreshPoint,
-};
+use crate::form::{predict_dense_interval, CovarianceForm, CovarianceKind, IntervalScratch};
 use crate::linearization::{linearize, Linearization};
 use crate::material::{Material, Tuning, PARAMETERS};
 use crate::observation::Observation;
@@ -81,19 +79,6 @@ pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
             a.angular_velocity(i) - b.angular_velocity(i),
         );
     }
-}
-
-/// P⁻ of the next refresh on the calling thread: the refresh interval's `ticks` ticks of
-/// `substeps` sub-steps of length h, linearized tick by tick along the mean predicted from the
-/// refresh tick's point ([`predict_dense_interval`], as the covariance thread does).
-fn chain_inline(
-    point: RefreshPoint,
-    scratch: &mut IntervalScratch,
-    cov: &mut Covariance,
-    (h, substeps, ticks): (f64, u32, u32),
-    q: (f64, f64),
-) {
-    predict_dense_interval(cov, point, scratch, (h, substeps), ticks, q);
 }
 
 /// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
@@ -576,8 +561,8 @@ impl Ekf {
     /// A late frame, captured at tick `capture` (at most the sensor's latency ago): the filter
     /// goes back to x̂⁻_capture, applies the frame there as [`Ekf::update`] would have then
     /// (the same gain, the covariance at capture time: propagated from one capture to the next
-    /// along the mean predicted from the corrected estimate, [`predict_dense_interval`]), and steps the mean forward again
-    /// with the commands it had, to the current tick. Once caught up, the estimate is the one
+    /// along the mean predicted from the corrected estimate, [`predict_dense_interval`]), and
+    /// steps the mean forward again with the commands it had, to the current tick. Once caught up, the estimate is the one
     /// the same frame would have given undelayed (`tests/late_frames.rs`).
     ///
     /// With `catch_up_ticks` D ≥ 1 the stepping forward is spread over the next D predictions
@@ -635,13 +620,14 @@ impl Ekf {
             match &self.riccati {
                 Some(pipe) => {
                     let framed = (&self.x, &hist.commands[at]);
-                    pipe.hand_over(capture, framed, self.material_scales(), y.is_some());
+                    pipe.hand_over(capture, framed, scales, y.is_some());
                 }
-                None => chain_inline(
+                None => predict_dense_interval(
+                    &mut self.cov,
                     (&self.model, &self.x, &hist.commands[at], scales),
                     &mut self.chain,
-                    &mut self.cov,
-                    (self.h, self.substeps, self.every as u32),
+                    (self.h, self.substeps),
+                    self.every as u32,
                     self.settings.process_noise,
                 ),
             }
@@ -688,13 +674,14 @@ impl Ekf {
             Some(pipe) => {
                 self.gain_of = Some(pipe.wait_for_gain(capture, self.gain_of, &mut self.gain)?);
                 let point = (&h.priors[at], &h.commands[at]);
-                pipe.hand_over(capture, point, self.material_scales(), false);
+                pipe.hand_over(capture, point, scales, false);
             }
-            None => chain_inline(
+            None => predict_dense_interval(
+                &mut self.cov,
                 (&self.model, &h.priors[at], &h.commands[at], scales),
                 &mut self.chain,
-                &mut self.cov,
-                (self.h, self.substeps, self.every as u32),
+                (self.h, self.substeps),
+                self.every as u32,
                 self.settings.process_noise,
             ),
         }
@@ -800,11 +787,14 @@ impl Ekf {
             None => {
                 let every = self.every;
                 if self.tick.is_multiple_of(every) {
-                    chain_inline(
-                        (&self.model, &self.x, u, self.material_scales()),
-                        &mut self.chain,
+                    // on this thread, as the covariance thread does it
+                    let scales = self.material_scales();
+                    predict_dense_interval(
                         &mut self.cov,
-                        (self.h, self.substeps, every as u32),
+                        (&self.model, &self.x, u, scales),
+                        &mut self.chain,
+                        (self.h, self.substeps),
+                        every as u32,
                         self.settings.process_noise,
                     );
                 }

@@ -9,8 +9,8 @@
 //! every k ticks the thread works in refresh cycles, as the inline filter does: from the refresh
 //! tick's x̂_r, P⁻_{r+k} over the k ticks (the dense form: P⁻_{t+1} = F_t P⁻_t F_tᵀ + Q dt, each
 //! F_t at the mean predicted from x̂_r, [`crate::form::predict_dense_interval`]; the subspace:
-//! one step over the k, linearized at x̂_r), its gain, P_{r+k}. The cycle for refresh r + k can start
-//! as soon as x̂_r exists, k ticks before its gain is used (k + d − 1 with delay d).
+//! one step over the k, linearized at x̂_r), its gain, P_{r+k}. The cycle for refresh r + k can
+//! start as soon as x̂_r exists, k ticks before its gain is used (k + d − 1 with delay d).
 //!
 //! The downdate P_j = P⁻_j − K S Kᵀ of refresh j is made at the start of cycle j, when the point
 //! x̂_j is handed over and with it whether tick j's frame was used: a frame that never came, or

@@ -152,19 +152,21 @@ const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
 /// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
 /// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it. In row 10
 /// it changes nothing that shows (seeds 1–5, a gain every tick: final p within 0.01 % of the
-/// row's; under the former gain every 2 ticks it diverged for every seed, as that filter did
-/// without it 0.13 % beside the row); with it row 14's seed 1 diverged at 5.5 s and row 13
-/// ended at 26.1 % against 26.4 % (services/estimator/DESIGN.md, sessions 14 and 15).
+/// row's; a gain every 2 ticks: 1.32–3.50 %, where before session 16's covariance, linearized
+/// once per interval, it diverged for every seed); with it row 14's seed 1 diverged at 5.5 s
+/// and row 13 ended at 26.1 % against 26.4 % (services/estimator/DESIGN.md, sessions 14–16).
 const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
 /// A model known to be off by ~10 % runs with the process noise that covers it (measured,
 /// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
-/// estimator of a real arm"), and with a gain every tick. Under the envelope's every-2 with
-/// that q_ω (1e-1), the covariance's ω block grew (the gain's ω rows 4e-4 → 3.9 by 2.6 s,
-/// e-folding ≈ 0.2 s; every tick: ≤ 7e-4), the sensor's noise went into the stiff
-/// node-to-node modes, the estimate's ω error grew from 3 rad/s to hundreds, and the filter diverged
+/// estimator of a real arm"), and with a gain every tick: the exact filter. Under the envelope's
+/// every-2 with that q_ω (1e-1), while the dense covariance was linearized once per interval,
+/// its ω block grew (the gain's ω rows 4e-4 → 3.9 by 2.6 s, e-folding ≈ 0.2 s; every tick:
+/// ≤ 7e-4), the sensor's noise went into the stiff node-to-node modes, and the filter diverged
 /// 0.13 % beside the row (ρ 1897.5: tick 20 474) and for every seed with the continuum's
-/// inertia; every 4, likewise. A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910,
-/// max ε_ω 5.5 rad/s against 30–57 under every-2 (services/estimator/DESIGN.md, session 15).
+/// inertia (session 15). Linearized tick by tick along the predicted mean (session 16), every 2
+/// converges there too (1.33–3.51 % at the row's numbers; ρ 1897.5 1.98, 3.31 %; the gain's ω
+/// rows ≤ 1.2e-3). A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910, max ε_ω
+/// 5.5 rad/s (services/estimator/DESIGN.md, sessions 15 and 16).
 const MISMODELED: [&str; 6] = [
     "rod.nodes=41",
     "estimator.rod.youngs_modulus=3.3e7",
