@@ -4,6 +4,7 @@ use rodloop_bench::alloc_count::{counting_active, thread_allocations, CountingAl
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+use rodloop_shared::driver::Driver;
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
@@ -142,8 +143,8 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
         let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
         let mut k = 0;
         let mut tick = || {
-            let framed = driver.measure(&mut m);
-            driver.truth(&mut t);
+            let framed = driver.measure(k, &mut m).expect("a frame");
+            driver.truth(k, &mut t).expect("the truth");
             estimator
                 .update(k, framed.then_some(&*m), &mut e)
                 .expect("SPD");

@@ -4,7 +4,7 @@
 //! last second — and the filter is not overconfident about the positions (their time-averaged
 //! NEES not above its 95 % χ² band; below it, the filter is conservative). The thresholds are
 //! the targets, not this code's earlier output.
-use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
+use rodloop_experiments::envelope::{run_one, Outcome, SCENARIOS};
 
 fn row(r: usize) -> Outcome {
     row_with(r, &[])

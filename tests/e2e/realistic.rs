@@ -18,7 +18,7 @@
 //! position 4.9× the target (`row_5s_sensor_cannot_know_…`). With a tracker's σ = 1 mm instead
 //! and the material estimated, the same row meets both criteria (the envelope's row 15, the last
 //! test).
-use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
+use rodloop_experiments::envelope::{run_one, Outcome, SCENARIOS};
 
 /// The row r is the envelope's row 8 + r.
 fn row(r: usize) -> Outcome {
@@ -117,7 +117,7 @@ fn row_5_from_an_uncertain_start_completes() {
 /// the integrator's round-off).
 #[test]
 fn row_5s_sensor_cannot_know_the_material_to_what_its_target_needs_row_2s_can() {
-    use rodloop_launcher::identifiability::{bound, STEP};
+    use rodloop_experiments::identifiability::{bound, STEP};
     let b = |row: usize, step: f64| {
         let b = bound(8 + row, 1, 10.0, 0.05, &[], step).expect("the scenario runs");
         eprintln!("{}", serde_json::to_string(&b).unwrap_or_default());

@@ -2,5 +2,5 @@
 //! can start it (`CARGO_BIN_EXE_rodloop-e2e`); the roles it spawns are itself.
 
 fn main() {
-    std::process::exit(rodloop_launcher::cli::main());
+    std::process::exit(rodloop::cli::main());
 }

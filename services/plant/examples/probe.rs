@@ -1,7 +1,7 @@
 //! Quick timing of the plant step: minimum over chunks of one simulated second, pinned by the
 //! caller (e.g. `taskset -c 1`). The benchmark proper is `rodloop bench sim`.
-use rodloop_plant::simulator::Simulator;
 use rodloop_shared::config::Config;
+use rodloop_shared::dynamics::Simulator;
 fn main() {
     for nodes in [21usize, 41, 81] {
         let mut c = Config::default();

@@ -1,15 +1,16 @@
-//! The plant as a *driver* (ARCHITECTURE.md, "Roles"): each tick it publishes what the sensor
+//! The plant as the run's *driver* (docs/architecture.md, "Roles"): each tick it publishes what the sensor
 //! sees (a [`Measurement`]) and, being a simulator, the ground truth (a [`Truth`]); then it takes
 //! the tick's [`Command`] and advances the rod by one tick. Pure: blocks in, blocks out, so the
 //! single-process run and the plant process call exactly this.
 
-use crate::scenario::{self, RunError};
-use crate::sensor::PositionSensor;
-use crate::simulator::Simulator;
+use crate::scenario;
 use rodloop_shared::blocks::{Command, Header, Layout, Measurement, Truth};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, V3};
+use rodloop_shared::driver::{Driver, DriverError, DriverState};
+use rodloop_shared::dynamics::Simulator;
 use rodloop_shared::grids::{Interpolation, LoadMap};
+use rodloop_shared::sensor::PositionSensor;
 use std::collections::VecDeque;
 
 /// A frame taken and not yet delivered: its capture tick and the markers' noisy positions.
@@ -44,7 +45,7 @@ pub struct SimDriver {
 }
 
 impl SimDriver {
-    pub fn new(config: &Config) -> Result<SimDriver, RunError> {
+    pub fn new(config: &Config) -> Result<SimDriver, ConfigError> {
         let sim = scenario::plant(config)?;
         let n = config.rod.nodes;
         let grid = Grid::new(config.rod.length, n);
@@ -91,7 +92,7 @@ impl SimDriver {
     /// The sensor at the current tick k (call once per tick): takes a frame if one is due
     /// (drawing its noise), and writes the frame that arrives at k, if one does — `false`
     /// when none arrives (nothing to publish).
-    pub fn measure(&mut self, measurement: &mut Measurement) -> bool {
+    fn frame(&mut self, measurement: &mut Measurement) -> bool {
         let k = self.tick;
         if k.is_multiple_of(self.frame_every) {
             // a spare frame exists: at most `pipe` are in flight (see `new`)
@@ -116,7 +117,7 @@ impl SimDriver {
     }
 
     /// Truth_k of the current tick k.
-    pub fn truth(&self, truth: &mut Truth) {
+    pub fn fill_truth(&self, truth: &mut Truth) {
         truth.fill(self.truth_header(), self.sim.state());
     }
 
@@ -127,7 +128,7 @@ impl SimDriver {
 
     /// x_{k+1} = step(x_k, u_k) with the command's densities mapped onto the plant's grid;
     /// `None` applies no loads (no controller in the run).
-    pub fn apply(&mut self, command: Option<&Command>) -> Result<(), RunError> {
+    fn step(&mut self, command: Option<&Command>) -> Result<(), DriverError> {
         match command {
             Some(c) => {
                 c.loads(&mut self.commanded);
@@ -148,11 +149,37 @@ impl SimDriver {
         self.sim.step();
         self.tick += 1;
         if !self.sim.state().is_finite() {
-            return Err(RunError::Diverged {
+            return Err(DriverError::Diverged {
                 tick: self.tick,
                 time: self.sim.time(),
             });
         }
         Ok(())
+    }
+}
+
+/// The simulator answers for the tick it is at: `k` is always its own tick.
+impl Driver for SimDriver {
+    fn measure(&mut self, _k: u64, out: &mut Measurement) -> Result<bool, DriverError> {
+        Ok(self.frame(out))
+    }
+    fn truth(&mut self, _k: u64, out: &mut Truth) -> Result<(), DriverError> {
+        self.fill_truth(out);
+        Ok(())
+    }
+    fn apply(&mut self, command: Option<&Command>) -> Result<(), DriverError> {
+        self.step(command)
+    }
+    /// Tick k's frame is of the state that applying u_{k−1} made.
+    fn measures_ahead(&self) -> bool {
+        true
+    }
+    /// The tick the rod is at and its tip (how the safe command left it).
+    fn state(&self) -> Option<DriverState> {
+        let tip = self.sim.tip();
+        Some(DriverState {
+            tick: self.tick,
+            tip: [tip.x, tip.y, tip.z],
+        })
     }
 }

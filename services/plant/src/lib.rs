@@ -1,11 +1,9 @@
-//! The plant role: the discrete Cosserat rod simulator ([`simulator`]) and the standalone
-//! simulation run that `rodloop run` executes ([`scenario`], [`cli`]).
-pub mod cli;
+//! The plant role: the discrete Cosserat rod simulator as the run's driver ([`driver`]) and the
+//! arm it starts from ([`scenario`]). The dynamics it integrates live in the contract
+//! (`rodloop_shared::dynamics`), because the estimator propagates its mean with the same step.
 pub mod driver;
 pub mod scenario;
-pub mod sensor;
 
-/// The discrete Cosserat dynamics the plant integrates live in the contract
-/// (`rodloop_shared::dynamics`), because the estimator propagates its mean with the same step;
-/// the plant owns the simulator as a driver ([`driver`]) and the sensor ([`sensor`]).
+// TEMPORARY until the role crates' tests stop dev-depending on the plant
 pub use rodloop_shared::dynamics as simulator;
+pub use rodloop_shared::sensor;

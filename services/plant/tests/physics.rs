@@ -2,10 +2,10 @@
 //! (L 0.5 m, r 0.02 m, ρ 2000 kg/m³, E 0.03 GPa, G 0.01 GPa):
 //! large-deflection statics, beam/bar/shaft frequencies, energy conservation, SO(3) invariants.
 
-use rodloop_plant::simulator::{Simulator, STABILITY_SAFETY};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodModel, V3};
 use rodloop_shared::dynamics::natural_frequencies;
+use rodloop_shared::dynamics::{Simulator, STABILITY_SAFETY};
 use rodloop_shared::so3;
 use std::f64::consts::PI;
 
@@ -314,12 +314,12 @@ fn a_tick_the_integrator_cannot_take_is_refused_naming_the_bound() {
 }
 
 /// Settle the weightless rod with damping under the applied densities set by `apply`.
-fn settle_under(apply: impl Fn(usize, &mut rodloop_plant::simulator::AppliedLoads)) -> Simulator {
+fn settle_under(apply: impl Fn(usize, &mut rodloop_shared::dynamics::AppliedLoads)) -> Simulator {
     let mut c = config(21);
     c.sim.gravity = [0.0; 3];
     c.rod.damping = 20.0;
     let mut sim = Simulator::new(&c).expect("valid config");
-    let mut loads = rodloop_plant::simulator::AppliedLoads::zeros(21);
+    let mut loads = rodloop_shared::dynamics::AppliedLoads::zeros(21);
     for i in 0..21 {
         apply(i, &mut loads);
     }
@@ -408,7 +408,7 @@ fn a_first_order_hold_applies_the_load_rate_within_the_tick() {
     let mut c = config(21);
     c.sim.gravity = [0.0; 3];
     let mut sim = Simulator::new(&c).expect("valid config");
-    let mut u = rodloop_plant::simulator::AppliedLoads::zeros(21);
+    let mut u = rodloop_shared::dynamics::AppliedLoads::zeros(21);
     let rate = 50.0; // N/(m·s)
     for i in 1..21 {
         u.set_rates(i, &V3::new(0.0, rate, 0.0), &V3::zeros());

@@ -1,8 +1,11 @@
-//! The replay driver's library: reads a run record (`run.mcap`, see the launcher's `record.rs`)
+//! The replay driver's library: reads a run record (`run.mcap`, see `rodloop-recorder`)
 //! and yields, tick by tick, the Measurement and Truth blocks the original driver published
 //! (Measurements only, from a driver without Truth).
 //! It is the template of a hardware driver: it speaks the driver contract but has no rod of its
-//! own (README, "Writing a hardware driver").
+//! own (docs/driver.md).
+
+mod driver;
+pub use driver::ReplayDriver;
 
 use rodloop_shared::blocks::{Block, Layout, Measurement, Truth};
 use std::path::Path;

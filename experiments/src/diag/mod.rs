@@ -1,0 +1,1 @@
+//! The filter's diagnostics, each a `rodloop diag` subcommand.

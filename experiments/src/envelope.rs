@@ -1,0 +1,809 @@
+//! `rodloop bench envelope`: the loop's robustness envelope. Each scenario of the matrix (the
+//! paper's, an uncertain start, a wrong start, harsher swings, a bent setpoint, other sensor
+//! noises) runs single-process and deterministic for each seed, two at a time (one on each
+//! core), and is judged by what a person trusting the loop with an arm asks: did it converge,
+//! how close does it track, how well does the filter know the arm, and does the filter know
+//! how well it knows it (its consistency).
+
+use plotters::prelude::*;
+use rodloop_controller::tracking::{Controller, SupErrors};
+use rodloop_recorder::{estimation_errors, max_errors};
+use rodloop_report::RunError;
+use rodloop_runtime::closed_loop::SingleLoop;
+use rodloop_shared::config::Config;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// One row of the matrix: `--set` overrides of the default configuration.
+pub struct Scenario {
+    pub name: &'static str,
+    /// The name short enough for the figure's margin.
+    pub label: &'static str,
+    pub sets: &'static [&'static str],
+    /// Whether the filter is expected to be consistent (all rows but the harsh swing, where
+    /// linearization error is large by design).
+    pub consistent: bool,
+}
+
+/// The uncertain start: the filter starts where it believes the arm is, this unsure of it.
+const UNCERTAIN: [&str; 4] = [
+    "estimator.initial_std_p=0.01",
+    "estimator.initial_std_eta=0.05",
+    "estimator.initial_std_v=0.3",
+    "estimator.initial_std_w=1",
+];
+
+/// The wrong start: uncertain, and the arm bent and turning where the filter believes it
+/// straight and at rest.
+const WRONG_START: [&str; 6] = join(
+    UNCERTAIN,
+    [
+        "sim.initial_curvature=[0.2,0,0]",
+        "sim.initial_spin=[0.5,0,0]",
+    ],
+);
+
+/// The matrix of issue 13, in its order.
+pub const SCENARIOS: [Scenario; 15] = [
+    Scenario {
+        name: "paper",
+        label: "paper",
+        sets: &PAPER_Q,
+        consistent: true,
+    },
+    Scenario {
+        name: "uncertain start",
+        label: "uncertain start",
+        sets: &UNCERTAIN,
+        consistent: true,
+    },
+    Scenario {
+        name: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
+        label: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
+        sets: &WRONG_START,
+        consistent: true,
+    },
+    Scenario {
+        name: "swing amplitude 1",
+        label: "swing amplitude 1",
+        sets: &["control.amplitude=1"],
+        consistent: true,
+    },
+    Scenario {
+        name: "harsh swing (amplitude 2, offset 1, phase 0)",
+        label: "harsh swing (amplitude 2, offset 1, phase 0)",
+        sets: &["control.amplitude=2", "control.offset=1", "control.phase=0"],
+        consistent: false,
+    },
+    Scenario {
+        name: "setpoint to a bent arc (offset 1)",
+        label: "setpoint to a bent arc (offset 1)",
+        sets: &["control.trajectory=\"setpoint\"", "control.offset=1"],
+        consistent: true,
+    },
+    Scenario {
+        name: "sensor noise 1e-4 m²",
+        label: "sensor noise 1e-4 m²",
+        sets: &["sensor.noise_cov=1e-4"],
+        consistent: true,
+    },
+    Scenario {
+        name: "sensor noise 0.05 m²",
+        label: "sensor noise 0.05 m²",
+        sets: &["sensor.noise_cov=0.05"],
+        consistent: true,
+    },
+    // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
+    Scenario {
+        name: "plant 81 nodes, estimator 21 (its lumped inertia the continuum's)",
+        label: "plant 81 nodes, estimator 21",
+        sets: &PLANT_81,
+        consistent: true,
+    },
+    Scenario {
+        name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1, a gain every tick",
+        label: "plant 41, estimator E +10 %, ρ −5 %",
+        sets: &MISMODELED,
+        consistent: true,
+    },
+    Scenario {
+        name: "markers at the estimator's nodes, 200 Hz, 10 ms late",
+        label: "markers at the nodes, 200 Hz, 10 ms late",
+        sets: &CAMERA_200,
+        consistent: true,
+    },
+    Scenario {
+        name: "markers every 0.1 m (5, the tip included; the base is clamped), 100 Hz",
+        label: "5 markers every 0.1 m, 100 Hz",
+        sets: &MARKERS_6,
+        consistent: true,
+    },
+    Scenario {
+        name: "realistic: plant 81, estimator 21 with E +10 % and ρ −5 %, markers every 0.1 m at 100 Hz, 10 ms late",
+        label: "realistic: rows 9, 10, 12, 10 ms late",
+        sets: &REALISTIC,
+        consistent: true,
+    },
+    Scenario {
+        name: "realistic, uncertain start",
+        label: "realistic, uncertain start",
+        sets: &REALISTIC_UNCERTAIN,
+        consistent: true,
+    },
+    Scenario {
+        name: "realistic with a tracker (σ = 1 mm), the material estimated, process noise 1e-2, 1e-1",
+        label: "realistic, a tracker, the material estimated",
+        sets: &REALISTIC_TRACKER,
+        consistent: true,
+    },
+];
+
+/// The paper's filter: no process noise (the default has some, for a model that is not the
+/// arm).
+const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
+/// A finer plant is a model error too (the discretization's): the coarse grid's lumped masses
+/// make its first mode 0.13 % too heavy, and its estimator, run as a model of a finer arm, takes
+/// the continuum's inertia (`estimator.rod.continuum_inertia`). Measured, seeds 1–5, 10 s, final
+/// p, R / initial, default process noise 1e-5, 1e-4: 0.14–0.23 %, 0.30–0.45 % with it; without
+/// it 0.72–0.97 %, 1.00–1.23 %, and at best (1e-4, 1e-3, the row's Q before) 0.40–1.42 %,
+/// 0.46–1.64 %, seeds 2 and 3 above 1 % — the process noise that lets the filter follow the
+/// grid's error also lets the sensor's noise push the estimate about.
+const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
+/// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
+/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it. In row 10
+/// it changes nothing that shows (seeds 1–5, a gain every tick: final p within 0.01 % of the
+/// row's; a gain every 2 ticks: 1.32–3.50 %, where before session 16's covariance, linearized
+/// once per interval, it diverged for every seed); with it row 14's seed 1 diverged at 5.5 s
+/// and row 13 ended at 26.1 % against 26.4 % (services/estimator/DESIGN.md, sessions 14–16).
+const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
+/// A model known to be off by ~10 % runs with the process noise that covers it (measured,
+/// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
+/// estimator of a real arm"), and with a gain every tick: the exact filter. Under the envelope's
+/// every-2 with that q_ω (1e-1), while the dense covariance was linearized once per interval,
+/// its ω block grew (the gain's ω rows 4e-4 → 3.9 by 2.6 s, e-folding ≈ 0.2 s; every tick:
+/// ≤ 7e-4), the sensor's noise went into the stiff node-to-node modes, and the filter diverged
+/// 0.13 % beside the row (ρ 1897.5: tick 20 474) and for every seed with the continuum's
+/// inertia (session 15). Linearized tick by tick along the predicted mean (session 16), every 2
+/// converges there too (1.33–3.51 % at the row's numbers; ρ 1897.5 1.98, 3.31 %; the gain's ω
+/// rows ≤ 1.2e-3). A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910, max ε_ω
+/// 5.5 rad/s (services/estimator/DESIGN.md, sessions 15 and 16).
+const MISMODELED: [&str; 6] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1900",
+    "estimator.process_noise_v=1e-2",
+    "estimator.process_noise_w=1e-1",
+    "estimator.gain_every=1",
+];
+const CAMERA_200: [&str; 2] = ["sensor.rate_hz=200", "sensor.latency_ms=10"];
+const MARKERS_6: [&str; 2] = ["sensor.markers=5", "sensor.rate_hz=100"];
+const REALISTIC: [&str; 6] = [
+    "rod.nodes=81",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1900",
+    "sensor.markers=5",
+    "sensor.rate_hz=100",
+    "sensor.latency_ms=10",
+];
+const REALISTIC_UNCERTAIN: [&str; 10] = join(REALISTIC, UNCERTAIN);
+/// The realistic row with a motion-capture tracker's noise instead of the paper's 0.14 m: the
+/// frames then carry enough to learn the material (`rodloop bench identifiability`: its
+/// Cramér–Rao bound leaves the final position 0.04 mm, against 7.7 mm with σ = 0.14 m), so the
+/// filter estimates it (`estimator.material`), with row 2's process noise for the model's
+/// error while it is unknown.
+const REALISTIC_TRACKER: [&str; 10] = join(
+    REALISTIC,
+    [
+        "sensor.noise_cov=1e-6",
+        "estimator.material=estimated",
+        "estimator.process_noise_v=1e-2",
+        "estimator.process_noise_w=1e-1",
+    ],
+);
+
+/// `a` then `b`, one list of overrides.
+const fn join<const A: usize, const B: usize, const C: usize>(
+    a: [&'static str; A],
+    b: [&'static str; B],
+) -> [&'static str; C] {
+    assert!(A + B == C, "the joined list's length");
+    let mut out = [""; C];
+    let mut i = 0;
+    while i < C {
+        out[i] = if i < A { a[i] } else { b[i - A] };
+        i += 1;
+    }
+    out
+}
+
+#[derive(clap::Args, Clone)]
+pub struct EnvelopeArgs {
+    /// Seeds of every scenario (sim.seed = 1..=N).
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Simulated seconds of every run.
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// The rows to run, numbered as in the table (default: all), e.g. `--rows 1,3`.
+    #[arg(long, value_delimiter = ',')]
+    pub rows: Vec<usize>,
+    /// Override one key in every scenario after its own, e.g. `--set estimator.process_noise_v=1e-2`;
+    /// repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run nothing: redraw envelope.md and envelope.svg in --out from an envelope.json written
+    /// before.
+    #[arg(long, value_name = "FILE")]
+    pub from: Option<PathBuf>,
+    /// Also write the table as JSON to FILE.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Folder for envelope.md, envelope.json and envelope.svg.
+    #[arg(long, value_name = "DIR", default_value = "runs/envelope")]
+    pub out: PathBuf,
+}
+
+/// The time-averaged normalized estimation error squared of the positions (Bar-Shalom, Li &
+/// Kirubarajan, *Estimation with Applications to Tracking and Navigation*, §5.4.2): ε_k =
+/// ẽ_kᵀ P_k⁻¹ ẽ_k over the d = 3(n − 1) free position coordinates, sampled every
+/// [`NEES_EVERY_S`] after [`SETTLED_S`]; for a consistent filter K·ε̄ ~ χ²(K·d), so ε̄/d lies in
+/// [lo, hi] with 95 % probability (samples treated as independent: they are a filter time
+/// constant or more apart).
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Nees {
+    pub per_dim: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub samples: u64,
+    pub dim: usize,
+    pub consistent: bool,
+    /// "consistent"; "conservative" below the band (P larger than the errors it has);
+    /// "overconfident" above it (errors larger than P says: the dangerous side).
+    pub verdict: String,
+}
+
+/// One run of one scenario.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Outcome {
+    pub row: usize,
+    pub scenario: String,
+    pub seed: u64,
+    /// "converged", "not converged" or "diverged".
+    pub status: String,
+    pub diverged_tick: Option<u64>,
+    pub reason: Option<String>,
+    pub initial_tracking: SupErrors,
+    pub final_tracking: SupErrors,
+    /// Final tracking error over initial, p and R.
+    pub ratio_p: f64,
+    #[serde(rename = "ratio_R")]
+    pub ratio_r: f64,
+    /// The estimation error's sup over the last second (what "below twice the final
+    /// estimation error" compares with).
+    pub final_estimation: SupErrors,
+    /// The estimation error's sup after [`SETTLED_S`].
+    pub max_estimation_after_1s: SupErrors,
+    pub nees: Nees,
+    /// With `estimator.material = "estimated"`: the scales of `estimator.rod`'s bending
+    /// stiffness and density the filter ends with.
+    #[serde(default)]
+    pub material: Option<[f64; 2]>,
+}
+
+/// The estimate is judged from this time on (the filter's transient is excluded).
+pub const SETTLED_S: f64 = 1.0;
+/// NEES samples this far apart.
+pub const NEES_EVERY_S: f64 = 0.01;
+
+/// χ²(ν) quantile by the Wilson–Hilferty approximation, χ²_q ≈ ν(1 − 2/(9ν) + z_q √(2/(9ν)))³
+/// (Johnson, Kotz & Balakrishnan, *Continuous Univariate Distributions* 1, eq. 18.24); its
+/// relative error is below 1e-3 for ν ≥ 100, and ν = K·d is in the thousands here.
+fn chi2_quantile(nu: f64, z: f64) -> f64 {
+    let a = 2.0 / (9.0 * nu);
+    nu * (1.0 - a + z * a.sqrt()).powi(3)
+}
+
+/// ẽᵀ P⁻¹ ẽ by a Cholesky factorization of the positions' block of P.
+fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
+    let d = err.len();
+    let p = nalgebra::DMatrix::from_column_slice(d, d, p_block);
+    let e = nalgebra::DVector::from_column_slice(err);
+    let chol = p.cholesky()?;
+    Some(e.dot(&chol.solve(&e)))
+}
+
+/// The configuration of a scenario's run: its overrides, the seed and duration, the filter's
+/// covariance on the calling thread (`gain_delay = 0`: the same filter as the covariance thread
+/// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read). The
+/// envelope's filter is the dense one with a gain every 2 ticks (a scenario or `extra` may set
+/// others): the NEES reads the posterior P of the positions on the calling thread, which the
+/// default "sparse" form keeps only on its covariance thread, in the reduced space. A late
+/// frame is stepped forward at its arrival (`estimator.catch_up_ticks = 0`): the default spreads
+/// that over 10 ticks for the real-time loop's sake, the same filter 10 ticks later
+/// (`services/estimator/tests/late_frames.rs`); a scenario or `extra` may set it.
+pub fn config(
+    scenario: &Scenario,
+    seed: u64,
+    duration: f64,
+    extra: &[String],
+) -> Result<Config, String> {
+    let mut sets: Vec<String> = vec![
+        "estimator.covariance=dense".to_string(),
+        "estimator.gain_every=2".to_string(),
+        "estimator.catch_up_ticks=0".to_string(),
+    ];
+    sets.extend(scenario.sets.iter().map(|s| s.to_string()));
+    sets.extend(extra.iter().cloned());
+    sets.extend([
+        format!("sim.seed={seed}"),
+        format!("sim.duration={duration}"),
+        "estimator.gain_delay=0".to_string(),
+        "output.record=false".to_string(),
+    ]);
+    Config::load(None, &sets).map_err(|e| e.to_string())
+}
+
+/// The rows asked for, the duration and every row's configuration, checked before anything
+/// runs (`bench envelope`'s and `bench identifiability`'s).
+pub fn check(rows: &[usize], seed: u64, duration: f64, extra: &[String]) -> Result<(), String> {
+    if let Some(bad) = rows.iter().find(|r| **r == 0 || **r > SCENARIOS.len()) {
+        return Err(format!(
+            "--rows: no row {bad}; accepted: 1 to {} (the envelope's rows)",
+            SCENARIOS.len()
+        ));
+    }
+    if !(duration.is_finite() && duration > 0.0) {
+        return Err(format!(
+            "--duration {duration}: accepted: a positive number of seconds"
+        ));
+    }
+    for &r in rows {
+        config(&SCENARIOS[r - 1], seed, duration, extra).map_err(|e| format!("row {r}: {e}"))?;
+    }
+    Ok(())
+}
+
+/// Runs one scenario with one seed.
+/// `extra`: `--set` overrides applied after the scenario's own.
+pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result<Outcome, String> {
+    let scenario = &SCENARIOS[row - 1];
+    let config = config(scenario, seed, duration, extra)?;
+    let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
+    let mut tracker: Controller =
+        rodloop_controller::role::controller(&config).map_err(|e| e.to_string())?;
+    // tracking and estimation are measured on the estimator's grid, against the truth
+    // interpolated there
+    let model = config.model_rod();
+    let grid = rodloop_shared::cosserat::Grid::new(model.length, model.nodes);
+    let to_model =
+        rodloop_shared::grids::Interpolation::nodes_of(&l.driver.simulator().model().grid, &grid);
+    let n = model.nodes;
+    let d = 3 * (n - 1);
+    let mut plant_truth = l.driver.simulator().state().clone();
+    let mut truth = rodloop_shared::cosserat::RodState::straight(
+        &grid,
+        &rodloop_shared::cosserat::V3::zeros(),
+        &nalgebra::Matrix3::identity(),
+    );
+    // with late frames the covariance is at capture time, not the posterior of the tick: no
+    // NEES then
+    let nees_at = config.latency_ticks() == 0;
+    let mut p_block = vec![0.0; d * d];
+    let mut err = vec![0.0; d];
+    let dt = config.sim.dt;
+    let ticks = config.ticks();
+    // a run shorter than 2 s (a smoke test) is judged on its second half
+    let settled = (SETTLED_S.min(0.5 * duration) / dt).round() as u64;
+    let last_second = ticks.saturating_sub((1.0 / dt).round() as u64);
+    let nees_every = ((NEES_EVERY_S / dt).round() as u64).max(1);
+    let every = match config.frame_every() {
+        1 => config.estimator.gain_every.max(1),
+        f => f,
+    };
+    let (mut initial, mut last) = (SupErrors::default(), SupErrors::default());
+    let (mut final_est, mut max_est) = (SupErrors::default(), SupErrors::default());
+    let (mut nees_sum, mut nees_n) = (0.0, 0u64);
+    let mut diverged: Option<(u64, String)> = None;
+    for k in 0..=ticks {
+        if let Err(e) = l.blocks(k) {
+            diverged = Some(divergence(k, e));
+            break;
+        }
+        l.t.state(&mut plant_truth);
+        to_model.state(&plant_truth, &mut truth);
+        let tracking = tracker.errors(&truth, k as f64 * dt);
+        if k == 0 {
+            initial = tracking;
+        }
+        last = tracking;
+        if !(tracking.p.is_finite() && tracking.r.is_finite()) || tracking.p > 10.0 {
+            diverged = Some((
+                k,
+                "the arm left its workspace (tracking error > 10 m)".into(),
+            ));
+            break;
+        }
+        if let Some(est) = &l.estimator {
+            let x = est.ekf().estimate();
+            let e = estimation_errors(x, &truth);
+            if k >= settled {
+                max_errors(&mut max_est, &e);
+            }
+            if k >= last_second {
+                max_errors(&mut final_est, &e);
+            }
+            // the posterior covariance is P at a refresh tick, after its update
+            if nees_at && k >= settled && k % nees_every == 0 && k % every == 0 {
+                est.ekf().covariance().position_block(&mut p_block);
+                for a in 1..n {
+                    let r = x.position(a) - truth.position(a);
+                    err[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
+                }
+                if let Some(s) = nees_sample(&p_block, &err) {
+                    nees_sum += s;
+                    nees_n += 1;
+                }
+            }
+        }
+        if k == ticks {
+            break;
+        }
+        if let Err(e) = l.advance() {
+            diverged = Some(divergence(k, e));
+            break;
+        }
+    }
+    let nees = nees_of(nees_sum, nees_n, d);
+    let ratio_p = last.p / initial.p;
+    let ratio_r = last.r / initial.r;
+    let converged = |ratio: f64, fin: f64, est: f64| ratio < 0.01 || fin < 2.0 * est;
+    let status = match &diverged {
+        Some(_) => "diverged",
+        None if converged(ratio_p, last.p, final_est.p)
+            && converged(ratio_r, last.r, final_est.r) =>
+        {
+            "converged"
+        }
+        None => "not converged",
+    };
+    Ok(Outcome {
+        row,
+        scenario: scenario.name.to_string(),
+        seed,
+        status: status.to_string(),
+        diverged_tick: diverged.as_ref().map(|d| d.0),
+        reason: diverged.map(|d| d.1),
+        initial_tracking: initial,
+        final_tracking: last,
+        ratio_p,
+        ratio_r,
+        final_estimation: final_est,
+        max_estimation_after_1s: max_est,
+        nees,
+        material: l
+            .estimator
+            .as_ref()
+            .and_then(|e| e.ekf().material_estimator())
+            .map(|m| m.scales()),
+    })
+}
+
+fn divergence(k: u64, e: RunError) -> (u64, String) {
+    match e {
+        RunError::Role { tick, reason, role } => (tick, format!("{role}: {reason}")),
+        other => (k, other.to_string()),
+    }
+}
+
+fn nees_of(sum: f64, samples: u64, dim: usize) -> Nees {
+    if samples == 0 {
+        return Nees {
+            dim,
+            ..Nees::default()
+        };
+    }
+    let (k, d) = (samples as f64, dim as f64);
+    let nu = k * d;
+    // 95 %: z = ±1.959964
+    let lo = chi2_quantile(nu, -1.959964) / nu;
+    let hi = chi2_quantile(nu, 1.959964) / nu;
+    let per_dim = sum / k / d;
+    Nees {
+        per_dim,
+        lo,
+        hi,
+        samples,
+        dim,
+        consistent: per_dim >= lo && per_dim <= hi,
+        verdict: match per_dim {
+            x if x < lo => "conservative",
+            x if x > hi => "overconfident",
+            _ => "consistent",
+        }
+        .to_string(),
+    }
+}
+
+/// Runs the matrix: every selected row with every seed, on two worker threads pinned one to
+/// each core, the outcomes in row and seed order.
+pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
+    if let Some(path) = &args.from {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| format!("--from {}: {e}", path.display()))?;
+        return serde_json::from_str(&text)
+            .map_err(|e| format!("--from {}: not an envelope.json ({e})", path.display()));
+    }
+    let rows: Vec<usize> = match args.rows.is_empty() {
+        true => (1..=SCENARIOS.len()).collect(),
+        false => args.rows.clone(),
+    };
+    if args.seeds == 0 {
+        return Err("--seeds: 0 runs nothing; accepted: 1 or more".into());
+    }
+    check(&rows, 1, args.duration, &args.sets)?;
+    let jobs: Vec<(usize, u64)> = rows
+        .iter()
+        .flat_map(|&r| (1..=args.seeds).map(move |s| (r, s)))
+        .collect();
+    let next = Mutex::new(0usize);
+    let results: Mutex<Vec<Option<Result<Outcome, String>>>> = Mutex::new(vec![None; jobs.len()]);
+    std::thread::scope(|scope| {
+        for core in 0..2 {
+            let (jobs, next, results) = (&jobs, &next, &results);
+            scope.spawn(move || {
+                rodloop_telemetry::pinning::pin_to(core);
+                loop {
+                    let i = {
+                        let mut n = next.lock().unwrap_or_else(|p| p.into_inner());
+                        *n += 1;
+                        *n - 1
+                    };
+                    let Some(&(row, seed)) = jobs.get(i) else {
+                        break;
+                    };
+                    let outcome = run_one(row, seed, args.duration, &args.sets);
+                    eprintln!(
+                        "rodloop: envelope row {row} seed {seed}: {}",
+                        match &outcome {
+                            Ok(o) => o.status.clone(),
+                            Err(e) => e.clone(),
+                        }
+                    );
+                    results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(outcome);
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap_or_else(|p| p.into_inner());
+    results
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err("a run did not report".into())))
+        .collect()
+}
+
+/// The table in markdown: one line a scenario (its worst seed), then its seeds' spread.
+pub fn markdown(outcomes: &[Outcome]) -> String {
+    let mut s = String::from(
+        "| # | scenario | seeds converged | final p / initial (worst) | final R / initial (worst) \
+         | max ε_p after 1 s [m] | max ε_R after 1 s [rad] | NEES_p / d (95 % bounds) | consistent |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+    );
+    for (row, group) in by_row(outcomes) {
+        let n = group.len();
+        let ok = group.iter().filter(|o| o.status == "converged").count();
+        let mut line = format!("| {row} | {} | {ok}/{n}", group[0].scenario);
+        let diverged: Vec<String> = group
+            .iter()
+            .filter(|o| o.status == "diverged")
+            .map(|o| {
+                format!(
+                    "seed {} diverged at tick {} ({})",
+                    o.seed,
+                    o.diverged_tick.unwrap_or(0),
+                    o.reason.as_deref().unwrap_or("")
+                )
+            })
+            .collect();
+        if !diverged.is_empty() {
+            line.push_str(&format!(": {}", diverged.join("; ")));
+        }
+        let worst = |f: &dyn Fn(&Outcome) -> f64| group.iter().map(|o| f(o)).fold(0.0, f64::max);
+        let nees_worst = group.iter().max_by(|a, b| {
+            (a.nees.per_dim - 1.0)
+                .abs()
+                .total_cmp(&(b.nees.per_dim - 1.0).abs())
+        });
+        let consistent = group.iter().filter(|o| o.nees.consistent).count();
+        line.push_str(&format!(
+            " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {} | {consistent}/{n} |\n",
+            worst(&|o| o.ratio_p),
+            worst(&|o| o.ratio_r),
+            worst(&|o| o.max_estimation_after_1s.p),
+            worst(&|o| o.max_estimation_after_1s.r),
+            nees_worst.map_or("—".to_string(), |o| format!(
+                "{:.3} ({:.3}–{:.3}) {}",
+                o.nees.per_dim, o.nees.lo, o.nees.hi, o.nees.verdict
+            )),
+        ));
+        s.push_str(&line);
+    }
+    s
+}
+
+fn by_row(outcomes: &[Outcome]) -> Vec<(usize, Vec<&Outcome>)> {
+    let mut rows: Vec<(usize, Vec<&Outcome>)> = Vec::new();
+    for o in outcomes {
+        match rows.last_mut() {
+            Some((r, g)) if *r == o.row => g.push(o),
+            _ => rows.push((o.row, vec![o])),
+        }
+    }
+    rows
+}
+
+/// Writes envelope.md, envelope.json and envelope.svg to `out` (and the JSON to `json`).
+pub fn write(outcomes: &[Outcome], out: &Path, json: Option<&Path>) -> Result<(), String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let text = serde_json::to_string_pretty(outcomes).map_err(|e| e.to_string())?;
+    let write = |path: &Path, body: &str| {
+        std::fs::write(path, body).map_err(|e| format!("{}: {e}", path.display()))
+    };
+    write(&out.join("envelope.md"), &markdown(outcomes))?;
+    write(&out.join("envelope.json"), &text)?;
+    if let Some(path) = json {
+        write(path, &text)?;
+    }
+    svg(&out.join("envelope.svg"), outcomes)
+}
+
+fn err<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
+const GREEN: RGBColor = RGBColor(44, 160, 44);
+const ORANGE: RGBColor = RGBColor(255, 127, 14);
+
+/// envelope.svg: one line a scenario. Left, the final tracking error over the initial (p a
+/// circle, R a triangle, each seed; a diverged seed a red cross at the right edge) against
+/// the 1 % target; right, the positions' NEES per dimension of each seed against its 95 %
+/// band (clamped to 1e-3–1e3). Green: met, orange: missed, red: diverged or overconfident,
+/// blue: conservative.
+pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
+    let rows = by_row(outcomes);
+    let h = 120 + 44 * rows.len() as u32;
+    let root = SVGBackend::new(path, (1100, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root
+        .titled(
+            "Robustness envelope: final tracking error and filter consistency, every seed",
+            ("sans-serif", 20),
+        )
+        .map_err(err)?;
+    let (left, right) = root.split_horizontally(700);
+    let names: Vec<String> = rows
+        .iter()
+        .map(|(r, g)| match SCENARIOS.get(r.wrapping_sub(1)) {
+            Some(sc) if sc.name == g[0].scenario => format!("{r}. {}", sc.label),
+            _ => format!("{r}. {}", g[0].scenario),
+        })
+        .collect();
+    let y_range = -0.5..(rows.len() as f64 - 0.5);
+    let label = |y: &f64| {
+        let i = y.round();
+        match (i - y).abs() < 1e-9 && i >= 0.0 && (i as usize) < names.len() {
+            true => names[names.len() - 1 - i as usize].clone(),
+            false => String::new(),
+        }
+    };
+    let y_of = |k: usize| (rows.len() - 1 - k) as f64;
+    let mut chart = ChartBuilder::on(&left)
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(290)
+        .build_cartesian_2d((1e-7f64..10.0).log_scale(), y_range.clone())
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("final tracking error / initial (○ p, △ R)")
+        .y_labels(rows.len() * 2 + 1)
+        .y_label_formatter(&label)
+        .x_label_formatter(&|x| format!("{x:.0e}"))
+        .disable_y_mesh()
+        .draw()
+        .map_err(err)?;
+    // the target: 1 % of the initial error
+    chart
+        .draw_series(DashedLineSeries::new(
+            [(0.01, -0.5), (0.01, rows.len() as f64 - 0.5)],
+            6,
+            4,
+            RED.stroke_width(1),
+        ))
+        .map_err(err)?;
+    for (k, (_, group)) in rows.iter().enumerate() {
+        let n = group.len() as f64;
+        for (j, o) in group.iter().enumerate() {
+            let y = y_of(k) + 0.3 * ((j as f64 + 0.5) / n - 0.5);
+            if o.status == "diverged" {
+                chart
+                    .draw_series([Cross::new((5.0, y), 6, RED.stroke_width(2))])
+                    .map_err(err)?;
+                continue;
+            }
+            let color = if o.status == "converged" {
+                GREEN
+            } else {
+                ORANGE
+            };
+            let (px, rx) = (o.ratio_p.clamp(1e-7, 10.0), o.ratio_r.clamp(1e-7, 10.0));
+            chart
+                .draw_series([Circle::new((px, y + 0.08), 5, color.filled())])
+                .map_err(err)?;
+            chart
+                .draw_series([TriangleMarker::new(
+                    (rx, y - 0.08),
+                    5,
+                    color.stroke_width(2),
+                )])
+                .map_err(err)?;
+        }
+    }
+    // a NEES beyond three decades of 1 is drawn at the edge
+    let (lo, hi) = outcomes
+        .iter()
+        .filter(|o| o.nees.samples > 0)
+        .fold((0.5f64, 2.0f64), |(lo, hi), o| {
+            (lo.min(o.nees.per_dim / 1.5), hi.max(o.nees.per_dim * 1.5))
+        });
+    let (lo, hi) = (lo.max(1e-3), hi.min(1e3));
+    let mut nees = ChartBuilder::on(&right)
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(10)
+        .build_cartesian_2d((lo..hi).log_scale(), y_range)
+        .map_err(err)?;
+    nees.draw_series(DashedLineSeries::new(
+        [(1.0, -0.5), (1.0, rows.len() as f64 - 0.5)],
+        6,
+        4,
+        GREEN.stroke_width(1),
+    ))
+    .map_err(err)?;
+    nees.configure_mesh()
+        .x_desc("positions' NEES / d (1: consistent; blue below, red above the 95 % band)")
+        .x_labels(4)
+        .x_label_formatter(&|x| format!("{x:.0e}"))
+        .y_labels(0)
+        .disable_y_mesh()
+        .draw()
+        .map_err(err)?;
+    for (k, (_, group)) in rows.iter().enumerate() {
+        let n = group.len() as f64;
+        for (j, o) in group.iter().enumerate() {
+            if o.nees.samples == 0 {
+                continue;
+            }
+            let y = y_of(k) + 0.3 * ((j as f64 + 0.5) / n - 0.5);
+            nees.draw_series(LineSeries::new(
+                [(o.nees.lo, y), (o.nees.hi, y)],
+                BLACK.stroke_width(3),
+            ))
+            .map_err(err)?;
+            // consistent green; below the band (conservative) blue; above it (overconfident)
+            // red, or orange where the row is allowed to be inconsistent
+            let color = match (o.nees.verdict.as_str(), SCENARIOS[o.row - 1].consistent) {
+                ("consistent", _) => GREEN,
+                ("conservative", _) => BLUE,
+                (_, false) => ORANGE,
+                _ => RED,
+            };
+            nees.draw_series([Circle::new(
+                (o.nees.per_dim.clamp(lo, hi), y),
+                5,
+                color.filled(),
+            )])
+            .map_err(err)?;
+        }
+    }
+    root.present().map_err(err)
+}

@@ -1,0 +1,411 @@
+//! `run.mcap` — every block of every topic, as the run goes — and the digests that prove two
+//! runs identical.
+
+use super::TOPICS;
+use rodloop_report::RunError;
+use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
+use rodloop_shared::config::Config;
+use serde_json::json;
+use std::path::Path;
+
+/// Per-topic digests of every block in tick order, and one over all of them.
+///
+/// The hashing runs on a thread of its own: in a plant-only single-process run it was ≈ 15 %
+/// of the run's time on the loop's thread (`perf record`), work that need not wait for the
+/// next tick. The loop gathers each topic's encodings into a batch and hands full batches to
+/// the thread, which hashes them in the order they were handed over and returns the emptied
+/// buffer: a fixed set of buffers goes round, so nothing is allocated once the run starts.
+/// XXH3 hashes a stream the same however it is cut, so the digest is the same bytes'
+/// digest as hashing each block on the spot.
+///
+/// The hash is XXH3-128 (Collet, xxHash; `xxhash-rust`'s streaming form), not a cryptographic
+/// one: a digest answers "are these two runs' blocks the same bits?", for runs nobody forges.
+/// BLAKE3 at ≈ 3 GB/s on this machine was 0.6–0.75× the simulator's own step in a plant-only
+/// run (19 MB of encodings a simulated second at 21 nodes), on the core the loop shares with the
+/// recorder; XXH3-128 hashes 14–21 GB/s here (2026-12-21, 512 kB batches, both in one run).
+pub struct Digests {
+    blocks: [u64; 4],
+    /// Encodings not yet handed to the hashing thread (each hand-over wakes it).
+    pending: [Vec<u8>; 4],
+    full: Option<std::sync::mpsc::SyncSender<(usize, Vec<u8>)>>,
+    empty: std::sync::mpsc::Receiver<Vec<u8>>,
+    hashing: Option<std::thread::JoinHandle<[Hasher; 4]>>,
+    /// The hashers, when this thread hashes: no thread could be started, or it is done.
+    hashers: Option<[Hasher; 4]>,
+    /// The thread stopped before it was done: the digests are not the blocks'.
+    lost: bool,
+}
+
+/// The bytes a topic's encodings are gathered to before they are hashed (each hand-over wakes
+/// the hashing thread: as few as the memory allows, see `closed_loop::BATCH`).
+const DIGEST_BATCH: usize = 512 * 1024;
+/// A batch's capacity: the batch and the largest block (Estimate, whose encoding at 161 nodes
+/// is no larger than the block itself).
+const BATCH_CAPACITY: usize = DIGEST_BATCH + size_of::<Estimate>();
+/// Buffers in flight besides the four being gathered: how far the hashing may lag.
+const SPARE_BATCHES: usize = 4;
+
+/// A topic's digest being taken.
+pub type Hasher = xxhash_rust::xxh3::Xxh3;
+
+pub fn hashers() -> [Hasher; 4] {
+    std::array::from_fn(|_| Hasher::new())
+}
+
+/// A digest as `summary.json` writes it: the 128-bit XXH3 value in hex, most significant
+/// digit first (the canonical form, as `xxhsum -H2` and Python's `xxhash` print it).
+fn hex(d: u128) -> String {
+    format!("{d:032x}")
+}
+
+impl Default for Digests {
+    fn default() -> Self {
+        let (full, to_hash) = std::sync::mpsc::sync_channel::<(usize, Vec<u8>)>(SPARE_BATCHES);
+        let (emptied, empty) = std::sync::mpsc::sync_channel::<Vec<u8>>(SPARE_BATCHES + 4);
+        for _ in 0..SPARE_BATCHES {
+            // the channel has room for every spare: this neither blocks nor fails
+            let _ = emptied.send(Vec::with_capacity(BATCH_CAPACITY));
+        }
+        let hashing = std::thread::Builder::new()
+            .name("digests".into())
+            .spawn(move || {
+                let mut h = hashers();
+                for (topic, mut batch) in to_hash {
+                    h[topic].update(&batch);
+                    batch.clear();
+                    // the loop's end may be gone already (it is done): the buffer goes then
+                    let _ = emptied.send(batch);
+                }
+                h
+            })
+            .ok();
+        Digests {
+            blocks: [0; 4],
+            pending: std::array::from_fn(|_| Vec::with_capacity(BATCH_CAPACITY)),
+            hashers: hashing.is_none().then(hashers),
+            full: Some(full),
+            empty,
+            hashing,
+            lost: false,
+        }
+    }
+}
+
+impl Digests {
+    /// Digests whose blocks are hashed elsewhere: the single-process run's loop lays each
+    /// topic's encodings end to end and a thread of its own hashes them where they lie
+    /// (`closed_loop::Behind`: no copy into a batch of the topic's own), then hands the
+    /// hashers over ([`Digests::hashed`]). Until then these count the blocks
+    /// ([`Digests::count`]); digests never handed over are reported lost.
+    pub fn elsewhere() -> Digests {
+        let (_, empty) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
+        Digests {
+            blocks: [0; 4],
+            pending: Default::default(),
+            full: None,
+            empty,
+            hashing: None,
+            hashers: None,
+            lost: false,
+        }
+    }
+
+    /// One more block of `topic`, hashed elsewhere.
+    pub fn count(&mut self, topic: usize) {
+        self.blocks[topic] += 1;
+    }
+
+    /// The hashers of [`Digests::elsewhere`], each fed its topic's counted blocks.
+    pub fn hashed(&mut self, h: [Hasher; 4]) {
+        self.hashers = Some(h);
+    }
+
+    /// Appends one block's encoding (`encode` writes it) to its topic's batch, and returns
+    /// those bytes; call [`Digests::hand_over`] once done with them.
+    pub fn gather(&mut self, topic: usize, encode: impl FnOnce(&mut Vec<u8>)) -> &[u8] {
+        let at = self.pending[topic].len();
+        encode(&mut self.pending[topic]);
+        self.blocks[topic] += 1;
+        &self.pending[topic][at..]
+    }
+
+    /// Hands the topic's batch to be hashed once it is full.
+    pub fn hand_over(&mut self, topic: usize) {
+        if self.pending[topic].len() < DIGEST_BATCH {
+            return;
+        }
+        if let Some(h) = self.hashers.as_mut() {
+            h[topic].update(&self.pending[topic]);
+            self.pending[topic].clear();
+            return;
+        }
+        // waits only when the thread is SPARE_BATCHES batches behind
+        let handed = match (&self.full, self.empty.recv()) {
+            (Some(full), Ok(mut spare)) => {
+                std::mem::swap(&mut spare, &mut self.pending[topic]);
+                full.send((topic, spare)).is_ok()
+            }
+            _ => false,
+        };
+        if !handed {
+            self.lost = true;
+            self.pending[topic].clear();
+        }
+    }
+
+    /// Waits for the hashing thread to hash what it was handed.
+    fn settle(&mut self) {
+        self.full = None;
+        if let Some(thread) = self.hashing.take() {
+            match thread.join() {
+                Ok(h) => self.hashers = Some(h),
+                Err(_) => self.lost = true,
+            }
+        }
+    }
+
+    /// (the digest over all topics, per-topic {digest, blocks}); the hashing is done once
+    /// this returns.
+    pub fn json(&mut self) -> (String, serde_json::Value) {
+        self.settle();
+        let lost = "lost: the hashing thread stopped".to_string();
+        let hashers = match (&self.hashers, self.lost) {
+            (Some(h), false) => h,
+            _ => return (lost.clone(), json!({ "error": lost })),
+        };
+        // the run's digest: XXH3-128 of the topics' digests in topic order, each as its 16
+        // canonical (big-endian) bytes
+        let mut all = Hasher::new();
+        let mut per = serde_json::Map::new();
+        for (k, name) in TOPICS.iter().enumerate() {
+            let mut h = hashers[k].clone();
+            h.update(&self.pending[k]);
+            let d = h.digest128();
+            all.update(&d.to_be_bytes());
+            per.insert(
+                name.to_string(),
+                json!({ "digest": hex(d), "blocks": self.blocks[k] }),
+            );
+        }
+        (hex(all.digest128()), per.into())
+    }
+}
+
+/// `run.mcap`: one channel per topic holding its blocks (their encoding, see
+/// [`Block::encode`]) stamped with the block's simulated time — every Measurement, the other
+/// topics every `output.record_every` ticks — the view channels (see [`super::view`]), the
+/// configuration as metadata; chunks zstd-compressed and written as the run goes, so a crashed
+/// run leaves everything up to its last closed chunk.
+pub struct RunRecord {
+    writer: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    channels: [u16; 4],
+    sequence: [u32; 4],
+    /// The scene, errors and tip channels.
+    views: [u16; 3],
+    view_sequence: u32,
+}
+
+/// The zstd level of the record's chunks with `output.compression = "zstd"`. Measured on the
+/// 10 s run's blocks: level 1 compresses 1.14×, 3 and 9 1.16× (noisy doubles barely compress),
+/// so the fastest level; zstd's own worker thread (`compression_threads(1)`) was slower on two
+/// cores (a plant-only run, 61–64 against 42–51 ms per simulated second, 2026-12-20). The
+/// default is "none": the record's own cost (`bench bookkeeping --rounds 2 --seconds 10`, 21
+/// nodes, record on less record off, 2 alternating pairs) was 7.6 and 7.6 ms per simulated
+/// second uncompressed against 14.8 and 16.6 with zstd, for a record of 86 MB against 67 MB.
+const ZSTD_LEVEL: u32 = 1;
+
+/// The message encoding of the record's channels.
+pub const BLOCK_ENCODING: &str = "rodloop-block-v3";
+
+impl RunRecord {
+    pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
+        let path = out.join("run.mcap");
+        let fail = |e: &dyn std::fmt::Display| RunError::Output {
+            path: path.clone(),
+            reason: e.to_string(),
+        };
+        let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
+        let compression = match config.output.compression.as_str() {
+            "none" => None,
+            _ => Some(mcap::Compression::Zstd),
+        };
+        let mut writer = mcap::WriteOptions::new()
+            .compression(compression)
+            .compression_level(ZSTD_LEVEL)
+            // compressed on the recorder's thread: no worker threads to compete with the roles
+            .compression_threads(0)
+            .profile("rodloop")
+            .create(std::io::BufWriter::new(file))
+            .map_err(|e| fail(&e))?;
+        let mut channels = [0u16; 4];
+        // the blocks' iceoryx2 type names (`block_layout` tests them against the same form)
+        let names = ["Measurement", "Truth", "Estimate", "Command"]
+            .map(|b| format!("rodloop::{b}::v{VERSION}"));
+        let columns = [
+            Measurement::COLUMNS,
+            Truth::COLUMNS,
+            Estimate::COLUMNS,
+            Command::COLUMNS,
+        ];
+        use rodloop_shared::blocks::Layout;
+        let layouts = [
+            Layout::sensor(config),
+            Layout::plant(config),
+            Layout::model(config),
+            Layout::model(config),
+        ];
+        for (k, topic) in TOPICS.iter().enumerate() {
+            let n = layouts[k].nodes();
+            let description = format!(
+                "header (tick u64, capture u64, time f64, nodes u32, version u32, layout u64, \
+                 ds f64), then {} columns of {n} f64, little-endian, in the field order of {} \
+                 (shared/src/blocks.rs)",
+                columns[k], names[k]
+            );
+            let schema = writer
+                .add_schema(&names[k], BLOCK_ENCODING, description.as_bytes())
+                .map_err(|e| fail(&e))?;
+            let mut meta = std::collections::BTreeMap::new();
+            meta.insert("nodes".to_string(), n.to_string());
+            meta.insert("layout".to_string(), format!("{:016x}", layouts[k].hash()));
+            // the ticks between two recorded blocks of this topic (Measurement: every frame)
+            let every = if k == 0 {
+                config.frame_every()
+            } else {
+                config.output.record_every
+            };
+            meta.insert("every_ticks".to_string(), every.to_string());
+            channels[k] = writer
+                .add_channel(schema, &format!("/rodloop/{topic}"), BLOCK_ENCODING, &meta)
+                .map_err(|e| fail(&e))?;
+        }
+        let mut views = [0u16; 3];
+        for (v, (topic, name, encoding, data, message_encoding)) in
+            super::view::channels().into_iter().enumerate()
+        {
+            let schema = writer
+                .add_schema(&name, &encoding, &data)
+                .map_err(|e| fail(&e))?;
+            views[v] = writer
+                .add_channel(schema, topic, message_encoding, &Default::default())
+                .map_err(|e| fail(&e))?;
+        }
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert(
+            "toml".to_string(),
+            toml::to_string(config).map_err(|e| fail(&e))?,
+        );
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "config".to_string(),
+                metadata: meta,
+            })
+            .map_err(|e| fail(&e))?;
+        Ok(RunRecord {
+            writer,
+            channels,
+            sequence: [0; 4],
+            views,
+            view_sequence: 0,
+        })
+    }
+
+    /// One view frame: the scene, errors and tip messages of time `time`.
+    pub(super) fn view(&mut self, time: f64, messages: [&[u8]; 3]) -> Result<(), String> {
+        let t = (time * 1e9).round() as u64;
+        for (channel, data) in self.views.iter().zip(messages) {
+            let header = mcap::records::MessageHeader {
+                channel_id: *channel,
+                sequence: self.view_sequence,
+                log_time: t,
+                publish_time: t,
+            };
+            self.writer
+                .write_to_known_channel(&header, data)
+                .map_err(|e| format!("run.mcap: {e}"))?;
+        }
+        self.view_sequence = self.view_sequence.wrapping_add(1);
+        Ok(())
+    }
+
+    pub(super) fn write(&mut self, topic: usize, time: f64, encoded: &[u8]) -> Result<(), String> {
+        // simulated time in ns: the record of a run is as deterministic as its blocks
+        let t = (time * 1e9).round() as u64;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[topic],
+            sequence: self.sequence[topic],
+            log_time: t,
+            publish_time: t,
+        };
+        self.sequence[topic] = self.sequence[topic].wrapping_add(1);
+        self.writer
+            .write_to_known_channel(&header, encoded)
+            .map_err(|e| format!("run.mcap: {e}"))
+    }
+
+    /// Closes the chunk and hands it to the kernel: a reader gets every block up to here even
+    /// if this process is killed next.
+    pub(super) fn flush(&mut self) -> Result<(), String> {
+        self.writer.flush().map_err(|e| format!("run.mcap: {e}"))
+    }
+
+    pub(super) fn finish(mut self) -> Result<(), String> {
+        self.writer
+            .finish()
+            .map(|_| ())
+            .map_err(|e| format!("run.mcap: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The threaded, batched digest of a topic is XXH3-128 of all its blocks' bytes laid end to
+    /// end (the crate's one-shot hash), for streams of many batches, through the buffers'
+    /// round trip, with topics interleaved. (`tests/e2e/view.rs` holds a whole run's digests
+    /// to Python's `xxhash` over the record.)
+    #[test]
+    fn the_digests_are_xxh3_of_each_topics_bytes_end_to_end() {
+        let mut d = Digests::default();
+        let mut whole: [Vec<u8>; 4] = Default::default();
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        // ≈ 1 070 bytes a tick per topic: more batches than go round (SPARE_BATCHES in flight)
+        let ticks = (8 * DIGEST_BATCH / 1000) as u64;
+        for k in 0..ticks {
+            for topic in 0..4 {
+                if (k + topic as u64).is_multiple_of(3) {
+                    continue; // topics do not all have a block every tick
+                }
+                let len = 100 + (k as usize * 37 + topic * 911) % 3000;
+                let block: Vec<u8> = (0..len)
+                    .map(|_| {
+                        x ^= x << 13;
+                        x ^= x >> 7;
+                        x ^= x << 17;
+                        x as u8
+                    })
+                    .collect();
+                let got = d
+                    .gather(topic, |out| out.extend_from_slice(&block))
+                    .to_vec();
+                assert_eq!(got, block, "gather returns the block's bytes");
+                d.hand_over(topic);
+                whole[topic].extend_from_slice(&block);
+            }
+        }
+        assert!(
+            whole[0].len() > (SPARE_BATCHES + 2) * DIGEST_BATCH,
+            "many batches went round"
+        );
+        let (all, per) = d.json();
+        let mut over = Vec::new();
+        for (topic, name) in TOPICS.iter().enumerate() {
+            let expected = xxhash_rust::xxh3::xxh3_128(&whole[topic]);
+            assert_eq!(per[name]["digest"], format!("{expected:032x}"), "{name}");
+            over.extend_from_slice(&expected.to_be_bytes());
+        }
+        let over = xxhash_rust::xxh3::xxh3_128(&over);
+        assert_eq!(all, format!("{over:032x}"));
+    }
+}

@@ -1,0 +1,154 @@
+//! A run's outcome, in the words every part of rodloop uses for it: the error that ended a run
+//! (naming the role at fault), the report of one that finished, and the output files, staged
+//! under a temporary name and renamed into place when complete, so a failed run leaves no
+//! half-written result under the final names.
+
+use rodloop_shared::config::ConfigError;
+use rodloop_shared::driver::DriverError;
+use rodloop_shared::dynamics::{Energy, StepBound};
+use serde_json::json;
+use std::fs::{self, File};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Bad input: a key, its value, what is accepted.
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    /// The output folder or a file in it cannot be written.
+    #[error("output folder `{path}`: {reason}")]
+    Output { path: PathBuf, reason: String },
+    /// The driver of a single-process run failed (the simulation diverged, say).
+    #[error(transparent)]
+    Driver(#[from] DriverError),
+    /// A role's step refused its input or failed.
+    #[error("{role} failed at tick {tick}: {reason}")]
+    Role {
+        role: &'static str,
+        tick: u64,
+        reason: String,
+    },
+    /// A multi-process run could not start, or a peer process failed or went silent.
+    #[error("{0}")]
+    Process(String),
+}
+
+impl RunError {
+    /// 2 for bad input (configuration, output folder), 1 for a run that failed.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            RunError::Config(_) | RunError::Output { .. } => 2,
+            RunError::Driver(_) | RunError::Role { .. } | RunError::Process(_) => 1,
+        }
+    }
+}
+
+/// What a finished run produced.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    pub out_dir: PathBuf,
+    /// The files written to `out_dir`.
+    pub files: Vec<&'static str>,
+    pub ticks: u64,
+    pub wall_time_s: f64,
+    pub final_tip: [f64; 3],
+}
+
+/// A file written under a temporary name and renamed into place by [`Staged::commit`].
+pub struct Staged {
+    tmp: PathBuf,
+    path: PathBuf,
+    pub writer: BufWriter<File>,
+}
+
+impl Staged {
+    pub fn create(dir: &Path, name: &str) -> Result<Staged, RunError> {
+        let path = dir.join(name);
+        let tmp = dir.join(format!("{name}.tmp"));
+        let file = File::create(&tmp).map_err(|e| RunError::Output {
+            path: dir.to_path_buf(),
+            reason: format!("cannot write {name}: {e}"),
+        })?;
+        Ok(Staged {
+            tmp,
+            path,
+            writer: BufWriter::new(file),
+        })
+    }
+
+    /// One CSV row of `values`, each the shortest decimal that reads back to the same f64
+    /// (as std's `{}`, but in exponent form for very small and large magnitudes; NaN as
+    /// "NaN"), comma-separated.
+    pub fn row(&mut self, values: &[f64]) -> Result<(), RunError> {
+        let mut digits = zmij::Buffer::new();
+        let written = (|| {
+            for (i, x) in values.iter().enumerate() {
+                if i > 0 {
+                    self.writer.write_all(b",")?;
+                }
+                self.writer.write_all(digits.format(*x).as_bytes())?;
+            }
+            self.writer.write_all(b"\n")
+        })();
+        written.map_err(|e| self.io_error(e))
+    }
+
+    pub fn io_error(&self, e: std::io::Error) -> RunError {
+        RunError::Output {
+            path: self.path.clone(),
+            reason: format!("write failed: {e}"),
+        }
+    }
+
+    pub fn commit(mut self) -> Result<(), RunError> {
+        self.writer.flush().map_err(|e| self.io_error(e))?;
+        fs::rename(&self.tmp, &self.path).map_err(|e| self.io_error(e))
+    }
+
+    pub fn discard(self) {
+        drop(self.writer);
+        let _ = fs::remove_file(&self.tmp);
+    }
+}
+
+/// Write `value` as pretty JSON to `dir/name`, staged and renamed into place.
+pub fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<(), RunError> {
+    let mut file = Staged::create(dir, name)?;
+    let text = serde_json::to_string_pretty(value).map_err(|e| RunError::Output {
+        path: dir.join(name),
+        reason: e.to_string(),
+    })?;
+    writeln!(file.writer, "{text}").map_err(|e| file.io_error(e))?;
+    file.commit()
+}
+
+/// The integrator's step analysis, as the summaries record it.
+pub fn integrator_json(b: &StepBound) -> serde_json::Value {
+    json!({
+        "scheme": "kick-drift-kick, split gyroscopic precession, exponential map",
+        "substeps": b.substeps,
+        "substep_s": b.h,
+        "stable_step_limit_s": b.h_limit,
+        "omega_max_rad_s": b.omega_max,
+    })
+}
+
+pub fn energy_json(e: &Energy) -> serde_json::Value {
+    json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
+}
+
+/// `runs/<UTC time>` under the current folder: a new folder per run, never overwriting one.
+pub fn default_out_dir() -> PathBuf {
+    let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+        .to_string()
+        .replace(':', "-");
+    let base = PathBuf::from("runs").join(stamp.trim_end_matches('Z'));
+    let mut candidate = base.clone();
+    let mut k = 1;
+    while candidate.exists() {
+        k += 1;
+        candidate = PathBuf::from(format!("{}-{k}", base.display()));
+    }
+    candidate
+}

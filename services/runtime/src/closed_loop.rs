@@ -1,0 +1,451 @@
+//! The paper scenario in one process (`--mode single`): the same role `step`s the three
+//! processes run, called in the order of the design's tick — the driver publishes Measurement_k
+//! and Truth_k, the estimator's update gives Estimate_k, the controller Command_k, the driver
+//! steps to k + 1 and the estimator predicts. Either role can be switched off: without the
+//! estimator the controller sees the true state; without the controller the arm gets no input.
+
+use rodloop_controller::role::ControllerRole;
+use rodloop_estimator::role::EstimatorRole;
+use rodloop_plant::driver::SimDriver;
+use rodloop_recorder::{hashers, Digests, Hasher, Recorder};
+use rodloop_report::{RunError, RunReport};
+use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
+use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::cosserat::RodState;
+use rodloop_shared::driver::Driver;
+use serde_json::json;
+use std::io::IsTerminal;
+use std::path::Path;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+/// A progress bar on a terminal for runs longer than a second.
+pub fn progress(config: &Config) -> Option<indicatif::ProgressBar> {
+    (std::io::stderr().is_terminal() && config.sim.duration > 1.0).then(|| {
+        let bar = indicatif::ProgressBar::new(config.ticks());
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} ticks, {eta} left")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        bar
+    })
+}
+
+/// The three roles of a single-process run and the blocks they exchange, stepped in the order
+/// of the design's tick.
+pub struct SingleLoop {
+    pub driver: SimDriver,
+    pub estimator: Option<EstimatorRole>,
+    pub controller: Option<ControllerRole>,
+    pub m: Box<Measurement>,
+    pub t: Box<Truth>,
+    pub e: Box<Estimate>,
+    pub c: Box<Command>,
+    /// Whether `m` is a frame that arrived this tick (the sensor's rate and latency).
+    pub framed: bool,
+    /// Whether [`SingleLoop::blocks`] fills `t` (true unless its caller says it reads the
+    /// driver's state instead).
+    pub fill_truth: bool,
+    ticks: u64,
+}
+
+impl SingleLoop {
+    pub fn new(config: &Config) -> Result<SingleLoop, RunError> {
+        if config.estimator.enabled {
+            rodloop_estimator::role::check(config)?;
+        }
+        if config.services.driver != "sim" {
+            return Err(RunError::Config(ConfigError::new(
+                "services.driver",
+                format!(
+                    "= `{}` needs --mode multi (a driver is a process); accepted in --mode single: \"sim\"",
+                    config.services.driver
+                ),
+            )));
+        }
+        Ok(SingleLoop {
+            driver: SimDriver::new(config)?,
+            estimator: match config.estimator.enabled {
+                true => Some(EstimatorRole::new(config)?),
+                false => None,
+            },
+            controller: match config.control.enabled {
+                true => Some(ControllerRole::new(config)?),
+                false => None,
+            },
+            m: boxed::<Measurement>(),
+            t: boxed::<Truth>(),
+            e: boxed::<Estimate>(),
+            c: boxed::<Command>(),
+            framed: false,
+            fill_truth: true,
+            ticks: config.ticks(),
+        })
+    }
+
+    /// Whether tick `k` has a command (a controller, and not the last tick).
+    pub fn commanding(&self, k: u64) -> bool {
+        k < self.ticks && self.controller.is_some()
+    }
+
+    /// Tick k's blocks: the driver publishes Truth_k and the frame arriving at k (if one
+    /// does), the estimator's update gives Estimate_k, the controller Command_k.
+    pub fn blocks(&mut self, k: u64) -> Result<(), RunError> {
+        self.framed = self.driver.measure(k, &mut self.m)?;
+        // the controller fed the truth reads the block (and `fill_truth`'s callers)
+        if self.fill_truth || (self.controller.is_some() && self.estimator.is_none()) {
+            self.driver.truth(k, &mut self.t)?;
+        }
+        if let Some(est) = self.estimator.as_mut() {
+            est.update(k, self.framed.then_some(&*self.m), &mut self.e)
+                .map_err(|reason| RunError::Role {
+                    role: "estimator",
+                    tick: k,
+                    reason,
+                })?;
+        }
+        if let (Some(ctl), true) = (self.controller.as_mut(), k < self.ticks) {
+            match self.estimator {
+                Some(_) => ctl.command(&self.e, &mut self.c),
+                None => ctl.command_from_truth(&self.t, &mut self.c),
+            }
+            .map_err(|reason| RunError::Role {
+                role: "controller",
+                tick: k,
+                reason,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// From tick k to k + 1: the driver applies Command_k and steps, the estimator predicts.
+    pub fn advance(&mut self) -> Result<(), RunError> {
+        let command = self.controller.is_some().then_some(&*self.c);
+        self.driver.apply(command)?;
+        if let Some(est) = self.estimator.as_mut() {
+            est.predict(command);
+        }
+        Ok(())
+    }
+}
+
+/// The recorder of a single-process run, on a thread of its own: the loop's thread only
+/// encodes each tick's blocks into a batch (what the multi-process run's recorder receives
+/// over shared memory, here 512 kB of ticks at a time), and the recorder — tracking and
+/// estimation errors, the CSVs, the figures' series, `run.mcap` — works through the batches
+/// in tick order on the other core, calling the same [`Recorder::record_encoded`]; then a
+/// third thread hashes the batch's streams for the digests and hands the batch back to the
+/// loop. A plant-only run's recorder was over half its time (`perf record`). A fixed set of
+/// buffers goes round: nothing is allocated once the run starts.
+struct Behind {
+    pending: Batch,
+    full: Option<SyncSender<Batch>>,
+    empty: Receiver<Batch>,
+    thread: JoinHandle<Result<Recorder, RunError>>,
+    hashing: JoinHandle<[Hasher; 4]>,
+}
+
+/// Ticks as the loop encoded them: each topic's encodings end to end in tick order — the
+/// stream its digest hashes, hashed where it lies (each block copied into a batch of the
+/// digests' own was a memmove more a block, on the recorder's thread) — and an index: per
+/// tick its number, which blocks it has ([`HAS`]) and each one's length (u32).
+struct Batch {
+    ticks: Vec<u8>,
+    topics: [Vec<u8>; 4],
+}
+
+/// The bytes of ticks gathered before they are handed to the recorder: ≈ 145 ticks of a
+/// plant-only run at 21 nodes. A hand-over wakes the recorder (a futex wake on the loop's
+/// thread); 64 kB with the sensor's 4096-draw batches made the wakes 13 % of a plant-only run's
+/// samples. `bench bookkeeping`, 3 alternating pairs: record off 44.8–54.3 ms per simulated
+/// second against 67.1–72.9 ms, record on 80.3–87.9 against 106.7–110.5 ms.
+const BATCH: usize = 512 * 1024;
+/// A batch's index is handed over at this length at the latest (a tick's entry is at most 25
+/// bytes; at least 480 bytes of blocks come with it, so BATCH fills first).
+const INDEX: usize = 64 * 1024;
+/// Batches in flight besides the one being gathered: how far the recorder may lag.
+const SPARE_BATCHES: usize = 4;
+/// Which of Measurement, Truth, Estimate and Command a tick has: the bits of its index entry.
+const HAS: [u8; 4] = [1, 2, 4, 8];
+
+impl Batch {
+    fn new() -> Batch {
+        // the largest tick: a block of 161 nodes in each topic
+        let topic = BATCH + size_of::<Estimate>();
+        Batch {
+            ticks: Vec::with_capacity(INDEX + 32),
+            topics: std::array::from_fn(|_| Vec::with_capacity(topic)),
+        }
+    }
+
+    fn is_full(&self) -> bool {
+        self.ticks.len() >= INDEX || self.topics.iter().map(Vec::len).sum::<usize>() >= BATCH
+    }
+
+    fn is_empty(&self) -> bool {
+        self.ticks.is_empty()
+    }
+
+    fn clear(&mut self) {
+        self.ticks.clear();
+        self.topics.iter_mut().for_each(Vec::clear);
+    }
+}
+
+impl Behind {
+    fn start(mut rec: Recorder) -> Result<Behind, RunError> {
+        // the loop → the recorder → the hashing → the loop: every batch is in one channel's
+        // room at most, so no send waits on a thread further along
+        let (full, batches) = sync_channel::<Batch>(SPARE_BATCHES);
+        let (recorded, to_hash) = sync_channel::<Batch>(SPARE_BATCHES);
+        let (emptied, empty) = sync_channel::<Batch>(SPARE_BATCHES + 1);
+        for _ in 0..SPARE_BATCHES {
+            // the channel has room for every spare: this neither blocks nor fails
+            let _ = emptied.send(Batch::new());
+        }
+        let cannot = |what: &str, err: std::io::Error| RunError::Output {
+            path: std::path::PathBuf::from("run.mcap"),
+            reason: format!("cannot start the {what}'s thread: {err}"),
+        };
+        let hashing = std::thread::Builder::new()
+            .name("digests".into())
+            .spawn(move || {
+                let mut h = hashers();
+                for mut batch in to_hash {
+                    for (h, stream) in h.iter_mut().zip(&batch.topics) {
+                        h.update(stream);
+                    }
+                    batch.clear();
+                    // the loop's end is gone once it has handed its last batch: no matter
+                    let _ = emptied.send(batch);
+                }
+                h
+            })
+            .map_err(|err| cannot("digests", err))?;
+        let thread = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || {
+                let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
+                let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
+                for batch in batches {
+                    let replayed = replay(&batch, &mut rec, &mut m, &mut t, &mut e, &mut c);
+                    if let Err(err) = replayed {
+                        rec.discard();
+                        return Err(err);
+                    }
+                    if recorded.send(batch).is_err() {
+                        rec.discard();
+                        return Err(RunError::Output {
+                            path: std::path::PathBuf::from("run.mcap"),
+                            reason: "the digests' thread stopped".to_string(),
+                        });
+                    }
+                }
+                Ok(rec)
+            })
+            .map_err(|err| cannot("recorder", err))?;
+        Ok(Behind {
+            pending: Batch::new(),
+            full: Some(full),
+            empty,
+            thread,
+            hashing,
+        })
+    }
+
+    /// Tick k's blocks; `false` once the recorder has stopped (its error comes from
+    /// [`Behind::finish`]).
+    fn tick(
+        &mut self,
+        k: u64,
+        m: Option<&Measurement>,
+        t: Option<(&Header, &RodState)>,
+        e: Option<&Estimate>,
+        c: Option<&Command>,
+    ) -> bool {
+        let Batch { ticks, topics } = &mut self.pending;
+        ticks.extend_from_slice(&k.to_le_bytes());
+        let present = [m.is_some(), t.is_some(), e.is_some(), c.is_some()];
+        ticks.push((0..4).filter(|&i| present[i]).map(|i| HAS[i]).sum());
+        fn put<B: Block>(ticks: &mut Vec<u8>, out: &mut Vec<u8>, b: Option<&B>) {
+            if let Some(b) = b {
+                let at = out.len();
+                b.encode(out);
+                ticks.extend_from_slice(&((out.len() - at) as u32).to_le_bytes());
+            }
+        }
+        let [tm, tt, te, tc] = topics;
+        put(ticks, tm, m);
+        // Truth encoded from the driver's state: the bytes of the block it would fill
+        if let Some((header, x)) = t {
+            let at = tt.len();
+            Truth::encode_state(header, x, tt);
+            ticks.extend_from_slice(&((tt.len() - at) as u32).to_le_bytes());
+        }
+        put(ticks, te, e);
+        put(ticks, tc, c);
+        !self.pending.is_full() || self.hand_over()
+    }
+
+    fn hand_over(&mut self) -> bool {
+        // waits only when the recorder is SPARE_BATCHES batches behind
+        match (&self.full, self.empty.recv()) {
+            (Some(full), Ok(mut spare)) => {
+                std::mem::swap(&mut spare, &mut self.pending);
+                full.send(spare).is_ok()
+            }
+            _ => false,
+        }
+    }
+
+    /// Hands over the ticks not yet handed and waits until the recorder has recorded them.
+    fn finish(mut self) -> Result<Recorder, RunError> {
+        if !self.pending.is_empty() {
+            self.hand_over();
+        }
+        self.full = None;
+        let stopped = |what: &str| RunError::Output {
+            path: std::path::PathBuf::from("run.mcap"),
+            reason: format!("the {what}'s thread stopped"),
+        };
+        // the recorder's end of the hashing's channel goes with it: the hashing ends next
+        let mut rec = self
+            .thread
+            .join()
+            .unwrap_or_else(|_| Err(stopped("recorder")))?;
+        match self.hashing.join() {
+            Ok(h) => rec.digested(h),
+            Err(_) => {
+                rec.discard();
+                return Err(stopped("digests"));
+            }
+        }
+        Ok(rec)
+    }
+}
+
+/// A batch read from its start (see [`Batch`] for its layout).
+struct Entries<'a> {
+    batch: &'a Batch,
+    /// Where the index, and each topic's stream, is read next.
+    at: usize,
+    topic_at: [usize; 4],
+}
+
+impl<'a> Entries<'a> {
+    fn take(bytes: &'a [u8], at: &mut usize, len: usize) -> Result<&'a [u8], RunError> {
+        let got = bytes
+            .get(*at..*at + len)
+            .ok_or_else(|| broken(format!("is cut short at byte {at} of {}", bytes.len())))?;
+        *at += len;
+        Ok(got)
+    }
+
+    fn word<const N: usize>(&mut self) -> Result<[u8; N], RunError> {
+        let mut w = [0u8; N];
+        w.copy_from_slice(Entries::take(&self.batch.ticks, &mut self.at, N)?);
+        Ok(w)
+    }
+
+    /// Topic `topic`'s next block into `b`, if `present`, and its encoding.
+    fn block<'b, B: Block>(
+        &mut self,
+        topic: usize,
+        present: bool,
+        b: &'b mut B,
+    ) -> Result<(Option<&'b B>, Option<&'a [u8]>), RunError> {
+        if !present {
+            return Ok((None, None));
+        }
+        let len = u32::from_le_bytes(self.word()?) as usize;
+        let bytes = Entries::take(&self.batch.topics[topic], &mut self.topic_at[topic], len)?;
+        b.decode(bytes).map_err(broken)?;
+        Ok((Some(b), Some(bytes)))
+    }
+}
+
+fn broken(what: String) -> RunError {
+    RunError::Output {
+        path: std::path::PathBuf::from("run.mcap"),
+        reason: format!("a tick handed to the recorder {what}"),
+    }
+}
+
+/// Records a batch of ticks.
+fn replay(
+    batch: &Batch,
+    rec: &mut Recorder,
+    m: &mut Measurement,
+    t: &mut Truth,
+    e: &mut Estimate,
+    c: &mut Command,
+) -> Result<(), RunError> {
+    let mut entries = Entries {
+        batch,
+        at: 0,
+        topic_at: [0; 4],
+    };
+    while entries.at < batch.ticks.len() {
+        let k = u64::from_le_bytes(entries.word()?);
+        let [has] = entries.word()?;
+        let (m, m_bytes) = entries.block(0, has & HAS[0] != 0, &mut *m)?;
+        let (t, t_bytes) = entries.block(1, has & HAS[1] != 0, &mut *t)?;
+        let (e, e_bytes) = entries.block(2, has & HAS[2] != 0, &mut *e)?;
+        let (c, c_bytes) = entries.block(3, has & HAS[3] != 0, &mut *c)?;
+        // the loop's encodings go to the record as they are (what `encode` of the decoded
+        // blocks would give again); their streams are hashed next, whole
+        rec.record_encoded(k, (m, t, e, c), [m_bytes, t_bytes, e_bytes, c_bytes])?;
+    }
+    if entries.topic_at != batch.topics.each_ref().map(Vec::len) {
+        return Err(broken("has blocks its index does not name".to_string()));
+    }
+    Ok(())
+}
+
+/// Run the configured closed loop in this process and write its outputs to `out`.
+pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
+    let mut l = SingleLoop::new(config)?;
+    // the recorder's Truth is encoded from the driver's state (`Behind::tick`)
+    l.fill_truth = false;
+    let mut rec = Behind::start(Recorder::with_digests(config, out, Digests::elsewhere())?)?;
+    let ticks = config.ticks();
+    let bar = progress(config);
+    let start = Instant::now();
+    let mut recording = true;
+    let result = (|| {
+        for k in 0..=ticks {
+            l.blocks(k)?;
+            let header = l.driver.truth_header();
+            recording = rec.tick(
+                k,
+                l.framed.then_some(&*l.m),
+                config
+                    .services
+                    .truth
+                    .then(|| (&header, l.driver.simulator().state())),
+                l.estimator.is_some().then_some(&*l.e),
+                l.commanding(k).then_some(&*l.c),
+            );
+            if k == ticks || !recording {
+                break;
+            }
+            l.advance()?;
+            if let (Some(bar), true) = (&bar, k % 500 == 0) {
+                bar.set_position(k);
+            }
+        }
+        Ok(())
+    })();
+    if let Some(bar) = bar {
+        bar.finish_and_clear();
+    }
+    // the recorder's error, if it stopped, comes first: the loop stopped for it
+    let rec = rec.finish()?;
+    let wall = start.elapsed().as_secs_f64();
+    if let Err(err) = result {
+        rec.discard();
+        return Err(err);
+    }
+    rec.finish(out, wall, json!({ "mode": "single" }), None)
+}

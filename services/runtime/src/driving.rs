@@ -1,0 +1,545 @@
+//! The driver process's loop around any [`Driver`] (the simulator, a replay, a fault drill):
+//! the start-up barrier, the clock (lockstep, or the wall clock with `--realtime`),
+//! publication, the wait for each command, the deadline misses and the latency histograms —
+//! and, when the loop breaks (a peer lost, a command rejected too often, the launcher stopping
+//! the run), the safe command from that tick on.
+
+use crate::process::{
+    deadline, linger, monotonic_ns, write_histogram, write_report, Ended, Lifeline, ProcessArgs,
+    STARTUP_TIMEOUT,
+};
+use hdrhistogram::Histogram;
+use rodloop_shared::blocks::{Command, Measurement, Truth};
+use rodloop_shared::config::Config;
+use rodloop_shared::driver::Driver;
+use rodloop_shared::guard::{Guard, Verdict};
+use rodloop_shared::transport::{
+    listeners, node, subscribers, Receiver, Sender, TopicName, Topics,
+};
+use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
+use std::time::{Duration, Instant};
+
+/// Sleep until this long before a tick is due, then spin: sleep overshoots by tens of µs (timer
+/// slack). Measured truth-fed at 5 kHz, 2 s: 80 µs gave ≈ 10 % late commands, 150 µs ≈ 4.7 %,
+/// spinning the whole tick ≈ 5–10 %.
+const SLEEP_MARGIN: Duration = Duration::from_micros(150);
+/// The same under SCHED_FIFO, where a sleep has no timer slack: none, the driver sleeps until
+/// the tick is due. A spin is the role's own real-time time, and the kernel throttles the
+/// roles' core once real-time work fills 95 % of a second (`rt_throttle`): the loop then stands
+/// still until the second is out, while the core idles. Measured at 21 nodes with the
+/// estimator: spinning the last 40 µs of each tick, the core's real-time time reached 870–913
+/// ms of each second (`rt_time`, /sys/kernel/debug/sched/debug) and `perf sched` showed the
+/// driver runnable for 28.7 ms, twice, while the core idled at the second's end; without the
+/// spin, 0.59–0.75 of each second. `--realtime`, 60 s, alternating: 865 and 821 late commands
+/// of 300 000 (critical path p99 100 and 106 µs) against 2 005 and 1 218 (125 and 115 µs)
+/// spinning 40 µs. Earlier, 150 µs of spin: throttled (critical path max 50 ms).
+const SLEEP_MARGIN_FIFO: Duration = Duration::ZERO;
+
+/// The safe command of the run (`safety.safe_command`): none (zero input), or the last good
+/// command held — its values kept, its rates zeroed, so that it does not ramp on.
+fn safe_command(config: &Config, last_good: Option<&Command>, out: &mut Command) -> bool {
+    match (config.safety.safe_command.as_str(), last_good) {
+        ("hold", Some(c)) => {
+            *out = *c;
+            out.zero_rates();
+            true
+        }
+        _ => false,
+    }
+}
+
+/// How the loop of [`drive`] broke, when it did.
+struct Broken {
+    /// The tick whose command did not come (the safe command is applied from it on).
+    tick: u64,
+    ended: Ended,
+}
+
+/// The driver's ports: the commands it takes (if the run has a controller), the measurements
+/// and the truth (if it has one) it publishes.
+struct Ports {
+    commands: Option<Receiver<Command>>,
+    measurements: Sender<Measurement>,
+    truths: Option<Sender<Truth>>,
+}
+
+impl Ports {
+    /// Every peer subscribes first and creates its publishers once their subscribers are there.
+    fn open(topics: &Topics, config: &Config, lifeline: &Lifeline) -> Result<Ports, Ended> {
+        let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
+        let stop = || lifeline.check();
+        let commands = match controller {
+            true => Some(topics.command.subscriber()?),
+            false => None,
+        };
+        let measurements = topics.measurement.publisher_for(
+            subscribers(TopicName::Measurement, estimator, controller),
+            listeners(TopicName::Measurement, estimator, controller),
+            STARTUP_TIMEOUT,
+            &stop,
+        )?;
+        // Truth only from a driver that has it (`services.truth`)
+        let truths = match config.services.truth {
+            true => Some(topics.truth.publisher_for(
+                subscribers(TopicName::Truth, estimator, controller),
+                listeners(TopicName::Truth, estimator, controller),
+                STARTUP_TIMEOUT,
+                &stop,
+            )?),
+            false => None,
+        };
+        Ok(Ports {
+            commands,
+            measurements,
+            truths,
+        })
+    }
+}
+
+/// The loop's clock, its latency histograms and its guard over the commands.
+struct Loop<'a> {
+    args: &'a ProcessArgs,
+    config: &'a Config,
+    margin: Duration,
+    clock: Schedule,
+    last_publish: Option<Instant>,
+    /// Between successive Measurement publications.
+    period: Histogram<u64>,
+    /// From a tick's Measurement to its Command (estimator update + controller + two hops).
+    critical: Histogram<u64>,
+    /// The periods that went without their command on time (`services.overrun`).
+    misses: u64,
+    /// The commands that came after their tick (with "catch_up", every miss is one).
+    late_commands: u64,
+    /// What the misses were: see [`Misses`].
+    causes: Misses,
+    guard: Guard,
+    last_good: Box<Command>,
+    has_good: bool,
+    safe: Box<Command>,
+    /// What the driver writes in a tick without a frame (nothing, or a protocol error).
+    no_frame: Box<Measurement>,
+    /// The tick whose frame the driver has measured ahead ([`Driver::measures_ahead`]) and how.
+    measured: Option<(u64, Result<(), String>)>,
+}
+
+pub fn drive(
+    args: &ProcessArgs,
+    config: &Config,
+    name: &str,
+    driver: &mut dyn Driver,
+) -> Result<(), Ended> {
+    Lifeline::start();
+    let scheduling = args.settle(crate::process::DRIVER_PRIORITY);
+    let node = node(&args.prefix, name)?;
+    let lifeline = Lifeline::new(&node);
+    let topics = Topics::open(&node, config)?;
+    let ports = Ports::open(&topics, config, &lifeline)?;
+    let margin = match scheduling.starts_with("SCHED_FIFO") {
+        true => SLEEP_MARGIN_FIFO,
+        false => SLEEP_MARGIN,
+    };
+    let mut run = Loop {
+        args,
+        config,
+        margin,
+        clock: Schedule {
+            start: Instant::now(),
+            dt: Duration::from_secs_f64(config.sim.dt),
+            skipped: 0,
+            skip: config.services.overrun == "skip",
+        },
+        last_publish: None,
+        period: latency_histogram()?,
+        critical: latency_histogram()?,
+        misses: 0,
+        late_commands: 0,
+        causes: Misses::default(),
+        guard: Guard::new("Command", config),
+        last_good: rodloop_shared::blocks::boxed::<Command>(),
+        no_frame: rodloop_shared::blocks::boxed::<Measurement>(),
+        has_good: false,
+        safe: rodloop_shared::blocks::boxed::<Command>(),
+        measured: None,
+    };
+    let host_before = rodloop_telemetry::host::now();
+    let broken = (0..=config.ticks()).find_map(|k| {
+        let ticked = run.tick(k, &ports, &lifeline, driver);
+        if ticked.is_ok() && k < config.ticks() && driver.measures_ahead() {
+            run.measured = Some((k + 1, run.measure(k + 1, &ports, driver)));
+        }
+        ticked.err()
+    });
+    let host = rodloop_telemetry::host::between(&host_before, &rodloop_telemetry::host::now());
+    let mut timing = serde_json::json!({
+        "ticks": config.ticks(),
+        "realtime": args.realtime,
+        "deadline_misses": run.misses,
+        "late_commands": run.late_commands,
+        "overrun": config.services.overrun,
+        "deadline_miss_causes": run.causes.json(),
+        "host_cpus": host,
+        "rt_throttle": rodloop_telemetry::host::rt_throttle(),
+        "scheduling": scheduling,
+        "tick_period": percentiles_us(&run.period),
+        "critical_path": percentiles_us(&run.critical),
+        "rejected": { "command": run.guard.rejected() },
+    });
+    if let Some(b) = &broken {
+        timing["safe"] = run.hold_safe(b, driver);
+    }
+    write_histogram(&args.out, "tick_period", &run.period)?;
+    write_histogram(&args.out, "critical_path", &run.critical)?;
+    write_report(&args.out, "plant_timing.json", &timing)?;
+    match broken {
+        Some(b) => Err(b.ended),
+        None => {
+            linger();
+            Ok(())
+        }
+    }
+}
+
+/// Why the `--realtime` loop's commands were late. Command_k is late when it arrives after
+/// tick k + 1 is due, i.e. (start delay of tick k) + (its critical path) > dt, so every late
+/// command is one of two: an *overrun*, whose own critical path (Measurement_k published →
+/// Command_k in) took longer than dt, or a tick that started *behind* the clock — after a
+/// stall before it (the host's steal, a late gain), or with "catch_up" the loop still catching
+/// up on one — with a critical path that fit. Catching up, a stall of S makes ≈ S/dt late
+/// commands in a row however fast the loop is; runs of them and the largest start delay say
+/// how they came.
+#[derive(Default)]
+struct Misses {
+    overrun: u64,
+    behind: u64,
+    /// The current and the longest run of consecutive late commands, ticks.
+    run: u64,
+    longest_run: u64,
+    /// Runs of consecutive late commands.
+    runs: u64,
+    /// The largest start delay of a tick (published − due).
+    max_behind: Duration,
+}
+
+impl Misses {
+    fn tick(&mut self, late: bool, behind: Duration, critical: Duration, dt: Duration) {
+        self.max_behind = self.max_behind.max(behind);
+        if !late {
+            self.run = 0;
+            return;
+        }
+        match critical > dt {
+            true => self.overrun += 1,
+            false => self.behind += 1,
+        }
+        if self.run == 0 {
+            self.runs += 1;
+        }
+        self.run += 1;
+        self.longest_run = self.longest_run.max(self.run);
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "overrun": self.overrun,
+            "behind": self.behind,
+            "runs": self.runs,
+            "longest_run": self.longest_run,
+            "max_start_delay_us": self.max_behind.as_secs_f64() * 1e6,
+        })
+    }
+}
+
+/// The `--realtime` clock: tick k is due in period k + `skipped` of the wall clock. "skip"
+/// counts a stall of S as the ≈ S/dt periods it took; "catch_up" also counts every tick
+/// that starts behind while the loop catches up at the core's spare rate. Measured, 60 s at 21
+/// nodes with the estimator, alternating, on a host that stole 0.4–0.6 s of each core: 4 593
+/// and 3 207 periods missed against 7 758 and 3 027 late commands catching up (steal 0.1–0.5
+/// s) — ≈ 1.6 against 3.6–5.8 missed periods per period stolen.
+struct Schedule {
+    start: Instant,
+    dt: Duration,
+    /// The periods skipped so far ("skip", `services.overrun`).
+    skipped: u64,
+    skip: bool,
+}
+
+impl Schedule {
+    /// When tick k is due: start + (k + skipped)·dt.
+    fn due(&self, k: u64) -> Instant {
+        self.start + self.dt * (k + self.skipped) as u32
+    }
+
+    /// Command_k came at `arrived`, after tick k + 1 was due: the periods missed. With "skip",
+    /// every period that began before it came, ⌈(arrived − due(k + 1))/dt⌉ ≥ 1, is skipped and
+    /// tick k + 1 is due in the first period still ahead; with "catch_up", one, and tick k + 1
+    /// starts at once.
+    fn missed(&mut self, k: u64, arrived: Instant) -> u64 {
+        if !self.skip {
+            return 1;
+        }
+        let over = arrived
+            .saturating_duration_since(self.due(k + 1))
+            .as_nanos();
+        let periods = over.div_ceil(self.dt.as_nanos().max(1)).max(1) as u64;
+        self.skipped += periods;
+        periods
+    }
+}
+
+impl Loop<'_> {
+    /// Tick k is due at start + (k + skipped)·dt: sleep to just before it, then spin (sleep
+    /// alone overshoots by tens of µs); a late tick starts at once.
+    fn clock(&self, k: u64) {
+        let due = self.clock.due(k);
+        let now = Instant::now();
+        if due > now + self.margin {
+            std::thread::sleep(due - now - self.margin);
+        }
+        while Instant::now() < due {
+            std::hint::spin_loop();
+        }
+    }
+
+    /// Tick k's frame from the driver: written into the next Measurement when one arrives at k
+    /// (sent by the tick), checked to be absent otherwise.
+    fn measure(&mut self, k: u64, ports: &Ports, driver: &mut dyn Driver) -> Result<(), String> {
+        match self.config.frame_arriving(k) {
+            Some(_) => ports.measurements.fill_next(|m| match driver.measure(k, m).map_err(|e| e.to_string())? {
+                true => Ok(()),
+                false => Err(format!(
+                    "the driver has no frame at tick {k}, where the sensor's is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+            }),
+            None => match driver.measure(k, &mut self.no_frame) {
+                Ok(false) => Ok(()),
+                Ok(true) => Err(format!(
+                    "the driver has a frame at tick {k}, where none is due (sensor.rate_hz, sensor.latency_ms)"
+                )),
+                Err(e) => Err(e.to_string()),
+            },
+        }
+    }
+
+    /// The safe command of the run, in `self.safe`: whether there is one to apply.
+    fn safe(&mut self) -> bool {
+        let last_good = self.has_good.then_some(&*self.last_good);
+        safe_command(self.config, last_good, &mut self.safe)
+    }
+
+    /// Tick k: publish what the driver measured (and its truth), take Command_k and apply it —
+    /// or the safe command, for a command the guard rejects. `Err` breaks the loop.
+    fn tick(
+        &mut self,
+        k: u64,
+        ports: &Ports,
+        lifeline: &Lifeline,
+        driver: &mut dyn Driver,
+    ) -> Result<(), Broken> {
+        let broken = |ended: Ended| Broken { tick: k, ended };
+        if let Some(why) = lifeline.quick() {
+            return Err(broken(Ended::Stopped(why)));
+        }
+        let measured = match self.measured.take() {
+            Some((j, framed)) if j == k => Some(framed),
+            _ => driver
+                .measures_ahead()
+                .then(|| self.measure(k, ports, driver)),
+        };
+        if self.args.realtime {
+            self.clock(k);
+        }
+        let published = Instant::now();
+        if let Some(last) = self.last_publish {
+            self.period.saturating_record(nanos(published - last));
+        }
+        self.last_publish = Some(published);
+        // a failure to publish or to apply breaks the loop like a lost peer (the safe command
+        // follows); it is the driver's own unless a peer or the launcher is gone
+        let failed = |e: String| {
+            broken(match lifeline.check() {
+                Some(lost) => Ended::Stopped(format!("{lost} ({e})")),
+                None => Ended::Failed(e),
+            })
+        };
+        let framed = measured.unwrap_or_else(|| self.measure(k, ports, driver));
+        let framed = framed.and_then(|()| match self.config.frame_arriving(k) {
+            Some(_) => ports.measurements.send_filled().map_err(|e| e.to_string()),
+            None => Ok(()),
+        });
+        framed.map_err(failed)?;
+        // Truth once the command is in, when only the recorder reads it
+        // (`Config::truth_after_command`): ≈ 10 µs of the driver's, measured with `perf sched`,
+        // that the estimator waited for on their shared core. The same blocks are sent either
+        // way, in every tick, broken or not.
+        let publish_truth = |driver: &mut dyn Driver| match &ports.truths {
+            Some(truths) => truths.try_send(|t| driver.truth(k, t).map_err(|e| e.to_string())),
+            None => Ok(()),
+        };
+        let truth_later = self.config.truth_after_command(k);
+        if !truth_later {
+            publish_truth(driver).map_err(failed)?;
+        }
+        if k == self.config.ticks() {
+            return Ok(());
+        }
+        let Some(r) = &ports.commands else {
+            return driver.apply(None).map_err(|e| failed(e.to_string()));
+        };
+        let stop = || lifeline.check();
+        let c = match r.next(k, deadline(self.config, k), &stop) {
+            Ok(c) => c,
+            Err(e) => {
+                if truth_later {
+                    // the tick's truth is the record's even when its command never came
+                    let _ = publish_truth(driver);
+                }
+                return Err(broken(e.into()));
+            }
+        };
+        let arrived = Instant::now();
+        if truth_later {
+            publish_truth(driver).map_err(failed)?;
+        }
+        self.critical.saturating_record(nanos(arrived - published));
+        // the command for tick k must be in before tick k + 1 is due
+        if self.args.realtime {
+            let due = self.clock.due(k);
+            let late = arrived > due + self.clock.dt;
+            if late {
+                self.late_commands += 1;
+                self.misses += self.clock.missed(k, arrived);
+            }
+            self.causes.tick(
+                late,
+                published.saturating_duration_since(due),
+                arrived - published,
+                self.clock.dt,
+            );
+        }
+        let applied = match self.guard.admit(&*c) {
+            Ok(Verdict::Good) => {
+                *self.last_good = *c;
+                self.has_good = true;
+                driver.apply(Some(&c))
+            }
+            // a rejected command is not applied: the safe command is, for this tick
+            Ok(Verdict::Rejected(_)) => {
+                let held = self.safe();
+                driver.apply(held.then_some(&*self.safe))
+            }
+            Err(too_many) => return Err(broken(Ended::Failed(too_many))),
+        };
+        applied.map_err(|e| failed(e.to_string()))
+    }
+
+    /// The loop is broken: the safe command from tick `b.tick` on, for safety.hold_ms; what
+    /// was applied, for the summary.
+    fn hold_safe(&mut self, b: &Broken, driver: &mut dyn Driver) -> serde_json::Value {
+        let noticed = monotonic_ns();
+        let held = self.safe();
+        let hold = ((self.config.safety.hold_ms * 1e-3 / self.config.sim.dt).round() as u64).max(1);
+        let mut applied = 0;
+        let mut refused = None;
+        for j in 0..hold {
+            if self.args.realtime {
+                self.clock(b.tick + j);
+            }
+            // a driver that cannot apply it (its simulation diverged, its arm is gone) says so
+            if let Err(e) = driver.apply(held.then_some(&*self.safe)) {
+                refused = Some(e.to_string());
+                break;
+            }
+            applied += 1;
+        }
+        let why = match &b.ended {
+            Ended::Failed(e) | Ended::Stopped(e) => e.clone(),
+        };
+        serde_json::json!({
+            "from_tick": b.tick,
+            "ticks": applied,
+            "refused": refused,
+            "command": if held { "hold" } else { "zero" },
+            "noticed_monotonic_ns": noticed,
+            "reason": why,
+            "state": driver.state(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 200 µs tick: on time, then a 1 ms stall that makes the next ticks start behind while
+    /// their critical paths (80 µs) fit, then one tick whose own path took 250 µs.
+    #[test]
+    fn misses_are_told_apart_by_their_cause() {
+        let dt = Duration::from_micros(200);
+        let us = Duration::from_micros;
+        let mut m = Misses::default();
+        // (start delay, critical path) per tick; late = delay + path > dt
+        let ticks = [
+            (0, 80),
+            (1000, 80), // the stall: 1 ms behind
+            (880, 80),  // catching up, 120 µs a tick
+            (760, 80),
+            (640, 80),
+            (520, 80),
+            (400, 80),
+            (280, 80),
+            (160, 80), // 240 > 200: still late
+            (40, 80),  // caught up
+            (0, 250),  // an overrun of its own
+            (50, 80),
+        ];
+        let mut late_count = 0;
+        for (delay, path) in ticks {
+            let late = us(delay) + us(path) > dt;
+            late_count += late as u64;
+            m.tick(late, us(delay), us(path), dt);
+        }
+        assert_eq!(late_count, 9);
+        assert_eq!((m.behind, m.overrun), (8, 1));
+        assert_eq!((m.runs, m.longest_run), (2, 8));
+        assert_eq!(m.max_behind, us(1000));
+        let j = m.json();
+        assert_eq!(j["overrun"], 1);
+        assert_eq!(j["behind"], 8);
+        assert!((j["max_start_delay_us"].as_f64().unwrap_or(0.0) - 1000.0).abs() < 1e-9);
+    }
+
+    /// "skip" moves the next tick into the first period after the late command and counts the
+    /// periods it passed over; "catch_up" counts one and keeps the clock.
+    #[test]
+    fn a_late_command_skips_the_periods_it_ran_into() {
+        let us = Duration::from_micros;
+        let start = Instant::now();
+        let mut s = Schedule {
+            start,
+            dt: us(200),
+            skipped: 0,
+            skip: true,
+        };
+        // Command_0 1 µs after tick 1 was due: one period, tick 1 at 400 µs
+        assert_eq!(s.missed(0, start + us(201)), 1);
+        assert_eq!(s.due(1), start + us(400));
+        // a 1 ms stall: Command_5 at due(6) + 1000 µs passes over 5 periods, and tick 6 is due
+        // the moment it came; 1 µs more is a sixth
+        let arrived = s.due(6) + us(1000);
+        assert_eq!(s.missed(5, arrived), 5);
+        assert_eq!(s.due(6), arrived);
+        let arrived = s.due(9) + us(1001);
+        assert_eq!(s.missed(8, arrived), 6);
+        assert!(s.due(9) >= arrived && s.due(9) < arrived + us(200));
+        assert_eq!(s.skipped, 12);
+        let mut c = Schedule {
+            start,
+            dt: us(200),
+            skipped: 0,
+            skip: false,
+        };
+        assert_eq!(c.missed(5, c.due(6) + us(1000)), 1);
+        assert_eq!(c.due(6), start + us(1200));
+    }
+}

@@ -1,0 +1,123 @@
+//! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
+//! the run has a controller) and the prediction to k + 1.
+use crate::process::{
+    after_the_critical_path, deadline, exit_with, linger, write_histogram, write_report, Ended,
+    Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+};
+use rodloop_estimator::role::EstimatorRole;
+use rodloop_shared::transport::{listeners, node, subscribers, TopicName, Topics};
+use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
+
+use std::time::{Duration, Instant};
+
+/// The process's whole life: its one error line and exit code at the end.
+pub fn main(args: &ProcessArgs) -> ! {
+    exit_with("estimator", run(args));
+}
+
+fn run(args: &ProcessArgs) -> Result<(), Ended> {
+    Lifeline::start();
+    let config = args.load()?;
+    // the policy it got is the driver's to report (summary.json); a refusal changes nothing
+    let _ = args.settle(crate::process::ESTIMATOR_PRIORITY);
+    let controller = config.control.enabled;
+    let node = node(&args.prefix, "estimator")?;
+    let lifeline = Lifeline::new(&node);
+    let stop = || lifeline.check();
+    // The filter is built before subscribing. A subscriber connects to the publisher only when
+    // it first looks for a block, and without a controller nothing paces the driver: while a
+    // subscribed estimator was still building its filter, a loaded machine let the driver fill
+    // its 256-block buffer, and iceoryx2 drops a block for a receiver not yet connected whose
+    // buffer is full (`NoConnectedReceiverAndBufferIsFull`): "Measurement block of tick 257
+    // where tick 256 was due" (the suite, `cli`, once).
+    let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
+    // the recorder of a real-time run works on the covariance thread's core
+    if rodloop_recorder::recorder_core(&config, args.realtime)
+        == config.estimator.covariance_core as usize
+    {
+        role.share_covariance_core();
+    }
+    let topics = Topics::open(&node, &config)?;
+    let measurements = topics.measurement.subscriber()?;
+    let commands = match controller {
+        true => Some(topics.command.subscriber()?),
+        false => None,
+    };
+    let estimates = topics.estimate.publisher_for(
+        subscribers(TopicName::Estimate, true, controller),
+        listeners(TopicName::Estimate, true, controller),
+        STARTUP_TIMEOUT,
+        &stop,
+    )?;
+    let ticks = config.ticks();
+    // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
+    // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
+    let mut riccati = latency_histogram()?;
+    let result = (|| {
+        for k in 0..=ticks {
+            if let Some(why) = lifeline.quick() {
+                return Err(Ended::Stopped(why));
+            }
+            // a frame only in the ticks one arrives (the sensor's rate and latency)
+            let m = match config.frame_arriving(k) {
+                Some(_) => Some(measurements.next(k, deadline(&config, k), &stop)?),
+                None => None,
+            };
+            let began = Instant::now();
+            let mut worked = Duration::ZERO;
+            estimates.try_send(|e| {
+                let r = role
+                    .update(k, m.as_deref(), e)
+                    .map(|_| ())
+                    .map_err(|err| Ended::Failed(format!("tick {k}: {err}")));
+                worked = began.elapsed();
+                r
+            })?;
+            drop(m);
+            if k == ticks {
+                riccati.saturating_record(nanos(worked));
+                break;
+            }
+            match &commands {
+                Some(r) => {
+                    let c = r.next(k, deadline(&config, k), &stop)?;
+                    // the driver, woken by the same command, goes first: the prediction is
+                    // off the critical path (`process::after_the_critical_path`)
+                    after_the_critical_path();
+                    let began = Instant::now();
+                    role.predict(Some(&c));
+                    worked += began.elapsed();
+                }
+                None => {
+                    let began = Instant::now();
+                    role.predict(None);
+                    worked += began.elapsed();
+                }
+            }
+            riccati.saturating_record(nanos(worked));
+        }
+        Ok::<(), Ended>(())
+    })();
+    if let Err(e) = result {
+        // what it rejected, for the run's summary
+        let _ = write_report(
+            &args.out,
+            "estimator_timing.json",
+            &serde_json::json!({ "rejected": { "measurement": role.rejected() } }),
+        );
+        return Err(e);
+    }
+    // with a covariance thread the Riccati step is timed there; inline it is the work above
+    let riccati = role.ekf().riccati_steps().unwrap_or(riccati);
+    write_histogram(&args.out, "riccati", &riccati)?;
+    write_report(
+        &args.out,
+        "estimator_timing.json",
+        &serde_json::json!({
+            "riccati": percentiles_us(&riccati),
+            "rejected": { "measurement": role.rejected() },
+        }),
+    )?;
+    linger();
+    Ok(())
+}

@@ -1,0 +1,201 @@
+//! The role processes of a multi-process run: how each is started, watched and stopped, and
+//! which of them failed a run.
+
+use rodloop_report::RunError;
+use rodloop_runtime::process::EXIT_STOPPED;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+/// A started role process.
+pub(super) struct Peer {
+    pub(super) role: &'static str,
+    pub(super) child: Child,
+    /// How it ended, once it has.
+    status: Option<std::process::ExitStatus>,
+}
+
+/// The role processes of a run; dropping it kills whatever still runs.
+pub(super) struct Peers(pub(super) Vec<Peer>);
+
+/// The role a run failed by, and why.
+#[derive(Clone, Debug)]
+pub(super) struct Culprit {
+    pub(super) role: &'static str,
+    pub(super) line: String,
+}
+
+impl Peer {
+    /// The last line the process wrote to stderr (its error line), or how it ended.
+    fn last_words(&mut self, status: std::process::ExitStatus) -> String {
+        use std::os::unix::process::ExitStatusExt;
+        let mut err = String::new();
+        if let Some(mut e) = self.child.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        match (err.lines().last().map(str::trim), status.signal()) {
+            (_, Some(signal)) => format!(
+                "the {} process was killed by signal {signal} ({})",
+                self.role,
+                signal_name(signal)
+            ),
+            (Some(line), None) if !line.is_empty() => line.to_string(),
+            _ => format!("the {} process ended ({status})", self.role),
+        }
+    }
+
+    /// Polls the process: `Some` once it has ended.
+    fn poll(&mut self) -> Option<std::process::ExitStatus> {
+        if self.status.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.status = Some(s);
+            }
+        }
+        self.status
+    }
+}
+
+fn signal_name(signal: i32) -> &'static str {
+    match signal {
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        _ => "signal",
+    }
+}
+
+impl Peers {
+    /// The first role that failed: ended by a signal, with an error of its own, or at all before
+    /// the run was over. A role that stopped because a peer was lost ([`EXIT_STOPPED`]) is not
+    /// one: the role it lost is.
+    pub(super) fn culprit(&mut self) -> Option<Culprit> {
+        for p in &mut self.0 {
+            if let Some(status) = p.poll() {
+                if status.code() != Some(EXIT_STOPPED) {
+                    let mut line = p.last_words(status);
+                    if status.success() {
+                        line = format!("the {} process ended before the run did", p.role);
+                    }
+                    return Some(Culprit { role: p.role, line });
+                }
+            }
+        }
+        None
+    }
+
+    /// Waits up to `timeout` for every peer to end; all must succeed.
+    pub(super) fn join(&mut self, timeout: Duration) -> Result<(), String> {
+        let start = Instant::now();
+        for p in &mut self.0 {
+            loop {
+                match p.poll() {
+                    Some(s) if s.success() => break,
+                    Some(s) => return Err(p.last_words(s)),
+                    None if start.elapsed() < timeout => {
+                        std::thread::sleep(Duration::from_millis(2))
+                    }
+                    None => return Err(format!("the {} process did not end", p.role)),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Stops the roles still running: SIGTERM (the driver applies the safe command, the others
+    /// end), up to `grace` for them to end, then SIGKILL.
+    pub(super) fn stop(&mut self, grace: Duration) {
+        for p in &mut self.0 {
+            if p.poll().is_none() {
+                // SAFETY: kill() sends a signal to a child of ours that has not been reaped.
+                unsafe { libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM) };
+            }
+        }
+        let start = Instant::now();
+        while self.0.iter_mut().any(|p| p.poll().is_none()) && start.elapsed() < grace {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        for p in &mut self.0 {
+            if p.poll().is_none() {
+                let _ = p.child.kill();
+                p.status = p.child.wait().ok();
+            }
+        }
+    }
+}
+
+impl Drop for Peers {
+    fn drop(&mut self) {
+        for p in &mut self.0 {
+            if p.poll().is_none() {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+            }
+        }
+    }
+}
+
+/// How a role process is started: an executable, and the `rodloop role <name>` words when it
+/// is this one.
+pub(super) struct Exe {
+    pub(super) path: PathBuf,
+    pub(super) role: Option<&'static str>,
+}
+
+/// A built-in role: this executable, `rodloop role <name>`.
+pub(super) fn builtin(name: &'static str) -> Result<Exe, RunError> {
+    let path = std::env::current_exe()
+        .map_err(|e| RunError::Process(format!("cannot find this executable: {e}")))?;
+    Ok(Exe {
+        path,
+        role: Some(name),
+    })
+}
+
+/// What every role process is started with.
+pub(super) struct Launch<'a> {
+    pub(super) config_file: &'a Path,
+    pub(super) prefix: &'a str,
+    pub(super) out: &'a Path,
+    pub(super) realtime: bool,
+}
+
+pub(super) fn spawn(
+    role: &'static str,
+    exe: &Exe,
+    launch: &Launch,
+    core: usize,
+) -> Result<Peer, RunError> {
+    let mut command = std::process::Command::new(&exe.path);
+    if let Some(name) = exe.role {
+        command.arg("role").arg(name);
+    }
+    command
+        .arg("--config")
+        .arg(launch.config_file)
+        .arg("--prefix")
+        .arg(launch.prefix)
+        .arg("--out")
+        .arg(launch.out)
+        .arg("--core")
+        .arg(core.to_string());
+    if launch.realtime {
+        command.arg("--realtime");
+    }
+    let child = command
+        // closed by the launcher once it has recorded every block: the role's cue to end
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.path.display())))?;
+    Ok(Peer {
+        role,
+        child,
+        status: None,
+    })
+}
