@@ -1,5 +1,5 @@
 //! The wire contract: the four fixed-size blocks that plant (or any driver), estimator and
-//! controller exchange each tick (ARCHITECTURE.md, "Blocks"). `#[repr(C)]`, `Copy`, plain arrays
+//! controller exchange each tick (docs/architecture.md). `#[repr(C)]`, `Copy`, plain arrays
 //! only, so iceoryx2 can hand them across processes without copying; the columns mirror
 //! [`RodState`]'s structure of arrays (R entry k is row k/3, column k%3), sized for the largest
 //! grid the configuration accepts. Each block carries a [`Header`] that names its tick, time,
@@ -15,10 +15,8 @@ use iceoryx2::prelude::ZeroCopySend;
 /// rest stay zero.
 pub const CAPACITY: usize = MAX_NODES;
 
-/// Bumped whenever a block's fields change meaning or order (also part of each type name).
-/// 2: the header names its grid (`ds`) and the tick its content was captured at; Measurement
-/// carries markers (their arclengths) instead of every node. 3: Estimate carries the material
-/// of the model it was made with (`material`), so that the controller's feedforward uses it.
+/// Bumped whenever a block's fields change meaning or order (also part of each type name): a
+/// peer of another version is refused ([`Layout::check`]).
 pub const VERSION: u32 = 3;
 
 pub type Column = [f64; CAPACITY];
@@ -88,7 +86,7 @@ pub struct Estimate {
     /// The material of the model behind the estimate at each node, as factors of
     /// `estimator.rod`'s: its bending stiffness (E·J about the two bending axes) and its
     /// density. 1 where the filter does not estimate them (`estimator.material = "fixed"`); the
-    /// filter's factors are uniform along the arm today.
+    /// filter's factors are uniform along the arm.
     pub material: [Column; 2],
 }
 
@@ -305,7 +303,7 @@ pub const HEADER_BYTES: usize = 48;
 
 /// Appends the header's encoding ([`Block::encode`]); the used entries per column.
 fn encode_header(head: &Header, out: &mut Vec<u8>) -> usize {
-    // laid out first and appended at once (an append a field re-checked the capacity each)
+    // laid out first and appended at once: an append per field would re-check the capacity
     let mut b = [0u8; HEADER_BYTES];
     b[0..8].copy_from_slice(&head.tick.to_le_bytes());
     b[8..16].copy_from_slice(&head.capture.to_le_bytes());
@@ -319,9 +317,9 @@ fn encode_header(head: &Header, out: &mut Vec<u8>) -> usize {
 }
 
 /// Appends a column's used entries. A column at a time: on a little-endian machine the used
-/// entries' memory is their encoding. A push per entry re-checks the capacity each time (≈ 60 %
-/// of the recorder's own time in a plant-only run, measured), and zero-filling first to store
-/// into was a memset as costly.
+/// entries' memory is their encoding. A push per entry would re-check the capacity each time,
+/// and zero-filling a buffer to store into costs a memset as large; the recorder's encoding
+/// is on its hot path (docs/decisions/0009-record-off-the-loop.md).
 fn encode_entries(c: &[f64], out: &mut Vec<u8>) {
     if cfg!(target_endian = "little") {
         out.extend_from_slice(bytemuck::cast_slice::<f64, u8>(c));
@@ -394,7 +392,7 @@ pub trait Block: Copy + ZeroCopySend + 'static {
             ));
         }
         // a block last decoded (or filled) on this grid has zero tails already (see `put`):
-        // clearing 161-entry columns each time was most of a decode
+        // clearing the 161-entry columns each time would be most of a decode
         let tails_zero = same_grid(self.header(), &header, n);
         *self.header_mut() = header;
         let mut at = HEADER_BYTES;
@@ -476,8 +474,8 @@ pub fn boxed<B: Block>() -> Box<B> {
 
 impl Measurement {
     /// One frame: the markers at arclengths `s` seen at `y`. A block last filled with the
-    /// same markers has zero tails already (see [`put`]): clearing them each frame was 4.5 kB
-    /// of memset a tick at 20 markers (1.5 % of a plant-only run's samples).
+    /// same markers has zero tails already (see [`put`]), and clearing them each frame would
+    /// be a 4.5 kB memset a tick at 20 markers.
     pub fn fill(&mut self, header: Header, s: &[f64], y: &[V3]) {
         let tails_zero = y.len() == s.len() && same_grid(&self.header, &header, s.len());
         self.header = header;
@@ -520,8 +518,8 @@ impl Truth {
     }
 
     /// Appends the encoding of the block `fill(header, x)` makes, without the block: the
-    /// single-process run's loop, which encodes Truth for its recorder only, copied each column
-    /// into the block and out again.
+    /// single-process run's loop encodes Truth for its recorder only, and filling a block
+    /// first would copy each column into it and out again.
     pub fn encode_state(header: &Header, x: &RodState, out: &mut Vec<u8>) {
         let n = encode_header(header, out);
         out.reserve(8 * n * Truth::COLUMNS);

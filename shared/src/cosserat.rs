@@ -17,7 +17,7 @@
 //! constitutive laws of paper eqs. (7)–(8), K_l = diag(G,G,E)A, K_a = diag(E,E,G)J. The nodal loads
 //! are its exact negative gradient — forces in the global frame for δp, body-frame couples for the
 //! right perturbation R exp(δθ^) — derived below and checked against finite differences of V in the
-//! tests (the design notes measured 8 % errors in lever-arm couples written "by hand").
+//! tests (the lever-arm couples are where a gradient written by hand goes wrong).
 //! Divided by the node's length weight w_i (ds; ds/2 at the free tip, trapezoidal rule) they are
 //! the discrete n_s (force density) and Rᵀ(m_s + p_s × n) (couple density, body frame) of paper
 //! eqs. (5)–(6). The free end n(L) = m(L) = 0 holds because no edge lies beyond the tip.

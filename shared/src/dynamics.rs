@@ -16,9 +16,8 @@
 //!
 //! The gyroscopic term -ω × ρJω is not applied as a force: for the axisymmetric section
 //! (J₁ = J₂) its flow is an exact rotation of (ω₁, ω₂) about the axis at rate αω₃ that keeps the
-//! rotational kinetic energy, so it is split symmetrically around the drift. The design notes
-//! measured an explicit gyroscopic kick gaining energy without bound (4 J → 50 J in 4 s) on a bent,
-//! twisted rod; this split does not.
+//! rotational kinetic energy, so it is split symmetrically around the drift: an explicit
+//! gyroscopic kick does not keep that energy, and on a bent, twisted rod gains it without bound.
 //!
 //! ## Why sub-steps, and how many
 //! Leapfrog is stable for h < 2/ω_max. ω_max is the largest natural frequency of the discrete
@@ -40,9 +39,9 @@ use crate::lanes::{diff_of_products, dot3, Lane};
 use crate::rod_state::RodState;
 use crate::so3;
 
-/// Fraction of the leapfrog limit 2/ω_max a sub-step may use. The design notes found 2, 3 and 6
-/// sub-steps of dt = 2e-4 robust at 21, 41 and 81 nodes (49–65 % of the limit) from a bent and
-/// twisted start, while 98 % diverged; 0.7 gives exactly those counts.
+/// Fraction of the leapfrog limit 2/ω_max a sub-step may use: 0.7 gives 2, 3 and 6 sub-steps
+/// of dt = 2e-4 s at 21, 41 and 81 nodes (49–65 % of the limit), stable from a bent and twisted
+/// start, where a step at 98 % of the limit diverges.
 pub const STABILITY_SAFETY: f64 = 0.7;
 
 /// Largest squared angle for which the series paths of [`so3`] are exact to rounding.
@@ -600,10 +599,9 @@ pub fn natural_frequencies(model: &RodModel) -> Vec<f64> {
 /// gives its grid the continuous rod's lowest bending frequency: (ω_n/ω₀)², with ω_n the
 /// grid's (the first of [`natural_frequencies`], as configured) and ω₀ the continuum's by Richardson's
 /// extrapolation of the grids of 21 and 41 nodes. The discrete rod's lowest frequency converges
-/// as ds² (the paper's rod, measured: ω₁ = 17.149956, 17.158438, 17.160558, 17.161088 rad/s at
-/// 21, 41, 81, 161 nodes, the differences shrinking 4.00× each halving), so
-/// ω₀ = ω₄₁ + (ω₄₁ − ω₂₁)/3 (Richardson; Dahlquist & Björck, Numerical Methods, §7.2), within
-/// 2e-7 of the same from 81 and 161 nodes. The error is the lumped inertia's, not the
+/// as ds² (its differences shrink 4× each halving of ds:
+/// docs/decisions/0007-continuum-inertia.md), so ω₀ = ω₄₁ + (ω₄₁ − ω₂₁)/3 (Richardson;
+/// Dahlquist & Björck, Numerical Methods, §7.2). The error is the lumped inertia's, not the
 /// stiffness's: the grid of 21 nodes sags under gravity within 3e-5 of the continuum
 /// (`services/plant/tests/physics.rs`) while its first frequency is 6.6e-4 low, so its first
 /// mode's modal mass is (ω₀/ω_n)² too large; a frequency scales as 1/√(mass), and the factor

@@ -220,9 +220,8 @@ impl LoadMap {
     /// The loads of `from` (on the source grid) as densities on the target grid: per column,
     /// g = M⁻¹ B f. The twelve columns go together, node by node: each Thomas sweep is a
     /// chain of divisions, and twelve side by side overlap (and vectorize) where one alone
-    /// waits on each — 9 % of the roles' core at 81 plant nodes (`perf`), one column at a
-    /// time. Each column's operations are those of one column alone, in the same order
-    /// (the same bits: `tests::columns_together_are_the_columns_alone`).
+    /// waits on each. Each column's operations are those of one column alone, in the same
+    /// order (the same bits: `tests::columns_together_are_the_columns_alone`).
     pub fn apply(&mut self, from: &AppliedLoads, to: &mut AppliedLoads) {
         if self.same {
             to.copy_from(from);
@@ -282,8 +281,8 @@ impl LoadMap {
 mod tests {
     use super::*;
 
-    /// g = M⁻¹ B f for one column alone: what [`LoadMap::apply`] did column by column before
-    /// it took the twelve together.
+    /// g = M⁻¹ B f for one column alone: the reference that [`LoadMap::apply`]'s twelve
+    /// columns together must match bit for bit.
     fn column_alone(map: &LoadMap, f: &[f64], g: &mut [f64]) {
         let n = g.len();
         let rhs: Vec<f64> = map

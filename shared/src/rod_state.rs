@@ -159,8 +159,7 @@ impl RodState {
         // x − x is +0 for every finite x (exactly, however large) and NaN for ±∞ and NaN, so
         // a sum of them stays +0 unless one is NaN. Four sums side by side, a column's
         // entries four at a time: one vector add each, where an `or` of each entry's test per
-        // column left most of a 21-entry column to its scalar tail (3.5 % of a plant-only
-        // run's samples after each step).
+        // column would leave most of a 21-entry column to its scalar tail.
         let mut sum = [0.0f64; 4];
         let columns: [&[Vec<f64>]; 4] = [&self.p, &self.r, &self.v, &self.w];
         for c in columns.into_iter().flatten() {

@@ -1,4 +1,4 @@
-//! The transport every peer of a run shares (ARCHITECTURE.md, "The tick"): iceoryx2
+//! The transport every peer of a run shares (docs/architecture.md): iceoryx2
 //! publish–subscribe services for the four block topics, each with an event service whose
 //! notifications are only wake-ups (the data travels in the samples), opened with the same
 //! settings by every peer through [`Topic::open`], under a per-run prefix so that runs and
@@ -6,7 +6,7 @@
 //!
 //! Waiting is a short spin on the subscriber, then a blocking wait on the event with a deadline,
 //! then another look — never "wait for the notification" alone, which deadlocks when the sample
-//! came in on the fast path and its notification was already consumed (API-NOTES.md).
+//! came in on the fast path and its notification was already consumed.
 
 use crate::blocks::{Block, Command, Estimate, Layout, Measurement, Truth};
 use iceoryx2::prelude::*;
@@ -22,11 +22,10 @@ const BUFFER: usize = 256;
 /// Peers per topic: one publisher; the loop's consumers and the recorder subscribe.
 const MAX_SUBSCRIBERS: usize = 4;
 /// How long a receiver spins on its subscriber before the blocking wait, by default: none. The
-/// loop's roles share the critical core, where a spinner only holds the core its peer needs
-/// (`bench loop`, three processes on one core, round trip p50: 16.7 µs without a spin, 30.8
-/// µs with 5 µs), and the recorder must not burn the covariance thread's core. A consumer on
-/// another core than its publisher spins longer ([`Receiver::with_spin`]: one hop between
-/// cores p50 2.6 µs spinning 50 µs, ≈ 45 µs through the blocking wait).
+/// loop's roles share the critical core, where a spinner only holds the core its peer needs,
+/// and the recorder must not burn the covariance thread's core. A consumer on another core
+/// than its publisher spins longer ([`Receiver::with_spin`]): there a spin takes the block
+/// far sooner than the blocking wait's wake-up (docs/benchmarks.md, `bench loop`).
 const SPIN: Duration = Duration::ZERO;
 /// How long one blocking wait lasts before the caller's checks (is a peer gone?) run again:
 /// a dead peer is noticed within about this long (README, "What happens when things fail").
@@ -260,9 +259,10 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
                     // Sleep between retries. iceoryx2 itself retries with 10 000 sched_yield
                     // calls before it sleeps, and a yield gives the core only to threads of
                     // the same or a higher real-time priority: a SCHED_FIFO role waiting for
-                    // the recorder (an ordinary process on its core) kept the recorder from
-                    // running until the kernel's real-time throttle stopped the role, and the
-                    // loop stood still for 36–55 ms (`--realtime`, 21 nodes).
+                    // the recorder (an ordinary process on its core) would keep the recorder
+                    // from running until the kernel's real-time throttle stopped the role, and
+                    // the loop would stand still for tens of milliseconds
+                    // (docs/decisions/0010-realtime-clock.md).
                     std::thread::sleep(BACKPRESSURE_PAUSE);
                     iceoryx2::port::BackpressureAction::Retry
                 }
@@ -295,8 +295,8 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     /// looks again, taking whatever arrived meanwhile in one go. For a consumer off the
     /// critical path that may lag behind (the launcher's recorder). It has no listener, so a
     /// publisher's notification does not reach it: woken by every block of four topics it
-    /// switched in 20 000 times a second at 5 kHz and spent ≈ 20 % of its time switching, and
-    /// each notification was a `sendto` more on the roles' core.
+    /// would switch in 20 000 times a second at 5 kHz, and each notification would be a
+    /// `sendto` more on the roles' core (docs/decisions/0009-record-off-the-loop.md).
     pub fn napping_subscriber(&self, nap: Duration) -> Result<Receiver<B>, TransportError> {
         self.receiver(Wait::Nap(nap))
     }
@@ -342,7 +342,7 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
     /// unsent) and its error is passed on.
     ///
     /// The sample of the next block is loaned and zeroed right after this one is sent and its
-    /// subscribers woken: a block is 5–33 kB (sized for 161 nodes), and zeroing it was the
+    /// subscribers woken: a block is 5–33 kB (sized for 161 nodes), and zeroing it is the
     /// largest part of a send. A subscriber of a higher priority on the same core (the loop's
     /// next role, `--realtime`) preempts the publisher at the wake-up, so this happens after it
     /// has taken the block, off the critical path.
@@ -479,8 +479,8 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             };
             // the blocking wait: poll(2) on the listener's socket, then take its wake-ups. Not
             // the listener's own timed_wait: that is a socket receive timeout, which the kernel
-            // counts in jiffies — a 2 ms slice lasted 4 to 12 ms, and so did noticing a dead
-            // peer. poll's timeout is a high-resolution timer.
+            // counts in jiffies — a 2 ms slice would last several times as long, and so would
+            // noticing a dead peer. poll's timeout is a high-resolution timer.
             // SAFETY: the descriptor belongs to the listener, which outlives this call.
             let fd = unsafe { listener.file_descriptor().native_handle() };
             let mut ready = libc::pollfd {
@@ -647,8 +647,8 @@ pub fn remove_stale_runs() -> Vec<String> {
     stale.into_iter().collect()
 }
 
-/// Removes what iceoryx2 leaves in /dev/shm for a prefix after every node is gone (its global
-/// management segment stays: API-NOTES.md).
+/// Removes what iceoryx2 leaves in /dev/shm for a prefix after every node is gone: its global
+/// management segment outlives the last node.
 pub fn remove_leftovers(prefix: &str) {
     if let Ok(dir) = std::fs::read_dir("/dev/shm") {
         for entry in dir.flatten() {

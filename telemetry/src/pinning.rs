@@ -1,5 +1,5 @@
 //! Pinning to a core. `CoreId { id }` is built directly: `core_affinity::get_core_ids()` returns
-//! the current mask, so after one pin it would offer only that core (design notes).
+//! the current mask, so after one pin it would offer only that core.
 
 /// Pin the calling thread to CPU `id`; false if the OS refused.
 pub fn pin_to(id: usize) -> bool {
