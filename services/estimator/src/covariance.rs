@@ -128,7 +128,7 @@ fn col_slice<'a>(c: faer::ColMut<'a, f64>) -> &'a mut [f64] {
 /// Runs `f` compiled for AVX-512 when the CPU has it (the portable build targets SSE2 only;
 /// faer picks its kernels at run time the same way), else as it is. Rust never fuses or
 /// reorders floating-point operations on its own, so both give the same bits; the wider
-/// vectors only make the column loops of the drifts and the mirror 2–3 × faster.
+/// vectors only make the column loops of the drifts and the mirror faster.
 #[inline(always)]
 fn with_avx512<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
@@ -214,10 +214,9 @@ fn mirror_lower_body(p: &mut Mat<f64>) {
 /// Flushes subnormal floats to zero (x86 MXCSR FTZ | DAZ) on this thread while it lives, and
 /// restores the previous mode when dropped. The far off-diagonal correlations of P decay to
 /// the subnormal range inside the products (never in P itself: its smallest entries stay near
-/// 1e-15), and a subnormal operand costs ~100 cycles: measured, one kick's P Kᵀ took 33 µs
-/// with flushing and up to 1.6 ms without at 21 nodes. Values below 2.2e-308 carry nothing
-/// for a covariance; the result is deterministic either way (the same mode on every thread
-/// and in every run mode).
+/// 1e-15), and a subnormal operand costs ~100 cycles, enough to make a kick's P Kᵀ many times
+/// slower. Values below 2.2e-308 carry nothing for a covariance; the result is deterministic
+/// either way (the same mode on every thread and in every run mode).
 pub(crate) struct FlushSubnormals {
     #[cfg(target_arch = "x86_64")]
     saved: u32,
@@ -356,8 +355,8 @@ impl Gain {
         }
         // z = S⁻¹ ν: L u = ν by forward, Lᵀ z = u by back substitution, down L's columns
         // (Golub & Van Loan, Matrix Computations, 3.1.1–3.1.2). For one right-hand side of
-        // 45–60 rows faer's blocked solves took 3.5 µs a tick of the estimator's update, on the
-        // critical path (`perf`, the 21-node paper run); these loops take a fraction of it.
+        // 45–60 rows these loops take a fraction of the time of faer's blocked solves, and the
+        // estimator's update is on the critical path.
         let m = self.l.nrows();
         let z = self.z.col_as_slice_mut(0);
         for j in 0..m {
@@ -448,14 +447,12 @@ impl Covariance {
     ///
     /// Why: independent node positions of σ_p = 1 cm at ds = 2.5 cm are 40 % stretches; the
     /// filter's gain then corrects each node on its own, which rings the rod's stiff axial and
-    /// shear modes, and the covariance lost definiteness within 28 ticks (σ_p = 1 cm), 276
-    /// (3 mm), 2162 (1 mm) — with or without a controller. With the rotations' walk the same run
-    /// completes (issue 13, `rodloop bench envelope`). Why the curvatures' walk: with five
-    /// markers at 100 Hz (the envelope's row 14) the rotations' walk gave the rates' node-to-node
-    /// modes 1 rad/s that the frames cannot correct, the estimate's ω went 15–30 rad/s off, and
-    /// two seeds of five diverged; with the curvatures' walk all five complete, and the paper's
-    /// uncertain and wrong starts (rows 2, 3) end closer (`services/estimator/DESIGN.md`,
-    /// session 12).
+    /// shear modes until the covariance loses definiteness, with or without a controller; a
+    /// walk of the rotations keeps the stretches out. Why the curvatures' walk: the rotations'
+    /// walk gives the rates' node-to-node modes an uncertainty that sparse frames (five markers
+    /// at 100 Hz, the envelope's row 14) cannot correct, and the estimate's ω drifts off; the
+    /// curvatures' walk gives those modes little of it
+    /// (docs/decisions/0004-smooth-initial-prior.md).
     pub fn shape_prior(free_nodes: usize, ds: f64, std: [f64; 4], walk: Walk) -> Covariance {
         let mut cov = Covariance::new(free_nodes, [0.0; 4]);
         let m = free_nodes;
@@ -574,7 +571,7 @@ impl Covariance {
         // prediction reads S from the lower triangle and W = P⁻Cᵀ from whole columns (either
         // triangle's value is F P Fᵀ rounded), and its downdate writes the lower triangle and
         // mirrors it, so each P after an update is exactly symmetric. Mirroring here as well
-        // cost ≈ 14 µs of a ≈ 340 µs refresh cycle at 21 nodes.
+        // would be a pass over P for nothing.
     }
 
     /// X ← X Fᵀ on P or on the transposed buffer, F as in [`Covariance::predict`], with the
@@ -729,7 +726,8 @@ impl Covariance {
     /// Exchanges the gain factors of the last [`Covariance::factor`] with `other`'s buffers —
     /// a handover without copying them (the covariance thread gives its gain to the state
     /// thread this way: a copy of the 144 kB of W and L, written on one core and read on the
-    /// other, cost ≈ 60 µs on each side per refresh). The downdate uses its own copy.
+    /// other, would cost both sides a pass over it per refresh:
+    /// docs/decisions/0002-covariance-off-the-critical-path.md). The downdate uses its own copy.
     pub fn swap_gain(&mut self, other: &mut Gain) {
         std::mem::swap(&mut self.gain, other);
     }

@@ -38,9 +38,9 @@ impl IntervalScratch {
 /// P⁻_{t+1} = F_t P⁻_t F_tᵀ + Q dt for t = r … r + k − 1 (from P_r), each tick's F linearized at the
 /// mean predicted from the refresh tick, x̂_{r+t+1|r} = f(x̂_{r+t|r}, u_r) with the command held
 /// (the EKF's prediction between measurements, e.g. Simon, *Optimal State Estimation*, §13.2,
-/// applied tick by tick). Session 15 measured the one chain linearized at x̂_r alone, which
-/// this replaces, growing in the stiff modes under a large q_ω (DESIGN.md). Everything it
-/// needs is in the refresh tick's point, so the covariance thread's cycle still starts at x̂_r.
+/// applied tick by tick): one linearization at x̂_r for all k ticks grows in the stiff modes
+/// under a large q_ω (docs/decisions/0008-every-k-linearized-per-tick.md). Everything it
+/// needs is in the refresh tick's point, so the covariance thread's cycle starts at x̂_r.
 /// With one tick it is the exact filter's prediction, to the bit.
 pub fn predict_dense_interval(
     cov: &mut Covariance,
@@ -89,11 +89,11 @@ impl CovarianceKind {
 }
 
 /// The control nodes `estimator.covariance_nodes = 0` picks for a rod of `nodes` nodes: 70 % of
-/// the free nodes (the base added), at most 16. Measured (`bench/tests/sparse_accuracy.rs`, 21
-/// nodes, Q > 0, gain every 10 ticks): 15 control nodes are within 2 % of the exact filter's
-/// position RMSE, 13 lose 6 %, 11 (every second node) 27 %. The cap keeps the reduced dense
-/// algebra (≈ 5.7 n_z³ a refresh, n_z = 12(C − 1)) within core 1 at 41 and 81 nodes, where it
-/// costs accuracy (DESIGN.md).
+/// the free nodes (the base added), at most 16: with fewer, the position error grows quickly
+/// away from the exact filter's (`bench/tests/sparse_accuracy.rs`), and the cap keeps the
+/// reduced dense algebra (≈ 5.7 n_z³ a refresh, n_z = 12(C − 1)) within the covariance
+/// thread's core at 41 and 81 nodes, where it costs accuracy
+/// (docs/decisions/0001-reduced-error-subspace.md).
 pub fn auto_control_nodes(nodes: usize) -> usize {
     let free = nodes.saturating_sub(1);
     ((0.7 * free as f64).round() as usize + 1).clamp(2.min(nodes), 16.min(nodes))
@@ -163,7 +163,7 @@ impl CovarianceForm {
 
     /// The gain of the k = `every` ticks after a refresh (the sparse form accounts for the k
     /// measurements it is applied to: [`Subspace::factor_interval`]; the dense multi-rate form
-    /// is left as it was, one update per refresh).
+    /// takes one update per refresh).
     pub fn factor_interval(&mut self, r: f64, every: usize) -> Result<(), CovarianceError> {
         match self {
             CovarianceForm::Dense(c) => c.factor(r).map(drop),

@@ -17,10 +17,10 @@
 //! off) and a prior 𝓡₀ = I/σ_θ².
 //!
 //! The slow shape only: stiffness enters through bending alone (the axial, shear and torsional
-//! stiffnesses set the stiff modes, whose sensitivity to E reached 370 rad/s per unit over two
-//! ticks in an earlier try, and shook the filter apart — `DESIGN.md`), and the state is not
-//! corrected along M when θ moves (the other earlier try's downfall): the filter's own gain
-//! takes it to the new model. No allocation per tick.
+//! stiffnesses set the stiff modes, whose sensitivities to E are large enough to shake the
+//! filter apart), and the state is not corrected along M when θ moves (that correction
+//! destabilizes the filter too): the filter's own gain takes it to the new model
+//! (docs/decisions/0006-material-estimation.md). No allocation per tick.
 
 use crate::covariance::Gain;
 use crate::ekf::{apply_correction, difference};
@@ -32,9 +32,9 @@ use rodloop_shared::dynamics::Simulator;
 /// The parameters: ln of the bending stiffness's scale and of the density's.
 pub const PARAMETERS: usize = 2;
 
-/// Prior standard deviation of θ (ln scale). Measured on issue 14's rows (`DESIGN.md`,
-/// session 7): 0.2 moved θ too slowly to matter within 10 s; 1 with 2 s of memory scored best
-/// on row 5.
+/// Prior standard deviation of θ (ln scale): wide enough that θ moves within a run's first
+/// seconds (a narrow prior holds the scales near 1 for a whole run), with [`FORGETTING_S`] of
+/// memory (docs/decisions/0006-material-estimation.md).
 const PRIOR_STD: f64 = 1.0;
 /// The forgetting's time constant, s: λ = exp(−T_frame/τ) per frame, so information older than
 /// ≈ τ fades (the first frames' sensitivities are taken where θ is far off).

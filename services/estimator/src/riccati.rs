@@ -1,5 +1,5 @@
-//! The covariance off the critical path (ARCHITECTURE.md, "The covariance is off the critical
-//! path"): a thread, pinned to its own core, runs the Riccati recursion — linearize at x̂_j,
+//! The covariance off the critical path (docs/decisions/0002-covariance-off-the-critical-path.md):
+//! a thread, pinned to its own core, runs the Riccati recursion — linearize at x̂_j,
 //! P⁻_{j+1} = F_j P_j F_jᵀ + Q, factor the gain of P⁻_{j+1}, P_{j+1} = P⁻_{j+1} − K S Kᵀ — while
 //! the state thread corrects x̂_k with a gain computed earlier and steps the rod. Which gain tick
 //! k uses is fixed by the delay d: the one for tick k − d + 1 (the first gain for every tick
@@ -49,25 +49,25 @@ struct Slots {
 }
 
 /// How long the covariance thread spins for the next point before it sleeps on the condition
-/// variable, when its core is its own: a thread that sleeps between steps comes back slower
-/// (measured in the 21-node loop, gain every tick: step p50 364 µs sleeping, 321 µs spinning;
-/// the lockstep paper run, alternating: 8.9 s and 7.9 s spinning, 10.3 s and 9.0 s sleeping).
+/// variable, when its core is its own: a thread that sleeps between steps comes back slower,
+/// and so does each refresh cycle (docs/decisions/0002-covariance-off-the-critical-path.md).
 const SPIN_FOR_POINT: std::time::Duration = std::time::Duration::from_millis(2);
 /// The same when another process works on its core ([`Riccati::share_core`]: the recorder of a
-/// `--realtime` run). Spinning, the thread took 81 % of that core for ≈ 36 % of work and left
-/// the recorder the rest; sleeping, 37 %, and the loop's deadline misses were no worse (21
-/// nodes, 10 s, alternating: 973 and 1 287 of 50 000 against 1 192 and 1 483 spinning; 81
-/// nodes: 17 869 and 17 950 against 35 664 and 13 826 — the machine's noise is larger).
+/// `--realtime` run). Spinning, the thread would hold most of that core while working a
+/// fraction of it and leave the recorder only the rest; sleeping, it holds little more than its
+/// work, and the loop's deadline misses are no worse
+/// (docs/decisions/0002-covariance-off-the-critical-path.md).
 const SPIN_FOR_POINT_SHARED: std::time::Duration = std::time::Duration::from_micros(20);
 
 /// The covariance thread's scheduling. A real-time role's threads inherit its SCHED_FIFO, and
 /// a FIFO thread that keeps its core busy — this one does whenever a refresh cycle takes as
-/// long as its ticks — runs into the kernel's real-time throttle (95 % of each second):
-/// measured in a `--realtime` run at 21 nodes, the whole loop then stood still for up to 47 ms
-/// once a second. So it runs under the ordinary scheduler, at nice −10: in a `--realtime` run
-/// the recorder shares its core, and a refresh held up behind the recorder's work made the
-/// loop wait for its gain (the gain a tick uses is fixed by configuration); at −10 its CFS
-/// weight is ≈ 9.3× the recorder's at nice 0. Without the privilege the nice value stays.
+/// long as its ticks — runs into the kernel's real-time throttle (95 % of each second), and
+/// the whole loop then stands still for tens of milliseconds once a second
+/// (docs/decisions/0010-realtime-clock.md). So it runs under the ordinary scheduler, at nice
+/// −10: in a `--realtime` run the recorder shares its core, and a refresh held up behind the
+/// recorder's work would make the loop wait for its gain (the gain a tick uses is fixed by
+/// configuration); at −10 its CFS weight is ≈ 9.3× the recorder's at nice 0. Without the
+/// privilege the nice value stays.
 fn covariance_scheduling() {
     rodloop_telemetry::pinning::ordinary_scheduling();
     rodloop_telemetry::pinning::nice(-10);

@@ -1,7 +1,7 @@
-//! The reduced error subspace (DESIGN.md, "The sparse covariance"): the estimate is propagated
-//! and corrected at the full resolution of the rod, but its *error* is modelled as the linear
-//! (hat) interpolation of the errors at a coarser set of control nodes, δx ≈ Φ δz, and only
-//! the covariance P_z of δz is carried. Between gain refreshes the covariance takes one
+//! The reduced error subspace (docs/decisions/0001-reduced-error-subspace.md): the estimate is
+//! propagated and corrected at the full resolution of the rod, but its *error* is modelled as
+//! the linear (hat) interpolation of the errors at a coarser set of control nodes, δx ≈ Φ δz,
+//! and only the covariance P_z of δz is carried. Between gain refreshes the covariance takes one
 //! Crank–Nicolson step of the frozen linearization over the k ticks instead of a chain of
 //! explicit sub-steps (which the stability limit 2/ω_max keeps short); the gain is prolonged
 //! by the same interpolation, K = Φ K_z.
@@ -18,8 +18,9 @@
 //!   P_z⁻ = F_z P_z F_zᵀ + Q_z τ.
 //! - Q_z: the projected white acceleration noise Φ⁺ Q Φ⁺ᵀ, scaled so that the trace of its
 //!   prolongation Φ Q_z Φᵀ equals the trace of Q (the projection drops the noise orthogonal
-//!   to the subspace, which the fine mean still suffers; the probe of ARCHITECTURE.md found the
-//!   trace-matched noise, ≈ ×2 at ratio 2, the most accurate and the best calibrated).
+//!   to the subspace, which the fine mean still suffers; the trace-matched noise, ≈ ×2 at
+//!   ratio 2, is the most accurate and the best calibrated scaling:
+//!   docs/decisions/0001-reduced-error-subspace.md).
 //! - The update is exact in the compressed space: markers y = (h ⊗ I₃) p + noise (h the
 //!   sensor's interpolation weights, [`Observation`]; h = I for a marker at every free node) see
 //!   the subspace through H_z = hφ, and with R = σ²I and H_z of full column rank the likelihood
@@ -962,7 +963,7 @@ mod marker_tests {
     }
 }
 
-/// Not a test: a timing probe of one refresh's parts (DESIGN.md, "Session 2"), run by hand
+/// Not a test: a timing probe of one refresh's parts, run by hand
 /// with `cargo test --release -p rodloop-estimator --lib timing_probe -- --ignored --nocapture`.
 /// It asserts nothing; `rodloop bench riccati` is where the speed is measured.
 #[cfg(test)]

@@ -152,7 +152,6 @@ fn run_gaps(delay: usize, rejected: bool) -> (Vec<RodState>, Vec<f64>) {
 /// update, P_k = P⁻_k (no frame at all is that filter by construction). A rejected frame gives
 /// those bits — estimates and covariance — inline; on the covariance thread (d = 1), which is
 /// told at the hand-over that the tick's frame was not used, the estimates are those bits too.
-/// Before, both downdated the covariance as for a frame.
 #[test]
 fn a_frame_not_used_leaves_the_covariance_at_its_prediction() {
     let (exact, p_exact) = run_gaps(0, false);

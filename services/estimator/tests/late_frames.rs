@@ -217,11 +217,9 @@ fn with_the_material_estimated_the_spread_catch_up_is_the_one_at_once() {
 /// have: the exact filter skips their updates (P_j = P⁻_j), and the undelayed inline filter
 /// with those frames missing is that filter. On the covariance thread the same filter is the
 /// same bits at every tick; late (inline, and on the thread, which is handed a missing frame's
-/// cycle when its latency is up) it is those bits once caught up. Before, the thread downdated
-/// the covariance as for a frame and the late inline filter fell a frame's interval behind:
-/// both gave other bits from the gap on. Twice the same run is the same bits (no wait without
-/// end, nothing read depends on timing), and the frames after the gap still find the
-/// velocities the filter started without.
+/// cycle when its latency is up) it is those bits once caught up. Twice the same run is the
+/// same bits (no wait without end, nothing read depends on timing), and the frames after the
+/// gap still find the velocities the filter started without.
 #[test]
 fn frames_that_never_arrive_are_skipped_as_the_exact_filter_skips_them() {
     let markers = [0.1, 0.2, 0.3, 0.4, 0.45, 0.5];

@@ -131,15 +131,15 @@ fn sensitivities_through_the_frames_corrections_are_the_differences_of_whole_fil
     let open = sensitivity_errors(None);
     for (j, (p, v, size)) in sensitivity_errors(Some(1)).into_iter().enumerate() {
         eprintln!("θ_{j}: positions {p:.2e}, velocities {v:.2e} (|∂p/∂θ| {size:.3} m)");
-        // the corrections take a real part of the sensitivity (half, measured), so a wrong
-        // M = W − K H W would show
+        // the corrections take a real part of the sensitivity, so a wrong M = W − K H W
+        // would show
         assert!(
             size < 0.8 * open[j].2,
             "θ_{j}: the frames barely correct ({size} against {} open loop)",
             open[j].2
         );
-        // second order in the corrections (their SO(3) transport, which M neglects): 3.6e-4
-        // measured here, 8e-3 with a gain 5× this one
+        // second order in the corrections (their SO(3) transport, which M neglects), growing
+        // with the gain
         assert!(
             p < 2e-3 && v < 1e-2,
             "θ_{j}: positions {p:.2e}, velocities {v:.2e}"

@@ -46,7 +46,7 @@ fn the_tick_map_matches_finite_differences_of_the_plant() {
             scale[k],
             worst[k] / scale[k]
         );
-        // 𝒜 frozen over the tick and a first-order drift: O(dt·|ẋ|) relative, measured ≈ 2e-4
+        // 𝒜 frozen over the tick and a first-order drift: O(dt·|ẋ|) relative
         assert!(
             worst[k] < 1e-3 * scale[k],
             "rows {k}: {} of {}",
@@ -71,8 +71,8 @@ fn relative_max(a: &faer::Mat<f64>, b: &nalgebra::DMatrix<f64>) -> f64 {
 /// A refresh interval of the dense every-k form: P⁻ = F P Fᵀ from P = I (Q = 0) is J Jᵀ, J the
 /// k-tick map of the estimator's own tick with the command held, by central differences. The
 /// form linearizes each tick at the mean predicted from the refresh tick; one linearization
-/// at the refresh tick alone (the form before session 16, still `Covariance::predict` with k
-/// ticks of sub-steps) misses J over an interval in which the arm turns.
+/// at the refresh tick alone (`Covariance::predict` with k ticks of sub-steps) misses J over an
+/// interval in which the arm turns (docs/decisions/0008-every-k-linearized-per-tick.md).
 #[test]
 fn a_refresh_interval_matches_finite_differences_of_its_k_ticks() {
     use rodloop_estimator::form::{predict_dense_interval, IntervalScratch};
@@ -129,8 +129,8 @@ fn a_refresh_interval_matches_finite_differences_of_its_k_ticks() {
             "{ticks} ticks: |P⁻ − J Jᵀ| / |J Jᵀ|: along the predicted mean {along:.3e}, \
              linearized once {held:.3e}"
         );
-        // measured: 10 ticks 1.7e-4 against 9.4e-4; 50 ticks 6.1e-4 against 3.5e-2 (each tick's
-        // 𝒜 is still frozen over the tick, ≈ 1e-4 relative, above)
+        // each tick's 𝒜 is frozen over the tick (O(dt·|ẋ|), above), so the chain is held to
+        // that; one linearization's error grows with the interval
         assert!(along < 1e-3, "{ticks} ticks: {along}");
         assert!(along < 0.3 * held, "{ticks} ticks: {along} against {held}");
     }
