@@ -1,7 +1,7 @@
-//! How far a covariance form's estimate is from the exact filter's (issue 15): the same truth,
-//! the same measurements, the same Q > 0, RMSE of (p, R, v, ω) over the true state, as a ratio
-//! to the exact every-tick filter's. With Q = 0 the exact filter is overconfident (a stale gain
-//! then scored better than it), so the truth here is driven by the very process noise the
+//! How far a covariance form's estimate is from the exact filter's: the same truth, the same
+//! measurements, the same Q > 0, RMSE of (p, R, v, ω) over the true state, as a ratio to the
+//! exact every-tick filter's. With Q = 0 the exact filter is overconfident (a stale gain can
+//! score better than it), so the truth here is driven by the very process noise the
 //! filters assume: white accelerations of density (q_v, q_ω) on every free node, added to v and
 //! ω each tick as N(0, q·dt) — the model P⁻ = F P Fᵀ + Q dt describes — on top of a swinging
 //! distributed force both filters know.

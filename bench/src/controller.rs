@@ -7,7 +7,7 @@
 //!   "estimated"`, at every frame): the bending factor changed (the prepared loads are made
 //!   again), or the density factor alone (nothing prepared is made again);
 //! - the unprepared step, the whole preparation on the critical path (what every change of the
-//!   material cost before session 13, when it dropped the prepared work).
+//!   material would cost if a change dropped the prepared work).
 //!
 //! The estimate is the configured arm at rest, the times tick × dt, so that the reference law's
 //! preparation takes its first point over from the tick before as in the loop.

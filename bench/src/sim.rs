@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-/// The speed-up over PyElastica the plant must reach at 21 nodes (issue 2).
+/// The speed-up over PyElastica the plant must reach at 21 nodes.
 pub const TARGET_RATIO: f64 = 30.0;
 
 #[derive(clap::Args, Debug, Clone)]
@@ -102,7 +102,7 @@ pub fn measure(nodes: usize, seconds: f64, repeats: usize) -> Result<SimResult> 
         totals.push(start.elapsed().as_secs_f64());
         allocs += alloc_count::allocations() - a0;
     }
-    // Then the per-tick distribution (each sample includes one clock read, ≈ 30 ns here).
+    // Then the per-tick distribution (each sample includes one clock read).
     let mut per_tick = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
     let mut last = Instant::now();
     for _ in 0..ticks * repeats as u64 {

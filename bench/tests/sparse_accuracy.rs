@@ -1,8 +1,9 @@
 //! The sparse covariance (the reduced error subspace with its implicit step) against the exact
 //! every-tick filter with the same Q > 0, the same truth and the same measurements
 //! (`rodloop_bench::accuracy`): the default form's position RMSE within 5 % of the exact
-//! filter's at 21 nodes (issue 15's target). Not a timing test: the cost is `bench riccati`'s
-//! to measure. `RODLOOP_SPARSE=C:K,...` adds other control-node counts and intervals to print.
+//! filter's at 21 nodes (docs/decisions/0001-reduced-error-subspace.md). Not a timing test: the
+//! cost is `bench riccati`'s to measure. `RODLOOP_SPARSE=C:K,...` adds other control-node
+//! counts and intervals to print.
 use rodloop_bench::accuracy::{self, Span};
 use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
 use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
@@ -66,15 +67,15 @@ fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_2
 
 #[test]
 fn every_second_node_is_not_enough_at_21_nodes() {
-    // the yardstick can fail: the subspace of 11 control nodes loses > 5 % (measured ≈ +27 %)
+    // the yardstick can fail: the subspace of 11 control nodes loses > 5 %
     let span = Span::seconds(0.5, 2e-4);
     let exact = accuracy::run(21, accuracy::exact_settings(0.02), span, 11).expect("exact");
     let got = accuracy::run(21, sparse(11, 10), span, 11).expect("sparse");
     assert!(got.ratio(&exact).p > 1.05, "{:?}", got.ratio(&exact));
 }
 
-/// Issue 15's finer grids (targets: position within 5 % at 41 nodes and 10 % at 81).
-/// Measured: 0.958 at 41 nodes, 0.798 at 81 (R 1.10 and 1.24).
+/// The finer grids: position within 5 % at 41 nodes and 10 % at 81
+/// (docs/decisions/0001-reduced-error-subspace.md).
 #[test]
 fn the_default_sparse_covariance_is_within_five_percent_at_41_nodes() {
     default_against_exact(41, 1.05);

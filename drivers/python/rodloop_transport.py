@@ -197,7 +197,8 @@ class Receiver:
 
     def next(self, tick, timeout_s, lifeline):
         """The sample of tick ``tick``: look, wait on the event in slices, look again — never
-        the wait alone (API-NOTES.md). The caller deletes the sample when done with it."""
+        the wait alone, which deadlocks when the sample came in and its notification was
+        already consumed. The caller deletes the sample when done with it."""
         start = time.monotonic()
         waited = False
         while True:

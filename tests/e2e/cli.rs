@@ -1,5 +1,5 @@
-//! `rodloop run` end to end: the outputs later issues build on, and bad input refused with one
-//! clear line, exit code 2 and nothing written.
+//! `rodloop run` end to end: the outputs the rest of the tools read, and bad input refused with
+//! one clear line, exit code 2 and nothing written.
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

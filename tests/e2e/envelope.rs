@@ -1,9 +1,9 @@
-//! Issue 13's robustness envelope, one test a row of `rodloop bench envelope`'s matrix (seed 1,
+//! The robustness envelope, one test a row of `rodloop bench envelope`'s matrix (seed 1,
 //! 10 s, as the bench runs it): the loop converges — the final tracking error in p and R below
 //! 1 % of the initial, or, where the estimate limits it, below twice the estimation error of the
 //! last second — and the filter is not overconfident about the positions (their time-averaged
 //! NEES not above its 95 % χ² band; below it, the filter is conservative). The thresholds are
-//! the issue's targets, not this code's earlier output.
+//! the envelope's targets, not a record of this code's output.
 use rodloop_launcher::envelope::{run_one, Outcome, SCENARIOS};
 
 fn row(r: usize) -> Outcome {
@@ -17,7 +17,7 @@ fn row_with(r: usize, sets: &[&str]) -> Outcome {
     o
 }
 
-/// Converged by the issue's criterion (`run_one` decides it; here it is checked again from the
+/// Converged by the envelope's criterion (`run_one` decides it; here it is checked again from the
 /// numbers it reports).
 fn assert_converged(o: &Outcome) {
     assert_eq!(
@@ -58,9 +58,9 @@ fn row_1_the_paper_scenario() {
     assert_not_overconfident(&o);
 }
 
-/// The uncertain starts converge with the default Q = 0 too (`rodloop bench envelope`, 5/5
-/// seeds) but are overconfident there (NEES/d measured 35 and 73); with this process noise they
-/// are not (0.40, 0.47) and track the same. Tested with it only, to keep the suite short.
+/// The uncertain starts converge with the default Q = 0 too but are overconfident there; with
+/// this process noise they are not, and track the same
+/// (docs/decisions/0012-process-noise-defaults.md). Tested with it only, to keep the suite short.
 const PROCESS_NOISE: [&str; 2] = [
     "estimator.process_noise_v=1e-2",
     "estimator.process_noise_w=1e-1",

@@ -229,9 +229,9 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                 // the safe command starts a tick later only for a tick the arm got and the
                 // record lacks a block of: a publisher hands a sample to its subscribers one
                 // after another, and one SIGKILLed between the driver's (or controller's)
-                // delivery and the recorder's never gives the recorder its block (seen once in
-                // 60 kills in CI); or the recorder, draining once it saw the death, looked for
-                // the tick's command or truth before the live peers had sent it (seen once)
+                // delivery and the recorder's never gives the recorder its block; or the
+                // recorder, draining once it sees the death, looks for the tick's command or
+                // truth before the live peers have sent it (both rare)
                 if from == last + 2 {
                     let topics: &[&str] = if role == "estimator" {
                         &["estimate", "command", "truth"]
@@ -313,7 +313,7 @@ fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
         let (code, err) = finish(child);
         assert_eq!(code, Some(1), "{role}: {err}");
         // the driver publishes two blocks a tick: a stop can land between its Measurement and
-        // its Truth (seen once in CI), and then the Truth is the block that does not come
+        // its Truth, and then the Truth is the block that does not come
         let missing = |b: &str| err.contains(&format!("the {label} published no {b} of tick"));
         assert!(
             (missing(block) || (label == "driver" && missing("Truth")))

@@ -1,4 +1,4 @@
-//! Determinism across processes (ARCHITECTURE.md, "Determinism"): the same config and seed give
+//! Determinism across processes (docs/architecture.md): the same config and seed give
 //! bit-identical blocks whether plant, estimator and controller run as three processes over
 //! iceoryx2 or in one process, and on every repeat — proved by the digest over every block of
 //! every topic that `summary.json` records. And a role process that fails is reported by the
@@ -61,7 +61,7 @@ fn same_loop(a: &serde_json::Value, b: &serde_json::Value) {
 /// The material the filter learns (`estimator.material = "estimated"`, its model's E +10 % and
 /// ρ −5 % off the arm's, a tracker's σ = 1 mm) travels in the Estimate block to the controller,
 /// whose feedforward takes it: in three processes as in one, to the bit. Within 0.2 s it has
-/// moved from the configured 1, 1 towards the arm's 0.909, 1.053 (measured 0.970, 1.028).
+/// moved from the configured 1, 1 towards the arm's 0.909, 1.053.
 #[test]
 fn the_material_the_filter_learns_reaches_the_controller_alike_in_both_modes() {
     let dir = scratch("material");

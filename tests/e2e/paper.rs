@@ -1,6 +1,6 @@
 //! The paper's scenario (section V), as `rodloop run` runs it by default: 21 nodes, dt 2e-4,
 //! 10 s, noisy positions, the controller driven by the estimate. Checked against the theory, not
-//! against an earlier run: the desired swing starts at rest at the end of its swing (phase π/2),
+//! against a recorded run: the desired swing starts at rest at the end of its swing (phase π/2),
 //! so every node's initial tracking error is in position only, and the error ODE
 //! ë + k_v ė + k_p e = 0 with k_p = 1, k_v = 2 (paper eq. (17)) gives e(s,t) = (1 + t)e^{−t} e(s,0)
 //! for every node — the sup-norm over s decays by exactly that factor. That is the paper's law

@@ -8,13 +8,14 @@
 //!   nodal equations become exactly v̇ = f*, ω̇ = l* for a control held over the tick (paper
 //!   eqs. (12)–(15)), so the position error of every node obeys ë + k_v ė + k_p e = 0 and the
 //!   rotation error Theorem 1's system (tested in `tests/`). It also turns every error of the
-//!   estimated strains into loads: the stiff axial and shear terms amplify them (issue 13
-//!   measured the loop diverging from an uncertain start and in harsher swings).
+//!   estimated strains into loads: the stiff axial and shear terms amplify them, and the loop
+//!   diverges from an uncertain start and in harsher swings
+//!   (docs/decisions/0003-reference-feedforward.md).
 //! - "reference" (the default): the internal loads of the *desired* arm, p*, R* of the
-//!   trajectory. They no longer depend on the estimate's strains; the difference between the
+//!   trajectory. They do not depend on the estimate's strains; the difference between the
 //!   actual and the desired arm's internal loads, the rod's own elasticity, acts on the error
 //!   beside the PD terms (it is a restoring load about the desired shape), so Theorem 1's
-//!   decoupled per-node ODEs no longer hold: linearized, M(ë + k_v ė + k_p e) + K e = 0 with K
+//!   decoupled per-node ODEs do not hold: linearized, M(ë + k_v ė + k_p e) + K e = 0 with K
 //!   the stiffness at the desired arm (its consequences are tested in `tests/closed_loop.rs`).
 
 use crate::trajectory::ArcTrajectory;
@@ -196,10 +197,9 @@ impl Controller {
     /// command is the same bits as an unprepared step's either way. Factors that are not finite
     /// and positive are not taken (the last good material stays).
     ///
-    /// Measured (`rodloop bench controller`, the reference law, 21 nodes, three runs, p50 over
-    /// the prepared step's in the same rounds): a new bending factor 1.19–1.20×, a new density
-    /// factor 0.75–1.01×, against 3.0–3.8× for the unprepared step (3.4–5.5 µs against
-    /// 12.9–19.8 µs), which is what every change cost while a change dropped the prepared work.
+    /// So a new bending factor costs a step little more than a prepared one, and a new density
+    /// factor nothing, where dropping the prepared work would cost an unprepared step
+    /// (docs/benchmarks.md, `rodloop bench controller`).
     pub fn set_material(&mut self, factors: [f64; 2]) {
         if factors == self.material || !factors.iter().all(|f| f.is_finite() && *f > 0.0) {
             return;
@@ -234,8 +234,8 @@ impl Controller {
     /// time (or unprepared) does it itself, with the same result bit for bit.
     ///
     /// The reference law's point at t + dt is the next tick's first when that tick's time is
-    /// t + dt to the bit (71 % of the ticks at dt = 2e-4, where (k + 1)·dt and k·dt + dt
-    /// differ in the last bit otherwise): then it is taken over, not sampled again, and the
+    /// t + dt to the bit (most ticks at dt = 2e-4; at the others (k + 1)·dt and k·dt + dt
+    /// differ in the last bit): then it is taken over, not sampled again, and the
     /// command is the same bit for bit.
     pub fn prepare(&mut self, t: f64) {
         let times = match self.law {
@@ -296,10 +296,9 @@ impl Controller {
     /// command is a first-order hold u(τ) = u + u̇τ whose rate follows them from the start to the
     /// end of the tick and whose mean is their mean (Simpson's rule, exact for loads quadratic in
     /// τ); the moment is turned into the global frame with each τ's rotation.
-    /// Measured (`tests/closed_loop.rs`): held constant, even tick-averaged, the pointwise
-    /// residual excited the stiff modes — the tip rotation stalled, errors missed the ODEs of
-    /// eqs. (12)–(15) by up to 50 % of the initial error and the loop diverged at 41 nodes; with
-    /// the first-order hold the position errors follow the ODE to 0.11 % of the initial error.
+    /// Held constant, even tick-averaged, the pointwise residual excites the stiff modes: the
+    /// errors leave the ODEs of eqs. (12)–(15) and the loop diverges on finer grids; with the
+    /// first-order hold the position errors follow the ODE (`tests/closed_loop.rs`).
     ///
     /// The reference law keeps that structure and takes the internal loads at the desired arm
     /// at t, t + ½dt, t + dt instead (sampled from the trajectory, no prediction); its couple

@@ -7,7 +7,7 @@
 //! decaying exponentially.
 //!
 //! The reference law (the default; eq. (11)'s internal loads at the desired arm): the error of a
-//! node is no longer decoupled — the difference of the actual and desired internal loads, the
+//! node is not decoupled — the difference of the actual and desired internal loads, the
 //! rod's elasticity about the desired shape, joins the PD terms. Linearized about the desired
 //! arm, M(ë + k_v ė + k_p e) + K e = d with M the nodal masses and inertias, K the stiffness
 //! there (≥ 0 near a stress-free shape) and d a disturbance: with d = 0 the energy
@@ -15,7 +15,7 @@
 //! k_p = k_R and k_v = k_ω (the damping proportional to the mass) every mode of M⁻¹K is
 //! ë + k_v ė + (k_p + λ)e = 0 with λ ≥ 0, so with the paper's gains (k_v² = 4k_p) it decays at
 //! least as fast as the PD alone, (1 + k_v t/2)e^{−k_v t/2} from rest, and — λ ≫ k_p, the rod's
-//! lowest bending mode alone is ≈ 17 rad/s — at the rate k_v/2 (measured 0.98/s at k_v = 2);
+//! lowest bending mode alone is ≈ 17 rad/s — at the rate k_v/2;
 //! and a constant d gives the static error (k_p M + K)⁻¹d, in the mass-weighted norm no larger
 //! than the PD-only offset d/(ρσ k_p) (the tests below).
 
@@ -198,9 +198,9 @@ fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
     }
     eprintln!("{label}: Theorem 1 error system residuals ė_R {worst_r:.3e}, ė_ω {worst_w:.3e} (scale {scale:.3})");
     assert!(scale > 0.1, "{label}: the test needs a real rotation error");
-    // Measured: ė_R within 1e-6, ė_ω within 1.1 % of the scale (at the free tip at t ≈ 2 s, where
-    // the commanded motion is fastest: the in-tick quadratic part of the loads, which the
-    // first-order hold does not follow).
+    // ė_R follows closely; ė_ω misses by up to 2 % of the scale, at the free tip where the
+    // commanded motion is fastest: the in-tick quadratic part of the loads, which the
+    // first-order hold does not follow.
     assert!(
         worst_r < 1e-3 * scale && worst_w < 2e-2 * scale,
         "{label}: {worst_r} {worst_w} of {scale}"
@@ -208,8 +208,8 @@ fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
     // and it decays exponentially: near R* the error system is ë + k_ω ė + k_R e ≈ 0, whose
     // slowest rate is r = (k_ω − √(k_ω² − 4k_R))/2 (or k_ω/2 when under-damped), with the
     // polynomial factor (1 + rT) of the critically damped case. From 0.25 rad, ‖C(R*ᵀR)‖ < 1
-    // slows the first seconds (measured ≈ 5× the linear prediction at the default gains), so
-    // allow 10×, and at least a halving.
+    // slows the first seconds to several times the linear prediction at the default gains,
+    // so allow 10×, and at least a halving.
     let rate = (1..nodes)
         .map(|i| {
             let (kr, kw) = (gains.k_r[i], gains.k_w[i]);
@@ -237,12 +237,12 @@ fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
     );
 }
 
-// Why the command is a first-order hold (measured): held constant over the 2e-4 s tick, the
-// cancellation of eq. (11) is right only on average, and the stiff local modes of the discrete
-// rod (a section against its neighbours, ω ≈ 7–9e3 rad/s, ω·dt ≈ 1.5–2) respond within the tick
-// to the pointwise residual: the loop then missed these ODEs by up to 50 % of the initial error
-// (uniform arc; 15 % tapered), stalled the tip rotation and diverged at 41 nodes. With the rate
-// over the tick in the command the position errors follow the ODE to 0.11 % of the initial.
+// Why the command is a first-order hold: held constant over the 2e-4 s tick, the cancellation
+// of eq. (11) is right only on average, and the stiff local modes of the discrete rod (a
+// section against its neighbours, ω ≈ 7–9e3 rad/s, ω·dt ≈ 1.5–2) respond within the tick to
+// the pointwise residual: the errors then leave these ODEs, the tip rotation stalls and the
+// loop diverges on finer grids. With the rate over the tick in the command the position errors
+// follow the ODE.
 #[test]
 fn default_gains_follow_the_error_dynamics_of_theorem_1() {
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0); // the paper's k_p = k_R = 1, k_v = k_ω = 2
