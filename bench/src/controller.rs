@@ -16,7 +16,7 @@ use crate::alloc_count;
 use anyhow::{bail, Result};
 use hdrhistogram::Histogram;
 use rodloop_controller::tracking::Controller;
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
 use serde::Serialize;

@@ -22,7 +22,7 @@ use rodloop_estimator::form::{
 };
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_estimator::subspace::Subspace;
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 use serde::Serialize;
@@ -435,7 +435,7 @@ fn pipelined(
     };
     let mut ekf = Ekf::new(&sc.config, sc.plant.state().clone(), settings)
         .map_err(|e| anyhow!("pipelined filter: {e}"))?;
-    let mut sensor = rodloop_plant::sensor::PositionSensor::new(sc.r(), 7)
+    let mut sensor = rodloop_shared::sensor::PositionSensor::new(sc.r(), 7)
         .map_err(|e| anyhow!("sensor: {e}"))?;
     let mut y = vec![V3::zeros(); nodes];
     let mut ticks = histogram()?;

@@ -6,7 +6,7 @@
 use crate::{alloc_count, pinning};
 use anyhow::{bail, Context, Result};
 use hdrhistogram::Histogram;
-use rodloop_plant::simulator::Simulator;
+use rodloop_shared::dynamics::Simulator;
 use rodloop_shared::config::Config;
 use serde::Serialize;
 use std::path::{Path, PathBuf};

@@ -36,6 +36,12 @@ enum Cmd {
     /// field offsets, the layout hash and contract attribute of a grid, the topics' services
     /// (for drivers written in other languages: README, "Writing a hardware driver").
     Blocks(block_contract::BlocksArgs),
+    /// The configuration's keys: `--reference` prints every key with its type, default,
+    /// accepted values and meaning, as Markdown (docs/reference/config.md is this output).
+    Config {
+        #[arg(long)]
+        reference: bool,
+    },
     /// Benchmarks on a pinned core.
     Bench {
         #[command(subcommand)]
@@ -135,6 +141,16 @@ pub fn main() -> i32 {
             (Mode::Single, false) => execute_with(&args.run, &closed_loop::run),
             (Mode::Single, true) => {
                 eprintln!("rodloop: error: --realtime needs --mode multi (the driver process is the clock)");
+                2
+            }
+        },
+        Cmd::Config { reference } => match reference {
+            true => {
+                print!("{}", rodloop_shared::config_reference::markdown());
+                0
+            }
+            false => {
+                eprintln!("rodloop: error: `rodloop config` needs --reference (the only thing it prints)");
                 2
             }
         },

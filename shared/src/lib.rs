@@ -3,6 +3,7 @@
 pub mod block_layout;
 pub mod blocks;
 pub mod config;
+pub mod config_reference;
 pub mod cosserat;
 pub mod driver;
 pub mod dual;

@@ -6,7 +6,7 @@
 //! of the recorded state under zero input — the launcher names the role and the last complete
 //! tick in one line, the record says how the run ended, and nothing is left running.
 use rand::{Rng, SeedableRng};
-use rodloop_plant::simulator::Simulator;
+use rodloop_shared::dynamics::Simulator;
 use rodloop_runtime::process::monotonic_ns;
 use rodloop_shared::blocks::{boxed, Block, Truth};
 use rodloop_shared::config::Config;

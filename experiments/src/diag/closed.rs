@@ -6,8 +6,8 @@
 use rodloop_controller::tracking::{Controller, Gains};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::ekf::{Ekf, FilterSettings};
-use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::sensor::PositionSensor;
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 fn env_or(key: &str, default: f64) -> f64 {

@@ -22,7 +22,7 @@
 use nalgebra::Vector3;
 use rodloop_controller::tracking::{node_errors, Controller, Gains, NodeErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, RodState};
 

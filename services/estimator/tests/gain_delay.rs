@@ -6,8 +6,8 @@
 mod common;
 
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf};
-use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
+use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodState, V3};
 

@@ -8,8 +8,8 @@ use common::{filter, moving_arm, swing};
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
 use rodloop_estimator::observation::Observation;
-use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
+use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, RodState, V3};
 

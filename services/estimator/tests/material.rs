@@ -13,8 +13,8 @@ use rodloop_estimator::covariance::Walk;
 use rodloop_estimator::ekf::{difference, CovarianceSteps, Ekf, Sensor};
 use rodloop_estimator::material::{Tuning, PARAMETERS};
 use rodloop_estimator::observation::Observation;
-use rodloop_plant::sensor::PositionSensor;
-use rodloop_plant::simulator::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
+use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 

@@ -2,7 +2,7 @@
 use rodloop_estimator::covariance::Covariance;
 use rodloop_estimator::ekf::jacobian_by_differences;
 use rodloop_estimator::linearization::{linearize, Linearization};
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
 

@@ -4,6 +4,3 @@
 pub mod driver;
 pub mod scenario;
 
-// TEMPORARY until the role crates' tests stop dev-depending on the plant
-pub use rodloop_shared::dynamics as simulator;
-pub use rodloop_shared::sensor;

@@ -2,7 +2,7 @@
 //! bending rate), pushed by a distributed force swinging at 1.5 Hz, while the filter starts at
 //! the arm at rest — it has to recover the velocities.
 use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
-use rodloop_plant::simulator::{AppliedLoads, Simulator};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodModel, RodState, V3};
 
