@@ -19,20 +19,15 @@ use rodloop_shared::transport::{
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 use std::time::{Duration, Instant};
 
-/// Sleep until this long before a tick is due, then spin: sleep overshoots by tens of µs (timer
-/// slack). Measured truth-fed at 5 kHz, 2 s: 80 µs gave ≈ 10 % late commands, 150 µs ≈ 4.7 %,
-/// spinning the whole tick ≈ 5–10 %.
+/// Sleep until this long before a tick is due, then spin: a sleep overshoots by tens of µs
+/// (timer slack), and of the margins measured this one left the fewest late commands
+/// (docs/decisions/0010-realtime-clock.md).
 const SLEEP_MARGIN: Duration = Duration::from_micros(150);
 /// The same under SCHED_FIFO, where a sleep has no timer slack: none, the driver sleeps until
 /// the tick is due. A spin is the role's own real-time time, and the kernel throttles the
 /// roles' core once real-time work fills 95 % of a second (`rt_throttle`): the loop then stands
-/// still until the second is out, while the core idles. Measured at 21 nodes with the
-/// estimator: spinning the last 40 µs of each tick, the core's real-time time reached 870–913
-/// ms of each second (`rt_time`, /sys/kernel/debug/sched/debug) and `perf sched` showed the
-/// driver runnable for 28.7 ms, twice, while the core idled at the second's end; without the
-/// spin, 0.59–0.75 of each second. `--realtime`, 60 s, alternating: 865 and 821 late commands
-/// of 300 000 (critical path p99 100 and 106 µs) against 2 005 and 1 218 (125 and 115 µs)
-/// spinning 40 µs. Earlier, 150 µs of spin: throttled (critical path max 50 ms).
+/// still until the second is out, while the core idles. Every spin margin measured gave more
+/// late commands than none (docs/decisions/0010-realtime-clock.md).
 const SLEEP_MARGIN_FIFO: Duration = Duration::ZERO;
 
 /// The safe command of the run (`safety.safe_command`): none (zero input), or the last good
@@ -252,10 +247,8 @@ impl Misses {
 
 /// The `--realtime` clock: tick k is due in period k + `skipped` of the wall clock. "skip"
 /// counts a stall of S as the ≈ S/dt periods it took; "catch_up" also counts every tick
-/// that starts behind while the loop catches up at the core's spare rate. Measured, 60 s at 21
-/// nodes with the estimator, alternating, on a host that stole 0.4–0.6 s of each core: 4 593
-/// and 3 207 periods missed against 7 758 and 3 027 late commands catching up (steal 0.1–0.5
-/// s) — ≈ 1.6 against 3.6–5.8 missed periods per period stolen.
+/// that starts behind while the loop catches up at the core's spare rate. "skip" is the default:
+/// fewer missed periods per period the host stole (docs/decisions/0010-realtime-clock.md).
 struct Schedule {
     start: Instant,
     dt: Duration,
@@ -288,8 +281,9 @@ impl Schedule {
 }
 
 impl Loop<'_> {
-    /// Tick k is due at start + (k + skipped)·dt: sleep to just before it, then spin (sleep
-    /// alone overshoots by tens of µs); a late tick starts at once.
+    /// Tick k is due at start + (k + skipped)·dt: sleep to `margin` before it, then spin (sleep
+    /// alone overshoots by tens of µs; under SCHED_FIFO the margin is zero); a late tick starts
+    /// at once.
     fn clock(&self, k: u64) {
         let due = self.clock.due(k);
         let now = Instant::now();
@@ -369,9 +363,9 @@ impl Loop<'_> {
         });
         framed.map_err(failed)?;
         // Truth once the command is in, when only the recorder reads it
-        // (`Config::truth_after_command`): ≈ 10 µs of the driver's, measured with `perf sched`,
-        // that the estimator waited for on their shared core. The same blocks are sent either
-        // way, in every tick, broken or not.
+        // (`Config::truth_after_command`): sent first, it is driver time the estimator waits
+        // for on their shared core (docs/decisions/0010-realtime-clock.md). The same blocks are
+        // sent either way, in every tick, broken or not.
         let publish_truth = |driver: &mut dyn Driver| match &ports.truths {
             Some(truths) => truths.try_send(|t| driver.truth(k, t).map_err(|e| e.to_string())),
             None => Ok(()),

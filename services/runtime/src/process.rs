@@ -225,7 +225,7 @@ pub fn pin(core: Option<usize>) {
 /// does not wait for, lets the peer it just woke run first. Under the ordinary scheduler
 /// (lockstep) and at one SCHED_FIFO priority a woken peer does not preempt its publisher:
 /// without this, the controller's preparation of the next tick and the estimator's prediction
-/// ran before the driver took its command, on the critical path. In a `--realtime` run the
+/// run before the driver takes its command, on the critical path. In a `--realtime` run the
 /// priorities rise along the loop ([`DRIVER_PRIORITY`]) and the woken peer has preempted the
 /// publisher already; the yield then returns at once. sched_yield(2) puts the caller behind
 /// the runnable threads of its priority and returns at once when there are none.
@@ -239,9 +239,9 @@ pub fn after_the_critical_path() {
 /// preempts the role that published it. On their shared core each block is then taken the
 /// moment it is sent, and what a publisher does after sending (the notifications to the other
 /// listeners, its yield, the controller's preparation, the estimator's prediction) waits until
-/// the loop has come round to the driver. Measured with one priority for all three (a woken
-/// peer then waits for its publisher to block or yield): the command woke the estimator before
-/// the driver, and the estimator's 8 µs slot ran before the driver took its command.
+/// the loop has come round to the driver. With one priority for all three a woken peer waits
+/// for its publisher to block or yield, and the estimator's work can come before the driver's
+/// command (docs/decisions/0010-realtime-clock.md).
 pub const ESTIMATOR_PRIORITY: i32 = 40;
 pub const CONTROLLER_PRIORITY: i32 = 41;
 pub const DRIVER_PRIORITY: i32 = 42;

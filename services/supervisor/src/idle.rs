@@ -4,16 +4,11 @@
 //! On a virtual machine a halted vCPU is given back to the hypervisor, and every wake-up — the
 //! driver's timer each period, a role woken by its peer, the covariance thread woken for a
 //! refresh — must wait until the host runs it again; the guest counts that wait as stolen time.
-//! Measured here (a Firecracker guest, 2026-12-21, `rodloop run --realtime`, 21 nodes,
-//! alternating) it depended on the host. While it was busy: six 10 s rounds in rotating order,
-//! 154–252 periods missed with both cores polled (steal 0.01–0.02 s a core) against 76–4 405
-//! without (0.00–0.57 s); 60 s, 670 and 5 443 against 11 341 and 10 195 (steal 0.07–0.63
-//! against 1.04–1.66 s). While it was quiet: 60 s, 1 374 and 1 682 against 921; 81 plant nodes,
-//! 10 s, 159 and 177 against 50 — a busy vCPU, preempted less often, seems to be preempted for
-//! longer. Hence off by default. It is the guest-side form of the kernel's `idle=poll` and of
-//! cpuidle-haltpoll, which this machine's kernel cannot load. A SCHED_IDLE thread runs only
-//! when nothing else on its core can, so every other thread preempts it at once; the price is
-//! power — the machine's cores read as busy for the run's length.
+//! Polling cuts the missed periods on a busy host and adds to them on a quiet one, so it is off
+//! by default (docs/decisions/0010-realtime-clock.md). It is the guest-side form of the kernel's
+//! `idle=poll` and of cpuidle-haltpoll, for a guest whose kernel cannot load that driver. A
+//! SCHED_IDLE thread runs only when nothing else on its core can, so every other thread preempts
+//! it at once; the price is power — the machine's cores read as busy for the run's length.
 use rodloop_telemetry::pinning;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
