@@ -37,8 +37,8 @@ struct Ahead {
 }
 
 /// Draws a batch: at 21 nodes (60 a tick) ≈ 550 ticks. Each batch handed back wakes the
-/// drawing thread (a futex wake on the loop's thread); with 4096 and the recorder's 64 kB
-/// batches the wakes were 13 % of a plant-only run's samples (`bench bookkeeping`, session 7).
+/// drawing thread (a futex wake on the loop's thread), so batches are large: smaller ones make
+/// the wakes a large part of a plant-only run (docs/decisions/0009-record-off-the-loop.md).
 const AHEAD_BATCH: usize = 32768;
 /// Batches in flight besides the one being read: how far ahead the thread may draw.
 const AHEAD_BATCHES: usize = 4;
@@ -59,10 +59,10 @@ impl PositionSensor {
     }
 
     /// The same sensor, its noise drawn ahead on a thread of its own (the same values in the
-    /// same order). The ziggurat and ChaCha20 were ≈ 15 % of a plant-only run's loop thread
-    /// (`perf record`, 21 nodes). The thread runs under the ordinary scheduler on any core,
-    /// whatever its creator's; it ends when the sensor is dropped. A thread that cannot be
-    /// started leaves the noise inline.
+    /// same order): the ziggurat and ChaCha20 are a large share of a plant-only run's loop
+    /// thread (docs/decisions/0009-record-off-the-loop.md). The thread runs under the ordinary
+    /// scheduler on any core, whatever its creator's; it ends when the sensor is dropped. A
+    /// thread that cannot be started leaves the noise inline.
     pub fn ahead(self) -> PositionSensor {
         let Draws::Inline { noise, rng } = self.draws else {
             return self;
@@ -118,7 +118,7 @@ impl PositionSensor {
     /// Adds the noise to true positions `y`, x, y, z of each in turn. No allocation.
     pub fn perturb(&mut self, y: &mut [V3]) {
         // the frame's draws at once when the batch being read holds them all (the same values
-        // in the same order as one `draw` each: that was 3 % of a plant-only run's samples)
+        // in the same order as one `draw` each, which costs a plant-only run a few per cent)
         if let Draws::Ahead(a) = &mut self.draws {
             if let Some(w) = a.current.get(a.at..a.at + 3 * y.len()) {
                 for (yi, w) in y.iter_mut().zip(w.chunks_exact(3)) {

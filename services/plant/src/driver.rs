@@ -1,4 +1,4 @@
-//! The plant as the run's *driver* (docs/architecture.md, "Roles"): each tick it publishes what the sensor
+//! The plant as the run's *driver* (docs/driver.md): each tick it publishes what the sensor
 //! sees (a [`Measurement`]) and, being a simulator, the ground truth (a [`Truth`]); then it takes
 //! the tick's [`Command`] and advances the rod by one tick. Pure: blocks in, blocks out, so the
 //! single-process run and the plant process call exactly this.
@@ -136,9 +136,10 @@ impl SimDriver {
                 self.sim.set_applied(&self.u);
                 self.unloaded = false;
             }
-            // the zero loads again would give the simulator the same loads, bit for bit: in a
-            // run without a controller, clearing, copying and integrating them over the nodes
-            // each tick was ≈ 17 % of the loop's thread (`perf record`, plant-only, 21 nodes)
+            // the zero loads again would give the simulator the same loads, bit for bit, and in
+            // a run without a controller clearing, copying and integrating them over the nodes
+            // each tick is a large share of the loop's thread
+            // (docs/decisions/0009-record-off-the-loop.md)
             None if self.unloaded => {}
             None => {
                 self.u.clear();

@@ -28,10 +28,10 @@ use std::path::Path;
 /// unless the dense covariance thread has the other one (it fills it); then it shares the
 /// roles' core, which mostly waits in lockstep. In a `--realtime` run (`realtime`) the
 /// "sparse" covariance leaves room on its core and the recorder goes there: on the roles' core,
-/// under their real-time priority, it fell 256 blocks behind within 0.1 s and the run stopped.
-/// Not in lockstep: there, behind the roles by the other core's load, it lost the last blocks
-/// of a killed role (a dead publisher's samples are reclaimed) and the record ended a tick
-/// early.
+/// under their real-time priority, it falls 256 blocks behind within 0.1 s and the run stops.
+/// Not in lockstep: there, behind the roles by the other core's load, it would lose the last
+/// blocks of a killed role (a dead publisher's samples are reclaimed) and the record would end
+/// a tick early.
 pub fn recorder_core(config: &Config, realtime: bool) -> usize {
     let critical = config.services.critical_core as usize;
     let covariance_core = (config.estimator.enabled && config.estimator.gain_delay >= 1)

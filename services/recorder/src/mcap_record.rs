@@ -10,19 +10,19 @@ use std::path::Path;
 
 /// Per-topic digests of every block in tick order, and one over all of them.
 ///
-/// The hashing runs on a thread of its own: in a plant-only single-process run it was ≈ 15 %
-/// of the run's time on the loop's thread (`perf record`), work that need not wait for the
-/// next tick. The loop gathers each topic's encodings into a batch and hands full batches to
-/// the thread, which hashes them in the order they were handed over and returns the emptied
-/// buffer: a fixed set of buffers goes round, so nothing is allocated once the run starts.
+/// The hashing runs on a thread of its own: on the loop's thread it would be a large share of
+/// a plant-only run's time (docs/decisions/0009-record-off-the-loop.md), work that need not
+/// wait for the next tick. The loop gathers each topic's encodings into a batch and hands full
+/// batches to the thread, which hashes them in the order they were handed over and returns the
+/// emptied buffer: a fixed set of buffers goes round, so nothing is allocated once the run
+/// starts.
 /// XXH3 hashes a stream the same however it is cut, so the digest is the same bytes'
 /// digest as hashing each block on the spot.
 ///
 /// The hash is XXH3-128 (Collet, xxHash; `xxhash-rust`'s streaming form), not a cryptographic
 /// one: a digest answers "are these two runs' blocks the same bits?", for runs nobody forges.
-/// BLAKE3 at ≈ 3 GB/s on this machine was 0.6–0.75× the simulator's own step in a plant-only
-/// run (19 MB of encodings a simulated second at 21 nodes), on the core the loop shares with the
-/// recorder; XXH3-128 hashes 14–21 GB/s here (2026-12-21, 512 kB batches, both in one run).
+/// A cryptographic hash (BLAKE3) would cost a plant-only run about as much as its simulator;
+/// XXH3-128 is several times faster (docs/decisions/0009-record-off-the-loop.md).
 pub struct Digests {
     blocks: [u64; 4],
     /// Encodings not yet handed to the hashing thread (each hand-over wakes it).
@@ -37,7 +37,7 @@ pub struct Digests {
 }
 
 /// The bytes a topic's encodings are gathered to before they are hashed (each hand-over wakes
-/// the hashing thread: as few as the memory allows, see `closed_loop::BATCH`).
+/// the hashing thread: as few as the memory allows, see rodloop-runtime's `closed_loop::BATCH`).
 const DIGEST_BATCH: usize = 512 * 1024;
 /// A batch's capacity: the batch and the largest block (Estimate, whose encoding at 161 nodes
 /// is no larger than the block itself).
@@ -94,8 +94,8 @@ impl Default for Digests {
 impl Digests {
     /// Digests whose blocks are hashed elsewhere: the single-process run's loop lays each
     /// topic's encodings end to end and a thread of its own hashes them where they lie
-    /// (`closed_loop::Behind`: no copy into a batch of the topic's own), then hands the
-    /// hashers over ([`Digests::hashed`]). Until then these count the blocks
+    /// (rodloop-runtime's `closed_loop::Behind`: no copy into a batch of the topic's own), then
+    /// hands the hashers over ([`Digests::hashed`]). Until then these count the blocks
     /// ([`Digests::count`]); digests never handed over are reported lost.
     pub fn elsewhere() -> Digests {
         let (_, empty) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
@@ -205,13 +205,10 @@ pub struct RunRecord {
     view_sequence: u32,
 }
 
-/// The zstd level of the record's chunks with `output.compression = "zstd"`. Measured on the
-/// 10 s run's blocks: level 1 compresses 1.14×, 3 and 9 1.16× (noisy doubles barely compress),
-/// so the fastest level; zstd's own worker thread (`compression_threads(1)`) was slower on two
-/// cores (a plant-only run, 61–64 against 42–51 ms per simulated second, 2026-12-20). The
-/// default is "none": the record's own cost (`bench bookkeeping --rounds 2 --seconds 10`, 21
-/// nodes, record on less record off, 2 alternating pairs) was 7.6 and 7.6 ms per simulated
-/// second uncompressed against 14.8 and 16.6 with zstd, for a record of 86 MB against 67 MB.
+/// The zstd level of the record's chunks with `output.compression = "zstd"`: the fastest, as
+/// higher levels barely compress noisy doubles further; compressed inline, as zstd's own worker
+/// thread is slower on two cores. The default is "none": zstd doubles the record's cost for a
+/// record a fifth smaller (docs/decisions/0009-record-off-the-loop.md).
 const ZSTD_LEVEL: u32 = 1;
 
 /// The message encoding of the record's channels.

@@ -136,8 +136,9 @@ impl SingleLoop {
 /// estimation errors, the CSVs, the figures' series, `run.mcap` — works through the batches
 /// in tick order on the other core, calling the same [`Recorder::record_encoded`]; then a
 /// third thread hashes the batch's streams for the digests and hands the batch back to the
-/// loop. A plant-only run's recorder was over half its time (`perf record`). A fixed set of
-/// buffers goes round: nothing is allocated once the run starts.
+/// loop. On the loop's thread the recorder would be over half a plant-only run's time
+/// (docs/decisions/0009-record-off-the-loop.md). A fixed set of buffers goes round: nothing is
+/// allocated once the run starts.
 struct Behind {
     pending: Batch,
     full: Option<SyncSender<Batch>>,
@@ -147,9 +148,9 @@ struct Behind {
 }
 
 /// Ticks as the loop encoded them: each topic's encodings end to end in tick order — the
-/// stream its digest hashes, hashed where it lies (each block copied into a batch of the
-/// digests' own was a memmove more a block, on the recorder's thread) — and an index: per
-/// tick its number, which blocks it has ([`HAS`]) and each one's length (u32).
+/// stream its digest hashes, hashed where it lies (a batch of the digests' own would cost a
+/// memmove a block on the recorder's thread) — and an index: per tick its number, which blocks
+/// it has ([`HAS`]) and each one's length (u32).
 struct Batch {
     ticks: Vec<u8>,
     topics: [Vec<u8>; 4],
@@ -157,9 +158,8 @@ struct Batch {
 
 /// The bytes of ticks gathered before they are handed to the recorder: ≈ 145 ticks of a
 /// plant-only run at 21 nodes. A hand-over wakes the recorder (a futex wake on the loop's
-/// thread); 64 kB with the sensor's 4096-draw batches made the wakes 13 % of a plant-only run's
-/// samples. `bench bookkeeping`, 3 alternating pairs: record off 44.8–54.3 ms per simulated
-/// second against 67.1–72.9 ms, record on 80.3–87.9 against 106.7–110.5 ms.
+/// thread), so batches are as large as the memory allows: smaller ones make the wakes a
+/// large part of the run (docs/decisions/0009-record-off-the-loop.md).
 const BATCH: usize = 512 * 1024;
 /// A batch's index is handed over at this length at the latest (a tick's entry is at most 25
 /// bytes; at least 480 bytes of blocks come with it, so BATCH fills first).
