@@ -43,7 +43,7 @@ const WRONG_START: [&str; 6] = join(
     ],
 );
 
-/// The matrix of issue 13, in its order.
+/// The matrix, in the order of its rows (docs/envelope.md numbers them 1–15).
 pub const SCENARIOS: [Scenario; 15] = [
     Scenario {
         name: "paper",
@@ -93,7 +93,7 @@ pub const SCENARIOS: [Scenario; 15] = [
         sets: &["sensor.noise_cov=0.05"],
         consistent: true,
     },
-    // issue 14: the estimator of a real arm (its own grid and parameters, a camera's markers)
+    // rows 9–15: the estimator of a real arm (its own grid and parameters, a camera's markers)
     Scenario {
         name: "plant 81 nodes, estimator 21 (its lumped inertia the continuum's)",
         label: "plant 81 nodes, estimator 21",
@@ -142,31 +142,19 @@ pub const SCENARIOS: [Scenario; 15] = [
 /// arm).
 const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
 /// A finer plant is a model error too (the discretization's): the coarse grid's lumped masses
-/// make its first mode 0.13 % too heavy, and its estimator, run as a model of a finer arm, takes
-/// the continuum's inertia (`estimator.rod.continuum_inertia`). Measured, seeds 1–5, 10 s, final
-/// p, R / initial, default process noise 1e-5, 1e-4: 0.14–0.23 %, 0.30–0.45 % with it; without
-/// it 0.72–0.97 %, 1.00–1.23 %, and at best (1e-4, 1e-3, the row's Q before) 0.40–1.42 %,
-/// 0.46–1.64 %, seeds 2 and 3 above 1 % — the process noise that lets the filter follow the
-/// grid's error also lets the sensor's noise push the estimate about.
+/// make its first mode 0.13 % too heavy, so its estimator, run as a model of a finer arm, takes
+/// the continuum's inertia (`estimator.rod.continuum_inertia`): without it no process noise
+/// meets the 1 % target on every seed (docs/decisions/0007-continuum-inertia.md).
 const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
 /// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
-/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it. In row 10
-/// it changes nothing that shows (seeds 1–5, a gain every tick: final p within 0.01 % of the
-/// row's; a gain every 2 ticks: 1.32–3.50 %, where before session 16's covariance, linearized
-/// once per interval, it diverged for every seed); with it row 14's seed 1 diverged at 5.5 s
-/// and row 13 ended at 26.1 % against 26.4 % (services/estimator/DESIGN.md, sessions 14–16).
+/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it — their
+/// error is the model's 10 %, not the grid's 0.13 %, and there the inertia gains nothing
+/// (docs/decisions/0007-continuum-inertia.md).
 const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
-/// A model known to be off by ~10 % runs with the process noise that covers it (measured,
-/// seed 1, 10 s: final p / initial 2.2 % with it, 28 % with the paper's Q = 0; README, "The
-/// estimator of a real arm"), and with a gain every tick: the exact filter. Under the envelope's
-/// every-2 with that q_ω (1e-1), while the dense covariance was linearized once per interval,
-/// its ω block grew (the gain's ω rows 4e-4 → 3.9 by 2.6 s, e-folding ≈ 0.2 s; every tick:
-/// ≤ 7e-4), the sensor's noise went into the stiff node-to-node modes, and the filter diverged
-/// 0.13 % beside the row (ρ 1897.5: tick 20 474) and for every seed with the continuum's
-/// inertia (session 15). Linearized tick by tick along the predicted mean (session 16), every 2
-/// converges there too (1.33–3.51 % at the row's numbers; ρ 1897.5 1.98, 3.31 %; the gain's ω
-/// rows ≤ 1.2e-3). A gain every tick: seeds 1–5 converge, seeds 1–2 at ρ 1890–1910, max ε_ω
-/// 5.5 rad/s (services/estimator/DESIGN.md, sessions 15 and 16).
+/// A model known to be off by ~10 % runs with the process noise that covers it
+/// (docs/decisions/0012-process-noise-defaults.md), and with a gain every tick: the exact
+/// filter, which approximates nothing. A gain every 2 ticks converges here too, its covariance
+/// linearized tick by tick (docs/decisions/0008-every-k-linearized-per-tick.md).
 const MISMODELED: [&str; 6] = [
     "rod.nodes=41",
     "estimator.rod.youngs_modulus=3.3e7",
@@ -231,8 +219,8 @@ pub struct EnvelopeArgs {
     /// repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Run nothing: redraw envelope.md and envelope.svg in --out from an envelope.json written
-    /// before.
+    /// Run nothing: redraw envelope.md and envelope.svg in --out from an existing
+    /// envelope.json.
     #[arg(long, value_name = "FILE")]
     pub from: Option<PathBuf>,
     /// Also write the table as JSON to FILE.

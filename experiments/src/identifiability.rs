@@ -8,10 +8,11 @@
 //! noise-free frame; the frames' noise is white with variance σ² per coordinate
 //! (`sensor.noise_cov`), so the Fisher information of the run's frames is
 //! 𝓘 = Σ_k J_kᵀ J_k / σ² (Kay, *Fundamentals of Statistical Signal Processing: Estimation
-//! Theory*, §3.9, the Gaussian case with the parameters in the mean). The issue's "known to
-//! ±10 %" adds a prior of that standard deviation on each ln θ, 𝓘₀ = I / 0.1², and the Bayesian
-//! bound for random parameters (Van Trees, *Detection, Estimation, and Modulation Theory*,
-//! part I), with the data's information taken at the truth, is C = (𝓘 + 𝓘₀)⁻¹.
+//! Theory*, §3.9, the Gaussian case with the parameters in the mean). A real arm's material is
+//! known to perhaps ±10 % (docs/decisions/0006-material-estimation.md): a prior of that
+//! standard deviation on each ln θ, 𝓘₀ = I / 0.1². The Bayesian bound for random parameters
+//! (Van Trees, *Detection, Estimation, and Modulation Theory*, part I), with the data's
+//! information taken at the truth, is C = (𝓘 + 𝓘₀)⁻¹.
 //!
 //! What that means for the arm: the state at the run's end moves with θ by G_i = ∂p_i(T)/∂θ at
 //! each node i of the estimator's grid, so an estimate of it built from these frames is off by
@@ -19,7 +20,7 @@
 //! given to the estimator for free — the arm's grid, its start, its shear modulus and the
 //! command — so a real filter can only do worse. The controller makes the arm follow the
 //! estimate, so the final tracking error of a run cannot be expected below that bound; it is
-//! set beside the issue's target (a fraction of the initial tracking error at the worst node).
+//! set beside the row's target (a fraction of the initial tracking error at the worst node).
 //!
 //! The commands are those of the run itself, fed to every copy: the bound is of the
 //! experiment the run made (the closed loop's commands depend on the noise only through the
@@ -37,10 +38,11 @@ use rodloop_shared::driver::Driver;
 use rodloop_shared::grids::Interpolation;
 use std::path::PathBuf;
 
-/// The issue's "parameters known to ±10 %": the prior's standard deviation of each ln θ.
+/// Parameters known to ±10 %: the prior's standard deviation of each ln θ.
 pub const PRIOR_STD: f64 = 0.1;
-/// The central differences' step in ln θ (0.1 %). Their error is O(δ²): row 5's 𝓘 moves by
-/// 2.5 % at 4× this step, so by ≈ 0.2 % at it (`tests/e2e/realistic.rs` doubles it).
+/// The central differences' step in ln θ (0.1 %). Their error is O(δ²): the realistic row's
+/// (13) 𝓘 moves by 2.5 % at 4× this step, so by ≈ 0.2 % at it (`tests/e2e/realistic.rs`
+/// doubles it).
 pub const STEP: f64 = 1e-3;
 
 #[derive(clap::Args, Clone)]
@@ -54,8 +56,8 @@ pub struct IdentifiabilityArgs {
     /// Simulated seconds of each run.
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,
-    /// The target the final tracking error is held to, as a fraction of the initial (the
-    /// issue's 5 % for a model that is not the arm).
+    /// The target the final tracking error is held to, as a fraction of the initial (5 %, the
+    /// envelope's target for a model that is not the arm).
     #[arg(long, default_value_t = 0.05)]
     pub target: f64,
     /// Override one key in every row after its own, e.g. `--set sensor.noise_cov=1e-6`;
