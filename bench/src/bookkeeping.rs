@@ -2,7 +2,8 @@
 //! single-process run (no estimator, no controller) with the record off and on, against the
 //! simulator alone (`bench sim`'s loop), alternated round by round in one process so that the
 //! machine's drift falls on all three alike; the ratios are taken per round and their medians
-//! reported, beside issue 15's targets (2× with the record off, 3× with it on).
+//! reported, beside the targets (2× with the record off, 3× with it on:
+//! docs/decisions/0009-record-off-the-loop.md).
 
 use rodloop_runtime::closed_loop;
 use rodloop_shared::config::Config;

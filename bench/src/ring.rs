@@ -2,8 +2,9 @@
 //!
 //! 1. **One hop between cores**: a ping–pong of real blocks (Measurement out, Command back)
 //!    between this process on core 0 and a peer process on core 1, over iceoryx2 (rodloop's
-//!    transport; each end has its core and spins 50 µs before the event wait) and over a Unix-domain stream socket (blocking
-//!    reads), the baseline a user would otherwise write; one hop = round trip / 2.
+//!    transport; each end has its core and spins 50 µs before the event wait) and over a
+//!    Unix-domain stream socket (blocking reads), the baseline a user would otherwise write; one
+//!    hop = round trip / 2.
 //! 2. **The loop's ring**: three processes on the critical core passing the loop's blocks
 //!    around (driver → Measurement → "estimator" → Estimate → "controller" → Command → driver)
 //!    with no work between, over both transports: the transport's share of the critical path.

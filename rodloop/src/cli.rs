@@ -34,7 +34,7 @@ enum Cmd {
     },
     /// Print the block contract as JSON: each block's iceoryx2 type name, size, alignment and
     /// field offsets, the layout hash and contract attribute of a grid, the topics' services
-    /// (for drivers written in other languages: README, "Writing a hardware driver").
+    /// (for drivers written in other languages: docs/driver.md).
     Blocks(block_contract::BlocksArgs),
     /// Benchmarks on a pinned core.
     Bench {

@@ -4,6 +4,7 @@
 pub mod driver;
 pub mod scenario;
 
-// TEMPORARY until the role crates' tests stop dev-depending on the plant
+// The dynamics and the sensor under the plant's name, for the benches and tests that reach them
+// through it (their home is rodloop-shared)
 pub use rodloop_shared::dynamics as simulator;
 pub use rodloop_shared::sensor;

@@ -80,7 +80,7 @@ const COLORS: [RGBColor; 5] = [
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
     RGBColor(148, 103, 189),
-    // `bench loop --realtime`'s fifth curve (it had the first's blue)
+    // `bench loop --realtime`'s fifth curve: a colour of its own, not the first's again
     RGBColor(255, 127, 14),
 ];
 

@@ -1,7 +1,8 @@
 //! The record's view channels: what Foxglove (or any MCAP reader) shows of a run without knowing
 //! the blocks — `/rodloop/scene` (a `foxglove.SceneUpdate`: the actual, desired and estimated arm
-//! as line strips and the sensor's last frame as spheres, one per marker, in the frame `base`), `/rodloop/errors` (the sup-norms of `errors.csv`) and
-//! `/rodloop/tip` (the true and estimated tip), every `output.view_hz`.
+//! as line strips and the sensor's last frame as spheres, one per marker, in the frame `base`),
+//! `/rodloop/errors` (the sup-norms of `errors.csv`) and `/rodloop/tip` (the true and estimated
+//! tip), every `output.view_hz`.
 //!
 //! The scene uses the Foxglove SDK's own protobuf schema (its `FileDescriptorSet`, as Foxglove
 //! publishes it); errors and tip are JSON with a JSON schema, so a Plot panel reads their fields.

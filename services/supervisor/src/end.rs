@@ -121,7 +121,8 @@ impl Ending<'_> {
             "rejected": rejected,
             "memory": followed.memory.json(),
             "prefix": self.prefix,
-            // the earlier runs (rl<launcher pid>) whose leftover iceoryx2 files this run removed
+            // the runs (rl<launcher pid>) whose launcher is gone and whose leftover iceoryx2
+            // files this run removed
             "stale_runs_removed": self.stale,
         })
     }

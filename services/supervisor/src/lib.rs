@@ -27,7 +27,7 @@ use std::path::Path;
 pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
     rodloop_runtime::process::catch_termination();
-    // what runs killed before their end left in /dev/shm and /tmp/iceoryx2
+    // what runs killed mid-run left in /dev/shm and /tmp/iceoryx2
     let stale = transport::remove_stale_runs();
     let prefix = run_prefix();
     let result = supervise(config, out, &prefix, realtime, &stale);

@@ -25,11 +25,11 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
     // The filter is built before subscribing. A subscriber connects to the publisher only when
-    // it first looks for a block, and without a controller nothing paces the driver: while a
-    // subscribed estimator was still building its filter, a loaded machine let the driver fill
-    // its 256-block buffer, and iceoryx2 drops a block for a receiver not yet connected whose
-    // buffer is full (`NoConnectedReceiverAndBufferIsFull`): "Measurement block of tick 257
-    // where tick 256 was due" (the suite, `cli`, once).
+    // it first looks for a block, and without a controller nothing paces the driver: on a
+    // loaded machine it can fill its 256-block buffer while a subscribed estimator still builds
+    // its filter, and iceoryx2 drops a block for a receiver not yet connected whose buffer is
+    // full (`NoConnectedReceiverAndBufferIsFull`): the estimator then sees tick 257 where 256 is
+    // due.
     let mut role = EstimatorRole::new(&config).map_err(|e| e.to_string())?;
     // the recorder of a real-time run works on the covariance thread's core
     if rodloop_recorder::recorder_core(&config, args.realtime)
