@@ -3,4 +3,3 @@
 //! (`rodloop_shared::dynamics`), because the estimator propagates its mean with the same step.
 pub mod driver;
 pub mod scenario;
-
