@@ -7,7 +7,7 @@ tick by tick and consumes the commands — the Rust
     rodloop run --set services.driver=drivers/python/replay_driver.py \\
                 --set services.record=runs/<earlier run>/run.mcap
 
-(README, "Writing a hardware driver"). A driver for an arm replaces ``ReplayDriver``'s three
+(docs/driver.md). A driver for an arm replaces ``ReplayDriver``'s three
 methods with the arm's sensors and actuators.
 """
 

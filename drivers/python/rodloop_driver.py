@@ -1,5 +1,5 @@
-"""The driver contract in Python (README, "Writing a hardware driver"), written once — the loop
-of ``services/launcher/src/driving.rs``: the command line the launcher starts a driver with,
+"""The driver contract in Python (docs/driver.md), written once — the loop
+of ``services/runtime/src/driving.rs``: the command line the launcher starts a driver with,
 the run's config, the lifeline (stdin, SIGTERM, dead peers), the topics of
 ``rodloop_transport.py`` in start-up order, the lockstep or real-time loop, the checks of every
 command, the safe command when the loop breaks, the timing report, and the end.

@@ -92,7 +92,7 @@ pub struct Estimate {
 
 /// The distributed control force f (N/m) and moment l (N·m/m) at the nodes of the estimator's
 /// grid (header: nodes, ds) over tick k, as a first order hold: f(τ) = f + ḟτ for τ in
-/// [0, dt) (README, "Known gaps"). Densities, piecewise linear in s between the nodes: a
+/// [0, dt) (docs/decisions/0013-first-order-hold-commands.md). Densities, piecewise linear in s between the nodes: a
 /// driver on another grid maps them onto its nodes ([`crate::grids::LoadMap`]).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, ZeroCopySend)]

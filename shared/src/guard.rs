@@ -1,5 +1,5 @@
-//! The check every role makes of each block it receives before it acts on it (README, "What
-//! happens when things fail"): a value that is not a finite number, or a node position that
+//! The check every role makes of each block it receives before it acts on it
+//! (docs/failures.md): a value that is not a finite number, or a node position that
 //! moved further since the last good block than the arm can (`safety.max_position_jump` per
 //! tick), is *rejected* — counted, reported, and not acted on — and `safety.max_rejections`
 //! rejections in a row stop the run. What a role does instead of acting on a rejected block is

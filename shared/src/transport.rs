@@ -28,7 +28,7 @@ const MAX_SUBSCRIBERS: usize = 4;
 /// far sooner than the blocking wait's wake-up (docs/benchmarks.md, `bench loop`).
 const SPIN: Duration = Duration::ZERO;
 /// How long one blocking wait lasts before the caller's checks (is a peer gone?) run again:
-/// a dead peer is noticed within about this long (README, "What happens when things fail").
+/// a dead peer is noticed within about this long (docs/failures.md).
 const WAIT_SLICE: Duration = Duration::from_millis(2);
 /// How long a publisher retries a subscriber whose buffer is full before it gives up on it
 /// (a subscriber that takes nothing for this long is hung or gone).

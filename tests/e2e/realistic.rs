@@ -101,7 +101,7 @@ fn row_5_from_an_uncertain_start_completes() {
 
 /// Row 5's target against what its sensor can tell at all: the Cramér–Rao bound of its run on
 /// the arm's E and ρ (known to ±10 % beforehand), carried to the final position at the worst
-/// node (`rodloop bench identifiability`, `services/launcher/src/identifiability.rs`). Row 2,
+/// node (`rodloop bench identifiability`, `experiments/src/identifiability.rs`). Row 2,
 /// whose sensor sees every node every tick, is bounded far below its target and meets it; row
 /// 5's five markers at 100 Hz leave even an estimator given everything but the material
 /// several times its target, so no filter can meet it
