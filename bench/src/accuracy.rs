@@ -12,10 +12,10 @@ use rand_chacha::ChaCha20Rng;
 use rand_distr::{Distribution, Normal};
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
 use rodloop_estimator::form::CovarianceKind;
-use rodloop_shared::sensor::PositionSensor;
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
+use rodloop_shared::sensor::PositionSensor;
 use serde::Serialize;
 
 /// The process noise densities of the accuracy scenario (truth and every filter): q_v m²/s³,

@@ -22,9 +22,9 @@ use rodloop_estimator::form::{
 };
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_estimator::subspace::Subspace;
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;

@@ -284,6 +284,9 @@ struct RoundTrips {
 /// echo peer on `peer_core` (`ring` false) or around the estimator and controller peers, which
 /// share the driver's core as the loop's roles do. With [`Pace::Realtime`] this process returns
 /// to the ordinary scheduler afterwards.
+///
+/// Long because the two transports (iceoryx2, Unix sockets) and the two shapes (echo, ring)
+/// share one timed loop, so that the baseline and the measured path differ only in the hop.
 fn round_trips(
     transport: Transport,
     ring: bool,

@@ -6,8 +6,8 @@
 use crate::{alloc_count, pinning};
 use anyhow::{bail, Context, Result};
 use hdrhistogram::Histogram;
-use rodloop_shared::dynamics::Simulator;
 use rodloop_shared::config::Config;
+use rodloop_shared::dynamics::Simulator;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::Command;

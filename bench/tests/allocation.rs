@@ -1,10 +1,10 @@
 //! The plant's step allocates nothing after start-up, at every grid size and on both paths of
 //! the rotation update (series and libm), with gravity, damping and applied loads.
 use rodloop_bench::alloc_count::{counting_active, thread_allocations, CountingAllocator};
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 use rodloop_shared::driver::Driver;
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;

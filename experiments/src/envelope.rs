@@ -353,6 +353,9 @@ pub fn check(rows: &[usize], seed: u64, duration: f64, extra: &[String]) -> Resu
 
 /// Runs one scenario with one seed.
 /// `extra`: `--set` overrides applied after the scenario's own.
+///
+/// Long because one loop gathers every column of the row's outcome (tracking, estimation,
+/// NEES per dimension) tick by tick, as the recorder does for a run.
 pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result<Outcome, String> {
     let scenario = &SCENARIOS[row - 1];
     let config = config(scenario, seed, duration, extra)?;
@@ -656,6 +659,9 @@ const ORANGE: RGBColor = RGBColor(255, 127, 14);
 /// the 1 % target; right, the positions' NEES per dimension of each seed against its 95 %
 /// band (clamped to 1e-3–1e3). Green: met, orange: missed, red: diverged or overconfident,
 /// blue: conservative.
+///
+/// Long because it is a drawing: two panels, their axes, targets and one series per seed;
+/// each part is a few plotters calls in the order they are drawn.
 pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
     let rows = by_row(outcomes);
     let h = 120 + 44 * rows.len() as u32;

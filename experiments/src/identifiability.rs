@@ -107,6 +107,9 @@ pub struct Bound {
 }
 
 /// Runs the row's scenario once with the four material copies beside it, θ moved by ±`step`.
+///
+/// Long because the five runs (the nominal and four material copies) step in lockstep in one
+/// loop, and the sensitivities, the Fisher information and the carried bound follow from it.
 pub fn bound(
     row: usize,
     seed: u64,

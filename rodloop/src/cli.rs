@@ -144,16 +144,18 @@ pub fn main() -> i32 {
                 2
             }
         },
-        Cmd::Config { reference } => match reference {
-            true => {
-                print!("{}", rodloop_shared::config_reference::markdown());
-                0
+        Cmd::Config { reference } => {
+            match reference {
+                true => {
+                    print!("{}", rodloop_shared::config_reference::markdown());
+                    0
+                }
+                false => {
+                    eprintln!("rodloop: error: `rodloop config` needs --reference (the only thing it prints)");
+                    2
+                }
             }
-            false => {
-                eprintln!("rodloop: error: `rodloop config` needs --reference (the only thing it prints)");
-                2
-            }
-        },
+        }
         Cmd::Blocks(args) => {
             let contract = block_contract::json(args.nodes as usize);
             println!(

@@ -22,14 +22,35 @@ const fn doc(key: &'static str, accepted: &'static str, meaning: &'static str) -
 
 /// The sections in the order the reference lists them, with a sentence on each.
 pub const SECTIONS: [(&str, &str); 8] = [
-    ("rod", "The arm the plant simulates (the paper's rod by default)."),
-    ("sim", "The simulation: tick, length, seed, gravity, the arm's start."),
-    ("control", "The tracking controller and the desired motion (paper section III)."),
-    ("sensor", "What the sensor measures: noisy positions at markers, at a rate, late or not."),
-    ("estimator", "The extended Kalman filter on SO(3) and its own model of the arm (paper section IV)."),
+    (
+        "rod",
+        "The arm the plant simulates (the paper's rod by default).",
+    ),
+    (
+        "sim",
+        "The simulation: tick, length, seed, gravity, the arm's start.",
+    ),
+    (
+        "control",
+        "The tracking controller and the desired motion (paper section III).",
+    ),
+    (
+        "sensor",
+        "What the sensor measures: noisy positions at markers, at a rate, late or not.",
+    ),
+    (
+        "estimator",
+        "The extended Kalman filter on SO(3) and its own model of the arm (paper section IV).",
+    ),
     ("output", "What a run writes, and the live view."),
-    ("safety", "What ends a run, and what the driver applies when it does."),
-    ("services", "The processes of a run: who drives, on which cores, on which clock."),
+    (
+        "safety",
+        "What ends a run, and what the driver applies when it does.",
+    ),
+    (
+        "services",
+        "The processes of a run: who drives, on which cores, on which clock.",
+    ),
 ];
 
 /// Every key, in the order of its section.
@@ -179,11 +200,15 @@ pub fn markdown() -> String {
         s.push_str(&format!(
             "\n## `[{section}]`\n\n{about}\n\n| key | type | default | accepted | meaning |\n|---|---|---|---|---|\n"
         ));
-        for d in KEYS.iter().filter(|d| d.key.split('.').next() == Some(section)) {
+        for d in KEYS
+            .iter()
+            .filter(|d| d.key.split('.').next() == Some(section))
+        {
             let (ty, default) = match defaults.iter().find(|(k, _)| k == d.key) {
-                Some((k, v)) if k.starts_with("estimator.rod.") => {
-                    (type_of(k, v), format!("`rod.{}`'s", &k["estimator.rod.".len()..]))
-                }
+                Some((k, v)) if k.starts_with("estimator.rod.") => (
+                    type_of(k, v),
+                    format!("`rod.{}`'s", &k["estimator.rod.".len()..]),
+                ),
                 Some((k, v)) => (type_of(k, v), format!("`{}`", shown(v))),
                 None => ("?", "?".to_string()),
             };
@@ -208,7 +233,10 @@ mod tests {
         let keys: Vec<String> = defaults().into_iter().map(|(k, _)| k).collect();
         for k in &keys {
             let n = KEYS.iter().filter(|d| d.key == k).count();
-            assert_eq!(n, 1, "`{k}` is documented {n} times in config_reference::KEYS");
+            assert_eq!(
+                n, 1,
+                "`{k}` is documented {n} times in config_reference::KEYS"
+            );
         }
         for d in KEYS {
             assert!(

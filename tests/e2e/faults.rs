@@ -6,11 +6,11 @@
 //! of the recorded state under zero input — the launcher names the role and the last complete
 //! tick in one line, the record says how the run ended, and nothing is left running.
 use rand::{Rng, SeedableRng};
-use rodloop_shared::dynamics::Simulator;
 use rodloop_runtime::process::monotonic_ns;
 use rodloop_shared::blocks::{boxed, Block, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::AppliedLoads;
+use rodloop_shared::dynamics::Simulator;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

@@ -32,11 +32,21 @@ fn layer_of(name: &str) -> Option<usize> {
 fn workspace_dependencies() -> BTreeMap<String, Vec<String>> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
-        .args(["metadata", "--no-deps", "--format-version", "1", "--offline"])
+        .args([
+            "metadata",
+            "--no-deps",
+            "--format-version",
+            "1",
+            "--offline",
+        ])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .expect("cargo metadata runs");
-    assert!(out.status.success(), "cargo metadata: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "cargo metadata: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let meta: serde_json::Value = serde_json::from_slice(&out.stdout).expect("metadata is JSON");
     let mut deps = BTreeMap::new();
     for p in meta["packages"].as_array().expect("packages") {
@@ -90,13 +100,26 @@ fn every_crate_depends_only_on_lower_layers() {
 #[test]
 fn a_dependency_against_the_layers_is_caught() {
     let deps = BTreeMap::from([
-        ("rodloop-estimator".to_string(), vec!["rodloop-plant".to_string()]),
-        ("rodloop-shared".to_string(), vec!["rodloop-controller".to_string()]),
+        (
+            "rodloop-estimator".to_string(),
+            vec!["rodloop-plant".to_string()],
+        ),
+        (
+            "rodloop-shared".to_string(),
+            vec!["rodloop-controller".to_string()],
+        ),
         ("rodloop-gadget".to_string(), vec![]),
-        ("rodloop-runtime".to_string(), vec!["rodloop-shared".to_string()]),
+        (
+            "rodloop-runtime".to_string(),
+            vec!["rodloop-shared".to_string()],
+        ),
     ]);
     let wrong = violations(&deps);
     assert_eq!(wrong.len(), 3, "{wrong:?}");
-    assert!(wrong.iter().any(|w| w == "rodloop-estimator depends on rodloop-plant"));
-    assert!(wrong.iter().any(|w| w == "rodloop-shared depends on rodloop-controller"));
+    assert!(wrong
+        .iter()
+        .any(|w| w == "rodloop-estimator depends on rodloop-plant"));
+    assert!(wrong
+        .iter()
+        .any(|w| w == "rodloop-shared depends on rodloop-controller"));
 }

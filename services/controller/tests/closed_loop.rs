@@ -22,9 +22,9 @@
 use nalgebra::Vector3;
 use rodloop_controller::tracking::{node_errors, Controller, Gains, NodeErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, RodState};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 
 /// e(t) for ë + k_v ė + k_p e = 0, e(0) = e0, ė(0) = de0 (under-, critically and over-damped).
 fn second_order(kp: f64, kv: f64, e0: f64, de0: f64, t: f64) -> f64 {

@@ -284,6 +284,9 @@ impl Ekf {
     /// ([`Ekf::update_late`]): on the covariance thread, in the configured form, with
     /// `gain_delay` ≥ 1 (d = 1: the capture's own gain; the thread is handed the corrected
     /// capture when its frame arrives), else the dense one on the calling thread.
+    ///
+    /// Long because every form (inline or threaded, dense or sparse, late frames, material) is
+    /// decided here once, from the configuration, so that the per-tick paths branch on nothing.
     pub fn with_sensor(
         config: &Config,
         initial: RodState,

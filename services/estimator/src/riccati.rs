@@ -97,6 +97,9 @@ impl Riccati {
     /// `delay`: the gain delay d; `measured`: the frames each refresh's gain is applied to (k
     /// with a frame every tick, 1 with a frame per refresh interval); `rod`: a stepper of the
     /// model, which carries the predicted mean across each refresh interval (the thread's own).
+    ///
+    /// Long because the thread's whole cycle — wait for the point, propagate, refresh the gain,
+    /// downdate, hand the gain over — is the closure it runs; its state lives on its own stack.
     pub fn start(
         mut cov: CovarianceForm,
         (model, rod): (RodModel, Simulator),

@@ -188,6 +188,10 @@ impl Subspace {
     /// A subspace of `control_nodes` nodes (the base among them) for a rod of M = `free_nodes`
     /// free nodes, its P_z the trace-matched projection of the fine `p0` (n × n), measured by
     /// the markers of `obs` (`None`: one at every free node).
+    ///
+    /// One body on purpose: the interpolation Φ, its least-squares inverse, the projected P_z and
+    /// the markers' H_z are built together from the same node maps; split, each part would need
+    /// all of them as arguments.
     pub fn new(
         free_nodes: usize,
         control_nodes: usize,

@@ -5,10 +5,10 @@
 mod common;
 
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf};
-use rodloop_shared::sensor::PositionSensor;
-use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+use rodloop_shared::dynamics::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
 use rodloop_shared::so3;
 
 #[test]

@@ -6,10 +6,10 @@
 mod common;
 
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf};
-use rodloop_shared::sensor::PositionSensor;
-use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodState, V3};
+use rodloop_shared::dynamics::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
 
 const TICKS: usize = 3000; // 0.6 s
 const FROM: usize = 1500; // errors over the last 0.3 s

@@ -8,10 +8,10 @@ use common::{filter, moving_arm, swing};
 use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
 use rodloop_estimator::observation::Observation;
-use rodloop_shared::sensor::PositionSensor;
-use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, RodState, V3};
+use rodloop_shared::dynamics::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
 
 /// Frames every 25 ticks (200 Hz) of six markers, the last at the tip, taken up to tick 500;
 /// the filter `latency` ticks late, its covariance inline. Returns the estimates of every tick.

@@ -13,10 +13,10 @@ use rodloop_estimator::covariance::Walk;
 use rodloop_estimator::ekf::{difference, CovarianceSteps, Ekf, Sensor};
 use rodloop_estimator::material::{Tuning, PARAMETERS};
 use rodloop_estimator::observation::Observation;
-use rodloop_shared::sensor::PositionSensor;
-use rodloop_shared::dynamics::AppliedLoads;
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
+use rodloop_shared::dynamics::AppliedLoads;
+use rodloop_shared::sensor::PositionSensor;
 
 const MARKERS: [f64; 5] = [0.1, 0.2, 0.3, 0.4, 0.5];
 const DELTA: f64 = 1e-4;

@@ -2,9 +2,9 @@
 use rodloop_estimator::covariance::Covariance;
 use rodloop_estimator::ekf::jacobian_by_differences;
 use rodloop_estimator::linearization::{linearize, Linearization};
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 
 #[test]
 fn the_tick_map_matches_finite_differences_of_the_plant() {

@@ -323,6 +323,9 @@ impl Loop<'_> {
 
     /// Tick k: publish what the driver measured (and its truth), take Command_k and apply it —
     /// or the safe command, for a command the guard rejects. `Err` breaks the loop.
+    ///
+    /// Long because one tick's order is the contract (frame, clock, publish, truth, command,
+    /// guard, apply), and each failure on the way breaks the loop with its own cause.
     fn tick(
         &mut self,
         k: u64,

@@ -2,9 +2,9 @@
 //! bending rate), pushed by a distributed force swinging at 1.5 Hz, while the filter starts at
 //! the arm at rest — it has to recover the velocities.
 use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
-use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{RodModel, RodState, V3};
+use rodloop_shared::dynamics::{AppliedLoads, Simulator};
 
 /// The plant, already moving, and the at-rest state the filter starts from.
 pub fn moving_arm(config: &Config) -> (Simulator, RodState) {

@@ -15,6 +15,8 @@ pub fn main(args: &ProcessArgs) -> ! {
     exit_with("estimator", run(args));
 }
 
+/// The estimator process: its ports, then each tick's update and prediction, then its
+/// report. Long because the ports' set-up order is part of the start-up barrier (below).
 fn run(args: &ProcessArgs) -> Result<(), Ended> {
     Lifeline::start();
     let config = args.load()?;
