@@ -98,7 +98,7 @@ pub fn run(args: &ControllerBenchArgs) -> Result<ControllerReport> {
     }
     let mut config = Config::default();
     config.estimator.nodes = args.nodes;
-    config.control.law = args.law.clone();
+    config.control.law = args.law.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     config.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     crate::pin_to_core(args.core)?;
     let model = config.model_config();

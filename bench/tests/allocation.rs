@@ -2,7 +2,7 @@
 //! the rotation update (series and libm), with gravity, damping and applied loads.
 use rodloop_bench::alloc_count::{counting_active, thread_allocations, CountingAllocator};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, ControlLaw};
 use rodloop_shared::cosserat::V3;
 use rodloop_shared::driver::Driver;
 
@@ -82,7 +82,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");
     // the default law (the reference feedforward) drives the plant; the paper's law runs beside it
     let mut paper = config.clone();
-    paper.control.law = "paper".into();
+    paper.control.law = ControlLaw::Paper;
     let mut ctl_paper =
         Controller::new(&paper, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");
     let mut u_paper = AppliedLoads::zeros(n);

@@ -7,7 +7,7 @@
 use rodloop_bench::accuracy::{self, Span};
 use rodloop_estimator::ekf::{CovarianceSteps, FilterSettings};
 use rodloop_estimator::form::{auto_control_nodes, CovarianceKind};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, CovarianceStructure};
 
 fn sparse(control_nodes: usize, every: usize) -> FilterSettings {
     sparse_delayed(control_nodes, every, 1)
@@ -45,7 +45,11 @@ fn default_against_exact(nodes: usize, within: f64) -> (accuracy::Rmse, accuracy
 #[test]
 fn the_default_sparse_covariance_is_within_five_percent_of_the_exact_filter_at_21_nodes() {
     let config = Config::default();
-    assert_eq!(config.estimator.covariance, "sparse", "the default form");
+    assert_eq!(
+        config.estimator.covariance,
+        CovarianceStructure::Sparse,
+        "the default form"
+    );
     let nodes = config.rod.nodes;
     let (exact, got) = default_against_exact(nodes, 1.05);
     // and it is a different filter, not the exact one by accident

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Largest node count a run accepts: blocks on the wire are sized for at most this many nodes.
 pub const MAX_NODES: usize = 161;
@@ -85,7 +85,7 @@ pub struct ControlConfig {
     /// Where eq. (11)'s internal loads come from: "reference" (the desired trajectory's states)
     /// or "paper" (the estimate, as the paper writes it). The feedback terms (16)–(17) are on the
     /// estimate either way.
-    pub law: String,
+    pub law: ControlLaw,
     /// Position gain k_p, 1/s² (paper: 1).
     pub k_p: f64,
     /// Velocity gain k_v, 1/s (paper: 2).
@@ -96,9 +96,9 @@ pub struct ControlConfig {
     /// Angular-velocity gain k_ω, 1/s (paper: 2).
     pub k_w: f64,
     /// Desired motion: "swing" (curvature swinging sinusoidally) or "setpoint" (constant).
-    pub trajectory: String,
+    pub trajectory: TrajectoryShape,
     /// Curvature along the arm: "tapered" (straight at the free tip) or "uniform" (an arc).
-    pub profile: String,
+    pub profile: CurvatureProfile,
     /// Curvature swing amplitude, 1/m.
     pub amplitude: f64,
     /// Swing period, s.
@@ -196,7 +196,7 @@ pub struct EstimatorConfig {
     /// velocities following from them as for an inextensible, unsheared rod), "shape" (the same
     /// with the node rotations and rates the random walk) or "nodes" (every node's p, η, v, ω
     /// independent).
-    pub initial_prior: String,
+    pub initial_prior: InitialPrior,
     /// Initial standard deviation of the position estimate, m (with the shape priors: of its
     /// stretch and shear part only, at 0.1 % of this).
     pub initial_std_p: f64,
@@ -227,14 +227,14 @@ pub struct EstimatorConfig {
     /// explicit sub-steps) or "sparse" (a reduced error subspace of `covariance_nodes` control
     /// nodes, the gain prolonged to every node, one implicit Crank–Nicolson step between
     /// refreshes; needs `gain_delay` ≥ 1).
-    pub covariance: String,
+    pub covariance: CovarianceStructure,
     /// The control nodes of the "sparse" covariance, the base among them (0: 70 % of the
     /// nodes, at most 16; at most `rod.nodes`).
     pub covariance_nodes: u64,
     /// "fixed": the model's bending stiffness and density are `estimator.rod`'s; "estimated":
     /// the filter estimates both, as scales of `estimator.rod`'s, from the innovations
     /// (a recursive prediction-error method; `rodloop-estimator`'s `material`).
-    pub material: String,
+    pub material: MaterialModel,
 }
 
 /// Which process holds the driver role (README, "Writing a hardware driver").
@@ -243,7 +243,7 @@ pub struct EstimatorConfig {
 pub struct ServicesConfig {
     /// "sim" (the simulator), "replay" (plays `services.record` back) or the path of an
     /// executable that speaks the driver contract.
-    pub driver: String,
+    pub driver: DriverProcess,
     /// The `run.mcap` the replay driver plays.
     pub record: String,
     /// The CPU of the critical path: driver, estimator (its state update) and controller.
@@ -254,7 +254,7 @@ pub struct ServicesConfig {
     /// overrun handling: the arm's time goes on, the missed periods are not made up), or
     /// "catch_up" — the clock stays, and the ticks behind it start at once until the loop is
     /// back on it (every one of them late).
-    pub overrun: String,
+    pub overrun: Overrun,
     /// Whether the driver publishes `Truth` (the arm's actual state). The simulator and a
     /// replay of a simulated run can; a real arm cannot: with `false` the driver publishes
     /// measurements only, and the recorder measures the tracking against the estimate and
@@ -288,7 +288,7 @@ pub struct OutputConfig {
     pub record_every: u64,
     /// How `run.mcap`'s chunks are compressed: "zstd" (level 1) or "none" (see the
     /// README's `output.compression` for what each costs).
-    pub compression: String,
+    pub compression: Compression,
     /// The rate of the record's view channels (`/rodloop/scene`, `/rodloop/errors`,
     /// `/rodloop/tip`), Hz of simulated time: a frame every round(1/(view_hz·dt)) ticks.
     pub view_hz: f64,
@@ -305,7 +305,7 @@ pub struct SafetyConfig {
     pub peer_deadline_ms: f64,
     /// What the driver applies once the loop is broken: "zero" (no control input) or "hold"
     /// (the last good command, kept).
-    pub safe_command: String,
+    pub safe_command: SafeCommand,
     /// How long the driver keeps applying the safe command before it ends, in simulated ms
     /// (a hardware driver keeps it until its own watchdog takes over).
     pub hold_ms: f64,
@@ -315,6 +315,249 @@ pub struct SafetyConfig {
     pub max_rejections: u64,
     /// The largest accepted change of a node's position per tick between two good blocks, m.
     pub max_position_jump: f64,
+}
+
+/// `control.law`: where eq. (11)'s internal loads come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlLaw {
+    /// "reference": the desired trajectory's states.
+    Reference,
+    /// "paper": the estimate, as the paper writes it.
+    Paper,
+}
+
+/// `control.trajectory`: the desired motion.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrajectoryShape {
+    /// "swing": the curvature swinging sinusoidally.
+    Swing,
+    /// "setpoint": the curvature constant.
+    Setpoint,
+}
+
+/// `control.profile`: the desired curvature along the arm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CurvatureProfile {
+    /// "tapered": straight at the free tip.
+    Tapered,
+    /// "uniform": an arc.
+    Uniform,
+}
+
+/// `estimator.initial_prior`: the initial covariance's form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitialPrior {
+    /// "smooth": an uncertain arc, the edge curvatures a random walk along s.
+    Smooth,
+    /// "shape": an uncertain chain of kinks, the node rotations a random walk.
+    Shape,
+    /// "nodes": every node's p, η, v, ω independent.
+    Nodes,
+}
+
+/// `estimator.covariance`: the covariance's form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CovarianceStructure {
+    /// "dense": the full covariance.
+    Dense,
+    /// "sparse": a reduced error subspace of `estimator.covariance_nodes` control nodes (needs
+    /// `estimator.gain_delay` ≥ 1).
+    Sparse,
+}
+
+/// `estimator.material`: whether the filter estimates the bending stiffness and the density.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaterialModel {
+    /// "fixed": `estimator.rod`'s.
+    Fixed,
+    /// "estimated": as scales of `estimator.rod`'s, from the innovations.
+    Estimated,
+}
+
+/// `services.overrun`: what the `--realtime` clock does after a late command.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Overrun {
+    /// "skip": the periods it ran into are missed, the next tick starts in the first period
+    /// still ahead.
+    Skip,
+    /// "catch_up": the clock stays, the ticks behind it start at once.
+    CatchUp,
+}
+
+/// `output.compression`: how `run.mcap`'s chunks are compressed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Compression {
+    /// "none": uncompressed.
+    None,
+    /// "zstd": zstd, level 1.
+    Zstd,
+}
+
+/// `safety.safe_command`: what the driver applies once the loop is broken.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafeCommand {
+    /// "zero": no control input.
+    Zero,
+    /// "hold": the last good command, kept.
+    Hold,
+}
+
+/// `services.driver`: which process holds the driver role. Written as the string it was given:
+/// "sim", "replay" or the executable's path.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DriverProcess {
+    /// "sim": the simulator.
+    Sim,
+    /// "replay": plays `services.record` back.
+    Replay,
+    /// The path of an executable that speaks the driver contract (any other string).
+    Executable(PathBuf),
+}
+
+impl From<&str> for DriverProcess {
+    fn from(word: &str) -> DriverProcess {
+        match word {
+            "sim" => DriverProcess::Sim,
+            "replay" => DriverProcess::Replay,
+            path => DriverProcess::Executable(PathBuf::from(path)),
+        }
+    }
+}
+
+impl fmt::Display for DriverProcess {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DriverProcess::Sim => f.write_str("sim"),
+            DriverProcess::Replay => f.write_str("replay"),
+            DriverProcess::Executable(path) => write!(f, "{}", path.display()),
+        }
+    }
+}
+
+impl Serialize for DriverProcess {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            DriverProcess::Sim => s.serialize_str("sim"),
+            DriverProcess::Replay => s.serialize_str("replay"),
+            DriverProcess::Executable(path) => match path.to_str() {
+                Some(p) => s.serialize_str(p),
+                None => Err(serde::ser::Error::custom(format!(
+                    "services.driver `{}` is not UTF-8",
+                    path.display()
+                ))),
+            },
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for DriverProcess {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<DriverProcess, D::Error> {
+        Ok(DriverProcess::from(String::deserialize(d)?.as_str()))
+    }
+}
+
+/// A key that takes one of a few words, its value one of them: the key, and what the error of
+/// any other word says is accepted.
+pub trait Choice: Sized + serde::de::DeserializeOwned {
+    /// The dotted key.
+    const KEY: &'static str;
+    /// The accepted words, each with what it means.
+    const ACCEPTED: &'static str;
+
+    /// The value `word` names; else the error that names the key and the accepted words.
+    fn parse(word: &str) -> Result<Self, ConfigError> {
+        Self::from_toml(&toml::Value::String(word.to_string()))
+    }
+
+    /// The value a configuration tree holds at [`Choice::KEY`] (a string: `set_key` checked
+    /// its type), with serde's unknown-variant error mapped to the key.
+    fn from_toml(value: &toml::Value) -> Result<Self, ConfigError> {
+        Self::deserialize(value.clone()).map_err(|_| {
+            let shown = match value {
+                toml::Value::String(s) => format!("`{s}`"),
+                other => other.to_string(),
+            };
+            ConfigError::new(
+                Self::KEY,
+                format!("= {shown}; accepted: {}", Self::ACCEPTED),
+            )
+        })
+    }
+}
+
+macro_rules! choice {
+    ($t:ty, $key:literal, $accepted:expr) => {
+        impl Choice for $t {
+            const KEY: &'static str = $key;
+            const ACCEPTED: &'static str = $accepted;
+        }
+
+        impl std::str::FromStr for $t {
+            type Err = ConfigError;
+            fn from_str(word: &str) -> Result<$t, ConfigError> {
+                <$t as Choice>::parse(word)
+            }
+        }
+    };
+}
+
+choice!(
+    ControlLaw,
+    "control.law",
+    "\"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)"
+);
+choice!(
+    TrajectoryShape,
+    "control.trajectory",
+    "\"swing\" or \"setpoint\""
+);
+choice!(
+    CurvatureProfile,
+    "control.profile",
+    "\"tapered\" or \"uniform\""
+);
+choice!(InitialPrior, "estimator.initial_prior", "\"smooth\" (an uncertain arc of an inextensible arm), \"shape\" (an uncertain chain of kinks: the node rotations a random walk) or \"nodes\" (independent nodes)");
+choice!(CovarianceStructure, "estimator.covariance", "\"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)");
+choice!(MaterialModel, "estimator.material", "\"fixed\" (estimator.rod's) or \"estimated\" (the filter estimates the bending stiffness and the density)");
+choice!(
+    Overrun,
+    "services.overrun",
+    "\"skip\" (the missed periods are skipped) or \"catch_up\" (the ticks behind start at once)"
+);
+choice!(Compression, "output.compression", "\"zstd\" or \"none\"");
+choice!(
+    SafeCommand,
+    "safety.safe_command",
+    "\"zero\" (no control input) or \"hold\" (the last good command)"
+);
+
+/// Each word-valued key of `tree` (a configuration as TOML) one of its words.
+fn check_choices(tree: &toml::Value) -> Result<(), ConfigError> {
+    fn check<T: Choice>(tree: &toml::Value) -> Result<(), ConfigError> {
+        let value = T::KEY
+            .split('.')
+            .try_fold(tree, |v, part| v.get(part))
+            .ok_or_else(|| ConfigError::new(T::KEY, "missing"))?;
+        T::from_toml(value).map(|_| ())
+    }
+    check::<ControlLaw>(tree)?;
+    check::<TrajectoryShape>(tree)?;
+    check::<CurvatureProfile>(tree)?;
+    check::<InitialPrior>(tree)?;
+    check::<CovarianceStructure>(tree)?;
+    check::<MaterialModel>(tree)?;
+    check::<Overrun>(tree)?;
+    check::<Compression>(tree)?;
+    check::<SafeCommand>(tree)
 }
 
 impl Default for Config {
@@ -341,13 +584,13 @@ impl Default for Config {
             },
             control: ControlConfig {
                 enabled: true,
-                law: "reference".into(),
+                law: ControlLaw::Reference,
                 k_p: 1.0,
                 k_v: 2.0,
                 k_r: 1.0,
                 k_w: 2.0,
-                trajectory: "swing".into(),
-                profile: "tapered".into(),
+                trajectory: TrajectoryShape::Swing,
+                profile: CurvatureProfile::Tapered,
                 amplitude: 0.5,
                 period: 2.0,
                 offset: 0.0,
@@ -373,7 +616,7 @@ impl Default for Config {
                 rod: ModelRodConfig::of(&rod),
                 process_noise_v: 1e-5,
                 process_noise_w: 1e-4,
-                initial_prior: "smooth".into(),
+                initial_prior: InitialPrior::Smooth,
                 initial_std_p: 1e-6,
                 initial_std_eta: 1e-6,
                 initial_std_v: 1e-6,
@@ -386,9 +629,9 @@ impl Default for Config {
                 gain_every: 10,
                 covariance_substeps: 0,
                 covariance_core: 1,
-                covariance: "sparse".into(),
+                covariance: CovarianceStructure::Sparse,
                 covariance_nodes: 0,
-                material: "fixed".into(),
+                material: MaterialModel::Fixed,
             },
             rod,
             output: OutputConfig {
@@ -396,15 +639,15 @@ impl Default for Config {
                 flush_ms: 100.0,
                 record: true,
                 record_every: 10,
-                compression: "none".into(),
+                compression: Compression::None,
                 view_hz: 50.0,
                 live: String::new(),
             },
             services: ServicesConfig {
-                driver: "sim".into(),
+                driver: DriverProcess::Sim,
                 record: String::new(),
                 critical_core: 0,
-                overrun: "skip".into(),
+                overrun: Overrun::Skip,
                 truth: true,
                 idle_poll: false,
             },
@@ -412,7 +655,7 @@ impl Default for Config {
             // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that
             safety: SafetyConfig {
                 peer_deadline_ms: 1000.0,
-                safe_command: "zero".into(),
+                safe_command: SafeCommand::Zero,
                 hold_ms: 100.0,
                 max_rejections: 10,
                 max_position_jump: 2.0,
@@ -495,6 +738,7 @@ impl Config {
                 }
             }
         }
+        check_choices(&tree)?;
         let config: Config = tree
             .try_into()
             .map_err(|e: toml::de::Error| ConfigError::new("config", e.message().to_string()))?;
@@ -504,8 +748,24 @@ impl Config {
 
     /// Range checks that do not need the rod model (the stability bound is checked by the plant).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let r = &self.rod;
-        validate_rod("rod", "rod.nodes", r)?;
+        self.validate_rod()?;
+        self.validate_sim()?;
+        self.validate_control()?;
+        self.validate_sensor()?;
+        self.validate_estimator()?;
+        self.validate_output()?;
+        self.validate_services()?;
+        self.validate_safety()?;
+        self.validate_across()
+    }
+
+    /// `rod.*`: the plant's rod.
+    fn validate_rod(&self) -> Result<(), ConfigError> {
+        check_rod("rod", "rod.nodes", &self.rod)
+    }
+
+    /// `sim.*`: the tick, the duration, gravity, the arm's start, the sub-steps.
+    fn validate_sim(&self) -> Result<(), ConfigError> {
         let s = &self.sim;
         positive("sim.dt", s.dt, "s")?;
         positive("sim.duration", s.duration, "s")?;
@@ -545,6 +805,11 @@ impl Config {
                 ),
             ));
         }
+        Ok(())
+    }
+
+    /// `control.*`: the gains and the desired motion.
+    fn validate_control(&self) -> Result<(), ConfigError> {
         let c = &self.control;
         for (key, v) in [
             ("control.k_p", c.k_p),
@@ -567,35 +832,13 @@ impl Config {
                 ));
             }
         }
-        one_of(
-            "output.compression",
-            &self.output.compression,
-            &["zstd", "none"],
-            "\"zstd\" or \"none\"",
-        )?;
-        one_of("estimator.initial_prior", &self.estimator.initial_prior, &["smooth", "shape", "nodes"], "\"smooth\" (an uncertain arc of an inextensible arm), \"shape\" (an uncertain chain of kinks: the node rotations a random walk) or \"nodes\" (independent nodes)")?;
-        one_of(
-            "control.law",
-            &c.law,
-            &["reference", "paper"],
-            "\"reference\" (internal loads of the desired arm) or \"paper\" (of the estimate)",
-        )?;
-        one_of(
-            "control.trajectory",
-            &c.trajectory,
-            &["swing", "setpoint"],
-            "\"swing\" or \"setpoint\"",
-        )?;
-        one_of(
-            "control.profile",
-            &c.profile,
-            &["tapered", "uniform"],
-            "\"tapered\" or \"uniform\"",
-        )?;
-        positive("sensor.noise_cov", self.sensor.noise_cov, "m²")?;
-        self.validate_sensor()?;
+        Ok(())
+    }
+
+    /// `estimator.*`: its model of the arm, its noises and its covariance's form.
+    fn validate_estimator(&self) -> Result<(), ConfigError> {
         let e = &self.estimator;
-        validate_rod("estimator.rod", "estimator.nodes", &self.model_rod())?;
+        check_rod("estimator.rod", "estimator.nodes", &self.model_rod())?;
         for (key, v) in [
             ("estimator.process_noise_v", e.process_noise_v),
             ("estimator.process_noise_w", e.process_noise_w),
@@ -611,10 +854,105 @@ impl Config {
         positive("estimator.initial_std_eta", e.initial_std_eta, "rad")?;
         positive("estimator.initial_std_v", e.initial_std_v, "m/s")?;
         positive("estimator.initial_std_w", e.initial_std_w, "rad/s")?;
+        if e.gain_delay > 1000 {
+            return Err(ConfigError::new(
+                "estimator.gain_delay",
+                format!(
+                    "= {} is out of range; accepted: 0 (sequential) to 1000 ticks",
+                    e.gain_delay
+                ),
+            ));
+        }
+        if !(1..=1000).contains(&e.gain_every) {
+            return Err(ConfigError::new(
+                "estimator.gain_every",
+                format!(
+                    "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
+                    e.gain_every
+                ),
+            ));
+        }
+        // the one place this is checked: the estimator builds the sparse form on its
+        // covariance thread and relies on it
+        if let (CovarianceStructure::Sparse, 0) = (e.covariance, e.gain_delay) {
+            return Err(ConfigError::new(
+                "estimator.covariance",
+                "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with estimator.gain_delay >= 1, or \"dense\"",
+            ));
+        }
+        if e.covariance_nodes == 1 || e.covariance_nodes > e.nodes as u64 {
+            return Err(ConfigError::new(
+                "estimator.covariance_nodes",
+                format!(
+                    "= {}; accepted: 0 (automatic) or 2 to estimator.nodes = {}",
+                    e.covariance_nodes, e.nodes
+                ),
+            ));
+        }
+        if e.covariance_substeps > 16 {
+            return Err(ConfigError::new(
+                "estimator.covariance_substeps",
+                format!(
+                    "= {} is out of range; accepted: 0 (the fewest stable) to 16",
+                    e.covariance_substeps
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `output.*`: the CSVs' and the record's rates, the live view's address.
+    fn validate_output(&self) -> Result<(), ConfigError> {
+        let o = &self.output;
+        if o.tip_every < 1 {
+            return Err(ConfigError::new(
+                "output.tip_every",
+                "= 0; accepted: an integer >= 1",
+            ));
+        }
+        let f = o.flush_ms;
+        if !(f.is_finite() && f > 0.0 && f <= 100.0) {
+            return Err(ConfigError::new(
+                "output.flush_ms",
+                format!(
+                    "= {f} is out of range; accepted: more than 0 and at most 100 (simulated ms)"
+                ),
+            ));
+        }
+        if o.record_every < 1 {
+            return Err(ConfigError::new(
+                "output.record_every",
+                "= 0; accepted: an integer >= 1 (ticks; 1 records every block)",
+            ));
+        }
+        let v = o.view_hz;
+        let tick_hz = 1.0 / self.sim.dt;
+        if !(v.is_finite() && v > 0.0 && v <= tick_hz) {
+            return Err(ConfigError::new(
+                "output.view_hz",
+                format!(
+                    "= {v} is out of range; accepted: more than 0 and at most 1/sim.dt = {tick_hz} Hz (a frame a tick)"
+                ),
+            ));
+        }
+        let live = &o.live;
+        if !live.is_empty() && live.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::new(
+                "output.live",
+                format!(
+                    "= `{live}` is not an address; accepted: \"\" (off) or IP:PORT, e.g. \"127.0.0.1:8765\""
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `services.*`: the driver, and the record a replay plays.
+    fn validate_services(&self) -> Result<(), ConfigError> {
         let sv = &self.services;
-        match sv.driver.as_str() {
-            "sim" => {}
-            "replay" => {
+        match &sv.driver {
+            DriverProcess::Sim => {}
+            DriverProcess::Replay => {
                 if !std::path::Path::new(&sv.record).is_file() {
                     return Err(ConfigError::new(
                         "services.record",
@@ -625,113 +963,20 @@ impl Config {
                     ));
                 }
             }
-            path => {
-                if !std::path::Path::new(path).is_file() {
+            DriverProcess::Executable(path) => {
+                if !path.is_file() {
                     return Err(ConfigError::new(
                         "services.driver",
-                        format!("= `{path}` is not a file; accepted: \"sim\", \"replay\" or the path of a driver executable"),
+                        format!("= `{}` is not a file; accepted: \"sim\", \"replay\" or the path of a driver executable", path.display()),
                     ));
                 }
             }
         }
-        if !sv.truth && !self.estimator.enabled {
-            return Err(ConfigError::new(
-                "services.truth",
-                "= false needs estimator.enabled = true: without Truth the estimate is the only state the controller and the recorder have; accepted: true, or false with the estimator on",
-            ));
-        }
-        if self.estimator.gain_delay > 1000 {
-            return Err(ConfigError::new(
-                "estimator.gain_delay",
-                format!(
-                    "= {} is out of range; accepted: 0 (sequential) to 1000 ticks",
-                    self.estimator.gain_delay
-                ),
-            ));
-        }
-        if !(1..=1000).contains(&self.estimator.gain_every) {
-            return Err(ConfigError::new(
-                "estimator.gain_every",
-                format!(
-                    "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
-                    self.estimator.gain_every
-                ),
-            ));
-        }
-        one_of("estimator.covariance", &self.estimator.covariance, &["dense", "sparse"], "\"dense\" (the full covariance) or \"sparse\" (a reduced error subspace of estimator.covariance_nodes control nodes)")?;
-        one_of("estimator.material", &self.estimator.material, &["fixed", "estimated"], "\"fixed\" (estimator.rod's) or \"estimated\" (the filter estimates the bending stiffness and the density)")?;
-        if self.estimator.covariance == "sparse" && self.estimator.gain_delay == 0 {
-            return Err(ConfigError::new(
-                "estimator.covariance",
-                "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with estimator.gain_delay >= 1, or \"dense\"",
-            ));
-        }
-        if self.estimator.covariance_nodes == 1
-            || self.estimator.covariance_nodes > self.estimator.nodes as u64
-        {
-            return Err(ConfigError::new(
-                "estimator.covariance_nodes",
-                format!(
-                    "= {}; accepted: 0 (automatic) or 2 to estimator.nodes = {}",
-                    self.estimator.covariance_nodes, self.estimator.nodes
-                ),
-            ));
-        }
-        if self.estimator.covariance_substeps > 16 {
-            return Err(ConfigError::new(
-                "estimator.covariance_substeps",
-                format!(
-                    "= {} is out of range; accepted: 0 (the fewest stable) to 16",
-                    self.estimator.covariance_substeps
-                ),
-            ));
-        }
-        if self.output.tip_every < 1 {
-            return Err(ConfigError::new(
-                "output.tip_every",
-                "= 0; accepted: an integer >= 1",
-            ));
-        }
-        let f = self.output.flush_ms;
-        if !(f.is_finite() && f > 0.0 && f <= 100.0) {
-            return Err(ConfigError::new(
-                "output.flush_ms",
-                format!(
-                    "= {f} is out of range; accepted: more than 0 and at most 100 (simulated ms)"
-                ),
-            ));
-        }
-        if self.output.record_every < 1 {
-            return Err(ConfigError::new(
-                "output.record_every",
-                "= 0; accepted: an integer >= 1 (ticks; 1 records every block)",
-            ));
-        }
-        let v = self.output.view_hz;
-        let tick_hz = 1.0 / s.dt;
-        if !(v.is_finite() && v > 0.0 && v <= tick_hz) {
-            return Err(ConfigError::new(
-                "output.view_hz",
-                format!(
-                    "= {v} is out of range; accepted: more than 0 and at most 1/sim.dt = {tick_hz} Hz (a frame a tick)"
-                ),
-            ));
-        }
-        let live = &self.output.live;
-        if !live.is_empty() && live.parse::<std::net::SocketAddr>().is_err() {
-            return Err(ConfigError::new(
-                "output.live",
-                format!(
-                    "= `{live}` is not an address; accepted: \"\" (off) or IP:PORT, e.g. \"127.0.0.1:8765\""
-                ),
-            ));
-        }
-        one_of(
-            "services.overrun",
-            &self.services.overrun,
-            &["skip", "catch_up"],
-            "\"skip\" (the missed periods are skipped) or \"catch_up\" (the ticks behind start at once)",
-        )?;
+        Ok(())
+    }
+
+    /// `safety.*`: the deadline, the hold, the rejections.
+    fn validate_safety(&self) -> Result<(), ConfigError> {
         let z = &self.safety;
         let d = z.peer_deadline_ms;
         if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {
@@ -740,12 +985,6 @@ impl Config {
                 format!("= {d} is out of range; accepted: 1 to 3600000 ms"),
             ));
         }
-        one_of(
-            "safety.safe_command",
-            &z.safe_command,
-            &["zero", "hold"],
-            "\"zero\" (no control input) or \"hold\" (the last good command)",
-        )?;
         if !(z.hold_ms.is_finite() && (0.0..=3.6e6).contains(&z.hold_ms)) {
             return Err(ConfigError::new(
                 "safety.hold_ms",
@@ -768,13 +1007,24 @@ impl Config {
             "safety.max_position_jump",
             z.max_position_jump,
             "m per tick",
-        )?;
+        )
+    }
+
+    /// The rules that tie keys of two sections.
+    fn validate_across(&self) -> Result<(), ConfigError> {
+        if !self.services.truth && !self.estimator.enabled {
+            return Err(ConfigError::new(
+                "services.truth",
+                "= false needs estimator.enabled = true: without Truth the estimate is the only state the controller and the recorder have; accepted: true, or false with the estimator on",
+            ));
+        }
         Ok(())
     }
 
-    /// `sensor.markers`, `sensor.rate_hz` and `sensor.latency_ms` in range.
+    /// `sensor.noise_cov`, `sensor.markers`, `sensor.rate_hz` and `sensor.latency_ms` in range.
     fn validate_sensor(&self) -> Result<(), ConfigError> {
         let s = &self.sensor;
+        positive("sensor.noise_cov", s.noise_cov, "m²")?;
         let length = self.rod.length;
         match &s.markers {
             Markers::Count(m) if *m as usize > MAX_NODES => {
@@ -921,7 +1171,7 @@ impl Config {
 
 /// The checks of a rod's keys under `prefix` (`rod`, the plant's; `estimator.rod`, the
 /// estimator's model), its node count under `nodes_key`.
-fn validate_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), ConfigError> {
+fn check_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), ConfigError> {
     let key = |k: &str| format!("{prefix}.{k}");
     positive(&key("length"), r.length, "m")?;
     positive(&key("radius"), r.radius, "m")?;
@@ -953,17 +1203,6 @@ fn validate_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), Conf
         ));
     }
     Ok(())
-}
-
-/// `value` must be one of `options`; the error names `key` and what is `accepted`.
-fn one_of(key: &str, value: &str, options: &[&str], accepted: &str) -> Result<(), ConfigError> {
-    match options.contains(&value) {
-        true => Ok(()),
-        false => Err(ConfigError::new(
-            key,
-            format!("= `{value}`; accepted: {accepted}"),
-        )),
-    }
 }
 
 fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {
@@ -1146,14 +1385,63 @@ mod tests {
     #[test]
     fn string_keys_are_read_from_sets_and_a_written_config_reads_back_equal() {
         let c = sets(&["control.profile=uniform", "control.trajectory=setpoint"]).expect("valid");
-        assert_eq!(c.control.profile, "uniform");
-        assert_eq!(c.control.trajectory, "setpoint");
+        assert_eq!(c.control.profile, CurvatureProfile::Uniform);
+        assert_eq!(c.control.trajectory, TrajectoryShape::Setpoint);
         // what the launcher hands its role processes: the config written as TOML, read back
         let path = std::env::temp_dir().join(format!("rodloop-config-{}.toml", std::process::id()));
         std::fs::write(&path, toml::to_string(&c).expect("serializes")).expect("written");
         let back = Config::load(Some(&path), &[]).expect("reads back");
         let _ = std::fs::remove_file(&path);
         assert_eq!(back, c);
+    }
+
+    #[test]
+    fn every_word_reads_into_its_variant_and_writes_back_as_itself() {
+        let words = [
+            ("control.law", "reference"),
+            ("control.law", "paper"),
+            ("control.trajectory", "swing"),
+            ("control.trajectory", "setpoint"),
+            ("control.profile", "tapered"),
+            ("control.profile", "uniform"),
+            ("estimator.initial_prior", "smooth"),
+            ("estimator.initial_prior", "shape"),
+            ("estimator.initial_prior", "nodes"),
+            ("estimator.covariance", "dense"),
+            ("estimator.covariance", "sparse"),
+            ("estimator.material", "fixed"),
+            ("estimator.material", "estimated"),
+            ("services.overrun", "skip"),
+            ("services.overrun", "catch_up"),
+            ("output.compression", "none"),
+            ("output.compression", "zstd"),
+            ("safety.safe_command", "zero"),
+            ("safety.safe_command", "hold"),
+            ("services.driver", "sim"),
+        ];
+        for (key, word) in words {
+            let c = sets(&[&format!("{key}={word}")]).expect(word);
+            let tree = toml::Value::try_from(&c).expect("serializes");
+            let written = key.split('.').try_fold(&tree, |v, part| v.get(part));
+            assert_eq!(written.and_then(|v| v.as_str()), Some(word), "{key}");
+        }
+        let c = sets(&["control.law=paper", "estimator.initial_prior=shape"]).expect("valid");
+        assert_eq!(c.control.law, ControlLaw::Paper);
+        assert_eq!(c.estimator.initial_prior, InitialPrior::Shape);
+        assert_eq!("catch_up".parse(), Ok(Overrun::CatchUp));
+        let err = "drop".parse::<Overrun>().expect_err("not a word");
+        assert_eq!(err.key, "services.overrun");
+        // a driver's path is kept as it was written
+        assert_eq!(
+            DriverProcess::from("./drivers/arm"),
+            DriverProcess::Executable(PathBuf::from("./drivers/arm"))
+        );
+        assert_eq!(DriverProcess::from("replay"), DriverProcess::Replay);
+        let exe = DriverProcess::Executable(PathBuf::from("/opt/arm driver"));
+        assert_eq!(exe.to_string(), "/opt/arm driver");
+        let written = toml::Value::try_from(&exe).expect("serializes");
+        assert_eq!(written.as_str(), Some("/opt/arm driver"));
+        assert_eq!(written.try_into::<DriverProcess>(), Ok(exe));
     }
 
     #[test]
@@ -1172,10 +1460,13 @@ mod tests {
 
     #[test]
     fn the_law_defaults_to_the_reference_feedforward() {
-        assert_eq!(sets(&[]).expect("defaults load").control.law, "reference");
+        assert_eq!(
+            sets(&[]).expect("defaults load").control.law,
+            ControlLaw::Reference
+        );
         assert_eq!(
             sets(&["control.law=paper"]).expect("valid").control.law,
-            "paper"
+            ControlLaw::Paper
         );
         let err = sets(&["control.law=pd"]).expect_err("not a law");
         assert!(
@@ -1283,6 +1574,14 @@ mod tests {
         assert_eq!(
             Config::load(Some(&bad), &[]).expect_err("typo").key,
             "rod.nodse"
+        );
+        let word = dir.join("word.toml");
+        std::fs::write(&word, "[estimator]\ncovariance = \"banded\"\n").expect("write");
+        let err = Config::load(Some(&word), &[]).expect_err("not a form");
+        assert_eq!(err.key, "estimator.covariance", "{err}");
+        assert!(
+            err.message.contains("`banded`") && err.message.contains("\"sparse\""),
+            "names the value and the accepted words: {err}"
         );
         let broken = dir.join("broken.toml");
         std::fs::write(&broken, "[rod\nnodes = 41\n").expect("write");

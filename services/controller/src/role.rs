@@ -5,7 +5,7 @@
 use crate::tracking::{Controller, Gains};
 use crate::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
-use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::config::{Config, ConfigError, CurvatureProfile, TrajectoryShape};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
 use rodloop_shared::grids::Interpolation;
 use rodloop_shared::guard::{Guard, Verdict};
@@ -14,15 +14,13 @@ use rodloop_shared::guard::{Guard, Verdict};
 pub fn trajectory(config: &Config) -> ArcTrajectory {
     let c = &config.control;
     ArcTrajectory {
-        shape: if c.trajectory == "setpoint" {
-            Shape::Setpoint
-        } else {
-            Shape::Swing
+        shape: match c.trajectory {
+            TrajectoryShape::Swing => Shape::Swing,
+            TrajectoryShape::Setpoint => Shape::Setpoint,
         },
-        profile: if c.profile == "uniform" {
-            Profile::Uniform
-        } else {
-            Profile::Tapered
+        profile: match c.profile {
+            CurvatureProfile::Tapered => Profile::Tapered,
+            CurvatureProfile::Uniform => Profile::Uniform,
         },
         length: config.rod.length,
         amplitude: c.amplitude,
@@ -150,7 +148,7 @@ impl ControllerRole {
 mod tests {
     use super::*;
     use rodloop_shared::blocks::{boxed, Block, Estimate};
-    use rodloop_shared::config::Config;
+    use rodloop_shared::config::{Config, ControlLaw};
 
     /// The estimate of tick `tick`: a straight arm moved by `offset` (off its trajectory, so
     /// that the law commands loads and ramps), with strains `q` and curvatures `u` everywhere.
@@ -217,9 +215,9 @@ mod tests {
     /// prepared for another tick, or not prepared: for both laws, on an arm off its trajectory.
     #[test]
     fn a_prepared_command_is_the_unprepared_one() {
-        for law in ["reference", "paper"] {
+        for law in [ControlLaw::Reference, ControlLaw::Paper] {
             let mut config = Config::default();
-            config.control.law = law.into();
+            config.control.law = law;
             let tick = 1234;
             let e = estimate_off_trajectory(
                 &config,
@@ -238,18 +236,18 @@ mod tests {
                 c
             };
             let unprepared = command(None);
-            assert!(unprepared.f.iter().flatten().any(|f| *f != 0.0), "{law}");
+            assert!(unprepared.f.iter().flatten().any(|f| *f != 0.0), "{law:?}");
             for prepared in [tick, tick + 1, tick - 1] {
                 let c = command(Some(prepared));
-                assert_eq!(c.f, unprepared.f, "{law}, prepared for {prepared}");
-                assert_eq!(c.l, unprepared.l, "{law}, prepared for {prepared}");
+                assert_eq!(c.f, unprepared.f, "{law:?}, prepared for {prepared}");
+                assert_eq!(c.l, unprepared.l, "{law:?}, prepared for {prepared}");
                 assert_eq!(
                     c.f_rate, unprepared.f_rate,
-                    "{law}, prepared for {prepared}"
+                    "{law:?}, prepared for {prepared}"
                 );
                 assert_eq!(
                     c.l_rate, unprepared.l_rate,
-                    "{law}, prepared for {prepared}"
+                    "{law:?}, prepared for {prepared}"
                 );
             }
         }

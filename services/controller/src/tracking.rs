@@ -20,7 +20,7 @@
 
 use crate::trajectory::ArcTrajectory;
 use nalgebra::{Matrix3, Vector3};
-use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::config::{Config, ConfigError, ControlLaw};
 use rodloop_shared::cosserat::{
     internal_loads, AppliedLoads, Loads, RodModel, RodState, Section, V3,
 };
@@ -95,10 +95,9 @@ pub enum Law {
 impl Law {
     /// The law a validated `control.law` names.
     pub fn from_config(config: &Config) -> Law {
-        if config.control.law == "paper" {
-            Law::Paper
-        } else {
-            Law::Reference
+        match config.control.law {
+            ControlLaw::Reference => Law::Reference,
+            ControlLaw::Paper => Law::Paper,
         }
     }
 }

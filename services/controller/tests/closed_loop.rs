@@ -23,7 +23,7 @@ use nalgebra::Vector3;
 use rodloop_controller::tracking::{node_errors, Controller, Gains, NodeErrors};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_plant::simulator::{AppliedLoads, Simulator};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, ControlLaw};
 use rodloop_shared::cosserat::{Grid, RodState};
 
 /// e(t) for ë + k_v ė + k_p e = 0, e(0) = e0, ė(0) = de0 (under-, critically and over-damped).
@@ -51,14 +51,19 @@ struct Recorded {
 }
 
 /// `law` tracking `trajectory` for `seconds` from the straight arm at rest.
-fn closed_loop(law: &str, gains: &Gains, trajectory: ArcTrajectory, seconds: f64) -> Recorded {
+fn closed_loop(
+    law: ControlLaw,
+    gains: &Gains,
+    trajectory: ArcTrajectory,
+    seconds: f64,
+) -> Recorded {
     run_loop(law, gains, trajectory, seconds, false, &Vector3::zeros())
 }
 
 /// The configuration of these tests with `control.law = law`.
-fn config(law: &str) -> Config {
+fn config(law: ControlLaw) -> Config {
     let mut config = Config::default();
-    config.control.law = law.to_string();
+    config.control.law = law;
     config
 }
 
@@ -79,7 +84,7 @@ fn desired_state(trajectory: &ArcTrajectory, grid: &Grid, t: f64) -> RodState {
 /// desired arm at t = 0; `disturbance` a constant force density (N/m, global) on every free node
 /// on top of the command.
 fn run_loop(
-    law: &str,
+    law: ControlLaw,
     gains: &Gains,
     trajectory: ArcTrajectory,
     seconds: f64,
@@ -246,7 +251,7 @@ fn check_rotation_errors(gains: &Gains, rec: &Recorded, label: &str) {
 #[test]
 fn default_gains_follow_the_error_dynamics_of_theorem_1() {
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0); // the paper's k_p = k_R = 1, k_v = k_ω = 2
-    let rec = closed_loop("paper", &gains, swing(), 8.0);
+    let rec = closed_loop(ControlLaw::Paper, &gains, swing(), 8.0);
     check_position_errors(&gains, &rec, "default gains");
     check_rotation_errors(&gains, &rec, "default gains");
 }
@@ -266,7 +271,7 @@ fn underdamped_and_overdamped_gains_varying_along_the_arm() {
         k_r: vec![2.0; n],
         k_w: ramp(3.0, 6.0),
     };
-    let rec = closed_loop("paper", &gains, swing(), 6.0);
+    let rec = closed_loop(ControlLaw::Paper, &gains, swing(), 6.0);
     check_position_errors(&gains, &rec, "varying gains");
     check_rotation_errors(&gains, &rec, "varying gains");
 }
@@ -283,17 +288,17 @@ fn a_setpoint_is_reached_and_held_by_either_law() {
         offset: -2.0,
         phase: 0.0,
     };
-    for law in ["paper", "reference"] {
+    for law in [ControlLaw::Paper, ControlLaw::Reference] {
         let rec = closed_loop(law, &gains, target, 10.0);
         let last = rec.errors.last().expect("recorded");
         let worst = last
             .iter()
             .map(|e| e.e_p.norm().max(e.e_r.norm()))
             .fold(0.0, f64::max);
-        eprintln!("{law}: setpoint error after 10 s {worst:.3e}");
+        eprintln!("{law:?}: setpoint error after 10 s {worst:.3e}");
         // critically damped from an initial error ≈ 0.12 m: (1 + t)e^{−t} at t = 10 is 5e-4
         // (the reference law: at least as fast, module docs)
-        assert!(worst < 1e-3, "{law}: setpoint error after 10 s: {worst}");
+        assert!(worst < 1e-3, "{law:?}: setpoint error after 10 s: {worst}");
     }
 }
 
@@ -302,7 +307,7 @@ fn a_setpoint_is_reached_and_held_by_either_law() {
 /// nothing): the largest miss over the free nodes of v̇ against f* and of ω̇ against l*, each
 /// relative to 1 + |f*|, 1 + |l*|.
 fn double_integrator_miss(arm: [f64; 2], told: Option<[f64; 2]>) -> (f64, f64) {
-    let mut config = config("paper");
+    let mut config = config(ControlLaw::Paper);
     config.sim.dt = 1e-8;
     let mut sim = Simulator::new(&config).expect("valid config");
     sim.scale_material(arm[0], arm[1]);
@@ -373,7 +378,7 @@ fn told_the_arm_s_material_the_feedforward_cancels_that_arm_s_loads() {
     assert!(told_v < 1e-4 && told_w < 1e-4, "told: {told_v} {told_w}");
     assert!(not_v.max(not_w) > 1e-2, "not told: {not_v} {not_w}");
     // factors no arm has are not taken
-    let config = config("paper");
+    let config = config(ControlLaw::Paper);
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
     let mut ctl = Controller::new(&config, swing(), gains).expect("valid config");
     ctl.set_material(arm);
@@ -406,7 +411,14 @@ fn the_reference_law_tracks_a_swing_from_the_desired_arm_and_stays_on_it() {
     // first-order hold is left to the feedback.
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
     let tr = swing();
-    let rec = run_loop("reference", &gains, tr, 6.0, true, &Vector3::zeros());
+    let rec = run_loop(
+        ControlLaw::Reference,
+        &gains,
+        tr,
+        6.0,
+        true,
+        &Vector3::zeros(),
+    );
     let (p0, r0) = sup_errors(&rec, 0);
     assert!(p0 < 1e-15 && r0 < 1e-15, "starts exact: {p0} {r0}");
     let (p, r) = envelope(&rec, 0.0, 6.1);
@@ -418,7 +430,7 @@ fn the_reference_law_tracks_a_swing_from_the_desired_arm_and_stays_on_it() {
 fn the_reference_law_error_is_bounded_and_decays_at_the_damping_rate() {
     // The swing of the Theorem 1 tests, from the straight arm (0.094 m and e_R 0.25 off).
     let gains = Gains::uniform(21, 1.0, 2.0, 1.0, 2.0);
-    let rec = closed_loop("reference", &gains, swing(), 8.0);
+    let rec = closed_loop(ControlLaw::Reference, &gains, swing(), 8.0);
     let (p0, r0) = sup_errors(&rec, 0);
     assert!(p0 > 0.05 && r0 > 0.2, "a real initial error: {p0} {r0}");
     // bounded: energy ½ėᵀMė + ½eᵀ(k_p M + K)e does not grow (module docs); the sup-norm is not
@@ -469,13 +481,13 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
         offset: 1.0,
         phase: 0.0,
     };
-    let config = config("reference");
+    let config = config(ControlLaw::Reference);
     let rho_a = rodloop_shared::cosserat::RodModel::new(&config.rod)
         .section
         .rho_area;
     let d = Vector3::new(0.3, -0.5, 0.2) * rho_a; // 0.62 m/s² of acceleration
     let pd_offset = d.norm() / (rho_a * gains.k_p[1]);
-    let rec = run_loop("reference", &gains, target, 8.0, true, &d);
+    let rec = run_loop(ControlLaw::Reference, &gains, target, 8.0, true, &d);
     let (p_all, r_all) = envelope(&rec, 0.0, 8.1);
     let (p_late, r_late) = envelope(&rec, 6.0, 8.1);
     let (p_mid, r_mid) = envelope(&rec, 3.0, 5.0);
@@ -501,7 +513,7 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
 /// preparation (the point taken over then carries loads of the former stiffness).
 #[test]
 fn a_prepared_point_taken_over_from_the_tick_before_gives_the_same_command_bit_for_bit() {
-    let config = config("reference");
+    let config = config(ControlLaw::Reference);
     let model = Simulator::new(&config)
         .expect("valid config")
         .model()

@@ -345,29 +345,25 @@ impl Ekf {
         };
         // the frames each refresh's gain is applied to: every tick's, or the one capture's
         let measured = (settings.gain_every.max(1) as u64 / sensor.frame_every.max(1)).max(1);
-        let riccati =
-            match (settings.gain_delay, settings.covariance) {
-                (0, CovarianceKind::Dense) => None,
-                (0, _) => return Err(ConfigError::new(
-                    "estimator.covariance",
-                    "= \"sparse\" runs on the covariance thread only; accepted: \"sparse\" with \
-                     estimator.gain_delay ≥ 1, or \"dense\"",
-                )),
-                (d, kind) => {
-                    let form = CovarianceForm::new(kind, prior());
-                    gain = form.new_gain();
-                    Some(Riccati::start(
-                        form,
-                        (
-                            model.clone(),
-                            Simulator::with_state(config, initial.clone())?,
-                        ),
-                        settings,
-                        (h, substeps),
-                        (d, measured as usize),
-                    ))
-                }
-            };
+        let riccati = match (settings.gain_delay, settings.covariance) {
+            // inline, the dense covariance: the sparse one is the covariance thread's
+            // (`Config::validate` refuses "sparse" with gain_delay 0)
+            (0, _) => None,
+            (d, kind) => {
+                let form = CovarianceForm::new(kind, prior());
+                gain = form.new_gain();
+                Some(Riccati::start(
+                    form,
+                    (
+                        model.clone(),
+                        Simulator::with_state(config, initial.clone())?,
+                    ),
+                    settings,
+                    (h, substeps),
+                    (d, measured as usize),
+                ))
+            }
+        };
         Ok(Ekf {
             lin: Linearization::new(n),
             chain: IntervalScratch::new(Simulator::with_state(config, initial.clone())?),

@@ -7,6 +7,7 @@
 use crate::covariance::{Covariance, CovarianceError, Gain};
 use crate::linearization::{linearize, Linearization};
 use crate::subspace::Subspace;
+use rodloop_shared::config::CovarianceStructure;
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState};
 use rodloop_shared::dynamics::Simulator;
 
@@ -75,15 +76,19 @@ pub enum CovarianceKind {
 
 impl CovarianceKind {
     /// `estimator.covariance` and `estimator.covariance_nodes` (0: [`auto_control_nodes`]).
-    pub fn from_config(name: &str, control_nodes: u64, nodes: usize) -> CovarianceKind {
-        match name {
-            "sparse" => CovarianceKind::Subspace {
+    pub fn from_config(
+        structure: CovarianceStructure,
+        control_nodes: u64,
+        nodes: usize,
+    ) -> CovarianceKind {
+        match structure {
+            CovarianceStructure::Sparse => CovarianceKind::Subspace {
                 control_nodes: match control_nodes {
                     0 => auto_control_nodes(nodes),
                     c => (c as usize).min(nodes),
                 },
             },
-            _ => CovarianceKind::Dense,
+            CovarianceStructure::Dense => CovarianceKind::Dense,
         }
     }
 }

@@ -5,7 +5,7 @@
 use crate::covariance::{CovarianceError, Walk};
 use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
-use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::config::{Config, ConfigError, InitialPrior, MaterialModel};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
 use rodloop_shared::guard::{Guard, Verdict};
 use rodloop_shared::so3;
@@ -22,11 +22,10 @@ pub fn settings(config: &Config) -> FilterSettings {
             e.initial_std_v,
             e.initial_std_w,
         ],
-        // `Config::validate` accepts these three only
-        shape_prior: match e.initial_prior.as_str() {
-            "nodes" => None,
-            "shape" => Some(Walk::Rotations),
-            _ /* "smooth" */ => Some(Walk::Curvatures),
+        shape_prior: match e.initial_prior {
+            InitialPrior::Nodes => None,
+            InitialPrior::Shape => Some(Walk::Rotations),
+            InitialPrior::Smooth => Some(Walk::Curvatures),
         },
         gain_delay: e.gain_delay as usize,
         gain_every: e.gain_every as usize,
@@ -36,11 +35,14 @@ pub fn settings(config: &Config) -> FilterSettings {
         },
         covariance_core: Some(e.covariance_core as usize),
         covariance: crate::form::CovarianceKind::from_config(
-            &e.covariance,
+            e.covariance,
             e.covariance_nodes,
             e.nodes,
         ),
-        estimate_material: e.material == "estimated",
+        estimate_material: match e.material {
+            MaterialModel::Fixed => false,
+            MaterialModel::Estimated => true,
+        },
         catch_up_ticks: e.catch_up_ticks as usize,
     }
 }

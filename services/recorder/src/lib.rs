@@ -15,7 +15,7 @@ use rodloop_controller::tracking::{Controller, SupErrors};
 use rodloop_controller::trajectory::ArcTrajectory;
 use rodloop_report::{energy_json, integrator_json, write_json, RunError, RunReport, Staged};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, CovarianceStructure};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
@@ -37,7 +37,13 @@ pub fn recorder_core(config: &Config, realtime: bool) -> usize {
     let covariance_core = (config.estimator.enabled && config.estimator.gain_delay >= 1)
         .then_some(config.estimator.covariance_core as usize);
     match covariance_core {
-        Some(c) if c != critical && realtime && config.estimator.covariance == "sparse" => c,
+        Some(c)
+            if c != critical
+                && realtime
+                && matches!(config.estimator.covariance, CovarianceStructure::Sparse) =>
+        {
+            c
+        }
         Some(c) if c != critical => critical,
         _ => usize::from(critical == 0),
     }

@@ -4,7 +4,7 @@
 use super::TOPICS;
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Compression, Config};
 use serde_json::json;
 use std::path::Path;
 
@@ -225,9 +225,9 @@ impl RunRecord {
             reason: e.to_string(),
         };
         let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
-        let compression = match config.output.compression.as_str() {
-            "none" => None,
-            _ => Some(mcap::Compression::Zstd),
+        let compression = match config.output.compression {
+            Compression::None => None,
+            Compression::Zstd => Some(mcap::Compression::Zstd),
         };
         let mut writer = mcap::WriteOptions::new()
             .compression(compression)

@@ -10,7 +10,7 @@ use rodloop_plant::driver::SimDriver;
 use rodloop_recorder::{hashers, Digests, Hasher, Recorder};
 use rodloop_report::{RunError, RunReport};
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
-use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::config::{Config, ConfigError, DriverProcess};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::driver::Driver;
 use serde_json::json;
@@ -55,7 +55,7 @@ impl SingleLoop {
         if config.estimator.enabled {
             rodloop_estimator::role::check(config)?;
         }
-        if config.services.driver != "sim" {
+        if !matches!(config.services.driver, DriverProcess::Sim) {
             return Err(RunError::Config(ConfigError::new(
                 "services.driver",
                 format!(

@@ -10,7 +10,7 @@ use crate::process::{
 };
 use hdrhistogram::Histogram;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, Overrun, SafeCommand};
 use rodloop_shared::driver::Driver;
 use rodloop_shared::guard::{Guard, Verdict};
 use rodloop_shared::transport::{
@@ -38,8 +38,8 @@ const SLEEP_MARGIN_FIFO: Duration = Duration::ZERO;
 /// The safe command of the run (`safety.safe_command`): none (zero input), or the last good
 /// command held — its values kept, its rates zeroed, so that it does not ramp on.
 fn safe_command(config: &Config, last_good: Option<&Command>, out: &mut Command) -> bool {
-    match (config.safety.safe_command.as_str(), last_good) {
-        ("hold", Some(c)) => {
+    match (config.safety.safe_command, last_good) {
+        (SafeCommand::Hold, Some(c)) => {
             *out = *c;
             out.zero_rates();
             true
@@ -147,7 +147,10 @@ pub fn drive(
             start: Instant::now(),
             dt: Duration::from_secs_f64(config.sim.dt),
             skipped: 0,
-            skip: config.services.overrun == "skip",
+            skip: match config.services.overrun {
+                Overrun::Skip => true,
+                Overrun::CatchUp => false,
+            },
         },
         last_publish: None,
         period: latency_histogram()?,

@@ -5,9 +5,9 @@
 use super::peers::{builtin, spawn, Exe, Launch, Peers};
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::Config;
+use rodloop_shared::config::{Config, DriverProcess};
 use rodloop_shared::transport::{self, Receiver, Topics, TransportError};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 /// How long the recorder sleeps when it has caught up with the loop before it looks again:
@@ -82,11 +82,11 @@ pub(super) fn start(
             .transpose()?,
     };
     // the critical path on one core (driver, estimator's update, controller)
-    let driver = match config.services.driver.as_str() {
-        "sim" => builtin("plant")?,
-        "replay" => builtin("replay")?,
-        path => Exe {
-            path: PathBuf::from(path),
+    let driver = match &config.services.driver {
+        DriverProcess::Sim => builtin("plant")?,
+        DriverProcess::Replay => builtin("replay")?,
+        DriverProcess::Executable(path) => Exe {
+            path: path.clone(),
             role: None,
         },
     };
