@@ -237,7 +237,7 @@ pub struct EstimatorConfig {
     pub material: MaterialModel,
 }
 
-/// Which process holds the driver role (README, "Writing a hardware driver").
+/// Which process holds the driver role (docs/driver.md).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServicesConfig {
@@ -264,8 +264,8 @@ pub struct ServicesConfig {
     /// thread per core spins under SCHED_IDLE (preempted at once by any other thread), so that
     /// on a virtual machine the loop's wake-ups do not wait for the hypervisor to run a halted
     /// vCPU again (the kernel's `idle=poll`, done from user space). Costs power, not the run's
-    /// time. Off by default: on this machine it cut the missed periods 4–50× while the host was
-    /// busy and raised them 1.5–3× while it was quiet (README).
+    /// time. Off by default: it helps on a busy host and hurts on a quiet one
+    /// (docs/decisions/0010-realtime-clock.md).
     pub idle_poll: bool,
 }
 
@@ -286,8 +286,8 @@ pub struct OutputConfig {
     /// (67 MB with zstd).
     /// A replay with Truth needs 1.
     pub record_every: u64,
-    /// How `run.mcap`'s chunks are compressed: "zstd" (level 1) or "none" (see the
-    /// README's `output.compression` for what each costs).
+    /// How `run.mcap`'s chunks are compressed: "zstd" (level 1) or "none"
+    /// (docs/decisions/0009-record-off-the-loop.md for what each costs).
     pub compression: Compression,
     /// The rate of the record's view channels (`/rodloop/scene`, `/rodloop/errors`,
     /// `/rodloop/tip`), Hz of simulated time: a frame every round(1/(view_hz·dt)) ticks.
@@ -297,7 +297,7 @@ pub struct OutputConfig {
     pub live: String,
 }
 
-/// What the loop does when something fails (README, "What happens when things fail").
+/// What the loop does when something fails (docs/failures.md).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafetyConfig {
@@ -604,12 +604,9 @@ impl Default for Config {
             },
             // The paper's start (section V): the arm starts undeformed and at rest, so the
             // initial estimate is precise. Not the paper's Q = 0, under which the covariance
-            // collapses and the filter stops listening (NEES/d 2.8e8 against an 81-node plant):
-            // the default Q is the one that leaves the filter about consistent against the
-            // discretization error of its 21-node grid (an 81-node plant, `bench envelope`
-            // row 9 with the dense filter: NEES/d 1.7 at 3e-6, 0.50 at 1e-5, 0.05 at 1e-4).
-            // Its cost in the paper's scenario: final p 0.23 % of the initial (README, "The
-            // estimator of a real arm"). A model known to be off sets more.
+            // collapses and the filter stops listening: the default Q leaves the filter about
+            // consistent against the discretization error of its 21-node grid
+            // (docs/decisions/0012-process-noise-defaults.md). A model known to be off sets more.
             estimator: EstimatorConfig {
                 enabled: true,
                 nodes: 21,
