@@ -1,82 +1,113 @@
-//! Diagnostic (not part of the suite): where the estimate's angular-velocity error lives along
-//! the arm in a run. `cargo run --release -p rodloop-launcher --example stiff_diag -- KEY=VALUE…`
-//! (EVERY=ticks between prints). Prints per estimator node |ω̂ − ω| (body frame: bending x, y,
-//! twist z), with the truth read at the same arclength (the plant's edges must divide the estimator's).
+//! `rodloop diag stiff`: where the estimate's angular-velocity error lives along the arm.
+//!
+//! The stiff modes of a rod are its fast node-to-node rotations: a gain that puts the sensor's
+//! noise into them shows as an angular-velocity error that grows at some nodes while the
+//! positions stay tracked. This runs the configured scenario (`--set`) single-process and every
+//! `--every` ticks prints a line: the time, then per free estimator node |ω̂ − ω| in rad/s, the
+//! difference taken in the estimate's body frame (bending x, y, twist z) with the truth read at
+//! the same arclength, and the worst node with its body-frame components. The truth is read at
+//! the plant's nodes, so the plant's edges must divide the estimator's.
+//!
+//! ```text
+//! rodloop diag stiff [--every 500] [--set KEY=VALUE]…
+//! ```
+use super::{on_stdout, Stop};
 use rodloop_runtime::closed_loop::SingleLoop;
+use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::config::Config;
+use std::io::Write;
 
-fn main() {
-    let sets: Vec<String> = std::env::args().skip(1).collect();
-    let config = match Config::load(None, &sets) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("{e}");
-            std::process::exit(2);
-        }
-    };
-    let every: u64 = std::env::var("EVERY")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(500);
+#[derive(clap::Args, Debug, Clone)]
+pub struct StiffArgs {
+    /// Ticks between two printed lines (the first at tick 0).
+    #[arg(long, default_value_t = 500)]
+    pub every: u64,
+    /// Override one key of the configuration, e.g. `--set sim.duration=3`; repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+/// The configuration, checked for what this diagnostic can analyse; the stride from an
+/// estimator node to the plant's node at its arclength.
+fn checked(args: &StiffArgs) -> Result<(Config, usize), String> {
+    if args.every == 0 {
+        return Err("--every 0: accepted: a positive number of ticks".into());
+    }
+    let config = Config::load(None, &args.sets).map_err(|e| e.to_string())?;
+    if !config.estimator.enabled {
+        return Err(
+            "estimator.enabled = false: this diagnostic reads the estimate; accepted: true".into(),
+        );
+    }
     let n = config.estimator.nodes;
     if (config.rod.nodes - 1) % (n - 1) != 0 {
-        eprintln!(
+        return Err(format!(
             "rod.nodes = {}: this diagnostic reads the truth at the estimator's nodes, so the \
              plant's edges must divide the estimator's ({} nodes); accepted: 1 + j·{}",
             config.rod.nodes,
             n,
             n - 1
-        );
-        std::process::exit(2);
+        ));
     }
     let stride = (config.rod.nodes - 1) / (n - 1);
-    let mut l = match SingleLoop::new(&config) {
-        Ok(l) => l,
-        Err(e) => {
-            eprintln!("{e}");
-            std::process::exit(2);
-        }
-    };
+    Ok((config, stride))
+}
+
+/// Runs the diagnostic, printing a line every `--every` ticks.
+pub fn run(args: &StiffArgs) -> Result<(), String> {
+    on_stdout(|out| run_to(args, out))
+}
+
+fn run_to(args: &StiffArgs, out: &mut dyn Write) -> Result<(), Stop> {
+    let (config, stride) = checked(args)?;
+    let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
     for k in 0..=config.ticks() {
         if let Err(e) = l.blocks(k) {
-            println!("tick {k}: {e}");
-            return;
+            writeln!(out, "tick {k}: {e}")?;
+            return Ok(());
         }
-        if k % every == 0 {
-            let (e, t) = (&l.e, &l.t);
-            let mut line = format!("{:6.3}", k as f64 * config.sim.dt);
-            let mut worst = (0.0, 0, [0.0; 3]);
-            for i in 1..n {
-                let j = i * stride;
-                // body-frame ω of each; compare in the estimate's body frame via world vectors
-                let re = |c: usize| e.r[c][i];
-                let rt = |c: usize| t.r[c][j];
-                let we = [e.w[0][i], e.w[1][i], e.w[2][i]];
-                let wt = [t.w[0][j], t.w[1][j], t.w[2][j]];
-                // world = R ω (R row-major in r[3*row + col])
-                let world = |r: &dyn Fn(usize) -> f64, w: [f64; 3]| {
-                    [0, 1, 2].map(|a| (0..3).map(|b| r(3 * a + b) * w[b]).sum::<f64>())
-                };
-                let (ae, at) = (world(&re, we), world(&rt, wt));
-                let d = [ae[0] - at[0], ae[1] - at[1], ae[2] - at[2]];
-                // back into the estimate's body frame
-                let db = [0, 1, 2].map(|b| (0..3).map(|a| re(3 * a + b) * d[a]).sum::<f64>());
-                let norm = (db[0] * db[0] + db[1] * db[1] + db[2] * db[2]).sqrt();
-                line.push_str(&format!(" {norm:6.1}"));
-                if norm > worst.0 {
-                    worst = (norm, i, db);
-                }
-            }
-            println!(
-                "{line} | worst node {} body ({:.1}, {:.1}, {:.1})",
-                worst.1, worst.2[0], worst.2[1], worst.2[2]
-            );
+        if k % args.every == 0 {
+            let t = k as f64 * config.sim.dt;
+            let text = line(t, config.estimator.nodes, stride, &l.e, &l.t);
+            writeln!(out, "{text}")?;
         }
         if k < config.ticks() {
             if let Err(e) = l.advance() {
-                println!("tick {k}: {e}");
-                return;
+                writeln!(out, "tick {k}: {e}")?;
+                return Ok(());
             }
         }
     }
+    Ok(())
+}
+
+/// The line of time `t`: per free estimator node |ω̂ − ω| in the estimate's body frame, and the
+/// worst node's components.
+fn line(t: f64, n: usize, stride: usize, e: &Estimate, truth: &Truth) -> String {
+    let mut line = format!("{t:6.3}");
+    let mut worst = (0.0, 0, [0.0; 3]);
+    for i in 1..n {
+        let j = i * stride;
+        // R row-major in r[3·row + col]
+        let re = |c: usize| e.r[c][i];
+        let rt = |c: usize| truth.r[c][j];
+        let we = [e.w[0][i], e.w[1][i], e.w[2][i]];
+        let wt = [truth.w[0][j], truth.w[1][j], truth.w[2][j]];
+        // both body-frame rates to the world (R ω), then back into the estimate's body frame
+        let world = |r: &dyn Fn(usize) -> f64, w: [f64; 3]| {
+            [0, 1, 2].map(|a| (0..3).map(|b| r(3 * a + b) * w[b]).sum::<f64>())
+        };
+        let (ae, at) = (world(&re, we), world(&rt, wt));
+        let d = [ae[0] - at[0], ae[1] - at[1], ae[2] - at[2]];
+        let db = [0, 1, 2].map(|b| (0..3).map(|a| re(3 * a + b) * d[a]).sum::<f64>());
+        let norm = (db[0] * db[0] + db[1] * db[1] + db[2] * db[2]).sqrt();
+        line.push_str(&format!(" {norm:6.1}"));
+        if norm > worst.0 {
+            worst = (norm, i, db);
+        }
+    }
+    format!(
+        "{line} | worst node {} body ({:.1}, {:.1}, {:.1})",
+        worst.1, worst.2[0], worst.2[1], worst.2[2]
+    )
 }
