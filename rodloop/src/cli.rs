@@ -1,5 +1,5 @@
 //! `rodloop`'s command line: `run` executes the configured scenario, `role` is one process of a
-//! multi-process run, `bench` measures.
+//! multi-process run, `bench` measures, `diag` runs the filter's diagnostics.
 use crate::run::{execute_with, RunArgs};
 use clap::{Parser, Subcommand};
 use rodloop_bench::riccati::RiccatiBenchArgs;
@@ -36,6 +36,12 @@ enum Cmd {
     /// field offsets, the layout hash and contract attribute of a grid, the topics' services
     /// (for drivers written in other languages: README, "Writing a hardware driver").
     Blocks(block_contract::BlocksArgs),
+    /// The filter's diagnostics in a single-process run (not part of the suite): its
+    /// covariance in the closed loop, a held gain's error map, the estimate's angular errors.
+    Diag {
+        #[command(subcommand)]
+        which: DiagCmd,
+    },
     /// Benchmarks on a pinned core.
     Bench {
         #[command(subcommand)]
@@ -77,6 +83,18 @@ enum Mode {
 }
 
 #[derive(Subcommand)]
+enum DiagCmd {
+    /// The filter's covariance in the closed loop, and the spectral radius of its tick map at
+    /// a controlled state.
+    Closed(rodloop_experiments::diag::closed::ClosedArgs),
+    /// Whether a gain held over the next tick is a stable filter for the estimator's stiff
+    /// modes, at a tick of an envelope row's run.
+    HeldGain(rodloop_experiments::diag::held_gain::HeldGainArgs),
+    /// Where the estimate's angular-velocity error lives along the arm.
+    Stiff(rodloop_experiments::diag::stiff::StiffArgs),
+}
+
+#[derive(Subcommand)]
 enum BenchCmd {
     /// One simulated second of the plant at 21/41/81 nodes against PyElastica 1.0.
     Sim(SimBenchArgs),
@@ -110,7 +128,8 @@ enum BenchCmd {
     Peer(bench_loop::PeerArgs),
 }
 
-/// A benchmark's end: its report printed and exit code 0, or its one error line and 2.
+/// A benchmark's or a diagnostic's end: its report printed and exit code 0, or its one error
+/// line and 2.
 fn finish<T, E: std::fmt::Display>(result: Result<T, E>, print: impl FnOnce(&T)) -> i32 {
     match result {
         Ok(report) => {
@@ -138,6 +157,15 @@ pub fn main() -> i32 {
                 2
             }
         },
+        Cmd::Diag { which } => {
+            use rodloop_experiments::diag;
+            let result = match which {
+                DiagCmd::Closed(a) => diag::closed::run(&a),
+                DiagCmd::HeldGain(a) => diag::held_gain::run(&a),
+                DiagCmd::Stiff(a) => diag::stiff::run(&a),
+            };
+            finish(result, |()| {})
+        }
         Cmd::Blocks(args) => {
             let contract = block_contract::json(args.nodes as usize);
             println!(

@@ -1,5 +1,5 @@
-//! `rodloop run` end to end: the outputs the rest of the tools read, and bad input refused with
-//! one clear line, exit code 2 and nothing written.
+//! `rodloop run` and `rodloop diag` end to end: the outputs the rest of the tools read, and bad
+//! input refused with one clear line, exit code 2 and nothing written.
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -374,4 +374,108 @@ fn the_closed_loop_writes_errors_and_figures() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A `rodloop diag …` refused: exit code 2 and one line on stderr naming each of `needles`.
+fn refused(args: &[&str], needles: &[&str]) {
+    let o = rodloop(args);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
+    assert_eq!(
+        stderr.trim_end().lines().count(),
+        1,
+        "{args:?}: one line, got {stderr}"
+    );
+    assert!(stderr.starts_with("rodloop: error: "), "{args:?}: {stderr}");
+    for needle in needles {
+        assert!(
+            stderr.contains(needle),
+            "{args:?}: names {needle}: {stderr}"
+        );
+    }
+    assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+}
+
+#[test]
+fn diag_stiff_prints_every_free_estimator_node_finite() {
+    // 100 ticks, a line every 20: t = 0, 0.004, …, 0.02
+    let o = rodloop(&[
+        "diag",
+        "stiff",
+        "--set",
+        "sim.duration=0.02",
+        "--every",
+        "20",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 6, "a line every 20 of 100 ticks: {stdout}");
+    for (k, line) in lines.iter().enumerate() {
+        let (nodes, worst) = line.split_once(" | worst node ").expect("the worst node");
+        let numbers: Vec<f64> = nodes
+            .split_whitespace()
+            .map(|x| x.parse().expect("a number"))
+            .collect();
+        // the time, then |ω̂ − ω| of each of the estimator's 20 free nodes (21 by default)
+        assert_eq!(numbers.len(), 1 + 20, "{line}");
+        assert!((numbers[0] - 0.004 * k as f64).abs() < 1e-9, "{line}");
+        assert!(numbers.iter().all(|x| x.is_finite() && *x >= 0.0), "{line}");
+        let (node, body) = worst.split_once(" body ").expect("its body-frame error");
+        let node: usize = node.parse().expect("a node");
+        assert!(node <= 20, "{line}");
+        let body: Vec<f64> = body
+            .trim_matches(|c| c == '(' || c == ')')
+            .split(", ")
+            .map(|x| x.parse().expect("a number"))
+            .collect();
+        assert_eq!(body.len(), 3, "{line}");
+        assert!(body.iter().all(|x| x.is_finite()), "{line}");
+    }
+}
+
+#[test]
+fn diag_held_gain_names_a_row_out_of_range() {
+    refused(
+        &["diag", "held-gain", "--row", "99"],
+        &["row 99", "1 to 15"],
+    );
+    refused(&["diag", "held-gain", "--row", "0"], &["row 0", "1 to 15"]);
+}
+
+#[test]
+fn diag_set_typo_is_one_line_exit_2() {
+    refused(
+        &["diag", "stiff", "--set", "sim.duraton=0.02"],
+        &["sim.duraton", "unknown key"],
+    );
+    refused(
+        &["diag", "held-gain", "--set", "estimator.proces_noise_v=1"],
+        &["row 10", "estimator.proces_noise_v", "unknown key"],
+    );
+}
+
+#[test]
+fn diag_inputs_it_cannot_analyse_are_one_line_exit_2() {
+    // the plant's 29 edges do not divide into the estimator's 20
+    refused(
+        &["diag", "stiff", "--set", "rod.nodes=30"],
+        &["rod.nodes = 30", "1 + j·20"],
+    );
+    refused(&["diag", "stiff", "--every", "0"], &["--every 0"]);
+    // row 11's markers arrive at 200 Hz, 10 ms late
+    refused(&["diag", "held-gain", "--row", "11"], &["row 11", "sensor"]);
+    // the 10 s run has 50 000 ticks
+    refused(
+        &["diag", "held-gain", "--at", "100,50000"],
+        &["--at 50000", "0 to 49999"],
+    );
+    refused(
+        &["diag", "closed", "--at", "3000"],
+        &["--at 3000", "0 to 2999"],
+    );
+    refused(
+        &["diag", "closed", "--initial-std-rates", "0"],
+        &["--initial-std-rates 0", "> 0"],
+    );
 }
