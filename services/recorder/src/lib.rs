@@ -13,14 +13,14 @@ pub use mcap_record::{hashers, Digests, Hasher, RunRecord, BLOCK_ENCODING};
 use rodloop_controller::role::{controller, trajectory};
 use rodloop_controller::tracking::{Controller, SupErrors};
 use rodloop_controller::trajectory::ArcTrajectory;
-use rodloop_report::{energy_json, integrator_json, write_json, RunError, RunReport, Staged};
+use rodloop_report::summary::{self, Ended, Failure, Material, Mode, MultiProcess, Summary};
+use rodloop_report::{RunError, RunReport, Staged};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
 use rodloop_shared::so3;
-use serde_json::json;
 use std::io::Write;
 use std::path::Path;
 
@@ -49,8 +49,13 @@ pub const SETTLED_AFTER_S: f64 = 0.5;
 /// The topics in digest order.
 pub const TOPICS: [&str; 4] = ["measurement", "truth", "estimate", "command"];
 
-fn sup_json(e: &SupErrors) -> serde_json::Value {
-    json!({ "p": e.p, "R": e.r, "v": e.v, "w": e.w })
+fn sup_errors(e: &SupErrors) -> summary::Errors {
+    summary::Errors {
+        p: e.p,
+        r: e.r,
+        v: e.v,
+        w: e.w,
+    }
 }
 
 /// Sup-norms over the nodes of the estimation errors of `x̂` against the truth `x`.
@@ -466,15 +471,16 @@ impl Recorder {
         }
     }
 
-    /// Commits the files and writes the figures and `summary.json`, with `extra` keys merged in.
-    /// `ended`: `None` for a run that completed, else what stopped it (summary.json `ended`
-    /// says either; the figures say when and why a run stopped).
+    /// Commits the files and writes the figures and `summary.json`, with a three-process run's
+    /// keys `multi` (`None`: a one-process run). `ended`: `None` for a run that completed, else
+    /// what stopped it (summary.json `ended` says either; the figures say when and why a run
+    /// stopped).
     pub fn finish(
         mut self,
         out: &Path,
         wall: f64,
-        extra: serde_json::Value,
-        ended: Option<&serde_json::Value>,
+        multi: Option<MultiProcess>,
+        ended: Option<&Failure>,
     ) -> Result<RunReport, RunError> {
         if let Some(live) = self.live.take() {
             live.stop();
@@ -499,12 +505,7 @@ impl Recorder {
                 self.model.model(),
             ));
         }
-        let stopped = ended.map(|e| {
-            format!(
-                "stopped at t = {final_time:.4} s: {}",
-                e["reason"].as_str().unwrap_or("a failure")
-            )
-        });
+        let stopped = ended.map(|e| format!("stopped at t = {final_time:.4} s: {}", e.reason));
         figures::errors_svg(
             &out.join("errors.svg"),
             &self.series,
@@ -527,55 +528,60 @@ impl Recorder {
         })?;
         self.model.load_state(&self.truth);
         let final_tip = self.model.tip();
-        let (digest, digests) = self.digests.json();
+        let (digest, digests) = self.digests.report();
         let energy0 = self.energy0.unwrap_or_else(|| self.model.energy());
-        let mut summary = json!({
-            "config": self.config,
-            "ticks": self.ticks_seen,
-            "dt": self.config.sim.dt,
-            "final_time": final_time,
-            "wall_time_s": wall,
-            "realtime_factor": final_time / wall,
-            "final_tip_position": [final_tip.x, final_tip.y, final_tip.z],
-            "tip_csv": { "every_ticks": self.config.output.tip_every },
-            "measurement_noise": {
-                "reading": "the paper's N(0, 0.02 I) read as a covariance: per-axis variance sensor.noise_cov",
-                "variance_m2": self.config.sensor.noise_cov,
-                "std_m": self.config.sensor.noise_cov.sqrt(),
+        let summary = Summary {
+            config: self.config.clone(),
+            mode: match multi {
+                Some(_) => Mode::Multi,
+                None => Mode::Single,
             },
-            "roles": { "controller": controller, "estimator": estimator },
-            "initial_tracking_error": sup_json(&self.initial),
-            "final_tracking_error": sup_json(&self.last),
-            "max_estimation_error": match self.config.services.truth {
-                true => sup_json(&self.max_estimation),
-                false => serde_json::Value::Null,
+            ticks: self.ticks_seen,
+            dt: self.config.sim.dt,
+            final_time,
+            wall_time_s: wall,
+            realtime_factor: final_time / wall,
+            final_tip_position: [final_tip.x, final_tip.y, final_tip.z],
+            tip_csv: summary::TipCsv {
+                every_ticks: self.config.output.tip_every,
             },
-            "reference": match self.config.services.truth {
+            measurement_noise: summary::MeasurementNoise {
+                reading: "the paper's N(0, 0.02 I) read as a covariance: per-axis variance sensor.noise_cov".into(),
+                variance_m2: self.config.sensor.noise_cov,
+                std_m: self.config.sensor.noise_cov.sqrt(),
+            },
+            roles: summary::Roles {
+                controller,
+                estimator,
+            },
+            initial_tracking_error: sup_errors(&self.initial),
+            final_tracking_error: sup_errors(&self.last),
+            max_estimation_error: self
+                .config
+                .services
+                .truth
+                .then(|| sup_errors(&self.max_estimation)),
+            reference: match self.config.services.truth {
                 true => "truth",
                 false => "estimate: the driver has no Truth (services.truth = false), so tracking, tip and energies are the estimate's",
-            },
-            "max_estimation_error_after_s": SETTLED_AFTER_S,
+            }
+            .into(),
+            max_estimation_error_after_s: SETTLED_AFTER_S,
             // the material of the filter's model at the end: what it learned with
             // estimator.material = "estimated", [1, 1] otherwise
-            "final_estimate_material": match self.material {
-                Some([bending, density]) => json!({
-                    "bending_stiffness": bending,
-                    "density": density,
-                    "of": "estimator.rod's: factors of its bending stiffness E·J and its density",
-                }),
-                None => serde_json::Value::Null,
+            final_estimate_material: self.material.map(Material::new),
+            integrator: self.model.bound().into(),
+            energy_initial: (&energy0).into(),
+            energy_final: (&self.model.energy()).into(),
+            digest,
+            digests,
+            ended: match ended {
+                Some(failure) => Ended::Failed(failure.clone()),
+                None => Ended::Completed,
             },
-            "integrator": integrator_json(self.model.bound()),
-            "energy_initial": energy_json(&energy0),
-            "energy_final": energy_json(&self.model.energy()),
-            "digest": digest,
-            "digests": digests,
-            "ended": ended.cloned().unwrap_or_else(|| json!({ "status": "completed" })),
-        });
-        if let (Some(map), serde_json::Value::Object(more)) = (summary.as_object_mut(), extra) {
-            map.extend(more);
-        }
-        write_json(out, "summary.json", &summary)?;
+            multi,
+        };
+        summary.write(out)?;
         let mut files = vec![
             "summary.json",
             "tip.csv",

@@ -2,10 +2,9 @@
 //! runs identical.
 
 use super::TOPICS;
-use rodloop_report::RunError;
+use rodloop_report::{summary, RunError};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
 use rodloop_shared::config::Config;
-use serde_json::json;
 use std::path::Path;
 
 /// Per-topic digests of every block in tick order, and one over all of them.
@@ -166,28 +165,34 @@ impl Digests {
 
     /// (the digest over all topics, per-topic {digest, blocks}); the hashing is done once
     /// this returns.
-    pub fn json(&mut self) -> (String, serde_json::Value) {
+    pub fn report(&mut self) -> (String, summary::Digests) {
         self.settle();
         let lost = "lost: the hashing thread stopped".to_string();
         let hashers = match (&self.hashers, self.lost) {
             (Some(h), false) => h,
-            _ => return (lost.clone(), json!({ "error": lost })),
+            _ => return (lost.clone(), summary::Digests::Lost { error: lost }),
         };
         // the run's digest: XXH3-128 of the topics' digests in topic order, each as its 16
         // canonical (big-endian) bytes
         let mut all = Hasher::new();
-        let mut per = serde_json::Map::new();
-        for (k, name) in TOPICS.iter().enumerate() {
+        let per: [summary::TopicDigest; 4] = std::array::from_fn(|k| {
             let mut h = hashers[k].clone();
             h.update(&self.pending[k]);
             let d = h.digest128();
             all.update(&d.to_be_bytes());
-            per.insert(
-                name.to_string(),
-                json!({ "digest": hex(d), "blocks": self.blocks[k] }),
-            );
-        }
-        (hex(all.digest128()), per.into())
+            summary::TopicDigest {
+                digest: hex(d),
+                blocks: self.blocks[k],
+            }
+        });
+        let [measurement, truth, estimate, command] = per;
+        let digests = summary::Digests::Topics {
+            measurement,
+            truth,
+            estimate,
+            command,
+        };
+        (hex(all.digest128()), digests)
     }
 }
 
@@ -395,11 +400,12 @@ mod tests {
             whole[0].len() > (SPARE_BATCHES + 2) * DIGEST_BATCH,
             "many batches went round"
         );
-        let (all, per) = d.json();
+        let (all, per) = d.report();
         let mut over = Vec::new();
         for (topic, name) in TOPICS.iter().enumerate() {
             let expected = xxhash_rust::xxh3::xxh3_128(&whole[topic]);
-            assert_eq!(per[name]["digest"], format!("{expected:032x}"), "{name}");
+            let digest = per.topic(name).map(|t| t.digest.clone());
+            assert_eq!(digest, Some(format!("{expected:032x}")), "{name}");
             over.extend_from_slice(&expected.to_be_bytes());
         }
         let over = xxhash_rust::xxh3::xxh3_128(&over);

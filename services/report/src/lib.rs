@@ -5,11 +5,11 @@
 
 use rodloop_shared::config::ConfigError;
 use rodloop_shared::driver::DriverError;
-use rodloop_shared::dynamics::{Energy, StepBound};
-use serde_json::json;
 use std::fs::{self, File};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+pub mod summary;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -113,7 +113,11 @@ impl Staged {
 }
 
 /// Write `value` as pretty JSON to `dir/name`, staged and renamed into place.
-pub fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<(), RunError> {
+pub fn write_json<T: serde::Serialize + ?Sized>(
+    dir: &Path,
+    name: &str,
+    value: &T,
+) -> Result<(), RunError> {
     let mut file = Staged::create(dir, name)?;
     let text = serde_json::to_string_pretty(value).map_err(|e| RunError::Output {
         path: dir.join(name),
@@ -121,21 +125,6 @@ pub fn write_json(dir: &Path, name: &str, value: &serde_json::Value) -> Result<(
     })?;
     writeln!(file.writer, "{text}").map_err(|e| file.io_error(e))?;
     file.commit()
-}
-
-/// The integrator's step analysis, as the summaries record it.
-pub fn integrator_json(b: &StepBound) -> serde_json::Value {
-    json!({
-        "scheme": "kick-drift-kick, split gyroscopic precession, exponential map",
-        "substeps": b.substeps,
-        "substep_s": b.h,
-        "stable_step_limit_s": b.h_limit,
-        "omega_max_rad_s": b.omega_max,
-    })
-}
-
-pub fn energy_json(e: &Energy) -> serde_json::Value {
-    json!({ "kinetic": e.kinetic, "elastic": e.elastic, "gravity": e.gravity, "total": e.total() })
 }
 
 /// `runs/<UTC time>` under the current folder: a new folder per run, never overwriting one.

@@ -13,7 +13,6 @@ use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measuremen
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::driver::Driver;
-use serde_json::json;
 use std::io::IsTerminal;
 use std::path::Path;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
@@ -447,5 +446,5 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
         rec.discard();
         return Err(err);
     }
-    rec.finish(out, wall, json!({ "mode": "single" }), None)
+    rec.finish(out, wall, None, None)
 }

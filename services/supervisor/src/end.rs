@@ -5,10 +5,10 @@
 use super::follow::Followed;
 use super::peers::{Culprit, Peers};
 use rodloop_recorder::Recorder;
+use rodloop_report::summary::{self, Failure, MultiProcess, SafeCommand};
 use rodloop_report::{RunError, RunReport};
 use rodloop_shared::config::Config;
 use rodloop_shared::transport::{TopicName, TransportError};
-use serde_json::json;
 use std::path::Path;
 use std::time::Duration;
 
@@ -23,8 +23,8 @@ pub(super) struct Ending<'a> {
     pub(super) culprit: Option<Culprit>,
     /// When the launcher first knew the run was broken (monotonic ns).
     pub(super) noticed: Option<u64>,
-    /// `services.idle_poll`'s report (null when the run did not poll).
-    pub(super) idle_poll: serde_json::Value,
+    /// `services.idle_poll`'s report (`None`, null, when the run did not poll).
+    pub(super) idle_poll: Option<summary::IdlePoll>,
 }
 
 /// The role that publishes `topic`'s blocks.
@@ -45,6 +45,12 @@ fn take_json(out: &Path, name: &str) -> serde_json::Value {
         .unwrap_or(serde_json::Value::Null);
     let _ = std::fs::remove_file(path);
     value
+}
+
+/// A value of a role's report as the summary's type: `None` (null) when the report lacks it or
+/// says it otherwise.
+fn typed<T: serde::de::DeserializeOwned>(value: &serde_json::Value) -> Option<T> {
+    serde_json::from_value(value.clone()).ok()
 }
 
 impl Ending<'_> {
@@ -77,7 +83,7 @@ impl Ending<'_> {
         let extra = self.extra(&timing, &followed);
         let (k, error) = match (failure, broken) {
             (None, None) => {
-                let mut report = rec.finish(self.out, followed.wall, extra, None)?;
+                let mut report = rec.finish(self.out, followed.wall, Some(extra), None)?;
                 report
                     .files
                     .extend(["config.toml", "tick_period.hgrm", "critical_path.hgrm"]);
@@ -90,41 +96,41 @@ impl Ending<'_> {
             (None, Some(line)) => (config.ticks(), TransportError::Protocol(line)),
         };
         let culprit = self.culprit(k, error);
-        self.failed(culprit, &timing["safe"], followed, extra, rec)
+        let safe = typed(&timing["safe"]);
+        self.failed(culprit, safe, followed, extra, rec)
     }
 
     /// The summary's keys of a multi-process run: the roles' timing and rejections, memory.
-    fn extra(&self, timing: &serde_json::Value, followed: &Followed) -> serde_json::Value {
+    fn extra(&self, timing: &serde_json::Value, followed: &Followed) -> MultiProcess {
         let estimator_timing = take_json(self.out, "estimator_timing.json");
         let controller_timing = take_json(self.out, "controller_timing.json");
-        let rejected = json!({
-            "measurement": estimator_timing["rejected"]["measurement"],
-            "estimate_or_truth": controller_timing["rejected"]["source"],
-            "command": timing["rejected"]["command"],
-        });
-        json!({
-            "mode": "multi",
-            "realtime": self.realtime,
-            "deadline_misses": timing["deadline_misses"],
-            "late_commands": timing["late_commands"],
-            "overrun": timing["overrun"],
-            "deadline_miss_causes": timing["deadline_miss_causes"],
-            "host_cpus": timing["host_cpus"],
-            "rt_throttle": timing["rt_throttle"],
-            "scheduling": timing["scheduling"],
-            "idle_poll": self.idle_poll,
-            "latency_us": {
-                "tick_period": timing["tick_period"],
-                "critical_path": timing["critical_path"],
-                "riccati": estimator_timing["riccati"],
+        let rejected = summary::Rejected {
+            measurement: typed(&estimator_timing["rejected"]["measurement"]),
+            estimate_or_truth: typed(&controller_timing["rejected"]["source"]),
+            command: typed(&timing["rejected"]["command"]),
+        };
+        MultiProcess {
+            realtime: self.realtime,
+            deadline_misses: typed(&timing["deadline_misses"]),
+            late_commands: typed(&timing["late_commands"]),
+            overrun: typed(&timing["overrun"]),
+            deadline_miss_causes: typed(&timing["deadline_miss_causes"]),
+            host_cpus: typed(&timing["host_cpus"]),
+            rt_throttle: typed(&timing["rt_throttle"]),
+            scheduling: typed(&timing["scheduling"]),
+            idle_poll: self.idle_poll.clone(),
+            latency_us: summary::Latency {
+                tick_period: typed(&timing["tick_period"]),
+                critical_path: typed(&timing["critical_path"]),
+                riccati: typed(&estimator_timing["riccati"]),
             },
-            "rejected": rejected,
-            "memory": followed.memory.json(),
-            "prefix": self.prefix,
+            rejected,
+            memory: followed.memory.report(),
+            prefix: self.prefix.to_string(),
             // the runs (rl<launcher pid>) whose launcher is gone and whose leftover iceoryx2
             // files this run removed
-            "stale_runs_removed": self.stale,
-        })
+            stale_runs_removed: self.stale.to_vec(),
+        }
     }
 
     /// Who broke the loop at tick `k` with `error`: the failed role the watch found, the
@@ -156,9 +162,9 @@ impl Ending<'_> {
     fn failed(
         self,
         culprit: Culprit,
-        safe: &serde_json::Value,
+        safe: Option<SafeCommand>,
         followed: Followed,
-        extra: serde_json::Value,
+        extra: MultiProcess,
         rec: Recorder,
     ) -> Result<RunReport, RunError> {
         let noticed = self
@@ -170,7 +176,8 @@ impl Ending<'_> {
         // safe command instead; and a publisher killed between its deliveries may have handed
         // its last block to its peer but not to the recorder: that tick the arm got, and the
         // record lacks, so it is not complete either)
-        let last_complete = match (followed.last_complete, safe["from_tick"].as_u64()) {
+        let from_tick = safe.as_ref().map(|s| s.from_tick);
+        let last_complete = match (followed.last_complete, from_tick) {
             (Some(k), Some(from)) => from.checked_sub(1).map(|applied| k.min(applied)),
             (k, _) => k,
         };
@@ -178,29 +185,29 @@ impl Ending<'_> {
             Some(k) => format!("after tick {k}"),
             None => "before tick 0 was complete".to_string(),
         };
-        let safe_line = match safe["from_tick"].as_u64() {
-            Some(from) => format!(
-                "the driver applied the safe command ({}) from tick {from}",
-                if safe["command"] == "hold" {
+        let safe_line = match &safe {
+            Some(s) => format!(
+                "the driver applied the safe command ({}) from tick {}",
+                if s.command == "hold" {
                     "the last good command held"
                 } else {
                     "zero input"
-                }
+                },
+                s.from_tick
             ),
             None if culprit.role == "driver" => {
                 "no driver is left to apply the safe command".into()
             }
             None => "the driver did not report the safe command".into(),
         };
-        let ended = json!({
-            "status": "failed",
-            "role": culprit.role,
-            "reason": culprit.line,
-            "last_complete_tick": last_complete,
-            "noticed_monotonic_ns": noticed,
-            "safe_command": safe,
-        });
-        rec.finish(self.out, followed.wall, extra, Some(&ended))?;
+        let ended = Failure {
+            role: culprit.role.to_string(),
+            reason: culprit.line.clone(),
+            last_complete_tick: last_complete,
+            noticed_monotonic_ns: noticed,
+            safe_command: safe,
+        };
+        rec.finish(self.out, followed.wall, Some(extra), Some(&ended))?;
         Err(RunError::Process(match last_complete {
             // it never ran: the failure is all there is to say
             None => culprit.line,

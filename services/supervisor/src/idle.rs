@@ -9,6 +9,7 @@
 //! `idle=poll` and of cpuidle-haltpoll, for a guest whose kernel cannot load that driver. A
 //! SCHED_IDLE thread runs only when nothing else on its core can, so every other thread preempts
 //! it at once; the price is power — the machine's cores read as busy for the run's length.
+use rodloop_report::summary;
 use rodloop_telemetry::pinning;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -46,7 +47,7 @@ impl IdlePoll {
     }
 
     /// Stops the threads; the summary's `idle_poll`: the cores that were polled.
-    pub(super) fn stop(self) -> serde_json::Value {
+    pub(super) fn stop(self) -> Option<summary::IdlePoll> {
         self.stop.store(true, Ordering::Relaxed);
         let polled = self
             .threads
@@ -54,6 +55,8 @@ impl IdlePoll {
             .filter_map(|t| t.join().ok())
             .filter(|&ok| ok)
             .count();
-        serde_json::json!({ "cores_polled": polled })
+        Some(summary::IdlePoll {
+            cores_polled: polled,
+        })
     }
 }

@@ -60,7 +60,7 @@ fn supervise(
         .then(|| idle::IdlePoll::start(rodloop_telemetry::pinning::cpus()));
     let stop_polling = |polling: Option<idle::IdlePoll>| match polling {
         Some(p) => p.stop(),
-        None => serde_json::Value::Null,
+        None => None,
     };
     // nothing is recorded of a run that did not start: its files are removed
     let started = match start::start(config, out, prefix, realtime) {

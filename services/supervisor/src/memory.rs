@@ -1,7 +1,7 @@
 //! The run's processes' resident memory, sampled while it runs.
 
 use super::peers::Peers;
-use serde_json::json;
+use rodloop_report::summary;
 
 /// The resident memory of the run's processes (VmRSS), sampled every simulated second: the
 /// first sample after the warm-up (a tenth of the run, at least a second) and the last. A loop
@@ -44,18 +44,23 @@ impl Memory {
         }
     }
 
-    pub(super) fn json(&self) -> serde_json::Value {
-        let mut m = serde_json::Map::new();
+    pub(super) fn report(&self) -> summary::Memory {
+        let mut kb = std::collections::BTreeMap::new();
         for (i, (role, _)) in self.pids.iter().enumerate() {
-            m.insert(
+            kb.insert(
                 role.to_string(),
-                json!({
-                    "after_warmup": self.warm[i],
-                    "end": self.last[i],
-                    "growth": self.warm[i].zip(self.last[i]).map(|(w, l)| l as i64 - w as i64),
-                }),
+                summary::ProcessMemory {
+                    after_warmup: self.warm[i],
+                    end: self.last[i],
+                    growth: self.warm[i]
+                        .zip(self.last[i])
+                        .map(|(w, l)| l as i64 - w as i64),
+                },
             );
         }
-        json!({ "warmup_ticks": self.warm_from, "kb": m })
+        summary::Memory {
+            warmup_ticks: self.warm_from,
+            kb,
+        }
     }
 }
