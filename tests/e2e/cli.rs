@@ -1,6 +1,9 @@
 //! `rodloop run` end to end: the outputs the rest of the tools read, and bad input refused with
 //! one clear line, exit code 2 and nothing written.
-use std::path::{Path, PathBuf};
+#[path = "support/summary.rs"]
+mod support;
+
+use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn rodloop(args: &[&str]) -> Output {
@@ -15,11 +18,6 @@ fn scratch(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("scratch dir");
     dir
-}
-
-fn read_json(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).expect("summary exists");
-    serde_json::from_str(&text).expect("summary is JSON")
 }
 
 #[test]
@@ -47,11 +45,11 @@ fn run_writes_the_summary_and_the_tip_trajectory() {
         stdout.contains(out.to_str().expect("utf-8")),
         "says where the output went: {stdout}"
     );
-    let summary = read_json(&out.join("summary.json"));
-    assert_eq!(summary["ticks"], 500);
-    assert_eq!(summary["config"]["rod"]["nodes"], 41);
-    assert_eq!(summary["config"]["sim"]["dt"], 2e-4);
-    assert!(summary["wall_time_s"].as_f64().expect("wall time") > 0.0);
+    let summary = support::summary(&out);
+    assert_eq!(summary.ticks, 500);
+    assert_eq!(summary.config.rod.nodes, 41);
+    assert_eq!(summary.config.sim.dt, 2e-4);
+    assert!(summary.wall_time_s > 0.0);
     let csv = std::fs::read_to_string(out.join("tip.csv")).expect("tip.csv exists");
     let mut lines = csv.lines();
     assert_eq!(lines.next(), Some("t,x,y,z"));
@@ -66,9 +64,9 @@ fn run_writes_the_summary_and_the_tip_trajectory() {
     );
     let last = &rows[500];
     assert!((last[0] - 0.1).abs() < 1e-12);
-    let tip = summary["final_tip_position"].as_array().expect("tip");
+    let tip = summary.final_tip_position;
     for k in 0..3 {
-        assert_eq!(tip[k].as_f64(), Some(last[k + 1]), "summary and csv agree");
+        assert_eq!(tip[k], last[k + 1], "summary and csv agree");
     }
     // Released straight under gravity the tip swings about the static sag (−0.0509 m) at the first
     // bending frequency (2.73 Hz), which carries ≈ 97 % of the static tip deflection:
@@ -101,9 +99,9 @@ fn a_config_file_and_decimation_are_honoured() {
         out.to_str().expect("utf-8"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let summary = read_json(&out.join("summary.json"));
-    assert_eq!(summary["ticks"], 100);
-    assert_eq!(summary["tip_csv"]["every_ticks"], 10);
+    let summary = support::summary(&out);
+    assert_eq!(summary.ticks, 100);
+    assert_eq!(summary.tip_csv.every_ticks, 10);
     let csv = std::fs::read_to_string(out.join("tip.csv")).expect("tip.csv");
     assert_eq!(
         csv.lines().count(),
@@ -357,20 +355,20 @@ fn the_closed_loop_writes_errors_and_figures() {
                 "{name}: {fig}"
             );
         }
-        let summary = read_json(&out.join("summary.json"));
-        let (e0, e1) = (
-            &summary["initial_tracking_error"],
-            &summary["final_tracking_error"],
-        );
+        let summary = support::summary(&out);
+        let (e0, e1) = (summary.initial_tracking_error, summary.final_tracking_error);
         if name == "control" {
             // the swing starts bent, κ(s) = 0.5(1 − s/L)² 1/m, while the arm is straight: the
             // tip tangent is turned κ₀L/3 ≈ 0.083 rad and the tip is ≈ κ₀L²/4 ≈ 3.1 cm off
-            assert!(e0["p"].as_f64().expect("p") > 0.02 && e0["R"].as_f64().expect("R") > 0.05);
-            assert!(e1["p"].as_f64().expect("p").is_finite() && e1["R"].as_f64().expect("R") < 1.0);
+            assert!(e0.p > 0.02 && e0.r > 0.05);
+            assert!(e1.p.is_finite() && e1.r < 1.0);
         } else {
-            assert_eq!(summary["roles"]["controller"], false);
-            let eps = &summary["max_estimation_error"];
-            assert!(eps["p"].as_f64().is_some(), "estimation errors reported");
+            assert!(!summary.roles.controller);
+            let eps = summary.max_estimation_error;
+            assert!(
+                eps.is_some_and(|e| !e.p.is_nan()),
+                "estimation errors reported"
+            );
         }
     }
     let _ = std::fs::remove_dir_all(&dir);

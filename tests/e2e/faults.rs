@@ -5,12 +5,16 @@
 //! applies the safe command from the next tick on — checked against an independent simulation
 //! of the recorded state under zero input — the launcher names the role and the last complete
 //! tick in one line, the record says how the run ended, and nothing is left running.
+#[path = "support/summary.rs"]
+mod support;
+
 use rand::{Rng, SeedableRng};
-use rodloop_shared::dynamics::Simulator;
+use rodloop_report::summary::Ended;
 use rodloop_runtime::process::monotonic_ns;
 use rodloop_shared::blocks::{boxed, Block, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::AppliedLoads;
+use rodloop_shared::dynamics::Simulator;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -91,11 +95,6 @@ fn finish(mut child: Child) -> (Option<i32>, String) {
     }
     let status = child.wait().expect("the launcher ends");
     (status.code(), err)
-}
-
-fn summary(out: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(out.join("summary.json")).expect("summary.json");
-    serde_json::from_str(&text).expect("JSON")
 }
 
 /// Every block of `topic` in a record, by tick (a record cut short is read to where it ends).
@@ -210,22 +209,22 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
             // nothing of the run is left running
             let left = processes_with(out.to_str().expect("utf-8"));
             assert!(left.is_empty(), "{role} kill {i}: left running: {left:?}");
-            let ended = summary(&out)["ended"].clone();
-            assert_eq!(ended["status"], "failed", "{ended}");
-            assert_eq!(ended["role"], label, "{ended}");
-            let noticed = ended["noticed_monotonic_ns"].as_u64().expect("a time");
+            let ended = support::summary(&out).ended;
+            let ended = ended.failure().expect("status failed");
+            assert_eq!(ended.role, label, "{ended:?}");
+            let noticed = ended.noticed_monotonic_ns;
             launcher_ms.push(noticed.saturating_sub(killed) as f64 * 1e-6);
             after_death_ms.push(noticed.saturating_sub(died) as f64 * 1e-6);
-            let safe = &ended["safe_command"];
-            if let (Some(last), true) = (ended["last_complete_tick"].as_u64(), label != "driver") {
+            let safe = ended.safe_command.as_ref();
+            if let (Some(last), true) = (ended.last_complete_tick, label != "driver") {
                 assert!(
                     err.contains(&format!("after tick {last}")),
                     "{role} kill {i}: {err}"
                 );
                 // the safe command from the tick after the last complete one
-                let from = safe["from_tick"]
-                    .as_u64()
-                    .unwrap_or_else(|| panic!("{role} kill {i}: no safe command: {ended} {err}"));
+                let safe = safe
+                    .unwrap_or_else(|| panic!("{role} kill {i}: no safe command: {ended:?} {err}"));
+                let from = safe.from_tick;
                 // the safe command starts a tick later only for a tick the arm got and the
                 // record lacks a block of: a publisher hands a sample to its subscribers one
                 // after another, and one SIGKILLed between the driver's (or controller's)
@@ -243,28 +242,23 @@ fn a_role_killed_at_random_ticks_is_named_and_the_driver_holds_the_safe_command(
                     });
                     assert!(
                         lacking.is_some(),
-                        "{role} kill {i}: tick {} recorded whole, yet not complete: {ended}",
+                        "{role} kill {i}: tick {} recorded whole, yet not complete: {ended:?}",
                         last + 1
                     );
                 } else {
-                    assert_eq!(from, last + 1, "{ended}");
+                    assert_eq!(from, last + 1, "{ended:?}");
                 }
-                assert_eq!(safe["command"], "zero", "{ended}");
-                let noticed = safe["noticed_monotonic_ns"].as_u64().expect("a time");
+                assert_eq!(safe.command, "zero", "{ended:?}");
+                let noticed = safe.noticed_monotonic_ns.expect("a time");
                 driver_ms.push(noticed.saturating_sub(killed) as f64 * 1e-6);
                 // and it was zero input: the simulator alone, from the recorded state, lands
                 // where the driver did, bit for bit
-                let held = safe["ticks"].as_u64().expect("ticks held");
+                let held = safe.ticks;
                 if let Some(tip) = tip_under_zero_input(&config, &out.join("run.mcap"), from, held)
                 {
-                    let reported: Vec<f64> = safe["state"]["tip"]
-                        .as_array()
-                        .expect("a tip")
-                        .iter()
-                        .map(|v| v.as_f64().expect("a number"))
-                        .collect();
-                    assert_eq!(reported, tip.to_vec(), "{role} kill {i}");
-                    assert_eq!(safe["state"]["tick"].as_u64(), Some(from + held));
+                    let state = safe.state.expect("the driver's state");
+                    assert_eq!(state.tip, tip, "{role} kill {i}");
+                    assert_eq!(state.tick, from + held);
                     safe_checked += 1;
                 }
             }
@@ -325,7 +319,8 @@ fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
         }
         let left = processes_with(out.to_str().expect("utf-8"));
         assert!(left.is_empty(), "{role}: left running: {left:?}");
-        assert_eq!(summary(&out)["ended"]["role"], label);
+        let ended = support::summary(&out).ended;
+        assert_eq!(ended.failure().map(|f| f.role.as_str()), Some(label));
         let _ = std::fs::remove_dir_all(&out);
     }
 }
@@ -393,12 +388,10 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
     let (code, err) = finish(start(&b, &replay));
     assert_eq!(code, Some(0), "{err}");
     assert_eq!(leftovers(), 0, "the next run removed the stale files");
-    let removed = summary(&b)["stale_runs_removed"].clone();
+    let removed = support::summary(&b).multi().stale_runs_removed.clone();
     assert!(
-        removed
-            .as_array()
-            .is_some_and(|r| r.iter().any(|p| p == format!("rl{launcher}").as_str())),
-        "{removed}"
+        removed.iter().any(|p| *p == format!("rl{launcher}")),
+        "{removed:?}"
     );
     for topic in ["estimate", "command"] {
         let (original, replayed) = (
@@ -469,9 +462,10 @@ fn poisoned_measurements_are_rejected_counted_and_a_run_of_them_stops_the_loop()
         &["sim.duration=0.2", "output.record_every=1"],
     );
     assert_eq!(code, Some(0), "{err}");
-    let s = summary(&a);
-    assert_eq!(s["rejected"]["measurement"], 3, "{}", s["rejected"]);
-    assert_eq!(s["ended"]["status"], "completed");
+    let s = support::summary(&a);
+    let rejected = &s.multi().rejected;
+    assert_eq!(rejected.measurement, Some(3), "{rejected:?}");
+    assert_eq!(s.ended, Ended::Completed);
     // every estimate is finite, and the coasted ones are as good as their neighbours: the
     // estimate of tick 100 is the prediction, within a millimetre of the truth
     let estimates = recorded(&a.join("run.mcap"), "estimate");
@@ -509,9 +503,10 @@ fn poisoned_measurements_are_rejected_counted_and_a_run_of_them_stops_the_loop()
         err.contains("the driver applied the safe command (zero input) from tick 404"),
         "{err}"
     );
-    let ended = summary(&b)["ended"].clone();
-    assert_eq!(ended["role"], "estimator", "{ended}");
-    assert_eq!(ended["last_complete_tick"], 403, "{ended}");
+    let ended = support::summary(&b).ended;
+    let ended = ended.failure().expect("status failed");
+    assert_eq!(ended.role, "estimator", "{ended:?}");
+    assert_eq!(ended.last_complete_tick, Some(403), "{ended:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -562,8 +557,8 @@ fn two_runs_at_once_do_not_see_each_other() {
     assert_eq!(ca, Some(0), "{ea}");
     assert_eq!(cb, Some(0), "{eb}");
     assert_eq!(
-        summary(&dir.join("a"))["digest"],
-        summary(&dir.join("b"))["digest"]
+        support::summary(&dir.join("a")).digest,
+        support::summary(&dir.join("b")).digest
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

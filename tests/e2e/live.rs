@@ -2,6 +2,9 @@
 //! Foxglove WebSocket protocol (foxglove.sdk.v1: the server advertises its channels in JSON, the
 //! client subscribes, messages come as binary frames) — subscribes to the scene channel of a run
 //! and receives its frames while the run goes; the run's blocks are those of a run without it.
+#[path = "support/summary.rs"]
+mod support;
+
 use foxglove::schemas::SceneUpdate;
 use foxglove::Decode;
 use std::net::TcpStream;
@@ -15,11 +18,6 @@ fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rodloop-live-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     dir
-}
-
-fn summary(dir: &std::path::Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).expect("summary"))
-        .expect("JSON")
 }
 
 /// A port nobody listens on now.
@@ -148,8 +146,8 @@ fn a_websocket_client_on_localhost_receives_the_scene_while_the_run_goes() {
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(
-        summary(&dir.join("live"))["digest"],
-        summary(&dir.join("plain"))["digest"]
+        support::summary(&dir.join("live")).digest,
+        support::summary(&dir.join("plain")).digest
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -3,6 +3,10 @@
 //! iceoryx2 or in one process, and on every repeat — proved by the digest over every block of
 //! every topic that `summary.json` records. And a role process that fails is reported by the
 //! launcher in one line, with nothing half-written.
+#[path = "support/summary.rs"]
+mod support;
+
+use rodloop_report::summary::{Mode, Summary};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -12,7 +16,7 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-fn run(out: &Path, args: &[&str]) -> serde_json::Value {
+fn run(out: &Path, args: &[&str]) -> Summary {
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("run")
         .args(args)
@@ -24,8 +28,7 @@ fn run(out: &Path, args: &[&str]) -> serde_json::Value {
         "{args:?}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let text = std::fs::read_to_string(out.join("summary.json")).expect("summary");
-    serde_json::from_str(&text).expect("JSON")
+    support::summary(out)
 }
 
 /// `rodloop run ARGS --out OUT` for a run that is to fail: its exit code and stderr.
@@ -43,7 +46,7 @@ fn run_failing(out: &Path, args: &[&str]) -> (Option<i32>, String) {
 }
 
 /// `rodloop run --mode MODE --set S...` for the keys `sets` into DIR/NAME.
-fn run_mode(dir: &Path, name: &str, mode: &str, sets: &[&str]) -> serde_json::Value {
+fn run_mode(dir: &Path, name: &str, mode: &str, sets: &[&str]) -> Summary {
     let mut args = vec!["--mode", mode];
     for s in sets {
         args.extend(["--set", s]);
@@ -52,9 +55,9 @@ fn run_mode(dir: &Path, name: &str, mode: &str, sets: &[&str]) -> serde_json::Va
 }
 
 /// The loop's own blocks (all but Truth) of two runs are the same, bit for bit.
-fn same_loop(a: &serde_json::Value, b: &serde_json::Value) {
+fn same_loop(a: &Summary, b: &Summary) {
     for topic in ["measurement", "estimate", "command"] {
-        assert_eq!(a["digests"][topic], b["digests"][topic], "{topic}");
+        assert_eq!(a.digests.topic(topic), b.digests.topic(topic), "{topic}");
     }
 }
 
@@ -77,17 +80,14 @@ fn the_material_the_filter_learns_reaches_the_controller_alike_in_both_modes() {
     let go = |mode: &str| run_mode(&dir, mode, mode, &sets);
     let (m, s) = (go("multi"), go("single"));
     for topic in ["estimate", "command"] {
-        assert_eq!(m["digests"][topic], s["digests"][topic], "{topic}");
+        assert_eq!(m.digests.topic(topic), s.digests.topic(topic), "{topic}");
     }
-    assert_eq!(m["final_estimate_material"], s["final_estimate_material"]);
-    let found = &m["final_estimate_material"];
-    let (bending, density) = (
-        found["bending_stiffness"].as_f64().expect("bending"),
-        found["density"].as_f64().expect("density"),
-    );
+    assert_eq!(m.final_estimate_material, s.final_estimate_material);
+    let found = m.final_estimate_material.expect("a material");
+    let (bending, density) = (found.bending_stiffness, found.density);
     // on its way from 1 to the truth, not yet there, and not past it
-    assert!(bending < 0.99 && bending > 0.909, "{found}");
-    assert!(density > 1.01 && density < 1.053, "{found}");
+    assert!(bending < 0.99 && bending > 0.909, "{found:?}");
+    assert!(density > 1.01 && density < 1.053, "{found:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -114,10 +114,13 @@ fn late_frames_caught_up_over_ticks_are_the_same_bits_in_both_modes() {
         run_mode(&dir, "s", "single", &sets),
     );
     same_loop(&m, &s);
-    assert_eq!(m["final_estimate_material"], s["final_estimate_material"]);
+    assert_eq!(m.final_estimate_material, s.final_estimate_material);
     let at_once = [&sets[..], &["estimator.catch_up_ticks=0"]].concat();
     let at_once = run_mode(&dir, "once", "single", &at_once);
-    assert_ne!(m["digests"]["estimate"], at_once["digests"]["estimate"]);
+    assert_ne!(
+        m.digests.topic("estimate"),
+        at_once.digests.topic("estimate")
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -136,26 +139,28 @@ fn multi_equals_single_equals_multi_again() {
     single_args.extend(short);
     let s = run(&dir.join("s"), &single_args);
     let b = multi("b");
-    assert_eq!(a["mode"], "multi");
-    assert_eq!(s["mode"], "single");
+    assert_eq!(a.mode, Mode::Multi);
+    assert_eq!(s.mode, Mode::Single);
     for topic in ["measurement", "truth", "estimate", "command"] {
-        let blocks = a["digests"][topic]["blocks"].as_u64().expect("count");
+        let blocks = a.digests.topic(topic).expect("count").blocks;
         assert_eq!(
             blocks,
             if topic == "command" { 1000 } else { 1001 },
             "{topic}"
         );
         assert_eq!(
-            a["digests"][topic], s["digests"][topic],
+            a.digests.topic(topic),
+            s.digests.topic(topic),
             "{topic}: multi vs single"
         );
         assert_eq!(
-            a["digests"][topic], b["digests"][topic],
+            a.digests.topic(topic),
+            b.digests.topic(topic),
             "{topic}: multi vs multi"
         );
     }
-    assert_eq!(a["digest"], s["digest"]);
-    assert_eq!(a["digest"], b["digest"]);
+    assert_eq!(a.digest, s.digest);
+    assert_eq!(a.digest, b.digest);
     // the files drawn from the blocks agree too
     for f in ["errors.csv", "tip.csv"] {
         let read = |d: &str| std::fs::read(dir.join(d).join(f)).expect("file");
@@ -165,7 +170,10 @@ fn multi_equals_single_equals_multi_again() {
     let mut other = vec!["--mode", "multi", "--set", "sim.seed=1"];
     other.extend(short);
     let c = run(&dir.join("c"), &other);
-    assert_ne!(c["digests"]["measurement"], a["digests"]["measurement"]);
+    assert_ne!(
+        c.digests.topic("measurement"),
+        a.digests.topic("measurement")
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -180,10 +188,10 @@ fn roles_switch_off_in_both_modes_alike() {
             |mode: &'static str| vec!["--mode", mode, "--set", "sim.duration=0.05", "--set", set];
         let m = run(&dir.join(format!("{name}-m")), &args("multi"));
         let s = run(&dir.join(format!("{name}-s")), &args("single"));
-        assert_eq!(m["digest"], s["digest"], "{name}");
+        assert_eq!(m.digest, s.digest, "{name}");
         let expect_blocks = |topic: &str, n: u64| {
             assert_eq!(
-                m["digests"][topic]["blocks"].as_u64(),
+                m.digests.topic(topic).map(|d| d.blocks),
                 Some(n),
                 "{name}: {topic}"
             );
@@ -232,7 +240,7 @@ fn the_plant_starts_from_the_configured_arc_and_the_estimator_from_straight_in_b
                 "sim.initial_spin=[0.5,0,0]",
             ],
         );
-        assert_eq!(summary["config"]["sim"]["initial_curvature"][0], 2.0);
+        assert_eq!(summary.config.sim.initial_curvature[0], 2.0);
         let first_row = |file: &str| -> Vec<f64> {
             let csv = std::fs::read_to_string(out.join(file)).expect(file);
             let row = csv.lines().nth(1).expect("a row at t = 0");
@@ -294,18 +302,14 @@ fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     for f in ["errors.csv.tmp", "tip.csv.tmp"] {
         assert!(!dir.join(f).exists(), "{f} left behind");
     }
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json"),
-    )
-    .expect("JSON");
-    let ended = &summary["ended"];
-    assert_eq!(ended["status"], "failed", "{ended}");
-    assert_eq!(ended["role"], "estimator", "{ended}");
-    let last = ended["last_complete_tick"].as_u64().expect("a tick");
+    let summary = support::summary(&dir);
+    let ended = summary.ended.failure().expect("status failed");
+    assert_eq!(ended.role, "estimator", "{ended:?}");
+    let last = ended.last_complete_tick.expect("a tick");
     assert_eq!(
-        ended["safe_command"]["from_tick"].as_u64(),
+        ended.safe_command.as_ref().map(|s| s.from_tick),
         Some(last + 1),
-        "{ended}"
+        "{ended:?}"
     );
     let svg = std::fs::read_to_string(dir.join("errors.svg")).expect("errors.svg");
     assert!(
@@ -402,7 +406,7 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     // the default record: every Measurement, the other blocks every 10th tick, the view
     // channels at 50 Hz (every 100th tick); the same run, so the same digest
     let d = run(&dir.join("d"), &short);
-    assert_eq!(d["digest"], a["digest"]);
+    assert_eq!(d.digest, a.digest);
     let default_record = dir.join("d").join("run.mcap");
     let held = counts(&default_record);
     for (topic, n) in [
@@ -472,16 +476,21 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
     );
     // every core was kept from halting by a SCHED_IDLE spinner, and the blocks are the same
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let polled = &catching_up["idle_poll"];
-    assert_eq!(polled["cores_polled"], cores, "{polled}");
-    assert!(rt["idle_poll"].is_null() && lockstep["idle_poll"].is_null());
-    for (r, overrun) in [(&rt, "skip"), (&catching_up, "catch_up")] {
-        assert_eq!(r["digest"], lockstep["digest"]);
-        assert_eq!(r["realtime"], true);
-        assert_eq!(r["ticks"], 250);
-        assert_eq!(r["overrun"], overrun);
-        let misses = r["deadline_misses"].as_u64().expect("deadline_misses");
-        let late = r["late_commands"].as_u64().expect("late_commands");
+    let polled = &catching_up.multi().idle_poll;
+    assert_eq!(
+        polled.as_ref().map(|p| p.cores_polled),
+        Some(cores),
+        "{polled:?}"
+    );
+    assert!(rt.multi().idle_poll.is_none() && lockstep.multi().idle_poll.is_none());
+    for (summary, overrun) in [(&rt, "skip"), (&catching_up, "catch_up")] {
+        assert_eq!(summary.digest, lockstep.digest);
+        assert_eq!(summary.ticks, 250);
+        let r = summary.multi();
+        assert!(r.realtime);
+        assert_eq!(r.overrun.as_deref(), Some(overrun));
+        let misses = r.deadline_misses.expect("deadline_misses");
+        let late = r.late_commands.expect("late_commands");
         assert!(late <= 250);
         // every late command misses one period or more ("skip": all it ran into)
         match overrun {
@@ -489,34 +498,38 @@ fn a_realtime_run_gives_the_lockstep_blocks_and_reports_its_deadlines() {
             _ => assert_eq!(misses, late),
         }
         // every late command has one of the two causes
-        let causes = &r["deadline_miss_causes"];
-        let count = |k: &str| causes[k].as_u64().unwrap_or(u64::MAX);
-        assert_eq!(count("overrun") + count("behind"), late, "{causes}");
+        let causes = r
+            .deadline_miss_causes
+            .as_ref()
+            .expect("deadline_miss_causes");
+        assert_eq!(causes.overrun + causes.behind, late, "{causes:?}");
         assert!(
-            count("longest_run") <= late && count("runs") <= late,
-            "{causes}"
+            causes.longest_run <= late && causes.runs <= late,
+            "{causes:?}"
         );
     }
-    let cpus = rt["host_cpus"].as_array().expect("host_cpus per core");
+    let rt = rt.multi();
+    let cpus = rt.host_cpus.as_ref().expect("host_cpus per core");
     assert!(!cpus.is_empty());
     for c in cpus {
-        let idle = c["idle"].as_f64().expect("idle");
-        assert!(
-            (0.0..=1.0).contains(&idle) && c["steal_s"].as_f64() >= Some(0.0),
-            "{c}"
-        );
+        assert!((0.0..=1.0).contains(&c.idle) && c.steal_s >= 0.0, "{c:?}");
     }
     if std::path::Path::new("/proc/sys/kernel/sched_rt_period_us").exists() {
-        let t = &rt["rt_throttle"];
-        assert!(t["sched_rt_period_us"].as_i64() > Some(0), "{t}");
-    }
-    let scheduling = rt["scheduling"].as_str().expect("scheduling");
-    assert!(scheduling.starts_with("SCHED_"), "{scheduling}");
-    for h in ["tick_period", "critical_path", "riccati"] {
+        let t = &rt.rt_throttle;
         assert!(
-            rt["latency_us"][h]["p99_us"].as_f64().expect(h) > 0.0,
-            "{h}"
+            t.as_ref().is_some_and(|t| t.sched_rt_period_us > 0),
+            "{t:?}"
         );
+    }
+    let scheduling = rt.scheduling.as_deref().expect("scheduling");
+    assert!(scheduling.starts_with("SCHED_"), "{scheduling}");
+    let latency = &rt.latency_us;
+    for (h, p) in [
+        ("tick_period", &latency.tick_period),
+        ("critical_path", &latency.critical_path),
+        ("riccati", &latency.riccati),
+    ] {
+        assert!(p.as_ref().expect(h).p99_us > 0.0, "{h}");
         assert!(
             dir.join("rt").join(format!("{h}.hgrm")).exists(),
             "{h}.hgrm"
@@ -542,24 +555,15 @@ fn a_driver_without_truth_gives_the_same_loop_and_a_record_without_truth() {
     let mut single_args = args.clone();
     single_args.extend(["--mode", "single"]);
     let single = run(&dir.join("single"), &single_args);
-    assert_eq!(
-        multi["digest"], single["digest"],
-        "multi == single without Truth"
-    );
+    assert_eq!(multi.digest, single.digest, "multi == single without Truth");
     same_loop(&with, &multi);
-    assert_eq!(multi["digests"]["truth"]["blocks"], 0);
-    assert!(multi["max_estimation_error"].is_null());
-    assert!(multi["reference"]
-        .as_str()
-        .expect("text")
-        .starts_with("estimate"));
-    assert_eq!(with["reference"], "truth");
+    assert_eq!(multi.digests.topic("truth").map(|d| d.blocks), Some(0));
+    assert!(multi.max_estimation_error.is_none());
+    assert!(multi.reference.starts_with("estimate"));
+    assert_eq!(with.reference, "truth");
     // the recorder's tracking error is the estimate's: against the truth it differs from the
     // run with Truth by no more than that run's estimation error (triangle inequality)
-    let (e_truth, e_est) = (
-        with["final_tracking_error"]["p"].as_f64().expect("number"),
-        multi["final_tracking_error"]["p"].as_f64().expect("number"),
-    );
+    let (e_truth, e_est) = (with.final_tracking_error.p, multi.final_tracking_error.p);
     let errors = std::fs::read_to_string(dir.join("with").join("errors.csv")).expect("csv");
     let last = errors.lines().last().expect("rows");
     let eps_p: f64 = last

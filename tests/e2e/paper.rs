@@ -6,11 +6,15 @@
 //! for every node — the sup-norm over s decays by exactly that factor. That is the paper's law
 //! (`control.law = "paper"`); the default reference feedforward adds the rod's elasticity to the
 //! PD terms and is checked for convergence only.
+#[path = "support/summary.rs"]
+mod support;
+
+use rodloop_report::summary::Summary;
 use std::path::Path;
 use std::process::Command;
 
 /// `rodloop run ARGS --out DIR` (multi-process, the default), its summary.
-fn run(dir: &Path, args: &[&str]) -> serde_json::Value {
+fn run(dir: &Path, args: &[&str]) -> Summary {
     let _ = std::fs::remove_dir_all(dir);
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("run")
@@ -19,18 +23,19 @@ fn run(dir: &Path, args: &[&str]) -> serde_json::Value {
         .output()
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary");
-    serde_json::from_str(&text).expect("JSON")
+    support::summary(dir)
 }
 
 #[test]
 fn the_default_law_converges_in_the_paper_scenario() {
     let dir = std::env::temp_dir().join(format!("rodloop-paper-ref-{}", std::process::id()));
     let summary = run(&dir, &["--mode", "single"]);
-    assert_eq!(summary["config"]["control"]["law"], "reference");
-    let get = |obj: &str, key: &str| summary[obj][key].as_f64().expect("number");
-    for key in ["p", "R"] {
-        let ratio = get("final_tracking_error", key) / get("initial_tracking_error", key);
+    assert_eq!(
+        serde_json::to_value(&summary.config.control.law).expect("a law"),
+        "reference"
+    );
+    let (e0, e1) = (summary.initial_tracking_error, summary.final_tracking_error);
+    for (key, ratio) in [("p", e1.p / e0.p), ("R", e1.r / e0.r)] {
         eprintln!("reference law: final/initial tracking error {key}: {ratio:.3e}");
         assert!(ratio < 0.01, "{key}: {ratio}");
     }
@@ -52,24 +57,20 @@ fn the_paper_scenario_converges_with_the_estimator_in_the_loop() {
             "estimator.process_noise_w=0",
         ],
     );
-    assert_eq!(
-        summary["roles"]["estimator"], true,
-        "the estimator is on by default"
-    );
-    assert_eq!(summary["roles"]["controller"], true);
-    let get = |obj: &str, key: &str| summary[obj][key].as_f64().expect("number");
-    for key in ["p", "R"] {
-        let ratio = get("final_tracking_error", key) / get("initial_tracking_error", key);
+    assert!(summary.roles.estimator, "the estimator is on by default");
+    assert!(summary.roles.controller);
+    let (e0, e1) = (summary.initial_tracking_error, summary.final_tracking_error);
+    for (key, ratio) in [("p", e1.p / e0.p), ("R", e1.r / e0.r)] {
         eprintln!("final/initial tracking error {key}: {ratio:.3e}");
         assert!(ratio < 0.01, "{key}: {ratio}");
     }
     // the estimate earns its keep: 10x below the raw measurement error, √(3·0.02) m per node
     let raw = (3.0f64 * 0.02).sqrt();
-    let eps = &summary["max_estimation_error"];
-    eprintln!("max estimation errors after 0.5 s: {eps}");
-    assert!(get("max_estimation_error", "p") < raw / 10.0);
-    for key in ["R", "v", "w"] {
-        assert!(get("max_estimation_error", key) < 0.1, "ε_{key} bounded");
+    let eps = summary.max_estimation_error.expect("estimation errors");
+    eprintln!("max estimation errors after 0.5 s: {eps:?}");
+    assert!(eps.p < raw / 10.0);
+    for (key, e) in [("R", eps.r), ("v", eps.v), ("w", eps.w)] {
+        assert!(e < 0.1, "ε_{key} bounded");
     }
 
     // the position error's sup-norm against (1 + t)e^{−t}, each whole second

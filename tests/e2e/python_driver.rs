@@ -11,6 +11,9 @@ use std::process::Command;
 #[path = "support/python.rs"]
 mod python;
 use python::{python, python_dir};
+#[path = "support/summary.rs"]
+mod support;
+use rodloop_report::summary::{Ended, Summary};
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rodloop-pydrv-{}-{name}", std::process::id()));
@@ -35,7 +38,7 @@ fn path_with(py: &Path) -> std::ffi::OsString {
     path
 }
 
-fn rodloop(py: &Path, args: &[&str], out: &Path) -> serde_json::Value {
+fn rodloop(py: &Path, args: &[&str], out: &Path) -> Summary {
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .env("PATH", path_with(py))
         .arg("run")
@@ -49,8 +52,7 @@ fn rodloop(py: &Path, args: &[&str], out: &Path) -> serde_json::Value {
         "{args:?}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let text = std::fs::read_to_string(out.join("summary.json")).expect("summary.json");
-    serde_json::from_str(&text).expect("JSON")
+    support::summary(out)
 }
 
 /// check_blocks.py on a layout: its exit code and output.
@@ -176,7 +178,7 @@ fn the_python_replay_driver_closes_the_loop_in_lockstep_with_every_block_as_reco
     args.extend(["--set", &driver, "--set", &record_key]);
     let replayed = rodloop(&py, &args, &dir.join("python"));
 
-    assert_eq!(replayed["ended"]["status"], "completed", "{replayed}");
+    assert_eq!(replayed.ended, Ended::Completed, "{replayed:?}");
     for (topic, blocks) in [
         ("measurement", 1001),
         ("truth", 1001),
@@ -186,25 +188,26 @@ fn the_python_replay_driver_closes_the_loop_in_lockstep_with_every_block_as_reco
         ("command", 1000),
     ] {
         assert_eq!(
-            replayed["digests"][topic]["blocks"], blocks,
-            "{topic}: {replayed}"
+            replayed.digests.topic(topic).map(|d| d.blocks),
+            Some(blocks),
+            "{topic}: {replayed:?}"
         );
         assert_eq!(
-            replayed["digests"][topic], original["digests"][topic],
+            replayed.digests.topic(topic),
+            original.digests.topic(topic),
             "{topic}"
         );
     }
-    assert_eq!(replayed["digest"], original["digest"]);
-    assert_eq!(
-        replayed["max_estimation_error"],
-        original["max_estimation_error"]
-    );
+    assert_eq!(replayed.digest, original.digest);
+    assert_eq!(replayed.max_estimation_error, original.max_estimation_error);
     // the Python driver's own report: a critical path for each tick's command
+    let critical = &replayed.multi().latency_us.critical_path;
     assert_eq!(
-        replayed["latency_us"]["critical_path"]["count"], 1000,
-        "{replayed}"
+        critical.as_ref().map(|c| c.count),
+        Some(1000),
+        "{replayed:?}"
     );
-    assert_eq!(replayed["rejected"]["command"], 0);
+    assert_eq!(replayed.multi().rejected.command, Some(0));
 
     // an arm without ground truth: Measurements only, the same loop
     let mut args = short.to_vec();
@@ -217,11 +220,12 @@ fn the_python_replay_driver_closes_the_loop_in_lockstep_with_every_block_as_reco
         "services.truth=false",
     ]);
     let blind = rodloop(&py, &args, &dir.join("python-no-truth"));
-    assert_eq!(blind["ended"]["status"], "completed", "{blind}");
-    assert_eq!(blind["digests"]["truth"]["blocks"], 0);
+    assert_eq!(blind.ended, Ended::Completed, "{blind:?}");
+    assert_eq!(blind.digests.topic("truth").map(|d| d.blocks), Some(0));
     for topic in ["measurement", "estimate", "command"] {
         assert_eq!(
-            blind["digests"][topic], original["digests"][topic],
+            blind.digests.topic(topic),
+            original.digests.topic(topic),
             "{topic}"
         );
     }
@@ -257,7 +261,7 @@ fn the_python_replay_driver_plays_sparse_late_frames_on_the_estimators_grid_bit_
     args.extend(["--set", &driver, "--set", &record_key]);
     let replayed = rodloop(&py, &args, &dir.join("python"));
 
-    assert_eq!(replayed["ended"]["status"], "completed", "{replayed}");
+    assert_eq!(replayed.ended, Ended::Completed, "{replayed:?}");
     // frames at ticks 5, 10, …, 1000 (captured at 0, 5, …, 995)
     for (topic, blocks) in [
         ("measurement", 200),
@@ -266,18 +270,22 @@ fn the_python_replay_driver_plays_sparse_late_frames_on_the_estimators_grid_bit_
         ("command", 1000),
     ] {
         assert_eq!(
-            replayed["digests"][topic]["blocks"], blocks,
-            "{topic}: {replayed}"
+            replayed.digests.topic(topic).map(|d| d.blocks),
+            Some(blocks),
+            "{topic}: {replayed:?}"
         );
         assert_eq!(
-            replayed["digests"][topic], original["digests"][topic],
+            replayed.digests.topic(topic),
+            original.digests.topic(topic),
             "{topic}"
         );
     }
-    assert_eq!(replayed["digest"], original["digest"]);
+    assert_eq!(replayed.digest, original.digest);
+    let critical = &replayed.multi().latency_us.critical_path;
     assert_eq!(
-        replayed["latency_us"]["critical_path"]["count"], 1000,
-        "{replayed}"
+        critical.as_ref().map(|c| c.count),
+        Some(1000),
+        "{replayed:?}"
     );
 
     // a run whose sensor differs from the recorded one's is refused before it starts

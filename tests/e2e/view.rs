@@ -19,6 +19,8 @@ fn scratch(name: &str) -> PathBuf {
 
 #[path = "support/python.rs"]
 mod python;
+#[path = "support/summary.rs"]
+mod support;
 use python::{python, python_dir};
 
 /// A camera at 500 Hz (a frame every 10 ticks), 1 ms (5 ticks) late, and every block in the
@@ -317,10 +319,7 @@ fn the_digests_are_xxh3_of_the_recorded_blocks_as_pythons_xxhash_computes_them()
             ]
             .concat(),
         );
-        let summary: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json"),
-        )
-        .expect("JSON");
+        let summary = support::summary(&dir);
         let python = python_json(&py, "check_digests.py", &dir.join("run.mcap"));
         let blocks = |v: &serde_json::Value, t: &str| v["digests"][t]["blocks"].as_u64();
         assert_eq!(
@@ -331,9 +330,10 @@ fn the_digests_are_xxh3_of_the_recorded_blocks_as_pythons_xxhash_computes_them()
         for t in ["truth", "estimate", "command"] {
             assert!(blocks(&python, t) >= Some(500), "{mode}: {t} every tick");
         }
-        assert_eq!(summary["digests"], python["digests"], "{mode}");
-        assert_eq!(summary["digest"], python["digest"], "{mode}");
-        run_digests.push(summary["digest"].clone());
+        let digests = serde_json::to_value(&summary.digests).expect("digests");
+        assert_eq!(digests, python["digests"], "{mode}");
+        assert_eq!(summary.digest, python["digest"], "{mode}");
+        run_digests.push(summary.digest);
         let _ = std::fs::remove_dir_all(&dir);
     }
     assert_eq!(run_digests[0], run_digests[1], "single = multi");
