@@ -561,6 +561,8 @@ fn check_choices(tree: &toml::Value) -> Result<(), ConfigError> {
 }
 
 impl Default for Config {
+    /// The paper's scenario, every key's default in one literal (docs/reference/config.md
+    /// lists them).
     fn default() -> Self {
         let rod = RodConfig {
             length: 0.5,

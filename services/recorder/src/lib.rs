@@ -138,6 +138,9 @@ impl Recorder {
 
     /// [`Recorder::create`] with the given digests (the single-process run's are hashed
     /// elsewhere: [`Digests::elsewhere`]).
+    ///
+    /// Long because everything the recorder holds is made before the run starts (the model, the
+    /// tracker, the files, the record, the live view), so that nothing is allocated per tick.
     pub fn with_digests(
         config: &Config,
         out: &Path,
@@ -287,6 +290,9 @@ impl Recorder {
     /// are, and counted but not hashed — the caller hashes each topic's encodings end to end and
     /// hands the hashers over ([`Recorder::digested`]; for a whole run, every block of a topic
     /// with its encoding or every one without).
+    ///
+    /// Long because one tick's record is one pass: the errors against the truth, the CSV rows,
+    /// the figures' series, the view channels and the blocks' channels, each for the blocks it has.
     pub fn record_encoded(
         &mut self,
         k: u64,
@@ -481,6 +487,9 @@ impl Recorder {
     /// keys `multi` (`None`: a one-process run). `ended`: `None` for a run that completed, else
     /// what stopped it (summary.json `ended` says either; the figures say when and why a run
     /// stopped).
+    ///
+    /// Long because the summary's every field is filled here, in one place, from what the
+    /// recorder gathered: the errors, the digests, the energies and, for three processes, the watch.
     pub fn finish(
         mut self,
         out: &Path,
