@@ -10,8 +10,7 @@ use anyhow::{anyhow, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha20Rng;
 use rand_distr::{Distribution, Normal};
-use rodloop_estimator::ekf::{CovarianceSteps, Ekf, FilterSettings};
-use rodloop_estimator::form::CovarianceKind;
+use rodloop_estimator::ekf::{Ekf, FilterSettings};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::V3;
 use rodloop_shared::dynamics::{AppliedLoads, Simulator};
@@ -71,19 +70,7 @@ impl Span {
 /// The exact every-tick filter with Q = [`PROCESS_NOISE`]: the plant's sub-steps, the update
 /// every tick, inline — the reference.
 pub fn exact_settings(r: f64) -> FilterSettings {
-    FilterSettings {
-        measurement_variance: r,
-        process_noise: PROCESS_NOISE,
-        initial_std: [1e-6, 1e-6, 0.3, 1.0],
-        shape_prior: None,
-        gain_delay: 0,
-        gain_every: 1,
-        covariance_steps: CovarianceSteps::Plant,
-        covariance_core: None,
-        covariance: CovarianceKind::Dense,
-        estimate_material: false,
-        catch_up_ticks: 0,
-    }
+    FilterSettings::exact(r, PROCESS_NOISE, [1e-6, 1e-6, 0.3, 1.0])
 }
 
 /// The filter of `settings` on the scenario of `nodes` nodes: the arm moving (a tip-heavy

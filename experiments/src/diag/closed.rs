@@ -21,8 +21,7 @@ use super::{on_stdout, radius, Stop};
 use rodloop_controller::tracking::{node_errors, Controller, Gains};
 use rodloop_controller::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_estimator::covariance::Covariance;
-use rodloop_estimator::ekf::{jacobian_by_differences, CovarianceSteps, Ekf, FilterSettings};
-use rodloop_estimator::form::CovarianceKind;
+use rodloop_estimator::ekf::{jacobian_by_differences, Ekf, FilterSettings};
 use rodloop_estimator::linearization::{linearize, Linearization};
 use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{internal_loads, Loads, RodState, V3};
@@ -143,19 +142,11 @@ fn run_to(args: &ClosedArgs, out: &mut dyn Write) -> Result<(), Stop> {
     let mut ctl = Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0))
         .map_err(|e| e.to_string())?;
     let (pose, rates) = (args.initial_std_pose, args.initial_std_rates);
-    let settings = FilterSettings {
-        measurement_variance: MEASUREMENT_VARIANCE,
-        process_noise: (args.process_noise_v, args.process_noise_w),
-        initial_std: [pose, pose, rates, rates],
-        shape_prior: None,
-        gain_delay: 0,
-        gain_every: 1,
-        covariance_steps: CovarianceSteps::Plant,
-        covariance_core: None,
-        covariance: CovarianceKind::Dense,
-        estimate_material: false,
-        catch_up_ticks: 0,
-    };
+    let settings = FilterSettings::exact(
+        MEASUREMENT_VARIANCE,
+        (args.process_noise_v, args.process_noise_w),
+        [pose, pose, rates, rates],
+    );
     let mut ekf = Ekf::new(&config, plant.state().clone(), settings).map_err(|e| e.to_string())?;
     let mut sensor =
         PositionSensor::new(config.sensor.noise_cov, config.sim.seed).map_err(|e| e.to_string())?;

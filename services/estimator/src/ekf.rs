@@ -160,6 +160,30 @@ pub struct FilterSettings {
     pub catch_up_ticks: usize,
 }
 
+impl FilterSettings {
+    /// The exact filter: a dense covariance updated every tick on the calling thread, with
+    /// the plant's own sub-steps, independent nodes at the start, the material fixed.
+    pub fn exact(
+        measurement_variance: f64,
+        process_noise: (f64, f64),
+        initial_std: [f64; 4],
+    ) -> Self {
+        FilterSettings {
+            measurement_variance,
+            process_noise,
+            initial_std,
+            shape_prior: None,
+            gain_delay: 0,
+            gain_every: 1,
+            covariance_steps: CovarianceSteps::Plant,
+            covariance_core: None,
+            covariance: CovarianceKind::Dense,
+            estimate_material: false,
+            catch_up_ticks: 0,
+        }
+    }
+}
+
 /// The sensor the filter reads: its markers and its frames' period and latency.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sensor {
