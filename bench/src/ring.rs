@@ -17,7 +17,7 @@
 
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
-use rodloop_shared::transport::{self, node, Receiver, Topic, Topics};
+use rodloop_shared::transport::{node, Domain, Receiver, Topic, Topics};
 use rodloop_supervisor as supervisor;
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, write_hgrm};
 use std::io::{Read, Write};
@@ -57,6 +57,10 @@ pub struct PeerArgs {
     pub transport: Transport,
     #[arg(long)]
     pub prefix: String,
+    /// The iceoryx2 root folder of the measurement's domain (its secret comes in the
+    /// environment, as a role's does).
+    #[arg(long)]
+    pub root: PathBuf,
     /// Folder of the Unix sockets.
     #[arg(long)]
     pub dir: PathBuf,
@@ -141,8 +145,9 @@ pub fn peer(a: &PeerArgs) -> Result<(), String> {
     }
     match a.transport {
         Transport::Ipc => {
-            let node = node(&a.prefix, a.role.name())?;
-            let topics = Topics::open_all(&node, Header::new(0, DT, NODES).layout())?;
+            let domain = Domain::join(&a.prefix, &a.root).map_err(|e| e.to_string())?;
+            let node = node(&domain, a.role.name())?;
+            let topics = Topics::open_all(&node, &domain, Header::new(0, DT, NODES).layout())?;
             match a.role {
                 PeerRole::Echo => forward(
                     topics.measurement.subscriber()?.with_spin(CROSS_CORE_SPIN),
@@ -237,7 +242,7 @@ impl Drop for Peers {
 fn spawn_peer(
     role: PeerRole,
     transport: Transport,
-    prefix: &str,
+    domain: &Domain,
     dir: &Path,
     count: u64,
     core: usize,
@@ -246,7 +251,10 @@ fn spawn_peer(
     let exe = std::env::current_exe().map_err(|e| format!("cannot find this executable: {e}"))?;
     Process::new(exe)
         .args(["bench", "peer", "--role", role.name()])
-        .args(["--transport", transport.name(), "--prefix", prefix])
+        .args(["--transport", transport.name(), "--prefix", &domain.prefix])
+        .arg("--root")
+        .arg(&domain.root)
+        .env(rodloop_shared::domain::SECRET_ENV, domain.secret())
         .arg("--dir")
         .arg(dir)
         .args(["--count", &count.to_string(), "--core", &core.to_string()])
@@ -295,13 +303,8 @@ fn round_trips(
     peer_core: usize,
     pace: Pace,
 ) -> Result<RoundTrips, String> {
-    let prefix = format!(
-        "rlb{}_{}_{}_",
-        std::process::id(),
-        transport.name(),
-        u8::from(ring)
-    );
-    let dir = std::env::temp_dir().join(&prefix);
+    let domain = Domain::private("rlb").map_err(|e| e.to_string())?;
+    let dir = std::env::temp_dir().join(&domain.prefix);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     rodloop_runtime::process::pin(Some(core));
@@ -328,7 +331,7 @@ fn round_trips(
     let spawn = || -> Result<Peers, String> {
         let peers = roles
             .iter()
-            .map(|&r| spawn_peer(r, transport, &prefix, &dir, total, peer_core, priority(r)));
+            .map(|&r| spawn_peer(r, transport, &domain, &dir, total, peer_core, priority(r)));
         Ok(Peers(peers.collect::<Result<_, _>>()?))
     };
     // tick k is due at k·dt from the first (a FIFO thread's sleep has no timer slack)
@@ -350,8 +353,8 @@ fn round_trips(
     };
     let result = (|| match transport {
         Transport::Ipc => {
-            let node = node(&prefix, "driver")?;
-            let topics = Topics::open_all(&node, Header::new(0, DT, NODES).layout())?;
+            let node = node(&domain, "driver")?;
+            let topics = Topics::create_all(&node, &domain, Header::new(0, DT, NODES).layout())?;
             let rx: Receiver<Command> = match ring {
                 false => topics.command.subscriber()?.with_spin(CROSS_CORE_SPIN),
                 true => topics.command.subscriber()?,
@@ -396,7 +399,7 @@ fn round_trips(
     if pace == Pace::Realtime {
         rodloop_telemetry::pinning::ordinary_scheduling();
     }
-    transport::remove_leftovers(&prefix);
+    domain.remove();
     let _ = std::fs::remove_dir_all(&dir);
     result.map(|()| RoundTrips {
         latency: h,
@@ -464,7 +467,7 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     config.sim.duration = args.seconds;
     config.validate().map_err(|e| e.to_string())?;
     let loop_dir = args.out.join("run");
-    supervisor::run(&config, &loop_dir, args.realtime).map_err(|e| e.to_string())?;
+    supervisor::run(&config, &loop_dir, args.realtime, None).map_err(|e| e.to_string())?;
     let s: serde_json::Value = std::fs::read_to_string(loop_dir.join("summary.json"))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
@@ -572,7 +575,7 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
             }
         })
     });
-    let result = supervisor::run(&config, &args.out, true);
+    let result = supervisor::run(&config, &args.out, true, None);
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     if let Some(h) = hog {
         let _ = h.join();

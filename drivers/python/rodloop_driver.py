@@ -62,6 +62,7 @@ def parse_args(prog, argv):
     )
     p.add_argument("--config", required=True, metavar="FILE", help="the run's config.toml")
     p.add_argument("--prefix", required=True, help="the run's iceoryx2 prefix")
+    p.add_argument("--root", required=True, metavar="DIR", help="the run's iceoryx2 root folder")
     p.add_argument("--out", required=True, metavar="DIR", help="the run's output folder")
     p.add_argument("--core", type=int, metavar="N", help="pin this process to CPU N")
     p.add_argument("--realtime", action="store_true", help="tick on the wall clock at 1/dt")
@@ -190,6 +191,8 @@ class Lifeline:
     def __init__(self):
         self.terminated = False
         self.stdin_closed = threading.Event()
+        self.go = threading.Event()
+        self.publishers = {}
         self.iox_config = None
         self._looked = 0.0
         signal.signal(signal.SIGTERM, self._on_terminate)
@@ -200,12 +203,37 @@ class Lifeline:
         self.terminated = True
 
     def _watch_stdin(self):
+        # the launcher's first line is `go` (every port of the run is there and checked); the
+        # end of stdin is the end of the run
         try:
-            while os.read(0, 4096):
-                pass
+            seen = b""
+            while True:
+                chunk = os.read(0, 4096)
+                if not chunk:
+                    break
+                if not self.go.is_set():
+                    seen += chunk
+                    if b"\n" in seen:
+                        line = seen.split(b"\n", 1)[0].decode(errors="replace").split()
+                        if line and line[0] == "go":
+                            for word in line[1:]:
+                                topic, _, pid = word.partition("=")
+                                self.publishers[topic] = int(pid, 16)
+                            self.go.set()
         except OSError:
             pass
         self.stdin_closed.set()
+
+    def await_go(self, commands):
+        """Waits for the launcher's ``go`` line (every port of the run is there and checked),
+        which names each topic's publisher: ``commands`` then takes blocks of that publisher
+        only (transport.rs ``go_line``)."""
+        while not self.go.wait(1e-3):
+            why = self.check()
+            if why is not None:
+                raise Stopped(why)
+        if commands is not None:
+            commands.publisher = self.publishers.get("command")
 
     def quick(self):
         if self.terminated:
@@ -418,7 +446,7 @@ def drive(args, config, name, driver):
             os.sched_setaffinity(0, {args.core})
         except OSError:
             pass  # as the Rust roles: pinning is best effort
-    node_, lifeline.iox_config = node(args.prefix, name)
+    node_, lifeline.iox_config = node(args.prefix, name, args.root)
     ports = []
     try:
         # every peer subscribes first and creates its publishers once their subscribers exist;
@@ -441,6 +469,7 @@ def drive(args, config, name, driver):
                 *barrier("Truth"), lifeline
             )
             ports.append(truths)
+        lifeline.await_go(commands)
         run = _Loop(args, config, driver, lifeline)
         broken = None
         for k in range(config.ticks() + 1):

@@ -1,24 +1,23 @@
 """The transport every peer of a run shares, in Python (``shared/src/transport.rs``): the four
 block topics as iceoryx2 publish-subscribe services, each with an event service whose
-notifications are only wake-ups, opened with the settings every peer uses under the run's
-prefix, each on its own grid (``rodloop_blocks.Layout``: Measurement on the sensor's markers,
-Truth on the plant's grid, Estimate and Command on the estimator's), which its
-``rodloop.contract`` attribute names; the start-up barrier; the receive that never waits on the
-event alone.
+notifications are only wake-ups, in the run's domain (its prefix and root folder, given on the
+command line, and its secret, in ``RODLOOP_RUN_SECRET``), each on its own grid
+(``rodloop_blocks.Layout``: Measurement on the sensor's markers, Truth on the plant's grid,
+Estimate and Command on the estimator's), which its ``rodloop.contract`` attribute names; the
+start-up barrier; the receive that never waits on the event alone. The launcher creates every
+service; a peer only opens them, and only if they carry the run's secret.
 """
 
 import ctypes
+import os
 import time
 
 import iceoryx2 as iox2
 
 import rodloop_blocks as blocks
 
-# transport.rs: the settings every peer opens a topic with (given on open they are minimums:
-# a peer asking for more than the creator gave is refused)
+# transport.rs: the subscriber buffer every loop service has (the launcher creates them)
 BUFFER = 256
-MAX_SUBSCRIBERS = 4
-MAX_PUBLISHERS = 1
 SERVICES = {
     "Measurement": "rodloop/measurement",
     "Truth": "rodloop/truth",
@@ -26,6 +25,8 @@ SERVICES = {
     "Command": "rodloop/command",
 }
 CONTRACT_KEY = "rodloop.contract"
+RUN_KEY = "rodloop.run"
+SECRET_ENV = "RODLOOP_RUN_SECRET"
 # process.rs: tick 0's block may take this long (start-up)
 STARTUP_TIMEOUT_S = 30.0
 # how long one blocking wait lasts before the peers are looked at again
@@ -44,9 +45,9 @@ class Stopped(Exception):
     """A peer or the launcher was lost: ``<role>: stopped: ...``, exit code 3."""
 
 
-def subscribers(topic, estimator, controller):
-    """transport.rs ``subscribers``: how many subscribe to ``topic`` (the recorder always)."""
-    return 1 + {
+def listeners(topic, estimator, controller):
+    """transport.rs ``loop_ports``: the listeners of ``topic``, one per role that reads it."""
+    return {
         "Measurement": int(estimator),
         "Truth": int(controller and not estimator),
         "Estimate": int(controller),
@@ -54,18 +55,19 @@ def subscribers(topic, estimator, controller):
     }[topic]
 
 
-def listeners(topic, estimator, controller):
-    """transport.rs ``listeners``: the subscribers but the recorder, which naps and is never
-    woken (it has no listener)."""
-    return subscribers(topic, estimator, controller) - 1
+def subscribers(topic, estimator, controller):
+    """transport.rs ``loop_ports``: how many subscribe to ``topic``: its listeners and the
+    launcher's recorder (which naps and is never woken)."""
+    return 1 + listeners(topic, estimator, controller)
 
 
-def node(prefix, name):
-    """A node of the run ``prefix``: iceoryx2 from its built-in defaults (no config file
-    leaks in), the run's prefix, no signal handlers (the driver owns its signals)."""
+def node(prefix, name, root):
+    """A node of the run's domain: iceoryx2 from its built-in defaults (no config file leaks
+    in), the run's prefix and root folder, no signal handlers (the driver owns its signals)."""
     iox2.set_log_level(iox2.LogLevel.Error)
     config = iox2.config.default()
     config.global_cfg.prefix = iox2.FileName.new(prefix)
+    config.global_cfg.root_path = iox2.Path.new(root.rstrip("/") + "/")
     node = (
         iox2.NodeBuilder.new()
         .name(iox2.NodeName.new(name))
@@ -87,24 +89,21 @@ class Topic:
         self.what = block.__name__
         self.service_name = SERVICES[self.what]
         ours = layout.describe()
-        verifier = iox2.AttributeVerifier.new().require(
-            iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours)
+        secret = os.environ.get(SECRET_ENV)
+        if secret is None:
+            raise BadInput(f"no {SECRET_ENV} in the environment: a driver is started by `rodloop run`")
+        verifier = (
+            iox2.AttributeVerifier.new()
+            .require(iox2.AttributeKey.new(CONTRACT_KEY), iox2.AttributeValue.new(ours))
+            .require(iox2.AttributeKey.new(RUN_KEY), iox2.AttributeValue.new(secret))
         )
         name = iox2.ServiceName.new(self.service_name)
 
         def builder():
-            return (
-                node.service_builder(name)
-                .publish_subscribe(block)
-                .max_publishers(MAX_PUBLISHERS)
-                .max_subscribers(MAX_SUBSCRIBERS)
-                .history_size(0)
-                .subscriber_max_buffer_size(BUFFER)
-                .enable_safe_overflow(False)
-            )
+            return node.service_builder(name).publish_subscribe(block)
 
         try:
-            self.service = builder().open_or_create_with_attributes(verifier)
+            self.service = builder().open_with_attributes(verifier)
         except Exception as e:  # say what differs: the existing service's contract
             theirs = None
             try:
@@ -120,15 +119,13 @@ class Topic:
                     f"this peer {ours}"
                 ) from None
             raise Failed(
-                f"iceoryx2: service `{self.service_name}` ({self.what} blocks; another block "
-                f"type or build?): {e!r}"
+                f"iceoryx2: service `{self.service_name}` ({self.what} blocks) cannot be opened: "
+                f"not this run's (no secret), another block type or build: {e!r}"
             ) from None
         self.event = (
             node.service_builder(iox2.ServiceName.new(f"{self.service_name}/ready"))
             .event()
-            .max_notifiers(1)
-            .max_listeners(MAX_SUBSCRIBERS)
-            .open_or_create()
+            .open_with_attributes(verifier)
         )
 
     def publisher_for(self, count, listening_count, lifeline):
@@ -194,6 +191,8 @@ class Receiver:
     def __init__(self, subscriber, listener, block, layout):
         self.subscriber, self.listener = subscriber, listener
         self.block, self.layout = block, layout
+        # the publisher the launcher's ``go`` named (its blocks only are taken), once it has
+        self.publisher = None
 
     def next(self, tick, timeout_s, lifeline):
         """The sample of tick ``tick``: look, wait on the event in slices, look again — never
@@ -205,6 +204,13 @@ class Receiver:
             sample = self.subscriber.receive()
             if sample is not None:
                 view = self.block.from_address(sample.payload_ptr)
+                source = sample.header.publisher_id.value
+                if self.publisher is not None and source != self.publisher:
+                    sample.delete()
+                    raise Failed(
+                        f"a {self.block.__name__} block came from publisher {source:032x}, not "
+                        f"the run's {self.publisher:032x}: another process publishes there"
+                    )
                 wrong = self.layout.check(view.header, self.block.__name__, tick)
                 if wrong is not None:
                     sample.delete()

@@ -36,6 +36,10 @@ enum Cmd {
     /// field offsets, the layout hash and contract attribute of a grid, the topics' services
     /// (for drivers written in other languages: docs/driver.md).
     Blocks(block_contract::BlocksArgs),
+    /// The live multi-process runs of this user, one JSON line each: prefix, iceoryx2 root
+    /// folder, launcher PID, start time, mode, output folder (docs/driver.md, "The run's
+    /// domain").
+    Runs,
     /// The configuration's keys: `--reference` prints every key with its type, default,
     /// accepted values and meaning, as Markdown (docs/reference/config.md is this output).
     Config {
@@ -67,6 +71,10 @@ struct LaunchArgs {
     /// deadline miss (summary.json, and latency histograms in DIR). Multi-process mode only.
     #[arg(long)]
     realtime: bool,
+    /// The run's iceoryx2 prefix (multi-process mode; letters, digits and `_`, at most 24):
+    /// where a monitor finds it. By default a random one, printed at the start.
+    #[arg(long)]
+    prefix: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -155,8 +163,12 @@ pub fn main() -> i32 {
     let code = match cli.command {
         Cmd::Run(args) => match (args.mode, args.realtime) {
             (Mode::Multi, realtime) => execute_with(&args.run, &|config, out| {
-                rodloop_supervisor::run(config, out, realtime)
+                rodloop_supervisor::run(config, out, realtime, args.prefix.as_deref())
             }),
+            (Mode::Single, _) if args.prefix.is_some() => {
+                eprintln!("rodloop: error: --prefix needs --mode multi (a single-process run has no iceoryx2 domain)");
+                2
+            }
             (Mode::Single, false) => execute_with(&args.run, &closed_loop::run),
             (Mode::Single, true) => {
                 eprintln!("rodloop: error: --realtime needs --mode multi (the driver process is the clock)");
@@ -184,14 +196,31 @@ pub fn main() -> i32 {
             };
             finish(result, |()| {})
         }
-        Cmd::Blocks(args) => {
-            let contract = block_contract::json(args.nodes as usize);
-            println!(
-                "{}",
-                serde_json::to_string_pretty(&contract).unwrap_or_default()
-            );
-            0
-        }
+        Cmd::Blocks(args) => match block_contract::for_args(&args) {
+            Ok(contract) => {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&contract).unwrap_or_default()
+                );
+                0
+            }
+            Err(e) => {
+                eprintln!("rodloop: error: {e}");
+                2
+            }
+        },
+        Cmd::Runs => match rodloop_shared::domain::live_runs() {
+            Ok(runs) => {
+                for r in runs {
+                    println!("{}", serde_json::to_string(&r).unwrap_or_default());
+                }
+                0
+            }
+            Err(e) => {
+                eprintln!("rodloop: error: {e}");
+                1
+            }
+        },
         Cmd::Role { which } => match which {
             RoleCmd::Plant(a) => roles::plant::main(&a),
             RoleCmd::Replay(a) => roles::replay::main(&a),

@@ -315,6 +315,11 @@ pub struct SafetyConfig {
     pub max_rejections: u64,
     /// The largest accepted change of a node's position per tick between two good blocks, m.
     pub max_position_jump: f64,
+    /// The largest accepted force density of a command at any node (|f|), N/m: a command
+    /// beyond it is rejected like a non-finite one (the actuators' limit).
+    pub max_force: f64,
+    /// The largest accepted moment density of a command at any node (|l|), N·m/m.
+    pub max_moment: f64,
 }
 
 /// `control.law`: where eq. (11)'s internal loads come from.
@@ -658,6 +663,8 @@ impl Default for Config {
                 hold_ms: 100.0,
                 max_rejections: 10,
                 max_position_jump: 2.0,
+                max_force: 1.0e4,
+                max_moment: 1.0e3,
             },
         }
     }
@@ -1006,7 +1013,9 @@ impl Config {
             "safety.max_position_jump",
             z.max_position_jump,
             "m per tick",
-        )
+        )?;
+        positive("safety.max_force", z.max_force, "N/m")?;
+        positive("safety.max_moment", z.max_moment, "N·m/m")
     }
 
     /// The rules that tie keys of two sections.

@@ -122,6 +122,8 @@ pub const KEYS: &[KeyDoc] = &[
     doc("safety.hold_ms", "0 to 3600000 (simulated ms)", "How long the driver keeps the safe command before it ends."),
     doc("safety.max_rejections", "1 to 1000000", "Rejected blocks (not finite, or a jump) in a row that stop the run."),
     doc("safety.max_position_jump", "> 0 (m per tick)", "How far a node may move between good blocks; the paper's noise moves a measurement 0.35 m a tick on average."),
+    doc("safety.max_force", "> 0 (N/m)", "The actuators' limit: a command whose force density |f| at any node is beyond it is rejected like a non-finite one (the estimator predicts with the safe command the arm gets instead)."),
+    doc("safety.max_moment", "> 0 (N·m/m)", "The same for the moment density |l|."),
     doc("services.driver", "\"sim\", \"replay\", or the path of an executable", "Who holds the driver role: the simulator, the replay of `services.record`, or your own driver (docs/driver.md)."),
     doc("services.record", "\"\" or the path of a `run.mcap`", "The record that `services.driver = \"replay\"` plays back."),
     doc("services.critical_core", "a CPU of this machine", "The CPU of the role processes (the critical path); the recorder takes another."),

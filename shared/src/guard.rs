@@ -6,8 +6,8 @@
 //! its own: the estimator coasts on its prediction, the controller holds its last good command,
 //! the driver applies the safe command.
 
-use crate::blocks::{Block, CAPACITY};
-use crate::config::Config;
+use crate::blocks::{Block, Command, CAPACITY};
+use crate::config::{Config, SafeCommand};
 
 pub struct Guard {
     what: &'static str,
@@ -50,7 +50,7 @@ impl Guard {
     /// run must stop), naming the last reason.
     pub fn admit<B: Block>(&mut self, block: &B) -> Result<Verdict, String> {
         let tick = block.header().tick;
-        let verdict = match self.judge(block) {
+        match self.judge(block) {
             None => {
                 self.consecutive = 0;
                 if let Some(p) = block.positions_columns() {
@@ -64,10 +64,16 @@ impl Guard {
                     }
                     *at = tick;
                 }
-                return Ok(Verdict::Good);
+                Ok(Verdict::Good)
             }
-            Some(why) => format!("{} block of tick {tick} rejected: {why}", self.what),
-        };
+            Some(why) => self.reject(tick, why),
+        }
+    }
+
+    /// Counts a rejection of the block of `tick` for `why`; `Err` once
+    /// `safety.max_rejections` blocks in a row were rejected.
+    pub fn reject(&mut self, tick: u64, why: String) -> Result<Verdict, String> {
+        let verdict = format!("{} block of tick {tick} rejected: {why}", self.what);
         self.consecutive += 1;
         self.rejected += 1;
         if self.consecutive >= self.limit {
@@ -96,6 +102,104 @@ impl Guard {
                     "node {i} moved {:.3} m in {ticks} tick(s), more than safety.max_position_jump = {} m per tick",
                     d2.sqrt(),
                     self.jump
+                ));
+            }
+        }
+        None
+    }
+}
+
+/// The judgement of every command, made alike by the driver (which applies it) and the
+/// estimator (which predicts with it): a command that is not finite, or that asks for a force
+/// or moment density beyond the actuators' limits (`safety.max_force`, `safety.max_moment`, the
+/// Euclidean norm at any node of the grid), is rejected, and the arm gets the run's safe
+/// command instead (`safety.safe_command`: zero input, or the last good command held with its
+/// rates zeroed, so that it does not ramp on).
+pub struct CommandGuard {
+    guard: Guard,
+    max_force: f64,
+    max_moment: f64,
+    safe_command: SafeCommand,
+    last_good: Box<Command>,
+    has_good: bool,
+    safe: Box<Command>,
+}
+
+/// What the arm gets for a command.
+pub enum Applied<'a> {
+    /// The command itself.
+    Command,
+    /// The safe command (`Some`: the last good one held; `None`: zero input), and why the
+    /// command was rejected.
+    Safe(Option<&'a Command>, String),
+}
+
+impl CommandGuard {
+    pub fn new(config: &Config) -> CommandGuard {
+        CommandGuard {
+            guard: Guard::new("Command", config),
+            max_force: config.safety.max_force,
+            max_moment: config.safety.max_moment,
+            safe_command: config.safety.safe_command,
+            last_good: crate::blocks::boxed::<Command>(),
+            has_good: false,
+            safe: crate::blocks::boxed::<Command>(),
+        }
+    }
+
+    /// Commands rejected so far.
+    pub fn rejected(&self) -> u64 {
+        self.guard.rejected()
+    }
+
+    /// Judges `c`: what the arm gets for it; `Err` once `safety.max_rejections` commands in a
+    /// row were rejected (the run must stop), naming the last reason.
+    pub fn admit(&mut self, c: &Command) -> Result<Applied<'_>, String> {
+        let verdict = match self.beyond_limits(c) {
+            Some(why) => self.guard.reject(c.header.tick, why)?,
+            None => self.guard.admit(c)?,
+        };
+        match verdict {
+            Verdict::Good => {
+                *self.last_good = *c;
+                self.has_good = true;
+                Ok(Applied::Command)
+            }
+            Verdict::Rejected(why) => Ok(Applied::Safe(self.safe(), why)),
+        }
+    }
+
+    /// The run's safe command: the last good command held (its rates zeroed), or none.
+    pub fn safe(&mut self) -> Option<&Command> {
+        match (self.safe_command, self.has_good) {
+            (SafeCommand::Hold, true) => {
+                *self.safe = *self.last_good;
+                self.safe.zero_rates();
+                Some(&*self.safe)
+            }
+            _ => None,
+        }
+    }
+
+    /// The first node whose force or moment density is beyond the limits, if one is.
+    fn beyond_limits(&self, c: &Command) -> Option<String> {
+        let n = (c.header.nodes as usize).min(CAPACITY);
+        for i in 0..n {
+            let norm = |x: &[crate::blocks::Column; 3]| {
+                (x[0][i] * x[0][i] + x[1][i] * x[1][i] + x[2][i] * x[2][i]).sqrt()
+            };
+            let (f, l) = (norm(&c.f), norm(&c.l));
+            // a NaN is not beyond a limit: the finiteness check names it
+            if f > self.max_force {
+                return Some(format!(
+                    "its force density at node {i} is {f:.4e} N/m, beyond safety.max_force = {} N/m",
+                    self.max_force
+                ));
+            }
+            if l > self.max_moment {
+                return Some(format!(
+                    "its moment density at node {i} is {l:.4e} N·m/m, beyond safety.max_moment = {} N·m/m",
+                    self.max_moment
                 ));
             }
         }

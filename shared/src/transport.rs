@@ -1,14 +1,17 @@
 //! The transport every peer of a run shares (docs/architecture.md): iceoryx2
 //! publish–subscribe services for the four block topics, each with an event service whose
-//! notifications are only wake-ups (the data travels in the samples), opened with the same
-//! settings by every peer through [`Topic::open`], under a per-run prefix so that runs and
-//! parallel tests never meet.
+//! notifications are only wake-ups (the data travels in the samples), in the run's own
+//! [`Domain`] so that runs and parallel tests never meet. The launcher creates every service
+//! ([`Topic::create`]) with exactly the ports the loop has and the run's secret; a role opens
+//! them ([`Topic::open`]) only if they carry it. Monitors read the observer copies
+//! ([`Observed`]), which never hold the loop up.
 //!
 //! Waiting is a short spin on the subscriber, then a blocking wait on the event with a deadline,
 //! then another look — never "wait for the notification" alone, which deadlocks when the sample
 //! came in on the fast path and its notification was already consumed.
 
 use crate::blocks::{Block, Command, Estimate, Layout, Measurement, Truth};
+pub use crate::domain::Domain;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
@@ -19,8 +22,6 @@ pub type Ipc = ipc::Service;
 /// Samples a subscriber can hold before its publisher waits (backpressure: nothing is dropped,
 /// so the launcher's recorder may lag the loop without losing a block).
 const BUFFER: usize = 256;
-/// Peers per topic: one publisher; the loop's consumers and the recorder subscribe.
-const MAX_SUBSCRIBERS: usize = 4;
 /// How long a receiver spins on its subscriber before the blocking wait, by default: none. The
 /// loop's roles share the critical core, where a spinner only holds the core its peer needs,
 /// and the recorder must not burn the covariance thread's core. A consumer on another core
@@ -48,6 +49,10 @@ pub enum TransportError {
     },
     #[error("{0}")]
     Protocol(String),
+    /// A block that broke the contract (its tick, grid or version), on `topic`: its
+    /// publisher's fault.
+    #[error("{reason}")]
+    BadBlock { topic: TopicName, reason: String },
     #[error("no {what} for {seconds:.3} s (tick {tick} due): {peer} is hung, stopped or gone")]
     Silent {
         what: &'static str,
@@ -111,27 +116,58 @@ impl TopicName {
     }
 }
 
-/// A node of the run `prefix`: iceoryx2 from its built-in defaults (no config file on this
-/// machine leaks in), the run's prefix, no signal handlers (the launcher owns signals).
-pub fn node(prefix: &str, name: &str) -> Result<Node<Ipc>, TransportError> {
+/// A node of the run's `domain`: iceoryx2 from its built-in defaults (no config file on this
+/// machine leaks in), the run's prefix and root folder, no signal handlers (the launcher owns
+/// signals).
+pub fn node(domain: &Domain, name: &str) -> Result<Node<Ipc>, TransportError> {
     // iceoryx2 logs its own warnings to stderr (e.g. while it removes a dead peer's ports); a
     // process of rodloop reports what went wrong in its one error line instead
     set_log_level(LogLevel::Error);
-    let mut config = iceoryx2::config::Config::default();
-    config.global.prefix =
-        FileName::new(prefix.as_bytes()).map_err(|e| ipc_err(format!("prefix `{prefix}`"), e))?;
     let node_name = NodeName::new(name).map_err(|e| ipc_err(format!("node name `{name}`"), e))?;
     NodeBuilder::new()
         .name(&node_name)
-        .config(&config)
+        .config(&iceoryx_config(domain)?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| ipc_err("node", e))
 }
 
+/// iceoryx2's configuration for the run's domain.
+fn iceoryx_config(domain: &Domain) -> Result<iceoryx2::config::Config, TransportError> {
+    let mut config = iceoryx2::config::Config::default();
+    let prefix = &domain.prefix;
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|e| ipc_err(format!("prefix `{prefix}`"), e))?;
+    // iceoryx2 joins its folders to the root as given: it ends with a separator
+    let root = format!("{}/", domain.root.display());
+    let path = iceoryx2::prelude::Path::new(root.as_bytes())
+        .map_err(|e| ipc_err(format!("root folder `{root}`"), e))?;
+    config.global.set_root_path(&path);
+    Ok(config)
+}
+
 fn key() -> Result<AttributeKey, TransportError> {
     AttributeKey::new(b"rodloop.contract").map_err(|e| ipc_err("attribute key", e))
 }
+
+fn run_key() -> Result<AttributeKey, TransportError> {
+    AttributeKey::new(b"rodloop.run").map_err(|e| ipc_err("attribute key", e))
+}
+
+fn value(text: &str) -> Result<AttributeValue, TransportError> {
+    AttributeValue::new(text.as_bytes()).map_err(|e| ipc_err("attribute", e))
+}
+
+/// The ports a loop topic admits: its one publisher, exactly this many subscribers and, of
+/// them, this many listeners (the recorder subscribes without one: it naps).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ports {
+    pub subscribers: usize,
+    pub listeners: usize,
+}
+
+/// How many observers a topic's observer service admits (`rodloop/observe/...`).
+pub const MAX_OBSERVERS: usize = 8;
 
 /// One topic of the contract as one peer sees it: the pub–sub service and its wake-up event.
 pub struct Topic<B: Block + std::fmt::Debug> {
@@ -142,68 +178,88 @@ pub struct Topic<B: Block + std::fmt::Debug> {
 }
 
 impl<B: Block + std::fmt::Debug> Topic<B> {
-    /// Opens (or creates) the topic with the settings every peer uses. A service created by a
-    /// peer with another grid, layout or block version is refused here, naming both.
+    /// Creates the topic for the run (the launcher, before any role starts): one publisher,
+    /// exactly `ports` subscribers and listeners, the contract (block version and grid) and
+    /// the run's secret as attributes. A service of that name that exists already is another
+    /// process's, made before the run: refused.
+    pub fn create(
+        node: &Node<Ipc>,
+        domain: &Domain,
+        name: TopicName,
+        layout: Layout,
+        ports: Ports,
+    ) -> Result<Topic<B>, TransportError> {
+        let pubsub_name = service_name(name.service())?;
+        let (contract, run, secret) = (key()?, run_key()?, value(domain.secret())?);
+        let attributes = AttributeSpecifier::new()
+            .define(&contract, &value(&layout.describe())?)
+            .and_then(|a| a.define(&run, &secret))
+            .map_err(|e| ipc_err("attribute", e))?;
+        let squatted = |what: &str| {
+            TransportError::Protocol(format!(
+                "`{}`{what} of run `{}` exists before the run: another process made it; the run does not start",
+                name.service(),
+                domain.prefix
+            ))
+        };
+        let service = node
+            .service_builder(&pubsub_name)
+            .publish_subscribe::<B>()
+            .max_publishers(1)
+            .max_subscribers(ports.subscribers.max(1))
+            .history_size(0)
+            .subscriber_max_buffer_size(BUFFER)
+            .enable_safe_overflow(false)
+            .create_with_attributes(&attributes)
+            .map_err(|e| match e {
+                iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError::AlreadyExists => squatted(""),
+                e => ipc_err(format!("service `{}`", name.service()), e),
+            })?;
+        let event = node
+            .service_builder(&service_name(&format!("{}/ready", name.service()))?)
+            .event()
+            .max_notifiers(1)
+            .max_listeners(ports.listeners.max(1))
+            .create_with_attributes(&attributes)
+            .map_err(|e| match e {
+                iceoryx2::service::builder::event::EventCreateError::AlreadyExists => {
+                    squatted("'s event")
+                }
+                e => ipc_err(format!("event of `{}`", name.service()), e),
+            })?;
+        Ok(Topic {
+            name,
+            layout,
+            service,
+            event,
+        })
+    }
+
+    /// Opens the run's topic (a role). A service without the run's secret is not the
+    /// launcher's and is refused; one of another grid, layout or block version is refused
+    /// naming both; one of another block type, naming both sizes.
     pub fn open(
         node: &Node<Ipc>,
+        domain: &Domain,
         name: TopicName,
         layout: Layout,
     ) -> Result<Topic<B>, TransportError> {
-        // what a peer of this run expects of the topic: the block version and the grid
         let ours = layout.describe();
-        let value = AttributeValue::new(ours.as_bytes()).map_err(|e| ipc_err("attribute", e))?;
+        let pubsub_name = service_name(name.service())?;
+        let (contract, run, secret) = (key()?, run_key()?, value(domain.secret())?);
         let verifier = AttributeVerifier::new()
-            .require(&key()?, &value)
+            .require(&contract, &value(&ours)?)
+            .and_then(|v| v.require(&run, &secret))
             .map_err(|e| ipc_err("attribute", e))?;
-        let service_name: ServiceName = name
-            .service()
-            .try_into()
-            .map_err(|e| ipc_err(name.service(), e))?;
-        let builder = || {
-            node.service_builder(&service_name)
-                .publish_subscribe::<B>()
-                .max_publishers(1)
-                .max_subscribers(MAX_SUBSCRIBERS)
-                .history_size(0)
-                .subscriber_max_buffer_size(BUFFER)
-                .enable_safe_overflow(false)
-        };
-        let service = match builder().open_or_create_with_attributes(&verifier) {
+        let builder = || node.service_builder(&pubsub_name).publish_subscribe::<B>();
+        let service = match builder().open_with_attributes(&verifier) {
             Ok(s) => s,
-            Err(e) => {
-                // say what differs: read the existing service's contract, if it has one
-                let theirs = builder().open().ok().and_then(|s| {
-                    s.attributes()
-                        .key_value(&key().ok()?, 0)
-                        .map(|v| v.to_string())
-                });
-                return Err(match theirs {
-                    Some(theirs) if theirs != ours => TransportError::Mismatch {
-                        service: name.service().to_string(),
-                        theirs,
-                        ours,
-                    },
-                    _ => ipc_err(
-                        format!(
-                            "service `{}` ({} blocks; another block type or build?)",
-                            name.service(),
-                            name.block()
-                        ),
-                        e,
-                    ),
-                });
-            }
+            Err(e) => return Err(open_error::<B>(node, name, &ours, e)),
         };
-        let event_name: ServiceName = format!("{}/ready", name.service())
-            .as_str()
-            .try_into()
-            .map_err(|e| ipc_err(name.service(), e))?;
         let event = node
-            .service_builder(&event_name)
+            .service_builder(&service_name(&format!("{}/ready", name.service()))?)
             .event()
-            .max_notifiers(1)
-            .max_listeners(MAX_SUBSCRIBERS)
-            .open_or_create()
+            .open_with_attributes(&verifier)
             .map_err(|e| ipc_err(format!("event of `{}`", name.service()), e))?;
         Ok(Topic {
             name,
@@ -211,6 +267,63 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
             service,
             event,
         })
+    }
+
+    /// Whether the topic has its publisher and every subscriber and listener `ports` says.
+    pub fn complete(&self, ports: Ports) -> bool {
+        let d = self.service.dynamic_config();
+        d.number_of_publishers() == 1
+            && d.number_of_subscribers() == ports.subscribers
+            && self.event.dynamic_config().number_of_listeners() == ports.listeners
+    }
+
+    /// The processes that hold a port of the topic (its publisher, subscribers, listeners and
+    /// notifier), by PID, with the port's kind.
+    pub fn holders(&self) -> Vec<(u32, &'static str)> {
+        let mut held = Vec::new();
+        let pid = |id: &iceoryx2::identifiers::UniqueNodeId| {
+            id.pid::<Ipc>().map_or(0, |p| p.value() as u32)
+        };
+        let d = self.service.dynamic_config();
+        d.list_publishers(|p| {
+            held.push((pid(&p.node_id), "publisher"));
+            CallbackProgression::Continue
+        });
+        d.list_subscribers(|s| {
+            held.push((pid(&s.node_id), "subscriber"));
+            CallbackProgression::Continue
+        });
+        let e = self.event.dynamic_config();
+        e.list_listeners(|l| {
+            held.push((pid(&l.node_id), "listener"));
+            CallbackProgression::Continue
+        });
+        e.list_notifiers(|n| {
+            held.push((pid(&n.node_id), "notifier"));
+            CallbackProgression::Continue
+        });
+        held
+    }
+
+    pub fn name(&self) -> TopicName {
+        self.name
+    }
+
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+
+    /// The id of the topic's one publisher, when it has exactly one.
+    pub fn publisher_id(&self) -> Option<u128> {
+        let mut ids = Vec::new();
+        self.service.dynamic_config().list_publishers(|p| {
+            ids.push(p.publisher_id.value());
+            CallbackProgression::Continue
+        });
+        match ids[..] {
+            [id] => Some(id),
+            _ => None,
+        }
     }
 
     /// The startup barrier and the publisher: waits until `subscribers` subscribers and
@@ -268,7 +381,23 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
                 }
             })
             .create()
-            .map_err(|e| ipc_err(format!("publisher of `{}`", self.name.service()), e))?;
+            .map_err(|e| {
+                // the one publisher slot is another process's
+                let holders: Vec<String> = self
+                    .holders()
+                    .into_iter()
+                    .filter(|(_, kind)| *kind == "publisher")
+                    .map(|(pid, _)| pid.to_string())
+                    .collect();
+                match holders.is_empty() {
+                    true => ipc_err(format!("publisher of `{}`", self.name.service()), e),
+                    false => TransportError::Protocol(format!(
+                        "the publisher of `{}` is held by process {}, not this one: another process publishes there",
+                        self.name.service(),
+                        holders.join(", ")
+                    )),
+                }
+            })?;
         let notifier = self
             .event
             .notifier_builder()
@@ -312,10 +441,124 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
         Ok(Receiver {
             name: self.name,
             layout: self.layout,
+            publisher: std::cell::Cell::new(None),
             spin: SPIN,
             subscriber,
             wait,
         })
+    }
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    name.try_into().map_err(|e| ipc_err(name, e))
+}
+
+/// Why a role could not open `name`: the run's service is not there, is another run's or
+/// another process's (no secret), has another contract (both named) or another block type
+/// (both sizes).
+fn open_error<B: Block>(
+    node: &Node<Ipc>,
+    name: TopicName,
+    ours: &str,
+    e: iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError,
+) -> TransportError {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
+    let details = service_name(name.service()).ok().and_then(|n| {
+        <Ipc as iceoryx2::service::Service>::details(
+            &n,
+            node.config(),
+            iceoryx2::service::messaging_pattern::MessagingPattern::PublishSubscribe,
+        )
+        .ok()
+        .flatten()
+    });
+    let Some(details) = details else {
+        return TransportError::Protocol(format!(
+            "`{}` does not exist: the launcher creates every service of the run before it starts a role ({e:?})",
+            name.service()
+        ));
+    };
+    let stat = &details.static_details;
+    let contract = key()
+        .ok()
+        .and_then(|k| stat.attributes().key_value(&k, 0).map(|v| v.to_string()));
+    match e {
+        E::IncompatibleTypes => {
+            let theirs = stat.publish_subscribe().message_type_details().payload.size();
+            TransportError::Protocol(format!(
+                "`{}` carries blocks of {theirs} bytes, this peer's {} blocks are {} bytes: another block version or build",
+                name.service(),
+                name.block(),
+                size_of::<B>()
+            ))
+        }
+        _ => match contract {
+            Some(theirs) if theirs != ours => TransportError::Mismatch {
+                service: name.service().to_string(),
+                theirs,
+                ours: ours.to_string(),
+            },
+            _ => TransportError::Protocol(format!(
+                "`{}` is not this run's: it lacks the run's secret (made by another process, or this peer has another run's {})",
+                name.service(),
+                crate::domain::SECRET_ENV
+            )),
+        },
+    }
+}
+
+/// The observers' copy of a topic, `rodloop/observe/<topic>` (docs/driver.md, "Observing a
+/// run"): the launcher publishes every block it records there, and up to [`MAX_OBSERVERS`]
+/// monitors subscribe. Its subscribers' buffers overflow safely — a full one loses its oldest
+/// block — so an observer that falls behind or never reads loses blocks and stalls nobody;
+/// the loop's own services admit no subscriber but the loop's.
+pub struct Observed<B: Block + std::fmt::Debug> {
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, B, ()>,
+    publisher: iceoryx2::port::publisher::Publisher<Ipc, B, ()>,
+}
+
+impl<B: Block + std::fmt::Debug> Observed<B> {
+    pub fn service_name(topic: TopicName) -> String {
+        format!("rodloop/observe/{}", topic.block().to_lowercase())
+    }
+
+    /// Creates the observer service of `topic` with its one publisher (the launcher).
+    pub fn create(
+        node: &Node<Ipc>,
+        topic: TopicName,
+        layout: Layout,
+    ) -> Result<Observed<B>, TransportError> {
+        let name = Self::service_name(topic);
+        let attributes = AttributeSpecifier::new()
+            .define(&key()?, &value(&layout.describe())?)
+            .map_err(|e| ipc_err("attribute", e))?;
+        let service = node
+            .service_builder(&service_name(&name)?)
+            .publish_subscribe::<B>()
+            .max_publishers(1)
+            .max_subscribers(MAX_OBSERVERS)
+            .history_size(0)
+            .subscriber_max_buffer_size(BUFFER)
+            .enable_safe_overflow(true)
+            .create_with_attributes(&attributes)
+            .map_err(|e| ipc_err(format!("service `{name}`"), e))?;
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| ipc_err(format!("publisher of `{name}`"), e))?;
+        Ok(Observed { service, publisher })
+    }
+
+    /// Copies `block` to the observers, if any are there (a look at a counter otherwise); a
+    /// block that cannot be loaned (every sample held by slow observers) is not sent.
+    pub fn offer(&self, block: &B) {
+        if self.service.dynamic_config().number_of_subscribers() == 0 {
+            return;
+        }
+        if let Ok(sample) = self.publisher.loan_uninit() {
+            let _ = sample.write_payload(*block).send();
+        }
     }
 }
 
@@ -405,6 +648,8 @@ impl<B: Block + std::fmt::Debug> Sender<B> {
 pub struct Receiver<B: Block + std::fmt::Debug> {
     name: TopicName,
     layout: Layout,
+    /// The publisher whose blocks it takes, once the launcher named it ([`Receiver::from_publisher`]).
+    publisher: std::cell::Cell<Option<u128>>,
     spin: Duration,
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, B, ()>,
     wait: Wait,
@@ -419,6 +664,36 @@ enum Wait {
 }
 
 impl<B: Block + std::fmt::Debug> Receiver<B> {
+    /// From now on only blocks of the publisher `id` are taken (the one the launcher checked
+    /// and named at the start: [`go_line`]); a block of any other is a protocol error.
+    pub fn from_publisher(&self, id: Option<u128>) {
+        self.publisher.set(id);
+    }
+
+    /// A received sample's checks: its publisher, then its tick, grid and version.
+    fn check(&self, sample: &Sample<Ipc, B, ()>, tick: u64) -> Result<(), TransportError> {
+        if let Some(id) = self.publisher.get() {
+            let from = sample.header().publisher_id().value();
+            if from != id {
+                return Err(TransportError::BadBlock {
+                    topic: self.name,
+                    reason: format!(
+                        "a {} block of tick {} came from publisher {from:032x}, not the run's {id:032x}: another process publishes on `{}`",
+                        self.name.block(),
+                        Block::header(sample.payload()).tick,
+                        self.name.service()
+                    ),
+                });
+            }
+        }
+        self.layout
+            .check(Block::header(sample.payload()), self.name.block(), tick)
+            .map_err(|reason| TransportError::BadBlock {
+                topic: self.name,
+                reason,
+            })
+    }
+
     /// This receiver spins `spin` on its subscriber before each blocking wait (for a consumer
     /// on a core of its own: see [`SPIN`]).
     pub fn with_spin(mut self, spin: Duration) -> Receiver<B> {
@@ -446,9 +721,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                 .receive()
                 .map_err(|e| ipc_err(format!("receive on `{}`", self.name.service()), e))?
             {
-                self.layout
-                    .check(Block::header(sample.payload()), self.name.block(), tick)
-                    .map_err(TransportError::Protocol)?;
+                self.check(&sample, tick)?;
                 return Ok(sample);
             }
             if start.elapsed() < self.spin {
@@ -522,7 +795,10 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             Some(sample) => {
                 self.layout
                     .check(Block::header(sample.payload()), self.name.block(), tick)
-                    .map_err(TransportError::Protocol)?;
+                    .map_err(|reason| TransportError::BadBlock {
+                        topic: self.name,
+                        reason,
+                    })?;
                 Ok(Some(sample))
             }
             None => Ok(None),
@@ -539,141 +815,217 @@ pub struct Topics {
 }
 
 impl Topics {
-    /// The topics of `config`'s run, each on its grid: Measurement on the sensor's markers,
-    /// Truth on the plant's grid, Estimate and Command on the estimator's.
+    /// The topics of `config`'s run as a role opens them, each on its grid: Measurement on the
+    /// sensor's markers, Truth on the plant's grid, Estimate and Command on the estimator's.
     pub fn open(
         node: &Node<Ipc>,
+        domain: &Domain,
         config: &crate::config::Config,
     ) -> Result<Topics, TransportError> {
         Ok(Topics {
-            measurement: Topic::open(node, TopicName::Measurement, Layout::sensor(config))?,
-            truth: Topic::open(node, TopicName::Truth, Layout::plant(config))?,
-            estimate: Topic::open(node, TopicName::Estimate, Layout::model(config))?,
-            command: Topic::open(node, TopicName::Command, Layout::model(config))?,
+            measurement: Topic::open(node, domain, TopicName::Measurement, Layout::sensor(config))?,
+            truth: Topic::open(node, domain, TopicName::Truth, Layout::plant(config))?,
+            estimate: Topic::open(node, domain, TopicName::Estimate, Layout::model(config))?,
+            command: Topic::open(node, domain, TopicName::Command, Layout::model(config))?,
         })
     }
 
-    /// Every topic on one grid (the transport benchmarks, whose blocks carry headers only).
-    pub fn open_all(node: &Node<Ipc>, layout: Layout) -> Result<Topics, TransportError> {
+    /// The topics of `config`'s run as the launcher creates them, with exactly the ports the
+    /// run's roles and recorder take ([`loop_ports`]).
+    pub fn create(
+        node: &Node<Ipc>,
+        domain: &Domain,
+        config: &crate::config::Config,
+    ) -> Result<Topics, TransportError> {
+        let ports = |t| loop_ports(t, config);
+        use TopicName as T;
         Ok(Topics {
-            measurement: Topic::open(node, TopicName::Measurement, layout)?,
-            truth: Topic::open(node, TopicName::Truth, layout)?,
-            estimate: Topic::open(node, TopicName::Estimate, layout)?,
-            command: Topic::open(node, TopicName::Command, layout)?,
+            measurement: Topic::create(
+                node,
+                domain,
+                T::Measurement,
+                Layout::sensor(config),
+                ports(T::Measurement),
+            )?,
+            truth: Topic::create(
+                node,
+                domain,
+                T::Truth,
+                Layout::plant(config),
+                ports(T::Truth),
+            )?,
+            estimate: Topic::create(
+                node,
+                domain,
+                T::Estimate,
+                Layout::model(config),
+                ports(T::Estimate),
+            )?,
+            command: Topic::create(
+                node,
+                domain,
+                T::Command,
+                Layout::model(config),
+                ports(T::Command),
+            )?,
         })
+    }
+
+    /// Every topic on one grid with one subscriber and listener each (the transport
+    /// benchmarks, whose blocks carry headers only): created by the first peer...
+    pub fn create_all(
+        node: &Node<Ipc>,
+        domain: &Domain,
+        layout: Layout,
+    ) -> Result<Topics, TransportError> {
+        let one = Ports {
+            subscribers: 1,
+            listeners: 1,
+        };
+        Ok(Topics {
+            measurement: Topic::create(node, domain, TopicName::Measurement, layout, one)?,
+            truth: Topic::create(node, domain, TopicName::Truth, layout, one)?,
+            estimate: Topic::create(node, domain, TopicName::Estimate, layout, one)?,
+            command: Topic::create(node, domain, TopicName::Command, layout, one)?,
+        })
+    }
+
+    /// ... and opened by the others.
+    pub fn open_all(
+        node: &Node<Ipc>,
+        domain: &Domain,
+        layout: Layout,
+    ) -> Result<Topics, TransportError> {
+        Ok(Topics {
+            measurement: Topic::open(node, domain, TopicName::Measurement, layout)?,
+            truth: Topic::open(node, domain, TopicName::Truth, layout)?,
+            estimate: Topic::open(node, domain, TopicName::Estimate, layout)?,
+            command: Topic::open(node, domain, TopicName::Command, layout)?,
+        })
+    }
+
+    /// Whether every topic the run uses has all its ports.
+    pub fn complete(&self, config: &crate::config::Config) -> bool {
+        let used = |t| loop_ports(t, config).subscribers > 0;
+        let ports = |t| loop_ports(t, config);
+        use TopicName as T;
+        (!used(T::Measurement) || self.measurement.complete(ports(T::Measurement)))
+            && (!used(T::Truth) || self.truth.complete(ports(T::Truth)))
+            && (!used(T::Estimate) || self.estimate.complete(ports(T::Estimate)))
+            && (!used(T::Command) || self.command.complete(ports(T::Command)))
+    }
+
+    /// What the topics the run uses still lack: "`rodloop/command`: 0 of 1 publishers, 2 of 3
+    /// subscribers, 1 of 2 listeners", one entry per incomplete topic.
+    pub fn missing(&self, config: &crate::config::Config) -> Vec<String> {
+        fn lack<B: Block + std::fmt::Debug>(t: &Topic<B>, ports: Ports) -> Option<String> {
+            if ports.subscribers == 0 || t.complete(ports) {
+                return None;
+            }
+            let d = t.service.dynamic_config();
+            Some(format!(
+                "`{}`: {} of 1 publishers, {} of {} subscribers, {} of {} listeners",
+                t.name.service(),
+                d.number_of_publishers(),
+                d.number_of_subscribers(),
+                ports.subscribers,
+                t.event.dynamic_config().number_of_listeners(),
+                ports.listeners
+            ))
+        }
+        let ports = |t| loop_ports(t, config);
+        use TopicName as T;
+        [
+            lack(&self.measurement, ports(T::Measurement)),
+            lack(&self.truth, ports(T::Truth)),
+            lack(&self.estimate, ports(T::Estimate)),
+            lack(&self.command, ports(T::Command)),
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+
+    /// Every port of every topic, by the PID of the process that holds it: (topic, PID, kind).
+    pub fn holders(&self) -> Vec<(TopicName, u32, &'static str)> {
+        let tag = |t: TopicName, h: Vec<(u32, &'static str)>| {
+            h.into_iter().map(move |(pid, kind)| (t, pid, kind))
+        };
+        tag(TopicName::Measurement, self.measurement.holders())
+            .chain(tag(TopicName::Truth, self.truth.holders()))
+            .chain(tag(TopicName::Estimate, self.estimate.holders()))
+            .chain(tag(TopicName::Command, self.command.holders()))
+            .collect()
     }
 }
 
-/// Who subscribes to what in a run with these roles (the launcher's recorder always does): the
-/// subscriber count each publisher's startup barrier waits for.
-pub fn subscribers(topic: TopicName, estimator: bool, controller: bool) -> usize {
-    1 + match topic {
+/// The start signal the launcher sends each role once every port of the run is there and
+/// checked: `go`, then `<topic>=<publisher id, 32 hex digits>` for each topic with a publisher
+/// (`go measurement=… truth=… estimate=… command=…`), one line.
+pub fn go_line(topics: &Topics) -> String {
+    let mut line = "go".to_string();
+    let ids = [
+        (TopicName::Measurement, topics.measurement.publisher_id()),
+        (TopicName::Truth, topics.truth.publisher_id()),
+        (TopicName::Estimate, topics.estimate.publisher_id()),
+        (TopicName::Command, topics.command.publisher_id()),
+    ];
+    for (topic, id) in ids {
+        if let Some(id) = id {
+            line.push_str(&format!(" {}={id:032x}", topic.block().to_lowercase()));
+        }
+    }
+    line
+}
+
+/// The publisher ids of a [`go_line`], by topic: `None` for a line that is not one.
+pub fn parse_go(line: &str) -> Option<Vec<(TopicName, u128)>> {
+    let mut words = line.split_whitespace();
+    if words.next()? != "go" {
+        return None;
+    }
+    let mut ids = Vec::new();
+    for word in words {
+        let (topic, id) = word.split_once('=')?;
+        let topic = [
+            TopicName::Measurement,
+            TopicName::Truth,
+            TopicName::Estimate,
+            TopicName::Command,
+        ]
+        .into_iter()
+        .find(|t| t.block().to_lowercase() == topic)?;
+        ids.push((topic, u128::from_str_radix(id, 16).ok()?));
+    }
+    Some(ids)
+}
+
+/// The ports of `topic` in `config`'s run: each consumer role's subscriber (with a listener)
+/// and the recorder's (without: it naps, [`Topic::napping_subscriber`]). A topic nobody
+/// publishes in this run (Truth from a driver without it, Estimate without an estimator,
+/// Command without a controller) has none.
+pub fn loop_ports(topic: TopicName, config: &crate::config::Config) -> Ports {
+    let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
+    let published = match topic {
+        TopicName::Measurement => true,
+        TopicName::Truth => config.services.truth,
+        TopicName::Estimate => estimator,
+        TopicName::Command => controller,
+    };
+    if !published {
+        return Ports {
+            subscribers: 0,
+            listeners: 0,
+        };
+    }
+    let listeners = match topic {
         TopicName::Measurement => usize::from(estimator),
         TopicName::Truth => usize::from(controller && !estimator),
         TopicName::Estimate => usize::from(controller),
         TopicName::Command => 1 + usize::from(estimator),
-    }
-}
-
-/// The listeners of `topic` in a run with these roles: its subscribers but the recorder, which
-/// naps ([`Topic::napping_subscriber`]); the listener count each startup barrier waits for.
-pub fn listeners(topic: TopicName, estimator: bool, controller: bool) -> usize {
-    subscribers(topic, estimator, controller) - 1
-}
-
-/// Where iceoryx2 (with its built-in defaults, as [`node`] configures it) keeps the files of a
-/// run besides /dev/shm: event sockets, service descriptions, node monitors and tags.
-const ICEORYX_DIRS: [&str; 3] = [
-    "/tmp/iceoryx2",
-    "/tmp/iceoryx2/services",
-    "/tmp/iceoryx2/nodes",
-];
-
-/// The process id in a rodloop prefix (`rl<pid>_…`, `rlb<pid>_…`, `rlt<pid>…`), and the
-/// name's part up to it.
-fn prefix_pid(name: &str) -> Option<(&str, u32)> {
-    let rest = name.strip_prefix("rl")?;
-    let digits_at = 2 + rest.find(|c: char| !c.is_ascii_lowercase())?;
-    let digits = &name[digits_at..];
-    let len = digits.find(|c: char| !c.is_ascii_digit())?;
-    let pid = digits[..len].parse().ok()?;
-    Some((&name[..digits_at + len], pid))
-}
-
-/// Removes the iceoryx2 resources of earlier rodloop runs whose launcher is gone (a run that was
-/// killed leaves them: shared memory, sockets, node records). A run is recognized by the process
-/// id in its prefix; while that process lives its files are left alone, so concurrent runs
-/// never touch each other's. Returns the runs cleaned (`rl<pid>` of each).
-pub fn remove_stale_runs() -> Vec<String> {
-    let alive = |pid: u32| std::path::Path::new(&format!("/proc/{pid}")).exists();
-    let mut dirs: Vec<std::path::PathBuf> = std::iter::once("/dev/shm")
-        .chain(ICEORYX_DIRS)
-        .map(std::path::PathBuf::from)
-        .collect();
-    // node records live in one folder per node, named by its id, under nodes/
-    let node_dirs = dirs.len();
-    if let Ok(entries) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
-        dirs.extend(entries.flatten().map(|e| e.path()).filter(|p| p.is_dir()));
-    }
-    let mut stale = std::collections::BTreeSet::new();
-    let mut emptied = Vec::new();
-    for (d, dir) in dirs.iter().enumerate() {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let name = entry.file_name();
-            let name = name.to_string_lossy();
-            match prefix_pid(&name) {
-                Some((run, pid))
-                    if !alive(pid)
-                        && !entry.path().is_dir()
-                        && std::fs::remove_file(entry.path()).is_ok() =>
-                {
-                    stale.insert(run.to_string());
-                    if d >= node_dirs {
-                        emptied.push(dir);
-                    }
-                }
-                _ => {}
-            }
-        }
-    }
-    // node folders this emptied (only those: a folder a starting run has just made is empty
-    // for a moment, and a folder with files of a live run is not empty)
-    for dir in emptied {
-        let _ = std::fs::remove_dir(dir);
-    }
-    stale.into_iter().collect()
-}
-
-/// Removes what iceoryx2 leaves in /dev/shm for a prefix after every node is gone: its global
-/// management segment outlives the last node.
-pub fn remove_leftovers(prefix: &str) {
-    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
-        for entry in dir.flatten() {
-            if entry.file_name().to_string_lossy().starts_with(prefix) {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
-    }
-}
-
-#[cfg(test)]
-mod prefix_tests {
-    #[test]
-    fn the_pid_of_each_kind_of_prefix() {
-        use super::prefix_pid;
-        assert_eq!(
-            prefix_pid("rl30020_11901f88_0354a2.data"),
-            Some(("rl30020", 30020))
-        );
-        assert_eq!(
-            prefix_pid("rlb5473_ipc_1_1584.node_monitor"),
-            Some(("rlb5473", 5473))
-        );
-        assert_eq!(prefix_pid("rlt77cov_x"), Some(("rlt77", 77)));
-        assert_eq!(prefix_pid("iox2_something"), None);
-        assert_eq!(prefix_pid("rl_x"), None);
+    };
+    Ports {
+        subscribers: listeners + 1,
+        listeners,
     }
 }

@@ -302,7 +302,15 @@ fn a_stopped_role_is_treated_as_dead_after_its_deadline() {
         let out = scratch(&format!("stop-{role}"));
         let child = start(&out, &fault_sets(&["safety.peer_deadline_ms=200"]));
         let pid = role_pid(&out, role).expect("the role starts");
-        std::thread::sleep(Duration::from_millis(400));
+        // stopped mid-run: once the record on disk has its first flush (500 ticks)
+        let going = Instant::now();
+        while rodloop_replay::Recording::open(&out.join("run.mcap")).map_or(0, |r| r.ticks()) == 0 {
+            assert!(
+                going.elapsed() < Duration::from_secs(60),
+                "the run does not advance"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
         signal(pid, libc::SIGSTOP);
         let (code, err) = finish(child);
         assert_eq!(code, Some(1), "{role}: {err}");
@@ -344,6 +352,13 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+    // the run's domain, as its run file registers it
+    let prefix = rodloop_shared::domain::live_runs()
+        .expect("the runs folder")
+        .into_iter()
+        .find(|r| r.pid == launcher)
+        .expect("the live run is listed")
+        .prefix;
     signal(launcher, libc::SIGKILL);
     let (code, _) = finish(child);
     assert_eq!(code, None, "killed");
@@ -362,18 +377,34 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
         rodloop_replay::Recording::open(&a.join("run.mcap")).expect("a readable record");
     let held = recording.ticks() as u64;
     assert!(held >= 500, "only {held} ticks recorded");
-    // the killed launcher's iceoryx2 files are still there; the next run removes them
-    let stale = format!("rl{launcher}_");
+    // the killed launcher's iceoryx2 files are still there — its shared memory, its root
+    // folder and its run file, no longer locked; the next run removes them
+    let runs = rodloop_shared::domain::runs_dir().expect("the runs folder");
     let leftovers = || {
-        std::fs::read_dir("/dev/shm")
+        let shm = std::fs::read_dir("/dev/shm")
             .map(|d| {
                 d.flatten()
-                    .filter(|e| e.file_name().to_string_lossy().starts_with(&stale))
+                    .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
                     .count()
             })
-            .unwrap_or(0)
+            .unwrap_or(0);
+        let files = [runs.join(&prefix), runs.join(format!("{prefix}.run"))]
+            .iter()
+            .filter(|p| p.exists())
+            .count();
+        shm + files
     };
-    assert!(leftovers() > 0, "a killed launcher leaves its segments");
+    assert!(
+        leftovers() > 2,
+        "a killed launcher leaves its segments and files"
+    );
+    assert!(
+        !rodloop_shared::domain::live_runs()
+            .expect("the runs folder")
+            .iter()
+            .any(|r| r.prefix == prefix),
+        "a dead run is not listed as live"
+    );
     // the replay driver plays the cut record; estimator and controller give the same blocks
     let record = a.join("run.mcap");
     let duration = format!("sim.duration={}", (held - 1) as f64 * 2e-4);
@@ -389,10 +420,7 @@ fn a_killed_launcher_leaves_a_record_that_replays_and_the_next_run_cleans_up() {
     assert_eq!(code, Some(0), "{err}");
     assert_eq!(leftovers(), 0, "the next run removed the stale files");
     let removed = support::summary(&b).multi().stale_runs_removed.clone();
-    assert!(
-        removed.iter().any(|p| *p == format!("rl{launcher}")),
-        "{removed:?}"
-    );
+    assert!(removed.contains(&prefix), "{removed:?}");
     for topic in ["estimate", "command"] {
         let (original, replayed) = (
             recorded(&record, topic),

@@ -271,10 +271,15 @@ fn a_failing_role_is_one_line_and_the_record_says_how_the_run_ended() {
     let dir = scratch("fail");
     // under the paper's law the dense filter cannot survive this swing (README, "where the
     // estimator's limits are"): the estimator process fails mid-run and the launcher reports
-    // its line
+    // its line (the actuators' limits opened wide: the commands of the diverging estimate
+    // would be rejected first)
     let (code, err) = run_failing(
         &dir,
         &[
+            "--set",
+            "safety.max_force=1e12",
+            "--set",
+            "safety.max_moment=1e12",
             "--set",
             "estimator.covariance=dense",
             "--set",

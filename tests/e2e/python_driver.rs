@@ -358,12 +358,12 @@ fn the_python_driver_refuses_bad_input_with_one_line_and_exit_code_2() {
         (
             String::new(),
             vec!["--config", cfg],
-            "the following arguments are required: --prefix, --out",
+            "the following arguments are required: --prefix, --root, --out",
         ),
         (
             String::new(),
             vec![
-                "--config", cfg, "--prefix", "p", "--out", out, "--core", "one",
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out, "--core", "one",
             ],
             "argument --core: invalid int value: 'one'",
         ),
@@ -374,6 +374,8 @@ fn the_python_driver_refuses_bad_input_with_one_line_and_exit_code_2() {
                 "/nonexistent/config.toml",
                 "--prefix",
                 "p",
+                "--root",
+                "r",
                 "--out",
                 out,
             ],
@@ -381,27 +383,37 @@ fn the_python_driver_refuses_bad_input_with_one_line_and_exit_code_2() {
         ),
         (
             "truth = true\nrecord = \"\"".into(),
-            vec!["--config", cfg, "--prefix", "p", "--out", out],
+            vec![
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out,
+            ],
             "services.record is empty",
         ),
         (
             format!("truth = true\nrecord = \"{}\"", missing.display()),
-            vec!["--config", cfg, "--prefix", "p", "--out", out],
+            vec![
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out,
+            ],
             "no-such-run.mcap`: No such file or directory",
         ),
         (
             format!("truth = true\nrecord = \"{}\"", not_a_record.display()),
-            vec!["--config", cfg, "--prefix", "p", "--out", out],
+            vec![
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out,
+            ],
             "not a run record",
         ),
         (
             "truth = \"yes\"\nrecord = \"\"".into(),
-            vec!["--config", cfg, "--prefix", "p", "--out", out],
+            vec![
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out,
+            ],
             "services.truth = 'yes' is not a bool",
         ),
         (
             "record = \"\"".into(),
-            vec!["--config", cfg, "--prefix", "p", "--out", out],
+            vec![
+                "--config", cfg, "--prefix", "p", "--root", "r", "--out", out,
+            ],
             "services.truth is missing",
         ),
     ];

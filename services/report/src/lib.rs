@@ -16,6 +16,10 @@ pub enum RunError {
     /// Bad input: a key, its value, what is accepted.
     #[error("{0}")]
     Config(#[from] ConfigError),
+    /// Bad input outside the configuration (a command-line option): what is wrong and what is
+    /// accepted.
+    #[error("{0}")]
+    Input(String),
     /// The output folder or a file in it cannot be written.
     #[error("output folder `{path}`: {reason}")]
     Output { path: PathBuf, reason: String },
@@ -38,7 +42,7 @@ impl RunError {
     /// 2 for bad input (configuration, output folder), 1 for a run that failed.
     pub fn exit_code(&self) -> i32 {
         match self {
-            RunError::Config(_) | RunError::Output { .. } => 2,
+            RunError::Config(_) | RunError::Input(_) | RunError::Output { .. } => 2,
             RunError::Driver(_) | RunError::Role { .. } | RunError::Process(_) => 1,
         }
     }

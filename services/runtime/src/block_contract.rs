@@ -13,6 +13,57 @@ pub struct BlocksArgs {
     /// The grid (nodes, base included) whose layout hash and contract attribute to print.
     #[arg(long, default_value_t = 21, value_parser = clap::value_parser!(u32).range(3..=MAX_NODES as i64))]
     pub nodes: u32,
+    /// A run's configuration (TOML): print the four topics' grids, layout hashes, contract
+    /// attributes and loop ports as that run has them, instead of a default grid's.
+    #[arg(long, value_name = "FILE", conflicts_with = "nodes")]
+    pub config: Option<std::path::PathBuf>,
+    /// Override one key after the file (as `rodloop run --set`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+/// What `rodloop blocks` prints for its arguments: a configuration's topics (`--config`,
+/// `--set`), or the default arm's grid of `--nodes`.
+pub fn for_args(args: &BlocksArgs) -> Result<serde_json::Value, String> {
+    if args.config.is_none() && args.set.is_empty() {
+        return Ok(json(args.nodes as usize));
+    }
+    let config = rodloop_shared::config::Config::load(args.config.as_deref(), &args.set)
+        .map_err(|e| e.to_string())?;
+    Ok(for_config(&config))
+}
+
+/// The contract of `config`'s run: each topic's service, grid, layout hash, contract attribute
+/// and loop ports (the subscriber and listener counts a publisher waits for), and the blocks.
+pub fn for_config(config: &rodloop_shared::config::Config) -> serde_json::Value {
+    use rodloop_shared::transport::loop_ports;
+    let topic = |t: TopicName, layout: Layout| {
+        let ports = loop_ports(t, config);
+        serde_json::json!({
+            "service": t.service(),
+            "observer_service": rodloop_shared::transport::Observed::<rodloop_shared::blocks::Command>::service_name(t),
+            "block": t.block(),
+            "publisher": t.publisher(),
+            "nodes": layout.nodes(),
+            "ds": layout.ds(),
+            "layout_hash": format!("{:016x}", layout.hash()),
+            "contract": layout.describe(),
+            "subscribers": ports.subscribers,
+            "listeners": ports.listeners,
+        })
+    };
+    serde_json::json!({
+        "version": VERSION,
+        "capacity": CAPACITY,
+        "markers": config.marker_arclengths(),
+        "topics": [
+            topic(TopicName::Measurement, Layout::sensor(config)),
+            topic(TopicName::Truth, Layout::plant(config)),
+            topic(TopicName::Estimate, Layout::model(config)),
+            topic(TopicName::Command, Layout::model(config)),
+        ],
+        "blocks": layouts(),
+    })
 }
 
 /// The contract of a run with `nodes` grid nodes on the default 0.5 m arm: the node grid's

@@ -13,6 +13,7 @@ use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measuremen
 use rodloop_shared::config::{Config, ConfigError, DriverProcess};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::driver::Driver;
+use rodloop_shared::guard::{Applied, CommandGuard};
 use std::io::IsTerminal;
 use std::path::Path;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
@@ -46,6 +47,8 @@ pub struct SingleLoop {
     /// Whether [`SingleLoop::blocks`] fills `t` (true unless its caller says it reads the
     /// driver's state instead).
     pub fill_truth: bool,
+    /// The driver's judgement of each command, as the driver process makes it.
+    guard: CommandGuard,
     ticks: u64,
 }
 
@@ -79,6 +82,7 @@ impl SingleLoop {
             c: boxed::<Command>(),
             framed: false,
             fill_truth: true,
+            guard: CommandGuard::new(config),
             ticks: config.ticks(),
         })
     }
@@ -119,8 +123,24 @@ impl SingleLoop {
     }
 
     /// From tick k to k + 1: the driver applies Command_k and steps, the estimator predicts.
+    ///
+    /// A command the guard rejects is not applied, and not predicted with: the safe command is,
+    /// as in the driver process ([`CommandGuard`]).
     pub fn advance(&mut self) -> Result<(), RunError> {
-        let command = self.controller.is_some().then_some(&*self.c);
+        let command = match self.controller.is_some() {
+            false => None,
+            true => match self.guard.admit(&self.c) {
+                Ok(Applied::Command) => Some(&*self.c),
+                Ok(Applied::Safe(safe, _)) => safe,
+                Err(reason) => {
+                    return Err(RunError::Role {
+                        role: "driver",
+                        tick: self.c.header.tick,
+                        reason,
+                    })
+                }
+            },
+        };
         self.driver.apply(command)?;
         if let Some(est) = self.estimator.as_mut() {
             est.predict(command);

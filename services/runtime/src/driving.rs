@@ -10,12 +10,10 @@ use crate::process::{
 };
 use hdrhistogram::Histogram;
 use rodloop_shared::blocks::{Command, Measurement, Truth};
-use rodloop_shared::config::{Config, Overrun, SafeCommand};
+use rodloop_shared::config::{Config, Overrun};
 use rodloop_shared::driver::Driver;
-use rodloop_shared::guard::{Guard, Verdict};
-use rodloop_shared::transport::{
-    listeners, node, subscribers, Receiver, Sender, TopicName, Topics,
-};
+use rodloop_shared::guard::{Applied, CommandGuard};
+use rodloop_shared::transport::{loop_ports, node, Receiver, Sender, TopicName, Topics};
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 use std::time::{Duration, Instant};
 
@@ -29,19 +27,6 @@ const SLEEP_MARGIN: Duration = Duration::from_micros(150);
 /// still until the second is out, while the core idles. Every spin margin measured gave more
 /// late commands than none (docs/decisions/0010-realtime-clock.md).
 const SLEEP_MARGIN_FIFO: Duration = Duration::ZERO;
-
-/// The safe command of the run (`safety.safe_command`): none (zero input), or the last good
-/// command held — its values kept, its rates zeroed, so that it does not ramp on.
-fn safe_command(config: &Config, last_good: Option<&Command>, out: &mut Command) -> bool {
-    match (config.safety.safe_command, last_good) {
-        (SafeCommand::Hold, Some(c)) => {
-            *out = *c;
-            out.zero_rates();
-            true
-        }
-        _ => false,
-    }
-}
 
 /// How the loop of [`drive`] broke, when it did.
 struct Broken {
@@ -61,28 +46,36 @@ struct Ports {
 impl Ports {
     /// Every peer subscribes first and creates its publishers once their subscribers are there.
     fn open(topics: &Topics, config: &Config, lifeline: &Lifeline) -> Result<Ports, Ended> {
-        let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
         let stop = || lifeline.check();
+        let controller = config.control.enabled;
         let commands = match controller {
             true => Some(topics.command.subscriber()?),
             false => None,
         };
+        let ports = loop_ports(TopicName::Measurement, config);
         let measurements = topics.measurement.publisher_for(
-            subscribers(TopicName::Measurement, estimator, controller),
-            listeners(TopicName::Measurement, estimator, controller),
+            ports.subscribers,
+            ports.listeners,
             STARTUP_TIMEOUT,
             &stop,
         )?;
         // Truth only from a driver that has it (`services.truth`)
         let truths = match config.services.truth {
-            true => Some(topics.truth.publisher_for(
-                subscribers(TopicName::Truth, estimator, controller),
-                listeners(TopicName::Truth, estimator, controller),
-                STARTUP_TIMEOUT,
-                &stop,
-            )?),
+            true => {
+                let ports = loop_ports(TopicName::Truth, config);
+                Some(topics.truth.publisher_for(
+                    ports.subscribers,
+                    ports.listeners,
+                    STARTUP_TIMEOUT,
+                    &stop,
+                )?)
+            }
             false => None,
         };
+        let go = lifeline.await_go()?;
+        if let Some(c) = &commands {
+            c.from_publisher(go.publisher(TopicName::Command));
+        }
         Ok(Ports {
             commands,
             measurements,
@@ -108,10 +101,7 @@ struct Loop<'a> {
     late_commands: u64,
     /// What the misses were: see [`Misses`].
     causes: Misses,
-    guard: Guard,
-    last_good: Box<Command>,
-    has_good: bool,
-    safe: Box<Command>,
+    guard: CommandGuard,
     /// What the driver writes in a tick without a frame (nothing, or a protocol error).
     no_frame: Box<Measurement>,
     /// The tick whose frame the driver has measured ahead ([`Driver::measures_ahead`]) and how.
@@ -126,9 +116,10 @@ pub fn drive(
 ) -> Result<(), Ended> {
     Lifeline::start();
     let scheduling = args.settle(crate::process::DRIVER_PRIORITY);
-    let node = node(&args.prefix, name)?;
+    let domain = args.domain()?;
+    let node = node(&domain, name)?;
     let lifeline = Lifeline::new(&node);
-    let topics = Topics::open(&node, config)?;
+    let topics = Topics::open(&node, &domain, config)?;
     let ports = Ports::open(&topics, config, &lifeline)?;
     let margin = match scheduling.starts_with("SCHED_FIFO") {
         true => SLEEP_MARGIN_FIFO,
@@ -153,11 +144,8 @@ pub fn drive(
         misses: 0,
         late_commands: 0,
         causes: Misses::default(),
-        guard: Guard::new("Command", config),
-        last_good: rodloop_shared::blocks::boxed::<Command>(),
+        guard: CommandGuard::new(config),
         no_frame: rodloop_shared::blocks::boxed::<Measurement>(),
-        has_good: false,
-        safe: rodloop_shared::blocks::boxed::<Command>(),
         measured: None,
     };
     let host_before = rodloop_telemetry::host::now();
@@ -318,12 +306,6 @@ impl Loop<'_> {
         }
     }
 
-    /// The safe command of the run, in `self.safe`: whether there is one to apply.
-    fn safe(&mut self) -> bool {
-        let last_good = self.has_good.then_some(&*self.last_good);
-        safe_command(self.config, last_good, &mut self.safe)
-    }
-
     /// Tick k: publish what the driver measured (and its truth), take Command_k and apply it —
     /// or the safe command, for a command the guard rejects. `Err` breaks the loop.
     ///
@@ -417,17 +399,10 @@ impl Loop<'_> {
                 self.clock.dt,
             );
         }
-        let applied = match self.guard.admit(&*c) {
-            Ok(Verdict::Good) => {
-                *self.last_good = *c;
-                self.has_good = true;
-                driver.apply(Some(&c))
-            }
+        let applied = match self.guard.admit(&c) {
+            Ok(Applied::Command) => driver.apply(Some(&c)),
             // a rejected command is not applied: the safe command is, for this tick
-            Ok(Verdict::Rejected(_)) => {
-                let held = self.safe();
-                driver.apply(held.then_some(&*self.safe))
-            }
+            Ok(Applied::Safe(safe, _)) => driver.apply(safe),
             Err(too_many) => return Err(broken(Ended::Failed(too_many))),
         };
         applied.map_err(|e| failed(e.to_string()))
@@ -437,7 +412,7 @@ impl Loop<'_> {
     /// was applied, for the summary.
     fn hold_safe(&mut self, b: &Broken, driver: &mut dyn Driver) -> serde_json::Value {
         let noticed = monotonic_ns();
-        let held = self.safe();
+        let held = self.guard.safe().is_some();
         let hold = ((self.config.safety.hold_ms * 1e-3 / self.config.sim.dt).round() as u64).max(1);
         let mut applied = 0;
         let mut refused = None;
@@ -446,7 +421,7 @@ impl Loop<'_> {
                 self.clock(b.tick + j);
             }
             // a driver that cannot apply it (its simulation diverged, its arm is gone) says so
-            if let Err(e) = driver.apply(held.then_some(&*self.safe)) {
+            if let Err(e) = driver.apply(self.guard.safe()) {
                 refused = Some(e.to_string());
                 break;
             }

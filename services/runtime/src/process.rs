@@ -4,7 +4,7 @@
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use rodloop_shared::config::Config;
-use rodloop_shared::transport::{Ipc, TransportError};
+use rodloop_shared::transport::{Domain, Ipc, TopicName, TransportError};
 use std::cell::Cell;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -55,11 +55,25 @@ impl From<TransportError> for Ended {
     }
 }
 
+/// The run's publishers, as the launcher's `go` named them.
+pub struct Go(&'static [(TopicName, u128)]);
+
+impl Go {
+    /// The id of `topic`'s publisher: a receiver takes blocks of it only
+    /// (`Receiver::from_publisher`).
+    pub fn publisher(&self, topic: TopicName) -> Option<u128> {
+        self.0.iter().find(|(t, _)| *t == topic).map(|(_, id)| *id)
+    }
+}
+
 /// Set by SIGTERM or SIGINT: the launcher stops the run (a Ctrl-C reaches the whole process
 /// group; the launcher, not each role, decides what happens).
 static TERMINATE: AtomicBool = AtomicBool::new(false);
 /// Set once stdin reaches its end: the launcher has closed it (the run is over) or is gone.
 static STDIN_CLOSED: AtomicBool = AtomicBool::new(false);
+/// The launcher's `go` line, once it came: every port of the run is there and checked, and
+/// these are the publishers of the run (`transport::go_line`).
+static GO: std::sync::OnceLock<Vec<(TopicName, u128)>> = std::sync::OnceLock::new();
 /// Whether [`Lifeline::start`] runs the stdin watcher.
 static WATCHING: AtomicBool = AtomicBool::new(false);
 
@@ -105,7 +119,14 @@ impl Lifeline {
         catch_termination();
         if !WATCHING.swap(true, Ordering::SeqCst) {
             std::thread::spawn(|| {
-                let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+                let mut stdin = std::io::stdin().lock();
+                let mut line = String::new();
+                if std::io::BufRead::read_line(&mut stdin, &mut line).is_ok_and(|n| n > 0) {
+                    if let Some(ids) = rodloop_shared::transport::parse_go(&line) {
+                        let _ = GO.set(ids);
+                    }
+                }
+                let _ = std::io::copy(&mut stdin, &mut std::io::sink());
                 STDIN_CLOSED.store(true, Ordering::SeqCst);
             });
         }
@@ -116,6 +137,20 @@ impl Lifeline {
         Lifeline {
             config: node.config().clone(),
             looked: Cell::new(None),
+        }
+    }
+
+    /// Waits for the launcher's `go` (its start gate: every port of the run is there and held
+    /// by the run's own processes); returns the run's publishers it names.
+    pub fn await_go(&self) -> Result<Go, Ended> {
+        loop {
+            if let Some(ids) = GO.get() {
+                return Ok(Go(ids));
+            }
+            if let Some(why) = self.check() {
+                return Err(Ended::Stopped(why));
+            }
+            std::thread::sleep(Duration::from_micros(200));
         }
     }
 
@@ -186,6 +221,9 @@ pub struct ProcessArgs {
     /// The run's iceoryx2 prefix (every peer of one run uses the same).
     #[arg(long)]
     pub prefix: String,
+    /// The run's iceoryx2 root folder (`rodloop_shared::domain`).
+    #[arg(long, value_name = "DIR")]
+    pub root: PathBuf,
     /// Pin this process to this CPU.
     #[arg(long)]
     pub core: Option<usize>,
@@ -200,6 +238,11 @@ pub struct ProcessArgs {
 impl ProcessArgs {
     pub fn load(&self) -> Result<Config, String> {
         Config::load(Some(&self.config), &[]).map_err(|e| e.to_string())
+    }
+
+    /// The run's domain: prefix, root and the secret from the environment.
+    pub fn domain(&self) -> Result<Domain, String> {
+        Domain::join(&self.prefix, &self.root).map_err(|e| e.to_string())
     }
 
     /// A role's start: pinned to its core and, in a `--realtime` run, first-in-first-out

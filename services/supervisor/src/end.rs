@@ -97,7 +97,8 @@ impl Ending<'_> {
         };
         let culprit = self.culprit(k, error);
         let safe = typed(&timing["safe"]);
-        self.failed(culprit, safe, followed, extra, rec)
+        let driver_killed = peers.killed("driver");
+        self.failed(culprit, safe, driver_killed, followed, extra, rec)
     }
 
     /// The summary's keys of a multi-process run: the roles' timing and rejections, memory.
@@ -150,6 +151,15 @@ impl Ending<'_> {
                     self.config.safety.peer_deadline_ms
                 ),
             },
+            // a block that broke the contract is its publisher's
+            TransportError::BadBlock { topic, reason } => Culprit {
+                role: publisher_role(topic),
+                line: format!(
+                    "the {} sent a bad {} block: {reason}",
+                    publisher_role(topic),
+                    topic.block()
+                ),
+            },
             other => Culprit {
                 role: "launcher",
                 line: other.to_string(),
@@ -163,6 +173,7 @@ impl Ending<'_> {
         self,
         culprit: Culprit,
         safe: Option<SafeCommand>,
+        driver_killed: bool,
         followed: Followed,
         extra: MultiProcess,
         rec: Recorder,
@@ -195,6 +206,11 @@ impl Ending<'_> {
                 },
                 s.from_tick
             ),
+            // the driver hung: alive, but it did not end when the launcher stopped the run
+            None if driver_killed => {
+                "the driver did not end when told to and was killed; it reported no safe command"
+                    .into()
+            }
             None if culprit.role == "driver" => {
                 "no driver is left to apply the safe command".into()
             }

@@ -164,5 +164,8 @@ fn record_tick(
         },
     };
     rec.record(k, m.as_deref(), t.as_deref(), e.as_deref(), c.as_deref())?;
+    ports
+        .observed
+        .offer(m.as_deref(), t.as_deref(), e.as_deref(), c.as_deref());
     Ok(Ok(()))
 }

@@ -21,34 +21,46 @@ mod watch;
 use rodloop_recorder::Recorder;
 use rodloop_report::{RunError, RunReport};
 use rodloop_shared::config::Config;
-use rodloop_shared::transport;
+use rodloop_shared::domain::{self, DomainError, Registration};
+use rodloop_shared::transport::Domain;
 use std::path::Path;
 
-pub fn run(config: &Config, out: &Path, realtime: bool) -> Result<RunReport, RunError> {
+/// A multi-process run in a domain of its own (`rodloop_shared::domain`): `prefix` as given
+/// (`--prefix`) or a random one, registered while the run lives, its files removed at its end.
+pub fn run(
+    config: &Config,
+    out: &Path,
+    realtime: bool,
+    prefix: Option<&str>,
+) -> Result<RunReport, RunError> {
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
     rodloop_runtime::process::catch_termination();
-    // what runs killed mid-run left in /dev/shm and /tmp/iceoryx2
-    let stale = transport::remove_stale_runs();
-    let prefix = run_prefix();
-    let result = supervise(config, out, &prefix, realtime, &stale);
-    transport::remove_leftovers(&prefix);
-    result
-}
-
-/// A per-run iceoryx2 prefix: short (the event socket path must stay under the Unix limit) and
-/// unique among concurrent runs on this machine.
-fn run_prefix() -> String {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.subsec_nanos());
-    format!("rl{}_{:x}_", std::process::id(), nanos)
+    // what runs that were killed left: each one's registered files
+    let stale = domain::remove_stale_runs();
+    let registration = Registration::register(prefix, out, "multi").map_err(|e| match e {
+        DomainError::Prefix(line) => RunError::Input(line),
+        DomainError::Io(line) => RunError::Process(line),
+    })?;
+    let domain = &registration.domain;
+    // where a monitor finds the run (`rodloop runs` lists it too); stderr is for the one
+    // error line, and a closed stdout is not an error of the run
+    {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stdout().lock(),
+            "rodloop: run {} (iceoryx2 root {})",
+            domain.prefix,
+            domain.root.display()
+        );
+    }
+    supervise(config, out, domain, realtime, &stale)
 }
 
 /// One multi-process run, phase by phase.
 fn supervise(
     config: &Config,
     out: &Path,
-    prefix: &str,
+    domain: &Domain,
     realtime: bool,
     stale: &[String],
 ) -> Result<RunReport, RunError> {
@@ -63,7 +75,7 @@ fn supervise(
         None => None,
     };
     // nothing is recorded of a run that did not start: its files are removed
-    let started = match start::start(config, out, prefix, realtime) {
+    let started = match start::start(config, out, domain, realtime) {
         Ok(s) => s,
         Err(e) => {
             stop_polling(polling);
@@ -79,7 +91,7 @@ fn supervise(
     let ending = end::Ending {
         config,
         out,
-        prefix,
+        prefix: &domain.prefix,
         realtime,
         stale,
         culprit,

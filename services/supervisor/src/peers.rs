@@ -14,6 +14,10 @@ pub(super) struct Peer {
     pub(super) child: Child,
     /// How it ended, once it has.
     status: Option<std::process::ExitStatus>,
+    /// Whether the launcher had to kill it ([`Peers::stop`]).
+    killed: bool,
+    /// Its last words, once read ([`Peer::last_words`]: stderr is read once).
+    words: Option<String>,
 }
 
 /// The role processes of a run; dropping it kills whatever still runs.
@@ -29,6 +33,15 @@ pub(super) struct Culprit {
 impl Peer {
     /// The last line the process wrote to stderr (its error line), or how it ended.
     fn last_words(&mut self, status: std::process::ExitStatus) -> String {
+        if let Some(words) = &self.words {
+            return words.clone();
+        }
+        let words = self.read_last_words(status);
+        self.words = Some(words.clone());
+        words
+    }
+
+    fn read_last_words(&mut self, status: std::process::ExitStatus) -> String {
         use std::os::unix::process::ExitStatusExt;
         let mut err = String::new();
         if let Some(mut e) = self.child.stderr.take() {
@@ -122,9 +135,15 @@ impl Peers {
         for p in &mut self.0 {
             if p.poll().is_none() {
                 let _ = p.child.kill();
+                p.killed = true;
                 p.status = p.child.wait().ok();
             }
         }
+    }
+
+    /// Whether the launcher had to kill the `role` process.
+    pub(super) fn killed(&self, role: &str) -> bool {
+        self.0.iter().any(|p| p.role == role && p.killed)
     }
 }
 
@@ -159,7 +178,7 @@ pub(super) fn builtin(name: &'static str) -> Result<Exe, RunError> {
 /// What every role process is started with.
 pub(super) struct Launch<'a> {
     pub(super) config_file: &'a Path,
-    pub(super) prefix: &'a str,
+    pub(super) domain: &'a rodloop_shared::transport::Domain,
     pub(super) out: &'a Path,
     pub(super) realtime: bool,
 }
@@ -178,7 +197,9 @@ pub(super) fn spawn(
         .arg("--config")
         .arg(launch.config_file)
         .arg("--prefix")
-        .arg(launch.prefix)
+        .arg(&launch.domain.prefix)
+        .arg("--root")
+        .arg(&launch.domain.root)
         .arg("--out")
         .arg(launch.out)
         .arg("--core")
@@ -187,7 +208,9 @@ pub(super) fn spawn(
         command.arg("--realtime");
     }
     let child = command
-        // closed by the launcher once it has recorded every block: the role's cue to end
+        // the run's secret: a process's environment is its user's to read, its arguments anyone's
+        .env(rodloop_shared::domain::SECRET_ENV, launch.domain.secret())
+        // a `go` line when every port of the run is there and checked; closed by the launcher once it has recorded every block: the role's cue to end
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -197,5 +220,7 @@ pub(super) fn spawn(
         role,
         child,
         status: None,
+        killed: false,
+        words: None,
     })
 }

@@ -6,20 +6,77 @@ use super::peers::{builtin, spawn, Exe, Launch, Peers};
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::{Config, DriverProcess};
-use rodloop_shared::transport::{self, Receiver, Topics, TransportError};
+use rodloop_shared::transport::{
+    self, Domain, Observed, Receiver, TopicName, Topics, TransportError,
+};
+use std::io::Write;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// How long the recorder sleeps when it has caught up with the loop before it looks again:
 /// it lags by at most this (its subscriptions hold 256 ticks, 51 ms at 5 kHz).
 const RECORDER_NAP: Duration = Duration::from_millis(1);
 
-/// The launcher's read-only subscriptions: every block of the run passes through them.
+/// The launcher's read-only subscriptions: every block of the run passes through them; and
+/// the observer copies it offers each block to.
 pub(super) struct Ports {
     pub(super) measurements: Receiver<Measurement>,
     pub(super) truths: Option<Receiver<Truth>>,
     pub(super) estimates: Option<Receiver<Estimate>>,
     pub(super) commands: Option<Receiver<Command>>,
+    pub(super) observed: Observers,
+}
+
+/// The observer services of the run's topics (`rodloop/observe/...`).
+pub(super) struct Observers {
+    measurement: Observed<Measurement>,
+    truth: Observed<Truth>,
+    estimate: Observed<Estimate>,
+    command: Observed<Command>,
+}
+
+impl Observers {
+    fn create(
+        node: &iceoryx2::node::Node<transport::Ipc>,
+        topics: &Topics,
+    ) -> Result<Observers, RunError> {
+        Ok(Observers {
+            measurement: Observed::create(
+                node,
+                TopicName::Measurement,
+                topics.measurement.layout(),
+            )
+            .map_err(transport)?,
+            truth: Observed::create(node, TopicName::Truth, topics.truth.layout())
+                .map_err(transport)?,
+            estimate: Observed::create(node, TopicName::Estimate, topics.estimate.layout())
+                .map_err(transport)?,
+            command: Observed::create(node, TopicName::Command, topics.command.layout())
+                .map_err(transport)?,
+        })
+    }
+
+    /// Offers a recorded tick's blocks to whoever observes.
+    pub(super) fn offer(
+        &self,
+        m: Option<&Measurement>,
+        t: Option<&Truth>,
+        e: Option<&Estimate>,
+        c: Option<&Command>,
+    ) {
+        if let Some(b) = m {
+            self.measurement.offer(b);
+        }
+        if let Some(b) = t {
+            self.truth.offer(b);
+        }
+        if let Some(b) = e {
+            self.estimate.offer(b);
+        }
+        if let Some(b) = c {
+            self.command.offer(b);
+        }
+    }
 }
 
 /// A started run: its iceoryx2 node and topics (kept open while it runs), the subscriptions and
@@ -48,7 +105,7 @@ fn recording<B: Block + std::fmt::Debug>(
 pub(super) fn start(
     config: &Config,
     out: &Path,
-    prefix: &str,
+    domain: &Domain,
     realtime: bool,
 ) -> Result<Started, RunError> {
     let (estimating, controlling) = (config.estimator.enabled, config.control.enabled);
@@ -61,14 +118,18 @@ pub(super) fn start(
     })?;
     let launch = Launch {
         config_file: &config_file,
-        prefix,
+        domain,
         out,
         realtime,
     };
     let critical = config.services.critical_core as usize;
     rodloop_runtime::process::pin(Some(rodloop_recorder::recorder_core(config, realtime)));
-    let node = transport::node(prefix, "launcher").map_err(transport)?;
-    let topics = Topics::open(&node, config).map_err(transport)?;
+    let node = transport::node(domain, "launcher").map_err(transport)?;
+    rodloop_shared::domain::seal_global_segment(&domain.prefix)
+        .map_err(|e| RunError::Process(e.to_string()))?;
+    // every service of the run, with exactly the loop's ports, before any role starts
+    let topics = Topics::create(&node, domain, config).map_err(transport)?;
+    let observed = Observers::create(&node, &topics)?;
     let ports = Ports {
         measurements: recording(&topics.measurement)?,
         truths: (config.services.truth)
@@ -80,6 +141,7 @@ pub(super) fn start(
         commands: controlling
             .then(|| recording(&topics.command))
             .transpose()?,
+        observed,
     };
     // the critical path on one core (driver, estimator's update, controller)
     let driver = match &config.services.driver {
@@ -107,10 +169,106 @@ pub(super) fn start(
             critical,
         )?);
     }
+    let mut peers = Peers(peers);
+    admit(config, &topics, &mut peers)?;
+    // the recorder, too, takes only the blocks of the publishers it checked
+    ports
+        .measurements
+        .from_publisher(topics.measurement.publisher_id());
+    if let Some(r) = &ports.truths {
+        r.from_publisher(topics.truth.publisher_id());
+    }
+    if let Some(r) = &ports.estimates {
+        r.from_publisher(topics.estimate.publisher_id());
+    }
+    if let Some(r) = &ports.commands {
+        r.from_publisher(topics.command.publisher_id());
+    }
     Ok(Started {
         _node: node,
         _topics: topics,
         ports,
-        peers: Peers(peers),
+        peers,
     })
+}
+
+/// The start gate: waits until every topic has its loop's ports, checks that each port is
+/// held by the launcher or a role process it started (or a process those started), then tells
+/// each role to begin (a `go` line on its stdin). A port of any other process refuses the run,
+/// naming the PID: nothing has been sent by then. A role that fails before the gate opens
+/// leaves it shut: the run then ends as a failed one ([`super::follow`] finds the role).
+fn admit(config: &Config, topics: &Topics, peers: &mut Peers) -> Result<(), RunError> {
+    let began = Instant::now();
+    while !topics.complete(config) {
+        // a role that failed while it started: the record loop finds it at once and ends the
+        // run as for any failure (its summary names the role)
+        if peers.culprit().is_some() {
+            return Ok(());
+        }
+        if rodloop_runtime::process::terminated() {
+            return Err(RunError::Process(
+                "the run was interrupted (SIGINT or SIGTERM) before it started".into(),
+            ));
+        }
+        if began.elapsed() > rodloop_runtime::process::STARTUP_TIMEOUT {
+            return Err(RunError::Process(format!(
+                "the roles did not connect within {:.0} s (hung at start-up?): {}",
+                rodloop_runtime::process::STARTUP_TIMEOUT.as_secs_f64(),
+                topics.missing(config).join("; ")
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let ours: Vec<u32> = std::iter::once(std::process::id())
+        .chain(peers.0.iter().map(|p| p.child.id()))
+        .collect();
+    for (topic, pid, kind) in topics.holders() {
+        if !descends_from(pid, &ours) {
+            return Err(RunError::Process(format!(
+                "process {pid} holds a {kind} of `{}`, and it is not a process of this run: the run does not start",
+                topic.service()
+            )));
+        }
+    }
+    let go = format!("{}\n", transport::go_line(topics));
+    for p in &mut peers.0 {
+        let told = p
+            .child
+            .stdin
+            .as_mut()
+            .map(|i| i.write_all(go.as_bytes()).and_then(|()| i.flush()));
+        if let Some(Err(e)) = told {
+            return Err(RunError::Process(format!(
+                "cannot tell the {} process to begin: {e}",
+                p.role
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Whether process `pid` is one of `roots` or a descendant of one (a driver started through
+/// a shell script runs its program as the script's child).
+fn descends_from(pid: u32, roots: &[u32]) -> bool {
+    let mut at = pid;
+    for _ in 0..16 {
+        if roots.contains(&at) {
+            return true;
+        }
+        // the parent is the 4th field of /proc/PID/stat, after the parenthesized name
+        let Some(parent) = std::fs::read_to_string(format!("/proc/{at}/stat"))
+            .ok()
+            .and_then(|s| {
+                let rest = s.rsplit_once(')')?.1;
+                rest.split_whitespace().nth(1)?.parse::<u32>().ok()
+            })
+        else {
+            return false;
+        };
+        if parent <= 1 {
+            return false;
+        }
+        at = parent;
+    }
+    false
 }

@@ -6,7 +6,7 @@ use crate::process::{
 };
 use rodloop_controller::role::ControllerRole;
 use rodloop_shared::blocks::{Estimate, Truth};
-use rodloop_shared::transport::{listeners, node, subscribers, Receiver, TopicName, Topics};
+use rodloop_shared::transport::{loop_ports, node, Receiver, TopicName, Topics};
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
@@ -19,10 +19,11 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
     let _ = args.settle(crate::process::CONTROLLER_PRIORITY);
     let estimator = config.estimator.enabled;
-    let node = node(&args.prefix, "controller")?;
+    let domain = args.domain()?;
+    let node = node(&domain, "controller")?;
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
-    let topics = Topics::open(&node, &config)?;
+    let topics = Topics::open(&node, &domain, &config)?;
     // driven by the estimate, or by the true state in a run without estimator
     enum Source {
         Estimate(Receiver<Estimate>),
@@ -33,12 +34,16 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         false => Source::Truth(topics.truth.subscriber()?),
     };
     let mut role = ControllerRole::new(&config).map_err(|e| e.to_string())?;
-    let commands = topics.command.publisher_for(
-        subscribers(TopicName::Command, estimator, true),
-        listeners(TopicName::Command, estimator, true),
-        STARTUP_TIMEOUT,
-        &stop,
-    )?;
+    let ports = loop_ports(TopicName::Command, &config);
+    let commands =
+        topics
+            .command
+            .publisher_for(ports.subscribers, ports.listeners, STARTUP_TIMEOUT, &stop)?;
+    let go = lifeline.await_go()?;
+    match &source {
+        Source::Estimate(r) => r.from_publisher(go.publisher(TopicName::Estimate)),
+        Source::Truth(r) => r.from_publisher(go.publisher(TopicName::Truth)),
+    }
     // the last tick gets no command: the run ends with its measurement
     let result = (|| {
         for k in 0..config.ticks() {

@@ -5,7 +5,8 @@ use crate::process::{
     Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
-use rodloop_shared::transport::{listeners, node, subscribers, TopicName, Topics};
+use rodloop_shared::guard::{Applied, CommandGuard};
+use rodloop_shared::transport::{loop_ports, node, TopicName, Topics};
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 
 use std::time::{Duration, Instant};
@@ -23,7 +24,8 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     // the policy it got is the driver's to report (summary.json); a refusal changes nothing
     let _ = args.settle(crate::process::ESTIMATOR_PRIORITY);
     let controller = config.control.enabled;
-    let node = node(&args.prefix, "estimator")?;
+    let domain = args.domain()?;
+    let node = node(&domain, "estimator")?;
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
     // The filter is built before subscribing. A subscriber connects to the publisher only when
@@ -39,19 +41,28 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     {
         role.share_covariance_core();
     }
-    let topics = Topics::open(&node, &config)?;
+    let topics = Topics::open(&node, &domain, &config)?;
     let measurements = topics.measurement.subscriber()?;
     let commands = match controller {
         true => Some(topics.command.subscriber()?),
         false => None,
     };
+    let ports = loop_ports(TopicName::Estimate, &config);
     let estimates = topics.estimate.publisher_for(
-        subscribers(TopicName::Estimate, true, controller),
-        listeners(TopicName::Estimate, true, controller),
+        ports.subscribers,
+        ports.listeners,
         STARTUP_TIMEOUT,
         &stop,
     )?;
+    let go = lifeline.await_go()?;
+    measurements.from_publisher(go.publisher(TopicName::Measurement));
+    if let Some(c) = &commands {
+        c.from_publisher(go.publisher(TopicName::Command));
+    }
     let ticks = config.ticks();
+    // the driver's judgement of each command, made here alike: the prediction uses what the
+    // arm got (the safe command for a rejected one)
+    let mut guard = CommandGuard::new(&config);
     // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
     // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
     let mut riccati = latency_histogram()?;
@@ -87,7 +98,13 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                     // off the critical path (`process::after_the_critical_path`)
                     after_the_critical_path();
                     let began = Instant::now();
-                    role.predict(Some(&c));
+                    match guard.admit(&c) {
+                        Ok(Applied::Command) => role.predict(Some(&c)),
+                        Ok(Applied::Safe(safe, _)) => role.predict(safe),
+                        // the driver stops the run at this one; until then the arm gets the
+                        // safe command
+                        Err(_) => role.predict(guard.safe()),
+                    }
                     worked += began.elapsed();
                 }
                 None => {
