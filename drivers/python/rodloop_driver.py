@@ -30,6 +30,7 @@ import iceoryx2 as iox2
 
 import rodloop_blocks as blocks
 from rodloop_transport import (  # noqa: F401 — BadInput, Failed, Stopped are the API too
+    BadBlock,
     BadInput,
     Failed,
     STARTUP_TIMEOUT_S,
@@ -44,6 +45,7 @@ from rodloop_transport import (  # noqa: F401 — BadInput, Failed, Stopped are 
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_STOPPED = 3
+EXIT_BAD_BLOCK = 4
 # realtime: sleep until this long before a tick is due, then spin (driving.rs SLEEP_MARGIN)
 SLEEP_MARGIN_S = 150e-6
 
@@ -476,7 +478,7 @@ def drive(args, config, name, driver):
             try:
                 run.tick(k, measurements, truths, commands)
             except Exception as e:  # noqa: BLE001 — every failure breaks the loop alike
-                if not isinstance(e, (Failed, Stopped)):
+                if not isinstance(e, (Failed, Stopped, BadBlock)):
                     e = Failed(f"{type(e).__name__}: {e}")
                 # our failure, unless a peer or the launcher is gone
                 why = lifeline.check()
@@ -517,6 +519,9 @@ def run(name, make_driver, argv=None):
     except Stopped as e:
         print(f"{name}: stopped: {e}", file=sys.stderr)
         sys.exit(EXIT_STOPPED)
+    except BadBlock as e:
+        print(f"{name}: bad block from {e.peer}: {e}", file=sys.stderr)
+        sys.exit(EXIT_BAD_BLOCK)
     except Exception as e:  # noqa: BLE001 — iceoryx2's own errors: one line, not a traceback
         print(f"{name}: error: {type(e).__name__}: {e}", file=sys.stderr)
         sys.exit(EXIT_FAILED)

@@ -24,6 +24,13 @@ SERVICES = {
     "Estimate": "rodloop/estimate",
     "Command": "rodloop/command",
 }
+# transport.rs TopicName::publisher
+PUBLISHERS = {
+    "Measurement": "the driver",
+    "Truth": "the driver",
+    "Estimate": "the estimator",
+    "Command": "the controller",
+}
 CONTRACT_KEY = "rodloop.contract"
 RUN_KEY = "rodloop.run"
 SECRET_ENV = "RODLOOP_RUN_SECRET"
@@ -43,6 +50,15 @@ class Failed(Exception):
 
 class Stopped(Exception):
     """A peer or the launcher was lost: ``<role>: stopped: ...``, exit code 3."""
+
+
+class BadBlock(Exception):
+    """A peer's block broke the contract (its tick, grid, version or publisher):
+    ``<role>: bad block from the <peer>: ...``, exit code 4 — the launcher names the peer."""
+
+    def __init__(self, peer, reason):
+        super().__init__(reason)
+        self.peer = peer
 
 
 def listeners(topic, estimator, controller):
@@ -207,14 +223,15 @@ class Receiver:
                 source = sample.header.publisher_id.value
                 if self.publisher is not None and source != self.publisher:
                     sample.delete()
-                    raise Failed(
+                    raise BadBlock(
+                        PUBLISHERS[self.block.__name__],
                         f"a {self.block.__name__} block came from publisher {source:032x}, not "
                         f"the run's {self.publisher:032x}: another process publishes there"
                     )
                 wrong = self.layout.check(view.header, self.block.__name__, tick)
                 if wrong is not None:
                     sample.delete()
-                    raise Failed(wrong)
+                    raise BadBlock(PUBLISHERS[self.block.__name__], wrong)
                 return sample, view
             if waited:
                 why = lifeline.check()
@@ -232,3 +249,33 @@ class Receiver:
     def delete(self):
         self.listener.delete()
         self.subscriber.delete()
+
+
+class Observer:
+    """A monitor's view of a live run (docs/driver.md, "Observing a run"): the observer copy
+    ``rodloop/observe/<topic>`` of one topic in the run's domain (prefix and root from
+    ``rodloop runs``). It never holds the loop up: a full buffer loses its oldest block.
+    ``latest()`` returns a copy of the newest block that has arrived (or ``None``)."""
+
+    def __init__(self, prefix, root, block, name="monitor"):
+        self.node, _ = node(prefix, name, root)
+        self.block = block
+        service = (
+            self.node.service_builder(
+                iox2.ServiceName.new(f"rodloop/observe/{block.__name__.lower()}")
+            )
+            .publish_subscribe(block)
+            .open()
+        )
+        self.subscriber = service.subscriber_builder().create()
+
+    def latest(self):
+        newest = None
+        while True:
+            sample = self.subscriber.receive()
+            if sample is None:
+                return newest
+            newest = self.block.from_buffer_copy(
+                ctypes.string_at(sample.payload_ptr, ctypes.sizeof(self.block))
+            )
+            sample.delete()

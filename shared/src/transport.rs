@@ -492,7 +492,7 @@ fn open_error<B: Block>(
                 size_of::<B>()
             ))
         }
-        _ => match contract {
+        E::IncompatibleAttributes => match contract {
             Some(theirs) if theirs != ours => TransportError::Mismatch {
                 service: name.service().to_string(),
                 theirs,
@@ -504,6 +504,7 @@ fn open_error<B: Block>(
                 crate::domain::SECRET_ENV
             )),
         },
+        e => ipc_err(format!("service `{}`", name.service()), e),
     }
 }
 

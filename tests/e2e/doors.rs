@@ -424,3 +424,45 @@ fn a_command_beyond_the_actuators_limits_is_rejected_alike_by_driver_and_estimat
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A block that breaks the contract is its publisher's fault: a driver that stamps the wrong
+/// tick on a Measurement (`rodloop role poison`, `tick@`) is the role the run names, whoever
+/// received the block first — not the estimator that refused it, not the launcher.
+#[test]
+fn a_bad_block_is_blamed_on_the_role_that_sent_it() {
+    let dir = scratch("blame");
+    std::fs::create_dir_all(&dir).expect("folder");
+    let driver = dir.join("poison.sh");
+    std::fs::write(
+        &driver,
+        format!(
+            "#!/bin/sh\nexec '{}' role poison \"$@\"\n",
+            env!("CARGO_BIN_EXE_rodloop-e2e")
+        ),
+    )
+    .expect("script");
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&driver, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    let out = dir.join("run");
+    let mut c = rodloop(&["run", "--out", out.to_str().expect("utf-8")]);
+    let set_driver = format!("services.driver={}", driver.display());
+    let child = c
+        .args(["--set", &set_driver])
+        .args(SHORT)
+        .env("RODLOOP_POISON", "tick@200")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("rodloop starts");
+    let (code, err) = finish(child);
+    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("bad block from the driver") || err.contains("the driver sent a bad"),
+        "{err}"
+    );
+    let ended = support::summary(&out).ended;
+    let ended = ended.failure().expect("failed");
+    assert_eq!(ended.role, "driver", "{ended:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -429,6 +429,7 @@ impl Loop<'_> {
         }
         let why = match &b.ended {
             Ended::Failed(e) | Ended::Stopped(e) => e.clone(),
+            Ended::BadBlock(peer, e) => format!("a bad block from {peer}: {e}"),
         };
         serde_json::json!({
             "from_tick": b.tick,

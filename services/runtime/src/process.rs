@@ -28,6 +28,10 @@ pub const EXIT_FAILED: i32 = 1;
 /// A role's exit code when it stopped because a peer, or the launcher, was lost: not its fault
 /// (the launcher names the role that was).
 pub const EXIT_STOPPED: i32 = 3;
+/// A role's exit code when it stopped on a peer's bad block (its tick, grid, version or
+/// publisher): the peer's fault. Its line names the peer: `<role>: bad block from the <peer>:
+/// ...`, and the launcher names that peer.
+pub const EXIT_BAD_BLOCK: i32 = 4;
 
 /// How a role's run ended, if not well.
 #[derive(Debug)]
@@ -36,6 +40,8 @@ pub enum Ended {
     Failed(String),
     /// A peer or the launcher was lost, or the launcher stopped the run.
     Stopped(String),
+    /// A peer sent a bad block: the peer ("the driver", ...) and what was wrong.
+    BadBlock(&'static str, String),
 }
 
 impl From<String> for Ended {
@@ -49,6 +55,9 @@ impl From<TransportError> for Ended {
         match e {
             TransportError::Stopped(_) | TransportError::Silent { .. } => {
                 Ended::Stopped(e.to_string())
+            }
+            TransportError::BadBlock { topic, reason } => {
+                Ended::BadBlock(topic.publisher(), reason)
             }
             other => Ended::Failed(other.to_string()),
         }
@@ -355,7 +364,8 @@ pub fn linger() {
 }
 
 /// Runs a role's `main`: its end is one line on stderr (`<role>: error: ...` and
-/// [`EXIT_FAILED`], or `<role>: stopped: ...` and [`EXIT_STOPPED`]).
+/// [`EXIT_FAILED`], `<role>: stopped: ...` and [`EXIT_STOPPED`], or `<role>: bad block from
+/// the <peer>: ...` and [`EXIT_BAD_BLOCK`]).
 pub fn exit_with(role: &str, result: Result<(), Ended>) -> ! {
     match result {
         Ok(()) => std::process::exit(0),
@@ -366,6 +376,10 @@ pub fn exit_with(role: &str, result: Result<(), Ended>) -> ! {
         Err(Ended::Stopped(e)) => {
             eprintln!("{role}: stopped: {e}");
             std::process::exit(EXIT_STOPPED)
+        }
+        Err(Ended::BadBlock(peer, e)) => {
+            eprintln!("{role}: bad block from {peer}: {e}");
+            std::process::exit(EXIT_BAD_BLOCK)
         }
     }
 }

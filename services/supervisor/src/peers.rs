@@ -2,7 +2,7 @@
 //! which of them failed a run.
 
 use rodloop_report::RunError;
-use rodloop_runtime::process::EXIT_STOPPED;
+use rodloop_runtime::process::{EXIT_BAD_BLOCK, EXIT_STOPPED};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
@@ -69,6 +69,14 @@ impl Peer {
     }
 }
 
+/// The role a `<role>: bad block from the <peer>: ...` line names.
+fn blamed(line: &str) -> Option<&'static str> {
+    let peer = line.split_once("bad block from the ")?.1;
+    ["driver", "estimator", "controller"]
+        .into_iter()
+        .find(|r| peer.starts_with(&format!("{r}:")))
+}
+
 fn signal_name(signal: i32) -> &'static str {
     match signal {
         libc::SIGKILL => "SIGKILL",
@@ -94,7 +102,12 @@ impl Peers {
                     if status.success() {
                         line = format!("the {} process ended before the run did", p.role);
                     }
-                    return Some(Culprit { role: p.role, line });
+                    // a role that stopped on a peer's bad block names the peer: the culprit
+                    let role = match status.code() {
+                        Some(EXIT_BAD_BLOCK) => blamed(&line).unwrap_or(p.role),
+                        _ => p.role,
+                    };
+                    return Some(Culprit { role, line });
                 }
             }
         }

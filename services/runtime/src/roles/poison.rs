@@ -1,7 +1,8 @@
 //! A fault-injecting driver for tests and drills (`rodloop role poison`, started as
 //! `services.driver` through a wrapper script): the simulator, whose measurements are poisoned
-//! at the ticks `RODLOOP_POISON` names — `nan@120,inf@121,jump@300,nan@400+` (a value that is
-//! not a number, an infinite one, a node 50 m away, and `+`: that tick and every one after it).
+//! at the ticks `RODLOOP_POISON` names — `nan@120,inf@121,jump@300,tick@350,nan@400+` (a value
+//! that is not a number, an infinite one, a node 50 m away, a block stamped with the next tick —
+//! a protocol error, not a bad value — and `+`: that tick and every one after it).
 //! The rest of the driver contract is the plant's, so the estimator and controller meet exactly
 //! what a broken sensor would give them.
 use crate::driving::drive;
@@ -15,6 +16,7 @@ enum Poison {
     Nan,
     Inf,
     Jump,
+    Tick,
 }
 
 /// One rule of `RODLOOP_POISON`: a kind, a tick, and whether every later tick is poisoned too.
@@ -31,13 +33,14 @@ fn parse(spec: &str) -> Result<Vec<Rule>, String> {
         .map(|item| {
             let item = item.trim();
             let bad = || {
-                format!("RODLOOP_POISON item `{item}`; accepted: KIND@TICK or KIND@TICK+ with KIND nan, inf or jump")
+                format!("RODLOOP_POISON item `{item}`; accepted: KIND@TICK or KIND@TICK+ with KIND nan, inf, jump or tick")
             };
             let (kind, at) = item.split_once('@').ok_or_else(bad)?;
             let kind = match kind {
                 "nan" => Poison::Nan,
                 "inf" => Poison::Inf,
                 "jump" => Poison::Jump,
+                "tick" => Poison::Tick,
                 _ => return Err(bad()),
             };
             let (at, onwards) = match at.strip_suffix('+') {
@@ -72,6 +75,7 @@ impl Driver for Poisoned {
             Some(Poison::Nan) => out.y[1][1] = f64::NAN,
             Some(Poison::Inf) => out.y[0][2] = f64::INFINITY,
             Some(Poison::Jump) => out.y[2][3] += 50.0,
+            Some(Poison::Tick) => out.header.tick += 1,
             None => {}
         }
         Ok(true)
