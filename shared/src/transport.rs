@@ -823,11 +823,13 @@ impl Topics {
         domain: &Domain,
         config: &crate::config::Config,
     ) -> Result<Topics, TransportError> {
+        let grid = |t| layout_of(t, config);
+        use TopicName as T;
         Ok(Topics {
-            measurement: Topic::open(node, domain, TopicName::Measurement, Layout::sensor(config))?,
-            truth: Topic::open(node, domain, TopicName::Truth, Layout::plant(config))?,
-            estimate: Topic::open(node, domain, TopicName::Estimate, Layout::model(config))?,
-            command: Topic::open(node, domain, TopicName::Command, Layout::model(config))?,
+            measurement: Topic::open(node, domain, T::Measurement, grid(T::Measurement))?,
+            truth: Topic::open(node, domain, T::Truth, grid(T::Truth))?,
+            estimate: Topic::open(node, domain, T::Estimate, grid(T::Estimate))?,
+            command: Topic::open(node, domain, T::Command, grid(T::Command))?,
         })
     }
 
@@ -838,37 +840,21 @@ impl Topics {
         domain: &Domain,
         config: &crate::config::Config,
     ) -> Result<Topics, TransportError> {
-        let ports = |t| loop_ports(t, config);
-        use TopicName as T;
+        // each topic on its grid, with its ports
+        fn made<B: Block + std::fmt::Debug>(
+            node: &Node<Ipc>,
+            domain: &Domain,
+            topic: TopicName,
+            config: &crate::config::Config,
+        ) -> Result<Topic<B>, TransportError> {
+            let layout = layout_of(topic, config);
+            Topic::create(node, domain, topic, layout, loop_ports(topic, config))
+        }
         Ok(Topics {
-            measurement: Topic::create(
-                node,
-                domain,
-                T::Measurement,
-                Layout::sensor(config),
-                ports(T::Measurement),
-            )?,
-            truth: Topic::create(
-                node,
-                domain,
-                T::Truth,
-                Layout::plant(config),
-                ports(T::Truth),
-            )?,
-            estimate: Topic::create(
-                node,
-                domain,
-                T::Estimate,
-                Layout::model(config),
-                ports(T::Estimate),
-            )?,
-            command: Topic::create(
-                node,
-                domain,
-                T::Command,
-                Layout::model(config),
-                ports(T::Command),
-            )?,
+            measurement: made(node, domain, TopicName::Measurement, config)?,
+            truth: made(node, domain, TopicName::Truth, config)?,
+            estimate: made(node, domain, TopicName::Estimate, config)?,
+            command: made(node, domain, TopicName::Command, config)?,
         })
     }
 
@@ -999,6 +985,16 @@ pub fn parse_go(line: &str) -> Option<Vec<(TopicName, u128)>> {
         ids.push((topic, u128::from_str_radix(id, 16).ok()?));
     }
     Some(ids)
+}
+
+/// The grid of `topic` in `config`'s run: Measurement on the sensor's markers, Truth on the
+/// plant's grid, Estimate and Command on the estimator's.
+pub fn layout_of(topic: TopicName, config: &crate::config::Config) -> Layout {
+    match topic {
+        TopicName::Measurement => Layout::sensor(config),
+        TopicName::Truth => Layout::plant(config),
+        TopicName::Estimate | TopicName::Command => Layout::model(config),
+    }
 }
 
 /// The ports of `topic` in `config`'s run: each consumer role's subscriber (with a listener)

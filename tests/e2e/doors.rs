@@ -466,3 +466,73 @@ fn a_bad_block_is_blamed_on_the_role_that_sent_it() {
     assert_eq!(ended.role, "driver", "{ended:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `rodloop blocks --set ...` prints any configuration's topics; the Python mirror computes
+/// each grid's layout hash and each topic's ports on its own (`rodloop_blocks.Layout`,
+/// `rodloop_transport.subscribers`), and they agree.
+#[test]
+fn the_contract_of_any_configuration_is_printed_and_python_computes_the_same() {
+    let Some(py) = python() else { return };
+    let sets = [
+        "rod.length=0.8",
+        "rod.nodes=31",
+        "sensor.markers=7",
+        "estimator.nodes=11",
+        "estimator.rod.length=0.8",
+        "estimator.enabled=true",
+        "control.enabled=false",
+    ];
+    let mut c = rodloop(&["blocks"]);
+    for s in sets {
+        c.args(["--set", s]);
+    }
+    let o = c.output().expect("runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let script = r#"
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import rodloop_blocks as b, rodloop_transport as t
+d = json.load(sys.stdin)
+L = 0.8
+want = {
+    "rodloop/measurement": (b.Layout.markers([m * L / 7 for m in range(1, 8)]), "Measurement"),
+    "rodloop/truth": (b.Layout.grid(31, L / 30), "Truth"),
+    "rodloop/estimate": (b.Layout.grid(11, L / 10), "Estimate"),
+    "rodloop/command": (b.Layout.grid(11, L / 10), "Command"),
+}
+bad = []
+for topic in d["topics"]:
+    layout, name = want[topic["service"]]
+    if topic["layout_hash"] != f"{layout.hash:016x}":
+        bad.append(f"{name}: hash {topic['layout_hash']} against {layout.hash:016x}")
+    if topic["contract"] != layout.describe():
+        bad.append(f"{name}: contract {topic['contract']!r} against {layout.describe()!r}")
+    published = {"Measurement": True, "Truth": True, "Estimate": True, "Command": False}[name]
+    subs = t.subscribers(name, True, False) if published else 0
+    if topic["subscribers"] != subs or topic["listeners"] != (t.listeners(name, True, False) if published else 0):
+        bad.append(f"{name}: ports {topic['subscribers']}/{topic['listeners']} against {subs}")
+print("; ".join(bad) or "agree")
+"#;
+    let mut child = Command::new(&py)
+        .args(["-c", script])
+        .arg(python_dir().join("../../drivers/python"))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("python starts");
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .expect("stdin")
+        .write_all(&o.stdout)
+        .expect("written");
+    let said = child.wait_with_output().expect("python ends");
+    let text = String::from_utf8_lossy(&said.stdout);
+    assert_eq!(text.trim(), "agree", "{text}");
+    // a bad key is bad input, as for `rodloop run`
+    let o = rodloop(&["blocks", "--set", "rod.lenght=1"])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(2));
+}

@@ -37,7 +37,8 @@ pub fn for_args(args: &BlocksArgs) -> Result<serde_json::Value, String> {
 /// and loop ports (the subscriber and listener counts a publisher waits for), and the blocks.
 pub fn for_config(config: &rodloop_shared::config::Config) -> serde_json::Value {
     use rodloop_shared::transport::loop_ports;
-    let topic = |t: TopicName, layout: Layout| {
+    let topic = |t: TopicName| {
+        let layout = rodloop_shared::transport::layout_of(t, config);
         let ports = loop_ports(t, config);
         serde_json::json!({
             "service": t.service(),
@@ -57,10 +58,10 @@ pub fn for_config(config: &rodloop_shared::config::Config) -> serde_json::Value 
         "capacity": CAPACITY,
         "markers": config.marker_arclengths(),
         "topics": [
-            topic(TopicName::Measurement, Layout::sensor(config)),
-            topic(TopicName::Truth, Layout::plant(config)),
-            topic(TopicName::Estimate, Layout::model(config)),
-            topic(TopicName::Command, Layout::model(config)),
+            topic(TopicName::Measurement),
+            topic(TopicName::Truth),
+            topic(TopicName::Estimate),
+            topic(TopicName::Command),
         ],
         "blocks": layouts(),
     })
