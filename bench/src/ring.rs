@@ -17,6 +17,7 @@
 
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
+use rodloop_report::summary::Summary;
 use rodloop_shared::transport::{node, Domain, Receiver, Topic, Topics};
 use rodloop_supervisor as supervisor;
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, write_hgrm};
@@ -468,10 +469,8 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     config.validate().map_err(|e| e.to_string())?;
     let loop_dir = args.out.join("run");
     supervisor::run(&config, &loop_dir, args.realtime, None).map_err(|e| e.to_string())?;
-    let s: serde_json::Value = std::fs::read_to_string(loop_dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(serde_json::Value::Null);
+    let s = Summary::read(&loop_dir)?;
+    let m = s.multi.as_ref().ok_or("the loop's summary has no three-process keys")?;
     let hop_ratio = us(&hop_uds, 0.5, 1.0) / us(&hop_ipc, 0.5, 1.0);
     let mut out = serde_json::json!({
         "payload_bytes": { "measurement": size_of::<Measurement>(), "estimate": size_of::<Estimate>(), "command": size_of::<Command>() },
@@ -489,10 +488,10 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
             "nodes": args.nodes,
             "seconds": args.seconds,
             "realtime": args.realtime,
-            "ticks": s["ticks"],
-            "deadline_misses": s["deadline_misses"],
-            "latency_us": s["latency_us"],
-            "wall_time_s": s["wall_time_s"],
+            "ticks": s.ticks,
+            "deadline_misses": m.deadline_misses,
+            "latency_us": m.latency_us,
+            "wall_time_s": s.wall_time_s,
         },
     });
     let mut curves = vec![
@@ -581,24 +580,22 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
         let _ = h.join();
     }
     result.map_err(|e| e.to_string())?;
-    let s: serde_json::Value = std::fs::read_to_string(args.out.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(serde_json::Value::Null);
-    let ticks = s["ticks"].as_u64().unwrap_or(0);
-    let misses = s["deadline_misses"].as_u64().unwrap_or(0);
+    let s = Summary::read(&args.out)?;
+    let m = s.multi.as_ref().ok_or("the soak's summary has no three-process keys")?;
+    let ticks = s.ticks;
+    let misses = m.deadline_misses.unwrap_or(0);
     let out = serde_json::json!({
         "minutes": args.minutes,
         "nodes": args.nodes,
         "hog_on_core": (!args.no_hog).then_some(hog_core),
         "estimator": !args.truth_fed,
-        "scheduling": s["scheduling"],
+        "scheduling": m.scheduling,
         "ticks": ticks,
         "deadline_misses": misses,
         "miss_fraction": misses as f64 / ticks.max(1) as f64,
-        "latency_us": s["latency_us"],
-        "memory": s["memory"],
-        "ended": s["ended"],
+        "latency_us": m.latency_us,
+        "memory": m.memory,
+        "ended": s.ended,
     });
     write_json_to(args.json.as_deref(), &out)?;
     Ok(out)
