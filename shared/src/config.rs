@@ -15,6 +15,199 @@ pub const MAX_NODES: usize = 161;
 /// Largest number of integrator sub-steps per control tick `sim.max_substeps` may ask for.
 pub const SUBSTEP_LIMIT: u32 = 1000;
 
+/// `safety.max_force`'s default, N/m: about ten times the largest force density the controller
+/// commands in the default scenario (2.95 N/m, at tick 0) and in the paper's
+/// (`control.law = "paper"`: 3.65 N/m), rounded.
+pub const MAX_FORCE_DEFAULT: f64 = 40.0;
+
+/// `safety.max_moment`'s default, N·m/m: as for [`MAX_FORCE_DEFAULT`] (0.0195 N·m/m in the
+/// default scenario, 0.0193 in the paper's).
+pub const MAX_MOMENT_DEFAULT: f64 = 0.2;
+
+/// A numeric key's accepted values: finite, from `lo` to `hi` (`lo` itself excluded when
+/// `above`), every component of an array alike. Every number of a configuration is one of
+/// [`RANGES`] (or of [`OWN_RULE`]), checked on the configuration's tree before it is read into a
+/// [`Config`]: no value reaches an allocation, a loop bound, a name or a run's arithmetic
+/// unbounded. The bounds are wide for a soft arm (millimetres to 100 m long, a gel to diamond)
+/// and every shipped and tested configuration sits well inside them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Range {
+    pub key: &'static str,
+    pub lo: f64,
+    pub hi: f64,
+    /// `lo` itself is not accepted ("more than 0").
+    pub above: bool,
+    /// The unit, as the reference and the error line show it ("" for a count).
+    pub unit: &'static str,
+}
+
+const fn within(key: &'static str, lo: f64, hi: f64, unit: &'static str) -> Range {
+    Range {
+        key,
+        lo,
+        hi,
+        above: false,
+        unit,
+    }
+}
+
+const fn above(key: &'static str, lo: f64, hi: f64, unit: &'static str) -> Range {
+    Range {
+        key,
+        lo,
+        hi,
+        above: true,
+        unit,
+    }
+}
+
+/// The numeric keys whose values a rule of their own bounds: `sim.seed` (any integer ≥ 0 that
+/// TOML writes is a seed) and `sensor.markers` (a count to [`MAX_NODES`], or arclengths on the
+/// arm).
+pub const OWN_RULE: [&str; 2] = ["sim.seed", "sensor.markers"];
+
+/// Every numeric key's range, in the configuration's order.
+pub const RANGES: &[Range] = &[
+    within("rod.length", 1e-3, 100.0, "m"),
+    within("rod.radius", 1e-5, 10.0, "m"),
+    within("rod.density", 1.0, 1e5, "kg/m³"),
+    within("rod.youngs_modulus", 100.0, 1e12, "Pa"),
+    within("rod.shear_modulus", 100.0, 1e12, "Pa"),
+    within("rod.nodes", 3.0, MAX_NODES as f64, ""),
+    within("rod.damping", 0.0, 1e4, "1/s"),
+    within("sim.dt", 1e-7, 0.1, "s"),
+    above("sim.duration", 0.0, 1e6, "s"),
+    within("sim.gravity", -1000.0, 1000.0, "m/s²"),
+    within("sim.max_substeps", 1.0, SUBSTEP_LIMIT as f64, ""),
+    within("sim.initial_curvature", -1000.0, 1000.0, "1/m"),
+    within("sim.initial_spin", -1000.0, 1000.0, "rad/s"),
+    above("control.k_p", 0.0, 1e6, "1/s²"),
+    above("control.k_v", 0.0, 1e6, "1/s"),
+    above("control.k_R", 0.0, 1e6, "1/s²"),
+    above("control.k_w", 0.0, 1e6, "1/s"),
+    within("control.amplitude", -1000.0, 1000.0, "1/m"),
+    within("control.period", 1e-3, 1e6, "s"),
+    within("control.offset", -1000.0, 1000.0, "1/m"),
+    within("control.phase", -1000.0, 1000.0, "rad"),
+    within("sensor.noise_cov", 1e-12, 100.0, "m²"),
+    within("sensor.rate_hz", 0.0, 1e7, "Hz"),
+    within("sensor.latency_ms", 0.0, 1e4, "ms"),
+    within("estimator.nodes", 3.0, MAX_NODES as f64, ""),
+    within("estimator.rod.length", 1e-3, 100.0, "m"),
+    within("estimator.rod.radius", 1e-5, 10.0, "m"),
+    within("estimator.rod.density", 1.0, 1e5, "kg/m³"),
+    within("estimator.rod.youngs_modulus", 100.0, 1e12, "Pa"),
+    within("estimator.rod.shear_modulus", 100.0, 1e12, "Pa"),
+    within("estimator.rod.damping", 0.0, 1e4, "1/s"),
+    within("estimator.process_noise_v", 0.0, 1e4, "m²/s³"),
+    within("estimator.process_noise_w", 0.0, 1e4, "rad²/s³"),
+    within("estimator.initial_std_p", 1e-12, 1000.0, "m"),
+    within("estimator.initial_std_eta", 1e-12, 10.0, "rad"),
+    within("estimator.initial_std_v", 1e-12, 1000.0, "m/s"),
+    within("estimator.initial_std_w", 1e-12, 1000.0, "rad/s"),
+    within("estimator.catch_up_ticks", 0.0, 1e6, "ticks"),
+    within("estimator.gain_delay", 0.0, 1000.0, "ticks"),
+    within("estimator.gain_every", 1.0, 1000.0, "ticks"),
+    within("estimator.covariance_substeps", 0.0, 16.0, ""),
+    within("estimator.covariance_core", 0.0, MAX_CPU as f64, "a CPU"),
+    within("estimator.covariance_nodes", 0.0, MAX_NODES as f64, ""),
+    within("output.tip_every", 1.0, 1e9, "ticks"),
+    above("output.flush_ms", 0.0, 100.0, "simulated ms"),
+    within("output.record_every", 1.0, 1e9, "ticks"),
+    within("output.view_hz", 1e-3, 1e7, "Hz"),
+    within("services.critical_core", 0.0, MAX_CPU as f64, "a CPU"),
+    within("safety.peer_deadline_ms", 1.0, 3.6e6, "ms"),
+    within("safety.hold_ms", 0.0, 3.6e6, "simulated ms"),
+    within("safety.max_rejections", 1.0, 1e6, ""),
+    above("safety.max_position_jump", 0.0, 1000.0, "m per tick"),
+    above("safety.max_force", 0.0, 1e9, "N/m"),
+    above("safety.max_moment", 0.0, 1e9, "N·m/m"),
+];
+
+/// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
+pub const MAX_CPU: u64 = 1023;
+
+/// A number as the error lines and the reference write it: short (`1e300`, not its 301 digits).
+pub fn shown_number(x: f64) -> String {
+    if x.is_nan() {
+        "NaN".to_string()
+    } else if x != 0.0 && (x.abs() >= 1e6 || x.abs() < 1e-4) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
+impl Range {
+    /// Whether `x` is accepted.
+    pub fn admits(&self, x: f64) -> bool {
+        x.is_finite() && x <= self.hi && (x > self.lo || (!self.above && x == self.lo))
+    }
+
+    /// What is accepted, e.g. "1e-3 to 100 (m)" or "more than 0, at most 1e6 (s)".
+    pub fn describe(&self) -> String {
+        let (lo, hi) = (shown_number(self.lo), shown_number(self.hi));
+        let range = match self.above {
+            true => format!("more than {lo}, at most {hi}"),
+            false => format!("{lo} to {hi}"),
+        };
+        match self.unit {
+            "" => range,
+            unit => format!("{range} ({unit})"),
+        }
+    }
+
+    /// The range of `key`, if it has one.
+    pub fn of(key: &str) -> Option<&'static Range> {
+        RANGES.iter().find(|r| r.key == key)
+    }
+
+    /// The value `tree` (a configuration as TOML) holds at this range's key in range: each
+    /// number, or each component of an array of numbers.
+    fn check(&self, tree: &toml::Value) -> Result<(), ConfigError> {
+        let Some(value) = self.key.split('.').try_fold(tree, |v, part| v.get(part)) else {
+            return Ok(());
+        };
+        let number = |v: &toml::Value| match v {
+            toml::Value::Float(x) => Some(*x),
+            toml::Value::Integer(i) => Some(*i as f64),
+            _ => None,
+        };
+        let bad = match value {
+            toml::Value::Array(items) => items
+                .iter()
+                .filter_map(number)
+                .find(|x| !self.admits(*x))
+                .map(|x| (x, true)),
+            v => number(v).filter(|x| !self.admits(*x)).map(|x| (x, false)),
+        };
+        match bad {
+            None => Ok(()),
+            Some((x, component)) => {
+                let what = match (x.is_finite(), component) {
+                    (true, false) => format!("= {} is out of range", shown_number(x)),
+                    (false, false) => format!("= {} is not a finite number", shown_number(x)),
+                    (true, true) => format!("has the component {} out of range", shown_number(x)),
+                    (false, true) => format!(
+                        "has the component {}, not a finite number",
+                        shown_number(x)
+                    ),
+                };
+                let each = if component { "each component " } else { "" };
+                Err(ConfigError::new(
+                    self.key,
+                    format!("{what}; accepted: {each}{}", self.describe()),
+                ))
+            }
+        }
+    }
+}
+
+/// Every number of `tree` (a configuration as TOML) in its key's range ([`RANGES`]).
+fn check_ranges(tree: &toml::Value) -> Result<(), ConfigError> {
+    RANGES.iter().try_for_each(|r| r.check(tree))
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -315,6 +508,15 @@ pub struct SafetyConfig {
     pub max_rejections: u64,
     /// The largest accepted change of a node's position per tick between two good blocks, m.
     pub max_position_jump: f64,
+    /// The actuators' limit on the commanded force density, N/m: a Command with a node's
+    /// |f| above it is rejected like a non-finite one (and counted). The default is about ten
+    /// times the largest the controller commands in the default and the paper's scenario
+    /// (docs/failures.md).
+    pub max_force: f64,
+    /// The actuators' limit on the commanded moment density, N·m/m: a Command with a node's
+    /// |l| above it is rejected like a non-finite one (and counted); the default as for
+    /// `max_force`.
+    pub max_moment: f64,
 }
 
 /// `control.law`: where eq. (11)'s internal loads come from.
@@ -658,6 +860,8 @@ impl Default for Config {
                 hold_ms: 100.0,
                 max_rejections: 10,
                 max_position_jump: 2.0,
+                max_force: MAX_FORCE_DEFAULT,
+                max_moment: MAX_MOMENT_DEFAULT,
             },
         }
     }
@@ -738,6 +942,9 @@ impl Config {
             }
         }
         check_choices(&tree)?;
+        // before the tree is read into the typed configuration: a number too large for its
+        // field (a u32's) is out of range, named, rather than a deserialization error
+        check_ranges(&tree)?;
         let config: Config = tree
             .try_into()
             .map_err(|e: toml::de::Error| ConfigError::new("config", e.message().to_string()))?;
@@ -747,130 +954,46 @@ impl Config {
 
     /// Range checks that do not need the rod model (the stability bound is checked by the plant).
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let tree = toml::Value::try_from(self)
+            .map_err(|e| ConfigError::new("config", e.to_string()))?;
+        check_ranges(&tree)?;
         self.validate_rod()?;
         self.validate_sim()?;
-        self.validate_control()?;
         self.validate_sensor()?;
         self.validate_estimator()?;
         self.validate_output()?;
         self.validate_services()?;
-        self.validate_safety()?;
         self.validate_across()
     }
 
     /// `rod.*`: the plant's rod.
     fn validate_rod(&self) -> Result<(), ConfigError> {
-        check_rod("rod", "rod.nodes", &self.rod)
+        check_rod("rod", &self.rod)
     }
 
-    /// `sim.*`: the tick, the duration, gravity, the arm's start, the sub-steps.
+    /// `sim.*`: the tick count (each key's range is [`RANGES`]').
     fn validate_sim(&self) -> Result<(), ConfigError> {
         let s = &self.sim;
-        positive("sim.dt", s.dt, "s")?;
-        positive("sim.duration", s.duration, "s")?;
         let ticks = (s.duration / s.dt).round();
         if !(1.0..=1e10).contains(&ticks) {
             return Err(ConfigError::new(
                 "sim.duration",
                 format!(
-                    "= {} gives {ticks} ticks of sim.dt = {}; accepted: 1 to 1e10 ticks",
-                    s.duration, s.dt
-                ),
-            ));
-        }
-        if s.gravity.iter().any(|g| !g.is_finite()) {
-            return Err(ConfigError::new(
-                "sim.gravity",
-                format!("= {:?} must have three finite components (m/s²)", s.gravity),
-            ));
-        }
-        for (key, v, unit) in [
-            ("sim.initial_curvature", s.initial_curvature, "1/m"),
-            ("sim.initial_spin", s.initial_spin, "rad/s"),
-        ] {
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(ConfigError::new(
-                    key,
-                    format!("= {v:?}; accepted: three finite components ({unit})"),
-                ));
-            }
-        }
-        if s.max_substeps < 1 || s.max_substeps > SUBSTEP_LIMIT {
-            return Err(ConfigError::new(
-                "sim.max_substeps",
-                format!(
-                    "= {} is out of range; accepted: 1 to {SUBSTEP_LIMIT}",
-                    s.max_substeps
+                    "= {} gives {} ticks of sim.dt = {}; accepted: 1 to 1e10 ticks",
+                    shown_number(s.duration),
+                    shown_number(ticks),
+                    shown_number(s.dt)
                 ),
             ));
         }
         Ok(())
     }
 
-    /// `control.*`: the gains and the desired motion.
-    fn validate_control(&self) -> Result<(), ConfigError> {
-        let c = &self.control;
-        for (key, v) in [
-            ("control.k_p", c.k_p),
-            ("control.k_v", c.k_v),
-            ("control.k_R", c.k_r),
-            ("control.k_w", c.k_w),
-        ] {
-            positive(key, v, "a gain")?;
-        }
-        positive("control.period", c.period, "s")?;
-        for (key, v) in [
-            ("control.amplitude", c.amplitude),
-            ("control.offset", c.offset),
-            ("control.phase", c.phase),
-        ] {
-            if !v.is_finite() {
-                return Err(ConfigError::new(
-                    key,
-                    format!("= {v}; accepted: a finite number (1/m; rad for the phase)"),
-                ));
-            }
-        }
-        Ok(())
-    }
 
-    /// `estimator.*`: its model of the arm, its noises and its covariance's form.
+    /// `estimator.*`: its model of the arm, its covariance's form and control nodes.
     fn validate_estimator(&self) -> Result<(), ConfigError> {
         let e = &self.estimator;
-        check_rod("estimator.rod", "estimator.nodes", &self.model_rod())?;
-        for (key, v) in [
-            ("estimator.process_noise_v", e.process_noise_v),
-            ("estimator.process_noise_w", e.process_noise_w),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(ConfigError::new(
-                    key,
-                    format!("= {v}; accepted: a finite density >= 0"),
-                ));
-            }
-        }
-        positive("estimator.initial_std_p", e.initial_std_p, "m")?;
-        positive("estimator.initial_std_eta", e.initial_std_eta, "rad")?;
-        positive("estimator.initial_std_v", e.initial_std_v, "m/s")?;
-        positive("estimator.initial_std_w", e.initial_std_w, "rad/s")?;
-        if e.gain_delay > 1000 {
-            return Err(ConfigError::new(
-                "estimator.gain_delay",
-                format!(
-                    "= {} is out of range; accepted: 0 (sequential) to 1000 ticks",
-                    e.gain_delay
-                ),
-            ));
-        }
-        if !(1..=1000).contains(&e.gain_every) {
-            return Err(ConfigError::new(
-                "estimator.gain_every",
-                format!(
-                    "= {} is out of range; accepted: 1 (every tick) to 1000 ticks",
-                    e.gain_every
-                ),
-            ));
-        }
+        check_rod("estimator.rod", &self.model_rod())?;
         // the one place this is checked: the estimator builds the sparse form on its
         // covariance thread and relies on it
         if let (CovarianceStructure::Sparse, 0) = (e.covariance, e.gain_delay) {
@@ -888,49 +1011,21 @@ impl Config {
                 ),
             ));
         }
-        if e.covariance_substeps > 16 {
-            return Err(ConfigError::new(
-                "estimator.covariance_substeps",
-                format!(
-                    "= {} is out of range; accepted: 0 (the fewest stable) to 16",
-                    e.covariance_substeps
-                ),
-            ));
-        }
         Ok(())
     }
 
-    /// `output.*`: the CSVs' and the record's rates, the live view's address.
+    /// `output.*`: the view's rate against the tick, the live view's address.
     fn validate_output(&self) -> Result<(), ConfigError> {
         let o = &self.output;
-        if o.tip_every < 1 {
-            return Err(ConfigError::new(
-                "output.tip_every",
-                "= 0; accepted: an integer >= 1",
-            ));
-        }
-        let f = o.flush_ms;
-        if !(f.is_finite() && f > 0.0 && f <= 100.0) {
-            return Err(ConfigError::new(
-                "output.flush_ms",
-                format!(
-                    "= {f} is out of range; accepted: more than 0 and at most 100 (simulated ms)"
-                ),
-            ));
-        }
-        if o.record_every < 1 {
-            return Err(ConfigError::new(
-                "output.record_every",
-                "= 0; accepted: an integer >= 1 (ticks; 1 records every block)",
-            ));
-        }
         let v = o.view_hz;
         let tick_hz = 1.0 / self.sim.dt;
-        if !(v.is_finite() && v > 0.0 && v <= tick_hz) {
+        if v > tick_hz {
             return Err(ConfigError::new(
                 "output.view_hz",
                 format!(
-                    "= {v} is out of range; accepted: more than 0 and at most 1/sim.dt = {tick_hz} Hz (a frame a tick)"
+                    "= {} is out of range; accepted: more than 0 and at most 1/sim.dt = {} Hz (a frame a tick)",
+                    shown_number(v),
+                    shown_number(tick_hz)
                 ),
             ));
         }
@@ -974,40 +1069,6 @@ impl Config {
         Ok(())
     }
 
-    /// `safety.*`: the deadline, the hold, the rejections.
-    fn validate_safety(&self) -> Result<(), ConfigError> {
-        let z = &self.safety;
-        let d = z.peer_deadline_ms;
-        if !(d.is_finite() && (1.0..=3.6e6).contains(&d)) {
-            return Err(ConfigError::new(
-                "safety.peer_deadline_ms",
-                format!("= {d} is out of range; accepted: 1 to 3600000 ms"),
-            ));
-        }
-        if !(z.hold_ms.is_finite() && (0.0..=3.6e6).contains(&z.hold_ms)) {
-            return Err(ConfigError::new(
-                "safety.hold_ms",
-                format!(
-                    "= {} is out of range; accepted: 0 to 3600000 (simulated ms)",
-                    z.hold_ms
-                ),
-            ));
-        }
-        if !(1..=1_000_000).contains(&z.max_rejections) {
-            return Err(ConfigError::new(
-                "safety.max_rejections",
-                format!(
-                    "= {} is out of range; accepted: 1 to 1000000",
-                    z.max_rejections
-                ),
-            ));
-        }
-        positive(
-            "safety.max_position_jump",
-            z.max_position_jump,
-            "m per tick",
-        )
-    }
 
     /// The rules that tie keys of two sections.
     fn validate_across(&self) -> Result<(), ConfigError> {
@@ -1020,10 +1081,10 @@ impl Config {
         Ok(())
     }
 
-    /// `sensor.noise_cov`, `sensor.markers`, `sensor.rate_hz` and `sensor.latency_ms` in range.
+    /// `sensor.markers` on the arm, `sensor.rate_hz` a divisor of the tick rate, the latency
+    /// at most 10000 ticks.
     fn validate_sensor(&self) -> Result<(), ConfigError> {
         let s = &self.sensor;
-        positive("sensor.noise_cov", s.noise_cov, "m²")?;
         let length = self.rod.length;
         match &s.markers {
             Markers::Count(m) if *m as usize > MAX_NODES => {
@@ -1042,7 +1103,7 @@ impl Config {
                 if let Some(bad) = at.iter().find(|x| !(x.is_finite() && **x > 0.0 && **x <= length)) {
                     return Err(ConfigError::new(
                         "sensor.markers",
-                        format!("has a marker at s = {bad} m; accepted: arclengths in (0, rod.length = {length}] m"),
+                        format!("has a marker at s = {} m; accepted: arclengths in (0, rod.length = {}] m", shown_number(*bad), shown_number(length)),
                     ));
                 }
             }
@@ -1055,21 +1116,15 @@ impl Config {
         if !(r.is_finite() && (r == 0.0 || (r <= tick_hz * (1.0 + 1e-12) && divides))) {
             return Err(ConfigError::new(
                 "sensor.rate_hz",
-                format!("= {r}; accepted: 0 (every tick) or a rate at most 1/sim.dt = {tick_hz} Hz that divides it (a frame every whole number of ticks)"),
-            ));
-        }
-        let l = s.latency_ms;
-        if !(l.is_finite() && (0.0..=1e4).contains(&l)) {
-            return Err(ConfigError::new(
-                "sensor.latency_ms",
-                format!("= {l}; accepted: 0 to 10000 ms"),
+                format!("= {}; accepted: 0 (every tick) or a rate at most 1/sim.dt = {} Hz that divides it (a frame every whole number of ticks)", shown_number(r), shown_number(tick_hz)),
             ));
         }
         if self.latency_ticks() > 10_000 {
             return Err(ConfigError::new(
                 "sensor.latency_ms",
                 format!(
-                    "= {l} is {} ticks of sim.dt; accepted: at most 10000 ticks",
+                    "= {} is {} ticks of sim.dt; accepted: at most 10000 ticks",
+                    shown_number(s.latency_ms),
                     self.latency_ticks()
                 ),
             ));
@@ -1168,51 +1223,20 @@ impl Config {
     }
 }
 
-/// The checks of a rod's keys under `prefix` (`rod`, the plant's; `estimator.rod`, the
-/// estimator's model), its node count under `nodes_key`.
-fn check_rod(prefix: &str, nodes_key: &str, r: &RodConfig) -> Result<(), ConfigError> {
-    let key = |k: &str| format!("{prefix}.{k}");
-    positive(&key("length"), r.length, "m")?;
-    positive(&key("radius"), r.radius, "m")?;
+/// The rule that ties a rod's keys under `prefix` (`rod`, the plant's; `estimator.rod`, the
+/// estimator's model): a rod is long and thin (each key's range is [`RANGES`]').
+fn check_rod(prefix: &str, r: &RodConfig) -> Result<(), ConfigError> {
     if r.radius >= r.length {
         return Err(ConfigError::new(
-            key("radius"),
+            format!("{prefix}.radius"),
             format!(
                 "= {} must be below {prefix}.length = {} (a rod is long and thin)",
-                r.radius, r.length
-            ),
-        ));
-    }
-    positive(&key("density"), r.density, "kg/m³")?;
-    positive(&key("youngs_modulus"), r.youngs_modulus, "Pa")?;
-    positive(&key("shear_modulus"), r.shear_modulus, "Pa")?;
-    if r.nodes < 3 || r.nodes > MAX_NODES {
-        return Err(ConfigError::new(
-            nodes_key,
-            format!("= {} is out of range; accepted: 3 to {MAX_NODES}", r.nodes),
-        ));
-    }
-    if !(r.damping.is_finite() && r.damping >= 0.0) {
-        return Err(ConfigError::new(
-            key("damping"),
-            format!(
-                "= {} is out of range; accepted: a finite rate >= 0 (1/s)",
-                r.damping
+                shown_number(r.radius),
+                shown_number(r.length)
             ),
         ));
     }
     Ok(())
-}
-
-fn positive(key: &str, value: f64, unit: &str) -> Result<(), ConfigError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(())
-    } else {
-        Err(ConfigError::new(
-            key,
-            format!("= {value} is out of range; accepted: a finite number > 0 ({unit})"),
-        ))
-    }
 }
 
 /// A `--set` value is read as a TOML value (`41`, `2e-4`, `true`, `[0,-9.81,0]`, `nan`); anything
@@ -1283,6 +1307,87 @@ fn set_markers(tree: &mut toml::Value, value: toml::Value) -> Result<(), ConfigE
     Ok(())
 }
 
+/// The edit distance of `a` and `b` (Levenshtein: insertions, deletions, substitutions).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let above = row[j + 1];
+            row[j + 1] = (above + 1)
+                .min(row[j] + 1)
+                .min(diagonal + usize::from(ca != *cb));
+            diagonal = above;
+        }
+    }
+    row[b.len()]
+}
+
+/// What an unknown `key` is told: the keys closest to it (by edit distance, or one whose
+/// last part contains what was typed) and the keys of its section — or the sections, when its
+/// section is no section either.
+fn unknown_key(key: &str, defaults: &toml::Value) -> String {
+    let keys = Config::keys();
+    let typed_leaf = key.rsplit('.').next().unwrap_or(key);
+    let mut near: Vec<(usize, &String)> = keys
+        .iter()
+        .filter_map(|k| {
+            let d = edit_distance(key, k);
+            let leaf = k.rsplit('.').next().unwrap_or(k);
+            let contains = typed_leaf.len() >= 4 && leaf.contains(typed_leaf);
+            (d <= (key.len() / 3).max(2) || contains).then_some((d, k))
+        })
+        .collect();
+    near.sort();
+    let best = near.first().map_or(0, |(d, _)| *d);
+    let suggestions: Vec<String> = near
+        .iter()
+        .filter(|(d, _)| *d <= best + 1)
+        .take(3)
+        .map(|(_, k)| format!("`{k}`"))
+        .collect();
+    let did_you_mean = match suggestions.as_slice() {
+        [] => String::new(),
+        [one] => format!("did you mean {one}? "),
+        more => format!("did you mean {}? ", more.join(" or ")),
+    };
+    // the section: the table the key's parts lead to, its last one that exists
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut section: Option<(String, &toml::Table)> = None;
+    let mut at = defaults;
+    for (i, part) in parts.iter().enumerate() {
+        match at.get(part) {
+            Some(v @ toml::Value::Table(t)) => {
+                section = Some((parts[..=i].join("."), t));
+                at = v;
+            }
+            _ => break,
+        }
+    }
+    let what = match section {
+        Some((ref name, _)) if name == key => "a section, not a key",
+        _ => "unknown key",
+    };
+    match section {
+        Some((name, table)) => {
+            let names: Vec<&str> = table.keys().map(String::as_str).collect();
+            format!("{what}; {did_you_mean}[{name}] has: {}", names.join(", "))
+        }
+        None => {
+            let names: Vec<&str> = defaults
+                .as_table()
+                .map(|t| t.keys().map(String::as_str).collect())
+                .unwrap_or_default();
+            format!(
+                "{what}; {did_you_mean}the sections are: {} (docs/reference/config.md lists every key)",
+                names.join(", ")
+            )
+        }
+    }
+}
+
 /// Put `value` at dotted `key` of `tree`, if `defaults` has that key and the value has its type.
 fn set_key(
     tree: &mut toml::Value,
@@ -1290,12 +1395,7 @@ fn set_key(
     key: &str,
     value: toml::Value,
 ) -> Result<(), ConfigError> {
-    let unknown = || {
-        ConfigError::new(
-            key,
-            format!("unknown key; known keys: {}", Config::keys().join(", ")),
-        )
-    };
+    let unknown = || ConfigError::new(key, unknown_key(key, defaults));
     if key == "sensor.markers" {
         return set_markers(tree, value);
     }
@@ -1556,6 +1656,130 @@ mod tests {
                 "{item}: one line, got {err}"
             );
         }
+    }
+
+    /// Every number the configuration holds has its range (or a rule of its own), every range
+    /// is of a key the configuration has, and every default is inside its range.
+    #[test]
+    fn every_number_of_the_configuration_has_a_range() {
+        let tree = toml::Value::try_from(Config::default()).expect("serializes");
+        let mut pairs = Vec::new();
+        flatten("", &tree, &mut pairs);
+        let numeric = |v: &toml::Value| match v {
+            toml::Value::Integer(_) | toml::Value::Float(_) => true,
+            toml::Value::Array(a) => a
+                .iter()
+                .all(|x| matches!(x, toml::Value::Integer(_) | toml::Value::Float(_))),
+            _ => false,
+        };
+        for (key, value) in pairs.iter().filter(|(_, v)| numeric(v)) {
+            let ranged = Range::of(key).is_some();
+            let own = OWN_RULE.contains(&key.as_str());
+            assert!(ranged != own, "`{key}`: a range ({ranged}) or its own rule ({own})");
+        }
+        for r in RANGES {
+            let default = pairs.iter().find(|(k, _)| k == r.key);
+            assert!(default.is_some(), "`{}` has a range but is no key", r.key);
+            assert_eq!(
+                RANGES.iter().filter(|q| q.key == r.key).count(),
+                1,
+                "{}",
+                r.key
+            );
+            assert!(r.lo < r.hi && r.lo.is_finite() && r.hi.is_finite(), "{r:?}");
+        }
+        assert_eq!(check_ranges(&tree), Ok(()), "the defaults are in range");
+        assert!(Config::default().safety.max_force > 0.0);
+        assert!(Config::default().safety.max_moment > 0.0);
+    }
+
+    /// Each numeric key set to a huge, a hugely negative or a non-finite value (each component
+    /// of an array alike), and an integer key to the largest integer TOML has, is refused by one
+    /// line naming the key, the value and the accepted range.
+    #[test]
+    fn huge_and_non_finite_values_are_refused_naming_key_value_and_range() {
+        let defaults = toml::Value::try_from(Config::default()).expect("serializes");
+        for r in RANGES {
+            let default = r
+                .key
+                .split('.')
+                .try_fold(&defaults, |v, part| v.get(part))
+                .expect("a key");
+            let values: Vec<(String, &str)> = match default {
+                toml::Value::Array(_) => ["1e300", "-1e300", "nan", "inf", "-inf"]
+                    .iter()
+                    .map(|x| (format!("[0,{x},0]"), *x))
+                    .collect(),
+                toml::Value::Integer(_) => vec![("9223372036854775807".into(), "9.223372036854776e18")],
+                _ => ["1e300", "-1e300", "nan", "inf", "-inf", "+inf", "-nan"]
+                    .iter()
+                    .map(|x| (x.to_string(), *x))
+                    .collect(),
+            };
+            for (value, shown) in values {
+                let item = format!("{}={value}", r.key);
+                let err = sets(&[&item]).expect_err(&item);
+                assert_eq!(err.key, r.key, "{item}: {err}");
+                let line = err.to_string();
+                assert!(!line.contains('\n'), "{item}: one line: {line}");
+                assert!(line.contains(&r.describe()), "{item}: names the range: {line}");
+                let shown = shown.trim_start_matches('+').replace("nan", "NaN");
+                let shown = if shown == "-NaN" { "NaN".to_string() } else { shown };
+                assert!(line.contains(&shown), "{item}: names the value {shown}: {line}");
+            }
+            // an integer key given a huge number is refused too (by its type)
+            if let toml::Value::Integer(_) = default {
+                let item = format!("{}=1e300", r.key);
+                assert_eq!(sets(&[&item]).expect_err(&item).key, r.key);
+            }
+        }
+        // the bounds take the shipped scenarios' values with room: the realistic arm, a camera
+        for ok in [
+            "rod.length=1e-3",
+            "rod.length=100",
+            "control.amplitude=2",
+            "control.k_v=1e6",
+            "estimator.rod.youngs_modulus=3.3e7",
+            "sensor.noise_cov=1e-6",
+            "safety.max_force=1e9",
+        ] {
+            sets(&[ok]).expect(ok);
+        }
+    }
+
+    /// An unknown key is told the keys closest to it and the keys of its section, on one line.
+    #[test]
+    fn a_typo_is_told_the_closest_keys_and_its_sections_keys() {
+        for (item, suggested, listed) in [
+            ("rod.lenght=1", Some("`rod.length`"), "[rod] has: "),
+            (
+                "estimator.proces_noise_v=1",
+                Some("`estimator.process_noise_v`"),
+                "[estimator] has: ",
+            ),
+            (
+                "estimator.rod.lenth=1",
+                Some("`estimator.rod.length`"),
+                "[estimator.rod] has: ",
+            ),
+            ("rdo.length=1", Some("`rod.length`"), "the sections are: "),
+            ("safety.deadline=5", Some("`safety.peer_deadline_ms`"), "[safety] has: "),
+            ("sim.zzzzzzzz=1", None, "[sim] has: "),
+        ] {
+            let err = sets(&[item]).expect_err(item);
+            let line = err.to_string();
+            assert!(!line.contains('\n'), "{item}: one line: {line}");
+            match suggested {
+                Some(k) => assert!(line.contains(&format!("did you mean {k}")), "{item}: {line}"),
+                None => assert!(!line.contains("did you mean"), "{item}: {line}"),
+            }
+            assert!(line.contains(listed), "{item}: {line}");
+            // the section's keys, not every key of the configuration
+            assert!(line.len() < 400, "{item}: {} characters: {line}", line.len());
+        }
+        let err = sets(&["rod.lenght=1"]).expect_err("typo").to_string();
+        assert!(err.contains("length, ") || err.contains(", length"), "{err}");
+        assert!(!err.contains("sim.dt"), "{err}");
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! output, and a test fails when the two differ). The keys and defaults come from
 //! [`Config::default`] itself, so a key added without a line here fails the test too.
 
-use crate::config::Config;
+use crate::config::{Config, Range};
 
 /// A key's accepted values (with its unit) and what it means.
 pub struct KeyDoc {
@@ -55,73 +55,75 @@ pub const SECTIONS: [(&str, &str); 8] = [
 
 /// Every key, in the order of its section.
 pub const KEYS: &[KeyDoc] = &[
-    doc("rod.length", "> 0 (m)", "The arm's length."),
-    doc("rod.radius", "> 0, below `rod.length` (m)", "The radius of its circular section."),
-    doc("rod.density", "> 0 (kg/m³)", "Its density."),
-    doc("rod.youngs_modulus", "> 0 (Pa)", "Young's modulus E: bending and stretch."),
-    doc("rod.shear_modulus", "> 0 (Pa)", "The shear modulus G: shear and twist."),
-    doc("rod.nodes", "3 to 161", "The plant's grid nodes, the clamped base among them. The plant's alone: the estimator and controller work on `estimator.nodes`."),
-    doc("rod.damping", "finite, ≥ 0 (1/s)", "Viscous damping c: force −c·ρA·v and moment −c·ρJ·ω on every node."),
+    doc("rod.length", "", "The arm's length."),
+    doc("rod.radius", "below `rod.length`", "The radius of its circular section."),
+    doc("rod.density", "", "Its density."),
+    doc("rod.youngs_modulus", "", "Young's modulus E: bending and stretch."),
+    doc("rod.shear_modulus", "", "The shear modulus G: shear and twist."),
+    doc("rod.nodes", "", "The plant's grid nodes, the clamped base among them. The plant's alone: the estimator and controller work on `estimator.nodes`."),
+    doc("rod.damping", "", "Viscous damping c: force −c·ρA·v and moment −c·ρJ·ω on every node."),
     doc("rod.continuum_inertia", "true or false", "false: the grid's lumped masses (the paper's discretization). true: the lumped mass and rotational inertia (not the weight) scaled so that the grid has the continuous rod's first bending frequency; the static sag is unchanged (docs/decisions/0007-continuum-inertia.md)."),
-    doc("sim.dt", "> 0, one the integrator can take in `sim.max_substeps` sub-steps (s)", "The control tick: 2e-4 s is 5 kHz."),
-    doc("sim.duration", "> 0 (s)", "The run's simulated length; the run has round(duration/dt) ticks."),
+    doc("sim.dt", "one the integrator can take in `sim.max_substeps` sub-steps", "The control tick: 2e-4 s is 5 kHz."),
+    doc("sim.duration", "at most 1e10 ticks of `sim.dt`", "The run's simulated length; the run has round(duration/dt) ticks."),
     doc("sim.seed", "an integer ≥ 0", "The seed of every noise stream (ChaCha20, one named stream per source)."),
-    doc("sim.gravity", "three finite numbers (m/s²)", "Gravity in the global frame; the arm hangs along +z from its clamped base."),
-    doc("sim.max_substeps", "1 to 1000", "A dt that needs more integrator sub-steps than this is refused, naming the bound."),
-    doc("sim.initial_curvature", "three finite numbers (1/m, body frame)", "The arm starts as the arc R(s) = exp(sκ^), inextensible and unsheared; `[0.2,0,0]` bends it toward −y, a twist component makes a helix. The estimator still starts from what it believes: straight and at rest."),
-    doc("sim.initial_spin", "three finite numbers (rad/s, global frame)", "The arm starts turning rigidly about its base: v = spin × p, ω = Rᵀ·spin (the base node at rest)."),
+    doc("sim.gravity", "three components", "Gravity in the global frame; the arm hangs along +z from its clamped base."),
+    doc("sim.max_substeps", "", "A dt that needs more integrator sub-steps than this is refused, naming the bound."),
+    doc("sim.initial_curvature", "three components, body frame", "The arm starts as the arc R(s) = exp(sκ^), inextensible and unsheared; `[0.2,0,0]` bends it toward −y, a twist component makes a helix. The estimator still starts from what it believes: straight and at rest."),
+    doc("sim.initial_spin", "three components, global frame", "The arm starts turning rigidly about its base: v = spin × p, ω = Rᵀ·spin (the base node at rest)."),
     doc("control.enabled", "true or false", "false: the arm gets no input."),
     doc("control.law", "\"reference\" or \"paper\"", "Where eq. (11)'s feedforward (the rod's internal loads) comes from: \"reference\", the desired arm p*, R* at t, t + dt/2, t + dt; \"paper\", the state fed back (the estimate) and the motion predicted from it. The feedback terms (16)–(17) act on the estimate either way (docs/decisions/0003-reference-feedforward.md)."),
-    doc("control.k_p", "> 0", "Position gain of eq. (16)."),
-    doc("control.k_v", "> 0", "Velocity gain of eq. (16)."),
-    doc("control.k_R", "> 0", "Rotation gain of eq. (17)."),
-    doc("control.k_w", "> 0", "Angular-velocity gain of eq. (17)."),
+    doc("control.k_p", "", "Position gain of eq. (16)."),
+    doc("control.k_v", "", "Velocity gain of eq. (16)."),
+    doc("control.k_R", "", "Rotation gain of eq. (17)."),
+    doc("control.k_w", "", "Angular-velocity gain of eq. (17)."),
     doc("control.trajectory", "\"swing\" or \"setpoint\"", "The desired motion: a swinging arc, or a setpoint to a fixed arc."),
     doc("control.profile", "\"tapered\" or \"uniform\"", "The desired curvature along s: κ(s) = κ(1 − s/L)², straight at the free tip; or uniform (an arc)."),
-    doc("control.amplitude", "finite (1/m)", "κ(t) = offset + amplitude·sin(2πt/period + phase)."),
-    doc("control.period", "> 0 (s)", "The swing's period."),
-    doc("control.offset", "finite (1/m)", "The swing's mean curvature; the setpoint's curvature."),
-    doc("control.phase", "finite (rad)", "The swing's phase at t = 0."),
-    doc("sensor.noise_cov", "> 0 (m² per axis)", "The measurement noise: the paper's N(0, 0.02 I) read as a covariance."),
+    doc("control.amplitude", "", "κ(t) = offset + amplitude·sin(2πt/period + phase)."),
+    doc("control.period", "", "The swing's period."),
+    doc("control.offset", "", "The swing's mean curvature; the setpoint's curvature."),
+    doc("control.phase", "", "The swing's phase at t = 0."),
+    doc("sensor.noise_cov", "per axis", "The measurement noise: the paper's N(0, 0.02 I) read as a covariance."),
     doc("sensor.markers", "0; a count M ≥ 1; or a list of arclengths in (0, L] (m)", "Where the markers sit: 0, one at each free node of the estimator's grid (the paper's sensor); M, evenly spaced with the last at the tip (s = mL/M); or the given arclengths. A marker measures the plant's centreline there, piecewise linear between its nodes."),
-    doc("sensor.rate_hz", "0, or a divisor of 1/dt (Hz)", "Frames per second: 0 is one every tick; a camera is 100–500."),
-    doc("sensor.latency_ms", "≥ 0 (ms)", "A frame taken at tick k arrives at tick k + round(latency/dt)."),
+    doc("sensor.rate_hz", "0, or a divisor of 1/dt", "Frames per second: 0 is one every tick; a camera is 100–500."),
+    doc("sensor.latency_ms", "at most 10000 ticks of `sim.dt`", "A frame taken at tick k arrives at tick k + round(latency/dt)."),
     doc("estimator.enabled", "true or false", "true: the controller is driven by the estimate; false: by the true state, interpolated onto the estimator's grid."),
-    doc("estimator.nodes", "3 to 161", "The estimator's own grid, on which the controller works too: Estimate and Command are on it, and the plant maps the command's load densities onto its own nodes."),
-    doc("estimator.rod.length", "> 0 (m); default `rod.length`", "The estimator's (and the controller's) model of the arm. A key not given follows the plant's `rod.*`: `estimator.rod.youngs_modulus=3.3e7` alone is a model 10 % stiffer than the arm."),
-    doc("estimator.rod.radius", "> 0 (m); default `rod.radius`", "The model's section radius."),
-    doc("estimator.rod.density", "> 0 (kg/m³); default `rod.density`", "The model's density."),
-    doc("estimator.rod.youngs_modulus", "> 0 (Pa); default `rod.youngs_modulus`", "The model's Young's modulus."),
-    doc("estimator.rod.shear_modulus", "> 0 (Pa); default `rod.shear_modulus`", "The model's shear modulus."),
-    doc("estimator.rod.damping", "finite, ≥ 0 (1/s); default `rod.damping`", "The model's viscous damping."),
+    doc("estimator.nodes", "", "The estimator's own grid, on which the controller works too: Estimate and Command are on it, and the plant maps the command's load densities onto its own nodes."),
+    doc("estimator.rod.length", "default `rod.length`", "The estimator's (and the controller's) model of the arm. A key not given follows the plant's `rod.*`: `estimator.rod.youngs_modulus=3.3e7` alone is a model 10 % stiffer than the arm."),
+    doc("estimator.rod.radius", "below `estimator.rod.length`; default `rod.radius`", "The model's section radius."),
+    doc("estimator.rod.density", "default `rod.density`", "The model's density."),
+    doc("estimator.rod.youngs_modulus", "default `rod.youngs_modulus`", "The model's Young's modulus."),
+    doc("estimator.rod.shear_modulus", "default `rod.shear_modulus`", "The model's shear modulus."),
+    doc("estimator.rod.damping", "default `rod.damping`", "The model's viscous damping."),
     doc("estimator.rod.continuum_inertia", "true or false; default `rod.continuum_inertia`", "The model's inertia as for `rod.continuum_inertia`. A model of an arm finer than its grid — a real arm, or a finer plant — sets it true."),
-    doc("estimator.process_noise_v", "finite, ≥ 0 (m²/s³)", "White acceleration noise density on the velocities. The paper's is 0, under which the covariance collapses and the filter stops listening (docs/decisions/0012-process-noise-defaults.md)."),
-    doc("estimator.process_noise_w", "finite, ≥ 0 (rad²/s³)", "White angular-acceleration noise density on the angular velocities."),
+    doc("estimator.process_noise_v", "", "White acceleration noise density on the velocities. The paper's is 0, under which the covariance collapses and the filter stops listening (docs/decisions/0012-process-noise-defaults.md)."),
+    doc("estimator.process_noise_w", "", "White angular-acceleration noise density on the angular velocities."),
     doc("estimator.initial_prior", "\"smooth\", \"shape\" or \"nodes\"", "The form of the initial covariance: \"smooth\", the arm's shape uncertain as an arc is (edge curvatures and their rates a random walk along s, rotations their sums, positions and velocities following as for an inextensible arm); \"shape\", the node rotations the random walk; \"nodes\", every node independent (docs/decisions/0004-smooth-initial-prior.md)."),
-    doc("estimator.initial_std_p", "finite, > 0 (m)", "The initial standard deviation of the positions (at the tip, for the walk priors)."),
-    doc("estimator.initial_std_eta", "finite, > 0 (rad)", "The initial standard deviation of the rotations."),
-    doc("estimator.initial_std_v", "finite, > 0 (m/s)", "The initial standard deviation of the velocities."),
-    doc("estimator.initial_std_w", "finite, > 0 (rad/s)", "The initial standard deviation of the angular velocities."),
-    doc("estimator.gain_delay", "0 to 1000", "d: tick k's correction uses the gain the covariance thread made for tick k − d + 1. 0: the covariance inline on the critical path; 1: the same filter, off it (docs/decisions/0002-covariance-off-the-critical-path.md)."),
-    doc("estimator.catch_up_ticks", "0 to the frames' interval", "With late frames: the ticks over which a frame's stepping forward from capture to arrival is spread, off the critical path; 0: all of it at the arrival (docs/decisions/0005-late-frames-at-capture.md)."),
-    doc("estimator.gain_every", "1 to 1000", "k: the covariance makes a new gain every k ticks and the ticks between are corrected with it. 1 with \"dense\" is the exact filter (docs/decisions/0008-every-k-linearized-per-tick.md)."),
-    doc("estimator.covariance_substeps", "0 to 16", "Sub-steps per tick of the covariance's linearized kick–drift–kick; 0: the fewest stable."),
+    doc("estimator.initial_std_p", "", "The initial standard deviation of the positions (at the tip, for the walk priors)."),
+    doc("estimator.initial_std_eta", "", "The initial standard deviation of the rotations."),
+    doc("estimator.initial_std_v", "", "The initial standard deviation of the velocities."),
+    doc("estimator.initial_std_w", "", "The initial standard deviation of the angular velocities."),
+    doc("estimator.gain_delay", "", "d: tick k's correction uses the gain the covariance thread made for tick k − d + 1. 0: the covariance inline on the critical path; 1: the same filter, off it (docs/decisions/0002-covariance-off-the-critical-path.md)."),
+    doc("estimator.catch_up_ticks", "more than the frames' interval acts as the interval", "With late frames: the ticks over which a frame's stepping forward from capture to arrival is spread, off the critical path; 0: all of it at the arrival (docs/decisions/0005-late-frames-at-capture.md)."),
+    doc("estimator.gain_every", "", "k: the covariance makes a new gain every k ticks and the ticks between are corrected with it. 1 with \"dense\" is the exact filter (docs/decisions/0008-every-k-linearized-per-tick.md)."),
+    doc("estimator.covariance_substeps", "", "Sub-steps per tick of the covariance's linearized kick–drift–kick; 0: the fewest stable."),
     doc("estimator.covariance_core", "a CPU of this machine", "The CPU of the covariance thread."),
     doc("estimator.covariance", "\"sparse\" or \"dense\"", "The covariance's form: \"dense\", the full covariance; \"sparse\", a reduced error subspace — the estimate at full resolution, the covariance of the hat interpolation from `covariance_nodes` control nodes, one Crank–Nicolson step between refreshes; needs `gain_delay` ≥ 1 (docs/decisions/0001-reduced-error-subspace.md, docs/estimator.md)."),
     doc("estimator.covariance_nodes", "0, or 2 to `estimator.nodes`", "Control nodes of the \"sparse\" covariance, the base among them; 0: 70 % of the estimator's nodes, at most 16."),
     doc("estimator.material", "\"fixed\" or \"estimated\"", "The model's bending stiffness and density: `estimator.rod`'s, or estimated as factors of them by a recursive prediction-error method on the innovations; the Estimate block carries them and the controller's feedforward takes them. Needs a gain: `gain_delay` ≥ 1 or `gain_every` ≥ 2 (docs/decisions/0006-material-estimation.md)."),
-    doc("output.tip_every", "≥ 1 (ticks)", "Ticks per `tip.csv` row."),
-    doc("output.flush_ms", "> 0, at most 100 (simulated ms)", "`run.mcap` reaches the disk at least this often."),
+    doc("output.tip_every", "", "Ticks per `tip.csv` row."),
+    doc("output.flush_ms", "", "`run.mcap` reaches the disk at least this often."),
     doc("output.record", "true or false", "Write `run.mcap` (off for long soaks)."),
-    doc("output.record_every", "≥ 1 (ticks)", "`run.mcap` holds every Measurement, and the Truth, Estimate and Command of every this many ticks; 1: every block, which a replay with Truth needs."),
+    doc("output.record_every", "", "`run.mcap` holds every Measurement, and the Truth, Estimate and Command of every this many ticks; 1: every block, which a replay with Truth needs."),
     doc("output.compression", "\"none\" or \"zstd\"", "`run.mcap`'s chunks, uncompressed or zstd level 1 (docs/decisions/0009-record-off-the-loop.md)."),
-    doc("output.view_hz", "> 0, at most 1/dt (Hz of simulated time)", "The rate of the view channels `/rodloop/scene`, `/rodloop/errors`, `/rodloop/tip`."),
+    doc("output.view_hz", "at most 1/dt", "The rate of the view channels `/rodloop/scene`, `/rodloop/errors`, `/rodloop/tip`."),
     doc("output.live", "\"\" or IP:PORT", "Off, or serve the view channels over the Foxglove WebSocket protocol while the run goes (e.g. \"127.0.0.1:8765\")."),
-    doc("safety.peer_deadline_ms", "1 to 3600000 (ms)", "A block this late (after tick 0) means its publisher is hung or gone: the run ends, naming it."),
+    doc("safety.peer_deadline_ms", "", "A block this late (after tick 0) means its publisher is hung or gone: the run ends, naming it."),
     doc("safety.safe_command", "\"zero\" or \"hold\"", "What the driver applies once the loop is broken: zero input, or the last good command held (its rates zeroed)."),
-    doc("safety.hold_ms", "0 to 3600000 (simulated ms)", "How long the driver keeps the safe command before it ends."),
-    doc("safety.max_rejections", "1 to 1000000", "Rejected blocks (not finite, or a jump) in a row that stop the run."),
-    doc("safety.max_position_jump", "> 0 (m per tick)", "How far a node may move between good blocks; the paper's noise moves a measurement 0.35 m a tick on average."),
+    doc("safety.hold_ms", "", "How long the driver keeps the safe command before it ends."),
+    doc("safety.max_rejections", "", "Rejected blocks (not finite, or a jump) in a row that stop the run."),
+    doc("safety.max_position_jump", "", "How far a node may move between good blocks; the paper's noise moves a measurement 0.35 m a tick on average."),
+    doc("safety.max_force", "", "The actuators' limit on the force density, N/m: a Command with a node's |f| beyond it is rejected and counted like a non-finite one, and the driver applies the safe command. The default is about ten times the largest the controller commands in the default and the paper's scenario (2.95 and 3.65 N/m)."),
+    doc("safety.max_moment", "", "The actuators' limit on the moment density, N·m/m, as `safety.max_force` (the scenarios' largest: 0.0195 and 0.0193 N·m/m)."),
     doc("services.driver", "\"sim\", \"replay\", or the path of an executable", "Who holds the driver role: the simulator, the replay of `services.record`, or your own driver (docs/driver.md)."),
     doc("services.record", "\"\" or the path of a `run.mcap`", "The record that `services.driver = \"replay\"` plays back."),
     doc("services.critical_core", "a CPU of this machine", "The CPU of the role processes (the critical path); the recorder takes another."),
@@ -192,9 +194,11 @@ pub fn markdown() -> String {
          Generated by `rodloop config --reference` from the configuration's code; do not edit.\n\n\
          A run takes its keys from a TOML file (`rodloop run --config FILE`, one table per \
          section: `[rod]`, `[sim]`, …) and from `--set KEY=VALUE` after it (repeatable, e.g. \
-         `--set rod.nodes=41`, `--set sim.gravity=[0,-9.81,0]`). An unknown key, a value of the \
-         wrong type or out of range is one line naming the key and what is accepted, exit code \
-         2, and nothing written.\n",
+         `--set rod.nodes=41`, `--set sim.gravity=[0,-9.81,0]`). Every number is finite and \
+         within its key's range below. An unknown key (the line names the closest keys and its \
+         section's), a value of the wrong type or out of range is one line naming the key, the \
+         value and what is accepted, exit code 2, and nothing written: no folder is made, no \
+         file touched.\n",
     );
     for (section, about) in SECTIONS {
         s.push_str(&format!(
@@ -212,10 +216,17 @@ pub fn markdown() -> String {
                 Some((k, v)) => (type_of(k, v), format!("`{}`", shown(v))),
                 None => ("?", "?".to_string()),
             };
+            // a numeric key's range is the configuration's own (`config::RANGES`), with what
+            // else it must be after it
+            let accepted = match (Range::of(d.key), d.accepted) {
+                (Some(r), "") => r.describe(),
+                (Some(r), more) => format!("{}; {more}", r.describe()),
+                (None, accepted) => accepted.to_string(),
+            };
             s.push_str(&format!(
                 "| `{}` | {ty} | {default} | {} | {} |\n",
                 d.key,
-                d.accepted.replace('|', "\\|"),
+                accepted.replace('|', "\\|"),
                 d.meaning.replace('|', "\\|")
             ));
         }

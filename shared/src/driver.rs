@@ -11,7 +11,7 @@ use crate::blocks::{Command, Measurement, Truth};
 pub enum DriverError {
     /// The simulated arm left the finite numbers (a load or a configuration it cannot bear).
     #[error(
-        "the simulation diverged at tick {tick} (t = {time} s): the state is no longer finite"
+        "the plant's state is non-finite at tick {tick} (t = {time} s): the simulation diverged"
     )]
     Diverged { tick: u64, time: f64 },
     /// The device or the record behind the driver failed: a sensor, an actuator, a file.

@@ -11,6 +11,15 @@ use std::path::Path;
 /// The lowest a log axis goes (a log axis has no zero; values below its floor are drawn at it).
 const LOWEST: f64 = 1e-15;
 
+/// The highest a log axis goes: a diverged run's errors beyond it are drawn at it. With the
+/// floor at most nine decades below the top, an axis has at most ten decades whatever the
+/// values (the axis's key points are one allocation per decade).
+const HIGHEST: f64 = 1e300;
+
+/// The largest |coordinate| the arm's snapshots are drawn at, m (a diverged arm's nodes beyond
+/// it are drawn at it; a non-finite node is left out).
+const FARTHEST: f64 = 1e9;
+
 /// Time series of the errors, kept at most [`Series::POINTS`] samples (evenly decimated).
 pub struct Series {
     t: Vec<f64>,
@@ -57,17 +66,23 @@ pub struct Snapshot {
 impl Snapshot {
     pub fn take(t: f64, x: &RodState, tr: &ArcTrajectory, model: &RodModel) -> Snapshot {
         let actual = (0..x.nodes())
-            .map(|i| (x.position(i).y, x.position(i).z))
+            .filter_map(|i| drawn(x.position(i).y, x.position(i).z))
             .collect();
         let samples = 60;
         let desired = (0..=samples)
-            .map(|k| {
+            .filter_map(|k| {
                 let p = tr.at(model.grid.length * k as f64 / samples as f64, t).p;
-                (p.y, p.z)
+                drawn(p.y, p.z)
             })
             .collect();
         Snapshot { t, actual, desired }
     }
+}
+
+/// A point of a snapshot as it is drawn: none when not finite, else within [`FARTHEST`].
+fn drawn(y: f64, z: f64) -> Option<(f64, f64)> {
+    (y.is_finite() && z.is_finite())
+        .then(|| (y.clamp(-FARTHEST, FARTHEST), z.clamp(-FARTHEST, FARTHEST)))
 }
 
 fn err<E: std::fmt::Display>(e: E) -> String {
@@ -125,8 +140,14 @@ pub fn errors_svg(
         ("Tracking errors  sup_s |e|", &s.tracking, tracking, "e"),
     ];
     for (panel, (title, data, enabled, sym)) in panels.iter().zip(parts) {
-        let values = || data.iter().flat_map(|v| v.iter().copied());
-        let top = values().fold(LOWEST * 10.0, f64::max) * 3.0;
+        // the finite values only: a diverged run's NaN and infinities are left out of the
+        // axis and of the curves
+        let values = || {
+            data.iter()
+                .flat_map(|v| v.iter().copied())
+                .filter(|v| v.is_finite())
+        };
+        let top = values().fold(LOWEST * 10.0, f64::max).min(HIGHEST) * 3.0;
         // the decade below the smallest positive value, so every curve is seen
         let smallest = values().filter(|&v| v > 0.0).fold(top / 10.0, f64::min);
         // (at most nine decades below the top: a velocity error that starts at 1e-17 is zero)
@@ -163,7 +184,8 @@ pub fn errors_svg(
                 .draw_series(LineSeries::new(
                     s.t.iter()
                         .zip(data.iter())
-                        .map(|(&t, v)| (t, v[k].max(floor))),
+                        .filter(|(_, v)| v[k].is_finite())
+                        .map(|(&t, v)| (t, v[k].clamp(floor, top))),
                     color.stroke_width(2),
                 ))
                 .map_err(err)?
@@ -204,6 +226,10 @@ pub fn tracking_svg(
             z0 = z0.min(z);
             z1 = z1.max(z);
         }
+    }
+    if y0 > y1 || z0 > z1 {
+        // no finite point at all: a frame of its own
+        (y0, y1, z0, z1) = (-1.0, 1.0, -1.0, 1.0);
     }
     let pad = 0.05 * (y1 - y0).max(z1 - z0).max(1e-3);
     let panels = root.split_evenly((1, count));
@@ -303,4 +329,62 @@ pub fn latency_svg(
         .draw()
         .map_err(err)?;
     root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn errors(x: f64) -> SupErrors {
+        SupErrors {
+            p: x,
+            r: x,
+            v: x,
+            w: x,
+        }
+    }
+
+    /// A diverged run's errors — huge, infinite, NaN, and tiny beside them — draw an axis of a
+    /// few decades and curves of the finite values only: the figure is written at once, small,
+    /// with no non-finite coordinate (an axis over the raw range would have a key point per
+    /// decade of 1e-300 to inf).
+    #[test]
+    fn a_diverged_runs_errors_draw_a_bounded_figure() {
+        let values = [1e-300, 1e-3, 1.0, 1e150, 1e300, f64::MAX, f64::INFINITY, f64::NAN];
+        let mut s = Series::with_capacity(values.len() * 10);
+        for (k, x) in values.iter().cycle().take(values.len() * 10).enumerate() {
+            s.push(k as f64 * 1e-3, &errors(*x), &errors(-*x));
+        }
+        let path = std::env::temp_dir().join(format!("rodloop-fig-{}.svg", std::process::id()));
+        let start = std::time::Instant::now();
+        errors_svg(&path, &s, true, true, Some("stopped: the plant's state is non-finite")).expect("drawn");
+        assert!(start.elapsed().as_secs() < 10, "{:?}", start.elapsed());
+        let svg = std::fs::read_to_string(&path).expect("written");
+        let _ = std::fs::remove_file(&path);
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+        assert!(svg.len() < 1_000_000, "{} bytes", svg.len());
+        assert!(!svg.contains("NaN") && !svg.contains("inf"), "a non-finite coordinate");
+    }
+
+    /// A diverged arm's snapshot — a node at 1e300 m, one infinite, one NaN — is drawn within
+    /// bounds, its non-finite nodes left out.
+    #[test]
+    fn a_diverged_arm_draws_a_bounded_snapshot() {
+        let far = Snapshot {
+            t: 0.1,
+            actual: [(0.0, 0.0), (1e300, -1e300), (f64::INFINITY, 0.0), (f64::NAN, 1.0)]
+                .into_iter()
+                .filter_map(|(y, z)| drawn(y, z))
+                .collect(),
+            desired: vec![(0.0, 0.5)],
+        };
+        assert_eq!(far.actual.len(), 2);
+        let path = std::env::temp_dir().join(format!("rodloop-arm-{}.svg", std::process::id()));
+        tracking_svg(&path, &[far], Some("stopped")).expect("drawn");
+        let svg = std::fs::read_to_string(&path).expect("written");
+        let _ = std::fs::remove_file(&path);
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+        assert!(!svg.contains("NaN") && !svg.contains("inf"));
+        assert!(svg.len() < 1_000_000);
+    }
 }

@@ -110,6 +110,9 @@ pub struct Recorder {
     initial: SupErrors,
     last: SupErrors,
     max_estimation: SupErrors,
+    /// Whether a tick after [`SETTLED_AFTER_S`] was measured into `max_estimation` (a shorter
+    /// run has no maximum to report).
+    settled_seen: bool,
     energy0: Option<Energy>,
     digests: Digests,
     /// `None` with `output.record = false` (long soaks).
@@ -255,6 +258,7 @@ impl Recorder {
             initial: SupErrors::default(),
             last: SupErrors::default(),
             max_estimation: SupErrors::default(),
+            settled_seen: false,
             energy0: None,
             digests,
             record,
@@ -372,6 +376,7 @@ impl Recorder {
         self.last = tracking;
         if t >= SETTLED_AFTER_S && self.config.services.truth {
             max_errors(&mut self.max_estimation, &estimation);
+            self.settled_seen = true;
         }
         self.errors.row(&[
             t,
@@ -571,10 +576,9 @@ impl Recorder {
             },
             initial_tracking_error: sup_errors(&self.initial),
             final_tracking_error: sup_errors(&self.last),
-            max_estimation_error: self
-                .config
-                .services
-                .truth
+            // none without Truth, and none for a run that ended before the filter's
+            // transient did (SETTLED_AFTER_S)
+            max_estimation_error: (self.config.services.truth && self.settled_seen)
                 .then(|| sup_errors(&self.max_estimation)),
             reference: match self.config.services.truth {
                 true => "truth",
@@ -613,6 +617,7 @@ impl Recorder {
             ticks: self.ticks_seen,
             wall_time_s: wall,
             final_tip: [final_tip.x, final_tip.y, final_tip.z],
+            tip_is_estimate: !self.config.services.truth,
         })
     }
 }

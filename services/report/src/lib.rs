@@ -53,6 +53,8 @@ pub struct RunReport {
     pub ticks: u64,
     pub wall_time_s: f64,
     pub final_tip: [f64; 3],
+    /// `final_tip` is the estimate's: the driver has no Truth (`services.truth = false`).
+    pub tip_is_estimate: bool,
 }
 
 /// A file written under a temporary name and renamed into place by [`Staged::commit`].

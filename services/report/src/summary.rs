@@ -38,7 +38,8 @@ pub struct Summary {
     pub roles: Roles,
     pub initial_tracking_error: Errors,
     pub final_tracking_error: Errors,
-    /// `None` (null) with `services.truth = false`.
+    /// `None` (null) with `services.truth = false`, and for a run that ended before
+    /// `max_estimation_error_after_s` (no tick to take the maximum over).
     pub max_estimation_error: Option<Errors>,
     pub max_estimation_error_after_s: f64,
     pub reference: String,

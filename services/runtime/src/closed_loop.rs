@@ -8,6 +8,7 @@ use rodloop_controller::role::ControllerRole;
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
 use rodloop_recorder::{hashers, Digests, Hasher, Recorder};
+use rodloop_report::summary::Failure;
 use rodloop_report::{RunError, RunReport};
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
 use rodloop_shared::config::{Config, ConfigError, DriverProcess};
@@ -412,6 +413,8 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let bar = progress(config);
     let start = Instant::now();
     let mut recording = true;
+    // the last tick recorded whole, whose command the driver took
+    let mut last_complete = None;
     let result = (|| {
         for k in 0..=ticks {
             l.blocks(k)?;
@@ -429,6 +432,9 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
             if k == ticks || !recording {
                 break;
             }
+            // recorded whole; a failure to step on from it (the plant diverging) ends the
+            // run after it, as a three-process run's record says it
+            last_complete = Some(k);
             l.advance()?;
             if let (Some(bar), true) = (&bar, k % 500 == 0) {
                 bar.set_position(k);
@@ -443,7 +449,22 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     let rec = rec.finish()?;
     let wall = start.elapsed().as_secs_f64();
     if let Err(err) = result {
-        rec.discard();
+        // the outputs up to the last complete tick, as a three-process run writes them: the
+        // summary's `ended` names the role and the reason, the figures carry it
+        let role = match &err {
+            RunError::Driver(_) => "driver",
+            RunError::Role { role, .. } => *role,
+            _ => "launcher",
+        };
+        let failure = Failure {
+            role: role.to_string(),
+            reason: err.to_string(),
+            last_complete_tick: last_complete,
+            noticed_monotonic_ns: crate::process::monotonic_ns(),
+            safe_command: None,
+        };
+        // the run's own error is the one to report, whatever writing its outputs met
+        let _ = rec.finish(out, wall, None, Some(&failure));
         return Err(err);
     }
     rec.finish(out, wall, None, None)
