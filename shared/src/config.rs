@@ -16,13 +16,15 @@ pub const MAX_NODES: usize = 161;
 pub const SUBSTEP_LIMIT: u32 = 1000;
 
 /// `safety.max_force`'s default, N/m: about ten times the largest force density the controller
-/// commands in the default scenario (2.95 N/m, at tick 0) and in the paper's
-/// (`control.law = "paper"`: 3.65 N/m), rounded.
-pub const MAX_FORCE_DEFAULT: f64 = 40.0;
+/// commands in the default scenario (28.3 N/m, at tick 3 near the base, gravity's 24.7 N/m
+/// among it) and in the paper's (`control.law = "paper"`: 29 458 N/m at the tip, where the
+/// estimate's internal loads feed forward its noise; above 1e4 N/m in 5690 of its 50 000 ticks),
+/// rounded.
+pub const MAX_FORCE_DEFAULT: f64 = 3e5;
 
-/// `safety.max_moment`'s default, N·m/m: as for [`MAX_FORCE_DEFAULT`] (0.0195 N·m/m in the
-/// default scenario, 0.0193 in the paper's).
-pub const MAX_MOMENT_DEFAULT: f64 = 0.2;
+/// `safety.max_moment`'s default, N·m/m: as for [`MAX_FORCE_DEFAULT`] (5.92 N·m/m in the
+/// default scenario, 15.5 in the paper's).
+pub const MAX_MOMENT_DEFAULT: f64 = 150.0;
 
 /// A numeric key's accepted values: finite, from `lo` to `hi` (`lo` itself excluded when
 /// `above`), every component of an array alike. Every number of a configuration is one of
@@ -1735,7 +1737,7 @@ mod tests {
         }
         // the bounds take the shipped scenarios' values with room: the realistic arm, a camera
         for ok in [
-            "rod.length=1e-3",
+            "rod.length=0.05",
             "rod.length=100",
             "control.amplitude=2",
             "control.k_v=1e6",

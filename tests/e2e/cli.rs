@@ -364,9 +364,15 @@ fn the_closed_loop_writes_errors_and_figures() {
             assert!(e1.p.is_finite() && e1.r < 1.0);
         } else {
             assert!(!summary.roles.controller);
-            let eps = summary.max_estimation_error;
+            // 0.2 s is inside the filter's transient (0.5 s): no maximum to report, but every
+            // row of errors.csv has the estimation errors
+            assert!(summary.max_estimation_error.is_none());
+            let rows = csv.lines().skip(1);
+            let eps_p: Vec<f64> = rows
+                .map(|l| l.split(',').nth(5).and_then(|x| x.parse().ok()).expect("eps_p"))
+                .collect();
             assert!(
-                eps.is_some_and(|e| !e.p.is_nan()),
+                eps_p.iter().all(|e| e.is_finite()) && eps_p.iter().any(|e| *e > 0.0),
                 "estimation errors reported"
             );
         }
