@@ -1,6 +1,7 @@
 //! The `rodloop` executable's library: its command line ([`cli`]). The roles of a multi-process
 //! run are this executable too (`rodloop role <name>`), so that one build gives all of them.
 pub mod cli;
+pub mod output_folder;
 pub mod run;
 
 // Counting allocations costs one relaxed atomic add per allocation; it lets `bench` prove that

@@ -190,10 +190,9 @@ impl Range {
                     (true, false) => format!("= {} is out of range", shown_number(x)),
                     (false, false) => format!("= {} is not a finite number", shown_number(x)),
                     (true, true) => format!("has the component {} out of range", shown_number(x)),
-                    (false, true) => format!(
-                        "has the component {}, not a finite number",
-                        shown_number(x)
-                    ),
+                    (false, true) => {
+                        format!("has the component {}, not a finite number", shown_number(x))
+                    }
                 };
                 let each = if component { "each component " } else { "" };
                 Err(ConfigError::new(
@@ -956,8 +955,8 @@ impl Config {
 
     /// Range checks that do not need the rod model (the stability bound is checked by the plant).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let tree = toml::Value::try_from(self)
-            .map_err(|e| ConfigError::new("config", e.to_string()))?;
+        let tree =
+            toml::Value::try_from(self).map_err(|e| ConfigError::new("config", e.to_string()))?;
         check_ranges(&tree)?;
         self.validate_rod()?;
         self.validate_sim()?;
@@ -990,7 +989,6 @@ impl Config {
         }
         Ok(())
     }
-
 
     /// `estimator.*`: its model of the arm, its covariance's form and control nodes.
     fn validate_estimator(&self) -> Result<(), ConfigError> {
@@ -1070,7 +1068,6 @@ impl Config {
         }
         Ok(())
     }
-
 
     /// The rules that tie keys of two sections.
     fn validate_across(&self) -> Result<(), ConfigError> {
@@ -1677,7 +1674,10 @@ mod tests {
         for (key, value) in pairs.iter().filter(|(_, v)| numeric(v)) {
             let ranged = Range::of(key).is_some();
             let own = OWN_RULE.contains(&key.as_str());
-            assert!(ranged != own, "`{key}`: a range ({ranged}) or its own rule ({own})");
+            assert!(
+                ranged != own,
+                "`{key}`: a range ({ranged}) or its own rule ({own})"
+            );
         }
         for r in RANGES {
             let default = pairs.iter().find(|(k, _)| k == r.key);
@@ -1712,7 +1712,9 @@ mod tests {
                     .iter()
                     .map(|x| (format!("[0,{x},0]"), *x))
                     .collect(),
-                toml::Value::Integer(_) => vec![("9223372036854775807".into(), "9.223372036854776e18")],
+                toml::Value::Integer(_) => {
+                    vec![("9223372036854775807".into(), "9.223372036854776e18")]
+                }
                 _ => ["1e300", "-1e300", "nan", "inf", "-inf", "+inf", "-nan"]
                     .iter()
                     .map(|x| (x.to_string(), *x))
@@ -1724,10 +1726,20 @@ mod tests {
                 assert_eq!(err.key, r.key, "{item}: {err}");
                 let line = err.to_string();
                 assert!(!line.contains('\n'), "{item}: one line: {line}");
-                assert!(line.contains(&r.describe()), "{item}: names the range: {line}");
+                assert!(
+                    line.contains(&r.describe()),
+                    "{item}: names the range: {line}"
+                );
                 let shown = shown.trim_start_matches('+').replace("nan", "NaN");
-                let shown = if shown == "-NaN" { "NaN".to_string() } else { shown };
-                assert!(line.contains(&shown), "{item}: names the value {shown}: {line}");
+                let shown = if shown == "-NaN" {
+                    "NaN".to_string()
+                } else {
+                    shown
+                };
+                assert!(
+                    line.contains(&shown),
+                    "{item}: names the value {shown}: {line}"
+                );
             }
             // an integer key given a huge number is refused too (by its type)
             if let toml::Value::Integer(_) = default {
@@ -1765,22 +1777,36 @@ mod tests {
                 "[estimator.rod] has: ",
             ),
             ("rdo.length=1", Some("`rod.length`"), "the sections are: "),
-            ("safety.deadline=5", Some("`safety.peer_deadline_ms`"), "[safety] has: "),
+            (
+                "safety.deadline=5",
+                Some("`safety.peer_deadline_ms`"),
+                "[safety] has: ",
+            ),
             ("sim.zzzzzzzz=1", None, "[sim] has: "),
         ] {
             let err = sets(&[item]).expect_err(item);
             let line = err.to_string();
             assert!(!line.contains('\n'), "{item}: one line: {line}");
             match suggested {
-                Some(k) => assert!(line.contains(&format!("did you mean {k}")), "{item}: {line}"),
+                Some(k) => assert!(
+                    line.contains(&format!("did you mean {k}")),
+                    "{item}: {line}"
+                ),
                 None => assert!(!line.contains("did you mean"), "{item}: {line}"),
             }
             assert!(line.contains(listed), "{item}: {line}");
             // the section's keys, not every key of the configuration
-            assert!(line.len() < 400, "{item}: {} characters: {line}", line.len());
+            assert!(
+                line.len() < 400,
+                "{item}: {} characters: {line}",
+                line.len()
+            );
         }
         let err = sets(&["rod.lenght=1"]).expect_err("typo").to_string();
-        assert!(err.contains("length, ") || err.contains(", length"), "{err}");
+        assert!(
+            err.contains("length, ") || err.contains(", length"),
+            "{err}"
+        );
         assert!(!err.contains("sim.dt"), "{err}");
     }
 

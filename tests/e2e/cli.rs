@@ -369,7 +369,12 @@ fn the_closed_loop_writes_errors_and_figures() {
             assert!(summary.max_estimation_error.is_none());
             let rows = csv.lines().skip(1);
             let eps_p: Vec<f64> = rows
-                .map(|l| l.split(',').nth(5).and_then(|x| x.parse().ok()).expect("eps_p"))
+                .map(|l| {
+                    l.split(',')
+                        .nth(5)
+                        .and_then(|x| x.parse().ok())
+                        .expect("eps_p")
+                })
                 .collect();
             assert!(
                 eps_p.iter().all(|e| e.is_finite()) && eps_p.iter().any(|e| *e > 0.0),

@@ -42,10 +42,7 @@ fn contents(dir: &Path) -> BTreeMap<String, (Vec<u8>, SystemTime)> {
         let entry = entry.expect("an entry");
         let path = entry.path();
         let bytes = std::fs::read(&path).expect("readable");
-        let modified = entry
-            .metadata()
-            .and_then(|m| m.modified())
-            .expect("a time");
+        let modified = entry.metadata().and_then(|m| m.modified()).expect("a time");
         files.insert(
             entry.file_name().to_string_lossy().into_owned(),
             (bytes, modified),
@@ -120,7 +117,10 @@ fn every_numeric_key_out_of_range_is_refused_before_anything_is_written() {
                 );
                 assert!(stderr.contains("accepted"), "{set}: {stderr}");
                 assert!(!never.exists(), "{set}: made {}", never.display());
-                assert!(contents(&earlier) == before, "{set}: touched the earlier run");
+                assert!(
+                    contents(&earlier) == before,
+                    "{set}: touched the earlier run"
+                );
                 cases += 1;
             }
         }
@@ -133,12 +133,24 @@ fn every_numeric_key_out_of_range_is_refused_before_anything_is_written() {
         "estimator.rod.length=1e250",
         "control.amplitude=1e300",
     ] {
-        let o = rodloop(&["run", "--set", set, "--out", earlier.to_str().expect("utf-8")]);
+        let o = rodloop(&[
+            "run",
+            "--set",
+            set,
+            "--out",
+            earlier.to_str().expect("utf-8"),
+        ]);
         let stderr = text(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{set}: {stderr}");
         let key = set.split('=').next().expect("a key");
-        assert!(stderr.contains(&format!("config `{key}`")), "{set}: {stderr}");
-        assert!(contents(&earlier) == before, "{set}: touched the earlier run");
+        assert!(
+            stderr.contains(&format!("config `{key}`")),
+            "{set}: {stderr}"
+        );
+        assert!(
+            contents(&earlier) == before,
+            "{set}: touched the earlier run"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -162,7 +174,10 @@ fn a_typo_is_told_the_closest_key() {
         "names the key meant: {stderr}"
     );
     assert!(stderr.contains("[rod] has: "), "{stderr}");
-    assert!(!stderr.contains("sim.dt"), "lists its section's keys only: {stderr}");
+    assert!(
+        !stderr.contains("sim.dt"),
+        "lists its section's keys only: {stderr}"
+    );
     assert!(!dir.join("x").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -229,7 +244,10 @@ fn a_run_that_goes_non_finite_ends_with_its_reason_a_summary_and_figures() {
             Duration::from_secs(60),
         );
         let stderr = text(&o.stderr);
-        assert!(took < Duration::from_secs(60), "{mode}: killed after {took:?}: {stderr}");
+        assert!(
+            took < Duration::from_secs(60),
+            "{mode}: killed after {took:?}: {stderr}"
+        );
         assert_eq!(o.status.code(), Some(1), "{mode}: {stderr}");
         let line = stderr
             .lines()
@@ -267,7 +285,11 @@ fn a_run_that_goes_non_finite_ends_with_its_reason_a_summary_and_figures() {
                 svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
                 "{mode}: {fig} is an SVG document"
             );
-            assert!(svg.len() < 5_000_000, "{mode}: {fig} is {} bytes", svg.len());
+            assert!(
+                svg.len() < 5_000_000,
+                "{mode}: {fig} is {} bytes",
+                svg.len()
+            );
             assert!(
                 !svg.contains("NaN") && !svg.contains("inf"),
                 "{mode}: {fig} draws no non-finite coordinate"
@@ -306,13 +328,23 @@ fn a_second_run_on_a_folder_in_use_is_refused_naming_its_holder() {
     // the first run is under way: its record is open
     let start = Instant::now();
     while !out.join("run.mcap").exists() {
-        assert!(start.elapsed() < Duration::from_secs(60), "the first run starts");
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the first run starts"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
     for mode in ["multi", "single"] {
         let o = rodloop(&[
-            "run", "--mode", mode, "--set", "sim.seed=2", "--set", "sim.duration=0.1",
-            "--out", out_s,
+            "run",
+            "--mode",
+            mode,
+            "--set",
+            "sim.seed=2",
+            "--set",
+            "sim.duration=0.1",
+            "--out",
+            out_s,
         ]);
         let stderr = text(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{mode}: {stderr}");
@@ -327,7 +359,10 @@ fn a_second_run_on_a_folder_in_use_is_refused_naming_its_holder() {
     let summary = support::summary(&out);
     assert_eq!(summary.config.sim.seed, 1);
     assert!(summary.ended.failure().is_none(), "{:?}", summary.ended);
-    assert!(!out.join(".rodloop.lock").exists(), "the lock is gone with its run");
+    assert!(
+        !out.join(".rodloop.lock").exists(),
+        "the lock is gone with its run"
+    );
     if let Some(py) = python::python() {
         let read = Command::new(&py)
             .arg(python::python_dir().join("check_digests.py"))
@@ -336,7 +371,10 @@ fn a_second_run_on_a_folder_in_use_is_refused_naming_its_holder() {
             .expect("python starts");
         assert!(read.status.success(), "{}", text(&read.stderr));
         let python: serde_json::Value = serde_json::from_slice(&read.stdout).expect("JSON");
-        assert_eq!(summary.digest, python["digest"], "the record is the first run's");
+        assert_eq!(
+            summary.digest, python["digest"],
+            "the record is the first run's"
+        );
         let digests = serde_json::to_value(&summary.digests).expect("digests");
         assert_eq!(digests, python["digests"]);
     }
@@ -374,15 +412,28 @@ fn a_finished_runs_folder_is_refused_unless_overwrite() {
                 && stderr.contains("--overwrite"),
             "{mode}: {stderr}"
         );
-        assert!(contents(&out) == before, "{mode}: the earlier run is as it was");
+        assert!(
+            contents(&out) == before,
+            "{mode}: the earlier run is as it was"
+        );
     }
     // a killed run leaves its record and no summary: refused alike
     let killed = dir.join("killed");
     std::fs::create_dir_all(&killed).expect("folder");
     std::fs::write(killed.join("run.mcap"), b"\x89MCAP0\r\n").expect("write");
-    let o = rodloop(&["run", "--set", "sim.duration=0.02", "--out", killed.to_str().expect("utf-8")]);
+    let o = rodloop(&[
+        "run",
+        "--set",
+        "sim.duration=0.02",
+        "--out",
+        killed.to_str().expect("utf-8"),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
-    assert!(text(&o.stderr).contains("(run.mcap)"), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("(run.mcap)"),
+        "{}",
+        text(&o.stderr)
+    );
     // a replay of the folder's own record: --overwrite would remove what it plays
     let record = format!("services.record={}", out.join("run.mcap").display());
     let o = run(&[
@@ -398,7 +449,13 @@ fn a_finished_runs_folder_is_refused_unless_overwrite() {
     assert!(text(&o.stderr).contains("replays"), "{}", text(&o.stderr));
     assert!(contents(&out) == before, "the played record is as it was");
     // --overwrite: the new run's record in place of the earlier one's
-    let o = run(&["--overwrite", "--set", "sim.seed=2", "--set", "estimator.enabled=false"]);
+    let o = run(&[
+        "--overwrite",
+        "--set",
+        "sim.seed=2",
+        "--set",
+        "estimator.enabled=false",
+    ]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let summary = support::summary(&out);
     assert_eq!(summary.config.sim.seed, 2);

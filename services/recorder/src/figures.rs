@@ -350,20 +350,39 @@ mod tests {
     /// decade of 1e-300 to inf).
     #[test]
     fn a_diverged_runs_errors_draw_a_bounded_figure() {
-        let values = [1e-300, 1e-3, 1.0, 1e150, 1e300, f64::MAX, f64::INFINITY, f64::NAN];
+        let values = [
+            1e-300,
+            1e-3,
+            1.0,
+            1e150,
+            1e300,
+            f64::MAX,
+            f64::INFINITY,
+            f64::NAN,
+        ];
         let mut s = Series::with_capacity(values.len() * 10);
         for (k, x) in values.iter().cycle().take(values.len() * 10).enumerate() {
             s.push(k as f64 * 1e-3, &errors(*x), &errors(-*x));
         }
         let path = std::env::temp_dir().join(format!("rodloop-fig-{}.svg", std::process::id()));
         let start = std::time::Instant::now();
-        errors_svg(&path, &s, true, true, Some("stopped: the plant's state is non-finite")).expect("drawn");
+        errors_svg(
+            &path,
+            &s,
+            true,
+            true,
+            Some("stopped: the plant's state is non-finite"),
+        )
+        .expect("drawn");
         assert!(start.elapsed().as_secs() < 10, "{:?}", start.elapsed());
         let svg = std::fs::read_to_string(&path).expect("written");
         let _ = std::fs::remove_file(&path);
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
         assert!(svg.len() < 1_000_000, "{} bytes", svg.len());
-        assert!(!svg.contains("NaN") && !svg.contains("inf"), "a non-finite coordinate");
+        assert!(
+            !svg.contains("NaN") && !svg.contains("inf"),
+            "a non-finite coordinate"
+        );
     }
 
     /// A diverged arm's snapshot — a node at 1e300 m, one infinite, one NaN — is drawn within
@@ -372,10 +391,15 @@ mod tests {
     fn a_diverged_arm_draws_a_bounded_snapshot() {
         let far = Snapshot {
             t: 0.1,
-            actual: [(0.0, 0.0), (1e300, -1e300), (f64::INFINITY, 0.0), (f64::NAN, 1.0)]
-                .into_iter()
-                .filter_map(|(y, z)| drawn(y, z))
-                .collect(),
+            actual: [
+                (0.0, 0.0),
+                (1e300, -1e300),
+                (f64::INFINITY, 0.0),
+                (f64::NAN, 1.0),
+            ]
+            .into_iter()
+            .filter_map(|(y, z)| drawn(y, z))
+            .collect(),
             desired: vec![(0.0, 0.5)],
         };
         assert_eq!(far.actual.len(), 2);
