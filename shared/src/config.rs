@@ -77,7 +77,7 @@ pub const RANGES: &[Range] = &[
     within("rod.shear_modulus", 100.0, 1e12, "Pa"),
     within("rod.nodes", 3.0, MAX_NODES as f64, ""),
     within("rod.damping", 0.0, 1e4, "1/s"),
-    within("sim.dt", 1e-7, 0.1, "s"),
+    within("sim.dt", 1e-9, 0.1, "s"),
     above("sim.duration", 0.0, 1e6, "s"),
     within("sim.gravity", -1000.0, 1000.0, "m/s²"),
     within("sim.max_substeps", 1.0, SUBSTEP_LIMIT as f64, ""),
