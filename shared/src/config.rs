@@ -1671,7 +1671,7 @@ mod tests {
                 .all(|x| matches!(x, toml::Value::Integer(_) | toml::Value::Float(_))),
             _ => false,
         };
-        for (key, value) in pairs.iter().filter(|(_, v)| numeric(v)) {
+        for (key, _) in pairs.iter().filter(|(_, v)| numeric(v)) {
             let ranged = Range::of(key).is_some();
             let own = OWN_RULE.contains(&key.as_str());
             assert!(
