@@ -122,7 +122,7 @@ pub const KEYS: &[KeyDoc] = &[
     doc("safety.hold_ms", "", "How long the driver keeps the safe command before it ends."),
     doc("safety.max_rejections", "", "Rejected blocks (not finite, or a jump) in a row that stop the run."),
     doc("safety.max_position_jump", "", "How far a node may move between good blocks; the paper's noise moves a measurement 0.35 m a tick on average."),
-    doc("safety.max_force", "", "The actuators' limit on the force density, N/m: a Command with a node's |f| beyond it is rejected and counted like a non-finite one, and the driver applies the safe command. The default is about ten times the largest the controller commands in the default scenario (28.3 N/m) and the paper's (`control.law = \"paper\"`: 29 458 N/m at the tip, the estimate's noise fed forward)."),
+    doc("safety.max_force", "", "The actuators' limit on the force density, N/m: a Command with a node's |f| beyond it is rejected and counted like a non-finite one, the driver applies the safe command and the estimator predicts with what the arm got. The default is about ten times the largest the controller commands in the default scenario (28.3 N/m) and the paper's (`control.law = \"paper\"`: 29 458 N/m at the tip, the estimate's noise fed forward)."),
     doc("safety.max_moment", "", "The actuators' limit on the moment density, N·m/m, as `safety.max_force` (the scenarios' largest: 5.92 and 15.5 N·m/m)."),
     doc("services.driver", "\"sim\", \"replay\", or the path of an executable", "Who holds the driver role: the simulator, the replay of `services.record`, or your own driver (docs/driver.md)."),
     doc("services.record", "\"\" or the path of a `run.mcap`", "The record that `services.driver = \"replay\"` plays back."),

@@ -2,7 +2,7 @@
 //! which of them failed a run.
 
 use rodloop_report::RunError;
-use rodloop_runtime::process::EXIT_STOPPED;
+use rodloop_runtime::process::{EXIT_BAD_BLOCK, EXIT_STOPPED};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
@@ -14,6 +14,10 @@ pub(super) struct Peer {
     pub(super) child: Child,
     /// How it ended, once it has.
     status: Option<std::process::ExitStatus>,
+    /// Whether the launcher had to kill it ([`Peers::stop`]).
+    killed: bool,
+    /// Its last words, once read ([`Peer::last_words`]: stderr is read once).
+    words: Option<String>,
 }
 
 /// The role processes of a run; dropping it kills whatever still runs.
@@ -29,6 +33,15 @@ pub(super) struct Culprit {
 impl Peer {
     /// The last line the process wrote to stderr (its error line), or how it ended.
     fn last_words(&mut self, status: std::process::ExitStatus) -> String {
+        if let Some(words) = &self.words {
+            return words.clone();
+        }
+        let words = self.read_last_words(status);
+        self.words = Some(words.clone());
+        words
+    }
+
+    fn read_last_words(&mut self, status: std::process::ExitStatus) -> String {
         use std::os::unix::process::ExitStatusExt;
         let mut err = String::new();
         if let Some(mut e) = self.child.stderr.take() {
@@ -56,6 +69,14 @@ impl Peer {
     }
 }
 
+/// The role a `<role>: bad block from the <peer>: ...` line names.
+fn blamed(line: &str) -> Option<&'static str> {
+    let peer = line.split_once("bad block from the ")?.1;
+    ["driver", "estimator", "controller"]
+        .into_iter()
+        .find(|r| peer.starts_with(&format!("{r}:")))
+}
+
 fn signal_name(signal: i32) -> &'static str {
     match signal {
         libc::SIGKILL => "SIGKILL",
@@ -81,7 +102,12 @@ impl Peers {
                     if status.success() {
                         line = format!("the {} process ended before the run did", p.role);
                     }
-                    return Some(Culprit { role: p.role, line });
+                    // a role that stopped on a peer's bad block names the peer: the culprit
+                    let role = match status.code() {
+                        Some(EXIT_BAD_BLOCK) => blamed(&line).unwrap_or(p.role),
+                        _ => p.role,
+                    };
+                    return Some(Culprit { role, line });
                 }
             }
         }
@@ -122,9 +148,15 @@ impl Peers {
         for p in &mut self.0 {
             if p.poll().is_none() {
                 let _ = p.child.kill();
+                p.killed = true;
                 p.status = p.child.wait().ok();
             }
         }
+    }
+
+    /// Whether the launcher had to kill the `role` process.
+    pub(super) fn killed(&self, role: &str) -> bool {
+        self.0.iter().any(|p| p.role == role && p.killed)
     }
 }
 
@@ -159,7 +191,7 @@ pub(super) fn builtin(name: &'static str) -> Result<Exe, RunError> {
 /// What every role process is started with.
 pub(super) struct Launch<'a> {
     pub(super) config_file: &'a Path,
-    pub(super) prefix: &'a str,
+    pub(super) domain: &'a rodloop_shared::transport::Domain,
     pub(super) out: &'a Path,
     pub(super) realtime: bool,
 }
@@ -178,7 +210,9 @@ pub(super) fn spawn(
         .arg("--config")
         .arg(launch.config_file)
         .arg("--prefix")
-        .arg(launch.prefix)
+        .arg(&launch.domain.prefix)
+        .arg("--root")
+        .arg(&launch.domain.root)
         .arg("--out")
         .arg(launch.out)
         .arg("--core")
@@ -187,7 +221,9 @@ pub(super) fn spawn(
         command.arg("--realtime");
     }
     let child = command
-        // closed by the launcher once it has recorded every block: the role's cue to end
+        // the run's secret: a process's environment is its user's to read, its arguments anyone's
+        .env(rodloop_shared::domain::SECRET_ENV, launch.domain.secret())
+        // a `go` line when every port of the run is there and checked; closed by the launcher once it has recorded every block: the role's cue to end
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -197,5 +233,7 @@ pub(super) fn spawn(
         role,
         child,
         status: None,
+        killed: false,
+        words: None,
     })
 }
