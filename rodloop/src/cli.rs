@@ -162,6 +162,22 @@ pub fn main() -> i32 {
     let cli = Cli::parse();
     let code = match cli.command {
         Cmd::Run(args) => match (args.mode, args.realtime) {
+            // a bad prefix is bad input, refused before the output folder is made
+            (Mode::Multi, _)
+                if args
+                    .prefix
+                    .as_deref()
+                    .is_some_and(|p| rodloop_shared::domain::check_prefix(p).is_err()) =>
+            {
+                if let Some(Err(e)) = args
+                    .prefix
+                    .as_deref()
+                    .map(rodloop_shared::domain::check_prefix)
+                {
+                    eprintln!("rodloop: error: {e}");
+                }
+                2
+            }
             (Mode::Multi, realtime) => execute_with(&args.run, &|config, out| {
                 rodloop_supervisor::run(config, out, realtime, args.prefix.as_deref())
             }),

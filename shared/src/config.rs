@@ -122,8 +122,8 @@ pub const RANGES: &[Range] = &[
     within("safety.hold_ms", 0.0, 3.6e6, "simulated ms"),
     within("safety.max_rejections", 1.0, 1e6, ""),
     above("safety.max_position_jump", 0.0, 1000.0, "m per tick"),
-    above("safety.max_force", 0.0, 1e9, "N/m"),
-    above("safety.max_moment", 0.0, 1e9, "N·m/m"),
+    above("safety.max_force", 0.0, 1e12, "N/m"),
+    above("safety.max_moment", 0.0, 1e12, "N·m/m"),
 ];
 
 /// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
@@ -1755,7 +1755,7 @@ mod tests {
             "control.k_v=1e6",
             "estimator.rod.youngs_modulus=3.3e7",
             "sensor.noise_cov=1e-6",
-            "safety.max_force=1e9",
+            "safety.max_force=1e12",
         ] {
             sets(&[ok]).expect(ok);
         }
