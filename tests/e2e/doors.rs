@@ -252,13 +252,22 @@ fn another_user_can_neither_enter_nor_block_a_run_and_runs_beside_it() {
         let o = setpriv(&args).expect("setpriv");
         assert!(!o.status.success(), "{args:?} worked for another user");
     }
-    // its shared memory is the owner's only, the node counter too
-    for e in std::fs::read_dir("/dev/shm").expect("/dev/shm").flatten() {
-        if e.file_name().to_string_lossy().starts_with(&p) {
-            let m = mode(&e.path()).unwrap_or(0);
-            assert_eq!(m & 0o077, 0, "{} is {m:o}", e.path().display());
-        }
+    // its shared memory is the owner's only, the node counter too: sealed once the launcher's
+    // node has made it (the root folder exists a moment before that node)
+    let open_to_others = || {
+        std::fs::read_dir("/dev/shm")
+            .expect("/dev/shm")
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&p))
+            .filter(|e| mode(&e.path()).unwrap_or(0) & 0o077 != 0)
+            .map(|e| e.path().display().to_string())
+            .collect::<Vec<_>>()
+    };
+    let sealing = std::time::Instant::now();
+    while !open_to_others().is_empty() && sealing.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(5));
     }
+    assert!(open_to_others().is_empty(), "{:?}", open_to_others());
     // and it runs rodloop itself, beside root's run, in a domain of its own
     let theirs = scratch("theirs");
     std::fs::create_dir_all(&theirs).expect("folder");
