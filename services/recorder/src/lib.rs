@@ -16,7 +16,7 @@ use rodloop_controller::trajectory::ArcTrajectory;
 use rodloop_report::summary::{self, Ended, Failure, Material, Mode, MultiProcess, Summary};
 use rodloop_report::{RunError, RunReport, Staged};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::{Config, CovarianceStructure};
+use rodloop_shared::config::{Config, CovarianceStructure, DriverProcess};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
@@ -102,8 +102,9 @@ pub struct Recorder {
     /// truth interpolated there (or the estimate itself).
     reference: RodState,
     to_model: Interpolation,
-    tip: Staged,
-    errors: Staged,
+    /// `None` once the run's files could not be written ([`Recorder::failed`]).
+    tip: Option<Staged>,
+    errors: Option<Staged>,
     series: figures::Series,
     snapshots: Vec<Snapshot>,
     next_snapshot: u64,
@@ -129,6 +130,59 @@ pub struct Recorder {
     record_every: u64,
     /// A view frame every this many ticks (`output.view_hz`).
     view_every: u64,
+    /// The disk held back for the end of a run whose disk fills ([`Reserve`]).
+    reserve: Option<Reserve>,
+    /// The first write of the run's files that failed (a full disk; its line names the tick)
+    /// and when (CLOCK_MONOTONIC ns): from then on the recorder writes no file until the run
+    /// ends, which then fails with it.
+    failed: Option<(RunError, u64)>,
+}
+
+/// The disk a run holds back while it records (`.reserve` in the output folder, removed at the
+/// end): when a write fails for want of space, this is freed, so that the record's end, the
+/// summary and the figures still fit. A default run's summary.json and figures take ≈ 0.3 MB.
+struct Reserve(std::path::PathBuf);
+
+/// The bytes [`Reserve`] holds.
+const RESERVE_BYTES: usize = 1 << 20;
+
+impl Reserve {
+    /// The reserve, written out (not a sparse file: its blocks are the disk's); none when the
+    /// disk has no room for it (the run's first write will say so).
+    fn hold(out: &Path) -> Option<Reserve> {
+        let path = out.join(".reserve");
+        let written = std::fs::File::create(&path).and_then(|mut f| {
+            let block = [0x5au8; 64 * 1024];
+            for _ in 0..RESERVE_BYTES / block.len() {
+                f.write_all(&block)?;
+            }
+            f.sync_data()
+        });
+        match written {
+            Ok(()) => Some(Reserve(path)),
+            Err(_) => {
+                let _ = std::fs::remove_file(&path);
+                None
+            }
+        }
+    }
+}
+
+impl Drop for Reserve {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// CLOCK_MONOTONIC in ns, as the roles stamp the moment they notice a failure.
+fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
 impl Recorder {
@@ -165,6 +219,12 @@ impl Recorder {
         } else {
             None
         };
+        // a replay's record is input: checked, and never written over, before anything is
+        // written (its run.mcap would truncate the record it plays)
+        let replays = !matches!(config.services.driver, DriverProcess::Sim);
+        if replays && !config.services.record.is_empty() {
+            rodloop_replay::check_source(config, out).map_err(RunError::Input)?;
+        }
         std::fs::create_dir_all(out).map_err(|err| RunError::Output {
             path: out.to_path_buf(),
             reason: format!("cannot create it: {err}"),
@@ -212,7 +272,7 @@ impl Recorder {
                     tip.discard();
                     errors.discard();
                     if let Some(r) = record {
-                        let _ = r.finish();
+                        let _ = r.end_early();
                     }
                     return Err(err);
                 }
@@ -247,8 +307,8 @@ impl Recorder {
             reference: on_model,
             to_model,
             model,
-            tip,
-            errors,
+            tip: Some(tip),
+            errors: Some(errors),
             series: figures::Series::with_capacity(config.ticks() as usize + 1),
             snapshots: Vec::new(),
             next_snapshot: 0,
@@ -266,6 +326,8 @@ impl Recorder {
             flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
             record_every: config.output.record_every,
             view_every: config.view_every(),
+            reserve: Reserve::hold(out),
+            failed: None,
         })
     }
 
@@ -306,7 +368,8 @@ impl Recorder {
     ) -> Result<(), RunError> {
         let whole = k.is_multiple_of(self.record_every);
         if let Some(m) = measurement {
-            self.block(0, m, encoded[0], true)?;
+            let written = self.block(0, m, encoded[0], true);
+            self.written(k, written);
             let seen = (m.header.nodes as usize).min(self.markers.len());
             for (j, p) in self.markers[..seen].iter_mut().enumerate() {
                 *p = rodloop_shared::cosserat::V3::new(m.y[0][j], m.y[1][j], m.y[2][j]);
@@ -314,13 +377,16 @@ impl Recorder {
             self.markers_seen = true;
         }
         if let Some(t) = truth {
-            self.block(1, t, encoded[1], whole)?;
+            let written = self.block(1, t, encoded[1], whole);
+            self.written(k, written);
         }
         if let Some(e) = estimate {
-            self.block(2, e, encoded[2], whole)?;
+            let written = self.block(2, e, encoded[2], whole);
+            self.written(k, written);
         }
         if let Some(c) = command {
-            self.block(3, c, encoded[3], whole)?;
+            let written = self.block(3, c, encoded[3], whole);
+            self.written(k, written);
         }
         let t = k as f64 * self.config.sim.dt;
         match (truth, estimate) {
@@ -373,21 +439,25 @@ impl Recorder {
         if t >= SETTLED_AFTER_S && self.config.services.truth {
             max_errors(&mut self.max_estimation, &estimation);
         }
-        self.errors.row(&[
-            t,
-            tracking.p,
-            tracking.r,
-            tracking.v,
-            tracking.w,
-            estimation.p,
-            estimation.r,
-            estimation.v,
-            estimation.w,
-        ])?;
+        let row = self.errors.as_mut().map(|f| {
+            f.row(&[
+                t,
+                tracking.p,
+                tracking.r,
+                tracking.v,
+                tracking.w,
+                estimation.p,
+                estimation.r,
+                estimation.v,
+                estimation.w,
+            ])
+        });
+        self.written(k, row.unwrap_or(Ok(())));
         self.series.push(t, &tracking, &estimation);
         if k.is_multiple_of(self.config.output.tip_every) {
             let p = self.truth.position(self.truth.nodes() - 1);
-            self.tip.row(&[t, p.x, p.y, p.z])?;
+            let row = self.tip.as_mut().map(|f| f.row(&[t, p.x, p.y, p.z]));
+            self.written(k, row.unwrap_or(Ok(())));
         }
         // seven snapshots, the run's start, end and five between (a sixth of the run apart: not
         // a multiple of a typical swing period)
@@ -415,22 +485,68 @@ impl Recorder {
                 live.send(t, messages);
             }
             if let Some(record) = &mut self.record {
-                record
-                    .view(t, messages)
-                    .map_err(|reason| RunError::Output {
-                        path: std::path::PathBuf::from("run.mcap"),
-                        reason,
-                    })?;
+                let written = record.view(t, messages);
+                self.written(k, written);
             }
         }
         self.ticks_seen = k;
         if let (Some(record), true) = (&mut self.record, (k + 1).is_multiple_of(self.flush_every)) {
-            record.flush().map_err(|reason| RunError::Output {
-                path: std::path::PathBuf::from("run.mcap"),
-                reason,
-            })?;
+            let written = record.flush();
+            self.written(k, written);
         }
         Ok(())
+    }
+
+    /// A write of tick `k` to the run's files, done or failed. The first that fails (a full
+    /// disk) ends the files: the CSVs are removed (their space freed), the record is ended at
+    /// its last complete chunk ([`RunRecord::end_early`]), the reserve is freed; the loop is
+    /// not stopped — the arm keeps its controller, the digests and figures their blocks — and
+    /// the run fails at its end ([`Recorder::finish`]).
+    fn written(&mut self, k: u64, result: Result<(), RunError>) {
+        let Err(error) = result else { return };
+        if self.failed.is_some() {
+            return;
+        }
+        let noticed = monotonic_ns();
+        self.reserve = None;
+        let mut lost = Vec::new();
+        if let Some(f) = self.tip.take() {
+            f.discard();
+            lost.push("tip.csv");
+        }
+        if let Some(f) = self.errors.take() {
+            f.discard();
+            lost.push("errors.csv");
+        }
+        let mut after = Vec::new();
+        if let Some(record) = self.record.take() {
+            after.push(record.end_early());
+        }
+        if !lost.is_empty() {
+            after.push(format!("{} not written", lost.join(" and ")));
+        }
+        let (path, reason) = match error {
+            RunError::Write { path, reason } => (path, reason),
+            other => (std::path::PathBuf::from("run.mcap"), other.to_string()),
+        };
+        let reason = match after.is_empty() {
+            true => format!("{reason} (at tick {k})"),
+            false => format!(
+                "{reason} (at tick {k}); the run's files stopped there ({}), the loop ran on to its end",
+                after.join(", ")
+            ),
+        };
+        self.failed = Some((RunError::Write { path, reason }, noticed));
+    }
+
+    /// A figure drawn to `path`, or not (its partial file removed): a figure that cannot be
+    /// written is a failure of the files.
+    fn figure_written(&mut self, k: u64, path: &Path, drawn: Result<(), String>) {
+        if let Err(reason) = drawn {
+            let _ = std::fs::remove_file(path);
+            let path = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+            self.written(k, Err(RunError::Write { path, reason }));
+        }
     }
 
     /// The hashers of [`Digests::elsewhere`], each fed the encodings end to end of its topic's
@@ -457,14 +573,7 @@ impl Recorder {
             None => self.digests.gather(topic, |out| b.encode(out)),
         };
         let written = match &mut self.record {
-            Some(record) if recorded => {
-                record
-                    .write(topic, time, bytes)
-                    .map_err(|reason| RunError::Output {
-                        path: std::path::PathBuf::from("run.mcap"),
-                        reason,
-                    })
-            }
+            Some(record) if recorded => record.write(topic, time, bytes),
             _ => Ok(()),
         };
         self.digests.hand_over(topic);
@@ -476,10 +585,11 @@ impl Recorder {
         if let Some(live) = self.live {
             live.stop();
         }
-        self.tip.discard();
-        self.errors.discard();
+        for file in [self.tip, self.errors].into_iter().flatten() {
+            file.discard();
+        }
         if let Some(record) = self.record {
-            let _ = record.finish();
+            let _ = record.end_early();
         }
     }
 
@@ -500,15 +610,21 @@ impl Recorder {
         if let Some(live) = self.live.take() {
             live.stop();
         }
-        self.tip.commit()?;
-        self.errors.commit()?;
-        let recorded = self.record.is_some();
-        if let Some(record) = self.record.take() {
-            record.finish().map_err(|reason| RunError::Output {
-                path: out.join("run.mcap"),
-                reason,
-            })?;
+        // the last writes: a failure of these is a failure of the files as any other
+        let k = self.ticks_seen;
+        let committed = self.tip.take().map_or(Ok(()), Staged::commit);
+        self.written(k, committed);
+        let committed = self.errors.take().map_or(Ok(()), Staged::commit);
+        self.written(k, committed);
+        if let Some(mut record) = self.record.take() {
+            let closed = record.close();
+            if closed.is_err() {
+                self.record = Some(record);
+            }
+            self.written(k, closed);
         }
+        // what the disk held back is the figures' and the summary's now
+        self.reserve = None;
         let (controller, estimator) = (self.config.control.enabled, self.config.estimator.enabled);
         let final_time = self.ticks_seen as f64 * self.config.sim.dt;
         if ended.is_some() && self.snapshots.last().is_none_or(|s| s.t < final_time) {
@@ -521,26 +637,18 @@ impl Recorder {
             ));
         }
         let stopped = ended.map(|e| format!("stopped at t = {final_time:.4} s: {}", e.reason));
-        figures::errors_svg(
-            &out.join("errors.svg"),
+        let figure = out.join("errors.svg");
+        let drawn = figures::errors_svg(
+            &figure,
             &self.series,
             controller,
             estimator && self.config.services.truth,
             stopped.as_deref(),
-        )
-        .map_err(|reason| RunError::Output {
-            path: out.join("errors.svg"),
-            reason,
-        })?;
-        figures::tracking_svg(
-            &out.join("tracking.svg"),
-            &self.snapshots,
-            stopped.as_deref(),
-        )
-        .map_err(|reason| RunError::Output {
-            path: out.join("tracking.svg"),
-            reason,
-        })?;
+        );
+        self.figure_written(k, &figure, drawn);
+        let figure = out.join("tracking.svg");
+        let drawn = figures::tracking_svg(&figure, &self.snapshots, stopped.as_deref());
+        self.figure_written(k, &figure, drawn);
         self.model.load_state(&self.truth);
         let final_tip = self.model.tip();
         let (digest, digests) = self.digests.report();
@@ -590,13 +698,34 @@ impl Recorder {
             energy_final: (&self.model.energy()).into(),
             digest,
             digests,
-            ended: match ended {
-                Some(failure) => Ended::Failed(Box::new(failure.clone())),
-                None => Ended::Completed,
+            // a run whose files failed failed by the recorder, unless a role broke it first
+            ended: match (ended, &self.failed) {
+                (Some(failure), _) => Ended::Failed(Box::new(failure.clone())),
+                (None, Some((error, noticed))) => Ended::Failed(Box::new(Failure {
+                    role: "recorder".into(),
+                    reason: error.to_string(),
+                    last_complete_tick: Some(k),
+                    noticed_monotonic_ns: *noticed,
+                    safe_command: None,
+                })),
+                (None, None) => Ended::Completed,
             },
             multi,
         };
-        summary.write(out)?;
+        let summarized = summary.write(out);
+        if let Some((error, _)) = self.failed.take() {
+            return Err(match summarized {
+                Ok(()) => error,
+                Err(e) => match error {
+                    RunError::Write { path, reason } => RunError::Write {
+                        path,
+                        reason: format!("{reason}; no summary.json either: {e}"),
+                    },
+                    other => other,
+                },
+            });
+        }
+        summarized?;
         let mut files = vec![
             "summary.json",
             "tip.csv",
@@ -604,7 +733,7 @@ impl Recorder {
             "errors.svg",
             "tracking.svg",
         ];
-        if recorded {
+        if self.config.output.record {
             files.push("run.mcap");
         }
         Ok(RunReport {

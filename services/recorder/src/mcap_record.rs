@@ -2,10 +2,11 @@
 //! runs identical.
 
 use super::TOPICS;
-use rodloop_report::{summary, RunError};
+use rodloop_report::{io_reason, summary, RunError};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
 use rodloop_shared::config::{Compression, Config};
-use std::path::Path;
+use std::io::{Seek, Write};
+use std::path::{Path, PathBuf};
 
 /// Per-topic digests of every block in tick order, and one over all of them.
 ///
@@ -199,10 +200,20 @@ impl Digests {
 /// `run.mcap`: one channel per topic holding its blocks (their encoding, see
 /// [`Block::encode`]) stamped with the block's simulated time — every Measurement, the other
 /// topics every `output.record_every` ticks — the view channels (see [`super::view`]), the
-/// configuration as metadata; chunks zstd-compressed and written as the run goes, so a crashed
-/// run leaves everything up to its last closed chunk.
+/// configuration as metadata; chunks written as the run goes, so a crashed run leaves
+/// everything up to its last closed chunk. A record whose writes fail (a full disk) is cut
+/// there to its last complete record and closed with a data end and a footer
+/// ([`RunRecord::end_early`]): an MCAP file without a summary, which every reader reads whole.
 pub struct RunRecord {
     writer: mcap::Writer<std::io::BufWriter<std::fs::File>>,
+    /// The record's full path, as its errors name it.
+    path: PathBuf,
+    /// The file, for its length at each flush (the writer owns the same open file).
+    file: std::fs::File,
+    /// A byte the file holds every record before, whole: where the last flush left it.
+    flushed: u64,
+    /// A write failed: the writer's state is not the file's.
+    broken: bool,
     channels: [u16; 4],
     sequence: [u32; 4],
     /// The scene, errors and tip channels.
@@ -221,12 +232,14 @@ pub const BLOCK_ENCODING: &str = "rodloop-block-v3";
 
 impl RunRecord {
     pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
-        let path = out.join("run.mcap");
+        let path =
+            std::path::absolute(out.join("run.mcap")).unwrap_or_else(|_| out.join("run.mcap"));
         let fail = |e: &dyn std::fmt::Display| RunError::Output {
             path: path.clone(),
             reason: e.to_string(),
         };
         let file = std::fs::File::create(&path).map_err(|e| fail(&e))?;
+        let held = file.try_clone().map_err(|e| fail(&e))?;
         let compression = match config.output.compression {
             Compression::None => None,
             Compression::Zstd => Some(mcap::Compression::Zstd),
@@ -305,6 +318,11 @@ impl RunRecord {
             .map_err(|e| fail(&e))?;
         Ok(RunRecord {
             writer,
+            path,
+            file: held,
+            // the magic's end: the first record's start
+            flushed: 8,
+            broken: false,
             channels,
             sequence: [0; 4],
             views,
@@ -313,9 +331,10 @@ impl RunRecord {
     }
 
     /// One view frame: the scene, errors and tip messages of time `time`.
-    pub(super) fn view(&mut self, time: f64, messages: [&[u8]; 3]) -> Result<(), String> {
+    pub(super) fn view(&mut self, time: f64, messages: [&[u8]; 3]) -> Result<(), RunError> {
         let t = (time * 1e9).round() as u64;
-        for (channel, data) in self.views.iter().zip(messages) {
+        let views = self.views;
+        for (channel, data) in views.iter().zip(messages) {
             let header = mcap::records::MessageHeader {
                 channel_id: *channel,
                 sequence: self.view_sequence,
@@ -324,13 +343,18 @@ impl RunRecord {
             };
             self.writer
                 .write_to_known_channel(&header, data)
-                .map_err(|e| format!("run.mcap: {e}"))?;
+                .map_err(|e| self.failed(e))?;
         }
         self.view_sequence = self.view_sequence.wrapping_add(1);
         Ok(())
     }
 
-    pub(super) fn write(&mut self, topic: usize, time: f64, encoded: &[u8]) -> Result<(), String> {
+    pub(super) fn write(
+        &mut self,
+        topic: usize,
+        time: f64,
+        encoded: &[u8],
+    ) -> Result<(), RunError> {
         // simulated time in ns: the record of a run is as deterministic as its blocks
         let t = (time * 1e9).round() as u64;
         let header = mcap::records::MessageHeader {
@@ -342,20 +366,96 @@ impl RunRecord {
         self.sequence[topic] = self.sequence[topic].wrapping_add(1);
         self.writer
             .write_to_known_channel(&header, encoded)
-            .map_err(|e| format!("run.mcap: {e}"))
+            .map_err(|e| self.failed(e))
     }
 
     /// Closes the chunk and hands it to the kernel: a reader gets every block up to here even
     /// if this process is killed next.
-    pub(super) fn flush(&mut self) -> Result<(), String> {
-        self.writer.flush().map_err(|e| format!("run.mcap: {e}"))
+    pub(super) fn flush(&mut self) -> Result<(), RunError> {
+        self.writer.flush().map_err(|e| self.failed(e))?;
+        // the writer appends at the end once a chunk is closed: the file's offset is its length
+        if let Ok(at) = self.file.stream_position() {
+            self.flushed = at;
+        }
+        Ok(())
     }
 
-    pub(super) fn finish(mut self) -> Result<(), String> {
-        self.writer
-            .finish()
-            .map(|_| ())
-            .map_err(|e| format!("run.mcap: {e}"))
+    /// Writes the last chunk and the summary: the record is whole. On an error the record is
+    /// for [`RunRecord::end_early`].
+    pub(super) fn close(&mut self) -> Result<(), RunError> {
+        self.writer.finish().map(|_| ()).map_err(|e| self.failed(e))
+    }
+
+    /// A write of the record that failed, as the run's error: the file's full path and the
+    /// system's reason (the mcap crate's own words drop the I/O error's).
+    fn failed(&mut self, e: mcap::McapError) -> RunError {
+        self.broken = true;
+        let reason = match &e {
+            mcap::McapError::Io(io) => io_reason(io),
+            other => other.to_string(),
+        };
+        RunError::Write {
+            path: self.path.clone(),
+            reason: format!("cannot write it: {reason}"),
+        }
+    }
+
+    /// Ends a record whose writes failed (or whose run's other files did): finished whole if
+    /// the writer still can; else cut to its last complete record and closed with a data end
+    /// (CRC 0: not computed) and a footer without a summary (mcap.dev/spec: the summary is
+    /// optional), so that every MCAP reader reads it to its end. Says what the file holds.
+    pub(super) fn end_early(mut self) -> String {
+        // after a failed write the writer may think itself finished where the file is not
+        if !self.broken && self.writer.finish().is_ok() {
+            return "run.mcap is complete to there".into();
+        }
+        let RunRecord {
+            writer,
+            path,
+            flushed: from,
+            ..
+        } = self;
+        // the writer and its buffer go first, neither finishing its chunk nor flushing: a
+        // chunk closed over writes that failed would hold records the file does not, and
+        // nothing of theirs may land after the cut
+        let (file, _unwritten) = writer.into_inner().into_parts();
+        drop(file);
+        let cut = (|| -> std::io::Result<u64> {
+            let mut file = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(&path)?;
+            let end = rodloop_replay::scan::complete_end(&mut file, from)?;
+            file.set_len(end)?;
+            file.seek(std::io::SeekFrom::Start(end))?;
+            let mut tail = Vec::with_capacity(50);
+            // data end: opcode 0x0f, length 4, data section CRC 0
+            tail.push(0x0f);
+            tail.extend_from_slice(&4u64.to_le_bytes());
+            tail.extend_from_slice(&0u32.to_le_bytes());
+            // footer: opcode 0x02, length 20, no summary (start 0, offsets 0, CRC 0)
+            tail.push(0x02);
+            tail.extend_from_slice(&20u64.to_le_bytes());
+            tail.extend_from_slice(&[0u8; 20]);
+            tail.extend_from_slice(&rodloop_replay::scan::MAGIC);
+            if file
+                .write_all(&tail)
+                .and_then(|_| file.sync_data())
+                .is_err()
+            {
+                // no room even for the footer: the file ends at a record's end, which a reader
+                // that scans (both replays, the PyPI reader's stream) reads to there
+                file.set_len(end)?;
+            }
+            Ok(end)
+        })();
+        match cut {
+            Ok(end) => format!("run.mcap is kept to its last complete chunk ({end} bytes)"),
+            Err(e) => format!(
+                "run.mcap could not be cut to its last complete chunk: {}",
+                io_reason(&e)
+            ),
+        }
     }
 }
 

@@ -5,10 +5,19 @@
 //! own (docs/driver.md).
 
 mod driver;
-pub use driver::ReplayDriver;
+pub mod scan;
+pub use driver::{check_source, ReplayDriver};
 
+use mcap::records::Record;
 use rodloop_shared::blocks::{Block, Layout, Measurement, Truth};
 use std::path::Path;
+
+/// The topics a replay reads.
+enum Topic {
+    Measurement,
+    Truth,
+    Other,
+}
 
 /// The recorded Measurement and Truth blocks of a run, in tick order.
 pub struct Recording {
@@ -24,68 +33,85 @@ pub struct Recording {
 }
 
 impl Recording {
-    /// Reads the `/rodloop/measurement` and `/rodloop/truth` channels of `path`. A record cut
-    /// short (a killed run leaves its last chunk unfinished and no summary) is read up to its
-    /// last complete tick: every chunk the run flushed ([`Recording::cut_short`] says so).
+    /// Reads the `/rodloop/measurement` and `/rodloop/truth` channels of `path`, every CRC of
+    /// the file checked ([`scan`]): a corrupted record is refused, naming the chunk. A record
+    /// cut short (a killed run, a full disk: no data end, no footer) is read up to its last
+    /// complete tick: every complete chunk the run wrote ([`Recording::cut_short`] says so).
     pub fn open(path: &Path) -> Result<Recording, String> {
+        Recording::read(path, true)
+    }
+
+    /// [`Recording::open`]'s reading and checks without keeping the blocks (their bytes are
+    /// empty): what the launcher asks before a replay starts.
+    pub fn check(path: &Path) -> Result<Recording, String> {
+        Recording::read(path, false)
+    }
+
+    fn read(path: &Path, keep: bool) -> Result<Recording, String> {
         let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-        let file = std::fs::File::open(path).map_err(|e| fail(&e))?;
         let (mut measurements, mut truths) = (Vec::new(), Vec::new());
-        let mut cut_short = None;
         let mut truth_every = 1;
-        for message in mcap::io::MessageReader::new(std::io::BufReader::new(file)) {
-            let message = match message {
-                Ok(m) => m,
-                // the end of what a killed run wrote: keep what came before
-                Err(e) if !measurements.is_empty() => {
-                    cut_short = Some(e.to_string());
-                    break;
+        // each channel's topic: the frames, the truths, or another (the view, the estimate...)
+        let mut channels = std::collections::HashMap::new();
+        let end = scan::scan(path, &mut |record| {
+            let (header, data) = match record {
+                Record::Channel(c) => {
+                    let topic = match c.topic.as_str() {
+                        "/rodloop/measurement" => Topic::Measurement,
+                        "/rodloop/truth" => {
+                            if let Some(every) = c.metadata.get("every_ticks") {
+                                truth_every = every.parse().map_err(|_| {
+                                    format!("/rodloop/truth every_ticks = `{every}` is not a count")
+                                })?;
+                            }
+                            Topic::Truth
+                        }
+                        _ => Topic::Other,
+                    };
+                    channels.insert(c.id, topic);
+                    return Ok(());
                 }
-                Err(e) => return Err(fail(&e)),
+                Record::Message { header, data } => (header, data),
+                _ => return Ok(()),
             };
-            let topic = message.channel.topic.as_str();
-            let list = match topic {
-                "/rodloop/measurement" => {
-                    if message.sequence as usize != measurements.len() {
-                        return Err(fail(&format!(
-                            "{topic} message {} where {} was due",
-                            message.sequence,
-                            measurements.len()
-                        )));
-                    }
-                    let tick = message
-                        .data
-                        .get(..8)
-                        .and_then(|b| <[u8; 8]>::try_from(b).ok())
-                        .map(u64::from_le_bytes)
-                        .ok_or_else(|| {
-                            fail(&format!(
-                                "{topic} message {} is cut short",
-                                message.sequence
-                            ))
-                        })?;
-                    measurements.push((tick, message.data.into_owned()));
-                    continue;
+            let (topic, list_len) = match channels.get(&header.channel_id) {
+                Some(Topic::Measurement) => ("/rodloop/measurement", measurements.len()),
+                Some(Topic::Truth) => ("/rodloop/truth", truths.len()),
+                Some(Topic::Other) => return Ok(()),
+                None => {
+                    return Err(format!(
+                        "a message of channel {} before that channel's record",
+                        header.channel_id
+                    ))
                 }
-                "/rodloop/truth" => {
-                    if let Some(every) = message.channel.metadata.get("every_ticks") {
-                        truth_every = every.parse().map_err(|_| {
-                            fail(&format!("{topic} every_ticks = `{every}` is not a count"))
-                        })?;
-                    }
-                    &mut truths
-                }
-                _ => continue,
             };
-            if message.sequence as usize != list.len() {
-                return Err(fail(&format!(
-                    "{topic} message {} where {} was due",
-                    message.sequence,
-                    list.len()
-                )));
+            if header.sequence as usize != list_len {
+                return Err(format!(
+                    "{topic} message {} where {list_len} was due",
+                    header.sequence
+                ));
             }
-            list.push(message.data.into_owned());
-        }
+            let keep = |data: std::borrow::Cow<'_, [u8]>| match keep {
+                true => data.into_owned(),
+                false => Vec::new(),
+            };
+            if topic == "/rodloop/truth" {
+                truths.push(keep(data));
+                return Ok(());
+            }
+            let tick = data
+                .get(..8)
+                .and_then(|b| <[u8; 8]>::try_from(b).ok())
+                .map(u64::from_le_bytes)
+                .ok_or_else(|| format!("{topic} message {} is cut short", header.sequence))?;
+            measurements.push((tick, keep(data)));
+            Ok(())
+        })
+        .map_err(|e| fail(&e))?;
+        let cut_short = match end {
+            scan::End::Complete => None,
+            scan::End::Cut { at, why } => Some(format!("{why}; read to byte {at}")),
+        };
         // a run whose driver had no Truth (services.truth = false) recorded measurements only;
         // one recorded with output.record_every > 1 has the Truth of every so many ticks
         if truth_every > 1 {
@@ -93,18 +119,25 @@ impl Recording {
         }
         let with_truth = !truths.is_empty();
         let framed = measurements.last().map_or(0, |(k, _)| k + 1);
-        if cut_short.is_some() && with_truth {
-            // the last complete tick: every block of it was written
-            let complete = framed.min(truths.len() as u64);
+        if with_truth {
+            // the last complete tick: every block of it was written (a record cut short, or
+            // ended early and closed by its recorder, may end between a frame and its truth)
+            let complete = match cut_short {
+                Some(_) => framed.min(truths.len() as u64),
+                None => truths.len() as u64,
+            };
             measurements.retain(|(k, _)| *k < complete);
             truths.truncate(complete as usize);
         }
         let framed = measurements.last().map_or(0, |(k, _)| k + 1);
         if measurements.is_empty() || (with_truth && framed > truths.len() as u64) {
             return Err(fail(&format!(
-                "{} frames to tick {framed} and {} truths: not the record of a run (the frames of the sensor, and a truth for every tick or none)",
+                "{} frames to tick {framed} and {} truths{}: not the record of a run (the frames of the sensor, and a truth for every tick or none)",
                 measurements.len(),
-                truths.len()
+                truths.len(),
+                cut_short
+                    .as_ref()
+                    .map_or(String::new(), |why| format!(" (cut short: {why})"))
             )));
         }
         Ok(Recording {

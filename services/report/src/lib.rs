@@ -16,9 +16,17 @@ pub enum RunError {
     /// Bad input: a key, its value, what is accepted.
     #[error("{0}")]
     Config(#[from] ConfigError),
-    /// The output folder or a file in it cannot be written.
+    /// The output folder or a file in it cannot be created or written at the start: bad input.
     #[error("output folder `{path}`: {reason}")]
     Output { path: PathBuf, reason: String },
+    /// Bad input other than a key's value: the record a replay plays (unreadable, corrupted,
+    /// too short), or a replay that would write over it.
+    #[error("{0}")]
+    Input(String),
+    /// A file of the run could not be written as the run went (a full disk): the run failed,
+    /// not its input. `path` is the file's full path.
+    #[error("{}: {reason}", path.display())]
+    Write { path: PathBuf, reason: String },
     /// The driver of a single-process run failed (the simulation diverged, say).
     #[error(transparent)]
     Driver(#[from] DriverError),
@@ -35,13 +43,44 @@ pub enum RunError {
 }
 
 impl RunError {
-    /// 2 for bad input (configuration, output folder), 1 for a run that failed.
+    /// 2 for bad input (configuration, output folder, the record to replay), 1 for a run that
+    /// failed (a full disk included).
     pub fn exit_code(&self) -> i32 {
         match self {
-            RunError::Config(_) | RunError::Output { .. } => 2,
-            RunError::Driver(_) | RunError::Role { .. } | RunError::Process(_) => 1,
+            RunError::Config(_) | RunError::Output { .. } | RunError::Input(_) => 2,
+            RunError::Driver(_)
+            | RunError::Role { .. }
+            | RunError::Process(_)
+            | RunError::Write { .. } => 1,
         }
     }
+}
+
+/// An I/O error as one line: the system's words with the errno's name where it has one
+/// (`No space left on device (os error 28, ENOSPC)`), so the cause reads at a glance and greps.
+pub fn io_reason(e: &std::io::Error) -> String {
+    let name = match e.raw_os_error() {
+        Some(libc_errno::ENOSPC) => "ENOSPC",
+        Some(libc_errno::EDQUOT) => "EDQUOT",
+        Some(libc_errno::EFBIG) => "EFBIG",
+        Some(libc_errno::EIO) => "EIO",
+        Some(libc_errno::EROFS) => "EROFS",
+        _ => return e.to_string(),
+    };
+    let text = e.to_string();
+    match text.strip_suffix(')') {
+        Some(head) if text.contains("(os error") => format!("{head}, {name})"),
+        _ => format!("{text} ({name})"),
+    }
+}
+
+/// The Linux errno values [`io_reason`] names.
+mod libc_errno {
+    pub const EIO: i32 = 5;
+    pub const EFBIG: i32 = 27;
+    pub const ENOSPC: i32 = 28;
+    pub const EROFS: i32 = 30;
+    pub const EDQUOT: i32 = 122;
 }
 
 /// What a finished run produced.
@@ -94,15 +133,23 @@ impl Staged {
         written.map_err(|e| self.io_error(e))
     }
 
+    /// A write that failed once the file was created (a full disk): the run's failure, named
+    /// by the file's full path ([`RunError::Write`]).
     pub fn io_error(&self, e: std::io::Error) -> RunError {
-        RunError::Output {
-            path: self.path.clone(),
-            reason: format!("write failed: {e}"),
+        RunError::Write {
+            path: std::path::absolute(&self.path).unwrap_or_else(|_| self.path.clone()),
+            reason: format!("cannot write it: {}", io_reason(&e)),
         }
     }
 
+    /// Renames the file into place; a file that cannot be flushed is removed (nothing
+    /// half-written stays under either name).
     pub fn commit(mut self) -> Result<(), RunError> {
-        self.writer.flush().map_err(|e| self.io_error(e))?;
+        if let Err(e) = self.writer.flush() {
+            let err = self.io_error(e);
+            self.discard();
+            return Err(err);
+        }
         fs::rename(&self.tmp, &self.path).map_err(|e| self.io_error(e))
     }
 
@@ -119,11 +166,21 @@ pub fn write_json<T: serde::Serialize + ?Sized>(
     value: &T,
 ) -> Result<(), RunError> {
     let mut file = Staged::create(dir, name)?;
-    let text = serde_json::to_string_pretty(value).map_err(|e| RunError::Output {
-        path: dir.join(name),
-        reason: e.to_string(),
-    })?;
-    writeln!(file.writer, "{text}").map_err(|e| file.io_error(e))?;
+    let text = match serde_json::to_string_pretty(value) {
+        Ok(t) => t,
+        Err(e) => {
+            file.discard();
+            return Err(RunError::Output {
+                path: dir.join(name),
+                reason: e.to_string(),
+            });
+        }
+    };
+    if let Err(e) = writeln!(file.writer, "{text}") {
+        let err = file.io_error(e);
+        file.discard();
+        return Err(err);
+    }
     file.commit()
 }
 
