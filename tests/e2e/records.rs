@@ -5,8 +5,8 @@
 //! tick in both; a replay never writes where it reads; a replay's bad input exits 2 with the
 //! reason.
 //!
-//! `RODLOOP_E2E_BIN` runs these against another build's `rodloop` (they fail on one without
-//! these guarantees).
+//! `RODLOOP_E2E_BIN` (a `rodloop`) and `RODLOOP_E2E_REPLAY_PY` (a `replay_driver.py`) run
+//! these against another build (they fail on one without these guarantees).
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -30,8 +30,13 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
+/// The Python replay: `RODLOOP_E2E_REPLAY_PY` (another checkout's), or this one's.
 fn replay_py() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../drivers/python/replay_driver.py")
+    std::env::var_os("RODLOOP_E2E_REPLAY_PY")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../drivers/python/replay_driver.py")
+        })
 }
 
 /// `PATH` with the pinned Python's folder first (the Python driver's `#!/usr/bin/env python3`).
@@ -62,20 +67,34 @@ fn text(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// The error lines of a run's stderr (beside what it says of itself at the start), the last
+/// line among them.
+fn error_lines(err: &str) -> usize {
+    let n = err.lines().filter(|l| l.contains("error")).count();
+    let last = err.trim().lines().last().unwrap_or_default();
+    match last.starts_with("rodloop: error: ") {
+        true => n,
+        false => n + 1000,
+    }
+}
+
 /// A 0.2 s run recorded with every block (a replay with Truth needs it).
 fn record(dir: &Path) -> PathBuf {
     let out = dir.join("recorded");
-    let o = run_in(
-        dir,
-        None,
-        &[
+    // by this build: the record is the test's input, whichever build it tests
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .current_dir(dir)
+        .args([
+            "run",
             "--set",
             "sim.duration=0.2",
             "--set",
             "output.record_every=1",
-        ],
-        &out,
-    );
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("rodloop starts");
     assert!(o.status.success(), "{}", text(&o));
     out.join("run.mcap")
 }
@@ -227,7 +246,7 @@ fn a_full_disk_fails_the_run_naming_enospc_and_the_file_and_leaves_a_readable_re
         "a run failure, not bad input: {err}"
     );
     let line = err.lines().last().unwrap_or_default();
-    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    assert_eq!(error_lines(&err), 1, "one error line: {err}");
     assert!(
         line.contains("No space left on device") && line.contains("ENOSPC"),
         "{line}"
@@ -352,7 +371,7 @@ fn both_replays_refuse_a_corrupted_record_naming_the_chunk() {
         let o = replay(&dir, py.as_deref(), &driver, &corrupt, 0.1, &out);
         let err = text(&o);
         assert_eq!(o.status.code(), Some(2), "{name}: {err}");
-        assert_eq!(err.trim().lines().count(), 1, "{name}: one line: {err}");
+        assert_eq!(error_lines(&err), 1, "{name}: one error line: {err}");
         assert!(
             err.contains(&format!("chunk 3 (at byte {at})")) && err.contains("CRC"),
             "{name}: {err}"
@@ -487,7 +506,7 @@ fn a_replay_never_writes_where_it_reads() {
                 "{name} into {}: {err}",
                 out.display()
             );
-            assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+            assert_eq!(error_lines(&err), 1, "one error line: {err}");
             assert!(
                 err.contains(&source.display().to_string())
                     && err.contains(&out.join("run.mcap").display().to_string()),

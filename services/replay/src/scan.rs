@@ -99,7 +99,7 @@ pub fn scan(
         if op == OP_CHUNK {
             let records = unpack_chunk(&body, &mut plain)
                 .map_err(|why| format!("corrupted: chunk {chunk} (at byte {at}): {why}"))?;
-            for_each_record(records, &mut |op, rec| {
+            for_each_record(records, |op, rec| {
                 if !VISITED.contains(&op) {
                     return Ok(());
                 }
@@ -259,7 +259,7 @@ fn unpack_chunk<'a>(body: &'a [u8], plain: &'a mut Vec<u8>) -> Result<&'a [u8], 
 /// Each record (opcode, body) of a chunk's records, in order.
 fn for_each_record(
     mut records: &[u8],
-    each: &mut dyn FnMut(u8, &[u8]) -> Result<(), String>,
+    mut each: impl FnMut(u8, &[u8]) -> Result<(), String>,
 ) -> Result<(), String> {
     while !records.is_empty() {
         let head = records
