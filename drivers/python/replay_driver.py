@@ -81,7 +81,7 @@ class Scan:
                 f.seek(0)
             if f.read(8) != MAGIC:
                 raise BadInput(
-                    f"{path}: not an MCAP file: it does not begin with the MCAP magic"
+                    f"{path}: not a run record: not an MCAP file (it does not begin with the MCAP magic)"
                 )
             crc, at, chunk = zlib.crc32(MAGIC), 8, 0
             while True:

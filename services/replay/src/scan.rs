@@ -56,7 +56,9 @@ pub fn scan(
     let mut r = BufReader::with_capacity(1 << 20, file);
     let mut magic = [0u8; 8];
     if len < 8 || r.read_exact(&mut magic).is_err() || magic != MAGIC {
-        return Err("not an MCAP file: it does not begin with the MCAP magic".into());
+        return Err(
+            "not a run record: not an MCAP file (it does not begin with the MCAP magic)".into(),
+        );
     }
     let mut data_crc = crc32fast::Hasher::new();
     data_crc.update(&magic);
