@@ -332,6 +332,31 @@ fn a_full_disk_fails_the_run_naming_enospc_and_the_file_and_leaves_a_readable_re
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A disk without room for the run's reserve at the start is an output folder the run cannot
+/// write: exit 2, one line naming the folder and ENOSPC, nothing written in it.
+#[test]
+fn a_disk_full_at_the_start_is_bad_input_and_nothing_is_written() {
+    let dir = scratch("full-at-start");
+    let Some(disk) = Tmpfs::mount(&dir.join("disk"), 512 << 10) else {
+        return;
+    };
+    let out = disk.0.join("run");
+    let o = run_in(&dir, None, &["--set", "sim.duration=0.1"], &out);
+    let err = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(error_lines(&err), 1, "one error line: {err}");
+    assert!(
+        err.contains(&out.display().to_string()) && err.contains("ENOSPC"),
+        "{err}"
+    );
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .map(|d| d.flatten().map(|e| e.file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "nothing written: {left:?}");
+    drop(disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// One byte changed inside a chunk of a real record (found by the MCAP layout; the PyPI
 /// reader's CRC check confirms the corruption), and one in a record outside the chunks (the
 /// data section's CRC): both replays refuse, exit 2, one line naming the chunk and its offset,

@@ -147,9 +147,10 @@ struct Reserve(std::path::PathBuf);
 const RESERVE_BYTES: usize = 1 << 20;
 
 impl Reserve {
-    /// The reserve, written out (not a sparse file: its blocks are the disk's); none when the
-    /// disk has no room for it (the run's first write will say so).
-    fn hold(out: &Path) -> Option<Reserve> {
+    /// The reserve, written out (not a sparse file: its blocks are the disk's). A disk without
+    /// room for it is an output folder the run cannot write: bad input, before anything else
+    /// is written.
+    fn hold(out: &Path) -> Result<Reserve, RunError> {
         let path = out.join(".reserve");
         let written = std::fs::File::create(&path).and_then(|mut f| {
             let block = [0x5au8; 64 * 1024];
@@ -159,10 +160,17 @@ impl Reserve {
             f.sync_data()
         });
         match written {
-            Ok(()) => Some(Reserve(path)),
-            Err(_) => {
+            Ok(()) => Ok(Reserve(path)),
+            Err(e) => {
                 let _ = std::fs::remove_file(&path);
-                None
+                Err(RunError::Output {
+                    path: out.to_path_buf(),
+                    reason: format!(
+                        "cannot hold the {} MiB a run keeps free for its end (.reserve): {}",
+                        RESERVE_BYTES >> 20,
+                        rodloop_report::io_reason(&e)
+                    ),
+                })
             }
         }
     }
@@ -229,6 +237,7 @@ impl Recorder {
             path: out.to_path_buf(),
             reason: format!("cannot create it: {err}"),
         })?;
+        let reserve = Reserve::hold(out)?;
         let mut tip = Staged::create(out, "tip.csv")?;
         let mut errors = match Staged::create(out, "errors.csv") {
             Ok(e) => e,
@@ -326,7 +335,7 @@ impl Recorder {
             flush_every: ((config.output.flush_ms * 1e-3 / config.sim.dt).floor() as u64).max(1),
             record_every: config.output.record_every,
             view_every: config.view_every(),
-            reserve: Reserve::hold(out),
+            reserve: Some(reserve),
             failed: None,
         })
     }
