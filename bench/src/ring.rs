@@ -15,9 +15,9 @@
 //!    tick period, critical path and Riccati step on the second core (lockstep unless
 //!    `--realtime`).
 
+use rodloop_report::summary::Summary;
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement};
 use rodloop_shared::config::Config;
-use rodloop_report::summary::Summary;
 use rodloop_shared::transport::{node, Domain, Receiver, Topic, Topics};
 use rodloop_supervisor as supervisor;
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, write_hgrm};
@@ -470,7 +470,10 @@ pub fn run(args: &LoopBenchArgs) -> Result<serde_json::Value, String> {
     let loop_dir = args.out.join("run");
     supervisor::run(&config, &loop_dir, args.realtime, None).map_err(|e| e.to_string())?;
     let s = Summary::read(&loop_dir)?;
-    let m = s.multi.as_ref().ok_or("the loop's summary has no three-process keys")?;
+    let m = s
+        .multi
+        .as_ref()
+        .ok_or("the loop's summary has no three-process keys")?;
     let hop_ratio = us(&hop_uds, 0.5, 1.0) / us(&hop_ipc, 0.5, 1.0);
     let mut out = serde_json::json!({
         "payload_bytes": { "measurement": size_of::<Measurement>(), "estimate": size_of::<Estimate>(), "command": size_of::<Command>() },
@@ -581,7 +584,10 @@ pub fn soak(args: &SoakArgs) -> Result<serde_json::Value, String> {
     }
     result.map_err(|e| e.to_string())?;
     let s = Summary::read(&args.out)?;
-    let m = s.multi.as_ref().ok_or("the soak's summary has no three-process keys")?;
+    let m = s
+        .multi
+        .as_ref()
+        .ok_or("the soak's summary has no three-process keys")?;
     let ticks = s.ticks;
     let misses = m.deadline_misses.unwrap_or(0);
     let out = serde_json::json!({
