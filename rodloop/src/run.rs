@@ -75,6 +75,12 @@ fn try_execute(args: &RunArgs, runner: Runner) -> Result<RunReport, RunError> {
     let config = Config::load(args.config.as_deref(), &args.set)?;
     check_models(&config)?;
     let out = args.out.clone().unwrap_or_else(default_out_dir);
+    // a replay's record (the built-in replay's, or a driver of one's own that plays
+    // services.record) is input: checked, and never written over, before the output folder is
+    // touched (its run.mcap would truncate the record it plays)
+    if config.services.driver != DriverProcess::Sim && !config.services.record.is_empty() {
+        rodloop_replay::check_source(&config, &out).map_err(RunError::Input)?;
+    }
     let lock = OutputLock::take(&out, args.overwrite, &config)?;
     let result = runner(&config, &out);
     lock.release();

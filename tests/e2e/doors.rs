@@ -545,3 +545,60 @@ print("; ".join(bad) or "agree")
         .expect("runs");
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// A run in another PID namespace (a container) has a PID that means nothing here, and may be
+/// a live process's or nobody's: a run started here beside it must not take it for a dead one.
+/// Its run file's lock is held by the kernel across namespaces: the run is listed as live and
+/// its files are left alone, and it completes.
+#[test]
+fn a_live_run_in_another_pid_namespace_is_not_taken_for_a_dead_one() {
+    let ok = Command::new("unshare")
+        .args(["--pid", "--fork", "--mount-proc", "true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        eprintln!("skipped: unshare cannot make a PID namespace here (needs root)");
+        return;
+    }
+    let dir = scratch("pidns");
+    let p = prefix("n");
+    let out = dir.join("inside");
+    let inside = Command::new("unshare")
+        .args([
+            "--pid",
+            "--fork",
+            "--mount-proc",
+            env!("CARGO_BIN_EXE_rodloop-e2e"),
+        ])
+        .args(["run", "--prefix", &p, "--set", "sim.duration=1.0", "--out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("unshare starts");
+    let started = std::time::Instant::now();
+    let listed = loop {
+        if let Some(r) = rodloop_shared::domain::live_runs()
+            .expect("the runs folder")
+            .into_iter()
+            .find(|r| r.prefix == p)
+        {
+            break r;
+        }
+        assert!(started.elapsed() < Duration::from_secs(30), "never listed");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    // its PID is the namespace's own (1 is its unshare's child)
+    assert!(listed.pid < 100, "{listed:?}");
+    let beside = dir.join("beside");
+    let (code, err) = finish(start(&beside, SHORT));
+    assert_eq!(code, Some(0), "{err}");
+    let removed = support::summary(&beside).multi().stale_runs_removed.clone();
+    assert!(
+        !removed.contains(&p),
+        "the live run was cleaned: {removed:?}"
+    );
+    let (code, err) = finish(inside);
+    assert_eq!(code, Some(0), "the run inside: {err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -402,7 +402,7 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
         &dir.join("c"),
         &[replay_only, &["--set", "sim.duration=0.2"]].concat(),
     );
-    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("holds ticks 0 to 500; this run needs 1001"),
         "{err}"
@@ -444,7 +444,7 @@ fn a_replayed_run_gives_the_same_estimates_and_commands_and_the_record_holds_eve
     );
     same_loop(&a, &e);
     let (code, err) = run_failing(&dir.join("f"), &replay_default);
-    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(code, Some(2), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(
         err.contains("every 10th tick only") && err.contains("output.record_every = 1"),
@@ -610,7 +610,7 @@ fn a_driver_without_truth_gives_the_same_loop_and_a_record_without_truth() {
     same_loop(&multi, &replayed);
     // the same record with services.truth left true is refused in one line
     let (code, err) = run_failing(&dir.join("refused"), &[&replay[..4], &short[..]].concat());
-    assert_eq!(code, Some(1), "{err}");
+    assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("holds no Truth"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

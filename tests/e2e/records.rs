@@ -419,7 +419,15 @@ fn both_replays_refuse_a_corrupted_record_naming_the_chunk() {
     let role_args = |c: &mut Command| {
         c.arg("--config")
             .arg(&config_file)
-            .args(["--prefix", "rltest_", "--core", "0", "--out"])
+            .args([
+                "--prefix",
+                "rltest_",
+                "--root",
+                "/nonexistent",
+                "--core",
+                "0",
+                "--out",
+            ])
             .arg(&dir);
     };
     let mut rust = Command::new(rodloop_bin());

@@ -16,7 +16,7 @@ use rodloop_controller::trajectory::ArcTrajectory;
 use rodloop_report::summary::{self, Ended, Failure, Material, Mode, MultiProcess, Summary};
 use rodloop_report::{RunError, RunReport, Staged};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::{Config, CovarianceStructure, DriverProcess};
+use rodloop_shared::config::{Config, CovarianceStructure};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
@@ -230,12 +230,6 @@ impl Recorder {
         } else {
             None
         };
-        // a replay's record is input: checked, and never written over, before anything is
-        // written (its run.mcap would truncate the record it plays)
-        let replays = !matches!(config.services.driver, DriverProcess::Sim);
-        if replays && !config.services.record.is_empty() {
-            rodloop_replay::check_source(config, out).map_err(RunError::Input)?;
-        }
         std::fs::create_dir_all(out).map_err(|err| RunError::Output {
             path: out.to_path_buf(),
             reason: format!("cannot create it: {err}"),

@@ -112,8 +112,12 @@ impl Recording {
             scan::End::Complete => None,
             scan::End::Cut { at, why } => Some(format!("{why}; read to byte {at}")),
         };
-        // a run whose driver had no Truth (services.truth = false) recorded measurements only;
-        // one recorded with output.record_every > 1 has the Truth of every so many ticks
+        // a run whose driver had no Truth (services.truth = false) recorded measurements only
+        // (its record may still declare the channel); one recorded with output.record_every > 1
+        // has the Truth of every so many ticks
+        if truths.is_empty() {
+            truth_every = 1;
+        }
         if truth_every > 1 {
             truths.clear();
         }
