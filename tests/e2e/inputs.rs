@@ -446,7 +446,11 @@ fn a_finished_runs_folder_is_refused_unless_overwrite() {
         "services.truth=false",
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
-    assert!(text(&o.stderr).contains("replays"), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("a replay never writes where it reads"),
+        "{}",
+        text(&o.stderr)
+    );
     assert!(contents(&out) == before, "the played record is as it was");
     // --overwrite: the new run's record in place of the earlier one's
     let o = run(&[
