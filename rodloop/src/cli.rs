@@ -162,17 +162,18 @@ pub fn main() -> i32 {
     let cli = Cli::parse();
     let code = match cli.command {
         Cmd::Run(args) => match (args.mode, args.realtime) {
-            // a bad prefix is bad input, refused before the output folder is made
+            // a bad prefix, or one a live run has, is bad input, refused before the output
+            // folder is made
             (Mode::Multi, _)
                 if args
                     .prefix
                     .as_deref()
-                    .is_some_and(|p| rodloop_shared::domain::check_prefix(p).is_err()) =>
+                    .is_some_and(|p| rodloop_shared::domain::check_free(p).is_err()) =>
             {
                 if let Some(Err(e)) = args
                     .prefix
                     .as_deref()
-                    .map(rodloop_shared::domain::check_prefix)
+                    .map(rodloop_shared::domain::check_free)
                 {
                     eprintln!("rodloop: error: {e}");
                 }

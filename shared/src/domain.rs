@@ -196,6 +196,20 @@ pub fn check_prefix(prefix: &str) -> Result<(), DomainError> {
     }
 }
 
+/// A prefix a user chose that a new run may take: well formed ([`check_prefix`]) and held by
+/// no live run of this user's (checked again, under the run file's lock, when the run
+/// registers: this look lets a launcher refuse before it touches its output folder).
+pub fn check_free(prefix: &str) -> Result<(), DomainError> {
+    check_prefix(prefix)?;
+    match live_runs()?.into_iter().find(|r| r.prefix == prefix) {
+        Some(r) => Err(DomainError::Prefix(format!(
+            "--prefix `{prefix}`: a live run (pid {}) has it; `rodloop runs` lists the live runs",
+            r.pid
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// What a run file says of its run.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct RunInfo {

@@ -370,6 +370,10 @@ fn prefixes_are_checked_and_a_live_runs_prefix_is_refused() {
     let err = String::from_utf8_lossy(&second.stderr);
     assert_eq!(second.status.code(), Some(2), "{err}");
     assert!(err.contains("a live run") && err.contains("pid"), "{err}");
+    assert!(
+        !dir.join("b").exists(),
+        "nothing is written for a prefix in use"
+    );
     let (code, err) = finish(first);
     assert_eq!(code, Some(0), "{err}");
     let o = rodloop(&["runs"]).output().expect("runs");
