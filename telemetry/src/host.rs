@@ -100,6 +100,18 @@ fn between_at(before: &[CpuTimes], after: &[CpuTimes], hz: f64) -> Value {
     }
 }
 
+/// Monotonic clock, ns (CLOCK_MONOTONIC: the same clock in every process of the machine, so
+/// the moment a fault was noticed can be compared with the moment it was injected).
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

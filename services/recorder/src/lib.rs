@@ -21,6 +21,7 @@ use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
 use rodloop_shared::so3;
+use rodloop_telemetry::host::monotonic_ns;
 use std::io::Write;
 use std::path::Path;
 
@@ -183,17 +184,6 @@ impl Drop for Reserve {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.0);
     }
-}
-
-/// CLOCK_MONOTONIC in ns, as the roles stamp the moment they notice a failure.
-fn monotonic_ns() -> u64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
-    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
 }
 
 impl Recorder {

@@ -210,17 +210,7 @@ pub fn dead_peer(config: &iceoryx2::config::Config) -> Option<String> {
     dead
 }
 
-/// Monotonic clock, ns (CLOCK_MONOTONIC: the same clock in every process of the machine, so
-/// the moment a fault was noticed can be compared with the moment it was injected).
-pub fn monotonic_ns() -> u64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes the timespec it is given.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
-    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
-}
+pub use rodloop_telemetry::host::monotonic_ns;
 
 #[derive(clap::Parser, Debug)]
 pub struct ProcessArgs {
