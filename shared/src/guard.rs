@@ -161,8 +161,11 @@ impl CommandGuard {
         };
         match verdict {
             Verdict::Good => {
-                *self.last_good = *c;
-                self.has_good = true;
+                // kept only for a safe command that holds it: a block copy a tick otherwise
+                if self.safe_command == SafeCommand::Hold {
+                    *self.last_good = *c;
+                    self.has_good = true;
+                }
                 Ok(Applied::Command)
             }
             Verdict::Rejected(why) => Ok(Applied::Safe(self.safe(), why)),
@@ -184,21 +187,25 @@ impl CommandGuard {
     /// The first node whose force or moment density is beyond the limits, if one is.
     fn beyond_limits(&self, c: &Command) -> Option<String> {
         let n = (c.header.nodes as usize).min(CAPACITY);
+        // squared norms against squared limits: no root per node and tick
+        let (force2, moment2) = (self.max_force.powi(2), self.max_moment.powi(2));
         for i in 0..n {
-            let norm = |x: &[crate::blocks::Column; 3]| {
-                (x[0][i] * x[0][i] + x[1][i] * x[1][i] + x[2][i] * x[2][i]).sqrt()
+            let norm2 = |x: &[crate::blocks::Column; 3]| {
+                x[0][i] * x[0][i] + x[1][i] * x[1][i] + x[2][i] * x[2][i]
             };
-            let (f, l) = (norm(&c.f), norm(&c.l));
+            let (f2, l2) = (norm2(&c.f), norm2(&c.l));
             // a NaN is not beyond a limit: the finiteness check names it
-            if f > self.max_force {
+            if f2 > force2 {
                 return Some(format!(
-                    "its force density at node {i} is {f:.4e} N/m, beyond safety.max_force = {} N/m",
+                    "its force density at node {i} is {:.4e} N/m, beyond safety.max_force = {} N/m",
+                    f2.sqrt(),
                     self.max_force
                 ));
             }
-            if l > self.max_moment {
+            if l2 > moment2 {
                 return Some(format!(
-                    "its moment density at node {i} is {l:.4e} N·m/m, beyond safety.max_moment = {} N·m/m",
+                    "its moment density at node {i} is {:.4e} N·m/m, beyond safety.max_moment = {} N·m/m",
+                    l2.sqrt(),
                     self.max_moment
                 ));
             }
