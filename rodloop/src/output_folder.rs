@@ -4,8 +4,7 @@
 
 use rodloop_report::RunError;
 use rodloop_shared::config::{Config, DriverProcess};
-use std::fs::{File, OpenOptions};
-use std::io::{Read, Seek, Write};
+use rodloop_shared::lockfile::{LockFile, Taken};
 use std::path::{Path, PathBuf};
 
 /// The lock file in the output folder: its `flock(2)` is held for the whole run, and it holds
@@ -39,10 +38,7 @@ pub const RECORD_FILES: [&str; 2] = ["summary.json", "run.mcap"];
 /// when the process ends however it ends; a run killed leaves the file, and the next run takes
 /// its lock. A three-process run's roles write their reports (`*_timing.json`) into the folder
 /// too; the launcher holds the lock until they have ended.
-pub struct OutputLock {
-    file: File,
-    path: PathBuf,
-}
+pub struct OutputLock(LockFile);
 
 fn output_error(out: &Path, reason: String) -> RunError {
     RunError::Output {
@@ -102,68 +98,34 @@ impl OutputLock {
         Ok(lock)
     }
 
-    /// The lock on `path`: the file opened (created if need be, never truncated: its holder's
-    /// pid stays readable) and locked without waiting. A file that another run removed between
-    /// the open and the lock (it releases by removing, then unlocking) is opened again.
+    /// The lock on `path`, taken without waiting; refused naming the run that holds it.
     fn acquire(out: &Path, path: &Path) -> Result<OutputLock, RunError> {
-        use std::os::unix::fs::MetadataExt;
-        for _ in 0..100 {
-            let mut file = OpenOptions::new()
-                .read(true)
-                .write(true)
-                .create(true)
-                .truncate(false)
-                .open(path)
-                .map_err(|e| output_error(out, format!("cannot create {LOCK_FILE}: {e}")))?;
-            match file.try_lock() {
-                Ok(()) => {}
-                Err(std::fs::TryLockError::WouldBlock) => {
-                    let mut text = String::new();
-                    let _ = file.read_to_string(&mut text);
-                    let holder = match text.trim().parse::<u32>() {
-                        Ok(pid) => format!("process {pid}"),
-                        Err(_) => "a process starting".to_string(),
-                    };
-                    return Err(output_error(
-                        out,
-                        format!(
-                            "is in use: another run ({holder}) holds its lock {LOCK_FILE} and writes there; accepted: a folder no run is writing"
-                        ),
-                    ));
-                }
-                Err(std::fs::TryLockError::Error(e)) => {
-                    return Err(output_error(out, format!("cannot lock {LOCK_FILE}: {e}")))
-                }
+        match LockFile::take(path) {
+            Ok(Taken::Held(lock)) => Ok(OutputLock(lock)),
+            Ok(Taken::Busy(text)) => {
+                let holder = match text.trim().parse::<u32>() {
+                    Ok(pid) => format!("process {pid}"),
+                    Err(_) => "a process starting".to_string(),
+                };
+                Err(output_error(
+                    out,
+                    format!(
+                        "is in use: another run ({holder}) holds its lock {LOCK_FILE} and writes there; accepted: a folder no run is writing"
+                    ),
+                ))
             }
-            let same = match (file.metadata(), std::fs::metadata(path)) {
-                (Ok(held), Ok(named)) => held.ino() == named.ino() && held.dev() == named.dev(),
-                _ => false,
-            };
-            if same {
-                return Ok(OutputLock {
-                    file,
-                    path: path.to_path_buf(),
-                });
-            }
+            Err(e) => Err(output_error(out, format!("cannot lock {LOCK_FILE}: {e}"))),
         }
-        Err(output_error(
-            out,
-            format!("cannot lock {LOCK_FILE}: it is removed and made again without end"),
-        ))
     }
 
     fn write_pid(&mut self) -> std::io::Result<()> {
-        self.file.set_len(0)?;
-        self.file.rewind()?;
-        writeln!(self.file, "{}", std::process::id())?;
-        self.file.flush()
+        self.0.write(&format!("{}\n", std::process::id()))
     }
 
-    /// Removes the lock file, then unlocks (the file is closed): a run waiting to open it
-    /// opens the new one another run makes, never this one unlocked.
+    /// Removes the lock file, then unlocks: a run waiting to open it opens the new one another
+    /// run makes, never this one unlocked.
     pub fn release(self) {
-        let _ = std::fs::remove_file(&self.path);
-        drop(self.file);
+        self.0.release();
     }
 }
 

@@ -17,10 +17,10 @@
 //!   pattern; a lock is held by the kernel across PID namespaces, so a live run elsewhere is
 //!   never taken for a dead one.
 
-use std::fs::{self, File, OpenOptions};
-use std::io::{Read, Write};
-use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt, PermissionsExt};
-use std::os::unix::io::AsRawFd;
+use crate::lockfile::{self, LockFile, Taken};
+use std::fs::{self, File};
+use std::io::Read;
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
 /// The environment variable that hands a role process its run's secret (a process's
@@ -224,8 +224,7 @@ pub struct RunInfo {
 
 /// A live run's registration: its run file, locked while this lives; the file goes with it.
 pub struct Registration {
-    path: PathBuf,
-    _lock: File,
+    lock: Option<LockFile>,
     pub domain: Domain,
 }
 
@@ -233,23 +232,10 @@ pub struct Registration {
 impl Drop for Registration {
     fn drop(&mut self) {
         self.domain.remove();
-        let _ = fs::remove_file(&self.path);
+        if let Some(lock) = self.lock.take() {
+            lock.release();
+        }
     }
-}
-
-/// Whether `file` is still what `path` names (a stale-run cleanup may have removed the file
-/// between its creation and the lock).
-fn still_at(file: &File, path: &Path) -> bool {
-    match (file.metadata(), fs::metadata(path)) {
-        (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
-        _ => false,
-    }
-}
-
-/// Takes an exclusive lock on `file` without waiting: whether it got it.
-fn try_lock(file: &File) -> bool {
-    // SAFETY: flock on a descriptor this File owns.
-    unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) == 0 }
 }
 
 impl Registration {
@@ -269,24 +255,14 @@ impl Registration {
             None => format!("rl{}_", hex(&random::<6>()?)),
         };
         let path = dir.join(format!("{prefix}.run"));
-        let lock = loop {
-            let lock = OpenOptions::new()
-                .read(true)
-                .write(true)
-                .create(true)
-                .truncate(false)
-                .mode(0o600)
-                .open(&path)
-                .map_err(|e| io(path.display(), e))?;
-            if !try_lock(&lock) {
-                let holder =
-                    read_info(&path).map_or(String::new(), |i| format!(" (pid {})", i.pid));
+        let mut lock = match LockFile::take(&path).map_err(|e| io(path.display(), e))? {
+            Taken::Held(lock) => lock,
+            Taken::Busy(text) => {
+                let holder = serde_json::from_str::<RunInfo>(&text)
+                    .map_or(String::new(), |i| format!(" (pid {})", i.pid));
                 return Err(DomainError::Prefix(format!(
                     "--prefix `{prefix}`: a live run{holder} has it; `rodloop runs` lists the live runs"
                 )));
-            }
-            if still_at(&lock, &path) {
-                break lock;
             }
         };
         // a dead run of this prefix left its files: they are its, and go
@@ -303,13 +279,9 @@ impl Registration {
             mode: mode.to_string(),
         };
         let text = serde_json::to_string(&info).map_err(|e| DomainError::Io(e.to_string()))?;
-        let mut file = &lock;
-        file.set_len(0)
-            .and_then(|()| file.write_all(text.as_bytes()))
-            .map_err(|e| io(path.display(), e))?;
+        lock.write(&text).map_err(|e| io(path.display(), e))?;
         Ok(Registration {
-            path,
-            _lock: lock,
+            lock: Some(lock),
             domain,
         })
     }
@@ -332,7 +304,7 @@ fn read_info(path: &Path) -> Option<RunInfo> {
 pub fn live_runs() -> Result<Vec<RunInfo>, DomainError> {
     let mut runs = Vec::new();
     for (path, file) in run_files()? {
-        if try_lock(&file) {
+        if !lockfile::held(&file) {
             continue; // over (its launcher is gone, or about to remove it)
         }
         if let Some(info) = read_info(&path) {
@@ -363,7 +335,7 @@ pub fn remove_stale_runs() -> Vec<String> {
     };
     let mut stale = Vec::new();
     for (path, file) in files {
-        if !try_lock(&file) {
+        if lockfile::held(&file) {
             continue;
         }
         match read_info(&path) {

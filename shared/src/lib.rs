@@ -12,6 +12,7 @@ pub mod dynamics;
 pub mod grids;
 pub mod guard;
 pub mod lanes;
+pub mod lockfile;
 pub mod rod_state;
 pub mod sensor;
 pub mod so3;
