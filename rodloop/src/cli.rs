@@ -88,6 +88,9 @@ enum RoleCmd {
     /// The simulator as the driver, its measurements poisoned where RODLOOP_POISON says
     /// (fault injection: tests and drills).
     Poison(process::ProcessArgs),
+    /// One host's side of a run split across two (`services.here`): the blocks between the
+    /// hosts, over Zenoh.
+    Link(process::ProcessArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -186,7 +189,11 @@ pub fn main() -> i32 {
                 eprintln!("rodloop: error: --prefix needs --mode multi (a single-process run has no iceoryx2 domain)");
                 2
             }
-            (Mode::Single, false) => execute_with(&args.run, &closed_loop::run),
+            (Mode::Single, false) => {
+                let mut run = args.run.clone();
+                run.one_process = true;
+                execute_with(&run, &closed_loop::run)
+            }
             (Mode::Single, true) => {
                 eprintln!("rodloop: error: --realtime needs --mode multi (the driver process is the clock)");
                 2
@@ -244,6 +251,7 @@ pub fn main() -> i32 {
             RoleCmd::Estimator(a) => roles::estimator::main(&a),
             RoleCmd::Controller(a) => roles::controller::main(&a),
             RoleCmd::Poison(a) => roles::poison::main(&a),
+            RoleCmd::Link(a) => rodloop_link::main(&a),
         },
         Cmd::Bench { which } => match which {
             BenchCmd::Sim(args) => {

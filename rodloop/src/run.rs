@@ -30,6 +30,9 @@ pub struct RunArgs {
     /// Replace the record of an earlier run in `--out`: its files are removed first.
     #[arg(long)]
     pub overwrite: bool,
+    /// The run is one process (`--mode single`): every role runs on this host.
+    #[arg(skip)]
+    pub one_process: bool,
 }
 
 /// A run: the configuration and the output folder in, a report out.
@@ -73,6 +76,13 @@ pub fn execute_with(args: &RunArgs, runner: Runner) -> i32 {
 
 fn try_execute(args: &RunArgs, runner: Runner) -> Result<RunReport, RunError> {
     let config = Config::load(args.config.as_deref(), &args.set)?;
+    if args.one_process && config.split() {
+        return Err(ConfigError::new(
+            "services.here",
+            "leaves roles to another host, and a --mode single run is one process on this host; accepted: --mode multi (the default), or every role here",
+        )
+        .into());
+    }
     check_models(&config)?;
     let out = args.out.clone().unwrap_or_else(default_out_dir);
     // a replay's record (the built-in replay's, or a driver of one's own that plays

@@ -124,6 +124,7 @@ pub const RANGES: &[Range] = &[
     above("safety.max_position_jump", 0.0, 1000.0, "m per tick"),
     above("safety.max_force", 0.0, 1e12, "N/m"),
     above("safety.max_moment", 0.0, 1e12, "N·m/m"),
+    within("link.wait_s", 0.0, 3600.0, "s"),
 ];
 
 /// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
@@ -220,6 +221,7 @@ pub struct Config {
     pub output: OutputConfig,
     pub services: ServicesConfig,
     pub safety: SafetyConfig,
+    pub link: LinkConfig,
 }
 
 /// The rod: geometry, material, discretization (paper, section II and V).
@@ -461,6 +463,53 @@ pub struct ServicesConfig {
     /// time. Off by default: it helps on a busy host and hurts on a quiet one
     /// (docs/decisions/0010-realtime-clock.md).
     pub idle_poll: bool,
+    /// The roles this host runs: all three (the default), or some, the others on the host
+    /// `[link]` reaches — e.g. `["driver"]` on the arm's computer and `["estimator",
+    /// "controller"]` on a workstation, each running the same configuration
+    /// (docs/two-hosts.md).
+    pub here: Vec<Role>,
+}
+
+/// A role of the loop, as `services.here` names it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    Driver,
+    Estimator,
+    Controller,
+}
+
+impl Role {
+    pub const ALL: [Role; 3] = [Role::Driver, Role::Estimator, Role::Controller];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Driver => "driver",
+            Role::Estimator => "estimator",
+            Role::Controller => "controller",
+        }
+    }
+}
+
+/// `[link]`: the other host of a run split across two (`services.here`), reached over Zenoh
+/// (docs/two-hosts.md). Unused when every role runs here.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// The run's name on the network: its blocks travel on the keys `rodloop/<run>/<topic>`.
+    /// Both hosts give the same; two runs on one network give two.
+    pub run: String,
+    /// This host's name in the other host's lines ("": the host name the kernel gives).
+    pub host: String,
+    /// Zenoh endpoints this host listens on for the other, e.g. `["tcp/0.0.0.0:7450"]`.
+    pub listen: Vec<String>,
+    /// Zenoh endpoints of the other host, e.g. `["tcp/arm-pc.local:7450"]`.
+    pub connect: Vec<String>,
+    /// How long a host waits at the start for the other, s (the two are started by hand).
+    pub wait_s: f64,
+    /// Whether the link also looks for its peer by UDP multicast (Zenoh's scouting): off, the
+    /// endpoints above are all it uses.
+    pub multicast: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -743,6 +792,23 @@ choice!(
     "\"zero\" (no control input) or \"hold\" (the last good command)"
 );
 
+/// The keys whose value is a list of strings of any length (up to 16).
+const STRING_LISTS: [&str; 3] = ["services.here", "link.listen", "link.connect"];
+
+/// Whether `e` is a TCP endpoint Zenoh takes: `tcp/<host>:<port>`, the port a number.
+fn tcp_endpoint(e: &str) -> bool {
+    let Some(rest) = e.strip_prefix("tcp/") else {
+        return false;
+    };
+    let Some((host, port)) = rest.rsplit_once(':') else {
+        return false;
+    };
+    !host.is_empty()
+        && host.len() <= 255
+        && !host.contains(['/', '#', '?', ' '])
+        && port.parse::<u16>().is_ok()
+}
+
 /// Each word-valued key of `tree` (a configuration as TOML) one of its words.
 fn check_choices(tree: &toml::Value) -> Result<(), ConfigError> {
     fn check<T: Choice>(tree: &toml::Value) -> Result<(), ConfigError> {
@@ -760,7 +826,31 @@ fn check_choices(tree: &toml::Value) -> Result<(), ConfigError> {
     check::<MaterialModel>(tree)?;
     check::<Overrun>(tree)?;
     check::<Compression>(tree)?;
-    check::<SafeCommand>(tree)
+    check::<SafeCommand>(tree)?;
+    check_roles(tree)
+}
+
+/// `services.here`: a list of role names.
+fn check_roles(tree: &toml::Value) -> Result<(), ConfigError> {
+    let accepted = "a list of \"driver\", \"estimator\" and \"controller\" (e.g. [\"driver\"])";
+    let Some(value) = tree.get("services").and_then(|s| s.get("here")) else {
+        return Ok(());
+    };
+    let toml::Value::Array(items) = value else {
+        return Err(ConfigError::new(
+            "services.here",
+            format!("= {value}; accepted: {accepted}"),
+        ));
+    };
+    for item in items {
+        if Role::deserialize(item.clone()).is_err() {
+            return Err(ConfigError::new(
+                "services.here",
+                format!("has {item}; accepted: {accepted}"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 impl Default for Config {
@@ -852,6 +942,7 @@ impl Default for Config {
                 overrun: Overrun::Skip,
                 truth: true,
                 idle_poll: false,
+                here: Role::ALL.to_vec(),
             },
             // the paper's sensor noise (variance 0.02 m² per axis) moves a measured position by
             // 0.35 m per tick on average; 2 m is beyond 40 standard deviations of that
@@ -863,6 +954,14 @@ impl Default for Config {
                 max_position_jump: 2.0,
                 max_force: MAX_FORCE_DEFAULT,
                 max_moment: MAX_MOMENT_DEFAULT,
+            },
+            link: LinkConfig {
+                run: "arm".into(),
+                host: String::new(),
+                listen: Vec::new(),
+                connect: Vec::new(),
+                wait_s: 60.0,
+                multicast: false,
             },
         }
     }
@@ -964,7 +1063,96 @@ impl Config {
         self.validate_estimator()?;
         self.validate_output()?;
         self.validate_services()?;
+        self.validate_link()?;
         self.validate_across()
+    }
+
+    /// The roles of this run (the driver always; the estimator and the controller when on).
+    pub fn roles(&self) -> impl Iterator<Item = Role> + '_ {
+        Role::ALL.into_iter().filter(|r| match r {
+            Role::Driver => true,
+            Role::Estimator => self.estimator.enabled,
+            Role::Controller => self.control.enabled,
+        })
+    }
+
+    /// Whether `role` runs on this host (`services.here`).
+    pub fn runs_here(&self, role: Role) -> bool {
+        self.services.here.contains(&role)
+    }
+
+    /// Whether some role of the run runs on the other host: the run is split, and its blocks
+    /// cross the link.
+    pub fn split(&self) -> bool {
+        self.roles().any(|r| !self.runs_here(r))
+    }
+
+    /// `services.here` and `[link]`: a split run names its roles once each, runs one of them
+    /// here, and says how to reach the other host.
+    fn validate_link(&self) -> Result<(), ConfigError> {
+        let here = &self.services.here;
+        for (i, r) in here.iter().enumerate() {
+            if here[..i].contains(r) {
+                return Err(ConfigError::new(
+                    "services.here",
+                    format!("names `{}` twice; accepted: each of \"driver\", \"estimator\", \"controller\" at most once", r.name()),
+                ));
+            }
+        }
+        if !self.roles().any(|r| self.runs_here(r)) {
+            return Err(ConfigError::new(
+                "services.here",
+                "names no role of this run; accepted: one or more of the run's roles (\"driver\", \"estimator\", \"controller\")",
+            ));
+        }
+        let l = &self.link;
+        let name_ok = |s: &str| {
+            !s.is_empty()
+                && s.len() <= 64
+                && s.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_' || b == b'.')
+        };
+        if !name_ok(&l.run) {
+            return Err(ConfigError::new(
+                "link.run",
+                format!(
+                    "= `{}`; accepted: 1 to 64 letters, digits, `-`, `_` or `.`",
+                    l.run
+                ),
+            ));
+        }
+        if !l.host.is_empty() && !name_ok(&l.host) {
+            return Err(ConfigError::new(
+                "link.host",
+                format!("= `{}`; accepted: \"\" (the host name) or 1 to 64 letters, digits, `-`, `_` or `.`", l.host),
+            ));
+        }
+        for (key, endpoints) in [("link.listen", &l.listen), ("link.connect", &l.connect)] {
+            if endpoints.len() > 16 {
+                return Err(ConfigError::new(
+                    key,
+                    format!("has {} endpoints; accepted: at most 16", endpoints.len()),
+                ));
+            }
+            if let Some(bad) = endpoints.iter().find(|e| !tcp_endpoint(e)) {
+                return Err(ConfigError::new(
+                    key,
+                    format!("has `{bad}`; accepted: TCP endpoints `tcp/<host>:<port>` (e.g. \"tcp/0.0.0.0:7450\", \"tcp/[::1]:7450\")"),
+                ));
+            }
+        }
+        if self.split() && l.listen.is_empty() && l.connect.is_empty() {
+            let there: Vec<&str> = self
+                .roles()
+                .filter(|r| !self.runs_here(*r))
+                .map(Role::name)
+                .collect();
+            return Err(ConfigError::new(
+                "link.listen",
+                format!("and link.connect are empty, and services.here leaves the {} to another host; accepted: link.listen (this host waits for the other, e.g. [\"tcp/0.0.0.0:7450\"]) or link.connect (it reaches the other, e.g. [\"tcp/arm-pc:7450\"]), or every role here", there.join(" and ")),
+            ));
+        }
+        Ok(())
     }
 
     /// `rod.*`: the plant's rod.
@@ -1397,6 +1585,25 @@ fn set_key(
     let unknown = || ConfigError::new(key, unknown_key(key, defaults));
     if key == "sensor.markers" {
         return set_markers(tree, value);
+    }
+    if STRING_LISTS.contains(&key) {
+        let strings = match &value {
+            toml::Value::Array(a) if a.len() <= 16 => a.iter().all(|v| v.is_str()),
+            _ => false,
+        };
+        if !strings {
+            return Err(ConfigError::new(
+                key,
+                format!("= {value}; accepted: a list of at most 16 strings"),
+            ));
+        }
+        let (section, name) = key.split_once('.').ok_or_else(unknown)?;
+        let slot = tree
+            .get_mut(section)
+            .and_then(|t| t.get_mut(name))
+            .ok_or_else(unknown)?;
+        *slot = value;
+        return Ok(());
     }
     let mut expected = defaults;
     let mut slot = tree;

@@ -114,6 +114,34 @@ impl TopicName {
             TopicName::Command => "the controller",
         }
     }
+
+    /// The role that publishes the topic's blocks.
+    pub fn role(self) -> crate::config::Role {
+        use crate::config::Role;
+        match self {
+            TopicName::Measurement | TopicName::Truth => Role::Driver,
+            TopicName::Estimate => Role::Estimator,
+            TopicName::Command => Role::Controller,
+        }
+    }
+
+    pub const ALL: [TopicName; 4] = [
+        TopicName::Measurement,
+        TopicName::Truth,
+        TopicName::Estimate,
+        TopicName::Command,
+    ];
+
+    /// Whether `config`'s run publishes the topic: Truth from a driver that has it, Estimate
+    /// with an estimator, Command with a controller.
+    pub fn published(self, config: &crate::config::Config) -> bool {
+        match self {
+            TopicName::Measurement => true,
+            TopicName::Truth => config.services.truth,
+            TopicName::Estimate => config.estimator.enabled,
+            TopicName::Command => config.control.enabled,
+        }
+    }
 }
 
 /// A node of the run's `domain`: iceoryx2 from its built-in defaults (no config file on this
@@ -712,6 +740,26 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
         timeout: Duration,
         stop: &dyn Fn() -> Option<String>,
     ) -> Result<Sample<Ipc, B, ()>, TransportError> {
+        self.wait_for(Some(tick), timeout, stop)
+    }
+
+    /// The next block, of whatever tick it is (each is checked against its own): for a consumer
+    /// that passes blocks on, such as the link to another host, whose peers check the ticks.
+    pub fn next_any(
+        &self,
+        timeout: Duration,
+        stop: &dyn Fn() -> Option<String>,
+    ) -> Result<Sample<Ipc, B, ()>, TransportError> {
+        self.wait_for(None, timeout, stop)
+    }
+
+    /// [`Receiver::next`], for tick `tick` or (`None`) the next block's own.
+    fn wait_for(
+        &self,
+        tick: Option<u64>,
+        timeout: Duration,
+        stop: &dyn Fn() -> Option<String>,
+    ) -> Result<Sample<Ipc, B, ()>, TransportError> {
         let start = Instant::now();
         // `stop` is asked only once a whole slice has passed without the block: a look at the
         // peers costs more than a lockstep tick's wait
@@ -722,6 +770,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                 .receive()
                 .map_err(|e| ipc_err(format!("receive on `{}`", self.name.service()), e))?
             {
+                let tick = tick.unwrap_or(Block::header(sample.payload()).tick);
                 self.check(&sample, tick)?;
                 return Ok(sample);
             }
@@ -738,7 +787,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                 return Err(TransportError::Silent {
                     what: self.name.block(),
                     topic: self.name,
-                    tick,
+                    tick: tick.unwrap_or(0),
                     seconds: start.elapsed().as_secs_f64(),
                     peer: self.name.publisher(),
                 });
@@ -997,32 +1046,32 @@ pub fn layout_of(topic: TopicName, config: &crate::config::Config) -> Layout {
     }
 }
 
-/// The ports of `topic` in `config`'s run: each consumer role's subscriber (with a listener)
-/// and the recorder's (without: it naps, [`Topic::napping_subscriber`]). A topic nobody
-/// publishes in this run (Truth from a driver without it, Estimate without an estimator,
-/// Command without a controller) has none.
+/// The ports of `topic` in `config`'s run on this host: each consumer role's subscriber (with
+/// a listener) and the recorder's (without: it naps, [`Topic::napping_subscriber`]); in a run
+/// split across two hosts (`services.here`), only the consumers that run here, and the link's
+/// subscriber (with a listener) for a topic published here, which it carries to the other host.
+/// A topic nobody publishes in this run (Truth from a driver without it, Estimate without an
+/// estimator, Command without a controller) has none.
 pub fn loop_ports(topic: TopicName, config: &crate::config::Config) -> Ports {
-    let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
-    let published = match topic {
-        TopicName::Measurement => true,
-        TopicName::Truth => config.services.truth,
-        TopicName::Estimate => estimator,
-        TopicName::Command => controller,
-    };
-    if !published {
+    use crate::config::Role;
+    if !topic.published(config) {
         return Ports {
             subscribers: 0,
             listeners: 0,
         };
     }
-    let listeners = match topic {
+    let here = |r: Role| config.runs_here(r);
+    let estimator = config.estimator.enabled && here(Role::Estimator);
+    let controller = config.control.enabled && here(Role::Controller);
+    let consumers = match topic {
         TopicName::Measurement => usize::from(estimator),
-        TopicName::Truth => usize::from(controller && !estimator),
+        TopicName::Truth => usize::from(controller && !config.estimator.enabled),
         TopicName::Estimate => usize::from(controller),
-        TopicName::Command => 1 + usize::from(estimator),
+        TopicName::Command => usize::from(here(Role::Driver)) + usize::from(estimator),
     };
+    let link = usize::from(config.split() && here(topic.role()));
     Ports {
-        subscribers: listeners + 1,
-        listeners,
+        subscribers: consumers + link + 1,
+        listeners: consumers + link,
     }
 }

@@ -18,7 +18,7 @@ const LAYERS: &[&[&str]] = &[
     &["rodloop-report"],
     &["rodloop-recorder"],
     &["rodloop-runtime"],
-    &["rodloop-supervisor", "rodloop-experiments"],
+    &["rodloop-supervisor", "rodloop-experiments", "rodloop-link"],
     &["rodloop-bench"],
     &["rodloop"],
     &["rodloop-tests"],

@@ -78,6 +78,9 @@ impl Go {
 /// Set by SIGTERM or SIGINT: the launcher stops the run (a Ctrl-C reaches the whole process
 /// group; the launcher, not each role, decides what happens).
 static TERMINATE: AtomicBool = AtomicBool::new(false);
+/// Set by the launcher's `end` line: the run is complete (its stdin closes next). A stdin that
+/// closes without it is a launcher that is gone or gave up.
+static ENDED: AtomicBool = AtomicBool::new(false);
 /// Set once stdin reaches its end: the launcher has closed it (the run is over) or is gone.
 static STDIN_CLOSED: AtomicBool = AtomicBool::new(false);
 /// The launcher's `go` line, once it came: every port of the run is there and checked, and
@@ -104,6 +107,11 @@ pub fn catch_termination() {
             on_terminate as *const () as libc::sighandler_t,
         );
     }
+}
+
+/// Whether the launcher said the run is complete (its `end` line).
+pub fn launcher_ended() -> bool {
+    ENDED.load(Ordering::SeqCst)
 }
 
 /// Whether SIGTERM or SIGINT came.
@@ -135,7 +143,14 @@ impl Lifeline {
                         let _ = GO.set(ids);
                     }
                 }
-                let _ = std::io::copy(&mut stdin, &mut std::io::sink());
+                // then `end` when the launcher ends a complete run, before it closes stdin
+                line.clear();
+                while std::io::BufRead::read_line(&mut stdin, &mut line).is_ok_and(|n| n > 0) {
+                    if line.trim() == "end" {
+                        ENDED.store(true, Ordering::SeqCst);
+                    }
+                    line.clear();
+                }
                 STDIN_CLOSED.store(true, Ordering::SeqCst);
             });
         }
@@ -287,6 +302,9 @@ pub fn after_the_critical_path() {
 pub const ESTIMATOR_PRIORITY: i32 = 40;
 pub const CONTROLLER_PRIORITY: i32 = 41;
 pub const DRIVER_PRIORITY: i32 = 42;
+/// The link of a run split across two hosts: on a core of its own (the launcher gives it the
+/// recorder's), above ordinary work — it is on the loop's path between the hosts.
+pub const LINK_PRIORITY: i32 = 39;
 
 /// Asks the kernel to schedule this process first-in-first-out at `priority` (a woken role
 /// preempts ordinary work on its core at once, as a control loop runs on a robot). Returns what

@@ -67,7 +67,12 @@ impl Ending<'_> {
         let broken = match failure {
             None => {
                 for p in &mut peers.0 {
-                    drop(p.child.stdin.take());
+                    // `end`: the run is complete (a stdin that closes without it is a
+                    // launcher that is gone), then the close, each role's cue to end
+                    if let Some(mut stdin) = p.child.stdin.take() {
+                        use std::io::Write;
+                        let _ = stdin.write_all(b"end\n").and_then(|()| stdin.flush());
+                    }
                 }
                 peers.join(Duration::from_secs(10)).err()
             }
@@ -210,6 +215,9 @@ impl Ending<'_> {
             None if driver_killed => {
                 "the driver did not end when told to and was killed; it reported no safe command"
                     .into()
+            }
+            None if !self.config.runs_here(rodloop_shared::config::Role::Driver) => {
+                "the driver runs on the other host, whose launcher says what it applied".into()
             }
             None if culprit.role == "driver" => {
                 "no driver is left to apply the safe command".into()

@@ -154,6 +154,64 @@ impl Peers {
         }
     }
 
+    /// Waits until the link says the other host is there (`linked <host> <roles>`), up to
+    /// `link.wait_s` and a second; the link fails by itself (and says why) when the other host
+    /// does not come or disagrees on the run.
+    pub(super) fn await_link(
+        &mut self,
+        config: &rodloop_shared::config::Config,
+    ) -> Result<(), RunError> {
+        let Some(link) = self.0.iter_mut().find(|p| p.role == "link") else {
+            return Ok(());
+        };
+        let Some(stdout) = link.child.stdout.take() else {
+            return Ok(());
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut line = String::new();
+            let _ = std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line);
+            let _ = tx.send(line);
+        });
+        let wait = Duration::from_secs_f64(config.link.wait_s + 1.0);
+        let began = Instant::now();
+        loop {
+            match rx.recv_timeout(Duration::from_millis(5)) {
+                Ok(line) if line.starts_with("linked ") => {
+                    let mut words = line.split_whitespace().skip(1);
+                    let (host, roles) = (words.next().unwrap_or("?"), words.next().unwrap_or("?"));
+                    let mut out = std::io::stdout().lock();
+                    let _ = std::io::Write::write_all(
+                        &mut out,
+                        format!(
+                            "rodloop: linked to the host `{host}` ({})\n",
+                            roles.replace('+', ", ")
+                        )
+                        .as_bytes(),
+                    );
+                    return Ok(());
+                }
+                // the link ended (its line says why): the record loop finds it at once
+                Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            }
+            if self.culprit().is_some() {
+                return Ok(());
+            }
+            if rodloop_runtime::process::terminated() {
+                return Err(RunError::Process(
+                    "the run was interrupted (SIGINT or SIGTERM) before the other host came".into(),
+                ));
+            }
+            if began.elapsed() > wait {
+                return Err(RunError::Process(format!(
+                    "the link did not reach the other host within link.wait_s = {} s",
+                    config.link.wait_s
+                )));
+            }
+        }
+    }
+
     /// Whether the launcher had to kill the `role` process.
     pub(super) fn killed(&self, role: &str) -> bool {
         self.0.iter().any(|p| p.role == role && p.killed)
@@ -225,7 +283,11 @@ pub(super) fn spawn(
         .env(rodloop_shared::domain::SECRET_ENV, launch.domain.secret())
         // a `go` line when every port of the run is there and checked; closed by the launcher once it has recorded every block: the role's cue to end
         .stdin(Stdio::piped())
-        .stdout(Stdio::null())
+        // the link says on stdout when the other host is there (`Peers::await_link`)
+        .stdout(match role {
+            "link" => Stdio::piped(),
+            _ => Stdio::null(),
+        })
         .stderr(Stdio::piped())
         .spawn()
         .map_err(|e| RunError::Process(format!("cannot start `{}`: {e}", exe.path.display())))?;

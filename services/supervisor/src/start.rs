@@ -5,7 +5,7 @@
 use super::peers::{builtin, spawn, Exe, Launch, Peers};
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
-use rodloop_shared::config::{Config, DriverProcess};
+use rodloop_shared::config::{Config, DriverProcess, Role};
 use rodloop_shared::transport::{
     self, Domain, Observed, Receiver, TopicName, Topics, TransportError,
 };
@@ -152,8 +152,12 @@ pub(super) fn start(
             role: None,
         },
     };
-    let mut peers = vec![spawn("driver", &driver, &launch, critical)?];
-    if estimating {
+    // the roles of this host (`services.here`), and the link to the other host's if it has some
+    let mut peers = Vec::new();
+    if config.runs_here(Role::Driver) {
+        peers.push(spawn("driver", &driver, &launch, critical)?);
+    }
+    if estimating && config.runs_here(Role::Estimator) {
         peers.push(spawn(
             "estimator",
             &builtin("estimator")?,
@@ -161,13 +165,18 @@ pub(super) fn start(
             critical,
         )?);
     }
-    if controlling {
+    if controlling && config.runs_here(Role::Controller) {
         peers.push(spawn(
             "controller",
             &builtin("controller")?,
             &launch,
             critical,
         )?);
+    }
+    if config.split() {
+        // off the critical core: the recorder's
+        let core = rodloop_recorder::recorder_core(config, realtime);
+        peers.push(spawn("link", &builtin("link")?, &launch, core)?);
     }
     let mut peers = Peers(peers);
     admit(config, &topics, &mut peers)?;
@@ -229,6 +238,10 @@ fn admit(config: &Config, topics: &Topics, peers: &mut Peers) -> Result<(), RunE
                 topic.service()
             )));
         }
+    }
+    if config.split() {
+        // the other host's link is there and agrees on the run: blocks may cross
+        peers.await_link(config)?;
     }
     let go = format!("{}\n", transport::go_line(topics));
     for p in &mut peers.0 {
