@@ -7,7 +7,7 @@ use std::process::Command;
 
 /// The layers, lowest first: a crate may depend on crates of lower layers only.
 const LAYERS: &[&[&str]] = &[
-    &["rodloop-telemetry"],
+    &["rodloop-telemetry", "rodloop-ros"],
     &["rodloop-shared"],
     &[
         "rodloop-plant",
