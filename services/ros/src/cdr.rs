@@ -141,8 +141,8 @@ impl<'a> Writer<'a> {
         Ok(())
     }
 
-    /// A `float64[]`: its count, then its elements (aligned to 8 only if there is one, as
-    /// Fast-CDR aligns on the first element it writes).
+    /// A `float64[]`: its count, then its elements; the padding to 8 comes before the first
+    /// element, so an empty sequence has none after its count.
     pub fn f64_seq(&mut self, v: &[f64]) -> Result<(), CdrError> {
         self.count("float64[]", v.len())?;
         for &x in v {

@@ -38,11 +38,11 @@
 //!   without one (`rmw_subscription_data.cpp`: "Unable to obtain attachment"). The sequence
 //!   starts at 1; the timestamp is the publisher's system time in nanoseconds.
 //!
-//! Names are checked before they go into a key or token, by the rules of rmw's
+//! Names are checked before they go into a key or token, by the character rules of rmw's
 //! `rmw_validate_full_topic_name`, `rmw_validate_namespace` and `rmw_validate_node_name`
-//! (`ros2/rmw`, `rmw/src/validate_*.c`): letters, digits and `_`, segments that do not start
-//! with a digit, an absolute name with no empty segment and no trailing `/`. Such a name is
-//! also a valid Zenoh key expression once mangled.
+//! (`ros2/rmw`, `rmw/src/validate_*.c`; their length limits are not checked): letters, digits
+//! and `_`, segments that do not start with a digit, an absolute name with no empty segment
+//! and no trailing `/`. Such a name, mangled, is also a valid Zenoh key expression chunk.
 
 use std::fmt;
 use std::str::FromStr;

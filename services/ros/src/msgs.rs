@@ -32,8 +32,9 @@ pub struct Time {
 }
 
 impl Time {
-    /// Nanoseconds split as `builtin_interfaces/Time` holds them (`nanosec` in `0..1e9`, the
-    /// seconds floored), the seconds saturated to `i32`.
+    /// Nanoseconds split as `builtin_interfaces/Time` holds them (`Time.msg`: "nanoseconds
+    /// component, valid in the range [0, 1e9)", so the seconds are floored), the seconds
+    /// saturated to `i32`.
     pub fn from_nanos(ns: i64) -> Time {
         let sec = ns.div_euclid(1_000_000_000);
         let nanosec = ns.rem_euclid(1_000_000_000) as u32;

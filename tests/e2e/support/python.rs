@@ -1,5 +1,6 @@
-//! The Python the end-to-end tests run the readers nobody here wrote (`view.rs`) and the Python
-//! driver (`python_driver.rs`) with: the packages of `tests/python/requirements.txt`, pinned.
+//! The Python the end-to-end tests run the readers nobody here wrote (`view.rs`, `ros_wire.rs`)
+//! and the Python driver (`python_driver.rs`) with: the packages of
+//! `tests/python/requirements.txt`, pinned.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -24,7 +25,10 @@ pub fn python() -> Option<PathBuf> {
     let py = venv.join("bin").join("python");
     let ready = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import mcap, mcap_protobuf, iceoryx2, blake3, xxhash"])
+            .args([
+                "-c",
+                "import mcap, mcap_protobuf, iceoryx2, blake3, xxhash, zenoh, zenoh_ros_type, rosbags",
+            ])
             .status()
             .is_ok_and(|s| s.success())
     };
