@@ -272,7 +272,10 @@ fn setpoints() -> Vec<MultiArray> {
 fn manifest(dir: &Path) -> Value {
     let types: Vec<Value> = RosType::ALL
         .iter()
-        .map(|t| json!({"ros_name": t.ros_name(), "dds_name": t.dds_name(), "hash": t.hash(Distro::Jazzy)}))
+        .map(|t| {
+            let hash = t.hash(Distro::Jazzy);
+            json!({"ros_name": t.ros_name(), "dds_name": t.dds_name(), "hash": hash})
+        })
         .collect();
     let setpoints: Vec<Value> = setpoints()
         .into_iter()

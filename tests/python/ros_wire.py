@@ -231,8 +231,9 @@ def write_setpoints(manifest):
     cls = STORE.types
     for i, sp in enumerate(manifest["setpoints"]):
         data = [float(x) for x in sp["data"]]
-        dims = [cls["std_msgs/msg/MultiArrayDimension"](label=l, size=s, stride=t) for l, s, t in sp["dims"]]
-        layout = cls["std_msgs/msg/MultiArrayLayout"](dim=dims, data_offset=sp["data_offset"])
+        dim, layout = cls["std_msgs/msg/MultiArrayDimension"], cls["std_msgs/msg/MultiArrayLayout"]
+        dims = [dim(label=l, size=s, stride=t) for l, s, t in sp["dims"]]
+        layout = layout(dim=dims, data_offset=sp["data_offset"])
         msg = cls[ty](layout=layout, data=np.array(data, dtype=np.float64))
         (OUT / f"setpoint{i}.rosbags.cdr").write_bytes(bytes(STORE.serialize_cdr(msg, ty)))
         z = zenoh_ros_type

@@ -28,6 +28,35 @@
 //! key and token builders allocate and run once per topic at start-up. Input from the network
 //! goes through [`cdr::Reader`], which bounds every count and never panics.
 //!
+//! A publisher's start-up and one sample, as a bridge strings them together (the Zenoh calls
+//! are the bridge's):
+//!
+//! ```
+//! use rodloop_ros::{graph, msgs, Distro, EntityKind, Qos, RosType, Time};
+//!
+//! let (zid, topic) = ("9a1f", "/rodloop/rod/poses"); // zid: the session's, as Zenoh prints it
+//! let (ty, distro) = (RosType::POSE_ARRAY, Distro::Jazzy);
+//! let node = graph::node_token(0, zid, 0, "/rodloop", "rodloop_bridge")?;
+//! let qos = Qos::best_effort(1);
+//! let token = graph::entity_token(
+//!     EntityKind::Publisher, 0, zid, 0, 1, "/rodloop", "rodloop_bridge", topic, ty, distro, &qos,
+//! )?;
+//! let key = graph::data_key(0, topic, ty, distro)?;
+//! let gid = graph::gid(&token);
+//! // declare the `node` and `token` liveliness tokens, a publisher on `key`; then per sample:
+//! let (seq, t_ns) = (1, 1_766_650_000_000_000_000);
+//! let mut payload = Vec::new(); // reused from sample to sample
+//! let poses = [([0.0, 0.0, 0.1], [0.0, 0.0, 0.0, 1.0])];
+//! msgs::pose_array(&mut payload, Time::from_nanos(t_ns), "rod_base", poses)?;
+//! let attachment = graph::attachment(seq, t_ns, gid);
+//! // publisher.put(&payload).attachment(attachment)
+//! assert_eq!(key, "0/rodloop/rod/poses/geometry_msgs::msg::dds_::PoseArray_/\
+//!                  RIHS01_af0cc36d190e104d546d168d6b39df04fa4b4ccecf59cb4c9ed328d3d5004aa0");
+//! assert_eq!(node, "@ros2_lv/0/9a1f/0/0/NN/%/%rodloop/rodloop_bridge");
+//! assert_eq!((payload.len(), attachment.len()), (92, 33));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! The crate depends on no other rodloop crate and on no Zenoh: the bridge that owns the Zenoh
 //! session calls it. Tests check it against independent implementations: `tests/e2e/ros_wire.rs`
 //! decodes its messages with rosbags and with zenoh-ros-type (pycdr2), re-encodes them with
