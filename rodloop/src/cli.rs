@@ -91,6 +91,8 @@ enum RoleCmd {
     /// One host's side of a run split across two (`services.here`): the blocks between the
     /// hosts, over Zenoh.
     Link(process::ProcessArgs),
+    /// The arm on ROS 2 topics (rmw_zenoh's wire format), from the observer copies (`[ros]`).
+    Ros(process::ProcessArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -252,6 +254,7 @@ pub fn main() -> i32 {
             RoleCmd::Controller(a) => roles::controller::main(&a),
             RoleCmd::Poison(a) => roles::poison::main(&a),
             RoleCmd::Link(a) => rodloop_link::main(&a),
+            RoleCmd::Ros(a) => rodloop_link::ros::main(&a),
         },
         Cmd::Bench { which } => match which {
             BenchCmd::Sim(args) => {

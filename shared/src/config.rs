@@ -125,6 +125,8 @@ pub const RANGES: &[Range] = &[
     above("safety.max_force", 0.0, 1e12, "N/m"),
     above("safety.max_moment", 0.0, 1e12, "N·m/m"),
     within("link.wait_s", 0.0, 3600.0, "s"),
+    within("ros.rate_hz", 0.1, 1000.0, "Hz"),
+    within("ros.domain_id", 0.0, 232.0, ""),
 ];
 
 /// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
@@ -222,6 +224,7 @@ pub struct Config {
     pub services: ServicesConfig,
     pub safety: SafetyConfig,
     pub link: LinkConfig,
+    pub ros: RosConfig,
 }
 
 /// The rod: geometry, material, discretization (paper, section II and V).
@@ -512,6 +515,40 @@ pub struct LinkConfig {
     pub multicast: bool,
 }
 
+/// `[ros]`: the arm on ROS 2 topics (`rodloop role ros`, docs/ros2.md): the run's state in
+/// rmw_zenoh's wire format on a Zenoh session of its own, off the loop's path.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RosConfig {
+    /// Whether the launcher starts the ros role.
+    pub enabled: bool,
+    /// Messages per second on each topic: one block of every round(1/(rate·dt)) ticks.
+    pub rate_hz: f64,
+    /// `ROS_DOMAIN_ID` of the ROS 2 side (the first segment of every key).
+    pub domain_id: u32,
+    /// The ROS 2 distribution: it decides the type hashes in keys and tokens.
+    pub distro: RosDistro,
+    /// Zenoh endpoints the role listens on, e.g. `["tcp/127.0.0.1:7451"]`.
+    pub listen: Vec<String>,
+    /// Zenoh endpoints it connects to, e.g. `["tcp/localhost:7447"]` (rmw_zenohd).
+    pub connect: Vec<String>,
+    /// The ROS namespace of the node and of its topics.
+    pub namespace: String,
+    /// The ROS node name.
+    pub node: String,
+}
+
+/// `ros.distro`: the ROS 2 side's distribution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RosDistro {
+    /// "jazzy": Jazzy, Kilted, Lyrical and Rolling (RIHS01 type hashes, the same for these
+    /// standard types across them).
+    Jazzy,
+    /// "humble": Humble (no type hashes).
+    Humble,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OutputConfig {
@@ -787,13 +824,24 @@ choice!(
 );
 choice!(Compression, "output.compression", "\"zstd\" or \"none\"");
 choice!(
+    RosDistro,
+    "ros.distro",
+    "\"jazzy\" (Jazzy, Kilted, Lyrical, Rolling) or \"humble\""
+);
+choice!(
     SafeCommand,
     "safety.safe_command",
     "\"zero\" (no control input) or \"hold\" (the last good command)"
 );
 
 /// The keys whose value is a list of strings of any length (up to 16).
-const STRING_LISTS: [&str; 3] = ["services.here", "link.listen", "link.connect"];
+const STRING_LISTS: [&str; 5] = [
+    "services.here",
+    "link.listen",
+    "link.connect",
+    "ros.listen",
+    "ros.connect",
+];
 
 /// Whether `e` is a TCP endpoint Zenoh takes: `tcp/<host>:<port>`, the port a number.
 fn tcp_endpoint(e: &str) -> bool {
@@ -827,6 +875,7 @@ fn check_choices(tree: &toml::Value) -> Result<(), ConfigError> {
     check::<Overrun>(tree)?;
     check::<Compression>(tree)?;
     check::<SafeCommand>(tree)?;
+    check::<RosDistro>(tree)?;
     check_roles(tree)
 }
 
@@ -963,6 +1012,16 @@ impl Default for Config {
                 wait_s: 60.0,
                 multicast: false,
             },
+            ros: RosConfig {
+                enabled: false,
+                rate_hz: 100.0,
+                domain_id: 0,
+                distro: RosDistro::Jazzy,
+                listen: Vec::new(),
+                connect: Vec::new(),
+                namespace: "/rodloop".into(),
+                node: "rodloop".into(),
+            },
         }
     }
 }
@@ -1064,6 +1123,7 @@ impl Config {
         self.validate_output()?;
         self.validate_services()?;
         self.validate_link()?;
+        self.validate_ros()?;
         self.validate_across()
     }
 
@@ -1150,6 +1210,57 @@ impl Config {
             return Err(ConfigError::new(
                 "link.listen",
                 format!("and link.connect are empty, and services.here leaves the {} to another host; accepted: link.listen (this host waits for the other, e.g. [\"tcp/0.0.0.0:7450\"]) or link.connect (it reaches the other, e.g. [\"tcp/arm-pc:7450\"]), or every role here", there.join(" and ")),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `[ros]`: endpoints as `[link]`'s, names as ROS 2 takes them (rmw's
+    /// `rmw_validate_namespace` / `rmw_validate_node_name` character rules), and a way to be
+    /// reached when the role runs.
+    fn validate_ros(&self) -> Result<(), ConfigError> {
+        let r = &self.ros;
+        for (key, endpoints) in [("ros.listen", &r.listen), ("ros.connect", &r.connect)] {
+            if endpoints.len() > 16 {
+                return Err(ConfigError::new(
+                    key,
+                    format!("has {} endpoints; accepted: at most 16", endpoints.len()),
+                ));
+            }
+            if let Some(bad) = endpoints.iter().find(|e| !tcp_endpoint(e)) {
+                return Err(ConfigError::new(
+                    key,
+                    format!("has `{bad}`; accepted: TCP endpoints `tcp/<host>:<port>` (e.g. \"tcp/127.0.0.1:7451\", \"tcp/localhost:7447\")"),
+                ));
+            }
+        }
+        // a segment: letters, digits and `_`, not starting with a digit
+        let segment = |s: &str| {
+            !s.is_empty()
+                && !s.starts_with(|c: char| c.is_ascii_digit())
+                && s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_')
+        };
+        let namespace_ok = r.namespace == "/"
+            || (r.namespace.len() <= 128
+                && r.namespace
+                    .strip_prefix('/')
+                    .is_some_and(|rest| rest.split('/').all(segment)));
+        if !namespace_ok {
+            return Err(ConfigError::new(
+                "ros.namespace",
+                format!("= `{}`; accepted: \"/\" or `/` then segments of letters, digits and `_` joined by `/`, none starting with a digit (e.g. \"/rodloop\", \"/lab/arm1\")", r.namespace),
+            ));
+        }
+        if r.node.len() > 64 || !segment(&r.node) {
+            return Err(ConfigError::new(
+                "ros.node",
+                format!("= `{}`; accepted: 1 to 64 letters, digits and `_`, not starting with a digit", r.node),
+            ));
+        }
+        if r.enabled && r.listen.is_empty() && r.connect.is_empty() {
+            return Err(ConfigError::new(
+                "ros.listen",
+                "and ros.connect are empty, and ros.enabled is true: nothing could reach the role; accepted: ros.connect (e.g. [\"tcp/localhost:7447\"], the rmw_zenohd router of this host) or ros.listen (e.g. [\"tcp/127.0.0.1:7451\"])",
             ));
         }
         Ok(())

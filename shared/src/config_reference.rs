@@ -21,7 +21,7 @@ const fn doc(key: &'static str, accepted: &'static str, meaning: &'static str) -
 }
 
 /// The sections in the order the reference lists them, with a sentence on each.
-pub const SECTIONS: [(&str, &str); 8] = [
+pub const SECTIONS: [(&str, &str); 9] = [
     (
         "rod",
         "The arm the plant simulates (the paper's rod by default).",
@@ -50,6 +50,10 @@ pub const SECTIONS: [(&str, &str); 8] = [
     (
         "services",
         "The processes of a run: who drives, on which cores, on which clock.",
+    ),
+    (
+        "ros",
+        "The arm on ROS 2 topics over rmw_zenoh's wire format, off the loop's path (docs/ros2.md).",
     ),
 ];
 
@@ -130,6 +134,14 @@ pub const KEYS: &[KeyDoc] = &[
     doc("services.overrun", "\"skip\" or \"catch_up\"", "With `--realtime`, the driver's clock after a late command: \"skip\", the periods it ran into are missed and counted and the next tick starts in the first period still ahead; \"catch_up\", the ticks behind start at once until the loop is back on the clock (docs/decisions/0010-realtime-clock.md)."),
     doc("services.truth", "true or false", "The driver publishes `Truth` (the arm's actual state). false for an arm without ground truth: the recorder then tracks against the estimate and has no estimation errors (needs the estimator)."),
     doc("services.idle_poll", "true or false", "With `--realtime`, a SCHED_IDLE thread spins on every core for the run, so that no core halts between ticks (a virtual machine's halted vCPU waits for the hypervisor at each wake-up)."),
+    doc("ros.enabled", "true or false", "true: the launcher starts `rodloop role ros` (multi-process runs), which reads the observer copies of the blocks and publishes them as ROS 2 topics; it never holds the loop up, and its failure does not fail the run."),
+    doc("ros.rate_hz", "", "Messages per second on each topic: the first block of every round(1/(rate·dt)) ticks."),
+    doc("ros.domain_id", "", "The ROS 2 side's `ROS_DOMAIN_ID`."),
+    doc("ros.distro", "\"jazzy\" or \"humble\"", "The type-hash segment of keys and tokens: \"jazzy\" (RIHS01 hashes: Jazzy, Kilted, Lyrical, Rolling) or \"humble\" (`TypeHashNotSupported`)."),
+    doc("ros.listen", "at most 16 `tcp/<host>:<port>`", "Zenoh endpoints the role listens on (peer mode, no scouting)."),
+    doc("ros.connect", "at most 16 `tcp/<host>:<port>`", "Zenoh endpoints it connects to, e.g. `[\"tcp/localhost:7447\"]`, the `rmw_zenohd` router of this host. With `ros.enabled`, this or `ros.listen` is given."),
+    doc("ros.namespace", "\"/\" or an absolute ROS namespace", "The node's namespace; its topics are `<namespace>/estimate`, …"),
+    doc("ros.node", "a ROS node name", "The node's name in the ROS graph."),
 ];
 
 /// A default as the reference shows it: TOML's own form (strings quoted, arrays bracketed).

@@ -29,6 +29,7 @@
 //! block, which the receiving role then treats as a block that came late or not at all.
 
 pub mod keys;
+pub mod ros;
 pub mod session;
 
 use rodloop_runtime::process::{self, exit_with, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT};

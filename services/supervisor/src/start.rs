@@ -2,7 +2,7 @@
 //! read-only subscriptions (made before any role starts, so the start-up barriers count the
 //! recorder), and the role processes.
 
-use super::peers::{builtin, spawn, Exe, Launch, Peers};
+use super::peers::{builtin, spawn, Exe, Launch, Peer, Peers};
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::{Config, DriverProcess, Role};
@@ -82,6 +82,8 @@ impl Observers {
 /// A started run: its iceoryx2 node and topics (kept open while it runs), the subscriptions and
 /// the role processes.
 pub(super) struct Started {
+    /// Declared first: it ends before the launcher's services go.
+    _ros: Option<Companion>,
     _node: iceoryx2::node::Node<transport::Ipc>,
     _topics: Topics,
     pub(super) ports: Ports,
@@ -178,6 +180,14 @@ pub(super) fn start(
         let core = rodloop_recorder::recorder_core(config, realtime);
         peers.push(spawn("link", &builtin("link")?, &launch, core)?);
     }
+    // the arm on ROS 2 topics, on the recorder's core: beside the run, not of its loop
+    let ros = match config.ros.enabled {
+        true => {
+            let core = rodloop_recorder::recorder_core(config, realtime);
+            Some(Companion(spawn("ros", &builtin("ros")?, &launch, core)?))
+        }
+        false => None,
+    };
     let mut peers = Peers(peers);
     admit(config, &topics, &mut peers)?;
     // the recorder, too, takes only the blocks of the publishers it checked
@@ -194,6 +204,7 @@ pub(super) fn start(
         r.from_publisher(topics.command.publisher_id());
     }
     Ok(Started {
+        _ros: ros,
         _node: node,
         _topics: topics,
         ports,
@@ -284,4 +295,58 @@ fn descends_from(pid: u32, roots: &[u32]) -> bool {
         at = parent;
     }
     false
+}
+
+/// How long the ros role has to end once its stdin is closed before it is killed.
+const COMPANION_GRACE: Duration = Duration::from_secs(5);
+
+/// A process beside the run that is not one of its roles: the ros role (`[ros]`). It holds no
+/// port of the loop's services (it reads the observer copies, whose buffers overflow safely),
+/// so it is not in the start gate and gets no `go`; it does not fail the run, and no role waits
+/// for it. Dropped after the run's report: its stdin closes (its cue to end), it has
+/// [`COMPANION_GRACE`] to end, and a failure is one line on stdout. One killed by a signal
+/// leaves its iceoryx2 node behind, which the roles take for a dead process of the run, as
+/// for any observer that is killed (docs/ros2.md).
+pub(super) struct Companion(Peer);
+
+impl Drop for Companion {
+    fn drop(&mut self) {
+        let (role, child) = (self.0.role, &mut self.0.child);
+        drop(child.stdin.take());
+        let began = Instant::now();
+        let status = loop {
+            match child.try_wait() {
+                Ok(Some(status)) => break Some(status),
+                Ok(None) if began.elapsed() < COMPANION_GRACE => {
+                    std::thread::sleep(Duration::from_millis(2))
+                }
+                _ => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    break None;
+                }
+            }
+        };
+        let line = match status {
+            Some(s) if s.success() => return,
+            Some(s) => {
+                let mut err = String::new();
+                if let Some(mut e) = child.stderr.take() {
+                    let _ = std::io::Read::read_to_string(&mut e, &mut err);
+                }
+                match err.lines().last().map(str::trim) {
+                    Some(l) if !l.is_empty() => l.to_string(),
+                    _ => format!("the {role} process ended ({s})"),
+                }
+            }
+            None => format!(
+                "the {role} process did not end within {} s of the run's end and was killed",
+                COMPANION_GRACE.as_secs()
+            ),
+        };
+        let _ = writeln!(
+            std::io::stdout().lock(),
+            "rodloop: the {role} role failed (the run does not depend on it): {line}"
+        );
+    }
 }

@@ -1,0 +1,316 @@
+//! `rodloop role ros` against ROS 2 clients nobody here wrote (`tests/python/ros2_client.py`,
+//! loopback only): a live run's estimate reaches zenoh-ros2-sdk's `ROS2Subscriber` as
+//! PoseArrays whose poses are the recorded Estimate blocks of their ticks (read from run.mcap
+//! with the PyPI mcap reader); the raw samples on the exact data key decode with zenoh-ros-type
+//! (pycdr2) and carry rmw_zenoh's header and 33-byte attachment; the SDK's CLI lists the topics
+//! with their types; the tokens are gone after the run; a setpoint from the SDK's
+//! `ROS2Publisher` is counted in `ros_timing.json`, and a bad one refused. A ros role that
+//! fails leaves the run complete, with the default run's blocks.
+#[path = "support/python.rs"]
+mod python;
+#[path = "support/summary.rs"]
+mod support;
+
+use python::{python, python_dir};
+use rodloop_report::summary::Ended;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rodloop-ros2-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch folder");
+    dir
+}
+
+/// A port nothing listens on now (the kernel's pick, released).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+fn rodloop(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"));
+    c.args(args);
+    c
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+const DT: f64 = 2e-4;
+
+#[test]
+fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_after() {
+    let Some(py) = python() else { return };
+    let dir = scratch("live");
+    let out = dir.join("run");
+    let port = free_port();
+    let live = dir.join("live.json");
+    // the client first: its sessions reach for the role's endpoint until it listens
+    let client = Command::new(&py)
+        .arg(python_dir().join("ros2_client.py"))
+        .args(["live", &port.to_string(), "90", live.to_str().expect("utf-8")])
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("python starts");
+    let listen = format!("ros.listen=[\"tcp/127.0.0.1:{port}\"]");
+    let run = rodloop(&[
+        "run",
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--set",
+        "ros.enabled=true",
+        "--set",
+        &listen,
+        "--set",
+        "output.record_every=1",
+        "--set",
+        "sim.duration=6",
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .output()
+    .expect("rodloop runs");
+    let said = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(
+        run.status.success(),
+        "the run failed: {}{said}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        !said.contains("role failed"),
+        "the ros role failed: {said}"
+    );
+    let status = client.wait_with_output().expect("the client ends").status;
+    assert!(status.success(), "the client failed");
+    let seen = json(&live);
+
+    // the PoseArrays the SDK received are the recorded estimates of their ticks
+    let matched = Command::new(&py)
+        .arg(python_dir().join("ros2_client.py"))
+        .args([
+            "match",
+            live.to_str().expect("utf-8"),
+            out.join("run.mcap").to_str().expect("utf-8"),
+            &DT.to_string(),
+        ])
+        .output()
+        .expect("python runs");
+    assert!(
+        matched.status.success(),
+        "match: {}",
+        String::from_utf8_lossy(&matched.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&matched.stdout).expect("match's JSON");
+    eprintln!("match: {m}");
+    assert!(
+        m["matched"].as_u64().unwrap_or(0) >= 5,
+        "too few PoseArrays matched to the record: {m}"
+    );
+    assert_eq!(m["unmatched"].as_array().map(Vec::len), Some(0), "{m}");
+    assert_eq!(m["frame_id"], "base");
+    assert_eq!(m["stamp_err_ns"], 0, "a stamp is its tick's time: {m}");
+    // positions are the block's, bit for bit through CDR; orientations as rotation matrices
+    assert_eq!(m["max_dp"].as_f64(), Some(0.0), "{m}");
+    assert!(m["max_dR"].as_f64().unwrap_or(1.0) < 1e-12, "{m}");
+    assert!(m["max_qnorm_err"].as_f64().unwrap_or(1.0) < 1e-12, "{m}");
+
+    // the raw samples on the exact key: rmw_zenoh's header and attachment, pycdr2 decodes
+    let raw = &m["raw"];
+    let n = raw["n"].as_u64().unwrap_or(0);
+    assert!(n >= 5, "too few raw samples: {raw}");
+    assert_eq!(raw["headers_ok"].as_u64(), Some(n), "{raw}");
+    assert_eq!(raw["attachments_ok"].as_u64(), Some(n), "{raw}");
+    assert_eq!(raw["pycdr2"].as_u64(), Some(n), "{raw}");
+    assert_eq!(raw["max_dp"].as_f64(), Some(0.0), "{raw}");
+    let seqs: Vec<i64> = raw["seqs"]
+        .as_array()
+        .expect("seqs")
+        .iter()
+        .filter_map(|s| s.as_i64())
+        .collect();
+    assert!(
+        seqs.windows(2).all(|w| w[1] > w[0]) && seqs[0] >= 1,
+        "sequence numbers increase from 1: {seqs:?}"
+    );
+    // the source timestamp is the system time of the send (within the test's minutes)
+    let now_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("after 1970")
+        .as_nanos() as i64;
+    for t in raw["source_ns"].as_array().expect("source_ns") {
+        let t = t.as_i64().unwrap_or(0);
+        assert!((now_ns - t).abs() < 600_000_000_000, "source timestamp {t}");
+    }
+
+    // the graph: the node, a publisher per topic, the setpoint's subscription
+    let tokens: Vec<&str> = seen["tokens"]
+        .as_array()
+        .expect("tokens")
+        .iter()
+        .filter_map(|t| t.as_str())
+        .collect();
+    let zid = seen["zid"].as_str().expect("the role's zid");
+    for want in [
+        format!("@ros2_lv/0/{zid}/0/0/NN/%/%rodloop/rodloop"),
+        format!("@ros2_lv/0/{zid}/0/1/MP/%/%rodloop/rodloop/%rodloop%estimate/geometry_msgs::msg::dds_::PoseArray_/RIHS01_af0cc36d190e104d546d168d6b39df04fa4b4ccecf59cb4c9ed328d3d5004aa0/2::,1:,:,:,,"),
+    ] {
+        assert!(tokens.contains(&want.as_str()), "no token {want} in {tokens:?}");
+    }
+    for (topic, kind) in [
+        ("%rodloop%estimate", "MP"),
+        ("%rodloop%truth", "MP"),
+        ("%rodloop%desired", "MP"),
+        ("%rodloop%tip", "MP"),
+        ("%rodloop%errors", "MP"),
+        ("%rodloop%setpoint", "MS"),
+    ] {
+        assert!(
+            tokens
+                .iter()
+                .any(|t| t.contains(zid) && t.contains(&format!("/{kind}/")) && t.contains(&format!("/{topic}/"))),
+            "no {kind} token for {topic} in {tokens:?}"
+        );
+    }
+    // the SDK's CLI lists them with their types
+    let cli = seen["cli"]["stdout"].as_str().unwrap_or("");
+    for line in [
+        "/rodloop/estimate [geometry_msgs/msg/PoseArray]",
+        "/rodloop/truth [geometry_msgs/msg/PoseArray]",
+        "/rodloop/desired [geometry_msgs/msg/PoseArray]",
+        "/rodloop/tip [geometry_msgs/msg/PointStamped]",
+        "/rodloop/errors [std_msgs/msg/Float64MultiArray]",
+        "/rodloop/setpoint [std_msgs/msg/Float64MultiArray]",
+    ] {
+        assert!(
+            cli.lines().any(|l| l.trim() == line),
+            "`zenoh-ros2 topic list -t` lacks `{line}`: {}",
+            seen["cli"]
+        );
+    }
+    // after the run every token of the role was deleted
+    let deleted: Vec<&str> = seen["deleted"]
+        .as_array()
+        .expect("deleted")
+        .iter()
+        .filter_map(|t| t.as_str())
+        .collect();
+    let mine: Vec<&str> = seen["seen_tokens"]
+        .as_array()
+        .expect("seen_tokens")
+        .iter()
+        .filter_map(|t| t.as_str())
+        .filter(|t| t.split('/').nth(2) == Some(zid))
+        .collect();
+    assert_eq!(mine.len(), 7, "{mine:?}");
+    for t in &mine {
+        assert!(deleted.contains(t), "the token {t} stayed after the run");
+    }
+    assert_eq!(seen["cache"], serde_json::json!([]), "the SDK downloaded");
+
+    // the setpoints: one counted, one refused (a period of 0), none driving the arm
+    let report = json(&out.join("ros_timing.json"));
+    let sp = &report["setpoint"];
+    assert_eq!(sp["received"], 2, "{report}");
+    assert_eq!(sp["accepted"], 1, "{report}");
+    assert_eq!(sp["rejected"], 1, "{report}");
+    assert_eq!(sp["last"], serde_json::json!([0.1, 0.5, 2.0]), "{report}");
+    assert!(
+        sp["last_refusal"]
+            .as_str()
+            .is_some_and(|r| r.contains("period = 0")),
+        "{report}"
+    );
+    assert_eq!(sp["drives_the_arm"], false);
+    // every topic published at 100 Hz of simulated time: one block of every 50 ticks
+    assert_eq!(report["every_ticks"], 50);
+    for t in report["topics"].as_array().expect("topics") {
+        let published = t["published"].as_u64().unwrap_or(0);
+        assert!(published >= 2, "{t}");
+        let (first, last) = (
+            t["first_tick"].as_u64().unwrap_or(0),
+            t["last_tick"].as_u64().unwrap_or(0),
+        );
+        assert!(
+            published <= (last - first) / 50 + 1,
+            "more than one block of a 50-tick window: {t}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A ros role that cannot start (its port is taken) fails alone: the run completes, with the
+/// blocks of the same run without it, and says the role failed.
+#[test]
+fn a_ros_role_that_fails_leaves_the_run_and_its_blocks_alone() {
+    let dir = scratch("fails");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
+    let port = taken.local_addr().expect("address").port();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.join(name);
+        let mut args = vec![
+            "run",
+            "--out",
+            out.to_str().expect("utf-8"),
+            "--set",
+            "sim.duration=0.2",
+        ];
+        args.extend_from_slice(extra);
+        let o = rodloop(&args).output().expect("rodloop runs");
+        (out, o)
+    };
+    let listen = format!("ros.listen=[\"tcp/127.0.0.1:{port}\"]");
+    let (with_ros, o) = run("with", &["--set", "ros.enabled=true", "--set", &listen]);
+    let said = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "the run failed with its ros role: {}{said}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        said.contains("rodloop: the ros role failed (the run does not depend on it): ros: error: cannot open the ros role's Zenoh session"),
+        "the launcher does not say the role failed: {said}"
+    );
+    let (without, o) = run("without", &[]);
+    assert!(o.status.success());
+    let (a, b) = (support::summary(&with_ros), support::summary(&without));
+    assert!(matches!(a.ended, Ended::Completed), "{:?}", a.ended);
+    assert_eq!(a.digest, b.digest, "the ros role changed the run's blocks");
+    drop(taken);
+    std::thread::sleep(Duration::from_millis(1));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `[ros]`'s bad values are one line naming the key and what is accepted, exit code 2.
+#[test]
+fn bad_ros_settings_are_refused_naming_the_key() {
+    let dir = scratch("bad");
+    for (set, key) in [
+        ("ros.distro=\"iron\"", "ros.distro"),
+        ("ros.rate_hz=0", "ros.rate_hz"),
+        ("ros.domain_id=233", "ros.domain_id"),
+        ("ros.listen=[\"udp/1.2.3.4:5\"]", "ros.listen"),
+        ("ros.namespace=\"rodloop\"", "ros.namespace"),
+        ("ros.node=\"9lives\"", "ros.node"),
+        ("ros.enabled=true", "ros.listen"),
+    ] {
+        let out = dir.join("never");
+        let o = rodloop(&["run", "--out", out.to_str().expect("utf-8"), "--set", set])
+            .output()
+            .expect("rodloop runs");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{set}: {err}");
+        assert_eq!(err.lines().count(), 1, "{set}: {err}");
+        assert!(err.contains(&format!("`{key}`")) && err.contains("accepted"), "{set}: {err}");
+        assert!(!out.exists(), "{set}: a folder was made");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,323 @@
+"""A ROS 2 client of a live rodloop run's ros role, built only from the PyPI packages
+(zenoh-ros2-sdk 0.1.8, eclipse-zenoh 1.10.2, zenoh-ros-type 0.3.0, mcap), for
+tests/e2e/ros2.rs. Two commands:
+
+``live PORT SECONDS OUT.json``: connects to the role's Zenoh endpoint tcp/127.0.0.1:PORT (peer
+mode, retrying until the role listens) and, for up to SECONDS,
+* receives /rodloop/estimate with zenoh_ros2_sdk.ROS2Subscriber (the SDK's registry is
+  tests/fixtures/ros_msgs, its download cache an empty folder), keeping the PoseArrays;
+* subscribes with a raw eclipse-zenoh subscriber to the exact data key (computed here from the
+  SDK's type-hash and key functions) and keeps each sample's payload and attachment;
+* publishes setpoints on /rodloop/setpoint with zenoh_ros2_sdk.ROS2Publisher: one valid
+  [offset, amplitude, period] and one with a period of 0;
+* asks the graph for its tokens (`liveliness().get("@ros2_lv/0/**")`) and runs the SDK's CLI
+  `zenoh-ros2 --router 127.0.0.1:PORT --no-daemon --timeout 3 topic list -t`;
+* watches the role's tokens with a liveliness subscriber until each one is deleted (the run
+  ended) or SECONDS run out.
+It writes what it saw to OUT.json.
+
+``match LIVE.json RUN.MCAP``: matches each PoseArray the SDK received to the Estimate block of
+its tick (its stamp / dt) in run.mcap, read with the PyPI mcap reader and decoded from the
+record's documented layout (docs/driver.md: the 48-byte header, then each column's entries),
+and the raw samples' bytes with zenoh-ros-type (pycdr2). Prints one JSON document.
+"""
+
+import json
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+FIXTURES = os.path.join(os.path.dirname(__file__), "..", "fixtures", "ros_msgs")
+CACHE = tempfile.mkdtemp(prefix="rodloop-ros2-sdk-cache-")
+os.environ["ZENOH_ROS2_SDK_CACHE"] = CACHE
+
+from zenoh_ros2_sdk.message_registry import get_registry  # noqa: E402
+
+# the registry's first call fixes its folder
+get_registry(os.path.abspath(FIXTURES))
+
+import zenoh  # noqa: E402
+
+ESTIMATE = "/rodloop/estimate"
+SETPOINT = "/rodloop/setpoint"
+POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+
+
+def data_key(topic, ros_type):
+    """The rmw_zenoh data key, from the SDK's own functions and the fixtures' .msg files."""
+    from zenoh_ros2_sdk.keyexpr import topic_keyexpr
+    from zenoh_ros2_sdk.utils import get_type_hash, load_dependencies_recursive, ros2_to_dds_type
+
+    path = os.path.join(FIXTURES, ros_type.replace("/msg/", "/msg/") + ".msg")
+    with open(path) as f:
+        text = f.read()
+    deps = load_dependencies_recursive(ros_type, text)
+    h = get_type_hash(ros_type, msg_definition=text, dependencies=deps)
+    return topic_keyexpr(0, topic, ros2_to_dds_type(ros_type), h)
+
+
+def live(port, seconds, out_path):
+    began = time.monotonic()
+    out = {"sdk": [], "raw": [], "tokens": [], "deleted": [], "cli": None, "errors": []}
+    lock = threading.Lock()
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    s = zenoh.open(conf)
+
+    key = data_key(ESTIMATE, POSE_ARRAY)
+    out["key"] = key
+
+    def on_raw(sample):
+        a = sample.attachment
+        with lock:
+            if len(out["raw"]) < 40:
+                out["raw"].append(
+                    {
+                        "payload": sample.payload.to_bytes().hex(),
+                        "attachment": a.to_bytes().hex() if a is not None else None,
+                    }
+                )
+
+    raw_sub = s.declare_subscriber(key, on_raw)
+
+    seen_tokens = set()
+
+    def on_token(sample):
+        k = str(sample.key_expr)
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen_tokens.add(k)
+            else:
+                out["deleted"].append(k)
+
+    token_sub = s.liveliness().declare_subscriber("@ros2_lv/0/**", on_token, history=True)
+
+    from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber
+
+    def on_pose_array(m):
+        st = m.header.stamp
+        poses = [
+            [
+                p.position.x,
+                p.position.y,
+                p.position.z,
+                p.orientation.x,
+                p.orientation.y,
+                p.orientation.z,
+                p.orientation.w,
+            ]
+            for p in m.poses
+        ]
+        with lock:
+            if len(out["sdk"]) < 40:
+                out["sdk"].append(
+                    {
+                        "sec": int(st.sec),
+                        "nanosec": int(st.nanosec),
+                        "frame_id": m.header.frame_id,
+                        "poses": poses,
+                    }
+                )
+
+    sub = ROS2Subscriber(
+        topic=ESTIMATE,
+        msg_type=POSE_ARRAY,
+        callback=on_pose_array,
+        router_ip="127.0.0.1",
+        router_port=port,
+        domain_id=0,
+    )
+    pub = ROS2Publisher(
+        topic=SETPOINT,
+        msg_type="std_msgs/msg/Float64MultiArray",
+        router_ip="127.0.0.1",
+        router_port=port,
+        domain_id=0,
+    )
+
+    # until the SDK has PoseArrays and the raw subscriber samples
+    while time.monotonic() - began < seconds:
+        with lock:
+            if len(out["sdk"]) >= 5 and len(out["raw"]) >= 5:
+                break
+        time.sleep(0.05)
+
+    import numpy as np
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    Layout = ts.types["std_msgs/msg/MultiArrayLayout"]
+    Dim = ts.types["std_msgs/msg/MultiArrayDimension"]
+    for values in ([0.1, 0.5, 2.0], [0.1, 0.5, 0.0]):
+        pub.publish(
+            layout=Layout(dim=[Dim(label="setpoint", size=3, stride=3)], data_offset=0),
+            data=np.array(values, dtype=np.float64),
+        )
+        time.sleep(0.2)
+
+    replies = s.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+    for r in replies:
+        if r.ok is not None:
+            out["tokens"].append(str(r.ok.key_expr))
+
+    try:
+        cli = subprocess.run(
+            [
+                os.path.join(os.path.dirname(sys.executable), "zenoh-ros2"),
+                "--router",
+                f"127.0.0.1:{port}",
+                "--no-daemon",
+                "--timeout",
+                "3",
+                "topic",
+                "list",
+                "-t",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            env={**os.environ, "ZENOH_ROS2_SDK_CACHE": CACHE},
+        )
+        out["cli"] = {"code": cli.returncode, "stdout": cli.stdout, "stderr": cli.stderr[-2000:]}
+    except Exception as e:  # a CLI that hangs or is missing: said, not fatal here
+        out["cli"] = {"code": None, "stdout": "", "stderr": repr(e)}
+
+    # the role's tokens (its zid is the estimate publisher's token's): gone once the run ends
+    with lock:
+        role = sorted(t for t in seen_tokens if "%rodloop%estimate" in t)
+    zid = role[0].split("/")[2] if role else None
+    out["zid"] = zid
+    while time.monotonic() - began < seconds:
+        with lock:
+            mine = {t for t in seen_tokens if zid and t.split("/")[2] == zid}
+            gone = mine.issubset(set(out["deleted"]))
+        if mine and gone:
+            break
+        time.sleep(0.1)
+    with lock:
+        out["seen_tokens"] = sorted(seen_tokens)
+
+    sub.close()
+    pub.close()
+    from zenoh_ros2_sdk.session import ZenohSession
+
+    ZenohSession.get_instance().close()
+    raw_sub.undeclare()
+    token_sub.undeclare()
+    s.close()
+    out["cache"] = os.listdir(CACHE)
+    with open(out_path, "w") as f:
+        json.dump(out, f)
+
+
+HEADER = 48
+ESTIMATE_COLUMNS = 3 + 9 + 3 + 3 + 3 + 3 + 2
+
+
+def estimates(path):
+    """The record's Estimate blocks by tick: (time, ds, positions, row-major rotations)."""
+    from mcap.reader import make_reader
+
+    blocks = {}
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/rodloop/estimate"]):
+            d = message.data
+            tick, _capture, t = struct.unpack_from("<QQd", d, 0)
+            (nodes,) = struct.unpack_from("<I", d, 24)
+            if len(d) != HEADER + 8 * nodes * ESTIMATE_COLUMNS:
+                raise SystemExit(f"an Estimate of {len(d)} bytes does not hold {nodes} nodes")
+            col = lambda j: struct.unpack_from(f"<{nodes}d", d, HEADER + 8 * nodes * j)  # noqa
+            p = [col(j) for j in range(3)]
+            r = [col(3 + j) for j in range(9)]
+            blocks[tick] = (t, nodes, p, r)
+    return blocks
+
+
+def rotation(qx, qy, qz, qw):
+    """The rotation matrix of a unit quaternion (Hamilton convention, as ROS's tf2), row-major."""
+    return [
+        1 - 2 * (qy * qy + qz * qz),
+        2 * (qx * qy - qz * qw),
+        2 * (qx * qz + qy * qw),
+        2 * (qx * qy + qz * qw),
+        1 - 2 * (qx * qx + qz * qz),
+        2 * (qy * qz - qx * qw),
+        2 * (qx * qz - qy * qw),
+        2 * (qy * qz + qx * qw),
+        1 - 2 * (qx * qx + qy * qy),
+    ]
+
+
+def match(live_path, mcap_path, dt):
+    import zenoh_ros_type
+
+    with open(live_path) as f:
+        seen = json.load(f)
+    blocks = estimates(mcap_path)
+    res = {"matched": 0, "unmatched": [], "max_dp": 0.0, "max_dR": 0.0, "max_qnorm_err": 0.0}
+    for m in seen["sdk"]:
+        ns = m["sec"] * 1_000_000_000 + m["nanosec"]
+        tick = round(ns / (dt * 1e9))
+        if tick not in blocks:
+            res["unmatched"].append(tick)
+            continue
+        t, nodes, p, r = blocks[tick]
+        if len(m["poses"]) != nodes:
+            res["unmatched"].append(tick)
+            continue
+        res["matched"] += 1
+        res["stamp_err_ns"] = max(res.get("stamp_err_ns", 0), abs(ns - round(t * 1e9)))
+        for i, (x, y, z, qx, qy, qz, qw) in enumerate(m["poses"]):
+            for a, b in zip((x, y, z), (p[0][i], p[1][i], p[2][i])):
+                res["max_dp"] = max(res["max_dp"], abs(a - b))
+            # the quaternion's sign is free: its rotation matrix is compared
+            got = rotation(qx, qy, qz, qw)
+            for k in range(9):
+                res["max_dR"] = max(res["max_dR"], abs(got[k] - r[k][i]))
+            res["max_qnorm_err"] = max(
+                res["max_qnorm_err"], abs((qx * qx + qy * qy + qz * qz + qw * qw) ** 0.5 - 1)
+            )
+        res["frame_id"] = m["frame_id"]
+    # the raw samples: header, attachment, and pycdr2's decoding of the payload
+    raw = {"n": len(seen["raw"]), "headers_ok": 0, "attachments_ok": 0, "seqs": [], "pycdr2": 0}
+    raw_dp = 0.0
+    for sample in seen["raw"]:
+        b = bytes.fromhex(sample["payload"])
+        if b[:4] == b"\x00\x01\x00\x00":
+            raw["headers_ok"] += 1
+        a = bytes.fromhex(sample["attachment"]) if sample["attachment"] else b""
+        if len(a) == 33 and a[16] == 0x10:
+            raw["attachments_ok"] += 1
+            raw["seqs"].append(struct.unpack_from("<q", a, 0)[0])
+            raw.setdefault("source_ns", []).append(struct.unpack_from("<q", a, 8)[0])
+        msg = zenoh_ros_type.PoseArray.deserialize(b)
+        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        tick = round(ns / (dt * 1e9))
+        if tick in blocks:
+            _, nodes, p, _ = blocks[tick]
+            if len(msg.poses) == nodes:
+                raw["pycdr2"] += 1
+                for i, pose in enumerate(msg.poses):
+                    q = pose.position
+                    for x, y in zip((q.x, q.y, q.z), (p[0][i], p[1][i], p[2][i])):
+                        raw_dp = max(raw_dp, abs(x - y))
+    raw["max_dp"] = raw_dp
+    res["raw"] = raw
+    res["blocks"] = len(blocks)
+    json.dump(res, sys.stdout)
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "live":
+        live(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4])
+    elif sys.argv[1] == "match":
+        match(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+    else:
+        raise SystemExit(f"unknown command {sys.argv[1]!r}; accepted: live, match")
