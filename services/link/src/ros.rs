@@ -310,10 +310,7 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
             "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}".into(),
         ),
         ("scouting/multicast/enabled", "false".into()),
-        (
-            "timestamping/enabled",
-            "{router: true, peer: true, client: true}".into(),
-        ),
+        ("timestamping/enabled", "true".into()),
         ("transport/shared_memory/enabled", "false".into()),
     ];
     for (key, value) in settings {
