@@ -38,7 +38,7 @@ os.environ["ZENOH_ROS2_SDK_CACHE"] = CACHE
 from zenoh_ros2_sdk.message_registry import get_registry  # noqa: E402
 
 # the registry's first call fixes its folder
-get_registry(os.path.abspath(FIXTURES))
+REGISTRY = get_registry(os.path.abspath(FIXTURES))
 
 import zenoh  # noqa: E402
 
@@ -52,10 +52,8 @@ def data_key(topic, ros_type):
     from zenoh_ros2_sdk.keyexpr import topic_keyexpr
     from zenoh_ros2_sdk.utils import get_type_hash, load_dependencies_recursive, ros2_to_dds_type
 
-    path = os.path.join(FIXTURES, ros_type.replace("/msg/", "/msg/") + ".msg")
-    with open(path) as f:
-        text = f.read()
-    deps = load_dependencies_recursive(ros_type, text)
+    text = REGISTRY.get_msg_file_path(ros_type).read_text()
+    deps = load_dependencies_recursive(ros_type, text, REGISTRY)
     h = get_type_hash(ros_type, msg_definition=text, dependencies=deps)
     return topic_keyexpr(0, topic, ros2_to_dds_type(ros_type), h)
 
@@ -191,7 +189,7 @@ def live(port, seconds, out_path):
 
     # the role's tokens (its zid is the estimate publisher's token's): gone once the run ends
     with lock:
-        role = sorted(t for t in seen_tokens if "%rodloop%estimate" in t)
+        role = sorted(t for t in seen_tokens if "/MP/" in t and "%rodloop%estimate" in t)
     zid = role[0].split("/")[2] if role else None
     out["zid"] = zid
     while time.monotonic() - began < seconds:
