@@ -123,6 +123,21 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     assert!(m["max_dR"].as_f64().unwrap_or(1.0) < 1e-12, "{m}");
     assert!(m["max_qnorm_err"].as_f64().unwrap_or(1.0) < 1e-12, "{m}");
 
+    // the tip is the estimate's last node; the errors carry their labels, their tick's time
+    // and the tip's estimation error recomputed from the record's Truth and Estimate
+    let tip = &m["tip"];
+    assert!(tip["n"].as_u64().unwrap_or(0) >= 5, "{tip}");
+    assert_eq!(tip["max_dp"].as_f64(), Some(0.0), "{tip}");
+    let errors = &m["errors"];
+    let n = errors["n"].as_u64().unwrap_or(0);
+    assert!(n >= 5, "{errors}");
+    assert_eq!(errors["finite"].as_u64(), Some(n), "{errors}");
+    assert_eq!(errors["labels"], serde_json::json!(["t,e_p,e_R,eps_tip:4:4"]));
+    assert!(
+        errors["max_eps_tip_err"].as_f64().unwrap_or(1.0) < 1e-15,
+        "{errors}"
+    );
+
     // the raw samples on the exact key: rmw_zenoh's header and attachment, pycdr2 decodes
     let raw = &m["raw"];
     let n = raw["n"].as_u64().unwrap_or(0);

@@ -84,6 +84,22 @@ def live(port, seconds, out_path):
                 )
 
     raw_sub = s.declare_subscriber(key, on_raw)
+    out["tip"], out["errors"] = [], []
+
+    def keep(name):
+        def on(sample):
+            with lock:
+                if len(out[name]) < 40:
+                    out[name].append(sample.payload.to_bytes().hex())
+
+        return on
+
+    more = [
+        s.declare_subscriber(data_key("/rodloop/tip", "geometry_msgs/msg/PointStamped"), keep("tip")),
+        s.declare_subscriber(
+            data_key("/rodloop/errors", "std_msgs/msg/Float64MultiArray"), keep("errors")
+        ),
+    ]
 
     seen_tokens = set()
 
@@ -143,7 +159,7 @@ def live(port, seconds, out_path):
     # until the SDK has PoseArrays and the raw subscriber samples
     while time.monotonic() - began < seconds:
         with lock:
-            if len(out["sdk"]) >= 5 and len(out["raw"]) >= 5:
+            if all(len(out[k]) >= 5 for k in ("sdk", "raw", "tip", "errors")):
                 break
         time.sleep(0.05)
 
@@ -208,28 +224,33 @@ def live(port, seconds, out_path):
 
     ZenohSession.get_instance().close()
     raw_sub.undeclare()
+    for m in more:
+        m.undeclare()
     token_sub.undeclare()
     s.close()
     out["cache"] = os.listdir(CACHE)
+    if not out["cache"]:
+        os.rmdir(CACHE)
     with open(out_path, "w") as f:
         json.dump(out, f)
 
 
 HEADER = 48
 ESTIMATE_COLUMNS = 3 + 9 + 3 + 3 + 3 + 3 + 2
+TRUTH_COLUMNS = 3 + 9 + 3 + 3
 
 
-def estimates(path):
-    """The record's Estimate blocks by tick: (time, ds, positions, row-major rotations)."""
+def estimates(path, topic="/rodloop/estimate", columns=ESTIMATE_COLUMNS):
+    """The record's blocks of `topic` by tick: (time, nodes, positions, row-major rotations)."""
     from mcap.reader import make_reader
 
     blocks = {}
     with open(path, "rb") as f:
-        for _, _, message in make_reader(f).iter_messages(topics=["/rodloop/estimate"]):
+        for _, _, message in make_reader(f).iter_messages(topics=[topic]):
             d = message.data
             tick, _capture, t = struct.unpack_from("<QQd", d, 0)
             (nodes,) = struct.unpack_from("<I", d, 24)
-            if len(d) != HEADER + 8 * nodes * ESTIMATE_COLUMNS:
+            if len(d) != HEADER + 8 * nodes * columns:
                 raise SystemExit(f"an Estimate of {len(d)} bytes does not hold {nodes} nodes")
             col = lambda j: struct.unpack_from(f"<{nodes}d", d, HEADER + 8 * nodes * j)  # noqa
             p = [col(j) for j in range(3)]
@@ -308,6 +329,39 @@ def match(live_path, mcap_path, dt):
                         raw_dp = max(raw_dp, abs(x - y))
     raw["max_dp"] = raw_dp
     res["raw"] = raw
+    # the tip: the estimate's last node; the errors: their labels, and the tip's estimation
+    # error recomputed from the record's Truth and Estimate of the tick
+    truths = estimates(mcap_path, "/rodloop/truth", TRUTH_COLUMNS)
+
+    def tick_of(stamp):
+        return round((stamp.sec * 1_000_000_000 + stamp.nanosec) / (dt * 1e9))
+
+    tips = {"n": 0, "max_dp": 0.0}
+    for h in seen["tip"]:
+        msg = zenoh_ros_type.PointStamped.deserialize(bytes.fromhex(h))
+        k = tick_of(msg.header.stamp)
+        _, nodes, p, _ = blocks[k]
+        tips["n"] += 1
+        for x, y in zip((msg.point.x, msg.point.y, msg.point.z), (c[nodes - 1] for c in p)):
+            tips["max_dp"] = max(tips["max_dp"], abs(x - y))
+    res["tip"] = tips
+    errors = {"n": 0, "labels": set(), "finite": 0, "max_eps_tip_err": 0.0}
+    for h in seen["errors"]:
+        msg = zenoh_ros_type.Float64MultiArray.deserialize(bytes.fromhex(h))
+        errors["n"] += 1
+        errors["labels"].update(f"{d.label}:{d.size}:{d.stride}" for d in msg.layout.dim)
+        data = list(msg.data)
+        if len(data) == 4 and all(x == x and abs(x) != float("inf") for x in data):
+            errors["finite"] += 1
+        k = round(data[0] / dt)
+        tip_err = sum(
+            (blocks[k][2][j][blocks[k][1] - 1] - truths[k][2][j][truths[k][1] - 1]) ** 2
+            for j in range(3)
+        ) ** 0.5
+        best = abs(data[3] - tip_err)
+        errors["max_eps_tip_err"] = max(errors["max_eps_tip_err"], best)
+    errors["labels"] = sorted(errors["labels"])
+    res["errors"] = errors
     res["blocks"] = len(blocks)
     json.dump(res, sys.stdout)
 

@@ -109,8 +109,9 @@ impl Out {
 /// `base` of the live view (services/recorder/src/view.rs).
 pub const FRAME: &str = "base";
 
-/// The labels of `<ns>/errors`' data, in order (its one dimension).
-pub const ERROR_LABELS: &str = "e_p,e_R,eps_tip";
+/// The labels of `<ns>/errors`' data, in order (its one dimension): the block's simulated time
+/// first (a Float64MultiArray has no header), then the errors.
+pub const ERROR_LABELS: &str = "t,e_p,e_R,eps_tip";
 
 /// `<ns>/<name>`: the fully-qualified topic.
 pub fn topic(namespace: &str, name: &str) -> String {
@@ -552,9 +553,12 @@ struct Arm {
     buf: Vec<u8>,
     s: Vec<f64>,
     desired: Vec<Desired>,
-    /// The tips of the last truths, by tick (the truth of a tick comes before its estimate).
-    truth_tips: [(u64, V3); 8],
+    /// The tips of the last 64 truths, by tick (the truth of a tick comes before its estimate;
+    /// an estimate whose truth is no longer here has no tip error: NaN).
+    truth_tips: [(u64, V3); 64],
     next_tip: usize,
+    /// The tick of the last truth taken.
+    last_truth: Option<u64>,
     /// Blocks taken: estimates, truths.
     seen: [u64; 2],
 }
@@ -568,8 +572,9 @@ impl Arm {
             buf: Vec::with_capacity(64 * 1024),
             s: vec![0.0; CAPACITY],
             desired: vec![tr.at(0.0, 0.0); CAPACITY],
-            truth_tips: [(u64::MAX, V3::zeros()); 8],
+            truth_tips: [(u64::MAX, V3::zeros()); 64],
             next_tip: 0,
+            last_truth: None,
             seen: [0; 2],
         }
     }
@@ -647,8 +652,8 @@ impl Arm {
                             .map_or(f64::NAN, |(_, truth)| (tip - truth).norm()),
                         false => f64::NAN,
                     };
-                    let data = [e_p, e_r, eps_tip];
-                    if msgs::float64_multi_array(&mut self.buf, &[(ERROR_LABELS, 3, 3)], 0, &data)
+                    let data = [t, e_p, e_r, eps_tip];
+                    if msgs::float64_multi_array(&mut self.buf, &[(ERROR_LABELS, 4, 4)], 0, &data)
                         .is_ok()
                     {
                         publication.put(&self.buf, h.tick, every);
@@ -677,6 +682,7 @@ impl Arm {
         let n = (h.nodes as usize).clamp(1, CAPACITY);
         let (tip, _) = node_pose(&t.p, &t.r, n - 1);
         self.truth_tips[self.next_tip] = (h.tick, tip);
+        self.last_truth = Some(h.tick);
         self.next_tip = (self.next_tip + 1) % self.truth_tips.len();
         if let Some(publication) = pubs
             .iter_mut()
@@ -707,14 +713,23 @@ fn follow(
         // the launcher closes stdin after the run's last block: what came before is published
         let ending = lifeline.quick();
         let mut took = false;
-        if let Some(sub) = truths {
-            while let Ok(Some(sample)) = sub.receive() {
-                arm.truth(pubs, &sample, every);
-                took = true;
+        let drain_truths = |arm: &mut Arm, pubs: &mut [Publication]| {
+            let mut took = false;
+            if let Some(sub) = truths {
+                while let Ok(Some(sample)) = sub.receive() {
+                    arm.truth(pubs, &sample, every);
+                    took = true;
+                }
             }
-        }
+            took
+        };
+        took |= drain_truths(arm, pubs);
         if let Some(sub) = estimates {
             while let Ok(Some(sample)) = sub.receive() {
+                // a tick's truth is offered before its estimate: it is there to be taken
+                if arm.last_truth.is_none_or(|k| k < sample.header.tick) {
+                    drain_truths(arm, pubs);
+                }
                 arm.estimate(pubs, &sample, every);
                 took = true;
             }
