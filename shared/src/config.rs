@@ -1254,7 +1254,10 @@ impl Config {
         if r.node.len() > 64 || !segment(&r.node) {
             return Err(ConfigError::new(
                 "ros.node",
-                format!("= `{}`; accepted: 1 to 64 letters, digits and `_`, not starting with a digit", r.node),
+                format!(
+                    "= `{}`; accepted: 1 to 64 letters, digits and `_`, not starting with a digit",
+                    r.node
+                ),
             ));
         }
         if r.enabled && r.listen.is_empty() && r.connect.is_empty() {
@@ -1989,7 +1992,11 @@ mod tests {
                 .all(|x| matches!(x, toml::Value::Integer(_) | toml::Value::Float(_))),
             _ => false,
         };
-        for (key, _) in pairs.iter().filter(|(_, v)| numeric(v)) {
+        // a list of strings (`STRING_LISTS`) that is empty by default is no number
+        let numbers = pairs
+            .iter()
+            .filter(|(k, v)| numeric(v) && !STRING_LISTS.contains(&k.as_str()));
+        for (key, _) in numbers {
             let ranged = Range::of(key).is_some();
             let own = OWN_RULE.contains(&key.as_str());
             assert!(

@@ -39,8 +39,7 @@ fn rodloop(args: &[&str]) -> Command {
 }
 
 fn json(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
@@ -56,7 +55,12 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     // the client first: its sessions reach for the role's endpoint until it listens
     let client = Command::new(&py)
         .arg(python_dir().join("ros2_client.py"))
-        .args(["live", &port.to_string(), "90", live.to_str().expect("utf-8")])
+        .args([
+            "live",
+            &port.to_string(),
+            "90",
+            live.to_str().expect("utf-8"),
+        ])
         .stdout(Stdio::inherit())
         .stderr(Stdio::inherit())
         .spawn()
@@ -85,10 +89,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         "the run failed: {}{said}",
         String::from_utf8_lossy(&run.stderr)
     );
-    assert!(
-        !said.contains("role failed"),
-        "the ros role failed: {said}"
-    );
+    assert!(!said.contains("role failed"), "the ros role failed: {said}");
     let status = client.wait_with_output().expect("the client ends").status;
     assert!(status.success(), "the client failed");
     let seen = json(&live);
@@ -132,7 +133,10 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     let n = errors["n"].as_u64().unwrap_or(0);
     assert!(n >= 5, "{errors}");
     assert_eq!(errors["finite"].as_u64(), Some(n), "{errors}");
-    assert_eq!(errors["labels"], serde_json::json!(["t,e_p,e_R,eps_tip:4:4"]));
+    assert_eq!(
+        errors["labels"],
+        serde_json::json!(["t,e_p,e_R,eps_tip:4:4"])
+    );
     assert!(
         errors["max_eps_tip_err"].as_f64().unwrap_or(1.0) < 1e-15,
         "{errors}"
@@ -189,9 +193,9 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         ("%rodloop%setpoint", "MS"),
     ] {
         assert!(
-            tokens
-                .iter()
-                .any(|t| t.contains(zid) && t.contains(&format!("/{kind}/")) && t.contains(&format!("/{topic}/"))),
+            tokens.iter().any(|t| t.contains(zid)
+                && t.contains(&format!("/{kind}/"))
+                && t.contains(&format!("/{topic}/"))),
             "no {kind} token for {topic} in {tokens:?}"
         );
     }
@@ -324,7 +328,10 @@ fn bad_ros_settings_are_refused_naming_the_key() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{set}: {err}");
         assert_eq!(err.lines().count(), 1, "{set}: {err}");
-        assert!(err.contains(&format!("`{key}`")) && err.contains("accepted"), "{set}: {err}");
+        assert!(
+            err.contains(&format!("`{key}`")) && err.contains("accepted"),
+            "{set}: {err}"
+        );
         assert!(!out.exists(), "{set}: a folder was made");
     }
     let _ = std::fs::remove_dir_all(&dir);

@@ -71,7 +71,13 @@ enum Out {
 }
 
 impl Out {
-    const ALL: [Out; 5] = [Out::Estimate, Out::Truth, Out::Desired, Out::Tip, Out::Errors];
+    const ALL: [Out; 5] = [
+        Out::Estimate,
+        Out::Truth,
+        Out::Desired,
+        Out::Tip,
+        Out::Errors,
+    ];
 
     fn name(self) -> &'static str {
         match self {
@@ -260,7 +266,7 @@ struct Publication {
 impl Publication {
     /// Whether the block of `tick` is the first of its window: it is published.
     fn due(&self, tick: u64, every: u64) -> bool {
-        self.window.is_none_or(|w| tick / every > w)
+        due(self.window, tick, every)
     }
 
     fn put(&mut self, payload: &[u8], tick: u64, every: u64) {
@@ -279,6 +285,12 @@ impl Publication {
         self.first_tick.get_or_insert(tick);
         self.last_tick = Some(tick);
     }
+}
+
+/// Whether the block of `tick` opens a later window of `every` ticks than `window`, the last
+/// published one's (the first block of each window goes, whichever ticks reach the role).
+fn due(window: Option<u64>, tick: u64, every: u64) -> bool {
+    window.is_none_or(|w| tick / every > w)
 }
 
 /// The system time, ns since the Unix epoch (the attachment's source timestamp).
@@ -377,11 +389,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
 
 type Served = Result<serde_json::Value, (serde_json::Value, Ended)>;
 
-fn serve(
-    config: &Config,
-    domain: &transport::Domain,
-    session: &zenoh::Session,
-) -> Served {
+fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) -> Served {
     let r = &config.ros;
     let distro = match r.distro {
         RosDistro::Jazzy => Distro::Jazzy,
@@ -786,7 +794,9 @@ mod tests {
     #[test]
     fn setpoints_are_checked_against_the_controls_ranges() {
         assert_eq!(check_setpoint(&[0.5, 1.0, 2.0]), Ok([0.5, 1.0, 2.0]));
-        assert!(check_setpoint(&[0.5, 1.0]).unwrap_err().contains("has 2 values"));
+        assert!(check_setpoint(&[0.5, 1.0])
+            .unwrap_err()
+            .contains("has 2 values"));
         assert!(check_setpoint(&[f64::NAN, 1.0, 2.0])
             .unwrap_err()
             .contains("offset"));
@@ -806,11 +816,12 @@ mod tests {
 
     #[test]
     fn a_publication_takes_the_first_block_of_each_window() {
-        let due = |window: Option<u64>, tick| window.is_none_or(|w| tick / 50 > w);
-        assert!(due(None, 7));
-        assert!(!due(Some(0), 49));
-        assert!(due(Some(0), 50));
-        assert!(due(Some(0), 130));
-        assert!(!due(Some(2), 140));
+        assert!(due(None, 7, 50));
+        assert!(!due(Some(0), 49, 50));
+        assert!(due(Some(0), 50, 50));
+        assert!(due(Some(0), 130, 50));
+        assert!(!due(Some(2), 149, 50));
+        assert!(due(Some(2), 150, 50));
+        assert!(due(Some(5), 6, 1));
     }
 }
