@@ -233,7 +233,10 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     // higher priority)
     let word = match &first_error {
         None => "done".to_string(),
-        Some(Ended::Failed(e)) | Some(Ended::Stopped(e)) | Some(Ended::BadBlock(_, e)) => e.clone(),
+        // as the other host's line says it: "... ended its side of the run: its launcher is gone"
+        Some(Ended::Failed(e)) | Some(Ended::Stopped(e)) | Some(Ended::BadBlock(_, e)) => {
+            e.replacen("the launcher", "its launcher", 1)
+        }
     };
     let _ = shared
         .session
