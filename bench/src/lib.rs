@@ -3,6 +3,7 @@
 pub mod accuracy;
 pub mod bookkeeping;
 pub mod controller;
+pub mod link;
 pub mod riccati;
 pub mod ring;
 pub mod sim;

@@ -269,7 +269,7 @@ fn spawn_peer(
 
 /// How the ring's three processes are scheduled.
 #[derive(Clone, Copy, PartialEq, Eq)]
-enum Pace {
+pub(crate) enum Pace {
     /// The ordinary scheduler, each round trip at once after the last.
     BackToBack,
     /// As a `--realtime` run: SCHED_FIFO at the roles' priorities (rising along the loop,
@@ -278,9 +278,9 @@ enum Pace {
 }
 
 /// What [`round_trips`] measured.
-struct RoundTrips {
+pub(crate) struct RoundTrips {
     /// The round trips after the warm-up.
-    latency: hdrhistogram::Histogram<u64>,
+    pub(crate) latency: hdrhistogram::Histogram<u64>,
     /// The scheduling this process got: "SCHED_OTHER", or with [`Pace::Realtime`] "SCHED_FIFO
     /// 42" or the refusal.
     scheduling: String,
@@ -296,7 +296,7 @@ struct RoundTrips {
 ///
 /// Long because the two transports (iceoryx2, Unix sockets) and the two shapes (echo, ring)
 /// share one timed loop, so that the baseline and the measured path differ only in the hop.
-fn round_trips(
+pub(crate) fn round_trips(
     transport: Transport,
     ring: bool,
     count: u64,

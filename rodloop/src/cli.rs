@@ -140,6 +140,9 @@ enum BenchCmd {
     /// A plant-only single-process run, record off and on, against the simulator alone,
     /// alternated round by round: what the run's bookkeeping costs (medians and ratios).
     Bookkeeping(rodloop_bench::bookkeeping::BookkeepingArgs),
+    /// The hop between two hosts of a split run: each block at each grid over the link's Zenoh
+    /// session (TCP, loopback by default), beside iceoryx2's hop between two cores, alternated.
+    Link(rodloop_bench::link::LinkBenchArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]
     Peer(bench_loop::PeerArgs),
@@ -297,6 +300,9 @@ pub fn main() -> i32 {
                 rodloop_bench::bookkeeping::run(&args),
                 rodloop_bench::bookkeeping::print,
             ),
+            BenchCmd::Link(args) => {
+                finish(rodloop_bench::link::run(&args), rodloop_bench::link::print)
+            }
             BenchCmd::Peer(args) => match bench_loop::peer(&args) {
                 Ok(()) => 0,
                 Err(e) => {
