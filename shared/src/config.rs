@@ -125,6 +125,7 @@ pub const RANGES: &[Range] = &[
     above("safety.max_force", 0.0, 1e12, "N/m"),
     above("safety.max_moment", 0.0, 1e12, "N·m/m"),
     within("link.wait_s", 0.0, 3600.0, "s"),
+    within("link.delay_ticks", 0.0, 64.0, "ticks"),
 ];
 
 /// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
@@ -510,6 +511,11 @@ pub struct LinkConfig {
     /// Whether the link also looks for its peer by UDP multicast (Zenoh's scouting): off, the
     /// endpoints above are all it uses.
     pub multicast: bool,
+    /// The ticks between a command's computation and its application: the driver applies at
+    /// tick k the command of tick k − delay_ticks (none before), and the controller computes it
+    /// for that tick, its estimate predicted over the delay. A split `--realtime` run whose
+    /// hops do not fit one tick takes 1 or 2; a run on one host may take it too (to compare).
+    pub delay_ticks: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -962,6 +968,7 @@ impl Default for Config {
                 connect: Vec::new(),
                 wait_s: 60.0,
                 multicast: false,
+                delay_ticks: 0,
             },
         }
     }

@@ -21,7 +21,7 @@ const fn doc(key: &'static str, accepted: &'static str, meaning: &'static str) -
 }
 
 /// The sections in the order the reference lists them, with a sentence on each.
-pub const SECTIONS: [(&str, &str); 8] = [
+pub const SECTIONS: [(&str, &str); 9] = [
     (
         "rod",
         "The arm the plant simulates (the paper's rod by default).",
@@ -49,7 +49,11 @@ pub const SECTIONS: [(&str, &str); 8] = [
     ),
     (
         "services",
-        "The processes of a run: who drives, on which cores, on which clock.",
+        "The processes of a run: who drives, on which cores, on which clock, on which host.",
+    ),
+    (
+        "link",
+        "The other host of a run split across two (`services.here`), reached over Zenoh (docs/two-hosts.md).",
     ),
 ];
 
@@ -129,7 +133,15 @@ pub const KEYS: &[KeyDoc] = &[
     doc("services.critical_core", "a CPU of this machine", "The CPU of the role processes (the critical path); the recorder takes another."),
     doc("services.overrun", "\"skip\" or \"catch_up\"", "With `--realtime`, the driver's clock after a late command: \"skip\", the periods it ran into are missed and counted and the next tick starts in the first period still ahead; \"catch_up\", the ticks behind start at once until the loop is back on the clock (docs/decisions/0010-realtime-clock.md)."),
     doc("services.truth", "true or false", "The driver publishes `Truth` (the arm's actual state). false for an arm without ground truth: the recorder then tracks against the estimate and has no estimation errors (needs the estimator)."),
+    doc("services.here", "a list of \"driver\", \"estimator\", \"controller\"", "The roles this host runs. All three (the default), or some: the others run on the host `[link]` reaches, which runs the same configuration with the rest (e.g. `[\"driver\"]` on the arm's computer, `[\"estimator\", \"controller\"]` on a workstation)."),
     doc("services.idle_poll", "true or false", "With `--realtime`, a SCHED_IDLE thread spins on every core for the run, so that no core halts between ticks (a virtual machine's halted vCPU waits for the hypervisor at each wake-up)."),
+    doc("link.run", "1 to 64 letters, digits, `-`, `_`, `.`", "The run's name on the network: its blocks travel on `rodloop/<run>/<topic>`. Both hosts give the same; two split runs on one network give two."),
+    doc("link.host", "\"\" or a name as `link.run`", "This host's name in the other host's lines (\"\": the kernel's host name)."),
+    doc("link.listen", "a list of `tcp/<host>:<port>`", "Where this host waits for the other (e.g. `[\"tcp/0.0.0.0:7450\"]`). One host listens, the other connects (or both list each other)."),
+    doc("link.connect", "a list of `tcp/<host>:<port>`", "Where this host reaches the other (e.g. `[\"tcp/arm-pc.local:7450\"]`); it keeps trying until the other host is there."),
+    doc("link.wait_s", "", "How long a host waits at the start for the other; the two are started by hand, in either order."),
+    doc("link.delay_ticks", "", "The ticks from a command's computation to its application: the driver applies at tick k the command of tick k − delay_ticks (no input before tick delay_ticks), and the controller computes it for that tick, the desired motion then and its estimate carried there by its own rates. A split `--realtime` run whose two hops do not fit one tick takes 1 or 2 (docs/two-hosts.md); a run on one host takes it alike."),
+    doc("link.multicast", "true or false", "Whether the link also looks for the other host by UDP multicast (Zenoh's scouting). Off: the endpoints above are all it uses, and no other Zenoh peer on the network joins."),
 ];
 
 /// A default as the reference shows it: TOML's own form (strings quoted, arrays bracketed).

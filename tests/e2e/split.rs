@@ -160,7 +160,7 @@ fn a_lockstep_run_split_across_two_hosts_gives_the_one_process_runs_digests() {
 }
 
 #[test]
-fn a_split_run_on_two_grids_with_late_frames_gives_the_one_process_runs_digests() {
+fn a_split_run_on_two_grids_late_frames_and_a_delay_gives_the_one_process_digests() {
     split_equals_single(
         "grids",
         &[
@@ -169,6 +169,7 @@ fn a_split_run_on_two_grids_with_late_frames_gives_the_one_process_runs_digests(
             "estimator.nodes=21",
             "sensor.rate_hz=500",
             "sensor.latency_ms=2",
+            "link.delay_ticks=2",
         ],
     );
 }

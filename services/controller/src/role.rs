@@ -52,6 +52,8 @@ pub struct ControllerRole {
     from_truth: Interpolation,
     u: AppliedLoads,
     dt: f64,
+    /// `link.delay_ticks`·dt: how long after its tick a command is applied.
+    delay: f64,
     layout: Layout,
 }
 
@@ -77,6 +79,7 @@ impl ControllerRole {
             from_truth: Interpolation::nodes_of(&plant, &grid),
             u: AppliedLoads::zeros(model.nodes),
             dt: config.sim.dt,
+            delay: config.link.delay_ticks as f64 * config.sim.dt,
             layout: Layout::model(config),
         })
     }
@@ -126,7 +129,7 @@ impl ControllerRole {
     /// ([`Controller::prepare`]): called once Command_{tick−1} is sent.
     pub fn prepare(&mut self, tick: u64) {
         let header = self.layout.header(tick, self.dt);
-        self.ctl.prepare(header.time);
+        self.ctl.prepare(header.time + self.delay);
     }
 
     /// Command_k as the last good command held: its loads, without their ramp over the tick
@@ -137,9 +140,15 @@ impl ControllerRole {
         out.zero_rates();
     }
 
+    /// The command of `tick`, for the tick it is applied at (`link.delay_ticks` later): the law
+    /// at that time, on the state predicted to it ([`RodState::extrapolate`]).
     fn finish(&mut self, tick: u64, out: &mut Command) {
         let header = self.layout.header(tick, self.dt);
-        self.ctl.step(&self.x, header.time, &mut self.u);
+        if self.delay > 0.0 {
+            self.x.extrapolate(self.delay);
+        }
+        self.ctl
+            .step(&self.x, header.time + self.delay, &mut self.u);
         out.fill(header, &self.u);
     }
 }
@@ -251,5 +260,45 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// An arm at rest stays where it is over the delay: the command of tick k with
+    /// `link.delay_ticks = d` is the undelayed law's command of tick k + d (the desired motion
+    /// d ticks on), however far apart the two are.
+    #[test]
+    fn a_delayed_command_is_the_law_at_the_tick_it_lands_on() {
+        let base = Config::default();
+        let (tick, d) = (1234, 25);
+        // at rest (v = ω = 0 in the estimate), off the trajectory
+        let at = |k: u64| {
+            let mut e = estimate_off_trajectory(
+                &base,
+                k,
+                V3::new(0.003, 0.01, 0.0),
+                V3::new(0.0, 0.01, 1.0),
+                V3::zeros(),
+            );
+            for i in 0..base.rod.nodes {
+                for c in 0..3 {
+                    e.v[c][i] = 0.0;
+                    e.w[c][i] = 0.0;
+                }
+            }
+            e
+        };
+        let mut delayed_config = base.clone();
+        delayed_config.link.delay_ticks = d;
+        let mut delayed = ControllerRole::new(&delayed_config).expect("valid");
+        let mut plain = ControllerRole::new(&base).expect("valid");
+        let (mut a, mut b, mut now) = (boxed::<Command>(), boxed::<Command>(), boxed::<Command>());
+        assert_eq!(delayed.command(&at(tick), &mut a), Ok(Verdict::Good));
+        assert_eq!(plain.command(&at(tick + d), &mut b), Ok(Verdict::Good));
+        assert_eq!(a.header.tick, tick, "the block keeps its own tick");
+        assert_eq!(a.f, b.f);
+        assert_eq!(a.l, b.l);
+        // and it is not the command of its own tick: the motion moved on in d ticks
+        let mut plain_now = ControllerRole::new(&base).expect("valid");
+        assert_eq!(plain_now.command(&at(tick), &mut now), Ok(Verdict::Good));
+        assert_ne!(a.f, now.f);
     }
 }

@@ -51,6 +51,10 @@ pub struct SingleLoop {
     /// The driver's judgement of each command, as the driver process makes it.
     guard: CommandGuard,
     ticks: u64,
+    /// The last `link.delay_ticks` commands, by tick modulo their count (none without a delay or
+    /// a controller), and the one taken out of them to apply.
+    delayed: Vec<Box<Command>>,
+    spare: Box<Command>,
 }
 
 impl SingleLoop {
@@ -85,6 +89,13 @@ impl SingleLoop {
             fill_truth: true,
             guard: CommandGuard::new(config),
             ticks: config.ticks(),
+            delayed: match config.control.enabled {
+                true => (0..config.link.delay_ticks)
+                    .map(|_| boxed::<Command>())
+                    .collect(),
+                false => Vec::new(),
+            },
+            spare: boxed::<Command>(),
         })
     }
 
@@ -128,10 +139,21 @@ impl SingleLoop {
     /// A command the guard rejects is not applied, and not predicted with: the safe command is,
     /// as in the driver process ([`CommandGuard`]).
     pub fn advance(&mut self) -> Result<(), RunError> {
-        let command = match self.controller.is_some() {
-            false => None,
-            true => match self.guard.admit(&self.c) {
-                Ok(Applied::Command) => Some(&*self.c),
+        // with link.delay_ticks = d the arm gets Command_{k−d}: the commands wait in a ring of d
+        // (none before tick d)
+        let applied: Option<&Command> = match self.delayed.len() {
+            0 => Some(&*self.c),
+            d => {
+                let slot = (self.c.header.tick % d as u64) as usize;
+                std::mem::swap(&mut self.delayed[slot], &mut self.spare);
+                *self.delayed[slot] = *self.c;
+                (self.c.header.tick >= d as u64).then_some(&*self.spare)
+            }
+        };
+        let command = match (self.controller.is_some(), applied) {
+            (false, _) | (true, None) => None,
+            (true, Some(c)) => match self.guard.admit(c) {
+                Ok(Applied::Command) => Some(c),
                 Ok(Applied::Safe(safe, _)) => safe,
                 Err(reason) => {
                     return Err(RunError::Role {

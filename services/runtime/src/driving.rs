@@ -365,11 +365,16 @@ impl Loop<'_> {
         if k == self.config.ticks() {
             return Ok(());
         }
-        let Some(r) = &ports.commands else {
+        // tick k applies the command of tick k − link.delay_ticks: none in the ticks before it
+        let delay = self.config.link.delay_ticks;
+        let Some(r) = ports.commands.as_ref().filter(|_| k >= delay) else {
+            if truth_later {
+                publish_truth(driver).map_err(failed)?;
+            }
             return driver.apply(None).map_err(|e| failed(e.to_string()));
         };
         let stop = || lifeline.check();
-        let c = match r.next(k, deadline(self.config, k), &stop) {
+        let c = match r.next(k - delay, deadline(self.config, k - delay), &stop) {
             Ok(c) => c,
             Err(e) => {
                 if truth_later {

@@ -91,9 +91,11 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 riccati.saturating_record(nanos(worked));
                 break;
             }
-            match &commands {
+            // the arm got at tick k the command of tick k − link.delay_ticks (none before it)
+            let delay = config.link.delay_ticks;
+            match commands.as_ref().filter(|_| k >= delay) {
                 Some(r) => {
-                    let c = r.next(k, deadline(&config, k), &stop)?;
+                    let c = r.next(k - delay, deadline(&config, k - delay), &stop)?;
                     // the driver, woken by the same command, goes first: the prediction is
                     // off the critical path (`process::after_the_critical_path`)
                     after_the_critical_path();
