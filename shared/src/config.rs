@@ -513,7 +513,7 @@ pub struct LinkConfig {
     pub multicast: bool,
     /// The ticks between a command's computation and its application: the driver applies at
     /// tick k the command of tick k − delay_ticks (none before), and the controller computes it
-    /// for that tick, its estimate predicted over the delay. A split `--realtime` run whose
+    /// for that tick, on the arm its model predicts from the estimate over the delay. A split `--realtime` run whose
     /// hops do not fit one tick takes 1 or 2; a run on one host may take it too (to compare).
     pub delay_ticks: u64,
 }

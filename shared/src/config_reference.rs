@@ -140,7 +140,7 @@ pub const KEYS: &[KeyDoc] = &[
     doc("link.listen", "a list of `tcp/<host>:<port>`", "Where this host waits for the other (e.g. `[\"tcp/0.0.0.0:7450\"]`). One host listens, the other connects (or both list each other)."),
     doc("link.connect", "a list of `tcp/<host>:<port>`", "Where this host reaches the other (e.g. `[\"tcp/arm-pc.local:7450\"]`); it keeps trying until the other host is there."),
     doc("link.wait_s", "", "How long a host waits at the start for the other; the two are started by hand, in either order."),
-    doc("link.delay_ticks", "", "The ticks from a command's computation to its application: the driver applies at tick k the command of tick k − delay_ticks (no input before tick delay_ticks), and the controller computes it for that tick, the desired motion then and its estimate carried there by its own rates. A split `--realtime` run whose two hops do not fit one tick takes 1 or 2 (docs/two-hosts.md); a run on one host takes it alike."),
+    doc("link.delay_ticks", "", "The ticks from a command's computation to its application: the driver applies at tick k the command of tick k − delay_ticks (no input before tick delay_ticks), and the controller computes it for that tick: the desired motion then, on the arm its model reaches from the estimate under the commands still to be applied (a Smith predictor). A split `--realtime` run whose two hops do not fit one tick takes 1 or 2 (docs/two-hosts.md); a run on one host takes it alike."),
     doc("link.multicast", "true or false", "Whether the link also looks for the other host by UDP multicast (Zenoh's scouting). Off: the endpoints above are all it uses, and no other Zenoh peer on the network joins."),
 ];
 

@@ -150,20 +150,6 @@ impl RodState {
         }
     }
 
-    /// The state `h` seconds on, its rates held: p ← p + h v, R ← R exp(h ω̂) (the rod's
-    /// kinematics, ṗ = v and Ṙ = R ω̂ with ω in the body frame — paper eq. (1) — integrated
-    /// over `h` with v and ω constant; the rotation's step is exact for a constant ω). What a
-    /// controller whose command lands `h` later predicts the arm to be then.
-    pub fn extrapolate(&mut self, h: f64) {
-        for i in 0..self.nodes() {
-            let (v, w) = (self.velocity(i), self.angular_velocity(i));
-            let p = self.position(i) + v * h;
-            self.set_position(i, &p);
-            let r = self.rotation(i) * crate::so3::exp(&(w * h));
-            self.set_rotation(i, &r);
-        }
-    }
-
     /// True if every entry is finite.
     #[expect(
         clippy::eq_op,
@@ -375,34 +361,6 @@ mod tests {
             assert!((st.angular_velocity(i) - w).norm() < 1e-9, "node {i}: ω");
             // body frame: the global spin seen from the section
             assert!((hat(&(r * st.angular_velocity(i))) - hat(&spin)).norm() < 1e-14);
-        }
-    }
-
-    /// Rodrigues' formula, written out: the rotation by |φ| about φ/|φ|.
-    fn rodrigues(phi: &V3) -> M3 {
-        let angle = phi.norm();
-        let k = crate::so3::hat(&(phi / angle));
-        M3::identity() + k * angle.sin() + k * k * (1.0 - angle.cos())
-    }
-
-    #[test]
-    fn a_state_extrapolated_with_constant_rates_moves_and_turns_as_they_say() {
-        let grid = Grid::new(0.5, 5);
-        let mut x = RodState::straight(&grid, &V3::zeros(), &M3::identity());
-        let (v, w) = (V3::new(0.3, -0.2, 0.1), V3::new(0.0, 2.0, -1.0));
-        for i in 0..5 {
-            x.set_velocity(i, &v);
-            x.set_angular_velocity(i, &w);
-        }
-        let before = x.clone();
-        let h = 4e-4;
-        x.extrapolate(h);
-        for i in 0..5 {
-            let dp = x.position(i) - before.position(i);
-            assert!((dp - v * h).norm() < 1e-15, "node {i}: {dp}");
-            let expected = before.rotation(i) * rodrigues(&(w * h));
-            assert!((x.rotation(i) - expected).norm() < 1e-14, "node {i}");
-            assert_eq!(x.velocity(i), v);
         }
     }
 }

@@ -281,6 +281,46 @@ fn bad_input_is_one_line_exit_2_and_nothing_written() {
             vec!["--set".into(), "sim.initial_spin=[0,0,inf]".into()],
             "sim.initial_spin",
         ),
+        // a split run (docs/two-hosts.md): roles by name, TCP endpoints, a way to the other host
+        (
+            vec!["--set".into(), r#"services.here=["arm"]"#.into()],
+            "services.here",
+        ),
+        (
+            vec![
+                "--set".into(),
+                r#"services.here=["driver","driver"]"#.into(),
+            ],
+            "services.here",
+        ),
+        (
+            vec!["--set".into(), r#"services.here=["driver"]"#.into()],
+            "link.listen",
+        ),
+        (
+            vec!["--set".into(), r#"link.listen=["udp/0.0.0.0:7450"]"#.into()],
+            "link.listen",
+        ),
+        (
+            vec!["--set".into(), r#"link.connect=["tcp/arm-pc"]"#.into()],
+            "link.connect",
+        ),
+        (vec!["--set".into(), "link.run=a/b".into()], "link.run"),
+        (
+            vec!["--set".into(), "link.delay_ticks=65".into()],
+            "link.delay_ticks",
+        ),
+        (
+            vec![
+                "--mode".into(),
+                "single".into(),
+                "--set".into(),
+                r#"services.here=["driver"]"#.into(),
+                "--set".into(),
+                r#"link.listen=["tcp/0.0.0.0:7450"]"#.into(),
+            ],
+            "services.here",
+        ),
         (
             vec!["--config".into(), missing.display().to_string()],
             "missing.toml",

@@ -3,7 +3,8 @@
 //! 127.0.0.1 — the arm's side running the driver, the workstation's the estimator and the
 //! controller. What a user relies on:
 //! - a lockstep split run computes the one-process run's blocks, bit for bit (its digests), on
-//!   both sides, for a plant and an estimator on different grids and a sensor with late frames;
+//!   both sides, for a plant and an estimator on different grids, a sensor with late frames and
+//!   a command delay; the workstation's record replays to the same estimates and commands;
 //! - a host that goes away ends the other side at once with one line naming it, the driver
 //!   applying the safe command;
 //! - a client nobody here wrote (the PyPI `eclipse-zenoh`) reads the link's blocks off the
@@ -150,6 +151,33 @@ fn split_equals_single(name: &str, run: &[&str]) {
             assert_eq!(t["lost"], 0, "{host}: {t}");
             assert!(t["blocks"].as_u64().expect("blocks") > 0, "{host}: {t}");
         }
+    }
+    // the workstation's record replays as any other: its measurements played back give the
+    // split run's estimates and commands
+    let mut replay: Vec<String> = run.iter().map(|s| s.to_string()).collect();
+    replay.extend([
+        "services.driver=replay".to_string(),
+        format!(
+            "services.record={}",
+            dir.join("ws").join("run.mcap").display()
+        ),
+        "services.truth=false".to_string(),
+    ]);
+    let played = launch(&dir.join("replay"), &replay, &[]);
+    let (code, out, err) = finish(played, Duration::from_secs(240));
+    assert_eq!(code, Some(0), "{out}{err}");
+    let (r, ws) = (
+        support::summary(&dir.join("replay")),
+        support::summary(&dir.join("ws")),
+    );
+    let digests =
+        |s: &rodloop_report::summary::Summary| serde_json::to_value(&s.digests).expect("digests");
+    for topic in ["measurement", "estimate", "command"] {
+        assert_eq!(
+            digests(&r)[topic],
+            digests(&ws)[topic],
+            "the replay's {topic}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -366,4 +394,81 @@ fn hex(s: &str) -> Vec<u8> {
         .step_by(2)
         .map(|i| u8::from_str_radix(&s[i..i + 2], 16).expect("hex"))
         .collect()
+}
+
+/// Two hosts that do not describe one run never start it: each side ends with one line that
+/// says what differs, and no block is sent.
+#[test]
+fn hosts_that_disagree_on_the_run_do_not_start_it() {
+    let _one = serial();
+    let dir = scratch("disagree");
+    // another grid on the workstation: another contract
+    let port = free_port();
+    let arm = launch(&dir.join("arm"), &side(true, port, &["rod.nodes=21"]), &[]);
+    let ws = launch(&dir.join("ws"), &side(false, port, &["rod.nodes=41"]), &[]);
+    for (host, child) in [("arm", arm), ("ws", ws)] {
+        let (code, out, err) = finish(child, Duration::from_secs(120));
+        assert_eq!(code, Some(1), "{host}: {out}{err}");
+        assert!(err.contains("runs another configuration"), "{host}: {err}");
+        assert!(!out.contains("linked"), "{host}: {out}");
+    }
+    // both hosts run the driver
+    let port = free_port();
+    let mut first = side(true, port, &[]);
+    let mut second = side(false, port, &[]);
+    first.retain(|s| !s.starts_with("services.here"));
+    second.retain(|s| !s.starts_with("services.here"));
+    first.push(r#"services.here=["driver", "controller"]"#.into());
+    second.push(r#"services.here=["driver", "estimator"]"#.into());
+    let a = launch(&dir.join("a"), &first, &[]);
+    let b = launch(&dir.join("b"), &second, &[]);
+    for (host, child) in [("a", a), ("b", b)] {
+        let (code, out, err) = finish(child, Duration::from_secs(120));
+        assert_eq!(code, Some(1), "{host}: {out}{err}");
+        assert!(err.contains("must split the run's roles"), "{host}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A command delay of two ticks costs the tracking next to nothing: the controller computes
+/// each command for the arm it will meet (a Smith predictor on the estimator's model), and the
+/// delayed loop ends where the undelayed one does. (Carried over the delay by its rates alone,
+/// p + d·dt·v, the estimate's angular velocity error grew without bound: 7 rad/s after 2 s,
+/// where the undelayed run's is 0.01.)
+#[test]
+fn a_command_delay_costs_the_tracking_next_to_nothing() {
+    let _one = serial();
+    let dir = scratch("delay");
+    let mut finals = Vec::new();
+    for d in [0, 2] {
+        let out = dir.join(format!("d{d}"));
+        let sets = vec![
+            "sim.duration=2".to_string(),
+            format!("link.delay_ticks={d}"),
+        ];
+        let run = launch(&out, &sets, &["--mode", "single"]);
+        let (code, o, e) = finish(run, Duration::from_secs(240));
+        assert_eq!(code, Some(0), "delay {d}: {o}{e}");
+        finals.push(support::summary(&out).final_tracking_error);
+    }
+    let (plain, delayed) = (&finals[0], &finals[1]);
+    assert!(
+        delayed.p <= 1.05 * plain.p,
+        "p: {} against {}",
+        delayed.p,
+        plain.p
+    );
+    assert!(
+        delayed.r <= 1.05 * plain.r,
+        "R: {} against {}",
+        delayed.r,
+        plain.r
+    );
+    assert!(
+        delayed.w <= 2.0 * plain.w,
+        "ω: {} against {}",
+        delayed.w,
+        plain.w
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -54,7 +54,73 @@ pub struct ControllerRole {
     dt: f64,
     /// `link.delay_ticks`·dt: how long after its tick a command is applied.
     delay: f64,
+    /// With a delay, what carries the estimate over it.
+    predictor: Option<Predictor>,
     layout: Layout,
+}
+
+/// The arm over a command delay of d ticks, predicted as a Smith predictor does: the commands
+/// the arm gets in ticks k … k + d − 1 are this controller's own of ticks k − d … k − 1 (none
+/// before tick d), so the model (the simulator on the estimator's grid and material) stepped
+/// from the estimate of tick k under them gives the arm at tick k + d, where the command of
+/// tick k lands.
+struct Predictor {
+    model: rodloop_shared::dynamics::Simulator,
+    /// The last d commands' loads, by tick modulo d.
+    sent: Vec<AppliedLoads>,
+    none: AppliedLoads,
+    material: [f64; 2],
+}
+
+impl Predictor {
+    fn new(config: &Config) -> Result<Option<Predictor>, ConfigError> {
+        let d = config.link.delay_ticks as usize;
+        if d == 0 {
+            return Ok(None);
+        }
+        let model = config.model_config();
+        let nodes = model.rod.nodes;
+        Ok(Some(Predictor {
+            model: rodloop_shared::dynamics::Simulator::new(&model)?,
+            sent: (0..d).map(|_| AppliedLoads::zeros(nodes)).collect(),
+            none: AppliedLoads::zeros(nodes),
+            material: [1.0, 1.0],
+        }))
+    }
+
+    /// `x` (the arm at tick `tick`) carried to tick `tick + d`.
+    fn carry(&mut self, tick: u64, x: &mut RodState) {
+        let d = self.sent.len() as u64;
+        for j in 0..d {
+            // the arm at tick + j gets the command of tick + j − d
+            let applied = match (tick + j).checked_sub(d) {
+                Some(i) => &self.sent[(i % d) as usize],
+                None => &self.none,
+            };
+            match j {
+                0 => self
+                    .model
+                    .load_scaled(x, applied, self.material[0], self.material[1]),
+                _ => self.model.set_applied(applied),
+            }
+            self.model.step();
+        }
+        x.load_from(self.model.state());
+    }
+
+    /// The loads of the command of `tick`, kept until it is applied (`rates` false: held, its
+    /// rates zeroed, as `ControllerRole::hold` sends it).
+    fn sent(&mut self, tick: u64, u: &AppliedLoads, rates: bool) {
+        let d = self.sent.len() as u64;
+        let slot = &mut self.sent[(tick % d) as usize];
+        slot.clone_from(u);
+        if !rates {
+            for c in 0..3 {
+                slot.force_rate[c].fill(0.0);
+                slot.moment_rate[c].fill(0.0);
+            }
+        }
+    }
 }
 
 impl ControllerRole {
@@ -80,6 +146,7 @@ impl ControllerRole {
             u: AppliedLoads::zeros(model.nodes),
             dt: config.sim.dt,
             delay: config.link.delay_ticks as f64 * config.sim.dt,
+            predictor: Predictor::new(config)?,
             layout: Layout::model(config),
         })
     }
@@ -99,6 +166,9 @@ impl ControllerRole {
             Verdict::Good => {
                 estimate.state(&mut self.x);
                 self.ctl.set_material(estimate.material());
+                if let Some(p) = self.predictor.as_mut() {
+                    p.material = estimate.material();
+                }
                 self.finish(tick, out);
             }
             Verdict::Rejected(_) => self.hold(tick, out),
@@ -138,18 +208,24 @@ impl ControllerRole {
         let header = self.layout.header(tick, self.dt);
         out.fill(header, &self.u);
         out.zero_rates();
+        if let Some(p) = self.predictor.as_mut() {
+            p.sent(tick, &self.u, false);
+        }
     }
 
     /// The command of `tick`, for the tick it is applied at (`link.delay_ticks` later): the law
-    /// at that time, on the state predicted to it ([`RodState::extrapolate`]).
+    /// at that time, on the arm predicted to it ([`Predictor`]).
     fn finish(&mut self, tick: u64, out: &mut Command) {
         let header = self.layout.header(tick, self.dt);
-        if self.delay > 0.0 {
-            self.x.extrapolate(self.delay);
+        if let Some(p) = self.predictor.as_mut() {
+            p.carry(tick, &mut self.x);
         }
         self.ctl
             .step(&self.x, header.time + self.delay, &mut self.u);
         out.fill(header, &self.u);
+        if let Some(p) = self.predictor.as_mut() {
+            p.sent(tick, &self.u, true);
+        }
     }
 }
 
@@ -262,43 +338,80 @@ mod tests {
         }
     }
 
-    /// An arm at rest stays where it is over the delay: the command of tick k with
-    /// `link.delay_ticks = d` is the undelayed law's command of tick k + d (the desired motion
-    /// d ticks on), however far apart the two are.
+    /// With `link.delay_ticks = d` the command of tick k is the law at tick k + d on the arm the
+    /// simulator reaches from the estimate of tick k under the commands the arm gets meanwhile:
+    /// none before tick d, then this controller's own of ticks k − d … k − 1. Checked with the
+    /// simulator stepped here and an undelayed controller given that arm at tick k + d.
     #[test]
-    fn a_delayed_command_is_the_law_at_the_tick_it_lands_on() {
+    fn a_delayed_command_is_the_law_on_the_arm_carried_over_the_delay() {
         let base = Config::default();
-        let (tick, d) = (1234, 25);
-        // at rest (v = ω = 0 in the estimate), off the trajectory
-        let at = |k: u64| {
-            let mut e = estimate_off_trajectory(
-                &base,
-                k,
-                V3::new(0.003, 0.01, 0.0),
-                V3::new(0.0, 0.01, 1.0),
-                V3::zeros(),
-            );
-            for i in 0..base.rod.nodes {
-                for c in 0..3 {
-                    e.v[c][i] = 0.0;
-                    e.w[c][i] = 0.0;
-                }
-            }
-            e
-        };
+        let d = 3u64;
         let mut delayed_config = base.clone();
         delayed_config.link.delay_ticks = d;
-        let mut delayed = ControllerRole::new(&delayed_config).expect("valid");
-        let mut plain = ControllerRole::new(&base).expect("valid");
-        let (mut a, mut b, mut now) = (boxed::<Command>(), boxed::<Command>(), boxed::<Command>());
-        assert_eq!(delayed.command(&at(tick), &mut a), Ok(Verdict::Good));
-        assert_eq!(plain.command(&at(tick + d), &mut b), Ok(Verdict::Good));
-        assert_eq!(a.header.tick, tick, "the block keeps its own tick");
-        assert_eq!(a.f, b.f);
-        assert_eq!(a.l, b.l);
-        // and it is not the command of its own tick: the motion moved on in d ticks
-        let mut plain_now = ControllerRole::new(&base).expect("valid");
-        assert_eq!(plain_now.command(&at(tick), &mut now), Ok(Verdict::Good));
-        assert_ne!(a.f, now.f);
+        let mut role = ControllerRole::new(&delayed_config).expect("valid");
+        let (q, u) = (V3::new(0.0, 0.01, 1.0), V3::new(0.2, 0.0, 0.0));
+        let e = |k: u64| estimate_off_trajectory(&base, k, V3::new(0.003, 0.01, 0.0), q, u);
+        let mut sent: Vec<AppliedLoads> = Vec::new();
+        let mut c = boxed::<Command>();
+        for k in 0..6 {
+            assert_eq!(role.command(&e(k), &mut c), Ok(Verdict::Good));
+            assert_eq!(c.header.tick, k, "the block keeps its own tick");
+            let mut loads = AppliedLoads::zeros(base.rod.nodes);
+            c.loads(&mut loads);
+            sent.push(loads);
+        }
+        let model = base.model_config();
+        let layout = Layout::model(&base);
+        for k in [1u64, 5] {
+            // the arm the delayed command of tick k was computed for
+            let grid = Grid::new(model.rod.length, model.rod.nodes);
+            let mut x = RodState::straight(&grid, &V3::zeros(), &nalgebra::Matrix3::identity());
+            e(k).state(&mut x);
+            let mut sim =
+                rodloop_shared::dynamics::Simulator::with_state(&model, x).expect("valid");
+            for j in 0..d {
+                let none = AppliedLoads::zeros(model.rod.nodes);
+                let applied = match (k + j).checked_sub(d) {
+                    Some(i) => &sent[i as usize],
+                    None => &none,
+                };
+                sim.set_applied(applied);
+                sim.step();
+            }
+            let carried = sim.state().clone();
+            let mut later = boxed::<Estimate>();
+            let strains = (vec![q; base.rod.nodes - 1], vec![u; base.rod.nodes - 1]);
+            later.fill(
+                layout.header(k + d, base.sim.dt),
+                &carried,
+                &strains.0,
+                &strains.1,
+                [1.0, 1.0],
+            );
+            let mut plain = ControllerRole::new(&base).expect("valid");
+            let mut expected = boxed::<Command>();
+            assert_eq!(plain.command(&later, &mut expected), Ok(Verdict::Good));
+            let mut got = AppliedLoads::zeros(base.rod.nodes);
+            let mut want = AppliedLoads::zeros(base.rod.nodes);
+            expected.loads(&mut want);
+            got.clone_from(&sent[k as usize]);
+            for (a, b) in got.force.iter().flatten().zip(want.force.iter().flatten()) {
+                assert!(
+                    (a - b).abs() <= 1e-9 * (1.0 + b.abs()),
+                    "tick {k}: force {a} against {b}"
+                );
+            }
+            for (a, b) in got
+                .moment
+                .iter()
+                .flatten()
+                .zip(want.moment.iter().flatten())
+            {
+                assert!(
+                    (a - b).abs() <= 1e-9 * (1.0 + b.abs()),
+                    "tick {k}: moment {a} against {b}"
+                );
+            }
+        }
     }
 }

@@ -464,14 +464,23 @@ fn outbound<B: Block + std::fmt::Debug>(
         .wait()
         .map_err(|e| Ended::Failed(format!("cannot publish {} on the link: {e}", topic.block())))?;
     let _ = ready.send(Ok(()));
-    let go = lifeline.await_go()?;
-    rx.from_publisher(go.publisher(topic));
     // the launcher watches this host's processes and stops the link when one dies: the
     // link's threads look only at the launcher (two atomic loads), not at the process list
     let stop = || match s.over.load(Ordering::SeqCst) {
         true => Some(LINK_ENDING.to_string()),
         false => lifeline.quick(),
     };
+    // the launcher's go, once the other host is there; or the link's end, if it never is
+    let go = loop {
+        if let Some(go) = lifeline.go() {
+            break go;
+        }
+        if let Some(why) = stop() {
+            return ended_as(why);
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    };
+    rx.from_publisher(go.publisher(topic));
     let mut encoded = Vec::with_capacity(std::mem::size_of::<B>());
     let mut seq = 0u64;
     loop {

@@ -178,6 +178,11 @@ impl Lifeline {
         }
     }
 
+    /// The launcher's `go`, if it has come (no wait).
+    pub fn go(&self) -> Option<Go> {
+        GO.get().map(|ids| Go(ids))
+    }
+
     /// `Some(why)` once the launcher stopped the run or is gone: two atomic loads, for every
     /// tick.
     pub fn quick(&self) -> Option<String> {

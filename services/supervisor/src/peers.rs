@@ -155,17 +155,18 @@ impl Peers {
     }
 
     /// Waits until the link says the other host is there (`linked <host> <roles>`), up to
-    /// `link.wait_s` and a second; the link fails by itself (and says why) when the other host
-    /// does not come or disagrees on the run.
+    /// `link.wait_s` and a second: `false` when the link ended first — it fails by itself, and
+    /// says why, when the other host does not come or disagrees on the run; the record loop
+    /// then finds it.
     pub(super) fn await_link(
         &mut self,
         config: &rodloop_shared::config::Config,
-    ) -> Result<(), RunError> {
+    ) -> Result<bool, RunError> {
         let Some(link) = self.0.iter_mut().find(|p| p.role == "link") else {
-            return Ok(());
+            return Ok(true);
         };
         let Some(stdout) = link.child.stdout.take() else {
-            return Ok(());
+            return Ok(true);
         };
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
@@ -189,14 +190,14 @@ impl Peers {
                         )
                         .as_bytes(),
                     );
-                    return Ok(());
+                    return Ok(true);
                 }
                 // the link ended (its line says why): the record loop finds it at once
-                Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+                Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Ok(false),
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             }
             if self.culprit().is_some() {
-                return Ok(());
+                return Ok(false);
             }
             if rodloop_runtime::process::terminated() {
                 return Err(RunError::Process(

@@ -239,9 +239,10 @@ fn admit(config: &Config, topics: &Topics, peers: &mut Peers) -> Result<(), RunE
             )));
         }
     }
-    if config.split() {
-        // the other host's link is there and agrees on the run: blocks may cross
-        peers.await_link(config)?;
+    // the other host's link is there and agrees on the run: blocks may cross (a link that
+    // ended instead leaves the gate shut, as a role that failed does)
+    if config.split() && !peers.await_link(config)? {
+        return Ok(());
     }
     let go = format!("{}\n", transport::go_line(topics));
     for p in &mut peers.0 {
