@@ -125,6 +125,7 @@ pub const RANGES: &[Range] = &[
     above("safety.max_force", 0.0, 1e12, "N/m"),
     above("safety.max_moment", 0.0, 1e12, "N·m/m"),
     within("link.wait_s", 0.0, 3600.0, "s"),
+    within("link.delay_ticks", 0.0, 64.0, "ticks"),
     within("ros.rate_hz", 0.1, 1000.0, "Hz"),
     within("ros.domain_id", 0.0, 232.0, ""),
 ];
@@ -513,6 +514,11 @@ pub struct LinkConfig {
     /// Whether the link also looks for its peer by UDP multicast (Zenoh's scouting): off, the
     /// endpoints above are all it uses.
     pub multicast: bool,
+    /// The ticks between a command's computation and its application: the driver applies at
+    /// tick k the command of tick k − delay_ticks (none before), and the controller computes it
+    /// for that tick, on the arm its model predicts from the estimate over the delay. A split `--realtime` run whose
+    /// hops do not fit one tick takes 1 or 2; a run on one host may take it too (to compare).
+    pub delay_ticks: u64,
 }
 
 /// `[ros]`: the arm on ROS 2 topics (`rodloop role ros`, docs/ros2.md): the run's state in
@@ -1011,6 +1017,7 @@ impl Default for Config {
                 connect: Vec::new(),
                 wait_s: 60.0,
                 multicast: false,
+                delay_ticks: 0,
             },
             ros: RosConfig {
                 enabled: false,
