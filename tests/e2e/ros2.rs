@@ -308,6 +308,65 @@ fn a_ros_role_that_fails_leaves_the_run_and_its_blocks_alone() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `ros.distro = "humble"`: every key and token of the role carries Humble's
+/// `TypeHashNotSupported` (rmw_zenoh 0.1.9, `rmw_publisher_data.cpp`) and no RIHS01 hash; the
+/// namespace and node name are the configured ones.
+#[test]
+fn a_humble_role_writes_no_type_hashes() {
+    let dir = scratch("humble");
+    let out = dir.join("run");
+    let listen = format!("ros.listen=[\"tcp/127.0.0.1:{}\"]", free_port());
+    let o = rodloop(&[
+        "run",
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--set",
+        "sim.duration=0.2",
+        "--set",
+        "ros.enabled=true",
+        "--set",
+        &listen,
+        "--set",
+        "ros.distro=\"humble\"",
+        "--set",
+        "ros.namespace=\"/lab/arm1\"",
+        "--set",
+        "ros.node=\"bridge\"",
+        "--set",
+        "ros.domain_id=7",
+    ])
+    .output()
+    .expect("rodloop runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = json(&out.join("ros_timing.json"));
+    assert_eq!(report["distro"], "humble");
+    let tokens: Vec<&str> = report["tokens"]
+        .as_array()
+        .expect("tokens")
+        .iter()
+        .filter_map(|t| t.as_str())
+        .collect();
+    assert_eq!(tokens.len(), 7, "{tokens:?}");
+    assert!(
+        tokens[0].starts_with("@ros2_lv/7/") && tokens[0].ends_with("/0/0/NN/%/%lab%arm1/bridge")
+    );
+    for t in &tokens[1..] {
+        assert!(
+            t.contains("/TypeHashNotSupported/") && !t.contains("RIHS01"),
+            "{t}"
+        );
+        assert!(t.contains("/%/%lab%arm1/bridge/%lab%arm1%"), "{t}");
+    }
+    assert!(report["topics"]
+        .as_array()
+        .expect("topics")
+        .iter()
+        .all(|t| t["topic"]
+            .as_str()
+            .is_some_and(|n| n.starts_with("/lab/arm1/"))));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `[ros]`'s bad values are one line naming the key and what is accepted, exit code 2.
 #[test]
 fn bad_ros_settings_are_refused_naming_the_key() {
