@@ -308,6 +308,87 @@ fn a_ros_role_that_fails_leaves_the_run_and_its_blocks_alone() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The pid of the process whose command line holds `words` in a row (NUL-separated).
+fn find_process(words: &[&str]) -> Option<u32> {
+    let needle: Vec<u8> = words.iter().flat_map(|w| w.bytes().chain([0])).collect();
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
+        cmdline
+            .windows(needle.len())
+            .any(|w| w == needle.as_slice())
+            .then_some(pid)
+    })
+}
+
+/// A ros role that hangs (SIGSTOP) holds nobody up: the run completes with the blocks of the
+/// same run without it, and the launcher kills the role at the end and says so.
+#[test]
+fn a_ros_role_that_hangs_holds_the_run_up_nowhere() {
+    let dir = scratch("hangs");
+    let (with_ros, without) = (dir.join("with"), dir.join("without"));
+    let listen = format!("ros.listen=[\"tcp/127.0.0.1:{}\"]", free_port());
+    let run = rodloop(&[
+        "run",
+        "--out",
+        with_ros.to_str().expect("utf-8"),
+        "--set",
+        "sim.duration=2",
+        "--set",
+        "ros.enabled=true",
+        "--set",
+        &listen,
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .expect("rodloop starts");
+    let config = with_ros.join("config.toml");
+    let began = std::time::Instant::now();
+    let pid = loop {
+        if let Some(pid) =
+            find_process(&["role", "ros", "--config", config.to_str().expect("utf-8")])
+        {
+            break pid;
+        }
+        assert!(
+            began.elapsed() < Duration::from_secs(30),
+            "no ros role came"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    // SAFETY: kill() signals the ros role this test's run started.
+    assert_eq!(unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) }, 0);
+    let o = run.wait_with_output().expect("the launcher ends");
+    let said = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "the run failed with its ros role stopped: {}{said}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        said.contains("rodloop: the ros role failed (the run does not depend on it): the ros process did not end within 5 s of the run's end and was killed"),
+        "{said}"
+    );
+    let o = rodloop(&[
+        "run",
+        "--out",
+        without.to_str().expect("utf-8"),
+        "--set",
+        "sim.duration=2",
+    ])
+    .output()
+    .expect("rodloop runs");
+    assert!(o.status.success());
+    let (a, b) = (support::summary(&with_ros), support::summary(&without));
+    assert!(matches!(a.ended, Ended::Completed), "{:?}", a.ended);
+    assert_eq!(
+        a.digest, b.digest,
+        "the stopped ros role changed the run's blocks"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `ros.distro = "humble"`: every key and token of the role carries Humble's
 /// `TypeHashNotSupported` (rmw_zenoh 0.1.9, `rmw_publisher_data.cpp`) and no RIHS01 hash; the
 /// namespace and node name are the configured ones.
