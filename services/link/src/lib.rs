@@ -24,9 +24,12 @@
 //!    other host when that host's token goes (its link ended, its host or the network is gone,
 //!    its lease — `safety.peer_deadline_ms` — ran out) before that host said its run was done.
 //!
-//! In a lockstep run a block is never dropped (the send waits for room: determinism); in a
-//! `--realtime` run a send that finds Zenoh's queue full waits at most 50 µs and drops the
-//! block, which the receiving role then treats as a block that came late or not at all.
+//! In a lockstep run a block is never dropped (the send waits for room: determinism). In a
+//! `--realtime` run a block a role of the other host waits for (Measurement, Command, the
+//! controller's Estimate) goes at Zenoh's real-time priority, and a send that finds the queue
+//! full (16 batches) waits at most 50 µs and drops it: the role that waits for it then ends the
+//! run on the missing tick, as for a peer that fell silent. A block only the other host's
+//! recorder takes goes at the data priority and is never dropped.
 
 pub mod keys;
 pub mod session;
@@ -262,6 +265,21 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     }
 }
 
+/// Whether a role of the other host takes `topic`'s blocks (it is published here): the
+/// estimator the Measurement, the controller the Estimate (or the Truth, in a run without an
+/// estimator), the driver and the estimator the Command.
+fn critical(config: &Config, topic: TopicName) -> bool {
+    use rodloop_shared::config::Role;
+    let there = |r: Role| !config.runs_here(r);
+    let (estimator, controller) = (config.estimator.enabled, config.control.enabled);
+    match topic {
+        TopicName::Measurement => estimator && there(Role::Estimator),
+        TopicName::Truth => controller && !estimator && there(Role::Controller),
+        TopicName::Estimate => controller && there(Role::Controller),
+        TopicName::Command => there(Role::Driver) || (estimator && there(Role::Estimator)),
+    }
+}
+
 /// How a thread that was told to stop ends: well when the link ends (the launcher ended the
 /// run, or another thread ended it), stopped otherwise (a peer of this host died).
 fn ended_as(why: String) -> Result<(), Ended> {
@@ -451,15 +469,22 @@ fn outbound<B: Block + std::fmt::Debug>(
     let lifeline = Lifeline::new(&node);
     let t = Topic::<B>::open(&node, &s.domain, topic, layout_of(topic, &s.config))?;
     let rx = t.subscriber()?;
+    // on the loop's path when a role of the other host takes it (Truth and Estimate otherwise
+    // go to its recorder only): at Zenoh's real-time priority, and in a --realtime run dropped
+    // rather than waited for when the queue is full. Everything else is never dropped: a lockstep
+    // run's blocks, and the recorder's
+    let critical = critical(&s.config, topic);
     let publisher = s
         .session
         .declare_publisher(keys::data(&s.config.link.run, topic))
-        // a lockstep run drops nothing; a real-time one drops rather than waits
-        .congestion_control(match s.realtime {
+        .congestion_control(match s.realtime && critical {
             true => CongestionControl::Drop,
             false => CongestionControl::Block,
         })
-        .priority(Priority::RealTime)
+        .priority(match critical {
+            true => Priority::RealTime,
+            false => Priority::Data,
+        })
         .express(true)
         .wait()
         .map_err(|e| Ended::Failed(format!("cannot publish {} on the link: {e}", topic.block())))?;

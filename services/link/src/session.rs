@@ -17,7 +17,7 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
     // long is gone, and its session and token with it. At least 100 ms: four keep-alives of
     // 25 ms each are still few on a loaded host.
     let lease_ms = config.safety.peer_deadline_ms.max(100.0).round() as u64;
-    let settings: [(&str, String); 9] = [
+    let settings: [(&str, String); 11] = [
         ("mode", "\"peer\"".into()),
         ("listen/endpoints", json(&l.listen)),
         ("connect/endpoints", json(&l.connect)),
@@ -42,6 +42,10 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
         ),
         // Zenoh's shared memory is for processes of one host, which iceoryx2 serves here
         ("transport/shared_memory/enabled", "false".into()),
+        // room for a burst of blocks while Zenoh's sending thread waits for its core: 16
+        // batches (the most it takes) at the loop's priority and the recorder's, not 2
+        ("transport/link/tx/queue/size/real_time", "16".into()),
+        ("transport/link/tx/queue/size/data", "16".into()),
     ];
     for (key, value) in settings {
         z.insert_json5(key, &value)
