@@ -371,5 +371,7 @@ if __name__ == "__main__":
         live(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4])
     elif sys.argv[1] == "match":
         match(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+        if not os.listdir(CACHE):
+            os.rmdir(CACHE)
     else:
         raise SystemExit(f"unknown command {sys.argv[1]!r}; accepted: live, match")
