@@ -13,7 +13,7 @@ pub const LOCK_FILE: &str = ".rodloop.lock";
 
 /// The files a run writes to its folder: a folder holding [`RECORD_FILES`] holds a run's
 /// record, and `--overwrite` removes these (and their staged `.tmp`) before the run.
-pub const OUTPUT_FILES: [&str; 13] = [
+pub const OUTPUT_FILES: [&str; 15] = [
     "summary.json",
     "run.mcap",
     "tip.csv",
@@ -27,6 +27,8 @@ pub const OUTPUT_FILES: [&str; 13] = [
     "plant_timing.json",
     "estimator_timing.json",
     "controller_timing.json",
+    "link_timing.json",
+    "ros_timing.json",
 ];
 
 /// What marks a folder as holding a run's record: a finished run's summary, or the record a

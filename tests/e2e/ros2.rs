@@ -325,7 +325,18 @@ fn find_process(words: &[&str]) -> Option<u32> {
 /// same run without it, and the launcher kills the role at the end and says so.
 #[test]
 fn a_ros_role_that_hangs_holds_the_run_up_nowhere() {
-    let dir = scratch("hangs");
+    ros_role_signalled("hangs", libc::SIGSTOP);
+}
+
+/// A ros role killed while the run goes (SIGKILL: its iceoryx2 node is left behind, dead) stops
+/// nothing: the roles pass over an observer's dead node, and the run completes with its blocks.
+#[test]
+fn a_ros_role_killed_mid_run_stops_nothing() {
+    ros_role_signalled("killed", libc::SIGKILL);
+}
+
+fn ros_role_signalled(name: &str, signal: i32) {
+    let dir = scratch(name);
     let (with_ros, without) = (dir.join("with"), dir.join("without"));
     let listen = format!("ros.listen=[\"tcp/127.0.0.1:{}\"]", free_port());
     let run = rodloop(&[
@@ -333,7 +344,7 @@ fn a_ros_role_that_hangs_holds_the_run_up_nowhere() {
         "--out",
         with_ros.to_str().expect("utf-8"),
         "--set",
-        "sim.duration=2",
+        "sim.duration=4",
         "--set",
         "ros.enabled=true",
         "--set",
@@ -357,8 +368,10 @@ fn a_ros_role_that_hangs_holds_the_run_up_nowhere() {
         );
         std::thread::sleep(Duration::from_millis(5));
     };
+    // the role has its node and its session while the run goes
+    std::thread::sleep(Duration::from_millis(400));
     // SAFETY: kill() signals the ros role this test's run started.
-    assert_eq!(unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) }, 0);
+    assert_eq!(unsafe { libc::kill(pid as libc::pid_t, signal) }, 0);
     let o = run.wait_with_output().expect("the launcher ends");
     let said = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(
@@ -366,16 +379,17 @@ fn a_ros_role_that_hangs_holds_the_run_up_nowhere() {
         "the run failed with its ros role stopped: {}{said}",
         String::from_utf8_lossy(&o.stderr)
     );
-    assert!(
-        said.contains("rodloop: the ros role failed (the run does not depend on it): the ros process did not end within 5 s of the run's end and was killed"),
-        "{said}"
-    );
+    let named = match signal {
+        libc::SIGSTOP => "rodloop: the ros role failed (the run does not depend on it): the ros process did not end within 5 s of the run's end and was killed",
+        _ => "rodloop: the ros role failed (the run does not depend on it)",
+    };
+    assert!(said.contains(named), "{said}");
     let o = rodloop(&[
         "run",
         "--out",
         without.to_str().expect("utf-8"),
         "--set",
-        "sim.duration=2",
+        "sim.duration=4",
     ])
     .output()
     .expect("rodloop runs");

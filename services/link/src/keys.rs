@@ -70,7 +70,7 @@ pub fn roles_there(config: &Config) -> String {
 /// The run's contract: XXH3-64 of every topic's layout (grid, block version, sizes) and of the
 /// configuration with what is each host's own set aside — `services.here`, `services.driver`
 /// and `services.record` (which process drives the arm is the arm's host's business),
-/// `services.critical_core`, `services.idle_poll`, `[output]` and `[link]`. Everything the
+/// `services.critical_core`, `services.idle_poll`, `[output]`, `[link]` and `[ros]`. Everything the
 /// loop computes with (the rod, the simulation, the sensor, the filter, the controller, the
 /// safety limits) is in it: two hosts that agree on it compute the one run's blocks.
 pub fn contract(config: &Config) -> u64 {
@@ -83,6 +83,7 @@ pub fn contract(config: &Config) -> u64 {
     shared.services.idle_poll = defaults.services.idle_poll;
     shared.output = defaults.output;
     shared.link = defaults.link;
+    shared.ros = defaults.ros;
     let mut text = toml::to_string(&shared).unwrap_or_default();
     for topic in TopicName::ALL {
         text.push_str(&layout_of(topic, config).describe());

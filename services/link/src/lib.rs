@@ -400,7 +400,7 @@ fn wait_for_peer(
         }
         if contract != shared.contract {
             return Err(Ended::Failed(format!(
-                "the host `{host}` runs another configuration (contract {contract:016x} there, {:016x} here): both hosts of a split run take the same one, but for services.here, services.driver, services.record, services.critical_core, services.idle_poll, [output] and [link]",
+                "the host `{host}` runs another configuration (contract {contract:016x} there, {:016x} here): both hosts of a split run take the same one, but for services.here, services.driver, services.record, services.critical_core, services.idle_poll, [output], [link] and [ros]",
                 shared.contract
             )));
         }

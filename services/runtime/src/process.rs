@@ -214,11 +214,26 @@ impl Lifeline {
     }
 }
 
+/// Whether a node of this name only observes the run (`ros`, `monitor…`, `observer…`): it holds
+/// no port of the loop, and the loop does not stop when it dies.
+pub fn is_observer(name: &str) -> bool {
+    name == "ros" || name.starts_with("monitor") || name.starts_with("observer")
+}
+
 /// The name of a node of the run (prefix of `config`) whose process died, if one did.
 pub fn dead_peer(config: &iceoryx2::config::Config) -> Option<String> {
     let mut dead = None;
     let _ = Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
+            // an observer's node (the ROS 2 role, a monitor on the observer copies) is no peer
+            // of the loop: its death stops nothing
+            if view
+                .details()
+                .as_ref()
+                .is_some_and(|d| is_observer(d.name().as_str()))
+            {
+                return CallbackProgression::Continue;
+            }
             let name = view.details().as_ref().map_or("a peer".to_string(), |d| {
                 format!("the {}", d.name().as_str())
             });

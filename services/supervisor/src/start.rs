@@ -176,7 +176,8 @@ pub(super) fn start(
         )?);
     }
     if config.split() {
-        // off the critical core: the recorder's
+        // off the critical core: the recorder's (on the roles' core a split --realtime run on
+        // one two-core machine measured twice the late commands: docs/two-hosts.md)
         let core = rodloop_recorder::recorder_core(config, realtime);
         peers.push(spawn("link", &builtin("link")?, &launch, core)?);
     }
