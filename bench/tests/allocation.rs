@@ -135,7 +135,9 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
         ],
     )
     .expect("valid");
-    for config in [Config::default(), realistic] {
+    // and a controller that predicts over a command delay (its model, its commands kept)
+    let delayed = Config::load(None, &["link.delay_ticks=2".into()]).expect("valid");
+    for config in [Config::default(), realistic, delayed] {
         let mut driver = SimDriver::new(&config).expect("valid config");
         let mut estimator = EstimatorRole::new(&config).expect("valid config");
         let mut controller = ControllerRole::new(&config).expect("valid config");

@@ -113,11 +113,19 @@ impl Predictor {
     fn sent(&mut self, tick: u64, u: &AppliedLoads, rates: bool) {
         let d = self.sent.len() as u64;
         let slot = &mut self.sent[(tick % d) as usize];
-        slot.clone_from(u);
-        if !rates {
-            for c in 0..3 {
-                slot.force_rate[c].fill(0.0);
-                slot.moment_rate[c].fill(0.0);
+        // copied into the slot's own columns: no allocation a tick
+        for c in 0..3 {
+            slot.force[c].copy_from_slice(&u.force[c]);
+            slot.moment[c].copy_from_slice(&u.moment[c]);
+            match rates {
+                true => {
+                    slot.force_rate[c].copy_from_slice(&u.force_rate[c]);
+                    slot.moment_rate[c].copy_from_slice(&u.moment_rate[c]);
+                }
+                false => {
+                    slot.force_rate[c].fill(0.0);
+                    slot.moment_rate[c].fill(0.0);
+                }
             }
         }
     }
