@@ -3,8 +3,8 @@
 //!
 //! - **Over the link**: each block of the loop, in the wire encoding the link sends (its
 //!   header and its grid's entries: `Block::encode`), at each `--nodes`, put by one Zenoh
-//!   session and echoed back by another, the two meeting over TCP on `--endpoint` (loopback by
-//!   default) with the link's own session settings (`rodloop_link::session`: peer, no
+//!   peer and echoed back by another, the two meeting over TCP on `--endpoint` (loopback by
+//!   default) with the link's own Zenoh settings (`rodloop_link::peer`: peer mode, no
 //!   scouting, express, real-time priority). One block every tick (`sim.dt`, 200 µs), as the
 //!   loop sends them; one hop = round trip / 2. The echo answers from Zenoh's receiving thread.
 //! - **Over iceoryx2**: the same ping–pong between this process on core 0 and a peer process on
@@ -15,6 +15,7 @@
 //! each block's hop to iceoryx2's is reported beside the microseconds.
 
 use crate::ring::{self, Transport};
+use rodloop_link::peer::Peer;
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_telemetry::hgrm::{latency_histogram, nanos};
@@ -59,16 +60,16 @@ fn encoded_sizes(nodes: usize) -> [(&'static str, usize); 4] {
     ]
 }
 
-/// Round trips of `bytes`-long payloads between two Zenoh sessions, one every tick.
+/// Round trips of `bytes`-long payloads between two Zenoh peers, one every tick.
 fn zenoh_round_trips(
-    a: &zenoh::Session,
-    b: &zenoh::Session,
+    a: &Peer,
+    b: &Peer,
     bytes: usize,
     count: u64,
 ) -> Result<hdrhistogram::Histogram<u64>, String> {
     use zenoh::qos::{CongestionControl, Priority};
     let z = |e: zenoh::Error| e.to_string();
-    let publisher = |s: &zenoh::Session, key: &str| {
+    let publisher = |s: &Peer, key: &str| {
         s.declare_publisher(key.to_string())
             .congestion_control(CongestionControl::Drop)
             .priority(Priority::RealTime)
@@ -92,7 +93,7 @@ fn zenoh_round_trips(
         .wait()
         .map_err(z)?;
     let ping = publisher(a, "rodloop/bench/ping").map_err(z)?;
-    // the declarations reach the other session
+    // the declarations reach the other peer
     std::thread::sleep(Duration::from_millis(300));
     let payload = vec![0x5au8; bytes];
     let mut h = latency_histogram()?;
@@ -140,8 +141,8 @@ pub fn run(args: &LinkBenchArgs) -> Result<serde_json::Value, String> {
     let mut connect = Config::default();
     connect.link.connect = vec![args.endpoint.clone()];
     rodloop_runtime::process::pin(Some(0));
-    let a = rodloop_link::session::open(&listen)?;
-    let b = rodloop_link::session::open(&connect)?;
+    let a = rodloop_link::peer::open(&listen)?;
+    let b = rodloop_link::peer::open(&connect)?;
     let mut ipc = latency_histogram()?;
     let mut blocks: Vec<(usize, &'static str, usize, hdrhistogram::Histogram<u64>)> = Vec::new();
     for &n in &args.nodes {

@@ -516,13 +516,14 @@ pub struct LinkConfig {
     pub multicast: bool,
     /// The ticks between a command's computation and its application: the driver applies at
     /// tick k the command of tick k − delay_ticks (none before), and the controller computes it
-    /// for that tick, on the arm its model predicts from the estimate over the delay. A split `--realtime` run whose
-    /// hops do not fit one tick takes 1 or 2; a run on one host may take it too (to compare).
+    /// for that tick, on the arm its model predicts from the estimate over the delay. A split
+    /// `--realtime` run whose hops do not fit one tick takes 1 or 2; a run on one host may take it
+    /// too (to compare).
     pub delay_ticks: u64,
 }
 
 /// `[ros]`: the arm on ROS 2 topics (`rodloop role ros`, docs/ros2.md): the run's state in
-/// rmw_zenoh's wire format on a Zenoh session of its own, off the loop's path.
+/// rmw_zenoh's wire format on a Zenoh peer of its own, off the loop's path.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RosConfig {
@@ -839,6 +840,34 @@ choice!(
     "safety.safe_command",
     "\"zero\" (no control input) or \"hold\" (the last good command)"
 );
+
+/// `<section>.listen` and `<section>.connect`: at most 16 TCP endpoints each (`example` in the
+/// line that refuses one).
+fn check_endpoints(
+    section: &str,
+    listen: &[String],
+    connect: &[String],
+    example: &str,
+) -> Result<(), ConfigError> {
+    for (key, endpoints) in [("listen", listen), ("connect", connect)] {
+        let key = format!("{section}.{key}");
+        if endpoints.len() > 16 {
+            return Err(ConfigError::new(
+                &key,
+                format!("has {} endpoints; accepted: at most 16", endpoints.len()),
+            ));
+        }
+        if let Some(bad) = endpoints.iter().find(|e| !tcp_endpoint(e)) {
+            return Err(ConfigError::new(
+                &key,
+                format!(
+                    "has `{bad}`; accepted: TCP endpoints `tcp/<host>:<port>` (e.g. {example})"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
 
 /// The keys whose value is a list of strings of any length (up to 16).
 const STRING_LISTS: [&str; 5] = [
@@ -1194,20 +1223,12 @@ impl Config {
                 format!("= `{}`; accepted: \"\" (the host name) or 1 to 64 letters, digits, `-`, `_` or `.`", l.host),
             ));
         }
-        for (key, endpoints) in [("link.listen", &l.listen), ("link.connect", &l.connect)] {
-            if endpoints.len() > 16 {
-                return Err(ConfigError::new(
-                    key,
-                    format!("has {} endpoints; accepted: at most 16", endpoints.len()),
-                ));
-            }
-            if let Some(bad) = endpoints.iter().find(|e| !tcp_endpoint(e)) {
-                return Err(ConfigError::new(
-                    key,
-                    format!("has `{bad}`; accepted: TCP endpoints `tcp/<host>:<port>` (e.g. \"tcp/0.0.0.0:7450\", \"tcp/[::1]:7450\")"),
-                ));
-            }
-        }
+        check_endpoints(
+            "link",
+            &l.listen,
+            &l.connect,
+            "\"tcp/0.0.0.0:7450\", \"tcp/[::1]:7450\"",
+        )?;
         if self.split() && l.listen.is_empty() && l.connect.is_empty() {
             let there: Vec<&str> = self
                 .roles()
@@ -1227,20 +1248,12 @@ impl Config {
     /// reached when the role runs.
     fn validate_ros(&self) -> Result<(), ConfigError> {
         let r = &self.ros;
-        for (key, endpoints) in [("ros.listen", &r.listen), ("ros.connect", &r.connect)] {
-            if endpoints.len() > 16 {
-                return Err(ConfigError::new(
-                    key,
-                    format!("has {} endpoints; accepted: at most 16", endpoints.len()),
-                ));
-            }
-            if let Some(bad) = endpoints.iter().find(|e| !tcp_endpoint(e)) {
-                return Err(ConfigError::new(
-                    key,
-                    format!("has `{bad}`; accepted: TCP endpoints `tcp/<host>:<port>` (e.g. \"tcp/127.0.0.1:7451\", \"tcp/localhost:7447\")"),
-                ));
-            }
-        }
+        check_endpoints(
+            "ros",
+            &r.listen,
+            &r.connect,
+            "\"tcp/127.0.0.1:7451\", \"tcp/localhost:7447\"",
+        )?;
         // a segment: letters, digits and `_`, not starting with a digit
         let segment = |s: &str| {
             !s.is_empty()

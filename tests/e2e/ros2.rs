@@ -295,7 +295,7 @@ fn a_ros_role_that_fails_leaves_the_run_and_its_blocks_alone() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(
-        said.contains("rodloop: the ros role failed (the run does not depend on it): ros: error: cannot open the ros role's Zenoh session"),
+        said.contains("rodloop: the ros role failed (the run does not depend on it): ros: error: cannot open the ros role's Zenoh peer"),
         "the launcher does not say the role failed: {said}"
     );
     let (without, o) = run("without", &[]);

@@ -6,7 +6,7 @@
 //! | key | what |
 //! |---|---|
 //! | `rodloop/<run>/<topic>` (`measurement`, `truth`, `estimate`, `command`) | the topic's blocks, each in its wire encoding (`Block::encode`: the header and the grid's entries, little-endian — the bytes `run.mcap` records and the digests hash), with a 16-byte attachment: sequence number (u64 LE, from 1) and the run's contract (u64 LE) |
-//! | `rodloop/<run>/host/<roles>/<host>/<contract>` | a liveliness token per host: the roles it runs (`driver`, `estimator+controller`), its name and its contract (16 hex digits); Zenoh withdraws it when the host's link ends, its session closes or its lease runs out |
+//! | `rodloop/<run>/host/<roles>/<host>/<contract>` | a liveliness token per host: the roles it runs (`driver`, `estimator+controller`), its name and its contract (16 hex digits); Zenoh withdraws it when the host's link ends, its connection closes or its lease runs out |
 //! | `rodloop/<run>/end/<roles>` | one message when a host's side of the run ends: `done` (its run completed) or why it stopped |
 
 use rodloop_shared::config::{Config, Role};

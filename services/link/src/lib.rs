@@ -6,7 +6,7 @@
 //! It is a role of the run like the others: the launcher starts it, checks its ports at the
 //! start gate, and it ends when the launcher closes its stdin. Its life:
 //!
-//! 1. the Zenoh session ([`session`]: a peer on `link.listen` / `link.connect`, no scouting);
+//! 1. the Zenoh peer ([`peer`]: on `link.listen` / `link.connect`, no scouting);
 //! 2. a Zenoh subscriber and an iceoryx2 publisher for each topic published on the other host,
 //!    an iceoryx2 subscriber for each published here;
 //! 3. its liveliness token, `rodloop/<run>/host/<roles>/<host>/<contract>` ([`keys`]), once all
@@ -32,8 +32,8 @@
 //! recorder takes goes at the data priority and is never dropped.
 
 pub mod keys;
+pub mod peer;
 pub mod ros;
-pub mod session;
 
 use rodloop_runtime::process::{self, exit_with, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
@@ -62,7 +62,7 @@ pub fn main(args: &ProcessArgs) -> ! {
 struct Shared {
     config: Config,
     domain: Domain,
-    session: zenoh::Session,
+    zenoh: peer::Peer,
     contract: u64,
     realtime: bool,
     /// Set when a thread ends: the others end too.
@@ -83,6 +83,39 @@ enum Heard {
     End(String),
 }
 
+impl Shared {
+    /// A topic thread's node, lifeline and topic.
+    fn open<B: Block + std::fmt::Debug>(
+        &self,
+        topic: TopicName,
+    ) -> Result<
+        (
+            iceoryx2::node::Node<rodloop_shared::transport::Ipc>,
+            Lifeline,
+            Topic<B>,
+        ),
+        Ended,
+    > {
+        let node = node(
+            &self.domain,
+            &format!("link-{}", topic.block().to_lowercase()),
+        )?;
+        let lifeline = Lifeline::new(&node);
+        let t = Topic::<B>::open(&node, &self.domain, topic, layout_of(topic, &self.config))?;
+        Ok((node, lifeline, t))
+    }
+
+    /// Why a topic thread stops, once it must: the link ends ([`Shared::over`]) or the launcher
+    /// does. The launcher watches this host's processes and stops the link when one dies: the
+    /// threads look only at it (two atomic loads), not at the process list.
+    fn stop(&self, lifeline: &Lifeline) -> Option<String> {
+        match self.over.load(Ordering::SeqCst) {
+            true => Some(LINK_ENDING.to_string()),
+            false => lifeline.quick(),
+        }
+    }
+}
+
 /// The counts of one topic's blocks, for `link_timing.json`.
 #[derive(Default)]
 struct Counts {
@@ -97,11 +130,11 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let _ = args.settle(process::LINK_PRIORITY);
     let domain = args.domain()?;
     let contract = keys::contract(&config);
-    let session = session::open(&config).map_err(Ended::Failed)?;
+    let zenoh = peer::open(&config).map_err(Ended::Failed)?;
     let shared = Arc::new(Shared {
         config,
         domain,
-        session,
+        zenoh,
         contract,
         realtime: args.realtime,
         over: AtomicBool::new(false),
@@ -127,7 +160,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 // INBOX blocks wait here already); the topic's thread sleeps until one is there
                 let (tx, rx) = mpsc::sync_channel::<Sample>(INBOX);
                 let subscriber = shared
-                    .session
+                    .zenoh
                     .declare_subscriber(keys::data(&run_name, topic))
                     .callback(move |sample| {
                         let _ = tx.send(sample);
@@ -181,7 +214,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
             }
         }
         let _token = shared
-            .session
+            .zenoh
             .liveliness()
             .declare_token(keys::host_token(&run_name, &ours, &host, contract))
             .wait()
@@ -189,7 +222,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         let (heard_tx, heard) = mpsc::channel::<Heard>();
         let tokens = heard_tx.clone();
         let _peers = shared
-            .session
+            .zenoh
             .liveliness()
             .declare_subscriber(keys::host_tokens(&run_name))
             .history(true)
@@ -199,7 +232,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
             .wait()
             .map_err(|e| Ended::Failed(format!("cannot watch for the other host: {e}")))?;
         let _said = shared
-            .session
+            .zenoh
             .declare_subscriber(keys::ends(&run_name))
             .callback(move |s| {
                 let word = s
@@ -243,7 +276,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         }
     };
     let _ = shared
-        .session
+        .zenoh
         .put(keys::end(&run_name, &ours), word)
         .congestion_control(CongestionControl::Block)
         .wait();
@@ -259,7 +292,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         })).collect::<Vec<_>>(),
     });
     let _ = process::write_report(&args.out, "link_timing.json", &report);
-    let _ = shared.session.close().wait();
+    let _ = shared.zenoh.close().wait();
     match first_error {
         Some(e) => Err(e),
         None => Ok(()),
@@ -466,9 +499,7 @@ fn outbound<B: Block + std::fmt::Debug>(
     ready: &mpsc::Sender<Result<(), Ended>>,
     counts: &Counts,
 ) -> Result<(), Ended> {
-    let node = node(&s.domain, &format!("link-{}", topic.block().to_lowercase()))?;
-    let lifeline = Lifeline::new(&node);
-    let t = Topic::<B>::open(&node, &s.domain, topic, layout_of(topic, &s.config))?;
+    let (_node, lifeline, t) = s.open::<B>(topic)?;
     let rx = t.subscriber()?;
     // on the loop's path when a role of the other host takes it (Truth and Estimate otherwise
     // go to its recorder only): at Zenoh's real-time priority, and in a --realtime run dropped
@@ -476,7 +507,7 @@ fn outbound<B: Block + std::fmt::Debug>(
     // run's blocks, and the recorder's
     let critical = critical(&s.config, topic);
     let publisher = s
-        .session
+        .zenoh
         .declare_publisher(keys::data(&s.config.link.run, topic))
         .congestion_control(match s.realtime && critical {
             true => CongestionControl::Drop,
@@ -490,12 +521,7 @@ fn outbound<B: Block + std::fmt::Debug>(
         .wait()
         .map_err(|e| Ended::Failed(format!("cannot publish {} on the link: {e}", topic.block())))?;
     let _ = ready.send(Ok(()));
-    // the launcher watches this host's processes and stops the link when one dies: the
-    // link's threads look only at the launcher (two atomic loads), not at the process list
-    let stop = || match s.over.load(Ordering::SeqCst) {
-        true => Some(LINK_ENDING.to_string()),
-        false => lifeline.quick(),
-    };
+    let stop = || s.stop(&lifeline);
     // the launcher's go, once the other host is there; or the link's end, if it never is
     let go = loop {
         if let Some(go) = lifeline.go() {
@@ -545,16 +571,9 @@ fn inbound<B: Block + std::fmt::Debug>(
     ready: &mpsc::Sender<Result<(), Ended>>,
     counts: &Counts,
 ) -> Result<(), Ended> {
-    let node = node(&s.domain, &format!("link-{}", topic.block().to_lowercase()))?;
-    let lifeline = Lifeline::new(&node);
-    let t = Topic::<B>::open(&node, &s.domain, topic, layout_of(topic, &s.config))?;
+    let (_node, lifeline, t) = s.open::<B>(topic)?;
     let ports = loop_ports(topic, &s.config);
-    // the launcher watches this host's processes and stops the link when one dies: the
-    // link's threads look only at the launcher (two atomic loads), not at the process list
-    let stop = || match s.over.load(Ordering::SeqCst) {
-        true => Some(LINK_ENDING.to_string()),
-        false => lifeline.quick(),
-    };
+    let stop = || s.stop(&lifeline);
     let tx = t.publisher_for(ports.subscribers, ports.listeners, STARTUP_TIMEOUT, &stop)?;
     let _ = ready.send(Ok(()));
     let from = || {

@@ -1,5 +1,5 @@
 //! `rodloop role ros`: the arm on ROS 2 topics. A node of the ROS graph as rmw_zenoh
-//! (`rmw_zenoh_cpp`) builds one, on a Zenoh session of its own, publishing the run's state at
+//! (`rmw_zenoh_cpp`) builds one, on a Zenoh peer of its own, publishing the run's state at
 //! `ros.rate_hz` and listening for setpoints; the wire format is [`rodloop_ros`]'s
 //! (docs/ros2.md).
 //!
@@ -9,20 +9,20 @@
 //! the loop's services. The launcher starts it beside the roles (on the recorder's core), does
 //! not wait for it at the start gate and does not fail the run when it fails: its failure is
 //! one line on the launcher's stdout. It ends when the launcher closes its stdin, after the
-//! run's last block: its tokens are undeclared and its session closed, so nothing of it stays
+//! run's last block: its tokens are undeclared and its Zenoh connection closed, so nothing of it stays
 //! in the ROS graph, and `ros_timing.json` in the output folder says what it published and
 //! heard.
 //!
 //! Its life:
 //!
-//! 1. the Zenoh session: a peer on `ros.listen` / `ros.connect`, no scouting, timestamps on
-//!    (as rmw_zenoh's session configuration has them);
+//! 1. the Zenoh peer: on `ros.listen` / `ros.connect`, no scouting, timestamps on
+//!    (as rmw_zenoh's default configuration has them);
 //! 2. the iceoryx2 subscriptions to the observer copies of the Truth and the Estimate;
 //! 3. a publisher per topic, the subscriber of `<ns>/setpoint`, then the liveliness tokens:
 //!    the node's (`NN`), one per publisher (`MP`) and one for the subscription (`MS`);
 //! 4. the run: the first block of every round(1/(rate·dt)) ticks of each topic is encoded and
 //!    put on its key with its 33-byte attachment;
-//! 5. the end (stdin closed): tokens undeclared, session closed, `ros_timing.json` written.
+//! 5. the end (stdin closed): tokens undeclared, connection closed, `ros_timing.json` written.
 //!
 //! Time: each message's `header.stamp` is the block's simulated time k·dt (tick k of the run,
 //! from 0 s): a stamp names its tick, and a message can be matched with the run's record. The
@@ -35,6 +35,7 @@
 //! `control.amplitude` and `control.period`'s ranges) and counted; it does not drive the arm:
 //! the controller has no input for it that the record holds and a replay plays back.
 
+use crate::peer::Peer;
 use rodloop_controller::trajectory::{ArcTrajectory, Desired};
 use rodloop_ros::graph::{self, Distro, EntityKind, Qos, RosType};
 use rodloop_ros::msgs::{self, Time};
@@ -305,10 +306,10 @@ fn sim_ns(h: &Header) -> i64 {
     (h.time * 1e9).round() as i64
 }
 
-/// Zenoh's configuration for the role: rmw_zenoh's session defaults where they matter
+/// Zenoh's configuration for the role: rmw_zenoh's defaults where they matter
 /// (`DEFAULT_RMW_ZENOH_SESSION_CONFIG.json5`: peer mode, timestamps on, QoS on, shared memory
 /// off) with `[ros]`'s endpoints and no scouting (multicast scouting would join any Zenoh
-/// session of the network).
+/// peer of the network).
 pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
     let r = &config.ros;
     let mut z = zenoh::Config::default();
@@ -367,16 +368,16 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     process::pin(args.core);
     let domain = args.domain()?;
     let began = Instant::now();
-    let session = zenoh::open(zenoh_config(&config)?).wait().map_err(|e| {
+    let net = zenoh::open(zenoh_config(&config)?).wait().map_err(|e| {
         Ended::Failed(format!(
-            "cannot open the ros role's Zenoh session (listen {:?}, connect {:?}): {e}",
+            "cannot open the ros role's Zenoh peer (listen {:?}, connect {:?}): {e}",
             config.ros.listen, config.ros.connect
         ))
     })?;
-    let result = serve(&config, &domain, &session);
+    let result = serve(&config, &domain, &net);
     // nothing of the role stays in the ROS graph: its tokens went with `serve`'s end, and the
-    // session's close tells its peers at once
-    let _ = session.close().wait();
+    // closing tells its peers at once
+    let _ = net.close().wait();
     let (report, ended) = match result {
         Ok(report) => (report, Ok(())),
         Err((report, e)) => (report, Err(e)),
@@ -389,7 +390,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
 
 type Served = Result<serde_json::Value, (serde_json::Value, Ended)>;
 
-fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) -> Served {
+fn serve(config: &Config, domain: &transport::Domain, net: &Peer) -> Served {
     let r = &config.ros;
     let distro = match r.distro {
         RosDistro::Jazzy => Distro::Jazzy,
@@ -411,7 +412,7 @@ fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) 
         .then(|| observe::<Truth>(&node, TopicName::Truth))
         .transpose()
         .map_err(empty)?;
-    let zid = session.zid().to_string();
+    let zid = net.zid().to_string();
     let (ns, name) = (r.namespace.as_str(), r.node.as_str());
     let named = |e: graph::NameError| empty(Ended::Failed(e.to_string()));
     let mut tokens = vec![graph::node_token(r.domain_id, &zid, 0, ns, name).map_err(named)?];
@@ -435,7 +436,7 @@ fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) 
         )
         .map_err(named)?;
         let key = graph::data_key(r.domain_id, &fq, out.ty(), distro).map_err(named)?;
-        let publisher = session
+        let publisher = net
             .declare_publisher(key)
             // a ROS subscriber that cannot keep up loses samples; the role never waits
             .congestion_control(CongestionControl::Drop)
@@ -456,7 +457,7 @@ fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) 
     entity += 1;
     let setpoint_topic = topic(ns, "setpoint");
     let (tx, heard) = mpsc::sync_channel::<Vec<u8>>(INBOX);
-    let _setpoints = session
+    let _setpoints = net
         .declare_subscriber(
             graph::data_key(
                 r.domain_id,
@@ -491,7 +492,7 @@ fn serve(config: &Config, domain: &transport::Domain, session: &zenoh::Session) 
     // the graph sees the node once every publisher and the subscriber exist
     let mut declared = Vec::new();
     for t in &tokens {
-        let token = session
+        let token = net
             .liveliness()
             .declare_token(t.as_str())
             .wait()

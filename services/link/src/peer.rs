@@ -1,4 +1,4 @@
-//! The link's Zenoh session: a peer with the endpoints `[link]` gives and nothing found by
+//! The link's Zenoh peer: one with the endpoints `[link]` gives and nothing found by
 //! itself, whose losses are noticed within `safety.peer_deadline_ms`, and whose sends never
 //! wait long for a full queue.
 //!
@@ -8,13 +8,16 @@
 use rodloop_shared::config::Config;
 use zenoh::Wait;
 
+/// A Zenoh peer (what Zenoh's API calls a session).
+pub type Peer = zenoh::Session;
+
 /// Zenoh's configuration for this host's side of `config`'s split run.
 pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
     let l = &config.link;
     let mut z = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
     // the lease: a peer that sends nothing (not even the keep-alives, four a lease) for this
-    // long is gone, and its session and token with it. At least 100 ms: four keep-alives of
+    // long is gone, and its token with it. At least 100 ms: four keep-alives of
     // 25 ms each are still few on a loaded host.
     let lease_ms = config.safety.peer_deadline_ms.max(100.0).round() as u64;
     let settings: [(&str, String); 11] = [
@@ -54,9 +57,9 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
     Ok(z)
 }
 
-/// The session, opened: it listens where `link.listen` says (a port taken is an error) and
+/// The link's peer, opened: it listens where `link.listen` says (a port taken is an error) and
 /// reaches for `link.connect` in the background.
-pub fn open(config: &Config) -> Result<zenoh::Session, String> {
+pub fn open(config: &Config) -> Result<Peer, String> {
     let z = zenoh_config(config)?;
     zenoh::open(z).wait().map_err(|e| {
         format!(
