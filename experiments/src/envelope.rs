@@ -11,6 +11,7 @@ use rodloop_recorder::{estimation_errors, max_errors};
 use rodloop_report::RunError;
 use rodloop_runtime::closed_loop::SingleLoop;
 use rodloop_shared::config::Config;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -395,11 +396,8 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let (mut final_est, mut max_est) = (SupErrors::default(), SupErrors::default());
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
     let mut diverged: Option<(u64, String)> = None;
-    for k in 0..=ticks {
-        if let Err(e) = l.blocks(k) {
-            diverged = Some(divergence(k, e));
-            break;
-        }
+    let ran = l.run(|l, t| {
+        let k = t.k;
         l.t.state(&mut plant_truth);
         to_model.state(&plant_truth, &mut truth);
         let tracking = tracker.errors(&truth, k as f64 * dt);
@@ -412,7 +410,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                 k,
                 "the arm left its workspace (tracking error > 10 m)".into(),
             ));
-            break;
+            return ControlFlow::Break(());
         }
         if let Some(est) = &l.estimator {
             let x = est.ekf().estimate();
@@ -436,13 +434,10 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                 }
             }
         }
-        if k == ticks {
-            break;
-        }
-        if let Err(e) = l.advance() {
-            diverged = Some(divergence(k, e));
-            break;
-        }
+        ControlFlow::Continue(())
+    });
+    if let Err(broke) = ran {
+        diverged = Some(divergence(broke.tick, broke.error));
     }
     let nees = nees_of(nees_sum, nees_n, d);
     let ratio_p = last.p / initial.p;

@@ -36,6 +36,7 @@ use rodloop_shared::config::Config;
 use rodloop_shared::cosserat::{Grid, V3};
 use rodloop_shared::driver::Driver;
 use rodloop_shared::grids::Interpolation;
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 
 /// Parameters known to ±10 %: the prior's standard deviation of each ln θ.
@@ -161,10 +162,11 @@ pub fn bound(
         &V3::zeros(),
         &nalgebra::Matrix3::identity(),
     );
-    for k in 0..=ticks {
-        l.blocks(k).map_err(|e| e.to_string())?;
+    let mut failed: Option<String> = None;
+    l.run(|l, t| {
+        let k = t.k;
         // the tracking error is read at the run's two ends only
-        if k == 0 || k == ticks {
+        if k == 0 || t.last {
             at_nodes.state(l.driver.simulator().state(), &mut truth);
             let p = tracker.errors(&truth, k as f64 * dt).p;
             match k {
@@ -187,13 +189,20 @@ pub fn bound(
             }
             frames += 1;
         }
-        if k == ticks {
-            break;
+        // the copies step with the arm, under Command_k (the loop's own step follows)
+        if !t.last {
+            for p in plants.iter_mut() {
+                if let Err(e) = p.apply(Some(&l.c)) {
+                    failed = Some(e.to_string());
+                    return ControlFlow::Break(());
+                }
+            }
         }
-        l.advance().map_err(|e| e.to_string())?;
-        for p in plants.iter_mut() {
-            p.apply(Some(&l.c)).map_err(|e| e.to_string())?;
-        }
+        ControlFlow::Continue(())
+    })
+    .map_err(|b| b.error.to_string())?;
+    if let Some(e) = failed {
+        return Err(e);
     }
     let sigma2 = config.sensor.noise_cov;
     fisher /= sigma2;

@@ -89,7 +89,7 @@ fn try_execute(args: &RunArgs, runner: Runner) -> Result<RunReport, RunError> {
     // services.record) is input: checked, and never written over, before the output folder is
     // touched (its run.mcap would truncate the record it plays)
     if config.services.driver != DriverProcess::Sim && !config.services.record.is_empty() {
-        rodloop_replay::check_source(&config, &out).map_err(RunError::Input)?;
+        rodloop_replay::check_source(&config, &out).map_err(|e| RunError::Input(e.to_string()))?;
     }
     let lock = OutputLock::take(&out, args.overwrite, &config)?;
     let result = runner(&config, &out);

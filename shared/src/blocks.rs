@@ -21,6 +21,49 @@ pub const VERSION: u32 = 3;
 
 pub type Column = [f64; CAPACITY];
 
+/// Why a block is not one this run can act on.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BlockError {
+    /// Another version of the contract ([`VERSION`]).
+    #[error("{what} block of version {theirs}, this build reads version {VERSION}")]
+    Version { what: &'static str, theirs: u32 },
+    /// Another grid (node count, spacing, markers): the two layouts described.
+    #[error("{what} block of {theirs}; this run's is {ours}")]
+    Grid {
+        what: &'static str,
+        theirs: String,
+        ours: String,
+    },
+    /// The block of another tick than the one due.
+    #[error("{what} block of tick {got} where tick {due} was due: protocol error")]
+    Tick {
+        what: &'static str,
+        got: u64,
+        due: u64,
+    },
+    /// An encoding shorter than its header.
+    #[error("a block of {len} bytes is cut short")]
+    Short { len: usize },
+    /// An encoding whose length does not match the grid its header names.
+    #[error("a block of {len} bytes does not hold {nodes} nodes of {columns} columns")]
+    Size {
+        len: usize,
+        nodes: usize,
+        columns: usize,
+    },
+    /// A time that is not a finite number.
+    #[error("the time is {0}")]
+    Time(f64),
+    /// An entry of the used grid that is not a finite number: "y[1] of node 3 is NaN".
+    #[error("{field}[{column}] of node {node} is {value}")]
+    NotFinite {
+        field: &'static str,
+        column: usize,
+        node: usize,
+        value: f64,
+    },
+}
+
 /// What every block starts with.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
@@ -224,12 +267,12 @@ impl Layout {
 
     /// Whether `header` fits this grid and is the block of tick `tick`: `Err` says what
     /// differs.
-    pub fn check(&self, header: &Header, what: &str, tick: u64) -> Result<(), String> {
+    pub fn check(&self, header: &Header, what: &'static str, tick: u64) -> Result<(), BlockError> {
         if header.version != VERSION {
-            return Err(format!(
-                "{what} block of version {}, this build reads version {VERSION}",
-                header.version
-            ));
+            return Err(BlockError::Version {
+                what,
+                theirs: header.version,
+            });
         }
         if header.nodes as usize != self.nodes || header.layout != self.hash {
             let theirs = Layout {
@@ -237,17 +280,18 @@ impl Layout {
                 ds: header.ds,
                 hash: header.layout,
             };
-            return Err(format!(
-                "{what} block of {}; this run's is {}",
-                theirs.describe(),
-                self.describe()
-            ));
+            return Err(BlockError::Grid {
+                what,
+                theirs: theirs.describe(),
+                ours: self.describe(),
+            });
         }
         if header.tick != tick {
-            return Err(format!(
-                "{what} block of tick {} where tick {tick} was due: protocol error",
-                header.tick
-            ));
+            return Err(BlockError::Tick {
+                what,
+                got: header.tick,
+                due: tick,
+            });
         }
         Ok(())
     }
@@ -345,7 +389,7 @@ pub trait Block: Copy + ZeroCopySend + 'static {
     fn positions_columns(&self) -> Option<&[Column; 3]>;
     /// `Err` names the first entry of the used grid that is not a finite number (the time
     /// included): "y[1] of node 3 is NaN".
-    fn check_finite(&self) -> Result<(), String>;
+    fn check_finite(&self) -> Result<(), BlockError>;
 
     /// Appends the encoding to `out`.
     fn encode(&self, out: &mut Vec<u8>) {
@@ -358,18 +402,18 @@ pub trait Block: Copy + ZeroCopySend + 'static {
 
     /// Reads an encoding back into this block (entries past the grid are zeroed, or left as
     /// they are when the block was last filled or decoded on the same grid: zero).
-    fn decode(&mut self, bytes: &[u8]) -> Result<(), String> {
-        let word = |at: usize, len: usize| -> Result<&[u8], String> {
+    fn decode(&mut self, bytes: &[u8]) -> Result<(), BlockError> {
+        let word = |at: usize, len: usize| -> Result<&[u8], BlockError> {
             bytes
                 .get(at..at + len)
-                .ok_or_else(|| format!("a block of {} bytes is cut short", bytes.len()))
+                .ok_or(BlockError::Short { len: bytes.len() })
         };
-        let u64_at = |at: usize| -> Result<u64, String> {
+        let u64_at = |at: usize| -> Result<u64, BlockError> {
             let mut b = [0u8; 8];
             b.copy_from_slice(word(at, 8)?);
             Ok(u64::from_le_bytes(b))
         };
-        let u32_at = |at: usize| -> Result<u32, String> {
+        let u32_at = |at: usize| -> Result<u32, BlockError> {
             let mut b = [0u8; 4];
             b.copy_from_slice(word(at, 4)?);
             Ok(u32::from_le_bytes(b))
@@ -385,11 +429,11 @@ pub trait Block: Copy + ZeroCopySend + 'static {
         };
         let n = header.nodes as usize;
         if n > CAPACITY || bytes.len() != HEADER_BYTES + 8 * n * Self::COLUMNS {
-            return Err(format!(
-                "a block of {} bytes does not hold {n} nodes of {} columns",
-                bytes.len(),
-                Self::COLUMNS
-            ));
+            return Err(BlockError::Size {
+                len: bytes.len(),
+                nodes: n,
+                columns: Self::COLUMNS,
+            });
         }
         // a block last decoded (or filled) on this grid has zero tails already (see `put`):
         // clearing the 161-entry columns each time would be most of a decode
@@ -432,19 +476,20 @@ macro_rules! block {
                 let f: fn(&$t) -> Option<&[Column; 3]> = $pos;
                 f(self)
             }
-            fn check_finite(&self) -> Result<(), String> {
+            fn check_finite(&self) -> Result<(), BlockError> {
                 if !self.header.time.is_finite() {
-                    return Err(format!("the time is {}", self.header.time));
+                    return Err(BlockError::Time(self.header.time));
                 }
                 let n = (self.header.nodes as usize).min(CAPACITY);
                 $(
                     for (j, c) in self.$field.iter().enumerate() {
                         if let Some(i) = c[..n].iter().position(|x| !x.is_finite()) {
-                            return Err(format!(
-                                "{}[{j}] of node {i} is {}",
-                                stringify!($field),
-                                c[i]
-                            ));
+                            return Err(BlockError::NotFinite {
+                                field: stringify!($field),
+                                column: j,
+                                node: i,
+                                value: c[i],
+                            });
                         }
                     }
                 )+
@@ -680,13 +725,19 @@ mod tests {
     fn a_mismatched_block_is_named() {
         let (a, b) = (Layout::grid(21, 0.025), Layout::grid(41, 0.0125));
         let h = a.header(3, 2e-4);
-        let e = b.check(&h, "Command", 3).expect_err("41 ≠ 21 nodes");
+        let e = b
+            .check(&h, "Command", 3)
+            .expect_err("41 ≠ 21 nodes")
+            .to_string();
         assert!(
             e.contains("21 nodes 0.025 m apart")
                 && e.contains("this run's is block version 3, 41 nodes"),
             "{e}"
         );
-        let e = a.check(&h, "Command", 4).expect_err("tick 3 ≠ 4");
+        let e = a
+            .check(&h, "Command", 4)
+            .expect_err("tick 3 ≠ 4")
+            .to_string();
         assert!(e.contains("tick 3") && e.contains("protocol error"), "{e}");
         // the same count on another length, or markers elsewhere, is another grid
         assert_ne!(a.hash(), Layout::grid(21, 0.03).hash());
@@ -700,7 +751,8 @@ mod tests {
                 "Measurement",
                 3,
             )
-            .expect_err("other markers");
+            .expect_err("other markers")
+            .to_string();
         assert!(e.contains("2 markers"), "{e}");
     }
 

@@ -483,6 +483,12 @@ pub enum Role {
     Controller,
 }
 
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl Role {
     pub const ALL: [Role; 3] = [Role::Driver, Role::Estimator, Role::Controller];
 
@@ -1504,24 +1510,6 @@ impl Config {
     /// Ticks from a frame's capture to its arrival.
     pub fn latency_ticks(&self) -> u64 {
         (self.sensor.latency_ms * 1e-3 / self.sim.dt).round() as u64
-    }
-
-    /// Whether a frame arrives at tick k, and the tick it was captured at: frames are taken at
-    /// the ticks that are multiples of [`Config::frame_every`] and arrive
-    /// [`Config::latency_ticks`] later.
-    pub fn frame_arriving(&self, k: u64) -> Option<u64> {
-        let capture = k.checked_sub(self.latency_ticks())?;
-        capture
-            .is_multiple_of(self.frame_every())
-            .then_some(capture)
-    }
-
-    /// Whether tick k's Truth follows its Command: with the estimator on, only the recorder
-    /// reads Truth, and the simulator sends it once its command is in, off the loop's critical
-    /// path; the recorder then takes it last (a block that does not come names the role that
-    /// did not send it). The last tick has no command.
-    pub fn truth_after_command(&self, k: u64) -> bool {
-        self.estimator.enabled && self.control.enabled && k < self.ticks()
     }
 
     /// Number of control ticks of the run.

@@ -8,6 +8,7 @@
 
 use crate::blocks::{Block, Command, CAPACITY};
 use crate::config::{Config, SafeCommand};
+use crate::role::RoleError;
 
 pub struct Guard {
     what: &'static str,
@@ -48,7 +49,7 @@ impl Guard {
 
     /// Judges `block`; `Err` once `safety.max_rejections` blocks in a row were rejected (the
     /// run must stop), naming the last reason.
-    pub fn admit<B: Block>(&mut self, block: &B) -> Result<Verdict, String> {
+    pub fn admit<B: Block>(&mut self, block: &B) -> Result<Verdict, RoleError> {
         let tick = block.header().tick;
         match self.judge(block) {
             None => {
@@ -72,22 +73,24 @@ impl Guard {
 
     /// Counts a rejection of the block of `tick` for `why`; `Err` once
     /// `safety.max_rejections` blocks in a row were rejected.
-    pub fn reject(&mut self, tick: u64, why: String) -> Result<Verdict, String> {
+    pub fn reject(&mut self, tick: u64, why: String) -> Result<Verdict, RoleError> {
         let verdict = format!("{} block of tick {tick} rejected: {why}", self.what);
         self.consecutive += 1;
         self.rejected += 1;
         if self.consecutive >= self.limit {
-            return Err(format!(
-                "{} {} blocks in a row rejected (safety.max_rejections = {}); the last: {verdict}",
-                self.consecutive, self.what, self.limit
-            ));
+            return Err(RoleError::Rejections {
+                what: self.what,
+                count: self.consecutive,
+                limit: self.limit,
+                last: verdict,
+            });
         }
         Ok(Verdict::Rejected(verdict))
     }
 
     fn judge<B: Block>(&self, block: &B) -> Option<String> {
         if let Err(why) = block.check_finite() {
-            return Some(why);
+            return Some(why.to_string());
         }
         let (p, (last, at)) = (block.positions_columns()?, self.last.as_ref()?);
         // a rod's node moves at most `jump` per tick: over the ticks since the last good
@@ -154,7 +157,7 @@ impl CommandGuard {
 
     /// Judges `c`: what the arm gets for it; `Err` once `safety.max_rejections` commands in a
     /// row were rejected (the run must stop), naming the last reason.
-    pub fn admit(&mut self, c: &Command) -> Result<Applied<'_>, String> {
+    pub fn admit(&mut self, c: &Command) -> Result<Applied<'_>, RoleError> {
         let verdict = match self.beyond_limits(c) {
             Some(why) => self.guard.reject(c.header.tick, why)?,
             None => self.guard.admit(c)?,
@@ -256,7 +259,8 @@ mod tests {
         assert!(matches!(g.admit(&*inf), Ok(Verdict::Rejected(_))));
         let stop = g
             .admit(&*inf)
-            .expect_err("the third in a row stops the run");
+            .expect_err("the third in a row stops the run")
+            .to_string();
         assert!(stop.contains("3 Measurement blocks in a row"), "{stop}");
         assert_eq!(g.rejected(), 5);
     }

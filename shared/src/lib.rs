@@ -14,6 +14,8 @@ pub mod guard;
 pub mod lanes;
 pub mod lockfile;
 pub mod rod_state;
+pub mod role;
+pub mod schedule;
 pub mod sensor;
 pub mod so3;
 pub mod transport;

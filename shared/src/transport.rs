@@ -719,7 +719,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
             .check(Block::header(sample.payload()), self.name.block(), tick)
             .map_err(|reason| TransportError::BadBlock {
                 topic: self.name,
-                reason,
+                reason: reason.to_string(),
             })
     }
 
@@ -847,7 +847,7 @@ impl<B: Block + std::fmt::Debug> Receiver<B> {
                     .check(Block::header(sample.payload()), self.name.block(), tick)
                     .map_err(|reason| TransportError::BadBlock {
                         topic: self.name,
-                        reason,
+                        reason: reason.to_string(),
                     })?;
                 Ok(Some(sample))
             }

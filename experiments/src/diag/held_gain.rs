@@ -109,22 +109,26 @@ fn run_to(args: &HeldGainArgs, out: &mut dyn Write) -> Result<(), Stop> {
     let cfg = checked(args)?;
     let mut l = SingleLoop::new(&cfg).map_err(|e| format!("row {}: {e}", args.row))?;
     let last = args.at.iter().copied().max().unwrap_or(0);
-    for k in 0..=last {
+    // to the last tick analysed, each tick as the run's schedule has it, with the prior taken
+    // before the tick's update
+    let schedule = l.schedule;
+    for t in schedule.ticks().take_while(|t| t.k <= last) {
+        let k = t.k;
         let at = args.at.contains(&k);
         // P⁻_k before the tick's update; the tick's command (the loads over k → k + 1) after
         let prior = match (at, l.estimator.as_ref()) {
             (true, Some(est)) => Some(est.ekf().covariance().p.clone()),
             _ => None,
         };
-        if let Err(e) = l.blocks(k) {
+        if let Err(e) = l.blocks(&t) {
             writeln!(out, "tick {k}: the run ended: {e}")?;
             return Ok(());
         }
         if let Some(p) = prior {
             analyse(out, args, &cfg, &l, k, &p)?;
         }
-        if k < last {
-            if let Err(e) = l.advance() {
+        if k < last && !t.last {
+            if let Err(e) = l.advance(&t) {
                 writeln!(out, "tick {k}: the run ended: {e}")?;
                 return Ok(());
             }
@@ -160,7 +164,7 @@ fn analyse(
     let bound = step_bound(model, dt, cfg.sim.max_substeps).map_err(|e| e.to_string())?;
     let mut lin = Linearization::new(n);
     let mut u = AppliedLoads::zeros(n);
-    if !args.no_command && l.commanding(k) {
+    if !args.no_command && l.schedule.tick(k).commands {
         l.c.loads(&mut u);
     }
     linearize(model, ekf.estimate(), &u, &mut lin);

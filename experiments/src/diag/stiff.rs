@@ -16,6 +16,7 @@ use rodloop_runtime::closed_loop::SingleLoop;
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::config::Config;
 use std::io::Write;
+use std::ops::ControlFlow;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct StiffArgs {
@@ -61,22 +62,21 @@ pub fn run(args: &StiffArgs) -> Result<(), String> {
 fn run_to(args: &StiffArgs, out: &mut dyn Write) -> Result<(), Stop> {
     let (config, stride) = checked(args)?;
     let mut l = SingleLoop::new(&config).map_err(|e| e.to_string())?;
-    for k in 0..=config.ticks() {
-        if let Err(e) = l.blocks(k) {
-            writeln!(out, "tick {k}: {e}")?;
-            return Ok(());
+    let mut written = Ok(());
+    let ran = l.run(|l, t| {
+        if t.k % args.every == 0 {
+            let time = t.k as f64 * config.sim.dt;
+            let text = line(time, config.estimator.nodes, stride, &l.e, &l.t);
+            written = writeln!(out, "{text}");
         }
-        if k % args.every == 0 {
-            let t = k as f64 * config.sim.dt;
-            let text = line(t, config.estimator.nodes, stride, &l.e, &l.t);
-            writeln!(out, "{text}")?;
+        match written.is_ok() {
+            true => ControlFlow::Continue(()),
+            false => ControlFlow::Break(()),
         }
-        if k < config.ticks() {
-            if let Err(e) = l.advance() {
-                writeln!(out, "tick {k}: {e}")?;
-                return Ok(());
-            }
-        }
+    });
+    written?;
+    if let Err(b) = ran {
+        writeln!(out, "tick {}: {}", b.tick, b.error)?;
     }
     Ok(())
 }

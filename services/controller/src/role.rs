@@ -1,14 +1,18 @@
 //! The controller role over blocks: the state it is driven by (Estimate_k, or Truth_k when the
-//! run has no estimator) in, Command_k out. The single-process run and the controller process
-//! both call exactly this.
+//! run has no estimator: [`FromTruth`]) in, Command_k out, then the preparation of the next
+//! command. The single-process run, the controller process and the experiments all step it
+//! through its [`Role`] lifecycle.
 
 use crate::tracking::{Controller, Gains};
 use crate::trajectory::{ArcTrajectory, Profile, Shape};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
+use rodloop_shared::config::Role as RoleName;
 use rodloop_shared::config::{Config, ConfigError, CurvatureProfile, TrajectoryShape};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, RodState, V3};
 use rodloop_shared::grids::Interpolation;
 use rodloop_shared::guard::{Guard, Verdict};
+use rodloop_shared::role::{Role, RoleError};
+use rodloop_shared::schedule::Tick;
 
 /// The trajectory the configuration asks for.
 pub fn trajectory(config: &Config) -> ArcTrajectory {
@@ -167,7 +171,11 @@ impl ControllerRole {
     /// u_k = law(x̂_k, ref(t_k)), eqs. (11), (16), (17). A rejected estimate ([`Guard`]) is
     /// not acted on: the last good command is held ([`ControllerRole::hold`]). `Err` once
     /// `safety.max_rejections` estimates in a row were rejected.
-    pub fn command(&mut self, estimate: &Estimate, out: &mut Command) -> Result<Verdict, String> {
+    pub fn command(
+        &mut self,
+        estimate: &Estimate,
+        out: &mut Command,
+    ) -> Result<Verdict, RoleError> {
         let verdict = self.guard.admit(estimate)?;
         let tick = estimate.header.tick;
         match verdict {
@@ -189,7 +197,7 @@ impl ControllerRole {
         &mut self,
         truth: &Truth,
         out: &mut Command,
-    ) -> Result<Verdict, String> {
+    ) -> Result<Verdict, RoleError> {
         let verdict = self.guard.admit(truth)?;
         let tick = truth.header.tick;
         match verdict {
@@ -234,6 +242,78 @@ impl ControllerRole {
         if let Some(p) = self.predictor.as_mut() {
             p.sent(tick, &self.u, true);
         }
+    }
+}
+
+/// The controller of a run without estimator: driven by the true state.
+pub struct FromTruth(pub ControllerRole);
+
+impl Role for ControllerRole {
+    const NAME: RoleName = RoleName::Controller;
+    type Input = Estimate;
+    type Output = Command;
+
+    /// The estimate of each tick that has a command.
+    fn input_at(&self, t: &Tick) -> Option<u64> {
+        t.commands.then_some(t.k)
+    }
+
+    fn answers(&self, t: &Tick) -> bool {
+        t.commands
+    }
+
+    /// Command_k from Estimate_k; a tick without its estimate holds the last good command.
+    fn process(
+        &mut self,
+        t: &Tick,
+        estimate: Option<&Estimate>,
+        out: &mut Command,
+    ) -> Result<(), RoleError> {
+        match estimate {
+            Some(e) => self.command(e, out).map(|_| ()),
+            None => {
+                self.hold(t.k, out);
+                Ok(())
+            }
+        }
+    }
+
+    /// The next command's work that needs no estimate ([`ControllerRole::prepare`]).
+    fn after(&mut self, t: &Tick, _: Option<&Command>) {
+        self.prepare(t.k + 1);
+    }
+}
+
+impl Role for FromTruth {
+    const NAME: RoleName = RoleName::Controller;
+    type Input = Truth;
+    type Output = Command;
+
+    fn input_at(&self, t: &Tick) -> Option<u64> {
+        self.0.input_at(t)
+    }
+
+    fn answers(&self, t: &Tick) -> bool {
+        self.0.answers(t)
+    }
+
+    fn process(
+        &mut self,
+        t: &Tick,
+        truth: Option<&Truth>,
+        out: &mut Command,
+    ) -> Result<(), RoleError> {
+        match truth {
+            Some(x) => self.0.command_from_truth(x, out).map(|_| ()),
+            None => {
+                self.0.hold(t.k, out);
+                Ok(())
+            }
+        }
+    }
+
+    fn after(&mut self, t: &Tick, applied: Option<&Command>) {
+        self.0.after(t, applied);
     }
 }
 

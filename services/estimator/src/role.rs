@@ -1,13 +1,16 @@
 //! The estimator role over blocks: Measurement_k in, Estimate_k out (the update), then
-//! Command_k in (the prediction to k + 1). The single-process run and the estimator process both
-//! call exactly this.
+//! the command the arm gets in (the prediction to k + 1). The single-process run, the
+//! estimator process and the experiments all step it through its [`Role`] lifecycle.
 
 use crate::covariance::{CovarianceError, Walk};
 use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
+use rodloop_shared::config::Role as RoleName;
 use rodloop_shared::config::{Config, ConfigError, InitialPrior, MaterialModel};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
 use rodloop_shared::guard::{Guard, Verdict};
+use rodloop_shared::role::{Role, RoleError};
+use rodloop_shared::schedule::Tick;
 use rodloop_shared::so3;
 
 /// The filter settings a configuration asks for.
@@ -147,7 +150,7 @@ impl EstimatorRole {
         tick: u64,
         frame: Option<&Measurement>,
         out: &mut Estimate,
-    ) -> Result<Verdict, String> {
+    ) -> Result<Verdict, RoleError> {
         let mut verdict = Verdict::Good;
         if let Some(m) = frame {
             self.sensor.check(&m.header, "Measurement", tick)?;
@@ -163,7 +166,7 @@ impl EstimatorRole {
                 true => self.ekf.update_late(m.header.capture, y),
                 false => self.ekf.update_frame(y),
             };
-            r.map_err(|e: CovarianceError| e.to_string())?;
+            r.map_err(|e: CovarianceError| RoleError::Covariance(e.to_string()))?;
         }
         self.ekf.strains(&mut self.q, &mut self.curvature);
         let header = self.layout.header(tick, self.dt);
@@ -186,5 +189,39 @@ impl EstimatorRole {
             None => self.u.clear(),
         }
         self.ekf.predict(&self.u);
+    }
+}
+
+impl Role for EstimatorRole {
+    const NAME: RoleName = RoleName::Estimator;
+    type Input = Measurement;
+    type Output = Estimate;
+
+    /// The frame arriving at the tick, when one does.
+    fn input_at(&self, t: &Tick) -> Option<u64> {
+        t.frame.map(|_| t.k)
+    }
+
+    /// An estimate every tick.
+    fn answers(&self, _: &Tick) -> bool {
+        true
+    }
+
+    fn takes_applied(&self) -> bool {
+        true
+    }
+
+    fn process(
+        &mut self,
+        t: &Tick,
+        frame: Option<&Measurement>,
+        out: &mut Estimate,
+    ) -> Result<(), RoleError> {
+        self.update(t.k, frame, out).map(|_| ())
+    }
+
+    /// The prediction to t + 1 under what the arm got.
+    fn after(&mut self, _: &Tick, applied: Option<&Command>) {
+        self.predict(applied);
     }
 }

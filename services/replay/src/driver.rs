@@ -2,7 +2,7 @@
 //! commands consumed, so an estimator and a controller run against it exactly as against the
 //! simulator.
 
-use crate::Recording;
+use crate::{Recording, ReplayError};
 use rodloop_shared::blocks::{Command, Layout, Measurement, Truth};
 use rodloop_shared::config::Config;
 use rodloop_shared::driver::{Driver, DriverError};
@@ -19,7 +19,7 @@ impl ReplayDriver {
     /// The record of `services.record`, refused unless it holds what this run needs: the
     /// truth of every tick (with `services.truth`) and ticks 0 to `sim.duration`. Every error
     /// is bad input (the role exits 2).
-    pub fn open(config: &Config) -> Result<ReplayDriver, String> {
+    pub fn open(config: &Config) -> Result<ReplayDriver, ReplayError> {
         let recording = Recording::open(std::path::Path::new(&config.services.record))?;
         fits(config, &recording)?;
         Ok(ReplayDriver {
@@ -31,22 +31,22 @@ impl ReplayDriver {
 }
 
 /// Whether `recording` holds what a replay of `config` needs (see [`ReplayDriver::open`]).
-fn fits(config: &Config, recording: &Recording) -> Result<(), String> {
+fn fits(config: &Config, recording: &Recording) -> Result<(), ReplayError> {
     let path = &config.services.record;
     if config.services.truth && !recording.has_truth() {
         let every = recording.truth_every();
-        return Err(match every {
+        return Err(ReplayError::Unfit(match every {
             1 => format!(
                 "{path} holds no Truth (its run's driver had none): replay it with services.truth = false"
             ),
             _ => format!(
                 "{path} holds the Truth of every {every}th tick only (its run had output.record_every = {every}): replay it with services.truth = false, or record the run with output.record_every = 1"
             ),
-        });
+        }));
     }
     if (recording.ticks() as u64) < config.ticks() + 1 {
         let held = recording.ticks() as u64 - 1;
-        return Err(format!(
+        return Err(ReplayError::Unfit(format!(
             "{path} holds ticks 0 to {held}{}; this run needs {} (sim.duration = {} s): set sim.duration at most {} s",
             recording
                 .cut_short()
@@ -54,7 +54,7 @@ fn fits(config: &Config, recording: &Recording) -> Result<(), String> {
             config.ticks() + 1,
             config.sim.duration,
             held as f64 * config.sim.dt
-        ));
+        )));
     }
     Ok(())
 }
@@ -64,17 +64,16 @@ fn fits(config: &Config, recording: &Recording) -> Result<(), String> {
 /// same file by any path — `..`, a symlink, a hard link — would be truncated as the run
 /// starts), and that the record reads whole and fits the run ([`ReplayDriver::open`]'s checks).
 /// The error is one line of bad input.
-pub fn check_source(config: &Config, out: &Path) -> Result<(), String> {
+pub fn check_source(config: &Config, out: &Path) -> Result<(), ReplayError> {
     let record = Path::new(&config.services.record);
     let own = out.join("run.mcap");
     if same_file(record, &own) {
         let whole = std::fs::canonicalize(record).unwrap_or_else(|_| record.to_path_buf());
-        return Err(format!(
-            "services.record = `{}` is this run's own record `{}` (both {}): a replay never writes where it reads; set --out to another folder",
-            record.display(),
-            own.display(),
-            whole.display()
-        ));
+        return Err(ReplayError::OwnRecord {
+            record: record.to_path_buf(),
+            own,
+            whole,
+        });
     }
     let recording = Recording::check(record)?;
     fits(config, &recording)

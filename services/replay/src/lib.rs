@@ -9,8 +9,41 @@ pub mod scan;
 pub use driver::{check_source, ReplayDriver};
 
 use mcap::records::Record;
-use rodloop_shared::blocks::{Block, Layout, Measurement, Truth};
-use std::path::Path;
+use rodloop_shared::blocks::{Block, BlockError, Layout, Measurement, Truth};
+use std::path::{Path, PathBuf};
+
+/// Why a record cannot be played.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReplayError {
+    /// The file cannot be read whole, or is not the record of a run: the file and what is wrong.
+    #[error("{}: {reason}", path.display())]
+    Record { path: PathBuf, reason: String },
+    /// The record does not hold what the run needs (its Truth, its ticks): what to change.
+    #[error("{0}")]
+    Unfit(String),
+    /// A run's record is the file it would play.
+    #[error(
+        "services.record = `{}` is this run's own record `{}` (both {}): a replay never writes where it reads; set --out to another folder",
+        record.display(), own.display(), whole.display()
+    )]
+    OwnRecord {
+        record: PathBuf,
+        own: PathBuf,
+        whole: PathBuf,
+    },
+    /// The record ends before a tick it is asked for.
+    #[error("the record ends before tick {0}")]
+    Ended(u64),
+    /// A recorded block is not of this run's grid or tick.
+    #[error(transparent)]
+    Block(#[from] BlockError),
+}
+
+impl From<ReplayError> for rodloop_shared::driver::DriverError {
+    fn from(e: ReplayError) -> Self {
+        rodloop_shared::driver::DriverError::Device(e.to_string())
+    }
+}
 
 /// The topics a replay reads.
 enum Topic {
@@ -37,18 +70,21 @@ impl Recording {
     /// the file checked ([`scan`]): a corrupted record is refused, naming the chunk. A record
     /// cut short (a killed run, a full disk: no data end, no footer) is read up to its last
     /// complete tick: every complete chunk the run wrote ([`Recording::cut_short`] says so).
-    pub fn open(path: &Path) -> Result<Recording, String> {
+    pub fn open(path: &Path) -> Result<Recording, ReplayError> {
         Recording::read(path, true)
     }
 
     /// [`Recording::open`]'s reading and checks without keeping the blocks (their bytes are
     /// empty): what the launcher asks before a replay starts.
-    pub fn check(path: &Path) -> Result<Recording, String> {
+    pub fn check(path: &Path) -> Result<Recording, ReplayError> {
         Recording::read(path, false)
     }
 
-    fn read(path: &Path, keep: bool) -> Result<Recording, String> {
-        let fail = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    fn read(path: &Path, keep: bool) -> Result<Recording, ReplayError> {
+        let fail = |e: &dyn std::fmt::Display| ReplayError::Record {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        };
         let (mut measurements, mut truths) = (Vec::new(), Vec::new());
         let mut truth_every = 1;
         // each channel's topic: the frames, the truths, or another (the view, the estimate...)
@@ -184,7 +220,7 @@ impl Recording {
         k: u64,
         grid: &Layout,
         out: &mut Measurement,
-    ) -> Result<bool, String> {
+    ) -> Result<bool, ReplayError> {
         match self.measurements.binary_search_by_key(&k, |(t, _)| *t) {
             Ok(at) => {
                 out.decode(&self.measurements[at].1)?;
@@ -196,22 +232,22 @@ impl Recording {
     }
 
     /// Truth_k, checked the same way.
-    pub fn truth(&self, k: u64, grid: &Layout, out: &mut Truth) -> Result<(), String> {
+    pub fn truth(&self, k: u64, grid: &Layout, out: &mut Truth) -> Result<(), ReplayError> {
         decode(&self.truths, "recorded Truth", k, grid, out)
     }
 }
 
 fn decode<B: Block>(
     list: &[Vec<u8>],
-    what: &str,
+    what: &'static str,
     k: u64,
     grid: &Layout,
     out: &mut B,
-) -> Result<(), String> {
+) -> Result<(), ReplayError> {
     let bytes = usize::try_from(k)
         .ok()
         .and_then(|at| list.get(at))
-        .ok_or_else(|| format!("the record ends before tick {k}"))?;
+        .ok_or(ReplayError::Ended(k))?;
     out.decode(bytes)?;
-    grid.check(out.header(), what, k)
+    Ok(grid.check(out.header(), what, k)?)
 }

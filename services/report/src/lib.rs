@@ -33,9 +33,10 @@ pub enum RunError {
     /// A role's step refused its input or failed.
     #[error("{role} failed at tick {tick}: {reason}")]
     Role {
-        role: &'static str,
+        role: rodloop_shared::config::Role,
         tick: u64,
-        reason: String,
+        #[source]
+        reason: rodloop_shared::role::RoleError,
     },
     /// A multi-process run could not start, or a peer process failed or went silent.
     #[error("{0}")]

@@ -4,18 +4,21 @@
 //! steps to k + 1 and the estimator predicts. Either role can be switched off: without the
 //! estimator the controller sees the true state; without the controller the arm gets no input.
 
-use rodloop_controller::role::ControllerRole;
+use rodloop_controller::role::{ControllerRole, FromTruth};
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_plant::driver::SimDriver;
 use rodloop_recorder::{hashers, Digests, Hasher, Recorder};
 use rodloop_report::summary::Failure;
 use rodloop_report::{RunError, RunReport};
 use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
-use rodloop_shared::config::{Config, ConfigError, DriverProcess};
+use rodloop_shared::config::{Config, ConfigError, DriverProcess, Role as RoleName};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::driver::Driver;
 use rodloop_shared::guard::{Applied, CommandGuard};
+use rodloop_shared::role::{Role, RoleError};
+use rodloop_shared::schedule::{Schedule, Tick};
 use std::io::IsTerminal;
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::thread::JoinHandle;
@@ -33,12 +36,19 @@ pub fn progress(config: &Config) -> Option<indicatif::ProgressBar> {
     })
 }
 
-/// The three roles of a single-process run and the blocks they exchange, stepped in the order
-/// of the design's tick.
+/// The controller of a single-process run: fed the estimate, or the true state in a run without
+/// estimator.
+pub enum Controlling {
+    Estimate(ControllerRole),
+    Truth(FromTruth),
+}
+
+/// The three roles of a single-process run and the blocks they exchange, stepped through their
+/// lifecycle ([`Role`]) in the order of the design's tick ([`Schedule`]).
 pub struct SingleLoop {
     pub driver: SimDriver,
     pub estimator: Option<EstimatorRole>,
-    pub controller: Option<ControllerRole>,
+    pub controller: Option<Controlling>,
     pub m: Box<Measurement>,
     pub t: Box<Truth>,
     pub e: Box<Estimate>,
@@ -48,13 +58,41 @@ pub struct SingleLoop {
     /// Whether [`SingleLoop::blocks`] fills `t` (true unless its caller says it reads the
     /// driver's state instead).
     pub fill_truth: bool,
+    pub schedule: Schedule,
     /// The driver's judgement of each command, as the driver process makes it.
     guard: CommandGuard,
-    ticks: u64,
     /// The last `link.delay_ticks` commands, by tick modulo their count (none without a delay or
     /// a controller), and the one taken out of them to apply.
     delayed: Vec<Box<Command>>,
     spare: Box<Command>,
+}
+
+/// Where [`SingleLoop::run`] stopped on an error: the tick, and whether in its blocks or in the
+/// step after them (the tick itself then complete).
+#[derive(Debug)]
+pub struct Broke {
+    pub tick: u64,
+    pub stepping: bool,
+    pub error: RunError,
+}
+
+impl Broke {
+    /// The last tick whose blocks are all there and whose step was taken or not yet due.
+    pub fn last_complete(&self) -> Option<u64> {
+        match self.stepping {
+            true => Some(self.tick),
+            false => self.tick.checked_sub(1),
+        }
+    }
+}
+
+/// A role's error at tick `k`, for the run's error.
+fn at<R: Role>(k: u64) -> impl FnOnce(RoleError) -> RunError {
+    move |reason| RunError::Role {
+        role: R::NAME,
+        tick: k,
+        reason,
+    }
 }
 
 impl SingleLoop {
@@ -71,94 +109,104 @@ impl SingleLoop {
                 ),
             )));
         }
+        let mut estimator = match config.estimator.enabled {
+            true => Some(EstimatorRole::new(config)?),
+            false => None,
+        };
+        let mut controller = match (config.control.enabled, config.estimator.enabled) {
+            (false, _) => None,
+            (true, true) => Some(Controlling::Estimate(ControllerRole::new(config)?)),
+            (true, false) => Some(Controlling::Truth(FromTruth(ControllerRole::new(config)?))),
+        };
+        let started = |role, e: RoleError| RunError::Role {
+            role,
+            tick: 0,
+            reason: e,
+        };
+        if let Some(est) = estimator.as_mut() {
+            est.start().map_err(|e| started(EstimatorRole::NAME, e))?;
+        }
+        match controller.as_mut() {
+            Some(Controlling::Estimate(c)) => c.start(),
+            Some(Controlling::Truth(c)) => c.start(),
+            None => Ok(()),
+        }
+        .map_err(|e| started(ControllerRole::NAME, e))?;
         Ok(SingleLoop {
             driver: SimDriver::new(config)?,
-            estimator: match config.estimator.enabled {
-                true => Some(EstimatorRole::new(config)?),
-                false => None,
+            estimator,
+            delayed: match controller.is_some() {
+                true => (0..config.link.delay_ticks)
+                    .map(|_| boxed::<Command>())
+                    .collect(),
+                false => Vec::new(),
             },
-            controller: match config.control.enabled {
-                true => Some(ControllerRole::new(config)?),
-                false => None,
-            },
+            controller,
             m: boxed::<Measurement>(),
             t: boxed::<Truth>(),
             e: boxed::<Estimate>(),
             c: boxed::<Command>(),
             framed: false,
             fill_truth: true,
+            schedule: Schedule::new(config),
             guard: CommandGuard::new(config),
-            ticks: config.ticks(),
-            delayed: match config.control.enabled {
-                true => (0..config.link.delay_ticks)
-                    .map(|_| boxed::<Command>())
-                    .collect(),
-                false => Vec::new(),
-            },
             spare: boxed::<Command>(),
         })
     }
 
-    /// Whether tick `k` has a command (a controller, and not the last tick).
-    pub fn commanding(&self, k: u64) -> bool {
-        k < self.ticks && self.controller.is_some()
-    }
-
     /// Tick k's blocks: the driver publishes Truth_k and the frame arriving at k (if one
     /// does), the estimator's update gives Estimate_k, the controller Command_k.
-    pub fn blocks(&mut self, k: u64) -> Result<(), RunError> {
+    pub fn blocks(&mut self, t: &Tick) -> Result<(), RunError> {
+        let k = t.k;
         self.framed = self.driver.measure(k, &mut self.m)?;
         // the controller fed the truth reads the block (and `fill_truth`'s callers)
-        if self.fill_truth || (self.controller.is_some() && self.estimator.is_none()) {
+        if self.fill_truth || matches!(self.controller, Some(Controlling::Truth(_))) {
             self.driver.truth(k, &mut self.t)?;
         }
         if let Some(est) = self.estimator.as_mut() {
-            est.update(k, self.framed.then_some(&*self.m), &mut self.e)
-                .map_err(|reason| RunError::Role {
-                    role: "estimator",
-                    tick: k,
-                    reason,
-                })?;
+            est.process(t, self.framed.then_some(&*self.m), &mut self.e)
+                .map_err(at::<EstimatorRole>(k))?;
         }
-        if let (Some(ctl), true) = (self.controller.as_mut(), k < self.ticks) {
-            match self.estimator {
-                Some(_) => ctl.command(&self.e, &mut self.c),
-                None => ctl.command_from_truth(&self.t, &mut self.c),
+        match self.controller.as_mut() {
+            Some(Controlling::Estimate(ctl)) if ctl.answers(t) => {
+                ctl.process(t, Some(&*self.e), &mut self.c)
             }
-            .map_err(|reason| RunError::Role {
-                role: "controller",
-                tick: k,
-                reason,
-            })?;
+            Some(Controlling::Truth(ctl)) if ctl.answers(t) => {
+                ctl.process(t, Some(&*self.t), &mut self.c)
+            }
+            _ => Ok(()),
         }
+        .map_err(at::<ControllerRole>(k))?;
         Ok(())
     }
 
-    /// From tick k to k + 1: the driver applies Command_k and steps, the estimator predicts.
+    /// From tick k to k + 1: the driver applies the command the schedule names (Command_k, or
+    /// Command_{k−d} with `link.delay_ticks` = d), the estimator predicts with it and the
+    /// controller prepares the next command.
     ///
     /// A command the guard rejects is not applied, and not predicted with: the safe command is,
     /// as in the driver process ([`CommandGuard`]).
-    pub fn advance(&mut self) -> Result<(), RunError> {
+    pub fn advance(&mut self, t: &Tick) -> Result<(), RunError> {
         // with link.delay_ticks = d the arm gets Command_{k−d}: the commands wait in a ring of d
-        // (none before tick d)
-        let applied: Option<&Command> = match self.delayed.len() {
-            0 => Some(&*self.c),
-            d => {
-                let slot = (self.c.header.tick % d as u64) as usize;
+        let applied: Option<&Command> = match (self.controller.is_some(), self.delayed.len()) {
+            (false, _) => None,
+            (true, 0) => t.applies.map(|_| &*self.c),
+            (true, d) => {
+                let slot = (t.k % d as u64) as usize;
                 std::mem::swap(&mut self.delayed[slot], &mut self.spare);
                 *self.delayed[slot] = *self.c;
-                (self.c.header.tick >= d as u64).then_some(&*self.spare)
+                t.applies.map(|_| &*self.spare)
             }
         };
-        let command = match (self.controller.is_some(), applied) {
-            (false, _) | (true, None) => None,
-            (true, Some(c)) => match self.guard.admit(c) {
+        let command = match applied {
+            None => None,
+            Some(c) => match self.guard.admit(c) {
                 Ok(Applied::Command) => Some(c),
                 Ok(Applied::Safe(safe, _)) => safe,
                 Err(reason) => {
                     return Err(RunError::Role {
-                        role: "driver",
-                        tick: self.c.header.tick,
+                        role: RoleName::Driver,
+                        tick: c.header.tick,
                         reason,
                     })
                 }
@@ -166,9 +214,50 @@ impl SingleLoop {
         };
         self.driver.apply(command)?;
         if let Some(est) = self.estimator.as_mut() {
-            est.predict(command);
+            est.after(t, command);
+        }
+        match self.controller.as_mut() {
+            Some(Controlling::Estimate(ctl)) => ctl.after(t, command),
+            Some(Controlling::Truth(ctl)) => ctl.after(t, command),
+            None => {}
         }
         Ok(())
+    }
+
+    /// The run, tick by tick as the [`Schedule`] has it: each tick's blocks, then `each` (which
+    /// reads them, and may end the run with `Break`), then the step to the next tick — none
+    /// after the last. The roles' `stop` comes at the end, however the run ended.
+    pub fn run(
+        &mut self,
+        mut each: impl FnMut(&mut SingleLoop, &Tick) -> ControlFlow<()>,
+    ) -> Result<(), Broke> {
+        let schedule = self.schedule;
+        let result = (|| {
+            for t in schedule.ticks() {
+                let broke = |stepping| {
+                    move |error| Broke {
+                        tick: t.k,
+                        stepping,
+                        error,
+                    }
+                };
+                self.blocks(&t).map_err(broke(false))?;
+                if each(self, &t).is_break() || t.last {
+                    break;
+                }
+                self.advance(&t).map_err(broke(true))?;
+            }
+            Ok(())
+        })();
+        if let Some(est) = self.estimator.as_mut() {
+            est.stop();
+        }
+        match self.controller.as_mut() {
+            Some(Controlling::Estimate(ctl)) => ctl.stop(),
+            Some(Controlling::Truth(ctl)) => ctl.stop(),
+            None => {}
+        }
+        result
     }
 }
 
@@ -402,7 +491,7 @@ impl<'a> Entries<'a> {
         }
         let len = u32::from_le_bytes(self.word()?) as usize;
         let bytes = Entries::take(&self.batch.topics[topic], &mut self.topic_at[topic], len)?;
-        b.decode(bytes).map_err(broken)?;
+        b.decode(bytes).map_err(|e| broken(e.to_string()))?;
         Ok((Some(b), Some(bytes)))
     }
 }
@@ -451,57 +540,51 @@ pub fn run(config: &Config, out: &Path) -> Result<RunReport, RunError> {
     // the recorder's Truth is encoded from the driver's state (`Behind::tick`)
     l.fill_truth = false;
     let mut rec = Behind::start(Recorder::with_digests(config, out, Digests::elsewhere())?)?;
-    let ticks = config.ticks();
     let bar = progress(config);
     let start = Instant::now();
-    let mut recording = true;
-    // the last tick recorded whole, whose command the driver took
-    let mut last_complete = None;
-    let result = (|| {
-        for k in 0..=ticks {
-            l.blocks(k)?;
-            let header = l.driver.truth_header();
-            recording = rec.tick(
-                k,
-                l.framed.then_some(&*l.m),
-                config
-                    .services
-                    .truth
-                    .then(|| (&header, l.driver.simulator().state())),
-                l.estimator.is_some().then_some(&*l.e),
-                l.commanding(k).then_some(&*l.c),
-            );
-            if k == ticks || !recording {
-                break;
-            }
-            // recorded whole; a failure to step on from it (the plant diverging) ends the
-            // run after it, as a three-process run's record says it
-            last_complete = Some(k);
-            l.advance()?;
-            if let (Some(bar), true) = (&bar, k % 500 == 0) {
-                bar.set_position(k);
-            }
+    let result = l.run(|l, t| {
+        let header = l.driver.truth_header();
+        let recording = rec.tick(
+            t.k,
+            l.framed.then_some(&*l.m),
+            config
+                .services
+                .truth
+                .then(|| (&header, l.driver.simulator().state())),
+            l.estimator.is_some().then_some(&*l.e),
+            t.commands.then_some(&*l.c),
+        );
+        if let (Some(bar), true) = (&bar, t.k % 500 == 0) {
+            bar.set_position(t.k);
         }
-        Ok(())
-    })();
+        // a tick not recorded ends the run (the recorder's error follows); one recorded whole
+        // and then failing to step on (the plant diverging) ends it after it, as a
+        // three-process run's record says it
+        match recording {
+            true => ControlFlow::Continue(()),
+            false => ControlFlow::Break(()),
+        }
+    });
     if let Some(bar) = bar {
         bar.finish_and_clear();
     }
     // the recorder's error, if it stopped, comes first: the loop stopped for it
     let rec = rec.finish()?;
     let wall = start.elapsed().as_secs_f64();
-    if let Err(err) = result {
+    if let Err(broke) = result {
         // the outputs up to the last complete tick, as a three-process run writes them: the
         // summary's `ended` names the role and the reason, the figures carry it
+        let last_complete_tick = broke.last_complete();
+        let err = broke.error;
         let role = match &err {
             RunError::Driver(_) => "driver",
-            RunError::Role { role, .. } => *role,
+            RunError::Role { role, .. } => role.name(),
             _ => "launcher",
         };
         let failure = Failure {
             role: role.to_string(),
             reason: err.to_string(),
-            last_complete_tick: last_complete,
+            last_complete_tick,
             noticed_monotonic_ns: crate::process::monotonic_ns(),
             safe_command: None,
         };

@@ -13,6 +13,7 @@ use rodloop_shared::blocks::{Command, Measurement, Truth};
 use rodloop_shared::config::{Config, Overrun};
 use rodloop_shared::driver::Driver;
 use rodloop_shared::guard::{Applied, CommandGuard};
+use rodloop_shared::schedule::{self, Tick};
 use rodloop_shared::transport::{loop_ports, node, Receiver, Sender, TopicName, Topics};
 use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
 use std::time::{Duration, Instant};
@@ -89,6 +90,8 @@ struct Loop<'a> {
     args: &'a ProcessArgs,
     config: &'a Config,
     margin: Duration,
+    /// The run's ticks: which carry a frame, which command each step applies.
+    ticks: schedule::Schedule,
     clock: Schedule,
     last_publish: Option<Instant>,
     /// Between successive Measurement publications.
@@ -129,6 +132,7 @@ pub fn drive(
         args,
         config,
         margin,
+        ticks: schedule::Schedule::new(config),
         clock: Schedule {
             start: Instant::now(),
             dt: Duration::from_secs_f64(config.sim.dt),
@@ -149,10 +153,12 @@ pub fn drive(
         measured: None,
     };
     let host_before = rodloop_telemetry::host::now();
-    let broken = (0..=config.ticks()).find_map(|k| {
-        let ticked = run.tick(k, &ports, &lifeline, driver);
-        if ticked.is_ok() && k < config.ticks() && driver.measures_ahead() {
-            run.measured = Some((k + 1, run.measure(k + 1, &ports, driver)));
+    let ticks = run.ticks;
+    let broken = ticks.ticks().find_map(|t| {
+        let ticked = run.tick(&t, &ports, &lifeline, driver);
+        if ticked.is_ok() && !t.last && driver.measures_ahead() {
+            let next = ticks.tick(t.k + 1);
+            run.measured = Some((next.k, run.measure(&next, &ports, driver)));
         }
         ticked.err()
     });
@@ -288,8 +294,9 @@ impl Loop<'_> {
 
     /// Tick k's frame from the driver: written into the next Measurement when one arrives at k
     /// (sent by the tick), checked to be absent otherwise.
-    fn measure(&mut self, k: u64, ports: &Ports, driver: &mut dyn Driver) -> Result<(), String> {
-        match self.config.frame_arriving(k) {
+    fn measure(&mut self, t: &Tick, ports: &Ports, driver: &mut dyn Driver) -> Result<(), String> {
+        let k = t.k;
+        match t.frame {
             Some(_) => ports.measurements.fill_next(|m| match driver.measure(k, m).map_err(|e| e.to_string())? {
                 true => Ok(()),
                 false => Err(format!(
@@ -313,11 +320,12 @@ impl Loop<'_> {
     /// guard, apply), and each failure on the way breaks the loop with its own cause.
     fn tick(
         &mut self,
-        k: u64,
+        t: &Tick,
         ports: &Ports,
         lifeline: &Lifeline,
         driver: &mut dyn Driver,
     ) -> Result<(), Broken> {
+        let k = t.k;
         let broken = |ended: Ended| Broken { tick: k, ended };
         if let Some(why) = lifeline.quick() {
             return Err(broken(Ended::Stopped(why)));
@@ -326,7 +334,7 @@ impl Loop<'_> {
             Some((j, framed)) if j == k => Some(framed),
             _ => driver
                 .measures_ahead()
-                .then(|| self.measure(k, ports, driver)),
+                .then(|| self.measure(t, ports, driver)),
         };
         if self.args.realtime {
             self.clock(k);
@@ -344,37 +352,37 @@ impl Loop<'_> {
                 None => Ended::Failed(e),
             })
         };
-        let framed = measured.unwrap_or_else(|| self.measure(k, ports, driver));
-        let framed = framed.and_then(|()| match self.config.frame_arriving(k) {
+        let framed = measured.unwrap_or_else(|| self.measure(t, ports, driver));
+        let framed = framed.and_then(|()| match t.frame {
             Some(_) => ports.measurements.send_filled().map_err(|e| e.to_string()),
             None => Ok(()),
         });
         framed.map_err(failed)?;
         // Truth once the command is in, when only the recorder reads it
-        // (`Config::truth_after_command`): sent first, it is driver time the estimator waits
+        // (`Tick::truth_after_command`): sent first, it is driver time the estimator waits
         // for on their shared core (docs/decisions/0010-realtime-clock.md). The same blocks are
         // sent either way, in every tick, broken or not.
         let publish_truth = |driver: &mut dyn Driver| match &ports.truths {
             Some(truths) => truths.try_send(|t| driver.truth(k, t).map_err(|e| e.to_string())),
             None => Ok(()),
         };
-        let truth_later = self.config.truth_after_command(k);
+        let truth_later = t.truth_after_command;
         if !truth_later {
             publish_truth(driver).map_err(failed)?;
         }
-        if k == self.config.ticks() {
+        if t.last {
             return Ok(());
         }
-        // tick k applies the command of tick k − link.delay_ticks: none in the ticks before it
-        let delay = self.config.link.delay_ticks;
-        let Some(r) = ports.commands.as_ref().filter(|_| k >= delay) else {
+        // the step applies the command the schedule names (Command_{k − link.delay_ticks}):
+        // none in the ticks before the delay
+        let (Some(r), Some(applies)) = (ports.commands.as_ref(), t.applies) else {
             if truth_later {
                 publish_truth(driver).map_err(failed)?;
             }
             return driver.apply(None).map_err(|e| failed(e.to_string()));
         };
         let stop = || lifeline.check();
-        let c = match r.next(k - delay, deadline(self.config, k - delay), &stop) {
+        let c = match r.next(applies, deadline(self.config, applies), &stop) {
             Ok(c) => c,
             Err(e) => {
                 if truth_later {
@@ -408,7 +416,7 @@ impl Loop<'_> {
             Ok(Applied::Command) => driver.apply(Some(&c)),
             // a rejected command is not applied: the safe command is, for this tick
             Ok(Applied::Safe(safe, _)) => driver.apply(safe),
-            Err(too_many) => return Err(broken(Ended::Failed(too_many))),
+            Err(too_many) => return Err(broken(Ended::Failed(too_many.to_string()))),
         };
         applied.map_err(|e| failed(e.to_string()))
     }

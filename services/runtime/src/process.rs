@@ -3,7 +3,9 @@
 
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
-use rodloop_shared::config::Config;
+use rodloop_report::RunError;
+use rodloop_shared::config::{Config, ConfigError};
+use rodloop_shared::domain::DomainError;
 use rodloop_shared::transport::{Domain, Ipc, TopicName, TransportError};
 use std::cell::Cell;
 use std::path::PathBuf;
@@ -47,6 +49,24 @@ pub enum Ended {
 impl From<String> for Ended {
     fn from(e: String) -> Ended {
         Ended::Failed(e)
+    }
+}
+
+impl From<ConfigError> for Ended {
+    fn from(e: ConfigError) -> Ended {
+        Ended::Failed(e.to_string())
+    }
+}
+
+impl From<DomainError> for Ended {
+    fn from(e: DomainError) -> Ended {
+        Ended::Failed(e.to_string())
+    }
+}
+
+impl From<RunError> for Ended {
+    fn from(e: RunError) -> Ended {
+        Ended::Failed(e.to_string())
     }
 }
 
@@ -270,13 +290,13 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    pub fn load(&self) -> Result<Config, String> {
-        Config::load(Some(&self.config), &[]).map_err(|e| e.to_string())
+    pub fn load(&self) -> Result<Config, ConfigError> {
+        Config::load(Some(&self.config), &[])
     }
 
     /// The run's domain: prefix, root and the secret from the environment.
-    pub fn domain(&self) -> Result<Domain, String> {
-        Domain::join(&self.prefix, &self.root).map_err(|e| e.to_string())
+    pub fn domain(&self) -> Result<Domain, DomainError> {
+        Domain::join(&self.prefix, &self.root)
     }
 
     /// A role's start: pinned to its core and, in a `--realtime` run, first-in-first-out
@@ -354,12 +374,15 @@ pub fn write_report(
     dir: &std::path::Path,
     name: &str,
     value: &serde_json::Value,
-) -> Result<(), String> {
+) -> Result<(), RunError> {
     let path = dir.join(name);
     let staged = dir.join(format!("{name}.tmp"));
     std::fs::write(&staged, value.to_string())
         .and_then(|()| std::fs::rename(&staged, &path))
-        .map_err(|e| format!("{}: {e}", path.display()))
+        .map_err(|e| RunError::Write {
+            reason: rodloop_report::io_reason(&e),
+            path,
+        })
 }
 
 /// Writes a latency histogram (nanoseconds) to `DIR/<name>.hgrm` in microseconds.
@@ -367,14 +390,16 @@ pub fn write_histogram(
     dir: &std::path::Path,
     name: &str,
     h: &hdrhistogram::Histogram<u64>,
-) -> Result<(), String> {
+) -> Result<(), RunError> {
     let path = dir.join(format!("{name}.hgrm"));
-    let mut w = std::io::BufWriter::new(
-        std::fs::File::create(&path).map_err(|e| format!("{}: {e}", path.display()))?,
-    );
-    rodloop_telemetry::hgrm::write_hgrm(h, &mut w)
-        .and_then(|()| std::io::Write::flush(&mut w))
-        .map_err(|e| format!("{}: {e}", path.display()))
+    let written = std::fs::File::create(&path).and_then(|f| {
+        let mut w = std::io::BufWriter::new(f);
+        rodloop_telemetry::hgrm::write_hgrm(h, &mut w).and_then(|()| std::io::Write::flush(&mut w))
+    });
+    written.map_err(|e| RunError::Write {
+        reason: rodloop_report::io_reason(&e),
+        path,
+    })
 }
 
 /// The end of a role's run, called while its publishers are still open: waits until the

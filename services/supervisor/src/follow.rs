@@ -12,6 +12,7 @@ use rodloop_runtime::closed_loop::progress;
 use rodloop_runtime::process::deadline;
 use rodloop_shared::blocks::Block;
 use rodloop_shared::config::Config;
+use rodloop_shared::schedule::{Schedule, Tick};
 use rodloop_shared::transport::{Ipc, Receiver, TransportError};
 use std::time::{Duration, Instant};
 
@@ -62,7 +63,8 @@ pub(super) fn follow(
     let mut draining: Option<String> = None;
     let second = ((1.0 / config.sim.dt).round() as u64).max(1);
     let mut memory = Memory::new(&watch.peers(), ticks, config.sim.dt);
-    for k in 0..=ticks {
+    for t in Schedule::new(config).ticks() {
+        let k = t.k;
         if k % second == 0 {
             memory.sample(k);
         }
@@ -71,7 +73,7 @@ pub(super) fn follow(
             looked = Instant::now();
             draining = watch.broken();
         }
-        match record_tick(config, ports, rec, k, wait, &draining, watch)? {
+        match record_tick(ports, rec, &t, wait, &draining, watch)? {
             Ok(()) => last_complete = Some(k),
             Err(e) => {
                 failure = Some((k, e));
@@ -97,17 +99,17 @@ pub(super) fn follow(
 /// came of the tick before it is recorded if it can be (a tick without its estimate only
 /// against the truth).
 fn record_tick(
-    config: &Config,
     ports: &Ports,
     rec: &mut Recorder,
-    k: u64,
+    tick: &Tick,
     wait: Duration,
     draining: &Option<String>,
     watch: &Watch,
 ) -> Result<Result<(), TransportError>, RunError> {
+    let k = tick.k;
     // a frame only in the ticks one arrives (the sensor's rate and latency)
-    let m = match config
-        .frame_arriving(k)
+    let m = match tick
+        .frame
         .map(|_| take(&ports.measurements, k, wait, draining, watch))
     {
         None => None,
@@ -115,9 +117,9 @@ fn record_tick(
         Some(Err(e)) => return Ok(Err(e)),
     };
     // Truth taken last when the driver sends it after the command
-    // (`Config::truth_after_command`); a tick cut short keeps the truth that came anyway
-    let commanded = ports.commands.as_ref().filter(|_| k < config.ticks());
-    let truth_last = config.truth_after_command(k);
+    // (`Tick::truth_after_command`); a tick cut short keeps the truth that came anyway
+    let commanded = ports.commands.as_ref().filter(|_| !tick.last);
+    let truth_last = tick.truth_after_command;
     let truth_now = || {
         ports
             .truths

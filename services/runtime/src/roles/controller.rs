@@ -1,12 +1,13 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
+use super::serve::{serve, Ports};
 use crate::process::{
-    after_the_critical_path, deadline, exit_with, linger, write_report, Ended, Lifeline,
-    ProcessArgs, STARTUP_TIMEOUT,
+    exit_with, linger, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
-use rodloop_controller::role::ControllerRole;
+use rodloop_controller::role::{ControllerRole, FromTruth};
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::transport::{loop_ports, node, Receiver, TopicName, Topics};
+use rodloop_telemetry::hgrm::latency_histogram;
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
@@ -24,7 +25,8 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let lifeline = Lifeline::new(&node);
     let stop = || lifeline.check();
     let topics = Topics::open(&node, &domain, &config)?;
-    // driven by the estimate, or by the true state in a run without estimator
+    // driven by the estimate, or by the true state in a run without estimator: subscribed
+    // before its own publisher is made (the start-up barrier, `drive`'s ports)
     enum Source {
         Estimate(Receiver<Estimate>),
         Truth(Receiver<Truth>),
@@ -40,44 +42,36 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
             .command
             .publisher_for(ports.subscribers, ports.listeners, STARTUP_TIMEOUT, &stop)?;
     let go = lifeline.await_go()?;
-    match &source {
-        Source::Estimate(r) => r.from_publisher(go.publisher(TopicName::Estimate)),
-        Source::Truth(r) => r.from_publisher(go.publisher(TopicName::Truth)),
-    }
-    // the last tick gets no command: the run ends with its measurement
-    let result = (|| {
-        for k in 0..config.ticks() {
-            if let Some(why) = lifeline.quick() {
-                return Err(Ended::Stopped(why));
-            }
-            let wait = deadline(&config, k);
-            match &source {
-                Source::Estimate(r) => {
-                    let e = r.next(k, wait, &stop)?;
-                    commands
-                        .try_send(|c| role.command(&e, c).map(|_| ()).map_err(Ended::Failed))?;
-                }
-                Source::Truth(r) => {
-                    let t = r.next(k, wait, &stop)?;
-                    commands.try_send(|c| {
-                        role.command_from_truth(&t, c)
-                            .map(|_| ())
-                            .map_err(Ended::Failed)
-                    })?;
-                }
-            }
-            // the next command's work that needs no estimate, while the loop waits for it —
-            // after the driver, which this command just woke, has taken it
-            after_the_critical_path();
-            role.prepare(k + 1);
+    // the controller's step is timed by the driver's critical path, not here
+    let mut work = latency_histogram()?;
+    let (rejected, result) = match source {
+        Source::Estimate(estimates) => {
+            estimates.from_publisher(go.publisher(TopicName::Estimate));
+            let ports = Ports {
+                input: &estimates,
+                output: &commands,
+                commands: None,
+            };
+            let result = serve(&mut role, &config, &lifeline, ports, &mut work);
+            (role.rejected(), result)
         }
-        Ok::<(), Ended>(())
-    })();
+        Source::Truth(truths) => {
+            truths.from_publisher(go.publisher(TopicName::Truth));
+            let mut role = FromTruth(role);
+            let ports = Ports {
+                input: &truths,
+                output: &commands,
+                commands: None,
+            };
+            let result = serve(&mut role, &config, &lifeline, ports, &mut work);
+            (role.0.rejected(), result)
+        }
+    };
     // what it rejected, for the run's summary (also when the run broke)
     let _ = write_report(
         &args.out,
         "controller_timing.json",
-        &serde_json::json!({ "rejected": { "source": role.rejected() } }),
+        &serde_json::json!({ "rejected": { "source": rejected } }),
     );
     result?;
     linger();

@@ -1,23 +1,20 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
+use super::serve::{serve, Ports};
 use crate::process::{
-    after_the_critical_path, deadline, exit_with, linger, write_histogram, write_report, Ended,
-    Lifeline, ProcessArgs, STARTUP_TIMEOUT,
+    exit_with, linger, write_histogram, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
-use rodloop_shared::guard::{Applied, CommandGuard};
 use rodloop_shared::transport::{loop_ports, node, TopicName, Topics};
-use rodloop_telemetry::hgrm::{latency_histogram, nanos, percentiles_us};
-
-use std::time::{Duration, Instant};
+use rodloop_telemetry::hgrm::{latency_histogram, percentiles_us};
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
     exit_with("estimator", run(args));
 }
 
-/// The estimator process: its ports, then each tick's update and prediction, then its
-/// report. Long because the ports' set-up order is part of the start-up barrier (below).
+/// The estimator process: its ports (their set-up order is part of the start-up barrier,
+/// below), then each tick's update and prediction ([`serve`]), then its report.
 fn run(args: &ProcessArgs) -> Result<(), Ended> {
     Lifeline::start();
     let config = args.load()?;
@@ -59,66 +56,15 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     if let Some(c) = &commands {
         c.from_publisher(go.publisher(TopicName::Command));
     }
-    let ticks = config.ticks();
-    // the driver's judgement of each command, made here alike: the prediction uses what the
-    // arm got (the safe command for a rejected one)
-    let mut guard = CommandGuard::new(&config);
     // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
     // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
     let mut riccati = latency_histogram()?;
-    let result = (|| {
-        for k in 0..=ticks {
-            if let Some(why) = lifeline.quick() {
-                return Err(Ended::Stopped(why));
-            }
-            // a frame only in the ticks one arrives (the sensor's rate and latency)
-            let m = match config.frame_arriving(k) {
-                Some(_) => Some(measurements.next(k, deadline(&config, k), &stop)?),
-                None => None,
-            };
-            let began = Instant::now();
-            let mut worked = Duration::ZERO;
-            estimates.try_send(|e| {
-                let r = role
-                    .update(k, m.as_deref(), e)
-                    .map(|_| ())
-                    .map_err(|err| Ended::Failed(format!("tick {k}: {err}")));
-                worked = began.elapsed();
-                r
-            })?;
-            drop(m);
-            if k == ticks {
-                riccati.saturating_record(nanos(worked));
-                break;
-            }
-            // the arm got at tick k the command of tick k − link.delay_ticks (none before it)
-            let delay = config.link.delay_ticks;
-            match commands.as_ref().filter(|_| k >= delay) {
-                Some(r) => {
-                    let c = r.next(k - delay, deadline(&config, k - delay), &stop)?;
-                    // the driver, woken by the same command, goes first: the prediction is
-                    // off the critical path (`process::after_the_critical_path`)
-                    after_the_critical_path();
-                    let began = Instant::now();
-                    match guard.admit(&c) {
-                        Ok(Applied::Command) => role.predict(Some(&c)),
-                        Ok(Applied::Safe(safe, _)) => role.predict(safe),
-                        // the driver stops the run at this one; until then the arm gets the
-                        // safe command
-                        Err(_) => role.predict(guard.safe()),
-                    }
-                    worked += began.elapsed();
-                }
-                None => {
-                    let began = Instant::now();
-                    role.predict(None);
-                    worked += began.elapsed();
-                }
-            }
-            riccati.saturating_record(nanos(worked));
-        }
-        Ok::<(), Ended>(())
-    })();
+    let ports = Ports {
+        input: &measurements,
+        output: &estimates,
+        commands: commands.as_ref(),
+    };
+    let result = serve(&mut role, &config, &lifeline, ports, &mut riccati);
     if let Err(e) = result {
         // what it rejected, for the run's summary
         let _ = write_report(

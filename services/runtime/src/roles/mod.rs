@@ -5,3 +5,4 @@ pub mod estimator;
 pub mod plant;
 pub mod poison;
 pub mod replay;
+pub mod serve;

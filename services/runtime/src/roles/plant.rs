@@ -8,7 +8,7 @@ use rodloop_plant::driver::SimDriver;
 pub fn main(args: &ProcessArgs) -> ! {
     exit_with(
         "plant",
-        args.load().map_err(Ended::Failed).and_then(|config| {
+        args.load().map_err(Ended::from).and_then(|config| {
             let mut sim = SimDriver::new(&config).map_err(|e| Ended::Failed(e.to_string()))?;
             drive(args, &config, "plant", &mut sim)
         }),

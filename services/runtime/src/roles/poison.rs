@@ -92,7 +92,7 @@ impl Driver for Poisoned {
 pub fn main(args: &ProcessArgs) -> ! {
     exit_with(
         "poison",
-        args.load().map_err(Ended::Failed).and_then(|config| {
+        args.load().map_err(Ended::from).and_then(|config| {
             let rules = parse(&std::env::var("RODLOOP_POISON").unwrap_or_default())?;
             let sim = SimDriver::new(&config).map_err(|e| e.to_string())?;
             drive(args, &config, "plant", &mut Poisoned { sim, rules })

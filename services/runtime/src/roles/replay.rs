@@ -15,7 +15,7 @@ pub fn main(args: &ProcessArgs) -> ! {
 }
 
 /// Bad input's one line and exit code.
-fn bad_input(e: String) -> ! {
+fn bad_input(e: impl std::fmt::Display) -> ! {
     eprintln!("replay: error: {e}");
     std::process::exit(EXIT_INPUT);
 }

@@ -1,0 +1,106 @@
+//! A role's process loop over shared memory, the same for the estimator and the controller:
+//! for each tick of the [`Schedule`], the input block the role takes (waited for within the
+//! peer deadline), its answer sent, then — off the loop's critical path — the command the arm
+//! got (judged as the driver judges it) and the role's work after the tick ([`Role::after`]).
+
+use crate::process::{after_the_critical_path, deadline, Ended, Lifeline};
+use hdrhistogram::Histogram;
+use rodloop_shared::blocks::Command;
+use rodloop_shared::config::Config;
+use rodloop_shared::guard::{Applied, CommandGuard};
+use rodloop_shared::role::Role;
+use rodloop_shared::schedule::Schedule;
+use rodloop_shared::transport::{Receiver, Sender};
+use rodloop_telemetry::hgrm::nanos;
+use std::time::{Duration, Instant};
+
+/// A role's ports: the blocks it takes, the blocks it sends, and the commands the arm gets
+/// (for a role that [takes them](Role::takes_applied), in a run with a controller).
+pub struct Ports<'a, R: Role> {
+    pub input: &'a Receiver<R::Input>,
+    pub output: &'a Sender<R::Output>,
+    pub commands: Option<&'a Receiver<Command>>,
+}
+
+/// Runs `role` through every tick; `work` gets each tick's time in `process` and `after`.
+/// The role's `start` comes first and its `stop` last, however the loop ends.
+pub fn serve<R: Role>(
+    role: &mut R,
+    config: &Config,
+    lifeline: &Lifeline,
+    ports: Ports<'_, R>,
+    work: &mut Histogram<u64>,
+) -> Result<(), Ended> {
+    let failed = |k: u64| move |e| Ended::Failed(format!("tick {k}: {e}"));
+    role.start().map_err(failed(0))?;
+    let result = ticks(role, config, lifeline, ports, work);
+    role.stop();
+    result
+}
+
+fn ticks<R: Role>(
+    role: &mut R,
+    config: &Config,
+    lifeline: &Lifeline,
+    ports: Ports<'_, R>,
+    work: &mut Histogram<u64>,
+) -> Result<(), Ended> {
+    let stop = || lifeline.check();
+    // the driver's judgement of each command, made here alike: what comes after the tick
+    // uses what the arm got (the safe command for a rejected one)
+    let mut guard = CommandGuard::new(config);
+    for t in Schedule::new(config).ticks() {
+        let input_at = role.input_at(&t);
+        // a tick with nothing to do for this role (the controller's last) is not waited in:
+        // the launcher may end the run once the other roles are through it
+        if !(input_at.is_some() || role.answers(&t)) && t.last {
+            break;
+        }
+        if let Some(why) = lifeline.quick() {
+            return Err(Ended::Stopped(why));
+        }
+        let input = match input_at {
+            Some(j) => Some(ports.input.next(j, deadline(config, j), &stop)?),
+            None => None,
+        };
+        let began = Instant::now();
+        let mut worked = Duration::ZERO;
+        if role.answers(&t) {
+            ports.output.try_send(|out| {
+                let r = role
+                    .process(&t, input.as_deref(), out)
+                    .map_err(|e| Ended::Failed(format!("tick {}: {e}", t.k)));
+                worked = began.elapsed();
+                r
+            })?;
+        }
+        drop(input);
+        if t.last {
+            work.saturating_record(nanos(worked));
+            break;
+        }
+        let applied = match (role.takes_applied(), t.applies, ports.commands) {
+            (true, Some(j), Some(r)) => Some(r.next(j, deadline(config, j), &stop)?),
+            _ => None,
+        };
+        // the driver, woken by the same command, goes first: the work after the tick is off
+        // the critical path (`process::after_the_critical_path`)
+        if t.applies.is_some() {
+            after_the_critical_path();
+        }
+        let began = Instant::now();
+        match applied.as_deref() {
+            Some(c) => match guard.admit(c) {
+                Ok(Applied::Command) => role.after(&t, Some(c)),
+                Ok(Applied::Safe(safe, _)) => role.after(&t, safe),
+                // the driver stops the run at this one; until then the arm gets the safe
+                // command
+                Err(_) => role.after(&t, guard.safe()),
+            },
+            None => role.after(&t, None),
+        }
+        worked += began.elapsed();
+        work.saturating_record(nanos(worked));
+    }
+    Ok(())
+}
