@@ -141,8 +141,8 @@ pub fn run(args: &LinkBenchArgs) -> Result<serde_json::Value, String> {
     let mut connect = Config::default();
     connect.link.connect = vec![args.endpoint.clone()];
     rodloop_runtime::process::pin(Some(0));
-    let a = rodloop_link::peer::open(&listen)?;
-    let b = rodloop_link::peer::open(&connect)?;
+    let a = rodloop_link::peer::open(&listen).map_err(|e| e.to_string())?;
+    let b = rodloop_link::peer::open(&connect).map_err(|e| e.to_string())?;
     let mut ipc = latency_histogram()?;
     let mut blocks: Vec<(usize, &'static str, usize, hdrhistogram::Histogram<u64>)> = Vec::new();
     for &n in &args.nodes {

@@ -130,7 +130,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     let _ = args.settle(process::LINK_PRIORITY);
     let domain = args.domain()?;
     let contract = keys::contract(&config);
-    let zenoh = peer::open(&config).map_err(Ended::Failed)?;
+    let zenoh = peer::open(&config).map_err(|e| Ended::Failed(e.to_string()))?;
     let shared = Arc::new(Shared {
         config,
         domain,

@@ -11,11 +11,71 @@ use zenoh::Wait;
 /// A Zenoh peer (what Zenoh's API calls a session).
 pub type Peer = zenoh::Session;
 
-/// Zenoh's configuration for this host's side of `config`'s split run.
-pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
-    let l = &config.link;
+/// Why a Zenoh peer of the link (or of the ROS 2 role) could not be made.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LinkError {
+    /// Zenoh refused a setting (a bad endpoint, most often).
+    #[error("the {who}'s Zenoh setting {key} = {value}: {reason}")]
+    Setting {
+        who: &'static str,
+        key: &'static str,
+        value: String,
+        reason: String,
+    },
+    /// The peer could not open: a port taken, an endpoint that does not resolve.
+    #[error(
+        "cannot open the {who}'s Zenoh peer (listen {listen:?}, connect {connect:?}): {reason}"
+    )]
+    Open {
+        who: &'static str,
+        listen: Vec<String>,
+        connect: Vec<String>,
+        reason: String,
+    },
+}
+
+/// Zenoh's default configuration with `settings` (key, JSON5 value) on it, for `who` (the
+/// link, the ros role).
+pub fn configured(
+    who: &'static str,
+    settings: &[(&'static str, String)],
+) -> Result<zenoh::Config, LinkError> {
     let mut z = zenoh::Config::default();
-    let json = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
+    for (key, value) in settings {
+        z.insert_json5(key, value).map_err(|e| LinkError::Setting {
+            who,
+            key,
+            value: value.clone(),
+            reason: e.to_string(),
+        })?;
+    }
+    Ok(z)
+}
+
+/// Opens a peer of `config`, for `who`, listening on `listen` and reaching for `connect`.
+pub fn open_with(
+    who: &'static str,
+    z: zenoh::Config,
+    listen: &[String],
+    connect: &[String],
+) -> Result<Peer, LinkError> {
+    zenoh::open(z).wait().map_err(|e| LinkError::Open {
+        who,
+        listen: listen.to_vec(),
+        connect: connect.to_vec(),
+        reason: e.to_string(),
+    })
+}
+
+/// A list of endpoints as JSON5.
+pub fn endpoints(v: &[String]) -> String {
+    serde_json::to_string(v).unwrap_or_else(|_| "[]".into())
+}
+
+/// Zenoh's configuration for this host's side of `config`'s split run.
+pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, LinkError> {
+    let l = &config.link;
+    let json = endpoints;
     // the lease: a peer that sends nothing (not even the keep-alives, four a lease) for this
     // long is gone, and its token with it. At least 100 ms: four keep-alives of
     // 25 ms each are still few on a loaded host.
@@ -50,21 +110,12 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
         ("transport/link/tx/queue/size/real_time", "16".into()),
         ("transport/link/tx/queue/size/data", "16".into()),
     ];
-    for (key, value) in settings {
-        z.insert_json5(key, &value)
-            .map_err(|e| format!("the link's Zenoh setting {key} = {value}: {e}"))?;
-    }
-    Ok(z)
+    configured("link", &settings)
 }
 
 /// The link's peer, opened: it listens where `link.listen` says (a port taken is an error) and
 /// reaches for `link.connect` in the background.
-pub fn open(config: &Config) -> Result<Peer, String> {
+pub fn open(config: &Config) -> Result<Peer, LinkError> {
     let z = zenoh_config(config)?;
-    zenoh::open(z).wait().map_err(|e| {
-        format!(
-            "cannot open the link (listen {:?}, connect {:?}): {e}",
-            config.link.listen, config.link.connect
-        )
-    })
+    open_with("link", z, &config.link.listen, &config.link.connect)
 }

@@ -310,10 +310,9 @@ fn sim_ns(h: &Header) -> i64 {
 /// (`DEFAULT_RMW_ZENOH_SESSION_CONFIG.json5`: peer mode, timestamps on, QoS on, shared memory
 /// off) with `[ros]`'s endpoints and no scouting (multicast scouting would join any Zenoh
 /// peer of the network).
-pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
+pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, crate::peer::LinkError> {
     let r = &config.ros;
-    let mut z = zenoh::Config::default();
-    let json = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
+    let json = crate::peer::endpoints;
     let settings: [(&str, String); 7] = [
         ("mode", "\"peer\"".into()),
         ("listen/endpoints", json(&r.listen)),
@@ -327,11 +326,7 @@ pub fn zenoh_config(config: &Config) -> Result<zenoh::Config, String> {
         ("timestamping/enabled", "true".into()),
         ("transport/shared_memory/enabled", "false".into()),
     ];
-    for (key, value) in settings {
-        z.insert_json5(key, &value)
-            .map_err(|e| format!("the ros role's Zenoh setting {key} = {value}: {e}"))?;
-    }
-    Ok(z)
+    crate::peer::configured("ros role", &settings)
 }
 
 fn zerr(what: String) -> impl FnOnce(zenoh::Error) -> Ended {
@@ -368,12 +363,13 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     process::pin(args.core);
     let domain = args.domain()?;
     let began = Instant::now();
-    let net = zenoh::open(zenoh_config(&config)?).wait().map_err(|e| {
-        Ended::Failed(format!(
-            "cannot open the ros role's Zenoh peer (listen {:?}, connect {:?}): {e}",
-            config.ros.listen, config.ros.connect
-        ))
-    })?;
+    let net = crate::peer::open_with(
+        "ros role",
+        zenoh_config(&config).map_err(|e| Ended::Failed(e.to_string()))?,
+        &config.ros.listen,
+        &config.ros.connect,
+    )
+    .map_err(|e| Ended::Failed(e.to_string()))?;
     let result = serve(&config, &domain, &net);
     // nothing of the role stays in the ROS graph: its tokens went with `serve`'s end, and the
     // closing tells its peers at once
