@@ -77,6 +77,7 @@ fn the_filter_and_the_controller_allocate_nothing_per_tick() {
         period: 2.0,
         offset: 1.0,
         phase: 0.0,
+        switch: None,
     };
     let mut ctl =
         Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0)).expect("valid config");

@@ -17,5 +17,6 @@ pub mod rod_state;
 pub mod role;
 pub mod schedule;
 pub mod sensor;
+pub mod setpoint;
 pub mod so3;
 pub mod transport;

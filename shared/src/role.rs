@@ -28,6 +28,9 @@ pub enum RoleError {
     /// The filter's covariance failed (it diverged, or its thread could not start).
     #[error("{0}")]
     Covariance(String),
+    /// A setpoint of the motion that cannot be followed: late, out of order, too many.
+    #[error("{0}")]
+    Setpoint(String),
 }
 
 /// One role of the loop, stepped tick by tick.

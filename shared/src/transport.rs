@@ -72,7 +72,7 @@ impl From<TransportError> for String {
     }
 }
 
-fn ipc_err(what: impl Into<String>, e: impl std::fmt::Debug) -> TransportError {
+pub(crate) fn ipc_err(what: impl Into<String>, e: impl std::fmt::Debug) -> TransportError {
     TransportError::Ipc {
         what: what.into(),
         reason: format!("{e:?}"),
@@ -477,7 +477,7 @@ impl<B: Block + std::fmt::Debug> Topic<B> {
     }
 }
 
-fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+pub(crate) fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     name.try_into().map_err(|e| ipc_err(name, e))
 }
 

@@ -235,7 +235,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     }
     assert_eq!(seen["cache"], serde_json::json!([]), "the SDK downloaded");
 
-    // the setpoints: one counted, one refused (a period of 0), none driving the arm
+    // the setpoints: one taken, one refused (a period of 0); the one taken drives the arm
     let report = json(&out.join("ros_timing.json"));
     let sp = &report["setpoint"];
     assert_eq!(sp["received"], 2, "{report}");
@@ -248,7 +248,8 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
             .is_some_and(|r| r.contains("period = 0")),
         "{report}"
     );
-    assert_eq!(sp["drives_the_arm"], false);
+    assert_eq!(sp["drives_the_arm"], true);
+    setpoint_drives_the_arm_and_replays(&py, &dir, &out);
     // every topic published at 100 Hz of simulated time: one block of every 50 ticks
     assert_eq!(report["every_ticks"], 50);
     for t in report["topics"].as_array().expect("topics") {
@@ -264,6 +265,68 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The setpoint the client sent is in `out`'s record, stamped 512 ticks ahead (read with the
+/// PyPI mcap reader); the commands of the same run without it are the same bits until the tick
+/// before its own — whose command ramps to the motion at its tick — and differ from there; a
+/// replay of the record asks the same setpoint at the same tick and gives the same commands.
+fn setpoint_drives_the_arm_and_replays(py: &Path, dir: &Path, out: &Path) {
+    let (without, replay) = (dir.join("without"), dir.join("replay"));
+    let record = out.join("run.mcap");
+    let record_set = format!("services.record={}", record.display());
+    for (folder, extra) in [
+        (&without, vec![]),
+        (&replay, vec!["services.driver=replay", record_set.as_str()]),
+    ] {
+        let mut args = vec![
+            "run",
+            "--out",
+            folder.to_str().expect("utf-8"),
+            "--set",
+            "output.record_every=1",
+            "--set",
+            "sim.duration=6",
+        ];
+        for e in &extra {
+            args.extend(["--set", e]);
+        }
+        let run = rodloop(&args).output().expect("rodloop runs");
+        assert!(
+            run.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    let compared = Command::new(py)
+        .arg(python_dir().join("ros2_client.py"))
+        .args([
+            "setpoints",
+            record.to_str().expect("utf-8"),
+            without.join("run.mcap").to_str().expect("utf-8"),
+            replay.join("run.mcap").to_str().expect("utf-8"),
+        ])
+        .output()
+        .expect("python runs");
+    assert!(
+        compared.status.success(),
+        "setpoints: {}",
+        String::from_utf8_lossy(&compared.stderr)
+    );
+    let c: serde_json::Value = serde_json::from_slice(&compared.stdout).expect("JSON");
+    eprintln!("setpoints: {c}");
+    let taken = c["setpoints"].as_array().expect("setpoints");
+    assert_eq!(taken.len(), 1, "{c}");
+    let s = &taken[0];
+    let tick = s["tick"].as_u64().expect("tick");
+    assert_eq!(tick, s["stamped"].as_u64().expect("stamped") + 512, "{c}");
+    assert_eq!(
+        [&s["offset"], &s["amplitude"], &s["period"]].map(|v| v.as_f64()),
+        [Some(0.1), Some(0.5), Some(2.0)]
+    );
+    assert_eq!(c["first_differing_command"].as_u64(), Some(tick - 1), "{c}");
+    assert_eq!(c["replay_equal"], true, "{c}");
+    assert_eq!(c["replay_setpoints"], c["setpoints"], "{c}");
 }
 
 /// A ros role that cannot start (its port is taken) fails alone: the run completes, with the

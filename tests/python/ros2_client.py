@@ -1,6 +1,6 @@
 """A ROS 2 client of a live rodloop run's ros role, built only from the PyPI packages
 (zenoh-ros2-sdk 0.1.8, eclipse-zenoh 1.10.2, zenoh-ros-type 0.3.0, mcap), for
-tests/e2e/ros2.rs. Two commands:
+tests/e2e/ros2.rs. Three commands:
 
 ``live PORT SECONDS OUT.json``: connects to the role's Zenoh endpoint tcp/127.0.0.1:PORT (peer
 mode, retrying until the role listens) and, for up to SECONDS,
@@ -20,6 +20,11 @@ It writes what it saw to OUT.json.
 its tick (its stamp / dt) in run.mcap, read with the PyPI mcap reader and decoded from the
 record's documented layout (docs/driver.md: the 48-byte header, then each column's entries),
 and the raw samples' bytes with zenoh-ros-type (pycdr2). Prints one JSON document.
+
+``setpoints WITH.mcap WITHOUT.mcap REPLAY.mcap``: the setpoints the first record took, the
+first tick whose Command differs from the second's (the same run without them), and whether
+the third (a replay of the first) holds the same Commands and setpoints. Prints one JSON
+document.
 """
 
 import json
@@ -259,6 +264,40 @@ def estimates(path, topic="/rodloop/estimate", columns=ESTIMATE_COLUMNS):
     return blocks
 
 
+def setpoints(with_path, without_path, replay_path):
+    """The setpoints the first record took (its /rodloop/setpoint channel, JSON), the first tick
+    whose Command differs between it and the record of the same run without them, and whether
+    the replay's record holds the first's Commands and setpoints byte for byte."""
+    from mcap.reader import make_reader
+
+    def read(path):
+        commands, taken = {}, []
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(
+                topics=["/rodloop/command", "/rodloop/setpoint"]
+            ):
+                if channel.topic == "/rodloop/setpoint":
+                    taken.append(json.loads(message.data))
+                else:
+                    (tick,) = struct.unpack_from("<Q", message.data, 0)
+                    commands[tick] = bytes(message.data)
+        return commands, taken
+
+    (a, sa), (b, _), (c, sc) = read(with_path), read(without_path), read(replay_path)
+    differs = sorted(k for k in a if a[k] != b.get(k))
+    print(
+        json.dumps(
+            {
+                "setpoints": sa,
+                "first_differing_command": differs[0] if differs else None,
+                "commands": len(a),
+                "replay_equal": a == c,
+                "replay_setpoints": sc,
+            }
+        )
+    )
+
+
 def rotation(qx, qy, qz, qw):
     """The rotation matrix of a unit quaternion (Hamilton convention, as ROS's tf2), row-major."""
     return [
@@ -371,7 +410,9 @@ if __name__ == "__main__":
         live(int(sys.argv[2]), float(sys.argv[3]), sys.argv[4])
     elif sys.argv[1] == "match":
         match(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+    elif sys.argv[1] == "setpoints":
+        setpoints(sys.argv[2], sys.argv[3], sys.argv[4])
         if not os.listdir(CACHE):
             os.rmdir(CACHE)
     else:
-        raise SystemExit(f"unknown command {sys.argv[1]!r}; accepted: live, match")
+        raise SystemExit(f"unknown command {sys.argv[1]!r}; accepted: live, match, setpoints")

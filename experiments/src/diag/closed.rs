@@ -138,6 +138,7 @@ fn run_to(args: &ClosedArgs, out: &mut dyn Write) -> Result<(), Stop> {
         period: 2.0,
         offset: args.offset,
         phase: args.phase,
+        switch: None,
     };
     let mut ctl = Controller::new(&config, tr, Gains::uniform(n, 1.0, 2.0, 1.0, 2.0))
         .map_err(|e| e.to_string())?;

@@ -4,7 +4,7 @@
 //! through its [`Role`] lifecycle.
 
 use crate::tracking::{Controller, Gains};
-use crate::trajectory::{ArcTrajectory, Profile, Shape};
+use crate::trajectory::{ArcTrajectory, Profile, Retargets, Shape};
 use rodloop_shared::blocks::{Command, Estimate, Layout, Truth};
 use rodloop_shared::config::Role as RoleName;
 use rodloop_shared::config::{Config, ConfigError, CurvatureProfile, TrajectoryShape};
@@ -13,6 +13,7 @@ use rodloop_shared::grids::Interpolation;
 use rodloop_shared::guard::{Guard, Verdict};
 use rodloop_shared::role::{Role, RoleError};
 use rodloop_shared::schedule::Tick;
+use rodloop_shared::setpoint::Setpoint;
 
 /// The trajectory the configuration asks for.
 pub fn trajectory(config: &Config) -> ArcTrajectory {
@@ -31,6 +32,7 @@ pub fn trajectory(config: &Config) -> ArcTrajectory {
         phase: c.phase,
         period: c.period,
         offset: c.offset,
+        switch: None,
     }
 }
 
@@ -61,6 +63,10 @@ pub struct ControllerRole {
     /// With a delay, what carries the estimate over it.
     predictor: Option<Predictor>,
     layout: Layout,
+    /// The setpoints of the motion not yet in it ([`ControllerRole::setpoint`]), and one that
+    /// came too late to follow: the next tick's error.
+    retargets: Retargets,
+    late: Option<RoleError>,
 }
 
 /// The arm over a command delay of d ticks, predicted as a Smith predictor does: the commands
@@ -160,12 +166,24 @@ impl ControllerRole {
             delay: config.link.delay_ticks as f64 * config.sim.dt,
             predictor: Predictor::new(config)?,
             layout: Layout::model(config),
+            retargets: Retargets::default(),
+            late: None,
         })
     }
 
     /// Blocks rejected so far ([`Guard`]).
     pub fn rejected(&self) -> u64 {
         self.guard.rejected()
+    }
+
+    /// A setpoint of the motion: from its tick on, the desired curvature's offset, amplitude
+    /// and period are its values ([`ArcTrajectory::retarget`]). It waits until the motion
+    /// before it has come; one that comes after its tick's command was prepared is an error.
+    pub fn setpoint(&mut self, s: &Setpoint) -> Result<(), RoleError> {
+        let at = self.layout.header(s.tick, self.dt).time;
+        self.retargets.push(at, s.values).map_err(|e| {
+            RoleError::Setpoint(format!("setpoint {} for tick {}: {e}", s.seq, s.tick))
+        })
     }
 
     /// u_k = law(x̂_k, ref(t_k)), eqs. (11), (16), (17). A rejected estimate ([`Guard`]) is
@@ -269,6 +287,9 @@ impl Role for ControllerRole {
         estimate: Option<&Estimate>,
         out: &mut Command,
     ) -> Result<(), RoleError> {
+        if let Some(e) = self.late.take() {
+            return Err(e);
+        }
         match estimate {
             Some(e) => self.command(e, out).map(|_| ()),
             None => {
@@ -278,8 +299,13 @@ impl Role for ControllerRole {
         }
     }
 
-    /// The next command's work that needs no estimate ([`ControllerRole::prepare`]).
+    /// The next command's work that needs no estimate ([`ControllerRole::prepare`]), on the
+    /// motion with the setpoints whose time has come.
     fn after(&mut self, t: &Tick, _: Option<&Command>) {
+        let now = self.layout.header(t.k + 1, self.dt).time + self.delay;
+        if let Err(e) = self.ctl.advance_motion(&mut self.retargets, now) {
+            self.late.get_or_insert(RoleError::Setpoint(e.to_string()));
+        }
         self.prepare(t.k + 1);
     }
 }
@@ -303,6 +329,9 @@ impl Role for FromTruth {
         truth: Option<&Truth>,
         out: &mut Command,
     ) -> Result<(), RoleError> {
+        if let Some(e) = self.0.late.take() {
+            return Err(e);
+        }
         match truth {
             Some(x) => self.0.command_from_truth(x, out).map(|_| ()),
             None => {
@@ -322,6 +351,7 @@ mod tests {
     use super::*;
     use rodloop_shared::blocks::{boxed, Block, Estimate};
     use rodloop_shared::config::{Config, ControlLaw};
+    use rodloop_shared::schedule::Schedule;
 
     /// The estimate of tick `tick`: a straight arm moved by `offset` (off its trajectory, so
     /// that the law commands loads and ramps), with strains `q` and curvatures `u` everywhere.
@@ -339,6 +369,101 @@ mod tests {
         let (q, u) = (vec![q; config.rod.nodes - 1], vec![u; config.rod.nodes - 1]);
         e.fill(layout.header(tick, config.sim.dt), &x, &q, &u, [1.0, 1.0]);
         e
+    }
+
+    /// A setpoint for tick X: the commands before X − 1 are those of the configured motion, bit
+    /// for bit (X − 1's ramps to the motion at X·dt); from X on those of a controller
+    /// configured with the setpoint's offset,
+    /// amplitude and period and the phase that continues the swing at X·dt, written here from
+    /// the swing's definition (2π t/T + φ continuous at X·dt).
+    #[test]
+    fn a_setpoint_changes_the_commands_from_its_tick() {
+        let config = Config::default();
+        let dt = config.sim.dt;
+        let x = 600u64;
+        let v = [0.4, 1.2, 0.9];
+        let tau = 2.0 * std::f64::consts::PI;
+        let c = &config.control;
+        let theta = tau / c.period * (x as f64 * dt) + c.phase;
+        let mut then = config.clone();
+        then.control.offset = v[0];
+        then.control.amplitude = v[1];
+        then.control.period = v[2];
+        then.control.phase = (theta - tau / v[2] * (x as f64 * dt)).rem_euclid(tau);
+        let mut role = ControllerRole::new(&config).expect("valid");
+        let mut before = ControllerRole::new(&config).expect("valid");
+        let mut after = ControllerRole::new(&then).expect("valid");
+        role.setpoint(&Setpoint {
+            tick: x,
+            stamped: x - 512,
+            seq: 0,
+            values: v,
+        })
+        .expect("room");
+        let (mut a, mut b) = (boxed::<Command>(), boxed::<Command>());
+        for k in x - 3..x + 3 {
+            let e = estimate_off_trajectory(
+                &config,
+                k,
+                V3::new(0.0, 0.01, 0.0),
+                V3::new(0.0, 0.0, 1.0),
+                V3::zeros(),
+            );
+            let t = Schedule::new(&config).tick(k);
+            role.process(&t, Some(&e), &mut a).expect("commands");
+            let reference = match k < x {
+                true => &mut before,
+                false => &mut after,
+            };
+            reference.process(&t, Some(&e), &mut b).expect("commands");
+            if k + 1 < x {
+                assert_eq!(a.f, b.f, "tick {k}");
+                assert_eq!(a.l_rate, b.l_rate, "tick {k}");
+            } else if k + 1 == x {
+                // the command over the tick that ends at X·dt ramps to the new motion's loads
+                // there (its first-order hold samples t + dt): not the old motion's
+                assert_ne!(a.f_rate, b.f_rate, "tick {k}");
+            } else {
+                let scale =
+                    b.f.iter()
+                        .flat_map(|c| c.iter())
+                        .fold(0.0f64, |m, x| m.max(x.abs()));
+                for (ca, cb) in a.columns().zip(b.columns()) {
+                    for (p, q) in ca.iter().zip(cb.iter()) {
+                        assert!(
+                            (p - q).abs() <= 1e-9 * scale.max(1.0),
+                            "tick {k}: {p} vs {q}"
+                        );
+                    }
+                }
+                // and not the configured motion's
+                before.process(&t, Some(&e), &mut b).expect("commands");
+                assert_ne!(a.f, b.f, "tick {k}");
+            }
+            for r in [&mut role, &mut before, &mut after] {
+                r.after(&t, None);
+            }
+        }
+        // one that comes after its tick's command was prepared stops the run
+        let mut late = ControllerRole::new(&config).expect("valid");
+        let t = Schedule::new(&config).tick(x);
+        late.after(&t, None);
+        late.setpoint(&Setpoint {
+            tick: x,
+            stamped: 0,
+            seq: 1,
+            values: v,
+        })
+        .expect("room");
+        late.after(&Schedule::new(&config).tick(x + 1), None);
+        let e = estimate_off_trajectory(&config, x + 2, V3::zeros(), V3::z(), V3::zeros());
+        let err = late
+            .process(&Schedule::new(&config).tick(x + 2), Some(&e), &mut a)
+            .expect_err("late");
+        assert!(
+            err.to_string().contains("came when the motion was wanted"),
+            "{err}"
+        );
     }
 
     /// A rejected estimate is not acted on: the command of that tick is the last good one,

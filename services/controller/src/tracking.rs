@@ -18,7 +18,7 @@
 //!   decoupled per-node ODEs do not hold: linearized, M(ë + k_v ė + k_p e) + K e = 0 with K
 //!   the stiffness at the desired arm (its consequences are tested in `tests/closed_loop.rs`).
 
-use crate::trajectory::ArcTrajectory;
+use crate::trajectory::{ArcTrajectory, RetargetError, Retargets};
 use nalgebra::{Matrix3, Vector3};
 use rodloop_shared::config::{Config, ConfigError, ControlLaw};
 use rodloop_shared::cosserat::{
@@ -216,6 +216,19 @@ impl Controller {
 
     pub fn trajectory(&self) -> &ArcTrajectory {
         &self.trajectory
+    }
+
+    /// The motion about to be sampled from time `now` on, with the setpoints waiting in
+    /// `queue` ([`Retargets::advance`]). A setpoint that goes in drops the prepared work: a
+    /// point prepared for `now` was sampled without it.
+    pub fn advance_motion(&mut self, queue: &mut Retargets, now: f64) -> Result<(), RetargetError> {
+        let before = self.trajectory.switch;
+        queue.advance(&mut self.trajectory, now)?;
+        if self.trajectory.switch.is_some() && self.trajectory.switch != before {
+            self.prepared = None;
+            self.third_at = None;
+        }
+        Ok(())
     }
 
     pub fn model(&self) -> &RodModel {

@@ -69,22 +69,72 @@ pub struct ArcTrajectory {
     pub offset: f64,
     /// Phase of the swing at t = 0, rad.
     pub phase: f64,
+    /// A change of the motion still ahead ([`ArcTrajectory::retarget`]): from its time on, the
+    /// curvature is the switch's.
+    pub switch: Option<Switch>,
+}
+
+/// The curvature law from a time on: a setpoint of the desired motion.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Switch {
+    /// From this time on, s.
+    pub at: f64,
+    pub offset: f64,
+    pub amplitude: f64,
+    pub period: f64,
+    /// The swing's phase that keeps its argument w t + phase continuous at `at`, rad.
+    pub phase: f64,
 }
 
 impl ArcTrajectory {
-    /// (κ, κ_t, κ_tt) at time t.
+    /// (κ, κ_t, κ_tt) at time t: the switch's law from its time on.
     pub fn curvature(&self, t: f64) -> (f64, f64, f64) {
+        let (offset, amplitude, period, phase) = match self.switch {
+            Some(w) if t >= w.at => (w.offset, w.amplitude, w.period, w.phase),
+            _ => (self.offset, self.amplitude, self.period, self.phase),
+        };
         match self.shape {
-            Shape::Setpoint => (self.offset, 0.0, 0.0),
+            Shape::Setpoint => (offset, 0.0, 0.0),
             Shape::Swing => {
-                let w = 2.0 * std::f64::consts::PI / self.period;
-                let (s, c) = (w * t + self.phase).sin_cos();
+                let w = 2.0 * std::f64::consts::PI / period;
+                let (s, c) = (w * t + phase).sin_cos();
                 (
-                    self.offset + self.amplitude * s,
-                    self.amplitude * w * c,
-                    -self.amplitude * w * w * s,
+                    offset + amplitude * s,
+                    amplitude * w * c,
+                    -amplitude * w * w * s,
                 )
             }
+        }
+    }
+
+    /// The motion with `[offset, amplitude, period]` from time `at` on (a setpoint): the
+    /// swing's argument 2π t / period + phase stays continuous at `at` — the new phase is
+    /// φ' = (w − w') at + φ, w = 2π/period — so a new period changes the pace, not the place
+    /// in the swing; offset and amplitude change the arc at once. `false` (nothing changed)
+    /// while a switch is pending: at most one is ([`Retargets`] holds the rest).
+    pub fn retarget(&mut self, at: f64, [offset, amplitude, period]: [f64; 3]) -> bool {
+        if self.switch.is_some() {
+            return false;
+        }
+        let tau = 2.0 * std::f64::consts::PI;
+        let phase = ((tau / self.period - tau / period) * at + self.phase).rem_euclid(tau);
+        self.switch = Some(Switch {
+            at,
+            offset,
+            amplitude,
+            period,
+            phase,
+        });
+        true
+    }
+
+    /// Makes a switch whose time has come (at ≤ t) the motion itself: the same curvature at
+    /// every time from `t` on.
+    pub fn settle(&mut self, t: f64) {
+        if let Some(w) = self.switch.filter(|w| w.at <= t) {
+            (self.offset, self.amplitude, self.period, self.phase) =
+                (w.offset, w.amplitude, w.period, w.phase);
+            self.switch = None;
         }
     }
 
@@ -295,6 +345,87 @@ pub fn arc_functions(phi: f64) -> [f64; 6] {
     }
 }
 
+/// The setpoints of a motion not yet in it, in time order, at most [`Retargets::CAPACITY`]:
+/// each goes into the trajectory once the one before it has come ([`ArcTrajectory`] holds one
+/// switch). Preallocated: no allocation as they come and go.
+pub struct Retargets {
+    queue: std::collections::VecDeque<(f64, [f64; 3])>,
+}
+
+/// Why a setpoint could not be taken.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum RetargetError {
+    #[error("{} setpoints wait already", Retargets::CAPACITY)]
+    Full,
+    #[error("a setpoint for t = {at} s comes after the one for t = {last} s")]
+    OutOfOrder { at: f64, last: f64 },
+    #[error("the setpoint for t = {at} s came when the motion was wanted at t = {now} s already")]
+    Late { at: f64, now: f64 },
+}
+
+impl Default for Retargets {
+    fn default() -> Retargets {
+        Retargets {
+            queue: std::collections::VecDeque::with_capacity(Retargets::CAPACITY),
+        }
+    }
+}
+
+impl Retargets {
+    pub const CAPACITY: usize = 64;
+
+    /// A setpoint from time `at` on, after every one waiting.
+    pub fn push(&mut self, at: f64, values: [f64; 3]) -> Result<(), RetargetError> {
+        if self.queue.len() >= Retargets::CAPACITY {
+            return Err(RetargetError::Full);
+        }
+        if let Some(&(last, _)) = self.queue.back() {
+            if at <= last {
+                return Err(RetargetError::OutOfOrder { at, last });
+            }
+        }
+        self.queue.push_back((at, values));
+        Ok(())
+    }
+
+    /// `tr` about to be asked for time `now` and later only: a switch whose time came is
+    /// settled, and the next setpoint goes in. `Late` for one whose time is before `now` (the
+    /// motion was sampled there without it).
+    pub fn advance(&mut self, tr: &mut ArcTrajectory, now: f64) -> Result<(), RetargetError> {
+        tr.settle(now);
+        if let (None, Some(&(at, values))) = (tr.switch, self.queue.front()) {
+            if at < now {
+                return Err(RetargetError::Late { at, now });
+            }
+            self.queue.pop_front();
+            tr.retarget(at, values);
+        }
+        Ok(())
+    }
+
+    /// [`Retargets::advance`] for an observer that may see a time late (the ROS 2 role,
+    /// which skips ticks): every setpoint whose time is before `now` goes in at once.
+    pub fn catch_up(&mut self, tr: &mut ArcTrajectory, now: f64) {
+        loop {
+            tr.settle(now);
+            match (tr.switch, self.queue.front()) {
+                (None, Some(&(at, values))) => {
+                    self.queue.pop_front();
+                    tr.retarget(at, values);
+                    if at > now {
+                        return;
+                    }
+                }
+                _ => return,
+            }
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.queue.is_empty()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -309,6 +440,7 @@ mod tests {
             period: 1.7,
             offset: 0.8,
             phase: 0.4,
+            switch: None,
         }
     }
 
@@ -423,6 +555,59 @@ mod tests {
         }
     }
 
+    /// A setpoint at t₀: after it the curvature is offset' + A' sin(w'(t − t₀) + θ₀), θ₀ =
+    /// w t₀ + φ the swing's argument at t₀ (written here from that definition, not from the
+    /// phase `retarget` computes); before it the old law; a second setpoint settles the first.
+    #[test]
+    fn a_setpoint_keeps_the_swing_continuous_and_changes_it_from_its_time() {
+        let mut tr = swing(Profile::Tapered);
+        let old = tr;
+        let (t0, v) = (0.83, [1.5, 2.5, 0.7]);
+        assert!(tr.retarget(t0, v));
+        let tau = 2.0 * std::f64::consts::PI;
+        let theta0 = tau / old.period * t0 + old.phase;
+        for t in [0.0, 0.5, t0 - 1e-9] {
+            assert_eq!(tr.curvature(t), old.curvature(t), "before, t = {t}");
+        }
+        for t in [t0, t0 + 1e-3, 1.4, 3.9] {
+            let arg = tau / v[2] * (t - t0) + theta0;
+            let want = v[0] + v[1] * arg.sin();
+            let (k, k_t, _) = tr.curvature(t);
+            assert!((k - want).abs() < 1e-12, "after, t = {t}: {k} vs {want}");
+            assert!((k_t - v[1] * tau / v[2] * arg.cos()).abs() < 1e-10);
+        }
+        // the swing's argument is continuous: only offset and amplitude step at t0
+        let (before, after) = (old.curvature(t0), tr.curvature(t0));
+        let s_old = (before.0 - old.offset) / old.amplitude;
+        let s_new = (after.0 - v[0]) / v[1];
+        assert!((s_old - s_new).abs() < 1e-12);
+        // one switch at a time: the next waits in the queue until the first has come
+        assert!(!tr.retarget(2.0, [0.0, 1.0, 1.0]));
+        let mut queue = Retargets::default();
+        queue.push(2.0, [0.0, 1.0, 1.0]).expect("room");
+        assert_eq!(
+            queue.push(1.0, [0.0, 1.0, 1.0]),
+            Err(RetargetError::OutOfOrder { at: 1.0, last: 2.0 })
+        );
+        queue.advance(&mut tr, 0.5).expect("in time");
+        assert_eq!(tr.switch.map(|w| w.at), Some(t0));
+        queue.advance(&mut tr, 1.0).expect("in time");
+        assert_eq!((tr.offset, tr.amplitude, tr.period), (1.5, 2.5, 0.7));
+        assert_eq!(tr.switch.map(|w| w.at), Some(2.0));
+        // the curvature after the second, from its own definition
+        let theta = tau / 0.7 * (2.0 - t0) + theta0;
+        let want = (tau / 1.0 * 0.5 + theta).sin();
+        assert!((tr.curvature(2.5).0 - want).abs() < 1e-12);
+        // a setpoint whose time has passed before it could go in is late
+        let mut late = Retargets::default();
+        let mut fresh = swing(Profile::Tapered);
+        late.push(0.5, v).expect("room");
+        assert_eq!(
+            late.advance(&mut fresh, 0.6),
+            Err(RetargetError::Late { at: 0.5, now: 0.6 })
+        );
+    }
+
     #[test]
     fn a_setpoint_stands_still() {
         let tr = ArcTrajectory {
@@ -433,6 +618,7 @@ mod tests {
             period: 1.0,
             offset: 2.0,
             phase: 0.0,
+            switch: None,
         };
         let d = tr.at(0.3, 0.7);
         assert_eq!(d.v, Vector3::zeros());

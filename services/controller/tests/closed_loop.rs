@@ -145,6 +145,7 @@ fn swing() -> ArcTrajectory {
         period: 2.0,
         offset: 1.5,
         phase: 0.0,
+        switch: None,
     }
 }
 
@@ -287,6 +288,7 @@ fn a_setpoint_is_reached_and_held_by_either_law() {
         period: 1.0,
         offset: -2.0,
         phase: 0.0,
+        switch: None,
     };
     for law in [ControlLaw::Paper, ControlLaw::Reference] {
         let rec = closed_loop(law, &gains, target, 10.0);
@@ -480,6 +482,7 @@ fn a_constant_disturbance_gives_a_bounded_error_no_larger_than_the_pd_offset() {
         period: 1.0,
         offset: 1.0,
         phase: 0.0,
+        switch: None,
     };
     let config = config(ControlLaw::Reference);
     let rho_a = rodloop_shared::cosserat::RodModel::new(&config.rod)

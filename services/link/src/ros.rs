@@ -32,17 +32,20 @@
 //!
 //! The setpoint (`std_msgs/msg/Float64MultiArray`, `data = [offset, amplitude, period]` of the
 //! desired motion) is decoded, checked (finite, each within `control.offset`,
-//! `control.amplitude` and `control.period`'s ranges) and counted; it does not drive the arm:
-//! the controller has no input for it that the record holds and a replay plays back.
+//! `control.amplitude` and `control.period`'s ranges) and handed to the launcher as a line on
+//! stdout; the launcher stamps, records and sends it to the controller
+//! (`rodloop_shared::setpoint`), and the role follows the stamped setpoints for
+//! `<ns>/desired`.
 
 use crate::peer::Peer;
-use rodloop_controller::trajectory::{ArcTrajectory, Desired};
+use rodloop_controller::trajectory::{ArcTrajectory, Desired, Retargets};
 use rodloop_ros::graph::{self, Distro, EntityKind, Qos, RosType};
 use rodloop_ros::msgs::{self, Time};
 use rodloop_runtime::process::{self, exit_with, Ended, Lifeline, ProcessArgs};
 use rodloop_shared::blocks::{Estimate, Header, Truth, CAPACITY};
-use rodloop_shared::config::{Config, Range, RosDistro};
+use rodloop_shared::config::{Config, RosDistro};
 use rodloop_shared::cosserat::{M3, V3};
+use rodloop_shared::setpoint::{self, SetpointReceiver};
 use rodloop_shared::transport::{self, Observed, TopicName};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -193,40 +196,14 @@ fn poses<'a>(
     })
 }
 
-/// A setpoint's check: `[offset, amplitude, period]`, finite and within `control.*`'s ranges.
-pub fn check_setpoint(data: &[f64]) -> Result<[f64; 3], String> {
-    let [offset, amplitude, period] = data else {
-        return Err(format!(
-            "has {} values; accepted: 3, [offset (1/m), amplitude (1/m), period (s)]",
-            data.len()
-        ));
-    };
-    for (key, x) in [
-        ("control.offset", offset),
-        ("control.amplitude", amplitude),
-        ("control.period", period),
-    ] {
-        let Some(r) = Range::of(key) else {
-            return Err(format!("{key} has no range"));
-        };
-        let inside = x.is_finite() && *x <= r.hi && (*x > r.lo || (!r.above && *x == r.lo));
-        if !inside {
-            return Err(format!(
-                "{} = {x} is outside {key}'s range, {}",
-                key.trim_start_matches("control."),
-                r.describe()
-            ));
-        }
-    }
-    Ok([*offset, *amplitude, *period])
-}
-
 /// What the role heard on `<ns>/setpoint`, for `ros_timing.json`.
 #[derive(Default)]
 struct Setpoints {
     received: u64,
     accepted: u64,
     rejected: u64,
+    /// Accepted and not handed to the launcher (its end of the pipe gone).
+    unsent: u64,
     last: Option<[f64; 3]>,
     last_refusal: Option<String>,
 }
@@ -236,11 +213,22 @@ impl Setpoints {
         self.received += 1;
         let checked = msgs::decode_float64_multi_array(payload)
             .map_err(|e| format!("not a std_msgs/msg/Float64MultiArray: {e}"))
-            .and_then(|m| check_setpoint(&m.data));
+            .and_then(|m| setpoint::check(&m.data).map_err(|e| e.to_string()));
         match checked {
             Ok(v) => {
                 self.accepted += 1;
                 self.last = Some(v);
+                // the launcher stamps it with the tick it applies from, records it and hands it
+                // to the controller (`rodloop_shared::setpoint`): one line on stdout, each
+                // value as the shortest decimal that reads back to its bits
+                let mut out = std::io::stdout().lock();
+                let line = format!("setpoint {} {} {}\n", v[0], v[1], v[2]);
+                if std::io::Write::write_all(&mut out, line.as_bytes())
+                    .and_then(|()| std::io::Write::flush(&mut out))
+                    .is_err()
+                {
+                    self.unsent += 1;
+                }
             }
             Err(e) => {
                 self.rejected += 1;
@@ -497,8 +485,11 @@ fn serve(config: &Config, domain: &transport::Domain, net: &Peer) -> Served {
     }
     let mut setpoints = Setpoints::default();
     let mut state = Arm::new(config);
+    // the setpoints as the launcher stamped them (none when the service is not there)
+    let stamped = SetpointReceiver::open(&node).ok();
     let ended = follow(
         &lifeline,
+        stamped.as_ref(),
         estimates.as_ref(),
         truths.as_ref(),
         &heard,
@@ -534,7 +525,8 @@ fn serve(config: &Config, domain: &transport::Domain, net: &Peer) -> Served {
             "rejected": setpoints.rejected,
             "last": setpoints.last,
             "last_refusal": setpoints.last_refusal,
-            "drives_the_arm": false,
+            "unsent": setpoints.unsent,
+            "drives_the_arm": config.control.enabled && config.runs_here(rodloop_shared::config::Role::Controller),
         },
         "blocks_seen": { "estimate": state.seen[0], "truth": state.seen[1] },
     });
@@ -566,6 +558,9 @@ struct Arm {
     last_truth: Option<u64>,
     /// Blocks taken: estimates, truths.
     seen: [u64; 2],
+    /// The setpoints the launcher stamped, not yet in `tr`.
+    retargets: Retargets,
+    dt: f64,
 }
 
 impl Arm {
@@ -581,6 +576,8 @@ impl Arm {
             next_tip: 0,
             last_truth: None,
             seen: [0; 2],
+            retargets: Retargets::default(),
+            dt: config.sim.dt,
         }
     }
 
@@ -631,6 +628,9 @@ impl Arm {
                 }
                 Out::Desired | Out::Errors => {
                     if !desired_done {
+                        // the motion as the controller follows it: the stamped setpoints from
+                        // their ticks on (one the role saw late goes in at once)
+                        self.retargets.catch_up(&mut self.tr, t);
                         self.tr.at_all(&self.s[..n], t, &mut self.desired[..n]);
                         desired_done = true;
                     }
@@ -706,6 +706,7 @@ impl Arm {
 #[allow(clippy::too_many_arguments)]
 fn follow(
     lifeline: &Lifeline,
+    stamped: Option<&SetpointReceiver>,
     estimates: Option<&ObserverSub<Estimate>>,
     truths: Option<&ObserverSub<Truth>>,
     heard: &mpsc::Receiver<Vec<u8>>,
@@ -718,6 +719,13 @@ fn follow(
         // the launcher closes stdin after the run's last block: what came before is published
         let ending = lifeline.quick();
         let mut took = false;
+        if let Some(r) = stamped {
+            while let Ok(Some(s)) = r.try_next() {
+                let at = s.tick as f64 * arm.dt;
+                // more than the queue holds at once: the oldest is already the motion
+                let _ = arm.retargets.push(at, s.values);
+            }
+        }
         let drain_truths = |arm: &mut Arm, pubs: &mut [Publication]| {
             let mut took = false;
             if let Some(sub) = truths {
@@ -786,23 +794,6 @@ mod tests {
             );
             assert!((back - m).norm() < 1e-12, "{m} gave {back}");
         }
-    }
-
-    #[test]
-    fn setpoints_are_checked_against_the_controls_ranges() {
-        assert_eq!(check_setpoint(&[0.5, 1.0, 2.0]), Ok([0.5, 1.0, 2.0]));
-        assert!(check_setpoint(&[0.5, 1.0])
-            .unwrap_err()
-            .contains("has 2 values"));
-        assert!(check_setpoint(&[f64::NAN, 1.0, 2.0])
-            .unwrap_err()
-            .contains("offset"));
-        assert!(check_setpoint(&[0.0, 1.0, 0.0])
-            .unwrap_err()
-            .contains("period = 0"));
-        assert!(check_setpoint(&[0.0, 1e4, 1.0])
-            .unwrap_err()
-            .contains("amplitude"));
     }
 
     #[test]

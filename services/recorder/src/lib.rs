@@ -12,7 +12,7 @@ use figures::Snapshot;
 pub use mcap_record::{hashers, Digests, Hasher, RunRecord, BLOCK_ENCODING};
 use rodloop_controller::role::{controller, trajectory};
 use rodloop_controller::tracking::{Controller, SupErrors};
-use rodloop_controller::trajectory::ArcTrajectory;
+use rodloop_controller::trajectory::{ArcTrajectory, Retargets};
 use rodloop_report::summary::{self, Ended, Failure, Material, Mode, MultiProcess, Summary};
 use rodloop_report::{RunError, RunReport, Staged};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
@@ -20,6 +20,7 @@ use rodloop_shared::config::{Config, CovarianceStructure};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::dynamics::{Energy, Simulator};
 use rodloop_shared::grids::Interpolation;
+use rodloop_shared::setpoint::Setpoint;
 use rodloop_shared::so3;
 use rodloop_telemetry::host::monotonic_ns;
 use std::io::Write;
@@ -90,6 +91,9 @@ pub fn max_errors(a: &mut SupErrors, b: &SupErrors) {
 pub struct Recorder {
     config: Config,
     tr: ArcTrajectory,
+    /// The run's setpoints not yet in the motion the recorder measures and draws against:
+    /// the tracker's, `tr`'s and the view's ([`Recorder::setpoint`]).
+    setpoints: [Retargets; 3],
     tracker: Option<Controller>,
     /// The model for energies and the tip (its state is loaded from the reference).
     model: Simulator,
@@ -296,6 +300,7 @@ impl Recorder {
         Ok(Recorder {
             config: config.clone(),
             tr: trajectory(config),
+            setpoints: Default::default(),
             tracker,
             truth: state,
             estimate: on_model.clone(),
@@ -326,6 +331,38 @@ impl Recorder {
             reserve: Some(reserve),
             failed: None,
         })
+    }
+
+    /// A setpoint of the motion, as the launcher took it: into the record (its channel
+    /// `/rodloop/setpoint`, which a replay plays back) and, from its tick on, into the motion
+    /// the tracking error, the snapshots and the view are taken against.
+    pub fn setpoint(&mut self, s: &Setpoint) -> Result<(), RunError> {
+        let at = s.tick as f64 * self.config.sim.dt;
+        for q in &mut self.setpoints {
+            q.push(at, s.values)
+                .map_err(|e| RunError::Input(format!("setpoint {}: {e}", s.seq)))?;
+        }
+        if let Some(record) = self.record.as_mut() {
+            let written = record.setpoint(s, self.config.sim.dt);
+            self.written(s.stamped, written);
+        }
+        Ok(())
+    }
+
+    /// The motions measured and drawn against, at time `t` (the setpoints whose time came).
+    fn follow_setpoints(&mut self, t: f64) -> Result<(), RunError> {
+        let late = |e: rodloop_controller::trajectory::RetargetError| {
+            RunError::Input(format!("the recorder's motion: {e}"))
+        };
+        let [tracker, tr, view] = &mut self.setpoints;
+        if let Some(ctl) = self.tracker.as_mut() {
+            ctl.advance_motion(tracker, t).map_err(late)?;
+        }
+        tr.advance(&mut self.tr, t).map_err(late)?;
+        if let Some(v) = self.view.as_mut() {
+            view.advance(v.trajectory_mut(), t).map_err(late)?;
+        }
+        Ok(())
     }
 
     /// Tick k's blocks: the frame arriving at k (if one does), Truth_k (if the driver has it),
@@ -386,6 +423,7 @@ impl Recorder {
             self.written(k, written);
         }
         let t = k as f64 * self.config.sim.dt;
+        self.follow_setpoints(t)?;
         match (truth, estimate) {
             (Some(truth), _) => {
                 truth.state(&mut self.truth);

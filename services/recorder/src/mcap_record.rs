@@ -5,6 +5,7 @@ use super::TOPICS;
 use rodloop_report::{io_reason, summary, RunError};
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth, VERSION};
 use rodloop_shared::config::{Compression, Config};
+use rodloop_shared::setpoint::Setpoint;
 use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 
@@ -219,7 +220,30 @@ pub struct RunRecord {
     /// The scene, errors and tip channels.
     views: [u16; 3],
     view_sequence: u32,
+    /// The setpoints of the motion ([`rodloop_shared::setpoint`]): JSON, one message each.
+    setpoints: u16,
+    setpoint_sequence: u32,
 }
+
+/// The topic of the run's setpoints in the record.
+pub const SETPOINT_TOPIC: &str = "/rodloop/setpoint";
+
+/// The JSON schema of a recorded setpoint.
+const SETPOINT_SCHEMA: &str = r#"{
+  "title": "rodloop.Setpoint",
+  "description": "A setpoint of the desired motion, an input of the run: from tick `tick` (time `time` = tick·dt) on, the desired curvature's offset, amplitude and period are these; the launcher took it at tick `stamped`.",
+  "type": "object",
+  "properties": {
+    "tick": { "type": "integer" },
+    "time": { "type": "number" },
+    "stamped": { "type": "integer" },
+    "seq": { "type": "integer" },
+    "offset": { "type": "number", "description": "1/m" },
+    "amplitude": { "type": "number", "description": "1/m" },
+    "period": { "type": "number", "description": "s" }
+  },
+  "required": ["tick", "stamped", "seq", "offset", "amplitude", "period"]
+}"#;
 
 /// The zstd level of the record's chunks with `output.compression = "zstd"`: the fastest, as
 /// higher levels barely compress noisy doubles further; compressed inline, as zstd's own worker
@@ -305,6 +329,12 @@ impl RunRecord {
                 .add_channel(schema, topic, message_encoding, &Default::default())
                 .map_err(|e| fail(&e))?;
         }
+        let schema = writer
+            .add_schema("rodloop.Setpoint", "jsonschema", SETPOINT_SCHEMA.as_bytes())
+            .map_err(|e| fail(&e))?;
+        let setpoints = writer
+            .add_channel(schema, SETPOINT_TOPIC, "json", &Default::default())
+            .map_err(|e| fail(&e))?;
         let mut meta = std::collections::BTreeMap::new();
         meta.insert(
             "toml".to_string(),
@@ -327,7 +357,34 @@ impl RunRecord {
             sequence: [0; 4],
             views,
             view_sequence: 0,
+            setpoints,
+            setpoint_sequence: 0,
         })
+    }
+
+    /// A setpoint, at the time the launcher took it (`stamped`·dt).
+    pub(super) fn setpoint(&mut self, s: &Setpoint, dt: f64) -> Result<(), RunError> {
+        let message = serde_json::json!({
+            "tick": s.tick,
+            "time": s.tick as f64 * dt,
+            "stamped": s.stamped,
+            "seq": s.seq,
+            "offset": s.values[0],
+            "amplitude": s.values[1],
+            "period": s.values[2],
+        })
+        .to_string();
+        let t = (s.stamped as f64 * dt * 1e9).round() as u64;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.setpoints,
+            sequence: self.setpoint_sequence,
+            log_time: t,
+            publish_time: t,
+        };
+        self.setpoint_sequence = self.setpoint_sequence.wrapping_add(1);
+        self.writer
+            .write_to_known_channel(&header, message.as_bytes())
+            .map_err(|e| self.failed(e))
     }
 
     /// One view frame: the scene, errors and tip messages of time `time`.

@@ -283,6 +283,11 @@ impl View {
     }
 
     /// The scene, errors and tip messages of `frame`, encoded.
+    /// The desired motion the scene draws (its setpoints go in as their time comes).
+    pub fn trajectory_mut(&mut self) -> &mut ArcTrajectory {
+        &mut self.tr
+    }
+
     pub fn encode(&mut self, frame: &Frame) -> [&[u8]; 3] {
         self.scene(frame);
         self.errors(frame);

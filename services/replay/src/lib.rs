@@ -10,6 +10,7 @@ pub use driver::{check_source, ReplayDriver};
 
 use mcap::records::Record;
 use rodloop_shared::blocks::{Block, BlockError, Layout, Measurement, Truth};
+use rodloop_shared::setpoint::Setpoint;
 use std::path::{Path, PathBuf};
 
 /// Why a record cannot be played.
@@ -49,6 +50,7 @@ impl From<ReplayError> for rodloop_shared::driver::DriverError {
 enum Topic {
     Measurement,
     Truth,
+    Setpoint,
     Other,
 }
 
@@ -63,6 +65,8 @@ pub struct Recording {
     /// Why the record ends early, when it was cut short (its run was killed before it closed
     /// the file): it is read up to its last complete tick.
     cut_short: Option<String>,
+    /// The setpoints of the motion the run took (`/rodloop/setpoint`), in order.
+    setpoints: Vec<Setpoint>,
 }
 
 impl Recording {
@@ -86,6 +90,7 @@ impl Recording {
             reason: e.to_string(),
         };
         let (mut measurements, mut truths) = (Vec::new(), Vec::new());
+        let mut setpoints = Vec::new();
         let mut truth_every = 1;
         // each channel's topic: the frames, the truths, or another (the view, the estimate...)
         let mut channels = std::collections::HashMap::new();
@@ -102,6 +107,7 @@ impl Recording {
                             }
                             Topic::Truth
                         }
+                        "/rodloop/setpoint" => Topic::Setpoint,
                         _ => Topic::Other,
                     };
                     channels.insert(c.id, topic);
@@ -113,6 +119,12 @@ impl Recording {
             let (topic, list_len) = match channels.get(&header.channel_id) {
                 Some(Topic::Measurement) => ("/rodloop/measurement", measurements.len()),
                 Some(Topic::Truth) => ("/rodloop/truth", truths.len()),
+                Some(Topic::Setpoint) => {
+                    setpoints.push(setpoint(&data).map_err(|e| {
+                        format!("/rodloop/setpoint message {}: {e}", header.sequence)
+                    })?);
+                    return Ok(());
+                }
                 Some(Topic::Other) => return Ok(()),
                 None => {
                     return Err(format!(
@@ -180,12 +192,24 @@ impl Recording {
                     .map_or(String::new(), |why| format!(" (cut short: {why})"))
             )));
         }
+        // a setpoint for a tick the record does not reach was never applied
+        let reached = measurements
+            .last()
+            .map_or(0, |(k, _)| *k)
+            .max(truths.len() as u64);
+        setpoints.retain(|s: &Setpoint| s.tick < reached);
         Ok(Recording {
             measurements,
             truths,
             truth_every,
             cut_short,
+            setpoints,
         })
+    }
+
+    /// The setpoints of the motion the recorded run took, in the order it took them.
+    pub fn setpoints(&self) -> &[Setpoint] {
+        &self.setpoints
     }
 
     /// Why the record ends before its run did, if it does (see [`Recording::open`]).
@@ -235,6 +259,20 @@ impl Recording {
     pub fn truth(&self, k: u64, grid: &Layout, out: &mut Truth) -> Result<(), ReplayError> {
         decode(&self.truths, "recorded Truth", k, grid, out)
     }
+}
+
+/// A recorded setpoint: the JSON the recorder writes (`rodloop-recorder`'s `SETPOINT_SCHEMA`);
+/// its numbers read back to the bits they were written from.
+fn setpoint(data: &[u8]) -> Result<Setpoint, String> {
+    let v: serde_json::Value = serde_json::from_slice(data).map_err(|e| e.to_string())?;
+    let int = |k: &str| v[k].as_u64().ok_or_else(|| format!("no integer `{k}`"));
+    let num = |k: &str| v[k].as_f64().ok_or_else(|| format!("no number `{k}`"));
+    Ok(Setpoint {
+        tick: int("tick")?,
+        stamped: int("stamped")?,
+        seq: int("seq")?,
+        values: [num("offset")?, num("amplitude")?, num("period")?],
+    })
 }
 
 fn decode<B: Block>(

@@ -3,6 +3,7 @@
 //! that does not come ends the loop with what came of that tick recorded.
 
 use super::memory::Memory;
+use super::setpoints::Intake;
 use super::start::Ports;
 use super::watch::Watch;
 use iceoryx2::sample::Sample;
@@ -50,6 +51,7 @@ pub(super) fn follow(
     ports: &Ports,
     watch: &Watch,
     rec: &mut Recorder,
+    intake: &mut Intake,
 ) -> Result<Followed, RunError> {
     let ticks = config.ticks();
     let bar = progress(config);
@@ -74,7 +76,11 @@ pub(super) fn follow(
             draining = watch.broken();
         }
         match record_tick(ports, rec, &t, wait, &draining, watch)? {
-            Ok(()) => last_complete = Some(k),
+            Ok(()) => {
+                last_complete = Some(k);
+                // a setpoint taken now applies LEAD_TICKS later, a tick the loop has not reached
+                intake.tick(k, ticks, rec)?;
+            }
             Err(e) => {
                 failure = Some((k, e));
                 break;

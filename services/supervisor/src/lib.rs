@@ -15,6 +15,7 @@ mod follow;
 mod idle;
 mod memory;
 mod peers;
+mod setpoints;
 mod start;
 mod watch;
 
@@ -83,8 +84,9 @@ fn supervise(
             return Err(e);
         }
     };
+    let mut intake = started.intake;
     let watch = watch::Watch::new(started.peers);
-    let followed = follow::follow(config, &started.ports, &watch, &mut rec);
+    let followed = follow::follow(config, &started.ports, &watch, &mut rec, &mut intake);
     let idle_poll = stop_polling(polling);
     let followed = followed?;
     let (peers, culprit, noticed) = watch.into_parts();

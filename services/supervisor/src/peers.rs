@@ -284,9 +284,10 @@ pub(super) fn spawn(
         .env(rodloop_shared::domain::SECRET_ENV, launch.domain.secret())
         // a `go` line when every port of the run is there and checked; closed by the launcher once it has recorded every block: the role's cue to end
         .stdin(Stdio::piped())
-        // the link says on stdout when the other host is there (`Peers::await_link`)
+        // the link says on stdout when the other host is there (`Peers::await_link`), the ros
+        // role which setpoints it took (`setpoints::Intake`)
         .stdout(match role {
-            "link" => Stdio::piped(),
+            "link" | "ros" => Stdio::piped(),
             _ => Stdio::null(),
         })
         .stderr(Stdio::piped())

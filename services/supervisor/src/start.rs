@@ -3,6 +3,7 @@
 //! recorder), and the role processes.
 
 use super::peers::{builtin, spawn, Exe, Launch, Peer, Peers};
+use super::setpoints::Intake;
 use rodloop_report::RunError;
 use rodloop_shared::blocks::{Block, Command, Estimate, Measurement, Truth};
 use rodloop_shared::config::{Config, DriverProcess, Role};
@@ -88,6 +89,7 @@ pub(super) struct Started {
     _topics: Topics,
     pub(super) ports: Ports,
     pub(super) peers: Peers,
+    pub(super) intake: Intake,
 }
 
 pub(super) fn transport(e: TransportError) -> RunError {
@@ -181,14 +183,17 @@ pub(super) fn start(
         let core = rodloop_recorder::recorder_core(config, realtime);
         peers.push(spawn("link", &builtin("link")?, &launch, core)?);
     }
-    // the arm on ROS 2 topics, on the recorder's core: beside the run, not of its loop
-    let ros = match config.ros.enabled {
+    // the arm on ROS 2 topics, on the recorder's core: beside the run, not of its loop; its
+    // stdout says which setpoints it took
+    let mut ros = match config.ros.enabled {
         true => {
             let core = rodloop_recorder::recorder_core(config, realtime);
             Some(Companion(spawn("ros", &builtin("ros")?, &launch, core)?))
         }
         false => None,
     };
+    let ros_stdout = ros.as_mut().and_then(|c| c.0.child.stdout.take());
+    let intake = Intake::new(config, &node, ros_stdout)?;
     let mut peers = Peers(peers);
     admit(config, &topics, &mut peers)?;
     // the recorder, too, takes only the blocks of the publishers it checked
@@ -210,6 +215,7 @@ pub(super) fn start(
         _topics: topics,
         ports,
         peers,
+        intake,
     })
 }
 

@@ -6,6 +6,7 @@ use crate::process::{
 };
 use rodloop_controller::role::{ControllerRole, FromTruth};
 use rodloop_shared::blocks::{Estimate, Truth};
+use rodloop_shared::setpoint::SetpointReceiver;
 use rodloop_shared::transport::{loop_ports, node, Receiver, TopicName, Topics};
 use rodloop_telemetry::hgrm::latency_histogram;
 
@@ -41,6 +42,8 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         topics
             .command
             .publisher_for(ports.subscribers, ports.listeners, STARTUP_TIMEOUT, &stop)?;
+    // the setpoints of the motion the launcher stamps (docs/ros2.md): taken each tick
+    let setpoints = SetpointReceiver::open(&node)?;
     let go = lifeline.await_go()?;
     // the controller's step is timed by the driver's critical path, not here
     let mut work = latency_histogram()?;
@@ -52,7 +55,9 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 output: &commands,
                 commands: None,
             };
-            let result = serve(&mut role, &config, &lifeline, ports, &mut work);
+            let result = serve(&mut role, &config, &lifeline, ports, &mut work, |r| {
+                take_setpoints(&setpoints, r)
+            });
             (role.rejected(), result)
         }
         Source::Truth(truths) => {
@@ -63,7 +68,9 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 output: &commands,
                 commands: None,
             };
-            let result = serve(&mut role, &config, &lifeline, ports, &mut work);
+            let result = serve(&mut role, &config, &lifeline, ports, &mut work, |r| {
+                take_setpoints(&setpoints, &mut r.0)
+            });
             (role.0.rejected(), result)
         }
     };
@@ -75,5 +82,14 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     );
     result?;
     linger();
+    Ok(())
+}
+
+/// The setpoints that came since the last tick, handed to the role in the order sent.
+fn take_setpoints(from: &SetpointReceiver, role: &mut ControllerRole) -> Result<(), Ended> {
+    while let Some(s) = from.try_next()? {
+        role.setpoint(&s)
+            .map_err(|e| Ended::Failed(e.to_string()))?;
+    }
     Ok(())
 }

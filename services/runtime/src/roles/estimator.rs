@@ -64,7 +64,9 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         output: &estimates,
         commands: commands.as_ref(),
     };
-    let result = serve(&mut role, &config, &lifeline, ports, &mut riccati);
+    let result = serve(&mut role, &config, &lifeline, ports, &mut riccati, |_| {
+        Ok(())
+    });
     if let Err(e) = result {
         // what it rejected, for the run's summary
         let _ = write_report(

@@ -22,18 +22,20 @@ pub struct Ports<'a, R: Role> {
     pub commands: Option<&'a Receiver<Command>>,
 }
 
-/// Runs `role` through every tick; `work` gets each tick's time in `process` and `after`.
-/// The role's `start` comes first and its `stop` last, however the loop ends.
+/// Runs `role` through every tick; `work` gets each tick's time in `process` and `after`, and
+/// `inputs` hands the role what else came for it (the controller's setpoints) before each
+/// `after`. The role's `start` comes first and its `stop` last, however the loop ends.
 pub fn serve<R: Role>(
     role: &mut R,
     config: &Config,
     lifeline: &Lifeline,
     ports: Ports<'_, R>,
     work: &mut Histogram<u64>,
+    inputs: impl FnMut(&mut R) -> Result<(), Ended>,
 ) -> Result<(), Ended> {
     let failed = |k: u64| move |e| Ended::Failed(format!("tick {k}: {e}"));
     role.start().map_err(failed(0))?;
-    let result = ticks(role, config, lifeline, ports, work);
+    let result = ticks(role, config, lifeline, ports, work, inputs);
     role.stop();
     result
 }
@@ -44,6 +46,7 @@ fn ticks<R: Role>(
     lifeline: &Lifeline,
     ports: Ports<'_, R>,
     work: &mut Histogram<u64>,
+    mut inputs: impl FnMut(&mut R) -> Result<(), Ended>,
 ) -> Result<(), Ended> {
     let stop = || lifeline.check();
     // the driver's judgement of each command, made here alike: what comes after the tick
@@ -89,6 +92,7 @@ fn ticks<R: Role>(
             after_the_critical_path();
         }
         let began = Instant::now();
+        inputs(role)?;
         match applied.as_deref() {
             Some(c) => match guard.admit(c) {
                 Ok(Applied::Command) => role.after(&t, Some(c)),
