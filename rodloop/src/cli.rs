@@ -166,6 +166,9 @@ fn finish<T, E: std::fmt::Display>(result: Result<T, E>, print: impl FnOnce(&T))
 }
 
 /// Parses the command line, runs it, and gives the process's exit code.
+///
+/// Long because it is one `match` over the subcommands, each arm a call into the crate that
+/// owns it and the mapping of its error to an exit code: a table, read top to bottom.
 pub fn main() -> i32 {
     let cli = Cli::parse();
     let code = match cli.command {

@@ -945,7 +945,7 @@ fn check_roles(tree: &toml::Value) -> Result<(), ConfigError> {
 
 impl Default for Config {
     /// The paper's scenario, every key's default in one literal (docs/reference/config.md
-    /// lists them).
+    /// lists them). Long because it is that literal.
     fn default() -> Self {
         let rod = RodConfig {
             length: 0.5,

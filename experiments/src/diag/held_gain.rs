@@ -139,6 +139,9 @@ fn run_to(args: &HeldGainArgs, out: &mut dyn Write) -> Result<(), Stop> {
 
 /// Tick k's line: the radii of F, one exact tick, two with the gain held and the exact
 /// filter's two, from the prior `p`.
+///
+/// Long because the line's five quantities share one set of matrices built from `p`; split,
+/// each part would rebuild them or take all of them as arguments.
 fn analyse(
     out: &mut dyn Write,
     args: &HeldGainArgs,

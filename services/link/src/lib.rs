@@ -124,6 +124,10 @@ struct Counts {
     lost: AtomicU64,
 }
 
+/// The link's life: its peer, the other host's token and contract, a thread per topic, the
+/// end word. Long because the start-up order is the protocol (the contract is checked before
+/// any block crosses, the `linked` line comes after every subscription): one body keeps the
+/// order in view.
 fn run(args: &ProcessArgs) -> Result<(), Ended> {
     Lifeline::start();
     let config = args.load()?;

@@ -374,6 +374,9 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
 
 type Served = Result<serde_json::Value, (serde_json::Value, Ended)>;
 
+/// The role's graph (publishers, the subscription, the tokens), its run and its report. Long
+/// because the tokens must be declared after every publisher and the subscription exist, and
+/// undeclared before the report: one body keeps that order in view.
 fn serve(config: &Config, domain: &transport::Domain, net: &Peer) -> Served {
     let r = &config.ros;
     let distro = match r.distro {

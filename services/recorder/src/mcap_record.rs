@@ -255,6 +255,9 @@ const ZSTD_LEVEL: u32 = 1;
 pub const BLOCK_ENCODING: &str = "rodloop-block-v3";
 
 impl RunRecord {
+    /// The record's file, its schemas and channels, and the configuration as metadata. Long
+    /// because each channel's schema, metadata and id are declared in the order the readers
+    /// list them: one body, one table.
     pub fn create(out: &Path, config: &Config) -> Result<RunRecord, RunError> {
         let path =
             std::path::absolute(out.join("run.mcap")).unwrap_or_else(|_| out.join("run.mcap"));

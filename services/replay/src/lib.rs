@@ -84,6 +84,8 @@ impl Recording {
         Recording::read(path, false)
     }
 
+    /// Long because one pass over the file sorts every record into its channel and checks
+    /// its sequence; the checks of the whole that follow need what the pass gathered.
     fn read(path: &Path, keep: bool) -> Result<Recording, ReplayError> {
         let fail = |e: &dyn std::fmt::Display| ReplayError::Record {
             path: path.to_path_buf(),

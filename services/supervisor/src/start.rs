@@ -106,6 +106,9 @@ fn recording<B: Block + std::fmt::Debug>(
 
 /// Writes the run's configuration as the roles read it, pins the recorder, subscribes and
 /// starts the roles: the driver, then the estimator and the controller if the run has them.
+///
+/// Long because the order is the start-up barrier: every service before any role, the roles
+/// in the loop's order, the gate last. One body keeps that order in view.
 pub(super) fn start(
     config: &Config,
     out: &Path,
