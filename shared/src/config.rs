@@ -83,6 +83,9 @@ pub const RANGES: &[Range] = &[
     within("sim.max_substeps", 1.0, SUBSTEP_LIMIT as f64, ""),
     within("sim.initial_curvature", -1000.0, 1000.0, "1/m"),
     within("sim.initial_spin", -1000.0, 1000.0, "rad/s"),
+    within("sim.disturbance_force", 0.0, 1e6, "N/m per √Hz"),
+    within("sim.disturbance_moment", 0.0, 1e6, "N·m/m per √Hz"),
+    within("sim.disturbance_time_constant", 0.0, 1e6, "s"),
     above("control.k_p", 0.0, 1e6, "1/s²"),
     above("control.k_v", 0.0, 1e6, "1/s"),
     above("control.k_R", 0.0, 1e6, "1/s²"),
@@ -276,6 +279,15 @@ pub struct SimConfig {
     /// rotating rigidly about its base, v = spin × p, body ω = Rᵀ spin (the clamped base node
     /// itself at rest).
     pub initial_spin: [f64; 3],
+    /// σ_f, N/m per √Hz: on every free node of the plant, a force per unit length whose
+    /// components are independent, white (or Ornstein–Uhlenbeck) of intensity σ_f² at low
+    /// frequencies (`crate::disturbance`). 0 (the default): none, the paper's scenario.
+    pub disturbance_force: f64,
+    /// σ_l, N·m/m per √Hz: the same for a moment per unit length (global frame).
+    pub disturbance_moment: f64,
+    /// τ, s: 0 (the default) draws the disturbance white, held over each tick; τ > 0 makes it
+    /// an Ornstein–Uhlenbeck process of time constant τ with the same low-frequency density.
+    pub disturbance_time_constant: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -960,6 +972,9 @@ impl Default for Config {
                 max_substeps: 16,
                 initial_curvature: [0.0; 3],
                 initial_spin: [0.0; 3],
+                disturbance_force: 0.0,
+                disturbance_moment: 0.0,
+                disturbance_time_constant: 0.0,
             },
             control: ControlConfig {
                 enabled: true,
@@ -1971,6 +1986,11 @@ mod tests {
             ("sim.initial_curvature=0.2", "sim.initial_curvature"),
             ("sim.initial_spin=[inf,0,0]", "sim.initial_spin"),
             ("sim.initial_spin=[0,0,\"x\"]", "sim.initial_spin"),
+            ("sim.disturbance_force=-1", "sim.disturbance_force"),
+            ("sim.disturbance_force=nan", "sim.disturbance_force"),
+            ("sim.disturbance_moment=-1e-3", "sim.disturbance_moment"),
+            ("sim.disturbance_time_constant=-0.1", "sim.disturbance_time_constant"),
+            ("sim.disturbance_time_constant=inf", "sim.disturbance_time_constant"),
             ("control.profile=1", "control.profile"),
             ("control.period=0", "control.period"),
             ("sensor.noise_cov=0", "sensor.noise_cov"),

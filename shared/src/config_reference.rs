@@ -28,7 +28,7 @@ pub const SECTIONS: [(&str, &str); 10] = [
     ),
     (
         "sim",
-        "The simulation: tick, length, seed, gravity, the arm's start.",
+        "The simulation: tick, length, seed, gravity, the arm's start, the disturbance on it.",
     ),
     (
         "control",
@@ -78,6 +78,9 @@ pub const KEYS: &[KeyDoc] = &[
     doc("sim.max_substeps", "", "A dt that needs more integrator sub-steps than this is refused, naming the bound."),
     doc("sim.initial_curvature", "three components, body frame", "The arm starts as the arc R(s) = exp(sκ^), inextensible and unsheared; `[0.2,0,0]` bends it toward −y, a twist component makes a helix. The estimator still starts from what it believes: straight and at rest."),
     doc("sim.initial_spin", "three components, global frame", "The arm starts turning rigidly about its base: v = spin × p, ω = Rᵀ·spin (the base node at rest)."),
+    doc("sim.disturbance_force", "", "σ_f: a random force per unit length on every free node of the plant (air, cable drag, actuator noise), each global component independent with intensity σ_f² (two-sided PSD, (N/m)²/Hz) at low frequencies, drawn from its own ChaCha20 stream of `sim.seed` and held over each tick; the node's force is its length share times it. 0: none (the paper's). The filter's matching process noise is `estimator.process_noise_v` = (σ_f/ρA)²·ds/ds_est, ρA the estimator's mass per length, ds and ds_est the plant's and the estimator's node spacing (docs/estimator.md, \"Process noise from a disturbance\")."),
+    doc("sim.disturbance_moment", "", "σ_l: the same for a moment per unit length (global components). Its process noise is `estimator.process_noise_w` = (σ_l/ρJ₁)²·ds/ds_est, ρJ₁ the estimator's bending inertia per length (the torsion axis, ρJ₃ = 2ρJ₁, gets a quarter of that)."),
+    doc("sim.disturbance_time_constant", "", "τ: 0, the disturbance is white (a new value each tick, variance σ²/dt); τ > 0, an Ornstein–Uhlenbeck process of time constant τ with the same low-frequency intensity σ² (stationary variance σ²·tanh(dt/2τ)/dt ≈ σ²/2τ), started in its stationary distribution."),
     doc("control.enabled", "true or false", "false: the arm gets no input."),
     doc("control.law", "\"reference\" or \"paper\"", "Where eq. (11)'s feedforward (the rod's internal loads) comes from: \"reference\", the desired arm p*, R* at t, t + dt/2, t + dt; \"paper\", the state fed back (the estimate) and the motion predicted from it. The feedback terms (16)–(17) act on the estimate either way (docs/decisions/0003-reference-feedforward.md)."),
     doc("control.k_p", "", "Position gain of eq. (16)."),

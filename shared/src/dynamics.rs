@@ -35,6 +35,7 @@ use crate::cosserat::{
     edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, Section,
     M3, V3,
 };
+use crate::disturbance::Disturbance;
 use crate::lanes::{diff_of_products, dot3, Lane};
 use crate::rod_state::RodState;
 use crate::so3;
@@ -100,6 +101,8 @@ pub struct Simulator {
     tick: u64,
     /// The section the simulator was made with ([`Simulator::scale_material`] scales from it).
     nominal: Section,
+    /// The plant's random loads ([`Simulator::disturbed`]); `None`: none, nothing drawn.
+    disturbance: Option<Disturbance>,
 }
 
 impl Simulator {
@@ -147,11 +150,27 @@ impl Simulator {
             nominal: model.section.clone(),
             model,
             state,
+            disturbance: None,
         };
         sim.invert_masses();
         sim.refresh_external(0.0);
         sim.update_loads();
         Ok(sim)
+    }
+
+    /// This simulator with the disturbance `config.sim` asks for (`sim.disturbance_*`,
+    /// `crate::disturbance`): a force and moment density on every free node, drawn at the start
+    /// of each tick and held over it. Only the plant's truth takes it: the same simulator is the
+    /// estimator's and the controller's model, made from a configuration with the same `[sim]`,
+    /// and a model draws no noise of its own. Both densities 0: unchanged, nothing is drawn.
+    pub fn disturbed(mut self, config: &Config) -> Simulator {
+        self.disturbance = Disturbance::new(config, self.model.grid.nodes);
+        self
+    }
+
+    /// The disturbance densities of the current tick, if the simulator has one.
+    pub fn disturbance(&self) -> Option<&Disturbance> {
+        self.disturbance.as_ref()
     }
 
     pub fn model(&self) -> &RodModel {
@@ -278,6 +297,18 @@ impl Simulator {
                 has_moment |= self.external.moment[k][i] != 0.0 || a.moment_rate[k][i] != 0.0;
             }
         }
+        if let Some(d) = &self.disturbance {
+            // the densities times the node's length, as the applied ones (crate::disturbance)
+            for k in 0..3 {
+                let (f, l) = (d.force_column(k), d.moment_column(k));
+                for i in 1..self.model.grid.nodes {
+                    let w = self.node_weight[i];
+                    self.external.force[k][i] += w * f[i];
+                    self.external.moment[k][i] += w * l[i];
+                }
+            }
+            has_moment |= d.has_moment();
+        }
         self.has_moment = has_moment;
     }
 
@@ -307,6 +338,11 @@ impl Simulator {
     /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration.
     pub fn step(&mut self) {
         let h = self.bound.h;
+        // the tick's disturbance, held over all its sub-steps (crate::disturbance)
+        if let Some(d) = self.disturbance.as_mut() {
+            d.draw();
+            self.refresh_external(0.0);
+        }
         // The edge loads of the current state were left by the previous tick (or by set-up).
         // Kicks happen at τ = s·h; loads that change over the tick (first-order hold) are taken
         // there.

@@ -5,6 +5,7 @@ pub mod blocks;
 pub mod config;
 pub mod config_reference;
 pub mod cosserat;
+pub mod disturbance;
 pub mod domain;
 pub mod driver;
 pub mod dual;

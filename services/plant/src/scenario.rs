@@ -19,9 +19,10 @@ pub fn initial_state(config: &Config) -> RodState {
     )
 }
 
-/// The configured plant at its [`initial_state`].
+/// The configured plant at its [`initial_state`], under the disturbance `sim.disturbance_*`
+/// asks for (none by default: [`Simulator::disturbed`]).
 pub fn plant(config: &Config) -> Result<Simulator, ConfigError> {
     // validated first: a non-finite start is named by its key, not as a bad state
     config.validate()?;
-    Simulator::with_state(config, initial_state(config))
+    Ok(Simulator::with_state(config, initial_state(config))?.disturbed(config))
 }
