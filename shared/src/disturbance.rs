@@ -142,16 +142,6 @@ impl Disturbance {
         V3::new(self.moment[0][i], self.moment[1][i], self.moment[2][i])
     }
 
-    /// Component k of the force density at every node.
-    pub(crate) fn force_column(&self, k: usize) -> &[f64] {
-        &self.force[k]
-    }
-
-    /// Component k of the moment density at every node.
-    pub(crate) fn moment_column(&self, k: usize) -> &[f64] {
-        &self.moment[k]
-    }
-
     /// Whether a moment is drawn at all.
     pub fn has_moment(&self) -> bool {
         self.moment_std != 0.0

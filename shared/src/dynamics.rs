@@ -297,18 +297,6 @@ impl Simulator {
                 has_moment |= self.external.moment[k][i] != 0.0 || a.moment_rate[k][i] != 0.0;
             }
         }
-        if let Some(d) = &self.disturbance {
-            // the densities times the node's length, as the applied ones (crate::disturbance)
-            for k in 0..3 {
-                let (f, l) = (d.force_column(k), d.moment_column(k));
-                for i in 1..self.model.grid.nodes {
-                    let w = self.node_weight[i];
-                    self.external.force[k][i] += w * f[i];
-                    self.external.moment[k][i] += w * l[i];
-                }
-            }
-            has_moment |= d.has_moment();
-        }
         self.has_moment = has_moment;
     }
 
@@ -338,11 +326,6 @@ impl Simulator {
     /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration.
     pub fn step(&mut self) {
         let h = self.bound.h;
-        // the tick's disturbance, held over all its sub-steps (crate::disturbance)
-        if let Some(d) = self.disturbance.as_mut() {
-            d.draw();
-            self.refresh_external(0.0);
-        }
         // The edge loads of the current state were left by the previous tick (or by set-up).
         // Kicks happen at τ = s·h; loads that change over the tick (first-order hold) are taken
         // there.
@@ -360,7 +343,32 @@ impl Simulator {
         if self.has_rates {
             self.refresh_external(0.0);
         }
+        self.disturbance_impulse();
         self.tick += 1;
+    }
+
+    /// The tick's disturbance (crate::disturbance): the impulse of its densities over the tick,
+    /// w·f·dt and w·l·dt on each free node, delivered at the tick's end — v += w f dt/m,
+    /// ω += J⁻¹Rᵀ(w l dt) (the moment turned into the body frame). The edge loads stay: they
+    /// depend on the configuration alone.
+    fn disturbance_impulse(&mut self) {
+        let Some(d) = self.disturbance.as_mut() else {
+            return;
+        };
+        d.draw();
+        let dt = self.dt;
+        for i in 1..self.model.grid.nodes {
+            let w = self.node_weight[i] * dt;
+            let v = self.state.velocity(i) + d.force(i) * (w * self.inv_mass[i]);
+            self.state.set_velocity(i, &v);
+            if d.has_moment() {
+                let l = self.state.rotation(i).tr_mul(&(d.moment(i) * w));
+                let j = &self.inv_inertia;
+                let dw = V3::new(l.x * j[0][i], l.y * j[1][i], l.z * j[2][i]);
+                let om = self.state.angular_velocity(i) + dw;
+                self.state.set_angular_velocity(i, &om);
+            }
+        }
     }
 
     /// Recompute the edge loads at the current state (after the state or the loads changed).

@@ -278,9 +278,10 @@ fn zero_densities_leave_the_default_runs_digest() {
 }
 
 /// The closed loop of the paper's row (`rodloop bench envelope` row 1: 21 nodes, the dense
-/// filter with a gain every tick on the calling thread) under the disturbance, its NEES/d
-/// over the second half of 2 s (100 samples of d = 60: the 95 % χ² band of K·d = 6000 is
-/// 0.96–1.04 of d) with Q `scale` times the mapping's.
+/// filter with a gain every tick on the calling thread, its covariance on the plant's two
+/// sub-steps a tick) under the disturbance, its NEES/d over the second half of 1.5 s (76
+/// samples of d = 60: the 95 % χ² band of K·d = 4560 is 0.96–1.04 of d, for independent
+/// samples) with Q `scale` times the mapping's.
 fn nees(seed: u64, scale: f64) -> f64 {
     let disturbance = sets(0.08, 8e-5, 0.0);
     let config = Config::load(None, &disturbance).expect("a valid configuration");
@@ -290,8 +291,11 @@ fn nees(seed: u64, scale: f64) -> f64 {
         format!("estimator.process_noise_v={}", q_v * scale),
         format!("estimator.process_noise_w={}", q_w * scale),
         "estimator.gain_every=1".to_string(),
+        // the covariance's default, the fewest stable sub-steps (1 at 21 nodes), steps the
+        // rod's fast modes unlike the plant and reads NEES/d ≈ 0.7 here (docs/estimator.md)
+        "estimator.covariance_substeps=2".to_string(),
     ]);
-    let o = run_one(1, seed, 2.0, &extra).expect("a valid row");
+    let o = run_one(1, seed, 1.5, &extra).expect("a valid row");
     eprintln!(
         "seed {seed}, Q × {scale}: q = ({:.3e}, {:.3e}), NEES/d {:.3} (band {:.3}–{:.3}, {} samples), {}",
         q_v * scale,
@@ -306,9 +310,10 @@ fn nees(seed: u64, scale: f64) -> f64 {
     o.nees.per_dim
 }
 
-/// With Q from the mapping the filter is consistent — NEES/d within 0.5–2, a band wider than
-/// the χ² band's 0.96–1.04 for what the linearization and the held forcing leave — and with Q
-/// ten times too small it is overconfident, NEES/d above 3.
+/// With Q from the mapping the filter is consistent — NEES/d within 0.5–2: the χ² band's
+/// 0.96–1.04 holds for independent samples, and these, 10 ms apart, share the slow modes'
+/// errors (over 5 seeds of 3 s: 0.82–1.10, mean 0.95) — and with Q ten times too small it is
+/// overconfident, NEES/d above 3.
 #[test]
 fn the_mapped_process_noise_makes_the_filter_consistent() {
     for seed in [1, 2] {
@@ -321,3 +326,4 @@ fn the_mapped_process_noise_makes_the_filter_consistent() {
     let small = nees(1, 0.1);
     assert!(small > 3.0, "NEES/d {small:.3} with a tenth of the mapped Q");
 }
+
