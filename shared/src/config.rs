@@ -285,7 +285,7 @@ pub struct SimConfig {
     pub disturbance_force: f64,
     /// σ_l, N·m/m per √Hz: the same for a moment per unit length (global frame).
     pub disturbance_moment: f64,
-    /// τ, s: 0 (the default) draws the disturbance white, held over each tick; τ > 0 makes it
+    /// τ, s: 0 (the default) draws the disturbance white, a value a tick; τ > 0 makes it
     /// an Ornstein–Uhlenbeck process of time constant τ with the same low-frequency density.
     pub disturbance_time_constant: f64,
 }

@@ -15,23 +15,26 @@
 //! F_i/m_i = f_i/ρA (m_i = ρA w_i), intensity σ_f²/(ρA)² m²/s³ at every node, the tip as well.
 //!
 //! ## Over a tick
-//! The density is held constant over each control tick dt (every sub-step of the tick sees the
-//! same value) and drawn anew at the tick's start. A held white density has variance σ_f²/dt:
-//! its impulse over the tick, f·dt, then has variance σ_f² dt, the integral of white noise of
-//! intensity σ_f² over dt (and a node's velocity gains σ_f² dt/(ρA)² a tick, the filter's q_v·dt).
-//! Held over the tick rather than drawn per sub-step: the number of draws (and so the stream's
-//! values) does not depend on how many sub-steps the grid's stiffness asks for, and the impulse
-//! a tick is what the filter's Q·dt adds a tick; per sub-step draws would give the same impulse
-//! variance with more draws and a spectrum flat to a higher frequency that no filter's tick
-//! resolves.
+//! One value of the density is drawn for each control tick dt, and its impulse over the tick,
+//! w_i f_i dt, is delivered to the node at the tick's end (`Simulator::step`): v += w f dt/m,
+//! ω += J⁻¹Rᵀ(w l dt). White, the drawn value has variance σ_f²/dt, so the impulse has variance
+//! σ_f² w² dt — the integral of white noise of intensity σ_f² w² over dt — and a node's velocity
+//! gains σ_f² dt/(ρA)² a tick: exactly the filter's P⁻ = F P Fᵀ + q_v·dt, whose noise also
+//! enters the velocities at the tick's end. An impulse puts into every mode of the rod, slow or
+//! stiff, the energy ½σ²w²dt/m a tick that continuous white forcing puts in (the energy a white
+//! force adds grows at ½σ²/m whatever the stiffness), where the same value held as a force over
+//! the tick gives a mode of frequency ω only sinc²(ωdt/2) of it (the zero-order hold's
+//! spectrum): 0.71 at the rod's axial mode, ω·dt ≈ 2 at the paper's grid. One draw a tick
+//! rather than one a sub-step: the stream's values do not depend on how many sub-steps the
+//! grid's stiffness asks for, and the filter's noise is a tick's.
 //!
 //! ## Ornstein–Uhlenbeck (τ > 0)
 //! x_{k+1} = a x_k + √(1 − a²) s w_k, w_k ~ N(0, 1), a = exp(−dt/τ): the exact discretization of
-//! the OU process dx = −x/τ dt + … sampled every dt (Gillespie, Phys. Rev. E 54, 2084 (1996),
-//! eq. 1.3), started in its stationary distribution x_0 ~ N(0, s²). What is kept is the
-//! low-frequency intensity: a held sequence of stationary variance s² and lag-one correlation a
-//! has the long-run variance of its integral per unit time s² dt (1 + a)/(1 − a) =
-//! s² dt coth(dt/2τ), so s² = σ² tanh(dt/2τ)/dt makes it σ² exactly, the white case's: a filter's
+//! the OU process dx = −x/τ dt + … sampled every dt (Gillespie, "Exact numerical simulation of
+//! the Ornstein–Uhlenbeck process and its integral", Phys. Rev. E 54, 2084 (1996)), started in its stationary distribution x_0 ~ N(0, s²). What is kept is the
+//! low-frequency intensity: a sequence, a value a tick, of stationary variance s² and lag-one
+//! correlation a has the long-run variance of its integral per unit time
+//! s² dt (1 + a)/(1 − a) = s² dt coth(dt/2τ), so s² = σ² tanh(dt/2τ)/dt makes it σ² exactly, the white case's: a filter's
 //! q is the same for either. That s² is σ²/2τ (the continuous OU process of intensity σ² and
 //! time constant τ) to a relative (dt/τ)²/12, and σ²/dt (white) as τ → 0.
 //!
@@ -68,7 +71,7 @@ pub struct Disturbance {
     force: [Vec<f64>; 3],
     /// The same for the moment density, N·m/m.
     moment: [Vec<f64>; 3],
-    /// Stationary standard deviation s of each held force component, N/m.
+    /// Stationary standard deviation s of each drawn force component, N/m.
     force_std: f64,
     /// The same for the moment, N·m/m.
     moment_std: f64,
@@ -109,7 +112,8 @@ impl Disturbance {
         })
     }
 
-    /// The densities of the next tick. No allocation.
+    /// The densities of the next tick (the first from the stationary distribution). No
+    /// allocation.
     pub fn draw(&mut self) {
         let (a, b, started) = (self.a, self.b, self.started);
         let rng = &mut *self.rng;
@@ -147,7 +151,7 @@ impl Disturbance {
         self.moment_std != 0.0
     }
 
-    /// The stationary standard deviations (s_f, s_l) of each held component (module docs).
+    /// The stationary standard deviations (s_f, s_l) of each drawn component (module docs).
     pub fn stationary_std(&self) -> (f64, f64) {
         (self.force_std, self.moment_std)
     }
@@ -193,7 +197,7 @@ mod tests {
         );
     }
 
-    /// The held white density's variance is σ²/dt, independent across ticks, nodes and
+    /// The white density's variance is σ²/dt, independent across ticks, nodes and
     /// components (sample moments of 400 ticks × 20 nodes × 3 components).
     #[test]
     fn a_white_density_has_variance_intensity_over_dt() {

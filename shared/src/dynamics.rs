@@ -159,8 +159,8 @@ impl Simulator {
     }
 
     /// This simulator with the disturbance `config.sim` asks for (`sim.disturbance_*`,
-    /// `crate::disturbance`): a force and moment density on every free node, drawn at the start
-    /// of each tick and held over it. Only the plant's truth takes it: the same simulator is the
+    /// `crate::disturbance`): a force and moment density on every free node, one value a tick,
+    /// its impulse over the tick delivered at the tick's end. Only the plant's truth takes it: the same simulator is the
     /// estimator's and the controller's model, made from a configuration with the same `[sim]`,
     /// and a model draws no noise of its own. Both densities 0: unchanged, nothing is drawn.
     pub fn disturbed(mut self, config: &Config) -> Simulator {

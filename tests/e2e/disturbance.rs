@@ -237,6 +237,27 @@ fn the_disturbance_is_the_seeds_and_none_is_nothing() {
     );
 }
 
+#[global_allocator]
+static ALLOCATOR: rodloop_telemetry::alloc_count::CountingAllocator =
+    rodloop_telemetry::alloc_count::CountingAllocator;
+
+/// A disturbed plant's tick allocates nothing (white and OU, force and moment).
+#[test]
+fn a_disturbed_tick_allocates_nothing() {
+    use rodloop_telemetry::alloc_count::{counting_active, thread_allocations};
+    assert!(counting_active(), "the counting allocator is not this test's");
+    for tau in [0.0, 0.01] {
+        let config = Config::load(None, &sets(0.1, 1e-4, tau)).expect("a valid configuration");
+        let mut plant = rodloop_plant::scenario::plant(&config).expect("a valid plant");
+        plant.step();
+        let before = thread_allocations();
+        for _ in 0..100 {
+            plant.step();
+        }
+        assert_eq!(thread_allocations() - before, 0, "τ = {tau}");
+    }
+}
+
 /// `rodloop run --mode single ARGS --out DIR`, its digest.
 fn digest(dir: &Path, args: &[&str]) -> String {
     let _ = std::fs::remove_dir_all(dir);
