@@ -1989,8 +1989,14 @@ mod tests {
             ("sim.disturbance_force=-1", "sim.disturbance_force"),
             ("sim.disturbance_force=nan", "sim.disturbance_force"),
             ("sim.disturbance_moment=-1e-3", "sim.disturbance_moment"),
-            ("sim.disturbance_time_constant=-0.1", "sim.disturbance_time_constant"),
-            ("sim.disturbance_time_constant=inf", "sim.disturbance_time_constant"),
+            (
+                "sim.disturbance_time_constant=-0.1",
+                "sim.disturbance_time_constant",
+            ),
+            (
+                "sim.disturbance_time_constant=inf",
+                "sim.disturbance_time_constant",
+            ),
             ("control.profile=1", "control.profile"),
             ("control.period=0", "control.period"),
             ("sensor.noise_cov=0", "sensor.noise_cov"),

@@ -204,7 +204,7 @@ mod tests {
         let c = config(0.3, 0.0, 0.0);
         let mut d = Disturbance::new(&c, 21).expect("on");
         let (mut sum_sq, mut lag, mut n) = (0.0, 0.0, 0usize);
-        let mut before = vec![0.0; 21];
+        let mut before = [0.0; 21];
         for tick in 0..400 {
             d.draw();
             for i in 1..21 {
@@ -298,8 +298,14 @@ mod tests {
         let rho_a = 2000.0 * std::f64::consts::PI * 0.02f64.powi(2);
         let rho_j = 2000.0 * std::f64::consts::PI * 0.02f64.powi(4) / 4.0;
         let (q_v, q_w) = process_noise_for_disturbance(&c);
-        assert!((q_v / (0.05f64 / rho_a).powi(2) - 1.0).abs() < 1e-12, "{q_v}");
-        assert!((q_w / (1e-5f64 / rho_j).powi(2) - 1.0).abs() < 1e-12, "{q_w}");
+        assert!(
+            (q_v / (0.05f64 / rho_a).powi(2) - 1.0).abs() < 1e-12,
+            "{q_v}"
+        );
+        assert!(
+            (q_w / (1e-5f64 / rho_j).powi(2) - 1.0).abs() < 1e-12,
+            "{q_w}"
+        );
         let mut fine = c.clone();
         fine.rod.nodes = 81;
         let (q_v81, _) = process_noise_for_disturbance(&fine);

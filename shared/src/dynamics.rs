@@ -14,6 +14,9 @@
 //! kick ½h
 //! ```
 //!
+//! At the end of each tick, after its sub-steps, a disturbed plant ([`Simulator::disturbed`])
+//! takes the tick's random impulse on v and ω (`crate::disturbance`).
+//!
 //! The gyroscopic term -ω × ρJω is not applied as a force: for the axisymmetric section
 //! (J₁ = J₂) its flow is an exact rotation of (ω₁, ω₂) about the axis at rate αω₃ that keeps the
 //! rotational kinetic energy, so it is split symmetrically around the drift: an explicit
@@ -160,9 +163,10 @@ impl Simulator {
 
     /// This simulator with the disturbance `config.sim` asks for (`sim.disturbance_*`,
     /// `crate::disturbance`): a force and moment density on every free node, one value a tick,
-    /// its impulse over the tick delivered at the tick's end. Only the plant's truth takes it: the same simulator is the
-    /// estimator's and the controller's model, made from a configuration with the same `[sim]`,
-    /// and a model draws no noise of its own. Both densities 0: unchanged, nothing is drawn.
+    /// its impulse over the tick delivered at the tick's end. Only the plant's truth takes it:
+    /// the same simulator is the estimator's and the controller's model, made from a
+    /// configuration with the same `[sim]`, and a model draws no noise of its own. Both
+    /// densities 0: unchanged, nothing is drawn.
     pub fn disturbed(mut self, config: &Config) -> Simulator {
         self.disturbance = Disturbance::new(config, self.model.grid.nodes);
         self
@@ -323,7 +327,8 @@ impl Simulator {
     ///
     /// Each sub-step's closing half kick and the next one's opening half kick share a node pass,
     /// and the force-free flight runs in the same pass right after the kick:
-    /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration.
+    /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration; then the
+    /// disturbance's impulse, if the simulator has one.
     pub fn step(&mut self) {
         let h = self.bound.h;
         // The edge loads of the current state were left by the previous tick (or by set-up).

@@ -58,7 +58,10 @@ fn spread(sets: &[String], seeds: u64, ticks: usize) -> (Spread, Config) {
         config = soft_rod(seed, sets);
         let mut plant = rodloop_plant::scenario::plant(&config).expect("a valid plant");
         let omega_t = plant.bound().omega_max * ticks as f64 * config.sim.dt;
-        assert!(omega_t < 0.1, "the rod is not free over the window: ω_max t = {omega_t}");
+        assert!(
+            omega_t < 0.1,
+            "the rod is not free over the window: ω_max t = {omega_t}"
+        );
         for _ in 0..ticks {
             plant.step();
         }
@@ -113,7 +116,9 @@ fn matches(s: &Spread, expected: (f64, f64, f64), tol: f64) -> Result<(), String
     for (what, got, want, t) in checks {
         let r = got / want;
         if (r - 1.0).abs() > t {
-            return Err(format!("{what}: {got:.4e} against {want:.4e} (ratio {r:.3})"));
+            return Err(format!(
+                "{what}: {got:.4e} against {want:.4e} (ratio {r:.3})"
+            ));
         }
     }
     Ok(())
@@ -153,11 +158,7 @@ fn a_free_node_takes_the_velocity_variance_white_forcing_gives() {
         panic!("{e}");
     }
     // twice the intensity (the density × √2) is told apart
-    let (twice, _) = spread(
-        &sets(f * 2f64.sqrt(), l * 2f64.sqrt(), 0.0),
-        SEEDS,
-        ticks,
-    );
+    let (twice, _) = spread(&sets(f * 2f64.sqrt(), l * 2f64.sqrt(), 0.0), SEEDS, ticks);
     assert!(
         matches(&twice, theory(f, l), TOL).is_err(),
         "twice the intensity passes as the configured one"
@@ -245,7 +246,10 @@ static ALLOCATOR: rodloop_telemetry::alloc_count::CountingAllocator =
 #[test]
 fn a_disturbed_tick_allocates_nothing() {
     use rodloop_telemetry::alloc_count::{counting_active, thread_allocations};
-    assert!(counting_active(), "the counting allocator is not this test's");
+    assert!(
+        counting_active(),
+        "the counting allocator is not this test's"
+    );
     for tau in [0.0, 0.01] {
         let config = Config::load(None, &sets(0.1, 1e-4, tau)).expect("a valid configuration");
         let mut plant = rodloop_plant::scenario::plant(&config).expect("a valid plant");
@@ -295,7 +299,11 @@ fn zero_densities_leave_the_default_runs_digest() {
         &dir,
         &[short[0], short[1], "--set", "sim.disturbance_force=0.01"],
     );
-    assert_ne!(on, digest(&dir, &short), "a density leaves the run as it was");
+    assert_ne!(
+        on,
+        digest(&dir, &short),
+        "a density leaves the run as it was"
+    );
 }
 
 /// The closed loop of the paper's row (`rodloop bench envelope` row 1: 21 nodes, the dense
@@ -345,6 +353,8 @@ fn the_mapped_process_noise_makes_the_filter_consistent() {
         );
     }
     let small = nees(1, 0.1);
-    assert!(small > 3.0, "NEES/d {small:.3} with a tenth of the mapped Q");
+    assert!(
+        small > 3.0,
+        "NEES/d {small:.3} with a tenth of the mapped Q"
+    );
 }
-
