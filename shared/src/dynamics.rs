@@ -14,6 +14,9 @@
 //! kick ½h
 //! ```
 //!
+//! At the end of each tick, after its sub-steps, a disturbed plant ([`Simulator::disturbed`])
+//! takes the tick's random impulse on v and ω (`crate::disturbance`).
+//!
 //! The gyroscopic term -ω × ρJω is not applied as a force: for the axisymmetric section
 //! (J₁ = J₂) its flow is an exact rotation of (ω₁, ω₂) about the axis at rate αω₃ that keeps the
 //! rotational kinetic energy, so it is split symmetrically around the drift: an explicit
@@ -35,6 +38,7 @@ use crate::cosserat::{
     edge_loads, elastic_energy, internal_loads, zero_columns, EdgeLoads, Loads, RodModel, Section,
     M3, V3,
 };
+use crate::disturbance::Disturbance;
 use crate::lanes::{diff_of_products, dot3, Lane};
 use crate::rod_state::RodState;
 use crate::so3;
@@ -100,6 +104,8 @@ pub struct Simulator {
     tick: u64,
     /// The section the simulator was made with ([`Simulator::scale_material`] scales from it).
     nominal: Section,
+    /// The plant's random loads ([`Simulator::disturbed`]); `None`: none, nothing drawn.
+    disturbance: Option<Disturbance>,
 }
 
 impl Simulator {
@@ -147,11 +153,28 @@ impl Simulator {
             nominal: model.section.clone(),
             model,
             state,
+            disturbance: None,
         };
         sim.invert_masses();
         sim.refresh_external(0.0);
         sim.update_loads();
         Ok(sim)
+    }
+
+    /// This simulator with the disturbance `config.sim` asks for (`sim.disturbance_*`,
+    /// `crate::disturbance`): a force and moment density on every free node, one value a tick,
+    /// its impulse over the tick delivered at the tick's end. Only the plant's truth takes it:
+    /// the same simulator is the estimator's and the controller's model, made from a
+    /// configuration with the same `[sim]`, and a model draws no noise of its own. Both
+    /// densities 0: unchanged, nothing is drawn.
+    pub fn disturbed(mut self, config: &Config) -> Simulator {
+        self.disturbance = Disturbance::new(config, self.model.grid.nodes);
+        self
+    }
+
+    /// The disturbance densities of the current tick, if the simulator has one.
+    pub fn disturbance(&self) -> Option<&Disturbance> {
+        self.disturbance.as_ref()
     }
 
     pub fn model(&self) -> &RodModel {
@@ -304,7 +327,8 @@ impl Simulator {
     ///
     /// Each sub-step's closing half kick and the next one's opening half kick share a node pass,
     /// and the force-free flight runs in the same pass right after the kick:
-    /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration.
+    /// `[K½ F] E [K½K½ F] E … [K½]`, E the edge pass at the new configuration; then the
+    /// disturbance's impulse, if the simulator has one.
     pub fn step(&mut self) {
         let h = self.bound.h;
         // The edge loads of the current state were left by the previous tick (or by set-up).
@@ -324,7 +348,32 @@ impl Simulator {
         if self.has_rates {
             self.refresh_external(0.0);
         }
+        self.disturbance_impulse();
         self.tick += 1;
+    }
+
+    /// The tick's disturbance (crate::disturbance): the impulse of its densities over the tick,
+    /// w·f·dt and w·l·dt on each free node, delivered at the tick's end — v += w f dt/m,
+    /// ω += J⁻¹Rᵀ(w l dt) (the moment turned into the body frame). The edge loads stay: they
+    /// depend on the configuration alone.
+    fn disturbance_impulse(&mut self) {
+        let Some(d) = self.disturbance.as_mut() else {
+            return;
+        };
+        d.draw();
+        let dt = self.dt;
+        for i in 1..self.model.grid.nodes {
+            let w = self.node_weight[i] * dt;
+            let v = self.state.velocity(i) + d.force(i) * (w * self.inv_mass[i]);
+            self.state.set_velocity(i, &v);
+            if d.has_moment() {
+                let l = self.state.rotation(i).tr_mul(&(d.moment(i) * w));
+                let j = &self.inv_inertia;
+                let dw = V3::new(l.x * j[0][i], l.y * j[1][i], l.z * j[2][i]);
+                let om = self.state.angular_velocity(i) + dw;
+                self.state.set_angular_velocity(i, &om);
+            }
+        }
     }
 
     /// Recompute the edge loads at the current state (after the state or the loads changed).
