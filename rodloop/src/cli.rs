@@ -143,7 +143,7 @@ enum BenchCmd {
     /// alternated round by round: what the run's bookkeeping costs (medians and ratios).
     Bookkeeping(rodloop_bench::bookkeeping::BookkeepingArgs),
     /// The hop between two hosts of a split run: each block at each grid over the link's Zenoh
-    /// session (TCP, loopback by default), beside iceoryx2's hop between two cores, alternated.
+    /// peer (TCP, loopback by default), beside iceoryx2's hop between two cores, alternated.
     Link(rodloop_bench::link::LinkBenchArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]

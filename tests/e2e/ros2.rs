@@ -52,7 +52,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     let out = dir.join("run");
     let port = free_port();
     let live = dir.join("live.json");
-    // the client first: its sessions reach for the role's endpoint until it listens
+    // the client first: its Zenoh peers reach for the role's endpoint until it listens
     let client = Command::new(&py)
         .arg(python_dir().join("ros2_client.py"))
         .args([
@@ -431,7 +431,7 @@ fn ros_role_signalled(name: &str, signal: i32) {
         );
         std::thread::sleep(Duration::from_millis(5));
     };
-    // the role has its node and its session while the run goes
+    // the role has its node and its Zenoh peer while the run goes
     std::thread::sleep(Duration::from_millis(400));
     // SAFETY: kill() signals the ros role this test's run started.
     assert_eq!(unsafe { libc::kill(pid as libc::pid_t, signal) }, 0);

@@ -39,8 +39,8 @@ def main() -> None:
             )
             last[0] = time.monotonic()
 
-    session = zenoh.open(conf)
-    subscriber = session.declare_subscriber(key, on_sample)
+    peer = zenoh.open(conf)
+    subscriber = peer.declare_subscriber(key, on_sample)
     print("ready", flush=True)
     began = time.monotonic()
     while time.monotonic() - began < seconds:
@@ -49,7 +49,7 @@ def main() -> None:
             if last[0] is not None and time.monotonic() - last[0] > 2.0:
                 break
     subscriber.undeclare()
-    session.close()
+    peer.close()
     with open(out, "w") as f:
         for s in samples:
             f.write(json.dumps(s) + "\n")

@@ -92,7 +92,7 @@ def floats(what, got, want):
             WRONG.append(f"{what}[{i}]: got {g!r}, want {w}")
 
 
-# rosbags' type store from the fixtures, as zenoh-ros2-sdk's session builds its own
+# rosbags' type store from the fixtures, as zenoh-ros2-sdk builds its own
 STORE = get_typestore(Stores.EMPTY)
 _defs = {}
 for msg in sorted(FIXTURES.glob("*/msg/*.msg")):

@@ -21,7 +21,7 @@
 //!   `/<topic>/<type name>/<type hash>/<qos>`; a node's token (`NN`) repeats the node id as its
 //!   entity id. Enclave, namespace, node name, topic, type name and hash are mangled
 //!   (`mangle_name`: every `/` becomes `%`), so the default enclave `/` is `%` and the
-//!   namespace `/rodloop` is `%rodloop`. The zid is the Zenoh session id as Zenoh prints it.
+//!   namespace `/rodloop` is `%rodloop`. The zid is the Zenoh peer's id as Zenoh prints it.
 //! * **QoS chunk** — `liveliness_utils.cpp`, `qos_to_keyexpr`:
 //!   `rel:dur:hist,depth:deadline_s,deadline_ns:lifespan_s,lifespan_ns:liv,lease_s,lease_ns`,
 //!   each value left empty where it equals rmw_zenoh's default (`qos.cpp`: RELIABLE, VOLATILE,
@@ -224,9 +224,9 @@ fn check_zid(zid: &str) -> Result<(), NameError> {
             .all(|c| c.is_ascii_hexdigit() && !c.is_ascii_uppercase())
     {
         return Err(NameError {
-            what: "Zenoh session id",
+            what: "Zenoh peer id",
             name: zid.to_string(),
-            why: "is not a session id as Zenoh prints it",
+            why: "is not a peer id as Zenoh prints it",
             accepted: "lowercase hexadecimal digits",
         });
     }

@@ -2,7 +2,7 @@
 //! needs so that ROS 2 nodes on `rmw_zenoh_cpp` receive rodloop's state and send it setpoints
 //! (`ros2 topic list/info/echo`, RViz) with no ROS installation on rodloop's side.
 //!
-//! A ROS 2 topic on rmw_zenoh is three things on a Zenoh session, each built here:
+//! A ROS 2 topic on rmw_zenoh is three things on a Zenoh peer, each built here:
 //!
 //! 1. **Samples** put on a data key ([`graph::data_key`]:
 //!    `<domain>/<topic>/<dds type name>/<type hash>`), whose payload is the message in XCDR1
@@ -34,7 +34,7 @@
 //! ```
 //! use rodloop_ros::{graph, msgs, Distro, EntityKind, Qos, RosType, Time};
 //!
-//! let (zid, topic) = ("9a1f", "/rodloop/rod/poses"); // zid: the session's, as Zenoh prints it
+//! let (zid, topic) = ("9a1f", "/rodloop/rod/poses"); // zid: the peer's, as Zenoh prints it
 //! let (ty, distro) = (RosType::POSE_ARRAY, Distro::Jazzy);
 //! let node = graph::node_token(0, zid, 0, "/rodloop", "rodloop_bridge")?;
 //! let qos = Qos::best_effort(1);
@@ -58,7 +58,7 @@
 //! ```
 //!
 //! The crate depends on no other rodloop crate and on no Zenoh: the bridge that owns the Zenoh
-//! session calls it. Tests check it against independent implementations: `tests/e2e/ros_wire.rs`
+//! peer calls it. Tests check it against independent implementations: `tests/e2e/ros_wire.rs`
 //! decodes its messages with rosbags and with zenoh-ros-type (pycdr2), re-encodes them with
 //! both, and recomputes the type hashes, keys and tokens with zenoh-ros2-sdk.
 
