@@ -2,6 +2,7 @@
 //! and compares against a baseline measured in the same run.
 pub mod accuracy;
 pub mod bookkeeping;
+pub mod budget;
 pub mod controller;
 pub mod link;
 pub mod riccati;

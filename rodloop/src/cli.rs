@@ -145,6 +145,9 @@ enum BenchCmd {
     /// The hop between two hosts of a split run: each block at each grid over the link's Zenoh
     /// peer (TCP, loopback by default), beside iceoryx2's hop between two cores, alternated.
     Link(rodloop_bench::link::LinkBenchArgs),
+    /// Where the roles' core's tick goes, part by part, at each estimator grid: the three
+    /// roles' steps in one process on a pinned core, each part timed, the grids alternated.
+    Budget(rodloop_bench::budget::BudgetBenchArgs),
     /// A peer process of `bench loop` (started by it, not by hand).
     #[command(hide = true)]
     Peer(bench_loop::PeerArgs),
@@ -309,6 +312,9 @@ pub fn main() -> i32 {
             BenchCmd::Link(args) => {
                 finish(rodloop_bench::link::run(&args), rodloop_bench::link::print)
             }
+            BenchCmd::Budget(args) => finish(rodloop_bench::budget::run_and_write(&args), |b| {
+                rodloop_bench::budget::print(b)
+            }),
             BenchCmd::Peer(args) => match bench_loop::peer(&args) {
                 Ok(()) => 0,
                 Err(e) => {

@@ -366,3 +366,40 @@ fn bench_identifiability_writes_its_bounds_and_refuses_bad_input() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `bench budget` times every part of the roles' tick at each grid asked for: six parts, each
+/// of them timed (none reads 0 at its median), whose means add up to the tick's mean.
+#[test]
+fn bench_budget_times_every_part_of_the_tick_at_each_grid() {
+    let dir = scratch("budget");
+    let json = dir.join("out.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
+        .args(["bench", "budget", "--nodes", "11,21", "--plant-nodes", "21"])
+        .args(["--ticks", "60", "--rounds", "1", "--json"])
+        .arg(&json)
+        .output()
+        .expect("rodloop starts");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let grids = r.as_array().expect("a list of grids");
+    assert_eq!(grids.len(), 2);
+    for (g, nodes) in grids.iter().zip([11, 21]) {
+        assert_eq!(g["estimator_nodes"], nodes, "{g}");
+        let parts = g["parts"].as_array().expect("parts");
+        assert_eq!(parts.len(), 6, "{g}");
+        let sum: f64 = parts
+            .iter()
+            .map(|p| p["us_mean"].as_f64().unwrap_or(-1.0))
+            .sum();
+        let tick = g["tick_us_mean"].as_f64().expect("tick mean");
+        assert!(
+            (sum - tick).abs() <= 0.01 * tick,
+            "parts {sum} µs, tick {tick} µs: {g}"
+        );
+        for p in parts {
+            assert!(p["us_p50"].as_f64().unwrap_or(0.0) > 0.0, "{p}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -59,12 +59,50 @@ pub struct SingleLoop {
     /// driver's state instead).
     pub fill_truth: bool,
     pub schedule: Schedule,
+    /// Each part's time in the last tick, when set to `Some` (`rodloop bench budget`).
+    pub laps: Option<Laps>,
     /// The driver's judgement of each command, as the driver process makes it.
     guard: CommandGuard,
     /// The last `link.delay_ticks` commands, by tick modulo their count (none without a delay or
     /// a controller), and the one taken out of them to apply.
     delayed: Vec<Box<Command>>,
     spare: Box<Command>,
+}
+
+/// The parts of a tick on the roles' core, in the order they run: the driver's bookkeeping (its
+/// frame and truth), the estimator's update, the controller's command, the step (the guard and
+/// the plant's step), the estimator's prediction, the controller's preparation.
+pub const PARTS: [&str; 6] = [
+    "driver: frame and truth",
+    "estimator: update",
+    "controller: command",
+    "driver: guard and plant step",
+    "estimator: prediction",
+    "controller: preparation",
+];
+
+/// Each part's time in the last tick, ns ([`PARTS`]), when a caller asks for them
+/// ([`SingleLoop::laps`]); a part a tick does not have reads 0.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Laps {
+    pub ns: [u64; 6],
+    last: Option<Instant>,
+}
+
+/// Ends part `i` of the tick (and starts the next) when laps are taken: one branch otherwise.
+fn lap(laps: &mut Option<Laps>, i: usize) {
+    if let Some(l) = laps.as_mut() {
+        let now = Instant::now();
+        l.ns[i] = l.last.map_or(0, |t| (now - t).as_nanos() as u64);
+        l.last = Some(now);
+    }
+}
+
+/// Starts the laps of a tick's half (its blocks, or its step).
+fn start_laps(laps: &mut Option<Laps>) {
+    if let Some(l) = laps.as_mut() {
+        l.last = Some(Instant::now());
+    }
 }
 
 /// Where [`SingleLoop::run`] stopped on an error: the tick, and whether in its blocks or in the
@@ -149,6 +187,7 @@ impl SingleLoop {
             framed: false,
             fill_truth: true,
             schedule: Schedule::new(config),
+            laps: None,
             guard: CommandGuard::new(config),
             spare: boxed::<Command>(),
         })
@@ -158,15 +197,18 @@ impl SingleLoop {
     /// does), the estimator's update gives Estimate_k, the controller Command_k.
     pub fn blocks(&mut self, t: &Tick) -> Result<(), RunError> {
         let k = t.k;
+        start_laps(&mut self.laps);
         self.framed = self.driver.measure(k, &mut self.m)?;
         // the controller fed the truth reads the block (and `fill_truth`'s callers)
         if self.fill_truth || matches!(self.controller, Some(Controlling::Truth(_))) {
             self.driver.truth(k, &mut self.t)?;
         }
+        lap(&mut self.laps, 0);
         if let Some(est) = self.estimator.as_mut() {
             est.process(t, self.framed.then_some(&*self.m), &mut self.e)
                 .map_err(at::<EstimatorRole>(k))?;
         }
+        lap(&mut self.laps, 1);
         match self.controller.as_mut() {
             Some(Controlling::Estimate(ctl)) if ctl.answers(t) => {
                 ctl.process(t, Some(&*self.e), &mut self.c)
@@ -177,6 +219,7 @@ impl SingleLoop {
             _ => Ok(()),
         }
         .map_err(at::<ControllerRole>(k))?;
+        lap(&mut self.laps, 2);
         Ok(())
     }
 
@@ -187,6 +230,7 @@ impl SingleLoop {
     /// A command the guard rejects is not applied, and not predicted with: the safe command is,
     /// as in the driver process ([`CommandGuard`]).
     pub fn advance(&mut self, t: &Tick) -> Result<(), RunError> {
+        start_laps(&mut self.laps);
         // with link.delay_ticks = d the arm gets Command_{k−d}: the commands wait in a ring of d
         let applied: Option<&Command> = match (self.controller.is_some(), self.delayed.len()) {
             (false, _) => None,
@@ -213,14 +257,17 @@ impl SingleLoop {
             },
         };
         self.driver.apply(command)?;
+        lap(&mut self.laps, 3);
         if let Some(est) = self.estimator.as_mut() {
             est.after(t, command);
         }
+        lap(&mut self.laps, 4);
         match self.controller.as_mut() {
             Some(Controlling::Estimate(ctl)) => ctl.after(t, command),
             Some(Controlling::Truth(ctl)) => ctl.after(t, command),
             None => {}
         }
+        lap(&mut self.laps, 5);
         Ok(())
     }
 
