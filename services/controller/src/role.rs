@@ -180,7 +180,7 @@ impl ControllerRole {
     /// and period are its values ([`ArcTrajectory::retarget`]). It waits until the motion
     /// before it has come; one that comes after its tick's command was prepared is an error.
     pub fn setpoint(&mut self, s: &Setpoint) -> Result<(), RoleError> {
-        let at = self.layout.header(s.tick, self.dt).time;
+        let at = crate::trajectory::switch_time(s.tick, self.dt);
         self.retargets.push(at, s.values).map_err(|e| {
             RoleError::Setpoint(format!("setpoint {} for tick {}: {e}", s.seq, s.tick))
         })
@@ -374,8 +374,9 @@ mod tests {
     /// A setpoint for tick X: the commands before X − 1 are those of the configured motion, bit
     /// for bit (X − 1's ramps to the motion at X·dt); from X on those of a controller
     /// configured with the setpoint's offset,
-    /// amplitude and period and the phase that continues the swing at X·dt, written here from
-    /// the swing's definition (2π t/T + φ continuous at X·dt).
+    /// amplitude and period and the phase that continues the swing at the switch (a quarter
+    /// tick before X·dt), written here from the swing's definition (2π t/T + φ continuous
+    /// there).
     #[test]
     fn a_setpoint_changes_the_commands_from_its_tick() {
         let config = Config::default();
@@ -384,12 +385,13 @@ mod tests {
         let v = [0.4, 1.2, 0.9];
         let tau = 2.0 * std::f64::consts::PI;
         let c = &config.control;
-        let theta = tau / c.period * (x as f64 * dt) + c.phase;
+        let at = crate::trajectory::switch_time(x, dt);
+        let theta = tau / c.period * at + c.phase;
         let mut then = config.clone();
         then.control.offset = v[0];
         then.control.amplitude = v[1];
         then.control.period = v[2];
-        then.control.phase = (theta - tau / v[2] * (x as f64 * dt)).rem_euclid(tau);
+        then.control.phase = (theta - tau / v[2] * at).rem_euclid(tau);
         let mut role = ControllerRole::new(&config).expect("valid");
         let mut before = ControllerRole::new(&config).expect("valid");
         let mut after = ControllerRole::new(&then).expect("valid");

@@ -345,6 +345,14 @@ pub fn arc_functions(phi: f64) -> [f64; 6] {
     }
 }
 
+/// The time a setpoint of tick `tick` switches the motion at: a quarter tick before tick·dt.
+/// The motion of a tick's time is sampled as k·dt and as (k − 1)·dt + dt, which differ in the
+/// last bits as often as not; with the switch a quarter tick early both fall after it, and the
+/// sample half a tick before (the first-order hold's midpoint) before it, whatever the bits.
+pub fn switch_time(tick: u64, dt: f64) -> f64 {
+    (tick as f64 - 0.25) * dt
+}
+
 /// The setpoints of a motion not yet in it, in time order, at most [`Retargets::CAPACITY`]:
 /// each goes into the trajectory once the one before it has come ([`ArcTrajectory`] holds one
 /// switch). Preallocated: no allocation as they come and go.
@@ -605,6 +613,26 @@ mod tests {
         assert_eq!(
             late.advance(&mut fresh, 0.6),
             Err(RetargetError::Late { at: 0.5, now: 0.6 })
+        );
+    }
+
+    /// Every way the loop samples tick X's time falls on the new side of X's switch, and the
+    /// hold's midpoint before it on the old, for every tick of a long run at the paper's dt —
+    /// where k·dt and (k − 1)·dt + dt differ in the last bit at some ticks.
+    #[test]
+    fn a_setpoints_switch_falls_between_a_ticks_samples_whatever_the_bits() {
+        let dt = 2e-4;
+        let mut differ = 0;
+        for x in 1..200_000u64 {
+            let at = switch_time(x, dt);
+            let (k_dt, step) = (x as f64 * dt, (x - 1) as f64 * dt + dt);
+            differ += (k_dt != step) as u32;
+            assert!(k_dt >= at && step >= at, "tick {x}");
+            assert!((x - 1) as f64 * dt + 0.5 * dt < at, "tick {x}");
+        }
+        assert!(
+            differ > 0,
+            "the two samples never differ: nothing is tested"
         );
     }
 

@@ -724,7 +724,7 @@ fn follow(
         let mut took = false;
         if let Some(r) = stamped {
             while let Ok(Some(s)) = r.try_next() {
-                let at = s.tick as f64 * arm.dt;
+                let at = rodloop_controller::trajectory::switch_time(s.tick, arm.dt);
                 // more than the queue holds at once: the oldest is already the motion
                 let _ = arm.retargets.push(at, s.values);
             }

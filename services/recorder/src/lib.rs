@@ -337,7 +337,7 @@ impl Recorder {
     /// `/rodloop/setpoint`, which a replay plays back) and, from its tick on, into the motion
     /// the tracking error, the snapshots and the view are taken against.
     pub fn setpoint(&mut self, s: &Setpoint) -> Result<(), RunError> {
-        let at = s.tick as f64 * self.config.sim.dt;
+        let at = rodloop_controller::trajectory::switch_time(s.tick, self.config.sim.dt);
         for q in &mut self.setpoints {
             q.push(at, s.values)
                 .map_err(|e| RunError::Input(format!("setpoint {}: {e}", s.seq)))?;
