@@ -594,14 +594,23 @@ pub fn markdown(outcomes: &[Outcome]) -> String {
             line.push_str(&format!(": {}", diverged.join("; ")));
         }
         let worst = |f: &dyn Fn(&Outcome) -> f64| group.iter().map(|o| f(o)).fold(0.0, f64::max);
-        let nees_worst = group.iter().max_by(|a, b| {
+        // the NEES of the seeds that have one (none for late frames, whose covariance is at
+        // capture time): "—" where none was computed, never a number
+        let computed: Vec<&&Outcome> = group.iter().filter(|o| o.nees.samples > 0).collect();
+        let nees_worst = computed.iter().max_by(|a, b| {
             (a.nees.per_dim - 1.0)
                 .abs()
                 .total_cmp(&(b.nees.per_dim - 1.0).abs())
         });
-        let consistent = group.iter().filter(|o| o.nees.consistent).count();
+        let consistent = match computed.len() {
+            0 => "—".to_string(),
+            c => format!(
+                "{}/{c}",
+                computed.iter().filter(|o| o.nees.consistent).count()
+            ),
+        };
         line.push_str(&format!(
-            " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {} | {consistent}/{n} |\n",
+            " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {} | {consistent} |\n",
             worst(&|o| o.ratio_p),
             worst(&|o| o.ratio_r),
             worst(&|o| o.max_estimation_after_1s.p),
@@ -795,4 +804,62 @@ pub fn svg(path: &Path, outcomes: &[Outcome]) -> Result<(), String> {
         }
     }
     root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcome(row: usize, seed: u64, nees: Nees) -> Outcome {
+        Outcome {
+            row,
+            scenario: format!("row {row}"),
+            seed,
+            status: "converged".into(),
+            diverged_tick: None,
+            reason: None,
+            initial_tracking: SupErrors::default(),
+            final_tracking: SupErrors::default(),
+            ratio_p: 1e-3,
+            ratio_r: 1e-3,
+            final_estimation: SupErrors::default(),
+            max_estimation_after_1s: SupErrors::default(),
+            nees,
+            material: None,
+        }
+    }
+
+    /// A row whose seeds have no NEES (late frames) shows "—" for it and for its count, not a
+    /// number; a row with one shows the seed farthest from 1 and the seeds consistent of those
+    /// computed.
+    #[test]
+    fn a_nees_not_computed_reads_as_a_dash() {
+        let none = nees_of(0.0, 0, 60);
+        let fine = nees_of(1.01 * 60.0 * 400.0, 400, 60);
+        let far = nees_of(3.0 * 60.0 * 400.0, 400, 60);
+        assert!(fine.consistent && !far.consistent);
+        let table = markdown(&[
+            outcome(11, 1, none.clone()),
+            outcome(11, 2, none.clone()),
+            outcome(12, 1, fine),
+            outcome(12, 2, far),
+            outcome(12, 3, none),
+        ]);
+        let line = |row: &str| {
+            table
+                .lines()
+                .find(|l| l.starts_with(&format!("| {row} |")))
+                .unwrap_or_default()
+                .to_string()
+        };
+        let late = line("11");
+        assert!(late.ends_with("| — | — |"), "{late}");
+        assert!(!late.contains("0.000"), "{late}");
+        let mixed = line("12");
+        assert!(
+            mixed.contains("3.000 (") && mixed.contains("overconfident"),
+            "{mixed}"
+        );
+        assert!(mixed.ends_with("| 1/2 |"), "{mixed}");
+    }
 }
