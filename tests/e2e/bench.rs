@@ -12,18 +12,21 @@ fn scratch(name: &str) -> PathBuf {
 
 /// Runs `rodloop bench <args> --json DIR/out.json --out DIR` and reads the JSON it wrote.
 fn bench_json(args: &[&str], dir: &std::path::Path) -> serde_json::Value {
-    let json = dir.join("out.json");
+    let out = ["--out", dir.to_str().expect("utf-8")];
+    bench_json_only(&[args, &out].concat(), &dir.join("out.json"))
+}
+
+/// Runs `rodloop bench <args> --json JSON` and reads the JSON it wrote.
+fn bench_json_only(args: &[&str], json: &std::path::Path) -> serde_json::Value {
     let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
         .arg("bench")
         .args(args)
         .arg("--json")
-        .arg(&json)
-        .arg("--out")
-        .arg(dir)
+        .arg(json)
         .output()
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json")
+    serde_json::from_str(&std::fs::read_to_string(json).expect("json written")).expect("json")
 }
 
 #[test]
@@ -180,15 +183,7 @@ fn bench_bad_input_is_one_line_and_exit_2() {
 fn bench_controller_times_every_variant_without_allocating() {
     let dir = scratch("controller");
     let json = dir.join("controller.json");
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
-        .args(["bench", "controller", "--steps", "300", "--rounds", "2"])
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .expect("rodloop starts");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let r = bench_json_only(&["controller", "--steps", "300", "--rounds", "2"], &json);
     let variants = r["variants"].as_array().expect("variants");
     assert_eq!(variants.len(), 4, "{r}");
     for v in variants {
@@ -373,15 +368,20 @@ fn bench_identifiability_writes_its_bounds_and_refuses_bad_input() {
 fn bench_budget_times_every_part_of_the_tick_at_each_grid() {
     let dir = scratch("budget");
     let json = dir.join("out.json");
-    let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
-        .args(["bench", "budget", "--nodes", "11,21", "--plant-nodes", "21"])
-        .args(["--ticks", "60", "--rounds", "1", "--json"])
-        .arg(&json)
-        .output()
-        .expect("rodloop starts");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json written")).expect("json");
+    let r = bench_json_only(
+        &[
+            "budget",
+            "--nodes",
+            "11,21",
+            "--plant-nodes",
+            "21",
+            "--ticks",
+            "60",
+            "--rounds",
+            "1",
+        ],
+        &json,
+    );
     let grids = r.as_array().expect("a list of grids");
     assert_eq!(grids.len(), 2);
     for (g, nodes) in grids.iter().zip([11, 21]) {
