@@ -8,7 +8,7 @@
 use rodloop_shared::config::Config;
 use zenoh::Wait;
 
-/// A Zenoh peer (Zenoh's `Session` type).
+/// A Zenoh peer, as the link and the ros role open one.
 pub type Peer = zenoh::Session;
 
 /// Why a Zenoh peer of the link (or of the ROS 2 role) could not be made.
