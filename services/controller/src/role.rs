@@ -266,6 +266,30 @@ impl ControllerRole {
 /// The controller of a run without estimator: driven by the true state.
 pub struct FromTruth(pub ControllerRole);
 
+impl ControllerRole {
+    /// A role's answer at tick `t`: the setpoint that came too late first (the run stops), then
+    /// Command_k from the state block `x` by `command`, or the last good command held in a tick
+    /// without one.
+    fn answer<B>(
+        &mut self,
+        t: &Tick,
+        x: Option<&B>,
+        out: &mut Command,
+        command: fn(&mut ControllerRole, &B, &mut Command) -> Result<Verdict, RoleError>,
+    ) -> Result<(), RoleError> {
+        if let Some(e) = self.late.take() {
+            return Err(e);
+        }
+        match x {
+            Some(x) => command(self, x, out).map(|_| ()),
+            None => {
+                self.hold(t.k, out);
+                Ok(())
+            }
+        }
+    }
+}
+
 impl Role for ControllerRole {
     const NAME: RoleName = RoleName::Controller;
     type Input = Estimate;
@@ -287,16 +311,7 @@ impl Role for ControllerRole {
         estimate: Option<&Estimate>,
         out: &mut Command,
     ) -> Result<(), RoleError> {
-        if let Some(e) = self.late.take() {
-            return Err(e);
-        }
-        match estimate {
-            Some(e) => self.command(e, out).map(|_| ()),
-            None => {
-                self.hold(t.k, out);
-                Ok(())
-            }
-        }
+        self.answer(t, estimate, out, ControllerRole::command)
     }
 
     /// The next command's work that needs no estimate ([`ControllerRole::prepare`]), on the
@@ -329,16 +344,8 @@ impl Role for FromTruth {
         truth: Option<&Truth>,
         out: &mut Command,
     ) -> Result<(), RoleError> {
-        if let Some(e) = self.0.late.take() {
-            return Err(e);
-        }
-        match truth {
-            Some(x) => self.0.command_from_truth(x, out).map(|_| ()),
-            None => {
-                self.0.hold(t.k, out);
-                Ok(())
-            }
-        }
+        self.0
+            .answer(t, truth, out, ControllerRole::command_from_truth)
     }
 
     fn after(&mut self, t: &Tick, applied: Option<&Command>) {
