@@ -13,7 +13,7 @@ pub const LOCK_FILE: &str = ".rodloop.lock";
 
 /// The files a run writes to its folder: a folder holding [`RECORD_FILES`] holds a run's
 /// record, and `--overwrite` removes these (and their staged `.tmp`) before the run.
-pub const OUTPUT_FILES: [&str; 15] = [
+pub const OUTPUT_FILES: [&str; 24] = [
     "summary.json",
     "run.mcap",
     "tip.csv",
@@ -24,6 +24,15 @@ pub const OUTPUT_FILES: [&str; 15] = [
     "tick_period.hgrm",
     "critical_path.hgrm",
     "riccati.hgrm",
+    "driver_frame.hgrm",
+    "driver_step.hgrm",
+    "driver_wake.hgrm",
+    "estimator_process.hgrm",
+    "estimator_after.hgrm",
+    "estimator_wait.hgrm",
+    "controller_process.hgrm",
+    "controller_after.hgrm",
+    "controller_wait.hgrm",
     "plant_timing.json",
     "estimator_timing.json",
     "controller_timing.json",

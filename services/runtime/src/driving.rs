@@ -98,6 +98,12 @@ struct Loop<'a> {
     period: Histogram<u64>,
     /// From a tick's Measurement to its Command (estimator update + controller + two hops).
     critical: Histogram<u64>,
+    /// The driver's own parts of a tick: the frame measured and published (with its truth
+    /// when sent before the command), the guard and the step (`apply`), and — real time — the
+    /// wake-up, how late the tick's publication is after its due time.
+    frame: Histogram<u64>,
+    step: Histogram<u64>,
+    wake: Histogram<u64>,
     /// The periods that went without their command on time (`services.overrun`).
     misses: u64,
     /// The commands that came after their tick (with "catch_up", every miss is one).
@@ -145,6 +151,9 @@ pub fn drive(
         last_publish: None,
         period: latency_histogram()?,
         critical: latency_histogram()?,
+        frame: latency_histogram()?,
+        step: latency_histogram()?,
+        wake: latency_histogram()?,
         misses: 0,
         late_commands: 0,
         causes: Misses::default(),
@@ -175,6 +184,11 @@ pub fn drive(
         "scheduling": scheduling,
         "tick_period": percentiles_us(&run.period),
         "critical_path": percentiles_us(&run.critical),
+        "parts": {
+            "frame": percentiles_us(&run.frame),
+            "step": percentiles_us(&run.step),
+            "wake": percentiles_us(&run.wake),
+        },
         "rejected": { "command": run.guard.rejected() },
     });
     if let Some(b) = &broken {
@@ -182,6 +196,9 @@ pub fn drive(
     }
     write_histogram(&args.out, "tick_period", &run.period)?;
     write_histogram(&args.out, "critical_path", &run.critical)?;
+    write_histogram(&args.out, "driver_frame", &run.frame)?;
+    write_histogram(&args.out, "driver_step", &run.step)?;
+    write_histogram(&args.out, "driver_wake", &run.wake)?;
     write_report(&args.out, "plant_timing.json", &timing)?;
     match broken {
         Some(b) => Err(b.ended),
@@ -340,6 +357,10 @@ impl Loop<'_> {
             self.clock(k);
         }
         let published = Instant::now();
+        if self.args.realtime {
+            let late = published.saturating_duration_since(self.clock.due(k));
+            self.wake.saturating_record(nanos(late).max(1));
+        }
         if let Some(last) = self.last_publish {
             self.period.saturating_record(nanos(published - last));
         }
@@ -358,6 +379,7 @@ impl Loop<'_> {
             None => Ok(()),
         });
         framed.map_err(failed)?;
+        let sent = Instant::now();
         // Truth once the command is in, when only the recorder reads it
         // (`Tick::truth_after_command`): sent first, it is driver time the estimator waits
         // for on their shared core (docs/decisions/0010-realtime-clock.md). The same blocks are
@@ -370,6 +392,7 @@ impl Loop<'_> {
         if !truth_later {
             publish_truth(driver).map_err(failed)?;
         }
+        self.frame.saturating_record(nanos(sent - published).max(1));
         if t.last {
             return Ok(());
         }
@@ -412,12 +435,14 @@ impl Loop<'_> {
                 self.clock.dt,
             );
         }
+        let stepping = Instant::now();
         let applied = match self.guard.admit(&c) {
             Ok(Applied::Command) => driver.apply(Some(&c)),
             // a rejected command is not applied: the safe command is, for this tick
             Ok(Applied::Safe(safe, _)) => driver.apply(safe),
             Err(too_many) => return Err(broken(Ended::Failed(too_many.to_string()))),
         };
+        self.step.saturating_record(nanos(stepping.elapsed()).max(1));
         applied.map_err(|e| failed(e.to_string()))
     }
 

@@ -92,8 +92,24 @@ impl Ending<'_> {
                 report
                     .files
                     .extend(["config.toml", "tick_period.hgrm", "critical_path.hgrm"]);
+                // each role's parts of a tick (`driving::Loop`, `roles::serve::Parts`)
+                report
+                    .files
+                    .extend(["driver_frame.hgrm", "driver_step.hgrm", "driver_wake.hgrm"]);
                 if config.estimator.enabled {
-                    report.files.push("riccati.hgrm");
+                    report.files.extend([
+                        "riccati.hgrm",
+                        "estimator_process.hgrm",
+                        "estimator_after.hgrm",
+                        "estimator_wait.hgrm",
+                    ]);
+                }
+                if config.control.enabled {
+                    report.files.extend([
+                        "controller_process.hgrm",
+                        "controller_after.hgrm",
+                        "controller_wait.hgrm",
+                    ]);
                 }
                 return Ok(report);
             }

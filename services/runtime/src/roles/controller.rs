@@ -1,6 +1,6 @@
 //! The controller process: Estimate_k in (Truth_k when the run has no estimator), the tracking
 //! law, Command_k out.
-use super::serve::{serve, Ports};
+use super::serve::{serve, Parts, Ports};
 use crate::process::{
     exit_with, linger, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
@@ -8,7 +8,6 @@ use rodloop_controller::role::{ControllerRole, FromTruth};
 use rodloop_shared::blocks::{Estimate, Truth};
 use rodloop_shared::setpoint::SetpointReceiver;
 use rodloop_shared::transport::{loop_ports, node, Receiver, TopicName, Topics};
-use rodloop_telemetry::hgrm::latency_histogram;
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
@@ -45,8 +44,8 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     // the setpoints of the motion the launcher stamps (docs/ros2.md): taken each tick
     let setpoints = SetpointReceiver::open(&node)?;
     let go = lifeline.await_go()?;
-    // the controller's step is timed by the driver's critical path, not here
-    let mut work = latency_histogram()?;
+    // the controller's step (process) and its preparation of the next (after), per tick
+    let mut parts = Parts::new()?;
     let (rejected, result) = match source {
         Source::Estimate(estimates) => {
             estimates.from_publisher(go.publisher(TopicName::Estimate));
@@ -55,7 +54,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 output: &commands,
                 commands: None,
             };
-            let result = serve(&mut role, &config, &lifeline, ports, &mut work, |r| {
+            let result = serve(&mut role, &config, &lifeline, ports, &mut parts, |r| {
                 take_setpoints(&setpoints, r)
             });
             (role.rejected(), result)
@@ -68,17 +67,21 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
                 output: &commands,
                 commands: None,
             };
-            let result = serve(&mut role, &config, &lifeline, ports, &mut work, |r| {
+            let result = serve(&mut role, &config, &lifeline, ports, &mut parts, |r| {
                 take_setpoints(&setpoints, &mut r.0)
             });
             (role.0.rejected(), result)
         }
     };
     // what it rejected, for the run's summary (also when the run broke)
+    let timed = match result {
+        Ok(()) => Some(parts.write(&args.out, "controller")?),
+        Err(_) => None,
+    };
     let _ = write_report(
         &args.out,
         "controller_timing.json",
-        &serde_json::json!({ "rejected": { "source": rejected } }),
+        &serde_json::json!({ "rejected": { "source": rejected }, "parts": timed }),
     );
     result?;
     linger();

@@ -1,12 +1,12 @@
 //! The estimator process: Measurement_k in, the update, Estimate_k out; then Command_k in (when
 //! the run has a controller) and the prediction to k + 1.
-use super::serve::{serve, Ports};
+use super::serve::{serve, Parts, Ports};
 use crate::process::{
     exit_with, linger, write_histogram, write_report, Ended, Lifeline, ProcessArgs, STARTUP_TIMEOUT,
 };
 use rodloop_estimator::role::EstimatorRole;
 use rodloop_shared::transport::{loop_ports, node, TopicName, Topics};
-use rodloop_telemetry::hgrm::{latency_histogram, percentiles_us};
+use rodloop_telemetry::hgrm::percentiles_us;
 
 /// The process's whole life: its one error line and exit code at the end.
 pub fn main(args: &ProcessArgs) -> ! {
@@ -58,13 +58,13 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
     }
     // the estimator's work per tick: update (gain, Cholesky of S, P − WWᵀ, correction) plus
     // prediction (linearization, P ← F P Fᵀ + Q, the state's own step)
-    let mut riccati = latency_histogram()?;
+    let mut parts = Parts::new()?;
     let ports = Ports {
         input: &measurements,
         output: &estimates,
         commands: commands.as_ref(),
     };
-    let result = serve(&mut role, &config, &lifeline, ports, &mut riccati, |_| {
+    let result = serve(&mut role, &config, &lifeline, ports, &mut parts, |_| {
         Ok(())
     });
     if let Err(e) = result {
@@ -77,13 +77,16 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         return Err(e);
     }
     // with a covariance thread the Riccati step is timed there; inline it is the work above
-    let riccati = role.ekf().riccati_steps().unwrap_or(riccati);
+    let riccati = role.ekf().riccati_steps().unwrap_or(parts.work.clone());
     write_histogram(&args.out, "riccati", &riccati)?;
+    // the update and correction (process), the prediction (after), the wait for the frame
+    let timed = parts.write(&args.out, "estimator")?;
     write_report(
         &args.out,
         "estimator_timing.json",
         &serde_json::json!({
             "riccati": percentiles_us(&riccati),
+            "parts": timed,
             "rejected": { "measurement": role.rejected() },
         }),
     )?;

@@ -22,7 +22,48 @@ pub struct Ports<'a, R: Role> {
     pub commands: Option<&'a Receiver<Command>>,
 }
 
-/// Runs `role` through every tick; `work` gets each tick's time in `process` and `after`, and
+/// A role's time per tick, part by part (ns): `work` its `process` and `after` together,
+/// `process` the answer (on the loop's critical path), `after` the work after the tick, `wait`
+/// the time blocked for the tick's input (idle time and the wake-up together). Made before the
+/// loop: recording into a histogram does not allocate within its bounds.
+pub struct Parts {
+    pub work: Histogram<u64>,
+    pub process: Histogram<u64>,
+    pub after: Histogram<u64>,
+    pub wait: Histogram<u64>,
+}
+
+impl Parts {
+    pub fn new() -> Result<Parts, String> {
+        let h = rodloop_telemetry::hgrm::latency_histogram;
+        Ok(Parts {
+            work: h()?,
+            process: h()?,
+            after: h()?,
+            wait: h()?,
+        })
+    }
+
+    /// Writes `DIR/<role>_process.hgrm`, `_after`, `_wait`; their percentiles for the role's
+    /// timing report.
+    pub fn write(&self, dir: &std::path::Path, role: &str) -> Result<serde_json::Value, Ended> {
+        let mut parts = serde_json::Map::new();
+        for (name, h) in [
+            ("process", &self.process),
+            ("after", &self.after),
+            ("wait", &self.wait),
+        ] {
+            crate::process::write_histogram(dir, &format!("{role}_{name}"), h)?;
+            parts.insert(
+                name.to_string(),
+                rodloop_telemetry::hgrm::percentiles_us(h),
+            );
+        }
+        Ok(serde_json::Value::Object(parts))
+    }
+}
+
+/// Runs `role` through every tick; `parts` gets each tick's time in `process` and `after`, and
 /// `inputs` hands the role what else came for it (the controller's setpoints) before each
 /// `after`. The role's `start` comes first and its `stop` last, however the loop ends.
 pub fn serve<R: Role>(
@@ -30,12 +71,12 @@ pub fn serve<R: Role>(
     config: &Config,
     lifeline: &Lifeline,
     ports: Ports<'_, R>,
-    work: &mut Histogram<u64>,
+    parts: &mut Parts,
     inputs: impl FnMut(&mut R) -> Result<(), Ended>,
 ) -> Result<(), Ended> {
     let failed = |k: u64| move |e| Ended::Failed(format!("tick {k}: {e}"));
     role.start().map_err(failed(0))?;
-    let result = ticks(role, config, lifeline, ports, work, inputs);
+    let result = ticks(role, config, lifeline, ports, parts, inputs);
     role.stop();
     result
 }
@@ -45,7 +86,7 @@ fn ticks<R: Role>(
     config: &Config,
     lifeline: &Lifeline,
     ports: Ports<'_, R>,
-    work: &mut Histogram<u64>,
+    parts: &mut Parts,
     mut inputs: impl FnMut(&mut R) -> Result<(), Ended>,
 ) -> Result<(), Ended> {
     let stop = || lifeline.check();
@@ -62,10 +103,14 @@ fn ticks<R: Role>(
         if let Some(why) = lifeline.quick() {
             return Err(Ended::Stopped(why));
         }
+        let waited = Instant::now();
         let input = match input_at {
             Some(j) => Some(ports.input.next(j, deadline(config, j), &stop)?),
             None => None,
         };
+        if input_at.is_some() {
+            parts.wait.saturating_record(nanos(waited.elapsed()));
+        }
         let began = Instant::now();
         let mut worked = Duration::ZERO;
         if role.answers(&t) {
@@ -78,8 +123,11 @@ fn ticks<R: Role>(
             })?;
         }
         drop(input);
+        if role.answers(&t) {
+            parts.process.saturating_record(nanos(worked));
+        }
         if t.last {
-            work.saturating_record(nanos(worked));
+            parts.work.saturating_record(nanos(worked));
             break;
         }
         let applied = match (role.takes_applied(), t.applies, ports.commands) {
@@ -103,8 +151,9 @@ fn ticks<R: Role>(
             },
             None => role.after(&t, None),
         }
-        worked += began.elapsed();
-        work.saturating_record(nanos(worked));
+        let after = began.elapsed();
+        parts.after.saturating_record(nanos(after));
+        parts.work.saturating_record(nanos(worked + after));
     }
     Ok(())
 }
