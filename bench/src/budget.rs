@@ -6,13 +6,21 @@
 //! plant's step, the estimator's prediction, the controller's preparation. The grids alternate
 //! round by round, so that the host's drift falls on all of them alike.
 //!
+//! Beside each part its floor on this machine: the part's FLOPs at the single-core matmul peak
+//! or the bytes it must move at the copy bandwidth, whichever is longer ([`Floor`]), both rates
+//! measured in the same run, so that each part's distance from what the machine can do is read
+//! off the table.
+//!
 //! What this does not hold: the hops and wake-ups between the role processes (`rodloop bench
-//! loop` measures them) and the work a real-time run's roles do to publish and take blocks.
+//! loop` measures them; a real-time run's `*_wait.hgrm` and `driver_wake.hgrm` hold them) and
+//! the work a real-time run's roles do to publish and take blocks.
 
 use anyhow::{bail, Result};
 use hdrhistogram::Histogram;
 use rodloop_runtime::closed_loop::{Laps, SingleLoop, PARTS};
+use rodloop_estimator::form::CovarianceKind;
 use rodloop_shared::config::Config;
+use rodloop_shared::dynamics::Simulator;
 use serde::Serialize;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -51,6 +59,127 @@ pub struct PartCost {
     pub us_mean: f64,
     /// Its mean over the whole tick's mean.
     pub share: f64,
+    /// The part's operation count ([`part_floors`]) and its floor on this machine.
+    pub mflop: f64,
+    pub kbytes: f64,
+    pub floor_us: f64,
+    /// The p50 over the floor.
+    pub over_floor: f64,
+}
+
+/// The machine's rates, measured in the same run on the pinned core.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Machine {
+    /// Single-core dense f64 matmul (faer, 512³), best of several.
+    pub peak_gflops: f64,
+    /// `copy_from_slice` of 1 MiB (cache-resident, as every part's working set is), best of
+    /// several, bytes read + written per second.
+    pub copy_gbps: f64,
+}
+
+/// Copy bandwidth over `bytes` bytes (read + written), best of 50.
+fn copy_gbps(bytes: usize) -> f64 {
+    let n = bytes / 8;
+    let a: Vec<f64> = (0..n).map(|i| i as f64).collect();
+    let mut b = vec![0.0f64; n];
+    let mut best = f64::INFINITY;
+    for _ in 0..50 {
+        let t = std::time::Instant::now();
+        b.copy_from_slice(std::hint::black_box(&a));
+        std::hint::black_box(&mut b);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (n * 8) as f64 / best / 1e9
+}
+
+/// A part's operation count: FLOPs, and the bytes it must read and write at least.
+#[derive(Debug, Clone, Copy)]
+pub struct Floor {
+    pub flop: f64,
+    pub bytes: f64,
+}
+
+impl Floor {
+    /// The longer of its FLOPs at the peak and its bytes at the copy bandwidth, µs.
+    pub fn us(&self, m: &Machine) -> f64 {
+        (self.flop / (m.peak_gflops * 1e3)).max(self.bytes / (m.copy_gbps * 1e3))
+    }
+}
+
+/// FLOPs per edge of the internal-load kernel (`cosserat::edge_math`, counted from its
+/// operations: the chord 6, RᵀE twice 30, the force 12 + 9 + 15 + 3, Q = R_aᵀR_b 45, its axial
+/// vector, trace and 1/(1 + tr) 7, the moment 9 + 6 + 6, QᵀM and QM 30, the two crosses 18, the
+/// two couples 25).
+pub const EDGE_FLOP: f64 = 221.0;
+/// FLOPs per free node of one kick–drift–kick sub-step's node pass (`dynamics::node_kernel`
+/// and `flight`: the two kicks 3 × 18, the precession ≈ 16, the drift 6, Rodrigues' E ≈ 34 and
+/// R·E 45).
+pub const NODE_FLOP: f64 = 155.0;
+/// FLOPs per free node of the controller's feedback (`tracking`, eqs. (16)–(17): the errors
+/// e_p, e_v, e_R = ½(R*ᵀR − RᵀR*)^∨ (27 + 27 + 9), e_ω, the gyroscopic term and the two laws,
+/// ≈ 120) and of the desired arm's analytic trajectory per node (≈ 60, its sines counted as
+/// ≈ 20 FLOPs each).
+pub const FEEDBACK_FLOP: f64 = 120.0;
+pub const TRAJECTORY_FLOP: f64 = 60.0;
+/// FLOPs per free node of the correction's retraction (the rotation's exp map 34, R·E 45, the
+/// rest of the state's 12 additions).
+pub const RETRACT_FLOP: f64 = 91.0;
+
+/// Each part's floor ([`PARTS`] order) at a grid: the plant of `plant` nodes stepped in
+/// `plant_substeps` sub-steps (each an edge pass and a node pass, and one more node pass);
+/// the estimator's model of `est` nodes likewise in `est_substeps`; the held-gain correction
+/// W(L⁻ᵀ(L⁻¹ν_z)) with ν_z the restriction of the 3M innovations to the M_c control nodes
+/// (`Subspace::factor`; 2·3M·M_c + 2·(3M_c)² + 2·12M·3M_c FLOPs, the W of 12M × 3M_c read);
+/// the controller's command (the feedback per node, the Estimate read, the Command written)
+/// and its preparation (the desired arm's trajectory and internal loads per node). Bytes are
+/// the blocks and state each part must read and write: a state of n nodes is 18n f64
+/// (p, R, v, ω), a frame 3n.
+pub fn part_floors(
+    (plant, plant_substeps): (usize, u32),
+    (est, est_substeps): (usize, u32),
+    control_free_nodes: usize,
+) -> [Floor; 6] {
+    let step = |n: usize, s: u32| (n - 1) as f64 * ((EDGE_FLOP + NODE_FLOP) * s as f64 + NODE_FLOP);
+    let state = |n: usize| 18.0 * 8.0 * n as f64;
+    let (m, mc) = ((est - 1) as f64, control_free_nodes as f64);
+    [
+        // the frame (3n) and the truth (18n) written, the state read
+        Floor {
+            flop: 3.0 * (plant - 1) as f64,
+            bytes: 2.0 * state(plant) + 3.0 * 8.0 * plant as f64,
+        },
+        Floor {
+            flop: 2.0 * 3.0 * m * mc
+                + 2.0 * (3.0 * mc).powi(2)
+                + 2.0 * 12.0 * m * 3.0 * mc
+                + RETRACT_FLOP * m,
+            bytes: 8.0 * (12.0 * m * 3.0 * mc) + 2.0 * state(est),
+        },
+        Floor {
+            flop: FEEDBACK_FLOP * m,
+            bytes: state(est) + 6.0 * 8.0 * est as f64,
+        },
+        Floor {
+            flop: step(plant, plant_substeps),
+            bytes: 2.0 * state(plant),
+        },
+        Floor {
+            flop: step(est, est_substeps),
+            bytes: 2.0 * state(est),
+        },
+        Floor {
+            flop: (EDGE_FLOP + TRAJECTORY_FLOP) * m,
+            bytes: state(est),
+        },
+    ]
+}
+
+/// The sub-steps of a rod of the configuration's at `nodes` nodes.
+fn substeps(config: &Config, nodes: usize) -> Result<u32> {
+    let mut c = config.clone();
+    c.rod.nodes = nodes;
+    let sim = Simulator::new(&c).map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(sim.bound().substeps)
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -65,6 +194,9 @@ pub struct GridBudget {
     pub tick_us_mean: f64,
     /// The tick's mean over the period dt.
     pub of_period: f64,
+    /// The parts' floors summed, µs, and the rates they are at.
+    pub floor_us: f64,
+    pub machine: Machine,
 }
 
 const WARMUP: u64 = 1000;
@@ -130,34 +262,59 @@ pub fn run(args: &BudgetBenchArgs) -> Result<Vec<GridBudget>> {
             run_grid(c, parts, whole)?;
         }
     }
+    let machine = Machine {
+        peak_gflops: crate::riccati::peak_gflops(),
+        copy_gbps: copy_gbps(1 << 20),
+    };
     let us = |ns: f64| ns / 1e3;
-    Ok(configs
+    configs
         .iter()
         .zip(&hists)
         .map(|(c, (parts, whole))| {
             let tick_mean = whole.mean();
-            GridBudget {
+            let ne = c.estimator.nodes;
+            let mc = match CovarianceKind::from_config(
+                c.estimator.covariance,
+                c.estimator.covariance_nodes,
+                ne,
+            ) {
+                CovarianceKind::Subspace { control_nodes } => control_nodes.saturating_sub(1),
+                CovarianceKind::Dense => ne - 1,
+            };
+            let floors = part_floors(
+                (c.rod.nodes, substeps(c, c.rod.nodes)?),
+                (ne, substeps(c, ne)?),
+                mc,
+            );
+            Ok(GridBudget {
                 estimator_nodes: c.estimator.nodes,
                 plant_nodes: c.rod.nodes,
                 ticks: whole.len(),
                 parts: PARTS
                     .iter()
                     .zip(parts)
-                    .map(|(name, h)| PartCost {
+                    .zip(&floors)
+                    .map(|((name, h), f)| PartCost {
                         part: name,
                         us_p50: us(h.value_at_quantile(0.5) as f64),
                         us_p99: us(h.value_at_quantile(0.99) as f64),
                         us_mean: us(h.mean()),
                         share: h.mean() / tick_mean,
+                        mflop: f.flop / 1e6,
+                        kbytes: f.bytes / 1e3,
+                        floor_us: f.us(&machine),
+                        over_floor: us(h.value_at_quantile(0.5) as f64) / f.us(&machine),
                     })
                     .collect(),
                 tick_us_p50: us(whole.value_at_quantile(0.5) as f64),
                 tick_us_p99: us(whole.value_at_quantile(0.99) as f64),
                 tick_us_mean: us(tick_mean),
                 of_period: tick_mean * 1e-9 / c.sim.dt,
-            }
+                floor_us: floors.iter().map(|f| f.us(&machine)).sum(),
+                machine,
+            })
         })
-        .collect())
+        .collect()
 }
 
 pub fn run_and_write(args: &BudgetBenchArgs) -> Result<Vec<GridBudget>> {
@@ -171,23 +328,30 @@ pub fn run_and_write(args: &BudgetBenchArgs) -> Result<Vec<GridBudget>> {
 pub fn print(budgets: &[GridBudget]) {
     for b in budgets {
         println!(
-            "estimator {} nodes (plant {}), {} ticks: the tick p50 {:.1} µs, p99 {:.1} µs, mean {:.1} µs = {:.0} % of dt",
+            "estimator {} nodes (plant {}), {} ticks: the tick p50 {:.1} µs, p99 {:.1} µs, mean {:.1} µs = {:.0} % of dt; floor {:.1} µs (peak {:.1} GFLOP/s, copy {:.1} GB/s)",
             b.estimator_nodes,
             b.plant_nodes,
             b.ticks,
             b.tick_us_p50,
             b.tick_us_p99,
             b.tick_us_mean,
-            100.0 * b.of_period
+            100.0 * b.of_period,
+            b.floor_us,
+            b.machine.peak_gflops,
+            b.machine.copy_gbps
         );
         for p in &b.parts {
             println!(
-                "  {:32} p50 {:7.1} µs  p99 {:7.1} µs  mean {:7.1} µs  {:4.0} %",
+                "  {:32} p50 {:7.1} µs  p99 {:7.1} µs  mean {:7.1} µs  {:4.0} %  floor {:6.2} µs ({:.3} MFLOP, {:.1} kB)  p50/floor {:5.1}",
                 p.part,
                 p.us_p50,
                 p.us_p99,
                 p.us_mean,
-                100.0 * p.share
+                100.0 * p.share,
+                p.floor_us,
+                p.mflop,
+                p.kbytes,
+                p.over_floor
             );
         }
     }
