@@ -115,12 +115,17 @@ pub const EDGE_FLOP: f64 = 221.0;
 /// and `flight`: the two kicks 3 × 18, the precession ≈ 16, the drift 6, Rodrigues' E ≈ 34 and
 /// R·E 45).
 pub const NODE_FLOP: f64 = 155.0;
-/// FLOPs per free node of the controller's feedback (`tracking`, eqs. (16)–(17): the errors
-/// e_p, e_v, e_R = ½(R*ᵀR − RᵀR*)^∨ (27 + 27 + 9), e_ω, the gyroscopic term and the two laws,
-/// ≈ 120) and of the desired arm's analytic trajectory per node (≈ 60, its sines counted as
-/// ≈ 20 FLOPs each).
-pub const FEEDBACK_FLOP: f64 = 120.0;
-pub const TRAJECTORY_FLOP: f64 = 60.0;
+/// FLOPs per free node of the controller's command (`Controller::step`, the reference law):
+/// the feedback of eqs. (16)–(17) (the errors with RᵀR* twice, e_R's vee, f*, l*: ≈ 160), the
+/// motion ahead at ½dt and dt (2 × (exp 40 + R·E 45 + 12)), the loads at the three τ
+/// (3 × (two rotations of a vector 30, the gyroscopic cross 12, the rest 18)) and the two
+/// Simpson fits (≈ 50). Sines, cosines and square roots are counted as 20 FLOPs each.
+pub const COMMAND_FLOP: f64 = 585.0;
+/// FLOPs per free node of the controller's preparation (`Controller::prepare`, the tapered
+/// arc): two new points of the desired arm a tick (the third is taken over), each the
+/// 6-point Gauss–Legendre sum of the tangent and its rates (6 × ≈ 70, a sine and cosine
+/// among them), R* = exp (40), and the internal loads at it ([`EDGE_FLOP`] + 6).
+pub const PREPARATION_FLOP: f64 = 2.0 * (6.0 * 70.0 + 40.0 + EDGE_FLOP + 6.0);
 /// FLOPs per free node of the correction's retraction (the rotation's exp map 34, R·E 45, the
 /// rest of the state's 12 additions).
 pub const RETRACT_FLOP: f64 = 91.0;
@@ -130,8 +135,8 @@ pub const RETRACT_FLOP: f64 = 91.0;
 /// the estimator's model of `est` nodes likewise in `est_substeps`; the held-gain correction
 /// W(L⁻ᵀ(L⁻¹ν_z)) with ν_z the restriction of the 3M innovations to the M_c control nodes
 /// (`Subspace::factor`; 2·3M·M_c + 2·(3M_c)² + 2·12M·3M_c FLOPs, the W of 12M × 3M_c read);
-/// the controller's command (the feedback per node, the Estimate read, the Command written)
-/// and its preparation (the desired arm's trajectory and internal loads per node). Bytes are
+/// the controller's command (per node, the Estimate read, the Command written) and its
+/// preparation (the desired arm's points and their internal loads per node). Bytes are
 /// the blocks and state each part must read and write: a state of n nodes is 18n f64
 /// (p, R, v, ω), a frame 3n.
 pub fn part_floors(
@@ -156,7 +161,7 @@ pub fn part_floors(
             bytes: 8.0 * (12.0 * m * 3.0 * mc) + 2.0 * state(est),
         },
         Floor {
-            flop: FEEDBACK_FLOP * m,
+            flop: COMMAND_FLOP * m,
             bytes: state(est) + 6.0 * 8.0 * est as f64,
         },
         Floor {
@@ -168,7 +173,7 @@ pub fn part_floors(
             bytes: 2.0 * state(est),
         },
         Floor {
-            flop: (EDGE_FLOP + TRAJECTORY_FLOP) * m,
+            flop: PREPARATION_FLOP * m,
             bytes: state(est),
         },
     ]
