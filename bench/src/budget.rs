@@ -17,8 +17,8 @@
 
 use anyhow::{bail, Result};
 use hdrhistogram::Histogram;
-use rodloop_runtime::closed_loop::{Laps, SingleLoop, PARTS};
 use rodloop_estimator::form::CovarianceKind;
+use rodloop_runtime::closed_loop::{Laps, SingleLoop, PARTS};
 use rodloop_shared::config::Config;
 use rodloop_shared::dynamics::Simulator;
 use serde::Serialize;

@@ -11,8 +11,7 @@ use std::process::Command;
 
 /// The `Total count` and the percentile rows (value µs, percentile) of an `.hgrm` file.
 fn read_hgrm(path: &Path) -> (u64, Vec<(f64, f64)>) {
-    let text = std::fs::read_to_string(path)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let total = text
         .lines()
         .find_map(|l| l.split("Total count    =").nth(1))
@@ -65,7 +64,8 @@ fn a_three_process_run_writes_each_roles_parts_once_a_tick() {
         if count > 0 {
             assert!(rows.len() > 3, "{name}: percentile rows");
             assert!(
-                rows.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].1 <= w[1].1),
+                rows.windows(2)
+                    .all(|w| w[0].0 <= w[1].0 && w[0].1 <= w[1].1),
                 "{name}: percentiles in order"
             );
             assert!(rows[0].0 > 0.0, "{name}: a part takes time");

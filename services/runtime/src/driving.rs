@@ -442,7 +442,8 @@ impl Loop<'_> {
             Ok(Applied::Safe(safe, _)) => driver.apply(safe),
             Err(too_many) => return Err(broken(Ended::Failed(too_many.to_string()))),
         };
-        self.step.saturating_record(nanos(stepping.elapsed()).max(1));
+        self.step
+            .saturating_record(nanos(stepping.elapsed()).max(1));
         applied.map_err(|e| failed(e.to_string()))
     }
 

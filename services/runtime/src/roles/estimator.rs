@@ -64,9 +64,7 @@ fn run(args: &ProcessArgs) -> Result<(), Ended> {
         output: &estimates,
         commands: commands.as_ref(),
     };
-    let result = serve(&mut role, &config, &lifeline, ports, &mut parts, |_| {
-        Ok(())
-    });
+    let result = serve(&mut role, &config, &lifeline, ports, &mut parts, |_| Ok(()));
     if let Err(e) = result {
         // what it rejected, for the run's summary
         let _ = write_report(

@@ -54,10 +54,7 @@ impl Parts {
             ("wait", &self.wait),
         ] {
             crate::process::write_histogram(dir, &format!("{role}_{name}"), h)?;
-            parts.insert(
-                name.to_string(),
-                rodloop_telemetry::hgrm::percentiles_us(h),
-            );
+            parts.insert(name.to_string(), rodloop_telemetry::hgrm::percentiles_us(h));
         }
         Ok(serde_json::Value::Object(parts))
     }
