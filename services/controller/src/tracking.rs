@@ -344,15 +344,21 @@ impl Controller {
             let rt_rd = r.tr_mul(&d.r);
             self.l_star[i] = rt_rd * d.w_t - e.e_r * kr - e.e_w * kw - hat(&w) * (rt_rd * d.w);
         }
-        // The motion the command is meant to produce over the tick, at τ = ½dt and dt (the
-        // reference law uses its rotations only, to turn the inertial terms).
+        // The motion the command is meant to produce over the tick, at τ = ½dt and dt. The
+        // reference law uses the free nodes' rotations only, to turn the inertial terms: it
+        // neither copies the state nor moves the positions (what it reads is the same bits).
+        let whole = self.law == Law::Paper;
         for (k, tau) in [0.5 * self.dt, self.dt].into_iter().enumerate() {
             let ahead = &mut self.ahead[k];
-            ahead.load_from(x);
+            if whole {
+                ahead.load_from(x);
+            }
             for i in 1..n {
-                let dp = x.velocity(i) * tau + self.f_star[i] * (0.5 * tau * tau);
+                if whole {
+                    let dp = x.velocity(i) * tau + self.f_star[i] * (0.5 * tau * tau);
+                    ahead.set_position(i, &(x.position(i) + dp));
+                }
                 let dr = x.angular_velocity(i) * tau + self.l_star[i] * (0.5 * tau * tau);
-                ahead.set_position(i, &(x.position(i) + dp));
                 ahead.set_rotation(i, &(x.rotation(i) * so3::exp(&dr)));
             }
         }
