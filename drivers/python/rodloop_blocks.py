@@ -68,6 +68,19 @@ class Measurement(ctypes.Structure):
         return "rodloop::Measurement::v3"
 
 
+class Imu(ctypes.Structure):
+    """One IMU frame: the IMUs' arclengths on the arm, s[0][imu] (m), their gyros' angular
+    velocity w[axis][imu] (rad/s) and their accelerometers' specific force f[axis][imu]
+    (m/s², Rᵀ(a − g)), both in the section's body frame. Published in the tick a sample
+    arrives (docs/driver.md, "IMU frames")."""
+
+    _fields_ = [("header", Header), ("s", _columns(1)), ("w", _columns(3)), ("f", _columns(3))]
+
+    @staticmethod
+    def type_name():
+        return "rodloop::Imu::v3"
+
+
 class Truth(ctypes.Structure):
     """The arm's actual state on the plant's grid: p, R (entry k is row k//3, column k%3),
     v (global), ω (body)."""
@@ -126,7 +139,10 @@ class Command(ctypes.Structure):
         return "rodloop::Command::v3"
 
 
-BLOCKS = (Header, Measurement, Truth, Estimate, Command)
+BLOCKS = (Header, Measurement, Imu, Truth, Estimate, Command)
+# the blocks whose sizes the layout hash covers (blocks.rs ``layout_hash``; Imu's layouts add
+# its size of their own, ``Layout.imus``)
+HASHED_BLOCKS = (Header, Measurement, Truth, Estimate, Command)
 
 
 def column_fields(block):
@@ -147,7 +163,7 @@ def layout_hash(nodes, places):
     entries (a grid: its node spacing; markers: each arclength) as LE u64; its first 8 bytes
     read as a LE u64."""
     h = blake3.blake3(b"rodloop blocks")
-    for x in (VERSION, nodes, CAPACITY) + tuple(ctypes.sizeof(b) for b in BLOCKS):
+    for x in (VERSION, nodes, CAPACITY) + tuple(ctypes.sizeof(b) for b in HASHED_BLOCKS):
         h.update(struct.pack("<Q", x))
     for x in places:
         h.update(struct.pack("<d", x))
@@ -185,6 +201,13 @@ class Layout:
         """The markers at arclengths ``s`` (Measurement)."""
         s = [float(x) for x in s]
         return cls(len(s), 0.0, layout_hash(len(s), s))
+
+    @classmethod
+    def imus(cls, s):
+        """The IMUs at arclengths ``s`` (Imu): the hash of the places -1 (the IMUs' tag) and
+        ``s``, XOR the Imu block's size (blocks.rs ``Layout::imus``)."""
+        s = [float(x) for x in s]
+        return cls(len(s), 0.0, layout_hash(len(s), [-1.0] + s) ^ ctypes.sizeof(Imu))
 
     def describe(self):
         """What a peer expects of a topic on this grid: its ``rodloop.contract`` attribute."""

@@ -5,7 +5,7 @@
 //! field lists, and those the compiler holds to the structs: a field added to a block and not
 //! listed here is a compile error.
 
-use crate::blocks::{Command, Estimate, Header, Measurement, Truth};
+use crate::blocks::{Command, Estimate, Header, Imu, Measurement, Truth};
 use iceoryx2::prelude::ZeroCopySend;
 use serde::Serialize;
 
@@ -79,6 +79,7 @@ pub fn layouts() -> Vec<BlockLayout> {
             ds
         }),
         layout!(Measurement { header, s, y }),
+        layout!(Imu { header, s, w, f }),
         layout!(Truth { header, p, r, v, w }),
         layout!(Estimate {
             header,

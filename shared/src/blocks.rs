@@ -100,6 +100,21 @@ pub struct Measurement {
     pub y: [Column; 3],
 }
 
+/// One IMU frame (what an inertial unit on the arm gives): per IMU its arclength `s` (m, one
+/// column), its gyro's angular velocity `w` (rad/s) and its accelerometer's specific force `f`
+/// (m/s², the contact force per mass, Rᵀ(a − g)), both in the section's body frame; the header
+/// names the IMUs (nodes: their count) and the capture tick. Published in the tick a sample
+/// arrives, at `sensor.imu_rate_hz`, as late as the marker frames (docs/driver.md).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, ZeroCopySend)]
+#[type_name("rodloop::Imu::v3")]
+pub struct Imu {
+    pub header: Header,
+    pub s: [Column; 1],
+    pub w: [Column; 3],
+    pub f: [Column; 3],
+}
+
 /// The simulator's true state on the plant's grid (for evaluation only; a hardware driver
 /// does not publish it).
 #[repr(C)]
@@ -214,6 +229,27 @@ impl Layout {
     pub fn model(config: &Config) -> Layout {
         let n = config.estimator.nodes;
         Layout::grid(n, config.estimator.rod.length / (n as f64 - 1.0))
+    }
+
+    /// The IMUs at arclengths `s` (`sensor.imus`): Imu. Its hash is of its own kind, so that
+    /// IMUs and markers at the same arclengths are not one layout.
+    pub fn imus(s: &[f64]) -> Layout {
+        let mut places = Vec::with_capacity(s.len() + 1);
+        // a place no marker has (arclengths are positive): the IMUs' tag
+        places.push(-1.0);
+        places.extend_from_slice(s);
+        let mut hash = layout_hash(s.len(), &places);
+        hash ^= size_of::<Imu>() as u64;
+        Layout {
+            nodes: s.len(),
+            ds: 0.0,
+            hash,
+        }
+    }
+
+    /// The configured IMUs (`sensor.imus`): Imu.
+    pub fn imu(config: &Config) -> Layout {
+        Layout::imus(&config.sensor.imus)
     }
 
     /// The sensor's markers (`sensor.markers`): Measurement.
@@ -499,6 +535,7 @@ macro_rules! block {
     };
 }
 block!(Measurement, 4, positions: |b| Some(&b.y), s, y);
+block!(Imu, 7, positions: |_| None, s, w, f);
 block!(Truth, 18, positions: |b| Some(&b.p), p, r, v, w);
 block!(Estimate, 26, positions: |b| Some(&b.p), p, r, v, w, q, u, material);
 block!(Command, 12, positions: |_| None, f, l, f_rate, l_rate);
@@ -514,6 +551,42 @@ pub fn boxed<B: Block>() -> Box<B> {
             std::alloc::handle_alloc_error(layout);
         }
         Box::from_raw(ptr)
+    }
+}
+
+impl Imu {
+    /// One frame: the IMUs at arclengths `s` reading `w` (gyros) and `f` (accelerometers).
+    pub fn fill(&mut self, header: Header, s: &[f64], w: &[V3], f: &[V3]) {
+        let tails_zero = same_grid(&self.header, &header, s.len());
+        self.header = header;
+        self.s[0][..s.len()].copy_from_slice(s);
+        if !tails_zero {
+            self.s[0][s.len()..].fill(0.0);
+        }
+        for k in 0..3 {
+            for (i, (wi, fi)) in w.iter().zip(f).enumerate() {
+                self.w[k][i] = wi[k];
+                self.f[k][i] = fi[k];
+            }
+            if !tails_zero {
+                self.w[k][w.len()..].fill(0.0);
+                self.f[k][f.len()..].fill(0.0);
+            }
+        }
+    }
+
+    /// The gyros' readings.
+    pub fn rates(&self, w: &mut [V3]) {
+        for (i, wi) in w.iter_mut().enumerate() {
+            *wi = V3::new(self.w[0][i], self.w[1][i], self.w[2][i]);
+        }
+    }
+
+    /// The accelerometers' readings.
+    pub fn specific_forces(&self, f: &mut [V3]) {
+        for (i, fi) in f.iter_mut().enumerate() {
+            *fi = V3::new(self.f[0][i], self.f[1][i], self.f[2][i]);
+        }
     }
 }
 

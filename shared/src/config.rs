@@ -97,6 +97,10 @@ pub const RANGES: &[Range] = &[
     within("sensor.noise_cov", 1e-12, 100.0, "m²"),
     within("sensor.rate_hz", 0.0, 1e7, "Hz"),
     within("sensor.latency_ms", 0.0, 1e4, "ms"),
+    within("sensor.imu_rate_hz", 0.0, 1e7, "Hz"),
+    above("sensor.gyro_noise", 0.0, 100.0, "rad/s/√Hz"),
+    above("sensor.accel_noise", 0.0, 1000.0, "m/s²/√Hz"),
+    within("sensor.gyro_bias_walk", 0.0, 100.0, "rad/s²/√Hz"),
     within("estimator.nodes", 3.0, MAX_NODES as f64, ""),
     within("estimator.rod.length", 1e-3, 100.0, "m"),
     within("estimator.rod.radius", 1e-5, 10.0, "m"),
@@ -135,6 +139,9 @@ pub const RANGES: &[Range] = &[
 
 /// The highest CPU number a core key takes (Linux's `CPU_SETSIZE` is 1024).
 pub const MAX_CPU: u64 = 1023;
+
+/// The most IMUs `sensor.imus` takes.
+pub const MAX_IMUS: usize = 16;
 
 /// A number as the error lines and the reference write it: short (`1e300`, not its 301 digits).
 pub fn shown_number(x: f64) -> String {
@@ -338,6 +345,18 @@ pub struct SensorConfig {
     pub rate_hz: f64,
     /// A frame taken at tick k arrives at tick k + round(latency_ms/(1000 sim.dt)), ms.
     pub latency_ms: f64,
+    /// Arclengths of the arm's IMUs, m (none by default): each measures its section's
+    /// body-frame angular velocity and specific force ([`crate::imu`]).
+    pub imus: Vec<f64>,
+    /// IMU samples per second; 0: one every tick. A divisor of 1/sim.dt and a multiple of
+    /// `rate_hz` (a marker frame's capture is an IMU sample's).
+    pub imu_rate_hz: f64,
+    /// The gyros' white-noise density, rad/s/√Hz (discrete std σ·√imu_rate_hz).
+    pub gyro_noise: f64,
+    /// The accelerometers' white-noise density, m/s²/√Hz.
+    pub accel_noise: f64,
+    /// The gyros' bias random walk, rad/s²/√Hz; 0 (the default): no bias.
+    pub gyro_bias_walk: f64,
 }
 
 /// `sensor.markers`: a count or the arclengths.
@@ -1001,6 +1020,11 @@ impl Default for Config {
                 markers: Markers::Count(0),
                 rate_hz: 0.0,
                 latency_ms: 0.0,
+                imus: Vec::new(),
+                imu_rate_hz: 500.0,
+                gyro_noise: 0.01,
+                accel_noise: 0.01,
+                gyro_bias_walk: 0.0,
             },
             // The paper's start (section V): the arm starts undeformed and at rest, so the
             // initial estimate is precise. Not the paper's Q = 0, under which the covariance
@@ -1471,7 +1495,57 @@ impl Config {
                 ),
             ));
         }
+        self.validate_imus()
+    }
+
+    /// `sensor.imus` on the arm, `sensor.imu_rate_hz` a divisor of the tick rate whose period
+    /// divides the frames' (the filter takes the sample captured with each frame).
+    fn validate_imus(&self) -> Result<(), ConfigError> {
+        let s = &self.sensor;
+        let length = self.rod.length;
+        if s.imus.len() > MAX_IMUS {
+            return Err(ConfigError::new(
+                "sensor.imus",
+                format!("has {} arclengths; accepted: 0 to {MAX_IMUS}", s.imus.len()),
+            ));
+        }
+        if let Some(bad) = s.imus.iter().find(|x| !(x.is_finite() && **x > 0.0 && **x <= length)) {
+            return Err(ConfigError::new(
+                "sensor.imus",
+                format!("has an IMU at s = {} m; accepted: arclengths in (0, rod.length = {}] m", shown_number(*bad), shown_number(length)),
+            ));
+        }
+        let tick_hz = 1.0 / self.sim.dt;
+        let r = s.imu_rate_hz;
+        let divides =
+            r > 0.0 && ((tick_hz / r) - (tick_hz / r).round()).abs() < 1e-9 * (tick_hz / r);
+        if !(r.is_finite() && (r == 0.0 || (r <= tick_hz * (1.0 + 1e-12) && divides))) {
+            return Err(ConfigError::new(
+                "sensor.imu_rate_hz",
+                format!("= {}; accepted: 0 (every tick) or a rate at most 1/sim.dt = {} Hz that divides it (a sample every whole number of ticks)", shown_number(r), shown_number(tick_hz)),
+            ));
+        }
+        if !s.imus.is_empty() && !self.frame_every().is_multiple_of(self.imu_every()) {
+            return Err(ConfigError::new(
+                "sensor.imu_rate_hz",
+                format!("= {} takes a sample every {} ticks, which does not divide the frames' {} (sensor.rate_hz = {}); accepted: a multiple of sensor.rate_hz", shown_number(r), self.imu_every(), self.frame_every(), shown_number(s.rate_hz)),
+            ));
+        }
+        if !s.imus.is_empty() && self.estimator.material == MaterialModel::Estimated {
+            return Err(ConfigError::new(
+                "sensor.imus",
+                "with estimator.material = \"estimated\": the material's estimator reads marker frames only; accepted: no IMUs, or estimator.material = \"fixed\"",
+            ));
+        }
         Ok(())
+    }
+
+    /// Ticks from one IMU sample to the next (1: every tick).
+    pub fn imu_every(&self) -> u64 {
+        match self.sensor.imu_rate_hz {
+            r if r > 0.0 => ((1.0 / (r * self.sim.dt)).round() as u64).max(1),
+            _ => 1,
+        }
     }
 
     /// The estimator's model as a rod: `estimator.rod.*` on `estimator.nodes` nodes.

@@ -4,7 +4,7 @@
 //! the safe command) is the runtime's; a driver only answers these calls, in this order, each
 //! tick k: `measure(k)`, `truth(k)` (with `services.truth`), `apply(u_k)`.
 
-use crate::blocks::{Command, Measurement, Truth};
+use crate::blocks::{Command, Imu, Measurement, Truth};
 
 /// Why a driver could not go on.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -40,6 +40,13 @@ pub trait Driver {
     /// as the configuration says (`sensor.rate_hz`, `sensor.latency_ms`): the estimator waits
     /// for them in those ticks.
     fn measure(&mut self, k: u64, out: &mut Measurement) -> Result<bool, DriverError>;
+    /// Writes the IMU frame that arrives at tick k, if one does (`true`): with `sensor.imus`,
+    /// called after `measure(k)`; the samples arrive as the configuration says
+    /// (`sensor.imu_rate_hz`, as late as the marker frames). A driver without IMUs keeps the
+    /// default (none).
+    fn imu(&mut self, _k: u64, _out: &mut Imu) -> Result<bool, DriverError> {
+        Ok(false)
+    }
     /// Tick k's actual state (called only with `services.truth = true`).
     fn truth(&mut self, k: u64, out: &mut Truth) -> Result<(), DriverError>;
     /// Applies u_k; `None`: no control input (a run without controller, or the zero safe

@@ -11,6 +11,7 @@ pub mod driver;
 pub mod dual;
 pub mod dynamics;
 pub mod grids;
+pub mod imu;
 pub mod guard;
 pub mod lanes;
 pub mod lockfile;

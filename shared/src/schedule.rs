@@ -38,6 +38,8 @@ pub struct Schedule {
     delay: u64,
     control: bool,
     estimator: bool,
+    /// Ticks between IMU samples; 0: no IMUs.
+    imu_every: u64,
 }
 
 impl Schedule {
@@ -49,6 +51,10 @@ impl Schedule {
             delay: config.link.delay_ticks,
             control: config.control.enabled,
             estimator: config.estimator.enabled,
+            imu_every: match config.sensor.imus.is_empty() {
+                true => 0,
+                false => config.imu_every(),
+            },
         }
     }
 
@@ -63,6 +69,16 @@ impl Schedule {
     pub fn frame_arriving(&self, k: u64) -> Option<u64> {
         let capture = k.checked_sub(self.latency)?;
         capture.is_multiple_of(self.frame_every).then_some(capture)
+    }
+
+    /// Whether an IMU frame arrives at tick k, and the tick it was captured at: samples are
+    /// taken at the multiples of [`Config::imu_every`] and arrive as late as the frames.
+    pub fn imu_arriving(&self, k: u64) -> Option<u64> {
+        if self.imu_every == 0 {
+            return None;
+        }
+        let capture = k.checked_sub(self.latency)?;
+        capture.is_multiple_of(self.imu_every).then_some(capture)
     }
 
     /// Tick `k`'s content.

@@ -86,7 +86,7 @@ fn the_python_mirror_of_the_blocks_has_the_layout_rust_prints_and_a_difference_i
         let layout = blocks_json(nodes);
         let (code, text) = check(&py, &layout, &dir, &format!("layout{nodes}.json"));
         assert_eq!(code, 0, "{text}");
-        // every field of every block (27: 7 + 3 + 5 + 7 + 5), and the hashes of this grid
+        // every field of every block (31: 7 + 3 + 4 + 5 + 7 + 5), and the hashes of this grid
         // and of the markers at its free nodes (BLAKE3 on both sides, over what each side
         // computes of its own blocks and grids)
         let blocks = layout["blocks"].as_array().expect("blocks");

@@ -521,7 +521,7 @@ impl Covariance {
     /// Measures the markers of `obs` from now on: H has the two blocks of each marker
     /// ([`Observation`]). Allocates the gain's factors for its size (at start-up).
     pub fn observe(&mut self, obs: Observation) {
-        let (n, rows) = (12 * self.m, 3 * obs.markers_count());
+        let (n, rows) = (12 * self.m, obs.rows());
         self.gain = Gain::with_rows(self.m, rows);
         self.wt = Mat::zeros(n, rows);
         self.lt = Mat::zeros(rows, rows);
@@ -536,7 +536,7 @@ impl Covariance {
         self.obs.as_ref()
     }
 
-    /// Entries of a measurement: 3 per marker.
+    /// Entries of a measurement: 3 per marker and per gyro.
     pub fn measurement_rows(&self) -> usize {
         self.gain.l.nrows()
     }
@@ -669,16 +669,17 @@ impl Covariance {
     pub fn factor(&mut self, r: f64) -> Result<&Gain, CovarianceError> {
         let _ftz = FlushSubnormals::new();
         if let Some(obs) = &self.obs {
-            // W = P Hᵀ: column 3m + k is Σ_e w_e P[:, δp_{a_e},k]; S = H W + R alike
+            // W = P Hᵀ: column j is Σ_e w_e P[:, i_e] over row j's entries (a marker's on
+            // δp_{a_e},k, a gyro's on δω_{a_e},k); S = H W + R alike, R diagonal (rI for the
+            // markers, the gyros' ratio times r for theirs)
             let g = &mut self.gain;
-            let rows = 3 * obs.markers_count();
+            let (rows, free) = (obs.rows(), self.m);
             for j in 0..rows {
-                let (m, k) = (j / 3, j % 3);
                 let mut col = g.w.as_mut().col_mut(j);
                 col.fill(0.0);
-                for &(a, w) in obs.entries(m) {
+                for &(i, w) in &obs.row(j, free).0 {
                     if w != 0.0 {
-                        let pc = self.p.as_ref().col(Self::position_index(a, k));
+                        let pc = self.p.as_ref().col(i);
                         for (x, y) in col.rb_mut().iter_mut().zip(pc.iter()) {
                             *x += w * y;
                         }
@@ -687,14 +688,14 @@ impl Covariance {
             }
             for j in 0..rows {
                 for i in 0..rows {
-                    let (m, k) = (i / 3, i % 3);
                     g.l[(i, j)] = obs
-                        .entries(m)
+                        .row(i, free)
+                        .0
                         .iter()
-                        .map(|&(a, w)| w * g.w[(Self::position_index(a, k), j)])
+                        .map(|&(s, w)| w * g.w[(s, j)])
                         .sum::<f64>();
                 }
-                g.l[(j, j)] += r;
+                g.l[(j, j)] += r * obs.row(j, free).1;
             }
             return self.cholesky();
         }

@@ -193,6 +193,9 @@ pub struct Sensor {
     pub frame_every: u64,
     /// Ticks from a frame's capture to its arrival.
     pub latency: u64,
+    /// Gyros (IMUs) read with each frame: their arclengths, and their noise variance over the
+    /// markers' ([`Observation::with_gyros`]); `None`: none.
+    pub gyros: Option<(Vec<f64>, f64)>,
 }
 
 impl Sensor {
@@ -202,6 +205,7 @@ impl Sensor {
             markers: None,
             frame_every: 1,
             latency: 0,
+            gyros: None,
         }
     }
 }
@@ -275,6 +279,11 @@ pub struct Ekf {
     predicted: Vec<V3>,
     /// [`Ekf::update`]'s frame: the free nodes' positions.
     frame: Vec<V3>,
+    /// The gyros' readings for the next frame ([`Ekf::set_gyros`]), whether there are any,
+    /// and their predicted values.
+    gyro_y: Vec<V3>,
+    gyro_in: bool,
+    gyro_predicted: Vec<V3>,
     /// Ticks between frames: the covariance's refresh ticks are the capture ticks.
     every: u64,
     /// With late frames: the ticks since the oldest frame in flight.
@@ -338,11 +347,21 @@ impl Ekf {
             Some(walk) => Covariance::shape_prior(n - 1, model.grid.ds, settings.initial_std, walk),
             None => Covariance::new(n - 1, settings.initial_std),
         };
-        let obs = sensor
-            .markers
-            .as_ref()
-            .map(|s| Observation::markers(&model.grid, s));
-        let rows = obs.as_ref().map_or(3 * (n - 1), |o| 3 * o.markers_count());
+        let obs = match (&sensor.markers, &sensor.gyros) {
+            (None, None) => None,
+            (Some(s), None) => Some(Observation::markers(&model.grid, s)),
+            // gyros beside the markers (every free node's, or the given ones)
+            (markers, Some((at, ratio))) => Some(
+                match markers {
+                    Some(s) => Observation::markers(&model.grid, s),
+                    None => Observation::every_free_node(&model.grid),
+                }
+                .with_gyros(&model.grid, at, *ratio),
+            ),
+        };
+        let gyros = obs.as_ref().map_or(0, |o| o.gyros_count());
+        let rows = obs.as_ref().map_or(3 * (n - 1), |o| o.rows());
+        let markers = rows / 3 - gyros;
         let prior = || {
             let mut cov = prior();
             if let Some(o) = &obs {
@@ -400,8 +419,11 @@ impl Ekf {
             gain,
             gain_of: None,
             innovation: vec![0.0; rows],
-            predicted: vec![V3::zeros(); rows / 3],
-            frame: vec![V3::zeros(); rows / 3],
+            predicted: vec![V3::zeros(); markers],
+            frame: vec![V3::zeros(); markers],
+            gyro_y: vec![V3::zeros(); gyros],
+            gyro_in: false,
+            gyro_predicted: vec![V3::zeros(); gyros],
             every: settings.gain_every.max(1) as u64,
             history: (sensor.latency > 0).then(|| {
                 let len = sensor.latency as usize + 1;
@@ -750,6 +772,19 @@ impl Ekf {
         self.catch_up = Some(cu);
     }
 
+    /// The gyros' readings of the next frame (`None`: none came): with gyros, the next update
+    /// or late update takes them beside the markers; a frame without them has a zero
+    /// innovation in the gyros' rows (the prediction's own rate).
+    pub fn set_gyros(&mut self, w: Option<&[V3]>) {
+        match w {
+            Some(w) if w.len() == self.gyro_y.len() => {
+                self.gyro_y.copy_from_slice(w);
+                self.gyro_in = true;
+            }
+            _ => self.gyro_in = false,
+        }
+    }
+
     fn set_innovation(&mut self, y: Option<&[V3]>) {
         self.framed = y.is_some();
         match &self.obs {
@@ -768,6 +803,20 @@ impl Ekf {
             for k in 0..3 {
                 self.innovation[3 * m + k] = r[k];
             }
+        }
+        if let Some(o) = self.obs.as_ref().filter(|o| o.gyros_count() > 0) {
+            o.predict_rates(&self.x, &mut self.gyro_predicted);
+            let at = 3 * self.predicted.len();
+            for (g, p) in self.gyro_predicted.iter().enumerate() {
+                let r = match (y.is_some(), self.gyro_in) {
+                    (true, true) => self.gyro_y[g] - p,
+                    _ => V3::zeros(),
+                };
+                for k in 0..3 {
+                    self.innovation[at + 3 * g + k] = r[k];
+                }
+            }
+            self.gyro_in = false;
         }
     }
 

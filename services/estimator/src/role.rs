@@ -4,7 +4,7 @@
 
 use crate::covariance::{CovarianceError, Walk};
 use crate::ekf::{CovarianceSteps, Ekf, FilterSettings, Sensor};
-use rodloop_shared::blocks::{Command, Estimate, Layout, Measurement};
+use rodloop_shared::blocks::{Block, Command, Estimate, Imu, Layout, Measurement};
 use rodloop_shared::config::Role as RoleName;
 use rodloop_shared::config::{Config, ConfigError, InitialPrior, MaterialModel};
 use rodloop_shared::cosserat::{AppliedLoads, V3};
@@ -74,6 +74,11 @@ pub struct EstimatorRole {
     layout: Layout,
     sensor: Layout,
     late: bool,
+    /// The IMUs' layout, the gyros' readings of the last IMU frame and its capture tick.
+    imu: Layout,
+    gyro: Vec<V3>,
+    gyro_capture: Option<u64>,
+    gyros: bool,
 }
 
 /// The sensor as the filter reads it: the configured markers (or, when they are the free
@@ -90,7 +95,18 @@ pub fn sensor(config: &Config) -> Sensor {
         markers: (!at_nodes).then_some(s),
         frame_every: config.frame_every(),
         latency: config.latency_ticks(),
+        gyros: (!config.sensor.imus.is_empty()).then(|| {
+            (config.sensor.imus.clone(), gyro_variance(config) / config.sensor.noise_cov)
+        }),
     }
+}
+
+/// The gyros' noise variance per axis of one sample, rad²/s²: the white noise of density σ_g
+/// sampled at f_s has variance σ_g²·f_s (shared/src/imu.rs). The filter's R for a gyro row;
+/// it does not model the bias.
+pub fn gyro_variance(config: &Config) -> f64 {
+    let rate = 1.0 / (config.imu_every() as f64 * config.sim.dt);
+    config.sensor.gyro_noise.powi(2) * rate
 }
 
 impl EstimatorRole {
@@ -120,6 +136,10 @@ impl EstimatorRole {
             layout: Layout::model(config),
             sensor: Layout::sensor(config),
             late,
+            imu: Layout::imu(config),
+            gyro: vec![V3::zeros(); config.sensor.imus.len()],
+            gyro_capture: None,
+            gyros: !config.sensor.imus.is_empty(),
         })
     }
 
@@ -135,6 +155,22 @@ impl EstimatorRole {
     /// Measurements rejected so far ([`Guard`]).
     pub fn rejected(&self) -> u64 {
         self.guard.rejected()
+    }
+
+    /// The IMU frame arriving at tick k (before that tick's [`EstimatorRole::update`]): its
+    /// gyros are read with the marker frame of the same capture. `Err` when it is not of the
+    /// configured IMUs.
+    pub fn take_imu(&mut self, tick: u64, imu: &Imu) -> Result<(), RoleError> {
+        self.imu.check(&imu.header, "Imu", tick)?;
+        if imu.check_finite().is_err() {
+            // a reading that is not a number is not used (the frame of its capture is then
+            // not used either, as one without its gyros)
+            self.gyro_capture = None;
+            return Ok(());
+        }
+        imu.rates(&mut self.gyro);
+        self.gyro_capture = Some(imu.header.capture);
+        Ok(())
     }
 
     /// Estimate_k: with a frame arriving at k, x̂_k = x̂⁻_k ⊕ K_k(y − h(x̂⁻_k)) at its capture
@@ -155,13 +191,18 @@ impl EstimatorRole {
         if let Some(m) = frame {
             self.sensor.check(&m.header, "Measurement", tick)?;
             verdict = self.guard.admit(m)?;
+            // with gyros, the frame is used with the IMU sample of its capture, or not at all
+            let gyros_in = !self.gyros || self.gyro_capture == Some(m.header.capture);
             let y = match verdict {
-                Verdict::Good => {
+                Verdict::Good if gyros_in => {
                     m.positions(&mut self.y);
                     Some(&self.y[..])
                 }
-                Verdict::Rejected(_) => None,
+                _ => None,
             };
+            if self.gyros {
+                self.ekf.set_gyros(gyros_in.then_some(&self.gyro[..]));
+            }
             let r = match self.late {
                 true => self.ekf.update_late(m.header.capture, y),
                 false => self.ekf.update_frame(y),

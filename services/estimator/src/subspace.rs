@@ -151,6 +151,8 @@ pub struct Subspace {
     meas: Option<Mat<f64>>,
     /// Rows r of the update (3 entries each).
     rows: usize,
+    /// Of those, the markers' (on δp); the rest are gyros' (on δω).
+    markers: usize,
     /// The trace-matched projected white-noise shape, M_c × M_c.
     q_shape: Mat<f64>,
     /// P_z.
@@ -217,12 +219,26 @@ impl Subspace {
                 o.entries(j).iter().map(|&(a, w)| w * phi_d[(a, b)]).sum()
             }),
         };
+        // gyros (an IMU's rows on δω) leave the update direct: stacked under the markers' H_z,
+        // their noise their ratio of σ² (module docs, `Observation`)
+        let gyros = obs.map_or(0, |o| o.gyros_count());
+        let markers = hz.nrows();
+        let gyro_ratio = obs.map_or(1.0, |o| o.gyro_ratio());
+        let hz_gyros = obs.map(|o| {
+            Mat::<f64>::from_fn(gyros, mc, |j, b| {
+                o.gyro_entries(j)
+                    .iter()
+                    .map(|&(a, w)| w * phi_d[(a, b)])
+                    .sum()
+            })
+        });
         let gram = hz.transpose() * &hz;
         let inverse = |x: &Mat<f64>| x.partial_piv_lu().inverse();
         let mass_inv = inverse(&mass);
         // compressed when H_z has full column rank, well conditioned (λ_min of H_zᵀH_z above
         // 1e-8 λ_max); else the direct update
-        let compressed = hz.nrows() >= mc
+        let compressed = gyros == 0
+            && hz.nrows() >= mc
             && gram
                 .self_adjoint_eigenvalues(faer::Side::Lower)
                 .ok()
@@ -237,7 +253,19 @@ impl Subspace {
                 let restrict = &r_shape * hz.transpose();
                 (r_shape, None, Some(restrict))
             }
-            false => (Mat::<f64>::identity(hz.nrows(), hz.nrows()), Some(hz), None),
+            false => {
+                let rows = markers + gyros;
+                let stacked = Mat::<f64>::from_fn(rows, mc, |j, b| match j < markers {
+                    true => hz[(j, b)],
+                    false => hz_gyros.as_ref().map_or(0.0, |g| g[(j - markers, b)]),
+                });
+                let r_shape = Mat::<f64>::from_fn(rows, rows, |i, j| match (i == j, i < markers) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => gyro_ratio,
+                });
+                (r_shape, Some(stacked), None)
+            }
         };
         let rows = r_shape.nrows();
         // the restriction Φ⁺ = (φᵀWφ)⁻¹φᵀW, M_c × M
@@ -317,6 +345,7 @@ impl Subspace {
             r_shape,
             meas,
             rows,
+            markers,
             q_shape,
             p,
             lhs: Mat::zeros(nz, nz),
@@ -673,6 +702,12 @@ impl Subspace {
         let _ftz = FlushSubnormals::new();
         let (m, mc) = (self.m, self.mc);
         let m3 = 3 * self.rows;
+        // the state a row's entry k of control node b is on: δp (a marker's) or δω (a gyro's)
+        let markers = self.markers;
+        let on = move |i: usize, b: usize, k: usize| match i < markers {
+            true => qz(b, k),
+            false => vz(b, 3 + k),
+        };
         for j in 0..m3 {
             let (i, k) = (j / 3, j % 3);
             let mut col = self.wt.as_mut().col_mut(j);
@@ -683,7 +718,7 @@ impl Subspace {
                     for b in 0..mc {
                         let w = g[(i, b)];
                         if w != 0.0 {
-                            let pc = self.p.as_ref().col(qz(b, k));
+                            let pc = self.p.as_ref().col(on(i, b, k));
                             for (x, y) in col.rb_mut().iter_mut().zip(pc.iter()) {
                                 *x += w * y;
                             }
@@ -697,7 +732,7 @@ impl Subspace {
                 let (a, k) = (i / 3, i % 3);
                 self.lt[(i, j)] = match &self.meas {
                     None => self.wt[(qz(a, k), j)],
-                    Some(g) => (0..mc).map(|b| g[(a, b)] * self.wt[(qz(b, k), j)]).sum(),
+                    Some(g) => (0..mc).map(|b| g[(a, b)] * self.wt[(on(a, b, k), j)]).sum(),
                 };
             }
         }

@@ -66,6 +66,7 @@ fn run_frames(
         markers: Some(markers.to_vec()),
         frame_every: 25,
         latency,
+        gyros: None,
     };
     let mut ekf = Ekf::with_sensor(&config, at_rest, settings, sensor).expect("valid");
     let mut camera = PositionSensor::new(0.02, 3).expect("valid");

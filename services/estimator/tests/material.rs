@@ -33,6 +33,7 @@ fn filters(config: &Config, scales: &[[f64; 2]], frame_every: u64) -> Vec<Ekf> {
                 markers: Some(MARKERS.to_vec()),
                 frame_every,
                 latency: 0,
+                gyros: None,
             };
             // a gain made once, at tick 0, held to the end; an uncertain shape and a precise
             // sensor, so that the gain corrects (without frames it never acts)

@@ -4,12 +4,13 @@
 //! single-process run and the plant process call exactly this.
 
 use crate::scenario;
-use rodloop_shared::blocks::{Command, Header, Layout, Measurement, Truth};
+use rodloop_shared::blocks::{Command, Header, Imu, Layout, Measurement, Truth};
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, Grid, V3};
 use rodloop_shared::driver::{Driver, DriverError, DriverState};
 use rodloop_shared::dynamics::Simulator;
 use rodloop_shared::grids::{Interpolation, LoadMap};
+use rodloop_shared::imu::{ImuSample, ImuSensor};
 use rodloop_shared::sensor::PositionSensor;
 use std::collections::VecDeque;
 
@@ -19,9 +20,20 @@ struct Frame {
     y: Vec<V3>,
 }
 
+/// The IMUs (`sensor.imus`): the sensor, its samples in flight (as late as the frames), spent
+/// ones to reuse, and the IMUs' arclengths and layout.
+struct Imus {
+    sensor: ImuSensor,
+    in_flight: VecDeque<ImuSample>,
+    spare: Vec<ImuSample>,
+    s: Vec<f64>,
+    layout: Layout,
+}
+
 pub struct SimDriver {
     sim: Simulator,
     sensor: PositionSensor,
+    imus: Option<Imus>,
     /// The markers: their arclengths and where they sit on the plant's grid.
     markers: Vec<f64>,
     at_markers: Interpolation,
@@ -55,7 +67,19 @@ impl SimDriver {
         let (frame_every, latency) = (config.frame_every(), config.latency_ticks());
         // frames in flight at once: one per frame period within the latency, and the new one
         let pipe = (latency / frame_every + 2) as usize;
+        let imus = ImuSensor::new(config, &grid)?.map(|sensor| {
+            let pipe = (latency / sensor.every() + 2) as usize;
+            let count = sensor.count();
+            Imus {
+                sensor,
+                in_flight: VecDeque::with_capacity(pipe),
+                spare: (0..pipe).map(|_| ImuSample::zeros(count)).collect(),
+                s: config.sensor.imus.clone(),
+                layout: Layout::imu(config),
+            }
+        });
         Ok(SimDriver {
+            imus,
             sim,
             sensor: PositionSensor::new(config.sensor.noise_cov, config.sim.seed)?.ahead(),
             at_markers: Interpolation::at(&grid, &markers),
@@ -94,6 +118,7 @@ impl SimDriver {
     /// when none arrives (nothing to publish).
     fn frame(&mut self, measurement: &mut Measurement) -> bool {
         let k = self.tick;
+        self.sample_imus();
         if k.is_multiple_of(self.frame_every) {
             // a spare frame exists: at most `pipe` are in flight (see `new`)
             if let Some(mut frame) = self.spare.pop() {
@@ -113,6 +138,44 @@ impl SimDriver {
                 true
             }
             _ => false,
+        }
+    }
+
+    /// The IMUs at the current tick k: the sample [`SimDriver::sample_imus`] took, if one
+    /// arrives at k, into `out`.
+    fn imu_frame(&mut self, out: &mut Imu) -> bool {
+        let k = self.tick;
+        let Some(imus) = self.imus.as_mut() else {
+            return false;
+        };
+        match imus.in_flight.front() {
+            Some(f) if f.capture + self.latency == k => {
+                let header = imus.layout.header_of(k, f.capture, self.dt);
+                out.fill(header, &imus.s, &f.w, &f.f);
+                if let Some(f) = imus.in_flight.pop_front() {
+                    imus.spare.push(f);
+                }
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// The IMUs see tick k's state (each tick, from [`SimDriver::frame`]: the accelerometer
+    /// differences the velocity), and take a sample if one is due.
+    fn sample_imus(&mut self) {
+        let k = self.tick;
+        let Some(imus) = self.imus.as_mut() else {
+            return;
+        };
+        // a spare sample exists: at most `pipe` are in flight (see `new`)
+        let Some(mut sample) = imus.spare.pop() else {
+            return;
+        };
+        if imus.sensor.tick(k, self.sim.state(), &mut sample) {
+            imus.in_flight.push_back(sample);
+        } else {
+            imus.spare.push(sample);
         }
     }
 
@@ -163,6 +226,9 @@ impl SimDriver {
 impl Driver for SimDriver {
     fn measure(&mut self, _k: u64, out: &mut Measurement) -> Result<bool, DriverError> {
         Ok(self.frame(out))
+    }
+    fn imu(&mut self, _k: u64, out: &mut Imu) -> Result<bool, DriverError> {
+        Ok(self.imu_frame(out))
     }
     fn truth(&mut self, _k: u64, out: &mut Truth) -> Result<(), DriverError> {
         self.fill_truth(out);

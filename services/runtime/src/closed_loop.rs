@@ -10,7 +10,7 @@ use rodloop_plant::driver::SimDriver;
 use rodloop_recorder::{hashers, Digests, Hasher, Recorder};
 use rodloop_report::summary::Failure;
 use rodloop_report::{RunError, RunReport};
-use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Measurement, Truth};
+use rodloop_shared::blocks::{boxed, Block, Command, Estimate, Header, Imu, Measurement, Truth};
 use rodloop_shared::config::{Config, ConfigError, DriverProcess, Role as RoleName};
 use rodloop_shared::cosserat::RodState;
 use rodloop_shared::driver::Driver;
@@ -55,6 +55,9 @@ pub struct SingleLoop {
     pub c: Box<Command>,
     /// Whether `m` is a frame that arrived this tick (the sensor's rate and latency).
     pub framed: bool,
+    /// The IMU frame, and whether one arrived this tick (`sensor.imus`).
+    pub imu: Box<Imu>,
+    pub imu_framed: bool,
     /// Whether [`SingleLoop::blocks`] fills `t` (true unless its caller says it reads the
     /// driver's state instead).
     pub fill_truth: bool,
@@ -185,6 +188,8 @@ impl SingleLoop {
             e: boxed::<Estimate>(),
             c: boxed::<Command>(),
             framed: false,
+            imu: boxed::<Imu>(),
+            imu_framed: false,
             fill_truth: true,
             schedule: Schedule::new(config),
             laps: None,
@@ -199,12 +204,16 @@ impl SingleLoop {
         let k = t.k;
         start_laps(&mut self.laps);
         self.framed = self.driver.measure(k, &mut self.m)?;
+        self.imu_framed = self.driver.imu(k, &mut self.imu)?;
         // the controller fed the truth reads the block (and `fill_truth`'s callers)
         if self.fill_truth || matches!(self.controller, Some(Controlling::Truth(_))) {
             self.driver.truth(k, &mut self.t)?;
         }
         lap(&mut self.laps, 0);
         if let Some(est) = self.estimator.as_mut() {
+            if self.imu_framed {
+                est.take_imu(k, &self.imu).map_err(at::<EstimatorRole>(k))?;
+            }
             est.process(t, self.framed.then_some(&*self.m), &mut self.e)
                 .map_err(at::<EstimatorRole>(k))?;
         }

@@ -34,6 +34,13 @@ pub fn run(
     realtime: bool,
     prefix: Option<&str>,
 ) -> Result<RunReport, RunError> {
+    if !config.sensor.imus.is_empty() {
+        // refused before anything is written or spawned
+        return Err(RunError::Config(rodloop_shared::config::ConfigError::new(
+            "sensor.imus",
+            "needs --mode single: the processes' topics carry no IMU frames; accepted: --mode single, or no IMUs",
+        )));
+    }
     // a Ctrl-C (or SIGTERM) stops the run cleanly: the roles stop, the record is finished
     rodloop_runtime::process::catch_termination();
     // what runs that were killed left: each one's registered files
