@@ -1836,7 +1836,8 @@ fn set_key(
         (toml::Value::Boolean(_), v @ toml::Value::Boolean(_)) => v,
         (toml::Value::String(_), v @ toml::Value::String(_)) => v,
         (toml::Value::Array(d), toml::Value::Array(a)) => {
-            if a.len() != d.len() {
+            // `sensor.imus` is a list of any length (its own rule, `validate_imus`)
+            if a.len() != d.len() && key != "sensor.imus" {
                 return Err(ConfigError::new(
                     key,
                     format!(

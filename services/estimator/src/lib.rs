@@ -3,6 +3,7 @@
 pub mod covariance;
 pub mod ekf;
 pub mod form;
+pub mod imu;
 pub mod linearization;
 pub mod material;
 pub mod observation;
