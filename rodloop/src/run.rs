@@ -83,6 +83,13 @@ fn try_execute(args: &RunArgs, runner: Runner) -> Result<RunReport, RunError> {
         )
         .into());
     }
+    if !args.one_process && !config.sensor.imus.is_empty() {
+        return Err(ConfigError::new(
+            "sensor.imus",
+            "needs --mode single: the processes' topics carry no IMU frames; accepted: --mode single, or no IMUs",
+        )
+        .into());
+    }
     check_models(&config)?;
     let out = args.out.clone().unwrap_or_else(default_out_dir);
     // a replay's record (the built-in replay's, or a driver of one's own that plays

@@ -1021,7 +1021,7 @@ impl Default for Config {
                 rate_hz: 0.0,
                 latency_ms: 0.0,
                 imus: Vec::new(),
-                imu_rate_hz: 500.0,
+                imu_rate_hz: 0.0,
                 gyro_noise: 0.01,
                 accel_noise: 0.01,
                 gyro_bias_walk: 0.0,

@@ -232,7 +232,12 @@ mod tests {
     fn the_gyro_noise_has_the_density_times_root_rate() {
         for (rate, every) in [(500.0, 10u64), (0.0, 1)] {
             let rate_set = format!("sensor.imu_rate_hz={rate}");
-            let c = config(&["sensor.imus=[0.5]", "sensor.gyro_noise=0.01", &rate_set]);
+            let c = config(&[
+                "sensor.imus=[0.5]",
+                "sensor.gyro_noise=0.01",
+                "sensor.rate_hz=100",
+                &rate_set,
+            ]);
             let grid = Grid::new(c.rod.length, c.rod.nodes);
             let x = RodState::straight(&grid, &V3::zeros(), &Matrix3::identity());
             let mut imu = ImuSensor::new(&c, &grid).expect("valid").expect("one IMU");
@@ -269,7 +274,13 @@ mod tests {
     fn the_bias_walks() {
         let imus: Vec<String> = (1..=16).map(|i| format!("{}", 0.5 * i as f64 / 16.0)).collect();
         let set = format!("sensor.imus=[{}]", imus.join(","));
-        let c = config(&[&set, "sensor.gyro_noise=1e-300", "sensor.gyro_bias_walk=0.1"]);
+        let c = config(&[
+            &set,
+            "sensor.gyro_noise=1e-300",
+            "sensor.gyro_bias_walk=0.1",
+            "sensor.rate_hz=100",
+            "sensor.imu_rate_hz=500",
+        ]);
         let grid = Grid::new(c.rod.length, c.rod.nodes);
         let x = RodState::straight(&grid, &V3::zeros(), &Matrix3::identity());
         let mut imu = ImuSensor::new(&c, &grid).expect("valid").expect("IMUs");
