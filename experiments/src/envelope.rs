@@ -44,8 +44,8 @@ const WRONG_START: [&str; 6] = join(
     ],
 );
 
-/// The matrix, in the order of its rows (docs/envelope.md numbers them 1–15).
-pub const SCENARIOS: [Scenario; 15] = [
+/// The matrix, in the order of its rows (docs/envelope.md numbers them 1–16).
+pub const SCENARIOS: [Scenario; 16] = [
     Scenario {
         name: "paper",
         label: "paper",
@@ -137,6 +137,25 @@ pub const SCENARIOS: [Scenario; 15] = [
         sets: &REALISTIC_TRACKER,
         consistent: true,
     },
+    Scenario {
+        name: "realistic with a tip IMU (500 Hz, gyro 0.01 rad/s/√Hz), the dense covariance",
+        label: "realistic, a tip IMU",
+        sets: &REALISTIC_IMU,
+        consistent: true,
+    },
+];
+
+/// The realistic row with one IMU at the tip, its gyro read with each marker frame
+/// (docs/driver.md, "IMU frames"), and the dense covariance on the loop's thread: the sparse
+/// subspace's gyro update leaves the bending rates worse than without it
+/// (`tests/e2e/imu.rs`).
+const REALISTIC_IMU: [&str; 11] = join(REALISTIC, IMU_TIP);
+const IMU_TIP: [&str; 5] = [
+    "sensor.imus=[0.5]",
+    "sensor.imu_rate_hz=500",
+    "sensor.gyro_noise=0.01",
+    "estimator.covariance=\"dense\"",
+    "estimator.gain_delay=0",
 ];
 
 /// The paper's filter: no process noise (the default has some, for a model that is not the

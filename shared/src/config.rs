@@ -1509,10 +1509,18 @@ impl Config {
                 format!("has {} arclengths; accepted: 0 to {MAX_IMUS}", s.imus.len()),
             ));
         }
-        if let Some(bad) = s.imus.iter().find(|x| !(x.is_finite() && **x > 0.0 && **x <= length)) {
+        if let Some(bad) = s
+            .imus
+            .iter()
+            .find(|x| !(x.is_finite() && **x > 0.0 && **x <= length))
+        {
             return Err(ConfigError::new(
                 "sensor.imus",
-                format!("has an IMU at s = {} m; accepted: arclengths in (0, rod.length = {}] m", shown_number(*bad), shown_number(length)),
+                format!(
+                    "has an IMU at s = {} m; accepted: arclengths in (0, rod.length = {}] m",
+                    shown_number(*bad),
+                    shown_number(length)
+                ),
             ));
         }
         let tick_hz = 1.0 / self.sim.dt;

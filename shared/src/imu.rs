@@ -211,7 +211,11 @@ mod tests {
     /// The accelerometer reads Rᵀ(a − g) with a the velocity's change over the tick.
     #[test]
     fn the_accelerometer_reads_the_velocitys_change() {
-        let c = config(&["sensor.imus=[0.5]", "sensor.accel_noise=1e-300", "sensor.imu_rate_hz=0"]);
+        let c = config(&[
+            "sensor.imus=[0.5]",
+            "sensor.accel_noise=1e-300",
+            "sensor.imu_rate_hz=0",
+        ]);
         let grid = Grid::new(c.rod.length, c.rod.nodes);
         let mut x = RodState::straight(&grid, &V3::zeros(), &Matrix3::identity());
         let mut imu = ImuSensor::new(&c, &grid).expect("valid").expect("one IMU");
@@ -222,7 +226,11 @@ mod tests {
         imu.tick(1, &x, &mut out);
         let a = V3::new(1e-3, 0.0, 0.0) / c.sim.dt;
         let f = a - V3::from(c.sim.gravity);
-        assert!((out.f[0] - f).norm() < 1e-9 * f.norm(), "{} vs {f}", out.f[0]);
+        assert!(
+            (out.f[0] - f).norm() < 1e-9 * f.norm(),
+            "{} vs {f}",
+            out.f[0]
+        );
     }
 
     /// The gyro's noise has standard deviation σ√f_s: n = 3·4000 draws at rest, whose sample
@@ -272,7 +280,9 @@ mod tests {
     /// bound of that.
     #[test]
     fn the_bias_walks() {
-        let imus: Vec<String> = (1..=16).map(|i| format!("{}", 0.5 * i as f64 / 16.0)).collect();
+        let imus: Vec<String> = (1..=16)
+            .map(|i| format!("{}", 0.5 * i as f64 / 16.0))
+            .collect();
         let set = format!("sensor.imus=[{}]", imus.join(","));
         let c = config(&[
             &set,

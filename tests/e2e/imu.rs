@@ -59,7 +59,11 @@ fn a_tip_gyro_brings_the_tips_rate_error_down() {
     ];
     let (without, none) = rate_error_at(&base, 0.5);
     let mut with_imu = base.to_vec();
-    with_imu.extend(["sensor.imus=[0.5]", "sensor.imu_rate_hz=500", "sensor.gyro_noise=0.01"]);
+    with_imu.extend([
+        "sensor.imus=[0.5]",
+        "sensor.imu_rate_hz=500",
+        "sensor.gyro_noise=0.01",
+    ]);
     let (with, frames) = rate_error_at(&with_imu, 0.5);
     eprintln!("tip ε_ω RMS: without the IMU {without:.3} rad/s, with it {with:.3} rad/s");
     assert_eq!(none, 0);
@@ -67,7 +71,6 @@ fn a_tip_gyro_brings_the_tips_rate_error_down() {
     assert_eq!(frames, 501);
     assert!(with < 0.5 * without, "with {with}, without {without}");
 }
-
 
 fn rodloop(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
@@ -86,17 +89,37 @@ fn bad_imu_input_is_refused_with_one_line() {
     for (sets, key, mode) in [
         (vec!["sensor.imus=[0.7]"], "sensor.imus", "single"),
         (vec!["sensor.imus=[0.5, \"tip\"]"], "sensor.imus", "single"),
-        (vec!["sensor.imus=[0.5]", "sensor.imu_rate_hz=300"], "sensor.imu_rate_hz", "single"),
         (
-            vec!["sensor.imus=[0.5]", "sensor.rate_hz=100", "sensor.imu_rate_hz=40"],
+            vec!["sensor.imus=[0.5]", "sensor.imu_rate_hz=300"],
+            "sensor.imu_rate_hz",
+            "single",
+        ),
+        (
+            vec![
+                "sensor.imus=[0.5]",
+                "sensor.rate_hz=100",
+                "sensor.imu_rate_hz=40",
+            ],
             "sensor.imu_rate_hz",
             "single",
         ),
         (vec!["sensor.gyro_noise=0"], "sensor.gyro_noise", "single"),
-        (vec!["sensor.gyro_bias_walk=-1"], "sensor.gyro_bias_walk", "single"),
+        (
+            vec!["sensor.gyro_bias_walk=-1"],
+            "sensor.gyro_bias_walk",
+            "single",
+        ),
         (vec!["sensor.imus=[0.5]"], "sensor.imus", "multi"),
     ] {
-        let mut args = vec!["run", "--mode", mode, "--set", "sim.duration=0.01", "--out", dir];
+        let mut args = vec![
+            "run",
+            "--mode",
+            mode,
+            "--set",
+            "sim.duration=0.01",
+            "--out",
+            dir,
+        ];
         for s in &sets {
             args.extend(["--set", s]);
         }
@@ -104,7 +127,10 @@ fn bad_imu_input_is_refused_with_one_line() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{sets:?}: {err}");
         assert_eq!(err.lines().count(), 1, "{sets:?}: {err}");
-        assert!(err.contains(key) && err.contains("accepted"), "{sets:?}: {err}");
+        assert!(
+            err.contains(key) && err.contains("accepted"),
+            "{sets:?}: {err}"
+        );
         assert!(!out.exists(), "{sets:?}: {dir} written");
     }
 }

@@ -105,7 +105,8 @@ mod tests {
     /// A random-looking, well-conditioned covariance with correlations between every kind.
     fn mixed_prior(grid: &Grid) -> Covariance {
         let m = grid.nodes - 1;
-        let mut dense = Covariance::shape_prior(m, grid.ds, [0.02, 0.05, 0.1, 0.3], Walk::Rotations);
+        let mut dense =
+            Covariance::shape_prior(m, grid.ds, [0.02, 0.05, 0.1, 0.3], Walk::Rotations);
         let n = 12 * m;
         let f = Mat::<f64>::from_fn(n, n, |i, j| match i == j {
             true => 1.0,
@@ -140,16 +141,27 @@ mod tests {
         let nu = DVector::from_fn(obs.rows(), |j, _| 0.01 * ((j * 31 % 11) as f64 - 5.0));
         let expect = &k * &nu;
         let nu_vec: Vec<f64> = nu.iter().copied().collect();
-        let got = dense.update(&nu_vec, r).expect("positive definite").to_vec();
+        let got = dense
+            .update(&nu_vec, r)
+            .expect("positive definite")
+            .to_vec();
         let scale = expect.amax();
         for i in 0..n {
-            assert!((expect[i] - got[i]).abs() < 1e-6 * scale, "δx[{i}]: {} vs {}", expect[i], got[i]);
+            assert!(
+                (expect[i] - got[i]).abs() < 1e-6 * scale,
+                "δx[{i}]: {} vs {}",
+                expect[i],
+                got[i]
+            );
         }
         let post = &p - &k * &h * &p;
         let pscale = p.amax();
         for j in 0..n {
             for i in 0..n {
-                assert!((post[(i, j)] - dense.p[(i, j)]).abs() < 1e-6 * pscale, "P[{i}, {j}]");
+                assert!(
+                    (post[(i, j)] - dense.p[(i, j)]).abs() < 1e-6 * pscale,
+                    "P[{i}, {j}]"
+                );
             }
         }
     }
@@ -185,7 +197,10 @@ mod tests {
         let got = g_sub.correction(&nu);
         let scale = expect.iter().fold(0.0f64, |a, x| a.max(x.abs()));
         for (i, (a, b)) in expect.iter().zip(got).enumerate() {
-            assert!((a - b).abs() <= 1e-9 * scale, "state {i}: dense {a}, subspace {b}");
+            assert!(
+                (a - b).abs() <= 1e-9 * scale,
+                "state {i}: dense {a}, subspace {b}"
+            );
         }
         dense.downdate();
         sub.downdate();

@@ -96,7 +96,10 @@ pub fn sensor(config: &Config) -> Sensor {
         frame_every: config.frame_every(),
         latency: config.latency_ticks(),
         gyros: (!config.sensor.imus.is_empty()).then(|| {
-            (config.sensor.imus.clone(), gyro_variance(config) / config.sensor.noise_cov)
+            (
+                config.sensor.imus.clone(),
+                gyro_variance(config) / config.sensor.noise_cov,
+            )
         }),
     }
 }
