@@ -64,9 +64,9 @@ const fn above(key: &'static str, lo: f64, hi: f64, unit: &'static str) -> Range
 }
 
 /// The numeric keys whose values a rule of their own bounds: `sim.seed` (any integer ≥ 0 that
-/// TOML writes is a seed) and `sensor.markers` (a count to [`MAX_NODES`], or arclengths on the
-/// arm).
-pub const OWN_RULE: [&str; 2] = ["sim.seed", "sensor.markers"];
+/// TOML writes is a seed), `sensor.markers` (a count to [`MAX_NODES`], or arclengths on the
+/// arm) and `sensor.imus` (up to [`MAX_IMUS`] arclengths on the arm).
+pub const OWN_RULE: [&str; 3] = ["sim.seed", "sensor.markers", "sensor.imus"];
 
 /// Every numeric key's range, in the configuration's order.
 pub const RANGES: &[Range] = &[
