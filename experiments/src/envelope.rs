@@ -138,7 +138,7 @@ pub const SCENARIOS: [Scenario; 16] = [
         consistent: true,
     },
     Scenario {
-        name: "realistic with a tip IMU (500 Hz, gyro 0.01 rad/s/√Hz), the dense covariance",
+        name: "realistic with a tip IMU (500 Hz, gyro 0.01 rad/s/√Hz)",
         label: "realistic, a tip IMU",
         sets: &REALISTIC_IMU,
         consistent: true,
@@ -146,16 +146,12 @@ pub const SCENARIOS: [Scenario; 16] = [
 ];
 
 /// The realistic row with one IMU at the tip, its gyro read with each marker frame
-/// (docs/driver.md, "IMU frames"), and the dense covariance on the loop's thread: the sparse
-/// subspace's gyro update leaves the bending rates worse than without it
-/// (`tests/e2e/imu.rs`).
-const REALISTIC_IMU: [&str; 11] = join(REALISTIC, IMU_TIP);
-const IMU_TIP: [&str; 5] = [
+/// (docs/driver.md, "IMU frames").
+const REALISTIC_IMU: [&str; 9] = join(REALISTIC, IMU_TIP);
+const IMU_TIP: [&str; 3] = [
     "sensor.imus=[0.5]",
     "sensor.imu_rate_hz=500",
     "sensor.gyro_noise=0.01",
-    "estimator.covariance=\"dense\"",
-    "estimator.gain_delay=0",
 ];
 
 /// The paper's filter: no process noise (the default has some, for a model that is not the

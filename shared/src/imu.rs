@@ -7,12 +7,19 @@
 //!   marker does ([`Place`]): ω = (1 − t) ω_a + t ω_{a+1} (the body frames of neighbouring nodes
 //!   differ by O(ds·κ), the interpolation's own order), R = R_a exp(t log(R_aᵀR_{a+1})) (the
 //!   geodesic the strains assume between nodes), v alike ω.
+//! - A sample is the mean over its interval, as an integrating IMU reports it (the increments
+//!   Δθ/Δt and Δv/Δt of a strapdown unit; Savage, *Strapdown Analytics*, §7): the gyro's is the
+//!   mean of ω over the interval's ticks (c − N, c] (N ticks from one sample to the next), which
+//!   keeps the arm's slow motion and averages out what oscillates faster than the sample rate —
+//!   a Cosserat rod's shear, stretch and torsion modes ring at kHz, and a point sample at 500 Hz
+//!   would alias them into the band the filter reads (the box average is the simplest
+//!   anti-aliasing filter: its gain at f is |sinc(πf/f_s)|).
 //! - The specific force is f = Rᵀ(a − g) (what an accelerometer at rest reads is −Rᵀg: it
 //!   measures the contact force per mass; e.g. Groves, *Principles of GNSS, Inertial, and
-//!   Multisensor Integrated Navigation Systems*, §2.4.7), with a the section's acceleration over
-//!   the plant's last tick, the backward difference a_k = (v_k − v_{k−1})/dt of the
+//!   Multisensor Integrated Navigation Systems*, §2.4.7), with R the section's at the sample and
+//!   a its mean acceleration over the interval, the difference (v_c − v_{c−N})/(N dt) of the
 //!   interpolated global velocity (the plant's kick–drift–kick step changes v over a tick by
-//!   exactly its impulse/mass, so this is the tick's mean acceleration); at tick 0, a = 0.
+//!   exactly its impulse/mass); the first sample (tick 0) has a = 0 and ω the state's.
 //! - Noise: white noise of density σ sampled at rate f_s is a discrete sequence of standard
 //!   deviation σ√f_s (the band-limited white noise of a sample-and-hold: its variance is the
 //!   density times the Nyquist band, 2 · σ²/2 · f_s); the bias takes a step b_{j+1} = b_j +
@@ -78,8 +85,11 @@ pub struct ImuSensor {
     gravity: V3,
     rng: Box<ChaCha20Rng>,
     bias: Vec<V3>,
-    /// The global velocity at each IMU at the last tick seen ([`ImuSensor::tick`]).
+    /// The global velocity at each IMU at the last sample ([`ImuSensor::tick`]), and the sum
+    /// of ω over the ticks since it.
     last_v: Vec<V3>,
+    sum_w: Vec<V3>,
+    ticks: u64,
     seen: bool,
 }
 
@@ -107,6 +117,8 @@ impl ImuSensor {
             rng: Box::new(rng),
             bias: vec![V3::zeros(); s.imus.len()],
             last_v: vec![V3::zeros(); s.imus.len()],
+            sum_w: vec![V3::zeros(); s.imus.len()],
+            ticks: 0,
             seen: false,
         }))
     }
@@ -139,27 +151,33 @@ impl ImuSensor {
     /// readings into `out` (`true`). No allocation.
     pub fn tick(&mut self, k: u64, x: &RodState, out: &mut ImuSample) -> bool {
         let sample = k.is_multiple_of(self.every);
+        self.ticks += 1;
+        let interval = self.ticks as f64 * self.dt;
         for i in 0..self.places.len() {
             let (w, r, v) = section(x, &self.places[i]);
+            self.sum_w[i] += w;
             if sample {
                 let a = match self.seen {
-                    true => (v - self.last_v[i]) / self.dt,
+                    true => (v - self.last_v[i]) / interval,
                     false => V3::zeros(),
                 };
+                let mean_w = self.sum_w[i] / self.ticks as f64;
                 if self.bias_step > 0.0 {
                     let step = self.normal3() * self.bias_step;
                     self.bias[i] += step;
                 }
                 let nw = self.normal3() * self.gyro_std;
                 let nf = self.normal3() * self.accel_std;
-                out.w[i] = w + self.bias[i] + nw;
+                out.w[i] = mean_w + self.bias[i] + nw;
                 out.f[i] = r.transpose() * (a - self.gravity) + nf;
+                self.last_v[i] = v;
+                self.sum_w[i] = V3::zeros();
             }
-            self.last_v[i] = v;
         }
-        self.seen = true;
         if sample {
             out.capture = k;
+            self.ticks = 0;
+            self.seen = true;
         }
         sample
     }
@@ -225,6 +243,39 @@ mod tests {
         x.set_velocity(tip, &V3::new(1e-3, 0.0, 0.0));
         imu.tick(1, &x, &mut out);
         let a = V3::new(1e-3, 0.0, 0.0) / c.sim.dt;
+        let f = a - V3::from(c.sim.gravity);
+        assert!(
+            (out.f[0] - f).norm() < 1e-9 * f.norm(),
+            "{} vs {f}",
+            out.f[0]
+        );
+    }
+
+    /// A sample is its interval's mean: at 500 Hz (10 ticks) the gyro reads the mean of ω over
+    /// ticks 1–10, the accelerometer the velocity's change over the 10 ticks over their length.
+    #[test]
+    fn a_sample_is_its_intervals_mean() {
+        let c = config(&[
+            "sensor.imus=[0.5]",
+            "sensor.gyro_noise=1e-300",
+            "sensor.accel_noise=1e-300",
+            "sensor.rate_hz=100",
+            "sensor.imu_rate_hz=500",
+        ]);
+        let grid = Grid::new(c.rod.length, c.rod.nodes);
+        let mut x = RodState::straight(&grid, &V3::zeros(), &Matrix3::identity());
+        let mut imu = ImuSensor::new(&c, &grid).expect("valid").expect("one IMU");
+        let mut out = ImuSample::zeros(1);
+        let tip = grid.nodes - 1;
+        for k in 0..=10u64 {
+            x.set_angular_velocity(tip, &V3::new(0.1 * k as f64, 0.0, 0.0));
+            x.set_velocity(tip, &V3::new(1e-3 * k as f64, 0.0, 0.0));
+            let sampled = imu.tick(k, &x, &mut out);
+            assert_eq!(sampled, k == 0 || k == 10, "tick {k}");
+        }
+        // (0.1 + 0.2 + … + 1.0)/10
+        assert!((out.w[0].x - 0.55).abs() < 1e-12, "{}", out.w[0]);
+        let a = V3::new(1e-2 / (10.0 * c.sim.dt), 0.0, 0.0);
         let f = a - V3::from(c.sim.gravity);
         assert!(
             (out.f[0] - f).norm() < 1e-9 * f.norm(),
