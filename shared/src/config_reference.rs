@@ -98,7 +98,7 @@ pub const KEYS: &[KeyDoc] = &[
     doc("sensor.rate_hz", "0, or a divisor of 1/dt", "Frames per second: 0 is one every tick; a camera is 100–500."),
     doc("sensor.latency_ms", "at most 10000 ticks of `sim.dt`", "A frame taken at tick k arrives at tick k + round(latency/dt)."),
     doc("sensor.imus", "up to 16 arclengths in (0, L] (m)", "The arm's IMUs: each measures its section's body-frame angular velocity and specific force Rᵀ(a − g), interpolated between the plant's nodes as a marker is. Its samples come with the marker frames, as late (docs/driver.md, \"IMU frames\"); the filter fuses each frame's gyro beside the markers. None by default."),
-    doc("sensor.imu_rate_hz", "0, or a divisor of 1/dt that is a multiple of `sensor.rate_hz`", "IMU samples per second: 0 is one every tick. It sets the noise's discrete standard deviation σ·√rate."),
+    doc("sensor.imu_rate_hz", "0, or a divisor of 1/dt that is a multiple of `sensor.rate_hz`", "IMU samples per second: 0 is one every tick. A sample is the mean over its interval (the gyro's of ω, the accelerometer's of the specific force), as an integrating IMU reports it; the rate sets the noise's discrete standard deviation σ·√rate."),
     doc("sensor.gyro_noise", "", "The gyros' white-noise density σ_g: each sample's noise has standard deviation σ_g·√`sensor.imu_rate_hz` per axis (every tick's rate when 0); also the filter's R for the gyro rows."),
     doc("sensor.accel_noise", "", "The accelerometers' white-noise density, the same way."),
     doc("sensor.gyro_bias_walk", "", "The gyros' bias random walk σ_b: the bias takes a step of standard deviation σ_b·√(sample interval) per sample, from 0. 0: no bias. The filter does not estimate it."),

@@ -28,6 +28,9 @@
 //!   positions, whose noise is R_z = σ² (H_zᵀH_z)⁻¹ ⊗ I₃ (expand |ν − H_z δp_z|²/σ²): so
 //!   S = P_z[p, p] + R_z is 3M_c × 3M_c, not 3M × 3M. With fewer markers than control nodes
 //!   (or H_z rank-deficient) the update is the direct one, S = H_z P_z[p, p] H_zᵀ + σ²I.
+//! - Gyros (`sensor.imus`, [`Observation::with_gyros`]) add rows on the control nodes' δω
+//!   through the same hat weights, H_z = h_g φ, their noise their own variance: the update is
+//!   then the direct one over the stacked rows, S = H_z P_z H_zᵀ + R with R diagonal.
 
 use crate::covariance::{CovarianceError, FlushSubnormals, Gain};
 use crate::linearization::Linearization;
