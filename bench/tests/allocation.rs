@@ -123,7 +123,7 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
     use rodloop_controller::role::ControllerRole;
     use rodloop_estimator::role::EstimatorRole;
     use rodloop_plant::driver::SimDriver;
-    use rodloop_shared::blocks::{boxed, Command, Estimate, Measurement, Truth};
+    use rodloop_shared::blocks::{boxed, Command, Estimate, Imu, Measurement, Truth};
     // the paper's run, and a real arm's: the plant on its own grid (the loads mapped onto it),
     // a camera's markers at 1 kHz, 2 ms late (the filter steps back and forth)
     let realistic = Config::load(
@@ -138,15 +138,23 @@ fn the_role_steps_over_blocks_allocate_nothing_per_tick() {
     .expect("valid");
     // and a controller that predicts over a command delay (its model, its commands kept)
     let delayed = Config::load(None, &["link.delay_ticks=2".into()]).expect("valid");
-    for config in [Config::default(), realistic, delayed] {
+    // and IMUs: two, a sample every tick, their gyros fused with each late frame
+    let mut imus = realistic.clone();
+    imus.sensor.imus = vec![0.25, 0.5];
+    imus.sensor.imu_rate_hz = 5000.0;
+    for config in [Config::default(), realistic, delayed, imus] {
         let mut driver = SimDriver::new(&config).expect("valid config");
         let mut estimator = EstimatorRole::new(&config).expect("valid config");
         let mut controller = ControllerRole::new(&config).expect("valid config");
         let (mut m, mut t) = (boxed::<Measurement>(), boxed::<Truth>());
         let (mut e, mut c) = (boxed::<Estimate>(), boxed::<Command>());
+        let mut imu = boxed::<Imu>();
         let mut k = 0;
         let mut tick = || {
             let framed = driver.measure(k, &mut m).expect("a frame");
+            if driver.imu(k, &mut imu).expect("an IMU frame") {
+                estimator.take_imu(k, &imu).expect("the configured IMUs");
+            }
             driver.truth(k, &mut t).expect("the truth");
             estimator
                 .update(k, framed.then_some(&*m), &mut e)
