@@ -485,11 +485,9 @@ fn diag_stiff_prints_every_free_estimator_node_finite() {
 
 #[test]
 fn diag_held_gain_names_a_row_out_of_range() {
-    refused(
-        &["diag", "held-gain", "--row", "99"],
-        &["row 99", "1 to 15"],
-    );
-    refused(&["diag", "held-gain", "--row", "0"], &["row 0", "1 to 15"]);
+    let rows = format!("1 to {}", rodloop_experiments::envelope::SCENARIOS.len());
+    refused(&["diag", "held-gain", "--row", "99"], &["row 99", &rows]);
+    refused(&["diag", "held-gain", "--row", "0"], &["row 0", &rows]);
 }
 
 #[test]
