@@ -12,6 +12,7 @@ pub mod dual;
 pub mod dynamics;
 pub mod grids;
 pub mod guard;
+pub mod imu;
 pub mod lanes;
 pub mod lockfile;
 pub mod rod_state;
