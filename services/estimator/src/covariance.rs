@@ -297,6 +297,49 @@ pub struct Gain {
     restrict: Option<Mat<f64>>,
     z: Mat<f64>,
     dx: Mat<f64>,
+    /// The posterior covariance the gain's covariance had (see [`Posterior`]): handed over
+    /// with the gain, so that whoever applies it can tell how uncertain the estimate is.
+    pub posterior: Posterior,
+}
+
+/// The positions' and rotations' part of a posterior covariance P_j, as a gain carries it from
+/// the covariance that made it to the state it corrects ([`crate::ekf::Ekf::position_covariance`]
+/// reconstructs the fine blocks).
+///
+/// - Dense ([`Posterior::dense`]): `position` is P's position block, 3M × 3M over the M free
+///   nodes (the layout of [`Covariance::position_block`]); `rotation` the rotation errors' 3 × 3
+///   diagonal blocks side by side, 3 × 3M (node a's in columns 3a … 3a + 2).
+/// - Reduced ([`Posterior::reduced`]): P_z's position and rotation blocks over the M_c control
+///   free nodes, 3M_c × 3M_c each; the fine blocks are their prolongation Φ P_z Φᵀ
+///   ([`crate::subspace`]: δx ≈ Φ δz).
+#[derive(Clone)]
+pub struct Posterior {
+    /// The tick j whose posterior P_j this is; `None`: the prior P₀ (before any frame).
+    pub tick: Option<u64>,
+    pub position: Mat<f64>,
+    pub rotation: Mat<f64>,
+}
+
+impl Posterior {
+    /// The dense form's, for M free nodes.
+    pub fn dense(free_nodes: usize) -> Posterior {
+        let m3 = 3 * free_nodes;
+        Posterior {
+            tick: None,
+            position: Mat::zeros(m3, m3),
+            rotation: Mat::zeros(3, m3),
+        }
+    }
+
+    /// The reduced subspace's, for M_c control free nodes.
+    pub fn reduced(control_free_nodes: usize) -> Posterior {
+        let m3 = 3 * control_free_nodes;
+        Posterior {
+            tick: None,
+            position: Mat::zeros(m3, m3),
+            rotation: Mat::zeros(m3, m3),
+        }
+    }
 }
 
 impl Gain {
@@ -314,6 +357,7 @@ impl Gain {
             restrict: None,
             z: Mat::zeros(m3, 1),
             dx: Mat::zeros(n, 1),
+            posterior: Posterior::dense(free_nodes),
         }
     }
 
@@ -324,6 +368,7 @@ impl Gain {
         Gain {
             w: Mat::zeros(n, m3),
             l: Mat::zeros(m3, m3),
+            posterior: Posterior::reduced(restrict.nrows()),
             restrict: Some(restrict),
             z: Mat::zeros(m3, 1),
             dx: Mat::zeros(n, 1),
@@ -656,6 +701,18 @@ impl Covariance {
         6 * a + k
     }
 
+    /// P's positions and rotations, as P is now, into `out` ([`Posterior::dense`]), labelled
+    /// as tick `tick`'s.
+    pub fn posterior_into(&self, out: &mut Posterior, tick: Option<u64>) {
+        dense_posterior(self.m, &self.p, out, tick);
+    }
+
+    /// Keeps P as tick `tick`'s posterior in the gain buffer the next [`Covariance::factor`]
+    /// fills, so that the gain handed over carries it ([`Covariance::swap_gain`]).
+    pub fn keep_posterior(&mut self, tick: Option<u64>) {
+        dense_posterior(self.m, &self.p, &mut self.gain.posterior, tick);
+    }
+
     /// Kalman update with the position innovations `innovation[3a + k]` = y − p̂ and noise
     /// variance `r`; returns the error-state correction δx (length n, same ordering).
     pub fn update(&mut self, innovation: &[f64], r: f64) -> Result<&[f64], CovarianceError> {
@@ -736,6 +793,25 @@ impl Covariance {
     /// [`Covariance::factor`] (its own copy of them: the gain may have been handed away).
     pub fn downdate(&mut self) {
         downdate(&mut self.p, &mut self.wt, &self.lt);
+    }
+}
+
+/// The positions' and rotations' blocks of the dense P (M free nodes) into `out`.
+fn dense_posterior(m: usize, p: &Mat<f64>, out: &mut Posterior, tick: Option<u64>) {
+    out.tick = tick;
+    let m3 = 3 * m;
+    for j in 0..m3 {
+        let pj = Covariance::position_index(j / 3, j % 3);
+        for i in 0..m3 {
+            out.position[(i, j)] = p[(Covariance::position_index(i / 3, i % 3), pj)];
+        }
+    }
+    for a in 0..m {
+        for l in 0..3 {
+            for k in 0..3 {
+                out.rotation[(k, 3 * a + l)] = p[(6 * a + 3 + k, 6 * a + 3 + l)];
+            }
+        }
     }
 }
 

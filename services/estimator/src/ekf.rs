@@ -3,12 +3,13 @@
 //! 𝒜_ξ, and a measurement of every free node's position corrects it multiplicatively,
 //! R̂ ← R̂ exp(δη^). Pure library: `update` and `predict`, no I/O, no allocation per tick.
 
-use crate::covariance::{Covariance, CovarianceError, Gain, Walk};
+use crate::covariance::{Covariance, CovarianceError, Gain, Posterior, Walk};
 use crate::form::{predict_dense_interval, CovarianceForm, CovarianceKind, IntervalScratch};
 use crate::linearization::{linearize, Linearization};
 use crate::material::{Material, Tuning, PARAMETERS};
 use crate::observation::Observation;
 use crate::riccati::Riccati;
+use crate::subspace::Weights;
 use rodloop_shared::config::{Config, ConfigError};
 use rodloop_shared::cosserat::{AppliedLoads, RodModel, RodState, V3};
 use rodloop_shared::dynamics::{Simulator, StepBound};
@@ -79,6 +80,21 @@ pub fn difference(a: &RodState, b: &RodState, out: &mut [f64]) {
             a.angular_velocity(i) - b.angular_velocity(i),
         );
     }
+}
+
+/// Entry (k, l) of the prolongation (φ_a ⊗ I₃) B (φ_a' ⊗ I₃)ᵀ of a control nodes' 3M_c × 3M_c
+/// block B between fine free nodes a, a' with hat weights φ_a, φ_a' (δx ≈ Φ δz,
+/// [`crate::subspace`]): Σ_{b,c} φ_ab φ_a'c B[(3b + k, 3c + l)].
+fn prolonged(block: &faer::Mat<f64>, wa: &Weights, wb: &Weights, k: usize, l: usize) -> f64 {
+    let mut s = 0.0;
+    for &(b, f) in wa {
+        for &(c, g) in wb {
+            if f != 0.0 && g != 0.0 {
+                s += f * g * block[(3 * b + k, 3 * c + l)];
+            }
+        }
+    }
+    s
 }
 
 /// How many kick–drift–kick sub-steps the covariance's transition takes per tick.
@@ -290,6 +306,9 @@ pub struct Ekf {
     material: Option<Material>,
     /// Whether the innovation in hand is a frame's (not a rejected one's zero).
     framed: bool,
+    /// The reduced subspace's hat weights φ (`gain.posterior` is P_z's, prolonged on demand:
+    /// [`Ekf::position_covariance`]); `None`: the dense form (`gain.posterior` is P's).
+    phi: Option<Vec<Weights>>,
 }
 
 impl Ekf {
@@ -352,6 +371,8 @@ impl Ekf {
         };
         let cov = prior();
         let mut gain = Gain::with_rows(n - 1, rows);
+        cov.posterior_into(&mut gain.posterior, None);
+        let mut phi = None;
         let material = match settings.estimate_material {
             false => None,
             true if settings.gain_delay == 0 && settings.gain_every <= 1 => {
@@ -377,8 +398,10 @@ impl Ekf {
             // (`Config::validate` refuses "sparse" with gain_delay 0)
             (0, _) => None,
             (d, kind) => {
-                let form = CovarianceForm::new(kind, prior());
+                let mut form = CovarianceForm::new(kind, prior());
+                form.keep_posterior(None);
                 gain = form.new_gain();
+                phi = form.hat_weights();
                 Some(Riccati::start(
                     form,
                     (
@@ -434,6 +457,7 @@ impl Ekf {
             }),
             material,
             framed: false,
+            phi,
             obs,
             x: initial,
             model,
@@ -460,8 +484,82 @@ impl Ekf {
         &self.x
     }
 
+    /// The inline filter's dense covariance (with a covariance thread, only its start: the
+    /// thread's runs there; the posterior the estimate has is [`Ekf::position_covariance`]).
     pub fn covariance(&self) -> &Covariance {
         &self.cov
+    }
+
+    /// The tick j whose posterior P_j [`Ekf::position_covariance`] and [`Ekf::node_covariance`]
+    /// give; `None`: the prior P₀, before any frame's. Inline, every tick, it is the current
+    /// tick's (after its update); inline with a gain every k, the last refresh's; with a
+    /// covariance thread (gain delay d, gain every k), the posterior travels with the gain, and
+    /// at tick t it is that of refresh ⌊(t + 1 − d)/k⌋·k − k (t − 1 with d = k = 1; see
+    /// [`crate::riccati`]).
+    pub fn covariance_tick(&self) -> Option<u64> {
+        self.gain.posterior.tick
+    }
+
+    /// The blocks the posterior is kept in ([`Posterior`]: P's, or the reduced subspace's P_z's
+    /// before the prolongation), as the covariance handed them over.
+    pub fn posterior(&self) -> &Posterior {
+        &self.gain.posterior
+    }
+
+    /// The free nodes' positions' posterior covariance of tick [`Ekf::covariance_tick`], d × d
+    /// with d = 3(n − 1), column-major: `out[i + d·j]` = cov(δp_a,k, δp_b,l) with i = 3a + k,
+    /// j = 3b + l over the free nodes a, b (node a + 1), in m² (the layout of
+    /// [`Covariance::position_block`]). Dense: P's block as it is; the reduced subspace: the
+    /// prolongation Σ_p = Φ_p P_z[p, p] Φ_pᵀ of its control nodes' block (δp ≈ Φ_p δp_z,
+    /// [`crate::subspace`]), entry by entry Σ_{b,c} φ_ab φ_a'c P_z[(b, k), (c, l)].
+    pub fn position_covariance(&self, out: &mut [f64]) {
+        let d = 3 * (self.model.grid.nodes - 1);
+        let pz = &self.gain.posterior.position;
+        match &self.phi {
+            None => {
+                for j in 0..d {
+                    for i in 0..d {
+                        out[i + d * j] = pz[(i, j)];
+                    }
+                }
+            }
+            Some(phi) => {
+                for j in 0..d {
+                    let (a2, l) = (j / 3, j % 3);
+                    for i in 0..d {
+                        let (a1, k) = (i / 3, i % 3);
+                        out[i + d * j] = prolonged(pz, &phi[a1], &phi[a2], k, l);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Node i's (0 the clamped base, whose error is zero) position and rotation-error
+    /// covariance of tick [`Ekf::covariance_tick`], 3 × 3 each (m², rad²: δη the body-frame
+    /// error of R̂ ← R̂ exp(δη^), [`apply_correction`]): the diagonal blocks of
+    /// [`Ekf::position_covariance`] and of its rotations' counterpart.
+    pub fn node_covariance(&self, node: usize) -> (nalgebra::Matrix3<f64>, nalgebra::Matrix3<f64>) {
+        let zero = nalgebra::Matrix3::zeros();
+        if node == 0 || node >= self.model.grid.nodes {
+            return (zero, zero);
+        }
+        let a = node - 1;
+        let post = &self.gain.posterior;
+        match &self.phi {
+            None => (
+                nalgebra::Matrix3::from_fn(|k, l| post.position[(3 * a + k, 3 * a + l)]),
+                nalgebra::Matrix3::from_fn(|k, l| post.rotation[(k, 3 * a + l)]),
+            ),
+            Some(phi) => (
+                nalgebra::Matrix3::from_fn(|k, l| {
+                    prolonged(&post.position, &phi[a], &phi[a], k, l)
+                }),
+                nalgebra::Matrix3::from_fn(|k, l| {
+                    prolonged(&post.rotation, &phi[a], &phi[a], k, l)
+                }),
+            ),
+        }
     }
 
     pub fn model(&self) -> &RodModel {
@@ -523,6 +621,8 @@ impl Ekf {
                         .update(&self.innovation, self.settings.measurement_variance)?;
                     apply_correction(&mut self.x, dx);
                 }
+                self.cov
+                    .posterior_into(&mut self.gain.posterior, Some(self.tick));
             }
             None => {
                 // a refresh tick: the gain of P⁻_k, kept for the ticks up to the next refresh
@@ -532,6 +632,8 @@ impl Ekf {
                     if self.framed {
                         self.cov.downdate();
                     }
+                    self.cov
+                        .posterior_into(&mut self.gain.posterior, Some(self.tick));
                 }
                 let dx = self.gain.correction(&self.innovation);
                 apply_correction(&mut self.x, dx);

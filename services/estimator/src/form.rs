@@ -130,7 +130,11 @@ impl CovarianceForm {
     /// A gain buffer of this form's shape.
     pub fn new_gain(&self) -> Gain {
         match self {
-            CovarianceForm::Dense(c) => Gain::with_rows(c.states() / 12, c.measurement_rows()),
+            CovarianceForm::Dense(c) => {
+                let mut g = Gain::with_rows(c.states() / 12, c.measurement_rows());
+                c.posterior_into(&mut g.posterior, None);
+                g
+            }
             CovarianceForm::Subspace(s) => s.new_gain(),
         }
     }
@@ -184,6 +188,23 @@ impl CovarianceForm {
                 Ok(())
             }
             CovarianceForm::Subspace(s) => s.downdate_interval(r, every),
+        }
+    }
+
+    /// Keeps the covariance as it is now as tick `tick`'s posterior (`None`: the prior) in the
+    /// gain buffer the next factorization fills: the gain handed over carries it.
+    pub fn keep_posterior(&mut self, tick: Option<u64>) {
+        match self {
+            CovarianceForm::Dense(c) => c.keep_posterior(tick),
+            CovarianceForm::Subspace(s) => s.keep_posterior(tick),
+        }
+    }
+
+    /// The hat weights φ of the reduced subspace; `None` for the dense form.
+    pub(crate) fn hat_weights(&self) -> Option<Vec<crate::subspace::Weights>> {
+        match self {
+            CovarianceForm::Dense(_) => None,
+            CovarianceForm::Subspace(s) => Some(s.weights_phi().to_vec()),
         }
     }
 

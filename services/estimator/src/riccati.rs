@@ -12,6 +12,12 @@
 //! one step over the k, linearized at x̂_r), its gain, P_{r+k}. The cycle for refresh r + k can
 //! start as soon as x̂_r exists, k ticks before its gain is used (k + d − 1 with delay d).
 //!
+//! With each gain the thread hands over the posterior it had at the start of the cycle that
+//! made it ([`crate::covariance::Posterior`]): the gain of refresh r carries P_{r−k}, the
+//! first gain (r = 0) the prior P₀. So the covariance the state holds at tick t, with the gain
+//! of refresh r = ⌊(t + 1 − d)/k⌋·k, is the posterior of tick r − k, d + k − 1 to d + 2k − 2
+//! ticks behind t (1 with d = k = 1), and never timing-dependent (it moves with the gain).
+//!
 //! The downdate P_j = P⁻_j − K S Kᵀ of refresh j is made at the start of cycle j, when the point
 //! x̂_j is handed over and with it whether tick j's frame was used: a frame that never came, or
 //! was rejected, leaves P_j = P⁻_j, as the exact filter that skips the update (the gain of j
@@ -128,6 +134,8 @@ impl Riccati {
         };
         let r = settings.measurement_variance;
         let first = measured;
+        // the first gain carries the prior P₀ (no frame's posterior exists yet)
+        cov.keep_posterior(None);
         match cov.factor_interval(r, first) {
             Ok(()) => {
                 cov.swap_gain(&mut slots.gains[0]);
@@ -197,6 +205,8 @@ impl Riccati {
                             return;
                         }
                     }
+                    // P_j travels with the gain of refresh j + k (`Gain::posterior`)
+                    cov.keep_posterior(Some(j));
                     cov.predict_interval(
                         (&model, &point.0, &point.1, scales),
                         &mut scratch,

@@ -29,7 +29,7 @@
 //!   S = P_z[p, p] + R_z is 3M_c × 3M_c, not 3M × 3M. With fewer markers than control nodes
 //!   (or H_z rank-deficient) the update is the direct one, S = H_z P_z[p, p] H_zᵀ + σ²I.
 
-use crate::covariance::{CovarianceError, FlushSubnormals, Gain};
+use crate::covariance::{CovarianceError, FlushSubnormals, Gain, Posterior};
 use crate::linearization::Linearization;
 use crate::observation::Observation;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
@@ -46,7 +46,7 @@ use faer::{Accum, Mat, Par, Spec};
 use rodloop_shared::so3::hat;
 
 /// The hat weights of fine free node a: up to two (control free node b, φ_ab).
-type Weights = [(usize, f64); 2];
+pub(crate) type Weights = [(usize, f64); 2];
 
 /// The control nodes' fine indices: i_c = round(c·M/M_c), c = 0 … M_c (node 0 the base, M_c
 /// the tip), strictly increasing for M_c ≤ M.
@@ -58,7 +58,7 @@ fn control_indices(m: usize, mc: usize) -> Vec<usize> {
 
 /// φ: for each fine free node a (node a + 1) the linear interpolation between the control
 /// nodes around it; a weight on the base (control node 0) is dropped (its error is zero).
-fn hat_weights(m: usize, mc: usize) -> Vec<Weights> {
+pub(crate) fn hat_weights(m: usize, mc: usize) -> Vec<Weights> {
     let at = control_indices(m, mc);
     (0..m)
         .map(|a| {
@@ -129,6 +129,18 @@ fn mass_times(mass: &[[f64; 3]], x: faer::MatRef<'_, f64>, mut out: faer::MatMut
                     *o += w[2] * v;
                 }
             }
+        }
+    }
+}
+
+/// P_z[p, p] and P_z[η, η] (M_c control free nodes) into `out`.
+fn reduced_posterior(mc: usize, p: &Mat<f64>, out: &mut Posterior, tick: Option<u64>) {
+    out.tick = tick;
+    for j in 0..3 * mc {
+        for i in 0..3 * mc {
+            let (b, k, c, l) = (i / 3, i % 3, j / 3, j % 3);
+            out.position[(i, j)] = p[(qz(b, k), qz(c, l))];
+            out.rotation[(i, j)] = p[(qz(b, 3 + k), qz(c, 3 + l))];
         }
     }
 }
@@ -339,7 +351,11 @@ impl Subspace {
             perm_inv: vec![0; nz],
             gain: match restrict {
                 Some(t) => Gain::compressed(m, t),
-                None => Gain::with_rows(m, m3),
+                None => {
+                    let mut g = Gain::with_rows(m, m3);
+                    g.posterior = Posterior::reduced(mc);
+                    g
+                }
             },
             wt: Mat::zeros(nz, m3),
             lt: Mat::zeros(m3, m3),
@@ -762,6 +778,23 @@ impl Subspace {
         }
         self.downdate();
         Ok(())
+    }
+
+    /// P_z's position and rotation blocks, as P_z is now, into `out` ([`Posterior::reduced`]),
+    /// labelled as tick `tick`'s.
+    pub fn posterior_into(&self, out: &mut Posterior, tick: Option<u64>) {
+        reduced_posterior(self.mc, &self.p, out, tick);
+    }
+
+    /// Keeps P_z as tick `tick`'s posterior in the gain buffer the next factorization fills
+    /// (see `Covariance::keep_posterior`).
+    pub fn keep_posterior(&mut self, tick: Option<u64>) {
+        reduced_posterior(self.mc, &self.p, &mut self.gain.posterior, tick);
+    }
+
+    /// The hat weights φ of the fine free nodes (module docs).
+    pub(crate) fn weights_phi(&self) -> &[Weights] {
+        &self.phi
     }
 
     /// See `Covariance::swap_gain`.
