@@ -89,7 +89,10 @@ class Estimate(ctypes.Structure):
     """The estimate after tick k's update on the estimator's grid, with its edge strains q̂
     and û (entry j belongs to the edge from node j to j + 1) and the material of the model
     behind it at each node: factors of ``estimator.rod``'s bending stiffness and density (1
-    where the filter does not estimate them)."""
+    where the filter does not estimate them), and the filter's uncertainty at each node: the
+    3 × 3 covariance of the position error (m², ``p_cov``) and of the body-frame rotation error
+    (rad², ``r_cov``), each as its 6 unique entries xx, yy, zz, xy, xz, yz (``COVARIANCE_ENTRIES``;
+    zero at the base)."""
 
     _fields_ = [
         ("header", Header),
@@ -100,6 +103,8 @@ class Estimate(ctypes.Structure):
         ("q", _columns(3)),
         ("u", _columns(3)),
         ("material", _columns(2)),
+        ("p_cov", _columns(6)),
+        ("r_cov", _columns(6)),
     ]
 
     @staticmethod
@@ -127,6 +132,18 @@ class Command(ctypes.Structure):
 
 
 BLOCKS = (Header, Measurement, Truth, Estimate, Command)
+
+# (row, column) of each of Estimate.p_cov's (and r_cov's) six columns in the 3 × 3 covariance
+COVARIANCE_ENTRIES = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def covariance(block, field, i):
+    """Node i's 3 × 3 covariance (a list of rows) from an Estimate's ``p_cov`` or ``r_cov``."""
+    columns = getattr(block, field)
+    out = [[0.0] * 3 for _ in range(3)]
+    for k, (a, b) in enumerate(COVARIANCE_ENTRIES):
+        out[a][b] = out[b][a] = columns[k][i]
+    return out
 
 
 def column_fields(block):

@@ -88,7 +88,9 @@ pub fn layouts() -> Vec<BlockLayout> {
             w,
             q,
             u,
-            material
+            material,
+            p_cov,
+            r_cov
         }),
         layout!(Command {
             header,

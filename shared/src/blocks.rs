@@ -7,7 +7,7 @@
 //! of misread.
 
 use crate::config::{Config, MAX_NODES};
-use crate::cosserat::{AppliedLoads, V3};
+use crate::cosserat::{AppliedLoads, M3, V3};
 use crate::rod_state::RodState;
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -131,6 +131,27 @@ pub struct Estimate {
     /// density. 1 where the filter does not estimate them (`estimator.material = "fixed"`); the
     /// filter's factors are uniform along the arm.
     pub material: [Column; 2],
+    /// The filter's uncertainty at each node: the 3 × 3 posterior covariance of the position
+    /// error δp (m²) and of the rotation error δη (rad², the body-frame error R̂ exp(δη^) of
+    /// the estimate's R̂), as their 6 unique entries in the order xx, yy, zz, xy, xz, yz (the
+    /// variances first: their square roots are the standard deviations along the world axes,
+    /// resp. the body axes). Zero at the clamped base. It is the posterior the filter runs on
+    /// at the tick its covariance reached ([`Estimate::set_covariance`]): the estimate's own
+    /// with the covariance inline (`estimator.gain_delay = 0`), else that of refresh
+    /// ⌊(k + 1 − d)/k_g⌋·k_g − k_g for gain delay d and a gain every k_g ticks (the frames'
+    /// interval when they come less often), d + k_g − 1 to d + 2k_g − 2 ticks before k (10 to
+    /// 19 with the defaults d = 1, k_g = 10), the prior P₀ before that (docs/driver.md).
+    ///
+    /// Why the entries and not standard deviations and principal axes: a 3 × 3 covariance has
+    /// 6 degrees of freedom either way (3 deviations and a rotation of 3; a single principal
+    /// axis drops the other two's orientation), so the eigen-form is no smaller, and the
+    /// entries are exact, linear in P (a NEES, a Mahalanobis gate or a ROS covariance array
+    /// takes them as they are) and cost no eigen-decomposition per node and tick. 12 columns:
+    /// the encoding at 81 nodes grows from 16 896 to 24 672 bytes, the shared-memory block
+    /// from 33 536 to 48 992 bytes.
+    pub p_cov: [Column; 6],
+    /// The rotation error's covariance, as [`Estimate::p_cov`] (rad²).
+    pub r_cov: [Column; 6],
 }
 
 /// The distributed control force f (N/m) and moment l (N·m/m) at the nodes of the estimator's
@@ -500,7 +521,7 @@ macro_rules! block {
 }
 block!(Measurement, 4, positions: |b| Some(&b.y), s, y);
 block!(Truth, 18, positions: |b| Some(&b.p), p, r, v, w);
-block!(Estimate, 26, positions: |b| Some(&b.p), p, r, v, w, q, u, material);
+block!(Estimate, 38, positions: |b| Some(&b.p), p, r, v, w, q, u, material, p_cov, r_cov);
 block!(Command, 12, positions: |_| None, f, l, f_rate, l_rate);
 
 /// A zeroed block on the heap (the blocks are tens of kB: not for the stack).
@@ -577,9 +598,15 @@ impl Truth {
     }
 }
 
+/// The (row, column) of each of [`Estimate::p_cov`]'s (and `r_cov`'s) six columns in the 3 × 3
+/// covariance: xx, yy, zz, xy, xz, yz.
+pub const COVARIANCE_ENTRIES: [(usize, usize); 6] =
+    [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
+
 impl Estimate {
     /// `q`, `u`: the estimate's edge strains, one per edge; `material`: the model's bending
-    /// stiffness and density factors ([`Estimate::material`]), the same at every node.
+    /// stiffness and density factors ([`Estimate::material`]), the same at every node. The
+    /// covariance columns are zeroed: [`Estimate::set_covariance`] fills them.
     pub fn fill(&mut self, header: Header, x: &RodState, q: &[V3], u: &[V3], material: [f64; 2]) {
         let same = same_grid(&self.header, &header, x.nodes());
         self.header = header;
@@ -600,6 +627,31 @@ impl Estimate {
                 column[n..].fill(0.0);
             }
         }
+        for column in self.p_cov.iter_mut().chain(self.r_cov.iter_mut()) {
+            match same {
+                true => column[..n].fill(0.0),
+                false => column.fill(0.0),
+            }
+        }
+    }
+
+    /// Node i's position and rotation-error covariance (m², rad²; [`Estimate::p_cov`]) from
+    /// the full 3 × 3 matrices (their upper triangles are taken: symmetric).
+    pub fn set_covariance(&mut self, i: usize, position: &M3, rotation: &M3) {
+        for (k, &(a, b)) in COVARIANCE_ENTRIES.iter().enumerate() {
+            self.p_cov[k][i] = position[(a, b)];
+            self.r_cov[k][i] = rotation[(a, b)];
+        }
+    }
+
+    /// Node i's position and rotation-error covariance as 3 × 3 matrices (m², rad²).
+    pub fn covariance(&self, i: usize) -> (M3, M3) {
+        let (mut p, mut r) = (M3::zeros(), M3::zeros());
+        for (k, &(a, b)) in COVARIANCE_ENTRIES.iter().enumerate() {
+            (p[(a, b)], p[(b, a)]) = (self.p_cov[k][i], self.p_cov[k][i]);
+            (r[(a, b)], r[(b, a)]) = (self.r_cov[k][i], self.r_cov[k][i]);
+        }
+        (p, r)
     }
 
     /// The bending stiffness and density factors of the model behind the estimate (at the

@@ -129,6 +129,15 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
     let tip = &m["tip"];
     assert!(tip["n"].as_u64().unwrap_or(0) >= 5, "{tip}");
     assert_eq!(tip["max_dp"].as_f64(), Some(0.0), "{tip}");
+    // the tip's pose with covariance: the same position, and the position block of its 6 × 6
+    // covariance the recorded Estimate's p_cov of the last node, bit for bit (both halves of
+    // the symmetric block), every variance (rotations too) positive
+    let pose = &m["tip_pose"];
+    let n = pose["n"].as_u64().unwrap_or(0);
+    assert!(n >= 5, "{pose}");
+    assert_eq!(pose["max_dp"].as_f64(), Some(0.0), "{pose}");
+    assert_eq!(pose["max_dcov"].as_f64(), Some(0.0), "{pose}");
+    assert_eq!(pose["n_positive"].as_u64(), Some(n), "{pose}");
     let errors = &m["errors"];
     let n = errors["n"].as_u64().unwrap_or(0);
     assert!(n >= 5, "{errors}");
@@ -190,6 +199,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         ("%rodloop%desired", "MP"),
         ("%rodloop%tip", "MP"),
         ("%rodloop%errors", "MP"),
+        ("%rodloop%tip_pose", "MP"),
         ("%rodloop%setpoint", "MS"),
     ] {
         assert!(
@@ -207,6 +217,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         "/rodloop/desired [geometry_msgs/msg/PoseArray]",
         "/rodloop/tip [geometry_msgs/msg/PointStamped]",
         "/rodloop/errors [std_msgs/msg/Float64MultiArray]",
+        "/rodloop/tip_pose [geometry_msgs/msg/PoseWithCovarianceStamped]",
         "/rodloop/setpoint [std_msgs/msg/Float64MultiArray]",
     ] {
         assert!(
@@ -229,7 +240,7 @@ fn a_ros_2_client_sees_the_estimate_the_record_holds_and_the_graph_is_clean_afte
         .filter_map(|t| t.as_str())
         .filter(|t| t.split('/').nth(2) == Some(zid))
         .collect();
-    assert_eq!(mine.len(), 7, "{mine:?}");
+    assert_eq!(mine.len(), 8, "{mine:?}");
     for t in &mine {
         assert!(deleted.contains(t), "the token {t} stayed after the run");
     }

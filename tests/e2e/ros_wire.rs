@@ -123,6 +123,30 @@ fn encode_messages(dir: &Path) -> Vec<Value> {
         );
     }
 
+    // every string length mod 8 before the pose's 8-aligned floats, then the fixed 36
+    for len in [0usize, 3, 4, 7] {
+        let frame = &"base/tip"[..len];
+        let stamp = Time {
+            sec: 3 + len as i32,
+            nanosec: 17,
+        };
+        let pose: [f64; 7] = std::array::from_fn(|k| awkward(3 * len + k));
+        let covariance: [f64; 36] = std::array::from_fn(|k| awkward(100 + 36 * len + k));
+        let split = (
+            [pose[0], pose[1], pose[2]],
+            [pose[3], pose[4], pose[5], pose[6]],
+        );
+        msgs::pose_with_covariance_stamped(&mut buf, stamp, frame, split, &covariance)
+            .expect("encodes");
+        m.add(
+            &format!("pose_with_covariance_stamped_{len}.cdr"),
+            RosType::POSE_WITH_COVARIANCE_STAMPED,
+            &buf,
+            json!({"sec": stamp.sec, "nanosec": stamp.nanosec, "frame_id": frame,
+                   "pose": f(&pose), "covariance": f(&covariance)}),
+        );
+    }
+
     msgs::float64_multi_array(&mut buf, &[("x", 3, 3)], 0, &[1.0, 2.0, 3.0]).expect("encodes");
     m.add(
         "float64_multi_array_golden.cdr",
@@ -315,7 +339,7 @@ fn independent_ros_implementations_read_and_write_what_rodloop_ros_does() {
     let n = m["messages"].as_array().expect("messages").len();
     assert!(
         text.contains(&format!(
-            "agreed: {n} messages (rosbags, pycdr2, byte for byte), 4 type hashes"
+            "agreed: {n} messages (rosbags, pycdr2, byte for byte), 5 type hashes"
         )),
         "{text}"
     );

@@ -171,7 +171,7 @@ fn the_view_channels_decode_in_the_pypi_mcap_reader_and_show_the_true_state_of_t
             .collect();
         assert_eq!(
             ids,
-            ["actual", "desired", "estimate", "markers"],
+            ["actual", "desired", "estimate", "markers", "uncertainty"],
             "tick {tick}"
         );
         // the markers: the last frame arrived by this tick (none before the first), as spheres

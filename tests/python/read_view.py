@@ -36,6 +36,12 @@ def main(path):
                                 {
                                     "at": [s.pose.position.x, s.pose.position.y, s.pose.position.z],
                                     "size": [s.size.x, s.size.y, s.size.z],
+                                    "orientation": [
+                                        s.pose.orientation.x,
+                                        s.pose.orientation.y,
+                                        s.pose.orientation.z,
+                                        s.pose.orientation.w,
+                                    ],
                                 }
                                 for s in e.spheres
                             ],

@@ -89,7 +89,7 @@ def live(port, seconds, out_path):
                 )
 
     raw_sub = s.declare_subscriber(key, on_raw)
-    out["tip"], out["errors"] = [], []
+    out["tip"], out["errors"], out["tip_pose"] = [], [], []
 
     def keep(name):
         def on(sample):
@@ -103,6 +103,10 @@ def live(port, seconds, out_path):
         s.declare_subscriber(data_key("/rodloop/tip", "geometry_msgs/msg/PointStamped"), keep("tip")),
         s.declare_subscriber(
             data_key("/rodloop/errors", "std_msgs/msg/Float64MultiArray"), keep("errors")
+        ),
+        s.declare_subscriber(
+            data_key("/rodloop/tip_pose", "geometry_msgs/msg/PoseWithCovarianceStamped"),
+            keep("tip_pose"),
         ),
     ]
 
@@ -164,7 +168,7 @@ def live(port, seconds, out_path):
     # until the SDK has PoseArrays and the raw subscriber samples
     while time.monotonic() - began < seconds:
         with lock:
-            if all(len(out[k]) >= 5 for k in ("sdk", "raw", "tip", "errors")):
+            if all(len(out[k]) >= 5 for k in ("sdk", "raw", "tip", "errors", "tip_pose")):
                 break
         time.sleep(0.05)
 
@@ -241,7 +245,9 @@ def live(port, seconds, out_path):
 
 
 HEADER = 48
-ESTIMATE_COLUMNS = 3 + 9 + 3 + 3 + 3 + 3 + 2
+ESTIMATE_COLUMNS = 3 + 9 + 3 + 3 + 3 + 3 + 2 + 6 + 6
+# Estimate.p_cov's first column (p, r, v, w, q, u, material before it)
+P_COV = 3 + 9 + 3 + 3 + 3 + 3 + 2
 TRUTH_COLUMNS = 3 + 9 + 3 + 3
 
 
@@ -296,6 +302,21 @@ def setpoints(with_path, without_path, replay_path):
             }
         )
     )
+
+
+def tip_covariances(path):
+    """The record's Estimates by tick: the last node's p_cov entries (xx, yy, zz, xy, xz, yz)."""
+    from mcap.reader import make_reader
+
+    out = {}
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/rodloop/estimate"]):
+            d = message.data
+            (tick,) = struct.unpack_from("<Q", d, 0)
+            (nodes,) = struct.unpack_from("<I", d, 24)
+            at = lambda j: HEADER + 8 * (nodes * (P_COV + j) + nodes - 1)  # noqa
+            out[tick] = [struct.unpack_from("<d", d, at(j))[0] for j in range(6)]
+    return out
 
 
 def rotation(qx, qy, qz, qw):
@@ -384,6 +405,25 @@ def match(live_path, mcap_path, dt):
         for x, y in zip((msg.point.x, msg.point.y, msg.point.z), (c[nodes - 1] for c in p)):
             tips["max_dp"] = max(tips["max_dp"], abs(x - y))
     res["tip"] = tips
+    # the tip's pose with covariance: the last node's position, and the position block of the
+    # 6 × 6 covariance the record's p_cov (xx, yy, zz, xy, xz, yz) of that node and tick
+    poses = {"n": 0, "max_dp": 0.0, "max_dcov": 0.0, "n_positive": 0}
+    covs = tip_covariances(mcap_path)
+    for h in seen["tip_pose"]:
+        msg = zenoh_ros_type.PoseWithCovarianceStamped.deserialize(bytes.fromhex(h))
+        k = tick_of(msg.header.stamp)
+        _, nodes, p, _ = blocks[k]
+        poses["n"] += 1
+        q = msg.pose.pose.position
+        for x, y in zip((q.x, q.y, q.z), (c[nodes - 1] for c in p)):
+            poses["max_dp"] = max(poses["max_dp"], abs(x - y))
+        c = list(msg.pose.covariance)
+        for j, (a, b) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+            for got in (c[6 * a + b], c[6 * b + a]):
+                poses["max_dcov"] = max(poses["max_dcov"], abs(got - covs[k][j]))
+        if all(c[7 * i] > 0 for i in range(6)):
+            poses["n_positive"] += 1
+    res["tip_pose"] = poses
     errors = {"n": 0, "labels": set(), "finite": 0, "max_eps_tip_err": 0.0}
     for h in seen["errors"]:
         msg = zenoh_ros_type.Float64MultiArray.deserialize(bytes.fromhex(h))

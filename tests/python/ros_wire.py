@@ -104,6 +104,7 @@ PYCDR2 = {
     "geometry_msgs/msg/PointStamped": zenoh_ros_type.PointStamped,
     "std_msgs/msg/Float64MultiArray": zenoh_ros_type.Float64MultiArray,
     "sensor_msgs/msg/JointState": zenoh_ros_type.JointState,
+    "geometry_msgs/msg/PoseWithCovarianceStamped": zenoh_ros_type.PoseWithCovarianceStamped,
 }
 
 
@@ -129,6 +130,11 @@ def check_value(what, ty, m, want):
         agree(f"{what} layout.dim", dims, want["dims"])
         agree(f"{what} layout.data_offset", m.layout.data_offset, want["data_offset"])
         floats(f"{what} data", m.data, want["data"])
+    elif ty == "geometry_msgs/msg/PoseWithCovarianceStamped":
+        check_header(what, m, want)
+        o, q = m.pose.pose.position, m.pose.pose.orientation
+        floats(f"{what} pose", [o.x, o.y, o.z, q.x, q.y, q.z, q.w], want["pose"])
+        floats(f"{what} covariance", m.pose.covariance, want["covariance"])
     elif ty == "sensor_msgs/msg/JointState":
         check_header(what, m, want)
         agree(f"{what} name", list(m.name), want["name"])

@@ -179,6 +179,12 @@ impl EstimatorRole {
             &self.curvature,
             material,
         );
+        // the filter's uncertainty at each node (`Estimate::p_cov`: the posterior of
+        // `Ekf::covariance_tick`)
+        for i in 0..self.layout.nodes() {
+            let (p, r) = self.ekf.node_covariance(i);
+            out.set_covariance(i, &p, &r);
+        }
         Ok(verdict)
     }
 

@@ -72,15 +72,17 @@ enum Out {
     Desired,
     Tip,
     Errors,
+    TipPose,
 }
 
 impl Out {
-    const ALL: [Out; 5] = [
+    const ALL: [Out; 6] = [
         Out::Estimate,
         Out::Truth,
         Out::Desired,
         Out::Tip,
         Out::Errors,
+        Out::TipPose,
     ];
 
     fn name(self) -> &'static str {
@@ -90,6 +92,7 @@ impl Out {
             Out::Desired => "desired",
             Out::Tip => "tip",
             Out::Errors => "errors",
+            Out::TipPose => "tip_pose",
         }
     }
 
@@ -98,6 +101,7 @@ impl Out {
             Out::Estimate | Out::Truth | Out::Desired => RosType::POSE_ARRAY,
             Out::Tip => RosType::POINT_STAMPED,
             Out::Errors => RosType::FLOAT64_MULTI_ARRAY,
+            Out::TipPose => RosType::POSE_WITH_COVARIANCE_STAMPED,
         }
     }
 
@@ -106,7 +110,7 @@ impl Out {
     fn published(self, config: &Config) -> bool {
         match self {
             Out::Truth => config.services.truth,
-            Out::Estimate => config.estimator.enabled,
+            Out::Estimate | Out::TipPose => config.estimator.enabled,
             Out::Desired | Out::Tip | Out::Errors => {
                 config.estimator.enabled || config.services.truth
             }
@@ -182,6 +186,24 @@ fn node_pose(p: &[[f64; CAPACITY]; 3], r: &[[f64; CAPACITY]; 9], i: usize) -> (V
         V3::new(p[0][i], p[1][i], p[2][i]),
         M3::from_fn(|a, b| r[3 * a + b][i]),
     )
+}
+
+/// Node i's 6 × 6 pose covariance as `PoseWithCovariance` orders it, row-major over (x, y, z,
+/// rotation about X, Y, Z of the frame): the position block is the Estimate's `p_cov`; the
+/// rotation block is the body-frame error's `r_cov` turned into the frame's axes, R̂ Σ_η R̂ᵀ
+/// (R̂ exp(δη^) = exp((R̂δη)^) R̂: the fixed-axis rotation error is δθ = R̂ δη); the cross terms
+/// are 0 (the block carries the two 3 × 3 blocks only).
+pub fn tip_covariance(e: &Estimate, i: usize, r: &M3) -> [f64; 36] {
+    let (p, eta) = e.covariance(i);
+    let theta = r * eta * r.transpose();
+    let mut out = [0.0; 36];
+    for a in 0..3 {
+        for b in 0..3 {
+            out[6 * a + b] = p[(a, b)];
+            out[6 * (a + 3) + b + 3] = theta[(a, b)];
+        }
+    }
+    out
 }
 
 /// A block's nodes as PoseArray poses.
@@ -667,7 +689,7 @@ impl Arm {
                         publication.put(&self.buf, h.tick, every);
                     }
                 }
-                Out::Estimate | Out::Truth => {}
+                Out::Estimate | Out::Truth | Out::TipPose => {}
             }
         }
     }
@@ -680,6 +702,21 @@ impl Arm {
             .find(|p| p.out == Out::Estimate && p.due(h.tick, every))
         {
             self.publish_poses(publication, h, &e.p, &e.r, every);
+        }
+        if let Some(publication) = pubs
+            .iter_mut()
+            .find(|p| p.out == Out::TipPose && p.due(h.tick, every))
+        {
+            let n = (h.nodes as usize).clamp(1, CAPACITY);
+            let (tip, r) = node_pose(&e.p, &e.r, n - 1);
+            let covariance = tip_covariance(e, n - 1, &r);
+            let stamp = Time::from_nanos(sim_ns(h));
+            let pose = ([tip.x, tip.y, tip.z], quaternion(&r));
+            if msgs::pose_with_covariance_stamped(&mut self.buf, stamp, FRAME, pose, &covariance)
+                .is_ok()
+            {
+                publication.put(&self.buf, h.tick, every);
+            }
         }
         self.tracked(pubs, h, &e.p, &e.r, every);
     }

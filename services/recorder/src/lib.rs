@@ -103,6 +103,8 @@ pub struct Recorder {
     estimate: RodState,
     /// The last estimate's material factors ([`Estimate::material`]), if the run has one.
     material: Option<[f64; 2]>,
+    /// The estimate's position covariance per node at the last view frame ([`Estimate::p_cov`]).
+    uncertainty: Vec<nalgebra::Matrix3<f64>>,
     /// The reference on the estimator's grid, where tracking and estimation are measured: the
     /// truth interpolated there (or the estimate itself).
     reference: RodState,
@@ -303,6 +305,7 @@ impl Recorder {
             setpoints: Default::default(),
             tracker,
             truth: state,
+            uncertainty: vec![nalgebra::Matrix3::zeros(); on_model.nodes()],
             estimate: on_model.clone(),
             material: None,
             reference: on_model,
@@ -508,6 +511,11 @@ impl Recorder {
             }
         }
         if let (Some(view), true) = (&mut self.view, k.is_multiple_of(self.view_every)) {
+            if let Some(e) = estimate {
+                for (i, c) in self.uncertainty.iter_mut().enumerate() {
+                    *c = e.covariance(i).0;
+                }
+            }
             let frame = view::Frame {
                 t,
                 actual: truth.map(|_| &self.truth),
@@ -515,6 +523,7 @@ impl Recorder {
                 tracking: &tracking,
                 estimation: &estimation,
                 markers: self.markers_seen.then_some(&self.markers[..]),
+                uncertainty: estimate.map(|_| &self.uncertainty[..]),
             };
             let messages = view.encode(&frame);
             if let Some(live) = &self.live {

@@ -1,8 +1,9 @@
 //! The record's view channels: what Foxglove (or any MCAP reader) shows of a run without knowing
 //! the blocks — `/rodloop/scene` (a `foxglove.SceneUpdate`: the actual, desired and estimated arm
-//! as line strips and the sensor's last frame as spheres, one per marker, in the frame `base`),
+//! as line strips, the sensor's last frame as spheres, one per marker, and the estimate's
+//! uncertainty as its 2σ position ellipsoids, one per node, in the frame `base`),
 //! `/rodloop/errors` (the sup-norms of `errors.csv`) and `/rodloop/tip` (the true and estimated
-//! tip), every `output.view_hz`.
+//! tip, and the estimated tip's standard deviations), every `output.view_hz`.
 //!
 //! The scene uses the Foxglove SDK's own protobuf schema (its `FileDescriptorSet`, as Foxglove
 //! publishes it); errors and tip are JSON with a JSON schema, so a Plot panel reads their fields.
@@ -45,12 +46,13 @@ const ERRORS_SCHEMA: &str = r#"{
 
 const TIP_SCHEMA: &str = r#"{
   "title": "rodloop.Tip",
-  "description": "The tip (the last node) at time t in the frame base, m: the true one (null without Truth) and the estimate (null without an estimator)",
+  "description": "The tip (the last node) at time t in the frame base, m: the true one (null without Truth), the estimate and the standard deviations of the estimate along the frame's axes (the square roots of its position covariance's diagonal; null without an estimator)",
   "type": "object",
   "properties": {
     "t": { "type": "number", "description": "simulated time, s" },
     "truth": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } },
-    "estimate": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } }
+    "estimate": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } },
+    "estimate_std": { "type": ["object", "null"], "properties": { "x": { "type": "number" }, "y": { "type": "number" }, "z": { "type": "number" } } }
   }
 }"#;
 
@@ -81,6 +83,7 @@ struct Tip {
     t: f64,
     truth: Option<Xyz>,
     estimate: Option<Xyz>,
+    estimate_std: Option<Xyz>,
 }
 
 /// One view frame: what the recorder knows of tick k.
@@ -95,13 +98,20 @@ pub struct Frame<'a> {
     /// The markers' measured positions in the last frame that arrived (`None` before the
     /// first; a frame arrives `sensor.latency_ms` after its capture).
     pub markers: Option<&'a [V3]>,
+    /// The estimate's position covariance at each of its nodes, world frame, m² (the Estimate's
+    /// `p_cov`; `None` without an estimator).
+    pub uncertainty: Option<&'a [Matrix3<f64>]>,
 }
 
 /// The entity ids of the scene.
-pub const ENTITIES: [&str; 4] = ["actual", "desired", "estimate", "markers"];
+pub const ENTITIES: [&str; 5] = ["actual", "desired", "estimate", "markers", "uncertainty"];
 
 /// The diameter of a marker's sphere, m (a tracker's marker ball).
 const MARKER_DIAMETER: f64 = 0.015;
+
+/// The ellipsoids' radius in standard deviations: 2σ (a Gaussian's 2σ ellipsoid in 3-D holds
+/// 74 % of its mass, χ²₃(4)).
+const ELLIPSOID_SIGMAS: f64 = 2.0;
 
 /// The scene kept between frames: its points are refreshed in place, so a frame allocates
 /// nothing once the first has been written.
@@ -112,9 +122,9 @@ pub struct View {
     /// plant's nodes, the estimate at the estimator's.
     arcs: [Vec<f64>; 3],
     tr: ArcTrajectory,
-    /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate an estimator,
-    /// the markers a sensor with markers).
-    shown: [bool; 4],
+    /// Which of [`ENTITIES`] the run has (the actual arm needs Truth, the estimate and its
+    /// uncertainty an estimator, the markers a sensor with markers).
+    shown: [bool; 5],
     /// The markers' count and one marker's sphere (its position set per frame).
     markers: usize,
     sphere: SpherePrimitive,
@@ -220,7 +230,7 @@ impl View {
                 a: 1.0,
             },
         ];
-        let shown = [truth, true, estimator, markers > 0];
+        let shown = [truth, true, estimator, markers > 0, estimator];
         let mut entities: Vec<SceneEntity> = (0..3)
             .filter(|&k| shown[k])
             .map(|k| {
@@ -253,6 +263,25 @@ impl View {
                 id: ENTITIES[3].into(),
                 frame_locked: true,
                 spheres: Vec::with_capacity(markers),
+                ..Default::default()
+            });
+        }
+        if shown[4] {
+            // the estimate's orange, translucent: one ellipsoid per node (sized per frame)
+            let ellipsoid = SpherePrimitive {
+                color: Some(Color {
+                    r: 1.0,
+                    g: 0.5,
+                    b: 0.05,
+                    a: 0.3,
+                }),
+                ..sphere.clone()
+            };
+            entities.push(SceneEntity {
+                frame_id: FRAME.into(),
+                id: ENTITIES[4].into(),
+                frame_locked: true,
+                spheres: vec![ellipsoid; model.0],
                 ..Default::default()
             });
         }
@@ -334,11 +363,59 @@ impl View {
                 }));
             }
             self.scene.entities[at].timestamp = Some(stamp);
+            at += 1;
+        }
+        if self.shown[4] {
+            self.ellipsoids(frame, at);
+            self.scene.entities[at].timestamp = Some(stamp);
         }
         self.bytes[0].clear();
         self.scene
             .encode(&mut self.bytes[0])
             .expect("a Vec grows to any message");
+    }
+
+    /// The 2σ ellipsoid of each estimated node's position in entity `at`: centred on the
+    /// node, its axes the eigenvectors of the covariance in the frame [`FRAME`],
+    /// Σ_base = R_baseᵀ Σ R_base (Σ = V Λ Vᵀ, V a rotation), its diameters 2·2√λ (a
+    /// SpherePrimitive's size is its extent along its own axes).
+    fn ellipsoids(&mut self, frame: &Frame, at: usize) {
+        let (Some(x), Some(cov)) = (frame.estimate, frame.uncertainty) else {
+            return;
+        };
+        let rt = self.base_rotation_t;
+        for (i, sphere) in self.scene.entities[at].spheres.iter_mut().enumerate() {
+            let Some(c) = cov.get(i) else { break };
+            let q = rt * (x.position(i) - self.base);
+            let local = rt * c * rt.transpose();
+            let eig = nalgebra::SymmetricEigen::new(local);
+            let mut v = eig.eigenvectors;
+            if v.determinant() < 0.0 {
+                v.set_column(2, &(-v.column(2)));
+            }
+            let r = nalgebra::UnitQuaternion::from_rotation_matrix(
+                &nalgebra::Rotation3::from_matrix_unchecked(v),
+            );
+            let d = |k: usize| 2.0 * ELLIPSOID_SIGMAS * eig.eigenvalues[k].max(0.0).sqrt();
+            sphere.pose = Some(Pose {
+                position: Some(Vector3 {
+                    x: q.x,
+                    y: q.y,
+                    z: q.z,
+                }),
+                orientation: Some(Quaternion {
+                    x: r.i,
+                    y: r.j,
+                    z: r.k,
+                    w: r.w,
+                }),
+            });
+            sphere.size = Some(Vector3 {
+                x: d(0),
+                y: d(1),
+                z: d(2),
+            });
+        }
     }
 
     /// The errors (JSON; NaN — an error there is nothing to measure by — is null).
@@ -371,10 +448,21 @@ impl View {
                 }
             })
         };
+        let rt = self.base_rotation_t;
+        let std = frame.uncertainty.and_then(|c| c.last()).map(|c| {
+            let local = rt * c * rt.transpose();
+            let s = |k: usize| local[(k, k)].max(0.0).sqrt();
+            Xyz {
+                x: s(0),
+                y: s(1),
+                z: s(2),
+            }
+        });
         let msg = Tip {
             t: frame.t,
             truth: tip(frame.actual),
             estimate: tip(frame.estimate),
+            estimate_std: std,
         };
         self.bytes[2].clear();
         serde_json::to_writer(&mut self.bytes[2], &msg).expect("numbers serialize");

@@ -114,6 +114,15 @@ impl RosType {
         dds_name: "geometry_msgs::msg::dds_::PointStamped_",
         rihs01: "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897",
     };
+    /// Computed from the fixtures with zenoh-ros2-sdk's and rosbags' REP-2016 code, and the
+    /// same as rosbags' own `ros2_jazzy` type store gives.
+    pub const POSE_WITH_COVARIANCE_STAMPED: RosType = RosType {
+        package: "geometry_msgs",
+        name: "PoseWithCovarianceStamped",
+        ros_name: "geometry_msgs/msg/PoseWithCovarianceStamped",
+        dds_name: "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_",
+        rihs01: "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
+    };
     pub const FLOAT64_MULTI_ARRAY: RosType = RosType {
         package: "std_msgs",
         name: "Float64MultiArray",
@@ -130,11 +139,12 @@ impl RosType {
     };
 
     /// Every type this crate knows.
-    pub const ALL: [RosType; 4] = [
+    pub const ALL: [RosType; 5] = [
         RosType::POSE_ARRAY,
         RosType::POINT_STAMPED,
         RosType::FLOAT64_MULTI_ARRAY,
         RosType::JOINT_STATE,
+        RosType::POSE_WITH_COVARIANCE_STAMPED,
     ];
 
     /// `geometry_msgs/msg/PoseArray`: the name ROS tools show.

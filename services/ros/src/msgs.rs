@@ -13,6 +13,8 @@
 //! | `geometry_msgs/Pose` | `Point position`, `Quaternion orientation` |
 //! | `geometry_msgs/PoseArray` | `std_msgs/Header header`, `Pose[] poses` |
 //! | `geometry_msgs/PointStamped` | `std_msgs/Header header`, `Point point` |
+//! | `geometry_msgs/PoseWithCovariance` | `Pose pose`, `float64[36] covariance` |
+//! | `geometry_msgs/PoseWithCovarianceStamped` | `std_msgs/Header header`, `PoseWithCovariance pose` |
 //! | `std_msgs/MultiArrayDimension` | `string label`, `uint32 size`, `uint32 stride` |
 //! | `std_msgs/MultiArrayLayout` | `MultiArrayDimension[] dim`, `uint32 data_offset` |
 //! | `std_msgs/Float64MultiArray` | `MultiArrayLayout layout`, `float64[] data` |
@@ -86,6 +88,27 @@ pub fn point_stamped(
     let mut w = Writer::new(buf, 4 + header_size(frame_id) + 7 + 24);
     header(&mut w, stamp, frame_id)?;
     for x in point {
+        w.f64(x);
+    }
+    Ok(())
+}
+
+/// `geometry_msgs/msg/PoseWithCovarianceStamped`: the pose (position x, y, z; orientation x, y,
+/// z, w) and its 6 × 6 covariance, row-major over (x, y, z, rotation about X, about Y, about Z)
+/// as `PoseWithCovariance.msg` orders it (a fixed-size array: no length on the wire).
+pub fn pose_with_covariance_stamped(
+    buf: &mut Vec<u8>,
+    stamp: Time,
+    frame_id: &str,
+    (position, orientation): ([f64; 3], [f64; 4]),
+    covariance: &[f64; 36],
+) -> Result<(), CdrError> {
+    let mut w = Writer::new(buf, 4 + header_size(frame_id) + 7 + 56 + 288);
+    header(&mut w, stamp, frame_id)?;
+    for x in position.into_iter().chain(orientation) {
+        w.f64(x);
+    }
+    for &x in covariance {
         w.f64(x);
     }
     Ok(())
@@ -230,6 +253,25 @@ mod tests {
         // header 4 + stamp 8 + string 4+9, padded to 24; count at body 24, poses from 32
         assert_eq!(&buf[4 + 24..4 + 28], &81u32.to_le_bytes());
         assert_eq!(&buf[4 + 32 + 56..4 + 32 + 64], &1.0f64.to_le_bytes());
+    }
+
+    #[test]
+    fn pose_with_covariance_stamped_lays_out_its_fields() {
+        let mut buf = Vec::new();
+        let cov: [f64; 36] = std::array::from_fn(|i| i as f64);
+        let pose = ([1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0]);
+        pose_with_covariance_stamped(&mut buf, Time { sec: 1, nanosec: 2 }, "rod", pose, &cov)
+            .unwrap();
+        // header 4, stamp 8, string 4 + 4 ("rod\0"): the pose's floats at body offset 16
+        let mut want = hex("00010000 01000000 02000000 04000000 726f6400");
+        for x in [1.0f64, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0]
+            .into_iter()
+            .chain(cov)
+        {
+            want.extend_from_slice(&x.to_le_bytes());
+        }
+        assert_eq!(buf.len(), 4 + 16 + 56 + 288);
+        assert_eq!(buf, want);
     }
 
     #[test]
