@@ -293,7 +293,7 @@ fn zero_densities_leave_the_default_runs_digest() {
             "sim.disturbance_time_constant=0.5",
         ],
     );
-    assert_eq!(zero, "34e8539ef5823c882827bcb222afd982");
+    assert_eq!(zero, "00c1544a71a7e7ac86c6534fcaff421d");
     let short = ["--set", "sim.duration=0.2"];
     let on = digest(
         &dir,

@@ -275,7 +275,7 @@ impl View {
                     b: 0.05,
                     a: 0.3,
                 }),
-                ..sphere.clone()
+                ..sphere
             };
             entities.push(SceneEntity {
                 frame_id: FRAME.into(),
