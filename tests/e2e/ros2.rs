@@ -515,7 +515,7 @@ fn a_humble_role_writes_no_type_hashes() {
         .iter()
         .filter_map(|t| t.as_str())
         .collect();
-    assert_eq!(tokens.len(), 7, "{tokens:?}");
+    assert_eq!(tokens.len(), 8, "{tokens:?}");
     assert!(
         tokens[0].starts_with("@ros2_lv/7/") && tokens[0].ends_with("/0/0/NN/%/%lab%arm1/bridge")
     );
