@@ -258,3 +258,43 @@ fn the_scene_draws_each_nodes_two_sigma_ellipsoid_and_the_tip_its_deviations() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[global_allocator]
+static ALLOCATOR: rodloop_telemetry::alloc_count::CountingAllocator =
+    rodloop_telemetry::alloc_count::CountingAllocator;
+
+/// The loop's tick — the estimator's update with the covariance it hands over and writes into
+/// the Estimate, in the sparse form (the default), the dense one on the covariance thread and
+/// the inline dense filter — allocates nothing after start-up.
+#[test]
+fn a_tick_with_the_uncertainty_allocates_nothing() {
+    use rodloop_telemetry::alloc_count::{counting_active, thread_allocations};
+    assert!(counting_active(), "the counting allocator is this test's");
+    use rodloop_shared::config::CovarianceStructure::Dense;
+    type Form = (&'static str, fn(&mut Config));
+    let forms: [Form; 3] = [
+        ("sparse", |_| {}),
+        ("dense", |c| c.estimator.covariance = Dense),
+        ("inline dense", |c| {
+            c.estimator.covariance = Dense;
+            c.estimator.gain_delay = 0;
+        }),
+    ];
+    for (form, set) in forms {
+        let mut config = config();
+        config.sim.duration = 0.06;
+        set(&mut config);
+        let mut l = SingleLoop::new(&config).expect("the loop starts");
+        let (mut before, mut counted) = (0, None);
+        let r = l.run(|_, t| {
+            match t.k {
+                50 => before = thread_allocations(),
+                250 => counted = Some(thread_allocations() - before),
+                _ => {}
+            }
+            ControlFlow::Continue(())
+        });
+        assert!(r.is_ok(), "{form}: the run completes");
+        assert_eq!(counted, Some(0), "{form}: allocations in 200 ticks");
+    }
+}
