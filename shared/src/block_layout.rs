@@ -89,7 +89,9 @@ pub fn layouts() -> Vec<BlockLayout> {
             w,
             q,
             u,
-            material
+            material,
+            p_cov,
+            r_cov
         }),
         layout!(Command {
             header,
