@@ -24,7 +24,60 @@ pub struct Scenario {
     /// Whether the filter is expected to be consistent (all rows but the harsh swing, where
     /// linearization error is large by design).
     pub consistent: bool,
+    /// The plant under [`DISTURBANCE`] and the filter's process noise the one it implies
+    /// (`rodloop_shared::disturbance::process_noise_for_disturbance`): the truth has the noise
+    /// the filter assumes, and the filter's consistency is testable.
+    pub disturbed: bool,
+    /// What the row's NEES is held to.
+    pub nees: NeesTarget,
 }
+
+/// What a row's positions' NEES per dimension is held to (issue 37's consistency targets).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NeesTarget {
+    /// Nothing: the truth has none of the noise the filter assumes (an undisturbed arm), so
+    /// the filter is conservative by construction, or the row is inconsistent by design.
+    None,
+    /// Inside the 95 % χ² band: the model is the plant and the truth has the filter's noise.
+    Band,
+    /// Not overconfident: NEES/d at most this (a model error).
+    AtMost(f64),
+    /// Not overconfident: NEES/d not above its 95 % band (a start the filter is unsure of,
+    /// the model the plant's).
+    NotAbove,
+}
+
+impl NeesTarget {
+    /// Whether `nees` meets the target (`None`: no target, met).
+    pub fn met(self, nees: &Nees) -> bool {
+        match self {
+            NeesTarget::None => true,
+            NeesTarget::Band => nees.consistent,
+            NeesTarget::AtMost(x) => nees.per_dim <= x,
+            NeesTarget::NotAbove => nees.per_dim <= nees.hi,
+        }
+    }
+
+    fn describe(self) -> String {
+        match self {
+            NeesTarget::None => "—".into(),
+            NeesTarget::Band => "in band".into(),
+            NeesTarget::AtMost(x) => format!("≤ {x}"),
+            NeesTarget::NotAbove => "not above band".into(),
+        }
+    }
+}
+
+/// Not overconfident beyond this factor: the rows whose model is not the arm.
+const MODEL_ERROR: NeesTarget = NeesTarget::AtMost(3.0);
+
+/// The disturbed rows' plant: a random force and moment per unit length, σ_f = 0.08 N/m per
+/// √Hz, σ_l = 8e-5 N·m/m per √Hz, white (docs/estimator.md, "Process noise from a
+/// disturbance"): on the paper's rod q_v = 1.01e-3 m²/s³, q_ω = 0.101 rad²/s³.
+pub const DISTURBANCE: [&str; 2] = [
+    "sim.disturbance_force=0.08",
+    "sim.disturbance_moment=8e-5",
+];
 
 /// The uncertain start: the filter starts where it believes the arm is, this unsure of it.
 const UNCERTAIN: [&str; 4] = [
@@ -44,114 +97,335 @@ const WRONG_START: [&str; 6] = join(
     ],
 );
 
-/// The matrix, in the order of its rows (docs/envelope.md numbers them 1–15).
-pub const SCENARIOS: [Scenario; 15] = [
+/// The matrix, in the order of its rows (docs/envelope.md numbers them): 1–8 the paper's arm
+/// and its neighbours, 9–15 the estimator of a real arm, 16–25 rows 1–8, 11 and 12 under the
+/// disturbance with the process noise it implies, 26–33 the model-error box (row 9 is its
+/// ninth point: plant 81, estimator 21, no parameter error). Every row runs the shipped
+/// defaults but for what it names.
+pub const SCENARIOS: [Scenario; 33] = [
     Scenario {
         name: "paper",
         label: "paper",
         sets: &PAPER_Q,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "uncertain start",
         label: "uncertain start",
         sets: &UNCERTAIN,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::NotAbove,
     },
     Scenario {
         name: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
         label: "wrong start (arc 0.2/m, spin 0.5 rad/s)",
         sets: &WRONG_START,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::NotAbove,
     },
     Scenario {
         name: "swing amplitude 1",
         label: "swing amplitude 1",
         sets: &["control.amplitude=1"],
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "harsh swing (amplitude 2, offset 1, phase 0)",
         label: "harsh swing (amplitude 2, offset 1, phase 0)",
-        sets: &["control.amplitude=2", "control.offset=1", "control.phase=0"],
+        sets: &HARSH,
         consistent: false,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "setpoint to a bent arc (offset 1)",
         label: "setpoint to a bent arc (offset 1)",
-        sets: &["control.trajectory=\"setpoint\"", "control.offset=1"],
+        sets: &SETPOINT,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "sensor noise 1e-4 m²",
         label: "sensor noise 1e-4 m²",
         sets: &["sensor.noise_cov=1e-4"],
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "sensor noise 0.05 m²",
         label: "sensor noise 0.05 m²",
         sets: &["sensor.noise_cov=0.05"],
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     // rows 9–15: the estimator of a real arm (its own grid and parameters, a camera's markers)
     Scenario {
-        name: "plant 81 nodes, estimator 21 (its lumped inertia the continuum's)",
+        name: "plant 81 nodes, estimator 21 (its inertia the continuum's, \"auto\")",
         label: "plant 81 nodes, estimator 21",
         sets: &PLANT_81,
         consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
     },
     Scenario {
         name: "plant 41, estimator E +10 %, ρ −5 %, process noise 1e-2, 1e-1, a gain every tick",
         label: "plant 41, estimator E +10 %, ρ −5 %",
         sets: &MISMODELED,
         consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
     },
     Scenario {
         name: "markers at the estimator's nodes, 200 Hz, 10 ms late",
         label: "markers at the nodes, 200 Hz, 10 ms late",
         sets: &CAMERA_200,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "markers every 0.1 m (5, the tip included; the base is clamped), 100 Hz",
         label: "5 markers every 0.1 m, 100 Hz",
         sets: &MARKERS_6,
         consistent: true,
+        disturbed: false,
+        nees: NeesTarget::None,
     },
     Scenario {
         name: "realistic: plant 81, estimator 21 with E +10 % and ρ −5 %, markers every 0.1 m at 100 Hz, 10 ms late",
         label: "realistic: rows 9, 10, 12, 10 ms late",
         sets: &REALISTIC,
         consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
     },
     Scenario {
         name: "realistic, uncertain start",
         label: "realistic, uncertain start",
         sets: &REALISTIC_UNCERTAIN,
         consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
     },
     Scenario {
         name: "realistic with a tracker (σ = 1 mm), the material estimated, process noise 1e-2, 1e-1",
         label: "realistic, a tracker, the material estimated",
         sets: &REALISTIC_TRACKER,
         consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
     },
+    // rows 16–25: rows 1–8, 11, 12 under the disturbance, Q the one it implies
+    Scenario {
+        name: "paper, disturbed",
+        label: "paper, disturbed",
+        sets: &PAPER_Q,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "uncertain start, disturbed",
+        label: "uncertain start, disturbed",
+        sets: &UNCERTAIN,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "wrong start (arc 0.2/m, spin 0.5 rad/s), disturbed",
+        label: "wrong start (arc 0.2/m, spin 0.5 rad/s), disturbed",
+        sets: &WRONG_START,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "swing amplitude 1, disturbed",
+        label: "swing amplitude 1, disturbed",
+        sets: &["control.amplitude=1"],
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "harsh swing (amplitude 2, offset 1, phase 0), disturbed",
+        label: "harsh swing (amplitude 2, offset 1, phase 0), disturbed",
+        sets: &HARSH,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "setpoint to a bent arc (offset 1), disturbed",
+        label: "setpoint to a bent arc (offset 1), disturbed",
+        sets: &SETPOINT,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "sensor noise 1e-4 m², disturbed",
+        label: "sensor noise 1e-4 m², disturbed",
+        sets: &["sensor.noise_cov=1e-4"],
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "sensor noise 0.05 m², disturbed",
+        label: "sensor noise 0.05 m², disturbed",
+        sets: &["sensor.noise_cov=0.05"],
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "markers at the estimator's nodes, 200 Hz, 10 ms late, disturbed",
+        label: "markers at the nodes, 200 Hz, 10 ms late, disturbed",
+        sets: &CAMERA_200,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    Scenario {
+        name: "markers every 0.1 m (5, the tip included; the base is clamped), 100 Hz, disturbed",
+        label: "5 markers every 0.1 m, 100 Hz, disturbed",
+        sets: &MARKERS_6,
+        consistent: true,
+        disturbed: true,
+        nees: NeesTarget::Band,
+    },
+    // rows 26–33: the model-error box, the defaults only (plant 41, estimator 21)
+    Scenario {
+        name: "box: plant 41, estimator E −15 %, ρ −6 %",
+        label: "box: plant 41, estimator E −15 %, ρ −6 %",
+        sets: &BOX_EM15_RM6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E −15 %, ρ +6 %",
+        label: "box: plant 41, estimator E −15 %, ρ +6 %",
+        sets: &BOX_EM15_RP6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E −10 %, ρ −6 %",
+        label: "box: plant 41, estimator E −10 %, ρ −6 %",
+        sets: &BOX_EM10_RM6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E −10 %, ρ +6 %",
+        label: "box: plant 41, estimator E −10 %, ρ +6 %",
+        sets: &BOX_EM10_RP6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E +10 %, ρ −6 %",
+        label: "box: plant 41, estimator E +10 %, ρ −6 %",
+        sets: &BOX_EP10_RM6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E +10 %, ρ +6 %",
+        label: "box: plant 41, estimator E +10 %, ρ +6 %",
+        sets: &BOX_EP10_RP6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E +15 %, ρ −6 %",
+        label: "box: plant 41, estimator E +15 %, ρ −6 %",
+        sets: &BOX_EP15_RM6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+    Scenario {
+        name: "box: plant 41, estimator E +15 %, ρ +6 %",
+        label: "box: plant 41, estimator E +15 %, ρ +6 %",
+        sets: &BOX_EP15_RP6,
+        consistent: true,
+        disturbed: false,
+        nees: MODEL_ERROR,
+    },
+];
+
+/// The box's corners: the arm's E = 3.0e7 Pa, ρ = 2000 kg/m³; the model's E off by ±10 %,
+/// ±15 % and ρ by ±6 %.
+const HARSH: [&str; 3] = ["control.amplitude=2", "control.offset=1", "control.phase=0"];
+const SETPOINT: [&str; 2] = ["control.trajectory=\"setpoint\"", "control.offset=1"];
+const BOX_EM15_RM6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=2.55e7",
+    "estimator.rod.density=1880",
+];
+const BOX_EM15_RP6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=2.55e7",
+    "estimator.rod.density=2120",
+];
+const BOX_EM10_RM6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=2.7e7",
+    "estimator.rod.density=1880",
+];
+const BOX_EM10_RP6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=2.7e7",
+    "estimator.rod.density=2120",
+];
+const BOX_EP10_RM6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=1880",
+];
+const BOX_EP10_RP6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.3e7",
+    "estimator.rod.density=2120",
+];
+const BOX_EP15_RM6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.45e7",
+    "estimator.rod.density=1880",
+];
+const BOX_EP15_RP6: [&str; 3] = [
+    "rod.nodes=41",
+    "estimator.rod.youngs_modulus=3.45e7",
+    "estimator.rod.density=2120",
 ];
 
 /// The paper's filter: no process noise (the default has some, for a model that is not the
 /// arm).
 const PAPER_Q: [&str; 2] = ["estimator.process_noise_v=0", "estimator.process_noise_w=0"];
 /// A finer plant is a model error too (the discretization's): the coarse grid's lumped masses
-/// make its first mode 0.13 % too heavy, so its estimator, run as a model of a finer arm, takes
-/// the continuum's inertia (`estimator.rod.continuum_inertia`): without it no process noise
-/// meets the 1 % target on every seed (docs/decisions/0007-continuum-inertia.md).
-const PLANT_81: [&str; 2] = ["rod.nodes=81", CONTINUUM];
-/// The estimator's model of an arm finer than its grid: the continuum's inertia on it. Row 9
-/// alone sets it: rows 10 and 13–15, whose model is 10 % off, are measured without it — their
-/// error is the model's 10 %, not the grid's 0.13 %, and there the inertia gains nothing
+/// make its first mode 0.13 % too heavy, so its estimator, a model of a finer arm, takes the
+/// continuum's inertia — what `estimator.rod.continuum_inertia = "auto"` (the default) gives a
+/// grid other than the plant's: without it no process noise meets the 1 % target on every seed
 /// (docs/decisions/0007-continuum-inertia.md).
-const CONTINUUM: &str = "estimator.rod.continuum_inertia=true";
+const PLANT_81: [&str; 1] = ["rod.nodes=81"];
 /// A model known to be off by ~10 % runs with the process noise that covers it
 /// (docs/decisions/0012-process-noise-defaults.md), and with a gain every tick: the exact
 /// filter, which approximates nothing. A gain every 2 ticks converges here too, its covariance
@@ -277,12 +551,55 @@ pub struct Outcome {
     /// stiffness and density the filter ends with.
     #[serde(default)]
     pub material: Option<[f64; 2]>,
+    /// Seed 1 of a row whose model's material is not the arm's: the Cramér–Rao bound of its
+    /// final position (`rodloop bench identifiability`) beside the run's own errors.
+    #[serde(default)]
+    pub efficiency: Option<Efficiency>,
+}
+
+/// A run's final position error against the Cramér–Rao bound of its sensor on the arm's
+/// material (`crate::identifiability::bound`: what any estimator not given the material is
+/// left with at the worst node).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Efficiency {
+    /// The bound at the worst node, m.
+    pub bound_m: f64,
+    /// The run's final estimation error (the worst node's, at the last tick) and its final
+    /// tracking error (sup over the nodes), m.
+    pub estimation_m: f64,
+    pub tracking_m: f64,
+    /// The estimation error over the bound (1: efficient), and the tracking error over it
+    /// (the floor the bound implies for the tracking).
+    pub estimation_over_bound: f64,
+    pub tracking_over_bound: f64,
+}
+
+/// Whether the row's model's material differs from its plant's (then its efficiency is
+/// bounded: the estimator does not know what the arm is made of).
+pub fn has_material_error(row: usize) -> bool {
+    let Some(scenario) = SCENARIOS.get(row.wrapping_sub(1)) else {
+        return false;
+    };
+    if scenario.disturbed {
+        // the bound holds for the frames' noise alone; a disturbed arm's frames carry more
+        return false;
+    }
+    match config(scenario, 1, 1.0, &[]) {
+        Ok(c) => {
+            c.estimator.rod.youngs_modulus != c.rod.youngs_modulus
+                || c.estimator.rod.density != c.rod.density
+        }
+        Err(_) => false,
+    }
 }
 
 /// The estimate is judged from this time on (the filter's transient is excluded).
 pub const SETTLED_S: f64 = 1.0;
-/// NEES samples this far apart.
+/// NEES samples this far apart (at least).
 pub const NEES_EVERY_S: f64 = 0.01;
+/// Ticks of errors kept for the NEES of a posterior that comes late (a covariance thread's is
+/// up to 2k + d ticks old: gain every k, gain delay d).
+const RING: usize = 512;
 
 /// χ²(ν) quantile by the Wilson–Hilferty approximation, χ²_q ≈ ν(1 − 2/(9ν) + z_q √(2/(9ν)))³
 /// (Johnson, Kotz & Balakrishnan, *Continuous Univariate Distributions* 1, eq. 18.24); its
@@ -301,33 +618,35 @@ fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
     Some(e.dot(&chol.solve(&e)))
 }
 
-/// The configuration of a scenario's run: its overrides, the seed and duration, the filter's
-/// covariance on the calling thread (`gain_delay = 0`: the same filter as the covariance thread
-/// with d = 1, `services/estimator/tests/gain_delay.rs`, and its P is there to read). The
-/// envelope's filter is the dense one with a gain every 2 ticks (a scenario or `extra` may set
-/// others): the NEES reads the posterior P of the positions on the calling thread, which the
-/// default "sparse" form keeps only on its covariance thread, in the reduced space. A late
-/// frame is stepped forward at its arrival (`estimator.catch_up_ticks = 0`): the default spreads
-/// that over 10 ticks for the real-time loop's sake, the same filter 10 ticks later
-/// (`services/estimator/tests/late_frames.rs`); a scenario or `extra` may set it.
+/// The configuration of a scenario's run: the shipped defaults, its overrides, the seed and
+/// duration — the filter users run (its form, gain interval, gain delay and catch-up) unless
+/// the row names another. A disturbed row adds [`DISTURBANCE`] and then the process noise it
+/// implies on the row's model (`process_noise_for_disturbance`, after `extra`, so that a
+/// `--set` of the model is mapped too).
 pub fn config(
     scenario: &Scenario,
     seed: u64,
     duration: f64,
     extra: &[String],
 ) -> Result<Config, String> {
-    let mut sets: Vec<String> = vec![
-        "estimator.covariance=dense".to_string(),
-        "estimator.gain_every=2".to_string(),
-        "estimator.catch_up_ticks=0".to_string(),
-    ];
-    sets.extend(scenario.sets.iter().map(|s| s.to_string()));
+    let mut sets: Vec<String> = scenario.sets.iter().map(|s| s.to_string()).collect();
+    if scenario.disturbed {
+        sets.extend(DISTURBANCE.iter().map(|s| s.to_string()));
+    }
     sets.extend(extra.iter().cloned());
     sets.extend([
         format!("sim.seed={seed}"),
         format!("sim.duration={duration}"),
-        "estimator.gain_delay=0".to_string(),
         "output.record=false".to_string(),
+    ]);
+    let config = Config::load(None, &sets).map_err(|e| e.to_string())?;
+    if !scenario.disturbed {
+        return Ok(config);
+    }
+    let (q_v, q_w) = rodloop_shared::disturbance::process_noise_for_disturbance(&config);
+    sets.extend([
+        format!("estimator.process_noise_v={q_v:e}"),
+        format!("estimator.process_noise_w={q_w:e}"),
     ]);
     Config::load(None, &sets).map_err(|e| e.to_string())
 }
@@ -377,11 +696,17 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
         &rodloop_shared::cosserat::V3::zeros(),
         &nalgebra::Matrix3::identity(),
     );
-    // with late frames the covariance is at capture time, not the posterior of the tick: no
-    // NEES then
-    let nees_at = config.latency_ticks() == 0;
+    // the NEES compares the posterior P_j of the tick j the filter hands it for
+    // (`posterior_tick`) with that tick's error: the estimate after tick j's update and the
+    // truth at j, kept in a ring of the last RING ticks (a covariance thread's posterior is
+    // some ticks old); late frames have none (their corrected estimate at capture is not kept)
+    let inline_dense = config.estimator.covariance == rodloop_shared::config::CovarianceStructure::Dense
+        && config.estimator.gain_delay == 0;
+    let nees_at = config.latency_ticks() == 0 && inline_dense;
     let mut p_block = vec![0.0; d * d];
     let mut err = vec![0.0; d];
+    let mut ring = vec![vec![0.0; d]; RING];
+    let mut last_sampled: Option<u64> = None;
     let dt = config.sim.dt;
     let ticks = config.ticks();
     // a run shorter than 2 s (a smoke test) is judged on its second half
@@ -421,17 +746,28 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
             if k >= last_second {
                 max_errors(&mut final_est, &e);
             }
-            // the posterior covariance is P at a refresh tick, after its update
-            if nees_at && k >= settled && k % nees_every == 0 && k % every == 0 {
+            // tick k's error, for the NEES of its posterior when it comes
+            let slot = &mut ring[(k % RING as u64) as usize];
+            for a in 1..n {
+                let r = x.position(a) - truth.position(a);
+                slot[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
+            }
+            let posterior = match nees_at {
+                true => Some(k - k % every),
+                false => None,
+            };
+            if let Some(j) = posterior.filter(|&j| {
+                j >= settled
+                    && k - j < RING as u64
+                    && last_sampled.is_none_or(|l| j >= l + nees_every)
+            }) {
                 est.ekf().covariance().position_block(&mut p_block);
-                for a in 1..n {
-                    let r = x.position(a) - truth.position(a);
-                    err[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
-                }
+                err.copy_from_slice(&ring[(j % RING as u64) as usize]);
                 if let Some(s) = nees_sample(&p_block, &err) {
                     nees_sum += s;
                     nees_n += 1;
                 }
+                last_sampled = Some(j);
             }
         }
         ControlFlow::Continue(())
@@ -471,6 +807,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
             .as_ref()
             .and_then(|e| e.ekf().material_estimator())
             .map(|m| m.scales()),
+        efficiency: None,
     })
 }
 
@@ -527,12 +864,18 @@ pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
         return Err("--seeds: 0 runs nothing; accepted: 1 or more".into());
     }
     check(&rows, 1, args.duration, &args.sets)?;
+    // seed 1's bound of each row with a material error first (the longest jobs), then the runs
     let jobs: Vec<(usize, u64)> = rows
         .iter()
-        .flat_map(|&r| (1..=args.seeds).map(move |s| (r, s)))
+        .filter(|&&r| has_material_error(r))
+        .map(|&r| (r, 0))
+        .chain(
+            rows.iter()
+                .flat_map(|&r| (1..=args.seeds).map(move |s| (r, s))),
+        )
         .collect();
     let next = Mutex::new(0usize);
-    let results: Mutex<Vec<Option<Result<Outcome, String>>>> = Mutex::new(vec![None; jobs.len()]);
+    let results: Mutex<Vec<Option<Job>>> = Mutex::new(vec![None; jobs.len()]);
     std::thread::scope(|scope| {
         for core in 0..2 {
             let (jobs, next, results) = (&jobs, &next, &results);
@@ -547,32 +890,74 @@ pub fn run(args: &EnvelopeArgs) -> Result<Vec<Outcome>, String> {
                     let Some(&(row, seed)) = jobs.get(i) else {
                         break;
                     };
-                    let outcome = run_one(row, seed, args.duration, &args.sets);
+                    let done = match seed {
+                        0 => Job::Bound(crate::identifiability::bound(
+                            row,
+                            1,
+                            args.duration,
+                            0.05,
+                            &args.sets,
+                            crate::identifiability::STEP,
+                        )),
+                        _ => Job::Run(run_one(row, seed, args.duration, &args.sets)),
+                    };
                     eprintln!(
-                        "rodloop: envelope row {row} seed {seed}: {}",
-                        match &outcome {
-                            Ok(o) => o.status.clone(),
-                            Err(e) => e.clone(),
+                        "rodloop: envelope row {row} {}: {}",
+                        match seed {
+                            0 => "bound".to_string(),
+                            s => format!("seed {s}"),
+                        },
+                        match &done {
+                            Job::Run(Ok(o)) => o.status.clone(),
+                            Job::Bound(Ok(b)) => format!("{:.3e} m", b.final_position_std_m),
+                            Job::Run(Err(e)) | Job::Bound(Err(e)) => e.clone(),
                         }
                     );
-                    results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(outcome);
+                    results.lock().unwrap_or_else(|p| p.into_inner())[i] = Some(done);
                 }
             });
         }
     });
     let results = results.into_inner().unwrap_or_else(|p| p.into_inner());
-    results
-        .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err("a run did not report".into())))
-        .collect()
+    let mut bounds = Vec::new();
+    let mut outcomes = Vec::new();
+    for (job, result) in jobs.iter().zip(results) {
+        match result {
+            Some(Job::Bound(b)) => bounds.push((job.0, b?)),
+            Some(Job::Run(o)) => outcomes.push(o?),
+            None => return Err("a run did not report".into()),
+        }
+    }
+    for o in outcomes.iter_mut().filter(|o| o.seed == 1) {
+        if let Some((_, b)) = bounds.iter().find(|(r, _)| *r == o.row) {
+            // the bound's run is the row's seed 1 itself (deterministic), its errors at the end
+            let bound = b.final_position_std_m;
+            o.efficiency = Some(Efficiency {
+                bound_m: bound,
+                estimation_m: b.final_estimation_p_m,
+                tracking_m: b.final_tracking_p_m,
+                estimation_over_bound: b.final_estimation_p_m / bound,
+                tracking_over_bound: b.final_tracking_p_m / bound,
+            });
+        }
+    }
+    Ok(outcomes)
+}
+
+/// A job's result: a row's run with one seed, or seed 1's Cramér–Rao bound.
+#[derive(Clone)]
+enum Job {
+    Run(Result<Outcome, String>),
+    Bound(Result<crate::identifiability::Bound, String>),
 }
 
 /// The table in markdown: one line a scenario (its worst seed), then its seeds' spread.
 pub fn markdown(outcomes: &[Outcome]) -> String {
     let mut s = String::from(
         "| # | scenario | seeds converged | final p / initial (worst) | final R / initial (worst) \
-         | max ε_p after 1 s [m] | max ε_R after 1 s [rad] | NEES_p / d (95 % bounds) | consistent |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
+         | max ε_p after 1 s [m] | max ε_R after 1 s [rad] | final ε_p, p / CR bound (seed 1) \
+         | NEES_p / d (95 % bounds) | in band | NEES target: met |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for (row, group) in by_row(outcomes) {
         let n = group.len();
@@ -609,8 +994,34 @@ pub fn markdown(outcomes: &[Outcome]) -> String {
                 computed.iter().filter(|o| o.nees.consistent).count()
             ),
         };
+        // the NEES target, seeds meeting it of those computed
+        let target = SCENARIOS
+            .get(row.wrapping_sub(1))
+            .filter(|sc| sc.name == group[0].scenario)
+            .map_or(NeesTarget::None, |sc| sc.nees);
+        let met = match (target, computed.len()) {
+            (NeesTarget::None, _) | (_, 0) => "—".to_string(),
+            (t, c) => format!(
+                "{}: {}/{c}",
+                t.describe(),
+                computed.iter().filter(|o| t.met(&o.nees)).count()
+            ),
+        };
+        let efficiency = group
+            .iter()
+            .find_map(|o| o.efficiency.as_ref())
+            .map_or("—".to_string(), |e| {
+                format!(
+                    "{:.2} mm, {:.2} mm / {:.2} mm ({:.2}, {:.2})",
+                    1e3 * e.estimation_m,
+                    1e3 * e.tracking_m,
+                    1e3 * e.bound_m,
+                    e.estimation_over_bound,
+                    e.tracking_over_bound
+                )
+            });
         line.push_str(&format!(
-            " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {} | {consistent} |\n",
+            " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {efficiency} | {} | {consistent} | {met} |\n",
             worst(&|o| o.ratio_p),
             worst(&|o| o.ratio_r),
             worst(&|o| o.max_estimation_after_1s.p),
@@ -826,6 +1237,7 @@ mod tests {
             max_estimation_after_1s: SupErrors::default(),
             nees,
             material: None,
+            efficiency: None,
         }
     }
 
@@ -853,13 +1265,14 @@ mod tests {
                 .to_string()
         };
         let late = line("11");
-        assert!(late.ends_with("| — | — |"), "{late}");
+        assert!(late.ends_with("| — | — | — |"), "{late}");
         assert!(!late.contains("0.000"), "{late}");
         let mixed = line("12");
         assert!(
             mixed.contains("3.000 (") && mixed.contains("overconfident"),
             "{mixed}"
         );
-        assert!(mixed.ends_with("| 1/2 |"), "{mixed}");
+        // row 12's target is none (its truth is undisturbed): "—", not a count
+        assert!(mixed.ends_with("| 1/2 | — |"), "{mixed}");
     }
 }

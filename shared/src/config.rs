@@ -360,7 +360,10 @@ pub struct ModelRodConfig {
     pub shear_modulus: f64,
     pub damping: f64,
     /// See [`RodConfig::continuum_inertia`]: a model on a grid coarser than the arm's
-    /// resolution (a real arm's is the continuum's) is that much too slow without it.
+    /// resolution (a real arm's is the continuum's) is that much too slow without it. Given as
+    /// true, false or "auto" (the default, resolved by [`Config::load`]): the plant's own
+    /// choice when the model's grid is the plant's (the same nodes and length: the model is the
+    /// simulator's own discretization), the continuum's (true) otherwise.
     pub continuum_inertia: bool,
 }
 
@@ -1145,8 +1148,9 @@ impl Config {
             given.push(key.to_string());
         }
         // the estimator's model follows the plant's rod in every key it was not given
+        // (but the inertia, which "auto" decides)
         for k in ModelRodConfig::KEYS {
-            if !given.iter().any(|g| g == &format!("estimator.rod.{k}")) {
+            if k != "continuum_inertia" && !given.iter().any(|g| g == &format!("estimator.rod.{k}")) {
                 let plant = tree.get("rod").and_then(|r| r.get(k)).cloned();
                 let slot = tree
                     .get_mut("estimator")
@@ -1157,6 +1161,8 @@ impl Config {
                 }
             }
         }
+        let unset = !given.iter().any(|g| g == CONTINUUM_INERTIA);
+        resolve_continuum_inertia(&mut tree, unset);
         check_choices(&tree)?;
         // before the tree is read into the typed configuration: a number too large for its
         // field (a u32's) is out of range, named, rather than a deserialization error
@@ -1713,6 +1719,38 @@ fn unknown_key(key: &str, defaults: &toml::Value) -> String {
 }
 
 /// Put `value` at dotted `key` of `tree`, if `defaults` has that key and the value has its type.
+/// `estimator.rod.continuum_inertia`'s word for "decided by what the model stands for".
+const AUTO: &str = "auto";
+const CONTINUUM_INERTIA: &str = "estimator.rod.continuum_inertia";
+
+/// `estimator.rod.continuum_inertia` = "auto" (or not given: `unset`) made a boolean: the plant's
+/// `rod.continuum_inertia` when the estimator's grid is the plant's (the same `nodes` and
+/// `length`: the model is the simulator's own discretization, whose lumped masses are the
+/// truth's), true otherwise — a grid coarser or other than the arm's stands for a continuum,
+/// whose first bending frequency the lumped masses miss (docs/decisions/0007-continuum-inertia.md).
+/// A given boolean is left as it is.
+fn resolve_continuum_inertia(tree: &mut toml::Value, unset: bool) {
+    let get = |t: &toml::Value, path: &[&str]| path.iter().try_fold(t, |v, p| v.get(p)).cloned();
+    let Some(word) = get(tree, &["estimator", "rod", "continuum_inertia"]) else {
+        return;
+    };
+    if word.is_bool() && !unset {
+        return;
+    }
+    let same_grid = get(tree, &["estimator", "nodes"]) == get(tree, &["rod", "nodes"])
+        && get(tree, &["estimator", "rod", "length"]) == get(tree, &["rod", "length"]);
+    let plant = get(tree, &["rod", "continuum_inertia"])
+        .and_then(|v| v.as_bool())
+        .unwrap_or(false);
+    if let Some(slot) = tree
+        .get_mut("estimator")
+        .and_then(|e| e.get_mut("rod"))
+        .and_then(|r| r.get_mut("continuum_inertia"))
+    {
+        *slot = toml::Value::Boolean(!same_grid || plant);
+    }
+}
+
 fn set_key(
     tree: &mut toml::Value,
     defaults: &toml::Value,
@@ -1722,6 +1760,23 @@ fn set_key(
     let unknown = || ConfigError::new(key, unknown_key(key, defaults));
     if key == "sensor.markers" {
         return set_markers(tree, value);
+    }
+    if key == CONTINUUM_INERTIA {
+        let ok = matches!(&value, toml::Value::Boolean(_))
+            || value.as_str() == Some(AUTO);
+        if !ok {
+            return Err(ConfigError::new(
+                key,
+                format!("= {value}; accepted: true, false or \"auto\""),
+            ));
+        }
+        let slot = tree
+            .get_mut("estimator")
+            .and_then(|e| e.get_mut("rod"))
+            .and_then(|r| r.get_mut("continuum_inertia"))
+            .ok_or_else(unknown)?;
+        *slot = value;
+        return Ok(());
     }
     if STRING_LISTS.contains(&key) {
         let strings = match &value {

@@ -105,7 +105,7 @@ pub const KEYS: &[KeyDoc] = &[
     doc("estimator.rod.youngs_modulus", "default `rod.youngs_modulus`", "The model's Young's modulus."),
     doc("estimator.rod.shear_modulus", "default `rod.shear_modulus`", "The model's shear modulus."),
     doc("estimator.rod.damping", "default `rod.damping`", "The model's viscous damping."),
-    doc("estimator.rod.continuum_inertia", "true or false; default `rod.continuum_inertia`", "The model's inertia as for `rod.continuum_inertia`. A model of an arm finer than its grid — a real arm, or a finer plant — sets it true."),
+    doc("estimator.rod.continuum_inertia", "true, false or \"auto\"", "The model's inertia as for `rod.continuum_inertia`. \"auto\" (the default) decides it by what the model stands for: the plant's `rod.continuum_inertia` when the model's grid is the plant's (`estimator.nodes` = `rod.nodes`, the same length: the simulator's own discretization), true otherwise — a model on a grid other than the arm's stands for a continuum, a real arm or a finer plant (docs/decisions/0007-continuum-inertia.md)."),
     doc("estimator.process_noise_v", "", "White acceleration noise density on the velocities. The paper's is 0, under which the covariance collapses and the filter stops listening (docs/decisions/0012-process-noise-defaults.md)."),
     doc("estimator.process_noise_w", "", "White angular-acceleration noise density on the angular velocities."),
     doc("estimator.initial_prior", "\"smooth\", \"shape\" or \"nodes\"", "The form of the initial covariance: \"smooth\", the arm's shape uncertain as an arc is (edge curvatures and their rates a random walk along s, rotations their sums, positions and velocities following as for an inextensible arm); \"shape\", the node rotations the random walk; \"nodes\", every node independent (docs/decisions/0004-smooth-initial-prior.md)."),
@@ -236,6 +236,9 @@ pub fn markdown() -> String {
             .filter(|d| d.key.split('.').next() == Some(section))
         {
             let (ty, default) = match defaults.iter().find(|(k, _)| k == d.key) {
+                Some((k, _)) if k == "estimator.rod.continuum_inertia" => {
+                    ("boolean or string", "`\"auto\"`".to_string())
+                }
                 Some((k, v)) if k.starts_with("estimator.rod.") => (
                     type_of(k, v),
                     format!("`rod.{}`'s", &k["estimator.rod.".len()..]),
