@@ -609,13 +609,33 @@ fn chi2_quantile(nu: f64, z: f64) -> f64 {
     nu * (1.0 - a + z * a.sqrt()).powi(3)
 }
 
-/// ẽᵀ P⁻¹ ẽ by a Cholesky factorization of the positions' block of P.
-fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<f64> {
+/// ẽᵀ P⁻¹ ẽ by a Cholesky factorization of the positions' block of P, and the dimension it
+/// is over (d). A block of rank r < d — the reduced subspace's prolonged Φ_p P_z Φ_pᵀ, of rank
+/// 3(M_c − 1) for M_c control nodes — is inverted on its range: ẽᵀ P⁺ ẽ = Σ_i (u_iᵀẽ)²/λ_i over
+/// its eigenpairs with λ_i > 1e-10·λ_max, a χ²(r) variable for a consistent filter (the
+/// Moore–Penrose form of the NEES for a singular Gaussian: Rao, *Linear Statistical Inference
+/// and its Applications*, §8a.4); the error outside the range, which the filter claims is zero,
+/// is not in it.
+fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<(f64, usize)> {
     let d = err.len();
     let p = nalgebra::DMatrix::from_column_slice(d, d, p_block);
     let e = nalgebra::DVector::from_column_slice(err);
-    let chol = p.cholesky()?;
-    Some(e.dot(&chol.solve(&e)))
+    if let Some(chol) = p.clone().cholesky() {
+        return Some((e.dot(&chol.solve(&e)), d));
+    }
+    let eig = p.symmetric_eigen();
+    let max = eig.eigenvalues.max();
+    if !(max > 0.0) {
+        return None;
+    }
+    let (mut sum, mut rank) = (0.0, 0);
+    for (i, &l) in eig.eigenvalues.iter().enumerate() {
+        if l > 1e-10 * max {
+            sum += eig.eigenvectors.column(i).dot(&e).powi(2) / l;
+            rank += 1;
+        }
+    }
+    Some((sum, rank))
 }
 
 /// The configuration of a scenario's run: the shipped defaults, its overrides, the seed and
@@ -700,9 +720,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     // (`posterior_tick`) with that tick's error: the estimate after tick j's update and the
     // truth at j, kept in a ring of the last RING ticks (a covariance thread's posterior is
     // some ticks old); late frames have none (their corrected estimate at capture is not kept)
-    let inline_dense = config.estimator.covariance == rodloop_shared::config::CovarianceStructure::Dense
-        && config.estimator.gain_delay == 0;
-    let nees_at = config.latency_ticks() == 0 && inline_dense;
+    let nees_at = config.latency_ticks() == 0;
     let mut p_block = vec![0.0; d * d];
     let mut err = vec![0.0; d];
     let mut ring = vec![vec![0.0; d]; RING];
@@ -713,13 +731,9 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let settled = (SETTLED_S.min(0.5 * duration) / dt).round() as u64;
     let last_second = ticks.saturating_sub((1.0 / dt).round() as u64);
     let nees_every = ((NEES_EVERY_S / dt).round() as u64).max(1);
-    let every = match config.frame_every() {
-        1 => config.estimator.gain_every.max(1),
-        f => f,
-    };
     let (mut initial, mut last) = (SupErrors::default(), SupErrors::default());
     let (mut final_est, mut max_est) = (SupErrors::default(), SupErrors::default());
-    let (mut nees_sum, mut nees_n) = (0.0, 0u64);
+    let (mut nees_sum, mut nees_n, mut nees_rank) = (0.0, 0u64, 0u64);
     let mut diverged: Option<(u64, String)> = None;
     let ran = l.run(|l, t| {
         let k = t.k;
@@ -753,7 +767,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                 slot[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
             }
             let posterior = match nees_at {
-                true => Some(k - k % every),
+                true => est.ekf().covariance_tick(),
                 false => None,
             };
             if let Some(j) = posterior.filter(|&j| {
@@ -761,11 +775,14 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                     && k - j < RING as u64
                     && last_sampled.is_none_or(|l| j >= l + nees_every)
             }) {
-                est.ekf().covariance().position_block(&mut p_block);
+                // P_j's positions: the dense block, or the reduced subspace's prolonged
+                // (Φ_p P_z Φ_pᵀ, `Ekf::position_covariance`)
+                est.ekf().position_covariance(&mut p_block);
                 err.copy_from_slice(&ring[(j % RING as u64) as usize]);
-                if let Some(s) = nees_sample(&p_block, &err) {
+                if let Some((s, r)) = nees_sample(&p_block, &err) {
                     nees_sum += s;
                     nees_n += 1;
+                    nees_rank += r as u64;
                 }
                 last_sampled = Some(j);
             }
@@ -775,7 +792,11 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     if let Err(broke) = ran {
         diverged = Some(divergence(broke.tick, broke.error));
     }
-    let nees = nees_of(nees_sum, nees_n, d);
+    // the dimension the samples are over: d, or the reduced subspace's rank
+    let nees = nees_of(nees_sum, nees_n, match nees_n {
+        0 => d,
+        n => ((nees_rank as f64) / n as f64).round() as usize,
+    });
     let ratio_p = last.p / initial.p;
     let ratio_r = last.r / initial.r;
     let converged = |ratio: f64, fin: f64, est: f64| ratio < 0.01 || fin < 2.0 * est;
