@@ -509,9 +509,15 @@ pub struct EnvelopeArgs {
 /// The time-averaged normalized estimation error squared of the positions (Bar-Shalom, Li &
 /// Kirubarajan, *Estimation with Applications to Tracking and Navigation*, §5.4.2): ε_k =
 /// ẽ_kᵀ P_k⁻¹ ẽ_k over the d = 3(n − 1) free position coordinates, sampled every
-/// [`NEES_EVERY_S`] after [`SETTLED_S`]; for a consistent filter K·ε̄ ~ χ²(K·d), so ε̄/d lies in
-/// [lo, hi] with 95 % probability (samples treated as independent: they are a filter time
-/// constant or more apart).
+/// [`NEES_EVERY_S`] after [`SETTLED_S`]; for a consistent filter with independent samples
+/// K·ε̄ ~ χ²(K·d), so ε̄/d lies in [lo, hi] with 95 % probability. Samples 10 ms apart are not
+/// independent — they share the slow modes' errors, whose correlation time is a good part of a
+/// second — and the band of K·d degrees of freedom is then far narrower than the seeds' spread
+/// of an exact filter. The band is that of the effective degrees of freedom ν_eff the run's own
+/// samples show, by batch means (Law & Kelton, *Simulation Modeling and Analysis*, §9.5.3):
+/// the K samples of ε/d in B = [`BATCHES`] consecutive batches, their means' variance s²/B the
+/// time average's, and a χ² of mean m and variance 2m²/ν gives ν_eff = 2 ε̄²/(s²/B), at most K·d;
+/// lo, hi are χ²(ν_eff)'s 2.5 % and 97.5 % quantiles over ν_eff.
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Nees {
     pub per_dim: f64,
@@ -519,6 +525,9 @@ pub struct Nees {
     pub hi: f64,
     pub samples: u64,
     pub dim: usize,
+    /// ν_eff of the band (K·d for independent samples).
+    #[serde(default)]
+    pub dof: f64,
     pub consistent: bool,
     /// "consistent"; "conservative" below the band (P larger than the errors it has);
     /// "overconfident" above it (errors larger than P says: the dangerous side).
@@ -595,6 +604,8 @@ pub fn has_material_error(row: usize) -> bool {
 
 /// The estimate is judged from this time on (the filter's transient is excluded).
 pub const SETTLED_S: f64 = 1.0;
+/// Batches of the NEES samples whose means give the time average's variance ([`Nees`]).
+pub const BATCHES: usize = 10;
 /// NEES samples this far apart (at least).
 pub const NEES_EVERY_S: f64 = 0.01;
 /// Ticks of errors kept for the NEES of a posterior that comes late (a covariance thread's is
@@ -734,6 +745,8 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
     let (mut initial, mut last) = (SupErrors::default(), SupErrors::default());
     let (mut final_est, mut max_est) = (SupErrors::default(), SupErrors::default());
     let (mut nees_sum, mut nees_n, mut nees_rank) = (0.0, 0u64, 0u64);
+    // every sample of ε/r (r its dimension), for the batch means
+    let mut nees_series: Vec<f64> = Vec::with_capacity(ticks as usize / nees_every as usize + 1);
     let mut diverged: Option<(u64, String)> = None;
     let ran = l.run(|l, t| {
         let k = t.k;
@@ -783,6 +796,7 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                     nees_sum += s;
                     nees_n += 1;
                     nees_rank += r as u64;
+                    nees_series.push(s / r.max(1) as f64);
                 }
                 last_sampled = Some(j);
             }
@@ -793,10 +807,11 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
         diverged = Some(divergence(broke.tick, broke.error));
     }
     // the dimension the samples are over: d, or the reduced subspace's rank
-    let nees = nees_of(nees_sum, nees_n, match nees_n {
+    let mut nees = nees_of(nees_sum, nees_n, match nees_n {
         0 => d,
         n => ((nees_rank as f64) / n as f64).round() as usize,
     });
+    with_batch_means(&mut nees, &nees_series);
     let ratio_p = last.p / initial.p;
     let ratio_r = last.r / initial.r;
     let converged = |ratio: f64, fin: f64, est: f64| ratio < 0.01 || fin < 2.0 * est;
@@ -839,6 +854,41 @@ fn divergence(k: u64, e: RunError) -> (u64, String) {
     }
 }
 
+/// The band of `nees` from the effective degrees of freedom of its samples `series` (ε/d, in
+/// order) by batch means ([`Nees`]); left as it is with fewer than 2 samples a batch.
+fn with_batch_means(nees: &mut Nees, series: &[f64]) {
+    let per = series.len() / BATCHES;
+    if per < 2 {
+        return;
+    }
+    let means: Vec<f64> = series
+        .chunks_exact(per)
+        .take(BATCHES)
+        .map(|c| c.iter().sum::<f64>() / per as f64)
+        .collect();
+    let b = means.len() as f64;
+    let m = means.iter().sum::<f64>() / b;
+    let var_of_mean = means.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (b - 1.0) / b;
+    if !(var_of_mean > 0.0) {
+        return;
+    }
+    let nu = (2.0 * m * m / var_of_mean).min(nees.dof);
+    nees.dof = nu;
+    nees.lo = chi2_quantile(nu, -1.959964) / nu;
+    nees.hi = chi2_quantile(nu, 1.959964) / nu;
+    nees.consistent = nees.per_dim >= nees.lo && nees.per_dim <= nees.hi;
+    nees.verdict = verdict(nees.per_dim, nees.lo, nees.hi);
+}
+
+fn verdict(x: f64, lo: f64, hi: f64) -> String {
+    match x {
+        x if x < lo => "conservative",
+        x if x > hi => "overconfident",
+        _ => "consistent",
+    }
+    .to_string()
+}
+
 fn nees_of(sum: f64, samples: u64, dim: usize) -> Nees {
     if samples == 0 {
         return Nees {
@@ -858,13 +908,9 @@ fn nees_of(sum: f64, samples: u64, dim: usize) -> Nees {
         hi,
         samples,
         dim,
+        dof: nu,
         consistent: per_dim >= lo && per_dim <= hi,
-        verdict: match per_dim {
-            x if x < lo => "conservative",
-            x if x > hi => "overconfident",
-            _ => "consistent",
-        }
-        .to_string(),
+        verdict: verdict(per_dim, lo, hi),
     }
 }
 
