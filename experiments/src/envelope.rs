@@ -11,6 +11,7 @@ use rodloop_recorder::{estimation_errors, max_errors};
 use rodloop_report::RunError;
 use rodloop_runtime::closed_loop::SingleLoop;
 use rodloop_shared::config::Config;
+use rodloop_shared::cosserat::V3;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -727,14 +728,18 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
         &rodloop_shared::cosserat::V3::zeros(),
         &nalgebra::Matrix3::identity(),
     );
-    // the NEES compares the posterior P_j of the tick j the filter hands it for
-    // (`posterior_tick`) with that tick's error: the estimate after tick j's update and the
-    // truth at j, kept in a ring of the last RING ticks (a covariance thread's posterior is
-    // some ticks old); late frames have none (their corrected estimate at capture is not kept)
-    let nees_at = config.latency_ticks() == 0;
+    // the NEES compares the posterior P_j of the tick j the filter names
+    // (`Ekf::covariance_tick`) with that tick's error, kept in a ring of the last RING ticks
+    // (a covariance thread's posterior is some ticks old): the estimate after tick j's update
+    // and the truth at j; with late frames, the estimate a frame captured at j corrected there
+    // (`Ekf::captured_estimate`) and the truth at j
+    let late = config.latency_ticks() > 0;
     let mut p_block = vec![0.0; d * d];
     let mut err = vec![0.0; d];
-    let mut ring = vec![vec![0.0; d]; RING];
+    // (the tick an entry is of, the error then)
+    let mut ring = vec![(u64::MAX, vec![0.0; d]); RING];
+    let mut truths = vec![vec![V3::zeros(); n]; RING];
+    let mut last_captured: Option<u64> = None;
     let mut last_sampled: Option<u64> = None;
     let dt = config.sim.dt;
     let ticks = config.ticks();
@@ -774,24 +779,40 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
                 max_errors(&mut final_est, &e);
             }
             // tick k's error, for the NEES of its posterior when it comes
-            let slot = &mut ring[(k % RING as u64) as usize];
-            for a in 1..n {
-                let r = x.position(a) - truth.position(a);
-                slot[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
+            let at = |j: u64| (j % RING as u64) as usize;
+            for (a, t) in truths[at(k)].iter_mut().enumerate() {
+                *t = truth.position(a);
             }
-            let posterior = match nees_at {
-                true => est.ekf().covariance_tick(),
-                false => None,
+            let captured = est.ekf().captured_estimate();
+            let (of, estimate): (u64, &[V3]) = match (late, captured) {
+                (false, _) => (k, &[]),
+                (true, Some((c, x_c))) if last_captured != Some(c) && k - c < RING as u64 => {
+                    last_captured = Some(c);
+                    (c, x_c)
+                }
+                (true, _) => (u64::MAX, &[]),
             };
-            if let Some(j) = posterior.filter(|&j| {
+            if of != u64::MAX {
+                let slot = &mut ring[at(of)];
+                slot.0 = of;
+                for a in 1..n {
+                    let x_a = match late {
+                        true => estimate[a],
+                        false => x.position(a),
+                    };
+                    let r = x_a - truths[at(of)][a];
+                    slot.1[3 * (a - 1)..3 * a].copy_from_slice(r.as_slice());
+                }
+            }
+            if let Some(j) = est.ekf().covariance_tick().filter(|&j| {
                 j >= settled
-                    && k - j < RING as u64
+                    && ring[at(j)].0 == j
                     && last_sampled.is_none_or(|l| j >= l + nees_every)
             }) {
                 // P_j's positions: the dense block, or the reduced subspace's prolonged
                 // (Φ_p P_z Φ_pᵀ, `Ekf::position_covariance`)
                 est.ekf().position_covariance(&mut p_block);
-                err.copy_from_slice(&ring[(j % RING as u64) as usize]);
+                err.copy_from_slice(&ring[at(j)].1);
                 if let Some((s, r)) = nees_sample(&p_block, &err) {
                     nees_sum += s;
                     nees_n += 1;

@@ -2254,4 +2254,35 @@ mod tests {
         assert!(err.message.contains("line 1"), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    /// `estimator.rod.continuum_inertia` "auto" (the default, or given): the plant's own on the
+    /// plant's grid, the continuum's (true) on any other; a boolean given is kept, in a file
+    /// or a --set; anything else is one line naming what is accepted.
+    #[test]
+    fn the_models_inertia_is_decided_by_what_it_stands_for() {
+        let inertia = |items: &[&str]| sets(items).expect("valid").estimator.rod.continuum_inertia;
+        assert!(!inertia(&[]), "the default run's model is the plant's own grid");
+        assert!(!inertia(&["rod.nodes=41", "estimator.nodes=41"]));
+        assert!(inertia(&["rod.nodes=81"]), "a finer plant: the continuum's");
+        assert!(inertia(&["rod.nodes=41", "estimator.rod.youngs_modulus=3.3e7"]));
+        assert!(inertia(&["estimator.rod.length=0.6"]), "another arm");
+        assert!(inertia(&["rod.continuum_inertia=true"]), "the plant's own choice");
+        assert!(inertia(&["rod.nodes=81", "estimator.rod.continuum_inertia=\"auto\""]));
+        assert!(!inertia(&["rod.nodes=81", "estimator.rod.continuum_inertia=false"]));
+        assert!(inertia(&["estimator.rod.continuum_inertia=true"]));
+        let dir = std::env::temp_dir().join(format!("rodloop-inertia-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let file = dir.join("auto.toml");
+        std::fs::write(&file, "[rod]\nnodes = 41\n[estimator.rod]\ncontinuum_inertia = \"auto\"\n")
+            .expect("write");
+        let c = Config::load(Some(&file), &[]).expect("a file may say \"auto\"");
+        assert!(c.estimator.rod.continuum_inertia);
+        let _ = std::fs::remove_dir_all(&dir);
+        for bad in ["\"always\"", "1"] {
+            let err = sets(&[&format!("estimator.rod.continuum_inertia={bad}")])
+                .expect_err("not a boolean or \"auto\"");
+            assert_eq!(err.key, "estimator.rod.continuum_inertia", "{err}");
+            assert!(err.message.contains("true, false or \"auto\""), "{err}");
+        }
+    }
 }

@@ -1,5 +1,6 @@
 //! The robustness envelope, one test a row of `rodloop bench envelope`'s matrix (seed 1,
-//! 10 s, as the bench runs it): the loop converges — the final tracking error in p and R below
+//! 10 s, as the bench runs it, with the shipped filter: its form, gain interval, delay and
+//! catch-up): the loop converges — the final tracking error in p and R below
 //! 1 % of the initial, or, where the estimate limits it, below twice the estimation error of the
 //! last second — and the filter is not overconfident about the positions (their time-averaged
 //! NEES not above its 95 % χ² band; below it, the filter is conservative). The thresholds are

@@ -1,11 +1,13 @@
 //! The estimator of a real arm — its own grid (21 nodes) and parameters, a camera's markers at
 //! a camera's rate and latency — in five rows, each a 10 s run of `rodloop bench envelope`'s
-//! matrix (seed 1), measured on the estimator's grid against the truth interpolated there. Each
+//! matrix (seed 1) with the shipped filter (its form, gain interval, delay and catch-up),
+//! measured on the estimator's grid against the truth interpolated there. Each
 //! must keep its estimation error bounded and below the raw sensor's (the RMS error of one
 //! marker, √(3σ²)) and end with its tracking error in p and R a bounded fraction of the
 //! initial. The targets for that fraction, 1 % (rows 1, 3, 4) and 5 % (rows 2, 5), are met in
-//! rows 1 to 4 — row 1 with its model's lumped inertia the continuum's
-//! (`estimator.rod.continuum_inertia`: the 21-node grid's error is its lumped masses',
+//! rows 1 to 4 — row 1 with its model's lumped inertia the continuum's (what
+//! `estimator.rod.continuum_inertia = "auto"`, the default, gives a model on a grid other than
+//! the plant's: the 21-node grid's error is its lumped masses',
 //! docs/decisions/0007-continuum-inertia.md), row 2 with the process noise its filter sets for
 //! the parameters' error (1e-2, 1e-1) and a gain every tick
 //! (docs/decisions/0012-process-noise-defaults.md). The bounds below are the targets where they

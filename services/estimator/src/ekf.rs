@@ -309,6 +309,9 @@ pub struct Ekf {
     /// The reduced subspace's hat weights φ (`gain.posterior` is P_z's, prolonged on demand:
     /// [`Ekf::position_covariance`]); `None`: the dense form (`gain.posterior` is P's).
     phi: Option<Vec<Weights>>,
+    /// The last late frame's capture tick and the node positions of the estimate it corrected
+    /// there, x̂_c (the one the posterior of tick c describes: [`Ekf::captured_estimate`]).
+    captured: (Option<u64>, Vec<V3>),
 }
 
 impl Ekf {
@@ -458,6 +461,7 @@ impl Ekf {
             material,
             framed: false,
             phi,
+            captured: (None, vec![V3::zeros(); initial.nodes()]),
             obs,
             x: initial,
             model,
@@ -498,6 +502,14 @@ impl Ekf {
     /// [`crate::riccati`]).
     pub fn covariance_tick(&self) -> Option<u64> {
         self.gain.posterior.tick
+    }
+
+    /// A late frame's corrected estimate at its capture tick c — x̂_c after the frame's update,
+    /// before it is stepped forward to the current tick ([`Ekf::update_late`]) — as c and the
+    /// node positions (the base's included); `None` before any late frame. With late frames it
+    /// is the estimate the posterior of tick c ([`Ekf::covariance_tick`]) is the covariance of.
+    pub fn captured_estimate(&self) -> Option<(u64, &[V3])> {
+        self.captured.0.map(|c| (c, self.captured.1.as_slice()))
     }
 
     /// The blocks the posterior is kept in ([`Posterior`]: P's, or the reduced subspace's P_z's
@@ -737,6 +749,10 @@ impl Ekf {
         self.tick = capture;
         self.set_innovation(y);
         self.correct_with_innovation()?;
+        self.captured.0 = Some(capture);
+        for (i, p) in self.captured.1.iter_mut().enumerate() {
+            *p = self.x.position(i);
+        }
         // the covariance to the next capture, linearized here (as `predict` at a refresh tick):
         // on the covariance thread, which has the frames' interval to make that capture's gain,
         // or on this one
