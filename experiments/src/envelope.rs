@@ -75,10 +75,7 @@ const MODEL_ERROR: NeesTarget = NeesTarget::AtMost(3.0);
 /// The disturbed rows' plant: a random force and moment per unit length, σ_f = 0.08 N/m per
 /// √Hz, σ_l = 8e-5 N·m/m per √Hz, white (docs/estimator.md, "Process noise from a
 /// disturbance"): on the paper's rod q_v = 1.01e-3 m²/s³, q_ω = 0.101 rad²/s³.
-pub const DISTURBANCE: [&str; 2] = [
-    "sim.disturbance_force=0.08",
-    "sim.disturbance_moment=8e-5",
-];
+pub const DISTURBANCE: [&str; 2] = ["sim.disturbance_force=0.08", "sim.disturbance_moment=8e-5"];
 
 /// The uncertain start: the filter starts where it believes the arm is, this unsure of it.
 const UNCERTAIN: [&str; 4] = [
@@ -828,10 +825,14 @@ pub fn run_one(row: usize, seed: u64, duration: f64, extra: &[String]) -> Result
         diverged = Some(divergence(broke.tick, broke.error));
     }
     // the dimension the samples are over: d, or the reduced subspace's rank
-    let mut nees = nees_of(nees_sum, nees_n, match nees_n {
-        0 => d,
-        n => ((nees_rank as f64) / n as f64).round() as usize,
-    });
+    let mut nees = nees_of(
+        nees_sum,
+        nees_n,
+        match nees_n {
+            0 => d,
+            n => ((nees_rank as f64) / n as f64).round() as usize,
+        },
+    );
     with_batch_means(&mut nees, &nees_series);
     let ratio_p = last.p / initial.p;
     let ratio_r = last.r / initial.r;
@@ -1095,19 +1096,20 @@ pub fn markdown(outcomes: &[Outcome]) -> String {
                 computed.iter().filter(|o| t.met(&o.nees)).count()
             ),
         };
-        let efficiency = group
-            .iter()
-            .find_map(|o| o.efficiency.as_ref())
-            .map_or("—".to_string(), |e| {
-                format!(
-                    "{:.2} mm, {:.2} mm / {:.2} mm ({:.2}, {:.2})",
-                    1e3 * e.estimation_m,
-                    1e3 * e.tracking_m,
-                    1e3 * e.bound_m,
-                    e.estimation_over_bound,
-                    e.tracking_over_bound
-                )
-            });
+        let efficiency =
+            group
+                .iter()
+                .find_map(|o| o.efficiency.as_ref())
+                .map_or("—".to_string(), |e| {
+                    format!(
+                        "{:.2} mm, {:.2} mm / {:.2} mm ({:.2}, {:.2})",
+                        1e3 * e.estimation_m,
+                        1e3 * e.tracking_m,
+                        1e3 * e.bound_m,
+                        e.estimation_over_bound,
+                        e.tracking_over_bound
+                    )
+                });
         line.push_str(&format!(
             " | {:.2e} | {:.2e} | {:.2e} | {:.2e} | {efficiency} | {} | {consistent} | {met} |\n",
             worst(&|o| o.ratio_p),

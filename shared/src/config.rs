@@ -1150,7 +1150,8 @@ impl Config {
         // the estimator's model follows the plant's rod in every key it was not given
         // (but the inertia, which "auto" decides)
         for k in ModelRodConfig::KEYS {
-            if k != "continuum_inertia" && !given.iter().any(|g| g == &format!("estimator.rod.{k}")) {
+            if k != "continuum_inertia" && !given.iter().any(|g| g == &format!("estimator.rod.{k}"))
+            {
                 let plant = tree.get("rod").and_then(|r| r.get(k)).cloned();
                 let slot = tree
                     .get_mut("estimator")
@@ -1762,8 +1763,7 @@ fn set_key(
         return set_markers(tree, value);
     }
     if key == CONTINUUM_INERTIA {
-        let ok = matches!(&value, toml::Value::Boolean(_))
-            || value.as_str() == Some(AUTO);
+        let ok = matches!(&value, toml::Value::Boolean(_)) || value.as_str() == Some(AUTO);
         if !ok {
             return Err(ConfigError::new(
                 key,
@@ -2261,20 +2261,38 @@ mod tests {
     #[test]
     fn the_models_inertia_is_decided_by_what_it_stands_for() {
         let inertia = |items: &[&str]| sets(items).expect("valid").estimator.rod.continuum_inertia;
-        assert!(!inertia(&[]), "the default run's model is the plant's own grid");
+        assert!(
+            !inertia(&[]),
+            "the default run's model is the plant's own grid"
+        );
         assert!(!inertia(&["rod.nodes=41", "estimator.nodes=41"]));
         assert!(inertia(&["rod.nodes=81"]), "a finer plant: the continuum's");
-        assert!(inertia(&["rod.nodes=41", "estimator.rod.youngs_modulus=3.3e7"]));
+        assert!(inertia(&[
+            "rod.nodes=41",
+            "estimator.rod.youngs_modulus=3.3e7"
+        ]));
         assert!(inertia(&["estimator.rod.length=0.6"]), "another arm");
-        assert!(inertia(&["rod.continuum_inertia=true"]), "the plant's own choice");
-        assert!(inertia(&["rod.nodes=81", "estimator.rod.continuum_inertia=\"auto\""]));
-        assert!(!inertia(&["rod.nodes=81", "estimator.rod.continuum_inertia=false"]));
+        assert!(
+            inertia(&["rod.continuum_inertia=true"]),
+            "the plant's own choice"
+        );
+        assert!(inertia(&[
+            "rod.nodes=81",
+            "estimator.rod.continuum_inertia=\"auto\""
+        ]));
+        assert!(!inertia(&[
+            "rod.nodes=81",
+            "estimator.rod.continuum_inertia=false"
+        ]));
         assert!(inertia(&["estimator.rod.continuum_inertia=true"]));
         let dir = std::env::temp_dir().join(format!("rodloop-inertia-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("temp dir");
         let file = dir.join("auto.toml");
-        std::fs::write(&file, "[rod]\nnodes = 41\n[estimator.rod]\ncontinuum_inertia = \"auto\"\n")
-            .expect("write");
+        std::fs::write(
+            &file,
+            "[rod]\nnodes = 41\n[estimator.rod]\ncontinuum_inertia = \"auto\"\n",
+        )
+        .expect("write");
         let c = Config::load(Some(&file), &[]).expect("a file may say \"auto\"");
         assert!(c.estimator.rod.continuum_inertia);
         let _ = std::fs::remove_dir_all(&dir);

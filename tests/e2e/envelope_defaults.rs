@@ -36,8 +36,16 @@ fn a_disturbed_row_takes_the_process_noise_of_its_disturbance() {
     assert_eq!(sc.nees, NeesTarget::Band, "row {}", row + 1);
     let c = config(sc, 1, 1.0, &[]).expect("valid");
     assert!((c.sim.disturbance_force - 0.08).abs() < 1e-12);
-    assert!((c.estimator.process_noise_v / 1.01e-3 - 1.0).abs() < 0.01, "{:?}", c.estimator);
-    assert!((c.estimator.process_noise_w / 0.101 - 1.0).abs() < 0.01, "{:?}", c.estimator);
+    assert!(
+        (c.estimator.process_noise_v / 1.01e-3 - 1.0).abs() < 0.01,
+        "{:?}",
+        c.estimator
+    );
+    assert!(
+        (c.estimator.process_noise_w / 0.101 - 1.0).abs() < 0.01,
+        "{:?}",
+        c.estimator
+    );
 }
 
 /// The paper's row under the disturbance with the shipped sparse filter: its NEES is computed
@@ -58,4 +66,24 @@ fn the_sparse_forms_nees_is_of_its_prolonged_posterior() {
     assert_eq!(o.nees.dim, 42, "{o:?}");
     assert!(o.nees.per_dim <= o.nees.hi, "{o:?}");
     assert!(o.nees.per_dim > 0.5, "{o:?}");
+}
+
+/// Late frames (markers at the nodes, 200 Hz, 10 ms late, disturbed): the NEES is computed at
+/// each frame's capture tick — the estimate that frame corrected there against the truth then
+/// and the posterior of that tick — not left out, and it is not overconfident.
+#[test]
+fn late_frames_have_a_nees_at_their_capture_tick() {
+    let row = 1 + SCENARIOS
+        .iter()
+        .position(|sc| sc.disturbed && sc.name.starts_with("markers at the estimator's nodes"))
+        .expect("the late camera's row, disturbed");
+    let c = config(&SCENARIOS[row - 1], 1, 1.0, &[]).expect("valid");
+    assert!(c.latency_ticks() > 0);
+    let o = run_one(row, 1, 4.0, &[]).expect("the row runs");
+    eprintln!("{}", serde_json::to_string(&o).unwrap_or_default());
+    assert_eq!(o.status, "converged", "{o:?}");
+    // 3 s after the settling second, a sample every 10 ms
+    assert!(o.nees.samples > 250, "{o:?}");
+    assert_eq!(o.nees.dim, 42, "{o:?}");
+    assert!(o.nees.per_dim <= o.nees.hi && o.nees.per_dim > 0.5, "{o:?}");
 }
