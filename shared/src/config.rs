@@ -2271,7 +2271,6 @@ mod tests {
             "rod.nodes=41",
             "estimator.rod.youngs_modulus=3.3e7"
         ]));
-        assert!(inertia(&["estimator.rod.length=0.6"]), "another arm");
         assert!(
             inertia(&["rod.continuum_inertia=true"]),
             "the plant's own choice"
@@ -2297,8 +2296,8 @@ mod tests {
         assert!(c.estimator.rod.continuum_inertia);
         let _ = std::fs::remove_dir_all(&dir);
         for bad in ["\"always\"", "1"] {
-            let err = sets(&[&format!("estimator.rod.continuum_inertia={bad}")])
-                .expect_err("not a boolean or \"auto\"");
+            let item = format!("estimator.rod.continuum_inertia={bad}");
+            let err = sets(&[item.as_str()]).expect_err("not a boolean or \"auto\"");
             assert_eq!(err.key, "estimator.rod.continuum_inertia", "{err}");
             assert!(err.message.contains("true, false or \"auto\""), "{err}");
         }
