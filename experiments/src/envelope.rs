@@ -634,7 +634,7 @@ fn nees_sample(p_block: &[f64], err: &[f64]) -> Option<(f64, usize)> {
     }
     let eig = p.symmetric_eigen();
     let max = eig.eigenvalues.max();
-    if !(max > 0.0) {
+    if max.is_nan() || max <= 0.0 {
         return None;
     }
     let (mut sum, mut rank) = (0.0, 0);
@@ -891,7 +891,7 @@ fn with_batch_means(nees: &mut Nees, series: &[f64]) {
     let b = means.len() as f64;
     let m = means.iter().sum::<f64>() / b;
     let var_of_mean = means.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (b - 1.0) / b;
-    if !(var_of_mean > 0.0) {
+    if var_of_mean.is_nan() || var_of_mean <= 0.0 {
         return;
     }
     let nu = (2.0 * m * m / var_of_mean).min(nees.dof);
