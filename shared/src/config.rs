@@ -379,7 +379,10 @@ pub struct ModelRodConfig {
     pub shear_modulus: f64,
     pub damping: f64,
     /// See [`RodConfig::continuum_inertia`]: a model on a grid coarser than the arm's
-    /// resolution (a real arm's is the continuum's) is that much too slow without it.
+    /// resolution (a real arm's is the continuum's) is that much too slow without it. Given as
+    /// true, false or "auto" (the default, resolved by [`Config::load`]): the plant's own
+    /// choice when the model's grid is the plant's (the same nodes and length: the model is the
+    /// simulator's own discretization), the continuum's (true) otherwise.
     pub continuum_inertia: bool,
 }
 
@@ -1169,8 +1172,10 @@ impl Config {
             given.push(key.to_string());
         }
         // the estimator's model follows the plant's rod in every key it was not given
+        // (but the inertia, which "auto" decides)
         for k in ModelRodConfig::KEYS {
-            if !given.iter().any(|g| g == &format!("estimator.rod.{k}")) {
+            if k != "continuum_inertia" && !given.iter().any(|g| g == &format!("estimator.rod.{k}"))
+            {
                 let plant = tree.get("rod").and_then(|r| r.get(k)).cloned();
                 let slot = tree
                     .get_mut("estimator")
@@ -1181,6 +1186,8 @@ impl Config {
                 }
             }
         }
+        let unset = !given.iter().any(|g| g == CONTINUUM_INERTIA);
+        resolve_continuum_inertia(&mut tree, unset);
         check_choices(&tree)?;
         // before the tree is read into the typed configuration: a number too large for its
         // field (a u32's) is out of range, named, rather than a deserialization error
@@ -1795,6 +1802,38 @@ fn unknown_key(key: &str, defaults: &toml::Value) -> String {
 }
 
 /// Put `value` at dotted `key` of `tree`, if `defaults` has that key and the value has its type.
+/// `estimator.rod.continuum_inertia`'s word for "decided by what the model stands for".
+const AUTO: &str = "auto";
+const CONTINUUM_INERTIA: &str = "estimator.rod.continuum_inertia";
+
+/// `estimator.rod.continuum_inertia` = "auto" (or not given: `unset`) made a boolean: the plant's
+/// `rod.continuum_inertia` when the estimator's grid is the plant's (the same `nodes` and
+/// `length`: the model is the simulator's own discretization, whose lumped masses are the
+/// truth's), true otherwise — a grid coarser or other than the arm's stands for a continuum,
+/// whose first bending frequency the lumped masses miss (docs/decisions/0007-continuum-inertia.md).
+/// A given boolean is left as it is.
+fn resolve_continuum_inertia(tree: &mut toml::Value, unset: bool) {
+    let get = |t: &toml::Value, path: &[&str]| path.iter().try_fold(t, |v, p| v.get(p)).cloned();
+    let Some(word) = get(tree, &["estimator", "rod", "continuum_inertia"]) else {
+        return;
+    };
+    if word.is_bool() && !unset {
+        return;
+    }
+    let same_grid = get(tree, &["estimator", "nodes"]) == get(tree, &["rod", "nodes"])
+        && get(tree, &["estimator", "rod", "length"]) == get(tree, &["rod", "length"]);
+    let plant = get(tree, &["rod", "continuum_inertia"])
+        .and_then(|v| v.as_bool())
+        .unwrap_or(false);
+    if let Some(slot) = tree
+        .get_mut("estimator")
+        .and_then(|e| e.get_mut("rod"))
+        .and_then(|r| r.get_mut("continuum_inertia"))
+    {
+        *slot = toml::Value::Boolean(!same_grid || plant);
+    }
+}
+
 fn set_key(
     tree: &mut toml::Value,
     defaults: &toml::Value,
@@ -1804,6 +1843,22 @@ fn set_key(
     let unknown = || ConfigError::new(key, unknown_key(key, defaults));
     if key == "sensor.markers" {
         return set_markers(tree, value);
+    }
+    if key == CONTINUUM_INERTIA {
+        let ok = matches!(&value, toml::Value::Boolean(_)) || value.as_str() == Some(AUTO);
+        if !ok {
+            return Err(ConfigError::new(
+                key,
+                format!("= {value}; accepted: true, false or \"auto\""),
+            ));
+        }
+        let slot = tree
+            .get_mut("estimator")
+            .and_then(|e| e.get_mut("rod"))
+            .and_then(|r| r.get_mut("continuum_inertia"))
+            .ok_or_else(unknown)?;
+        *slot = value;
+        return Ok(());
     }
     if STRING_LISTS.contains(&key) {
         let strings = match &value {
@@ -2281,5 +2336,53 @@ mod tests {
         let err = Config::load(Some(&broken), &[]).expect_err("syntax");
         assert!(err.message.contains("line 1"), "{err}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// `estimator.rod.continuum_inertia` "auto" (the default, or given): the plant's own on the
+    /// plant's grid, the continuum's (true) on any other; a boolean given is kept, in a file
+    /// or a --set; anything else is one line naming what is accepted.
+    #[test]
+    fn the_models_inertia_is_decided_by_what_it_stands_for() {
+        let inertia = |items: &[&str]| sets(items).expect("valid").estimator.rod.continuum_inertia;
+        assert!(
+            !inertia(&[]),
+            "the default run's model is the plant's own grid"
+        );
+        assert!(!inertia(&["rod.nodes=41", "estimator.nodes=41"]));
+        assert!(inertia(&["rod.nodes=81"]), "a finer plant: the continuum's");
+        assert!(inertia(&[
+            "rod.nodes=41",
+            "estimator.rod.youngs_modulus=3.3e7"
+        ]));
+        assert!(
+            inertia(&["rod.continuum_inertia=true"]),
+            "the plant's own choice"
+        );
+        assert!(inertia(&[
+            "rod.nodes=81",
+            "estimator.rod.continuum_inertia=\"auto\""
+        ]));
+        assert!(!inertia(&[
+            "rod.nodes=81",
+            "estimator.rod.continuum_inertia=false"
+        ]));
+        assert!(inertia(&["estimator.rod.continuum_inertia=true"]));
+        let dir = std::env::temp_dir().join(format!("rodloop-inertia-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let file = dir.join("auto.toml");
+        std::fs::write(
+            &file,
+            "[rod]\nnodes = 41\n[estimator.rod]\ncontinuum_inertia = \"auto\"\n",
+        )
+        .expect("write");
+        let c = Config::load(Some(&file), &[]).expect("a file may say \"auto\"");
+        assert!(c.estimator.rod.continuum_inertia);
+        let _ = std::fs::remove_dir_all(&dir);
+        for bad in ["\"always\"", "1"] {
+            let item = format!("estimator.rod.continuum_inertia={bad}");
+            let err = sets(&[item.as_str()]).expect_err("not a boolean or \"auto\"");
+            assert_eq!(err.key, "estimator.rod.continuum_inertia", "{err}");
+            assert!(err.message.contains("true, false or \"auto\""), "{err}");
+        }
     }
 }

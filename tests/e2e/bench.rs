@@ -242,8 +242,10 @@ fn bench_envelope_writes_its_table_json_and_figure_and_refuses_a_row_it_has_not(
         "{}",
         &svg[..200]
     );
+    // one row past the envelope's last
+    let past = (rodloop_experiments::envelope::SCENARIOS.len() + 1).to_string();
     for (bad, key) in [
-        (&["--rows", "16"][..], "--rows"),
+        (&["--rows", past.as_str()][..], "--rows"),
         (&["--seeds", "0"][..], "--seeds"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_rodloop-e2e"))
@@ -339,8 +341,9 @@ fn bench_identifiability_writes_its_bounds_and_refuses_bad_input() {
         b["std_ln_e"].as_f64() < Some(0.1),
         "the frames add to the prior: {b}"
     );
+    let past = (rodloop_experiments::envelope::SCENARIOS.len() + 1).to_string();
     for (bad, key) in [
-        (&["--rows", "16"][..], "--rows"),
+        (&["--rows", past.as_str()][..], "--rows"),
         (&["--target", "0"][..], "--target"),
         (&["--duration=-1"][..], "--duration"),
         (&["--set", "sensor.rate_hz=7"][..], "sensor.rate_hz"),
