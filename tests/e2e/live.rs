@@ -103,8 +103,9 @@ fn a_websocket_client_on_localhost_receives_the_scene_while_the_run_goes() {
         assert_eq!(u32::from_le_bytes(data[1..5].try_into().expect("id")), 7);
         let t = u64::from_le_bytes(data[5..13].try_into().expect("time"));
         let update = SceneUpdate::decode(&data[13..]).expect("a SceneUpdate");
-        // the three arms as line strips, and the sensor's 20 markers (at the estimator's free
-        // nodes, a frame every tick) as spheres
+        // the three arms as line strips, the sensor's 20 markers (at the estimator's free
+        // nodes, a frame every tick) as spheres, and the estimate's 2σ ellipsoid at each of its
+        // 21 nodes
         let shapes: Vec<(&str, usize, usize)> = update
             .entities
             .iter()
@@ -119,9 +120,10 @@ fn a_websocket_client_on_localhost_receives_the_scene_while_the_run_goes() {
                 ("actual", 21, 0),
                 ("desired", 21, 0),
                 ("estimate", 21, 0),
-                ("markers", 0, 20)
+                ("markers", 0, 20),
+                ("uncertainty", 0, 21)
             ],
-            "a scene of three arms and the markers"
+            "a scene of three arms, the markers and the estimate's uncertainty"
         );
         assert!(
             child.try_wait().expect("a status").is_none(),
