@@ -12,7 +12,7 @@
 #[path = "support/python.rs"]
 mod python;
 
-use python::{python, python_dir};
+use python::{python, python_json};
 use rodloop_runtime::closed_loop::SingleLoop;
 use rodloop_shared::blocks::COVARIANCE_ENTRIES;
 use rodloop_shared::config::Config;
@@ -54,20 +54,6 @@ fn run_into(dir: &Path) {
         .output()
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
-fn python_json(py: &Path, script: &str, record: &Path) -> serde_json::Value {
-    let read = Command::new(py)
-        .arg(python_dir().join(script))
-        .arg(record)
-        .output()
-        .expect("python starts");
-    assert!(
-        read.status.success(),
-        "{script}: {}",
-        String::from_utf8_lossy(&read.stderr)
-    );
-    serde_json::from_slice(&read.stdout).expect("JSON")
 }
 
 /// What the in-process filter had at one tick: the tick of its covariance, and per node the

@@ -21,7 +21,7 @@ fn scratch(name: &str) -> PathBuf {
 mod python;
 #[path = "support/summary.rs"]
 mod support;
-use python::{python, python_dir};
+use python::{python, python_json};
 
 /// A camera at 500 Hz (a frame every 10 ticks), 1 ms (5 ticks) late, and every block in the
 /// record.
@@ -44,21 +44,6 @@ fn run_into(dir: &Path, args: &[&str]) {
         .output()
         .expect("rodloop starts");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
-/// What `tests/python/SCRIPT RECORD` prints, as JSON.
-fn python_json(py: &Path, script: &str, record: &Path) -> serde_json::Value {
-    let read = Command::new(py)
-        .arg(python_dir().join(script))
-        .arg(record)
-        .output()
-        .expect("python starts");
-    assert!(
-        read.status.success(),
-        "{script}: {}",
-        String::from_utf8_lossy(&read.stderr)
-    );
-    serde_json::from_slice(&read.stdout).expect("JSON")
 }
 
 /// Every block of `topic` in a record, by tick.

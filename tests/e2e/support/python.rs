@@ -60,3 +60,20 @@ pub fn python() -> Option<PathBuf> {
     assert!(ready(&py), "the readers import after pip install");
     Some(py)
 }
+
+/// What `tests/python/SCRIPT RECORD` prints, as JSON (the files that include this module and
+/// read no JSON leave it unused).
+#[allow(dead_code)]
+pub fn python_json(py: &Path, script: &str, record: &Path) -> serde_json::Value {
+    let read = Command::new(py)
+        .arg(python_dir().join(script))
+        .arg(record)
+        .output()
+        .expect("python starts");
+    assert!(
+        read.status.success(),
+        "{script}: {}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    serde_json::from_slice(&read.stdout).expect("JSON")
+}
