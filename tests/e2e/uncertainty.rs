@@ -163,30 +163,17 @@ fn the_record_carries_the_filters_covariance_of_the_tick_it_names() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Σ = R diag((s/4)²) Rᵀ of an ellipsoid of diameters s (2·2σ) turned by the quaternion q.
+/// Σ = R diag((s/4)²) Rᵀ of an ellipsoid of diameters s (2·2σ) turned by the quaternion q
+/// (x, y, z, w), its rotation matrix nalgebra's.
 fn ellipsoid_covariance(size: [f64; 3], q: [f64; 4]) -> [[f64; 3]; 3] {
     let [x, y, z, w] = q;
-    // the rotation matrix of a unit quaternion (e.g. Shoemake, "Animating rotation with
-    // quaternion curves", SIGGRAPH 1985)
-    let r = [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - z * w),
-            2.0 * (x * z + y * w),
-        ],
-        [
-            2.0 * (x * y + z * w),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - x * w),
-        ],
-        [
-            2.0 * (x * z - y * w),
-            2.0 * (y * z + x * w),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ];
+    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
+        .to_rotation_matrix()
+        .into_inner();
     let l = size.map(|s| (s / 4.0).powi(2));
-    std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| r[a][k] * l[k] * r[b][k]).sum()))
+    std::array::from_fn(|a| {
+        std::array::from_fn(|b| (0..3).map(|k| r[(a, k)] * l[k] * r[(b, k)]).sum())
+    })
 }
 
 #[test]
